@@ -1,0 +1,68 @@
+"""The `capa` command: global options, the command groups, and clean errors.
+
+Every command is a thin layer over one service function (capa.services.*); a CapaError
+from anywhere below becomes one `error: ...` line and a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Annotated
+
+import typer
+
+from capa import __version__
+from capa.commands import detect as detect_cmd
+from capa.commands import kb as kb_cmd
+from capa.commands.common import CapaGroup, State, err
+from capa.config import db_url
+
+app = typer.Typer(
+    cls=CapaGroup,
+    help="capa: notice when the world has changed, and adapt. Build a knowledge base of known "
+    "tasks from labelled keyword observations, then detect whether new observations are known, "
+    "novel but similar, or unfamiliar.",
+    epilog="Start here: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+app.add_typer(kb_cmd.app, name="kb")
+app.command("detect")(detect_cmd.detect)
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"capa {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main_options(
+    ctx: typer.Context,
+    db: Annotated[
+        str | None,
+        typer.Option("--db", envvar="CAPA_DB", help="Database URL or SQLite path. Default: sqlite:///capa.db here.",
+                     show_envvar=True),
+    ] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="JSON output for every command.")] = False,
+    verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="Log more (-vv: debug).")] = 0,
+    version: Annotated[
+        bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")
+    ] = False,
+) -> None:
+    if verbose:
+        from rich.logging import RichHandler
+
+        logging.basicConfig(
+            level=logging.DEBUG if verbose > 1 else logging.INFO,
+            format="%(message)s",
+            handlers=[RichHandler(console=err, show_path=False)],
+        )
+    ctx.obj = State(db=db_url(db), json=as_json, verbose=verbose)
+    ctx.call_on_close(ctx.obj.close)
+
+
+def main() -> None:
+    app()

@@ -1,0 +1,1 @@
+"""Typer commands: parse options, call one service function, print. No logic of their own."""

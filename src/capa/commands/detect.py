@@ -1,0 +1,134 @@
+"""`capa detect`: is this observation a known task, a novel but similar one, or unfamiliar?"""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
+from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
+from capa.errors import InputError
+from capa.kb.queries import task_names
+from capa.kb.records import ObservationRecord
+from capa.novelty.evaluate import accuracy, truth_of
+from capa.novelty.methods import make_method
+from capa.services import detection
+from capa.services.jsonl import check_paths, read_lines
+
+SHOWN_ROWS = 20
+
+
+def detect(
+    ctx: typer.Context,
+    keywords: Annotated[
+        str | None, typer.Option("--keywords", "-k", help='Comma-separated keywords: "cup, coffee, chair".')
+    ] = None,
+    observations: Annotated[
+        Path | None, typer.Option("--observations", "-o", help="JSONL of observations, one a line.")
+    ] = None,
+    method_name: MethodOpt = DEFAULT,
+    alpha: AlphaOpt = None,
+    jaccard: JaccardOpt = None,
+    beta: BetaOpt = None,
+    mu_share: MuShareOpt = None,
+    known_threshold: Annotated[
+        float | None, typer.Option(help="Similarity from which a task is known (default: calibrated, else 0.9).")
+    ] = None,
+    similar_threshold: Annotated[
+        float | None, typer.Option(help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
+    ] = None,
+    explain: Annotated[bool, typer.Option(help="Show the per-task J, log-likelihood, posterior and s.")] = False,
+    no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
+    strict: Annotated[bool, typer.Option(help="Stop at the first bad JSONL line.")] = False,
+    as_json: JsonFlag = False,
+) -> None:
+    """Score observations against the knowledge base: best task, similarity s, decision.
+
+    s >= 0.9: known (act with the policy); 0.6 <= s < 0.9: novel but similar (transfer from
+    the best task); below: unfamiliar (explore). Labelled JSONL (task, or synth's kind and
+    similar_to) also prints the decision and best-task accuracy. Each detection is logged
+    in the KB unless --no-record.
+
+    Example: capa detect --keywords "cup, coffee, chair" --explain
+    """
+    if (keywords is None) == (observations is None):
+        raise InputError("give exactly one of --keywords or --observations")
+    method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
+    kb = state(ctx).kb()
+    choice = detection.resolve_thresholds(kb, method, known_threshold, similar_threshold)
+    raws: list[dict | None] = []
+    records: list[ObservationRecord] = []
+    if keywords is not None:
+        words = detection.parse_keyword_list(keywords)
+        records.append(ObservationRecord(keywords=Counter(words), source="--keywords"))
+        raws.append(None)
+    else:
+        check_paths([observations])
+        bad = lambda m: err.print(f"[yellow]warning:[/] skipped {m}", markup=True)  # noqa: E731
+        for line in read_lines([observations], need_task=False, strict=strict, on_bad=bad):
+            records.append(line.record)
+            raws.append(line.raw)
+        if not records:
+            raise InputError(f"{observations} has no valid observation lines")
+    found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
+    if not no_record:
+        detection.record(kb, records, found)
+    with kb.begin() as conn:
+        known = set(task_names(conn))
+    truths = [truth_of(r, known) if r else None for r in raws]
+    summary = accuracy(found.results, truths)
+    _print(ctx, as_json, found, raws, summary, explain)
+
+
+def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict, explain: bool) -> None:
+    th = found.thresholds
+    header = {
+        **found.method.describe(),
+        "known_threshold": th.thresholds.known,
+        "similar_threshold": th.thresholds.similar,
+        "thresholds_from": th.source,
+        "kb_revision": found.matrix.revision,
+    }
+    if wants_json(ctx, as_json):
+        rows = []
+        for i, r in enumerate(found.results):
+            row = r.as_dict()
+            if raws[i] is not None:
+                row["source"], row["frame"] = raws[i].get("source"), raws[i].get("frame")
+            if explain:
+                row["tasks"] = found.explain(i, top=None)
+            rows.append(row)
+        print_json({"detector": header, "detections": rows, "accuracy": summary or None})
+        return
+    shown = found.results if explain or len(found.results) <= SHOWN_ROWS else found.results[:SHOWN_ROWS]
+    rows = [
+        [i + 1, r.task or "-", fmt(r.similarity), r.decision, " ".join(r.new_words[:6]) or "-"]
+        for i, r in enumerate(shown)
+    ]
+    title = (f"method {found.method.name}, known >= {th.thresholds.known}, similar >= "
+             f"{th.thresholds.similar} ({th.source})")
+    out.print(table(title, ["#", "best task", "s", "decision", "new keywords"], rows, justify_right={"#", "s"}))
+    if len(shown) < len(found.results):
+        out.print(f"... {len(found.results) - len(shown)} more (use --json for all)")
+    if explain:
+        for i in range(len(shown)):
+            parts = found.explain(i)
+            out.print(table(
+                f"observation {i + 1}: W = {' '.join(found.results[i].words)}",
+                ["task", "J", "log-likelihood", "posterior", "s"],
+                [[p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
+                 for p in parts],
+                justify_right={"J", "log-likelihood", "posterior", "s"},
+            ))
+    counts = Counter(r.decision for r in found.results)
+    if len(found.results) > 1:
+        out.print("decisions: " + ", ".join(f"{d} {counts[d]}" for d in ("known", "similar", "unfamiliar")))
+    if summary:
+        task_acc = summary["task_accuracy"]
+        out.print(
+            f"accuracy on {summary['labelled']} labelled: decision {summary['decision_accuracy']:.3f}"
+            + (f", best task {task_acc:.3f}" if task_acc is not None else "")
+        )

@@ -1,0 +1,273 @@
+"""`capa kb ...`: build, inspect, export, generate and calibrate the knowledge base."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capa.commands.common import (
+    JsonFlag,
+    err,
+    fmt,
+    out,
+    print_json,
+    progress,
+    state,
+    table,
+    wants_json,
+)
+from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
+from capa.errors import InputError
+from capa.kb.db import head_revision
+from capa.kb.queries import all_counts, table_counts, task_id, task_names, task_summaries, top_keywords
+from capa.kb.store import get_revision
+from capa.services import build as build_service
+from capa.services import detection
+from capa.services.jsonl import check_paths, read_lines
+from capa.novelty.evaluate import truth_of
+from capa.novelty.methods import make_method
+from capa.synth import SynthConfig, World
+
+app = typer.Typer(
+    help="The knowledge base (the seed's AKB): tasks and how often each keyword was seen in them.",
+    no_args_is_help=True,
+)
+
+
+@app.command()
+def info(ctx: typer.Context, as_json: JsonFlag = False) -> None:
+    """Schema version, counts revision and row counts of the knowledge base.
+
+    Example: capa kb info
+    """
+    kb = state(ctx).kb()
+    with kb.begin() as conn:
+        data = {
+            "database": kb.engine.url.render_as_string(hide_password=True),
+            "schema": head_revision(),
+            "revision": get_revision(conn),
+            **table_counts(conn),
+        }
+    if wants_json(ctx, as_json):
+        print_json(data)
+        return
+    out.print(table("knowledge base", ["what", "value"], [[k, v] for k, v in data.items()]))
+
+
+@app.command()
+def build(
+    ctx: typer.Context,
+    sources: Annotated[
+        list[Path] | None,
+        typer.Argument(help="JSONL files, one labelled observation a line.", show_default=False),
+    ] = None,
+    from_observations: Annotated[
+        bool, typer.Option("--from-observations", help="Count the labelled observations `capa ingest` stored.")
+    ] = False,
+    strict: Annotated[
+        bool, typer.Option("--strict", help="Stop at the first bad line, before anything is written.")
+    ] = False,
+    as_json: JsonFlag = False,
+) -> None:
+    """Build or extend the knowledge base from labelled observations (isolated learning).
+
+    Each line: {"task": "drinking", "keywords": ["cup", "coffee"], "source": "clip12.mp4",
+    "frame": 40}. "keywords" may also be counts: {"cup": 600, "coffee": 1400}. Keywords are
+    normalised (lower case, lemmatised, stop words dropped). Observations already stored are
+    skipped, so building the same input twice counts nothing twice, and an interrupted build
+    is completed by running it again. Bad lines are named and skipped (--strict stops).
+
+    Example: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl
+    """
+    if not sources and not from_observations:
+        raise InputError("give JSONL files to build from, or --from-observations")
+    kb = state(ctx).kb()
+    reports = []
+    if sources:
+        check_paths(sources)
+        total = sum(1 for p in sources for _ in p.open("rb"))
+        with progress(total > 5_000) as bar:
+            job = bar.add_task("building", total=total)
+            reports.append(
+                build_service.build_from_jsonl(
+                    kb, sources, strict=strict,
+                    on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {m}", markup=True),
+                    progress=lambda n: bar.advance(job, n),
+                )
+            )
+    if from_observations:
+        pending = build_service.pending_count(kb)
+        with progress(pending > 5_000) as bar:
+            job = bar.add_task("counting observations", total=pending)
+            reports.append(build_service.build_from_observations(kb, progress=lambda n: bar.advance(job, n)))
+    data = [r.as_dict() for r in reports]
+    if wants_json(ctx, as_json):
+        print_json(data[0] if len(data) == 1 else data)
+        return
+    for d in data:
+        rows = [
+            ["observations read", d["lines"]],
+            ["added", d["added"]],
+            ["already stored (skipped)", d["skipped"]],
+            ["bad lines (skipped)", d["bad_lines"]],
+            ["keyword counts added", d["increments"]],
+            ["new tasks", d["new_tasks"]],
+            ["new keywords", d["new_keywords"]],
+            ["tasks in the KB", d["tasks"]],
+            ["seconds", fmt(d["seconds"], 2)],
+        ]
+        out.print(table("build", ["", "value"], rows, justify_right={"value"}))
+
+
+@app.command()
+def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
+    """List the tasks: origin, parent (for transfers), keywords |V_i| and total count N_i.
+
+    Example: capa kb tasks --json
+    """
+    with state(ctx).kb().begin() as conn:
+        rows = task_summaries(conn)
+    if wants_json(ctx, as_json):
+        print_json(rows)
+        return
+    cols = ["task", "origin", "parent", "keywords", "total", "observations"]
+    out.print(table(f"{len(rows)} tasks", cols, [[r[c] for c in cols] for r in rows],
+                    justify_right={"keywords", "total", "observations"}))
+
+
+@app.command()
+def show(
+    ctx: typer.Context,
+    task: Annotated[str, typer.Argument(help="Task name, as `capa kb tasks` lists it.")],
+    top: Annotated[int, typer.Option(help="How many keywords; 0 for all.", min=0)] = 20,
+    as_json: JsonFlag = False,
+) -> None:
+    """A task's most frequent keywords with c(w,T) and P(w|T) = c(w,T) / N_T (seed Eq. 4).
+
+    Example: capa kb show drinking --top 10
+    """
+    with state(ctx).kb().begin() as conn:
+        tid = task_id(conn, task)
+        if tid is None:
+            raise InputError(f"no task named {task!r}; `capa kb tasks` lists them")
+        total, words = top_keywords(conn, tid, top or None)
+    rows = [{"keyword": w, "count": c, "p": c / total if total else 0.0} for w, c in words]
+    if wants_json(ctx, as_json):
+        print_json({"task": task, "total": total, "keywords": rows})
+        return
+    out.print(table(f"{task}: N = {total}", ["keyword", "count", "P(w|T)"],
+                    [[r["keyword"], r["count"], fmt(r["p"])] for r in rows], justify_right={"count", "P(w|T)"}))
+
+
+@app.command()
+def export(
+    ctx: typer.Context,
+    out_file: Annotated[Path | None, typer.Option("--out", help="Write here instead of standard output.")] = None,
+) -> None:
+    """Export every task with its keyword counts as JSON: {"tasks": {task: {word: count}}}.
+
+    The output builds an equal knowledge base elsewhere once turned into lines, and is
+    what to archive with a paper's results.
+
+    Example: capa kb export --out akb.json
+    """
+    with state(ctx).kb().begin() as conn:
+        summaries = task_summaries(conn)
+        counts = all_counts(conn)
+        tasks_out = {
+            s["task"]: {"origin": s["origin"], "parent": s["parent"], "counts": counts.get(s["task"], {})}
+            for s in summaries
+        }
+        data = {"schema": head_revision(), "revision": get_revision(conn), "tasks": tasks_out}
+    text = json.dumps(data, indent=2, ensure_ascii=False)
+    if out_file is None:
+        sys.stdout.write(text + "\n")
+    else:
+        out_file.write_text(text + "\n", encoding="utf-8")
+        err.print(f"wrote {len(tasks_out)} tasks to {out_file}")
+
+
+@app.command()
+def synth(
+    out_file: Annotated[Path, typer.Option("--out", help="JSONL file to write; - for standard output.")],
+    split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
+    seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.")] = 0,
+    sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).")] = 0,
+    n_tasks: Annotated[int, typer.Option("--tasks", help="Known tasks.", min=1)] = 14,
+    similar: Annotated[int, typer.Option(help="Novel tasks similar to a known one.", min=0)] = 6,
+    unfamiliar: Annotated[int, typer.Option(help="Novel tasks unlike any known one.", min=0)] = 4,
+    per_task: Annotated[int, typer.Option(help="Train observations per known task.", min=1)] = 150,
+    size: Annotated[int, typer.Option(help="Stream observations.", min=1)] = 600,
+    noise: Annotated[float, typer.Option(help="Chance a keyword is a hallucination.")] = 0.08,
+) -> None:
+    """Generate a seeded labelled keyword stream, for tests, benchmarks and a first run.
+
+    Every line says its kind (known / similar / unfamiliar), its task, and for a similar
+    task the known task it resembles (similar_to).
+
+    Example: capa kb synth --split stream --seed 0 --sample-seed 1 --out stream.jsonl
+    """
+    cfg = SynthConfig(seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
+                      train_per_task=per_task, stream_size=size, noise=noise)
+    lines = World(cfg).lines(split, sample_seed)
+    handle = sys.stdout if str(out_file) == "-" else out_file.open("w", encoding="utf-8")
+    n = 0
+    try:
+        for line in lines:
+            handle.write(json.dumps(line, ensure_ascii=False) + "\n")
+            n += 1
+    finally:
+        if handle is not sys.stdout:
+            handle.close()
+    if handle is not sys.stdout:
+        err.print(f"wrote {n} {split} observations to {out_file}")
+
+
+@app.command()
+def calibrate(
+    ctx: typer.Context,
+    stream: Annotated[Path, typer.Argument(help="Labelled held-out JSONL (kind/similar_to, or known tasks).")],
+    method_name: MethodOpt = DEFAULT,
+    alpha: AlphaOpt = None,
+    jaccard: JaccardOpt = None,
+    beta: BetaOpt = None,
+    mu_share: MuShareOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Fit the known / similar thresholds on labelled held-out data and store them.
+
+    Grid search (step 0.01) for the pair that maximises decision accuracy. `capa detect`
+    then uses the latest calibration of its method unless thresholds are given. Calibrate on
+    data that is neither the training set nor the data you report results on.
+
+    Example: capa kb synth --split stream --sample-seed 1 --out cal.jsonl && capa kb calibrate cal.jsonl
+    """
+    method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
+    kb = state(ctx).kb()
+    check_paths([stream])
+    with kb.begin() as conn:
+        known = set(task_names(conn))
+    words, truths = [], []
+    for line in read_lines([stream], need_task=False, strict=False,
+                           on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {m}", markup=True)):
+        truth = truth_of(line.raw, known)
+        if truth is not None:
+            words.append(list(line.record.keywords))
+            truths.append(truth)
+    if not truths:
+        raise InputError(f"{stream} has no labelled lines to calibrate on (need kind, or a known task)")
+    result = detection.fit_thresholds(kb, method, words, truths)
+    if wants_json(ctx, as_json):
+        print_json(result)
+        return
+    before, after = result["before"], result["after"]
+    out.print(table(
+        f"calibration #{result['calibration']} for method {method.name} on {len(truths)} observations",
+        ["", "known >=", "similar >=", "decision accuracy", "task accuracy"],
+        [["before (0.9 / 0.6)", 0.9, 0.6, fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
+         ["after", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
+    ))

@@ -1,0 +1,22 @@
+"""The one exception type the library raises for problems a user can fix.
+
+The CLI turns a `CapaError` into a single `error: ...` line and its exit code; anything
+else is a bug and keeps its traceback.
+"""
+
+
+class CapaError(Exception):
+    """A problem with the user's input, files or database, worded for the user."""
+
+    exit_code = 1
+
+    def __init__(self, message: str, *, exit_code: int | None = None) -> None:
+        super().__init__(message)
+        if exit_code is not None:
+            self.exit_code = exit_code
+
+
+class InputError(CapaError):
+    """Bad input (a malformed line, an empty keyword list, an unknown task): exit 2."""
+
+    exit_code = 2

@@ -1,0 +1,40 @@
+"""A handle on one knowledge base: its engine, opened and migrated once."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from collections.abc import Iterator
+
+from sqlalchemy import Connection, exc
+
+from capa.errors import CapaError
+from capa.kb.db import open_engine
+from capa.kb.store import get_revision
+
+
+class KnowledgeBase:
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.engine = open_engine(url)
+
+    @contextmanager
+    def begin(self) -> Iterator[Connection]:
+        """One transaction: committed whole on success, rolled back whole on any error."""
+        try:
+            with self.engine.begin() as conn:
+                yield conn
+        except exc.OperationalError as err:
+            raise CapaError(f"database error: {str(err.orig).splitlines()[0]}") from None
+
+    def revision(self) -> int:
+        with self.begin() as conn:
+            return get_revision(conn)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def __enter__(self) -> "KnowledgeBase":
+        return self
+
+    def __exit__(self, *exc_info) -> None:
+        self.close()

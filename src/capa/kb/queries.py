@@ -1,0 +1,171 @@
+"""Reads from the knowledge base: summaries for people, the counts snapshot for detectors."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import Connection, func, select
+
+from capa.kb.models import (
+    Calibration,
+    Detection,
+    Keyword,
+    Observation,
+    ObservationKeyword,
+    Task,
+    TaskKeyword,
+)
+from capa.kb.store import get_revision
+
+
+@dataclass(frozen=True)
+class CountsSnapshot:
+    """The AKB as arrays: c(w,T) for every nonzero (task, keyword) pair, at one revision."""
+
+    revision: int
+    task_ids: np.ndarray  # (K,) database ids, row order of the matrix
+    task_names: list[str]
+    words: list[str]  # column order of the matrix
+    rows: np.ndarray  # (nnz,) task index
+    cols: np.ndarray  # (nnz,) keyword index
+    counts: np.ndarray  # (nnz,) c(w,T) > 0
+
+
+def counts_snapshot(conn: Connection) -> CountsSnapshot:
+    revision = get_revision(conn)
+    tasks = conn.execute(select(Task.id, Task.name).order_by(Task.id)).all()
+    # Only keywords some task has counted form the vocabulary V: words seen only at
+    # detection time are not knowledge.
+    kw_rows = conn.execute(
+        select(Keyword.id, Keyword.word)
+        .where(Keyword.id.in_(select(TaskKeyword.keyword_id).where(TaskKeyword.count > 0)))
+        .order_by(Keyword.id)
+    ).all()
+    triples = np.array(
+        conn.execute(
+            select(TaskKeyword.task_id, TaskKeyword.keyword_id, TaskKeyword.count).where(
+                TaskKeyword.count > 0
+            )
+        ).all(),
+        dtype=np.int64,
+    ).reshape(-1, 3)
+    task_ids = np.array([t[0] for t in tasks], dtype=np.int64)
+    kw_ids = np.array([k[0] for k in kw_rows], dtype=np.int64)
+    return CountsSnapshot(
+        revision=revision,
+        task_ids=task_ids,
+        task_names=[t[1] for t in tasks],
+        words=[k[1] for k in kw_rows],
+        rows=np.searchsorted(task_ids, triples[:, 0]),
+        cols=np.searchsorted(kw_ids, triples[:, 1]),
+        counts=triples[:, 2].astype(np.float64),
+    )
+
+
+def task_summaries(conn: Connection) -> list[dict]:
+    per_task = (
+        select(
+            TaskKeyword.task_id,
+            func.count().label("keywords"),
+            func.sum(TaskKeyword.count).label("total"),
+        )
+        .where(TaskKeyword.count > 0)
+        .group_by(TaskKeyword.task_id)
+        .subquery()
+    )
+    observations = (
+        select(Task.id.label("task_id"), func.count(Observation.id).label("n"))
+        .join(Observation, (Observation.label == Task.name) & Observation.counted.is_(True))
+        .group_by(Task.id)
+        .subquery()
+    )
+    parent_alias = Task.__table__.alias("parent")
+    stmt = (
+        select(
+            Task.name,
+            Task.origin,
+            parent_alias.c.name,
+            func.coalesce(per_task.c.keywords, 0),
+            func.coalesce(per_task.c.total, 0),
+            func.coalesce(observations.c.n, 0),
+            Task.created_at,
+        )
+        .outerjoin(per_task, per_task.c.task_id == Task.id)
+        .outerjoin(observations, observations.c.task_id == Task.id)
+        .outerjoin(parent_alias, parent_alias.c.id == Task.parent_id)
+        .order_by(Task.name)
+    )
+    return [
+        {
+            "task": name,
+            "origin": origin,
+            "parent": parent_name,
+            "keywords": int(nk),
+            "total": int(total),
+            "observations": int(nobs),
+            "created": created.isoformat() if created else None,
+        }
+        for name, origin, parent_name, nk, total, nobs, created in conn.execute(stmt)
+    ]
+
+
+def task_id(conn: Connection, name: str) -> int | None:
+    return conn.scalar(select(Task.id).where(Task.name == name))
+
+
+def task_names(conn: Connection) -> list[str]:
+    return list(conn.scalars(select(Task.name).order_by(Task.name)))
+
+
+def top_keywords(conn: Connection, tid: int, limit: int | None) -> tuple[int, list[tuple[str, int]]]:
+    """(N_i, [(word, c(w,T_i))...]) most frequent first."""
+    total = conn.scalar(
+        select(func.coalesce(func.sum(TaskKeyword.count), 0)).where(TaskKeyword.task_id == tid)
+    )
+    stmt = (
+        select(Keyword.word, TaskKeyword.count)
+        .join(Keyword, Keyword.id == TaskKeyword.keyword_id)
+        .where(TaskKeyword.task_id == tid, TaskKeyword.count > 0)
+        .order_by(TaskKeyword.count.desc(), Keyword.word)
+    )
+    if limit:
+        stmt = stmt.limit(limit)
+    return int(total or 0), [(w, int(c)) for w, c in conn.execute(stmt)]
+
+
+def all_counts(conn: Connection) -> dict[str, dict[str, int]]:
+    """{task: {word: count}}, most frequent first, in one query."""
+    stmt = (
+        select(Task.name, Keyword.word, TaskKeyword.count)
+        .join(Task, Task.id == TaskKeyword.task_id)
+        .join(Keyword, Keyword.id == TaskKeyword.keyword_id)
+        .where(TaskKeyword.count > 0)
+        .order_by(Task.name, TaskKeyword.count.desc(), Keyword.word)
+    )
+    out: dict[str, dict[str, int]] = {}
+    for task, word, count in conn.execute(stmt):
+        out.setdefault(task, {})[word] = int(count)
+    return out
+
+
+def table_counts(conn: Connection) -> dict[str, int]:
+    models = {
+        "tasks": Task,
+        "keywords": Keyword,
+        "task_keywords": TaskKeyword,
+        "observations": Observation,
+        "observation_keywords": ObservationKeyword,
+        "detections": Detection,
+        "calibrations": Calibration,
+    }
+    return {name: int(conn.scalar(select(func.count()).select_from(m)) or 0) for name, m in models.items()}
+
+
+def latest_calibration(conn: Connection, method: str) -> Calibration | None:
+    from sqlalchemy.orm import Session
+
+    with Session(bind=conn) as session:
+        return session.scalars(
+            select(Calibration).where(Calibration.method == method).order_by(Calibration.id.desc())
+        ).first()

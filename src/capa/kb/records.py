@@ -1,0 +1,55 @@
+"""An observation as it enters the store: raw keywords in, normalised counts and an identity out."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections import Counter
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+from capa.kb.normalize import normalize_keywords, normalize_phrase
+
+
+def keyword_counts(keywords: Sequence[str] | Mapping[str, int]) -> Counter[str]:
+    """Normalised keyword -> count. A mapping gives counts directly ({"cup": 600})."""
+    counts: Counter[str] = Counter()
+    if isinstance(keywords, Mapping):
+        for phrase, n in keywords.items():
+            for word in normalize_phrase(str(phrase)):
+                counts[word] += int(n)
+    else:
+        counts.update(normalize_keywords(keywords))
+    return counts
+
+
+@dataclass(frozen=True, slots=True)
+class ObservationRecord:
+    """One observation: normalised keyword counts plus where it came from."""
+
+    keywords: Counter[str]
+    label: str | None = None
+    source: str | None = None
+    frame_index: int | None = None
+    frame_time: float | None = None
+    description: str | None = None
+    backend: str | None = None
+    model: str | None = None
+    # Fields a caller wants carried along but not stored (e.g. synth ground truth).
+    extra: dict = field(default_factory=dict, compare=False)
+    content_hash: str | None = None
+
+    def identity(self, kind: str) -> str:
+        """Same content, same hash: what makes re-runs count nothing twice."""
+        if self.content_hash:
+            return self.content_hash
+        payload = {
+            "kind": kind,
+            "label": self.label,
+            "keywords": sorted(self.keywords.items()),
+            "source": self.source,
+            "frame": self.frame_index,
+            "time": self.frame_time,
+        }
+        blob = json.dumps(payload, sort_keys=True, ensure_ascii=False).encode()
+        return hashlib.sha256(blob).hexdigest()

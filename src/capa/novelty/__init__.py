@@ -1,0 +1,1 @@
+"""Novelty detection over a knowledge-base snapshot: pure numpy functions, no database."""

@@ -1,0 +1,126 @@
+"""What every detector shares: encoding a batch of observations, scores, decisions."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from capa.errors import CapaError
+from capa.novelty.matrix import CountsMatrix
+
+KNOWN, SIMILAR, UNFAMILIAR = "known", "similar", "unfamiliar"
+DECISIONS_ORDER = (KNOWN, SIMILAR, UNFAMILIAR)
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """s >= known: act with the policy; similar <= s < known: transfer; below: explore."""
+
+    known: float = 0.9
+    similar: float = 0.6
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.similar <= self.known <= 1.0:
+            raise CapaError(
+                f"thresholds must satisfy 0 <= similar <= known <= 1 "
+                f"(got similar={self.similar}, known={self.known})"
+            )
+
+    def decide(self, s: np.ndarray) -> np.ndarray:
+        return np.where(s >= self.known, KNOWN, np.where(s >= self.similar, SIMILAR, UNFAMILIAR))
+
+
+@dataclass(frozen=True)
+class Batch:
+    """B observations as unique normalised words, the known ones as matrix columns."""
+
+    words: list[list[str]]  # W per observation, unique, first-seen order
+    ids: np.ndarray  # known word columns, all observations concatenated
+    owner: np.ndarray  # observation of each entry of `ids`
+    n_words: np.ndarray  # (B,) |W|
+    n_known: np.ndarray  # (B,) |W ∩ V|
+
+    @classmethod
+    def encode(cls, matrix: CountsMatrix, observations: Sequence[Sequence[str]]) -> "Batch":
+        words = [list(dict.fromkeys(obs)) for obs in observations]
+        ids, owner, n_known = [], [], []
+        vocab = matrix.vocab
+        for b, w in enumerate(words):
+            known = [vocab[x] for x in w if x in vocab]
+            ids.extend(known)
+            owner.extend([b] * len(known))
+            n_known.append(len(known))
+        return cls(
+            words=words,
+            ids=np.asarray(ids, dtype=np.int64),
+            owner=np.asarray(owner, dtype=np.int64),
+            n_words=np.asarray([len(w) for w in words], dtype=np.float64),
+            n_known=np.asarray(n_known, dtype=np.float64),
+        )
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+
+@dataclass(frozen=True)
+class Scores:
+    """Per observation (rows) and task (columns): the pieces of Eq. 2 and the similarity."""
+
+    jaccard: np.ndarray  # (B, K) J_i
+    loglik: np.ndarray  # (B, K) log prod P(w|T_i), -inf where a factor is 0
+    posterior: np.ndarray  # (B, K) P(T_i|W), rows sum to 1 or are all 0
+    similarity: np.ndarray  # (B, K) s_i
+
+
+def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
+    """Normalise exp(loglik) per row in log space; a row of all -inf gives all zeros."""
+    top = loglik.max(axis=1, keepdims=True) if loglik.shape[1] else np.zeros((len(loglik), 1))
+    finite = np.isfinite(top)
+    shifted = np.exp(loglik - np.where(finite, top, 0.0))
+    shifted[~np.isfinite(loglik)] = 0.0
+    total = shifted.sum(axis=1, keepdims=True)
+    return np.divide(shifted, total, out=np.zeros_like(shifted), where=total > 0)
+
+
+@dataclass(frozen=True)
+class Result:
+    """One observation's verdict."""
+
+    words: list[str]
+    new_words: list[str]
+    task: str | None
+    task_index: int | None
+    similarity: float
+    decision: str
+
+    def as_dict(self) -> dict:
+        return {
+            "task": self.task,
+            "similarity": round(self.similarity, 6),
+            "decision": self.decision,
+            "keywords": self.words,
+            "new_keywords": self.new_words,
+        }
+
+
+def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thresholds) -> list[Result]:
+    results = []
+    k = matrix.n_tasks
+    best = scores.similarity.argmax(axis=1) if k else np.zeros(len(batch), dtype=int)
+    for b, words in enumerate(batch.words):
+        s = float(scores.similarity[b, best[b]]) if k else 0.0
+        has_task = k > 0 and s > 0.0
+        decision = str(thresholds.decide(np.array([s]))[0]) if has_task else UNFAMILIAR
+        results.append(
+            Result(
+                words=words,
+                new_words=[w for w in words if w not in matrix.vocab],
+                task=matrix.task_names[best[b]] if has_task else None,
+                task_index=int(best[b]) if has_task else None,
+                similarity=s if has_task else 0.0,
+                decision=decision,
+            )
+        )
+    return results

@@ -1,0 +1,69 @@
+"""Accuracy of detections against ground truth, and threshold calibration on held-out data."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from capa.novelty.core import DECISIONS_ORDER, KNOWN, SIMILAR, UNFAMILIAR, Result, Thresholds
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What an observation really is: its decision and, unless unfamiliar, the task to pick."""
+
+    decision: str
+    task: str | None
+
+
+def truth_of(line: dict, known_tasks: set[str]) -> Truth | None:
+    """Ground truth from a JSONL line: `kind`/`similar_to` if given (synth), else its `task`."""
+    kind = line.get("kind")
+    if kind in DECISIONS_ORDER:
+        task = line.get("task") if kind == KNOWN else line.get("similar_to")
+        return Truth(kind, task if kind != UNFAMILIAR else None)
+    task = line.get("task")
+    if task and task in known_tasks:
+        return Truth(KNOWN, task)
+    return None
+
+
+def accuracy(results: Sequence[Result], truths: Sequence[Truth | None]) -> dict:
+    pairs = [(r, t) for r, t in zip(results, truths) if t is not None]
+    if not pairs:
+        return {}
+    confusion = Counter((t.decision, r.decision) for r, t in pairs)
+    with_task = [(r, t) for r, t in pairs if t.task is not None]
+    return {
+        "labelled": len(pairs),
+        "decision_accuracy": sum(r.decision == t.decision for r, t in pairs) / len(pairs),
+        "task_accuracy": (
+            sum(r.task == t.task for r, t in with_task) / len(with_task) if with_task else None
+        ),
+        "confusion": {f"{a}->{b}": n for (a, b), n in sorted(confusion.items())},
+    }
+
+
+def calibrate(best: np.ndarray, decisions_true: Sequence[str], step: float = 0.01) -> tuple[Thresholds, float]:
+    """Thresholds (known >= similar) that maximise decision accuracy, by exhaustive grid search.
+
+    `best` is each observation's best similarity (0 where no task matched). Accuracy for every
+    pair at once: known above k, similar in [s, k), unfamiliar below s.
+    """
+    truth = np.asarray(decisions_true)
+    grid = np.round(np.arange(step, 1.0 + step / 2, step), 10)
+    ge = best[None, :] >= grid[:, None]  # (G, n)
+    known_ge = (ge & (truth == KNOWN)).sum(axis=1)
+    similar_ge = (ge & (truth == SIMILAR)).sum(axis=1)
+    unfamiliar_lt = (~ge & (truth == UNFAMILIAR)).sum(axis=1)
+    # correct[k, s] = known_ge[k] + similar_ge[s] - similar_ge[k] + unfamiliar_lt[s], for s <= k
+    correct = known_ge[:, None] - similar_ge[:, None] + similar_ge[None, :] + unfamiliar_lt[None, :]
+    correct = np.where(grid[None, :] <= grid[:, None], correct, -1)
+    # Among equal scores prefer the pair nearest the seed's 0.9 / 0.6: stable, least surprising.
+    distance = np.abs(grid[:, None] - 0.9) + np.abs(grid[None, :] - 0.6)
+    order = np.lexsort((distance.ravel(), -correct.ravel()))
+    ki, si = np.unravel_index(order[0], correct.shape)
+    return Thresholds(float(grid[ki]), float(grid[si])), float(correct[ki, si]) / max(len(truth), 1)

@@ -1,0 +1,45 @@
+"""The detectors by name, with their parameters: what `--method` chooses from."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from capa.errors import InputError
+from capa.novelty import evidence, paper
+from capa.novelty.core import Batch, Scores
+from capa.novelty.matrix import CountsMatrix
+
+DEFAULT_METHOD = "evidence"  # wins benchmarks/accuracy.py; `paper` stays exactly as the seed
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    params: Any
+    score: Callable[[CountsMatrix, Batch, Any], Scores]
+
+    def __call__(self, matrix: CountsMatrix, batch: Batch) -> Scores:
+        return self.score(matrix, batch, self.params)
+
+    def describe(self) -> dict:
+        return {"method": self.name, **asdict(self.params)}
+
+
+METHODS = {"paper": (paper.PaperParams, paper.scores), "evidence": (evidence.EvidenceParams, evidence.scores)}
+
+
+def make_method(name: str, **options: Any) -> Method:
+    """The method `name`, given only the options it takes (others, left as None, are ignored)."""
+    try:
+        params_cls, score = METHODS[name]
+    except KeyError:
+        raise InputError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None
+    fields = params_cls.__dataclass_fields__
+    given = {k: v for k, v in options.items() if v is not None}
+    foreign = [k for k in given if k not in fields]
+    if foreign:
+        flags = ", ".join("--" + k.replace("_", "-") for k in foreign)
+        raise InputError(f"{flags} does not apply to method {name!r}")
+    return Method(name, params_cls(**given), score)

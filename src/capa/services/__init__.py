@@ -1,0 +1,1 @@
+"""The jobs the commands run, one module each; the CLI only parses options and prints."""

@@ -1,0 +1,165 @@
+"""`capa detect` and `capa kb calibrate`: novelty detection over the stored AKB.
+
+The counts are loaded once into a `CountsMatrix` and reused until the KB's revision moves,
+so a stream of detections costs one SQL read, not one per observation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from sqlalchemy import insert
+
+from capa.errors import CapaError, InputError
+from capa.kb.base import KnowledgeBase
+from capa.kb.models import Calibration, Detection, utcnow
+from capa.kb.queries import counts_snapshot, latest_calibration
+from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.store import add_observations
+from capa.novelty.core import Batch, Result, Scores, Thresholds, verdicts
+from capa.novelty.evaluate import Truth, accuracy, calibrate
+from capa.novelty.matrix import CountsMatrix
+from capa.novelty.methods import Method
+
+_CACHE: dict[str, CountsMatrix] = {}
+
+
+def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
+    """The counts matrix at the KB's current revision, from cache when it has not moved."""
+    revision = kb.revision()
+    cached = _CACHE.get(kb.url)
+    if cached is not None and cached.revision == revision:
+        return cached
+    with kb.begin() as conn:
+        matrix = CountsMatrix.from_snapshot(counts_snapshot(conn))
+    _CACHE[kb.url] = matrix
+    return matrix
+
+
+@dataclass(frozen=True)
+class ThresholdChoice:
+    thresholds: Thresholds
+    source: str  # "given", "calibration #n", "default"
+
+
+def resolve_thresholds(
+    kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
+) -> ThresholdChoice:
+    """Flags win; then the latest `capa kb calibrate` for this method; then the seed's 0.9 / 0.6."""
+    cal = None
+    if known is None or similar is None:
+        with kb.begin() as conn:
+            cal = latest_calibration(conn, method.name)
+    if cal is not None and cal.params != method.describe():
+        cal = None  # fitted for other parameters: its thresholds mean something else
+    default = Thresholds()
+    k = known if known is not None else (cal.known_threshold if cal else default.known)
+    s = similar if similar is not None else (cal.similar_threshold if cal else default.similar)
+    if known is not None and similar is not None:
+        source = "given"
+    elif cal is not None:
+        source = f"calibration #{cal.id}"
+    else:
+        source = "default"
+    return ThresholdChoice(Thresholds(k, s), source)
+
+
+@dataclass(frozen=True)
+class Detections:
+    matrix: CountsMatrix
+    batch: Batch
+    scores: Scores
+    results: list[Result]
+    thresholds: ThresholdChoice
+    method: Method
+
+    def explain(self, index: int, top: int | None = 10) -> list[dict]:
+        """The per-task pieces of Eq. 2 for observation `index`, best first."""
+        s = self.scores
+        order = np.argsort(-s.similarity[index], kind="stable")
+        if top:
+            order = order[:top]
+        return [
+            {
+                "task": self.matrix.task_names[i],
+                "jaccard": float(s.jaccard[index, i]),
+                "loglik": float(s.loglik[index, i]),
+                "posterior": float(s.posterior[index, i]),
+                "similarity": float(s.similarity[index, i]),
+            }
+            for i in order
+        ]
+
+
+def detect(
+    kb: KnowledgeBase, method: Method, observations: Sequence[Sequence[str]], choice: ThresholdChoice
+) -> Detections:
+    matrix = load_matrix(kb)
+    if matrix.n_tasks == 0:
+        raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
+    batch = Batch.encode(matrix, observations)
+    scores = method(matrix, batch)
+    return Detections(matrix, batch, scores, verdicts(matrix, batch, scores, choice.thresholds), choice, method)
+
+
+def parse_keyword_list(text: str) -> list[str]:
+    """`--keywords "cup, coffee, chair"`: comma- or line-separated phrases, normalised."""
+    phrases = [p for part in text.splitlines() for p in part.split(",")]
+    counts = keyword_counts(phrases)
+    if not counts:
+        raise InputError("no keywords left after normalisation (empty, or only stop words)")
+    return list(counts)
+
+
+def record(kb: KnowledgeBase, records: Sequence[ObservationRecord], found: Detections) -> None:
+    """Log each detection with its observation, in one transaction."""
+    params = {**found.method.describe(), "known": found.thresholds.thresholds.known,
+              "similar": found.thresholds.thresholds.similar, "thresholds": found.thresholds.source}
+    with kb.begin() as conn:
+        _, ids = add_observations(conn, records, "detect", count=False)
+        now = utcnow()
+        rows = [
+            {
+                "observation_id": obs_id,
+                "task_id": int(found.matrix.task_ids[r.task_index]) if r.task_index is not None else None,
+                "similarity": r.similarity,
+                "decision": r.decision,
+                "method": found.method.name,
+                "params": params,
+                "kb_revision": found.matrix.revision,
+                "created_at": now,
+            }
+            for obs_id, r in zip(ids, found.results)
+        ]
+        conn.execute(insert(Detection), rows)
+
+
+def fit_thresholds(
+    kb: KnowledgeBase, method: Method, observations: Sequence[Sequence[str]], truths: Sequence[Truth]
+) -> dict:
+    """Fit and store the thresholds that maximise decision accuracy on a labelled stream."""
+    choice = ThresholdChoice(Thresholds(), "default")
+    found = detect(kb, method, observations, choice)
+    best = np.array([r.similarity for r in found.results])
+    before = accuracy(found.results, truths)
+    thresholds, _ = calibrate(best, [t.decision for t in truths])
+    after_results = verdicts(found.matrix, found.batch, found.scores, thresholds)
+    after = accuracy(after_results, truths)
+    metrics = {"observations": len(truths), "before": before, "after": after}
+    with kb.begin() as conn:
+        cal_id = conn.execute(
+            insert(Calibration).returning(Calibration.id),
+            {
+                "method": method.name,
+                "known_threshold": thresholds.known,
+                "similar_threshold": thresholds.similar,
+                "params": method.describe(),
+                "metrics": metrics,
+                "kb_revision": found.matrix.revision,
+                "created_at": utcnow(),
+            },
+        ).scalar_one()
+    return {"calibration": cal_id, "method": method.name, "known": thresholds.known,
+            "similar": thresholds.similar, **metrics}
