@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import CapaError
+from capa.errors import InputError
 from capa.kb.normalize import normalize_phrase
 
 RHM_TASKS = (
@@ -51,11 +51,11 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         if self.tasks < 1 or self.similar < 0 or self.unfamiliar < 0:
-            raise CapaError("synth needs at least one known task and no negative counts")
+            raise InputError("synth needs at least one known task and no negative counts")
         if not 1 <= self.min_words <= self.max_words:
-            raise CapaError("synth needs 1 <= --min-words <= --max-words")
+            raise InputError("synth needs 1 <= --min-words <= --max-words")
         if not 0 <= self.noise < 1:
-            raise CapaError("synth --noise must be in [0, 1)")
+            raise InputError("synth --noise must be in [0, 1)")
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ class World:
 
     def lines(self, split: str, sample_seed: int = 0) -> Iterator[dict]:
         if split not in ("train", "stream"):
-            raise CapaError(f"--split must be train or stream (got {split!r})")
+            raise InputError(f"--split must be train or stream (got {split!r})")
         rng = np.random.default_rng([self.cfg.seed, 1 if split == "train" else 2, sample_seed])
         source = f"synth:{self.cfg.seed}:{split}:{sample_seed}"
         if split == "train":

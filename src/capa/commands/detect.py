@@ -123,6 +123,8 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
                  for p in parts],
                 justify_right={"J", "log-likelihood", "posterior", "s"},
             ))
+    if len(found.results) == 1 and found.results[0].new_words == found.results[0].words:
+        out.print("none of these keywords is in the knowledge base: nothing known resembles it")
     counts = Counter(r.decision for r in found.results)
     if len(found.results) > 1:
         out.print("decisions: " + ", ".join(f"{d} {counts[d]}" for d in ("known", "similar", "unfamiliar")))

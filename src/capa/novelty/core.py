@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import CapaError
+from capa.errors import InputError
 from capa.novelty.matrix import CountsMatrix
 
 KNOWN, SIMILAR, UNFAMILIAR = "known", "similar", "unfamiliar"
@@ -23,7 +23,7 @@ class Thresholds:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.similar <= self.known <= 1.0:
-            raise CapaError(
+            raise InputError(
                 f"thresholds must satisfy 0 <= similar <= known <= 1 "
                 f"(got similar={self.similar}, known={self.known})"
             )

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import CapaError
+from capa.errors import InputError
 from capa.novelty.core import Batch, Scores, posterior_from_loglik
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.paper import hits_matrix
@@ -36,9 +36,9 @@ class EvidenceParams:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.beta <= 1.0:
-            raise CapaError(f"--beta must be in [0, 1] (got {self.beta})")
+            raise InputError(f"--beta must be in [0, 1] (got {self.beta})")
         if self.mu_share <= 0:
-            raise CapaError(f"--mu-share must be > 0 (got {self.mu_share})")
+            raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
 
 
 def scores(matrix: CountsMatrix, batch: Batch, params: EvidenceParams = EvidenceParams()) -> Scores:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import CapaError
+from capa.errors import InputError
 from capa.novelty.core import Batch, Scores, posterior_from_loglik
 from capa.novelty.matrix import CountsMatrix
 
@@ -34,9 +34,9 @@ class PaperParams:
 
     def __post_init__(self) -> None:
         if self.alpha < 0:
-            raise CapaError(f"--alpha must be >= 0 (got {self.alpha})")
+            raise InputError(f"--alpha must be >= 0 (got {self.alpha})")
         if self.jaccard not in JACCARD_MODES:
-            raise CapaError(f"--jaccard must be one of {', '.join(JACCARD_MODES)}")
+            raise InputError(f"--jaccard must be one of {', '.join(JACCARD_MODES)}")
 
 
 def hits_matrix(matrix: CountsMatrix, batch: Batch):

@@ -1,0 +1,49 @@
+import json
+import os
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from capa.cli import app
+from capa.kb.base import KnowledgeBase
+
+
+@pytest.fixture
+def kb():
+    """An in-memory knowledge base, migrated like a real one."""
+    with KnowledgeBase("sqlite://") as handle:
+        yield handle
+
+
+@pytest.fixture
+def db_url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'capa.db'}"
+
+
+@pytest.fixture
+def cli(db_url, monkeypatch):
+    """Run `capa ARGS...` against a fresh file database; returns the click Result."""
+    monkeypatch.delenv("CAPA_DB", raising=False)
+    runner = CliRunner()
+
+    def run(*args: str, input: str | None = None):
+        return runner.invoke(app, ["--db", db_url, *args], input=input)
+
+    return run
+
+
+def write_jsonl(path: Path, lines) -> Path:
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines), encoding="utf-8")
+    return path
+
+
+# The seed's Drinking task (000, section III-B.1), and a second task chosen so that the
+# Fig. 2 case (every keyword known to Drinking) gives a posterior of exactly 0.7.
+DRINKING = {
+    "drinking": 1900, "coffee": 1400, "stairs": 1200, "chair": 800, "cup": 600,
+    "glass": 600, "alcohol": 300, "wine": 200, "bar": 100, "beer": 100,
+}
+CLEANING = {"sponge": 1500, "person": 1200, "cup": 100}  # N = 2800, P(cup) = 1/28
+
+PG_URL = os.environ.get("CAPA_TEST_PG_URL")

@@ -1,0 +1,219 @@
+"""The store: schema, pragmas, idempotent builds, crash consistency, refusals."""
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from collections import Counter
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import func, select, text
+
+from capa.errors import CapaError
+from capa.kb.base import KnowledgeBase
+from capa.kb.db import head_revision
+from capa.kb.models import Base, Observation, ObservationKeyword, TaskKeyword
+from capa.kb.queries import all_counts, counts_snapshot, task_summaries
+from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.store import add_observations, count_observations, get_revision, pending_observation_ids
+from capa.services.build import build_from_jsonl, build_from_observations
+from tests.conftest import DRINKING, write_jsonl
+
+
+def rec(task, words, frame=None, source="clip.mp4"):
+    return ObservationRecord(keywords=keyword_counts(words), label=task, source=source, frame_index=frame)
+
+
+def test_migrations_create_exactly_the_models(kb):
+    with kb.engine.connect() as conn:
+        diff = compare_metadata(MigrationContext.configure(conn), Base.metadata)
+        assert diff == []
+        assert MigrationContext.configure(conn).get_current_revision() == head_revision()
+
+
+def test_sqlite_file_uses_wal_foreign_keys_and_busy_timeout(db_url):
+    with KnowledgeBase(db_url) as kb, kb.engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert conn.exec_driver_sql("PRAGMA busy_timeout").scalar() >= 5000
+
+
+def test_counts_add_up_and_a_second_build_counts_nothing(kb):
+    batch = [rec("drinking", ["cup", "coffee"], 1), rec("drinking", ["Cups", "wine"], 2), rec("stairs up", ["stairs"], 1)]
+    with kb.begin() as conn:
+        first, ids = add_observations(conn, batch, "jsonl", count=True)
+    with kb.begin() as conn:
+        second, ids2 = add_observations(conn, batch, "jsonl", count=True)
+        counts = all_counts(conn)
+    assert (first.added, first.increments, first.new_tasks) == (3, 5, 2)
+    assert (second.added, second.skipped, second.increments) == (0, 3, 0)
+    assert ids == ids2
+    assert counts == {"drinking": {"cup": 2, "coffee": 1, "wine": 1}, "stairs up": {"stair": 1}}
+
+
+def test_revision_moves_only_when_counts_change(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("a", ["x"])], "jsonl", count=True)
+        r1 = get_revision(conn)
+        add_observations(conn, [rec("a", ["x"])], "jsonl", count=True)  # already stored
+        add_observations(conn, [rec(None, ["y"])], "detect", count=False)
+        assert get_revision(conn) == r1 == 1
+
+
+def test_a_failed_batch_leaves_nothing_behind(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("a", ["x"])], "jsonl", count=True)
+    with pytest.raises(RuntimeError):
+        with kb.begin() as conn:
+            add_observations(conn, [rec("a", ["y"]), rec("b", ["z"])], "jsonl", count=True)
+            raise RuntimeError("crash mid-transaction")
+    with kb.begin() as conn:
+        assert all_counts(conn) == {"a": {"x": 1}}
+        assert conn.scalar(select(func.count()).select_from(Observation)) == 1
+
+
+def test_ingested_observations_are_counted_once_by_from_observations(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("drinking", ["cup"], 1), rec("drinking", ["cup", "wine"], 2), rec(None, ["x"], 3)],
+                         "ingest", count=False)
+        assert all_counts(conn) == {}
+        assert len(pending_observation_ids(conn, ["ingest"])) == 2  # the unlabelled one waits
+    first = build_from_observations(kb)
+    second = build_from_observations(kb)
+    assert (first.totals.added, first.totals.increments) == (2, 3)
+    assert second.totals.added == 0
+    with kb.begin() as conn:
+        assert all_counts(conn) == {"drinking": {"cup": 2, "wine": 1}}
+
+
+def test_detect_observations_are_never_counted(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("drinking", ["cup"])], "detect", count=False)
+    build_from_observations(kb)
+    with kb.begin() as conn:
+        assert all_counts(conn) == {}
+
+
+def test_snapshot_arrays_match_the_tables(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("drinking", DRINKING), rec("b", ["cup", "tea"])], "jsonl", count=True)
+        snap = counts_snapshot(conn)
+    assert sorted(snap.task_names) == ["b", "drinking"]
+    total = {snap.task_names[r]: 0 for r in snap.rows}
+    for r, c in zip(snap.rows, snap.counts):
+        total[snap.task_names[r]] += c
+    assert total == {"drinking": 7200, "b": 2}
+    assert sorted(snap.words) == sorted({"drink", "coffee", "stair", "chair", "cup", "glass", "alcohol", "wine", "bar", "beer", "tea"})
+
+
+def test_build_from_jsonl_skips_bad_lines_and_names_them(kb, tmp_path):
+    path = tmp_path / "obs.jsonl"
+    path.write_text('{"task": "a", "keywords": ["cup"]}\nnot json\n{"task": "a", "keywords": ["the"]}\n'
+                    '{"keywords": ["cup"]}\n\n{"task": "b", "keywords": {"cup": 3}}\n')
+    seen = []
+    report = build_from_jsonl(kb, [path], on_bad=seen.append)
+    assert report.lines == 2 and report.bad_lines == 3
+    assert [m.split(":")[1] for m in seen] == ["2", "3", "4"]
+    with kb.begin() as conn:
+        assert all_counts(conn) == {"a": {"cup": 1}, "b": {"cup": 3}}
+
+
+def test_strict_build_writes_nothing_when_any_line_is_bad(kb, tmp_path):
+    path = tmp_path / "obs.jsonl"
+    path.write_text('{"task": "a", "keywords": ["cup"]}\n{"task": "a", "keywords": "cup"}\n')
+    with pytest.raises(CapaError, match=r"obs.jsonl:2"):
+        build_from_jsonl(kb, [path], strict=True)
+    with kb.begin() as conn:
+        assert all_counts(conn) == {}
+
+
+def test_a_file_that_is_not_a_database_is_refused_untouched(tmp_path):
+    path = tmp_path / "notes.db"
+    path.write_bytes(b"these are my notes, not a database" * 100)
+    before = path.read_bytes()
+    with pytest.raises(CapaError, match="not a capa database"):
+        KnowledgeBase(f"sqlite:///{path}")
+    assert path.read_bytes() == before
+
+
+def test_a_foreign_sqlite_database_is_refused(tmp_path):
+    path = tmp_path / "other.db"
+    with sqlite3.connect(path) as conn:
+        conn.execute("CREATE TABLE mine (x)")
+    with pytest.raises(CapaError, match="not a capa knowledge base"):
+        KnowledgeBase(f"sqlite:///{path}")
+
+
+def test_a_database_from_a_newer_capa_is_refused_unchanged(db_url, tmp_path):
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = '9999_future'"))
+    with pytest.raises(CapaError, match="newer than this capa"):
+        KnowledgeBase(db_url)
+    with sqlite3.connect(tmp_path / "capa.db") as conn:
+        assert conn.execute("SELECT version_num FROM alembic_version").fetchone() == ("9999_future",)
+
+
+def test_task_summaries(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [rec("drinking", ["cup", "cup", "tea"], 1), rec("drinking", ["cup"], 2)], "jsonl", count=True)
+        (row,) = task_summaries(conn)
+    assert (row["task"], row["origin"], row["keywords"], row["total"], row["observations"]) == ("drinking", "isolated", 2, 4, 2)
+
+
+KILL_SCRIPT = """
+import sys
+from pathlib import Path
+from capa.kb.base import KnowledgeBase
+from capa.services.build import build_from_jsonl
+build_from_jsonl(KnowledgeBase(sys.argv[1]), [Path(sys.argv[2])])
+"""
+
+
+def consistent(db_path):
+    """Task counts equal the sum of the counted observations' keyword links."""
+    with sqlite3.connect(db_path) as conn:
+        counts = dict(((t, k), n) for t, k, n in conn.execute("SELECT task_id, keyword_id, count FROM task_keywords"))
+        links = Counter()
+        for t, k, n in conn.execute(
+            "SELECT tasks.id, ok.keyword_id, ok.count FROM observation_keywords ok "
+            "JOIN observations o ON o.id = ok.observation_id JOIN tasks ON tasks.name = o.label WHERE o.counted"
+        ):
+            links[(t, k)] += n
+        n_obs = conn.execute("SELECT count(*) FROM observations").fetchone()[0]
+    return counts == dict(links), n_obs
+
+
+def test_kill_9_mid_build_loses_nothing_committed_and_a_rerun_completes(tmp_path):
+    lines = [{"task": f"t{i % 7}", "keywords": [f"w{(i * 7 + j) % 997}" for j in range(12)], "frame": i}
+             for i in range(60_000)]
+    src = write_jsonl(tmp_path / "big.jsonl", lines)
+    db = tmp_path / "kill.db"
+    url = f"sqlite:///{db}"
+    proc = subprocess.Popen([sys.executable, "-c", KILL_SCRIPT, url, str(src)])
+    deadline = time.time() + 120
+    stored = 0
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        try:
+            with sqlite3.connect(db, timeout=1) as conn:
+                stored = conn.execute("SELECT count(*) FROM observations").fetchone()[0]
+        except sqlite3.Error:
+            continue
+        if stored >= 4_000:
+            break
+    assert proc.poll() is None, "the build finished before it could be killed; make the input larger"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ok, n_obs = consistent(db)
+    assert ok and 0 < n_obs < len(lines)
+    build_from_jsonl(KnowledgeBase(url), [src])
+    ok, n_obs = consistent(db)
+    assert ok and n_obs == len(lines)
+    with sqlite3.connect(db) as conn:
+        total = conn.execute("SELECT sum(count) FROM task_keywords").fetchone()[0]
+    assert total == 12 * len(lines)
