@@ -28,7 +28,7 @@ def cli(db_url, monkeypatch):
     runner = CliRunner()
 
     def run(*args: str, input: str | None = None):
-        return runner.invoke(app, ["--db", db_url, *args], input=input)
+        return runner.invoke(app, ["--db", db_url, *args], input=input, prog_name="capa")
 
     return run
 

@@ -24,6 +24,7 @@ app = typer.Typer(
     "novel but similar, or unfamiliar.",
     epilog="Start here: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl",
     no_args_is_help=True,
+    rich_markup_mode="markdown",
     pretty_exceptions_enable=False,
     add_completion=False,
     context_settings={"help_option_names": ["-h", "--help"]},

@@ -40,9 +40,9 @@ def detect(
     similar_threshold: Annotated[
         float | None, typer.Option(help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
     ] = None,
-    explain: Annotated[bool, typer.Option(help="Show the per-task J, log-likelihood, posterior and s.")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
-    strict: Annotated[bool, typer.Option(help="Stop at the first bad JSONL line.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line.")] = False,
     as_json: JsonFlag = False,
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.

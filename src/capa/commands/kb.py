@@ -34,7 +34,9 @@ from capa.synth import SynthConfig, World
 
 app = typer.Typer(
     help="The knowledge base (the seed's AKB): tasks and how often each keyword was seen in them.",
+    epilog="Example: capa kb synth --out train.jsonl && capa kb build train.jsonl && capa kb tasks",
     no_args_is_help=True,
+    rich_markup_mode="markdown",
 )
 
 
