@@ -76,12 +76,14 @@ class Scores:
 
 def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
     """Normalise exp(loglik) per row in log space; a row of all -inf gives all zeros."""
-    top = loglik.max(axis=1, keepdims=True) if loglik.shape[1] else np.zeros((len(loglik), 1))
-    finite = np.isfinite(top)
-    shifted = np.exp(loglik - np.where(finite, top, 0.0))
-    shifted[~np.isfinite(loglik)] = 0.0
-    total = shifted.sum(axis=1, keepdims=True)
-    return np.divide(shifted, total, out=np.zeros_like(shifted), where=total > 0)
+    if loglik.shape[1] == 0:
+        return np.zeros_like(loglik)
+    top = loglik.max(axis=1, keepdims=True)
+    top[~np.isfinite(top)] = 0.0  # all -inf: exp(-inf) = 0 everywhere, no NaN
+    weights = np.exp(loglik - top)
+    total = weights.sum(axis=1, keepdims=True)
+    total[total == 0] = 1.0
+    return weights / total
 
 
 @dataclass(frozen=True)

@@ -41,23 +41,30 @@ class EvidenceParams:
             raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
 
 
+def _lift(matrix: CountsMatrix, scale: float) -> np.ndarray:
+    """log(1 + c / (mu p_bg(w))) for every entry: fixed for a KB snapshot and mu, so cached."""
+    key = ("evidence-lift", scale)
+    if key not in matrix.derived:
+        prior = scale * (matrix.word_totals[matrix.entry_columns()] + 1.0)
+        matrix.derived[key] = np.log1p(matrix.counts / prior)
+    return matrix.derived[key]
+
+
 def scores(matrix: CountsMatrix, batch: Batch, params: EvidenceParams = EvidenceParams()) -> Scores:
     b, k = len(batch), matrix.n_tasks
-    hits, flat, word, count = hits_matrix(matrix, batch)
-    n_known = batch.n_known[:, None]
     if k == 0:
         empty = np.zeros((b, 0))
         return Scores(empty, empty, empty, empty)
-    total = matrix.word_totals.sum()
-    p_bg = (matrix.word_totals + 1.0) / (total + matrix.n_words)
+    hits, flat, _, position = hits_matrix(matrix, batch)
+    n_known = batch.n_known[:, None]
     mu = params.mu_share * max(float(matrix.totals.mean()), 1.0)
-    # log P(w|T_i) = log(mu p_bg(w)) - log(N_i + mu) + log(1 + c / (mu p_bg(w))) where c > 0.
-    prior_mass = mu * p_bg
-    base = np.bincount(batch.owner, weights=np.log(prior_mass[batch.ids]), minlength=b)
-    lift = np.bincount(flat, weights=np.log1p(count / prior_mass[word]), minlength=b * k)
+    # log P(w|T_i) = log(mu p_bg(w)) - log(N_i + mu) + log(1 + c / (mu p_bg(w))) where c > 0,
+    # with mu p_bg(w) = scale (C_w + 1).
+    scale = mu / (matrix.grand_total + matrix.n_words)
+    base = np.bincount(batch.owner, weights=np.log(scale * (matrix.word_totals[batch.ids] + 1.0)), minlength=b)
+    lift = np.bincount(flat, weights=_lift(matrix, scale)[position], minlength=b * k)
     loglik = base[:, None] + lift.reshape(b, k) - n_known * np.log(matrix.totals + mu)[None, :]
     posterior = posterior_from_loglik(loglik)
-    n_words = batch.n_words[:, None]
     credit = hits + params.beta * (n_known - hits)
-    coverage = np.divide(credit, n_words, out=np.zeros_like(credit), where=n_words > 0)
+    coverage = credit / np.maximum(batch.n_words, 1.0)[:, None]
     return Scores(jaccard=coverage, loglik=loglik, posterior=posterior, similarity=coverage * posterior)

@@ -6,7 +6,7 @@ a few slices, so detection costs O(entries in those columns), not O(tasks x voca
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -22,10 +22,15 @@ class CountsMatrix:
     indptr: np.ndarray  # (V+1,) column starts
     task_index: np.ndarray  # (nnz,) row of each entry, grouped by column
     counts: np.ndarray  # (nnz,) c(w,T) > 0
+    log_counts: np.ndarray  # (nnz,) log c(w,T), precomputed: detection reads it per entry
     totals: np.ndarray  # (K,) N_i = sum of c(., T_i)
+    log_totals: np.ndarray  # (K,) log N_i (0 for a task with no counts)
     sizes: np.ndarray  # (K,) |V_i|
     doc_freq: np.ndarray  # (V,) tasks that have the word
     word_totals: np.ndarray  # (V,) sum over tasks of c(w, .)
+    grand_total: float  # sum of all counts
+    # Per-entry arrays that depend on a detector parameter, computed once per value.
+    derived: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n_tasks(self) -> int:
@@ -52,6 +57,10 @@ class CountsMatrix:
         rows, cols, counts = rows[order], cols[order], counts[order]
         indptr = np.zeros(v + 1, dtype=np.int64)
         np.cumsum(np.bincount(cols, minlength=v), out=indptr[1:])
+        totals = np.bincount(rows, weights=counts, minlength=k)
+        # A task without counts has no entries, so its product is masked to -inf (or is
+        # the empty product); log 1 keeps inf - inf out of the arithmetic before the mask.
+        log_totals = np.log(np.maximum(totals, 1.0))
         return cls(
             revision=revision,
             task_names=list(task_names),
@@ -60,10 +69,13 @@ class CountsMatrix:
             indptr=indptr,
             task_index=rows,
             counts=counts,
-            totals=np.bincount(rows, weights=counts, minlength=k),
+            log_counts=np.log(counts),
+            totals=totals,
+            log_totals=log_totals,
             sizes=np.bincount(rows, minlength=k).astype(np.float64),
             doc_freq=np.bincount(cols, minlength=v).astype(np.float64),
             word_totals=np.bincount(cols, weights=counts, minlength=v),
+            grand_total=float(counts.sum()),
         )
 
     @classmethod
@@ -76,10 +88,17 @@ class CountsMatrix:
         rows, cols, counts = zip(*trip) if trip else ((), (), ())
         return cls.from_triples(names, words, rows, cols, counts)
 
-    def gather(self, word_ids: np.ndarray, owner: np.ndarray):
-        """Nonzero entries of the columns `word_ids`: (owner of each entry, task, word, count).
+    def entry_columns(self) -> np.ndarray:
+        """The keyword column of every entry (entries are grouped by column)."""
+        if "columns" not in self.derived:
+            self.derived["columns"] = np.repeat(np.arange(self.n_words), np.diff(self.indptr))
+        return self.derived["columns"]
 
-        `owner[j]` says which observation of a batch word_ids[j] belongs to.
+    def gather(self, word_ids: np.ndarray, owner: np.ndarray):
+        """Nonzero entries of the columns `word_ids`: (owner of each entry, task, word, position).
+
+        `owner[j]` says which observation of a batch word_ids[j] belongs to; `position`
+        indexes `counts` and `log_counts`.
         """
         starts = self.indptr[word_ids]
         lengths = self.indptr[word_ids + 1] - starts
@@ -87,9 +106,4 @@ class CountsMatrix:
         # Entry positions: for each column, starts[j] .. starts[j] + lengths[j] - 1.
         offsets = np.repeat(starts - np.cumsum(lengths) + lengths, lengths)
         positions = offsets + np.arange(total)
-        return (
-            np.repeat(owner, lengths),
-            self.task_index[positions],
-            np.repeat(word_ids, lengths),
-            self.counts[positions],
-        )
+        return np.repeat(owner, lengths), self.task_index[positions], np.repeat(word_ids, lengths), positions

@@ -40,41 +40,42 @@ class PaperParams:
 
 
 def hits_matrix(matrix: CountsMatrix, batch: Batch):
-    """|W ∩ V_i| per (observation, task), and the gathered entries for further sums."""
+    """|W ∩ V_i| per (observation, task), and the gathered entries for further sums.
+
+    Returns (hits, flat (observation, task) cell of each entry, its word, its position).
+    """
     b, k = len(batch), matrix.n_tasks
-    owner, task, word, count = matrix.gather(batch.ids, batch.owner)
+    owner, task, word, position = matrix.gather(batch.ids, batch.owner)
     flat = owner * k + task
     hits = np.bincount(flat, minlength=b * k).reshape(b, k).astype(np.float64)
-    return hits, flat, word, count
+    return hits, flat, word, position
 
 
 def jaccard(matrix: CountsMatrix, batch: Batch, hits: np.ndarray, mode: str) -> np.ndarray:
-    n_words = batch.n_words[:, None]
+    n_words = np.maximum(batch.n_words, 1.0)[:, None]  # no words: no hits, J = 0
     if mode == "classic":
-        denom = n_words + matrix.sizes[None, :] - hits
-    else:
-        denom = np.broadcast_to(n_words, hits.shape)
-    return np.divide(hits, denom, out=np.zeros_like(hits), where=denom > 0)
+        return hits / (n_words + matrix.sizes[None, :] - hits)
+    return hits / n_words
 
 
 def scores(matrix: CountsMatrix, batch: Batch, params: PaperParams = PaperParams()) -> Scores:
     b, k = len(batch), matrix.n_tasks
-    hits, flat, _, count = hits_matrix(matrix, batch)
+    hits, flat, _, position = hits_matrix(matrix, batch)
     n_known = batch.n_known[:, None]
     alpha = params.alpha
-    with np.errstate(divide="ignore"):
-        if alpha == 0.0:
-            # log prod c/N over W ∩ V; a word of W ∩ V missing from V_i makes the product 0.
-            sum_log = np.bincount(flat, weights=np.log(count), minlength=b * k).reshape(b, k)
-            loglik = sum_log - n_known * np.log(matrix.totals)[None, :]
-            loglik = np.where(hits < n_known, -np.inf, loglik)
-        else:
-            # Every word of W ∩ V contributes log alpha, plus log(1 + c/alpha) where c > 0.
-            extra = np.log1p(count / alpha)
-            sum_log = np.bincount(flat, weights=extra, minlength=b * k).reshape(b, k)
-            denom = np.log(matrix.totals + alpha * matrix.n_words)[None, :]
-            loglik = sum_log + n_known * (np.log(alpha) - denom)
-        loglik = np.where(n_known > 0, loglik, 0.0)  # empty product over no known words = 1
+    if alpha == 0.0:
+        # log prod c/N over W ∩ V; a word of W ∩ V missing from V_i makes the product 0.
+        weights = matrix.log_counts[position]
+        sum_log = np.bincount(flat, weights=weights, minlength=b * k).reshape(b, k)
+        loglik = sum_log - n_known * matrix.log_totals[None, :]
+        loglik[hits < n_known] = -np.inf
+    else:
+        # Every word of W ∩ V contributes log alpha, plus log(1 + c/alpha) where c > 0.
+        extra = np.log1p(matrix.counts[position] / alpha)
+        sum_log = np.bincount(flat, weights=extra, minlength=b * k).reshape(b, k)
+        denom = np.log(matrix.totals + alpha * matrix.n_words)[None, :]
+        loglik = sum_log + n_known * (np.log(alpha) - denom)
+    loglik[batch.n_known == 0] = 0.0  # the empty product over no known words is 1
     posterior = posterior_from_loglik(loglik)
     jac = jaccard(matrix, batch, hits, params.jaccard)
     return Scores(jaccard=jac, loglik=loglik, posterior=posterior, similarity=jac * posterior)
