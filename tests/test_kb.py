@@ -217,3 +217,19 @@ def test_kill_9_mid_build_loses_nothing_committed_and_a_rerun_completes(tmp_path
     with sqlite3.connect(db) as conn:
         total = conn.execute("SELECT sum(count) FROM task_keywords").fetchone()[0]
     assert total == 12 * len(lines)
+
+
+def test_the_matrix_cache_follows_the_revision_and_never_crosses_databases():
+    from capa.services.detection import load_matrix
+
+    a, b = KnowledgeBase("sqlite://"), KnowledgeBase("sqlite://")
+    with a.begin() as conn:
+        add_observations(conn, [rec("drinking", ["cup"])], "jsonl", count=True)
+    with b.begin() as conn:
+        add_observations(conn, [rec("walking", ["shoe"])], "jsonl", count=True)
+    first = load_matrix(a)
+    assert load_matrix(a) is first  # same revision: the cached matrix
+    assert load_matrix(b).task_names == ["walking"]  # same URL and revision, other database
+    with a.begin() as conn:
+        add_observations(conn, [rec("drinking", ["mug"])], "jsonl", count=True)
+    assert set(load_matrix(a).vocab) == {"cup", "mug"}

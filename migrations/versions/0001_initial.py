@@ -47,6 +47,7 @@ def upgrade() -> None:
             primary_key=True,
         ),
         sa.Column("count", sa.Integer, nullable=False),
+        sqlite_with_rowid=False,  # the primary key is the table: one B-tree, not two
     )
     op.create_table(
         "observations",
@@ -79,6 +80,7 @@ def upgrade() -> None:
             primary_key=True,
         ),
         sa.Column("count", sa.Integer, nullable=False),
+        sqlite_with_rowid=False,
     )
     op.create_table(
         "detections",

@@ -16,6 +16,8 @@ class KnowledgeBase:
     def __init__(self, url: str) -> None:
         self.url = url
         self.engine = open_engine(url)
+        # Things derived from the store and keyed by its revision (the detectors' matrix).
+        self.cache: dict = {}
 
     @contextmanager
     def begin(self) -> Iterator[Connection]:

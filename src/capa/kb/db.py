@@ -51,6 +51,8 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
     cur.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across process crashes
+    # The counts table takes random-order upserts; SQLite's default 2 MiB page cache thrashes.
+    cur.execute("PRAGMA cache_size=-65536")
     cur.close()
 
 

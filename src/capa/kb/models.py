@@ -68,6 +68,8 @@ class TaskKeyword(Base):
     )
     count: Mapped[int] = mapped_column(Integer, default=0)
 
+    __table_args__ = {"sqlite_with_rowid": False}
+
 
 class Observation(Base):
     """One keyframe (or one JSONL line): what was seen, where, and by which models.
@@ -102,6 +104,8 @@ class ObservationKeyword(Base):
         ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True
     )
     count: Mapped[int] = mapped_column(Integer, default=1)
+
+    __table_args__ = {"sqlite_with_rowid": False}
 
 
 class Detection(Base):

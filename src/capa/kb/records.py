@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import json
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -43,13 +42,8 @@ class ObservationRecord:
         """Same content, same hash: what makes re-runs count nothing twice."""
         if self.content_hash:
             return self.content_hash
-        payload = {
-            "kind": kind,
-            "label": self.label,
-            "keywords": sorted(self.keywords.items()),
-            "source": self.source,
-            "frame": self.frame_index,
-            "time": self.frame_time,
-        }
-        blob = json.dumps(payload, sort_keys=True, ensure_ascii=False).encode()
+        # Fields joined by a separator no keyword or name contains after normalisation.
+        words = "\x1e".join(f"{w}\x1f{n}" for w, n in sorted(self.keywords.items()))
+        parts = (kind, self.label, self.source, self.frame_index, self.frame_time, words)
+        blob = "\x1d".join("\x00" if p is None else str(p) for p in parts).encode()
         return hashlib.sha256(blob).hexdigest()

@@ -1,7 +1,10 @@
 """Writes to the knowledge base: observations, their keywords, and the task counts.
 
-Everything here is set-based Core SQL that runs on SQLite and PostgreSQL alike; the only
-dialect-specific piece, INSERT ... ON CONFLICT, is chosen per dialect in `_insert`.
+Everything here is set-based SQL that runs on SQLite and PostgreSQL alike; INSERT ... ON
+CONFLICT comes from the dialect's own `insert` (`_insert`), and the two bulk inserts of a build
+(keyword links and count upserts, tens of thousands of rows a batch) go through the driver's
+executemany in standard SQL (`_bulk`), since SQLAlchemy's per-row parameter handling costs
+more than the database's own work there.
 Each batch is one transaction: a crash leaves whole batches or nothing, and because
 observations are identified by content hash, a re-run picks up exactly where it stopped.
 """
@@ -12,7 +15,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from sqlalchemy import Connection, func, select, update
+from sqlalchemy import Connection, func, insert, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
@@ -38,6 +41,20 @@ def _insert(conn: Connection, table):
     else:
         raise CapaError(f"capa supports SQLite and PostgreSQL, not {name}")
     return insert(table)
+
+
+_MARKERS = {"qmark": "?", "format": "%s", "pyformat": "%s"}
+
+
+def _bulk(conn: Connection, table: str, columns: Sequence[str], rows: list[tuple], suffix: str = "") -> None:
+    """INSERT `rows` (tuples in `columns` order) with one executemany."""
+    if not rows:
+        return
+    marker = _MARKERS.get(conn.dialect.paramstyle)
+    if marker is None:
+        raise CapaError(f"unsupported database driver paramstyle {conn.dialect.paramstyle!r}")
+    values = ", ".join([marker] * len(columns))
+    conn.exec_driver_sql(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({values}){suffix}", rows)
 
 
 def _chunks(items: Sequence, size: int = CHUNK) -> Iterable[Sequence]:
@@ -93,16 +110,10 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
 
 def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
     """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert."""
-    if not increments:
-        return
-    table = TaskKeyword.__table__
-    stmt = _insert(conn, table)
-    stmt = stmt.on_conflict_do_update(
-        index_elements=["task_id", "keyword_id"],
-        set_={"count": table.c.count + stmt.excluded["count"]},
-    )
-    rows = [{"task_id": t, "keyword_id": k, "count": n} for (t, k), n in increments.items()]
-    conn.execute(stmt, rows)
+    rows = [(t, k, n) for (t, k), n in increments.items()]
+    # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL.
+    _bulk(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
+          " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count")
 
 
 def add_observations(
@@ -114,15 +125,7 @@ def add_observations(
     """
     result = BatchResult()
     hashes = [r.identity(kind) for r in records]
-    existing: dict[str, int] = {}
-    for part in _chunks(hashes):
-        existing.update(
-            conn.execute(
-                select(Observation.content_hash, Observation.id).where(
-                    Observation.content_hash.in_(part)
-                )
-            ).all()
-        )
+    existing = _ids_by_hash(conn, hashes)
     fresh: dict[str, ObservationRecord] = {}
     for h, r in zip(hashes, records):
         if h not in existing and h not in fresh:
@@ -154,20 +157,20 @@ def add_observations(
             }
             for h, r in fresh.items()
         ]
-        stmt = _insert(conn, Observation.__table__).returning(
-            Observation.id, sort_by_parameter_order=True
-        )
-        new_ids = list(conn.scalars(stmt, rows))
+        # No RETURNING: SQLite cannot order it for a multi-row insert, so SQLAlchemy would
+        # send one row at a time. The ids come back by hash instead (a unique index).
+        conn.execute(insert(Observation), rows)
+        by_hash = _ids_by_hash(conn, list(fresh))
+        new_ids = [by_hash[h] for h in fresh]
         links = []
         increments: Counter[tuple[int, int]] = Counter()
         for obs_id, r in zip(new_ids, fresh.values()):
             for word, n in r.keywords.items():
                 kid = keyword_ids[word]
-                links.append({"observation_id": obs_id, "keyword_id": kid, "count": n})
+                links.append((obs_id, kid, n))
                 if count and r.label:
                     increments[(task_ids[r.label], kid)] += n
-        if links:
-            conn.execute(_insert(conn, ObservationKeyword.__table__), links)
+        _bulk(conn, ObservationKeyword.__tablename__, ("observation_id", "keyword_id", "count"), links)
         add_counts(conn, increments)
         result.added = len(new_ids)
         result.increments = sum(increments.values())
@@ -175,6 +178,14 @@ def add_observations(
             bump_revision(conn)
         existing.update(zip(fresh.keys(), new_ids))
     return result, [existing.get(h) for h in hashes]
+
+
+def _ids_by_hash(conn: Connection, hashes: Sequence[str]) -> dict[str, int]:
+    found: dict[str, int] = {}
+    for part in _chunks(hashes):
+        stmt = select(Observation.content_hash, Observation.id).where(Observation.content_hash.in_(part))
+        found.update(conn.execute(stmt).all())
+    return found
 
 
 def pending_observation_ids(conn: Connection, kinds: Sequence[str]) -> list[int]:

@@ -18,7 +18,7 @@ from capa.kb.queries import task_names
 from capa.kb.store import BatchResult, add_observations, count_observations, pending_observation_ids
 from capa.services.jsonl import check_paths, read_lines
 
-BATCH = 2_000
+BATCH = 5_000
 INGESTED_KINDS = ("ingest",)
 
 Progress = Callable[[int], None]  # advance by n lines / observations

@@ -23,18 +23,15 @@ from capa.novelty.evaluate import Truth, accuracy, calibrate
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import Method
 
-_CACHE: dict[str, CountsMatrix] = {}
-
-
 def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
     """The counts matrix at the KB's current revision, from cache when it has not moved."""
     revision = kb.revision()
-    cached = _CACHE.get(kb.url)
+    cached = kb.cache.get("counts-matrix")
     if cached is not None and cached.revision == revision:
         return cached
     with kb.begin() as conn:
         matrix = CountsMatrix.from_snapshot(counts_snapshot(conn))
-    _CACHE[kb.url] = matrix
+    kb.cache["counts-matrix"] = matrix
     return matrix
 
 
