@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 from sqlalchemy import Connection, func, select
@@ -33,32 +34,30 @@ class CountsSnapshot:
 
 
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
+    """Everything the detectors need, in three plain queries (millions of rows load in seconds:
+    driver tuples straight into numpy, no ORM objects)."""
     revision = get_revision(conn)
     tasks = conn.execute(select(Task.id, Task.name).order_by(Task.id)).all()
-    # Only keywords some task has counted form the vocabulary V: words seen only at
-    # detection time are not knowledge.
-    kw_rows = conn.execute(
-        select(Keyword.id, Keyword.word)
-        .where(Keyword.id.in_(select(TaskKeyword.keyword_id).where(TaskKeyword.count > 0)))
-        .order_by(Keyword.id)
-    ).all()
-    triples = np.array(
-        conn.execute(
-            select(TaskKeyword.task_id, TaskKeyword.keyword_id, TaskKeyword.count).where(
-                TaskKeyword.count > 0
-            )
-        ).all(),
-        dtype=np.int64,
-    ).reshape(-1, 3)
+    rows = conn.exec_driver_sql(
+        "SELECT task_id, keyword_id, count FROM task_keywords WHERE count > 0"
+    ).fetchall()
+    # np.fromiter over the flattened tuples: ~100x faster than np.array(list of tuples).
+    flat = np.fromiter(chain.from_iterable(rows), dtype=np.int64, count=3 * len(rows))
+    triples = flat.reshape(-1, 3)
+    # The vocabulary V is the keywords some task has counted; words seen only at detection
+    # time are not knowledge.
+    used = np.unique(triples[:, 1])
+    keywords = conn.exec_driver_sql("SELECT id, word FROM keywords ORDER BY id").fetchall()
+    kw_ids = np.fromiter((k[0] for k in keywords), dtype=np.int64, count=len(keywords))
+    keep = np.isin(kw_ids, used)
     task_ids = np.array([t[0] for t in tasks], dtype=np.int64)
-    kw_ids = np.array([k[0] for k in kw_rows], dtype=np.int64)
     return CountsSnapshot(
         revision=revision,
         task_ids=task_ids,
         task_names=[t[1] for t in tasks],
-        words=[k[1] for k in kw_rows],
+        words=[keywords[i][1] for i in np.flatnonzero(keep)],
         rows=np.searchsorted(task_ids, triples[:, 0]),
-        cols=np.searchsorted(kw_ids, triples[:, 1]),
+        cols=np.searchsorted(kw_ids[keep], triples[:, 1]),
         counts=triples[:, 2].astype(np.float64),
     )
 

@@ -1,0 +1,67 @@
+"""The same store on PostgreSQL, by URL. Runs when CAPA_TEST_PG_URL names a server (`.ci/run`
+starts one); each test gets a database of its own."""
+
+import uuid
+
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+from capa.errors import CapaError
+from capa.kb.base import KnowledgeBase
+from capa.kb.models import Base
+from capa.kb.queries import all_counts
+from capa.novelty.core import Thresholds
+from capa.novelty.methods import make_method
+from capa.services.build import build_from_jsonl
+from capa.services.detection import ThresholdChoice, detect
+from capa.synth import SynthConfig, World
+from tests.conftest import PG_URL, write_jsonl
+
+pytestmark = pytest.mark.skipif(not PG_URL, reason="CAPA_TEST_PG_URL is not set (no PostgreSQL server)")
+
+
+@pytest.fixture
+def pg_url():
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    name = f"capa_{uuid.uuid4().hex[:12]}"
+    with admin.connect() as conn:
+        conn.execute(text(f"CREATE DATABASE {name}"))
+    url = make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
+    yield url
+    with admin.connect() as conn:
+        conn.execute(text(f"DROP DATABASE {name} WITH (FORCE)"))
+    admin.dispose()
+
+
+def test_migrations_match_the_models_on_postgresql(pg_url):
+    with KnowledgeBase(pg_url) as kb, kb.engine.connect() as conn:
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+
+
+def test_build_detect_agree_with_sqlite_and_rebuild_counts_nothing(pg_url, tmp_path):
+    world = World(SynthConfig(seed=2, train_per_task=30, stream_size=120))
+    train = write_jsonl(tmp_path / "train.jsonl", world.lines("train"))
+    stream = list(world.lines("stream", 1))
+    verdicts = {}
+    for url in (pg_url, f"sqlite:///{tmp_path / 'same.db'}"):
+        with KnowledgeBase(url) as kb:
+            build_from_jsonl(kb, [train])
+            again = build_from_jsonl(kb, [train])
+            assert again.totals.increments == 0
+            with kb.begin() as conn:
+                counts = all_counts(conn)
+            found = detect(kb, make_method("evidence"), [x["keywords"] for x in stream],
+                           ThresholdChoice(Thresholds(), "default"))
+            verdicts[url] = (counts, [(r.task, r.decision, round(r.similarity, 9)) for r in found.results])
+    pg, lite = verdicts.values()
+    assert pg == lite
+
+
+def test_newer_schema_is_refused_on_postgresql(pg_url):
+    with KnowledgeBase(pg_url) as kb, kb.begin() as conn:
+        conn.execute(text("UPDATE alembic_version SET version_num = 'ffff'"))
+    with pytest.raises(CapaError, match="newer than this capa"):
+        KnowledgeBase(pg_url)
