@@ -61,6 +61,8 @@ def main_options(
             format="%(message)s",
             handlers=[RichHandler(console=err, show_path=False)],
         )
+        if verbose < 2:
+            logging.getLogger("alembic").setLevel(logging.WARNING)  # its INFO is per-DDL chatter
     ctx.obj = State(db=db_url(db), json=as_json, verbose=verbose)
     ctx.call_on_close(ctx.obj.close)
 

@@ -270,6 +270,6 @@ def calibrate(
     out.print(table(
         f"calibration #{result['calibration']} for method {method.name} on {len(truths)} observations",
         ["", "known >=", "similar >=", "decision accuracy", "task accuracy"],
-        [["before (0.9 / 0.6)", 0.9, 0.6, fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
-         ["after", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
+        [["seed defaults", 0.9, 0.6, fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
+         ["fitted", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
     ))
