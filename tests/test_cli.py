@@ -90,7 +90,9 @@ def test_kb_export_round_trips_the_counts(cli, seeded, tmp_path):
 
 def test_kb_info(cli, seeded):
     data = json.loads(cli("kb", "info", "--json").stdout)
-    assert data["tasks"] == 2 and data["revision"] == 1 and data["schema"] == "0001"
+    from capa.kb.db import head_revision
+
+    assert data["tasks"] == 2 and data["revision"] == 1 and data["schema"] == head_revision()
 
 
 def test_build_twice_counts_nothing_twice(cli, seeded):

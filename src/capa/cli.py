@@ -13,6 +13,7 @@ import typer
 
 from capa import __version__
 from capa.commands import detect as detect_cmd
+from capa.commands import ingest as ingest_cmd
 from capa.commands import kb as kb_cmd
 from capa.commands.common import CapaGroup, State, err
 from capa.config import db_url
@@ -30,6 +31,7 @@ app = typer.Typer(
     context_settings={"help_option_names": ["-h", "--help"]},
 )
 app.add_typer(kb_cmd.app, name="kb")
+app.command("ingest")(ingest_cmd.ingest)
 app.command("detect")(detect_cmd.detect)
 
 

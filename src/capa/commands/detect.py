@@ -8,13 +8,15 @@ from typing import Annotated
 
 import typer
 
+from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
 from capa.kb.queries import task_names
-from capa.kb.records import ObservationRecord
+from capa.kb.records import ObservationRecord, keyword_counts
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import make_method
+from capa.perception.pipeline import perceive_paths
 from capa.services import detection
 from capa.services.jsonl import check_paths, read_lines
 
@@ -23,6 +25,9 @@ SHOWN_ROWS = 20
 
 def detect(
     ctx: typer.Context,
+    media: Annotated[
+        list[Path] | None, typer.Argument(help="Images or videos to look at (through the vision and text models).")
+    ] = None,
     keywords: Annotated[
         str | None, typer.Option("--keywords", "-k", help='Comma-separated keywords: "cup, coffee, chair".')
     ] = None,
@@ -42,7 +47,20 @@ def detect(
     ] = None,
     explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
-    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
     as_json: JsonFlag = False,
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.
@@ -52,16 +70,42 @@ def detect(
     similar_to) also prints the decision and best-task accuracy. Each detection is logged
     in the KB unless --no-record.
 
+    Images and videos go through the same perception as `capa ingest` (one keyframe per scene),
+    then the detector; one row per keyframe.
+
     Example: capa detect --keywords "cup, coffee, chair" --explain
+
+    Example: capa detect frame.jpg clip.mp4 --json
     """
-    if (keywords is None) == (observations is None):
-        raise InputError("give exactly one of --keywords or --observations")
+    given = sum(x is not None and x != [] for x in (media, keywords, observations))
+    if given != 1:
+        raise InputError("give exactly one of: image or video files, --keywords, or --observations")
     method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
     kb = state(ctx).kb()
     choice = detection.resolve_thresholds(kb, method, known_threshold, similar_threshold)
     raws: list[dict | None] = []
     records: list[ObservationRecord] = []
-    if keywords is not None:
+    if media:
+        config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
+                             concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames)
+        note = config.stub_note()
+        if note:
+            err.print(f"[dim]note:[/] {note}", markup=True)
+        warn = lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False)  # noqa: E731
+        for seen in perceive_paths(media, config, strict=strict, warn=warn):
+            counts = keyword_counts(seen.keywords)
+            if not counts:
+                warn(f"{seen.frame.source} frame {seen.frame.index}: no keywords left after normalisation")
+                continue
+            records.append(ObservationRecord(
+                keywords=counts, source=str(seen.frame.source), frame_index=seen.frame.index,
+                frame_time=seen.frame.time, description=seen.description,
+                backend=f"{config.vision.backend}/{config.text.backend}",
+                model=f"{config.vision.model} / {config.text.model}"))
+            raws.append({"source": str(seen.frame.source), "frame": seen.frame.index})
+        if not records:
+            raise InputError("no keyframe gave keywords to detect on")
+    elif keywords is not None:
         words = detection.parse_keyword_list(keywords)
         records.append(ObservationRecord(keywords=Counter(words), source="--keywords"))
         raws.append(None)
@@ -104,8 +148,14 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
         print_json({"detector": header, "detections": rows, "accuracy": summary or None})
         return
     shown = found.results if explain or len(found.results) <= SHOWN_ROWS else found.results[:SHOWN_ROWS]
+    def where(i: int) -> str:
+        raw = raws[i]
+        if not raw or raw.get("source") in (None, "--keywords"):
+            return str(i + 1)
+        return f"{Path(raw['source']).name}:{raw.get('frame')}" if raw.get("frame") is not None else Path(raw["source"]).name
+
     rows = [
-        [i + 1, r.task or "-", fmt(r.similarity), r.decision, " ".join(r.new_words[:6]) or "-"]
+        [where(i), r.task or "-", fmt(r.similarity), r.decision, " ".join(r.new_words[:6]) or "-"]
         for i, r in enumerate(shown)
     ]
     title = (f"method {found.method.name}, known >= {th.thresholds.known}, similar >= "

@@ -273,3 +273,31 @@ def calibrate(
         [["seed defaults", 0.9, 0.6, fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
          ["fitted", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
     ))
+
+
+@app.command("synth-videos")
+def synth_videos(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write <task>/<clip>.mp4 into.")],
+    n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1)] = 4,
+    clips: Annotated[int, typer.Option(help="Clips per task.", min=1)] = 3,
+    seed: Annotated[int, typer.Option(help="Same seed, same videos.")] = 0,
+    stills: Annotated[Path | None, typer.Option(help="Also write one held-out still per task here.")] = None,
+) -> None:
+    """Write seeded synthetic labelled videos (mp4v) with known scene cuts, RHM-style.
+
+    Each task has its own colours and motion, which the offline stub backend names: a
+    runnable stand-in for a labelled video dataset, for a first `capa ingest`.
+
+    Example: capa kb synth-videos videos --stills stills && capa ingest videos/
+    """
+    import numpy as np
+
+    from capa.synth_video import PALETTES, write_dataset, write_still
+
+    written = write_dataset(out_dir, tasks=n_tasks, clips=clips, seed=seed)
+    err.print(f"wrote {len(written)} clips of {n_tasks} tasks under {out_dir}")
+    if stills is not None:
+        rng = np.random.default_rng([seed, 1])
+        for task in list(PALETTES)[:n_tasks]:
+            write_still(stills / f"{task.replace(' ', '-')}.jpg", task, rng)
+        err.print(f"wrote {n_tasks} stills to {stills}")

@@ -18,6 +18,7 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    UniqueConstraint,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -91,8 +92,34 @@ class Observation(Base):
     model: Mapped[str | None] = mapped_column(String(200))
     counted: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    clip_id: Mapped[int | None] = mapped_column(
+        ForeignKey("clips.id", ondelete="CASCADE", name="fk_observations_clip_id"), index=True
+    )
 
     __table_args__ = (Index("ix_observations_pending", "kind", "counted"),)
+
+
+class Clip(Base):
+    """One ingested file under one perception pipeline (keyframe options, models, prompts).
+
+    `done` clips are skipped by a re-run with the same pipeline; `failed` ones are retried.
+    """
+
+    __tablename__ = "clips"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    path: Mapped[str] = mapped_column(Text)
+    content_hash: Mapped[str] = mapped_column(String(64))
+    pipeline: Mapped[str] = mapped_column(String(64))
+    label: Mapped[str | None] = mapped_column(String(200))
+    status: Mapped[str] = mapped_column(String(16))  # done | failed
+    error: Mapped[str | None] = mapped_column(Text)
+    frames: Mapped[int] = mapped_column(Integer, default=0)
+    vision: Mapped[str] = mapped_column(String(200))  # backend:model
+    text: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    __table_args__ = (UniqueConstraint("content_hash", "pipeline", name="uq_clips_content_pipeline"),)
 
 
 class ObservationKeyword(Base):

@@ -37,6 +37,7 @@ class ObservationRecord:
     # Fields a caller wants carried along but not stored (e.g. synth ground truth).
     extra: dict = field(default_factory=dict, compare=False)
     content_hash: str | None = None
+    clip_id: int | None = None
 
     def identity(self, kind: str) -> str:
         """Same content, same hash: what makes re-runs count nothing twice."""

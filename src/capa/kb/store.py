@@ -1,7 +1,7 @@
 """Writes to the knowledge base: observations, their keywords, and the task counts.
 
 Everything here is set-based SQL that runs on SQLite and PostgreSQL alike; INSERT ... ON
-CONFLICT comes from the dialect's own `insert` (`_insert`), and the two bulk inserts of a build
+CONFLICT comes from the dialect's own `insert` (`dialect_insert`), and the two bulk inserts of a build
 (keyword links and count upserts, tens of thousands of rows a batch) go through the driver's
 executemany in standard SQL (`_bulk`), since SQLAlchemy's per-row parameter handling costs
 more than the database's own work there.
@@ -32,7 +32,7 @@ from capa.kb.records import ObservationRecord
 CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, PostgreSQL 65 535
 
 
-def _insert(conn: Connection, table):
+def dialect_insert(conn: Connection, table):
     name = conn.dialect.name
     if name == "sqlite":
         from sqlalchemy.dialects.sqlite import insert
@@ -87,7 +87,7 @@ def get_revision(conn: Connection) -> int:
 def bump_revision(conn: Connection) -> int:
     """Advance the counts revision inside the caller's transaction (detector caches key on it)."""
     new = get_revision(conn) + 1
-    stmt = _insert(conn, Meta.__table__).values(key="revision", value=str(new))
+    stmt = dialect_insert(conn, Meta.__table__).values(key="revision", value=str(new))
     conn.execute(stmt.on_conflict_do_update(index_elements=["key"], set_={"value": str(new)}))
     return new
 
@@ -101,7 +101,7 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
         ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
     missing = [v for v in wanted if v not in ids]
     if missing:
-        stmt = _insert(conn, model.__table__).on_conflict_do_nothing(index_elements=[column])
+        stmt = dialect_insert(conn, model.__table__).on_conflict_do_nothing(index_elements=[column])
         conn.execute(stmt, [{column: v, **defaults} for v in missing])
         for part in _chunks(missing):
             ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
@@ -154,6 +154,7 @@ def add_observations(
                 "model": r.model,
                 "counted": bool(count and r.label),
                 "created_at": now,
+                "clip_id": r.clip_id,
             }
             for h, r in fresh.items()
         ]

@@ -1,0 +1,74 @@
+"""`capa ingest PATH...`: videos and images -> keyframes -> keywords -> stored observations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capa.commands import perception as opts
+from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
+from capa.errors import InputError
+from capa.services.ingest import Hooks, Labelling, ingest as run_ingest
+
+
+def ingest(
+    ctx: typer.Context,
+    paths: Annotated[list[Path], typer.Argument(help="Video or image files, or folders of them.")],
+    label: Annotated[str | None, typer.Option(help="Label every clip with this task.")] = None,
+    unlabelled: Annotated[bool, typer.Option("--unlabelled", help="Store clips without a task label.")] = False,
+    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first file that fails.")] = False,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
+    as_json: JsonFlag = False,
+) -> None:
+    """Describe every keyframe of videos and images and store the keywords as observations.
+
+    One keyframe per scene (the middle frame; PySceneDetect finds the cuts), one per image. A
+    vision-language model describes it, a text model distils keywords, and each clip is
+    committed whole. The layout `videos/<task>/<clip>` labels clips by folder. A re-run
+    skips what is stored for the same content and models; a corrupt file gets a warning and
+    a `failed` record. Then `capa kb build --from-observations` learns from the labelled ones.
+
+    Example: capa kb synth-videos videos && capa ingest videos/ && capa kb build --from-observations
+    """
+    if label and unlabelled:
+        raise InputError("--label and --unlabelled exclude each other")
+    config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
+                         concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames)
+    note = config.stub_note()
+    if note:
+        err.print(f"[dim]note:[/] {note}", markup=True)
+    kb = state(ctx).kb()
+    with progress() as bar:
+        clips = bar.add_task("clips", total=None)
+        frames = bar.add_task("frames", total=0)
+        hooks = Hooks(
+            clips_found=lambda n: bar.update(clips, total=n),
+            clip_done=lambda c: bar.advance(clips),
+            frames_found=lambda n: bar.update(frames, total=(bar.tasks[frames].total or 0) + n),
+            frame_done=lambda: bar.advance(frames),
+            warn=lambda m: bar.console.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False),
+        )
+        report = run_ingest(kb, paths, config, Labelling(label, unlabelled), strict=strict, hooks=hooks)
+    data = report.as_dict()
+    if wants_json(ctx, as_json):
+        print_json({**data, "vision": config.vision.label, "text": config.text.label})
+        return
+    rows = [["files", data["clips"]], ["done", data["done"]], ["skipped (already stored)", data["skipped"]],
+            ["failed", data["failed"]], ["keyframes stored", data["frames"]], ["seconds", fmt(data["seconds"], 2)],
+            ["keyframes / s", fmt(data["frames_per_second"], 2)]]
+    out.print(table(f"ingest with {config.vision.label} and {config.text.label}", ["", "value"], rows,
+                    justify_right={"value"}))

@@ -1,0 +1,58 @@
+"""Options shared by the commands that look at frames (`ingest`, `detect IMAGE_OR_VIDEO`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capa.perception import backends
+from capa.perception.backends.base import Prompts
+from capa.perception.frames import KeyframeOptions
+from capa.perception.pipeline import PerceptionConfig
+
+_MODELS = "Models"
+_FRAMES = "Keyframes"
+
+VisionBackend = Annotated[str | None, typer.Option(
+    "--vision-backend", help="ollama, openai or stub [env CAPA_VISION_BACKEND; default: ollama if a URL is set, else stub]",
+    rich_help_panel=_MODELS)]
+VisionUrl = Annotated[str | None, typer.Option(
+    "--vision-url", help="Server for frame -> description [env CAPA_VISION_URL].", rich_help_panel=_MODELS)]
+VisionModel = Annotated[str | None, typer.Option(
+    "--vision-model", help="Vision-language model [env CAPA_VISION_MODEL; ollama: llava:7b].", rich_help_panel=_MODELS)]
+TextBackend = Annotated[str | None, typer.Option(
+    "--text-backend", help="ollama, openai or stub [env CAPA_TEXT_BACKEND].", rich_help_panel=_MODELS)]
+TextUrl = Annotated[str | None, typer.Option(
+    "--text-url", help="Server for description -> keywords [env CAPA_TEXT_URL].", rich_help_panel=_MODELS)]
+TextModel = Annotated[str | None, typer.Option(
+    "--text-model", help="Keyword model [env CAPA_TEXT_MODEL; ollama: deepseek-r1:7b].", rich_help_panel=_MODELS)]
+Concurrency = Annotated[int | None, typer.Option(
+    "--concurrency", min=1, help="Requests in flight per model (default 1 for ollama, 4 otherwise).",
+    rich_help_panel=_MODELS)]
+PromptFile = Annotated[Path | None, typer.Option(
+    "--prompt-file", help='TOML with `vision = "..."` and/or `text = "... {description} ..."`.',
+    rich_help_panel=_MODELS)]
+Seed = Annotated[int, typer.Option("--seed", help="Sampling seed sent to the models.", rich_help_panel=_MODELS)]
+Detector = Annotated[str, typer.Option(
+    "--detector", help="Scene detector: adaptive (PySceneDetect AdaptiveDetector) or content.", rich_help_panel=_FRAMES)]
+Threshold = Annotated[float | None, typer.Option(
+    "--threshold", help="The detector's threshold (default: PySceneDetect's).", rich_help_panel=_FRAMES)]
+MinScene = Annotated[float, typer.Option(
+    "--min-scene-len", help="Seconds: shorter scenes merge into a neighbour.", rich_help_panel=_FRAMES)]
+MaxFrames = Annotated[int, typer.Option(
+    "--max-frames", min=1, help="Keyframes per clip at most (the longest scenes).", rich_help_panel=_FRAMES)]
+
+
+def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
+           prompt_file, seed, detector, threshold, min_scene_len, max_frames) -> PerceptionConfig:
+    return PerceptionConfig(
+        vision=backends.resolve("vision", vision_backend, vision_url, vision_model),
+        text=backends.resolve("text", text_backend, text_url, text_model),
+        prompts=Prompts.load(prompt_file),
+        keyframes=KeyframeOptions(detector=detector, threshold=threshold, min_scene_len=min_scene_len,
+                                  max_frames=max_frames),
+        concurrency=concurrency,
+        seed=seed,
+    )

@@ -1,0 +1,63 @@
+"""Backends by name: `ollama`, `openai` (any OpenAI-compatible server) and the offline `stub`.
+
+Each stage (vision: frame -> description; text: description -> keywords) has its own backend,
+URL and model, resolved as flag > CAPA_* environment variable > default. With nothing
+configured for a stage it runs on the stub, and capa says so once.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+from capa.errors import InputError
+from capa.perception.backends import ollama, openai
+from capa.perception.backends.http import HttpOptions
+from capa.perception.backends.stub import StubText, StubVision
+
+BACKENDS = ("ollama", "openai", "stub")
+DEFAULT_MODELS = {
+    ("ollama", "vision"): "llava:7b",
+    ("ollama", "text"): "deepseek-r1:7b",
+    ("openai", "vision"): "llava-hf/llava-v1.6-mistral-7b-hf",
+    ("openai", "text"): "deepseek-ai/DeepSeek-R1-Distill-Qwen-7B",
+}
+DEFAULT_URLS = {"ollama": ollama.DEFAULT_URL, "openai": openai.DEFAULT_URL}
+
+
+@dataclass(frozen=True)
+class StageConfig:
+    stage: str  # vision | text
+    backend: str
+    url: str | None
+    model: str
+    defaulted: bool  # nothing was configured: the stub stands in
+
+    @property
+    def label(self) -> str:
+        return f"{self.backend}:{self.model}"
+
+
+def resolve(stage: str, backend: str | None, url: str | None, model: str | None) -> StageConfig:
+    env = stage.upper()
+    backend = backend or os.environ.get(f"CAPA_{env}_BACKEND")
+    url = url or os.environ.get(f"CAPA_{env}_URL")
+    model = model or os.environ.get(f"CAPA_{env}_MODEL")
+    defaulted = backend is None and url is None
+    if backend is None:
+        backend = "ollama" if url else "stub"  # a URL alone means Ollama, the usual self-hosted server
+    if backend not in BACKENDS:
+        raise InputError(f"--{stage}-backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    if backend == "stub":
+        model = StubVision.model if stage == "vision" else StubText.model
+        return StageConfig(stage, backend, None, model, defaulted)
+    return StageConfig(stage, backend, url or DEFAULT_URLS[backend], model or DEFAULT_MODELS[(backend, stage)], defaulted)
+
+
+def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions()):
+    if config.backend == "stub":
+        return StubVision() if config.stage == "vision" else StubText()
+    if config.backend == "ollama":
+        return ollama.Ollama(config.url, config.model, seed=seed, http=http)
+    return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY"),
+                                   seed=seed, http=http)

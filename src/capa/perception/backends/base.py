@@ -1,0 +1,117 @@
+"""What every backend shares: the two stage interfaces, the prompts, parsing model output."""
+
+from __future__ import annotations
+
+import json
+import re
+import tomllib
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Protocol
+
+from capa.errors import CapaError, InputError
+from capa.perception.frames import Keyframe
+
+KEYWORDS_SCHEMA = {
+    "type": "object",
+    "properties": {"keywords": {"type": "array", "items": {"type": "string"}}},
+    "required": ["keywords"],
+    "additionalProperties": False,
+}
+
+
+class BackendError(CapaError):
+    """A model server failed for good (after retries), or answered something unusable."""
+
+
+class InvalidOutput(BackendError):
+    """The model's answer is not the JSON asked for; the pipeline retries once."""
+
+
+@dataclass(frozen=True)
+class Prompts:
+    vision: str
+    text: str  # contains {description}
+
+    @classmethod
+    def load(cls, override: Path | None = None) -> "Prompts":
+        pkg = resources.files("capa.perception.prompts")
+        vision = pkg.joinpath("vision.txt").read_text("utf-8").strip()
+        text = pkg.joinpath("text.txt").read_text("utf-8").strip()
+        if override is not None:
+            try:
+                data = tomllib.loads(override.read_text("utf-8"))
+            except OSError as err:
+                raise InputError(f"cannot read --prompt-file {override}: {err.strerror}") from None
+            except tomllib.TOMLDecodeError as err:
+                raise InputError(f"--prompt-file {override}: not TOML ({err})") from None
+            unknown = set(data) - {"vision", "text"}
+            if unknown:
+                raise InputError(f"--prompt-file {override}: unknown keys {sorted(unknown)}; use vision and text")
+            vision = str(data.get("vision", vision)).strip()
+            text = str(data.get("text", text)).strip()
+        if "{description}" not in text:
+            raise InputError("the text prompt must contain {description}, where the description goes")
+        return cls(vision, text)
+
+    def fingerprint(self) -> str:
+        import hashlib
+
+        return hashlib.sha256(f"{self.vision}\x00{self.text}".encode()).hexdigest()[:16]
+
+
+class VisionBackend(Protocol):
+    name: str
+    model: str
+
+    async def describe(self, frame: Keyframe, prompt: str) -> str: ...
+
+    async def check(self) -> None: ...
+
+    async def aclose(self) -> None: ...
+
+
+class TextBackend(Protocol):
+    name: str
+    model: str
+
+    async def keywords(self, description: str, prompt: str) -> str:
+        """The model's raw answer; `parse_keywords` makes it a list."""
+        ...
+
+    async def check(self) -> None: ...
+
+    async def aclose(self) -> None: ...
+
+
+_THINK = re.compile(r"<think>.*?</think>", re.DOTALL | re.IGNORECASE)
+_FENCE = re.compile(r"^```(?:json)?\s*(.*?)\s*```$", re.DOTALL)
+
+
+def strip_reasoning(text: str) -> str:
+    """Drop a reasoning model's <think>...</think>, also when only the closing tag came back."""
+    text = _THINK.sub("", text)
+    closing = text.lower().rfind("</think>")
+    if closing >= 0:
+        text = text[closing + len("</think>") :]
+    text = text.strip()
+    fenced = _FENCE.match(text)
+    return fenced.group(1) if fenced else text
+
+
+def parse_keywords(raw: str) -> list[str]:
+    """`{"keywords": [...]}` or a bare JSON list of strings, after stripping reasoning."""
+    text = strip_reasoning(raw)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError:
+        raise InvalidOutput(f"not JSON: {text[:80]!r}") from None
+    if isinstance(data, dict):
+        data = data.get("keywords")
+    if not isinstance(data, list) or not all(isinstance(k, str) for k in data):
+        raise InvalidOutput(f"expected a list of keyword strings, got {text[:80]!r}")
+    words = [k.strip() for k in data if k.strip()]
+    if not words:
+        raise InvalidOutput("the model returned no keywords")
+    return words

@@ -1,0 +1,194 @@
+"""`capa ingest`: files and folders -> keyframes -> descriptions -> keywords -> observations.
+
+Each clip is committed in one transaction with its clip record, so `kill -9` at any point
+loses nothing committed, and a re-run skips the clips stored for the same content and
+pipeline and completes the rest. A file that cannot be read, or whose frames a model could not
+describe, gets a warning and a `failed` clip record, and the run goes on (`strict` stops).
+Clips are decoded in worker threads while the model requests of other clips are in flight.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from capa.errors import CapaError
+from capa.kb.base import KnowledgeBase
+from capa.kb.clips import clip_status, record_clip
+from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.store import add_observations
+from capa.perception.backends.base import BackendError
+from capa.perception.backends.http import Unavailable
+from capa.perception.frames import MediaError, file_hash, keyframes, walk
+from capa.perception.pipeline import Perceived, Perception, PerceptionConfig
+
+
+@dataclass(frozen=True)
+class Labelling:
+    fixed: str | None = None  # --label: every clip is this task
+    unlabelled: bool = False  # --unlabelled: no clip has a task
+
+    def label(self, path: Path, root: Path) -> str | None:
+        if self.unlabelled:
+            return None
+        if self.fixed:
+            return self.fixed
+        if root.is_dir():
+            parts = path.relative_to(root).parts
+            return parts[0] if len(parts) >= 2 else None  # videos/<task>/<clip>
+        return None
+
+
+@dataclass
+class ClipOutcome:
+    path: str
+    label: str | None
+    status: str  # done | skipped | failed
+    frames: int = 0
+    error: str | None = None
+
+
+@dataclass
+class IngestReport:
+    clips: list[ClipOutcome] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def count(self, status: str) -> int:
+        return sum(c.status == status for c in self.clips)
+
+    @property
+    def frames(self) -> int:
+        return sum(c.frames for c in self.clips if c.status == "done")
+
+    def as_dict(self) -> dict:
+        return {
+            "clips": len(self.clips),
+            "done": self.count("done"),
+            "skipped": self.count("skipped"),
+            "failed": self.count("failed"),
+            "frames": self.frames,
+            "seconds": self.seconds,
+            "frames_per_second": self.frames / self.seconds if self.seconds else None,
+            "files": [c.__dict__ for c in self.clips],
+        }
+
+
+@dataclass
+class Hooks:
+    """What the CLI wants to hear about: totals, finished clips and frames, warnings."""
+
+    clips_found: Callable[[int], None] = lambda n: None
+    clip_done: Callable[[ClipOutcome], None] = lambda c: None
+    frames_found: Callable[[int], None] = lambda n: None
+    frame_done: Callable[[], None] = lambda: None
+    warn: Callable[[str], None] = lambda m: None
+
+
+def observations(clip_hash: str, pipeline: str, label: str | None, perceived: list[Perceived],
+                 config: PerceptionConfig, clip_id: int | None = None) -> list[ObservationRecord]:
+    return [
+        ObservationRecord(
+            keywords=keyword_counts(p.keywords),
+            label=label,
+            source=str(p.frame.source),
+            frame_index=p.frame.index,
+            frame_time=p.frame.time,
+            description=p.description,
+            backend=f"{config.vision.backend}/{config.text.backend}",
+            model=f"{config.vision.model} / {config.text.model}",
+            content_hash=_frame_hash(clip_hash, pipeline, p.frame.index),
+            clip_id=clip_id,
+        )
+        for p in perceived
+        if keyword_counts(p.keywords)
+    ]
+
+
+def _frame_hash(clip_hash: str, pipeline: str, index: int) -> str:
+    import hashlib
+
+    return hashlib.sha256(f"ingest\x1f{clip_hash}\x1f{pipeline}\x1f{index}".encode()).hexdigest()
+
+
+def ingest(kb: KnowledgeBase, paths: list[Path], config: PerceptionConfig, labelling: Labelling = Labelling(),
+           *, strict: bool = False, hooks: Hooks = Hooks()) -> IngestReport:
+    return asyncio.run(_ingest(kb, paths, config, labelling, strict, hooks))
+
+
+async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:
+    files = [(p, root) for root in paths for p in walk([root])]
+    hooks.clips_found(len(files))
+    pipeline = config.fingerprint()
+    report = IngestReport()
+    start = time.perf_counter()
+    perception = Perception(config)
+    try:
+        await perception.check()
+        # Enough clips in flight to keep every model slot busy while the next clips decode.
+        lanes = asyncio.Semaphore(max(config.slots(config.vision), config.slots(config.text)) + 1)
+
+        async def one(path: Path, root: Path) -> None:
+            async with lanes:
+                outcome = await _clip(kb, path, labelling.label(path, root), pipeline, perception, config, hooks)
+            report.clips.append(outcome)
+            hooks.clip_done(outcome)
+            if outcome.status == "failed":
+                hooks.warn(f"{path}: {outcome.error}")
+                if strict:
+                    raise CapaError(f"stopped at the first failed file (--strict): {path}: {outcome.error}")
+
+        try:
+            async with asyncio.TaskGroup() as group:
+                for path, root in files:
+                    group.create_task(one(path, root))
+        except BaseExceptionGroup as failed:
+            raise failed.exceptions[0] from None
+    finally:
+        await perception.aclose()
+    report.seconds = time.perf_counter() - start
+    order = {str(p): i for i, (p, _) in enumerate(files)}
+    report.clips.sort(key=lambda c: order.get(c.path, 0))
+    return report
+
+
+async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, config, hooks) -> ClipOutcome:
+    vision, text = config.vision.label, config.text.label
+    try:
+        content = await asyncio.to_thread(file_hash, path)
+    except OSError as err:
+        return ClipOutcome(str(path), label, "failed", error=f"cannot read: {err.strerror}")
+    with kb.begin() as conn:
+        if clip_status(conn, content, pipeline) == "done":
+            return ClipOutcome(str(path), label, "skipped")
+
+    def fail(message: str) -> ClipOutcome:
+        with kb.begin() as conn:
+            record_clip(conn, path=str(path), content_hash=content, pipeline=pipeline, label=label,
+                        status="failed", error=message, frames=0, vision=vision, text=text)
+        return ClipOutcome(str(path), label, "failed", error=message)
+
+    try:
+        frames = await asyncio.to_thread(keyframes, path, config.keyframes)
+    except MediaError as err:
+        return fail(str(err).removeprefix(f"{path}: "))
+    hooks.frames_found(len(frames))
+    async def tracked(frame):
+        result = await perception.perceive(frame)
+        hooks.frame_done()
+        return result
+
+    try:
+        perceived = await perception.perceive_all(frames, run=tracked)
+    except Unavailable:
+        raise  # the server is gone: no later clip can succeed either
+    except BackendError as err:
+        return fail(str(err))
+    with kb.begin() as conn:
+        clip_id = record_clip(conn, path=str(path), content_hash=content, pipeline=pipeline, label=label,
+                              status="done", error=None, frames=len(perceived), vision=vision, text=text)
+        records = observations(content, pipeline, label, perceived, config, clip_id)
+        add_observations(conn, records, "ingest", count=False)
+    return ClipOutcome(str(path), label, "done", frames=len(records))
