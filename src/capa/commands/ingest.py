@@ -48,6 +48,9 @@ def ingest(
         raise InputError("--label and --unlabelled exclude each other")
     config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
                          concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames)
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        raise InputError(f"no such file or folder: {', '.join(missing)}")
     note = config.stub_note()
     if note:
         err.print(f"[dim]note:[/] {note}", markup=True)

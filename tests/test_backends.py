@@ -1,0 +1,258 @@
+"""Wire formats and faults, against a real HTTP server on 127.0.0.1 (pytest-httpserver)."""
+
+import asyncio
+import base64
+import json
+import socket
+
+import pytest
+from werkzeug import Response
+
+from capa.perception import backends
+from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError, InvalidOutput, Prompts, parse_keywords, strip_reasoning
+from capa.perception.backends.http import HttpOptions, Unavailable
+from capa.perception.backends.ollama import Ollama
+from capa.perception.backends.openai import OpenAICompatible, api_base
+from capa.perception.frames import Keyframe, KeyframeOptions
+from capa.perception.pipeline import Perception, PerceptionConfig
+
+FAST = HttpOptions(connect_timeout=1.0, read_timeout=2.0, attempts=3, backoff=0.01, backoff_max=0.02)
+FRAME = Keyframe(source=__import__("pathlib").Path("frame.jpg"), index=0, time=None, jpeg=b"\xff\xd8jpeg-bytes\xff\xd9",
+                 width=4, height=3)
+B64 = base64.b64encode(FRAME.jpeg).decode()
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def ollama_reply(content):
+    return {"model": "llava:7b", "created_at": "2026-12-12T07:00:00Z",
+            "message": {"role": "assistant", "content": content}, "done": True, "done_reason": "stop"}
+
+
+def openai_reply(content):
+    return {"id": "chatcmpl-1", "object": "chat.completion", "model": "m",
+            "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}]}
+
+
+# --- Ollama -------------------------------------------------------------------------------
+
+def test_ollama_describe_sends_raw_base64_images_and_options(httpserver):
+    expected = {
+        "model": "llava:7b",
+        "messages": [{"role": "user", "content": "Describe.", "images": [B64]}],
+        "stream": False,
+        "options": {"temperature": 0, "seed": 7, "num_predict": 512},
+        "keep_alive": "10m",
+    }
+    httpserver.expect_request("/api/chat", method="POST", json=expected).respond_with_json(
+        ollama_reply("A person drinks coffee."))
+    model = Ollama(httpserver.url_for(""), "llava:7b", seed=7, http=FAST)
+    assert run(model.describe(FRAME, "Describe.")) == "A person drinks coffee."
+    sent = json.loads(httpserver.log[0][0].get_data())
+    assert not sent["messages"][0]["images"][0].startswith("data:")
+
+
+def test_ollama_keywords_sends_the_json_schema_as_format(httpserver):
+    expected = {
+        "model": "deepseek-r1:7b",
+        "messages": [{"role": "user", "content": "Extract: a cup"}],
+        "stream": False,
+        "options": {"temperature": 0, "seed": 0, "num_predict": 512},
+        "keep_alive": "10m",
+        "format": KEYWORDS_SCHEMA,
+    }
+    httpserver.expect_request("/api/chat", method="POST", json=expected).respond_with_json(
+        ollama_reply('{"keywords": ["cup"]}'))
+    model = Ollama(httpserver.url_for(""), "deepseek-r1:7b", http=FAST)
+    assert parse_keywords(run(model.keywords("a cup", "Extract: a cup"))) == ["cup"]
+
+
+def test_ollama_show_checks_the_vision_capability(httpserver):
+    httpserver.expect_request("/api/show", method="POST", json={"model": "qwen3:4b"}).respond_with_json(
+        {"capabilities": ["completion", "tools"]})
+    with pytest.raises(BackendError, match="cannot see images"):
+        run(Ollama(httpserver.url_for(""), "qwen3:4b", http=FAST).check(need_vision=True))
+
+
+def test_ollama_404_says_how_to_pull_and_is_not_retried(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_json({"error": "model 'llava:7b' not found"}, status=404)
+    model = Ollama(httpserver.url_for("").rstrip("/"), "llava:7b", http=FAST)
+    with pytest.raises(BackendError) as caught:
+        run(model.describe(FRAME, "x"))
+    assert str(caught.value) == f"model 'llava:7b' not found at {httpserver.url_for('').rstrip('/')} - run `ollama pull llava:7b`"
+    assert len(httpserver.log) == 1
+
+
+def test_503_then_200_is_retried(httpserver):
+    httpserver.expect_ordered_request("/api/chat").respond_with_json({"error": "server busy"}, status=503)
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply("ok"))
+    assert run(Ollama(httpserver.url_for(""), "llava:7b", http=FAST).describe(FRAME, "x")) == "ok"
+    assert len(httpserver.log) == 2
+
+
+@pytest.mark.parametrize("status", [408, 429, 500, 502])
+def test_retryable_statuses(httpserver, status):
+    httpserver.expect_ordered_request("/api/chat").respond_with_data("nope", status=status)
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply("ok"))
+    assert run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "x")) == "ok"
+
+
+def test_400_is_not_retried_and_the_servers_words_are_kept(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_json({"error": "invalid image"}, status=400)
+    with pytest.raises(BackendError, match="400: invalid image"):
+        run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "x"))
+    assert len(httpserver.log) == 1
+
+
+def test_a_503_that_never_ends_fails_after_the_attempts(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_json({"error": "server busy"}, status=503)
+    with pytest.raises(BackendError, match="503: server busy"):
+        run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "x"))
+    assert len(httpserver.log) == FAST.attempts
+
+
+def test_a_timeout_is_retried_then_reported(httpserver):
+    import time
+
+    arrived = []
+
+    def slow(request):
+        arrived.append(time.monotonic())
+        time.sleep(0.5)
+        return Response(json.dumps(ollama_reply("late")), content_type="application/json")
+
+    httpserver.expect_request("/api/chat").respond_with_handler(slow)
+    options = HttpOptions(connect_timeout=1, read_timeout=0.1, attempts=2, backoff=0.01, backoff_max=0.01)
+    with pytest.raises(Unavailable, match="timed out after 2 attempts"):
+        run(Ollama(httpserver.url_for(""), "m", http=options).describe(FRAME, "x"))
+    deadline = time.monotonic() + 10  # the one-thread server reaches the retry after the first answer
+    while len(arrived) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert len(arrived) == 2
+
+
+def test_connection_refused_is_unavailable():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nothing listens here once closed
+    with pytest.raises(Unavailable, match="cannot connect to http://127.0.0.1:.* after 3 attempts"):
+        run(Ollama(f"http://127.0.0.1:{port}", "m", http=FAST).describe(FRAME, "x"))
+
+
+def test_garbage_json_is_a_clear_error(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_data("<html>proxy error</html>", content_type="text/html")
+    with pytest.raises(BackendError, match="not JSON"):
+        run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "x"))
+
+
+# --- OpenAI-compatible ----------------------------------------------------------------------
+
+def test_openai_describe_sends_a_data_url_and_the_bearer_key(httpserver, monkeypatch):
+    expected = {
+        "model": "llava",
+        "messages": [{"role": "user", "content": [
+            {"type": "text", "text": "Describe."},
+            {"type": "image_url", "image_url": {"url": "data:image/jpeg;base64," + B64}},
+        ]}],
+        "temperature": 0,
+        "seed": 0,
+        "max_tokens": 512,
+    }
+    httpserver.expect_request("/v1/chat/completions", method="POST", json=expected,
+                              headers={"Authorization": "Bearer sk-secret"}).respond_with_json(openai_reply("A cup."))
+    model = OpenAICompatible(httpserver.url_for(""), "llava", api_key="sk-secret", http=FAST)
+    assert run(model.describe(FRAME, "Describe.")) == "A cup."
+
+
+def test_openai_keywords_use_a_strict_json_schema(httpserver):
+    expected = {
+        "model": "r1", "messages": [{"role": "user", "content": "Extract"}], "temperature": 0, "seed": 0,
+        "max_tokens": 512,
+        "response_format": {"type": "json_schema",
+                            "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}},
+    }
+    httpserver.expect_request("/v1/chat/completions", json=expected).respond_with_json(
+        openai_reply('<think>a cup is shown</think>{"keywords": ["cup", "coffee"]}'))
+    raw = run(OpenAICompatible(httpserver.url_for("/v1"), "r1", http=FAST).keywords("d", "Extract"))
+    assert parse_keywords(raw) == ["cup", "coffee"]
+
+
+def test_openai_auth_failure_never_shows_the_key(httpserver):
+    httpserver.expect_request("/v1/chat/completions").respond_with_json(
+        {"error": {"message": "Incorrect API key provided: sk-secret", "type": "invalid_request_error"}}, status=401)
+    with pytest.raises(BackendError) as caught:
+        run(OpenAICompatible(httpserver.url_for(""), "m", api_key="sk-secret", http=FAST).describe(FRAME, "x"))
+    assert "sk-secret" not in str(caught.value) and "CAPA_API_KEY" in str(caught.value)
+
+
+def test_openai_model_list_check(httpserver):
+    httpserver.expect_request("/v1/models").respond_with_json({"object": "list", "data": [{"id": "other"}]})
+    with pytest.raises(BackendError, match="not served .* it serves: other"):
+        run(OpenAICompatible(httpserver.url_for(""), "llava", http=FAST).check())
+
+
+def test_api_base_accepts_both_forms():
+    assert api_base("http://h:8000") == api_base("http://h:8000/v1/") == "http://h:8000/v1"
+
+
+# --- Output parsing and the keyword retry -------------------------------------------------------
+
+def test_strip_reasoning():
+    assert strip_reasoning("<think>hmm\nyes</think>\n[\"cup\"]") == '["cup"]'
+    assert strip_reasoning("only the end of it</think>{\"keywords\": []}") == '{"keywords": []}'
+    assert strip_reasoning('```json\n{"keywords": ["a"]}\n```') == '{"keywords": ["a"]}'
+
+
+def test_parse_keywords_accepts_a_list_or_an_object_and_rejects_the_rest():
+    assert parse_keywords('["cup", " tea "]') == ["cup", "tea"]
+    assert parse_keywords('{"keywords": ["cup"]}') == ["cup"]
+    for bad in ("cup, tea", '{"words": ["cup"]}', "[1, 2]", "[]", "</think>"):
+        with pytest.raises(InvalidOutput):
+            parse_keywords(bad)
+
+
+def config_for(url, backend="ollama"):
+    return PerceptionConfig(
+        vision=backends.StageConfig("vision", "stub", None, "stub-vision-1", False),
+        text=backends.StageConfig("text", backend, url, "deepseek-r1:7b", False),
+        prompts=Prompts.load(), keyframes=KeyframeOptions(), http=FAST)
+
+
+def test_invalid_keyword_json_is_retried_once(httpserver):
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply("<think>...</think>cup, coffee"))
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply('{"keywords": ["cup"]}'))
+    result = asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
+    assert result.keywords == ["cup"]
+    assert len(httpserver.log) == 2
+
+
+def test_invalid_keyword_json_twice_fails_that_frame(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_json(ollama_reply("I think it is a cup."))
+    with pytest.raises(BackendError, match="no valid keyword JSON in two tries"):
+        asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
+    assert len(httpserver.log) == 2
+
+
+def test_the_keyword_prompt_carries_the_description(httpserver):
+    httpserver.expect_request("/api/chat").respond_with_json(ollama_reply('["x"]'))
+    asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
+    sent = json.loads(httpserver.log[0][0].get_data())["messages"][0]["content"]
+    assert "Description:\nA bright" in sent and "{description}" not in sent
+
+
+async def _perceive(url, frame):
+    p = Perception(config_for(url))
+    try:
+        return await p.perceive(frame)
+    finally:
+        await p.aclose()
+
+
+def _tiny_jpeg() -> bytes:
+    import cv2
+    import numpy as np
+
+    ok, buf = cv2.imencode(".jpg", np.full((8, 8, 3), 230, np.uint8))
+    return buf.tobytes()
