@@ -16,9 +16,12 @@ def clips(tmp_path_factory):
     return write_dataset(tmp_path_factory.mktemp("videos"), tasks=6, clips=2, seed=3)
 
 
+EXACT = KeyframeOptions(frame_skip=0)
+
+
 def test_one_keyframe_per_scene_at_its_middle(clips):
     for clip in clips:
-        frames = keyframes(clip.path)
+        frames = keyframes(clip.path, EXACT)
         starts = [f.scene[0] for f in frames]
         assert starts == [0, *clip.cuts], clip
         ends = [f.scene[1] for f in frames]
@@ -28,16 +31,23 @@ def test_one_keyframe_per_scene_at_its_middle(clips):
             assert f.time == pytest.approx(f.index / 25)
 
 
+def test_the_default_frame_skip_places_cuts_within_one_frame(clips):
+    for clip in clips:
+        found = [f.scene[0] for f in keyframes(clip.path)][1:]
+        assert len(found) == len(clip.cuts)
+        assert all(abs(a - b) <= 1 for a, b in zip(found, clip.cuts)), (found, clip.cuts)
+
+
 def test_the_content_detector_finds_the_same_cuts(clips):
     clip = clips[2]
-    frames = keyframes(clip.path, KeyframeOptions(detector="content"))
+    frames = keyframes(clip.path, KeyframeOptions(detector="content", frame_skip=0))
     assert [f.scene[0] for f in frames][1:] == clip.cuts
 
 
 def test_max_frames_keeps_the_longest_scenes_in_order(tmp_path):
     clip = write_clip(tmp_path / "c.mp4", "walking", np.random.default_rng(1), scenes=5)
     lengths = np.diff([0, *clip.cuts, clip.frames])
-    frames = keyframes(clip.path, KeyframeOptions(max_frames=2))
+    frames = keyframes(clip.path, KeyframeOptions(max_frames=2, frame_skip=0))
     longest = sorted(np.argsort(-lengths, kind="stable")[:2])
     assert [f.scene[0] for f in frames] == [([0, *clip.cuts])[i] for i in longest]
 
@@ -56,6 +66,12 @@ def test_frames_are_resized_and_jpeg_encoded(tmp_path):
     small = tmp_path / "small.webp"
     cv2.imwrite(str(small), np.full((100, 50, 3), 90, np.uint8))
     assert (image_keyframe(small).width, image_keyframe(small).height) == (50, 100)
+
+
+def test_keyframe_times_use_the_videos_frame_rate(tmp_path):
+    clip = write_clip(tmp_path / "slow.mp4", "walking", np.random.default_rng(4), fps=10, scenes=3)
+    frames = keyframes(clip.path, EXACT)
+    assert [f.time for f in frames] == pytest.approx([f.index / 10 for f in frames])
 
 
 def test_video_keyframes_are_resized_too(tmp_path):

@@ -41,8 +41,16 @@ class Clip:
     frames: int
 
 
+def _texture(rng: np.random.Generator, w: int, h: int, amplitude: int) -> np.ndarray:
+    """A smooth random pattern, twice the frame width so it can pan."""
+    coarse = rng.integers(-amplitude, amplitude + 1, size=(h // 16 + 2, w // 8 + 2, 3)).astype(np.float32)
+    return cv2.resize(coarse, (2 * w, h), interpolation=cv2.INTER_CUBIC)
+
+
 def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25, size=(320, 240),
-               scenes: int = 3) -> Clip:
+               scenes: int = 3, texture: int = 0) -> Clip:
+    """`texture` > 0 pans a smooth random pattern of that amplitude over each scene's colour:
+    frames that cost a decoder what camera footage does, unlike flat colour."""
     bg_a, bg_b, obj, speed = PALETTES[task]
     w, h = size
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -55,12 +63,13 @@ def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25
         for scene in range(scenes):
             if scene:
                 cuts.append(frame_no)
-            background = COLOURS[bg_a if scene % 2 == 0 else bg_b]
+            background = np.empty((h, w, 3), dtype=np.float32)
+            background[:] = COLOURS[bg_a if scene % 2 == 0 else bg_b]
+            pattern = _texture(rng, w, h, texture) if texture else None
             length = int(rng.integers(fps, 2 * fps))  # 1-2 s per scene
-            for _ in range(length):
-                image = np.empty((h, w, 3), dtype=np.uint8)
-                image[:] = background
-                image += rng.integers(0, 6, size=image.shape, dtype=np.uint8)  # sensor noise
+            for t in range(length):
+                base = background + pattern[:, t * 2 % w: t * 2 % w + w] if pattern is not None else background
+                image = np.clip(base + rng.integers(0, 6, size=base.shape), 0, 255).astype(np.uint8)  # + sensor noise
                 if not 0 <= x + direction * speed <= w - SIDE:
                     direction = -direction  # bounce: wrapping around would jump, a false cut
                 x += direction * speed

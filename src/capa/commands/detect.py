@@ -61,6 +61,7 @@ def detect(
     threshold: opts.Threshold = None,
     min_scene_len: opts.MinScene = 0.5,
     max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
     as_json: JsonFlag = False,
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.
@@ -87,7 +88,7 @@ def detect(
     records: list[ObservationRecord] = []
     if media:
         config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
-                             concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames)
+                             concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip)
         note = config.stub_note()
         if note:
             err.print(f"[dim]note:[/] {note}", markup=True)

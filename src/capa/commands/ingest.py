@@ -32,6 +32,7 @@ def ingest(
     threshold: opts.Threshold = None,
     min_scene_len: opts.MinScene = 0.5,
     max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
     as_json: JsonFlag = False,
 ) -> None:
     """Describe every keyframe of videos and images and store the keywords as observations.
@@ -47,7 +48,7 @@ def ingest(
     if label and unlabelled:
         raise InputError("--label and --unlabelled exclude each other")
     config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
-                         concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames)
+                         concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip)
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(f"no such file or folder: {', '.join(missing)}")

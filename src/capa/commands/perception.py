@@ -43,16 +43,19 @@ MinScene = Annotated[float, typer.Option(
     "--min-scene-len", help="Seconds: shorter scenes merge into a neighbour.", rich_help_panel=_FRAMES)]
 MaxFrames = Annotated[int, typer.Option(
     "--max-frames", min=1, help="Keyframes per clip at most (the longest scenes).", rich_help_panel=_FRAMES)]
+FrameSkip = Annotated[int, typer.Option(
+    "--frame-skip", min=0, help="Frames skipped between scored ones: 1 is twice as fast, cuts within a frame; 0 exact.",
+    rich_help_panel=_FRAMES)]
 
 
 def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
-           prompt_file, seed, detector, threshold, min_scene_len, max_frames) -> PerceptionConfig:
+           prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip) -> PerceptionConfig:
     return PerceptionConfig(
         vision=backends.resolve("vision", vision_backend, vision_url, vision_model),
         text=backends.resolve("text", text_backend, text_url, text_model),
         prompts=Prompts.load(prompt_file),
         keyframes=KeyframeOptions(detector=detector, threshold=threshold, min_scene_len=min_scene_len,
-                                  max_frames=max_frames),
+                                  max_frames=max_frames, frame_skip=frame_skip),
         concurrency=concurrency,
         seed=seed,
     )

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import hashlib
 import logging
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -25,6 +26,7 @@ IMAGE_SUFFIXES = frozenset({".jpg", ".jpeg", ".png", ".webp", ".bmp"})
 MAX_SIDE = 672
 JPEG_QUALITY = 85
 DETECTORS = ("adaptive", "content")
+DETECT_WIDTH = 160  # px: frames are shrunk to about this width for scene detection
 
 
 class MediaError(CapaError):
@@ -37,15 +39,19 @@ class KeyframeOptions:
     threshold: float | None = None  # the detector's threshold; None: PySceneDetect's default
     min_scene_len: float = 0.5  # seconds: shorter scenes merge into their neighbour
     max_frames: int = 16  # keyframes per clip at most; the longest scenes win
+    # Frames the detector skips between the ones it scores (PySceneDetect's frame_skip): 1
+    # halves its work and places a cut within one frame, which moves a scene's middle by at
+    # most one frame; 0 places cuts exactly.
+    frame_skip: int = 1
 
     def __post_init__(self) -> None:
         if self.detector not in DETECTORS:
             raise InputError(f"--detector must be one of {', '.join(DETECTORS)} (got {self.detector!r})")
-        if self.min_scene_len < 0 or self.max_frames < 1:
-            raise InputError("--min-scene-len must be >= 0 and --max-frames >= 1")
+        if self.min_scene_len < 0 or self.max_frames < 1 or self.frame_skip < 0:
+            raise InputError("--min-scene-len and --frame-skip must be >= 0, --max-frames >= 1")
 
     def fingerprint(self) -> str:
-        return f"{self.detector}:{self.threshold}:{self.min_scene_len}:{self.max_frames}"
+        return f"{self.detector}:{self.threshold}:{self.min_scene_len}:{self.max_frames}:{self.frame_skip}"
 
 
 @dataclass(frozen=True)
@@ -92,8 +98,9 @@ def prepare(image: np.ndarray) -> tuple[bytes, int, int]:
 
 def changed_share(a: np.ndarray, b: np.ndarray, level: int = 25) -> float:
     """Share of pixels where some colour channel changes by more than `level` between two
-    frames (blurred first, so sensor noise does not count as motion)."""
-    diff = cv2.absdiff(cv2.GaussianBlur(a, (5, 5), 0), cv2.GaussianBlur(b, (5, 5), 0))
+    frames, at 160 px wide (averaging away sensor noise, and cheap)."""
+    size = (160, max(1, round(160 * a.shape[0] / a.shape[1])))  # area-averaging is the blur
+    diff = cv2.absdiff(cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA))
     return float((diff.max(axis=2) > level).mean())
 
 
@@ -107,19 +114,29 @@ def image_keyframe(path: Path) -> Keyframe:
     return Keyframe(path, 0, None, jpeg, w, h)
 
 
-def _detector(options: KeyframeOptions, fps: float):
+def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None]):
+    """PySceneDetect's detector, reporting each cut as it finds it (so the finished scene's
+    keyframe can be read while detection goes on)."""
     from scenedetect import AdaptiveDetector, ContentDetector
 
     min_len = max(1, round(options.min_scene_len * fps))
     if options.detector == "content":
-        kwargs = {} if options.threshold is None else {"threshold": options.threshold}
-        return ContentDetector(min_scene_len=min_len, **kwargs)
-    kwargs = {} if options.threshold is None else {"adaptive_threshold": options.threshold}
-    return AdaptiveDetector(min_scene_len=min_len, **kwargs)
+        base, kwargs = ContentDetector, ({} if options.threshold is None else {"threshold": options.threshold})
+    else:
+        base, kwargs = AdaptiveDetector, ({} if options.threshold is None else {"adaptive_threshold": options.threshold})
+
+    class Reporting(base):
+        def process_frame(self, timecode, frame_img):
+            cuts = super().process_frame(timecode, frame_img)
+            for cut in cuts:
+                on_cut(cut.frame_num)
+            return cuts
+
+    return Reporting(min_scene_len=min_len, **kwargs)
 
 
-def scenes(path: Path, options: KeyframeOptions) -> tuple[list[tuple[int, int]], float]:
-    """[(first, last)] frame numbers of each scene, and the frame rate. One decoding pass."""
+def scenes(path: Path, options: KeyframeOptions, on_cut: Callable[[int], None] = lambda frame: None):
+    """([(first, last)] frame numbers of each scene, frame rate). One decoding pass."""
     from scenedetect import SceneManager, VideoOpenFailure, open_video
 
     if path.stat().st_size == 0:
@@ -130,8 +147,11 @@ def scenes(path: Path, options: KeyframeOptions) -> tuple[list[tuple[int, int]],
         raise MediaError(f"{path}: not a readable video ({str(err).strip() or 'cannot open'})") from None
     fps = float(video.frame_rate) or 25.0
     manager = SceneManager()
-    manager.add_detector(_detector(options, fps))
-    decoded = manager.detect_scenes(video)
+    # Cuts show at 160 px wide as well as at full size, at a fraction of the detector's cost.
+    manager.auto_downscale = False
+    manager.downscale = max(1, video.frame_size[0] // DETECT_WIDTH)
+    manager.add_detector(_detector(options, fps, on_cut))
+    decoded = manager.detect_scenes(video, frame_skip=options.frame_skip)
     if decoded == 0:
         raise MediaError(f"{path}: no frames could be decoded (corrupt or truncated)")
     found = [(start.frame_num, end.frame_num - 1) for start, end in manager.get_scene_list(start_in_scene=True)]
@@ -145,25 +165,64 @@ def _pick(spans: list[tuple[int, int]], limit: int) -> list[tuple[int, int]]:
     return [spans[i] for i in sorted(longest)]
 
 
+class _Reader:
+    """Reads scene middles on a worker thread with a capture of its own (OpenCV decodes
+    without the GIL), so reading overlaps the detection pass."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fps = 0.0
+        self._capture: cv2.VideoCapture | None = None
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self.pending: dict[tuple[int, int], Future] = {}
+
+    def submit(self, span: tuple[int, int]) -> Future:
+        if span not in self.pending:
+            self.pending[span] = self._pool.submit(self._read, span)
+        return self.pending[span]
+
+    def _read(self, span: tuple[int, int]) -> Keyframe | None:
+        if self._capture is None:
+            self._capture = cv2.VideoCapture(str(self.path))
+            self.fps = self._capture.get(cv2.CAP_PROP_FPS) or 25.0
+        first, last = span
+        middle = (first + last) // 2
+        self._capture.set(cv2.CAP_PROP_POS_FRAMES, middle)
+        ok, frame = self._capture.read()
+        if not ok:
+            log.warning("%s: frame %d could not be read; skipped", self.path, middle)
+            return None
+        ok_next, following = self._capture.read()
+        motion = changed_share(frame, following) if ok_next else 0.0
+        jpeg, w, h = prepare(frame)
+        return Keyframe(self.path, middle, middle / self.fps, jpeg, w, h, motion, span)
+
+    def close(self) -> None:
+        for future in self.pending.values():
+            future.cancel()
+        self._pool.shutdown(wait=True)
+        if self._capture is not None:
+            self._capture.release()
+
+
 def video_keyframes(path: Path, options: KeyframeOptions = KeyframeOptions()) -> list[Keyframe]:
     """The middle frame of each scene (at most `max_frames`, longest scenes first)."""
-    spans, fps = scenes(path, options)
-    capture = cv2.VideoCapture(str(path))
-    out = []
+    reader = _Reader(path)
+    start = [0]
+
+    def on_cut(frame: int) -> None:
+        # The scene before this cut is final: read its middle while detection goes on, as long
+        # as it could still be among the longest `max_frames` (it always is until there are more).
+        span, start[0] = (start[0], frame - 1), frame
+        if len(reader.pending) < options.max_frames:
+            reader.submit(span)
+
     try:
-        for first, last in _pick(spans, options.max_frames):
-            middle = (first + last) // 2
-            capture.set(cv2.CAP_PROP_POS_FRAMES, middle)
-            ok, frame = capture.read()
-            if not ok:
-                log.warning("%s: frame %d could not be read; skipped", path, middle)
-                continue
-            ok_next, following = capture.read()
-            motion = changed_share(frame, following) if ok_next else 0.0
-            jpeg, w, h = prepare(frame)
-            out.append(Keyframe(path, middle, middle / fps, jpeg, w, h, motion, (first, last)))
+        spans, _ = scenes(path, options, on_cut)
+        found = [reader.submit(span).result() for span in _pick(spans, options.max_frames)]
     finally:
-        capture.release()
+        reader.close()
+    out = [k for k in found if k is not None]
     if not out:
         raise MediaError(f"{path}: no keyframe could be read")
     return out

@@ -10,6 +10,7 @@ Clips are decoded in worker threads while the model requests of other clips are 
 from __future__ import annotations
 
 import asyncio
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -128,11 +129,16 @@ async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:
     try:
         await perception.check()
         # Enough clips in flight to keep every model slot busy while the next clips decode.
-        lanes = asyncio.Semaphore(max(config.slots(config.vision), config.slots(config.text)) + 1)
+        lanes = asyncio.Semaphore(2 * max(config.slots(config.vision), config.slots(config.text)) + 2)
+
+        # Decoding is CPU work, and one clip already keeps two threads busy (PySceneDetect's
+        # decoder and its detector): more at once than cores / 2 only thrashes.
+        decoders = asyncio.Semaphore(max(1, (os.cpu_count() or 2) // 2))
 
         async def one(path: Path, root: Path) -> None:
             async with lanes:
-                outcome = await _clip(kb, path, labelling.label(path, root), pipeline, perception, config, hooks)
+                outcome = await _clip(kb, path, labelling.label(path, root), pipeline, perception, config,
+                                      hooks, decoders)
             report.clips.append(outcome)
             hooks.clip_done(outcome)
             if outcome.status == "failed":
@@ -154,27 +160,45 @@ async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:
     return report
 
 
-async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, config, hooks) -> ClipOutcome:
-    vision, text = config.vision.label, config.text.label
+def _is_done(kb: KnowledgeBase, content: str, pipeline: str) -> bool:
+    with kb.begin() as conn:
+        return clip_status(conn, content, pipeline) == "done"
+
+
+def _store(kb: KnowledgeBase, clip: dict, records_for) -> int:
+    """The clip's record and, when done, its observations: one transaction."""
+    with kb.begin() as conn:
+        clip_id = record_clip(conn, **clip)
+        records = records_for(clip_id)
+        if records:
+            add_observations(conn, records, "ingest", count=False)
+    return len(records)
+
+
+async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, config, hooks,
+                decoders: asyncio.Semaphore) -> ClipOutcome:
+    # Database work runs in a worker thread: the event loop keeps the model requests moving.
     try:
         content = await asyncio.to_thread(file_hash, path)
     except OSError as err:
         return ClipOutcome(str(path), label, "failed", error=f"cannot read: {err.strerror}")
-    with kb.begin() as conn:
-        if clip_status(conn, content, pipeline) == "done":
-            return ClipOutcome(str(path), label, "skipped")
+    if await asyncio.to_thread(_is_done, kb, content, pipeline):
+        return ClipOutcome(str(path), label, "skipped")
+    clip = {"path": str(path), "content_hash": content, "pipeline": pipeline, "label": label,
+            "vision": config.vision.label, "text": config.text.label}
 
-    def fail(message: str) -> ClipOutcome:
-        with kb.begin() as conn:
-            record_clip(conn, path=str(path), content_hash=content, pipeline=pipeline, label=label,
-                        status="failed", error=message, frames=0, vision=vision, text=text)
+    async def fail(message: str) -> ClipOutcome:
+        failed = {**clip, "status": "failed", "error": message, "frames": 0}
+        await asyncio.to_thread(_store, kb, failed, lambda clip_id: [])
         return ClipOutcome(str(path), label, "failed", error=message)
 
     try:
-        frames = await asyncio.to_thread(keyframes, path, config.keyframes)
+        async with decoders:
+            frames = await asyncio.to_thread(keyframes, path, config.keyframes)
     except MediaError as err:
-        return fail(str(err).removeprefix(f"{path}: "))
+        return await fail(str(err).removeprefix(f"{path}: "))
     hooks.frames_found(len(frames))
+
     async def tracked(frame):
         result = await perception.perceive(frame)
         hooks.frame_done()
@@ -185,10 +209,8 @@ async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, co
     except Unavailable:
         raise  # the server is gone: no later clip can succeed either
     except BackendError as err:
-        return fail(str(err))
-    with kb.begin() as conn:
-        clip_id = record_clip(conn, path=str(path), content_hash=content, pipeline=pipeline, label=label,
-                              status="done", error=None, frames=len(perceived), vision=vision, text=text)
-        records = observations(content, pipeline, label, perceived, config, clip_id)
-        add_observations(conn, records, "ingest", count=False)
-    return ClipOutcome(str(path), label, "done", frames=len(records))
+        return await fail(str(err))
+    done = {**clip, "status": "done", "error": None, "frames": len(perceived)}
+    stored = await asyncio.to_thread(
+        _store, kb, done, lambda clip_id: observations(content, pipeline, label, perceived, config, clip_id))
+    return ClipOutcome(str(path), label, "done", frames=stored)
