@@ -169,10 +169,10 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
             parts = found.explain(i)
             out.print(table(
                 f"observation {i + 1}: W = {' '.join(found.results[i].words)}",
-                ["task", "J", "log-likelihood", "posterior", "s"],
+                ["task", "J" if found.method.name == "paper" else "coverage", "log-likelihood", "posterior", "s"],
                 [[p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
                  for p in parts],
-                justify_right={"J", "log-likelihood", "posterior", "s"},
+                justify_right={"J", "coverage", "log-likelihood", "posterior", "s"},
             ))
     if len(found.results) == 1 and found.results[0].new_words == found.results[0].words:
         out.print("none of these keywords is in the knowledge base: nothing known resembles it")
