@@ -4,7 +4,6 @@ import json
 
 import pytest
 
-from capa.synth_video import write_dataset
 
 
 @pytest.fixture

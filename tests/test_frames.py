@@ -1,6 +1,5 @@
 """Keyframes against synthetic videos with known cuts; images; broken files."""
 
-from pathlib import Path
 
 import cv2
 import numpy as np

@@ -1,6 +1,5 @@
 """The store: schema, pragmas, idempotent builds, crash consistency, refusals."""
 
-import json
 import os
 import signal
 import sqlite3
@@ -17,10 +16,10 @@ from sqlalchemy import func, select, text
 from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import head_revision
-from capa.kb.models import Base, Observation, ObservationKeyword, TaskKeyword
+from capa.kb.models import Base, Observation
 from capa.kb.queries import all_counts, counts_snapshot, task_summaries
 from capa.kb.records import ObservationRecord, keyword_counts
-from capa.kb.store import add_observations, count_observations, get_revision, pending_observation_ids
+from capa.kb.store import add_observations, get_revision, pending_observation_ids
 from capa.services.build import build_from_jsonl, build_from_observations
 from tests.conftest import DRINKING, write_jsonl
 

@@ -23,6 +23,7 @@ from capa.services.jsonl import check_paths, read_lines
 SHOWN_ROWS = 20
 
 
+@opts.perception_options
 def detect(
     ctx: typer.Context,
     media: Annotated[
@@ -48,21 +49,9 @@ def detect(
     explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
-    vision_backend: opts.VisionBackend = None,
-    vision_url: opts.VisionUrl = None,
-    vision_model: opts.VisionModel = None,
-    text_backend: opts.TextBackend = None,
-    text_url: opts.TextUrl = None,
-    text_model: opts.TextModel = None,
-    concurrency: opts.Concurrency = None,
-    prompt_file: opts.PromptFile = None,
-    seed: opts.Seed = 0,
-    detector: opts.Detector = "adaptive",
-    threshold: opts.Threshold = None,
-    min_scene_len: opts.MinScene = 0.5,
-    max_frames: opts.MaxFrames = 16,
-    frame_skip: opts.FrameSkip = 1,
     as_json: JsonFlag = False,
+    *,
+    perception,
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.
 
@@ -87,8 +76,7 @@ def detect(
     raws: list[dict | None] = []
     records: list[ObservationRecord] = []
     if media:
-        config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
-                             concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip)
+        config = perception()
         note = config.stub_note()
         if note:
             err.print(f"[dim]note:[/] {note}", markup=True)

@@ -13,27 +13,16 @@ from capa.errors import InputError
 from capa.services.ingest import Hooks, Labelling, ingest as run_ingest
 
 
+@opts.perception_options
 def ingest(
     ctx: typer.Context,
     paths: Annotated[list[Path], typer.Argument(help="Video or image files, or folders of them.")],
     label: Annotated[str | None, typer.Option(help="Label every clip with this task.")] = None,
     unlabelled: Annotated[bool, typer.Option("--unlabelled", help="Store clips without a task label.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first file that fails.")] = False,
-    vision_backend: opts.VisionBackend = None,
-    vision_url: opts.VisionUrl = None,
-    vision_model: opts.VisionModel = None,
-    text_backend: opts.TextBackend = None,
-    text_url: opts.TextUrl = None,
-    text_model: opts.TextModel = None,
-    concurrency: opts.Concurrency = None,
-    prompt_file: opts.PromptFile = None,
-    seed: opts.Seed = 0,
-    detector: opts.Detector = "adaptive",
-    threshold: opts.Threshold = None,
-    min_scene_len: opts.MinScene = 0.5,
-    max_frames: opts.MaxFrames = 16,
-    frame_skip: opts.FrameSkip = 1,
     as_json: JsonFlag = False,
+    *,
+    perception,
 ) -> None:
     """Describe every keyframe of videos and images and store the keywords as observations.
 
@@ -47,8 +36,7 @@ def ingest(
     """
     if label and unlabelled:
         raise InputError("--label and --unlabelled exclude each other")
-    config = opts.config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model,
-                         concurrency, prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip)
+    config = perception()
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(f"no such file or folder: {', '.join(missing)}")

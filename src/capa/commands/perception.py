@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 from pathlib import Path
 from typing import Annotated
 
@@ -59,3 +61,29 @@ def config(vision_backend, vision_url, vision_model, text_backend, text_url, tex
         concurrency=concurrency,
         seed=seed,
     )
+
+
+_OPTIONS = {
+    "vision_backend": (VisionBackend, None), "vision_url": (VisionUrl, None), "vision_model": (VisionModel, None),
+    "text_backend": (TextBackend, None), "text_url": (TextUrl, None), "text_model": (TextModel, None),
+    "concurrency": (Concurrency, None), "prompt_file": (PromptFile, None), "seed": (Seed, 0),
+    "detector": (Detector, "adaptive"), "threshold": (Threshold, None), "min_scene_len": (MinScene, 0.5),
+    "max_frames": (MaxFrames, 16), "frame_skip": (FrameSkip, 1),
+}
+
+
+def perception_options(command):
+    """Give a command the model and keyframe options; it receives them as `perception`, a
+    PerceptionConfig (built only when the command asks for it, so bad values fail there)."""
+    signature = inspect.signature(command, eval_str=True)  # annotations as objects, for Typer
+    own = [p for name, p in signature.parameters.items() if name != "perception"]
+    added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=kind, default=default)
+             for name, (kind, default) in _OPTIONS.items()]
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        values = {name: kwargs.pop(name) for name in _OPTIONS}
+        return command(*args, perception=lambda: config(**values), **kwargs)
+
+    wrapper.__signature__ = signature.replace(parameters=[*own, *added])
+    return wrapper

@@ -24,7 +24,6 @@ from capa.kb.models import (
     Observation,
     ObservationKeyword,
     Task,
-    TaskKeyword,
     utcnow,
 )
 from capa.kb.records import ObservationRecord
