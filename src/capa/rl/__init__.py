@@ -1,0 +1,1 @@
+"""Reinforcement learning: the ABA cart-pole environments, learners and experiment."""

@@ -1,0 +1,90 @@
+"""`capa/CartPoleABA-v0`: the cart-pole task of seed 001, with its ABA force inversion."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.envs.classic_control.utils import maybe_parse_reset_bounds
+
+from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
+
+
+PUSH = (-1.0, 1.0, 0.0)  # action -> direction of the force: left, right, none
+
+
+def observation_space(p: Physics, phase_signal: bool) -> spaces.Box:
+    high = [p.x_threshold * 2, np.finfo(np.float32).max, p.theta_threshold * 2, np.finfo(np.float32).max]
+    low = [-h for h in high]
+    if phase_signal:
+        low, high = low + [0.0], high + [1.0]
+    return spaces.Box(np.array(low, np.float32), np.array(high, np.float32), dtype=np.float32)
+
+
+class CartPoleABA(gym.Env):
+    """A pole on a cart; push the cart left or right to keep the pole up.
+
+    Observation (Box, float32): cart position x (m), cart velocity v (m/s), pole angle theta
+    (rad), pole angular velocity omega (rad/s); with `phase_signal` (the seed's InvSIG) a fifth
+    value, 0 in phase A and 1 in phase B.
+
+    Actions (Discrete): 0 pushes left with `force_mag` N, 1 pushes right; with `zero_action`
+    (for ONA) 2 pushes with 0 N. With `inverted` (phase B) the pushes are reversed.
+
+    Reward: +1 for each step the pole stays up, `failure_reward` (-1) for the step on which
+    it falls. An epoch terminates when |theta| > 12 degrees or |x| > 2.4 m, and is truncated
+    after `max_steps` (200) steps. The start state is uniform in [-0.05, 0.05]^4.
+
+    Noise: `obs_noise` adds N(0, obs_noise^2) to every observed value, `act_noise` multiplies
+    the force by (1 + N(0, act_noise^2)). `preset="gym"` reproduces Gymnasium's CartPole-v1.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, *, preset: str = "seed", physics: Physics | None = None, inverted: bool = False,
+                 phase_signal: bool = False, obs_noise: float = 0.0, act_noise: float = 0.0,
+                 zero_action: bool = False) -> None:
+        self.physics = physics or PRESETS[preset]
+        self.inverted = inverted
+        self.phase_signal = phase_signal
+        self.obs_noise, self.act_noise = obs_noise, act_noise
+        self.observation_space = observation_space(self.physics, phase_signal)
+        self.action_space = spaces.Discrete(3 if zero_action else 2)
+        self.state: np.ndarray | None = None
+        self.steps = 0
+
+    def set_inverted(self, inverted: bool) -> None:
+        """Switch phase between epochs: B reverses the pushes."""
+        self.inverted = inverted
+
+    def _observe(self) -> np.ndarray:
+        obs = self.state.astype(np.float32)
+        if self.obs_noise:
+            obs = obs + self.np_random.normal(0.0, self.obs_noise, 4).astype(np.float32)
+        if self.phase_signal:
+            obs = np.append(obs, np.float32(self.inverted))
+        return obs
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        low, high = maybe_parse_reset_bounds(options, -0.05, 0.05)
+        self.state = self.np_random.uniform(low=low, high=high, size=(4,))
+        self.steps = 0
+        return self._observe(), {}
+
+    def step(self, action):
+        assert self.state is not None, "call reset before step"
+        p = self.physics
+        push = PUSH[int(action)]
+        force = push * p.force_mag * (-1.0 if self.inverted else 1.0)
+        if self.act_noise:
+            force *= 1.0 + self.np_random.normal(0.0, self.act_noise)
+        x, x_dot, theta, theta_dot = integrate(*self.state, force, p)
+        self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
+        self.steps += 1
+        terminated = bool(failed(x, theta, p))
+        reward = p.failure_reward if terminated else 1.0
+        truncated = not terminated and self.steps >= p.max_steps
+        return self._observe(), reward, terminated, truncated, {}

@@ -1,0 +1,64 @@
+"""Cart-pole dynamics, shared by the scalar and the vectorised environment.
+
+The equations are Gymnasium's (Florian 2005, "Correct equations for the dynamics of the
+cart-pole system"), integrated with explicit Euler. The seed (001, Algorithm 1) splits each
+0.02 s step into 20 sub-steps of 1 ms; Gymnasium takes one.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Physics:
+    gravity: float = 9.81  # m/s^2
+    masscart: float = 1.0  # kg
+    masspole: float = 0.1  # kg
+    length: float = 0.5  # m, half the pole's length
+    force_mag: float = 10.0  # N
+    tau: float = 0.02  # s per step
+    substeps: int = 20  # Euler sub-steps per step (seed's Algorithm 1)
+    theta_threshold: float = 12 * 2 * math.pi / 360  # rad: the pole has fallen beyond this
+    x_threshold: float = 2.4  # m: the cart has left the track beyond this
+    max_steps: int = 200  # steps before an epoch is truncated (Gymnasium v0's limit)
+    failure_reward: float = -1.0  # reward of the step on which the pole falls
+
+    @property
+    def total_mass(self) -> float:
+        return self.masspole + self.masscart
+
+    @property
+    def polemass_length(self) -> float:
+        return self.masspole * self.length
+
+
+PRESETS = {
+    "seed": Physics(),
+    # Gymnasium's CartPole-v1, step for step: g 9.8, one Euler step, 500 steps, reward 1 always.
+    "gym": replace(Physics(), gravity=9.8, substeps=1, max_steps=500, failure_reward=1.0),
+}
+
+
+def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
+    """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays."""
+    dt = p.tau / p.substeps
+    for _ in range(p.substeps):
+        costheta, sintheta = np.cos(theta), np.sin(theta)
+        temp = (force + p.polemass_length * theta_dot**2 * sintheta) / p.total_mass
+        thetaacc = (p.gravity * sintheta - costheta * temp) / (
+            p.length * (4.0 / 3.0 - p.masspole * costheta**2 / p.total_mass)
+        )
+        xacc = temp - p.polemass_length * thetaacc * costheta / p.total_mass
+        x = x + dt * x_dot
+        x_dot = x_dot + dt * xacc
+        theta = theta + dt * theta_dot
+        theta_dot = theta_dot + dt * thetaacc
+    return x, x_dot, theta, theta_dot
+
+
+def failed(x, theta, p: Physics):
+    return (x < -p.x_threshold) | (x > p.x_threshold) | (theta < -p.theta_threshold) | (theta > p.theta_threshold)

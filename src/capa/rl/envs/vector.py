@@ -1,0 +1,91 @@
+"""The ABA cart-pole for many independent trials at once: one numpy step for all of them.
+
+Each sub-environment has its own random generator, seeded like the scalar env, so sub-env i
+seeded s_i follows exactly the trajectory `CartPoleABA` seeded s_i would (a test checks). Each
+has its own phase (`set_inverted(mask)`), as trials reach the success rule at different times.
+Episodes auto-reset on the same step: the returned observation is the new epoch's first, and
+`info["final_obs"]` holds the last one of the epoch that ended.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from capa.rl.envs.cartpole_aba import PUSH, observation_space
+from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
+
+
+class CartPoleABAVector(VectorEnv):
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int, *, preset: str = "seed", physics: Physics | None = None,
+                 phase_signal: bool = False, obs_noise: float = 0.0, act_noise: float = 0.0,
+                 zero_action: bool = False) -> None:
+        self.num_envs = num_envs
+        self.physics = physics or PRESETS[preset]
+        self.phase_signal = phase_signal
+        self.obs_noise, self.act_noise = obs_noise, act_noise
+        self.single_observation_space = observation_space(self.physics, phase_signal)
+        self.single_action_space = spaces.Discrete(3 if zero_action else 2)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.inverted = np.zeros(num_envs, dtype=bool)
+        self.state = np.zeros((num_envs, 4))
+        self.steps = np.zeros(num_envs, dtype=np.int64)
+        self._push = np.array(PUSH)
+        self.rngs = [np.random.default_rng() for _ in range(num_envs)]
+
+    def set_inverted(self, inverted) -> None:
+        self.inverted = np.broadcast_to(np.asarray(inverted, dtype=bool), (self.num_envs,)).copy()
+
+    def _restart(self, which: np.ndarray) -> None:
+        for i in np.flatnonzero(which):
+            self.state[i] = self.rngs[i].uniform(-0.05, 0.05, size=(4,))
+        self.steps[which] = 0
+
+    def _observe(self, which: np.ndarray | None = None) -> np.ndarray:
+        """Observations of all envs, or of `which` only (noise is drawn for those alone)."""
+        rows = np.arange(self.num_envs) if which is None else np.flatnonzero(which)
+        obs = self.state[rows].astype(np.float32)
+        if self.obs_noise:
+            obs += np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4) for i in rows]).reshape(-1, 4).astype(np.float32)
+        if self.phase_signal:
+            obs = np.concatenate([obs, self.inverted[rows, None].astype(np.float32)], axis=1)
+        return obs
+
+    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            seeds = seed if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(self.num_envs)]
+            # The same generator a seeded scalar env gets from gymnasium.utils.seeding.
+            from gymnasium.utils import seeding
+
+            self.rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        self._restart(np.ones(self.num_envs, dtype=bool))
+        return self._observe(), {}
+
+    def step(self, actions):
+        p = self.physics
+        actions = np.asarray(actions, dtype=np.int64)
+        force = self._push[actions] * p.force_mag * np.where(self.inverted, -1.0, 1.0)
+        if self.act_noise:
+            force = force * (1.0 + np.array([r.normal(0.0, self.act_noise) for r in self.rngs]))
+        x, x_dot, theta, theta_dot = integrate(*self.state.T, force, p)
+        self.state = np.stack((x, x_dot, theta, theta_dot), axis=1)
+        self.steps += 1
+        terminated = failed(x, theta, p)
+        truncated = ~terminated & (self.steps >= p.max_steps)
+        reward = np.where(terminated, p.failure_reward, 1.0)
+        done = terminated | truncated
+        obs = self._observe()
+        info: dict[str, Any] = {}
+        if done.any():
+            info["final_obs"] = obs.copy()
+            info["_final_obs"] = done.copy()
+            self._restart(done)
+            obs[done] = self._observe(done)
+        return obs, reward, terminated, truncated, info
