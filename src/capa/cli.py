@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from capa import __version__
+from capa.commands import abatest as abatest_cmd
 from capa.commands import detect as detect_cmd
 from capa.commands import ingest as ingest_cmd
 from capa.commands import kb as kb_cmd
@@ -32,6 +33,7 @@ app = typer.Typer(
 )
 app.add_typer(kb_cmd.app, name="kb")
 app.command("ingest")(ingest_cmd.ingest)
+app.add_typer(abatest_cmd.app, name="abatest")
 app.command("detect")(detect_cmd.detect)
 
 

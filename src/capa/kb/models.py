@@ -10,6 +10,7 @@ from datetime import datetime, timezone
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     Boolean,
     DateTime,
     Float,
@@ -162,3 +163,43 @@ class Calibration(Base):
     metrics: Mapped[dict] = mapped_column(JSON)
     kb_revision: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ABARun(Base):
+    """One `capa abatest` run of one learner under one condition, all its trials."""
+
+    __tablename__ = "aba_runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    learner: Mapped[str] = mapped_column(String(32))
+    condition: Mapped[str] = mapped_column(String(16))
+    trials: Mapped[int] = mapped_column(Integer)
+    seed: Mapped[int] = mapped_column(Integer)
+    config: Mapped[dict] = mapped_column(JSON)
+    learner_config: Mapped[dict] = mapped_column(JSON)
+    versions: Mapped[dict] = mapped_column(JSON)  # capa, numpy, torch, gymnasium, python
+    seconds: Mapped[float] = mapped_column(Float)
+    steps: Mapped[int] = mapped_column(BigInteger)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ABAPhase(Base):
+    __tablename__ = "aba_phases"
+    run_id: Mapped[int] = mapped_column(ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True)
+    trial: Mapped[int] = mapped_column(Integer, primary_key=True)
+    phase: Mapped[str] = mapped_column(String(4), primary_key=True)  # A1 | B | A2
+    epochs: Mapped[int] = mapped_column(Integer)
+    epochs_to_success: Mapped[int | None] = mapped_column(Integer)  # None: not reached
+
+    __table_args__ = {"sqlite_with_rowid": False}
+
+
+class ABAEpoch(Base):
+    __tablename__ = "aba_epochs"
+    run_id: Mapped[int] = mapped_column(ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True)
+    trial: Mapped[int] = mapped_column(Integer, primary_key=True)
+    phase: Mapped[str] = mapped_column(String(4), primary_key=True)
+    epoch: Mapped[int] = mapped_column(Integer, primary_key=True)
+    steps: Mapped[int] = mapped_column(Integer)
+    return_: Mapped[float] = mapped_column("return", Float)
+
+    __table_args__ = {"sqlite_with_rowid": False}

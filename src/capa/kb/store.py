@@ -3,7 +3,7 @@
 Everything here is set-based SQL that runs on SQLite and PostgreSQL alike; INSERT ... ON
 CONFLICT comes from the dialect's own `insert` (`dialect_insert`), and the two bulk inserts of a build
 (keyword links and count upserts, tens of thousands of rows a batch) go through the driver's
-executemany in standard SQL (`_bulk`), since SQLAlchemy's per-row parameter handling costs
+executemany in standard SQL (`bulk_insert`), since SQLAlchemy's per-row parameter handling costs
 more than the database's own work there.
 Each batch is one transaction: a crash leaves whole batches or nothing, and because
 observations are identified by content hash, a re-run picks up exactly where it stopped.
@@ -45,7 +45,7 @@ def dialect_insert(conn: Connection, table):
 _MARKERS = {"qmark": "?", "format": "%s", "pyformat": "%s"}
 
 
-def _bulk(conn: Connection, table: str, columns: Sequence[str], rows: list[tuple], suffix: str = "") -> None:
+def bulk_insert(conn: Connection, table: str, columns: Sequence[str], rows: list[tuple], suffix: str = "") -> None:
     """INSERT `rows` (tuples in `columns` order) with one executemany."""
     if not rows:
         return
@@ -111,7 +111,7 @@ def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
     """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert."""
     rows = [(t, k, n) for (t, k), n in increments.items()]
     # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL.
-    _bulk(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
+    bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
           " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count")
 
 
@@ -170,7 +170,7 @@ def add_observations(
                 links.append((obs_id, kid, n))
                 if count and r.label:
                     increments[(task_ids[r.label], kid)] += n
-        _bulk(conn, ObservationKeyword.__tablename__, ("observation_id", "keyword_id", "count"), links)
+        bulk_insert(conn, ObservationKeyword.__tablename__, ("observation_id", "keyword_id", "count"), links)
         add_counts(conn, increments)
         result.added = len(new_ids)
         result.increments = sum(increments.values())

@@ -1,0 +1,137 @@
+"""`capa abatest`: the ABA cart-pole transfer test (seed 001), stored and reported."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
+from capa.errors import InputError
+from capa.kb.aba_store import list_runs, load_run
+from capa.rl import aba, report
+
+app = typer.Typer(
+    help="The ABA cart-pole test: train in A1, forces inverted in B, restored in A2 (seed 001).",
+    rich_markup_mode="markdown",
+    invoke_without_command=True,
+)
+
+
+def _overrides(pairs: list[str] | None) -> dict[str, str]:
+    out_: dict[str, str] = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise InputError(f"--set {pair!r}: expected key=value, e.g. --set lr=0.01")
+        out_[key.strip()] = value.strip()
+    return out_
+
+
+def _print_run(run: dict, as_json: bool, out_dir: Path | None) -> None:
+    rows = report.summary(run)
+    files = []
+    if out_dir is not None:
+        stem = f"run{run['id']}-{run['learner']}-{run['condition']}"
+        files = [str(report.plot(run, out_dir / f"{stem}.png")), str(report.write_csv(run, out_dir / f"{stem}.csv"))]
+    if as_json:
+        print_json({"run": run["id"], "learner": run["learner"], "condition": run["condition"],
+                    "trials": run["trials"], "seconds": run["seconds"], "steps": run["steps"],
+                    "phases": rows, "files": files})
+        return
+    out.print(table(
+        f"run {run['id']}: {run['learner']}, {run['condition']}, {run['trials']} trials, "
+        f"{run['seconds']:.1f} s, {run['steps']:,} steps",
+        ["phase", "reached", "median epochs to success", "IQR", "vs A1"],
+        [[r["phase"], f"{r['reached']}/{r['trials']}", fmt(r["median"], 1),
+          f"{fmt(r['q1'], 1)}-{fmt(r['q3'], 1)}" if r["q1"] is not None else "-", fmt(r["vs_A1"], 2)] for r in rows],
+        justify_right={"median epochs to success", "vs A1"},
+    ))
+    for f in files:
+        err.print(f"wrote {f}")
+
+
+@app.callback()
+def abatest(
+    ctx: typer.Context,
+    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, ddqn (alias dqn).")] = "ddqn",
+    condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch.")] = "simple",
+    trials: Annotated[int, typer.Option(help="Independent trials (the seed uses 30).")] = 30,
+    seed: Annotated[int, typer.Option(help="Same seed, same results.")] = 0,
+    max_epochs: Annotated[int, typer.Option(help="Cap per phase; then it counts as not reached.")] = 1000,
+    a_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of A1 and A2.")] = 250,
+    b_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
+    overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
+
+    `simple` and `invsig` switch phase when a trial averages >= 195 steps over its last 100
+    epochs (`invsig` also shows the phase as a fifth observation); `fixedepoch` after fixed
+    epoch counts. Every epoch of every trial is stored; `capa abatest list` and
+    `capa abatest report RUN` read them back.
+
+    Example: capa abatest --learner dqn --condition invsig --trials 30
+    """
+    if ctx.invoked_subcommand is not None:
+        return
+    config = aba.ABAConfig(condition=condition, trials=trials, seed=seed, max_epochs=max_epochs,
+                           a_epochs=a_epochs, b_epochs=b_epochs)
+    from capa.rl.learners import canonical, make_config
+    from capa.services.abatest import run_and_store
+
+    names = [canonical(n.strip()) for n in learner.split(",") if n.strip()]
+    if not names:
+        raise InputError("--learner needs at least one learner")
+    extra = _overrides(overrides)
+    for name in names:
+        make_config(name, extra)  # bad overrides fail before any training
+    kb = state(ctx).kb()
+    runs = []
+    for name in names:
+        with progress() as bar:
+            job = bar.add_task(f"{name} {condition}", total=None)
+            run = run_and_store(kb, name, config, extra,
+                                progress=lambda done, total: bar.update(job, completed=done, total=total))
+        runs.append(run)
+        if not wants_json(ctx, as_json):
+            _print_run(run, False, out_dir)
+    if wants_json(ctx, as_json):
+        for run in runs:
+            _print_run(run, True, out_dir)
+
+
+@app.command("list")
+def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
+    """The stored ABA runs.
+
+    Example: capa abatest list
+    """
+    with state(ctx).kb().begin() as conn:
+        runs = list_runs(conn)
+    if wants_json(ctx, as_json):
+        print_json(runs)
+        return
+    out.print(table(f"{len(runs)} runs", ["run", "learner", "condition", "trials", "seed", "seconds", "steps"],
+                    [[r["id"], r["learner"], r["condition"], r["trials"], r["seed"], fmt(r["seconds"], 1),
+                      f"{r['steps']:,}"] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
+
+
+@app.command("report")
+def report_(
+    ctx: typer.Context,
+    run_id: Annotated[int, typer.Argument(help="Run number, as `capa abatest list` shows it.")],
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plot.
+
+    Example: capa abatest report 1 --out plots/
+    """
+    with state(ctx).kb().begin() as conn:
+        run = load_run(conn, run_id)
+    if run is None:
+        raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
+    _print_run(run, wants_json(ctx, as_json), out_dir)

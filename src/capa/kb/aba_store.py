@@ -1,0 +1,62 @@
+"""ABA runs in the knowledge base: stored whole in one transaction, read back for reports."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+from sqlalchemy import Connection, func, insert, select
+
+from capa.kb.models import ABAEpoch, ABAPhase, ABARun, utcnow
+from capa.kb.store import bulk_insert
+
+PHASES = ("A1", "B", "A2")
+
+
+def save_run(conn: Connection, *, learner: str, condition: str, trials: int, seed: int, config: dict,
+             learner_config: dict, versions: dict, seconds: float, steps: int,
+             logs: list[dict]) -> int:
+    """`logs[t]` = {"steps": [[...] per phase], "returns": [...], "success": [n or None per phase]}."""
+    run_id = conn.execute(insert(ABARun).returning(ABARun.id), {
+        "learner": learner, "condition": condition, "trials": trials, "seed": seed, "config": config,
+        "learner_config": learner_config, "versions": versions, "seconds": seconds, "steps": steps,
+        "created_at": utcnow(),
+    }).scalar_one()
+    phases, epochs = [], []
+    for t, log in enumerate(logs):
+        for p, name in enumerate(PHASES):
+            phases.append((run_id, t, name, len(log["steps"][p]), log["success"][p]))
+            epochs.extend((run_id, t, name, e, s, r) for e, (s, r) in enumerate(zip(log["steps"][p], log["returns"][p])))
+    bulk_insert(conn, "aba_phases", ("run_id", "trial", "phase", "epochs", "epochs_to_success"), phases)
+    bulk_insert(conn, "aba_epochs", ("run_id", "trial", "phase", "epoch", "steps", '"return"'), epochs)
+    return run_id
+
+
+def list_runs(conn: Connection) -> list[dict]:
+    stmt = select(ABARun.id, ABARun.learner, ABARun.condition, ABARun.trials, ABARun.seed, ABARun.seconds,
+                  ABARun.steps, ABARun.created_at).order_by(ABARun.id)
+    return [dict(r._mapping) for r in conn.execute(stmt)]
+
+
+def load_run(conn: Connection, run_id: int) -> dict | None:
+    head = conn.execute(select(ABARun.__table__).where(ABARun.id == run_id)).mappings().first()
+    if head is None:
+        return None
+    phases = conn.execute(select(ABAPhase.trial, ABAPhase.phase, ABAPhase.epochs, ABAPhase.epochs_to_success)
+                          .where(ABAPhase.run_id == run_id)).all()
+    steps: dict[tuple[int, str], list[int]] = defaultdict(list)
+    for trial, phase, _epoch, s in conn.execute(
+        select(ABAEpoch.trial, ABAEpoch.phase, ABAEpoch.epoch, ABAEpoch.steps)
+        .where(ABAEpoch.run_id == run_id).order_by(ABAEpoch.trial, ABAEpoch.phase, ABAEpoch.epoch)
+    ):
+        steps[(trial, phase)].append(s)
+    trials = int(head["trials"])
+    success = {(t, p): n for t, p, _, n in phases}
+    return {
+        **dict(head),
+        "success": {p: [success.get((t, p)) for t in range(trials)] for p in PHASES},
+        "epoch_steps": {p: [steps.get((t, p), []) for t in range(trials)] for p in PHASES},
+    }
+
+
+def count_runs(conn: Connection) -> int:
+    return int(conn.scalar(select(func.count()).select_from(ABARun)) or 0)

@@ -1,0 +1,133 @@
+"""The ABA experiment of seed 001: train in A1, forces inverted in B, restored in A2.
+
+Conditions: `simple` switches phase when a trial meets the success rule (mean steps >= 195
+over its last 100 epochs of the phase); `invsig` does the same with a fifth observation
+telling the phase (0 in A, 1 in B); `fixedepoch` switches after a fixed number of epochs
+(A1 and A2 `a_epochs`, B `b_epochs`) and records when, if ever, the rule was met. Every phase
+has a cap (`max_epochs`) after which it counts as not reached and the next phase starts.
+All trials run together in one vectorised environment; each keeps its own phase.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from capa.errors import InputError
+from capa.rl.envs import CartPoleABAVector
+from capa.rl.learners import canonical, make_learner
+from capa.rl.learners.base import seeds_for
+
+CONDITIONS = ("simple", "invsig", "fixedepoch")
+PHASES = ("A1", "B", "A2")
+
+
+@dataclass(frozen=True)
+class ABAConfig:
+    condition: str = "simple"
+    trials: int = 30
+    seed: int = 0
+    max_epochs: int = 1000  # per phase; beyond it the phase is recorded as not reached
+    a_epochs: int = 250  # fixedepoch: length of A1 and A2
+    b_epochs: int = 250  # fixedepoch: length of B (the seed tries 250, 500, 750, 1000)
+    success_steps: float = 195.0  # the success rule: mean steps per epoch ...
+    success_window: int = 100  # ... over this many consecutive epochs
+    obs_noise_b: float = 0.0  # noise on observations in phase B (the seed's abstract adds noise)
+    act_noise_b: float = 0.0  # noise on actuation in phase B
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise InputError(f"unknown condition {self.condition!r}; choose from {', '.join(CONDITIONS)}")
+        if self.trials < 1:
+            raise InputError("--trials must be at least 1")
+        if min(self.max_epochs, self.a_epochs, self.b_epochs, self.success_window) < 1:
+            raise InputError("epoch counts must be positive")
+
+
+@dataclass
+class TrialLog:
+    steps: list[list[int]] = field(default_factory=lambda: [[], [], []])  # per phase, per epoch
+    returns: list[list[float]] = field(default_factory=lambda: [[], [], []])
+    success: list[int | None] = field(default_factory=lambda: [None, None, None])  # epochs to success
+
+
+@dataclass
+class ABAResult:
+    learner: str
+    config: ABAConfig
+    learner_config: dict
+    trials: list[TrialLog]
+    seconds: float
+    steps: int  # environment steps, all trials together
+
+    def as_dict(self) -> dict:
+        return {"learner": self.learner, "config": asdict(self.config), "learner_config": self.learner_config,
+                "seconds": self.seconds, "steps": self.steps,
+                "trials": [asdict(t) for t in self.trials]}
+
+
+def met(steps: list[int], config: ABAConfig) -> bool:
+    window = config.success_window
+    return len(steps) >= window and float(np.mean(steps[-window:])) >= config.success_steps
+
+
+def run(learner_name: str, learner_config, config: ABAConfig,
+        progress: Callable[[int, int], None] = lambda done_epochs, total: None) -> ABAResult:
+    """Run every trial through A1, B and A2; `progress(epochs finished, epochs at most)`."""
+    name = canonical(learner_name)
+    seeds = seeds_for(config.seed, config.trials + 1)
+    torch.manual_seed(seeds[-1])
+    env = CartPoleABAVector(config.trials, phase_signal=config.condition == "invsig", zero_action=name == "ona")
+    obs, _ = env.reset(seed=seeds[: config.trials])
+    learner = make_learner(name, learner_config, config.trials, env.single_observation_space.shape[0],
+                           env.single_action_space.n, seeds[-1])
+    logs = [TrialLog() for _ in range(config.trials)]
+    phase = np.zeros(config.trials, dtype=np.int64)
+    ep_steps = np.zeros(config.trials, dtype=np.int64)
+    ep_return = np.zeros(config.trials)
+    total_steps, finished_epochs = 0, 0
+    most = config.trials * (2 * config.a_epochs + config.b_epochs if config.condition == "fixedepoch"
+                            else 3 * config.max_epochs)
+    start = time.perf_counter()
+    while (phase < 3).any():
+        actions = learner.act(obs)
+        next_obs, rewards, terminated, truncated, info = env.step(actions)
+        done = terminated | truncated
+        final = np.where(done[:, None], info["final_obs"], next_obs) if done.any() else next_obs
+        learner.observe(obs, actions, rewards, final, terminated, truncated)
+        total_steps += config.trials
+        ep_steps += 1
+        ep_return += rewards
+        if done.any():
+            active = done & (phase < 3)
+            learner.end_epoch(active)
+            for t in np.flatnonzero(active):
+                finished_epochs += 1
+                if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
+                    phase[t] += 1
+                    if phase[t] == 1 and (config.obs_noise_b or config.act_noise_b):
+                        pass  # noise applies env-wide below
+            env.set_inverted(phase == 1)
+            if env.phase_signal:
+                next_obs[:, 4] = env.inverted  # the new epoch already shows its phase
+            ep_steps[done] = 0
+            ep_return[done] = 0.0
+            progress(finished_epochs, most)
+        obs = next_obs
+    return ABAResult(name, config, asdict(learner_config), logs, time.perf_counter() - start, total_steps)
+
+
+def _record(log: TrialLog, phase: int, steps: int, ret: float, config: ABAConfig) -> bool:
+    """Log one finished epoch; True when the trial moves on to its next phase."""
+    log.steps[phase].append(steps)
+    log.returns[phase].append(ret)
+    n = len(log.steps[phase])
+    if log.success[phase] is None and met(log.steps[phase], config):
+        log.success[phase] = n
+    if config.condition == "fixedepoch":
+        return n >= (config.b_epochs if phase == 1 else config.a_epochs)
+    return log.success[phase] is not None or n >= config.max_epochs

@@ -1,0 +1,32 @@
+"""The learners of the ABA experiment, by name, each with its config (seed 001, Table 1)."""
+
+from __future__ import annotations
+
+from capa.errors import InputError
+from capa.rl.learners.base import apply_overrides
+from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
+from capa.rl.learners.q import QConfig, QLearner
+
+LEARNERS = {
+    "q": (QConfig, QLearner),
+    "ddqn": (DDQNConfig, DDQNLearner),
+}
+ALIASES = {"dqn": "ddqn"}
+
+
+def canonical(name: str) -> str:
+    name = ALIASES.get(name.lower(), name.lower())
+    if name not in LEARNERS:
+        valid = sorted([*LEARNERS, *ALIASES])
+        raise InputError(f"unknown learner {name!r}; choose from {', '.join(valid)}")
+    return name
+
+
+def make_config(name: str, overrides: dict[str, str]):
+    config_cls, _ = LEARNERS[canonical(name)]
+    return apply_overrides(config_cls(), overrides)
+
+
+def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int):
+    _, learner_cls = LEARNERS[canonical(name)]
+    return learner_cls(config, trials, obs_dim, n_actions, seed)

@@ -1,0 +1,67 @@
+"""What every learner shares: the batched interface, configs with CLI overrides, schedules.
+
+A learner holds T independent trials (one agent each) and is driven in lock-step with a
+vectorised environment of T sub-environments:
+
+    actions = learner.act(obs)                     # (T,) from (T, obs_dim)
+    learner.observe(obs, actions, rewards, next_obs, terminated, truncated)
+    learner.end_epoch(done)                        # per-epoch decays, for trials whose epoch ended
+
+`next_obs` is the last observation of an epoch that just ended (not the next epoch's first).
+Trials never share parameters or experience; batching is only for speed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Protocol
+
+import numpy as np
+
+from capa.errors import InputError
+
+
+class Learner(Protocol):
+    name: str
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+    def observe(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+                terminated: np.ndarray, truncated: np.ndarray) -> None: ...
+
+    def end_epoch(self, done: np.ndarray) -> None: ...
+
+
+def apply_overrides(config, overrides: dict[str, str]):
+    """`--set lr=0.01 hidden=128`: each key a field of the learner's config, values parsed by type."""
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    values: dict[str, Any] = {}
+    for key, raw in overrides.items():
+        if key not in fields:
+            raise InputError(f"--set {key}: not a setting of {type(config).__name__}; "
+                             f"choose from {', '.join(sorted(fields))}")
+        current = getattr(config, key)
+        try:
+            if isinstance(current, bool):
+                if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError(raw)
+                values[key] = raw.lower() in ("true", "1", "yes")
+            elif isinstance(current, int):
+                values[key] = int(raw)
+            elif isinstance(current, float):
+                values[key] = float(raw)
+            else:
+                values[key] = type(current)(raw)
+        except ValueError:
+            raise InputError(f"--set {key}={raw}: expected a {type(current).__name__}") from None
+    return dataclasses.replace(config, **values)
+
+
+def decay(value: np.ndarray, factor: float, floor: float, done: np.ndarray) -> np.ndarray:
+    """value *= factor (not below floor) for the trials whose epoch ended."""
+    return np.where(done, np.maximum(value * factor, floor), value)
+
+
+def seeds_for(seed: int, trials: int) -> list[int]:
+    """Independent, reproducible seeds for each trial of a run."""
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(trials)]

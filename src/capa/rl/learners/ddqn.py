@@ -1,0 +1,100 @@
+"""Double DQN (van Hasselt et al. 2016) for T trials at once; seed 001's settings.
+
+Table 1: learning rate 0.001 (Adam), exploration 1.0 x0.99 per epoch down to 0.01, discount
+0.99. What the seed leaves open is chosen here and documented in `DDQNConfig`. The target
+of a transition is r + gamma Q_target(s', argmax_a Q_online(s', a)), not bootstrapped past a
+failure; the online network is updated every step from a uniform replay batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from capa.rl.learners.base import decay
+from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial
+
+
+@dataclass(frozen=True)
+class DDQNConfig:
+    lr: float = 0.001  # Adam step size
+    er: float = 1.0  # exploration rate epsilon
+    er_decay: float = 0.99  # per epoch
+    er_min: float = 0.01
+    gamma: float = 0.99  # discount factor
+    hidden: int = 64  # units in each of the two hidden layers
+    buffer: int = 20_000  # replay capacity per trial (transitions)
+    batch: int = 64  # replay batch per trial and update
+    learning_starts: int = 500  # steps before the first update
+    train_every: int = 1  # steps between updates
+    target_every: int = 500  # steps between copies of the online network to the target
+    max_grad_norm: float = 10.0  # each trial's gradient is clipped to this norm
+
+
+class DDQNLearner:
+    name = "ddqn"
+
+    def __init__(self, config: DDQNConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+        c = self.config = config
+        self.trials, self.n_actions = trials, n_actions
+        self.rng = np.random.default_rng(seed)
+        self.gen = torch.Generator().manual_seed(seed)
+        sizes = [obs_dim, c.hidden, c.hidden, n_actions]
+        self.online = StackedMLP(trials, sizes, self.gen)
+        self.target = StackedMLP(trials, sizes, self.gen)
+        self.target.load_state_dict(self.online.state_dict())
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=c.lr)
+        self.obs = torch.zeros(trials, c.buffer, obs_dim)
+        self.next_obs = torch.zeros(trials, c.buffer, obs_dim)
+        self.actions = torch.zeros(trials, c.buffer, dtype=torch.long)
+        self.rewards = torch.zeros(trials, c.buffer)
+        self.terminal = torch.zeros(trials, c.buffer)
+        self.size = self.cursor = self.steps = 0
+        self.er = np.full(trials, c.er)
+        self._rows = torch.arange(trials)[:, None]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            greedy = self.online(torch.from_numpy(obs)[:, None, :])[:, 0].argmax(dim=1).numpy()
+        explore = self.rng.random(self.trials) < self.er
+        return np.where(explore, self.rng.integers(self.n_actions, size=self.trials), greedy)
+
+    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        c, i = self.config, self.cursor
+        self.obs[:, i] = torch.from_numpy(obs)
+        self.next_obs[:, i] = torch.from_numpy(next_obs)
+        self.actions[:, i] = torch.from_numpy(actions)
+        self.rewards[:, i] = torch.from_numpy(rewards.astype(np.float32))
+        self.terminal[:, i] = torch.from_numpy(terminated.astype(np.float32))
+        self.cursor = (i + 1) % c.buffer
+        self.size = min(self.size + 1, c.buffer)
+        self.steps += 1
+        if self.steps >= c.learning_starts and self.steps % c.train_every == 0:
+            self.update()
+        if self.steps % c.target_every == 0:
+            self.target.load_state_dict(self.online.state_dict())
+
+    def update(self) -> None:
+        c = self.config
+        idx = torch.randint(self.size, (self.trials, c.batch), generator=self.gen)
+        rows = self._rows
+        obs, next_obs = self.obs[rows, idx], self.next_obs[rows, idx]
+        actions, rewards, terminal = self.actions[rows, idx], self.rewards[rows, idx], self.terminal[rows, idx]
+        with torch.no_grad():
+            best = self.online(next_obs).argmax(dim=2, keepdim=True)  # online picks the action...
+            future = self.target(next_obs).gather(2, best).squeeze(2)  # ...the target values it
+            target = rewards + c.gamma * future * (1.0 - terminal)
+        q = self.online(obs).gather(2, actions[..., None]).squeeze(2)
+        # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
+        loss = F.smooth_l1_loss(q, target, reduction="none").mean(dim=1).sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        clip_grad_norm_per_trial(self.online.parameters(), c.max_grad_norm)
+        self.optimizer.step()
+
+    def end_epoch(self, done: np.ndarray) -> None:
+        c = self.config
+        self.er = decay(self.er, c.er_decay, c.er_min, done)

@@ -1,0 +1,103 @@
+"""Tables and plots of stored ABA runs: the seed's Fig. 2 and its numbers."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+PHASES = ("A1", "B", "A2")
+COLOURS = {"A1": "tab:blue", "B": "tab:red", "A2": "tab:green"}
+ROLLING = 5  # epochs: the seed's rolling-mean window
+
+
+def summary(run: dict) -> list[dict]:
+    """Per phase: success rate, median and IQR of epochs-to-success, ratios to A1."""
+    rows = []
+    medians = {}
+    for phase in PHASES:
+        reached = np.array([n for n in run["success"][phase] if n is not None], dtype=float)
+        median = float(np.median(reached)) if len(reached) else None
+        medians[phase] = median
+        rows.append({
+            "phase": phase,
+            "trials": len(run["success"][phase]),
+            "reached": int(len(reached)),
+            "success_rate": len(reached) / max(1, len(run["success"][phase])),
+            "median": median,
+            "q1": float(np.percentile(reached, 25)) if len(reached) else None,
+            "q3": float(np.percentile(reached, 75)) if len(reached) else None,
+        })
+    for row in rows:
+        a1, mine = medians["A1"], medians[row["phase"]]
+        row["vs_A1"] = mine / a1 if a1 and mine is not None else None  # B/A1 transfer, A2/A1 forgetting
+    return rows
+
+
+def rolling(steps: list[int], window: int = ROLLING) -> np.ndarray:
+    a = np.asarray(steps, dtype=float)
+    if len(a) < window:
+        return a
+    kernel = np.ones(window) / window
+    return np.concatenate([a[: window - 1], np.convolve(a, kernel, mode="valid")])
+
+
+def curves(run: dict) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int]]:
+    """Per phase: (median, q1, q3) over trials of the rolling mean, epoch by epoch, and the
+    x offset where the phase starts (after the median length of the phases before it)."""
+    out, offset = {}, 0
+    for phase in PHASES:
+        series = [rolling(s) for s in run["epoch_steps"][phase] if len(s)]
+        if not series:
+            continue
+        length = int(np.median([len(s) for s in series]))
+        grid = np.full((len(series), max(len(s) for s in series)), np.nan)
+        for i, s in enumerate(series):
+            grid[i, : len(s)] = s
+        grid = grid[:, :length]
+        with np.errstate(all="ignore"):
+            med, q1, q3 = (np.nanpercentile(grid, q, axis=0) for q in (50, 25, 75))
+        out[phase] = (med, q1, q3, offset)
+        offset += length
+    return out
+
+
+def plot(run: dict, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
+    for phase, (med, q1, q3, offset) in curves(run).items():
+        x = offset + np.arange(len(med))
+        left.plot(x, med, color=COLOURS[phase], label=phase, linewidth=1.2)
+        left.fill_between(x, q1, q3, color=COLOURS[phase], alpha=0.25, linewidth=0)
+    left.axhline(195, color="gray", linestyle=":", linewidth=1)
+    left.set(xlabel="epoch", ylabel=f"steps per epoch ({ROLLING}-epoch rolling mean)", ylim=(0, 205),
+             title=f"{run['learner']} - {run['condition']}: median and IQR over {run['trials']} trials")
+    left.legend(loc="lower right")
+    for i, phase in enumerate(PHASES):
+        values = [n for n in run["success"][phase] if n is not None]
+        jitter = np.linspace(-0.15, 0.15, len(values)) if values else []
+        right.scatter(np.full(len(values), i) + jitter, values, color=COLOURS[phase], s=12)
+        if values:
+            right.hlines(np.median(values), i - 0.3, i + 0.3, color="black")
+    right.set(xticks=range(3), xticklabels=PHASES, ylabel="epochs to success", title="per trial (line: median)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_csv(run: dict, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["trial", "phase", "epoch", "steps"])
+        for phase in PHASES:
+            for trial, steps in enumerate(run["epoch_steps"][phase]):
+                w.writerows((trial, phase, e, s) for e, s in enumerate(steps))
+    return path
