@@ -1,0 +1,166 @@
+"""The ABA experiment: phase logic with a scripted controller, learners' updates, storage, CLI."""
+
+import json
+
+import numpy as np
+import pytest
+
+from capa.errors import InputError
+from capa.rl import aba
+from capa.rl.learners import LEARNERS, make_config, make_learner
+from capa.rl.learners.base import apply_overrides
+from capa.rl.learners.q import QConfig
+
+
+class Balancer:
+    """A hand-made controller: pushes toward the pole's fall, and reads the phase signal if
+    there is one. It never learns, so phase logic can be checked in few epochs."""
+
+    name = "balancer"
+
+    def __init__(self, config, trials, obs_dim, n_actions, seed):
+        self.uses_signal = obs_dim == 5
+        self.ended = np.zeros(trials, dtype=int)
+
+    def act(self, obs):
+        push = (obs[:, 2] + 0.5 * obs[:, 3] > 0).astype(np.int64)
+        if self.uses_signal:
+            push = np.where(obs[:, 4] > 0.5, 1 - push, push)
+        return push
+
+    def observe(self, *args):
+        pass
+
+    def end_epoch(self, done):
+        self.ended += done
+
+
+@pytest.fixture
+def balancer(monkeypatch):
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class NoConfig:
+        pass
+
+    monkeypatch.setitem(LEARNERS, "balancer", (NoConfig, Balancer))
+    return NoConfig()
+
+
+def test_simple_switches_after_a_window_of_good_epochs_and_caps_a_phase_it_cannot_learn(balancer):
+    # A 10-epoch window instead of the seed's 100 keeps the test short; the rule is the same.
+    config = aba.ABAConfig(condition="simple", trials=3, max_epochs=14, success_window=10)
+    result = aba.run("balancer", balancer, config)
+    for log in result.trials:
+        assert log.success[0] == 10 and len(log.steps[0]) == 10  # every epoch 200 steps
+        assert all(s == 200 for s in log.steps[0])
+        assert log.success[1] is None and len(log.steps[1]) == 14  # blind to the inversion: capped
+        assert max(log.steps[1]) < 195
+        assert log.success[2] == 10  # back in A, the same controller succeeds again
+    # All trials step together until the last one is done.
+    assert result.steps == 3 * max(sum(map(sum, log.steps)) for log in result.trials)
+
+
+def test_invsig_shows_the_phase_so_the_controller_succeeds_in_b(balancer):
+    result = aba.run("balancer", balancer, aba.ABAConfig(condition="invsig", trials=2, max_epochs=14, success_window=10))
+    assert [log.success for log in result.trials] == [[10, 10, 10]] * 2
+
+
+def test_fixedepoch_runs_fixed_lengths_and_records_when_the_rule_was_met(balancer):
+    config = aba.ABAConfig(condition="fixedepoch", trials=2, a_epochs=12, b_epochs=6, success_window=10)
+    result = aba.run("balancer", balancer, config)
+    for log in result.trials:
+        assert [len(s) for s in log.steps] == [12, 6, 12]
+        assert log.success == [10, None, 10]
+
+
+def test_q_update_by_hand():
+    learner = make_learner("q", QConfig(lr=0.5, gamma=1.0), 2, 4, 2, seed=0)
+    obs = np.zeros((2, 4), np.float32)
+    nxt = np.array([[0, 0, 0.1, 0], [0, 0, 0.1, 0]], np.float32)
+    s, s2 = learner.state(obs), learner.state(nxt)
+    learner.q[:, s2[0], 1] = 4.0
+    learner.observe(obs, np.array([0, 1]), np.array([1.0, -1.0]), nxt, np.array([False, True]), np.array([False, False]))
+    assert learner.q[0, s[0], 0] == pytest.approx(0.5 * (1.0 + 4.0))  # alpha (r + max Q(s') - Q)
+    assert learner.q[1, s[1], 1] == pytest.approx(0.5 * -1.0)  # no bootstrap past a failure
+    learner.end_epoch(np.array([True, False]))
+    assert learner.lr.tolist() == [0.5 * 0.999, 0.5] and learner.er.tolist() == [0.999, 1.0]
+
+
+def test_q_buckets_follow_the_seed():
+    learner = make_learner("q", QConfig(), 1, 4, 2, seed=0)
+    edges = np.array([[-2.4, -20, -0.21, -6], [2.39, 19.9, 0.2099, 5.99], [9, 99, 9, 99]], np.float32)
+    states = learner.state(edges)
+    assert states[0] == 0 and states[1] == 6 * 6 * 12 * 6 - 1 == states[2]
+    theta = np.array([[0, 0, t, 0] for t in np.linspace(-0.2, 0.2, 12)], np.float32)
+    assert len(set(learner.state(theta))) == 12
+
+
+def test_ddqn_trials_are_independent_and_seeded():
+    def fingerprint(trials, seed):
+        learner = make_learner("ddqn", make_config("ddqn", {"learning_starts": "4", "batch": "4"}), trials, 4, 2, seed)
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            obs = rng.normal(size=(trials, 4)).astype(np.float32)
+            learner.observe(obs, learner.act(obs), np.ones(trials), obs, np.zeros(trials, bool), np.zeros(trials, bool))
+        return [w.detach().clone() for w in learner.online.weights]
+
+    a, b = fingerprint(3, 1), fingerprint(3, 1)
+    assert all((x == y).all() for x, y in zip(a, b))
+    assert not all((x == y).all() for x, y in zip(a, fingerprint(3, 2)))
+
+
+def test_same_seed_same_run():
+    def go():
+        r = aba.run("q", make_config("q", {}), aba.ABAConfig(trials=3, max_epochs=20, seed=5))
+        return [log.steps for log in r.trials]
+    assert go() == go()
+
+
+def test_overrides_are_typed_and_checked():
+    assert apply_overrides(QConfig(), {"lr": "0.5", "theta_buckets": "8"}).theta_buckets == 8
+    with pytest.raises(InputError, match="not a setting"):
+        apply_overrides(QConfig(), {"learning_rate": "1"})
+    with pytest.raises(InputError, match="expected a float"):
+        apply_overrides(QConfig(), {"lr": "fast"})
+
+
+@pytest.mark.parametrize("kwargs, fragment", [({"condition": "hard"}, "unknown condition"), ({"trials": 0}, "at least 1"),
+                                              ({"max_epochs": -3}, "positive")])
+def test_bad_configs(kwargs, fragment):
+    with pytest.raises(InputError, match=fragment):
+        aba.ABAConfig(**kwargs)
+
+
+def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
+    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--out", str(tmp_path / "plots"))
+    assert result.exit_code == 0, result.stderr
+    assert "run 1: q, simple, 2 trials" in result.stdout
+    listed = json.loads(cli("abatest", "list", "--json").stdout)
+    assert [(r["id"], r["learner"], r["trials"]) for r in listed] == [(1, "q", 2)]
+    data = json.loads(cli("abatest", "report", "1", "--json").stdout)
+    assert [p["phase"] for p in data["phases"]] == ["A1", "B", "A2"]
+    png = tmp_path / "plots" / "run1-q-simple.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rows = (tmp_path / "plots" / "run1-q-simple.csv").read_text().splitlines()
+    assert rows[0] == "trial,phase,epoch,steps" and len(rows) == 1 + 2 * 45
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ddqn, dqn, q"),
+    (["--condition", "hard"], "unknown condition"),
+    (["--trials", "0"], "at least 1"),
+    (["--learner", "q", "--set", "lr=fast"], "expected a float"),
+    (["--learner", "q", "--set", "speed=1"], "not a setting"),
+    (["--learner", "q", "--set", "lr"], "key=value"),
+])
+def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
+    result = cli("abatest", *args)
+    assert result.exit_code == 2, result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith("error:") and fragment in line
+
+
+def test_report_of_a_missing_run(cli):
+    result = cli("abatest", "report", "9")
+    assert result.exit_code == 2 and "no ABA run 9" in result.stderr
