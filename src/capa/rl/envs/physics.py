@@ -62,3 +62,40 @@ def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
 
 def failed(x, theta, p: Physics):
     return (x < -p.x_threshold) | (x > p.x_threshold) | (theta < -p.theta_threshold) | (theta > p.theta_threshold)
+
+
+def _step_all(state, force, gravity, masscart, masspole, length, tau, substeps):  # pragma: no cover - jitted
+    """`integrate` for every row of `state` (n, 4) in place: the same operations in the same
+    order, compiled, because 20 sub-steps of small numpy operations cost more in call overhead
+    than in arithmetic."""
+    total_mass = masspole + masscart
+    polemass_length = masspole * length
+    dt = tau / substeps
+    for i in range(state.shape[0]):
+        x, x_dot, theta, theta_dot = state[i, 0], state[i, 1], state[i, 2], state[i, 3]
+        f = force[i]
+        for _ in range(substeps):
+            costheta, sintheta = np.cos(theta), np.sin(theta)
+            temp = (f + polemass_length * theta_dot**2 * sintheta) / total_mass
+            thetaacc = (gravity * sintheta - costheta * temp) / (
+                length * (4.0 / 3.0 - masspole * costheta**2 / total_mass)
+            )
+            xacc = temp - polemass_length * thetaacc * costheta / total_mass
+            x = x + dt * x_dot
+            x_dot = x_dot + dt * xacc
+            theta = theta + dt * theta_dot
+            theta_dot = theta_dot + dt * thetaacc
+        state[i, 0], state[i, 1], state[i, 2], state[i, 3] = x, x_dot, theta, theta_dot
+
+
+try:
+    from numba import njit
+
+    _step_all = njit(cache=True, nogil=True)(_step_all)
+except ImportError:  # pragma: no cover - numba is a dependency; keep a slow path for odd platforms
+    pass
+
+
+def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics) -> None:
+    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), p.gravity, p.masscart, p.masspole,
+              p.length, p.tau, p.substeps)

@@ -17,7 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from capa.rl.envs.cartpole_aba import PUSH, observation_space
-from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
+from capa.rl.envs.physics import PRESETS, Physics, failed, integrate_rows
 
 
 class CartPoleABAVector(VectorEnv):
@@ -74,8 +74,8 @@ class CartPoleABAVector(VectorEnv):
         force = self._push[actions] * p.force_mag * np.where(self.inverted, -1.0, 1.0)
         if self.act_noise:
             force = force * (1.0 + np.array([r.normal(0.0, self.act_noise) for r in self.rngs]))
-        x, x_dot, theta, theta_dot = integrate(*self.state.T, force, p)
-        self.state = np.stack((x, x_dot, theta, theta_dot), axis=1)
+        integrate_rows(self.state, force, p)
+        x, theta = self.state[:, 0], self.state[:, 2]
         self.steps += 1
         terminated = failed(x, theta, p)
         truncated = ~terminated & (self.steps >= p.max_steps)

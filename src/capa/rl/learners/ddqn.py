@@ -46,7 +46,7 @@ class DDQNLearner:
         self.online = StackedMLP(trials, sizes, self.gen)
         self.target = StackedMLP(trials, sizes, self.gen)
         self.target.load_state_dict(self.online.state_dict())
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=c.lr)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=c.lr, fused=True)
         self.obs = torch.zeros(trials, c.buffer, obs_dim)
         self.next_obs = torch.zeros(trials, c.buffer, obs_dim)
         self.actions = torch.zeros(trials, c.buffer, dtype=torch.long)
@@ -83,11 +83,14 @@ class DDQNLearner:
         rows = self._rows
         obs, next_obs = self.obs[rows, idx], self.next_obs[rows, idx]
         actions, rewards, terminal = self.actions[rows, idx], self.rewards[rows, idx], self.terminal[rows, idx]
+        # One online pass over s and s' together: Q(s, a) for the loss, argmax_a Q(s', a) for
+        # the double-DQN target (no gradient flows through an argmax).
+        both = self.online(torch.cat([obs, next_obs], dim=1))
+        q = both[:, : c.batch].gather(2, actions[..., None]).squeeze(2)
+        best = both[:, c.batch :].detach().argmax(dim=2, keepdim=True)
         with torch.no_grad():
-            best = self.online(next_obs).argmax(dim=2, keepdim=True)  # online picks the action...
-            future = self.target(next_obs).gather(2, best).squeeze(2)  # ...the target values it
+            future = self.target(next_obs).gather(2, best).squeeze(2)
             target = rewards + c.gamma * future * (1.0 - terminal)
-        q = self.online(obs).gather(2, actions[..., None]).squeeze(2)
         # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
         loss = F.smooth_l1_loss(q, target, reduction="none").mean(dim=1).sum()
         self.optimizer.zero_grad(set_to_none=True)

@@ -1,0 +1,132 @@
+"""Speed of the ABA harness: batched DDQN against a plain per-trial loop; the vector env
+against Gymnasium's CartPoleVectorEnv. Both pairs run in this process, one after the other.
+
+1. capa's DDQN stepping 30 trials at once (stacked networks, one batched update per step)
+   against the plain way: one env, one network, a replay buffer, an update every step, for one
+   trial (30 trials in a row take 30 times as long). Same hyper-parameters. Goal >= 10x
+   aggregate steps/s.
+2. `CartPoleABAVector` (20 Euler sub-steps a step) against Gymnasium's CartPoleVectorEnv (one
+   sub-step), random actions. Goal >= 1x env-steps/s.
+
+    python benchmarks/aba_speed.py [--steps 3000] [--trials 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from capa.rl.envs import CartPoleABA, CartPoleABAVector
+from capa.rl.learners import make_config, make_learner
+
+
+def batched_ddqn(trials: int, steps: int) -> float:
+    env = CartPoleABAVector(trials)
+    obs, _ = env.reset(seed=0)
+    learner = make_learner("ddqn", make_config("ddqn", {"learning_starts": "100"}), trials, 4, 2, seed=0)
+    t0 = None
+    for i in range(steps + 200):
+        if i == 200:
+            t0 = time.perf_counter()  # after warm-up and the first updates
+        actions = learner.act(obs)
+        nxt, r, term, trunc, info = env.step(actions)
+        done = term | trunc
+        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
+        learner.observe(obs, actions, r, final, term, trunc)
+        learner.end_epoch(done)
+        obs = nxt
+    return trials * steps / (time.perf_counter() - t0)
+
+
+def plain_ddqn(steps: int) -> float:
+    """The textbook loop for one trial, as one would write it without batching."""
+    c = make_config("ddqn", {})
+    env = CartPoleABA()
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+
+    def net():
+        return nn.Sequential(nn.Linear(4, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU(),
+                             nn.Linear(c.hidden, 2))
+
+    online, target = net(), net()
+    target.load_state_dict(online.state_dict())
+    opt = torch.optim.Adam(online.parameters(), lr=c.lr)
+    buf_obs, buf_next = np.zeros((c.buffer, 4), np.float32), np.zeros((c.buffer, 4), np.float32)
+    buf_a, buf_r, buf_d = np.zeros(c.buffer, np.int64), np.zeros(c.buffer, np.float32), np.zeros(c.buffer, np.float32)
+    obs, _ = env.reset(seed=0)
+    size = cursor = 0
+    eps = 1.0
+    t0 = None
+    for i in range(steps + 200):
+        if i == 200:
+            t0 = time.perf_counter()
+        if rng.random() < eps:
+            action = int(rng.integers(2))
+        else:
+            with torch.no_grad():
+                action = int(online(torch.from_numpy(obs)).argmax())
+        nxt, r, term, trunc, _ = env.step(action)
+        buf_obs[cursor], buf_next[cursor], buf_a[cursor], buf_r[cursor], buf_d[cursor] = obs, nxt, action, r, term
+        cursor, size = (cursor + 1) % c.buffer, min(size + 1, c.buffer)
+        if i >= 100:
+            idx = rng.integers(size, size=c.batch)
+            o, n = torch.from_numpy(buf_obs[idx]), torch.from_numpy(buf_next[idx])
+            with torch.no_grad():
+                best = online(n).argmax(dim=1, keepdim=True)
+                y = torch.from_numpy(buf_r[idx]) + c.gamma * target(n).gather(1, best).squeeze(1) * (
+                    1 - torch.from_numpy(buf_d[idx]))
+            q = online(o).gather(1, torch.from_numpy(buf_a[idx])[:, None]).squeeze(1)
+            loss = F.smooth_l1_loss(q, y)
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(online.parameters(), c.max_grad_norm)
+            opt.step()
+        if i % c.target_every == 0:
+            target.load_state_dict(online.state_dict())
+        obs = nxt
+        if term or trunc:
+            obs, _ = env.reset()
+            eps = max(eps * c.er_decay, c.er_min)
+    return steps / (time.perf_counter() - t0)
+
+
+def env_rate(make, n: int, steps: int) -> float:
+    env = make(n)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.integers(2, size=(steps, n))
+    env.step(actions[0])
+    t0 = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return n * steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--trials", type=int, default=30)
+    args = ap.parse_args()
+    batched = batched_ddqn(args.trials, args.steps)
+    plain = plain_ddqn(args.steps)
+    print(f"DDQN, {args.trials} trials batched: {batched:9,.0f} trial-steps/s")
+    print(f"DDQN, plain per-trial loop:      {plain:9,.0f} steps/s")
+    print(f"  ratio {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
+    for n in (args.trials, 256):
+        ours = env_rate(lambda k: CartPoleABAVector(k), n, 20_000 // max(1, n // 30))
+        theirs = env_rate(lambda k: gym.make_vec("CartPole-v1", num_envs=k, vectorization_mode="vector_entry_point"),
+                          n, 20_000 // max(1, n // 30))
+        print(f"env, {n} envs: capa (20 sub-steps) {ours:11,.0f} steps/s; Gymnasium CartPoleVectorEnv"
+              f" (1 sub-step) {theirs:11,.0f}; ratio {ours / theirs:.2f}x   goal >= 1x:"
+              f" {'met' if ours >= theirs else 'MISSED'}")
+
+
+if __name__ == "__main__":
+    main()
