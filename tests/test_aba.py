@@ -147,7 +147,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ddqn, dqn, q"),
+    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, pg, q"),
     (["--condition", "hard"], "unknown condition"),
     (["--trials", "0"], "at least 1"),
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),
@@ -164,3 +164,35 @@ def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
 def test_report_of_a_missing_run(cli):
     result = cli("abatest", "report", "9")
     assert result.exit_code == 2 and "no ABA run 9" in result.stderr
+
+
+def test_reinforce_update_by_hand():
+    from capa.rl.learners.pg import PGConfig
+
+    learner = make_learner("pg", PGConfig(lr=0.1, gamma=0.99), 1, 4, 2, seed=0)
+    o1, o2 = np.array([[1, 0, 0, 0]], np.float32), np.array([[0, 2, 0, 0]], np.float32)
+    learner.observe(o1, np.array([1]), np.array([1.0]), o2, np.array([False]), np.array([False]))
+    learner.observe(o2, np.array([0]), np.array([-1.0]), o2, np.array([True]), np.array([False]))
+    learner.end_epoch(np.array([True]))
+    # Returns (0.01, -1) normalise to (+1, -1); with w = 0 both actions have p = 1/2, so
+    # d log pi / d logits = onehot(a) - 1/2, and the update is lr * sum_k f_k (onehot - p) G_k.
+    f1, f2 = np.array([1, 0, 0, 0, 1.0]), np.array([0, 2, 0, 0, 1.0])
+    expected = 0.1 * (np.outer(f1, [-0.5, 0.5]) * 1 + np.outer(f2, [0.5, -0.5]) * -1)
+    np.testing.assert_allclose(learner.w[0], expected, rtol=1e-6)
+    assert learner.episodes == [[]]
+
+
+def test_actor_critic_learns_a_value_and_trials_stay_apart():
+    from capa.rl.learners.ac import ACConfig
+
+    learner = make_learner("ac", ACConfig(lr=0.01), 2, 4, 2, seed=3)
+    obs = np.array([[0.1, 0, 0, 0], [0.1, 0, 0, 0]], np.float32)
+    before = [w.detach().clone() for w in learner.critic.weights]
+    for _ in range(300):  # trial 0 always fails at once (V -> -1); trial 1 never acts (no update target change)
+        learner.observe(obs, np.array([0, 0]), np.array([-1.0, 0.0]), obs, np.array([True, True]), np.array([False, False]))
+    import torch
+
+    with torch.no_grad():
+        values = learner.critic(torch.from_numpy(obs)[:, None, :])[:, 0, 0]
+    assert values[0] == pytest.approx(-1.0, abs=0.05) and values[1] == pytest.approx(0.0, abs=0.05)
+    assert not (learner.critic.weights[0][0] == before[0][0]).all()

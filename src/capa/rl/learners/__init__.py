@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 from capa.errors import InputError
+from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.base import apply_overrides
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
+from capa.rl.learners.pg import PGConfig, PGLearner
 from capa.rl.learners.q import QConfig, QLearner
 
 LEARNERS = {
     "q": (QConfig, QLearner),
+    "pg": (PGConfig, PGLearner),
     "ddqn": (DDQNConfig, DDQNLearner),
+    "ac": (ACConfig, ACLearner),
 }
 ALIASES = {"dqn": "ddqn"}
 

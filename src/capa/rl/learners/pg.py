@@ -1,0 +1,74 @@
+"""REINFORCE (Williams 1992) for T trials; seed 001's settings: learning rate 0.05, discount 0.99.
+
+The seed leaves the policy open; here it is a linear softmax over the observations (plus a
+bias), the classic cart-pole policy-gradient learner, updated by plain gradient ascent at the
+end of each of its epochs with the epoch's discounted returns, normalised (mean 0, std 1).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PGConfig:
+    lr: float = 0.05  # gradient-ascent step size
+    gamma: float = 0.99  # discount factor
+    normalise: bool = True  # returns scaled to mean 0, std 1 within each epoch
+
+
+class PGLearner:
+    name = "pg"
+
+    def __init__(self, config: PGConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+        self.config = config
+        self.rng = np.random.default_rng(seed)
+        self.trials, self.n_actions = trials, n_actions
+        self.w = np.zeros((trials, obs_dim + 1, n_actions))  # +1: bias
+        self.episodes: list[list[tuple[np.ndarray, int, float]]] = [[] for _ in range(trials)]
+        self._last_probs = None
+
+    def _features(self, obs: np.ndarray) -> np.ndarray:
+        return np.concatenate([obs, np.ones((len(obs), 1), obs.dtype)], axis=1)
+
+    def probs(self, obs: np.ndarray) -> np.ndarray:
+        logits = np.einsum("ti,tia->ta", self._features(obs), self.w)
+        logits -= logits.max(axis=1, keepdims=True)
+        e = np.exp(logits)
+        return e / e.sum(axis=1, keepdims=True)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        p = self.probs(obs)
+        u = self.rng.random((self.trials, 1))
+        return (u > np.cumsum(p, axis=1)).sum(axis=1).clip(max=self.n_actions - 1)
+
+    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        feats = self._features(obs)
+        for t in range(self.trials):
+            self.episodes[t].append((feats[t], int(actions[t]), float(rewards[t])))
+
+    def end_epoch(self, done: np.ndarray) -> None:
+        c = self.config
+        for t in np.flatnonzero(done):
+            episode, self.episodes[t] = self.episodes[t], []
+            if not episode:
+                continue
+            feats = np.stack([e[0] for e in episode])
+            actions = np.array([e[1] for e in episode])
+            rewards = np.array([e[2] for e in episode])
+            returns = np.zeros(len(rewards))
+            running = 0.0
+            for k in range(len(rewards) - 1, -1, -1):
+                running = rewards[k] + c.gamma * running
+                returns[k] = running
+            if c.normalise and len(returns) > 1:
+                returns = (returns - returns.mean()) / (returns.std() + 1e-8)
+            logits = feats @ self.w[t]
+            logits -= logits.max(axis=1, keepdims=True)
+            p = np.exp(logits)
+            p /= p.sum(axis=1, keepdims=True)
+            grad_logits = -p
+            grad_logits[np.arange(len(actions)), actions] += 1.0  # d log pi(a|s) / d logits
+            self.w[t] += c.lr * feats.T @ (grad_logits * returns[:, None])  # summed over the epoch
