@@ -147,7 +147,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, pg, q"),
+    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, pg, ppo, q"),
     (["--condition", "hard"], "unknown condition"),
     (["--trials", "0"], "at least 1"),
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),
@@ -196,3 +196,20 @@ def test_actor_critic_learns_a_value_and_trials_stay_apart():
         values = learner.critic(torch.from_numpy(obs)[:, None, :])[:, 0, 0]
     assert values[0] == pytest.approx(-1.0, abs=0.05) and values[1] == pytest.approx(0.0, abs=0.05)
     assert not (learner.critic.weights[0][0] == before[0][0]).all()
+
+
+def test_ppo_collects_a_rollout_then_updates_each_trial_reproducibly():
+    def weights(seed):
+        learner = make_learner("ppo", make_config("ppo", {"n_steps": "8", "minibatch": "4"}), 2, 4, 2, seed)
+        before = learner.policy.weights[0].detach().clone()
+        rng = np.random.default_rng(0)
+        for k in range(8):
+            obs = rng.normal(size=(2, 4)).astype(np.float32)
+            actions = learner.act(obs)
+            if k < 7:
+                assert (learner.policy.weights[0] == before).all()  # nothing moves before the rollout is full
+            learner.observe(obs, actions, np.ones(2), obs, np.array([k == 3, False]), np.zeros(2, bool))
+        assert learner.k == 0 and not (learner.policy.weights[0] == before).all()
+        return learner.policy.weights[0].detach().clone()
+
+    assert (weights(1) == weights(1)).all() and not (weights(1) == weights(2)).all()

@@ -7,6 +7,7 @@ from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.base import apply_overrides
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.pg import PGConfig, PGLearner
+from capa.rl.learners.ppo import PPOConfig, PPOLearner
 from capa.rl.learners.q import QConfig, QLearner
 
 LEARNERS = {
@@ -14,6 +15,7 @@ LEARNERS = {
     "pg": (PGConfig, PGLearner),
     "ddqn": (DDQNConfig, DDQNLearner),
     "ac": (ACConfig, ACLearner),
+    "ppo": (PPOConfig, PPOLearner),
 }
 ALIASES = {"dqn": "ddqn"}
 
