@@ -36,8 +36,6 @@ class ABAConfig:
     b_epochs: int = 250  # fixedepoch: length of B (the seed tries 250, 500, 750, 1000)
     success_steps: float = 195.0  # the success rule: mean steps per epoch ...
     success_window: int = 100  # ... over this many consecutive epochs
-    obs_noise_b: float = 0.0  # noise on observations in phase B (the seed's abstract adds noise)
-    act_noise_b: float = 0.0  # noise on actuation in phase B
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -109,8 +107,6 @@ def run(learner_name: str, learner_config, config: ABAConfig,
                 finished_epochs += 1
                 if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
                     phase[t] += 1
-                    if phase[t] == 1 and (config.obs_noise_b or config.act_noise_b):
-                        pass  # noise applies env-wide below
             env.set_inverted(phase == 1)
             if env.phase_signal:
                 next_obs[:, 4] = env.inverted  # the new epoch already shows its phase
