@@ -147,7 +147,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, pg, ppo, q"),
+    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, ona, pg, ppo, q"),
     (["--condition", "hard"], "unknown condition"),
     (["--trials", "0"], "at least 1"),
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),
@@ -213,3 +213,72 @@ def test_ppo_collects_a_rollout_then_updates_each_trial_reproducibly():
         return learner.policy.weights[0].detach().clone()
 
     assert (weights(1) == weights(1)).all() and not (weights(1) == weights(2)).all()
+
+
+FAKE_NAR = __import__("pathlib").Path(__file__).with_name("fake_nar.py")
+
+
+@pytest.fixture
+def fake_ona(tmp_path):
+    """An executable that runs the fake NAR (the learner starts `BIN shell`)."""
+    import sys
+
+    script = tmp_path / "NAR"
+    script.write_text(f"#!/bin/sh\nexec {sys.executable} {FAKE_NAR}\n")
+    script.chmod(0o755)
+    return str(script)
+
+
+def test_ona_encoding_uses_the_seeds_four_buckets():
+    from capa.rl.learners.ona import bucket, encode
+
+    assert [bucket(v, (-0.02, 0.0, 0.02)) for v in (-0.1, -0.02, -0.01, 0.0, 0.02, 0.03)] == [0, 1, 1, 2, 2, 3]
+    assert encode(np.array([0.5, -0.1, 0.0, 0.02], np.float32)) == "<((x3 * v1) * (t2 * w3)) --> state>. :|:"
+    assert encode(np.array([0, 0, 0, 0, 1], np.float32)) == "<(((x2 * v2) * (t2 * w2)) * p1) --> state>. :|:"
+
+
+def test_ona_learner_speaks_the_protocol(fake_ona):
+    from capa.rl.learners.ona import ONAConfig
+
+    learner = make_learner("ona", ONAConfig(binary=fake_ona), 2, 4, 3, seed=0)
+    obs = np.zeros((2, 4), np.float32)
+    first = learner.act(obs)
+    assert set(first) <= {0, 1}  # babbled ^left / ^right
+    learner.observe(obs, first, np.ones(2), obs, np.array([False, False]), np.array([False, False]))
+    assert (learner.act(obs) == first).all()  # the fake repeats what was rewarded in that state
+    learner.close()
+
+
+def test_ona_runs_through_the_aba_phases(fake_ona):
+    result = aba.run("ona", make_config("ona", {"binary": fake_ona}), aba.ABAConfig(trials=1, max_epochs=3))
+    assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
+
+
+def test_a_dead_ona_process_is_a_clear_error(fake_ona):
+    from capa.errors import CapaError
+    from capa.rl.learners.ona import NAR, ONAConfig
+
+    nar = NAR(fake_ona, ONAConfig())
+    with pytest.raises(CapaError, match="ONA process died"):
+        nar.send(["*crash"])
+
+
+def test_cli_ona_without_a_binary_says_how_to_get_it(cli, monkeypatch):
+    monkeypatch.delenv("CAPA_ONA_BIN", raising=False)
+    result = cli("abatest", "--learner", "ona", "--trials", "1")
+    assert result.exit_code == 2
+    assert "build OpenNARS for Applications" in result.stderr and "--ona-bin" in result.stderr
+
+
+def test_cli_ona_with_a_binary(cli, fake_ona):
+    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--ona-bin", fake_ona, "--json")
+    assert result.exit_code == 0, result.stderr
+    assert json.loads(result.stdout)["learner"] == "ona"
+
+
+@pytest.mark.skipif(not __import__("os").environ.get("CAPA_ONA_BIN"), reason="CAPA_ONA_BIN is not set (no real ONA)")
+def test_against_the_real_ona_binary():
+    import os
+
+    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}), aba.ABAConfig(trials=1, max_epochs=3))
+    assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]

@@ -55,7 +55,7 @@ def _print_run(run: dict, as_json: bool, out_dir: Path | None) -> None:
 @app.callback()
 def abatest(
     ctx: typer.Context,
-    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo.")] = "ddqn",
+    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona.")] = "ddqn",
     condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch.")] = "simple",
     trials: Annotated[int, typer.Option(help="Independent trials (the seed uses 30).")] = 30,
     seed: Annotated[int, typer.Option(help="Same seed, same results.")] = 0,
@@ -64,6 +64,7 @@ def abatest(
     b_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
@@ -86,14 +87,19 @@ def abatest(
     if not names:
         raise InputError("--learner needs at least one learner")
     extra = _overrides(overrides)
+    per_learner = {name: dict(extra) for name in names}
+    if "ona" in names:
+        from capa.rl.learners.ona import binary_from
+
+        per_learner["ona"]["binary"] = binary_from(ona_bin)
     for name in names:
-        make_config(name, extra)  # bad overrides fail before any training
+        make_config(name, per_learner[name])  # bad overrides fail before any training
     kb = state(ctx).kb()
     runs = []
     for name in names:
         with progress() as bar:
             job = bar.add_task(f"{name} {condition}", total=None)
-            run = run_and_store(kb, name, config, extra,
+            run = run_and_store(kb, name, config, per_learner[name],
                                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         runs.append(run)
         if not wants_json(ctx, as_json):

@@ -6,6 +6,7 @@ from capa.errors import InputError
 from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.base import apply_overrides
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
+from capa.rl.learners.ona import ONAConfig, ONALearner
 from capa.rl.learners.pg import PGConfig, PGLearner
 from capa.rl.learners.ppo import PPOConfig, PPOLearner
 from capa.rl.learners.q import QConfig, QLearner
@@ -16,6 +17,7 @@ LEARNERS = {
     "ddqn": (DDQNConfig, DDQNLearner),
     "ac": (ACConfig, ACLearner),
     "ppo": (PPOConfig, PPOLearner),
+    "ona": (ONAConfig, ONALearner),
 }
 ALIASES = {"dqn": "ddqn"}
 

@@ -1,0 +1,145 @@
+"""OpenNARS for Applications (ONA) as an ABA learner, driven over its `NAR shell` protocol.
+
+One NAR process per trial (they are independent reasoners). Each step the trial's NAR gets
+the discretised state as an event, then the goal `good! :|:`; an operation it executes
+(`^left` / `^right`) is the action, none is the zero-force action. After the environment's
+step it gets the feedback: `good. :|:` while the pole is up, `good. :|: %0%` when it fell -
+the encoding of ONA's own cart-pole test. The state uses the seed's 4 buckets per variable
+(atoms x0..x3, v0..v3, t0..t3, w0..w3) joined in binary products ((x * v) * (t * w)).
+
+Protocol: one Narsese line per input; `0` runs no extra cycles and ends with the exact line
+`done with 0 additional inference steps.`; an executed operation prints `^name executed with
+args`; `*setopname k ^name` only right after start or `*reset`; motor babbling happens only
+while a goal is being processed; EOF or `Test failed.` means the process died.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from dataclasses import dataclass
+
+import numpy as np
+
+from capa.errors import CapaError, InputError
+
+OPS = {"^left": 0, "^right": 1}  # the env's actions; no operation -> 2 (zero force)
+HOW_TO_GET = ("ONA is not configured: build OpenNARS for Applications "
+              "(https://github.com/opennars/OpenNARS-for-Applications, `./build.sh`) and pass --ona-bin PATH/NAR "
+              "or set CAPA_ONA_BIN")
+
+
+@dataclass(frozen=True)
+class ONAConfig:
+    binary: str = ""  # path to the NAR binary; --ona-bin or CAPA_ONA_BIN
+    babbling: float = 0.2  # *motorbabbling: chance of a random operation while a goal is processed
+    cycles: int = 0  # extra inference cycles after each step's input
+
+
+def binary_from(flag: str | None) -> str:
+    path = flag or os.environ.get("CAPA_ONA_BIN") or ""
+    if not path:
+        raise InputError(HOW_TO_GET)
+    if not (os.path.isfile(path) and os.access(path, os.X_OK)):
+        raise InputError(f"--ona-bin {path}: not an executable file. {HOW_TO_GET}")
+    return path
+
+
+def bucket(value: float, edges: tuple[float, float, float]) -> int:
+    """The seed's ONA discretisation: [-, e0[, [e0, e1[, [e1, e2], ]e2, -] -> 0..3."""
+    lo, mid, hi = edges
+    if value < lo:
+        return 0
+    if value < mid:
+        return 1
+    if value <= hi:
+        return 2
+    return 3
+
+
+EDGES = {"x": (-0.2, 0.0, 0.2), "v": (-0.3, 0.0, 0.3), "t": (-0.02, 0.0, 0.02), "w": (-0.01, 0.0, 0.01)}
+
+
+def encode(obs: np.ndarray) -> str:
+    x, v, t, w = (bucket(float(obs[i]), EDGES[k]) for i, k in enumerate("xvtw"))
+    state = f"((x{x} * v{v}) * (t{t} * w{w}))"
+    if len(obs) > 4:  # InvSIG
+        state = f"({state} * p{int(obs[4] > 0.5)})"
+    return f"<{state} --> state>. :|:"
+
+
+class NAR:
+    """One NAR shell process."""
+
+    def __init__(self, binary: str, config: ONAConfig) -> None:
+        try:
+            self.proc = subprocess.Popen([binary, "shell"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                         stderr=subprocess.DEVNULL, text=True, bufsize=1)
+        except OSError as err:
+            raise CapaError(f"cannot start ONA ({binary}): {err.strerror}") from None
+        self.cycles = config.cycles
+        self.send(["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right",
+                   f"*motorbabbling={config.babbling}"])
+
+    def send(self, lines: list[str]) -> list[str]:
+        """Feed `lines`, run the cycles, and return the operations executed meanwhile."""
+        try:
+            self.proc.stdin.write("\n".join(lines) + f"\n{self.cycles}\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            raise CapaError("the ONA process died (its input is closed)") from None
+        ops = []
+        done = f"done with {self.cycles} additional inference steps."
+        while True:
+            line = self.proc.stdout.readline()
+            if not line or line.startswith("Test failed."):
+                raise CapaError("the ONA process died (end of its output)")
+            line = line.rstrip("\n")
+            if line == done:
+                return ops
+            if " executed with args" in line:
+                ops.append(line.split(" ", 1)[0])
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            try:
+                self.proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+class ONALearner:
+    name = "ona"
+
+    def __init__(self, config: ONAConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+        self.nars: list[NAR] = []
+        if not config.binary:
+            raise InputError(HOW_TO_GET)
+        self.nars = [NAR(config.binary, config) for _ in range(trials)]
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        actions = np.full(len(self.nars), 2, dtype=np.int64)
+        for i, nar in enumerate(self.nars):
+            ops = nar.send([encode(obs[i]), "good! :|:"])
+            for op in ops:
+                if op in OPS:
+                    actions[i] = OPS[op]
+        return actions
+
+    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        for i, nar in enumerate(self.nars):
+            nar.send(["good. :|: %0%" if terminated[i] else "good. :|:"])
+
+    def end_epoch(self, done: np.ndarray) -> None:
+        pass
+
+    def close(self) -> None:
+        for nar in self.nars:
+            nar.close()
+
+    def __del__(self) -> None:
+        self.close()
