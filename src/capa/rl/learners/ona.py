@@ -83,11 +83,17 @@ class NAR:
 
     def send(self, lines: list[str]) -> list[str]:
         """Feed `lines`, run the cycles, and return the operations executed meanwhile."""
+        self.write(lines)
+        return self.read()
+
+    def write(self, lines: list[str]) -> None:
         try:
             self.proc.stdin.write("\n".join(lines) + f"\n{self.cycles}\n")
             self.proc.stdin.flush()
         except (BrokenPipeError, OSError):
             raise CapaError("the ONA process died (its input is closed)") from None
+
+    def read(self) -> list[str]:
         ops = []
         done = f"done with {self.cycles} additional inference steps."
         while True:
@@ -122,17 +128,21 @@ class ONALearner:
         self.nars = [NAR(config.binary, config) for _ in range(trials)]
 
     def act(self, obs: np.ndarray) -> np.ndarray:
+        # Write to every trial's NAR first, then read: the processes reason in parallel.
+        for i, nar in enumerate(self.nars):
+            nar.write([encode(obs[i]), "good! :|:"])
         actions = np.full(len(self.nars), 2, dtype=np.int64)
         for i, nar in enumerate(self.nars):
-            ops = nar.send([encode(obs[i]), "good! :|:"])
-            for op in ops:
+            for op in nar.read():
                 if op in OPS:
                     actions[i] = OPS[op]
         return actions
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         for i, nar in enumerate(self.nars):
-            nar.send(["good. :|: %0%" if terminated[i] else "good. :|:"])
+            nar.write(["good. :|: %0%" if terminated[i] else "good. :|:"])
+        for nar in self.nars:
+            nar.read()
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass
