@@ -282,3 +282,9 @@ def test_against_the_real_ona_binary():
 
     result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}), aba.ABAConfig(trials=1, max_epochs=3))
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
+
+
+def test_cli_workers_run_learners_in_processes(cli):
+    result = cli("abatest", "--learner", "q,pg", "--trials", "2", "--max-epochs", "3", "--workers", "2", "--json")
+    assert result.exit_code == 0, result.stderr
+    assert sorted(r["learner"] for r in json.loads(result.stdout)) == ["pg", "q"]

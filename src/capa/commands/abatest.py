@@ -29,17 +29,32 @@ def _overrides(pairs: list[str] | None) -> dict[str, str]:
     return out_
 
 
-def _print_run(run: dict, as_json: bool, out_dir: Path | None) -> None:
-    rows = report.summary(run)
-    files = []
-    if out_dir is not None:
-        stem = f"run{run['id']}-{run['learner']}-{run['condition']}"
-        files = [str(report.plot(run, out_dir / f"{stem}.png")), str(report.write_csv(run, out_dir / f"{stem}.csv"))]
+def _run_json(run: dict, out_dir: Path | None) -> dict:
+    return {"run": run["id"], "learner": run["learner"], "condition": run["condition"], "trials": run["trials"],
+            "seconds": run["seconds"], "steps": run["steps"], "phases": report.summary(run),
+            "files": _files(run, out_dir)}
+
+
+def _files(run: dict, out_dir: Path | None) -> list[str]:
+    if out_dir is None:
+        return []
+    stem = f"run{run['id']}-{run['learner']}-{run['condition']}"
+    return [str(report.plot(run, out_dir / f"{stem}.png")), str(report.write_csv(run, out_dir / f"{stem}.csv"))]
+
+
+def _print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
+    """One JSON object for one run, a list for several; else a table each."""
     if as_json:
-        print_json({"run": run["id"], "learner": run["learner"], "condition": run["condition"],
-                    "trials": run["trials"], "seconds": run["seconds"], "steps": run["steps"],
-                    "phases": rows, "files": files})
+        data = [_run_json(r, out_dir) for r in runs]
+        print_json(data[0] if len(data) == 1 else data)
         return
+    for run in runs:
+        _print_run(run, out_dir)
+
+
+def _print_run(run: dict, out_dir: Path | None) -> None:
+    rows = report.summary(run)
+    files = _files(run, out_dir)
     out.print(table(
         f"run {run['id']}: {run['learner']}, {run['condition']}, {run['trials']} trials, "
         f"{run['seconds']:.1f} s, {run['steps']:,} steps",
@@ -65,6 +80,7 @@ def abatest(
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Learners run in this many processes at once.")] = 1,
     as_json: JsonFlag = False,
 ) -> None:
     """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
@@ -96,6 +112,15 @@ def abatest(
         make_config(name, per_learner[name])  # bad overrides fail before any training
     kb = state(ctx).kb()
     runs = []
+    if workers > 1 and len(names) > 1:
+        from capa.services.abatest import run_parallel
+
+        with progress() as bar:
+            job = bar.add_task(f"{len(names)} learners, {condition}", total=len(names))
+            runs = run_parallel(kb, [(n, per_learner[n]) for n in names], config, workers,
+                                finished=lambda run: bar.advance(job))
+        _print_runs(runs, wants_json(ctx, as_json), out_dir)
+        return
     for name in names:
         with progress() as bar:
             job = bar.add_task(f"{name} {condition}", total=None)
@@ -103,10 +128,9 @@ def abatest(
                                 progress=lambda done, total: bar.update(job, completed=done, total=total))
         runs.append(run)
         if not wants_json(ctx, as_json):
-            _print_run(run, False, out_dir)
+            _print_run(run, out_dir)
     if wants_json(ctx, as_json):
-        for run in runs:
-            _print_run(run, True, out_dir)
+        _print_runs(runs, True, out_dir)
 
 
 @app.command("list")
@@ -140,4 +164,4 @@ def report_(
         run = load_run(conn, run_id)
     if run is None:
         raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
-    _print_run(run, wants_json(ctx, as_json), out_dir)
+    _print_runs([run], wants_json(ctx, as_json), out_dir)

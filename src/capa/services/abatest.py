@@ -25,11 +25,37 @@ def versions() -> dict:
 def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overrides: dict[str, str],
                   progress: Callable[[int, int], None] = lambda done, total: None) -> dict:
     name = canonical(learner)
-    learner_config = make_config(name, overrides)
-    result = aba.run(name, learner_config, config, progress)
+    result = aba.run(name, make_config(name, overrides), config, progress)
+    return store(kb, result)
+
+
+def _run_one(name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> aba.ABAResult:
+    return aba.run(name, make_config(name, overrides), config)
+
+
+def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str]]], config: aba.ABAConfig, workers: int,
+                 finished: Callable[[dict], None] = lambda run: None) -> list[dict]:
+    """Each (learner, overrides) in its own process, `workers` at a time; stored as each ends."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    runs = []
+    # spawn, not fork: torch and numba threads do not survive a fork.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_run_one, canonical(name), config, overrides) for name, overrides in jobs]
+        for future in as_completed(futures):
+            run = store(kb, future.result())
+            runs.append(run)
+            finished(run)
+    return sorted(runs, key=lambda r: r["id"])
+
+
+def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
+    config, name = result.config, result.learner
+    learner_config = result.learner_config
     with kb.begin() as conn:
         run_id = save_run(conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
-                          config=asdict(config), learner_config=asdict(learner_config), versions=versions(),
+                          config=asdict(config), learner_config=learner_config, versions=versions(),
                           seconds=result.seconds, steps=result.steps,
                           logs=[asdict(t) for t in result.trials])
         return load_run(conn, run_id)
