@@ -288,3 +288,13 @@ def test_cli_workers_run_learners_in_processes(cli):
     result = cli("abatest", "--learner", "q,pg", "--trials", "2", "--max-epochs", "3", "--workers", "2", "--json")
     assert result.exit_code == 0, result.stderr
     assert sorted(r["learner"] for r in json.loads(result.stdout)) == ["pg", "q"]
+
+
+def test_report_of_several_runs_draws_them_on_one_scale(cli, tmp_path):
+    for b in ("3", "6"):
+        assert cli("abatest", "--learner", "q", "--condition", "fixedepoch", "--a-epochs", "4", "--b-epochs", b,
+                   "--trials", "2").exit_code == 0
+    result = cli("abatest", "report", "1", "2", "--out", str(tmp_path), "--json")
+    assert result.exit_code == 0, result.stderr
+    assert [r["run"] for r in json.loads(result.stdout)] == [1, 2]
+    assert (tmp_path / "compare-1-2.png").read_bytes()[:4] == b"\x89PNG"

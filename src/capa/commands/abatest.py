@@ -152,16 +152,25 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 @app.command("report")
 def report_(
     ctx: typer.Context,
-    run_id: Annotated[int, typer.Argument(help="Run number, as `capa abatest list` shows it.")],
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    run_ids: Annotated[list[int], typer.Argument(help="Run numbers, as `capa abatest list` shows them.")],
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plots and CSVs here.")] = None,
     as_json: JsonFlag = False,
 ) -> None:
-    """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plot.
+    """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plots.
 
-    Example: capa abatest report 1 --out plots/
+    With several runs `--out` also writes them one above the other on one x scale
+    (compare-<ids>.png): the seed's Fig. 6 for FixedEPOCH runs with different B lengths.
+
+    Example: capa abatest report 3 4 5 6 --out plots/
     """
+    runs = []
     with state(ctx).kb().begin() as conn:
-        run = load_run(conn, run_id)
-    if run is None:
-        raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
-    _print_runs([run], wants_json(ctx, as_json), out_dir)
+        for run_id in run_ids:
+            run = load_run(conn, run_id)
+            if run is None:
+                raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
+            runs.append(run)
+    _print_runs(runs, wants_json(ctx, as_json), out_dir)
+    if out_dir is not None and len(runs) > 1:
+        path = report.plot_many(runs, out_dir / f"compare-{'-'.join(map(str, run_ids))}.png")
+        err.print(f"wrote {path}")

@@ -63,21 +63,32 @@ def curves(run: dict) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int
     return out
 
 
-def plot(run: dict, path: Path) -> Path:
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
+    return plt
+
+
+def _draw_curves(ax, run: dict, title: str, xmax: int | None = None) -> None:
     for phase, (med, q1, q3, offset) in curves(run).items():
         x = offset + np.arange(len(med))
-        left.plot(x, med, color=COLOURS[phase], label=phase, linewidth=1.2)
-        left.fill_between(x, q1, q3, color=COLOURS[phase], alpha=0.25, linewidth=0)
-    left.axhline(195, color="gray", linestyle=":", linewidth=1)
-    left.set(xlabel="epoch", ylabel=f"steps per epoch ({ROLLING}-epoch rolling mean)", ylim=(0, 205),
-             title=f"{run['learner']} - {run['condition']}: median and IQR over {run['trials']} trials")
-    left.legend(loc="lower right")
+        ax.plot(x, med, color=COLOURS[phase], label=phase, linewidth=1.2)
+        ax.fill_between(x, q1, q3, color=COLOURS[phase], alpha=0.25, linewidth=0)
+    ax.axhline(195, color="gray", linestyle=":", linewidth=1)
+    ax.set(ylabel=f"steps ({ROLLING}-epoch mean)", ylim=(0, 205), title=title)
+    if xmax:
+        ax.set_xlim(0, xmax)
+    ax.legend(loc="lower right")
+
+
+def plot(run: dict, path: Path) -> Path:
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
+    _draw_curves(left, run, f"{run['learner']} - {run['condition']}: median and IQR over {run['trials']} trials")
+    left.set_xlabel("epoch")
     for i, phase in enumerate(PHASES):
         values = [n for n in run["success"][phase] if n is not None]
         jitter = np.linspace(-0.15, 0.15, len(values)) if values else []
@@ -88,6 +99,24 @@ def plot(run: dict, path: Path) -> Path:
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_many(runs: list[dict], path: Path) -> Path:
+    """Runs one above the other on one x scale: the seed's Fig. 6 (FixedEPOCH with B of 250,
+    500, 750, 1000 epochs) or Fig. 2 (all learners of one condition)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(runs), 1, figsize=(10, 2.6 * len(runs)), sharex=True, squeeze=False)
+    xmax = max(sum(len(c[0]) for c in curves(r).values()) for r in runs)
+    for ax, run in zip(axes[:, 0], runs):
+        b = run["config"].get("b_epochs") if run["condition"] == "fixedepoch" else None
+        label = f"run {run['id']}: {run['learner']} - {run['condition']}" + (f", B = {b} epochs" if b else "")
+        _draw_curves(ax, run, label, xmax)
+    axes[-1, 0].set_xlabel("epoch")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 
