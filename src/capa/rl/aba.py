@@ -91,29 +91,34 @@ def run(learner_name: str, learner_config, config: ABAConfig,
     most = config.trials * (2 * config.a_epochs + config.b_epochs if config.condition == "fixedepoch"
                             else 3 * config.max_epochs)
     start = time.perf_counter()
-    while (phase < 3).any():
-        actions = learner.act(obs)
-        next_obs, rewards, terminated, truncated, info = env.step(actions)
-        done = terminated | truncated
-        final = np.where(done[:, None], info["final_obs"], next_obs) if done.any() else next_obs
-        learner.observe(obs, actions, rewards, final, terminated, truncated)
-        total_steps += config.trials
-        ep_steps += 1
-        ep_return += rewards
-        if done.any():
-            active = done & (phase < 3)
-            learner.end_epoch(active)
-            for t in np.flatnonzero(active):
-                finished_epochs += 1
-                if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
-                    phase[t] += 1
-            env.set_inverted(phase == 1)
-            if env.phase_signal:
-                next_obs[:, 4] = env.inverted  # the new epoch already shows its phase
-            ep_steps[done] = 0
-            ep_return[done] = 0.0
-            progress(finished_epochs, most)
-        obs = next_obs
+    try:
+        while (phase < 3).any():
+            actions = learner.act(obs)
+            next_obs, rewards, terminated, truncated, info = env.step(actions)
+            done = terminated | truncated
+            final = np.where(done[:, None], info["final_obs"], next_obs) if done.any() else next_obs
+            learner.observe(obs, actions, rewards, final, terminated, truncated)
+            total_steps += config.trials
+            ep_steps += 1
+            ep_return += rewards
+            if done.any():
+                active = done & (phase < 3)
+                learner.end_epoch(active)
+                for t in np.flatnonzero(active):
+                    finished_epochs += 1
+                    if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
+                        phase[t] += 1
+                env.set_inverted(phase == 1)
+                if env.phase_signal:
+                    next_obs[:, 4] = env.inverted  # the new epoch already shows its phase
+                ep_steps[done] = 0
+                ep_return[done] = 0.0
+                progress(finished_epochs, most)
+            obs = next_obs
+    finally:
+        close = getattr(learner, "close", None)  # ONA holds processes
+        if close:
+            close()
     return ABAResult(name, config, asdict(learner_config), logs, time.perf_counter() - start, total_steps)
 
 
