@@ -64,9 +64,9 @@ def test_rewards_failure_truncation_and_inversion():
     still = CartPoleABA(zero_action=True); still.reset(seed=3); before = still.state.copy(); still.step(2)
     assert abs(still.state[1] - before[1]) < abs(right.state[1] - before[1])
     # A pole kept up by a simple controller is truncated at 200 steps.
-    env.reset(seed=2)
-    for t in range(200):
-        obs, r, term, trunc, _ = env.step(int(obs[2] + 0.5 * obs[3] > 0) if t else 1)
+    obs, _ = env.reset(seed=2)
+    for _ in range(200):
+        obs, r, term, trunc, _ = env.step(int(obs[2] + 0.5 * obs[3] > 0))
         if term:
             break
     assert trunc and not term and env.steps == 200
