@@ -30,6 +30,11 @@ def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overri
 
 
 def _run_one(name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> aba.ABAResult:
+    import torch
+
+    # One intra-op thread per worker: torch's spinning OpenMP threads on an oversubscribed
+    # machine slow a run down by an order of magnitude (seen with DDQN beside ONA's processes).
+    torch.set_num_threads(1)
     return aba.run(name, make_config(name, overrides), config)
 
 
