@@ -13,7 +13,7 @@ from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, tab
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
 from capa.kb.queries import task_names
-from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.records import ObservationRecord
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import make_method
 from capa.perception.pipeline import perceive_paths
@@ -77,20 +77,14 @@ def detect(
     records: list[ObservationRecord] = []
     if media:
         config = perception()
-        note = config.stub_note()
-        if note:
-            err.print(f"[dim]note:[/] {note}", markup=True)
+        opts.announce(config)
         warn = lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False)  # noqa: E731
         for seen in perceive_paths(media, config, strict=strict, warn=warn):
-            counts = keyword_counts(seen.keywords)
-            if not counts:
+            record = seen.record(config)
+            if record is None:
                 warn(f"{seen.frame.source} frame {seen.frame.index}: no keywords left after normalisation")
                 continue
-            records.append(ObservationRecord(
-                keywords=counts, source=str(seen.frame.source), frame_index=seen.frame.index,
-                frame_time=seen.frame.time, description=seen.description,
-                backend=f"{config.vision.backend}/{config.text.backend}",
-                model=f"{config.vision.model} / {config.text.model}"))
+            records.append(record)
             raws.append({"source": str(seen.frame.source), "frame": seen.frame.index})
         if not records:
             raise InputError("no keyframe gave keywords to detect on")

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from capa.commands import perception as opts
-from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
+from capa.commands.common import JsonFlag, fmt, out, print_json, progress, state, table, wants_json
 from capa.errors import InputError
 from capa.services.ingest import Hooks, Labelling, ingest as run_ingest
 
@@ -40,9 +40,7 @@ def ingest(
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(f"no such file or folder: {', '.join(missing)}")
-    note = config.stub_note()
-    if note:
-        err.print(f"[dim]note:[/] {note}", markup=True)
+    opts.announce(config)
     kb = state(ctx).kb()
     with progress() as bar:
         clips = bar.add_task("clips", total=None)

@@ -50,6 +50,15 @@ FrameSkip = Annotated[int, typer.Option(
     rich_help_panel=_FRAMES)]
 
 
+def announce(config: PerceptionConfig) -> None:
+    """Say once, on stderr, when a stage falls back to the offline stub."""
+    from capa.commands.common import err
+
+    note = config.stub_note()
+    if note:
+        err.print(f"[dim]note:[/] {note}", markup=True)
+
+
 def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
            prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip) -> PerceptionConfig:
     return PerceptionConfig(

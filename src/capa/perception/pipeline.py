@@ -13,6 +13,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from capa.kb.records import ObservationRecord, keyword_counts
 from capa.perception import backends
 from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, parse_keywords
 from capa.perception.backends.http import HttpOptions
@@ -55,6 +56,17 @@ class Perceived:
     frame: Keyframe
     description: str
     keywords: list[str]  # as the text model gave them; the KB normalises them
+
+    def record(self, config: "PerceptionConfig", **extra) -> ObservationRecord | None:
+        """The observation to store, or None when no keyword survives normalisation."""
+        counts = keyword_counts(self.keywords)
+        if not counts:
+            return None
+        return ObservationRecord(
+            keywords=counts, source=str(self.frame.source), frame_index=self.frame.index,
+            frame_time=self.frame.time, description=self.description,
+            backend=f"{config.vision.backend}/{config.text.backend}",
+            model=f"{config.vision.model} / {config.text.model}", **extra)
 
 
 class Perception:

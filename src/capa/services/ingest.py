@@ -10,6 +10,7 @@ Clips are decoded in worker threads while the model requests of other clips are 
 from __future__ import annotations
 
 import asyncio
+import hashlib
 import os
 import time
 from collections.abc import Callable
@@ -19,7 +20,7 @@ from pathlib import Path
 from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.clips import clip_status, record_clip
-from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.records import ObservationRecord
 from capa.kb.store import add_observations
 from capa.perception.backends.base import BackendError
 from capa.perception.backends.http import Unavailable
@@ -90,27 +91,12 @@ class Hooks:
 
 def observations(clip_hash: str, pipeline: str, label: str | None, perceived: list[Perceived],
                  config: PerceptionConfig, clip_id: int | None = None) -> list[ObservationRecord]:
-    return [
-        ObservationRecord(
-            keywords=keyword_counts(p.keywords),
-            label=label,
-            source=str(p.frame.source),
-            frame_index=p.frame.index,
-            frame_time=p.frame.time,
-            description=p.description,
-            backend=f"{config.vision.backend}/{config.text.backend}",
-            model=f"{config.vision.model} / {config.text.model}",
-            content_hash=_frame_hash(clip_hash, pipeline, p.frame.index),
-            clip_id=clip_id,
-        )
-        for p in perceived
-        if keyword_counts(p.keywords)
-    ]
+    records = (p.record(config, label=label, content_hash=_frame_hash(clip_hash, pipeline, p.frame.index),
+                        clip_id=clip_id) for p in perceived)
+    return [r for r in records if r is not None]
 
 
 def _frame_hash(clip_hash: str, pipeline: str, index: int) -> str:
-    import hashlib
-
     return hashlib.sha256(f"ingest\x1f{clip_hash}\x1f{pipeline}\x1f{index}".encode()).hexdigest()
 
 
