@@ -60,6 +60,11 @@ def info(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     out.print(table("knowledge base", ["what", "value"], [[k, v] for k, v in data.items()]))
 
 
+def _line_count(path: Path) -> int:
+    with path.open("rb") as handle:
+        return sum(block.count(b"\n") for block in iter(lambda: handle.read(1 << 20), b""))
+
+
 @app.command()
 def build(
     ctx: typer.Context,
@@ -91,7 +96,7 @@ def build(
     reports = []
     if sources:
         check_paths(sources)
-        total = sum(1 for p in sources for _ in p.open("rb"))
+        total = sum(_line_count(p) for p in sources)
         with progress(total > 5_000) as bar:
             job = bar.add_task("building", total=total)
             reports.append(

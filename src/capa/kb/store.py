@@ -188,15 +188,17 @@ def _ids_by_hash(conn: Connection, hashes: Sequence[str]) -> dict[str, int]:
     return found
 
 
-def pending_observation_ids(conn: Connection, kinds: Sequence[str]) -> list[int]:
+def _pending(kinds: Sequence[str]):
     """Labelled observations of `kinds` whose keywords are not yet in the task counts."""
-    stmt = (
-        select(Observation.id)
-        .where(Observation.kind.in_(kinds), Observation.counted.is_(False))
-        .where(Observation.label.is_not(None))
-        .order_by(Observation.id)
-    )
-    return list(conn.scalars(stmt))
+    return (Observation.kind.in_(kinds), Observation.counted.is_(False), Observation.label.is_not(None))
+
+
+def pending_observation_ids(conn: Connection, kinds: Sequence[str]) -> list[int]:
+    return list(conn.scalars(select(Observation.id).where(*_pending(kinds)).order_by(Observation.id)))
+
+
+def pending_observation_count(conn: Connection, kinds: Sequence[str]) -> int:
+    return int(conn.scalar(select(func.count()).select_from(Observation).where(*_pending(kinds))) or 0)
 
 
 def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:

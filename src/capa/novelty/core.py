@@ -108,21 +108,19 @@ class Result:
 
 
 def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thresholds) -> list[Result]:
-    results = []
-    k = matrix.n_tasks
-    best = scores.similarity.argmax(axis=1) if k else np.zeros(len(batch), dtype=int)
-    for b, words in enumerate(batch.words):
-        s = float(scores.similarity[b, best[b]]) if k else 0.0
-        has_task = k > 0 and s > 0.0
-        decision = str(thresholds.decide(np.array([s]))[0]) if has_task else UNFAMILIAR
-        results.append(
-            Result(
-                words=words,
-                new_words=[w for w in words if w not in matrix.vocab],
-                task=matrix.task_names[best[b]] if has_task else None,
-                task_index=int(best[b]) if has_task else None,
-                similarity=s if has_task else 0.0,
-                decision=decision,
-            )
+    n, k = len(batch), matrix.n_tasks
+    best = scores.similarity.argmax(axis=1) if k else np.zeros(n, dtype=int)
+    s = scores.similarity[np.arange(n), best] if k else np.zeros(n)
+    has_task = s > 0.0
+    decisions = np.where(has_task, thresholds.decide(s), UNFAMILIAR)
+    return [
+        Result(
+            words=words,
+            new_words=[w for w in words if w not in matrix.vocab],
+            task=matrix.task_names[best[b]] if has_task[b] else None,
+            task_index=int(best[b]) if has_task[b] else None,
+            similarity=float(s[b]) if has_task[b] else 0.0,
+            decision=str(decisions[b]),
         )
-    return results
+        for b, words in enumerate(batch.words)
+    ]

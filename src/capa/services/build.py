@@ -15,7 +15,13 @@ from pathlib import Path
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
-from capa.kb.store import BatchResult, add_observations, count_observations, pending_observation_ids
+from capa.kb.store import (
+    BatchResult,
+    add_observations,
+    count_observations,
+    pending_observation_count,
+    pending_observation_ids,
+)
 from capa.services.jsonl import check_paths, read_lines
 
 BATCH = 5_000
@@ -104,7 +110,7 @@ def build_from_observations(kb: KnowledgeBase, *, progress: Progress = lambda n:
 
 def pending_count(kb: KnowledgeBase) -> int:
     with kb.begin() as conn:
-        return len(pending_observation_ids(conn, INGESTED_KINDS))
+        return pending_observation_count(conn, INGESTED_KINDS)
 
 
 def _task_count(kb: KnowledgeBase) -> int:
