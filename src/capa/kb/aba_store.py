@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from sqlalchemy import Connection, func, insert, select
+from sqlalchemy import Connection, insert, select
 
 from capa.kb.models import ABAEpoch, ABAPhase, ABARun, utcnow
 from capa.kb.store import bulk_insert
@@ -56,7 +56,3 @@ def load_run(conn: Connection, run_id: int) -> dict | None:
         "success": {p: [success.get((t, p)) for t in range(trials)] for p in PHASES},
         "epoch_steps": {p: [steps.get((t, p), []) for t in range(trials)] for p in PHASES},
     }
-
-
-def count_runs(conn: Connection) -> int:
-    return int(conn.scalar(select(func.count()).select_from(ABARun)) or 0)

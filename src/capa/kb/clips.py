@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import Connection, func, select
+from sqlalchemy import Connection, select
 
 from capa.kb.models import Clip, utcnow
 from capa.kb.store import dialect_insert
@@ -21,7 +21,3 @@ def record_clip(conn: Connection, *, path: str, content_hash: str, pipeline: str
     stmt = dialect_insert(conn, Clip.__table__).values(content_hash=content_hash, pipeline=pipeline, created_at=now, **values)
     conn.execute(stmt.on_conflict_do_update(index_elements=["content_hash", "pipeline"], set_=values))
     return conn.scalar(select(Clip.id).where(Clip.content_hash == content_hash, Clip.pipeline == pipeline))
-
-
-def clip_counts(conn: Connection) -> dict[str, int]:
-    return dict(conn.execute(select(Clip.status, func.count()).group_by(Clip.status)).all())
