@@ -26,10 +26,11 @@ from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.learners import make_config, make_learner
 
 
-def batched_ddqn(trials: int, steps: int) -> float:
+def batched_ddqn(trials: int, steps: int, train_every: int) -> float:
     env = CartPoleABAVector(trials)
     obs, _ = env.reset(seed=0)
-    learner = make_learner("ddqn", make_config("ddqn", {"learning_starts": "100"}), trials, 4, 2, seed=0)
+    config = make_config("ddqn", {"learning_starts": "100", "train_every": str(train_every)})
+    learner = make_learner("ddqn", config, trials, 4, 2, seed=0)
     t0 = None
     for i in range(steps + 200):
         if i == 200:
@@ -83,7 +84,7 @@ def plain_ddqn(steps: int) -> float:
                 y = torch.from_numpy(buf_r[idx]) + c.gamma * target(n).gather(1, best).squeeze(1) * (
                     1 - torch.from_numpy(buf_d[idx]))
             q = online(o).gather(1, torch.from_numpy(buf_a[idx])[:, None]).squeeze(1)
-            loss = F.smooth_l1_loss(q, y)
+            loss = F.mse_loss(q, y) if c.loss == "mse" else F.smooth_l1_loss(q, y)
             opt.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(online.parameters(), c.max_grad_norm)
@@ -114,11 +115,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=3000)
     ap.add_argument("--trials", type=int, default=30)
     args = ap.parse_args()
-    batched = batched_ddqn(args.trials, args.steps)
+    default = make_config("ddqn", {}).train_every
+    batched = batched_ddqn(args.trials, args.steps, default)
+    same = batched_ddqn(args.trials, args.steps, 1)
     plain = plain_ddqn(args.steps)
-    print(f"DDQN, {args.trials} trials batched: {batched:9,.0f} trial-steps/s")
-    print(f"DDQN, plain per-trial loop:      {plain:9,.0f} steps/s")
-    print(f"  ratio {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
+    print(f"DDQN, {args.trials} trials batched, capa's update every {default} steps: {batched:9,.0f} trial-steps/s")
+    print(f"DDQN, {args.trials} trials batched, update every step:        {same:9,.0f} trial-steps/s")
+    print(f"DDQN, plain per-trial loop, update every step:           {plain:9,.0f} steps/s")
+    print(f"  capa default vs plain {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
+    print(f"  like for like (both update every step): batching alone {same / plain:.1f}x")
     for n in (args.trials, 256):
         ours = env_rate(lambda k: CartPoleABAVector(k), n, 20_000 // max(1, n // 30))
         theirs = env_rate(lambda k: gym.make_vec("CartPole-v1", num_envs=k, vectorization_mode="vector_entry_point"),

@@ -3,7 +3,16 @@
 Table 1: learning rate 0.001 (Adam), exploration 1.0 x0.99 per epoch down to 0.01, discount
 0.99. What the seed leaves open is chosen here and documented in `DDQNConfig`. The target
 of a transition is r + gamma Q_target(s', argmax_a Q_online(s', a)), not bootstrapped past a
-failure; the online network is updated every step from a uniform replay batch.
+failure (bootstrapped past the 200-step truncation); the online network is updated every
+`train_every` steps from a uniform replay batch.
+
+How the open settings were chosen (8 seeded trials of A1, 500 epochs, `--set` variants; the
+figures are in docs/reproduction.md): an update every step (Huber loss, hard target copy
+every 500 steps) got no trial to the success rule; every 4 steps, as in Mnih et al. (2015),
+got 2 of 8; with a squared TD error instead of Huber 7 of 8. The Huber loss caps each
+sample's gradient at 1 while cart-pole's values grow towards 1 / (1 - gamma) = 100, so the
+values are learned slowly. A soft target (tau 0.005 every step) and a 100 000 replay did not
+do better. Nothing here was tuned on B or A2.
 """
 
 from __future__ import annotations
@@ -14,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from capa.errors import InputError
 from capa.rl.learners.base import decay
 from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial
 
@@ -29,9 +39,19 @@ class DDQNConfig:
     buffer: int = 20_000  # replay capacity per trial (transitions)
     batch: int = 64  # replay batch per trial and update
     learning_starts: int = 500  # steps before the first update
-    train_every: int = 1  # steps between updates
-    target_every: int = 500  # steps between copies of the online network to the target
+    train_every: int = 4  # steps between updates (Mnih et al. 2015)
+    target_every: int = 250  # steps between target updates
+    tau: float = 1.0  # target <- tau * online + (1 - tau) * target at each update (1: a copy)
+    loss: str = "mse"  # "mse" or "huber" (smooth L1) on the TD error
     max_grad_norm: float = 10.0  # each trial's gradient is clipped to this norm
+
+    def __post_init__(self) -> None:
+        if self.loss not in ("mse", "huber"):
+            raise InputError(f"--set loss={self.loss}: choose mse or huber")
+        if not 0.0 < self.tau <= 1.0:
+            raise InputError(f"--set tau={self.tau}: must be in (0, 1]")
+        if min(self.train_every, self.target_every, self.batch, self.buffer, self.hidden) < 1:
+            raise InputError("--set train_every, target_every, batch, buffer and hidden must be positive")
 
 
 class DDQNLearner:
@@ -75,7 +95,9 @@ class DDQNLearner:
         if self.steps >= c.learning_starts and self.steps % c.train_every == 0:
             self.update()
         if self.steps % c.target_every == 0:
-            self.target.load_state_dict(self.online.state_dict())
+            with torch.no_grad():
+                for t, o in zip(self.target.parameters(), self.online.parameters()):
+                    t.lerp_(o, c.tau)
 
     def update(self) -> None:
         c = self.config
@@ -92,7 +114,8 @@ class DDQNLearner:
             future = self.target(next_obs).gather(2, best).squeeze(2)
             target = rewards + c.gamma * future * (1.0 - terminal)
         # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
-        loss = F.smooth_l1_loss(q, target, reduction="none").mean(dim=1).sum()
+        error = F.smooth_l1_loss if c.loss == "huber" else F.mse_loss
+        loss = error(q, target, reduction="none").mean(dim=1).sum()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clip_grad_norm_per_trial(self.online.parameters(), c.max_grad_norm)
