@@ -117,7 +117,7 @@ def abatest(
 
         with progress() as bar:
             job = bar.add_task(f"{len(names)} learners, {condition}", total=len(names))
-            runs = run_parallel(kb, [(n, per_learner[n]) for n in names], config, workers,
+            runs = run_parallel(kb, [(n, per_learner[n], config) for n in names], workers,
                                 finished=lambda run: bar.advance(job))
         _print_runs(runs, wants_json(ctx, as_json), out_dir)
         return

@@ -38,16 +38,17 @@ def _run_one(name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> aba
     return aba.run(name, make_config(name, overrides), config)
 
 
-def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str]]], config: aba.ABAConfig, workers: int,
+def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str], aba.ABAConfig]], workers: int,
                  finished: Callable[[dict], None] = lambda run: None) -> list[dict]:
-    """Each (learner, overrides) in its own process, `workers` at a time; stored as each ends."""
+    """Each (learner, overrides, config) in its own process, `workers` at a time; each run is
+    stored as it ends, so a long batch keeps what finished if it is stopped."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     runs = []
     # spawn, not fork: torch and numba threads do not survive a fork.
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_one, canonical(name), config, overrides) for name, overrides in jobs]
+        futures = [pool.submit(_run_one, canonical(name), config, overrides) for name, overrides, config in jobs]
         for future in as_completed(futures):
             run = store(kb, future.result())
             runs.append(run)

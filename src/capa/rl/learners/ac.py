@@ -34,7 +34,7 @@ class ACLearner:
         self.actor = StackedMLP(trials, [obs_dim, c.hidden, n_actions], self.gen)
         self.critic = StackedMLP(trials, [obs_dim, c.hidden, 1], self.gen)
         params = [*self.actor.parameters(), *self.critic.parameters()]
-        self.optimizer = torch.optim.Adam(params, lr=c.lr)
+        self.optimizer = torch.optim.Adam(params, lr=c.lr, fused=True)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():

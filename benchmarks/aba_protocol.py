@@ -1,0 +1,103 @@
+"""The full ABA protocol of seed 001 and its wall time: every learner but ONA, 30 trials,
+the three conditions, plus the seed's FixedEPOCH sweep of B's length for the actor-critic.
+
+All runs go into one database (read them back with `capa --db DB abatest report RUN...`), the
+jobs spread over `--workers` processes, longest first. Prints the wall time, each run's
+seconds, and a Markdown table of the results; writes Fig. 2-style plots (one per
+condition, all learners on one x scale) and Fig. 6 (the sweep) to `--out`.
+
+    python benchmarks/aba_protocol.py [--db protocol.db] [--workers 2] [--out docs/aba]
+    python benchmarks/aba_protocol.py --ona-bin /path/to/NAR --ona-trials 5 --learners ona
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from capa.config import db_url
+from capa.kb.base import KnowledgeBase
+from capa.rl import aba, report
+from capa.services.abatest import run_parallel
+
+# Rough cost per trial-step, to start the slow runs first (network learners update per step).
+COST = {"ddqn": 4, "ac": 4, "ppo": 2, "pg": 1, "q": 1, "ona": 8}
+
+
+def fmt(value, digits=0) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def markdown(runs: list[dict]) -> str:
+    lines = ["| learner | condition | phase | reached | median epochs | IQR | vs A1 | seconds |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    for run in runs:
+        cond = run["condition"] + (f" B={run['config']['b_epochs']}" if run["condition"] == "fixedepoch" else "")
+        for row in report.summary(run):
+            iqr = f"{fmt(row['q1'])}-{fmt(row['q3'])}" if row["q1"] is not None else "-"
+            lines.append(f"| {run['learner']} | {cond} | {row['phase']} | {row['reached']}/{row['trials']} | "
+                         f"{fmt(row['median'])} | {iqr} | {fmt(row['vs_A1'], 2)} | {run['seconds']:.0f} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--db", default="protocol.db")
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--max-epochs", type=int, default=1000)
+    ap.add_argument("--learners", default="q,pg,ddqn,ac,ppo")
+    ap.add_argument("--conditions", default=",".join(aba.CONDITIONS))
+    ap.add_argument("--sweep", default="ac", help="learners that also get B = 500, 750, 1000 under fixedepoch")
+    ap.add_argument("--ona-bin", default="")
+    ap.add_argument("--ona-trials", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", type=Path, default=Path("aba-protocol"))
+    args = ap.parse_args()
+
+    jobs = []
+    for learner in args.learners.split(","):
+        overrides = {"binary": args.ona_bin} if learner == "ona" else {}
+        trials = args.ona_trials if learner == "ona" else args.trials
+        for condition in args.conditions.split(","):
+            b_lengths = [250, 500, 750, 1000] if condition == "fixedepoch" and learner in args.sweep.split(",") else [250]
+            for b in b_lengths:
+                config = aba.ABAConfig(condition=condition, trials=trials, seed=args.seed,
+                                       max_epochs=args.max_epochs, b_epochs=b)
+                jobs.append((learner, overrides, config))
+    jobs.sort(key=lambda job: -COST.get(job[0], 1) * (job[2].b_epochs if job[2].condition == "fixedepoch" else 600))
+
+    kb = KnowledgeBase(db_url(args.db))
+    start = time.perf_counter()
+    print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
+    runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
+        f"  run {run['id']:3d} {run['learner']:5s} {run['condition']:10s} {run['seconds']:7.0f} s  "
+        f"{run['steps']:>12,} steps  ({time.perf_counter() - start:.0f} s so far)", flush=True))
+    wall = time.perf_counter() - start
+    print(f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
+          f"min of run time), {args.workers} workers\n")
+    print(markdown(runs))
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    for condition in args.conditions.split(","):
+        same = [r for r in runs if r["condition"] == condition and r["config"]["b_epochs"] == 250
+                or r["condition"] == condition != "fixedepoch"]
+        if same:
+            print("wrote", report.plot_many(same, args.out / f"fig2-{condition}.png"))
+    for learner in args.sweep.split(","):
+        sweep = [r for r in runs if r["learner"] == learner and r["condition"] == "fixedepoch"]
+        if len(sweep) > 1:
+            sweep.sort(key=lambda r: r["config"]["b_epochs"])
+            print("wrote", report.plot_many(sweep, args.out / f"fig6-{learner}-fixedepoch.png"))
+    (args.out / "summary.md").write_text(markdown(runs) + "\n")
+    (args.out / "summary.json").write_text(json.dumps(
+        {"wall_seconds": wall, "workers": args.workers,
+         "runs": [{"id": r["id"], "learner": r["learner"], "condition": r["condition"],
+                   "b_epochs": r["config"]["b_epochs"], "seconds": r["seconds"], "steps": r["steps"],
+                   "phases": report.summary(r)} for r in runs]}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
