@@ -110,6 +110,45 @@ def test_ddqn_trials_are_independent_and_seeded():
     assert not all((x == y).all() for x, y in zip(a, fingerprint(3, 2)))
 
 
+def _constant_q(net, values):
+    """Every weight 0, the last bias `values`: Q(s) = values for every s."""
+    import torch
+
+    with torch.no_grad():
+        for w, b in zip(net.weights, net.biases):
+            w.zero_()
+            b.zero_()
+        net.biases[-1][:] = torch.tensor(values)
+
+
+def test_ddqn_target_is_valued_by_the_target_net_at_the_online_nets_choice():
+    import torch
+
+    learner = make_learner("ddqn", make_config("ddqn", {"gamma": "0.5"}), 1, 4, 2, seed=0)
+    _constant_q(learner.online, [1.0, 2.0])  # online prefers action 1 ...
+    _constant_q(learner.target, [5.0, 3.0])  # ... which the target values at 3 (max would be 5)
+    next_obs = torch.zeros(1, 2, 4)
+    target = learner.td_target(torch.tensor([[1.0, -1.0]]), next_obs, torch.tensor([[0.0, 1.0]]),
+                               learner.online(next_obs))
+    assert target.tolist() == [[1.0 + 0.5 * 3.0, -1.0]]  # no bootstrap past a failure
+
+
+def test_ddqn_target_network_follows_every_target_every_steps_by_tau():
+    import torch
+
+    learner = make_learner("ddqn", make_config("ddqn", {"target_every": "3", "tau": "0.25", "learning_starts": "99"}),
+                           1, 4, 2, seed=0)
+    _constant_q(learner.online, [4.0, 8.0])
+    _constant_q(learner.target, [0.0, 0.0])
+    obs = np.zeros((1, 4), np.float32)
+    for step in range(1, 7):
+        learner.observe(obs, np.array([0]), np.ones(1), obs, np.zeros(1, bool), np.zeros(1, bool))
+        if step == 2:
+            assert learner.target.biases[-1].flatten().tolist() == [0.0, 0.0]  # not yet
+    # Two updates by tau = 1/4: 0 -> 1/4 -> 1/4 + 3/4 * 1/4 = 7/16 of the way.
+    torch.testing.assert_close(learner.target.biases[-1].flatten(), torch.tensor([4.0, 8.0]) * 7 / 16)
+
+
 def test_same_seed_same_run():
     def go():
         r = aba.run("q", make_config("q", {}), aba.ABAConfig(trials=3, max_epochs=20, seed=5))
@@ -153,6 +192,9 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),
     (["--learner", "q", "--set", "speed=1"], "not a setting"),
     (["--learner", "q", "--set", "lr"], "key=value"),
+    (["--learner", "dqn", "--set", "loss=l1"], "choose mse or huber"),
+    (["--learner", "dqn", "--set", "tau=0"], "must be in (0, 1]"),
+    (["--learner", "dqn", "--set", "batch=0"], "must be positive"),
 ])
 def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
     result = cli("abatest", *args)

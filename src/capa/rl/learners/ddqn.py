@@ -109,10 +109,7 @@ class DDQNLearner:
         # the double-DQN target (no gradient flows through an argmax).
         both = self.online(torch.cat([obs, next_obs], dim=1))
         q = both[:, : c.batch].gather(2, actions[..., None]).squeeze(2)
-        best = both[:, c.batch :].detach().argmax(dim=2, keepdim=True)
-        with torch.no_grad():
-            future = self.target(next_obs).gather(2, best).squeeze(2)
-            target = rewards + c.gamma * future * (1.0 - terminal)
+        target = self.td_target(rewards, next_obs, terminal, both[:, c.batch :].detach())
         # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
         error = F.smooth_l1_loss if c.loss == "huber" else F.mse_loss
         loss = error(q, target, reduction="none").mean(dim=1).sum()
@@ -120,6 +117,14 @@ class DDQNLearner:
         loss.backward()
         clip_grad_norm_per_trial(self.online.parameters(), c.max_grad_norm)
         self.optimizer.step()
+
+    @torch.no_grad()
+    def td_target(self, rewards, next_obs, terminal, next_online) -> torch.Tensor:
+        """r + gamma Q_target(s', argmax_a Q_online(s', a)): the online network picks the action,
+        the target network values it (plain DQN would take max_a Q_target and overestimate)."""
+        best = next_online.argmax(dim=2, keepdim=True)
+        future = self.target(next_obs).gather(2, best).squeeze(2)
+        return rewards + self.config.gamma * future * (1.0 - terminal)
 
     def end_epoch(self, done: np.ndarray) -> None:
         c = self.config
