@@ -3,9 +3,11 @@
 One NAR process per trial (they are independent reasoners). Each step the trial's NAR gets
 the discretised state as an event, then the goal `good! :|:`; an operation it executes
 (`^left` / `^right`) is the action, none is the zero-force action. After the environment's
-step it gets the feedback: `good. :|:` while the pole is up, `good. :|: %0%` when it fell -
-the encoding of ONA's own cart-pole test. The state uses the seed's 4 buckets per variable
-(atoms x0..x3, v0..v3, t0..t3, w0..w3) joined in binary products ((x * v) * (t * w)).
+step it gets the feedback, as ONA's own cart-pole test gives it: `good. :|:` when the pole is
+balanced (in the seed's two centre angle buckets) and `good. :|: %0%` when not. The state uses
+the seed's 4 buckets per variable (atoms x0..x3, v0..v3, t0..t3, w0..w3) joined in binary
+products ((x * v) * (t * w)). Both are settings (`state`, `feedback`); `feedback=alive`
+(good while the pole is up) is the naive encoding, which learns nothing in 150 epochs.
 
 Protocol: one Narsese line per input; `0` runs no extra cycles and ends with the exact line
 `done with 0 additional inference steps.`; an executed operation prints `^name executed with
@@ -29,11 +31,26 @@ HOW_TO_GET = ("ONA is not configured: build OpenNARS for Applications "
               "or set CAPA_ONA_BIN")
 
 
+FEEDBACK = ("balance", "alive")
+
+
 @dataclass(frozen=True)
 class ONAConfig:
     binary: str = ""  # path to the NAR binary; --ona-bin or CAPA_ONA_BIN
     babbling: float = 0.2  # *motorbabbling: chance of a random operation while a goal is processed
     cycles: int = 0  # extra inference cycles after each step's input
+    state: str = "xvtw"  # which of the seed's bucketed variables make up the state event, in order
+    # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
+    # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
+    feedback: str = "balance"
+
+    def __post_init__(self) -> None:
+        if self.feedback not in FEEDBACK:
+            raise InputError(f"--set feedback={self.feedback}: choose from {', '.join(FEEDBACK)}")
+        if not self.state or any(v not in "xvtw" for v in self.state) or len(set(self.state)) != len(self.state):
+            raise InputError(f"--set state={self.state}: a subset of the letters x, v, t, w (e.g. tw)")
+        if self.cycles < 0 or not 0.0 <= self.babbling <= 1.0:
+            raise InputError("--set cycles must be >= 0 and babbling in [0, 1]")
 
 
 def binary_from(flag: str | None) -> str:
@@ -60,12 +77,27 @@ def bucket(value: float, edges: tuple[float, float, float]) -> int:
 EDGES = {"x": (-0.2, 0.0, 0.2), "v": (-0.3, 0.0, 0.3), "t": (-0.02, 0.0, 0.02), "w": (-0.01, 0.0, 0.01)}
 
 
-def encode(obs: np.ndarray) -> str:
-    x, v, t, w = (bucket(float(obs[i]), EDGES[k]) for i, k in enumerate("xvtw"))
-    state = f"((x{x} * v{v}) * (t{t} * w{w}))"
+BALANCED = EDGES["t"][2]  # rad: the seed's two centre angle buckets
+
+
+def product(atoms: list[str]) -> str:
+    """ONA's products are binary: nest them, pairs first: ((a * b) * (c * d))."""
+    while len(atoms) > 1:
+        atoms = [f"({a} * {b})" for a, b in zip(atoms[::2], atoms[1::2])] + (atoms[-1:] if len(atoms) % 2 else [])
+    return atoms[0]
+
+
+def encode(obs: np.ndarray, variables: str = "xvtw") -> str:
+    atoms = [f"{k}{bucket(float(obs['xvtw'.index(k)]), EDGES[k])}" for k in variables]
+    state = product(atoms)
     if len(obs) > 4:  # InvSIG
         state = f"({state} * p{int(obs[4] > 0.5)})"
     return f"<{state} --> state>. :|:"
+
+
+def feedback(next_obs: np.ndarray, terminated: bool, kind: str) -> str:
+    good = not terminated and (kind == "alive" or abs(float(next_obs[2])) <= BALANCED)
+    return "good. :|:" if good else "good. :|: %0%"
 
 
 class NAR:
@@ -123,6 +155,7 @@ class ONALearner:
 
     def __init__(self, config: ONAConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
         self.nars: list[NAR] = []
+        self.config = config
         if not config.binary:
             raise InputError(HOW_TO_GET)
         self.nars = [NAR(config.binary, config) for _ in range(trials)]
@@ -130,7 +163,7 @@ class ONALearner:
     def act(self, obs: np.ndarray) -> np.ndarray:
         # Write to every trial's NAR first, then read: the processes reason in parallel.
         for i, nar in enumerate(self.nars):
-            nar.write([encode(obs[i]), "good! :|:"])
+            nar.write([encode(obs[i], self.config.state), "good! :|:"])
         actions = np.full(len(self.nars), 2, dtype=np.int64)
         for i, nar in enumerate(self.nars):
             for op in nar.read():
@@ -140,7 +173,7 @@ class ONALearner:
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         for i, nar in enumerate(self.nars):
-            nar.write(["good. :|: %0%" if terminated[i] else "good. :|:"])
+            nar.write([feedback(next_obs[i], bool(terminated[i]), self.config.feedback)])
         for nar in self.nars:
             nar.read()
 
