@@ -1,7 +1,7 @@
 """The ABA experiment: phase logic with a scripted controller, learners' updates, storage, CLI."""
 
-import re
 import json
+import re
 
 import numpy as np
 import pytest
