@@ -31,14 +31,17 @@ def fmt(value, digits=0) -> str:
 
 
 def markdown(runs: list[dict]) -> str:
-    lines = ["| learner | condition | phase | reached | median epochs | IQR | vs A1 | seconds |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    lines = ["| learner | condition | phase | reached | median epochs | IQR | vs A1 | median of reached | seconds |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for run in runs:
         cond = run["condition"] + (f" B={run['config']['b_epochs']}" if run["condition"] == "fixedepoch" else "")
         for row in report.summary(run):
-            iqr = f"{fmt(row['q1'])}-{fmt(row['q3'])}" if row["q1"] is not None else "-"
+            def epochs(v, row=row):
+                return f">{row['cap']}" if v is None else f"{v:.0f}"
+
             lines.append(f"| {run['learner']} | {cond} | {row['phase']} | {row['reached']}/{row['trials']} | "
-                         f"{fmt(row['median'])} | {iqr} | {fmt(row['vs_A1'], 2)} | {run['seconds']:.0f} |")
+                         f"{epochs(row['median'])} | {epochs(row['q1'])}-{epochs(row['q3'])} | "
+                         f"{fmt(row['vs_A1'], 2)} | {fmt(row['median_reached'])} | {run['seconds']:.0f} |")
     return "\n".join(lines)
 
 

@@ -204,6 +204,23 @@ def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
     assert line.startswith("error:") and fragment in line
 
 
+def test_summary_counts_unreached_trials_as_later_than_the_cap():
+    from capa.rl.report import censored_percentile, summary
+
+    run = {"condition": "simple", "config": {"max_epochs": 500},
+           "success": {"A1": [100, 200, 300, 400], "B": [50, None, None, None], "A2": [100, 150, 300, None]}}
+    rows = {r["phase"]: r for r in summary(run)}
+    # A1: numpy's linear quartiles of 100..400.
+    assert (rows["A1"]["median"], rows["A1"]["q1"], rows["A1"]["q3"]) == (250.0, 175.0, 325.0)
+    # B: one of four reached; its median is later than the cap, whatever the one that reached did.
+    assert rows["B"]["median"] is None and rows["B"]["q1"] is None and rows["B"]["median_reached"] == 50
+    assert rows["B"]["vs_A1"] is None and rows["B"]["cap"] == 500 and rows["B"]["success_rate"] == 0.25
+    # A2: sorted 100, 150, 300, inf -> median 225 (between two reached), q3 falls next to inf.
+    assert rows["A2"]["median"] == 225.0 and rows["A2"]["q1"] == 137.5 and rows["A2"]["q3"] is None
+    assert rows["A2"]["vs_A1"] == 225.0 / 250.0
+    assert censored_percentile(np.array([1.0, np.inf, np.inf]), 0) == 1.0
+
+
 def test_report_of_a_missing_run(cli):
     result = cli("abatest", "report", "9")
     assert result.exit_code == 2 and "no ABA run 9" in result.stderr

@@ -52,6 +52,11 @@ def _print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
         _print_run(run, out_dir)
 
 
+def _epochs(value: float | None, cap: int) -> str:
+    """A median or quartile of epochs-to-success; None means later than the phase's cap."""
+    return f">{cap}" if value is None else fmt(value, 1)
+
+
 def _print_run(run: dict, out_dir: Path | None) -> None:
     rows = report.summary(run)
     files = _files(run, out_dir)
@@ -59,8 +64,8 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         f"run {run['id']}: {run['learner']}, {run['condition']}, {run['trials']} trials, "
         f"{run['seconds']:.1f} s, {run['steps']:,} steps",
         ["phase", "reached", "median epochs to success", "IQR", "vs A1"],
-        [[r["phase"], f"{r['reached']}/{r['trials']}", fmt(r["median"], 1),
-          f"{fmt(r['q1'], 1)}-{fmt(r['q3'], 1)}" if r["q1"] is not None else "-", fmt(r["vs_A1"], 2)] for r in rows],
+        [[r["phase"], f"{r['reached']}/{r['trials']}", _epochs(r["median"], r["cap"]),
+          f"{_epochs(r['q1'], r['cap'])}-{_epochs(r['q3'], r['cap'])}", fmt(r["vs_A1"], 2)] for r in rows],
         justify_right={"median epochs to success", "vs A1"},
     ))
     for f in files:

@@ -12,22 +12,57 @@ COLOURS = {"A1": "tab:blue", "B": "tab:red", "A2": "tab:green"}
 ROLLING = 5  # epochs: the seed's rolling-mean window
 
 
+def phase_cap(run: dict, phase: str) -> int:
+    """The most epochs a trial could spend in `phase`."""
+    config = run["config"]
+    if run["condition"] == "fixedepoch":
+        return config["b_epochs"] if phase == "B" else config["a_epochs"]
+    return config["max_epochs"]
+
+
+def censored_percentile(values: np.ndarray, q: float) -> float | None:
+    """numpy's linear percentile where inf stands for "later than the cap": None when the
+    percentile falls on or next to such a value."""
+    if not len(values):
+        return None
+    a = np.sort(values)
+    pos = q / 100 * (len(a) - 1)
+    lo, hi = int(np.floor(pos)), int(np.ceil(pos))
+    if np.isinf(a[hi]) and (hi != lo or np.isinf(a[lo])):
+        return None
+    return float(a[lo] + (pos - lo) * (a[hi] - a[lo])) if hi != lo else float(a[lo])
+
+
 def summary(run: dict) -> list[dict]:
-    """Per phase: success rate, median and IQR of epochs-to-success, ratios to A1."""
+    """Per phase: success rate, median and IQR of epochs-to-success, ratios to A1.
+
+    A trial that never met the rule in a phase took more than the phase's epochs: it counts
+    as infinitely late (right-censored), not as missing. Leaving it out would flatter a
+    learner whose slow trials never arrive (5 of 30 reaching quickly would look fast). So the
+    median is over all trials and is None ("more than the cap") once fewer than half reached;
+    the same for the quartiles. `median_reached` is the median over the trials that did.
+    """
     rows = []
     medians = {}
     for phase in PHASES:
-        reached = np.array([n for n in run["success"][phase] if n is not None], dtype=float)
-        median = float(np.median(reached)) if len(reached) else None
-        medians[phase] = median
+        values = run["success"][phase]
+        reached = np.array([n for n in values if n is not None], dtype=float)
+        censored = np.array([np.inf if n is None else n for n in values], dtype=float)
+
+        def pct(q: float) -> float | None:
+            return censored_percentile(censored, q)
+
+        medians[phase] = pct(50)
         rows.append({
             "phase": phase,
-            "trials": len(run["success"][phase]),
+            "trials": len(values),
             "reached": int(len(reached)),
-            "success_rate": len(reached) / max(1, len(run["success"][phase])),
-            "median": median,
-            "q1": float(np.percentile(reached, 25)) if len(reached) else None,
-            "q3": float(np.percentile(reached, 75)) if len(reached) else None,
+            "success_rate": len(reached) / max(1, len(values)),
+            "cap": phase_cap(run, phase),
+            "median": medians[phase],
+            "q1": pct(25),
+            "q3": pct(75),
+            "median_reached": float(np.median(reached)) if len(reached) else None,
         })
     for row in rows:
         a1, mine = medians["A1"], medians[row["phase"]]
