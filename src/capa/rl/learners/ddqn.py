@@ -6,13 +6,14 @@ of a transition is r + gamma Q_target(s', argmax_a Q_online(s', a)), not bootstr
 failure (bootstrapped past the 200-step truncation); the online network is updated every
 `train_every` steps from a uniform replay batch.
 
-How the open settings were chosen (8 seeded trials of A1, 500 epochs, `--set` variants; the
-figures are in docs/reproduction.md): an update every step (Huber loss, hard target copy
-every 500 steps) got no trial to the success rule; every 4 steps, as in Mnih et al. (2015),
-got 2 of 8; with a squared TD error instead of Huber 7 of 8. The Huber loss caps each
-sample's gradient at 1 while cart-pole's values grow towards 1 / (1 - gamma) = 100, so the
-values are learned slowly. A soft target (tau 0.005 every step) and a 100 000 replay did not
-do better. Nothing here was tuned on B or A2.
+How the open settings were chosen (A1 only, 8 seeded trials, 500 epochs; the table is in
+docs/reproduction.md): an update every step (Huber loss, hard target copy every 500 steps)
+brought no trial to the success rule; an update every 4 steps, as in Mnih et al. (2015), none
+within 500 epochs either; with a squared TD error instead of the Huber loss 6 of 8. The Huber
+loss caps each sample's gradient at 1 while cart-pole's values grow towards 1 / (1 - gamma)
+= 100, so the values are learned slowly. A soft target (tau 0.005 every step) got 2 of 8; a
+100 000 replay 7 of 8, within noise of 20 000, which was kept (the replay's size decides how
+long A1's transitions outweigh B's: see the sensitivity runs in docs/reproduction.md).
 """
 
 from __future__ import annotations
