@@ -31,17 +31,27 @@ def fmt(value, digits=0) -> str:
 
 
 def markdown(runs: list[dict]) -> str:
-    lines = ["| learner | condition | phase | reached | median epochs | IQR | vs A1 | median of reached | seconds |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    """One row per run: each phase's trials that met the rule and the median [IQR] of their
+    epochs-to-success (">cap" when fewer than half did), then B/A1 and A2/A1."""
+    lines = ["| learner | condition | A1 | B | A2 | B/A1 | A2/A1 | run s |",
+             "| --- | --- | --- | --- | --- | ---: | ---: | ---: |"]
+    order = {name: i for i, name in enumerate(("q", "pg", "ddqn", "ac", "ppo", "ona"))}
+    runs = sorted(runs, key=lambda r: (order.get(r["learner"], 9), aba.CONDITIONS.index(r["condition"]),
+                                       r["config"]["b_epochs"]))
     for run in runs:
         cond = run["condition"] + (f" B={run['config']['b_epochs']}" if run["condition"] == "fixedepoch" else "")
-        for row in report.summary(run):
-            def epochs(v, row=row):
+        rows = {row["phase"]: row for row in report.summary(run)}
+
+        def cell(row) -> str:
+            def epochs(v):
                 return f">{row['cap']}" if v is None else f"{v:.0f}"
 
-            lines.append(f"| {run['learner']} | {cond} | {row['phase']} | {row['reached']}/{row['trials']} | "
-                         f"{epochs(row['median'])} | {epochs(row['q1'])}-{epochs(row['q3'])} | "
-                         f"{fmt(row['vs_A1'], 2)} | {fmt(row['median_reached'])} | {run['seconds']:.0f} |")
+            if row["median"] is None:
+                return f"{row['reached']}/{row['trials']}, >{row['cap']}"
+            return f"{row['reached']}/{row['trials']}, {epochs(row['median'])} [{epochs(row['q1'])}-{epochs(row['q3'])}]"
+
+        lines.append(f"| {run['learner']} | {cond} | {cell(rows['A1'])} | {cell(rows['B'])} | {cell(rows['A2'])} | "
+                     f"{fmt(rows['B']['vs_A1'], 2)} | {fmt(rows['A2']['vs_A1'], 2)} | {run['seconds']:.0f} |")
     return "\n".join(lines)
 
 
