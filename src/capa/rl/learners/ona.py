@@ -4,10 +4,17 @@ One NAR process per trial (they are independent reasoners). Each step the trial'
 the discretised state as an event, then the goal `good! :|:`; an operation it executes
 (`^left` / `^right`) is the action, none is the zero-force action. After the environment's
 step it gets the feedback, as ONA's own cart-pole test gives it: `good. :|:` when the pole is
-balanced (in the seed's two centre angle buckets) and `good. :|: %0%` when not. The state uses
-the seed's 4 buckets per variable (atoms x0..x3, v0..v3, t0..t3, w0..w3) joined in binary
-products ((x * v) * (t * w)). Both are settings (`state`, `feedback`); `feedback=alive`
-(good while the pole is up) is the naive encoding, which learns nothing in 150 epochs.
+balanced (in the seed's two centre angle buckets, |theta| <= 0.02 rad) and `good. :|: %0%`
+when not. The state is the seed's 4 buckets of the pole's angle and angular velocity, one
+product term `<(t2 * w3) --> state>`; `--set state=xvtw` adds the cart's (products nest:
+((x * v) * (t * w))).
+
+Why this encoding (one seeded trial each, A1, 150 epochs; docs/reproduction.md): with all four
+variables (256 state terms; ONA keeps 120 implications per operation and goal) the mean stays
+at 14 steps; with theta and omega (16 terms, among which a table policy exists that holds all
+200 steps) epochs of 200 steps appear from epoch 40 and the last 50 epochs average about 100;
+the naive feedback - good while the pole is up (`feedback=alive`), which rewards either action
+alike until the last step - learns to fail in 9 steps.
 
 Protocol: one Narsese line per input; `0` runs no extra cycles and ends with the exact line
 `done with 0 additional inference steps.`; an executed operation prints `^name executed with
@@ -39,7 +46,7 @@ class ONAConfig:
     binary: str = ""  # path to the NAR binary; --ona-bin or CAPA_ONA_BIN
     babbling: float = 0.2  # *motorbabbling: chance of a random operation while a goal is processed
     cycles: int = 0  # extra inference cycles after each step's input
-    state: str = "xvtw"  # which of the seed's bucketed variables make up the state event, in order
+    state: str = "tw"  # which of the seed's bucketed variables make up the state event, in order
     # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
     # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
     feedback: str = "balance"
