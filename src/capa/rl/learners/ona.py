@@ -9,15 +9,17 @@ when not. The state is the seed's 4 buckets of the pole's angle and angular velo
 product term `<(t2 * w3) --> state>`; `--set state=xvtw` adds the cart's (products nest:
 ((x * v) * (t * w))).
 
-Why this encoding (one seeded trial each, A1, 150 epochs; docs/reproduction.md): with all four
-variables (256 state terms; ONA keeps 120 implications per operation and goal) the mean stays
-at 14 steps; with theta and omega (16 terms, among which a table policy exists that holds all
-200 steps) epochs of 200 steps appear from epoch 40 and the last 50 epochs average about 100;
-the naive feedback - good while the pole is up (`feedback=alive`), which rewards either action
-alike until the last step - learns to fail in 9 steps.
+Why this encoding (seeded single trials of A1; the table is in docs/reproduction.md): with all
+four variables (256 state terms; an ONA concept keeps 120 implications per operation) the mean
+stays at 15 steps in 150 epochs; the naive feedback - good while the pole is up
+(`feedback=alive`), which rewards either action alike until the last step - learns to fail in
+9 steps. With angle and angular velocity (16 terms, over which a lookup table holds the pole
+for all 200 steps) and the balance feedback ONA learns: with 5 cycles a step and babbling 0.05
+from about 20 to 90-100 steps per epoch within 50 epochs and 120-150 by epoch 150-300, on
+each of three seeds - but not to the 195-step rule.
 
-Protocol: one Narsese line per input; `0` runs no extra cycles and ends with the exact line
-`done with 0 additional inference steps.`; an executed operation prints `^name executed with
+Protocol: one Narsese line per input; an integer N runs N more cycles and ends with the exact
+line `done with N additional inference steps.`; an executed operation prints `^name executed with
 args`; `*setopname k ^name` only right after start or `*reset`; motor babbling happens only
 while a goal is being processed; EOF or `Test failed.` means the process died.
 """
@@ -44,8 +46,10 @@ FEEDBACK = ("balance", "alive")
 @dataclass(frozen=True)
 class ONAConfig:
     binary: str = ""  # path to the NAR binary; --ona-bin or CAPA_ONA_BIN
-    babbling: float = 0.2  # *motorbabbling: chance of a random operation while a goal is processed
-    cycles: int = 0  # extra inference cycles after each step's input
+    # *motorbabbling: chance of a random operation while a goal is processed (ONA's own default
+    # is 0.2; 0.05 learned A1 further in the same epochs, docs/reproduction.md)
+    babbling: float = 0.05
+    cycles: int = 5  # extra inference cycles after each step's input (ONA's Pong test runs 5)
     state: str = "tw"  # which of the seed's bucketed variables make up the state event, in order
     # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
     # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
