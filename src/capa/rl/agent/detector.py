@@ -1,0 +1,78 @@
+"""Novelty from prediction error, with a threshold calibrated on the agent's own experience.
+
+Each step gives a scalar surprise: the squared prediction error of each state variable divided
+by that variable's error variance in the known context, summed (a chi-square-like score with
+one degree of freedom per variable when the model is right). The detector keeps a moving mean
+of the surprise over `window` steps. During calibration it records the largest moving mean it
+sees; afterwards the threshold is that maximum times `margin`. Noise the agent has lived with
+raises no alarm because it is inside the calibration; a change in the dynamics that moves the
+prediction error beyond anything seen does, as soon as the window fills with it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    window: int = 10  # steps in the moving mean of the surprise
+    calibration: int = 2_000  # steps of known operation the threshold is fitted on
+    margin: float = 3.0  # threshold = margin x the largest moving mean seen in calibration
+    floor: float = 1e-12  # least error variance per variable (a noise-free simulator has ~0)
+
+
+class ErrorDetector:
+    def __init__(self, config: DetectorConfig, trials: int, obs_dim: int) -> None:
+        self.config = config
+        self.trials = trials
+        self.history = np.zeros((trials, config.window))
+        self.filled = np.zeros(trials, dtype=np.int64)
+        self.sq_sum = np.zeros((trials, obs_dim))  # calibration: error variance per variable
+        self.variance = np.ones((trials, obs_dim))
+        self.seen = np.zeros(trials, dtype=np.int64)
+        self.calib_errors: list[list[np.ndarray]] = [[] for _ in range(trials)]
+        self.threshold = np.full(trials, np.inf)
+
+    @property
+    def calibrated(self) -> np.ndarray:
+        return np.isfinite(self.threshold)
+
+    def reset_calibration(self, which: np.ndarray) -> None:
+        """Start calibrating again (a new context's own errors) for the trials in `which`."""
+        for t in np.flatnonzero(which):
+            self.calib_errors[t] = []
+        self.sq_sum[which] = 0.0
+        self.seen[which] = 0
+        self.threshold[which] = np.inf
+        self.filled[which] = 0
+
+    def update(self, errors: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Feed one step's prediction errors (T, d); True where novelty is signalled."""
+        c = self.config
+        active = np.ones(self.trials, dtype=bool) if active is None else active
+        calibrating = active & ~self.calibrated
+        for t in np.flatnonzero(calibrating):
+            self.calib_errors[t].append(errors[t].copy())
+            self.seen[t] += 1
+            if self.seen[t] >= c.calibration:
+                self._fit(t)
+        surprise = (errors**2 / self.variance).sum(axis=1)
+        slot = self.filled % c.window
+        self.history[np.arange(self.trials)[active], slot[active]] = surprise[active]
+        self.filled[active] += 1
+        full = self.filled >= c.window
+        means = self.history.mean(axis=1)
+        return active & self.calibrated & full & (means > self.threshold) & ~calibrating
+
+    def _fit(self, t: int) -> None:
+        c = self.config
+        e = np.stack(self.calib_errors[t])
+        self.variance[t] = np.maximum(e.var(axis=0) + e.mean(axis=0) ** 2, c.floor)
+        s = (e**2 / self.variance[t]).sum(axis=1)
+        moving = np.convolve(s, np.ones(c.window) / c.window, mode="valid")
+        self.threshold[t] = c.margin * float(moving.max())
+        self.calib_errors[t] = []
+        self.filled[t] = 0

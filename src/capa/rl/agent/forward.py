@@ -1,0 +1,58 @@
+"""A forward model s' = f(s, a) for T trials, learned from each trial's own transitions.
+
+Per trial and action, the change of state is regressed on quadratic features of the state,
+phi(s) = [1, s_i, s_i s_j (i <= j)], by ridge regression from running sufficient statistics
+(X^T X and X^T Y), so a refit costs one batched solve and no transition is stored. Quadratic
+features know nothing about cart-poles; near the operating region they are enough to predict
+the next state far better than the noise, which is what novelty detection needs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def features(obs: np.ndarray) -> np.ndarray:
+    """(N, d) -> (N, 1 + d + d(d+1)/2)."""
+    n, d = obs.shape
+    i, j = np.triu_indices(d)
+    return np.concatenate([np.ones((n, 1)), obs, obs[:, i] * obs[:, j]], axis=1)
+
+
+class ForwardModel:
+    def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6) -> None:
+        self.trials, self.obs_dim, self.n_actions, self.ridge = trials, obs_dim, n_actions, ridge
+        f = 1 + obs_dim + obs_dim * (obs_dim + 1) // 2
+        self.xtx = np.zeros((trials, n_actions, f, f))
+        self.xty = np.zeros((trials, n_actions, f, obs_dim))
+        self.count = np.zeros((trials, n_actions), dtype=np.int64)
+        self.weights = np.zeros((trials, n_actions, f, obs_dim))
+
+    def add(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """Accumulate one transition per trial (where `mask`)."""
+        rows = np.arange(self.trials) if mask is None else np.flatnonzero(mask)
+        if not len(rows):
+            return
+        phi = features(obs[rows].astype(np.float64))
+        delta = (next_obs[rows] - obs[rows]).astype(np.float64)
+        a = actions[rows]
+        self.xtx[rows, a] += phi[:, :, None] * phi[:, None, :]
+        self.xty[rows, a] += phi[:, :, None] * delta[:, None, :]
+        self.count[rows, a] += 1
+
+    def refit(self, mask: np.ndarray | None = None) -> None:
+        rows = np.arange(self.trials) if mask is None else np.flatnonzero(mask)
+        if not len(rows):
+            return
+        eye = np.eye(self.xtx.shape[-1]) * self.ridge
+        self.weights[rows] = np.linalg.solve(self.xtx[rows] + eye, self.xty[rows])
+
+    def predict(self, obs: np.ndarray, actions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+        """Next states for each trial's (obs, action); `weights` (T, A, F, d) to ask another
+        model, e.g. a stored context's."""
+        w = self.weights if weights is None else weights
+        phi = features(obs.astype(np.float64))
+        return obs + np.einsum("tf,tfd->td", phi, w[np.arange(len(obs)), actions])
+
+    def copy_weights(self) -> np.ndarray:
+        return self.weights.copy()

@@ -1,0 +1,82 @@
+"""The novelty-aware learner's parts: the forward model and the calibrated detector."""
+
+import numpy as np
+import pytest
+
+from capa.rl.agent.detector import DetectorConfig, ErrorDetector
+from capa.rl.agent.forward import ForwardModel, features
+from capa.rl.envs import CartPoleABAVector
+
+
+def test_features_are_constant_linear_and_pairwise_products():
+    phi = features(np.array([[2.0, 3.0]]))
+    assert phi.tolist() == [[1.0, 2.0, 3.0, 4.0, 6.0, 9.0]]
+
+
+def test_forward_model_recovers_a_known_system_per_action_and_trial():
+    rng = np.random.default_rng(0)
+    model = ForwardModel(trials=2, obs_dim=2, n_actions=2)
+    shift = np.array([[[0.1, 0.0], [-0.1, 0.0]], [[0.0, 0.5], [0.0, -0.5]]])  # trial x action
+    for _ in range(200):
+        obs = rng.normal(size=(2, 2))
+        actions = rng.integers(2, size=2)
+        nxt = obs + 0.5 * obs**2 + shift[np.arange(2), actions]
+        model.add(obs, actions, nxt)
+    model.refit()
+    obs = np.array([[0.3, -0.2], [1.0, 0.5]])
+    for a in (0, 1):
+        actions = np.array([a, a])
+        np.testing.assert_allclose(model.predict(obs, actions), obs + 0.5 * obs**2 + shift[:, a], atol=1e-6)
+
+
+def transitions(env, steps, rng, obs):
+    out = []
+    for _ in range(steps):
+        actions = rng.integers(2, size=env.num_envs)
+        nxt, _, term, trunc, info = env.step(actions)
+        done = term | trunc
+        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
+        out.append((obs, actions, final))
+        obs = nxt
+    return out, obs
+
+
+def cartpole_errors(noise, inverted_after, steps=3000, seed=0):
+    """Train a model on random cart-pole transitions, then feed the detector its errors; the
+    forces invert after `inverted_after` further steps."""
+    rng = np.random.default_rng(seed)
+    env = CartPoleABAVector(4, obs_noise=noise)
+    obs, _ = env.reset(seed=seed)
+    model = ForwardModel(4, 4, 2)
+    data, obs = transitions(env, steps, rng, obs)
+    for o, a, n in data:
+        model.add(o, a, n)
+    model.refit()
+    detector = ErrorDetector(DetectorConfig(window=10, calibration=1500), 4, 4)
+    alarms = []
+    for k in range(1500 + 2 * inverted_after):
+        if k == 1500 + inverted_after:
+            env.set_inverted(True)
+        step, obs = transitions(env, 1, rng, obs)
+        (o, a, n), = step
+        alarms.append(detector.update(n - model.predict(o, a)))
+    return np.array(alarms), detector
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.01])
+def test_detector_stays_quiet_in_the_known_dynamics_and_fires_soon_after_an_inversion(noise):
+    alarms, detector = cartpole_errors(noise, inverted_after=300)
+    assert detector.calibrated.all()
+    before, after = alarms[1500:1800], alarms[1800:]
+    assert not before.any()  # no false alarm, noise or not
+    first = [int(np.flatnonzero(after[:, t])[0]) for t in range(4)]
+    assert max(first) <= 10  # within one window of the switch
+
+
+def test_detector_recalibrates_when_asked():
+    det = ErrorDetector(DetectorConfig(window=2, calibration=4), 1, 1)
+    for e in (1.0, -1.0, 1.0, -1.0):
+        assert not det.update(np.array([[e]])).any()
+    assert det.calibrated.all() and det.threshold[0] == pytest.approx(3.0)  # margin 3 x moving mean 1
+    det.reset_calibration(np.array([True]))
+    assert not det.calibrated.any()
