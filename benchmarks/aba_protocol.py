@@ -48,7 +48,7 @@ def markdown(runs: list[dict]) -> str:
 
             if row["median"] is None:
                 return f"{row['reached']}/{row['trials']}, >{row['cap']}"
-            return f"{row['reached']}/{row['trials']}, {epochs(row['median'])} [{epochs(row['q1'])}-{epochs(row['q3'])}]"
+            return f"{row['reached']}/{row['trials']}, {epochs(row['median'])} [{epochs(row['q1'])} to {epochs(row['q3'])}]"
 
         lines.append(f"| {run['learner']} | {cond} | {cell(rows['A1'])} | {cell(rows['B'])} | {cell(rows['A2'])} | "
                      f"{fmt(rows['B']['vs_A1'], 2)} | {fmt(rows['A2']['vs_A1'], 2)} | {run['seconds']:.0f} |")

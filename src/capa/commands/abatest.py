@@ -57,6 +57,12 @@ def _epochs(value: float | None, cap: int) -> str:
     return f">{cap}" if value is None else fmt(value, 1)
 
 
+def _iqr(row: dict) -> str:
+    if row["q1"] is None:
+        return f">{row['cap']}"
+    return f"{_epochs(row['q1'], row['cap'])} to {_epochs(row['q3'], row['cap'])}"
+
+
 def _print_run(run: dict, out_dir: Path | None) -> None:
     rows = report.summary(run)
     files = _files(run, out_dir)
@@ -65,7 +71,7 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         f"{run['seconds']:.1f} s, {run['steps']:,} steps",
         ["phase", "reached", "median epochs to success", "IQR", "vs A1"],
         [[r["phase"], f"{r['reached']}/{r['trials']}", _epochs(r["median"], r["cap"]),
-          f"{_epochs(r['q1'], r['cap'])}-{_epochs(r['q3'], r['cap'])}", fmt(r["vs_A1"], 2)] for r in rows],
+          _iqr(r), fmt(r["vs_A1"], 2)] for r in rows],
         justify_right={"median epochs to success", "vs A1"},
     ))
     for f in files:
