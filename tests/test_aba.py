@@ -187,7 +187,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
 
 
 @pytest.mark.parametrize("args, fragment", [
-    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, ddqn, dqn, ona, pg, ppo, q"),
+    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, capa, ddqn, dqn, ona, pg, ppo, q"),
     (["--condition", "hard"], "unknown condition"),
     (["--trials", "0"], "at least 1"),
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),

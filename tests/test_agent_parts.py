@@ -80,3 +80,81 @@ def test_detector_recalibrates_when_asked():
     assert det.calibrated.all() and det.threshold[0] == pytest.approx(3.0)  # margin 3 x moving mean 1
     det.reset_calibration(np.array([True]))
     assert not det.calibrated.any()
+
+
+def _context_from(env_kwargs, steps=3000, seed=0):
+    """A context whose model was learned on random cart-pole transitions."""
+    from capa.rl.agent.contexts import Context
+
+    rng = np.random.default_rng(seed)
+    env = CartPoleABAVector(1, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    model = ForwardModel(1, 4, 2)
+    data, _ = transitions(env, steps, rng, obs)
+    for o, a, n in data:
+        model.add(o, a, n)
+    model.refit()
+    errors = np.concatenate([n - model.predict(o, a) for o, a, n in data])
+    return Context(weights=model.weights[0], xtx=model.xtx[0], xty=model.xty[0], variance=errors.var(axis=0) + 1e-12,
+                   threshold=1.0)
+
+
+def _probe(env_kwargs, inverted, steps=20, seed=5):
+    rng = np.random.default_rng(seed)
+    env = CartPoleABAVector(1, **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    env.set_inverted(inverted)
+    data, _ = transitions(env, steps, rng, obs)
+    return (np.concatenate(x) for x in zip(*data))
+
+
+def test_explain_reloads_the_same_dynamics_and_remaps_relabelled_actions():
+    from capa.rl.agent.contexts import all_permutations, explain
+
+    perms = all_permutations(2)
+    assert perms.tolist() == [[0, 1], [1, 0]]
+    a1 = _context_from({})
+    k, j, table = explain([a1], *_probe({}, inverted=False), perms)
+    assert (k, j) == (0, 0) and table[0, 0] < table[0, 1] / 100  # A2 is A1: reload as it was
+    k, j, table = explain([a1], *_probe({}, inverted=True), perms)
+    assert (k, j) == (0, 1) and table[0, 1] < table[0, 0] / 100  # B is A1 with the actions swapped
+
+
+def test_explain_picks_the_context_that_matches_among_several_and_no_permutation_fixes_gravity():
+    from dataclasses import replace
+
+    from capa.rl.agent.contexts import all_permutations, explain
+    from capa.rl.envs.physics import PRESETS
+
+    heavy = {"physics": replace(PRESETS["seed"], gravity=30.0)}
+    contexts = [_context_from({}), _context_from(heavy)]
+    k, j, _ = explain(contexts, *_probe(heavy, inverted=False), all_permutations(2))
+    assert (k, j) == (1, 0)
+    # Against the normal-gravity context alone, no relabelling of the actions explains it.
+    _, _, table = explain(contexts[:1], *_probe(heavy, inverted=False), all_permutations(2))
+    assert table.min() > 100 * explain(contexts[1:], *_probe(heavy, inverted=False), all_permutations(2))[2].min()
+
+
+def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone():
+    from capa.rl.learners import make_config, make_learner
+
+    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    env = CartPoleABAVector(2)
+    obs, _ = env.reset(seed=[3, 4])
+    for step in range(4200):
+        if step in (1800, 3000):
+            env.set_inverted(step == 1800)
+        actions = learner.act(obs)
+        nxt, r, term, trunc, info = env.step(actions)
+        done = term | trunc
+        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
+        learner.observe(obs, actions, r, final, term, trunc)
+        learner.end_epoch(done)
+        obs = nxt
+    decisions = [(e["trial"], e["event"], e["step"]) for e in learner.events if e["event"] != "alarm"]
+    for trial in (0, 1):
+        mine = [(kind, step) for t, kind, step in decisions if t == trial and kind != "false alarm"]
+        assert [kind for kind, _ in mine] == ["remap", "reload"], mine
+        assert 1800 < mine[0][1] <= 1800 + 40 and 3000 < mine[1][1] <= 3000 + 40  # alarm + probe
+    assert (learner.perm == [0, 1]).all()

@@ -81,7 +81,7 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
 @app.callback()
 def abatest(
     ctx: typer.Context,
-    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona.")] = "ddqn",
+    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa (novelty-aware, experimental).")] = "ddqn",
     condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch.")] = "simple",
     trials: Annotated[int, typer.Option(help="Independent trials (the seed uses 30).")] = 30,
     seed: Annotated[int, typer.Option(help="Same seed, same results.")] = 0,

@@ -49,6 +49,14 @@ class ErrorDetector:
         self.threshold[which] = np.inf
         self.filled[which] = 0
 
+    def load(self, t: int, variance: np.ndarray, threshold: float) -> None:
+        """Take a stored context's calibration for trial `t` (a reloaded context)."""
+        self.calib_errors[t] = []
+        self.variance[t] = variance
+        self.threshold[t] = threshold
+        self.seen[t] = self.config.calibration
+        self.filled[t] = 0
+
     def update(self, errors: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Feed one step's prediction errors (T, d); True where novelty is signalled."""
         c = self.config

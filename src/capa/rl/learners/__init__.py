@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from capa.errors import InputError
 from capa.rl.learners.ac import ACConfig, ACLearner
+from capa.rl.learners.adaptive import AdaptiveConfig, AdaptiveLearner
 from capa.rl.learners.base import apply_overrides
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.ona import ONAConfig, ONALearner
@@ -18,6 +19,7 @@ LEARNERS = {
     "ac": (ACConfig, ACLearner),
     "ppo": (PPOConfig, PPOLearner),
     "ona": (ONAConfig, ONALearner),
+    "capa": (AdaptiveConfig, AdaptiveLearner),  # novelty-aware: detects, reloads, remaps
 }
 ALIASES = {"dqn": "ddqn"}
 

@@ -1,0 +1,55 @@
+"""Which stored context explains a handful of new transitions, and under which relabelling of
+the actions.
+
+A context is what an agent knew about one situation: its forward model (in its own action
+labels), that model's error variance and calibrated threshold, and its policy. Given probe
+transitions (s, a, s') with the actions as the environment took them, every stored context is
+scored under every permutation pi of the actions - the context's label u = pi^-1(a) - by the
+mean surprise of its predictions. Nothing here knows what the change was: an inversion of
+the forces is one permutation among n!, and most changes are explained by none.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from itertools import permutations
+
+import numpy as np
+
+from capa.rl.agent.forward import features
+
+
+@dataclass
+class Context:
+    weights: np.ndarray  # (A, F, d) forward model, in the context's own action labels
+    xtx: np.ndarray  # its sufficient statistics, to go on learning when reloaded
+    xty: np.ndarray
+    variance: np.ndarray  # (d,) prediction-error variance in this context
+    threshold: float  # the detector's calibrated threshold in this context
+    policy: list = field(default_factory=list)  # the policy's parameters for this trial
+
+
+def all_permutations(n_actions: int) -> np.ndarray:
+    """(n!, n): row k maps a context's action label u to the environment's action pi[u]."""
+    return np.array(list(permutations(range(n_actions))), dtype=np.int64)
+
+
+def surprise(weights: np.ndarray, variance: np.ndarray, obs: np.ndarray, labels: np.ndarray,
+             next_obs: np.ndarray) -> float:
+    """Mean over the transitions of sum_i (prediction error_i)^2 / variance_i."""
+    phi = features(obs.astype(np.float64))
+    predicted = obs + np.einsum("nf,nfd->nd", phi, weights[labels])
+    return float(((next_obs - predicted) ** 2 / variance).sum(axis=1).mean())
+
+
+def explain(contexts: list[Context], obs: np.ndarray, env_actions: np.ndarray, next_obs: np.ndarray,
+            perms: np.ndarray) -> tuple[int, int, np.ndarray]:
+    """The (context, permutation) whose model predicts the probe best, and the whole
+    (contexts x permutations) table of surprises."""
+    table = np.empty((len(contexts), len(perms)))
+    for k, ctx in enumerate(contexts):
+        for j, perm in enumerate(perms):
+            inverse = np.argsort(perm)  # env action -> the context's label
+            table[k, j] = surprise(ctx.weights, ctx.variance, obs, inverse[env_actions], next_obs)
+    k, j = np.unravel_index(int(np.argmin(table)), table.shape)
+    return int(k), int(j), table

@@ -1,0 +1,146 @@
+"""`capa`: a novelty-aware learner - it predicts, notices when its predictions fail, and
+reloads or relabels what it knew before learning anew (issue 6; seed 001's closing list).
+
+Per trial it keeps a forward model of the environment (`ForwardModel`, learned from its own
+transitions) and a policy (a double DQN, `DDQNConfig`'s defaults), acting in its own action
+labels u; the environment gets pi[u], pi a permutation (the identity at first).
+- The detector (`ErrorDetector`) is calibrated on the model's own errors after `warmup` steps,
+  so noise the agent has lived with raises no alarm.
+- On an alarm the trial probes: `probe` more transitions, the policy acting as before. Then every
+  stored context - and the current one - is scored on them under every permutation of the
+  actions. If the best predicts within its own calibrated threshold, or `explain_ratio` times
+  better than the mapping that failed, the trial switches to it (A2 is A1 again: reload; B is
+  A1 with its actions relabelled: remap) and keeps learning there. If the best is what the
+  agent already had, the alarm was false and the detector recalibrates.
+- Otherwise a new context starts: the old one is stored, the model learns from nothing, the
+  detector recalibrates, the policy starts from the best-explaining context's, and exploration
+  is raised to `novelty_er`.
+Nothing here knows that the change is an inversion, or when it comes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from capa.rl.agent.contexts import Context, all_permutations, explain
+from capa.rl.agent.detector import DetectorConfig, ErrorDetector
+from capa.rl.agent.forward import ForwardModel
+from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig(DDQNConfig):
+    warmup: int = 2_000  # steps the forward model learns before the detector calibrates
+    calibration: int = 2_000  # steps of the model's errors the threshold is fitted on
+    window: int = 10  # steps in the detector's moving mean
+    margin: float = 3.0  # threshold = margin x the largest moving mean in calibration
+    probe: int = 20  # transitions gathered after an alarm before deciding
+    refit_every: int = 100  # steps between refits of the forward model
+    novelty_er: float = 0.5  # exploration rate when a new context starts
+    # A stored context explains the probe if it predicts it within its own threshold, or this
+    # many times better than the current context and mapping that raised the alarm (a probe
+    # after a change visits states the calibration never saw, where any model errs more).
+    explain_ratio: float = 0.1
+
+
+class AdaptiveLearner:
+    name = "capa"
+
+    def __init__(self, config: AdaptiveConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+        c = self.config = config
+        self.trials, self.n_actions = trials, n_actions
+        ddqn = {f.name: getattr(c, f.name) for f in fields(DDQNConfig)}
+        self.policy = DDQNLearner(DDQNConfig(**ddqn), trials, obs_dim, n_actions, seed)
+        self.model = ForwardModel(trials, obs_dim, n_actions)
+        self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
+                                      trials, obs_dim)
+        self.perms = all_permutations(n_actions)
+        self.perm = np.tile(np.arange(n_actions), (trials, 1))  # label u -> env action
+        self.library: list[list[Context]] = [[] for _ in range(trials)]
+        self.context = np.full(trials, -1)  # index into library, -1: not stored yet
+        self.in_context = np.zeros(trials, dtype=np.int64)  # steps in the current context
+        self.probing: list[list[tuple]] = [[] for _ in range(trials)]
+        self.is_probing = np.zeros(trials, dtype=bool)
+        self.events: list[dict] = []  # alarms and decisions, for the report
+        self.steps = 0
+        self._labels = np.zeros(trials, dtype=np.int64)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        self._labels = self.policy.act(obs)
+        return self.perm[np.arange(self.trials), self._labels]
+
+    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        c, labels = self.config, self._labels
+        self.steps += 1
+        self.policy.observe(obs, labels, rewards, next_obs, terminated, truncated)
+        errors = next_obs - self.model.predict(obs, labels)
+        learning = ~self.is_probing
+        self.model.add(obs, labels, next_obs, learning)
+        self.in_context[learning] += 1
+        refit = learning & (self.in_context % c.refit_every == 0)
+        self.model.refit(refit)
+        ready = learning & (self.in_context > c.warmup)
+        alarms = self.detector.update(errors, ready)
+        for t in np.flatnonzero(alarms):
+            self.is_probing[t] = True
+            self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
+        for t in np.flatnonzero(self.is_probing):
+            self.probing[t].append((obs[t].copy(), int(actions[t]), next_obs[t].copy()))
+            if len(self.probing[t]) >= c.probe:
+                self._decide(int(t))
+
+    def _snapshot(self, t: int) -> Context:
+        params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
+        return Context(weights=self.model.weights[t].copy(), xtx=self.model.xtx[t].copy(),
+                       xty=self.model.xty[t].copy(), variance=self.detector.variance[t].copy(),
+                       threshold=float(self.detector.threshold[t]),
+                       policy=[p.detach()[t].clone() for p in params])
+
+    def _load(self, t: int, ctx: Context) -> None:
+        self.model.weights[t], self.model.xtx[t], self.model.xty[t] = ctx.weights, ctx.xtx, ctx.xty
+        params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
+        with torch.no_grad():
+            for p, saved in zip(params, ctx.policy):
+                p[t].copy_(saved)
+
+    def _decide(self, t: int) -> None:
+        obs, env_actions, next_obs = (np.array(x) for x in zip(*self.probing[t]))
+        self.probing[t], self.is_probing[t] = [], False
+        current = self._snapshot(t)
+        if self.context[t] < 0:
+            self.library[t].append(current)
+            self.context[t] = len(self.library[t]) - 1
+        else:
+            self.library[t][self.context[t]] = current
+        k, j, table = explain(self.library[t], obs, env_actions, next_obs, self.perms)
+        best = self.library[t][k]
+        mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
+        failing = table[self.context[t], mapping]
+        if (k, j) == (self.context[t], mapping):
+            # Nothing explains the probe better than what the agent already had: a false alarm.
+            # The threshold was too tight for where the agent now goes; fit it again from here.
+            kind = "false alarm"
+            self.detector.reset_calibration(np.arange(self.trials) == t)
+        elif table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing:
+            kind = "reload" if (self.perms[j] == np.arange(self.n_actions)).all() else "remap"
+            self._load(t, best)
+            self.detector.load(t, best.variance, best.threshold)
+            self.context[t], self.perm[t] = k, self.perms[j]
+        else:
+            kind = "new"
+            self._load(t, best)  # the policy starts from the most similar context's
+            self.model.xtx[t] = 0.0
+            self.model.xty[t] = 0.0
+            self.model.weights[t] = 0.0
+            self.detector.reset_calibration(np.arange(self.trials) == t)
+            self.context[t], self.perm[t] = -1, self.perms[j]
+            self.in_context[t] = 0
+            self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
+        self.events.append({"trial": t, "step": self.steps, "event": kind, "context": int(k),
+                            "perm": self.perms[j].tolist(), "surprise": float(table[k, j])})
+
+    def end_epoch(self, done: np.ndarray) -> None:
+        self.policy.end_epoch(done)
