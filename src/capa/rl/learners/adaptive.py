@@ -11,7 +11,7 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   actions. If the best predicts within its own calibrated threshold, or `explain_ratio` times
   better than the mapping that failed, the trial switches to it (A2 is A1 again: reload; B is
   A1 with its actions relabelled: remap) and keeps learning there. If the best is what the
-  agent already had, the alarm was false and the detector recalibrates.
+  agent already had, the alarm was false and the threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
   is raised to `novelty_er`.
@@ -121,9 +121,10 @@ class AdaptiveLearner:
         failing = table[self.context[t], mapping]
         if (k, j) == (self.context[t], mapping):
             # Nothing explains the probe better than what the agent already had: a false alarm.
-            # The threshold was too tight for where the agent now goes; fit it again from here.
+            # The threshold was too tight for where the agent now goes: widen it to the probe's
+            # surprise (not a recalibration, which a change arriving meanwhile would poison).
             kind = "false alarm"
-            self.detector.reset_calibration(np.arange(self.trials) == t)
+            self.detector.threshold[t] = max(self.detector.threshold[t], self.config.margin * table[k, j])
         elif table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing:
             kind = "reload" if (self.perms[j] == np.arange(self.n_actions)).all() else "remap"
             self._load(t, best)
