@@ -24,6 +24,7 @@ from torch import nn
 
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.learners import make_config, make_learner
+from capa.rl.learners.base import step
 
 
 def batched_ddqn(trials: int, steps: int, train_every: int) -> float:
@@ -35,13 +36,8 @@ def batched_ddqn(trials: int, steps: int, train_every: int) -> float:
     for i in range(steps + 200):
         if i == 200:
             t0 = time.perf_counter()  # after warm-up and the first updates
-        actions = learner.act(obs)
-        nxt, r, term, trunc, info = env.step(actions)
-        done = term | trunc
-        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
-        learner.observe(obs, actions, r, final, term, trunc)
+        obs, _, _, _, done = step(learner, env, obs)
         learner.end_epoch(done)
-        obs = nxt
     return trials * steps / (time.perf_counter() - t0)
 
 

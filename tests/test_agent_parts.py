@@ -41,17 +41,23 @@ def transitions(env, steps, rng, obs):
     return out, obs
 
 
+def fitted_model(env, steps, rng, obs):
+    """A forward model fitted on `steps` random transitions of `env`; also the data."""
+    model = ForwardModel(env.num_envs, 4, 2)
+    data, obs = transitions(env, steps, rng, obs)
+    for o, a, n in data:
+        model.add(o, a, n)
+    model.refit()
+    return model, data, obs
+
+
 def cartpole_errors(noise, inverted_after, steps=3000, seed=0):
     """Train a model on random cart-pole transitions, then feed the detector its errors; the
     forces invert after `inverted_after` further steps."""
     rng = np.random.default_rng(seed)
     env = CartPoleABAVector(4, obs_noise=noise)
     obs, _ = env.reset(seed=seed)
-    model = ForwardModel(4, 4, 2)
-    data, obs = transitions(env, steps, rng, obs)
-    for o, a, n in data:
-        model.add(o, a, n)
-    model.refit()
+    model, _, obs = fitted_model(env, steps, rng, obs)
     detector = ErrorDetector(DetectorConfig(window=10, calibration=1500), 4, 4)
     alarms = []
     for k in range(1500 + 2 * inverted_after):
@@ -89,11 +95,7 @@ def _context_from(env_kwargs, steps=3000, seed=0):
     rng = np.random.default_rng(seed)
     env = CartPoleABAVector(1, **env_kwargs)
     obs, _ = env.reset(seed=seed)
-    model = ForwardModel(1, 4, 2)
-    data, _ = transitions(env, steps, rng, obs)
-    for o, a, n in data:
-        model.add(o, a, n)
-    model.refit()
+    model, data, _ = fitted_model(env, steps, rng, obs)
     errors = np.concatenate([n - model.predict(o, a) for o, a, n in data])
     return Context(weights=model.weights[0], xtx=model.xtx[0], xty=model.xty[0], variance=errors.var(axis=0) + 1e-12,
                    threshold=1.0)
@@ -137,21 +139,17 @@ def test_explain_picks_the_context_that_matches_among_several_and_no_permutation
 
 def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone():
     from capa.rl.learners import make_config, make_learner
+    from capa.rl.learners.base import step
 
     config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
     learner = make_learner("capa", config, 2, 4, 2, seed=0)
     env = CartPoleABAVector(2)
     obs, _ = env.reset(seed=[3, 4])
-    for step in range(4200):
-        if step in (1800, 3000):
-            env.set_inverted(step == 1800)
-        actions = learner.act(obs)
-        nxt, r, term, trunc, info = env.step(actions)
-        done = term | trunc
-        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
-        learner.observe(obs, actions, r, final, term, trunc)
+    for k in range(4200):
+        if k in (1800, 3000):
+            env.set_inverted(k == 1800)
+        obs, _, _, _, done = step(learner, env, obs)
         learner.end_epoch(done)
-        obs = nxt
     decisions = [(e["trial"], e["event"], e["step"]) for e in learner.events if e["event"] != "alarm"]
     for trial in (0, 1):
         mine = [(kind, step) for t, kind, step in decisions if t == trial and kind != "false alarm"]

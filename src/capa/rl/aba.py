@@ -20,7 +20,7 @@ import torch
 from capa.errors import InputError
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.learners import canonical, make_learner
-from capa.rl.learners.base import seeds_for
+from capa.rl.learners.base import seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
 PHASES = ("A1", "B", "A2")
@@ -93,11 +93,7 @@ def run(learner_name: str, learner_config, config: ABAConfig,
     start = time.perf_counter()
     try:
         while (phase < 3).any():
-            actions = learner.act(obs)
-            next_obs, rewards, terminated, truncated, info = env.step(actions)
-            done = terminated | truncated
-            final = np.where(done[:, None], info["final_obs"], next_obs) if done.any() else next_obs
-            learner.observe(obs, actions, rewards, final, terminated, truncated)
+            next_obs, rewards, terminated, truncated, done = step(learner, env, obs)
             total_steps += config.trials
             ep_steps += 1
             ep_return += rewards

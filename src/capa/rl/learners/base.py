@@ -32,6 +32,18 @@ class Learner(Protocol):
     def end_epoch(self, done: np.ndarray) -> None: ...
 
 
+def step(learner: Learner, env, obs: np.ndarray):
+    """One lock-step of all trials: act, step the vector env, give the learner the transitions
+    (with an ended epoch's last observation, not the next epoch's first). Returns the next
+    observations, rewards, terminated, truncated and done; `end_epoch` is the caller's."""
+    actions = learner.act(obs)
+    next_obs, rewards, terminated, truncated, info = env.step(actions)
+    done = terminated | truncated
+    final = np.where(done[:, None], info["final_obs"], next_obs) if done.any() else next_obs
+    learner.observe(obs, actions, rewards, final, terminated, truncated)
+    return next_obs, rewards, terminated, truncated, done
+
+
 def apply_overrides(config, overrides: dict[str, str]):
     """`--set lr=0.01 hidden=128`: each key a field of the learner's config, values parsed by type."""
     fields = {f.name: f for f in dataclasses.fields(config)}
