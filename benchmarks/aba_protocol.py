@@ -43,12 +43,11 @@ def markdown(runs: list[dict]) -> str:
         rows = {row["phase"]: row for row in report.summary(run)}
 
         def cell(row) -> str:
-            def epochs(v):
-                return f">{row['cap']}" if v is None else f"{v:.0f}"
-
+            head = f"{row['reached']}/{row['trials']}, {report.epochs_text(row['median'], row['cap'], 0)}"
             if row["median"] is None:
-                return f"{row['reached']}/{row['trials']}, >{row['cap']}"
-            return f"{row['reached']}/{row['trials']}, {epochs(row['median'])} [{epochs(row['q1'])} to {epochs(row['q3'])}]"
+                return head
+            q1, q3 = (report.epochs_text(row[q], row["cap"], 0) for q in ("q1", "q3"))
+            return f"{head} [{q1} to {q3}]"
 
         lines.append(f"| {run['learner']} | {cond} | {cell(rows['A1'])} | {cell(rows['B'])} | {cell(rows['A2'])} | "
                      f"{fmt(rows['B']['vs_A1'], 2)} | {fmt(rows['A2']['vs_A1'], 2)} | {run['seconds']:.0f} |")
@@ -95,8 +94,8 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     for condition in args.conditions.split(","):
-        same = [r for r in runs if r["condition"] == condition and r["config"]["b_epochs"] == 250
-                or r["condition"] == condition != "fixedepoch"]
+        same = [r for r in runs if r["condition"] == condition
+                and (condition != "fixedepoch" or r["config"]["b_epochs"] == 250)]
         if same:
             print("wrote", report.plot_many(same, args.out / f"fig2-{condition}.png"))
     for learner in args.sweep.split(","):

@@ -52,15 +52,10 @@ def _print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
         _print_run(run, out_dir)
 
 
-def _epochs(value: float | None, cap: int) -> str:
-    """A median or quartile of epochs-to-success; None means later than the phase's cap."""
-    return f">{cap}" if value is None else fmt(value, 1)
-
-
 def _iqr(row: dict) -> str:
     if row["q1"] is None:
         return f">{row['cap']}"
-    return f"{_epochs(row['q1'], row['cap'])} to {_epochs(row['q3'], row['cap'])}"
+    return f"{report.epochs_text(row['q1'], row['cap'])} to {report.epochs_text(row['q3'], row['cap'])}"
 
 
 def _print_run(run: dict, out_dir: Path | None) -> None:
@@ -70,7 +65,7 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         f"run {run['id']}: {run['learner']}, {run['condition']}, {run['trials']} trials, "
         f"{run['seconds']:.1f} s, {run['steps']:,} steps",
         ["phase", "reached", "median epochs to success", "IQR", "vs A1"],
-        [[r["phase"], f"{r['reached']}/{r['trials']}", _epochs(r["median"], r["cap"]),
+        [[r["phase"], f"{r['reached']}/{r['trials']}", report.epochs_text(r["median"], r["cap"]),
           _iqr(r), fmt(r["vs_A1"], 2)] for r in rows],
         justify_right={"median epochs to success", "vs A1"},
     ))

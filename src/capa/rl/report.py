@@ -20,6 +20,11 @@ def phase_cap(run: dict, phase: str) -> int:
     return config["max_epochs"]
 
 
+def epochs_text(value: float | None, cap: int, digits: int = 1) -> str:
+    """A median or quartile of epochs-to-success; None means later than the phase's cap."""
+    return f">{cap}" if value is None else f"{value:.{digits}f}"
+
+
 def censored_percentile(values: np.ndarray, q: float) -> float | None:
     """numpy's linear percentile where inf stands for "later than the cap": None when the
     percentile falls on or next to such a value."""
@@ -49,10 +54,7 @@ def summary(run: dict) -> list[dict]:
         reached = np.array([n for n in values if n is not None], dtype=float)
         censored = np.array([np.inf if n is None else n for n in values], dtype=float)
 
-        def pct(q: float) -> float | None:
-            return censored_percentile(censored, q)
-
-        medians[phase] = pct(50)
+        medians[phase] = censored_percentile(censored, 50)
         rows.append({
             "phase": phase,
             "trials": len(values),
@@ -60,8 +62,8 @@ def summary(run: dict) -> list[dict]:
             "success_rate": len(reached) / max(1, len(values)),
             "cap": phase_cap(run, phase),
             "median": medians[phase],
-            "q1": pct(25),
-            "q3": pct(75),
+            "q1": censored_percentile(censored, 25),
+            "q3": censored_percentile(censored, 75),
             "median_reached": float(np.median(reached)) if len(reached) else None,
         })
     for row in rows:

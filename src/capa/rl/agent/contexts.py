@@ -16,7 +16,7 @@ from itertools import permutations
 
 import numpy as np
 
-from capa.rl.agent.forward import features
+from capa.rl.agent.forward import predict_rows
 
 
 @dataclass
@@ -37,8 +37,7 @@ def all_permutations(n_actions: int) -> np.ndarray:
 def surprise(weights: np.ndarray, variance: np.ndarray, obs: np.ndarray, labels: np.ndarray,
              next_obs: np.ndarray) -> float:
     """Mean over the transitions of sum_i (prediction error_i)^2 / variance_i."""
-    phi = features(obs.astype(np.float64))
-    predicted = obs + np.einsum("nf,nfd->nd", phi, weights[labels])
+    predicted = predict_rows(obs, weights[labels])
     return float(((next_obs - predicted) ** 2 / variance).sum(axis=1).mean())
 
 

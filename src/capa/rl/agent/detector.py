@@ -30,7 +30,6 @@ class ErrorDetector:
         self.trials = trials
         self.history = np.zeros((trials, config.window))
         self.filled = np.zeros(trials, dtype=np.int64)
-        self.sq_sum = np.zeros((trials, obs_dim))  # calibration: error variance per variable
         self.variance = np.ones((trials, obs_dim))
         self.seen = np.zeros(trials, dtype=np.int64)
         self.calib_errors: list[list[np.ndarray]] = [[] for _ in range(trials)]
@@ -44,7 +43,6 @@ class ErrorDetector:
         """Start calibrating again (a new context's own errors) for the trials in `which`."""
         for t in np.flatnonzero(which):
             self.calib_errors[t] = []
-        self.sq_sum[which] = 0.0
         self.seen[which] = 0
         self.threshold[which] = np.inf
         self.filled[which] = 0

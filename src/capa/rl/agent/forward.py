@@ -19,6 +19,11 @@ def features(obs: np.ndarray) -> np.ndarray:
     return np.concatenate([np.ones((n, 1)), obs, obs[:, i] * obs[:, j]], axis=1)
 
 
+def predict_rows(obs: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Next states: obs (N, d) with one weight matrix per row, weights (N, F, d)."""
+    return obs + np.einsum("nf,nfd->nd", features(obs.astype(np.float64)), weights)
+
+
 class ForwardModel:
     def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6) -> None:
         self.trials, self.obs_dim, self.n_actions, self.ridge = trials, obs_dim, n_actions, ridge
@@ -47,12 +52,6 @@ class ForwardModel:
         eye = np.eye(self.xtx.shape[-1]) * self.ridge
         self.weights[rows] = np.linalg.solve(self.xtx[rows] + eye, self.xty[rows])
 
-    def predict(self, obs: np.ndarray, actions: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-        """Next states for each trial's (obs, action); `weights` (T, A, F, d) to ask another
-        model, e.g. a stored context's."""
-        w = self.weights if weights is None else weights
-        phi = features(obs.astype(np.float64))
-        return obs + np.einsum("tf,tfd->td", phi, w[np.arange(len(obs)), actions])
-
-    def copy_weights(self) -> np.ndarray:
-        return self.weights.copy()
+    def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Next states for each trial's (obs, action)."""
+        return predict_rows(obs, self.weights[np.arange(len(obs)), actions])
