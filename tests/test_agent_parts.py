@@ -62,7 +62,7 @@ def cartpole_errors(noise, inverted_after, steps=3000, seed=0):
     alarms = []
     for k in range(1500 + 2 * inverted_after):
         if k == 1500 + inverted_after:
-            env.set_inverted(True)
+            env.set_changed(True)
         step, obs = transitions(env, 1, rng, obs)
         (o, a, n), = step
         alarms.append(detector.update(n - model.predict(o, a)))
@@ -105,7 +105,7 @@ def _probe(env_kwargs, inverted, steps=20, seed=5):
     rng = np.random.default_rng(seed)
     env = CartPoleABAVector(1, **env_kwargs)
     obs, _ = env.reset(seed=seed)
-    env.set_inverted(inverted)
+    env.set_changed(inverted)
     data, _ = transitions(env, steps, rng, obs)
     return (np.concatenate(x) for x in zip(*data))
 
@@ -147,7 +147,7 @@ def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone()
     obs, _ = env.reset(seed=[3, 4])
     for k in range(4200):
         if k in (1800, 3000):
-            env.set_inverted(k == 1800)
+            env.set_changed(k == 1800)
         obs, _, _, _, done = step(learner, env, obs)
         learner.end_epoch(done)
     decisions = [(e["trial"], e["event"], e["step"]) for e in learner.events if e["event"] != "alarm"]

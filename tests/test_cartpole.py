@@ -59,7 +59,7 @@ def test_rewards_failure_truncation_and_inversion():
             break
     assert term and r == -1.0 and total == steps - 2
     right = CartPoleABA(); right.reset(seed=3); right.step(1)
-    left = CartPoleABA(inverted=True); left.reset(seed=3); left.step(1)
+    left = CartPoleABA(changed=True); left.reset(seed=3); left.step(1)
     assert right.state[1] > 0 > left.state[1]  # the same push moves the cart the other way in B
     still = CartPoleABA(zero_action=True); still.reset(seed=3); before = still.state.copy(); still.step(2)
     assert abs(still.state[1] - before[1]) < abs(right.state[1] - before[1])
@@ -78,11 +78,11 @@ def test_vector_equals_scalar_step_for_step(kwargs):
     vec = CartPoleABAVector(n, **kwargs)
     scalars = [CartPoleABA(**kwargs) for _ in range(n)]
     inverted = np.array([False, True] * (n // 2))
-    vec.set_inverted(inverted)
+    vec.set_changed(inverted)
     obs_v, _ = vec.reset(seed=list(range(10, 10 + n)))
     obs_s = []
     for i, env in enumerate(scalars):
-        env.set_inverted(bool(inverted[i]))
+        env.set_changed(bool(inverted[i]))
         obs_s.append(env.reset(seed=10 + i)[0])
     np.testing.assert_array_equal(obs_v, np.stack(obs_s))
     rng = np.random.default_rng(5)

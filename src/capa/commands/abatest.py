@@ -10,7 +10,7 @@ import typer
 from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
 from capa.errors import InputError
 from capa.kb.aba_store import list_runs, load_run
-from capa.rl import aba, report
+from capa.rl import aba, report, sailon
 
 app = typer.Typer(
     help="The ABA cart-pole test: train in A1, forces inverted in B, restored in A2 (seed 001).",
@@ -31,8 +31,9 @@ def _overrides(pairs: list[str] | None) -> dict[str, str]:
 
 def _run_json(run: dict, out_dir: Path | None) -> dict:
     return {"run": run["id"], "learner": run["learner"], "condition": run["condition"], "trials": run["trials"],
-            "seconds": run["seconds"], "steps": run["steps"], "phases": report.summary(run),
-            "files": _files(run, out_dir)}
+            "seconds": run["seconds"], "steps": run["steps"], "change": run["config"].get("change", "invert"),
+            "noise": run["config"].get("noise", 0.0), "phases": report.summary(run),
+            "detection": sailon.detection(run), "files": _files(run, out_dir)}
 
 
 def _files(run: dict, out_dir: Path | None) -> list[str]:
@@ -61,14 +62,29 @@ def _iqr(row: dict) -> str:
 def _print_run(run: dict, out_dir: Path | None) -> None:
     rows = report.summary(run)
     files = _files(run, out_dir)
+    config = run["config"]
+    setting = "".join([f", B: {config['change']}" if config.get("change", "invert") != "invert" else "",
+                       f", noise {config['noise']:g}" if config.get("noise") else ""])
     out.print(table(
-        f"run {run['id']}: {run['learner']}, {run['condition']}, {run['trials']} trials, "
+        f"run {run['id']}: {run['learner']}, {run['condition']}{setting}, {run['trials']} trials, "
         f"{run['seconds']:.1f} s, {run['steps']:,} steps",
-        ["phase", "reached", "median epochs to success", "IQR", "vs A1"],
+        ["phase", "reached", "median epochs to success", "IQR", "beyond window", "vs A1"],
         [[r["phase"], f"{r['reached']}/{r['trials']}", report.epochs_text(r["median"], r["cap"]),
-          _iqr(r), fmt(r["vs_A1"], 2)] for r in rows],
-        justify_right={"median epochs to success", "vs A1"},
+          _iqr(r), report.epochs_text(r["beyond_window"], r["cap"] - config.get("success_window", 100)),
+          fmt(r["vs_A1"], 2)] for r in rows],
+        justify_right={"median epochs to success", "beyond window", "vs A1"},
     ))
+    detection = sailon.detection(run)
+    if detection:
+        out.print(table(
+            "novelty detection (alarms the learner confirmed; delay from the switch)",
+            ["switch", "detected", "median delay steps", "median delay epochs", "false alarm before",
+             "reload / remap / new"],
+            [[d["switch"], f"{d['detected']}/{d['trials']}", fmt(d["median_delay_steps"], 1),
+              fmt(d["median_delay_epochs"], 1), f"{d['false_alarm_before']}/{d['checked_before']}",
+              " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS)] for d in detection],
+            justify_right={"median delay steps", "median delay epochs"},
+        ))
     for f in files:
         err.print(f"wrote {f}")
 
@@ -83,6 +99,8 @@ def abatest(
     max_epochs: Annotated[int, typer.Option(help="Cap per phase; then it counts as not reached.")] = 1000,
     a_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of A1 and A2.")] = 250,
     b_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
+    change: Annotated[str, typer.Option(help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), offset=RAD (angle sensor).")] = "invert",
+    noise: Annotated[float, typer.Option(help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
@@ -96,12 +114,15 @@ def abatest(
     epoch counts. Every epoch of every trial is stored; `capa abatest list` and
     `capa abatest report RUN` read them back.
 
+    `--change` tries another change in B than the inversion; `--noise` adds sensor noise. For
+    learners that report novelty (capa) a second table gives detection delays and false alarms.
+
     Example: capa abatest --learner dqn --condition invsig --trials 30
     """
     if ctx.invoked_subcommand is not None:
         return
     config = aba.ABAConfig(condition=condition, trials=trials, seed=seed, max_epochs=max_epochs,
-                           a_epochs=a_epochs, b_epochs=b_epochs)
+                           a_epochs=a_epochs, b_epochs=b_epochs, change=change, noise=noise)
     from capa.rl.learners import canonical, make_config
     from capa.services.abatest import run_and_store
 

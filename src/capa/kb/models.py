@@ -180,6 +180,7 @@ class ABARun(Base):
     seconds: Mapped[float] = mapped_column(Float)
     steps: Mapped[int] = mapped_column(BigInteger)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    reports_events: Mapped[bool] = mapped_column(Boolean, default=False)  # no events may mean none seen
 
 
 class ABAPhase(Base):
@@ -189,6 +190,7 @@ class ABAPhase(Base):
     phase: Mapped[str] = mapped_column(String(4), primary_key=True)  # A1 | B | A2
     epochs: Mapped[int] = mapped_column(Integer)
     epochs_to_success: Mapped[int | None] = mapped_column(Integer)  # None: not reached
+    start_step: Mapped[int | None] = mapped_column(BigInteger)  # steps before the phase began; None: never
 
     __table_args__ = {"sqlite_with_rowid": False}
 
@@ -201,5 +203,19 @@ class ABAEpoch(Base):
     epoch: Mapped[int] = mapped_column(Integer, primary_key=True)
     steps: Mapped[int] = mapped_column(Integer)
     return_: Mapped[float] = mapped_column("return", Float)
+
+    __table_args__ = {"sqlite_with_rowid": False}
+
+
+class ABAEvent(Base):
+    """Something a learner reported during a trial (the `capa` learner: alarm, reload, remap...)."""
+
+    __tablename__ = "aba_events"
+    run_id: Mapped[int] = mapped_column(ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True)
+    trial: Mapped[int] = mapped_column(Integer, primary_key=True)
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    step: Mapped[int] = mapped_column(BigInteger)  # the trial's step, counted from the run's start
+    kind: Mapped[str] = mapped_column(String(16))
+    detail: Mapped[dict] = mapped_column(JSON)
 
     __table_args__ = {"sqlite_with_rowid": False}

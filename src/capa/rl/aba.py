@@ -6,6 +6,12 @@ telling the phase (0 in A, 1 in B); `fixedepoch` switches after a fixed number o
 (A1 and A2 `a_epochs`, B `b_epochs`) and records when, if ever, the rule was met. Every phase
 has a cap (`max_epochs`) after which it counts as not reached and the next phase starts.
 All trials run together in one vectorised environment; each keeps its own phase.
+
+What B changes is `change` (the seed's `invert` by default; `capa.rl.envs.changes` lists the
+others); `noise` adds Gaussian sensor noise of that standard deviation to every observation in
+every phase. Each trial records the step on which each of its phases began, and a learner that
+reports events (the `capa` learner's alarms and decisions) has them stored with the trial, so
+the report can measure detection delays.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ import torch
 
 from capa.errors import InputError
 from capa.rl.envs import CartPoleABAVector
+from capa.rl.envs.changes import Change
 from capa.rl.learners import canonical, make_learner
 from capa.rl.learners.base import seeds_for, step
 
@@ -36,8 +43,13 @@ class ABAConfig:
     b_epochs: int = 250  # fixedepoch: length of B (the seed tries 250, 500, 750, 1000)
     success_steps: float = 195.0  # the success rule: mean steps per epoch ...
     success_window: int = 100  # ... over this many consecutive epochs
+    change: str = "invert"  # what phase B changes (capa.rl.envs.changes)
+    noise: float = 0.0  # sensor noise: standard deviation added to each observed value, all phases
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "change", str(Change.parse(self.change)))
+        if not 0.0 <= self.noise < float("inf"):
+            raise InputError(f"--noise {self.noise}: must be a standard deviation >= 0")
         if self.condition not in CONDITIONS:
             raise InputError(f"unknown condition {self.condition!r}; choose from {', '.join(CONDITIONS)}")
         if self.trials < 1:
@@ -51,6 +63,8 @@ class TrialLog:
     steps: list[list[int]] = field(default_factory=lambda: [[], [], []])  # per phase, per epoch
     returns: list[list[float]] = field(default_factory=lambda: [[], [], []])
     success: list[int | None] = field(default_factory=lambda: [None, None, None])  # epochs to success
+    start_step: list[int | None] = field(default_factory=lambda: [0, None, None])  # steps before each phase
+    events: list[dict] = field(default_factory=list)  # the learner's, if it reports any
 
 
 @dataclass
@@ -61,6 +75,7 @@ class ABAResult:
     trials: list[TrialLog]
     seconds: float
     steps: int  # environment steps, all trials together
+    reports_events: bool = False  # the learner reports alarms and decisions
 
     def as_dict(self) -> dict:
         return {"learner": self.learner, "config": asdict(self.config), "learner_config": self.learner_config,
@@ -79,7 +94,8 @@ def run(learner_name: str, learner_config, config: ABAConfig,
     name = canonical(learner_name)
     seeds = seeds_for(config.seed, config.trials + 1)
     torch.manual_seed(seeds[-1])
-    env = CartPoleABAVector(config.trials, phase_signal=config.condition == "invsig", zero_action=name == "ona")
+    env = CartPoleABAVector(config.trials, change=config.change, phase_signal=config.condition == "invsig",
+                            obs_noise=config.noise, zero_action=name == "ona")
     obs, _ = env.reset(seed=seeds[: config.trials])
     learner = make_learner(name, learner_config, config.trials, env.single_observation_space.shape[0],
                            env.single_action_space.n, seeds[-1])
@@ -87,7 +103,7 @@ def run(learner_name: str, learner_config, config: ABAConfig,
     phase = np.zeros(config.trials, dtype=np.int64)
     ep_steps = np.zeros(config.trials, dtype=np.int64)
     ep_return = np.zeros(config.trials)
-    total_steps, finished_epochs = 0, 0
+    total_steps, finished_epochs, clock = 0, 0, 0
     most = config.trials * (2 * config.a_epochs + config.b_epochs if config.condition == "fixedepoch"
                             else 3 * config.max_epochs)
     start = time.perf_counter()
@@ -95,6 +111,7 @@ def run(learner_name: str, learner_config, config: ABAConfig,
         while (phase < 3).any():
             next_obs, rewards, terminated, truncated, done = step(learner, env, obs)
             total_steps += config.trials
+            clock += 1
             ep_steps += 1
             ep_return += rewards
             if done.any():
@@ -104,9 +121,11 @@ def run(learner_name: str, learner_config, config: ABAConfig,
                     finished_epochs += 1
                     if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
                         phase[t] += 1
-                env.set_inverted(phase == 1)
+                        if phase[t] < 3:
+                            logs[t].start_step[phase[t]] = clock
+                env.set_changed(phase == 1)
                 if env.phase_signal:
-                    next_obs[:, 4] = env.inverted  # the new epoch already shows its phase
+                    next_obs[:, 4] = env.changed  # the new epoch already shows its phase
                 ep_steps[done] = 0
                 ep_return[done] = 0.0
                 progress(finished_epochs, most)
@@ -115,7 +134,10 @@ def run(learner_name: str, learner_config, config: ABAConfig,
         close = getattr(learner, "close", None)  # ONA holds processes
         if close:
             close()
-    return ABAResult(name, config, asdict(learner_config), logs, time.perf_counter() - start, total_steps)
+    for event in getattr(learner, "events", ()):
+        logs[event["trial"]].events.append({k: v for k, v in event.items() if k != "trial"})
+    return ABAResult(name, config, asdict(learner_config), logs, time.perf_counter() - start, total_steps,
+                     reports_events=hasattr(learner, "events"))
 
 
 def _record(log: TrialLog, phase: int, steps: int, ret: float, config: ABAConfig) -> bool:

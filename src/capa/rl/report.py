@@ -66,9 +66,13 @@ def summary(run: dict) -> list[dict]:
             "q3": censored_percentile(censored, 75),
             "median_reached": float(np.median(reached)) if len(reached) else None,
         })
+    window = run["config"].get("success_window", 100)
     for row in rows:
         a1, mine = medians["A1"], medians[row["phase"]]
         row["vs_A1"] = mine / a1 if a1 and mine is not None else None  # B/A1 transfer, A2/A1 forgetting
+        # SAIL-ON's view: no trial can succeed before its first full window, so what a learner
+        # adds is the epochs beyond it (0: every epoch of the first window already good enough).
+        row["beyond_window"] = mine - window if mine is not None else None
     return rows
 
 

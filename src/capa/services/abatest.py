@@ -63,5 +63,5 @@ def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
         run_id = save_run(conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
                           config=asdict(config), learner_config=learner_config, versions=versions(),
                           seconds=result.seconds, steps=result.steps,
-                          logs=[asdict(t) for t in result.trials])
+                          logs=[asdict(t) for t in result.trials], reports_events=result.reports_events)
         return load_run(conn, run_id)

@@ -1,4 +1,5 @@
-"""`capa/CartPoleABA-v0`: the cart-pole task of seed 001, with its ABA force inversion."""
+"""`capa/CartPoleABA-v0`: the cart-pole task of seed 001, with its ABA force inversion (or
+another change, `capa.rl.envs.changes`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control.utils import maybe_parse_reset_bounds
 
+from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
 
 
@@ -31,7 +33,8 @@ class CartPoleABA(gym.Env):
     value, 0 in phase A and 1 in phase B.
 
     Actions (Discrete): 0 pushes left with `force_mag` N, 1 pushes right; with `zero_action`
-    (for ONA) 2 pushes with 0 N. With `inverted` (phase B) the pushes are reversed.
+    (for ONA) 2 pushes with 0 N. While `changed` (phase B) the `change` is on: by default
+    (`invert`) the pushes are reversed; see `capa.rl.envs.changes` for the others.
 
     Reward: +1 for each step the pole stays up, `failure_reward` (-1) for the step on which
     it falls. An epoch terminates when |theta| > 12 degrees or |x| > 2.4 m, and is truncated
@@ -43,28 +46,34 @@ class CartPoleABA(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, *, preset: str = "seed", physics: Physics | None = None, inverted: bool = False,
-                 phase_signal: bool = False, obs_noise: float = 0.0, act_noise: float = 0.0,
-                 zero_action: bool = False) -> None:
+    def __init__(self, *, preset: str = "seed", physics: Physics | None = None, changed: bool = False,
+                 change: str | Change = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
+                 act_noise: float = 0.0, zero_action: bool = False) -> None:
         self.physics = physics or PRESETS[preset]
-        self.inverted = inverted
+        self.change = Change.parse(change)
+        self.changed = changed
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
         self.observation_space = observation_space(self.physics, phase_signal)
         self.action_space = spaces.Discrete(3 if zero_action else 2)
+        self._factors = self.change.force_factors(self.action_space.n)
+        self._changed_physics = self.change.physics(self.physics)
+        self._offset = self.change.sensor_offset(4)
         self.state: np.ndarray | None = None
         self.steps = 0
 
-    def set_inverted(self, inverted: bool) -> None:
-        """Switch phase between epochs: B reverses the pushes."""
-        self.inverted = inverted
+    def set_changed(self, changed: bool) -> None:
+        """Switch phase between epochs: the change is on in B."""
+        self.changed = changed
 
     def _observe(self) -> np.ndarray:
         obs = self.state.astype(np.float32)
+        if self.changed:
+            obs = obs + self._offset
         if self.obs_noise:
             obs = obs + self.np_random.normal(0.0, self.obs_noise, 4).astype(np.float32)
         if self.phase_signal:
-            obs = np.append(obs, np.float32(self.inverted))
+            obs = np.append(obs, np.float32(self.changed))
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -78,10 +87,10 @@ class CartPoleABA(gym.Env):
         assert self.state is not None, "call reset before step"
         p = self.physics
         push = PUSH[int(action)]
-        force = push * p.force_mag * (-1.0 if self.inverted else 1.0)
+        force = push * p.force_mag * (self._factors[int(action)] if self.changed else 1.0)
         if self.act_noise:
             force *= 1.0 + self.np_random.normal(0.0, self.act_noise)
-        x, x_dot, theta, theta_dot = integrate(*self.state, force, p)
+        x, x_dot, theta, theta_dot = integrate(*self.state, force, self._changed_physics if self.changed else p)
         self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
         self.steps += 1
         terminated = bool(failed(x, theta, p))

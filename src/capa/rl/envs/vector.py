@@ -2,7 +2,7 @@
 
 Each sub-environment has its own random generator, seeded like the scalar env, so sub-env i
 seeded s_i follows exactly the trajectory `CartPoleABA` seeded s_i would (a test checks). Each
-has its own phase (`set_inverted(mask)`), as trials reach the success rule at different times.
+has its own phase (`set_changed(mask)`), as trials reach the success rule at different times.
 Episodes auto-reset on the same step: the returned observation is the new epoch's first, and
 `info["final_obs"]` holds the last one of the epoch that ended.
 """
@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from capa.rl.envs.cartpole_aba import PUSH, observation_space
+from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate_rows
 
 
@@ -24,24 +25,28 @@ class CartPoleABAVector(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, *, preset: str = "seed", physics: Physics | None = None,
-                 phase_signal: bool = False, obs_noise: float = 0.0, act_noise: float = 0.0,
-                 zero_action: bool = False) -> None:
+                 change: str | Change = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
+                 act_noise: float = 0.0, zero_action: bool = False) -> None:
         self.num_envs = num_envs
         self.physics = physics or PRESETS[preset]
+        self.change = Change.parse(change)
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
         self.single_observation_space = observation_space(self.physics, phase_signal)
         self.single_action_space = spaces.Discrete(3 if zero_action else 2)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
-        self.inverted = np.zeros(num_envs, dtype=bool)
+        self.changed = np.zeros(num_envs, dtype=bool)
+        self._factors = self.change.force_factors(self.single_action_space.n)
+        self._changed_physics = self.change.physics(self.physics)
+        self._offset = self.change.sensor_offset(4)
         self.state = np.zeros((num_envs, 4))
         self.steps = np.zeros(num_envs, dtype=np.int64)
         self._push = np.array(PUSH)
         self.rngs = [np.random.default_rng() for _ in range(num_envs)]
 
-    def set_inverted(self, inverted) -> None:
-        self.inverted = np.broadcast_to(np.asarray(inverted, dtype=bool), (self.num_envs,)).copy()
+    def set_changed(self, changed) -> None:
+        self.changed = np.broadcast_to(np.asarray(changed, dtype=bool), (self.num_envs,)).copy()
 
     def _restart(self, which: np.ndarray) -> None:
         for i in np.flatnonzero(which):
@@ -52,10 +57,12 @@ class CartPoleABAVector(VectorEnv):
         """Observations of all envs, or of `which` only (noise is drawn for those alone)."""
         rows = np.arange(self.num_envs) if which is None else np.flatnonzero(which)
         obs = self.state[rows].astype(np.float32)
+        if self.change.kind == "offset":
+            obs += self.changed[rows, None] * self._offset
         if self.obs_noise:
             obs += np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4) for i in rows]).reshape(-1, 4).astype(np.float32)
         if self.phase_signal:
-            obs = np.concatenate([obs, self.inverted[rows, None].astype(np.float32)], axis=1)
+            obs = np.concatenate([obs, self.changed[rows, None].astype(np.float32)], axis=1)
         return obs
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
@@ -71,10 +78,16 @@ class CartPoleABAVector(VectorEnv):
     def step(self, actions):
         p = self.physics
         actions = np.asarray(actions, dtype=np.int64)
-        force = self._push[actions] * p.force_mag * np.where(self.inverted, -1.0, 1.0)
+        force = self._push[actions] * p.force_mag * np.where(self.changed, self._factors[actions], 1.0)
         if self.act_noise:
             force = force * (1.0 + np.array([r.normal(0.0, self.act_noise) for r in self.rngs]))
-        integrate_rows(self.state, force, p)
+        if self._changed_physics is p or not self.changed.any():
+            integrate_rows(self.state, force, p)
+        else:  # gravity or pole length differ between the trials in A and those in B
+            for rows, physics in ((~self.changed, p), (self.changed, self._changed_physics)):
+                part = np.ascontiguousarray(self.state[rows])
+                integrate_rows(part, force[rows], physics)
+                self.state[rows] = part
         x, theta = self.state[:, 0], self.state[:, 2]
         self.steps += 1
         terminated = failed(x, theta, p)

@@ -1,0 +1,40 @@
+"""ABA runs: the step each trial's phase began, and the learner's events (alarms, decisions),
+so the report can measure detection delays and false alarms.
+
+Revision ID: 0004
+Revises: 0003
+Create Date: 2026-12-12
+"""
+
+import sqlalchemy as sa
+from alembic import op
+
+revision = "0004"
+down_revision = "0003"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("aba_runs") as batch:  # the learner reports events (none may mean none seen)
+        batch.add_column(sa.Column("reports_events", sa.Boolean, nullable=False, server_default=sa.false()))
+    with op.batch_alter_table("aba_phases") as batch:
+        batch.add_column(sa.Column("start_step", sa.BigInteger))  # None: the phase never began
+    op.create_table(
+        "aba_events",
+        sa.Column("run_id", sa.Integer, sa.ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True),
+        sa.Column("trial", sa.Integer, primary_key=True),
+        sa.Column("seq", sa.Integer, primary_key=True),
+        sa.Column("step", sa.BigInteger, nullable=False),
+        sa.Column("kind", sa.String(16), nullable=False),
+        sa.Column("detail", sa.JSON, nullable=False),
+        sqlite_with_rowid=False,
+    )
+
+
+def downgrade() -> None:
+    op.drop_table("aba_events")
+    with op.batch_alter_table("aba_phases") as batch:
+        batch.drop_column("start_step")
+    with op.batch_alter_table("aba_runs") as batch:
+        batch.drop_column("reports_events")
