@@ -15,6 +15,13 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
   is raised to `novelty_er`.
+- A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
+  the time limit its policy stops updating, and starts again when fewer than half of its last
+  `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
+  works is kept, as a context is, rather than overwritten).
+- The policy sees the inputs that never varied while it first learned held at the value they
+  had: it cannot have learned anything from them, and a value it never saw would make its
+  output arbitrary (a phase signal, a sensor that was constant). The forward model sees all.
 Nothing here knows that the change is an inversion, or when it comes.
 """
 
@@ -44,6 +51,7 @@ class AdaptiveConfig(DDQNConfig):
     # many times better than the current context and mapping that raised the alarm (a probe
     # after a change visits states the calibration never saw, where any model errs more).
     explain_ratio: float = 0.1
+    settle: int = 10  # epochs: all at the time limit -> updates pause; under half -> resume
 
 
 class AdaptiveLearner:
@@ -67,15 +75,29 @@ class AdaptiveLearner:
         self.events: list[dict] = []  # alarms and decisions, for the report
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
+        self.outcomes = np.zeros((trials, c.settle), dtype=bool)  # last epochs: ran to the limit?
+        self.epochs = np.zeros(trials, dtype=np.int64)
+        self.settled = np.zeros(trials, dtype=bool)
+        self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
+        self.obs_hi = np.full((trials, obs_dim), -np.inf)
+        self.held = np.zeros((trials, obs_dim), dtype=bool)  # fixed once the first calibration ends
+        self.held_value = np.zeros((trials, obs_dim), dtype=np.float32)
+        self._held_fixed = np.zeros(trials, dtype=bool)
+
+    def _view(self, obs: np.ndarray) -> np.ndarray:
+        """What the policy sees: inputs it never saw vary held at the value they had."""
+        return np.where(self.held, self.held_value, obs) if self._held_fixed.any() else obs
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        self._labels = self.policy.act(obs)
+        self._labels = self.policy.act(self._view(obs))
         return self.perm[np.arange(self.trials), self._labels]
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         c, labels = self.config, self._labels
         self.steps += 1
-        self.policy.observe(obs, labels, rewards, next_obs, terminated, truncated)
+        self._track_inputs(obs)
+        self._policy_observe(self._view(obs), labels, rewards, self._view(next_obs), terminated, truncated)
+        self._track_outcomes(terminated, truncated)
         errors = next_obs - self.model.predict(obs, labels)
         learning = ~self.is_probing
         self.model.add(obs, labels, next_obs, learning)
@@ -91,6 +113,44 @@ class AdaptiveLearner:
             self.probing[t].append((obs[t].copy(), int(actions[t]), next_obs[t].copy()))
             if len(self.probing[t]) >= c.probe:
                 self._decide(int(t))
+
+    def _track_inputs(self, obs: np.ndarray) -> None:
+        learning = ~self._held_fixed
+        if learning.any():
+            self.obs_lo[learning] = np.minimum(self.obs_lo[learning], obs[learning])
+            self.obs_hi[learning] = np.maximum(self.obs_hi[learning], obs[learning])
+            fix = learning & self.detector.calibrated
+            if fix.any():  # the first context is known: what never varied in it stays held
+                self.held[fix] = self.obs_hi[fix] == self.obs_lo[fix]
+                self.held_value[fix] = self.obs_lo[fix]
+                self._held_fixed |= fix
+
+    def _track_outcomes(self, terminated: np.ndarray, truncated: np.ndarray) -> None:
+        done = terminated | truncated
+        if not done.any():
+            return
+        rows = np.flatnonzero(done)
+        self.outcomes[rows, self.epochs[rows] % self.config.settle] = truncated[rows]
+        self.epochs[rows] += 1
+        full = self.epochs >= self.config.settle
+        good = self.outcomes.mean(axis=1)
+        self.settled |= done & full & (good == 1.0)
+        self.settled &= ~(done & (good < 0.5))
+
+    def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
+        """The inner policy learns from the transition; settled trials' weights stay as they were."""
+        p, pc = self.policy, self.policy.config
+        s = p.steps + 1
+        changes = (s >= pc.learning_starts and s % pc.train_every == 0) or s % pc.target_every == 0
+        rows = np.flatnonzero(self.settled) if changes else []
+        params = [*p.online.parameters(), *p.target.parameters()]
+        index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
+        kept = [q.detach()[index].clone() for q in params] if len(rows) else []
+        p.observe(obs, labels, rewards, next_obs, terminated, truncated)
+        if len(rows):
+            with torch.no_grad():
+                for q, k in zip(params, kept):
+                    q[index] = k
 
     def _snapshot(self, t: int) -> Context:
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
@@ -140,6 +200,7 @@ class AdaptiveLearner:
             self.context[t], self.perm[t] = -1, self.perms[j]
             self.in_context[t] = 0
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
+            self.settled[t], self.epochs[t] = False, 0  # a new situation: learn again
         self.events.append({"trial": t, "step": self.steps, "event": kind, "context": int(k),
                             "perm": self.perms[j].tolist(), "surprise": float(table[k, j])})
 
