@@ -117,7 +117,7 @@ def test_detection_metrics_by_hand():
     # Trial 0: A1 is 2 epochs of 200 (400 steps); B's epochs are 9, 9, 190 steps; A2 200, 200.
     # Alarm at step 401 (B's first step) confirmed by a remap; a dismissed alarm at 560; an
     # alarm at 609 (A2's step 1) and a reload.
-    # Trial 1: a false alarm in A1 at step 150 (dismissed); B's change seen at step 420 (its
+    # Trial 1: an alarm in A1 at step 150 (dismissed); B's change seen at step 420 (its
     # epoch 2: 9 + 9 < 20); in A2 nothing confirmed (an alarm dismissed at 700).
     # Trial 2: never left A1.
     steps = [[[200, 200], [9, 9, 190], [200, 200]],
@@ -139,12 +139,16 @@ def test_detection_metrics_by_hand():
     assert sailon.trial_detection(run, 1, "A2")["step"] is None and sailon.trial_detection(run, 2, "B") is None
     b, a2 = sailon.detection(run)
     assert (b["switch"], b["trials"], b["detected"]) == ("A1->B", 2, 2)
-    assert (b["false_alarm_before"], b["checked_before"]) == (1, 3)  # trial 1's alarm at step 150
+    # Trial 1's alarm at step 150 was dismissed: no novelty declared in A1.
+    assert (b["false_alarm_before"], b["dismissed_before"], b["checked_before"]) == (0, 1, 3)
     assert b["median_delay_steps"] == 10.5 and b["median_delay_epochs"] == 1.0
     assert b["decisions"] == {"reload": 0, "remap": 2, "new": 0}
     assert (a2["trials"], a2["detected"], a2["median_delay_steps"]) == (2, 1, 1.0)
-    # Before A2: trial 0's alarm at 560 came after B's detection (false); trial 1 had none in B.
-    assert (a2["false_alarm_before"], a2["checked_before"]) == (1, 2)
+    # Before A2: trial 0's alarm at 560, after B's detection, was dismissed; trial 1 had none.
+    assert (a2["false_alarm_before"], a2["dismissed_before"], a2["checked_before"]) == (0, 1, 2)
+    # A declared novelty in A1 is a false alarm.
+    events[1][1] = {"step": 170, "event": "new"}
+    assert sailon.detection(_run(events, steps, starts))[0]["false_alarm_before"] == 1
     assert sailon.detection({**run, "reports_events": False}) is None
 
 
@@ -200,7 +204,7 @@ def test_events_and_phase_starts_are_stored_and_reported(cli, db_url, monkeypatc
     assert again["events"][0] == [{"step": 200, "event": "alarm", "surprise": 2.5},
                                   {"step": 220, "event": "new", "perm": [0, 1]}]
     assert again["start_step"]["B"] == [sum(t.steps[0]) for t in result.trials] and again["reports_events"]
-    # The first epoch's alarm is in A1: a false alarm before the switch in both trials.
+    # The first epoch's alarm, confirmed as new, is in A1: a false alarm in both trials.
     b, _ = sailon.detection(again)
     assert b["false_alarm_before"] == 2 and b["detected"] == 0
     shown = cli("abatest", "report", str(run["id"]), "--json")

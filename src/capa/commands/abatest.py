@@ -79,9 +79,10 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         out.print(table(
             "novelty detection (alarms the learner confirmed; delay from the switch)",
             ["switch", "detected", "median delay steps", "median delay epochs", "false alarm before",
-             "reload / remap / new"],
+             "dismissed before", "reload / remap / new"],
             [[d["switch"], f"{d['detected']}/{d['trials']}", fmt(d["median_delay_steps"], 1),
               fmt(d["median_delay_epochs"], 1), f"{d['false_alarm_before']}/{d['checked_before']}",
+              f"{d['dismissed_before']}/{d['checked_before']}",
               " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS)] for d in detection],
             justify_right={"median delay steps", "median delay epochs"},
         ))

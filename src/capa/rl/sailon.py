@@ -5,8 +5,10 @@ For each switch (A1 -> B, B -> A2) and each trial that reached the new phase:
   was not "false alarm" (an alarm it dismissed itself is not a detection);
 - detection delay: from the switch to that alarm, in steps (the new phase's first step is 1)
   and in epochs (0: within the new phase's first epoch);
-- false alarm before the switch: an alarm in the phase before it, after that phase's own
-  change was detected (A1 has no change, so any alarm there counts).
+- false alarm before the switch: novelty declared (an alarm confirmed by a reload, remap or
+  new context) in the phase before it, after that phase's own change was detected (A1 has no
+  change, so any declaration there counts); alarms the learner dismissed after its probe
+  are counted apart, as "dismissed" (they cost a probe, not a change of behaviour).
 These apply to learners that report events (`reports_events`); for every learner the report
 also gives epochs to success beyond the success window (`report.summary`).
 """
@@ -57,8 +59,8 @@ def trial_detection(run: dict, t: int, phase: str) -> dict | None:
     return {"delay_steps": None, "delay_epochs": None, "decision": None, "step": None}
 
 
-def false_alarm_before(run: dict, t: int, before: str) -> bool | None:
-    """An alarm in `before` after its own change was detected (any alarm, in A1)."""
+def alarms_before(run: dict, t: int, before: str) -> tuple[bool, bool] | None:
+    """(novelty declared, an alarm dismissed) in `before` after its own change was detected."""
     bounds = _phase_bounds(run, t, before)
     if bounds is None:
         return None
@@ -68,7 +70,8 @@ def false_alarm_before(run: dict, t: int, before: str) -> bool | None:
         if own is None or own["step"] is None:
             return None  # the phase's own change was never detected: its alarms are not "false"
         start = own["step"]
-    return any(a["step"] > start for a, _ in _alarms(run["events"][t], start, end))
+    decisions = [d for a, d in _alarms(run["events"][t], start, end) if a["step"] > start]
+    return any(d in DECISIONS for d in decisions), any(d not in DECISIONS for d in decisions)
 
 
 def detection(run: dict) -> list[dict] | None:
@@ -81,15 +84,15 @@ def detection(run: dict) -> list[dict] | None:
         per_trial = [trial_detection(run, t, after) for t in range(run["trials"])]
         reached = [d for d in per_trial if d is not None]
         found = [d for d in reached if d["delay_steps"] is not None]
-        false = [false_alarm_before(run, t, before) for t in range(run["trials"])]
-        checked = [f for f in false if f is not None]
+        checked = [f for f in (alarms_before(run, t, before) for t in range(run["trials"])) if f is not None]
         steps = np.array([d["delay_steps"] for d in found], dtype=float)
         epochs = np.array([d["delay_epochs"] for d in found], dtype=float)
         rows.append({
             "switch": f"{before}->{after}",
             "trials": len(reached),
             "detected": len(found),
-            "false_alarm_before": int(sum(checked)),
+            "false_alarm_before": sum(declared for declared, _ in checked),
+            "dismissed_before": sum(dismissed for _, dismissed in checked),
             "checked_before": len(checked),
             "median_delay_steps": float(np.median(steps)) if len(found) else None,
             "median_delay_epochs": float(np.median(epochs)) if len(found) else None,

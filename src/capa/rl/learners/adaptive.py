@@ -19,9 +19,11 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   the time limit its policy stops updating, and starts again when fewer than half of its last
   `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
   works is kept, as a context is, rather than overwritten).
-- The policy sees the inputs that never varied while it first learned held at the value they
-  had: it cannot have learned anything from them, and a value it never saw would make its
-  output arbitrary (a phase signal, a sensor that was constant). The forward model sees all.
+- Inputs that never varied while the agent first learned are held at the value they had, for
+  the policy and the forward model's features: nothing can have been learned from them, and a
+  value never seen would make a network's output, or a regression's extrapolation, arbitrary
+  (a phase signal, a sensor that was constant). The model still predicts that they stay as
+  they are, so one that moves within an epoch is an error like any other.
 Nothing here knows that the change is an inversion, or when it comes.
 """
 
@@ -96,11 +98,15 @@ class AdaptiveLearner:
         c, labels = self.config, self._labels
         self.steps += 1
         self._track_inputs(obs)
-        self._policy_observe(self._view(obs), labels, rewards, self._view(next_obs), terminated, truncated)
+        seen = self._view(obs)
+        self._policy_observe(seen, labels, rewards, self._view(next_obs), terminated, truncated)
         self._track_outcomes(terminated, truncated)
-        errors = next_obs - self.model.predict(obs, labels)
+        # The model predicts the change of every input from the inputs that vary: a held input
+        # is expected to stay as it was, and the error shows it if it moves within an epoch.
+        seen_next = seen + (next_obs - obs)
+        errors = seen_next - self.model.predict(seen, labels)
         learning = ~self.is_probing
-        self.model.add(obs, labels, next_obs, learning)
+        self.model.add(seen, labels, seen_next, learning)
         self.in_context[learning] += 1
         refit = learning & (self.in_context % c.refit_every == 0)
         self.model.refit(refit)
@@ -110,7 +116,7 @@ class AdaptiveLearner:
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
         for t in np.flatnonzero(self.is_probing):
-            self.probing[t].append((obs[t].copy(), int(actions[t]), next_obs[t].copy()))
+            self.probing[t].append((seen[t].copy(), int(actions[t]), seen_next[t].copy()))
             if len(self.probing[t]) >= c.probe:
                 self._decide(int(t))
 
