@@ -8,6 +8,10 @@ condition, all learners on one x scale) and Fig. 6 (the sweep) to `--out`.
 
     python benchmarks/aba_protocol.py [--db protocol.db] [--workers 2] [--out docs/aba]
     python benchmarks/aba_protocol.py --ona-bin /path/to/NAR --ona-trials 5 --learners ona
+    python benchmarks/aba_protocol.py --learners capa --with-stored   # add one learner to a stored protocol
+
+`--with-stored` puts the latest stored run of every other (learner, condition, B length) in
+the database beside this batch's in the table and the figures.
 """
 
 from __future__ import annotations
@@ -19,11 +23,13 @@ from pathlib import Path
 
 from capa.config import db_url
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba, report
+from capa.kb.aba_store import list_runs, load_run
+from capa.rl import aba, report, sailon
 from capa.services.abatest import run_parallel
 
 # Rough cost per trial-step, to start the slow runs first (network learners update per step).
-COST = {"ddqn": 4, "ac": 4, "ppo": 2, "pg": 1, "q": 1, "ona": 8}
+COST = {"capa": 5, "ddqn": 4, "ac": 4, "ppo": 2, "pg": 1, "q": 1, "ona": 8}
+ORDER = ("q", "pg", "ddqn", "ac", "ppo", "ona", "capa")
 
 
 def fmt(value, digits=0) -> str:
@@ -35,7 +41,7 @@ def markdown(runs: list[dict]) -> str:
     epochs-to-success (">cap" when fewer than half did), then B/A1 and A2/A1."""
     lines = ["| learner | condition | A1 | B | A2 | B/A1 | A2/A1 | run s |",
              "| --- | --- | --- | --- | --- | ---: | ---: | ---: |"]
-    order = {name: i for i, name in enumerate(("q", "pg", "ddqn", "ac", "ppo", "ona"))}
+    order = {name: i for i, name in enumerate(ORDER)}
     runs = sorted(runs, key=lambda r: (order.get(r["learner"], 9), aba.CONDITIONS.index(r["condition"]),
                                        r["config"]["b_epochs"]))
     for run in runs:
@@ -54,13 +60,42 @@ def markdown(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def detection_markdown(runs: list[dict]) -> str:
+    """SAIL-ON style rows for the runs whose learner reports novelty."""
+    lines = ["| learner | condition | switch | detected | median delay steps | median delay epochs | "
+             "false alarms before | dismissed before | reload / remap / new |",
+             "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- |"]
+    for run in runs:
+        for d in sailon.detection(run) or []:
+            lines.append(f"| {run['learner']} | {run['condition']} | {d['switch']} | {d['detected']}/{d['trials']} | "
+                         f"{fmt(d['median_delay_steps'], 1)} | {fmt(d['median_delay_epochs'], 1)} | "
+                         f"{d['false_alarm_before']}/{d['checked_before']} | {d['dismissed_before']}/{d['checked_before']} | "
+                         + " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS) + " |")
+    return "\n".join(lines) if len(lines) > 2 else ""
+
+
+def stored_others(kb: KnowledgeBase, runs: list[dict]) -> list[dict]:
+    """The latest stored protocol run (the seed's inversion, no added noise, as many trials) of
+    each (learner, condition, B length) this batch did not make."""
+    key = lambda r: (r["learner"], r["condition"], r["config"]["b_epochs"])  # noqa: E731
+    mine, latest = {key(r) for r in runs}, {}
+    with kb.begin() as conn:
+        for head in list_runs(conn):
+            run = load_run(conn, head["id"])
+            protocol = run["config"].get("change", "invert") == "invert" and not run["config"].get("noise")
+            if protocol and key(run) not in mine and run["trials"] == runs[0]["trials"]:
+                latest[key(run)] = run
+    return list(latest.values())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--db", default="protocol.db")
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-epochs", type=int, default=1000)
-    ap.add_argument("--learners", default="q,pg,ddqn,ac,ppo")
+    ap.add_argument("--learners", default="q,pg,ddqn,ac,ppo,capa")
+    ap.add_argument("--with-stored", action="store_true", help="also show the other learners stored in --db")
     ap.add_argument("--conditions", default=",".join(aba.CONDITIONS))
     ap.add_argument("--sweep", default="ac", help="learners that also get B = 500, 750, 1000 under fixedepoch")
     ap.add_argument("--ona-bin", default="")
@@ -90,12 +125,17 @@ def main() -> None:
     wall = time.perf_counter() - start
     print(f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
           f"min of run time), {args.workers} workers\n")
+    if args.with_stored:
+        runs = runs + stored_others(kb, runs)
     print(markdown(runs))
+    print()
+    print(detection_markdown(runs))
 
     args.out.mkdir(parents=True, exist_ok=True)
     for condition in args.conditions.split(","):
-        same = [r for r in runs if r["condition"] == condition
-                and (condition != "fixedepoch" or r["config"]["b_epochs"] == 250)]
+        same = sorted((r for r in runs if r["condition"] == condition
+                       and (condition != "fixedepoch" or r["config"]["b_epochs"] == 250)),
+                      key=lambda r: ORDER.index(r["learner"]) if r["learner"] in ORDER else len(ORDER))
         if same:
             print("wrote", report.plot_many(same, args.out / f"fig2-{condition}.png"))
     for learner in args.sweep.split(","):
@@ -103,12 +143,12 @@ def main() -> None:
         if len(sweep) > 1:
             sweep.sort(key=lambda r: r["config"]["b_epochs"])
             print("wrote", report.plot_many(sweep, args.out / f"fig6-{learner}-fixedepoch.png"))
-    (args.out / "summary.md").write_text(markdown(runs) + "\n")
+    (args.out / "summary.md").write_text(markdown(runs) + "\n\n" + detection_markdown(runs) + "\n")
     (args.out / "summary.json").write_text(json.dumps(
         {"wall_seconds": wall, "workers": args.workers,
          "runs": [{"id": r["id"], "learner": r["learner"], "condition": r["condition"],
                    "b_epochs": r["config"]["b_epochs"], "seconds": r["seconds"], "steps": r["steps"],
-                   "phases": report.summary(r)} for r in runs]}, indent=1))
+                   "phases": report.summary(r), "detection": sailon.detection(r)} for r in runs]}, indent=1))
 
 
 if __name__ == "__main__":

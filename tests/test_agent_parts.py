@@ -156,3 +156,69 @@ def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone()
         assert [kind for kind, _ in mine] == ["remap", "reload"], mine
         assert 1800 < mine[0][1] <= 1800 + 40 and 3000 < mine[1][1] <= 3000 + 40  # alarm + probe
     assert (learner.perm == [0, 1]).all()
+
+
+def _flat(learner, trial):
+    import torch
+
+    return torch.cat([p.detach()[trial].flatten() for p in learner.policy.online.parameters()])
+
+
+def test_a_settled_policy_stops_updating_and_resumes_when_it_fails():
+    import torch
+
+    from capa.rl.learners import make_config, make_learner
+
+    config = make_config("capa", {"settle": "3", "learning_starts": "4", "train_every": "1"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    rng = np.random.default_rng(0)
+    no = np.zeros(2, dtype=bool)
+
+    def feed(steps, terminated=no, truncated=no):
+        for _ in range(steps):
+            obs = rng.normal(0, 0.05, (2, 4)).astype(np.float32)
+            learner.act(obs)
+            learner.observe(obs, np.zeros(2, dtype=np.int64), np.ones(2), obs, no, no)
+        learner.observe(obs, np.zeros(2, dtype=np.int64), np.ones(2), obs, terminated, truncated)
+
+    for _ in range(3):  # trial 0 runs to the time limit three times, trial 1 fails three times
+        feed(5, terminated=np.array([False, True]), truncated=np.array([True, False]))
+    assert learner.settled.tolist() == [True, False]
+    before = [_flat(learner, t) for t in (0, 1)]
+    feed(20)
+    assert torch.equal(_flat(learner, 0), before[0])  # settled: untouched by 20 updates
+    assert not torch.equal(_flat(learner, 1), before[1])
+    feed(5, terminated=np.array([True, True]))  # one failure of three: still more than half good
+    assert learner.settled[0]
+    feed(5, terminated=np.array([True, True]))  # two of three failed: learn again
+    assert not learner.settled[0]
+    held = _flat(learner, 0)
+    feed(20)
+    assert not torch.equal(_flat(learner, 0), held)
+
+
+def test_an_input_that_never_varied_is_held_for_the_policy_and_the_model():
+    from capa.rl.learners import make_config, make_learner
+
+    config = make_config("capa", {"warmup": "30", "calibration": "30", "er": "0", "er_min": "0"})
+    learner = make_learner("capa", config, 1, 5, 2, seed=0)
+    rng = np.random.default_rng(1)
+    for _ in range(80):  # the fifth input is 0 all along, as invsig's phase bit in A1
+        obs = np.append(rng.normal(0, 0.05, 4), 0.0).astype(np.float32)[None]
+        learner.act(obs)
+        learner.observe(obs, np.zeros(1, dtype=np.int64), np.ones(1), obs * 0.9, np.zeros(1, bool), np.zeros(1, bool))
+    assert learner.held.tolist() == [[False, False, False, False, True]]
+    obs = np.array([[0.01, 0.2, -0.03, 0.1, 0.0]], dtype=np.float32)
+    signal = obs.copy()
+    signal[0, 4] = 1.0  # an unseen value: the policy and the model see the held 0
+    np.testing.assert_array_equal(learner._view(signal), obs)
+    for _ in range(50):  # the policy acts the same whatever the held input shows
+        obs = np.append(rng.normal(0, 0.1, 4), 0.0).astype(np.float32)[None]
+        signal = obs.copy()
+        signal[0, 4] = 1.0
+        assert (learner.act(signal) == learner.act(obs)).all()
+    # The model expects the held input to stay put: moving within an epoch is an error.
+    seen = learner._view(obs)
+    moved = seen + np.array([[0, 0, 0, 0, 1.0]], dtype=np.float32)
+    error = moved - learner.model.predict(seen, np.zeros(1, dtype=np.int64))
+    assert abs(error[0, 4] - 1.0) < 1e-6
