@@ -77,14 +77,14 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
     detection = sailon.detection(run)
     if detection:
         out.print(table(
-            "novelty detection (alarms the learner confirmed; delay from the switch)",
-            ["switch", "detected", "median delay steps", "median delay epochs", "false alarm before",
-             "dismissed before", "reload / remap / new"],
+            "novelty detection: medians of the delay from the switch to the alarm the learner confirmed; "
+            "novelty declared (false alarms) and alarms dismissed in the phase before",
+            ["switch", "detected", "delay steps", "delay epochs", "false alarms", "dismissed", "reload/remap/new"],
             [[d["switch"], f"{d['detected']}/{d['trials']}", fmt(d["median_delay_steps"], 1),
               fmt(d["median_delay_epochs"], 1), f"{d['false_alarm_before']}/{d['checked_before']}",
               f"{d['dismissed_before']}/{d['checked_before']}",
-              " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS)] for d in detection],
-            justify_right={"median delay steps", "median delay epochs"},
+              "/".join(str(d["decisions"][k]) for k in sailon.DECISIONS)] for d in detection],
+            justify_right={"delay steps", "delay epochs"},
         ))
     for f in files:
         err.print(f"wrote {f}")

@@ -16,7 +16,7 @@ from itertools import permutations
 
 import numpy as np
 
-from capa.rl.agent.forward import predict_rows
+from capa.rl.agent.forward import features, predict_rows
 
 
 @dataclass
@@ -39,6 +39,23 @@ def surprise(weights: np.ndarray, variance: np.ndarray, obs: np.ndarray, labels:
     """Mean over the transitions of sum_i (prediction error_i)^2 / variance_i."""
     predicted = predict_rows(obs, weights[labels])
     return float(((next_obs - predicted) ** 2 / variance).sum(axis=1).mean())
+
+
+def absorbed_surprise(ctx: Context, obs: np.ndarray, labels: np.ndarray, next_obs: np.ndarray,
+                      ridge: float) -> float:
+    """The probe's surprise once the context's model has learned from the probe too.
+
+    A model that was only extrapolating absorbs new states: they pull its fit where it had
+    little data (high leverage). A model whose world changed cannot: where the probe overlaps
+    what it knew, its old data outweighs 20 new transitions and the errors stay. (A test for a
+    structural break, in the spirit of Chow's.)"""
+    phi = features(obs.astype(np.float64))
+    delta = (next_obs - obs).astype(np.float64)
+    xtx, xty = ctx.xtx.copy(), ctx.xty.copy()
+    np.add.at(xtx, labels, phi[:, :, None] * phi[:, None, :])
+    np.add.at(xty, labels, phi[:, :, None] * delta[:, None, :])
+    weights = np.linalg.solve(xtx + np.eye(xtx.shape[-1]) * ridge, xty)
+    return surprise(weights, ctx.variance, obs, labels, next_obs)
 
 
 def explain(contexts: list[Context], obs: np.ndarray, env_actions: np.ndarray, next_obs: np.ndarray,

@@ -11,10 +11,11 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   actions. If the best predicts within its own calibrated threshold, or `explain_ratio` times
   better than the mapping that failed, the trial switches to it (A2 is A1 again: reload; B is
   A1 with its actions relabelled: remap) and keeps learning there. If the best is what the
-  agent already had, the alarm was false and the threshold widens to the probe's surprise.
+  agent already had and within `tolerance` times its threshold, the alarm was false and the
+  threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
-  is raised to `novelty_er`.
+  is raised to `novelty_er` - at once if the policy is failing, else when it starts to.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
   the time limit its policy stops updating, and starts again when fewer than half of its last
   `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
@@ -34,7 +35,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from capa.rl.agent.contexts import Context, all_permutations, explain
+from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations, explain
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.forward import ForwardModel
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
@@ -54,6 +55,10 @@ class AdaptiveConfig(DDQNConfig):
     # after a change visits states the calibration never saw, where any model errs more).
     explain_ratio: float = 0.1
     settle: int = 10  # epochs: all at the time limit -> updates pause; under half -> resume
+    # The context that raised the alarm is still the best explanation, but even after learning
+    # from the probe it is this many times over its threshold on it: the world changed in a
+    # way nothing stored explains (a new context).
+    tolerance: float = 10.0
 
 
 class AdaptiveLearner:
@@ -80,6 +85,7 @@ class AdaptiveLearner:
         self.outcomes = np.zeros((trials, c.settle), dtype=bool)  # last epochs: ran to the limit?
         self.epochs = np.zeros(trials, dtype=np.int64)
         self.settled = np.zeros(trials, dtype=bool)
+        self.novel = np.zeros(trials, dtype=bool)  # in a new context whose policy has not settled
         self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
         self.obs_hi = np.full((trials, obs_dim), -np.inf)
         self.held = np.zeros((trials, obs_dim), dtype=bool)  # fixed once the first calibration ends
@@ -141,7 +147,11 @@ class AdaptiveLearner:
         full = self.epochs >= self.config.settle
         good = self.outcomes.mean(axis=1)
         self.settled |= done & full & (good == 1.0)
-        self.settled &= ~(done & (good < 0.5))
+        failing = self.settled & done & (good < 0.5)
+        self.settled &= ~failing
+        explore = failing & self.novel  # a new context's inherited policy stopped coping
+        self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
+        self.novel &= ~self.settled
 
     def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
@@ -185,13 +195,17 @@ class AdaptiveLearner:
         best = self.library[t][k]
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
         failing = table[self.context[t], mapping]
-        if (k, j) == (self.context[t], mapping):
-            # Nothing explains the probe better than what the agent already had: a false alarm.
-            # The threshold was too tight for where the agent now goes: widen it to the probe's
-            # surprise (not a recalibration, which a change arriving meanwhile would poison).
+        same = (k, j) == (self.context[t], mapping)
+        labels = np.argsort(self.perm[t])[env_actions]
+        if same and absorbed_surprise(current, obs, labels, next_obs, self.model.ridge) \
+                <= self.config.tolerance * self.detector.threshold[t]:
+            # What the agent had still explains the probe best, and once it learns from the
+            # probe, well: a false alarm (exploration reached states the calibration never
+            # saw). Widen the threshold to the probe's surprise (not a recalibration, which a
+            # change arriving meanwhile would poison).
             kind = "false alarm"
             self.detector.threshold[t] = max(self.detector.threshold[t], self.config.margin * table[k, j])
-        elif table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing:
+        elif not same and (table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing):
             kind = "reload" if (self.perms[j] == np.arange(self.n_actions)).all() else "remap"
             self._load(t, best)
             self.detector.load(t, best.variance, best.threshold)
@@ -205,8 +219,11 @@ class AdaptiveLearner:
             self.detector.reset_calibration(np.arange(self.trials) == t)
             self.context[t], self.perm[t] = -1, self.perms[j]
             self.in_context[t] = 0
-            self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
-            self.settled[t], self.epochs[t] = False, 0  # a new situation: learn again
+            # Explore more only where the policy does not cope: one that keeps succeeding in the
+            # new situation (a weaker push it can live with) is left alone until it fails.
+            self.novel[t] = True
+            if not self.settled[t]:
+                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
         self.events.append({"trial": t, "step": self.steps, "event": kind, "context": int(k),
                             "perm": self.perms[j].tolist(), "surprise": float(table[k, j])})
 
