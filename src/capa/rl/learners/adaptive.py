@@ -58,7 +58,7 @@ class AdaptiveConfig(DDQNConfig):
     # The context that raised the alarm is still the best explanation, but even after learning
     # from the probe it is this many times over its threshold on it: the world changed in a
     # way nothing stored explains (a new context).
-    tolerance: float = 10.0
+    tolerance: float = 3.0
 
 
 class AdaptiveLearner:
@@ -201,10 +201,11 @@ class AdaptiveLearner:
                 <= self.config.tolerance * self.detector.threshold[t]:
             # What the agent had still explains the probe best, and once it learns from the
             # probe, well: a false alarm (exploration reached states the calibration never
-            # saw). Widen the threshold to the probe's surprise (not a recalibration, which a
-            # change arriving meanwhile would poison).
+            # saw). Raise the threshold to the probe's surprise, if it was above (not a
+            # recalibration, which a change arriving meanwhile would poison; not more, which
+            # would ratchet a detector blind to a change that comes on slowly).
             kind = "false alarm"
-            self.detector.threshold[t] = max(self.detector.threshold[t], self.config.margin * table[k, j])
+            self.detector.threshold[t] = max(self.detector.threshold[t], table[k, j])
         elif not same and (table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing):
             kind = "reload" if (self.perms[j] == np.arange(self.n_actions)).all() else "remap"
             self._load(t, best)
