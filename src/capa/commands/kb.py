@@ -20,6 +20,8 @@ from capa.commands.common import (
     table,
     wants_json,
 )
+from capa.commands import policy as policy_cmd
+from capa.commands import responses as responses_cmd
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
 from capa.kb.db import head_revision
@@ -38,6 +40,8 @@ app = typer.Typer(
     no_args_is_help=True,
     rich_markup_mode="markdown",
 )
+app.add_typer(responses_cmd.app, name="responses")
+app.command("policy")(policy_cmd.policy)
 
 
 @app.command()
@@ -78,9 +82,23 @@ def build(
     strict: Annotated[
         bool, typer.Option("--strict", help="Stop at the first bad line, before anything is written.")
     ] = False,
+    no_policy: Annotated[
+        bool, typer.Option("--no-policy", help="Only count: do not train the task-set policy.")
+    ] = False,
+    retrain_policy: Annotated[
+        bool, typer.Option("--retrain-policy", help="Train the task-set policy again even if it is up to date.")
+    ] = False,
+    policy_episodes: Annotated[
+        int, typer.Option(min=1, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500).")
+    ] = 500,
     as_json: JsonFlag = False,
 ) -> None:
     """Build or extend the knowledge base from labelled observations (isolated learning).
+
+    Then, unless `--no-policy`, the PPO task-set policy (which response set to answer with)
+    is trained on the same observations with seed 000's settings and stored; it is trained
+    again when the KB has changed since (`capa kb policy` shows it). Every task gets a
+    response set (`capa kb responses list`).
 
     Each line: {"task": "drinking", "keywords": ["cup", "coffee"], "source": "clip12.mp4",
     "frame": 40}. "keywords" may also be counts: {"cup": 600, "coffee": 1400}. Keywords are
@@ -90,8 +108,8 @@ def build(
 
     Example: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl
     """
-    if not sources and not from_observations:
-        raise InputError("give JSONL files to build from, or --from-observations")
+    if not sources and not from_observations and not retrain_policy:
+        raise InputError("give JSONL files to build from, --from-observations, or --retrain-policy")
     kb = state(ctx).kb()
     reports = []
     if sources:
@@ -112,8 +130,9 @@ def build(
             job = bar.add_task("counting observations", total=pending)
             reports.append(build_service.build_from_observations(kb, progress=lambda n: bar.advance(job, n)))
     data = [r.as_dict() for r in reports]
+    trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes)
     if wants_json(ctx, as_json):
-        print_json(data[0] if len(data) == 1 else data)
+        print_json(data[0] if len(data) == 1 and trained is None else {"builds": data, "policy": trained})
         return
     for d in data:
         rows = [
@@ -128,6 +147,25 @@ def build(
             ["seconds", fmt(d["seconds"], 2)],
         ]
         out.print(table("build", ["", "value"], rows, justify_right={"value"}))
+    if trained and trained["status"] == "trained":
+        out.print(table("task-set policy (PPO, isolated learning)", ["", "value"], [
+            ["policy", trained["policy"]], ["episodes", trained["episodes"]],
+            ["training observations", trained["observations"]],
+            ["right sets, last 50 episodes (sampled)", fmt(trained["final_accuracy"], 3)],
+            ["right sets, greedy, training observations", fmt(trained["greedy_accuracy"], 3)],
+            ["seconds", fmt(trained["seconds"], 1)]], justify_right={"value"}))
+    elif trained:
+        err.print("task-set policy: up to date with the KB (--retrain-policy trains it again)")
+
+
+def _train_policy(kb, retrain: bool, episodes: int) -> dict:
+    from capa.rl.taskset import TaskSetConfig
+    from capa.services import taskset as taskset_service
+
+    config = TaskSetConfig(episodes=episodes)
+    with progress() as bar:
+        job = bar.add_task("training the task-set policy", total=config.episodes)
+        return taskset_service.ensure(kb, config, retrain, progress=lambda n: bar.update(job, completed=n))
 
 
 @app.command()

@@ -17,6 +17,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     String,
     Text,
     UniqueConstraint,
@@ -219,3 +220,40 @@ class ABAEvent(Base):
     detail: Mapped[dict] = mapped_column(JSON)
 
     __table_args__ = {"sqlite_with_rowid": False}
+
+
+class ResponseSet(Base):
+    """What the robot may say for one task (or, named "explore", for what it does not know)."""
+
+    __tablename__ = "response_sets"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    task_id: Mapped[int | None] = mapped_column(ForeignKey("tasks.id", ondelete="SET NULL"), unique=True)
+    parent_id: Mapped[int | None] = mapped_column(ForeignKey("response_sets.id", ondelete="SET NULL"))
+    origin: Mapped[str] = mapped_column(String(16))  # package | import | template | transfer
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Response(Base):
+    __tablename__ = "responses"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    set_id: Mapped[int] = mapped_column(ForeignKey("response_sets.id", ondelete="CASCADE"))
+    text: Mapped[str] = mapped_column(Text)
+
+    __table_args__ = (UniqueConstraint("set_id", "text", name="uq_responses_set_text"),)
+
+
+class Policy(Base):
+    """A trained task-set policy: its weights, which task each action stands for, its curve."""
+
+    __tablename__ = "policies"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32))
+    kb_revision: Mapped[int] = mapped_column(Integer)
+    slots: Mapped[list] = mapped_column(JSON)
+    config: Mapped[dict] = mapped_column(JSON)
+    curve: Mapped[list] = mapped_column(JSON)
+    state: Mapped[bytes] = mapped_column(LargeBinary)
+    updates: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -168,3 +168,19 @@ def latest_calibration(conn: Connection, method: str) -> Calibration | None:
         return session.scalars(
             select(Calibration).where(Calibration.method == method).order_by(Calibration.id.desc())
         ).first()
+
+
+def labelled_observations(conn: Connection) -> list[tuple[str, list[str]]]:
+    """(label, keywords) of every counted, labelled observation, in the order they were stored:
+    what isolated learning trains the task-set policy on."""
+    rows = conn.execute(
+        select(Observation.id, Observation.label, Keyword.word)
+        .join(ObservationKeyword, ObservationKeyword.observation_id == Observation.id)
+        .join(Keyword, Keyword.id == ObservationKeyword.keyword_id)
+        .where(Observation.counted.is_(True), Observation.label.is_not(None))
+        .order_by(Observation.id, Keyword.id)
+    ).all()
+    out: dict[int, tuple[str, list[str]]] = {}
+    for oid, label, word in rows:
+        out.setdefault(oid, (label, []))[1].append(word)
+    return list(out.values())

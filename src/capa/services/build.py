@@ -15,6 +15,7 @@ from pathlib import Path
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
+from capa.kb.responses import ensure_sets
 from capa.kb.store import (
     BatchResult,
     add_observations,
@@ -87,6 +88,7 @@ def build_from_jsonl(
 def _write(kb: KnowledgeBase, batch, report: BuildReport, progress: Progress) -> None:
     with kb.begin() as conn:
         result, _ = add_observations(conn, batch, "jsonl", count=True)
+        ensure_sets(conn)  # a new task gets its response set in the same transaction
     report.totals += result
     progress(len(batch))
 
@@ -101,6 +103,7 @@ def build_from_observations(kb: KnowledgeBase, *, progress: Progress = lambda n:
         part = pending[i : i + BATCH]
         with kb.begin() as conn:
             report.totals += count_observations(conn, part)
+            ensure_sets(conn)
         progress(len(part))
     report.lines = len(pending)
     report.seconds = time.perf_counter() - start

@@ -1,0 +1,86 @@
+"""`capa kb policy`: the stored task-set policy and its training curve."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+
+from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
+from capa.errors import CapaError
+
+
+def policy(
+    ctx: typer.Context,
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the training curve as a PNG here.")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """The task-set policy `capa kb build` trained: settings, the tasks its actions stand for,
+    and its training curve (share of right response sets per episode).
+
+    Example: capa kb policy --out plots/
+    """
+    from capa.services import taskset
+
+    kb = state(ctx).kb()
+    stored = taskset.load(kb)
+    if stored is None:
+        raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one")
+    names = dict(_task_names(kb))
+    used = [(i, names.get(t, f"task #{t}")) for i, t in enumerate(stored.slots) if t is not None]
+    accuracy = [c["accuracy"] for c in stored.curve]
+    data = {"policy": stored.id, "kb_revision": stored.kb_revision, "up_to_date": stored.kb_revision == kb.revision(),
+            "online_updates": stored.updates, "actions": len(stored.slots), "tasks": [n for _, n in used],
+            "config": stored.config.__dict__, "curve": stored.curve,
+            "final_accuracy": float(np.mean(accuracy[-50:])) if accuracy else None}
+    if out_dir is not None:
+        data["plot"] = str(_plot(stored.curve, out_dir / f"policy{stored.id}-curve.png"))
+    if wants_json(ctx, as_json):
+        print_json(data)
+        return
+    c = stored.config
+    out.print(table(f"task-set policy {stored.id}", ["", "value"], [
+        ["trained on KB revision", f"{stored.kb_revision}" + ("" if data["up_to_date"] else " (the KB has changed since)")],
+        ["actions used / slots", f"{len(used)} / {len(stored.slots)}"],
+        ["episodes x observations", f"{c.episodes} x {c.episode_length}"],
+        ["policy / value LR", f"{c.policy_lr:g} / {c.value_lr:g}"],
+        ["clip, gamma, lambda", f"{c.clip:g}, {c.gamma:g}, {c.gae_lambda:g}"],
+        ["entropy / value coefficient", f"{c.ent_coef:g} / {c.vf_coef:g}"],
+        ["right sets, last 50 episodes", fmt(data["final_accuracy"], 3)],
+        ["online updates since", stored.updates]]))
+    out.print(table("actions", ["action", "task"], [[i, n] for i, n in used], justify_right={"action"}))
+    if "plot" in data:
+        err.print(f"wrote {data['plot']}")
+
+
+def _task_names(kb) -> list[tuple[int, str]]:
+    from sqlalchemy import select
+
+    from capa.kb.models import Task
+
+    with kb.begin() as conn:
+        return [tuple(r) for r in conn.execute(select(Task.id, Task.name)).all()]
+
+
+def _plot(curve: list[dict], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    acc = np.array([c["accuracy"] for c in curve])
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot(acc, color="tab:gray", linewidth=0.6, alpha=0.6, label="per episode")
+    if len(acc) >= 20:
+        ax.plot(np.arange(19, len(acc)), np.convolve(acc, np.ones(20) / 20, mode="valid"), color="tab:blue",
+                label="20-episode mean")
+    ax.set(xlabel="episode", ylabel="share of right response sets", ylim=(0, 1.02),
+           title="task-set policy: isolated learning (PPO)")
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

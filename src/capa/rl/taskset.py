@@ -1,0 +1,183 @@
+"""The task-set policy: PPO choosing a response set from what the detector makes of an
+observation (seed 000, Sec. III-A, isolated learning; Sec. IV, adaptation).
+
+Seed 000's values (policy LR 0.000407, value LR 6.662e-5, one hidden layer of 64, clip 0.202,
+gamma 0.911, lambda 0.889, entropy and value coefficients 0.0418, 500 episodes) are
+`PPOConfig`'s defaults, shared with the ABA learner. Chosen here: 32 observations an episode,
+4 update epochs over each episode in minibatches of 32.
+
+The actor is observation -> tanh(64) -> one logit per slot; slots that hold no task are
+masked out. A task learned by transfer gets a free slot whose output row (weights and bias)
+starts as a copy of its parent's: the new action is chosen where the parent's was, until
+feedback tells them apart. `feedback` is the online step: one transition, advantage
+reward - V(s), the same clipped loss.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from capa.errors import CapaError, InputError
+from capa.rl.envs.hri import HRITaskSelect
+from capa.rl.learners.ppo import PPOConfig
+
+
+@dataclass(frozen=True)
+class TaskSetConfig(PPOConfig):
+    episodes: int = 500  # seed 000
+    episode_length: int = 32  # observations per episode
+    minibatch: int = 32
+    max_tasks: int = 64  # action slots; tasks beyond it need a policy with more
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if min(self.episodes, self.episode_length, self.minibatch, self.max_tasks, self.update_epochs) < 1:
+            raise InputError("policy episodes, episode length, minibatch, max tasks and update epochs must be positive")
+
+
+class TaskSetPolicy(nn.Module):
+    def __init__(self, obs_dim: int, max_tasks: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.actor = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, max_tasks))
+        self.critic = nn.Sequential(nn.Linear(obs_dim, hidden), nn.Tanh(), nn.Linear(hidden, 1))
+
+    def distribution(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.distributions.Categorical:
+        logits = self.actor(obs).masked_fill(~mask, -1e9)
+        return torch.distributions.Categorical(logits=logits)
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+    @torch.no_grad()
+    def copy_slot(self, parent: int, slot: int) -> None:
+        """Initialise action `slot` from action `parent` (a task learned by transfer)."""
+        out = self.actor[-1]
+        out.weight[slot] = out.weight[parent]
+        out.bias[slot] = out.bias[parent]
+
+    @torch.no_grad()
+    def greedy(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        return self.distribution(torch.from_numpy(obs), torch.from_numpy(mask.astype(bool))).probs.argmax(-1).numpy()
+
+
+class Trainer:
+    """PPO over `HRITaskSelect` episodes; the optimisers persist for online feedback."""
+
+    def __init__(self, policy: TaskSetPolicy, config: TaskSetConfig) -> None:
+        self.policy, self.config = policy, config
+        self.actor_opt = torch.optim.Adam(policy.actor.parameters(), lr=config.policy_lr)
+        self.critic_opt = torch.optim.Adam(policy.critic.parameters(), lr=config.value_lr)
+        self.gen = torch.Generator().manual_seed(config.seed)
+
+    def loss(self, obs, mask, actions, old_logp, advantages, returns) -> torch.Tensor:
+        c = self.config
+        dist = self.policy.distribution(obs, mask)
+        ratio = torch.exp(dist.log_prob(actions) - old_logp)
+        clipped = torch.clamp(ratio, 1 - c.clip, 1 + c.clip)
+        pg_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
+        v_loss = 0.5 * (self.policy.value(obs) - returns).pow(2).mean()
+        return pg_loss - c.ent_coef * dist.entropy().mean() + c.vf_coef * v_loss
+
+    def step(self, loss: torch.Tensor) -> None:
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.actor_opt.step()
+        self.critic_opt.step()
+
+    def episode(self, env: HRITaskSelect, seed: int | None = None) -> tuple[float, float]:
+        """Collect one episode, then `update_epochs` passes of minibatch updates over it.
+        Returns the episode's return and share of right sets."""
+        c = self.config
+        obs, info = env.reset(seed=seed)
+        mask = torch.from_numpy(info["action_mask"].astype(bool))
+        rows, actions, logps, values, rewards = [], [], [], [], []
+        done = False
+        while not done:
+            s = torch.from_numpy(obs)
+            with torch.no_grad():
+                dist = self.policy.distribution(s, mask)
+                action = torch.multinomial(dist.probs, 1, generator=self.gen)[0]
+                logps.append(dist.log_prob(action))
+                values.append(self.policy.value(s))
+            obs, reward, done, _, info = env.step(int(action))
+            rows.append(s)
+            actions.append(action)
+            rewards.append(reward)
+        n = len(rewards)
+        obs_t, act_t = torch.stack(rows), torch.stack(actions)
+        logp_t, val_t = torch.stack(logps), torch.stack(values)
+        rew_t = torch.tensor(rewards, dtype=torch.float32)
+        # GAE over the episode; it terminates, so nothing is bootstrapped past its end.
+        advantages = torch.zeros(n)
+        last = 0.0
+        for t in reversed(range(n)):
+            next_value = val_t[t + 1] if t + 1 < n else 0.0
+            delta = rew_t[t] + c.gamma * next_value - val_t[t]
+            last = delta + c.gamma * c.gae_lambda * last
+            advantages[t] = last
+        returns = advantages + val_t
+        masks = mask.expand(n, -1)
+        for _ in range(c.update_epochs):
+            order = torch.randperm(n, generator=self.gen)
+            for start in range(0, n, c.minibatch):
+                mb = order[start : start + c.minibatch]
+                adv = advantages[mb]
+                adv = (adv - adv.mean()) / (adv.std() + 1e-8) if len(mb) > 1 else adv
+                self.step(self.loss(obs_t[mb], masks[mb], act_t[mb], logp_t[mb], adv, returns[mb]))
+        return float(rew_t.sum()), float((rew_t > 0).float().mean())
+
+    def feedback(self, obs: np.ndarray, mask: np.ndarray, action: int, reward: float) -> None:
+        """One online update from one observation's environmental feedback."""
+        s = torch.from_numpy(obs)[None]
+        m = torch.from_numpy(mask.astype(bool))[None]
+        a = torch.tensor([action])
+        with torch.no_grad():
+            old_logp = self.policy.distribution(s, m).log_prob(a)
+            advantage = torch.tensor([reward]) - self.policy.value(s)
+        self.step(self.loss(s, m, a, old_logp, advantage, torch.tensor([reward], dtype=torch.float32)))
+
+
+def train(env: HRITaskSelect, config: TaskSetConfig,
+          progress: Callable[[int], None] = lambda episode: None) -> tuple[TaskSetPolicy, Trainer, list[dict]]:
+    """Isolated learning: `config.episodes` PPO episodes; the curve has each one's return
+    and share of right response sets."""
+    torch.manual_seed(config.seed)
+    policy = TaskSetPolicy(env.observation_space.shape[0], env.action_space.n, config.hidden)
+    trainer = Trainer(policy, config)
+    curve = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a 64-unit network: more threads only spin, and slow a busy machine
+    try:
+        for episode in range(config.episodes):
+            ret, right = trainer.episode(env, seed=config.seed * 100_003 + episode)
+            curve.append({"episode": episode, "return": ret, "accuracy": right})
+            progress(episode + 1)
+    finally:
+        torch.set_num_threads(threads)
+    return policy, trainer, curve
+
+
+def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int) -> bytes:
+    buffer = io.BytesIO()
+    torch.save({"state": policy.state_dict(), "obs_dim": obs_dim, "config": asdict(config)}, buffer)
+    return buffer.getvalue()
+
+
+def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig]:
+    """The stored policy; a clear error, and the way out, when it cannot be read."""
+    try:
+        saved = torch.load(io.BytesIO(blob), weights_only=True)
+        config = TaskSetConfig(**saved["config"])
+        policy = TaskSetPolicy(int(saved["obs_dim"]), config.max_tasks, config.hidden)
+        policy.load_state_dict(saved["state"])
+    except Exception as exc:  # noqa: BLE001 - any failure to read it means the same to the user
+        raise CapaError(f"the stored task-set policy cannot be read ({type(exc).__name__}); "
+                        "train it again with `capa kb build --retrain-policy`") from None
+    return policy, config

@@ -1,0 +1,164 @@
+"""Isolated learning of the task-set policy over the AKB, and reading it back.
+
+`pretrain` detects every counted, labelled observation with the current KB, encodes what the
+detector makes of it (`rl.envs.hri.encode`), and trains PPO on `HRITaskSelect` episodes over
+them; the right set of an observation is its label's task's. The policy, which task each of
+its actions stands for (`slots`), its settings and its training curve go into one row of
+`policies`; the newest row is the current policy.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import insert, select
+
+from capa.errors import CapaError, InputError
+from capa.kb.base import KnowledgeBase
+from capa.kb.models import Policy, utcnow
+from capa.kb.queries import labelled_observations
+from capa.novelty.core import Batch, verdicts
+from capa.novelty.matrix import CountsMatrix
+from capa.novelty.methods import DEFAULT_METHOD, Method, make_method
+from capa.rl import taskset
+from capa.rl.envs.hri import HRITaskSelect, encode
+from capa.services.detection import load_matrix, resolve_thresholds
+
+KIND = "taskset"
+
+
+@dataclass
+class StoredPolicy:
+    id: int
+    policy: taskset.TaskSetPolicy
+    config: taskset.TaskSetConfig
+    slots: list[int | None]  # action -> task id
+    kb_revision: int
+    curve: list[dict]
+    updates: int
+
+    def slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
+        where = {tid: i for i, tid in enumerate(self.slots) if tid is not None}
+        return np.array([where.get(int(t), -1) for t in matrix.task_ids], dtype=np.int64)
+
+    def mask(self) -> np.ndarray:
+        return np.array([tid is not None for tid in self.slots], dtype=np.int8)
+
+
+def initial_slots(matrix: CountsMatrix, max_tasks: int) -> list[int | None]:
+    if matrix.n_tasks > max_tasks:
+        raise InputError(f"the KB has {matrix.n_tasks} tasks but the policy has {max_tasks} actions; "
+                         f"use --policy-max-tasks {matrix.n_tasks * 2}")
+    return [int(t) for t in matrix.task_ids] + [None] * (max_tasks - matrix.n_tasks)
+
+
+def features(kb: KnowledgeBase, matrix: CountsMatrix, method: Method, observations: Sequence[Sequence[str]],
+             slot_of_column: np.ndarray, max_tasks: int):
+    """What the detector makes of each observation, as the policy sees it; and the verdicts."""
+    choice = resolve_thresholds(kb, method, None, None)
+    batch = Batch.encode(matrix, observations)
+    scores = method(matrix, batch)
+    results = verdicts(matrix, batch, scores, choice.thresholds)
+    return encode(scores, [r.decision for r in results], slot_of_column, max_tasks), results
+
+
+def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetConfig(),
+             method_name: str = DEFAULT_METHOD, progress: Callable[[int], None] = lambda n: None) -> dict:
+    matrix = load_matrix(kb)
+    if matrix.n_tasks == 0:
+        raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
+    with kb.begin() as conn:
+        labelled = labelled_observations(conn)
+    if not labelled:
+        raise CapaError("no labelled observations to train the task-set policy on")
+    slots = initial_slots(matrix, config.max_tasks)
+    slot_of_column = np.arange(matrix.n_tasks)
+    method = make_method(method_name)
+    obs, _ = features(kb, matrix, method, [words for _, words in labelled], slot_of_column, config.max_tasks)
+    index = {name: i for i, name in enumerate(matrix.task_names)}
+    targets = np.array([index.get(label, -1) for label, _ in labelled], dtype=np.int64)
+    mask = np.array([t is not None for t in slots], dtype=np.int8)
+    env = HRITaskSelect(obs, targets, mask, episode_length=config.episode_length)
+    start = time.perf_counter()
+    policy, _, curve = taskset.train(env, config, progress)
+    seconds = time.perf_counter() - start
+    now = utcnow()
+    with kb.begin() as conn:
+        pid = conn.execute(insert(Policy).returning(Policy.id), {
+            "kind": KIND, "kb_revision": matrix.revision, "slots": slots,
+            "config": {**asdict(config), "method": method_name, "observations": len(labelled), "seconds": seconds},
+            "curve": curve, "state": taskset.to_bytes(policy, config, obs.shape[1]), "updates": 0,
+            "created_at": now, "updated_at": now,
+        }).scalar_one()
+    last = curve[-50:]
+    return {"policy": pid, "episodes": config.episodes, "observations": len(labelled), "tasks": matrix.n_tasks,
+            "seconds": seconds, "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
+            "greedy_accuracy": greedy_accuracy(policy, obs, targets, mask)}
+
+
+def ensure(kb: KnowledgeBase, config: taskset.TaskSetConfig, retrain: bool = False,
+           progress: Callable[[int], None] = lambda n: None) -> dict:
+    """Train the policy unless the newest one was trained on the KB as it is now."""
+    if not retrain and current_revision(kb) == kb.revision():
+        return {"status": "up to date"}
+    return {"status": "trained", **pretrain(kb, config, progress=progress)}
+
+
+def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> float:
+    keep = targets >= 0
+    chosen = policy.greedy(obs[keep], np.broadcast_to(mask, (int(keep.sum()), len(mask))))
+    return float((chosen == targets[keep]).mean())
+
+
+def load(kb: KnowledgeBase) -> StoredPolicy | None:
+    with kb.begin() as conn:
+        table = Policy.__table__
+        row = conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
+    if row is None:
+        return None
+    policy, config = taskset.from_bytes(row["state"])
+    return StoredPolicy(row["id"], policy, config, list(row["slots"]), row["kb_revision"], list(row["curve"]),
+                        row["updates"])
+
+
+def current_revision(kb: KnowledgeBase) -> int | None:
+    with kb.begin() as conn:
+        return conn.execute(select(Policy.kb_revision).where(Policy.kind == KIND)
+                            .order_by(Policy.id.desc()).limit(1)).scalar()
+
+
+def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_tasks: int):
+    """Features, right slots and action mask for the KB's labelled observations or a labelled
+    JSONL stream (a novel observation's right set is its `similar_to` task's)."""
+    from capa.services.jsonl import read_lines
+
+    matrix = load_matrix(kb)
+    stored = load(kb)
+    slots = stored.slots if stored else initial_slots(matrix, max_tasks)
+    where = {tid: i for i, tid in enumerate(slots) if tid is not None}
+    slot_of_column = np.array([where.get(int(t), -1) for t in matrix.task_ids], dtype=np.int64)
+    if jsonl:
+        lines = list(read_lines([Path(jsonl)], need_task=False, strict=True, on_bad=lambda m: None))
+        observations = [ln.record.keywords for ln in lines]
+        names = [ln.raw.get("similar_to") or ln.raw.get("task") for ln in lines]
+    else:
+        with kb.begin() as conn:
+            labelled = labelled_observations(conn)
+        observations, names = [w for _, w in labelled], [label for label, _ in labelled]
+    obs, _ = features(kb, matrix, make_method(method_name), observations, slot_of_column, len(slots))
+    index = {name: int(slot_of_column[i]) for i, name in enumerate(matrix.task_names)}
+    targets = np.array([index.get(n, -1) for n in names], dtype=np.int64)
+    return obs, targets, np.array([t is not None for t in slots], dtype=np.int8)
+
+
+def make_env(db: str = "sqlite:///capa.db", jsonl: str | None = None, method: str = DEFAULT_METHOD,
+             max_tasks: int = 64, episode_length: int = 32, shuffle: bool = True) -> HRITaskSelect:
+    """`gym.make("capa/HRITaskSelect-v0", db=..., jsonl=...)`: the env over a knowledge base's
+    labelled observations, or over a labelled JSONL stream."""
+    with KnowledgeBase(db) as kb:
+        obs, targets, mask = stream_features(kb, jsonl, method, max_tasks)
+    return HRITaskSelect(obs, targets, mask, episode_length=episode_length, shuffle=shuffle)
