@@ -232,3 +232,32 @@ def test_the_matrix_cache_follows_the_revision_and_never_crosses_databases():
     with a.begin() as conn:
         add_observations(conn, [rec("drinking", ["mug"])], "jsonl", count=True)
     assert set(load_matrix(a).vocab) == {"cup", "mug"}
+
+
+def test_upgrading_an_old_database_keeps_every_stored_abarun(tmp_path):
+    """Migrations run with SQLite's foreign keys off: a table rebuilt by batch mode must not
+    cascade-delete what points at it (0004 once lost every stored ABA phase and epoch)."""
+    from alembic import command
+    from sqlalchemy import create_engine
+
+    from capa.kb.db import _alembic_config
+
+    path = tmp_path / "old.db"
+    engine = create_engine(f"sqlite:///{path}")
+    with engine.begin() as conn:
+        conn.exec_driver_sql("PRAGMA foreign_keys=ON")
+        cfg = _alembic_config()
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0003")
+        conn.exec_driver_sql(
+            "INSERT INTO aba_runs (id, learner, condition, trials, seed, config, learner_config, versions, seconds,"
+            " steps, created_at) VALUES (1, 'q', 'simple', 1, 0, '{}', '{}', '{}', 1.0, 10, '2026-12-12')")
+        conn.exec_driver_sql("INSERT INTO aba_phases VALUES (1, 0, 'A1', 2, 2)")
+        conn.exec_driver_sql("INSERT INTO aba_epochs VALUES (1, 0, 'A1', 0, 5, 4.0), (1, 0, 'A1', 1, 5, 4.0)")
+    engine.dispose()
+    with KnowledgeBase(f"sqlite:///{path}") as kb, kb.begin() as conn:
+        assert MigrationContext.configure(conn).get_current_revision() == head_revision()
+        assert conn.exec_driver_sql("SELECT count(*) FROM aba_phases").scalar() == 1
+        assert conn.exec_driver_sql("SELECT count(*) FROM aba_epochs").scalar() == 2
+        assert conn.exec_driver_sql("SELECT reports_events FROM aba_runs").scalar() == 0
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # on again for normal work

@@ -16,10 +16,10 @@ depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table("aba_runs") as batch:  # the learner reports events (none may mean none seen)
-        batch.add_column(sa.Column("reports_events", sa.Boolean, nullable=False, server_default=sa.false()))
-    with op.batch_alter_table("aba_phases") as batch:
-        batch.add_column(sa.Column("start_step", sa.BigInteger))  # None: the phase never began
+    # Plain ADD COLUMN, never a batch rebuild: rebuilding aba_runs drops it, and with foreign
+    # keys on that cascades to every stored phase and epoch.
+    op.add_column("aba_runs", sa.Column("reports_events", sa.Boolean, nullable=False, server_default=sa.false()))
+    op.add_column("aba_phases", sa.Column("start_step", sa.BigInteger))  # None: the phase never began
     op.create_table(
         "aba_events",
         sa.Column("run_id", sa.Integer, sa.ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True),

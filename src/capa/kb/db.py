@@ -99,25 +99,44 @@ def upgrade(engine: Engine) -> None:
     cfg = _alembic_config()
     script = ScriptDirectory.from_config(cfg)
     head = script.get_current_head()
-    with engine.begin() as conn:
-        current = MigrationContext.configure(conn).get_current_revision()
-        if current == head:
-            return
-        if current is None and inspect(conn).get_table_names():
-            raise CapaError("the database holds tables but is not a capa knowledge base")
-        if current is not None:
-            try:
-                script.get_revision(current)
-            except Exception:
-                raise CapaError(
-                    f"database schema {current} is newer than this capa knows "
-                    f"(its newest is {head}); upgrade capa to use this database"
-                ) from None
-        log.info("migrating database from %s to %s", current or "empty", head)
-        cfg.attributes["connection"] = conn
-        from alembic import command
+    with engine.connect() as conn:
+        sqlite = conn.dialect.name == "sqlite"
+        if sqlite:
+            # A migration that rebuilds a table (SQLite's batch mode) drops the old one; with
+            # foreign keys on, that would cascade to every row that points at it. The pragma
+            # only takes effect outside a transaction.
+            conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
+            conn.commit()
+        try:
+            with conn.begin():  # all of it or nothing
+                _upgrade(conn, cfg, script, head)
+                if sqlite and conn.exec_driver_sql("PRAGMA foreign_key_check").first() is not None:
+                    raise CapaError("migrating would leave rows pointing at nothing; the database was left as it was")
+        finally:
+            if sqlite:
+                conn.exec_driver_sql("PRAGMA foreign_keys=ON")
+                conn.commit()
 
-        command.upgrade(cfg, "head")
+
+def _upgrade(conn, cfg, script, head) -> None:
+    current = MigrationContext.configure(conn).get_current_revision()
+    if current == head:
+        return
+    if current is None and inspect(conn).get_table_names():
+        raise CapaError("the database holds tables but is not a capa knowledge base")
+    if current is not None:
+        try:
+            script.get_revision(current)
+        except Exception:
+            raise CapaError(
+                f"database schema {current} is newer than this capa knows "
+                f"(its newest is {head}); upgrade capa to use this database"
+            ) from None
+    log.info("migrating database from %s to %s", current or "empty", head)
+    cfg.attributes["connection"] = conn
+    from alembic import command
+
+    command.upgrade(cfg, "head")
 
 
 def open_engine(url: str) -> Engine:
