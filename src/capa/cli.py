@@ -13,6 +13,7 @@ import typer
 
 from capa import __version__
 from capa.commands import abatest as abatest_cmd
+from capa.commands import adapt as adapt_cmd
 from capa.commands import detect as detect_cmd
 from capa.commands import ingest as ingest_cmd
 from capa.commands import kb as kb_cmd
@@ -34,6 +35,7 @@ app = typer.Typer(
 app.add_typer(kb_cmd.app, name="kb")
 app.command("ingest")(ingest_cmd.ingest)
 app.add_typer(abatest_cmd.app, name="abatest")
+app.command("adapt")(adapt_cmd.adapt)
 app.command("detect")(detect_cmd.detect)
 
 

@@ -257,3 +257,56 @@ class Policy(Base):
     updates: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AdaptRun(Base):
+    """One `capa adapt` over a stream: where it is, so a killed run resumes there."""
+
+    __tablename__ = "adapt_runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    source: Mapped[str] = mapped_column(Text)
+    source_hash: Mapped[str] = mapped_column(String(64), index=True)
+    position: Mapped[int] = mapped_column(Integer, default=0)
+    total: Mapped[int | None] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(16))
+    config: Mapped[dict] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AdaptStep(Base):
+    """One observation of an adapt run: what was detected, done, said, and what feedback said."""
+
+    __tablename__ = "adapt_steps"
+    run_id: Mapped[int] = mapped_column(ForeignKey("adapt_runs.id", ondelete="CASCADE"), primary_key=True)
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    observation_id: Mapped[int | None] = mapped_column(ForeignKey("observations.id", ondelete="SET NULL"))
+    label: Mapped[str | None] = mapped_column(String(200))
+    kind: Mapped[str | None] = mapped_column(String(16))
+    truth: Mapped[str | None] = mapped_column(String(16))
+    truth_similar_to: Mapped[str | None] = mapped_column(String(200))
+    decision: Mapped[str] = mapped_column(String(16))
+    similarity: Mapped[float] = mapped_column(Float)
+    nearest_task: Mapped[str | None] = mapped_column(String(200))
+    action: Mapped[str] = mapped_column(String(16))
+    chosen_set: Mapped[str] = mapped_column(String(200))
+    response: Mapped[str] = mapped_column(Text)
+    counted_task: Mapped[str | None] = mapped_column(String(200))
+    new_task: Mapped[str | None] = mapped_column(String(200))
+    reward: Mapped[float | None] = mapped_column(Float)
+    detection_correct: Mapped[bool | None] = mapped_column(Boolean)
+    adaptation_correct: Mapped[bool | None] = mapped_column(Boolean)
+
+    __table_args__ = {"sqlite_with_rowid": False}
+
+
+class AdaptCandidate(Base):
+    """An unfamiliar observation kept open until enough like it arrive to make a task."""
+
+    __tablename__ = "adapt_candidates"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("adapt_runs.id", ondelete="CASCADE"))
+    seq: Mapped[int] = mapped_column(Integer)
+    keywords: Mapped[dict] = mapped_column(JSON)
+    label: Mapped[str | None] = mapped_column(String(200))
+    task_id: Mapped[int | None] = mapped_column(ForeignKey("tasks.id", ondelete="SET NULL"))

@@ -1,0 +1,115 @@
+"""The writes `capa adapt` makes: runs and their steps, tasks it learns, counts it moves,
+and the unfamiliar observations it keeps as candidates. Every function runs inside the
+caller's transaction: one observation's whole effect commits together or not at all."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from sqlalchemy import Connection, delete, insert, select, update
+
+from capa.kb.models import AdaptCandidate, AdaptRun, AdaptStep, Keyword, Response, ResponseSet, Task, utcnow
+from capa.kb.responses import EXPLORE, copy_set
+from capa.kb.store import add_counts, bump_revision, ensure_ids
+
+
+def find_run(conn: Connection, source_hash: str) -> dict | None:
+    """The newest unfinished run over the same source."""
+    row = conn.execute(select(AdaptRun.__table__).where(AdaptRun.source_hash == source_hash,
+                                                        AdaptRun.status == "running")
+                       .order_by(AdaptRun.id.desc()).limit(1)).mappings().first()
+    return dict(row) if row else None
+
+
+def new_run(conn: Connection, source: str, source_hash: str, total: int | None, config: dict) -> int:
+    now = utcnow()
+    return conn.execute(insert(AdaptRun).returning(AdaptRun.id), {
+        "source": source, "source_hash": source_hash, "position": 0, "total": total, "status": "running",
+        "config": config, "created_at": now, "updated_at": now}).scalar_one()
+
+
+def advance(conn: Connection, run_id: int, position: int, done: bool = False) -> None:
+    conn.execute(update(AdaptRun).where(AdaptRun.id == run_id).values(
+        position=position, status="done" if done else "running", updated_at=utcnow()))
+
+
+def save_step(conn: Connection, run_id: int, step: dict) -> None:
+    conn.execute(insert(AdaptStep), {"run_id": run_id, **step})
+
+
+def task_ids(conn: Connection) -> dict[str, int]:
+    return dict(conn.execute(select(Task.name, Task.id)).all())
+
+
+def unique_name(conn: Connection, base: str) -> str:
+    taken = set(conn.execute(select(Task.name).where(Task.name.like(f"{base}%"))).scalars())
+    k = 1
+    while f"{base} {k}" in taken:
+        k += 1
+    return f"{base} {k}"
+
+
+def create_task(conn: Connection, name: str, origin: str, parent_id: int | None) -> int:
+    """A task learned while deployed, with its response set: a copy of its parent's, or of
+    the explore set (it keeps asking what this is until feedback names it)."""
+    tid = conn.execute(insert(Task).returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
+                                                        "created_at": utcnow()}).scalar_one()
+    if parent_id is not None:
+        copy_set(conn, parent_id, tid, name)
+    else:
+        explore = conn.execute(select(ResponseSet.id).where(ResponseSet.name == EXPLORE)).scalar_one()
+        texts = conn.execute(select(Response.text).where(Response.set_id == explore).order_by(Response.id)).scalars().all()
+        sid = conn.execute(insert(ResponseSet).returning(ResponseSet.id), {
+            "name": name, "task_id": tid, "parent_id": explore, "origin": "explore", "created_at": utcnow()}).scalar_one()
+        conn.execute(insert(Response), [{"set_id": sid, "text": t} for t in texts])
+    return tid
+
+
+def rename_task(conn: Connection, tid: int, name: str) -> None:
+    """Feedback named a task the agent made up: the task and its response set take the name."""
+    conn.execute(update(Task).where(Task.id == tid).values(name=name))
+    conn.execute(update(ResponseSet).where(ResponseSet.task_id == tid).values(name=name))
+
+
+def delete_task(conn: Connection, tid: int) -> None:
+    """A task made by mistake (feedback says it was a known one); its counts were moved first."""
+    conn.execute(delete(ResponseSet).where(ResponseSet.task_id == tid))
+    conn.execute(delete(Task).where(Task.id == tid))
+
+
+def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> None:
+    """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task)."""
+    ids, _ = ensure_ids(conn, Keyword, "word", keywords)
+    add_counts(conn, Counter({(tid, ids[w]): sign * n for w, n in keywords.items()}))
+    bump_revision(conn)
+
+
+def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None) -> int:
+    return conn.execute(insert(AdaptCandidate).returning(AdaptCandidate.id), {
+        "run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label}).scalar_one()
+
+
+def open_candidates(conn: Connection, run_id: int) -> list[dict]:
+    rows = conn.execute(select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label)
+                        .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_(None))
+                        .order_by(AdaptCandidate.id)).mappings().all()
+    return [dict(r) for r in rows]
+
+
+def close_candidate(conn: Connection, run_id: int, seq: int, tid: int) -> None:
+    conn.execute(update(AdaptCandidate).where(AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq)
+                 .values(task_id=tid))
+
+
+def promote(conn: Connection, ids: list[int], tid: int) -> None:
+    conn.execute(update(AdaptCandidate).where(AdaptCandidate.id.in_(ids)).values(task_id=tid))
+
+
+def steps(conn: Connection, run_id: int) -> list[dict]:
+    rows = conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id).order_by(AdaptStep.seq))
+    return [dict(r) for r in rows.mappings()]
+
+
+def get_run(conn: Connection, run_id: int) -> dict | None:
+    row = conn.execute(select(AdaptRun.__table__).where(AdaptRun.id == run_id)).mappings().first()
+    return dict(row) if row else None

@@ -1,0 +1,305 @@
+"""`capa adapt`: deployment over a stream of observations (seed 000, Sec. IV and V).
+
+For each observation, in order: detect it against the AKB as it is now, then
+- known: the task-set policy picks the response set (greedy over the tasks it has);
+- similar: transfer - a new task enters the AKB (origin transfer, parent the most similar
+  task), its response set a copy of the parent's, its policy action initialised from the
+  parent's, and the observation's keywords are counted into it;
+- unfamiliar: explore - the robot answers from the explore set and keeps the observation as
+  an open candidate. Candidates that keep arriving together become a new task: when an
+  unfamiliar observation shares at least `group_jaccard` of its keywords (Jaccard) with each
+  of `group_size - 1` open candidates, they are pooled into one task (origin explore).
+A labelled observation then gets the environment's feedback: +1 when the chosen set was
+appropriate, -1 when not. A wrong choice updates the policy online (-1 for what it chose, +1
+for the right task if it has an action) and moves the observation's keywords to the right
+task; a task the agent made up takes the label's name (feedback names it), and one that
+duplicated a known task is merged back into it.
+
+What "right" means, per observation (the seed's two accuracies, `adapt_report`): novelty
+detection is judged against the line's `kind` (known, similar or unfamiliar with respect to
+the AKB of isolated learning, as the seed's streams are), or, without one, against the AKB as
+it is at that moment. Which set is appropriate depends on the truth at that moment: `known`
+when the label names a task the AKB has (learned ones included), else the line's kind (a
+label unknown to the AKB without a kind is novel). Appropriate sets: a known task's own (or a copy of it); for a similar one its `similar_to` task's, a
+copy of it, or its own learned set; for an unfamiliar one the explore set or its own learned
+set.
+
+Each observation's whole effect - counts, tasks, sets, policy, the step's row, the run's
+position - commits in one transaction, so a killed run resumes at the next observation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from sqlalchemy import select, update
+
+from capa.errors import CapaError, InputError
+from capa.kb import adapt_store as store
+from capa.kb.base import KnowledgeBase
+from capa.kb.models import Policy, Task, utcnow
+from capa.kb.responses import EXPLORE, pick, texts_by_task
+from capa.kb.store import add_observations
+from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
+from capa.novelty.methods import DEFAULT_METHOD, make_method
+from capa.rl import taskset
+from capa.rl.envs.hri import encode
+from capa.services import taskset as taskset_service
+from capa.services.detection import load_matrix, resolve_thresholds
+from capa.services.jsonl import check_paths, read_lines
+
+
+@dataclass(frozen=True)
+class AdaptConfig:
+    method: str = DEFAULT_METHOD
+    seed: int = 0  # which sentence of a set is said
+    group_jaccard: float = 0.25  # unfamiliar observations this alike belong together ...
+    group_size: int = 3  # ... and this many of them make a new task
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.group_jaccard <= 1.0 or self.group_size < 1:
+            raise InputError("--group-jaccard must be in (0, 1] and --group-size at least 1")
+
+
+@dataclass(frozen=True)
+class Item:
+    """One observation of the stream, with what feedback knows about it."""
+
+    keywords: Counter
+    label: str | None
+    kind: str | None  # the stream's ground truth, if it has one
+    similar_to: str | None
+    record: object  # the ObservationRecord stored for it
+
+
+def jsonl_items(path: Path) -> Iterator[Item]:
+    for line in read_lines([path], need_task=False, strict=True, on_bad=lambda m: None):
+        kind = line.raw.get("kind")
+        yield Item(line.record.keywords, line.record.label, kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None,
+                   line.raw.get("similar_to"), line.record)
+
+
+def source_hash(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class Adapter:
+    """The agent while deployed: the AKB, the policy and its optimiser, the response sets."""
+
+    def __init__(self, kb: KnowledgeBase, run_id: int, config: AdaptConfig) -> None:
+        self.kb, self.run_id, self.config = kb, run_id, config
+        stored = taskset_service.load(kb)
+        if stored is None:
+            raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one (or drop --no-policy)")
+        self.stored = stored
+        self.trainer = taskset.Trainer(stored.policy, stored.config)
+        self.method = make_method(config.method)
+        self.thresholds = resolve_thresholds(kb, self.method, None, None)
+        self.policy_changed = False
+
+    # --- the policy's actions ------------------------------------------------------------
+    def _slot_of_columns(self, conn, matrix) -> np.ndarray:
+        """Every task gets an action; one added by a build after training takes a free slot."""
+        slots = self.stored.slots
+        for tid in matrix.task_ids:
+            if int(tid) not in slots:
+                self._free_slot(int(tid))
+        return self.stored.slot_of_columns(matrix)
+
+    def _free_slot(self, tid: int, parent_tid: int | None = None) -> int:
+        slots = self.stored.slots
+        if None not in slots:
+            raise CapaError(f"the task-set policy has no free action for a new task ({len(slots)} used); "
+                            "train a larger one: capa kb build --retrain-policy")
+        slot = slots.index(None)
+        slots[slot] = tid
+        if parent_tid is not None and parent_tid in slots:
+            self.stored.policy.copy_slot(slots.index(parent_tid), slot)
+        self.policy_changed = True
+        return slot
+
+    # --- one observation -----------------------------------------------------------------
+    def step(self, seq: int, item: Item) -> dict:
+        matrix = load_matrix(self.kb)
+        with self.kb.begin() as conn:
+            names = store.task_ids(conn)
+            slot_of_column = self._slot_of_columns(conn, matrix)
+            batch = Batch.encode(matrix, [list(item.keywords)])
+            scores = self.method(matrix, batch)
+            (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
+            obs = encode(scores, [result.decision], slot_of_column, len(self.stored.slots))[0]
+            _, ids = add_observations(conn, [item.record], "adapt", count=False)
+            truth = _truth(item, names)
+            nearest = result.task
+            row = {"seq": seq, "observation_id": ids[0], "label": item.label, "kind": item.kind, "truth": truth,
+                   "truth_similar_to": item.similar_to, "decision": result.decision,
+                   "similarity": float(result.similarity), "nearest_task": nearest, "new_task": None}
+            mask = self.stored.mask()
+            action = None
+            if result.decision == KNOWN:
+                action = int(self.stored.policy.greedy(obs[None], mask[None])[0])
+                chosen_tid = self.stored.slots[action]
+                chosen = _name_of(conn, chosen_tid)
+                store.count(conn, chosen_tid, item.keywords)
+                row.update(action="act", counted_task=chosen)
+            elif result.decision == SIMILAR:
+                name = store.unique_name(conn, f"{nearest} (new)")
+                chosen_tid = store.create_task(conn, name, "transfer", names[nearest])
+                self._free_slot(chosen_tid, names[nearest])
+                store.count(conn, chosen_tid, item.keywords)
+                chosen = name
+                row.update(action="transfer", counted_task=name, new_task=name)
+            else:
+                chosen_tid, chosen = None, EXPLORE
+                row.update(action="explore", counted_task=None)
+                made = self._explore(conn, seq, item)
+                if made is not None:
+                    chosen_tid, chosen = made
+                    row.update(counted_task=chosen, new_task=chosen)
+            sets = texts_by_task(conn)
+            rng = np.random.default_rng([self.config.seed, seq])
+            row["chosen_set"] = chosen if chosen_tid is not None else EXPLORE
+            row["response"] = pick(sets[chosen_tid] if chosen_tid is not None else sets[None], rng)
+            if chosen_tid is not None and row["action"] == "explore":
+                row["chosen_set"] = EXPLORE  # promoted now: it still asked this time
+                row["response"] = pick(sets[None], rng)
+            self._feedback(conn, item, truth, row, obs, mask, action, chosen_tid, names)
+            store.save_step(conn, self.run_id, row)
+            store.advance(conn, self.run_id, seq + 1)
+            if self.policy_changed:
+                self._save_policy(conn)
+        return row
+
+    def _explore(self, conn, seq: int, item: Item) -> tuple[int, str] | None:
+        """Keep the observation as a candidate; enough alike make a new task."""
+        mine = set(item.keywords)
+        group = [c for c in store.open_candidates(conn, self.run_id)
+                 if _jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
+        cid = store.add_candidate(conn, self.run_id, seq, item.keywords, item.label)
+        if len(group) + 1 < self.config.group_size:
+            return None
+        name = store.unique_name(conn, "new activity")
+        tid = store.create_task(conn, name, "explore", None)
+        pooled = Counter(item.keywords)
+        for c in group:
+            pooled.update(c["keywords"])
+        store.count(conn, tid, pooled)
+        store.promote(conn, [c["id"] for c in group] + [cid], tid)
+        self._free_slot(tid)
+        return tid, name
+
+    def _feedback(self, conn, item: Item, truth: str | None, row: dict, obs, mask, action, chosen_tid, names) -> None:
+        # Novelty is judged as the seed does, against the AKB of isolated learning (the stream's
+        # `kind`); a stream without kinds is judged against the AKB as it has grown.
+        judged = item.kind or truth
+        row["detection_correct"] = None if judged is None else _detected(judged, row["decision"])
+        if item.label is None:
+            row["reward"] = row["adaptation_correct"] = None
+            return
+        parent = _parent_name(conn, chosen_tid)
+        right = _appropriate(truth, item, row["chosen_set"], parent)
+        row["adaptation_correct"] = right
+        row["reward"] = 1.0 if right else -1.0
+        label_tid = names.get(item.label)
+        made = row["new_task"]
+        if made is not None and label_tid is None and made != item.label:
+            # Feedback names what the agent made up (a transfer, or a pooled explore task).
+            store.rename_task(conn, chosen_tid, item.label)
+            row["counted_task"] = row["new_task"] = item.label
+        elif made is not None and label_tid is not None and row["action"] == "transfer":
+            # It was a known task after all: merge the copy back into it.
+            store.count(conn, chosen_tid, item.keywords, -1)
+            store.count(conn, label_tid, item.keywords)
+            self.stored.slots[self.stored.slots.index(chosen_tid)] = None
+            store.delete_task(conn, chosen_tid)
+            row["counted_task"], self.policy_changed = item.label, True
+        elif row["action"] == "explore" and made is None and label_tid is not None:
+            # Not unfamiliar after all: count it where it belongs, no longer a candidate.
+            store.count(conn, label_tid, item.keywords)
+            store.close_candidate(conn, self.run_id, row["seq"], label_tid)
+            row["counted_task"] = item.label
+        elif row["action"] == "act" and not right and label_tid is not None and chosen_tid != label_tid:
+            store.count(conn, chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
+            store.count(conn, label_tid, item.keywords)
+            row["counted_task"] = item.label
+        if action is not None and not right:
+            self.trainer.feedback(obs, mask, action, -1.0)
+            if label_tid is not None and label_tid in self.stored.slots:
+                self.trainer.feedback(obs, mask, self.stored.slots.index(label_tid), 1.0)
+            self.stored.updates += 1
+            self.policy_changed = True
+
+    def _save_policy(self, conn) -> None:
+        s = self.stored
+        conn.execute(update(Policy).where(Policy.id == s.id).values(
+            slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
+            state=taskset.to_bytes(s.policy, s.config, s.policy.actor[0].in_features)))
+        self.policy_changed = False
+
+
+def _name_of(conn, tid: int) -> str:
+    return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
+
+
+def _parent_name(conn, tid: int | None) -> str | None:
+    if tid is None:
+        return None
+    parent = conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
+    return _name_of(conn, parent) if parent is not None else None
+
+
+def _jaccard(a: set, b: set) -> float:
+    return len(a & b) / len(a | b) if a or b else 0.0
+
+
+def _truth(item: Item, names: dict[str, int]) -> str | None:
+    if item.label is None:
+        return item.kind
+    if item.label in names:
+        return KNOWN
+    return item.kind if item.kind in (SIMILAR, UNFAMILIAR) else "novel"
+
+
+def _detected(truth: str, decision: str) -> bool:
+    return decision != KNOWN if truth == "novel" else decision == truth
+
+
+def _appropriate(truth: str | None, item: Item, chosen: str, parent: str | None) -> bool:
+    if truth == KNOWN:  # its own set, or a copy of it (a transfer from it)
+        return chosen == item.label or (parent is not None and parent == item.label)
+    if truth == SIMILAR:
+        return chosen in (item.similar_to, item.label) or (parent is not None and parent == item.similar_to)
+    return chosen in (EXPLORE, item.label)  # unfamiliar, or novel without a kind
+
+
+def run(kb: KnowledgeBase, path: Path, config: AdaptConfig = AdaptConfig(), restart: bool = False,
+        progress: Callable[[int, int], None] = lambda done, total: None) -> int:
+    """Adapt over a labelled or unlabelled JSONL stream; resumes an unfinished run over the
+    same file unless `restart`. Returns the run's id."""
+    check_paths([path])
+    items = list(jsonl_items(path))  # the whole file is checked before anything is done
+    if not items:
+        raise InputError(f"{path}: no observations in it")
+    digest = source_hash(path)
+    with kb.begin() as conn:
+        found = None if restart else store.find_run(conn, digest)
+        run_id = found["id"] if found else store.new_run(conn, str(path), digest, len(items), asdict(config))
+        start = found["position"] if found else 0
+    if found:
+        config = AdaptConfig(**found["config"])
+    adapter = Adapter(kb, run_id, config)
+    for seq in range(start, len(items)):
+        adapter.step(seq, items[seq])
+        progress(seq + 1, len(items))
+    with kb.begin() as conn:
+        store.advance(conn, run_id, len(items), done=True)
+    return run_id
