@@ -164,14 +164,20 @@ def train(env: HRITaskSelect, config: TaskSetConfig,
     return policy, trainer, curve
 
 
-def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int) -> bytes:
+def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int, trainer: Trainer | None = None) -> bytes:
+    """Weights, settings and - once it learns online - the optimisers' state, so a resumed
+    deployment continues exactly as an uninterrupted one would."""
+    saved = {"state": policy.state_dict(), "obs_dim": obs_dim, "config": asdict(config)}
+    if trainer is not None:
+        saved["optim"] = {"actor": trainer.actor_opt.state_dict(), "critic": trainer.critic_opt.state_dict()}
     buffer = io.BytesIO()
-    torch.save({"state": policy.state_dict(), "obs_dim": obs_dim, "config": asdict(config)}, buffer)
+    torch.save(saved, buffer)
     return buffer.getvalue()
 
 
-def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig]:
-    """The stored policy; a clear error, and the way out, when it cannot be read."""
+def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig, dict | None]:
+    """The stored policy (and optimiser state, if any); a clear error, and the way out, when
+    it cannot be read."""
     try:
         saved = torch.load(io.BytesIO(blob), weights_only=True)
         config = TaskSetConfig(**saved["config"])
@@ -180,4 +186,10 @@ def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig]:
     except Exception as exc:  # noqa: BLE001 - any failure to read it means the same to the user
         raise CapaError(f"the stored task-set policy cannot be read ({type(exc).__name__}); "
                         "train it again with `capa kb build --retrain-policy`") from None
-    return policy, config
+    return policy, config, saved.get("optim")
+
+
+def restore(trainer: Trainer, optim: dict | None) -> None:
+    if optim:
+        trainer.actor_opt.load_state_dict(optim["actor"])
+        trainer.critic_opt.load_state_dict(optim["critic"])

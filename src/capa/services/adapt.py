@@ -102,6 +102,7 @@ class Adapter:
             raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one (or drop --no-policy)")
         self.stored = stored
         self.trainer = taskset.Trainer(stored.policy, stored.config)
+        taskset.restore(self.trainer, stored.optim)
         self.method = make_method(config.method)
         self.thresholds = resolve_thresholds(kb, self.method, None, None)
         self.policy_changed = False
@@ -242,7 +243,7 @@ class Adapter:
         s = self.stored
         conn.execute(update(Policy).where(Policy.id == s.id).values(
             slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
-            state=taskset.to_bytes(s.policy, s.config, s.policy.actor[0].in_features)))
+            state=taskset.to_bytes(s.policy, s.config, s.policy.actor[0].in_features, self.trainer)))
         self.policy_changed = False
 
 

@@ -40,6 +40,7 @@ class StoredPolicy:
     kb_revision: int
     curve: list[dict]
     updates: int
+    optim: dict | None = None  # the online optimisers' state, once it has learned while deployed
 
     def slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
         where = {tid: i for i, tid in enumerate(self.slots) if tid is not None}
@@ -120,9 +121,9 @@ def load(kb: KnowledgeBase) -> StoredPolicy | None:
         row = conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
     if row is None:
         return None
-    policy, config = taskset.from_bytes(row["state"])
+    policy, config, optim = taskset.from_bytes(row["state"])
     return StoredPolicy(row["id"], policy, config, list(row["slots"]), row["kb_revision"], list(row["curve"]),
-                        row["updates"])
+                        row["updates"], optim)
 
 
 def current_revision(kb: KnowledgeBase) -> int | None:

@@ -1,0 +1,123 @@
+"""`capa adapt`: deployment over a labelled stream (issue 5, parts 4-6)."""
+
+import json
+
+import pytest
+from sqlalchemy import select
+
+from capa.errors import CapaError
+from capa.kb import adapt_store
+from capa.kb.base import KnowledgeBase
+from capa.kb.models import Response, ResponseSet, Task
+from capa.rl.taskset import TaskSetConfig
+from capa.services import adapt, adapt_report, taskset
+from capa.services.build import build_from_jsonl
+from capa.synth import SynthConfig, World
+
+from conftest import write_jsonl
+
+WORLD = SynthConfig(tasks=5, similar=2, unfamiliar=2, train_per_task=40, stream_size=150)
+
+
+def _trained(url: str, tmp_path) -> KnowledgeBase:
+    kb = KnowledgeBase(url)
+    build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
+    taskset.ensure(kb, TaskSetConfig(episodes=80))
+    return kb
+
+
+@pytest.fixture
+def stream(tmp_path):
+    return write_jsonl(tmp_path / "stream.jsonl", World(WORLD).lines("stream", sample_seed=1))
+
+
+def _run(kb, path, **kw):
+    rid = adapt.run(kb, path, **kw)
+    with kb.begin() as conn:
+        return adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
+
+
+def test_adapt_over_a_stream_with_novel_tasks(tmp_path, stream):
+    kb = _trained(f"sqlite:///{tmp_path / 'a.db'}", tmp_path)
+    run, steps = _run(kb, stream)
+    assert run["status"] == "done" and [s["seq"] for s in steps] == list(range(150))
+    report = adapt_report.evaluate(run, steps)
+    assert report["labelled"] == 150 and {"act", "transfer", "explore"} <= set(report["actions"])
+    assert report["adaptation_accuracy"] > 0.6 and report["novelty_detection_accuracy"] > 0.5
+    with kb.begin() as conn:
+        tasks = {t.name: t for t in conn.execute(select(Task.id, Task.name, Task.origin, Task.parent_id))}
+        sets = {r.name: r for r in conn.execute(select(ResponseSet.id, ResponseSet.name, ResponseSet.origin,
+                                                       ResponseSet.parent_id))}
+
+        def texts(set_id):
+            return conn.execute(select(Response.text).where(Response.set_id == set_id).order_by(Response.id)).scalars().all()
+
+        # A transfer named by feedback: origin transfer, parent the task it was most similar
+        # to, its response set a copy of the parent's.
+        named = [s for s in steps if s["action"] == "transfer" and s["new_task"] == s["label"]]
+        assert named
+        for s in named:
+            task = tasks[s["label"]]
+            assert task.origin == "transfer" and task.parent_id == tasks[s["nearest_task"]].id
+            assert sets[s["label"]].origin == "transfer"
+            assert texts(sets[s["label"]].id) == texts(sets[s["nearest_task"]].id)
+        # Every label the stream named is a task now: known ones were, novel ones were learned.
+        assert {s["label"] for s in steps} <= set(tasks)
+    # Each step's truth and the accuracies agree with the rows.
+    ok = [s["adaptation_correct"] for s in steps]
+    assert report["adaptation_accuracy"] == pytest.approx(sum(ok) / len(ok))
+    assert all((s["reward"] == 1.0) == bool(s["adaptation_correct"]) for s in steps)
+
+
+def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(tmp_path, stream):
+    whole = _trained(f"sqlite:///{tmp_path / 'whole.db'}", tmp_path)
+    _, expected = _run(whole, stream)
+    kb = _trained(f"sqlite:///{tmp_path / 'killed.db'}", tmp_path)
+
+    def die(done, total):
+        if done == 40:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        adapt.run(kb, stream, progress=die)
+    with kb.begin() as conn:
+        (half,) = [adapt_store.get_run(conn, 1)]
+    assert half["status"] == "running" and half["position"] == 40
+    run, steps = _run(kb, stream)
+    assert run["id"] == 1 and run["status"] == "done"
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]  # noqa: E731
+    assert strip(steps) == strip(expected)
+    # Done: the same file again starts a new run only when asked.
+    run2, _ = _run(kb, stream, restart=True)
+    assert run2["id"] == 2
+
+
+def test_adapt_without_a_policy_or_with_a_corrupt_one_says_what_to_do(tmp_path, stream):
+    from capa.kb.models import Policy
+
+    kb = KnowledgeBase(f"sqlite:///{tmp_path / 'p.db'}")
+    build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
+    with pytest.raises(CapaError, match="capa kb build"):
+        adapt.run(kb, stream)
+    taskset.ensure(kb, TaskSetConfig(episodes=5))
+    with kb.begin() as conn:
+        conn.execute(Policy.__table__.update().values(state=b"\x00garbage"))
+    with pytest.raises(CapaError, match="--retrain-policy"):
+        adapt.run(kb, stream)
+
+
+def test_cli_adapt_prints_both_accuracies_and_stores_the_run(cli, tmp_path, stream):
+    train = write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))
+    assert cli("kb", "build", str(train), "--policy-episodes", "40").exit_code == 0
+    shown = cli("adapt", str(stream), "--out", str(tmp_path / "plots"))
+    assert shown.exit_code == 0, shown.stderr
+    assert "novelty-detection accuracy (seed 000: 89 %)" in shown.stdout and "adaptation accuracy" in shown.stdout
+    assert (tmp_path / "plots" / "adapt1-curve.png").read_bytes()[:4] == b"\x89PNG"
+    data = json.loads(cli("adapt", "--report", "1", "--json").stdout)
+    assert data["observations"] == 150 and 0 <= data["adaptation_accuracy"] <= 1
+    assert json.loads(cli("adapt", "--list", "--json").stdout)[0]["status"] == "done"
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"keywords": ["cup"]}\n{oops\n')
+    result = cli("adapt", str(bad))
+    assert result.exit_code == 2 and "bad.jsonl:2" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert cli("adapt", "--report", "9").exit_code == 2
