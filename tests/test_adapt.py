@@ -121,3 +121,30 @@ def test_cli_adapt_prints_both_accuracies_and_stores_the_run(cli, tmp_path, stre
     result = cli("adapt", str(bad))
     assert result.exit_code == 2 and "bad.jsonl:2" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert cli("adapt", "--report", "9").exit_code == 2
+
+
+def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
+    from capa.services.build import build_from_observations
+    from capa.services.ingest import ingest
+    from capa.synth_video import write_dataset
+
+    from test_ingest import stub_config
+
+    write_dataset(tmp_path / "videos", tasks=3, clips=2, seed=1)
+    kb = KnowledgeBase(f"sqlite:///{tmp_path / 'v.db'}")
+    ingest(kb, [tmp_path / "videos"], stub_config())
+    build_from_observations(kb)
+    taskset.ensure(kb, TaskSetConfig(episodes=60))
+    # The same clips through perception: labelled by their folders, every keyframe known.
+    stream = adapt.from_media([tmp_path / "videos"], stub_config())
+    assert stream.items and {i.label for i in stream.items} == {p.name for p in (tmp_path / "videos").iterdir()}
+    run, steps = _run(kb, stream)
+    assert run["status"] == "done" and len(steps) == len(stream.items)
+    assert all(s["decision"] == "known" for s in steps) and all(s["adaptation_correct"] for s in steps)
+    # Resuming is by content: the same files again continue nothing (the run is done), a
+    # new run over them is asked for with restart.
+    assert adapt.from_media([tmp_path / "videos"], stub_config()).digest == stream.digest
+    ingested = adapt.from_observations(kb)
+    assert len(ingested.items) == len(stream.items)
+    run2, steps2 = _run(kb, ingested)
+    assert run2["id"] == 2 and [s["observation_id"] for s in steps2] == [i.record.id for i in ingested.items]

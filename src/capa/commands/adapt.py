@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
 from capa.errors import InputError
 
@@ -14,7 +15,10 @@ def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
-def _show(report: dict, plot: str | None) -> None:
+SAID = 20
+
+
+def _show(report: dict, steps: list[dict], plot: str | None) -> None:
     rows = [
         ["observations (labelled)", f"{report['observations']} ({report['labelled']})"],
         ["novelty-detection accuracy (seed 000: 89 %)", _pct(report["novelty_detection_accuracy"])],
@@ -27,14 +31,20 @@ def _show(report: dict, plot: str | None) -> None:
     ]
     out.print(table(f"adapt run {report['run']} ({report['status']}): {report['source']}", ["", "value"], rows,
                     justify_right={"value"}))
-    worst = sorted(report["confusion"].items(), key=lambda kv: -sum(kv[1].values()))[:15]
-    out.print(table("per task: the sets chosen (most frequent first)", ["truth label", "chosen sets"],
-                    [[label, ", ".join(f"{k} x{n}" for k, n in list(c.items())[:4])] for label, c in worst]))
+    if report["confusion"]:
+        worst = sorted(report["confusion"].items(), key=lambda kv: -sum(kv[1].values()))[:15]
+        out.print(table("per task: the sets chosen (most frequent first)", ["truth label", "chosen sets"],
+                        [[label, ", ".join(f"{k} x{n}" for k, n in list(c.items())[:4])] for label, c in worst]))
+    else:  # unlabelled: what the robot did and said
+        out.print(table(f"what the robot said (first {min(SAID, len(steps))})",
+                        ["#", "nearest task", "s", "decision", "set", "response"],
+                        [[st["seq"], st["nearest_task"] or "-", fmt(st["similarity"], 3), st["decision"],
+                          st["chosen_set"], st["response"]] for st in steps[:SAID]]))
     if plot:
         err.print(f"wrote {plot}")
 
 
-def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, str | None]:
+def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], str | None]:
     from capa.kb import adapt_store
     from capa.services import adapt_report
 
@@ -45,21 +55,27 @@ def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, str | None]:
         steps = adapt_store.steps(conn, run_id)
     report = adapt_report.evaluate(run, steps)
     plot = str(adapt_report.plot(run, steps, out_dir / f"adapt{run_id}-curve.png")) if out_dir else None
-    return report, plot
+    return report, steps, plot
 
 
+@opts.perception_options
 def adapt(
     ctx: typer.Context,
-    source: Annotated[Path | None, typer.Argument(help="Keyword JSONL: one observation a line, in stream order; "
-                                                      "\"task\" (and \"kind\", \"similar_to\") are feedback.")] = None,
+    sources: Annotated[list[Path] | None, typer.Argument(
+        help="A keyword JSONL stream (\"task\", \"kind\", \"similar_to\" are feedback), or videos, images and "
+             "folders of them (videos/<task>/<clip>: the folder is the label).", show_default=False)] = None,
+    from_observations: Annotated[bool, typer.Option("--from-observations",
+                                                    help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
     group_jaccard: Annotated[float, typer.Option(help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
     group_size: Annotated[int, typer.Option(help="... and this many of them become a new task.")] = 3,
-    seed: Annotated[int, typer.Option(help="Which sentence of a set the robot says; same seed, same words.")] = 0,
+    response_seed: Annotated[int, typer.Option(help="Which sentence of a set the robot says; same seed, same words.")] = 0,
     report_run: Annotated[int | None, typer.Option("--report", help="Show stored run N instead of running.")] = None,
     list_runs: Annotated[bool, typer.Option("--list", help="List the stored runs instead of running.")] = False,
     out_dir: Annotated[Path | None, typer.Option("--out", help="Write the learning curve (PNG) here.")] = None,
     as_json: JsonFlag = False,
+    *,
+    perception,
 ) -> None:
     """Deploy the agent over a stream (seed 000, Sec. IV-V): each observation is detected
     against the AKB as it is now; a known one gets the policy's response set, a similar one
@@ -70,26 +86,45 @@ def adapt(
     after a kill and it resumes. Prints the seed's two accuracies.
 
     Example: capa kb synth --split stream --out stream.jsonl && capa adapt stream.jsonl --out plots/
+
+    Example: capa adapt videos/ (or: capa ingest videos/ && capa adapt --from-observations)
     """
     kb = state(ctx).kb()
     if list_runs:
         _list(kb, wants_json(ctx, as_json))
         return
     if report_run is None:
-        if source is None:
-            raise InputError("give a JSONL stream to adapt over (capa adapt stream.jsonl), or --list / --report N")
         from capa.services import adapt as adapt_service
 
-        config = adapt_service.AdaptConfig(seed=seed, group_jaccard=group_jaccard, group_size=group_size)
+        config = adapt_service.AdaptConfig(seed=response_seed, group_jaccard=group_jaccard, group_size=group_size)
+        stream = _stream(kb, sources or [], from_observations, perception)
         with progress() as bar:
             job = bar.add_task("adapting", total=None)
-            report_run = adapt_service.run(kb, source, config, restart=restart,
+            report_run = adapt_service.run(kb, stream, config, restart=restart,
                                            progress=lambda done, total: bar.update(job, completed=done, total=total))
-    report, plot = _report(kb, report_run, out_dir)
+    report, steps, plot = _report(kb, report_run, out_dir)
     if wants_json(ctx, as_json):
-        print_json({**report, "plot": plot})
+        print_json({**report, "plot": plot, "responses": [
+            {k: st[k] for k in ("seq", "decision", "similarity", "nearest_task", "chosen_set", "response")}
+            for st in steps]})
         return
-    _show(report, plot)
+    _show(report, steps, plot)
+
+
+def _stream(kb, sources: list[Path], from_observations: bool, perception):
+    from capa.services import adapt as adapt_service
+
+    if bool(sources) == from_observations:
+        raise InputError("give a JSONL stream, videos or images, or --from-observations (one of them); "
+                         "--list and --report N show stored runs")
+    if from_observations:
+        return adapt_service.from_observations(kb)
+    if len(sources) == 1 and sources[0].suffix.lower() in (".jsonl", ".json", ".ndjson"):
+        return adapt_service.from_jsonl(sources[0])
+    config = perception()
+    opts.announce(config)
+    return adapt_service.from_media(sources, config,
+                                    warn=lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False))
 
 
 def _list(kb, as_json: bool) -> None:

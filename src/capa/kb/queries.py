@@ -170,17 +170,28 @@ def latest_calibration(conn: Connection, method: str) -> Calibration | None:
         ).first()
 
 
+def _observations(conn: Connection, *where) -> list[tuple[int, str | None, dict[str, int]]]:
+    """(id, label, keyword counts) of the observations matching `where`, in stored order."""
+    rows = conn.execute(
+        select(Observation.id, Observation.label, Keyword.word, ObservationKeyword.count)
+        .join(ObservationKeyword, ObservationKeyword.observation_id == Observation.id)
+        .join(Keyword, Keyword.id == ObservationKeyword.keyword_id)
+        .where(*where)
+        .order_by(Observation.id, Keyword.id)
+    ).all()
+    out: dict[int, tuple[str | None, dict[str, int]]] = {}
+    for oid, label, word, n in rows:
+        out.setdefault(oid, (label, {}))[1][word] = n
+    return [(oid, label, words) for oid, (label, words) in out.items()]
+
+
 def labelled_observations(conn: Connection) -> list[tuple[str, list[str]]]:
     """(label, keywords) of every counted, labelled observation, in the order they were stored:
     what isolated learning trains the task-set policy on."""
-    rows = conn.execute(
-        select(Observation.id, Observation.label, Keyword.word)
-        .join(ObservationKeyword, ObservationKeyword.observation_id == Observation.id)
-        .join(Keyword, Keyword.id == ObservationKeyword.keyword_id)
-        .where(Observation.counted.is_(True), Observation.label.is_not(None))
-        .order_by(Observation.id, Keyword.id)
-    ).all()
-    out: dict[int, tuple[str, list[str]]] = {}
-    for oid, label, word in rows:
-        out.setdefault(oid, (label, []))[1].append(word)
-    return list(out.values())
+    rows = _observations(conn, Observation.counted.is_(True), Observation.label.is_not(None))
+    return [(label, list(words)) for _, label, words in rows]
+
+
+def observations_of_kind(conn: Connection, kind: str) -> list[tuple[int, str | None, dict[str, int]]]:
+    """(id, label, keyword counts) of the stored observations of `kind`, in stored order."""
+    return _observations(conn, Observation.kind == kind)

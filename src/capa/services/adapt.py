@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -77,19 +77,80 @@ class Item:
     record: object  # the ObservationRecord stored for it
 
 
-def jsonl_items(path: Path) -> Iterator[Item]:
+@dataclass(frozen=True)
+class Stream:
+    """What `run` adapts over: the observations in order, and what identifies them (a run
+    over the same stream resumes)."""
+
+    source: str
+    digest: str
+    items: list[Item]
+
+
+def from_jsonl(path: Path) -> Stream:
+    """Keyword JSONL; the whole file is checked before anything is done."""
+    check_paths([path])
+    items = []
     for line in read_lines([path], need_task=False, strict=True, on_bad=lambda m: None):
         kind = line.raw.get("kind")
-        yield Item(line.record.keywords, line.record.label, kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None,
-                   line.raw.get("similar_to"), line.record)
-
-
-def source_hash(path: Path) -> str:
+        items.append(Item(line.record.keywords, line.record.label,
+                          kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None, line.raw.get("similar_to"),
+                          line.record))
     digest = hashlib.sha256()
     with path.open("rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
-    return digest.hexdigest()
+    return Stream(str(path), digest.hexdigest(), items)
+
+
+def from_media(paths: list[Path], config, warn: Callable[[str], None] = lambda m: None) -> Stream:
+    """Videos and images through perception, one observation per keyframe, files in sorted
+    order; a file under a folder given as `videos/<task>/<clip>` is labelled <task>, as
+    `capa ingest` labels it."""
+    from capa.perception.frames import file_hash, walk
+    from capa.perception.pipeline import perceive_paths
+    from capa.services.ingest import Labelling
+
+    roots = {}
+    for root in paths:
+        for f in walk([root]):
+            roots[str(f)] = root
+    items = []
+    for seen in perceive_paths(paths, config, warn=warn):
+        path = Path(seen.frame.source)
+        label = Labelling().label(path, roots.get(str(path), path))
+        record = seen.record(config, label=label)
+        if record is None:
+            warn(f"{path} frame {seen.frame.index}: no keywords left after normalisation")
+            continue
+        items.append(Item(record.keywords, label, None, None, record))
+    if not items:
+        raise InputError("no keyframe gave keywords to adapt on")
+    digest = hashlib.sha256(config.fingerprint().encode())
+    for name in sorted(roots):
+        digest.update(f"{name}\x1f{file_hash(Path(name))}".encode())
+    return Stream(" ".join(map(str, paths)), digest.hexdigest(), items)
+
+
+def from_observations(kb: KnowledgeBase) -> Stream:
+    """The observations `capa ingest` stored, in the order they were stored; labels as stored."""
+    from capa.kb.queries import observations_of_kind
+
+    rows = []
+    with kb.begin() as conn:
+        rows = observations_of_kind(conn, "ingest")
+    if not rows:
+        raise InputError("no ingested observations in the KB; `capa ingest videos/` stores some")
+    items = [Item(Counter(words), label, None, None, _Stored(oid)) for oid, label, words in rows]
+    digest = hashlib.sha256(("ingest:" + ",".join(str(oid) for oid, _, _ in rows)).encode()).hexdigest()
+    return Stream("ingested observations", digest, items)
+
+
+@dataclass(frozen=True)
+class _Stored:
+    """An observation already in the KB (adapting over ingested ones stores nothing new)."""
+
+    id: int
 
 
 class Adapter:
@@ -138,7 +199,10 @@ class Adapter:
             scores = self.method(matrix, batch)
             (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
             obs = encode(scores, [result.decision], slot_of_column, len(self.stored.slots))[0]
-            _, ids = add_observations(conn, [item.record], "adapt", count=False)
+            if isinstance(item.record, _Stored):
+                ids = [item.record.id]
+            else:
+                _, ids = add_observations(conn, [item.record], "adapt", count=False)
             truth = _truth(item, names)
             nearest = result.task
             row = {"seq": seq, "observation_id": ids[0], "label": item.label, "kind": item.kind, "truth": truth,
@@ -282,18 +346,18 @@ def _appropriate(truth: str | None, item: Item, chosen: str, parent: str | None)
     return chosen in (EXPLORE, item.label)  # unfamiliar, or novel without a kind
 
 
-def run(kb: KnowledgeBase, path: Path, config: AdaptConfig = AdaptConfig(), restart: bool = False,
+def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptConfig(), restart: bool = False,
         progress: Callable[[int, int], None] = lambda done, total: None) -> int:
-    """Adapt over a labelled or unlabelled JSONL stream; resumes an unfinished run over the
-    same file unless `restart`. Returns the run's id."""
-    check_paths([path])
-    items = list(jsonl_items(path))  # the whole file is checked before anything is done
+    """Adapt over a stream (a JSONL path is read with `from_jsonl`); resumes an unfinished run
+    over the same stream unless `restart`. Returns the run's id."""
+    if isinstance(stream, Path):
+        stream = from_jsonl(stream)
+    items = stream.items
     if not items:
-        raise InputError(f"{path}: no observations in it")
-    digest = source_hash(path)
+        raise InputError(f"{stream.source}: no observations in it")
     with kb.begin() as conn:
-        found = None if restart else store.find_run(conn, digest)
-        run_id = found["id"] if found else store.new_run(conn, str(path), digest, len(items), asdict(config))
+        found = None if restart else store.find_run(conn, stream.digest)
+        run_id = found["id"] if found else store.new_run(conn, stream.source, stream.digest, len(items), asdict(config))
         start = found["position"] if found else 0
     if found:
         config = AdaptConfig(**found["config"])
