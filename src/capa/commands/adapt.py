@@ -27,7 +27,7 @@ def _show(report: dict, steps: list[dict], plot: str | None) -> None:
         *[[f"  when the truth was {k}", _pct(v)] for k, v in report["adaptation_by_truth"].items()],
         ["decisions known / similar / unfamiliar",
          " / ".join(str(report["decisions"].get(k, 0)) for k in ("known", "similar", "unfamiliar"))],
-        ["tasks made (transfer or explore)", len(report["tasks_learned"])],
+        ["tasks learned (transfer or explore)", len(report["tasks_learned"])],
     ]
     out.print(table(f"adapt run {report['run']} ({report['status']}): {report['source']}", ["", "value"], rows,
                     justify_right={"value"}))

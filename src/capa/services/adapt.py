@@ -286,7 +286,7 @@ class Adapter:
             store.count(conn, label_tid, item.keywords)
             self.stored.slots[self.stored.slots.index(chosen_tid)] = None
             store.delete_task(conn, chosen_tid)
-            row["counted_task"], self.policy_changed = item.label, True
+            row["counted_task"], row["new_task"], self.policy_changed = item.label, None, True
         elif row["action"] == "explore" and made is None and label_tid is not None:
             # Not unfamiliar after all: count it where it belongs, no longer a candidate.
             store.count(conn, label_tid, item.keywords)

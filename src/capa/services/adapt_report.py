@@ -52,7 +52,9 @@ def evaluate(run: dict, steps: list[dict]) -> dict:
         "detection_confusion": {f"{t}->{d}": n for (t, d), n in sorted(Counter(
             (s["kind"] or s["truth"], s["decision"]) for s in steps if (s["kind"] or s["truth"])).items())},
         "actions": dict(Counter(s["action"] for s in steps)),
-        "tasks_learned": [s["new_task"] for s in steps if s["new_task"]],
+        # Tasks the run made and kept (a transfer that feedback showed to be a known task was
+        # merged back into it and is not among them).
+        "tasks_learned": sorted({s["new_task"] for s in steps if s["new_task"]}),
         "confusion": {label: dict(c.most_common()) for label, c in sorted(confusion.items())},
     }
 
@@ -75,10 +77,14 @@ def plot(run: dict, steps: list[dict], path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 3.6))
-    for key, label, colour, seed in (("detection_correct", "novelty detection", "tab:blue", SEED_DETECTION),
-                                     ("adaptation_correct", "adaptation", "tab:green", SEED_ADAPTATION)):
-        ax.plot(running([s[key] for s in steps]), color=colour, label=f"{label} ({CURVE_WINDOW}-observation mean)")
-        ax.axhline(seed, color=colour, linestyle=":", linewidth=1)
+    for values, label, colour, seed in (
+        ([s["detection_correct"] for s in steps], "novelty detection (the stream's kinds)", "tab:blue", SEED_DETECTION),
+        ([_against_growing_akb(s) for s in steps], "novelty detection (the grown AKB)", "tab:purple", None),
+        ([s["adaptation_correct"] for s in steps], "adaptation", "tab:green", SEED_ADAPTATION),
+    ):
+        ax.plot(running(values), color=colour, label=f"{label}, {CURVE_WINDOW}-observation mean")
+        if seed is not None:
+            ax.axhline(seed, color=colour, linestyle=":", linewidth=1)
     ax.set(xlabel="observation", ylabel="accuracy", ylim=(0, 1.02),
            title=f"adapt run {run['id']}: accuracy over the stream (dotted: seed 000's 89 % and 80 %)")
     ax.legend(loc="lower right", fontsize=8)
