@@ -18,7 +18,7 @@ def seeded(cli, tmp_path):
     """A KB of the seed's Drinking task and a Cleaning task, through `capa kb build`."""
     src = write_jsonl(tmp_path / "akb.jsonl", [{"task": "drinking", "keywords": DRINKING},
                                                {"task": "cleaning", "keywords": CLEANING}])
-    result = cli("kb", "build", str(src))
+    result = cli("kb", "build", str(src), "--no-policy")
     assert result.exit_code == 0, result.stderr
     return src
 
@@ -96,7 +96,7 @@ def test_kb_info(cli, seeded):
 
 
 def test_build_twice_counts_nothing_twice(cli, seeded):
-    data = json.loads(cli("kb", "build", str(seeded), "--json").stdout)
+    data = json.loads(cli("kb", "build", str(seeded), "--json", "--no-policy").stdout)
     assert (data["added"], data["skipped"], data["increments"]) == (0, 2, 0)
 
 
@@ -105,7 +105,7 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     assert cli("kb", "synth", "--out", str(train), "--per-task", "60").exit_code == 0
     assert cli("kb", "synth", "--split", "stream", "--sample-seed", "1", "--size", "300", "--out", str(cal)).exit_code == 0
     assert cli("kb", "synth", "--split", "stream", "--sample-seed", "2", "--size", "300", "--out", str(test)).exit_code == 0
-    assert cli("kb", "build", str(train)).exit_code == 0
+    assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
     fitted = json.loads(cli("kb", "calibrate", str(cal), "--json").stdout)
     assert fitted["after"]["decision_accuracy"] >= fitted["before"]["decision_accuracy"]
     data = json.loads(cli("detect", "-o", str(test), "--json", "--no-record").stdout)
@@ -167,12 +167,12 @@ def test_detect_on_an_empty_kb(cli):
 def test_malformed_line_is_named_and_skipped_or_stops_with_strict(cli, tmp_path):
     src = tmp_path / "obs.jsonl"
     src.write_text('{"task": "a", "keywords": ["cup"]}\n{"task": "a", "keywords": [1, 2]}\n')
-    result = cli("kb", "build", str(src))
+    result = cli("kb", "build", str(src), "--no-policy")
     assert result.exit_code == 0
     assert "obs.jsonl:2" in result.stderr and "warning" in result.stderr
     strict_src = tmp_path / "strict.jsonl"
     strict_src.write_text('{"task": "b", "keywords": ["cup"]}\n{oops\n')
-    one_error_line(cli("kb", "build", "--strict", str(strict_src)), 2, "strict.jsonl:2")
+    one_error_line(cli("kb", "build", "--strict", "--no-policy", str(strict_src)), 2, "strict.jsonl:2")
     assert "b" not in json.loads(cli("kb", "export").stdout)["tasks"]
 
 

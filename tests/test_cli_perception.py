@@ -24,7 +24,7 @@ def test_the_readme_walkthrough(cli, walkthrough):
     assert "done" in first.stdout
     data = json.loads(cli("ingest", str(videos), "--json").stdout)
     assert (data["clips"], data["skipped"], data["done"]) == (8, 8, 0)
-    assert cli("kb", "build", "--from-observations").exit_code == 0
+    assert cli("kb", "build", "--from-observations", "--no-policy").exit_code == 0
     found = json.loads(cli("detect", *map(str, sorted(stills.iterdir())), "--json").stdout)
     tasks = [(d["source"].rsplit("/", 1)[1], d["task"], d["decision"]) for d in found["detections"]]
     assert tasks == [("cleaning.jpg", "cleaning", "known"), ("drinking.jpg", "drinking", "known"),
@@ -34,7 +34,7 @@ def test_the_readme_walkthrough(cli, walkthrough):
 def test_detect_a_video_gives_a_row_per_keyframe(cli, walkthrough):
     videos, _ = walkthrough
     cli("ingest", str(videos))
-    cli("kb", "build", "--from-observations")
+    cli("kb", "build", "--from-observations", "--no-policy")
     result = cli("detect", str(videos / "walking" / "clip-01.mp4"), "--explain")
     assert result.exit_code == 0
     assert result.stdout.count("clip-01.mp4:") == 3 and "walking" in result.stdout

@@ -83,7 +83,7 @@ def build(
         bool, typer.Option("--strict", help="Stop at the first bad line, before anything is written.")
     ] = False,
     no_policy: Annotated[
-        bool, typer.Option("--no-policy", help="Only count: do not train the task-set policy.")
+        bool, typer.Option("--no-policy", help="Only count: do not train the task-set policy (detection needs none; `capa adapt` does).")
     ] = False,
     retrain_policy: Annotated[
         bool, typer.Option("--retrain-policy", help="Train the task-set policy again even if it is up to date.")
@@ -132,7 +132,9 @@ def build(
     data = [r.as_dict() for r in reports]
     trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes)
     if wants_json(ctx, as_json):
-        print_json(data[0] if len(data) == 1 and trained is None else {"builds": data, "policy": trained})
+        if trained is not None:
+            data = [{**d, "policy": trained} for d in data] if data else [{"policy": trained}]
+        print_json(data[0] if len(data) == 1 else data)
         return
     for d in data:
         rows = [

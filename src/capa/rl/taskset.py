@@ -97,22 +97,22 @@ class Trainer:
         c = self.config
         obs, info = env.reset(seed=seed)
         mask = torch.from_numpy(info["action_mask"].astype(bool))
-        rows, actions, logps, values, rewards = [], [], [], [], []
+        rows, actions, rewards = [], [], []
         done = False
-        while not done:
-            s = torch.from_numpy(obs)
-            with torch.no_grad():
-                dist = self.policy.distribution(s, mask)
-                action = torch.multinomial(dist.probs, 1, generator=self.gen)[0]
-                logps.append(dist.log_prob(action))
-                values.append(self.policy.value(s))
-            obs, reward, done, _, info = env.step(int(action))
-            rows.append(s)
-            actions.append(action)
-            rewards.append(reward)
-        n = len(rewards)
-        obs_t, act_t = torch.stack(rows), torch.stack(actions)
-        logp_t, val_t = torch.stack(logps), torch.stack(values)
+        with torch.no_grad():
+            while not done:
+                s = torch.from_numpy(obs)
+                probs = torch.softmax(self.policy.actor(s).masked_fill(~mask, -1e9), dim=-1)
+                action = int(torch.multinomial(probs, 1, generator=self.gen))
+                obs, reward, done, _, info = env.step(action)
+                rows.append(s)
+                actions.append(action)
+                rewards.append(reward)
+            n = len(rewards)
+            obs_t, act_t = torch.stack(rows), torch.tensor(actions)
+            # Log-probabilities and values of the whole episode in one pass each.
+            logp_t = self.policy.distribution(obs_t, mask.expand(n, -1)).log_prob(act_t)
+            val_t = self.policy.value(obs_t)
         rew_t = torch.tensor(rewards, dtype=torch.float32)
         # GAE over the episode; it terminates, so nothing is bootstrapped past its end.
         advantages = torch.zeros(n)
