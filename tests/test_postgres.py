@@ -65,3 +65,45 @@ def test_newer_schema_is_refused_on_postgresql(pg_url):
         conn.execute(text("UPDATE alembic_version SET version_num = 'ffff'"))
     with pytest.raises(CapaError, match="newer than this capa"):
         KnowledgeBase(pg_url)
+
+
+def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp_path):
+    from capa.kb import adapt_store
+    from capa.kb.aba_store import load_run
+    from capa.rl import aba
+    from capa.rl.taskset import TaskSetConfig
+    from capa.services import adapt, taskset
+    from capa.services.abatest import store
+
+    from tests.test_aba_changes import Alarmist
+
+    world = World(SynthConfig(tasks=4, similar=2, unfamiliar=1, train_per_task=30, stream_size=60))
+    train = write_jsonl(tmp_path / "train.jsonl", world.lines("train"))
+    stream = write_jsonl(tmp_path / "stream.jsonl", world.lines("stream", 1))
+    seen = {}
+    for url in (pg_url, f"sqlite:///{tmp_path / 'same.db'}"):
+        with KnowledgeBase(url) as kb:
+            import dataclasses
+
+            from capa.rl.learners import LEARNERS
+
+            @dataclasses.dataclass(frozen=True)
+            class NoConfig:
+                pass
+
+            LEARNERS["alarmist"] = (NoConfig, Alarmist)
+            try:
+                result = aba.run("alarmist", NoConfig(), aba.ABAConfig(trials=2, max_epochs=3, success_window=2))
+            finally:
+                del LEARNERS["alarmist"]
+            run = store(kb, result)
+            with kb.begin() as conn:
+                events = load_run(conn, run["id"])["events"]
+            build_from_jsonl(kb, [train])
+            taskset.ensure(kb, TaskSetConfig(episodes=20))
+            rid = adapt.run(kb, stream)
+            with kb.begin() as conn:
+                steps = [{k: v for k, v in s.items() if k != "observation_id"} for s in adapt_store.steps(conn, rid)]
+            seen[url] = (events, steps)
+    pg, lite = seen.values()
+    assert pg == lite and pg[0][0][0]["event"] == "alarm" and len(pg[1]) == 60
