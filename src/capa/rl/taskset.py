@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -152,16 +153,24 @@ def train(env: HRITaskSelect, config: TaskSetConfig,
     policy = TaskSetPolicy(env.observation_space.shape[0], env.action_space.n, config.hidden)
     trainer = Trainer(policy, config)
     curve = []
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # a 64-unit network: more threads only spin, and slow a busy machine
-    try:
+    with one_thread():
         for episode in range(config.episodes):
             ret, right = trainer.episode(env, seed=config.seed * 100_003 + episode)
             curve.append({"episode": episode, "return": ret, "accuracy": right})
             progress(episode + 1)
+    return policy, trainer, curve
+
+
+@contextmanager
+def one_thread():
+    """A 64-unit network gains nothing from more threads; on a busy machine torch's idle
+    threads spin and make each small op milliseconds long (3 s of sqrt in 600 steps)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
     finally:
         torch.set_num_threads(threads)
-    return policy, trainer, curve
 
 
 def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int, trainer: Trainer | None = None) -> bytes:

@@ -362,9 +362,10 @@ def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptCon
     if found:
         config = AdaptConfig(**found["config"])
     adapter = Adapter(kb, run_id, config)
-    for seq in range(start, len(items)):
-        adapter.step(seq, items[seq])
-        progress(seq + 1, len(items))
+    with taskset.one_thread():
+        for seq in range(start, len(items)):
+            adapter.step(seq, items[seq])
+            progress(seq + 1, len(items))
     with kb.begin() as conn:
         store.advance(conn, run_id, len(items), done=True)
     return run_id
