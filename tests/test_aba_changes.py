@@ -6,15 +6,14 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from test_aba import balancer  # noqa: F401  (fixture)
 
 from capa.errors import InputError
 from capa.rl import aba, sailon
-from capa.rl.envs import CartPoleABA, CartPoleABAVector
+from capa.rl.envs import CartPoleABA
 from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS
 from capa.rl.report import summary
-
-from test_aba import balancer  # noqa: F401  (fixture)
 
 
 @pytest.mark.parametrize("text, kind, value", [
@@ -68,29 +67,6 @@ def test_offset_moves_the_angle_reading_not_the_pole():
     got, want = _run_both(changed, plain, [0, 1, 0, 1])
     np.testing.assert_allclose(np.array(got) - np.array(want), [[0, 0, 0.03, 0]] * 4, atol=1e-7)
     np.testing.assert_array_equal(changed.state, plain.state)
-
-
-@pytest.mark.parametrize("change", ["force=0.5", "gravity=3", "length=2", "offset=0.05"])
-def test_vector_equals_scalar_under_every_change(change):
-    n = 4
-    vec = CartPoleABAVector(n, change=change, obs_noise=0.01, phase_signal=True)
-    scalars = [CartPoleABA(change=change, obs_noise=0.01, phase_signal=True) for _ in range(n)]
-    changed = np.array([False, True, True, False])
-    vec.set_changed(changed)
-    vec.reset(seed=[20, 21, 22, 23])
-    for i, env in enumerate(scalars):
-        env.set_changed(bool(changed[i]))
-        env.reset(seed=20 + i)
-    rng = np.random.default_rng(1)
-    for _ in range(300):
-        actions = rng.integers(2, size=n)
-        obs_v, r_v, t_v, u_v, _ = vec.step(actions)
-        for i, env in enumerate(scalars):
-            o, r, t, u, _ = env.step(int(actions[i]))
-            assert (r_v[i], t_v[i], u_v[i]) == (r, t, u)
-            if t or u:
-                o, _ = env.reset()
-            np.testing.assert_array_equal(obs_v[i], o)
 
 
 def test_run_records_where_each_phase_began_and_takes_change_and_noise(balancer):  # noqa: F811

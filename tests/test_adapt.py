@@ -3,6 +3,7 @@
 import json
 
 import pytest
+from conftest import write_jsonl
 from sqlalchemy import select
 
 from capa.errors import CapaError
@@ -13,8 +14,6 @@ from capa.rl.taskset import TaskSetConfig
 from capa.services import adapt, adapt_report, taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
-
-from conftest import write_jsonl
 
 WORLD = SynthConfig(tasks=5, similar=2, unfamiliar=2, train_per_task=40, stream_size=150)
 
@@ -85,7 +84,7 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
     assert half["status"] == "running" and half["position"] == 40
     run, steps = _run(kb, stream)
     assert run["id"] == 1 and run["status"] == "done"
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]  # noqa: E731
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]
     assert strip(steps) == strip(expected)
     # Done: the same file again starts a new run only when asked.
     run2, _ = _run(kb, stream, restart=True)
@@ -124,11 +123,11 @@ def test_cli_adapt_prints_both_accuracies_and_stores_the_run(cli, tmp_path, stre
 
 
 def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
+    from test_ingest import stub_config
+
     from capa.services.build import build_from_observations
     from capa.services.ingest import ingest
     from capa.synth_video import write_dataset
-
-    from test_ingest import stub_config
 
     write_dataset(tmp_path / "videos", tasks=3, clips=2, seed=1)
     kb = KnowledgeBase(f"sqlite:///{tmp_path / 'v.db'}")

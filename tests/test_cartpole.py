@@ -72,7 +72,9 @@ def test_rewards_failure_truncation_and_inversion():
     assert trunc and not term and env.steps == 200
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"phase_signal": True, "obs_noise": 0.02, "act_noise": 0.05}])
+@pytest.mark.parametrize("kwargs", [{}, {"phase_signal": True, "obs_noise": 0.02, "act_noise": 0.05},
+                                    *({"change": c, "obs_noise": 0.01, "phase_signal": True}
+                                      for c in ("force=0.5", "gravity=3", "length=2", "offset=0.05"))])
 def test_vector_equals_scalar_step_for_step(kwargs):
     n = 6
     vec = CartPoleABAVector(n, **kwargs)

@@ -5,17 +5,25 @@ import json
 import gymnasium as gym
 import numpy as np
 import pytest
+from conftest import write_jsonl
 from gymnasium.utils.env_checker import check_env
 
 from capa.errors import CapaError
-from capa.kb.responses import EXPLORE, copy_set, ensure_sets, import_responses, list_sets, packaged, pick, texts_by_task
+from capa.kb.responses import (
+    EXPLORE,
+    copy_set,
+    ensure_sets,
+    import_responses,
+    list_sets,
+    packaged,
+    pick,
+    texts_by_task,
+)
 from capa.rl import taskset
 from capa.rl.envs.hri import HRITaskSelect, encode, feature_size
 from capa.services import taskset as taskset_service
 from capa.services.build import build_from_jsonl
 from capa.synth import RHM_TASKS, SynthConfig, World
-
-from conftest import write_jsonl
 
 
 def test_every_rhm_task_has_about_ten_packaged_sentences_and_there_is_an_explore_set():
@@ -100,7 +108,7 @@ def test_env_passes_the_checker_and_rewards_the_right_set():
     obs, targets, mask = _features()
     env = HRITaskSelect(obs, targets, mask, episode_length=10)
     check_env(env, skip_render_check=True)
-    first, info = env.reset(seed=3)
+    _, info = env.reset(seed=3)
     assert info["action_mask"].tolist() == mask.tolist()
     right = info["target"]
     _, reward, terminated, truncated, info = env.step(right)
@@ -133,7 +141,7 @@ def test_ppo_learns_to_pick_the_most_similar_tasks_set_and_is_seeded():
 def test_copy_slot_and_online_feedback():
     import torch
 
-    obs, targets, mask = _features(rows=50)
+    obs, _, _ = _features(rows=50)
     policy = taskset.TaskSetPolicy(obs.shape[1], 8)
     policy.copy_slot(1, 5)
     out = policy.actor[-1]

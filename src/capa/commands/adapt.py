@@ -8,8 +8,19 @@ from typing import Annotated
 import typer
 
 from capa.commands import perception as opts
-from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
+from capa.commands.common import (
+    JsonFlag,
+    err,
+    fmt,
+    out,
+    print_json,
+    progress,
+    state,
+    table,
+    wants_json,
+)
 from capa.errors import InputError
+
 
 def _pct(x: float | None) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"

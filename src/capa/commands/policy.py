@@ -8,7 +8,16 @@ from typing import Annotated
 import numpy as np
 import typer
 
-from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
+from capa.commands.common import (
+    JsonFlag,
+    err,
+    fmt,
+    out,
+    print_json,
+    state,
+    table,
+    wants_json,
+)
 from capa.errors import CapaError
 
 

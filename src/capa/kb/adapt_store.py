@@ -8,7 +8,16 @@ from collections import Counter
 
 from sqlalchemy import Connection, delete, insert, select, update
 
-from capa.kb.models import AdaptCandidate, AdaptRun, AdaptStep, Keyword, Response, ResponseSet, Task, utcnow
+from capa.kb.models import (
+    AdaptCandidate,
+    AdaptRun,
+    AdaptStep,
+    Keyword,
+    Response,
+    ResponseSet,
+    Task,
+    utcnow,
+)
 from capa.kb.responses import EXPLORE, copy_set
 from capa.kb.store import add_counts, bump_revision, ensure_ids
 
