@@ -169,7 +169,7 @@ class Adapter:
         self.policy_changed = False
 
     # --- the policy's actions ------------------------------------------------------------
-    def _slot_of_columns(self, conn, matrix) -> np.ndarray:
+    def _slot_of_columns(self, matrix) -> np.ndarray:
         """Every task gets an action; one added by a build after training takes a free slot."""
         slots = self.stored.slots
         for tid in matrix.task_ids:
@@ -194,7 +194,7 @@ class Adapter:
         matrix = load_matrix(self.kb)
         with self.kb.begin() as conn:
             names = store.task_ids(conn)
-            slot_of_column = self._slot_of_columns(conn, matrix)
+            slot_of_column = self._slot_of_columns(matrix)
             batch = Batch.encode(matrix, [list(item.keywords)])
             scores = self.method(matrix, batch)
             (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
