@@ -10,7 +10,7 @@ from test_aba import balancer  # noqa: F401  (fixture)
 
 from capa.errors import InputError
 from capa.rl import aba, sailon
-from capa.rl.envs import CartPoleABA
+from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS
 from capa.rl.report import summary
@@ -185,3 +185,18 @@ def test_events_and_phase_starts_are_stored_and_reported(cli, db_url, monkeypatc
     assert b["false_alarm_before"] == 2 and b["detected"] == 0
     shown = cli("abatest", "report", str(run["id"]), "--json")
     assert json.loads(shown.stdout)["detection"][0]["false_alarm_before"] == 2
+
+
+def test_a_new_phases_first_reading_is_of_that_phase():
+    """Episodes reset on the step that ended them: the observation returned there was read
+    before the phase switched, so `set_changed(mask, obs)` corrects it."""
+    vec = CartPoleABAVector(3, change="offset=0.05", phase_signal=True)
+    obs, _ = vec.reset(seed=[1, 2, 3])
+    before = obs.copy()
+    vec.set_changed([True, False, True], obs)
+    np.testing.assert_allclose(obs[:, 2] - before[:, 2], [0.05, 0.0, 0.05], atol=1e-7)
+    assert obs[:, 4].tolist() == [1.0, 0.0, 1.0]
+    again = obs.copy()
+    vec.set_changed([False, False, True], obs)  # only the first flips back
+    np.testing.assert_allclose(obs[:, 2] - again[:, 2], [-0.05, 0.0, 0.0], atol=1e-7)
+    np.testing.assert_array_equal(vec._observe()[:, :4], obs[:, :4])  # what the sensors read now

@@ -123,9 +123,7 @@ def run(learner_name: str, learner_config, config: ABAConfig,
                         phase[t] += 1
                         if phase[t] < 3:
                             logs[t].start_step[phase[t]] = clock
-                env.set_changed(phase == 1)
-                if env.phase_signal:
-                    next_obs[:, 4] = env.changed  # the new epoch already shows its phase
+                env.set_changed(phase == 1, next_obs)  # a new epoch's first reading is of its phase
                 ep_steps[done] = 0
                 ep_return[done] = 0.0
                 progress(finished_epochs, most)

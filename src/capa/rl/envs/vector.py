@@ -45,8 +45,20 @@ class CartPoleABAVector(VectorEnv):
         self._push = np.array(PUSH)
         self.rngs = [np.random.default_rng() for _ in range(num_envs)]
 
-    def set_changed(self, changed) -> None:
-        self.changed = np.broadcast_to(np.asarray(changed, dtype=bool), (self.num_envs,)).copy()
+    def set_changed(self, changed, obs: np.ndarray | None = None) -> None:
+        """Switch phase (between epochs). Episodes reset on the step that ended them, so the
+        observations that step returned were read in the old phase: pass them as `obs` and
+        those of envs whose phase flipped are corrected in place to what the sensors read now
+        (a sensor offset on or off, the phase signal)."""
+        new = np.broadcast_to(np.asarray(changed, dtype=bool), (self.num_envs,)).copy()
+        if obs is not None:
+            flipped = new != self.changed
+            if flipped.any():
+                sign = np.where(new[flipped], 1.0, -1.0).astype(np.float32)[:, None]
+                obs[flipped, :4] += sign * self._offset
+                if self.phase_signal:
+                    obs[flipped, 4] = new[flipped]
+        self.changed = new
 
     def _restart(self, which: np.ndarray) -> None:
         for i in np.flatnonzero(which):
