@@ -74,7 +74,7 @@ def adapt(
     ctx: typer.Context,
     sources: Annotated[list[Path] | None, typer.Argument(
         help="A keyword JSONL stream (\"task\", \"kind\", \"similar_to\" are feedback), or videos, images and "
-             "folders of them (videos/<task>/<clip>: the folder is the label).", show_default=False)] = None,
+             "folders of them (videos/TASK/CLIP.mp4: the folder is the label).", show_default=False)] = None,
     from_observations: Annotated[bool, typer.Option("--from-observations",
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
@@ -88,8 +88,10 @@ def adapt(
     *,
     perception,
 ) -> None:
-    """Deploy the agent over a stream (seed 000, Sec. IV-V): each observation is detected
-    against the AKB as it is now; a known one gets the policy's response set, a similar one
+    """Deploy the agent over a stream of observations: detect, act / transfer / explore, and
+    learn from the labels as feedback (seed 000, Sec. IV-V).
+
+    Each observation is detected against the AKB as it is now; a known one gets the policy's response set, a similar one
     becomes a new task transferred from the most similar (its set and action copied), an
     unfamiliar one is answered from the explore set and kept until enough like it make a
     task. Labels are the environment's feedback: a wrong set costs -1, updates the policy and

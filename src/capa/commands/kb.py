@@ -322,7 +322,7 @@ def calibrate(
 
 @app.command("synth-videos")
 def synth_videos(
-    out_dir: Annotated[Path, typer.Argument(help="Folder to write <task>/<clip>.mp4 into.")],
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write TASK/CLIP.mp4 into.")],
     n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1)] = 4,
     clips: Annotated[int, typer.Option(help="Clips per task.", min=1)] = 3,
     seed: Annotated[int, typer.Option(help="Same seed, same videos.")] = 0,
