@@ -19,6 +19,7 @@ from capa.commands.common import (
     wants_json,
 )
 from capa.errors import CapaError
+from capa.kb.queries import task_ids
 
 
 def policy(
@@ -37,7 +38,8 @@ def policy(
     stored = taskset.load(kb)
     if stored is None:
         raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one")
-    names = dict(_task_names(kb))
+    with kb.begin() as conn:
+        names = {tid: name for name, tid in task_ids(conn).items()}
     used = [(i, names.get(t, f"task #{t}")) for i, t in enumerate(stored.slots) if t is not None]
     accuracy = [c["accuracy"] for c in stored.curve]
     data = {"policy": stored.id, "kb_revision": stored.kb_revision, "up_to_date": stored.kb_revision == kb.revision(),
@@ -62,15 +64,6 @@ def policy(
     out.print(table("actions", ["action", "task"], [[i, n] for i, n in used], justify_right={"action"}))
     if "plot" in data:
         err.print(f"wrote {data['plot']}")
-
-
-def _task_names(kb) -> list[tuple[int, str]]:
-    from sqlalchemy import select
-
-    from capa.kb.models import Task
-
-    with kb.begin() as conn:
-        return [tuple(r) for r in conn.execute(select(Task.id, Task.name)).all()]
 
 
 def _plot(curve: list[dict], path: Path) -> Path:

@@ -13,12 +13,11 @@ from capa.kb.models import (
     AdaptRun,
     AdaptStep,
     Keyword,
-    Response,
     ResponseSet,
     Task,
     utcnow,
 )
-from capa.kb.responses import EXPLORE, copy_set
+from capa.kb.responses import copy_set
 from capa.kb.store import add_counts, bump_revision, ensure_ids
 
 
@@ -46,10 +45,6 @@ def save_step(conn: Connection, run_id: int, step: dict) -> None:
     conn.execute(insert(AdaptStep), {"run_id": run_id, **step})
 
 
-def task_ids(conn: Connection) -> dict[str, int]:
-    return dict(conn.execute(select(Task.name, Task.id)).all())
-
-
 def unique_name(conn: Connection, base: str) -> str:
     taken = set(conn.execute(select(Task.name).where(Task.name.like(f"{base}%"))).scalars())
     k = 1
@@ -59,18 +54,10 @@ def unique_name(conn: Connection, base: str) -> str:
 
 
 def create_task(conn: Connection, name: str, origin: str, parent_id: int | None) -> int:
-    """A task learned while deployed, with its response set: a copy of its parent's, or of
-    the explore set (it keeps asking what this is until feedback names it)."""
+    """A task learned while deployed, with its response set (`copy_set`)."""
     tid = conn.execute(insert(Task).returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
                                                         "created_at": utcnow()}).scalar_one()
-    if parent_id is not None:
-        copy_set(conn, parent_id, tid, name)
-    else:
-        explore = conn.execute(select(ResponseSet.id).where(ResponseSet.name == EXPLORE)).scalar_one()
-        texts = conn.execute(select(Response.text).where(Response.set_id == explore).order_by(Response.id)).scalars().all()
-        sid = conn.execute(insert(ResponseSet).returning(ResponseSet.id), {
-            "name": name, "task_id": tid, "parent_id": explore, "origin": "explore", "created_at": utcnow()}).scalar_one()
-        conn.execute(insert(Response), [{"set_id": sid, "text": t} for t in texts])
+    copy_set(conn, parent_id, tid, name)
     return tid
 
 

@@ -113,6 +113,11 @@ def task_id(conn: Connection, name: str) -> int | None:
     return conn.scalar(select(Task.id).where(Task.name == name))
 
 
+def task_ids(conn: Connection) -> dict[str, int]:
+    """Task name -> id."""
+    return dict(conn.execute(select(Task.name, Task.id)).all())
+
+
 def task_names(conn: Connection) -> list[str]:
     return list(conn.scalars(select(Task.name).order_by(Task.name)))
 

@@ -101,11 +101,13 @@ def import_responses(conn: Connection, items: list[tuple[str, str]]) -> dict:
     return report
 
 
-def copy_set(conn: Connection, parent_task_id: int, task_id: int, name: str) -> int:
-    """A transferred task's set: a copy of its parent's."""
-    parent = conn.execute(select(ResponseSet.id).where(ResponseSet.task_id == parent_task_id)).scalar_one()
+def copy_set(conn: Connection, parent_task_id: int | None, task_id: int, name: str) -> int:
+    """A learned task's set: a copy of its parent's (a transfer), or with no parent of the
+    explore set (origin explore: it keeps asking what this is until feedback names it)."""
+    where = ResponseSet.task_id == parent_task_id if parent_task_id is not None else ResponseSet.name == EXPLORE
+    parent = conn.execute(select(ResponseSet.id).where(where)).scalar_one()
     texts = conn.execute(select(Response.text).where(Response.set_id == parent).order_by(Response.id)).scalars().all()
-    new = _new_set(conn, name, task_id, "transfer", parent)
+    new = _new_set(conn, name, task_id, "transfer" if parent_task_id is not None else "explore", parent)
     _add_texts(conn, new, texts)
     return new
 

@@ -43,6 +43,7 @@ from capa.errors import CapaError, InputError
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Policy, Task, utcnow
+from capa.kb.queries import task_ids
 from capa.kb.responses import EXPLORE, pick, texts_by_task
 from capa.kb.store import add_observations
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
@@ -193,7 +194,7 @@ class Adapter:
     def step(self, seq: int, item: Item) -> dict:
         matrix = load_matrix(self.kb)
         with self.kb.begin() as conn:
-            names = store.task_ids(conn)
+            names = task_ids(conn)
             slot_of_column = self._slot_of_columns(matrix)
             batch = Batch.encode(matrix, [list(item.keywords)])
             scores = self.method(matrix, batch)

@@ -43,11 +43,21 @@ class StoredPolicy:
     optim: dict | None = None  # the online optimisers' state, once it has learned while deployed
 
     def slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
-        where = {tid: i for i, tid in enumerate(self.slots) if tid is not None}
-        return np.array([where.get(int(t), -1) for t in matrix.task_ids], dtype=np.int64)
+        return slot_of_columns(self.slots, matrix)
 
     def mask(self) -> np.ndarray:
-        return np.array([tid is not None for tid in self.slots], dtype=np.int8)
+        return slot_mask(self.slots)
+
+
+def slot_of_columns(slots: list[int | None], matrix: CountsMatrix) -> np.ndarray:
+    """For each task of the counts matrix, the action standing for it (-1: none)."""
+    where = {tid: i for i, tid in enumerate(slots) if tid is not None}
+    return np.array([where.get(int(t), -1) for t in matrix.task_ids], dtype=np.int64)
+
+
+def slot_mask(slots: list[int | None]) -> np.ndarray:
+    """1 for the actions that stand for a task."""
+    return np.array([t is not None for t in slots], dtype=np.int8)
 
 
 def initial_slots(matrix: CountsMatrix, max_tasks: int) -> list[int | None]:
@@ -59,12 +69,12 @@ def initial_slots(matrix: CountsMatrix, max_tasks: int) -> list[int | None]:
 
 def features(kb: KnowledgeBase, matrix: CountsMatrix, method: Method, observations: Sequence[Sequence[str]],
              slot_of_column: np.ndarray, max_tasks: int):
-    """What the detector makes of each observation, as the policy sees it; and the verdicts."""
+    """What the detector makes of each observation, as the policy sees it."""
     choice = resolve_thresholds(kb, method, None, None)
     batch = Batch.encode(matrix, observations)
     scores = method(matrix, batch)
     results = verdicts(matrix, batch, scores, choice.thresholds)
-    return encode(scores, [r.decision for r in results], slot_of_column, max_tasks), results
+    return encode(scores, [r.decision for r in results], slot_of_column, max_tasks)
 
 
 def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetConfig(),
@@ -77,12 +87,12 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
     if not labelled:
         raise CapaError("no labelled observations to train the task-set policy on")
     slots = initial_slots(matrix, config.max_tasks)
-    slot_of_column = np.arange(matrix.n_tasks)
+    slot_of_column = slot_of_columns(slots, matrix)
     method = make_method(method_name)
-    obs, _ = features(kb, matrix, method, [words for _, words in labelled], slot_of_column, config.max_tasks)
+    obs = features(kb, matrix, method, [words for _, words in labelled], slot_of_column, config.max_tasks)
     index = {name: i for i, name in enumerate(matrix.task_names)}
     targets = np.array([index.get(label, -1) for label, _ in labelled], dtype=np.int64)
-    mask = np.array([t is not None for t in slots], dtype=np.int8)
+    mask = slot_mask(slots)
     env = HRITaskSelect(obs, targets, mask, episode_length=config.episode_length)
     start = time.perf_counter()
     policy, _, curve = taskset.train(env, config, progress)
@@ -140,8 +150,7 @@ def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_
     matrix = load_matrix(kb)
     stored = load(kb)
     slots = stored.slots if stored else initial_slots(matrix, max_tasks)
-    where = {tid: i for i, tid in enumerate(slots) if tid is not None}
-    slot_of_column = np.array([where.get(int(t), -1) for t in matrix.task_ids], dtype=np.int64)
+    slot_of_column = slot_of_columns(slots, matrix)
     if jsonl:
         lines = list(read_lines([Path(jsonl)], need_task=False, strict=True, on_bad=lambda m: None))
         observations = [ln.record.keywords for ln in lines]
@@ -150,10 +159,10 @@ def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_
         with kb.begin() as conn:
             labelled = labelled_observations(conn)
         observations, names = [w for _, w in labelled], [label for label, _ in labelled]
-    obs, _ = features(kb, matrix, make_method(method_name), observations, slot_of_column, len(slots))
+    obs = features(kb, matrix, make_method(method_name), observations, slot_of_column, len(slots))
     index = {name: int(slot_of_column[i]) for i, name in enumerate(matrix.task_names)}
     targets = np.array([index.get(n, -1) for n in names], dtype=np.int64)
-    return obs, targets, np.array([t is not None for t in slots], dtype=np.int8)
+    return obs, targets, slot_mask(slots)
 
 
 def make_env(db: str = "sqlite:///capa.db", jsonl: str | None = None, method: str = DEFAULT_METHOD,
