@@ -7,8 +7,10 @@ import numpy as np
 import pytest
 from conftest import write_jsonl
 from gymnasium.utils.env_checker import check_env
+from sqlalchemy import select
 
 from capa.errors import CapaError
+from capa.kb.models import Task
 from capa.kb.responses import (
     EXPLORE,
     copy_set,
@@ -17,7 +19,7 @@ from capa.kb.responses import (
     list_sets,
     packaged,
     pick,
-    texts_by_task,
+    texts_of,
 )
 from capa.rl import taskset
 from capa.rl.envs.hri import HRITaskSelect, encode, feature_size
@@ -55,20 +57,21 @@ def test_import_is_idempotent_and_links_a_set_when_its_task_arrives(kb, tmp_path
     assert first == {"sets_created": 1, "added": 2, "skipped": 1} and again == {"sets_created": 0, "added": 0, "skipped": 1}
     _build(kb, tmp_path, [{"task": "knitting", "keywords": ["wool"]}])
     with kb.begin() as conn:
-        by_task = texts_by_task(conn)
-        (tid,) = [t for t in by_task if t is not None]
-        assert by_task[tid] == ["Lovely scarf!", "Mind the needles."]  # the imported set, not a template
+        (tid,) = conn.execute(select(Task.id).where(Task.name == "knitting")).scalars()
+        texts = texts_of(conn, tid)
+        assert texts == ["Lovely scarf!", "Mind the needles."]  # the imported set, not a template
+        assert texts_of(conn, None) == list(packaged()[EXPLORE])
     # A sentence is drawn at random from the set, the same for the same seed.
-    draws = [pick(by_task[tid], np.random.default_rng(7)) for _ in range(3)]
-    assert len(set(draws)) == 1 and draws[0] in by_task[tid]
+    draws = [pick(texts, np.random.default_rng(7)) for _ in range(3)]
+    assert len(set(draws)) == 1 and draws[0] in texts
     rng = np.random.default_rng(0)
-    assert {pick(by_task[tid], rng) for _ in range(50)} == set(by_task[tid])
+    assert {pick(texts, rng) for _ in range(50)} == set(texts)
 
 
 def test_a_transferred_task_starts_with_a_copy_of_its_parents_set(kb, tmp_path):
     from sqlalchemy import insert
 
-    from capa.kb.models import Task, utcnow
+    from capa.kb.models import utcnow
 
     _build(kb, tmp_path, [{"task": "drinking", "keywords": ["cup"]}])
     with kb.begin() as conn:

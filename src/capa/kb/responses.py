@@ -126,16 +126,11 @@ def list_sets(conn: Connection) -> list[dict]:
     return list(out.values())
 
 
-def texts_by_task(conn: Connection) -> dict[int | None, list[str]]:
-    """Every set's sentences by task id; the explore set under None."""
-    out: dict[int | None, list[str]] = {}
-    for tid, name, text in conn.execute(
-        select(ResponseSet.task_id, ResponseSet.name, Response.text)
-        .join(Response, Response.set_id == ResponseSet.id).order_by(Response.id)
-    ):
-        if tid is not None or name == EXPLORE:
-            out.setdefault(tid, []).append(text)
-    return out
+def texts_of(conn: Connection, task_id: int | None) -> list[str]:
+    """A task's sentences; with None, the explore set's."""
+    where = ResponseSet.task_id == task_id if task_id is not None else ResponseSet.name == EXPLORE
+    return list(conn.execute(select(Response.text).join(ResponseSet, Response.set_id == ResponseSet.id)
+                             .where(where).order_by(Response.id)).scalars())
 
 
 def pick(texts: list[str], rng: np.random.Generator) -> str:

@@ -44,7 +44,7 @@ from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Policy, Task, utcnow
 from capa.kb.queries import task_ids
-from capa.kb.responses import EXPLORE, pick, texts_by_task
+from capa.kb.responses import EXPLORE, pick, texts_of
 from capa.kb.store import add_observations
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
 from capa.novelty.methods import DEFAULT_METHOD, make_method
@@ -231,13 +231,10 @@ class Adapter:
                 if made is not None:
                     chosen_tid, chosen = made
                     row.update(counted_task=chosen, new_task=chosen)
-            sets = texts_by_task(conn)
-            rng = np.random.default_rng([self.config.seed, seq])
-            row["chosen_set"] = chosen if chosen_tid is not None else EXPLORE
-            row["response"] = pick(sets[chosen_tid] if chosen_tid is not None else sets[None], rng)
-            if chosen_tid is not None and row["action"] == "explore":
-                row["chosen_set"] = EXPLORE  # promoted now: it still asked this time
-                row["response"] = pick(sets[None], rng)
+            # Exploring, it asks - even when this observation just completed a new task.
+            says = None if row["action"] == "explore" else chosen_tid
+            row["chosen_set"] = EXPLORE if says is None else chosen
+            row["response"] = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, seq]))
             self._feedback(conn, item, truth, row, obs, mask, action, chosen_tid, names)
             store.save_step(conn, self.run_id, row)
             store.advance(conn, self.run_id, seq + 1)
