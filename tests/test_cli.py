@@ -90,7 +90,7 @@ def test_kb_export_round_trips_the_counts(cli, seeded, tmp_path):
 
 def test_kb_info(cli, seeded):
     data = json.loads(cli("kb", "info", "--json").stdout)
-    from capa.kb.db import head_revision
+    from capa.kb.migrate import head_revision
 
     assert data["tasks"] == 2 and data["revision"] == 1 and data["schema"] == head_revision()
 

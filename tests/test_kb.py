@@ -15,7 +15,7 @@ from sqlalchemy import func, select, text
 
 from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
-from capa.kb.db import head_revision
+from capa.kb.migrate import head_revision
 from capa.kb.models import Base, Observation
 from capa.kb.queries import all_counts, counts_snapshot, task_summaries
 from capa.kb.records import ObservationRecord, keyword_counts
@@ -240,7 +240,7 @@ def test_upgrading_an_old_database_keeps_every_stored_abarun(tmp_path):
     from alembic import command
     from sqlalchemy import create_engine
 
-    from capa.kb.db import _alembic_config
+    from capa.kb.migrate import alembic_config as _alembic_config
 
     path = tmp_path / "old.db"
     engine = create_engine(f"sqlite:///{path}")

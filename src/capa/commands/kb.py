@@ -24,7 +24,7 @@ from capa.commands import policy as policy_cmd
 from capa.commands import responses as responses_cmd
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
-from capa.kb.db import head_revision
+from capa.kb.migrate import head_revision
 from capa.kb.queries import all_counts, table_counts, task_id, task_names, task_summaries, top_keywords
 from capa.kb.store import get_revision
 from capa.services import build as build_service

@@ -1,4 +1,4 @@
-"""Opening a knowledge base: engine for a URL, SQLite pragmas, Alembic upgrade on open.
+"""Opening a knowledge base: engine for a URL, SQLite pragmas, the schema upgrade on open (`migrate`).
 
 Any SQLAlchemy URL works (`sqlite:///capa.db`, `postgresql+psycopg://user@host/capa`).
 SQLite gets WAL (readers never block the writer), foreign keys and a busy timeout so two
@@ -7,42 +7,14 @@ capa processes on one file wait for each other instead of failing.
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
-from alembic.config import Config
-from alembic.runtime.migration import MigrationContext
-from alembic.script import ScriptDirectory
-from sqlalchemy import Engine, create_engine, event, exc, inspect
+from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
-from sqlalchemy.orm import Session, sessionmaker
 
 from capa.errors import CapaError
 
-log = logging.getLogger(__name__)
-
 BUSY_TIMEOUT_MS = 30_000
-
-
-def migrations_dir() -> Path:
-    """Migrations ship inside the wheel as capa/migrations; a source checkout has them on top."""
-    packaged = Path(__file__).resolve().parent.parent / "migrations"
-    if (packaged / "env.py").exists():
-        return packaged
-    checkout = Path(__file__).resolve().parents[3] / "migrations"
-    if (checkout / "env.py").exists():
-        return checkout
-    raise CapaError("capa's database migrations are missing from this installation; reinstall capa")
-
-
-def _alembic_config() -> Config:
-    cfg = Config()
-    cfg.set_main_option("script_location", str(migrations_dir()))
-    return cfg
-
-
-def head_revision() -> str:
-    return ScriptDirectory.from_config(_alembic_config()).get_current_head() or ""
 
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
@@ -84,6 +56,8 @@ def create_kb_engine(url: str) -> Engine:
             kwargs = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
     try:
         engine = create_engine(url, **kwargs)
+    except exc.NoSuchModuleError:
+        raise CapaError(f"'{parsed.drivername}' is not a database capa knows (use sqlite:/// or postgresql+psycopg://)") from None
     except ModuleNotFoundError as err:
         raise CapaError(
             f"no driver for {parsed.drivername}: {err.name} is not installed "
@@ -94,53 +68,10 @@ def create_kb_engine(url: str) -> Engine:
     return engine
 
 
-def upgrade(engine: Engine) -> None:
-    """Bring the schema to this capa's head; refuse a database from a newer capa."""
-    cfg = _alembic_config()
-    script = ScriptDirectory.from_config(cfg)
-    head = script.get_current_head()
-    with engine.connect() as conn:
-        sqlite = conn.dialect.name == "sqlite"
-        if sqlite:
-            # A migration that rebuilds a table (SQLite's batch mode) drops the old one; with
-            # foreign keys on, that would cascade to every row that points at it. The pragma
-            # only takes effect outside a transaction.
-            conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
-            conn.commit()
-        try:
-            with conn.begin():  # all of it or nothing
-                _upgrade(conn, cfg, script, head)
-                if sqlite and conn.exec_driver_sql("PRAGMA foreign_key_check").first() is not None:
-                    raise CapaError("migrating would leave rows pointing at nothing; the database was left as it was")
-        finally:
-            if sqlite:
-                conn.exec_driver_sql("PRAGMA foreign_keys=ON")
-                conn.commit()
-
-
-def _upgrade(conn, cfg, script, head) -> None:
-    current = MigrationContext.configure(conn).get_current_revision()
-    if current == head:
-        return
-    if current is None and inspect(conn).get_table_names():
-        raise CapaError("the database holds tables but is not a capa knowledge base")
-    if current is not None:
-        try:
-            script.get_revision(current)
-        except Exception:
-            raise CapaError(
-                f"database schema {current} is newer than this capa knows "
-                f"(its newest is {head}); upgrade capa to use this database"
-            ) from None
-    log.info("migrating database from %s to %s", current or "empty", head)
-    cfg.attributes["connection"] = conn
-    from alembic import command
-
-    command.upgrade(cfg, "head")
-
-
 def open_engine(url: str) -> Engine:
     """An engine for `url` with the schema at head, or one clear CapaError."""
+    from capa.kb.migrate import upgrade  # alembic loads only when a database is opened
+
     engine = create_kb_engine(url)
     try:
         upgrade(engine)
@@ -158,7 +89,3 @@ def _db_reason(err: exc.DBAPIError | exc.DatabaseError) -> str:
     if "file is not a database" in text:
         return "the file is not a capa database (not SQLite)"
     return text
-
-
-def session_factory(engine: Engine) -> sessionmaker[Session]:
-    return sessionmaker(engine, expire_on_commit=False)

@@ -1,0 +1,163 @@
+"""Schema creation and upgrade survive `kill -9` at every statement, and racing processes.
+
+A forked child runs the migrations and is killed by SIGKILL just before its k-th SQL
+statement, for every k; the parent then opens the database as a user would and finds it
+whole: at head, with every row stored before, and the schema the migrations promise.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+
+import pytest
+from sqlalchemy import create_engine, event
+
+from capa.errors import CapaError
+from capa.kb.base import KnowledgeBase
+from capa.kb.db import create_kb_engine
+from capa.kb.migrate import current_revision, head_revision, run_alembic, upgrade
+from capa.kb.schema_repair import expected_schema
+from capa.kb.schema_repair import _schema as live_schema
+
+
+def _legacy_upgrade(engine) -> None:
+    """How capa migrated before: the driver's own transactions, so each DDL commits alone."""
+    with engine.connect() as conn:
+        conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
+        conn.commit()
+        with conn.begin():
+            run_alembic(conn, "head")
+
+
+def _run_child(url: str, kill_at: int | None, legacy: bool = False) -> bool:
+    """Migrate `url` in a forked child, SIGKILLed before statement `kill_at`; True if it was killed."""
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            engine = create_kb_engine(url)
+            seen = 0
+
+            @event.listens_for(engine, "before_cursor_execute")
+            def _kill(*_args):
+                nonlocal seen
+                seen += 1
+                if seen == kill_at:
+                    os.kill(os.getpid(), signal.SIGKILL)
+
+            (_legacy_upgrade if legacy else upgrade)(engine)
+            engine.dispose()
+        except BaseException:
+            code = 1
+        os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    if os.WIFEXITED(status):
+        assert os.WEXITSTATUS(status) == 0, "the child's migration failed by itself"
+    return os.WIFSIGNALED(status)
+
+
+def _statement_count(url: str, legacy: bool = False) -> int:
+    engine = create_kb_engine(url)
+    seen = []
+    event.listen(engine, "before_cursor_execute", lambda *a: seen.append(1))
+    (_legacy_upgrade if legacy else upgrade)(engine)
+    engine.dispose()
+    return len(seen)
+
+
+def _at_0001_with_rows(path) -> str:
+    url = f"sqlite:///{path}"
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        run_alembic(conn, "0001")
+        conn.exec_driver_sql("INSERT INTO tasks (id, name, origin, created_at) VALUES (1, 'drinking', 'isolated', '2026-12-16')")
+        conn.exec_driver_sql("INSERT INTO keywords (id, word) VALUES (1, 'cup')")
+        conn.exec_driver_sql("INSERT INTO task_keywords (task_id, keyword_id, count) VALUES (1, 1, 600)")
+    engine.dispose()
+    return url
+
+
+def _assert_whole(url: str, rows_expected: bool) -> None:
+    with KnowledgeBase(url) as kb, kb.begin() as conn:
+        assert current_revision(conn) == head_revision()
+        assert live_schema(conn) == expected_schema("head")
+        assert conn.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+        if rows_expected:
+            assert conn.exec_driver_sql("SELECT count FROM task_keywords").all() == [(600,)]
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["atomic", "legacy-then-repaired"])
+def test_a_kill_at_every_statement_of_schema_creation_leaves_a_database_that_opens(tmp_path, legacy):
+    statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}", legacy)
+    assert statements > 20
+    killed = 0
+    for k in range(1, statements + 1):
+        url = f"sqlite:///{tmp_path / f'new{k}.db'}"
+        killed += _run_child(url, k, legacy)
+        _assert_whole(url, rows_expected=False)
+    assert killed == statements  # every step was really interrupted
+
+
+@pytest.mark.parametrize("legacy", [False, True], ids=["atomic", "legacy-then-repaired"])
+def test_a_kill_at_every_statement_of_an_upgrade_keeps_the_old_rows(tmp_path, legacy):
+    template = tmp_path / "0001.db"
+    _at_0001_with_rows(template)
+    shutil.copy(template, tmp_path / "probe.db")
+    statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}", legacy)
+    killed = 0
+    for k in range(1, statements + 1):
+        shutil.copy(template, tmp_path / f"old{k}.db")
+        url = f"sqlite:///{tmp_path / f'old{k}.db'}"
+        killed += _run_child(url, k, legacy)
+        if not legacy:  # all or nothing: still 0001, or at head
+            engine = create_engine(url)
+            with engine.connect() as conn:
+                assert current_revision(conn) in ("0001", head_revision())
+            engine.dispose()
+        _assert_whole(url, rows_expected=True)
+    assert killed == statements
+
+
+def test_processes_opening_one_new_database_at_once_all_succeed(tmp_path):
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    pids = []
+    for _ in range(4):
+        pid = os.fork()
+        if pid == 0:
+            code = 0
+            try:
+                KnowledgeBase(url).close()
+            except BaseException:
+                code = 1
+            os._exit(code)
+        pids.append(pid)
+    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
+    assert codes == [0, 0, 0, 0]
+    _assert_whole(url, rows_expected=False)
+
+
+def test_leftovers_holding_rows_are_not_dropped(tmp_path):
+    url = _at_0001_with_rows(tmp_path / "old.db")
+    engine = create_engine(url)
+    with engine.begin() as conn:  # as if 0002 had created clips and someone stored into it
+        conn.exec_driver_sql("CREATE TABLE clips (id INTEGER PRIMARY KEY, x TEXT)")
+        conn.exec_driver_sql("INSERT INTO clips VALUES (1, 'kept')")
+    engine.dispose()
+    with pytest.raises(CapaError, match="half-migrated and table clips already holds rows"):
+        KnowledgeBase(url)
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("SELECT x FROM clips").scalar() == "kept"
+    engine.dispose()
+
+
+def test_a_foreign_database_is_refused_and_left_alone(tmp_path):
+    url = f"sqlite:///{tmp_path / 'other.db'}"
+    engine = create_engine(url)
+    with engine.begin() as conn:
+        conn.exec_driver_sql("CREATE TABLE invoices (id INTEGER PRIMARY KEY)")
+    engine.dispose()
+    with pytest.raises(CapaError, match="not a capa knowledge base"):
+        KnowledgeBase(url)
