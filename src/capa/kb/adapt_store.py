@@ -8,6 +8,7 @@ from collections import Counter
 
 from sqlalchemy import Connection, delete, insert, select, update
 
+from capa.errors import CapaError
 from capa.kb.models import (
     AdaptCandidate,
     AdaptRun,
@@ -18,7 +19,7 @@ from capa.kb.models import (
     utcnow,
 )
 from capa.kb.responses import copy_set
-from capa.kb.store import add_counts, bump_revision, ensure_ids
+from capa.kb.store import add_counts, bump_revision, dialect_insert, ensure_ids
 
 
 def find_run(conn: Connection, source_hash: str) -> dict | None:
@@ -53,12 +54,22 @@ def unique_name(conn: Connection, base: str) -> str:
     return f"{base} {k}"
 
 
-def create_task(conn: Connection, name: str, origin: str, parent_id: int | None) -> int:
-    """A task learned while deployed, with its response set (`copy_set`)."""
-    tid = conn.execute(insert(Task).returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
-                                                        "created_at": utcnow()}).scalar_one()
+def create_task(conn: Connection, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
+    """A task learned while deployed, with its response set (`copy_set`); its id and name.
+
+    A made-up name (`unique_name`) another process took meanwhile becomes the next free one."""
+    while True:
+        stmt = dialect_insert(conn, Task.__table__).on_conflict_do_nothing(index_elements=["name"])
+        tid = conn.execute(stmt.returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
+                                                     "created_at": utcnow()}).scalar()
+        if tid is not None:
+            break
+        base, _, k = name.rpartition(" ")
+        if not k.isdigit():
+            raise CapaError(f"a task named {name!r} exists already")
+        name = unique_name(conn, base)
     copy_set(conn, parent_id, tid, name)
-    return tid
+    return tid, name
 
 
 def rename_task(conn: Connection, tid: int, name: str) -> None:

@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy import Connection, select
 
 from capa.kb.models import Response, ResponseSet, Task, utcnow
-from capa.kb.store import bulk_insert
+from capa.kb.store import bulk_insert, dialect_insert
 
 EXPLORE = "explore"
 TEMPLATES = (
@@ -48,16 +48,20 @@ def templated(task: str) -> tuple[str, ...]:
 
 
 def _new_set(conn: Connection, name: str, task_id: int | None, origin: str, parent_id: int | None = None) -> int:
-    return conn.execute(ResponseSet.__table__.insert().returning(ResponseSet.id), {
+    """The set named `name`, made now unless another process just made it."""
+    stmt = dialect_insert(conn, ResponseSet.__table__).on_conflict_do_nothing(index_elements=["name"])
+    made = conn.execute(stmt.returning(ResponseSet.id), {
         "name": name, "task_id": task_id, "parent_id": parent_id, "origin": origin, "created_at": utcnow(),
-    }).scalar_one()
+    }).scalar()
+    return made if made is not None else conn.execute(select(ResponseSet.id).where(ResponseSet.name == name)).scalar_one()
 
 
 def _add_texts(conn: Connection, set_id: int, texts: Iterable[str]) -> int:
     """Add the sentences not in the set yet; how many were added."""
     have = set(conn.execute(select(Response.text).where(Response.set_id == set_id)).scalars())
     fresh = list(dict.fromkeys(t for t in texts if t not in have))
-    bulk_insert(conn, "responses", ("set_id", "text"), [(set_id, t) for t in fresh])
+    bulk_insert(conn, "responses", ("set_id", "text"), [(set_id, t) for t in fresh],
+                " ON CONFLICT (set_id, text) DO NOTHING")
     return len(fresh)
 
 

@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
-from sqlalchemy import Connection, func, insert, select, update
+from sqlalchemy import BigInteger, Connection, String, cast, func, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
@@ -84,11 +84,14 @@ def get_revision(conn: Connection) -> int:
 
 
 def bump_revision(conn: Connection) -> int:
-    """Advance the counts revision inside the caller's transaction (detector caches key on it)."""
-    new = get_revision(conn) + 1
-    stmt = dialect_insert(conn, Meta.__table__).values(key="revision", value=str(new))
-    conn.execute(stmt.on_conflict_do_update(index_elements=["key"], set_={"value": str(new)}))
-    return new
+    """Advance the counts revision inside the caller's transaction (detector caches key on it).
+
+    One statement, so two writers cannot both read n and both write n + 1."""
+    stmt = dialect_insert(conn, Meta.__table__).values(key="revision", value="1")
+    stmt = stmt.on_conflict_do_update(
+        index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)}
+    ).returning(Meta.value)
+    return int(conn.execute(stmt).scalar_one())
 
 
 def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **defaults) -> tuple[dict[str, int], int]:
@@ -157,11 +160,19 @@ def add_observations(
             }
             for h, r in fresh.items()
         ]
-        # No RETURNING: SQLite cannot order it for a multi-row insert, so SQLAlchemy would
-        # send one row at a time. The ids come back by hash instead (a unique index).
-        conn.execute(insert(Observation), rows)
-        by_hash = _ids_by_hash(conn, list(fresh))
-        new_ids = [by_hash[h] for h in fresh]
+        # Insert-or-ignore: another process may have stored some of these since they were looked
+        # up. RETURNING names the rows this insert made (in no particular order, so SQLAlchemy
+        # batches it); only those get keyword links and counts, the others are skipped.
+        stmt = (dialect_insert(conn, Observation.__table__)
+                .on_conflict_do_nothing(index_elements=["content_hash"])
+                .returning(Observation.content_hash, Observation.id))
+        made = {h: i for h, i in conn.execute(stmt, rows)}
+        raced = [h for h in fresh if h not in made]
+        if raced:
+            existing.update(_ids_by_hash(conn, raced))
+            fresh = {h: r for h, r in fresh.items() if h in made}
+            result.skipped += len(raced)
+        new_ids = [made[h] for h in fresh]
         links = []
         increments: Counter[tuple[int, int]] = Counter()
         for obs_id, r in zip(new_ids, fresh.values()):
@@ -190,7 +201,11 @@ def _ids_by_hash(conn: Connection, hashes: Sequence[str]) -> dict[str, int]:
 
 def _pending(kinds: Sequence[str]):
     """Labelled observations of `kinds` whose keywords are not yet in the task counts."""
-    return (Observation.kind.in_(kinds), Observation.counted.is_(False), Observation.label.is_not(None))
+    return (Observation.kind.in_(kinds), *_uncounted())
+
+
+def _uncounted():
+    return (Observation.counted.is_(False), Observation.label.is_not(None))
 
 
 def pending_observation_ids(conn: Connection, kinds: Sequence[str]) -> list[int]:
@@ -202,31 +217,37 @@ def pending_observation_count(conn: Connection, kinds: Sequence[str]) -> int:
 
 
 def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:
-    """Add stored observations `ids` to the task counts and mark them counted (one transaction)."""
+    """Add stored observations `ids` to the task counts and mark them counted (one transaction).
+
+    The rows are claimed first (counted = true where it was false): a second build running at
+    the same time claims none of them, so nothing is counted twice."""
     result = BatchResult()
-    if not ids:
+    claimed: list[int] = []
+    for part in _chunks(ids):
+        claim = (update(Observation).where(Observation.id.in_(part), *_uncounted())
+                 .values(counted=True).returning(Observation.id))
+        claimed.extend(conn.scalars(claim))
+    if not claimed:
         return result
     labels = set()
-    for part in _chunks(ids):
-        labels.update(
-            conn.scalars(select(Observation.label).where(Observation.id.in_(part)).distinct())
-        )
+    for part in _chunks(claimed):
+        labels.update(conn.scalars(select(Observation.label).where(Observation.id.in_(part)).distinct()))
     task_ids, result.new_tasks = ensure_ids(
         conn, Task, "name", labels, origin="isolated", created_at=utcnow()
     )
     increments: Counter[tuple[int, int]] = Counter()
-    for part in _chunks(ids):
+    for part in _chunks(claimed):
         stmt = (
             select(Observation.label, ObservationKeyword.keyword_id, func.sum(ObservationKeyword.count))
             .join(ObservationKeyword, ObservationKeyword.observation_id == Observation.id)
-            .where(Observation.id.in_(part), Observation.counted.is_(False))
+            .where(Observation.id.in_(part))
             .group_by(Observation.label, ObservationKeyword.keyword_id)
         )
         for label, kid, n in conn.execute(stmt):
             increments[(task_ids[label], kid)] += int(n)
-        conn.execute(update(Observation).where(Observation.id.in_(part)).values(counted=True))
     add_counts(conn, increments)
-    result.added = len(ids)
+    result.added = len(claimed)
+    result.skipped = len(ids) - len(claimed)
     result.increments = sum(increments.values())
     if increments:
         bump_revision(conn)

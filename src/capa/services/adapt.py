@@ -219,7 +219,7 @@ class Adapter:
                 row.update(action="act", counted_task=chosen)
             elif result.decision == SIMILAR:
                 name = store.unique_name(conn, f"{nearest} (new)")
-                chosen_tid = store.create_task(conn, name, "transfer", names[nearest])
+                chosen_tid, name = store.create_task(conn, name, "transfer", names[nearest])
                 self._free_slot(chosen_tid, names[nearest])
                 store.count(conn, chosen_tid, item.keywords)
                 chosen = name
@@ -251,7 +251,7 @@ class Adapter:
         if len(group) + 1 < self.config.group_size:
             return None
         name = store.unique_name(conn, "new activity")
-        tid = store.create_task(conn, name, "explore", None)
+        tid, name = store.create_task(conn, name, "explore", None)
         pooled = Counter(item.keywords)
         for c in group:
             pooled.update(c["keywords"])
