@@ -261,3 +261,37 @@ def test_upgrading_an_old_database_keeps_every_stored_abarun(tmp_path):
         assert conn.exec_driver_sql("SELECT count(*) FROM aba_epochs").scalar() == 2
         assert conn.exec_driver_sql("SELECT reports_events FROM aba_runs").scalar() == 0
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1  # on again for normal work
+
+
+def test_counts_that_cannot_be_stored_exactly_are_refused_by_file_and_line(kb, tmp_path):
+    from capa.errors import InputError
+
+    path = tmp_path / "big.jsonl"
+    path.write_text('{"task": "a", "keywords": {"cup": 1000000000000000000000000000000}}\n'
+                    '{"task": "a", "keywords": {"cups": 4503599627370497, "cup": 4503599627370496}}\n'
+                    '{"task": "a", "keywords": ["cup"], "frame": 100000000000000000000000}\n'
+                    '{"task": "a", "keywords": ["cup"], "time": NaN}\n'
+                    '{"task": "a", "keywords": ' + "[" * 50_000 + "]" * 50_000 + "}\n", encoding="utf-8")
+    problems = []
+    with pytest.raises(InputError, match="no valid observation lines"):
+        build_from_jsonl(kb, [path], on_bad=problems.append)
+    assert problems == [f"{path}:1: keyword counts must be whole numbers from 0 to 2**53",
+                        f"{path}:2: a keyword's count passes 2**53",
+                        f"{path}:3: 'frame' must be a whole number from 0 to 2**53",
+                        f"{path}:4: 'time' must be a finite number of seconds >= 0",
+                        f"{path}:5: JSON nested too deeply"]
+
+
+def test_a_sum_past_the_largest_count_stores_nothing_of_its_batch(kb):
+    with kb.begin() as conn:
+        add_observations(conn, [ObservationRecord(keywords=Counter({"mug": 2**53 - 1}), label="b", source="1")],
+                         "jsonl", count=True)
+    with pytest.raises(CapaError, match="count of 'mug' in task 'b' would pass 2\\*\\*53"):
+        with kb.begin() as conn:
+            add_observations(conn, [rec("b", ["spoon"], source="2"),
+                                    ObservationRecord(keywords=Counter({"mug": 2}), label="b", source="3")],
+                             "jsonl", count=True)
+    with kb.begin() as conn:
+        assert all_counts(conn) == {"b": {"mug": 2**53 - 1}}  # exact, an INTEGER still
+        assert conn.exec_driver_sql("SELECT typeof(count) FROM task_keywords").scalar() == "integer"
+        assert conn.exec_driver_sql("SELECT count(*) FROM observations").scalar() == 1

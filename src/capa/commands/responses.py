@@ -10,7 +10,7 @@ import typer
 from capa.commands.common import JsonFlag, out, print_json, state, table, wants_json
 from capa.errors import InputError
 from capa.kb.responses import import_responses, list_sets
-from capa.services.jsonl import check_paths
+from capa.services.jsonl import check_paths, loads
 
 app = typer.Typer(help="What the robot says: one response set per task, and 'explore' for the unknown.",
                   no_args_is_help=True, rich_markup_mode="markdown")
@@ -18,8 +18,6 @@ app = typer.Typer(help="What the robot says: one response set per task, and 'exp
 
 def read_pairs(path: Path) -> list[tuple[str, str]]:
     """JSON lines {"task": "drinking", "response": "..."} or {"task": ..., "responses": [...]}."""
-    import json
-
     pairs = []
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
@@ -29,10 +27,7 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
         if not text.strip():
             continue
         where = f"{path}:{number}"
-        try:
-            raw = json.loads(text)
-        except json.JSONDecodeError as e:
-            raise InputError(f"{where}: not valid JSON ({e.msg})") from None
+        raw = loads(text, where)
         task = raw.get("task") if isinstance(raw, dict) else None
         if not isinstance(task, str) or not task.strip():
             raise InputError(f'{where}: needs a "task" name')

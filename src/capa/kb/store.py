@@ -20,13 +20,14 @@ from sqlalchemy import BigInteger, Connection, String, cast, func, select, updat
 from capa.errors import CapaError
 from capa.kb.models import (
     Keyword,
+    TaskKeyword,
     Meta,
     Observation,
     ObservationKeyword,
     Task,
     utcnow,
 )
-from capa.kb.records import ObservationRecord
+from capa.kb.records import MAX_COUNT, ObservationRecord
 
 CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, PostgreSQL 65 535
 
@@ -45,15 +46,15 @@ def dialect_insert(conn: Connection, table):
 _MARKERS = {"qmark": "?", "format": "%s", "pyformat": "%s"}
 
 
-def bulk_insert(conn: Connection, table: str, columns: Sequence[str], rows: list[tuple], suffix: str = "") -> None:
-    """INSERT `rows` (tuples in `columns` order) with one executemany."""
+def bulk_insert(conn: Connection, table: str, columns: Sequence[str], rows: list[tuple], suffix: str = "") -> int:
+    """INSERT `rows` (tuples in `columns` order) with one executemany; the rows changed."""
     if not rows:
-        return
+        return 0
     marker = _MARKERS.get(conn.dialect.paramstyle)
     if marker is None:
         raise CapaError(f"unsupported database driver paramstyle {conn.dialect.paramstyle!r}")
     values = ", ".join([marker] * len(columns))
-    conn.exec_driver_sql(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({values}){suffix}", rows)
+    return conn.exec_driver_sql(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({values}){suffix}", rows).rowcount
 
 
 def _chunks(items: Sequence, size: int = CHUNK) -> Iterable[Sequence]:
@@ -111,11 +112,27 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
 
 
 def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
-    """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert."""
+    """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert; no count passes MAX_COUNT."""
     rows = [(t, k, n) for (t, k), n in increments.items()]
-    # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL.
-    bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
-          " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count")
+    if any(abs(n) > MAX_COUNT for _, _, n in rows):
+        _refuse_overflow(conn, [(t, k) for t, k, n in rows if abs(n) > MAX_COUNT][0])
+    # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL. A sum past MAX_COUNT is
+    # not written (the WHERE), which shows as fewer rows changed than sent.
+    changed = bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
+                          " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count"
+                          f" WHERE task_keywords.count + excluded.count <= {MAX_COUNT}")
+    if changed < len(rows):
+        for t, k, n in rows:
+            stored = conn.scalar(select(TaskKeyword.count).where(TaskKeyword.task_id == t, TaskKeyword.keyword_id == k))
+            if stored is not None and stored + n > MAX_COUNT:
+                _refuse_overflow(conn, (t, k))
+        raise CapaError("the database changed fewer counts than it was sent; nothing of this batch was stored")
+
+
+def _refuse_overflow(conn: Connection, pair: tuple[int, int]) -> None:
+    task = conn.scalar(select(Task.name).where(Task.id == pair[0]))
+    word = conn.scalar(select(Keyword.word).where(Keyword.id == pair[1]))
+    raise CapaError(f"the count of {word!r} in task {task!r} would pass 2**53; nothing of this batch was stored")
 
 
 def add_observations(

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from capa.errors import InputError
-from capa.kb.records import ObservationRecord, keyword_counts
+from capa.kb.records import MAX_COUNT, ObservationRecord, keyword_counts
 
 log = logging.getLogger(__name__)
 
@@ -21,17 +22,24 @@ class Line:
     record: ObservationRecord
 
 
-def parse_line(text: str, where: str, *, need_task: bool) -> Line:
+def loads(text: str, where: str):
+    """One JSON value, or an InputError naming `where` ("file:line")."""
     try:
-        raw = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as err:
         raise InputError(f"{where}: not valid JSON ({err.msg})") from None
+    except RecursionError:
+        raise InputError(f"{where}: JSON nested too deeply") from None
+
+
+def parse_line(text: str, where: str, *, need_task: bool) -> Line:
+    raw = loads(text, where)
     if not isinstance(raw, dict):
         raise InputError(f"{where}: expected a JSON object")
     keywords = raw.get("keywords")
     if isinstance(keywords, dict):
-        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 0 for n in keywords.values()):
-            raise InputError(f"{where}: keyword counts must be whole numbers >= 0")
+        if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_COUNT for n in keywords.values()):
+            raise InputError(f"{where}: keyword counts must be whole numbers from 0 to 2**53")
     elif not (isinstance(keywords, list) and all(isinstance(k, str) for k in keywords)):
         raise InputError(f"{where}: 'keywords' must be a list of strings or a {{word: count}} object")
     task = raw.get("task")
@@ -40,13 +48,16 @@ def parse_line(text: str, where: str, *, need_task: bool) -> Line:
     if need_task and task is None:
         raise InputError(f"{where}: no 'task' label; the knowledge base learns from labelled lines")
     frame, time = raw.get("frame"), raw.get("time")
-    if frame is not None and (not isinstance(frame, int) or isinstance(frame, bool)):
-        raise InputError(f"{where}: 'frame' must be a whole number")
-    if time is not None and not isinstance(time, (int, float)):
-        raise InputError(f"{where}: 'time' must be a number of seconds")
+    if frame is not None and (not isinstance(frame, int) or isinstance(frame, bool) or not 0 <= frame <= MAX_COUNT):
+        raise InputError(f"{where}: 'frame' must be a whole number from 0 to 2**53")
+    if time is not None and (not isinstance(time, (int, float)) or isinstance(time, bool)
+                             or not math.isfinite(time) or time < 0):
+        raise InputError(f"{where}: 'time' must be a finite number of seconds >= 0")
     counts = keyword_counts(keywords)
     if not counts:
         raise InputError(f"{where}: no keywords left after normalisation (empty, or only stop words)")
+    if max(counts.values()) > MAX_COUNT:  # phrases that normalise to one word add up
+        raise InputError(f"{where}: a keyword's count passes 2**53")
     source = raw.get("source")
     record = ObservationRecord(
         keywords=counts,

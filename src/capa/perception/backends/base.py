@@ -105,7 +105,7 @@ def parse_keywords(raw: str) -> list[str]:
     text = strip_reasoning(raw)
     try:
         data = json.loads(text)
-    except json.JSONDecodeError:
+    except (json.JSONDecodeError, RecursionError):
         raise InvalidOutput(f"not JSON: {text[:80]!r}") from None
     if isinstance(data, dict):
         data = data.get("keywords")
