@@ -1,5 +1,6 @@
 import json
 import os
+import uuid
 from pathlib import Path
 
 import pytest
@@ -47,3 +48,30 @@ DRINKING = {
 CLEANING = {"sponge": 1500, "person": 1200, "cup": 100}  # N = 2800, P(cup) = 1/28
 
 PG_URL = os.environ.get("CAPA_TEST_PG_URL")
+
+
+@pytest.fixture
+def pg_url():
+    """A PostgreSQL database of this test's own, dropped after it."""
+    if not PG_URL:
+        pytest.skip("CAPA_TEST_PG_URL is not set (no PostgreSQL server)")
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    name = f"capa_{uuid.uuid4().hex[:12]}"
+    with admin.connect() as conn:
+        conn.execute(text(f"CREATE DATABASE {name}"))
+    url = make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
+    yield url
+    with admin.connect() as conn:
+        conn.execute(text(f"DROP DATABASE {name} WITH (FORCE)"))
+    admin.dispose()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def file_url(request, tmp_path):
+    """A database URL that other processes can open too: a SQLite file, then PostgreSQL."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'shared.db'}"
+    return request.getfixturevalue("pg_url")

@@ -58,8 +58,8 @@ def test_simple_switches_after_a_window_of_good_epochs_and_caps_a_phase_it_canno
         assert log.success[1] is None and len(log.steps[1]) == 14  # blind to the inversion: capped
         assert max(log.steps[1]) < 195
         assert log.success[2] == 10  # back in A, the same controller succeeds again
-    # All trials step together until the last one is done.
-    assert result.steps == 3 * max(sum(map(sum, log.steps)) for log in result.trials)
+    # Steps count what each trial stepped until it finished: every one of them is in an epoch.
+    assert result.steps == sum(sum(map(sum, log.steps)) for log in result.trials)
 
 
 def test_invsig_shows_the_phase_so_the_controller_succeeds_in_b(balancer):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import multiprocessing
-import os
 from collections import Counter
 
 from capa.kb.base import KnowledgeBase
@@ -41,9 +40,9 @@ def _lines(n: int) -> list[dict]:
     return [{"task": f"task{i % 7}", "keywords": [f"w{i % 13}", f"w{(i * 5) % 17}", f"x{i}"]} for i in range(n)]
 
 
-def test_builds_of_one_file_at_once_all_succeed_and_count_each_line_once(tmp_path):
+def test_builds_of_one_file_at_once_all_succeed_and_count_each_line_once(tmp_path, file_url):
     path = write_jsonl(tmp_path / "obs.jsonl", _lines(3000))
-    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    url = file_url
     KnowledgeBase(url).close()  # schema first: this test is about the writes
     assert _together(_build, url, path) == [0] * WORKERS
     with KnowledgeBase("sqlite://") as alone:
@@ -65,8 +64,8 @@ def _detect(barrier, url):
     kb.close()
 
 
-def test_the_same_new_observation_detected_by_four_processes_at_once_is_stored_once(tmp_path):
-    url = f"sqlite:///{tmp_path / 'shared.db'}"
+def test_the_same_new_observation_detected_by_four_processes_at_once_is_stored_once(tmp_path, file_url):
+    url = file_url
     with KnowledgeBase(url) as kb:
         build_from_jsonl(kb, [write_jsonl(tmp_path / "a.jsonl", [{"task": "drinking", "keywords": ["cup"]}])])
     assert _together(_detect, url) == [0] * WORKERS
@@ -85,8 +84,8 @@ def _count_pending(barrier, url):
     kb.close()
 
 
-def test_counting_stored_observations_twice_at_once_counts_them_once(tmp_path):
-    url = f"sqlite:///{tmp_path / 'shared.db'}"
+def test_counting_stored_observations_twice_at_once_counts_them_once(file_url):
+    url = file_url
     records = [ObservationRecord(keywords=Counter({f"w{i % 5}": 2}), label="walking", source=f"v{i}.mp4", frame_index=i)
                for i in range(200)]
     from capa.kb.store import add_observations
@@ -99,8 +98,8 @@ def test_counting_stored_observations_twice_at_once_counts_them_once(tmp_path):
         assert get_revision(conn) == 1  # one counting transaction did the work, the others found none
 
 
-def test_revision_bumps_from_many_processes_are_never_lost(tmp_path):
-    url = f"sqlite:///{tmp_path / 'shared.db'}"
+def test_revision_bumps_from_many_processes_are_never_lost(tmp_path, file_url):
+    url = file_url
     KnowledgeBase(url).close()
     paths = [write_jsonl(tmp_path / f"p{i}.jsonl", [{"task": "t", "keywords": [f"only{i}"]}]) for i in range(WORKERS)]
     barrier = FORK.Barrier(WORKERS)
@@ -112,4 +111,3 @@ def test_revision_bumps_from_many_processes_are_never_lost(tmp_path):
     assert [p.exitcode for p in procs] == [0] * WORKERS
     with KnowledgeBase(url) as kb, kb.begin() as conn:
         assert get_revision(conn) == WORKERS
-    assert os.path.exists(tmp_path / "shared.db")

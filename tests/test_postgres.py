@@ -1,13 +1,11 @@
 """The same store on PostgreSQL, by URL. Runs when CAPA_TEST_PG_URL names a server (`.ci/run`
 starts one); each test gets a database of its own."""
 
-import uuid
-
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-from sqlalchemy import create_engine, text
-from sqlalchemy.engine import make_url
+
+from sqlalchemy import text
 
 from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
@@ -21,19 +19,6 @@ from capa.synth import SynthConfig, World
 from tests.conftest import PG_URL, write_jsonl
 
 pytestmark = pytest.mark.skipif(not PG_URL, reason="CAPA_TEST_PG_URL is not set (no PostgreSQL server)")
-
-
-@pytest.fixture
-def pg_url():
-    admin = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
-    name = f"capa_{uuid.uuid4().hex[:12]}"
-    with admin.connect() as conn:
-        conn.execute(text(f"CREATE DATABASE {name}"))
-    url = make_url(PG_URL).set(database=name).render_as_string(hide_password=False)
-    yield url
-    with admin.connect() as conn:
-        conn.execute(text(f"DROP DATABASE {name} WITH (FORCE)"))
-    admin.dispose()
 
 
 def test_migrations_match_the_models_on_postgresql(pg_url):

@@ -7,7 +7,18 @@ from typing import Annotated
 
 import typer
 
-from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
+from capa.commands.common import (
+    JsonFlag,
+    finite,
+    err,
+    fmt,
+    out,
+    print_json,
+    progress,
+    state,
+    table,
+    wants_json,
+)
 from capa.errors import InputError
 from capa.kb.aba_store import list_runs, load_run
 from capa.rl import aba, report, sailon
@@ -30,7 +41,8 @@ def _overrides(pairs: list[str] | None) -> dict[str, str]:
 
 
 def _run_json(run: dict, out_dir: Path | None) -> dict:
-    return {"run": run["id"], "learner": run["learner"], "condition": run["condition"], "trials": run["trials"],
+    return {"run": run["id"], "status": run["status"], "learner": run["learner"], "condition": run["condition"],
+            "trials": run["trials"],
             "seconds": run["seconds"], "steps": run["steps"], "change": run["config"].get("change", "invert"),
             "noise": run["config"].get("noise", 0.0), "phases": report.summary(run),
             "detection": sailon.detection(run), "files": _files(run, out_dir)}
@@ -65,9 +77,11 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
     config = run["config"]
     setting = "".join([f", B: {config['change']}" if config.get("change", "invert") != "invert" else "",
                        f", noise {config['noise']:g}" if config.get("noise") else ""])
+    partial = "" if run["status"] == "done" else (
+        f" - PARTIAL ({run['status']}; continue with: capa abatest resume {run['id']})")
     out.print(table(
         f"run {run['id']}: {run['learner']}, {run['condition']}{setting}, {run['trials']} trials, "
-        f"{run['seconds']:.1f} s, {run['steps']:,} steps",
+        f"{run['seconds']:.1f} s, {run['steps']:,} steps{partial}",
         ["phase", "reached", "median epochs to success", "IQR", "beyond window", "vs A1"],
         [[r["phase"], f"{r['reached']}/{r['trials']}", report.epochs_text(r["median"], r["cap"]),
           _iqr(r), report.epochs_text(r["beyond_window"], r["cap"] - config.get("success_window", 100)),
@@ -105,7 +119,10 @@ def abatest(
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
-    workers: Annotated[int, typer.Option(min=1, help="Learners run in this many processes at once.")] = 1,
+    workers: Annotated[int, typer.Option(min=1, max=256, help="Learners run in this many processes at once.")] = 1,
+    checkpoint_seconds: Annotated[float, typer.Option(
+        "--checkpoint-seconds", parser=finite(0, 86_400), help="Store the epochs done and a checkpoint this often: a kill loses at most this "
+        "much work, and `capa abatest resume RUN` continues from the checkpoint.")] = 60.0,
     as_json: JsonFlag = False,
 ) -> None:
     """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
@@ -117,6 +134,9 @@ def abatest(
 
     `--change` tries another change in B than the inversion; `--noise` adds sensor noise. For
     learners that report novelty (capa) a second table gives detection delays and false alarms.
+
+    Each run is stored as it goes; Ctrl-C stops it at the next step and keeps it, and
+    `capa abatest resume RUN` continues an interrupted or killed run to the same result.
 
     Example: capa abatest --learner dqn --condition invsig --trials 30
     """
@@ -153,12 +173,40 @@ def abatest(
         with progress() as bar:
             job = bar.add_task(f"{name} {condition}", total=None)
             run = run_and_store(kb, name, config, per_learner[name],
-                                progress=lambda done, total: bar.update(job, completed=done, total=total))
+                                progress=lambda done, total: bar.update(job, completed=done, total=total),
+                                every_seconds=checkpoint_seconds)
         runs.append(run)
         if not wants_json(ctx, as_json):
             _print_run(run, out_dir)
     if wants_json(ctx, as_json):
         _print_runs(runs, True, out_dir)
+
+
+@app.command("resume")
+def resume_(
+    ctx: typer.Context,
+    run_id: Annotated[int, typer.Argument(help="The run, as `capa abatest list` shows it.")],
+    checkpoint_seconds: Annotated[float, typer.Option("--checkpoint-seconds", parser=finite(0, 86_400),
+                                                      help="Store a block this often.")] = 60.0,
+    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Continue a run that was interrupted (Ctrl-C, SIGTERM) or killed, from its last checkpoint.
+
+    The resumed run ends exactly as it would have without the interruption: the checkpoint
+    holds the learner, the environment and their random generators. A run still `running` is
+    taken over only once its heartbeat is stale (its process is gone).
+
+    Example: capa abatest resume 7
+    """
+    from capa.services.abatest import resume
+
+    kb = state(ctx).kb()
+    with progress() as bar:
+        job = bar.add_task(f"run {run_id}", total=None)
+        run = resume(kb, run_id, progress=lambda done, total: bar.update(job, completed=done, total=total),
+                     every_seconds=checkpoint_seconds)
+    _print_runs([run], wants_json(ctx, as_json), out_dir)
 
 
 @app.command("list")
@@ -172,9 +220,9 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     if wants_json(ctx, as_json):
         print_json(runs)
         return
-    out.print(table(f"{len(runs)} runs", ["run", "learner", "condition", "trials", "seed", "seconds", "steps"],
+    out.print(table(f"{len(runs)} runs", ["run", "learner", "condition", "trials", "seed", "seconds", "steps", "status"],
                     [[r["id"], r["learner"], r["condition"], r["trials"], r["seed"], fmt(r["seconds"], 1),
-                      f"{r['steps']:,}"] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
+                      f"{r['steps']:,}", r["status"]] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
 
 
 @app.command("report")

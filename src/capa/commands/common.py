@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Annotated, Any
 
@@ -16,6 +18,11 @@ from typer.core import TyperGroup
 
 from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
+
+try:  # typer from 0.2x carries its own click; its errors derive from this
+    from typer import TyperException as ClickError
+except ImportError:  # pragma: no cover - older typer on the real click
+    from click import ClickException as ClickError
 
 out = Console(highlight=False, soft_wrap=True)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -34,6 +41,14 @@ class CapaGroup(TyperGroup):
         except CapaError as error:
             print_error(str(error))
             raise typer.Exit(error.exit_code) from None
+        except ClickError as error:  # a bad option of a subcommand: one line, and where help is
+            sub = getattr(error, "ctx", None)
+            where = f" (see: {sub.command_path} --help)" if sub is not None else ""
+            print_error(error.format_message().replace(": Value error, ", ": ") + where)
+            raise typer.Exit(getattr(error, "exit_code", 2)) from None
+        except KeyboardInterrupt:
+            print_error("interrupted")
+            raise typer.Exit(130) from None
 
 
 @dataclass
@@ -88,6 +103,27 @@ def progress(enabled: bool = True) -> Progress:
         transient=True,
         disable=not enabled or not err.is_terminal,
     )
+
+
+def finite(lo: float | None = None, hi: float | None = None, *, above: bool = False) -> Callable[[str], float]:
+    """A parser for a float option: a finite number in [lo, hi] (or (lo, hi] with `above`).
+
+    Click's float ranges let NaN through (every comparison with NaN is false) and take inf."""
+    def parse(text: str | float) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{text} is not a finite number")
+        if lo is not None and (value <= lo if above else value < lo):
+            raise ValueError(f"{text} must be {'above' if above else 'at least'} {lo:g}")
+        if hi is not None and value > hi:
+            raise ValueError(f"{text} must be at most {hi:g}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
 
 
 def fmt(x: float | None, digits: int = 4) -> str:

@@ -1,46 +1,99 @@
-"""ABA runs in the knowledge base: stored whole in one transaction, read back for reports."""
+"""ABA runs in the knowledge base: stored as they go (each block of epochs with the checkpoint it
+ends on, one transaction), read back for reports."""
 
 from __future__ import annotations
 
 import json
 from collections import defaultdict
 
-from sqlalchemy import Connection, insert, select
+from sqlalchemy import Connection, and_, delete, func, insert, or_, select, update
 
-from capa.kb.models import ABAEpoch, ABAEvent, ABAPhase, ABARun, utcnow
-from capa.kb.store import bulk_insert
+from capa.kb.models import ABACheckpoint, ABAEpoch, ABAEvent, ABAPhase, ABARun, utcnow
+from capa.kb.store import bulk_insert, dialect_insert
 
 PHASES = ("A1", "B", "A2")
 
 
-def save_run(conn: Connection, *, learner: str, condition: str, trials: int, seed: int, config: dict,
-             learner_config: dict, versions: dict, seconds: float, steps: int,
-             logs: list[dict], reports_events: bool = False) -> int:
-    """`logs[t]` = {"steps": [[...] per phase], "returns": [...], "success": [n or None per phase],
-    "start_step": [step or None per phase], "events": [{"step": s, "event": kind, ...}]}."""
-    run_id = conn.execute(insert(ABARun).returning(ABARun.id), {
+def create_run(conn: Connection, *, learner: str, condition: str, trials: int, seed: int, config: dict,
+               learner_config: dict, versions: dict, reports_events: bool = False) -> int:
+    """A new run, `running`, with nothing stored yet; its id."""
+    now = utcnow()
+    return conn.execute(insert(ABARun).returning(ABARun.id), {
         "learner": learner, "condition": condition, "trials": trials, "seed": seed, "config": config,
-        "learner_config": learner_config, "versions": versions, "seconds": seconds, "steps": steps,
-        "created_at": utcnow(), "reports_events": reports_events,
+        "learner_config": learner_config, "versions": versions, "seconds": 0.0, "steps": 0,
+        "created_at": now, "updated_at": now, "reports_events": reports_events, "status": "running",
     }).scalar_one()
+
+
+def save_progress(conn: Connection, run_id: int, logs: list[dict], *, seconds: float, steps: int,
+                  status: str) -> None:
+    """Store what `logs` hold beyond what is stored: new epochs appended, phases and events
+    replaced, the head's time, steps, status and heartbeat updated.
+
+    `logs[t]` = {"steps": [[...] per phase], "returns": [...], "success": [n or None per phase],
+    "start_step": [step or None per phase], "events": [{"step": s, "event": kind, ...}]}."""
+    stored = {(t, p): n for t, p, n in conn.execute(
+        select(ABAEpoch.trial, ABAEpoch.phase, func.count()).where(ABAEpoch.run_id == run_id)
+        .group_by(ABAEpoch.trial, ABAEpoch.phase))}
     phases, epochs, events = [], [], []
     for t, log in enumerate(logs):
         starts = log.get("start_step", [None] * len(PHASES))
         for p, name in enumerate(PHASES):
             phases.append((run_id, t, name, len(log["steps"][p]), log["success"][p], starts[p]))
-            epochs.extend((run_id, t, name, e, s, r) for e, (s, r) in enumerate(zip(log["steps"][p], log["returns"][p])))
+            done = stored.get((t, name), 0)
+            epochs.extend((run_id, t, name, e, s, r) for e, (s, r) in
+                          enumerate(zip(log["steps"][p], log["returns"][p])) if e >= done)
         for seq, event in enumerate(log.get("events", [])):
             detail = {k: v for k, v in event.items() if k not in ("step", "event")}
             events.append((run_id, t, seq, event["step"], event["event"], json.dumps(detail)))
+    conn.execute(delete(ABAPhase).where(ABAPhase.run_id == run_id))
+    conn.execute(delete(ABAEvent).where(ABAEvent.run_id == run_id))
     bulk_insert(conn, "aba_phases", ("run_id", "trial", "phase", "epochs", "epochs_to_success", "start_step"), phases)
     bulk_insert(conn, "aba_epochs", ("run_id", "trial", "phase", "epoch", "steps", '"return"'), epochs)
     bulk_insert(conn, "aba_events", ("run_id", "trial", "seq", "step", "kind", "detail"), events)
+    conn.execute(update(ABARun).where(ABARun.id == run_id).values(
+        seconds=seconds, steps=steps, status=status, updated_at=utcnow()))
+
+
+def save_run(conn: Connection, *, seconds: float, steps: int, logs: list[dict], **head) -> int:
+    """A finished run stored whole (`create_run` + `save_progress`); its id."""
+    run_id = create_run(conn, **head)
+    save_progress(conn, run_id, logs, seconds=seconds, steps=steps, status="done")
     return run_id
+
+
+def save_checkpoint(conn: Connection, run_id: int, epochs: int, state: bytes) -> None:
+    values = {"epochs": epochs, "state": state, "saved_at": utcnow()}
+    stmt = dialect_insert(conn, ABACheckpoint.__table__).values(run_id=run_id, **values)
+    conn.execute(stmt.on_conflict_do_update(index_elements=["run_id"], set_=values))
+
+
+def load_checkpoint(conn: Connection, run_id: int) -> bytes | None:
+    return conn.scalar(select(ABACheckpoint.state).where(ABACheckpoint.run_id == run_id))
+
+
+def finish(conn: Connection, run_id: int) -> None:
+    """The run is done: its checkpoint (the largest thing it stored) is no longer needed."""
+    conn.execute(delete(ABACheckpoint).where(ABACheckpoint.run_id == run_id))
+
+
+def set_status(conn: Connection, run_id: int, status: str) -> None:
+    conn.execute(update(ABARun).where(ABARun.id == run_id).values(status=status, updated_at=utcnow()))
+
+
+def claim(conn: Connection, run_id: int, stale_before) -> bool:
+    """Take an unfinished run over for this process: interrupted, or running with a heartbeat
+    older than `stale_before` (its process is gone). False when it is not to be had."""
+    claimable = or_(ABARun.status == "interrupted",
+                    and_(ABARun.status == "running", or_(ABARun.updated_at.is_(None), ABARun.updated_at < stale_before)))
+    taken = conn.execute(update(ABARun).where(ABARun.id == run_id, claimable)
+                         .values(status="running", updated_at=utcnow()))
+    return taken.rowcount == 1
 
 
 def list_runs(conn: Connection) -> list[dict]:
     stmt = select(ABARun.id, ABARun.learner, ABARun.condition, ABARun.trials, ABARun.seed, ABARun.seconds,
-                  ABARun.steps, ABARun.created_at).order_by(ABARun.id)
+                  ABARun.steps, ABARun.created_at, ABARun.status, ABARun.updated_at).order_by(ABARun.id)
     return [dict(r._mapping) for r in conn.execute(stmt)]
 
 

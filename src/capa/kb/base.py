@@ -27,7 +27,7 @@ class KnowledgeBase:
                 yield conn
         except exc.OperationalError as err:
             raise CapaError(f"database error: {str(err.orig).splitlines()[0]}") from None
-        except exc.IntegrityError as err:  # nothing was written; a re-run is safe
+        except (exc.IntegrityError, exc.DataError) as err:  # nothing was written; a re-run is safe
             raise CapaError(f"the database refused the write and kept what it had: {str(err.orig).splitlines()[0]}") from None
 
     def revision(self) -> int:

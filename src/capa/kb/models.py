@@ -28,6 +28,11 @@ TASK_ORIGINS = ("isolated", "transfer", "explore")
 DECISIONS = ("known", "similar", "unfamiliar")
 
 
+# Counts and frame numbers go up to capa.kb.records.MAX_COUNT (2**53). SQLite's INTEGER holds
+# 64 bits already; PostgreSQL's would stop at 2**31 - 1, so there they are BIGINT.
+Count = BigInteger().with_variant(Integer(), "sqlite")
+
+
 def utcnow() -> datetime:
     return datetime.now(timezone.utc)
 
@@ -69,7 +74,7 @@ class TaskKeyword(Base):
     keyword_id: Mapped[int] = mapped_column(
         ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True
     )
-    count: Mapped[int] = mapped_column(Integer, default=0)
+    count: Mapped[int] = mapped_column(Count, default=0)
 
     __table_args__ = {"sqlite_with_rowid": False}
 
@@ -86,7 +91,7 @@ class Observation(Base):
     content_hash: Mapped[str] = mapped_column(String(64), unique=True)
     kind: Mapped[str] = mapped_column(String(16))  # jsonl | ingest | detect
     source: Mapped[str | None] = mapped_column(Text)
-    frame_index: Mapped[int | None] = mapped_column(Integer)
+    frame_index: Mapped[int | None] = mapped_column(Count)
     frame_time: Mapped[float | None] = mapped_column(Float)
     label: Mapped[str | None] = mapped_column(String(200))
     description: Mapped[str | None] = mapped_column(Text)
@@ -132,7 +137,7 @@ class ObservationKeyword(Base):
     keyword_id: Mapped[int] = mapped_column(
         ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True
     )
-    count: Mapped[int] = mapped_column(Integer, default=1)
+    count: Mapped[int] = mapped_column(Count, default=1)
 
     __table_args__ = {"sqlite_with_rowid": False}
 
@@ -182,6 +187,19 @@ class ABARun(Base):
     steps: Mapped[int] = mapped_column(BigInteger)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     reports_events: Mapped[bool] = mapped_column(Boolean, default=False)  # no events may mean none seen
+    # running (updated_at is its heartbeat) | interrupted (Ctrl-C, SIGTERM) | done
+    status: Mapped[str] = mapped_column(String(16), default="done", server_default="done")
+    updated_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class ABACheckpoint(Base):
+    """The latest state of an unfinished run, from which `capa abatest resume` continues."""
+
+    __tablename__ = "aba_checkpoints"
+    run_id: Mapped[int] = mapped_column(ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True)
+    epochs: Mapped[int] = mapped_column(BigInteger)  # epochs finished, all trials together
+    state: Mapped[bytes] = mapped_column(LargeBinary)  # pickled harness, env and learner
+    saved_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
 
 
 class ABAPhase(Base):

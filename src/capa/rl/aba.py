@@ -88,9 +88,38 @@ def met(steps: list[int], config: ABAConfig) -> bool:
     return len(steps) >= window and float(np.mean(steps[-window:])) >= config.success_steps
 
 
-def run(learner_name: str, learner_config, config: ABAConfig,
-        progress: Callable[[int, int], None] = lambda done_epochs, total: None) -> ABAResult:
-    """Run every trial through A1, B and A2; `progress(epochs finished, epochs at most)`."""
+@dataclass
+class ABAState:
+    """Everything a run needs to go on: pickled whole into its checkpoint, so a resumed run
+    continues from exactly here (the learners' and env's random generators included)."""
+
+    learner_name: str
+    config: ABAConfig
+    learner_config: dict
+    env: object
+    learner: object
+    obs: np.ndarray
+    logs: list[TrialLog]
+    phase: np.ndarray  # per trial: 0 A1, 1 B, 2 A2, 3 finished
+    ep_steps: np.ndarray
+    ep_return: np.ndarray
+    total_steps: int = 0  # steps of unfinished trials only
+    finished_epochs: int = 0
+    clock: int = 0  # lock-steps since the start (every trial's step counter)
+    seconds: float = 0.0  # working time, summed over the sessions of a resumed run
+    torch_rng: object = None
+    events_seen: int = 0  # learner events already moved into the logs
+
+    @property
+    def done(self) -> bool:
+        return bool((self.phase >= 3).all())
+
+    def most_epochs(self) -> int:
+        c = self.config
+        return c.trials * (2 * c.a_epochs + c.b_epochs if c.condition == "fixedepoch" else 3 * c.max_epochs)
+
+
+def start(learner_name: str, learner_config, config: ABAConfig) -> ABAState:
     name = canonical(learner_name)
     seeds = seeds_for(config.seed, config.trials + 1)
     torch.manual_seed(seeds[-1])
@@ -99,43 +128,92 @@ def run(learner_name: str, learner_config, config: ABAConfig,
     obs, _ = env.reset(seed=seeds[: config.trials])
     learner = make_learner(name, learner_config, config.trials, env.single_observation_space.shape[0],
                            env.single_action_space.n, seeds[-1])
-    logs = [TrialLog() for _ in range(config.trials)]
-    phase = np.zeros(config.trials, dtype=np.int64)
-    ep_steps = np.zeros(config.trials, dtype=np.int64)
-    ep_return = np.zeros(config.trials)
-    total_steps, finished_epochs, clock = 0, 0, 0
-    most = config.trials * (2 * config.a_epochs + config.b_epochs if config.condition == "fixedepoch"
-                            else 3 * config.max_epochs)
-    start = time.perf_counter()
+    return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(config.trials)],
+                    np.zeros(config.trials, dtype=np.int64), np.zeros(config.trials, dtype=np.int64),
+                    np.zeros(config.trials))
+
+
+def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_epochs, total: None,
+            checkpoint: Callable[[ABAState], None] | None = None, every_seconds: float = 60.0,
+            should_stop: Callable[[], bool] = lambda: False) -> None:
+    """Step every unfinished trial until all have done A2, or until `should_stop()`.
+
+    `checkpoint(state)` is called between two lock-steps, never inside one, so what it saves is
+    whole: when at least `every_seconds` have passed since the last call and some epoch has
+    ended since, and once more when `should_stop()` ends the loop early."""
+    config, learner, env = state.config, state.learner, state.env
+    if state.torch_rng is not None:
+        torch.set_rng_state(state.torch_rng)
+    began = last_save = time.perf_counter()
+    saved_epochs = state.finished_epochs
+    most = state.most_epochs()
     try:
-        while (phase < 3).any():
-            next_obs, rewards, terminated, truncated, done = step(learner, env, obs)
-            total_steps += config.trials
-            clock += 1
-            ep_steps += 1
-            ep_return += rewards
+        while not state.done:
+            next_obs, rewards, terminated, truncated, done = step(learner, env, state.obs)
+            running = state.phase < 3
+            state.total_steps += int(running.sum())
+            state.clock += 1
+            state.ep_steps += 1
+            state.ep_return += rewards
             if done.any():
-                active = done & (phase < 3)
+                active = done & running
                 learner.end_epoch(active)
                 for t in np.flatnonzero(active):
-                    finished_epochs += 1
-                    if _record(logs[t], int(phase[t]), int(ep_steps[t]), float(ep_return[t]), config):
-                        phase[t] += 1
-                        if phase[t] < 3:
-                            logs[t].start_step[phase[t]] = clock
-                env.set_changed(phase == 1, next_obs)  # a new epoch's first reading is of its phase
-                ep_steps[done] = 0
-                ep_return[done] = 0.0
-                progress(finished_epochs, most)
-            obs = next_obs
+                    state.finished_epochs += 1
+                    if _record(state.logs[t], int(state.phase[t]), int(state.ep_steps[t]), float(state.ep_return[t]),
+                               config):
+                        state.phase[t] += 1
+                        if state.phase[t] < 3:
+                            state.logs[t].start_step[state.phase[t]] = state.clock
+                env.set_changed(state.phase == 1, next_obs)  # a new epoch's first reading is of its phase
+                state.ep_steps[done] = 0
+                state.ep_return[done] = 0.0
+                progress(state.finished_epochs, most)
+            state.obs = next_obs
+            now = time.perf_counter()
+            stopping = should_stop()
+            if checkpoint is not None and not state.done and (stopping or (
+                    state.finished_epochs > saved_epochs and now - last_save >= every_seconds)):
+                _sync(state, now - began)
+                began = now
+                checkpoint(state)
+                last_save, saved_epochs = time.perf_counter(), state.finished_epochs
+            if stopping:
+                return
     finally:
-        close = getattr(learner, "close", None)  # ONA holds processes
-        if close:
-            close()
-    for event in getattr(learner, "events", ()):
-        logs[event["trial"]].events.append({k: v for k, v in event.items() if k != "trial"})
-    return ABAResult(name, config, asdict(learner_config), logs, time.perf_counter() - start, total_steps,
-                     reports_events=hasattr(learner, "events"))
+        _sync(state, time.perf_counter() - began)
+
+
+def _sync(state: ABAState, seconds: float) -> None:
+    """Bring the parts kept outside the loop (time, torch's generator, events) into the state."""
+    state.seconds += seconds
+    state.torch_rng = torch.get_rng_state()
+    events = getattr(state.learner, "events", ())
+    for event in events[state.events_seen:]:
+        state.logs[event["trial"]].events.append({k: v for k, v in event.items() if k != "trial"})
+    state.events_seen = len(events)
+
+
+def close(state: ABAState) -> None:
+    close_ = getattr(state.learner, "close", None)  # ONA holds processes
+    if close_:
+        close_()
+
+
+def result(state: ABAState) -> ABAResult:
+    return ABAResult(state.learner_name, state.config, state.learner_config, state.logs, state.seconds,
+                     state.total_steps, reports_events=hasattr(state.learner, "events"))
+
+
+def run(learner_name: str, learner_config, config: ABAConfig,
+        progress: Callable[[int, int], None] = lambda done_epochs, total: None) -> ABAResult:
+    """Run every trial through A1, B and A2 in one go; `progress(epochs finished, epochs at most)`."""
+    state = start(learner_name, learner_config, config)
+    try:
+        advance(state, progress)
+    finally:
+        close(state)
+    return result(state)
 
 
 def _record(log: TrialLog, phase: int, steps: int, ret: float, config: ABAConfig) -> bool:

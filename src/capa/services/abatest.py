@@ -1,16 +1,39 @@
-"""`capa abatest`: run the ABA experiment for learners and store each run in the database."""
+"""`capa abatest`: run the ABA experiment for learners, stored as it goes, resumable.
+
+A run is stored block by block: every `every_seconds` of work, between two lock-steps, the
+epochs finished since the last block, the phases, the learner's events and a checkpoint of the
+whole harness (env, learner, random generators) go into the database in one transaction, with
+a heartbeat. Ctrl-C or SIGTERM stops at the next lock-step, stores a last block and marks the
+run `interrupted`; `kill -9` leaves it `running` with a heartbeat that goes stale. Either way
+`resume(RUN)` continues from the checkpoint and ends exactly as an uninterrupted run would.
+A learner that cannot be pickled (ONA: its reasoners live in their processes) has its epochs
+stored as it goes, but no checkpoint.
+"""
 
 from __future__ import annotations
 
+import logging
+import pickle
 import platform
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict
+from datetime import timedelta
 
 from capa import __version__
-from capa.kb.aba_store import load_run, save_run
+from capa.errors import CapaError, InputError
+from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
+from capa.kb.models import utcnow
 from capa.rl import aba
 from capa.rl.learners import canonical, make_config
+
+log = logging.getLogger(__name__)
+
+EVERY_SECONDS = 60.0  # a block of epochs, its checkpoint and the heartbeat, this often
+STALE_AFTER = 3  # heartbeats missed before a `running` run counts as abandoned
 
 
 def versions() -> dict:
@@ -22,46 +45,154 @@ def versions() -> dict:
             "torch": torch.__version__, "gymnasium": gymnasium.__version__}
 
 
+class Interrupted(CapaError):
+    exit_code = 130
+
+
 def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overrides: dict[str, str],
-                  progress: Callable[[int, int], None] = lambda done, total: None) -> dict:
+                  progress: Callable[[int, int], None] = lambda done, total: None,
+                  every_seconds: float = EVERY_SECONDS) -> dict:
+    """Start a run of `learner` and drive it to the end; the stored run."""
     name = canonical(learner)
-    result = aba.run(name, make_config(name, overrides), config, progress)
-    return store(kb, result)
+    learner_config = make_config(name, overrides)
+    state = aba.start(name, learner_config, config)
+    with kb.begin() as conn:
+        run_id = aba_store.create_run(
+            conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
+            config=asdict(config), learner_config=state.learner_config, versions=_versions_for(state),
+            reports_events=hasattr(state.learner, "events"))
+    return _drive(kb, run_id, state, progress, every_seconds)
 
 
-def _run_one(name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> aba.ABAResult:
+def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] = lambda done, total: None,
+           every_seconds: float = EVERY_SECONDS) -> dict:
+    """Continue an interrupted or abandoned run from its checkpoint; the stored run."""
+    with kb.begin() as conn:
+        run = aba_store.load_run(conn, run_id)
+        if run is None:
+            raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
+        if run["status"] == "done":
+            raise InputError(f"run {run_id} is complete; nothing to resume")
+        blob = aba_store.load_checkpoint(conn, run_id)
+        if blob is None:
+            raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
+                            f"or {run['learner']} cannot be checkpointed); start it again")
+        stale_before = utcnow() - timedelta(seconds=STALE_AFTER * every_seconds)
+        if not aba_store.claim(conn, run_id, stale_before):
+            raise CapaError(f"run {run_id} is being run by another process (its heartbeat is fresh); "
+                            f"if that process is gone, try again in {STALE_AFTER * every_seconds:.0f} s")
+    try:
+        state = pickle.loads(blob)
+    except Exception as err:  # a checkpoint from another capa or library version
+        raise CapaError(f"run {run_id}'s checkpoint cannot be read by this capa ({type(err).__name__}); "
+                        "start the run again") from None
+    return _drive(kb, run_id, state, progress, every_seconds)
+
+
+def _versions_for(state: aba.ABAState) -> dict:
+    extra = getattr(state.learner, "provenance", None)  # ONA: the binary's sha256
+    return {**versions(), **(extra() if extra else {})}
+
+
+def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float) -> dict:
+    pickles = True
+
+    def store_block(st: aba.ABAState, status: str = "running") -> None:
+        nonlocal pickles
+        blob = None
+        if pickles and status != "done":
+            try:
+                blob = pickle.dumps(st, protocol=pickle.HIGHEST_PROTOCOL)
+            except (TypeError, pickle.PicklingError, AttributeError):
+                pickles = False
+                log.info("%s cannot be checkpointed; its epochs are stored as they go", st.learner_name)
+        with kb.begin() as conn:
+            aba_store.save_progress(conn, run_id, [asdict(t) for t in st.logs], seconds=st.seconds,
+                                    steps=st.total_steps, status=status)
+            if blob is not None:
+                aba_store.save_checkpoint(conn, run_id, st.finished_epochs, blob)
+            if status == "done":
+                aba_store.finish(conn, run_id)
+
+    stop = threading.Event()
+    try:
+        with _stop_on_signals(stop):
+            aba.advance(state, progress, store_block, every_seconds, should_stop=stop.is_set)
+    except BaseException:
+        with kb.begin() as conn:  # what the last block stored stays; the run can resume from it
+            aba_store.set_status(conn, run_id, "interrupted")
+        raise
+    finally:
+        aba.close(state)
+    if not state.done:  # stopped by a signal, at a lock-step: the block just stored is whole
+        with kb.begin() as conn:
+            aba_store.set_status(conn, run_id, "interrupted")
+        raise Interrupted(f"interrupted: run {run_id} keeps {state.finished_epochs} epochs; "
+                          f"continue with: capa abatest resume {run_id}")
+    store_block(state, "done")
+    with kb.begin() as conn:
+        return aba_store.load_run(conn, run_id)
+
+
+@contextmanager
+def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """SIGINT and SIGTERM ask the run to stop at the next lock-step; a second SIGINT stops it at once."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def ask(signum, frame):
+        if stop.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop.set()
+
+    saved = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in saved.items():
+            signal.signal(sig, handler)
+
+
+def _run_one(url: str, name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> int:
     import torch
 
     # One intra-op thread per worker: torch's spinning OpenMP threads on an oversubscribed
     # machine slow a run down by an order of magnitude (seen with DDQN beside ONA's processes).
     torch.set_num_threads(1)
-    return aba.run(name, make_config(name, overrides), config)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers stop with the pool
+    with KnowledgeBase(url) as kb:
+        return run_and_store(kb, name, config, overrides)["id"]
 
 
 def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str], aba.ABAConfig]], workers: int,
                  finished: Callable[[dict], None] = lambda run: None) -> list[dict]:
-    """Each (learner, overrides, config) in its own process, `workers` at a time; each run is
-    stored as it ends, so a long batch keeps what finished if it is stopped."""
+    """Each (learner, overrides, config) in its own process, `workers` at a time; each worker
+    stores its run as it goes, so a long batch keeps what it did if it is stopped."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
+    if kb.url in ("sqlite://", "sqlite:///:memory:"):
+        raise InputError("--workers needs a database file: each worker stores its run there as it goes")
     runs = []
     # spawn, not fork: torch and numba threads do not survive a fork.
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_one, canonical(name), config, overrides) for name, overrides, config in jobs]
+        futures = [pool.submit(_run_one, kb.url, canonical(name), config, overrides)
+                   for name, overrides, config in jobs]
         for future in as_completed(futures):
-            run = store(kb, future.result())
+            with kb.begin() as conn:
+                run = aba_store.load_run(conn, future.result())
             runs.append(run)
             finished(run)
     return sorted(runs, key=lambda r: r["id"])
 
 
 def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
+    """A finished result (from `aba.run`) stored whole."""
     config, name = result.config, result.learner
-    learner_config = result.learner_config
     with kb.begin() as conn:
-        run_id = save_run(conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
-                          config=asdict(config), learner_config=learner_config, versions=versions(),
-                          seconds=result.seconds, steps=result.steps,
-                          logs=[asdict(t) for t in result.trials], reports_events=result.reports_events)
-        return load_run(conn, run_id)
+        run_id = aba_store.save_run(conn, learner=name, condition=config.condition, trials=config.trials,
+                                    seed=config.seed, config=asdict(config), learner_config=result.learner_config,
+                                    versions=versions(), seconds=result.seconds, steps=result.steps,
+                                    logs=[asdict(t) for t in result.trials], reports_events=result.reports_events)
+        return aba_store.load_run(conn, run_id)

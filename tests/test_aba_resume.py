@@ -1,0 +1,84 @@
+"""ABA runs are stored as they go; a killed or interrupted run resumes to the uninterrupted result."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from sqlalchemy import event
+
+from capa.errors import CapaError
+from capa.kb.aba_store import load_run
+from capa.kb.base import KnowledgeBase
+from capa.services.abatest import resume, run_and_store
+from tests.aba_child import CONFIG
+
+CHILD = Path(__file__).with_name("aba_child.py")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _outcome(run: dict) -> dict:
+    """What a run found, without its wall-clock time."""
+    return {k: run[k] for k in ("epoch_steps", "success", "start_step", "events", "steps", "status")}
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The uninterrupted runs, and how many statements each stored (to spread the kills)."""
+    out = {}
+    for learner in ("q", "ddqn"):
+        with KnowledgeBase(f"sqlite:///{tmp_path_factory.mktemp(learner) / 'ref.db'}") as kb:
+            seen = []
+            event.listen(kb.engine, "before_cursor_execute", lambda *a: seen.append(1))
+            run = run_and_store(kb, learner, CONFIG, {}, every_seconds=0.05)
+            out[learner] = (_outcome(run), len(seen))
+    return out
+
+
+def _child(url: str, learner: str, at: int, how: str) -> int:
+    return subprocess.run([sys.executable, str(CHILD), url, learner, str(at), how], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300).returncode
+
+
+@pytest.mark.parametrize("learner,share", [("q", 0.3), ("q", 0.75), ("ddqn", 0.5)])
+def test_a_run_killed_mid_write_resumes_to_the_uninterrupted_result(tmp_path, reference, learner, share):
+    want, statements = reference[learner]
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    assert _child(url, learner, max(int(statements * share), 30), "kill") == -9
+    with KnowledgeBase(url) as kb:
+        with kb.begin() as conn:
+            partial = load_run(conn, 1)
+        assert partial["status"] == "running"  # a kill leaves it running; its heartbeat goes stale
+        stored = sum(len(e) for p in partial["epoch_steps"].values() for e in p)
+        assert 0 < stored < sum(len(e) for p in want["epoch_steps"].values() for e in p)
+        done = resume(kb, 1, every_seconds=0.0)
+    assert _outcome(done) == want
+
+
+def test_sigterm_stops_at_a_step_marks_the_run_interrupted_and_it_resumes(tmp_path, reference, cli, db_url):
+    want, statements = reference["q"]
+    assert _child(db_url, "q", statements // 2, "term") == 130
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:
+        assert load_run(conn, 1)["status"] == "interrupted"
+    listed = cli("abatest", "list")
+    assert "interrupted" in listed.output
+    shown = cli("abatest", "report", "1")
+    assert shown.exit_code == 0 and "PARTIAL (interrupted; continue with: capa abatest resume 1)" in shown.output
+    resumed = cli("--json", "abatest", "resume", "1")
+    assert resumed.exit_code == 0, resumed.output
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:
+        assert _outcome(load_run(conn, 1)) == want
+        assert conn.exec_driver_sql("SELECT count(*) FROM aba_checkpoints").scalar() == 0  # done: dropped
+    again = cli("abatest", "resume", "1")
+    assert again.exit_code == 2 and "run 1 is complete" in again.output
+
+
+def test_a_run_with_a_fresh_heartbeat_is_not_taken_over(tmp_path, reference):
+    _, statements = reference["q"]
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    assert _child(url, "q", statements // 2, "kill") == -9
+    with KnowledgeBase(url) as kb:
+        with pytest.raises(CapaError, match="being run by another process"):
+            resume(kb, 1, every_seconds=600.0)
