@@ -35,6 +35,9 @@ class Balancer:
     def end_epoch(self, done):
         self.ended += done
 
+    def retire(self, trials):
+        pass
+
 
 @pytest.fixture
 def balancer(monkeypatch):
@@ -152,7 +155,7 @@ def test_ddqn_target_network_follows_every_target_every_steps_by_tau():
 
 def test_same_seed_same_run():
     def go():
-        r = aba.run("q", make_config("q", {}), aba.ABAConfig(trials=3, max_epochs=20, seed=5))
+        r = aba.run("q", make_config("q", {}), aba.ABAConfig(trials=3, max_epochs=20, seed=5, success_window=10))
         return [log.steps for log in r.trials]
     assert go() == go()
 
@@ -173,7 +176,7 @@ def test_bad_configs(kwargs, fragment):
 
 
 def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
-    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--out", str(tmp_path / "plots"))
+    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--success-window", "10", "--out", str(tmp_path / "plots"))
     assert result.exit_code == 0, result.stderr
     assert "run 1: q, simple, 2 trials" in result.stdout
     listed = json.loads(cli("abatest", "list", "--json").stdout)
@@ -189,7 +192,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
 @pytest.mark.parametrize("args, fragment", [
     (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, capa, ddqn, dqn, ona, pg, ppo, q"),
     (["--condition", "hard"], "unknown condition"),
-    (["--trials", "0"], "at least 1"),
+    (["--trials", "0"], "greater than or equal to 1"),
     (["--learner", "q", "--set", "lr=fast"], "expected a float"),
     (["--learner", "q", "--set", "speed=1"], "not a setting"),
     (["--learner", "q", "--set", "lr"], "key=value"),
@@ -337,7 +340,7 @@ def test_ona_learner_speaks_the_protocol(fake_ona):
 
 
 def test_ona_runs_through_the_aba_phases(fake_ona):
-    result = aba.run("ona", make_config("ona", {"binary": fake_ona}), aba.ABAConfig(trials=1, max_epochs=3))
+    result = aba.run("ona", make_config("ona", {"binary": fake_ona}), aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
 
 
@@ -358,7 +361,7 @@ def test_cli_ona_without_a_binary_says_how_to_get_it(cli, monkeypatch):
 
 
 def test_cli_ona_with_a_binary(cli, fake_ona):
-    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--ona-bin", fake_ona, "--json")
+    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--success-window", "2", "--ona-bin", fake_ona, "--json")
     assert result.exit_code == 0, result.stderr
     assert json.loads(result.stdout)["learner"] == "ona"
 
@@ -367,12 +370,12 @@ def test_cli_ona_with_a_binary(cli, fake_ona):
 def test_against_the_real_ona_binary():
     import os
 
-    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}), aba.ABAConfig(trials=1, max_epochs=3))
+    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}), aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
 
 
 def test_cli_workers_run_learners_in_processes(cli):
-    result = cli("abatest", "--learner", "q,pg", "--trials", "2", "--max-epochs", "3", "--workers", "2", "--json")
+    result = cli("abatest", "--learner", "q,pg", "--trials", "2", "--max-epochs", "3", "--success-window", "2", "--workers", "2", "--json")
     assert result.exit_code == 0, result.stderr
     assert sorted(r["learner"] for r in json.loads(result.stdout)) == ["pg", "q"]
 

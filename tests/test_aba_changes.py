@@ -157,6 +157,9 @@ class Alarmist:
     def end_epoch(self, done):
         pass
 
+    def retire(self, trials):
+        pass
+
 
 def test_events_and_phase_starts_are_stored_and_reported(cli, db_url, monkeypatch):
     from dataclasses import dataclass

@@ -134,8 +134,12 @@ class World:
         return words
 
     def lines(self, split: str, sample_seed: int = 0) -> Iterator[dict]:
+        """The split's lines, lazily; a wrong split name fails here, before any is made."""
         if split not in ("train", "stream"):
             raise InputError(f"--split must be train or stream (got {split!r})")
+        return self._lines(split, sample_seed)
+
+    def _lines(self, split: str, sample_seed: int) -> Iterator[dict]:
         rng = np.random.default_rng([self.cfg.seed, 1 if split == "train" else 2, sample_seed])
         source = f"synth:{self.cfg.seed}:{split}:{sample_seed}"
         if split == "train":

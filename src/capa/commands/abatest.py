@@ -8,10 +8,10 @@ from typing import Annotated
 import typer
 
 from capa.commands.common import (
-    JsonFlag,
-    finite,
     err,
+    finite,
     fmt,
+    JsonFlag,
     out,
     print_json,
     progress,
@@ -19,6 +19,7 @@ from capa.commands.common import (
     table,
     wants_json,
 )
+from capa.limits import SEED_MAX
 from capa.errors import InputError
 from capa.kb.aba_store import list_runs, load_run
 from capa.rl import aba, report, sailon
@@ -109,15 +110,17 @@ def abatest(
     ctx: typer.Context,
     learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa (novelty-aware, experimental).")] = "ddqn",
     condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch.")] = "simple",
-    trials: Annotated[int, typer.Option(help="Independent trials (the seed uses 30).")] = 30,
-    seed: Annotated[int, typer.Option(help="Same seed, same results.")] = 0,
-    max_epochs: Annotated[int, typer.Option(help="Cap per phase; then it counts as not reached.")] = 1000,
-    a_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of A1 and A2.")] = 250,
-    b_epochs: Annotated[int, typer.Option(help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
+    trials: Annotated[int, typer.Option(min=1, max=10_000, help="Independent trials (the seed uses 30).")] = 30,
+    seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Same seed, same results.")] = 0,
+    max_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="Cap per phase; then it counts as not reached.")] = 1000,
+    a_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of A1 and A2.")] = 250,
+    b_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
+    success_window: Annotated[int, typer.Option(min=1, max=10**6, help="The success rule's window: a trial meets it "
+                                                "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
     change: Annotated[str, typer.Option(help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), offset=RAD (angle sensor).")] = "invert",
-    noise: Annotated[float, typer.Option(help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
+    noise: Annotated[float, typer.Option(parser=finite(0, 10), help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Learners run in this many processes at once.")] = 1,
     checkpoint_seconds: Annotated[float, typer.Option(
@@ -143,7 +146,8 @@ def abatest(
     if ctx.invoked_subcommand is not None:
         return
     config = aba.ABAConfig(condition=condition, trials=trials, seed=seed, max_epochs=max_epochs,
-                           a_epochs=a_epochs, b_epochs=b_epochs, change=change, noise=noise)
+                           a_epochs=a_epochs, b_epochs=b_epochs, change=change, noise=noise,
+                           success_window=success_window)
     from capa.rl.learners import canonical, make_config
     from capa.services.abatest import run_and_store
 
@@ -185,10 +189,10 @@ def abatest(
 @app.command("resume")
 def resume_(
     ctx: typer.Context,
-    run_id: Annotated[int, typer.Argument(help="The run, as `capa abatest list` shows it.")],
+    run_id: Annotated[int, typer.Argument(help="The run, as `capa abatest list` shows it.", min=1, max=2**62)],
     checkpoint_seconds: Annotated[float, typer.Option("--checkpoint-seconds", parser=finite(0, 86_400),
                                                       help="Store a block this often.")] = 60.0,
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plot and CSV here.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Continue a run that was interrupted (Ctrl-C, SIGTERM) or killed, from its last checkpoint.
@@ -228,8 +232,8 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 @app.command("report")
 def report_(
     ctx: typer.Context,
-    run_ids: Annotated[list[int], typer.Argument(help="Run numbers, as `capa abatest list` shows them.")],
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the PNG plots and CSVs here.")] = None,
+    run_ids: Annotated[list[int], typer.Argument(help="Run numbers, as `capa abatest list` shows them.", min=1, max=2**62)],
+    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plots and CSVs here.")] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plots.

@@ -9,9 +9,10 @@ import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import (
-    JsonFlag,
     err,
+    finite,
     fmt,
+    JsonFlag,
     out,
     print_json,
     progress,
@@ -19,6 +20,7 @@ from capa.commands.common import (
     table,
     wants_json,
 )
+from capa.limits import MANY, SEED_MAX
 from capa.errors import InputError
 
 
@@ -78,12 +80,12 @@ def adapt(
     from_observations: Annotated[bool, typer.Option("--from-observations",
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
-    group_jaccard: Annotated[float, typer.Option(help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
-    group_size: Annotated[int, typer.Option(help="... and this many of them become a new task.")] = 3,
-    response_seed: Annotated[int, typer.Option(help="Which sentence of a set the robot says; same seed, same words.")] = 0,
-    report_run: Annotated[int | None, typer.Option("--report", help="Show stored run N instead of running.")] = None,
+    group_jaccard: Annotated[float, typer.Option(parser=finite(0, 1), help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
+    group_size: Annotated[int, typer.Option(min=1, max=MANY, help="... and this many of them become a new task.")] = 3,
+    response_seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Which sentence of a set the robot says; same seed, same words.")] = 0,
+    report_run: Annotated[int | None, typer.Option("--report", min=1, max=2**62, help="Show stored run N instead of running.")] = None,
     list_runs: Annotated[bool, typer.Option("--list", help="List the stored runs instead of running.")] = False,
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the learning curve (PNG) here.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the learning curve (PNG) here.")] = None,
     as_json: JsonFlag = False,
     *,
     perception,

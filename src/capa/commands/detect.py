@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from capa.commands import perception as opts
-from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
+from capa.commands.common import err, finite, fmt, JsonFlag, out, print_json, state, table, wants_json
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
 from capa.kb.queries import task_names
@@ -33,7 +33,7 @@ def detect(
         str | None, typer.Option("--keywords", "-k", help='Comma-separated keywords: "cup, coffee, chair".')
     ] = None,
     observations: Annotated[
-        Path | None, typer.Option("--observations", "-o", help="JSONL of observations, one a line.")
+        Path | None, typer.Option("--observations", "-o", dir_okay=False, help="JSONL of observations, one a line.")
     ] = None,
     method_name: MethodOpt = DEFAULT,
     alpha: AlphaOpt = None,
@@ -41,10 +41,10 @@ def detect(
     beta: BetaOpt = None,
     mu_share: MuShareOpt = None,
     known_threshold: Annotated[
-        float | None, typer.Option(help="Similarity from which a task is known (default: calibrated, else 0.9).")
+        float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a task is known (default: calibrated, else 0.9).")
     ] = None,
     similar_threshold: Annotated[
-        float | None, typer.Option(help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
+        float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
     ] = None,
     explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,

@@ -10,9 +10,10 @@ from typing import Annotated
 import typer
 
 from capa.commands.common import (
-    JsonFlag,
     err,
+    finite,
     fmt,
+    JsonFlag,
     out,
     print_json,
     progress,
@@ -23,7 +24,9 @@ from capa.commands.common import (
 from capa.commands import policy as policy_cmd
 from capa.commands import responses as responses_cmd
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
+from capa.limits import MANY, SEED_MAX
 from capa.errors import InputError
+from capa.files import output_dir, replace_atomically
 from capa.kb.migrate import head_revision
 from capa.kb.queries import all_counts, table_counts, task_id, task_names, task_summaries, top_keywords
 from capa.kb.store import get_revision
@@ -89,7 +92,7 @@ def build(
         bool, typer.Option("--retrain-policy", help="Train the task-set policy again even if it is up to date.")
     ] = False,
     policy_episodes: Annotated[
-        int, typer.Option(min=1, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500).")
+        int, typer.Option(min=1, max=10**7, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500).")
     ] = 500,
     as_json: JsonFlag = False,
 ) -> None:
@@ -190,7 +193,7 @@ def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 def show(
     ctx: typer.Context,
     task: Annotated[str, typer.Argument(help="Task name, as `capa kb tasks` lists it.")],
-    top: Annotated[int, typer.Option(help="How many keywords; 0 for all.", min=0)] = 20,
+    top: Annotated[int, typer.Option(help="How many keywords; 0 for all.", min=0, max=MANY)] = 20,
     as_json: JsonFlag = False,
 ) -> None:
     """A task's most frequent keywords with c(w,T) and P(w|T) = c(w,T) / N_T (seed Eq. 4).
@@ -213,7 +216,7 @@ def show(
 @app.command()
 def export(
     ctx: typer.Context,
-    out_file: Annotated[Path | None, typer.Option("--out", help="Write here instead of standard output.")] = None,
+    out_file: Annotated[Path | None, typer.Option("--out", dir_okay=False, help="Write here instead of standard output.")] = None,
 ) -> None:
     """Export every task with its keyword counts as JSON: {"tasks": {task: {word: count}}}.
 
@@ -234,22 +237,24 @@ def export(
     if out_file is None:
         sys.stdout.write(text + "\n")
     else:
-        out_file.write_text(text + "\n", encoding="utf-8")
+        with replace_atomically(out_file) as handle:
+            handle.write(text + "\n")
         err.print(f"wrote {len(tasks_out)} tasks to {out_file}")
 
 
 @app.command()
 def synth(
-    out_file: Annotated[Path, typer.Option("--out", help="JSONL file to write; - for standard output.")],
+    out_file: Annotated[Path, typer.Option("--out", dir_okay=False, help="JSONL file to write; - for standard output.")],
     split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
-    seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.")] = 0,
-    sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).")] = 0,
-    n_tasks: Annotated[int, typer.Option("--tasks", help="Known tasks.", min=1)] = 14,
-    similar: Annotated[int, typer.Option(help="Novel tasks similar to a known one.", min=0)] = 6,
-    unfamiliar: Annotated[int, typer.Option(help="Novel tasks unlike any known one.", min=0)] = 4,
-    per_task: Annotated[int, typer.Option(help="Train observations per known task.", min=1)] = 150,
-    size: Annotated[int, typer.Option(help="Stream observations.", min=1)] = 600,
-    noise: Annotated[float, typer.Option(help="Chance a keyword is a hallucination.")] = 0.08,
+    seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.", min=0, max=SEED_MAX)] = 0,
+    sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).",
+                                             min=0, max=SEED_MAX)] = 0,
+    n_tasks: Annotated[int, typer.Option("--tasks", help="Known tasks.", min=1, max=10_000)] = 14,
+    similar: Annotated[int, typer.Option(help="Novel tasks similar to a known one.", min=0, max=10_000)] = 6,
+    unfamiliar: Annotated[int, typer.Option(help="Novel tasks unlike any known one.", min=0, max=10_000)] = 4,
+    per_task: Annotated[int, typer.Option(help="Train observations per known task.", min=1, max=10**7)] = 150,
+    size: Annotated[int, typer.Option(help="Stream observations.", min=1, max=10**9)] = 600,
+    noise: Annotated[float, typer.Option(help="Chance a keyword is a hallucination.", parser=finite(0, 1))] = 0.08,
 ) -> None:
     """Generate a seeded labelled keyword stream, for tests, benchmarks and a first run.
 
@@ -261,23 +266,22 @@ def synth(
     cfg = SynthConfig(seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
                       train_per_task=per_task, stream_size=size, noise=noise)
     lines = World(cfg).lines(split, sample_seed)
-    handle = sys.stdout if str(out_file) == "-" else out_file.open("w", encoding="utf-8")
+    if str(out_file) == "-":
+        for line in lines:
+            sys.stdout.write(json.dumps(line, ensure_ascii=False) + "\n")
+        return
     n = 0
-    try:
+    with replace_atomically(out_file) as handle:
         for line in lines:
             handle.write(json.dumps(line, ensure_ascii=False) + "\n")
             n += 1
-    finally:
-        if handle is not sys.stdout:
-            handle.close()
-    if handle is not sys.stdout:
-        err.print(f"wrote {n} {split} observations to {out_file}")
+    err.print(f"wrote {n} {split} observations to {out_file}")
 
 
 @app.command()
 def calibrate(
     ctx: typer.Context,
-    stream: Annotated[Path, typer.Argument(help="Labelled held-out JSONL (kind/similar_to, or known tasks).")],
+    stream: Annotated[Path, typer.Argument(dir_okay=False, help="Labelled held-out JSONL (kind/similar_to, or known tasks).")],
     method_name: MethodOpt = DEFAULT,
     alpha: AlphaOpt = None,
     jaccard: JaccardOpt = None,
@@ -322,11 +326,12 @@ def calibrate(
 
 @app.command("synth-videos")
 def synth_videos(
-    out_dir: Annotated[Path, typer.Argument(help="Folder to write TASK/CLIP.mp4 into.")],
-    n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1)] = 4,
-    clips: Annotated[int, typer.Option(help="Clips per task.", min=1)] = 3,
-    seed: Annotated[int, typer.Option(help="Same seed, same videos.")] = 0,
-    stills: Annotated[Path | None, typer.Option(help="Also write one held-out still per task here.")] = None,
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write TASK/CLIP.mp4 into.", file_okay=False)],
+    n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1, max=6)] = 4,
+    clips: Annotated[int, typer.Option(help="Clips per task.", min=1, max=10_000)] = 3,
+    seed: Annotated[int, typer.Option(help="Same seed, same videos.", min=0, max=SEED_MAX)] = 0,
+    stills: Annotated[Path | None, typer.Option(help="Also write one held-out still per task here.",
+                                                file_okay=False)] = None,
 ) -> None:
     """Write seeded synthetic labelled videos (mp4v) with known scene cuts, RHM-style.
 
@@ -339,6 +344,9 @@ def synth_videos(
 
     from capa.synth_video import PALETTES, write_dataset, write_still
 
+    output_dir(out_dir)
+    if stills is not None:
+        output_dir(stills)
     written = write_dataset(out_dir, tasks=n_tasks, clips=clips, seed=seed)
     err.print(f"wrote {len(written)} clips of {n_tasks} tasks under {out_dir}")
     if stills is not None:

@@ -6,6 +6,7 @@ from typing import Annotated
 
 import typer
 
+from capa.commands.common import finite
 from capa.novelty.methods import DEFAULT_METHOD, METHODS
 
 _PANEL = "Detector"
@@ -21,7 +22,7 @@ MethodOpt = Annotated[
 ]
 AlphaOpt = Annotated[
     float | None,
-    typer.Option(help="paper: Eq. 4 additive smoothing (the seed uses 0).", rich_help_panel=_PANEL),
+    typer.Option(parser=finite(0, 1e6), help="paper: Eq. 4 additive smoothing (the seed uses 0).", rich_help_panel=_PANEL),
 ]
 JaccardOpt = Annotated[
     str | None,
@@ -32,12 +33,12 @@ JaccardOpt = Annotated[
 ]
 BetaOpt = Annotated[
     float | None,
-    typer.Option(help="evidence: credit for a keyword known from another task (0-1, default 0.7).",
+    typer.Option(parser=finite(0, 1), help="evidence: credit for a keyword known from another task (0-1, default 0.7).",
                  rich_help_panel=_PANEL),
 ]
 MuShareOpt = Annotated[
     float | None,
-    typer.Option(help="evidence: Dirichlet prior strength as a share of the mean task size (0.05).",
+    typer.Option(parser=finite(0, 1e6, above=True), help="evidence: Dirichlet prior strength as a share of the mean task size (0.05).",
                  rich_help_panel=_PANEL),
 ]
 DEFAULT = DEFAULT_METHOD

@@ -9,6 +9,8 @@ from typing import Annotated
 
 import typer
 
+from capa.limits import MANY, SEED_MAX
+from capa.commands.common import finite
 from capa.perception import backends
 from capa.perception.backends.base import Prompts
 from capa.perception.frames import KeyframeOptions
@@ -31,22 +33,22 @@ TextUrl = Annotated[str | None, typer.Option(
 TextModel = Annotated[str | None, typer.Option(
     "--text-model", help="Keyword model [env CAPA_TEXT_MODEL; ollama: deepseek-r1:7b].", rich_help_panel=_MODELS)]
 Concurrency = Annotated[int | None, typer.Option(
-    "--concurrency", min=1, help="Requests in flight per model (default 1 for ollama, 4 otherwise).",
+    "--concurrency", min=1, max=256, help="Requests in flight per model (default 1 for ollama, 4 otherwise).",
     rich_help_panel=_MODELS)]
 PromptFile = Annotated[Path | None, typer.Option(
     "--prompt-file", help='TOML with `vision = "..."` and/or `text = "... {description} ..."`.',
     rich_help_panel=_MODELS)]
-Seed = Annotated[int, typer.Option("--seed", help="Sampling seed sent to the models.", rich_help_panel=_MODELS)]
+Seed = Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX, help="Sampling seed sent to the models.", rich_help_panel=_MODELS)]
 Detector = Annotated[str, typer.Option(
     "--detector", help="Scene detector: adaptive (PySceneDetect AdaptiveDetector) or content.", rich_help_panel=_FRAMES)]
 Threshold = Annotated[float | None, typer.Option(
-    "--threshold", help="The detector's threshold (default: PySceneDetect's).", rich_help_panel=_FRAMES)]
+    "--threshold", parser=finite(0, 255, above=True), help="The detector's threshold (default: PySceneDetect's).", rich_help_panel=_FRAMES)]
 MinScene = Annotated[float, typer.Option(
-    "--min-scene-len", help="Seconds: shorter scenes merge into a neighbour.", rich_help_panel=_FRAMES)]
+    "--min-scene-len", parser=finite(0, 86_400), help="Seconds: shorter scenes merge into a neighbour.", rich_help_panel=_FRAMES)]
 MaxFrames = Annotated[int, typer.Option(
-    "--max-frames", min=1, help="Keyframes per clip at most (the longest scenes).", rich_help_panel=_FRAMES)]
+    "--max-frames", min=1, max=MANY, help="Keyframes per clip at most (the longest scenes).", rich_help_panel=_FRAMES)]
 FrameSkip = Annotated[int, typer.Option(
-    "--frame-skip", min=0, help="Frames skipped between scored ones: 1 is twice as fast, cuts within a frame; 0 exact.",
+    "--frame-skip", min=0, max=10_000, help="Frames skipped between scored ones: 1 is twice as fast, cuts within a frame; 0 exact.",
     rich_help_panel=_FRAMES)]
 
 

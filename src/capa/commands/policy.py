@@ -8,6 +8,7 @@ from typing import Annotated
 import numpy as np
 import typer
 
+from capa.files import atomic_path, output_dir
 from capa.commands.common import (
     JsonFlag,
     err,
@@ -24,7 +25,7 @@ from capa.kb.queries import task_ids
 
 def policy(
     ctx: typer.Context,
-    out_dir: Annotated[Path | None, typer.Option("--out", help="Write the training curve as a PNG here.")] = None,
+    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the training curve as a PNG here.")] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """The task-set policy `capa kb build` trained: settings, the tasks its actions stand for,
@@ -82,7 +83,8 @@ def _plot(curve: list[dict], path: Path) -> Path:
            title="task-set policy: isolated learning (PPO)")
     ax.legend(loc="lower right")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    output_dir(path.parent)
+    with atomic_path(path) as partial:
+        fig.savefig(partial, dpi=110)
     plt.close(fig)
     return path

@@ -10,12 +10,6 @@ from dataclasses import dataclass, field
 from capa.kb.normalize import normalize_keywords, normalize_phrase
 
 
-# The largest count or frame number stored: float64 (the detectors' arithmetic) holds every
-# whole number up to it exactly, and two of them add up far below SQLite's int64 limit, past
-# which SQLite would silently store a REAL.
-MAX_COUNT = 2**53
-
-
 def keyword_counts(keywords: Sequence[str] | Mapping[str, int]) -> Counter[str]:
     """Normalised keyword -> count. A mapping gives counts directly ({"cup": 600})."""
     counts: Counter[str] = Counter()

@@ -27,7 +27,8 @@ from capa.kb.models import (
     Task,
     utcnow,
 )
-from capa.kb.records import MAX_COUNT, ObservationRecord
+from capa.kb.records import ObservationRecord
+from capa.limits import MAX_COUNT
 
 CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, PostgreSQL 65 535
 

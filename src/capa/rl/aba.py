@@ -16,6 +16,7 @@ the report can measure detection delays.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -24,12 +25,14 @@ import numpy as np
 import torch
 
 from capa.errors import InputError
+from capa.limits import SEED_MAX
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.learners import canonical, make_learner
 from capa.rl.learners.base import seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
+MAX_NOISE = 10.0  # sensor noise std; the readings themselves stay within a few units
 PHASES = ("A1", "B", "A2")
 
 
@@ -48,14 +51,21 @@ class ABAConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "change", str(Change.parse(self.change)))
-        if not 0.0 <= self.noise < float("inf"):
-            raise InputError(f"--noise {self.noise}: must be a standard deviation >= 0")
+        if not 0.0 <= self.noise <= MAX_NOISE:
+            raise InputError(f"--noise {self.noise}: a standard deviation from 0 to {MAX_NOISE:g}")
         if self.condition not in CONDITIONS:
             raise InputError(f"unknown condition {self.condition!r}; choose from {', '.join(CONDITIONS)}")
         if self.trials < 1:
             raise InputError("--trials must be at least 1")
+        if not 0 <= self.seed <= SEED_MAX:
+            raise InputError(f"--seed {self.seed}: from 0 to {SEED_MAX}")
         if min(self.max_epochs, self.a_epochs, self.b_epochs, self.success_window) < 1:
             raise InputError("epoch counts must be positive")
+        if not (math.isfinite(self.success_steps) and 0 < self.success_steps <= 200):
+            raise InputError(f"success steps {self.success_steps}: above 0 and at most an epoch's 200")
+        if self.condition != "fixedepoch" and self.max_epochs < self.success_window:
+            raise InputError(f"--max-epochs {self.max_epochs} is below the {self.success_window}-epoch success "
+                             "window: no trial could meet the rule (lower --success-window for a quick run)")
 
 
 @dataclass
@@ -165,6 +175,8 @@ def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_
                         state.phase[t] += 1
                         if state.phase[t] < 3:
                             state.logs[t].start_step[state.phase[t]] = state.clock
+                        else:
+                            learner.retire(np.array([t]))
                 env.set_changed(state.phase == 1, next_obs)  # a new epoch's first reading is of its phase
                 state.ep_steps[done] = 0
                 state.ep_return[done] = 0.0

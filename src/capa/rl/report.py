@@ -6,6 +6,7 @@ import csv
 from pathlib import Path
 
 import numpy as np
+from capa.files import atomic_path, output_dir, replace_atomically
 
 PHASES = ("A1", "B", "A2")
 COLOURS = {"A1": "tab:blue", "B": "tab:red", "A2": "tab:green"}
@@ -138,8 +139,9 @@ def plot(run: dict, path: Path) -> Path:
             right.hlines(np.median(values), i - 0.3, i + 0.3, color="black")
     right.set(xticks=range(3), xticklabels=PHASES, ylabel="epochs to success", title="per trial (line: median)")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    output_dir(path.parent)
+    with atomic_path(path) as partial:
+        fig.savefig(partial, dpi=110)
     plt.close(fig)
     return path
 
@@ -156,15 +158,16 @@ def plot_many(runs: list[dict], path: Path) -> Path:
         _draw_curves(ax, run, label, xmax)
     axes[-1, 0].set_xlabel("epoch")
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    output_dir(path.parent)
+    with atomic_path(path) as partial:
+        fig.savefig(partial, dpi=100)
     plt.close(fig)
     return path
 
 
 def write_csv(run: dict, path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
+    output_dir(path.parent)
+    with replace_atomically(path) as f:
         w = csv.writer(f)
         w.writerow(["trial", "phase", "epoch", "steps"])
         for phase in PHASES:

@@ -14,6 +14,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+from capa.files import atomic_path, output_dir
 
 SEED_DETECTION, SEED_ADAPTATION = 0.89, 0.80
 CURVE_WINDOW = 50
@@ -89,7 +90,8 @@ def plot(run: dict, steps: list[dict], path: Path) -> Path:
            title=f"adapt run {run['id']}: accuracy over the stream (dotted: seed 000's 89 % and 80 %)")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    output_dir(path.parent)
+    with atomic_path(path) as partial:
+        fig.savefig(partial, dpi=110)
     plt.close(fig)
     return path

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from capa.errors import InputError
-from capa.kb.records import MAX_COUNT, ObservationRecord, keyword_counts
+from capa.kb.records import ObservationRecord, keyword_counts
+from capa.limits import MAX_COUNT
 
 log = logging.getLogger(__name__)
 

@@ -13,6 +13,7 @@ A change is written `KIND` or `KIND=VALUE`:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -21,6 +22,9 @@ from capa.errors import InputError
 from capa.rl.envs.physics import Physics
 
 KINDS = ("invert", "force", "gravity", "length", "offset")
+# The largest factor or offset that still describes a cart-pole: beyond it the Euler steps
+# overflow, or the first step ends every epoch, and a run would store nonsense.
+LIMITS = {"force": 100.0, "gravity": 100.0, "length": 100.0, "offset": 0.2095}  # offset: the 12 deg fail angle
 THETA = 2  # index of the pole angle in the observation
 
 
@@ -32,8 +36,13 @@ class Change:
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
             raise InputError(f"unknown change {self.kind!r}; choose from {', '.join(KINDS)}")
+        if not math.isfinite(self.value):
+            raise InputError(f"--change {self.kind}={self.value}: must be a finite number")
         if self.kind in ("gravity", "length") and self.value <= 0:
             raise InputError(f"--change {self.kind}={self.value:g}: the factor must be positive")
+        limit = LIMITS.get(self.kind)
+        if limit is not None and abs(self.value) > limit:
+            raise InputError(f"--change {self.kind}={self.value:g}: at most {limit:g} in size")
 
     @classmethod
     def parse(cls, text: str | Change) -> Change:

@@ -59,3 +59,6 @@ class ACLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass  # nothing decays per epoch
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

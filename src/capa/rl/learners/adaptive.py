@@ -230,3 +230,6 @@ class AdaptiveLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         self.policy.end_epoch(done)
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

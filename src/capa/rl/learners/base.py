@@ -6,6 +6,7 @@ vectorised environment of T sub-environments:
     actions = learner.act(obs)                     # (T,) from (T, obs_dim)
     learner.observe(obs, actions, rewards, next_obs, terminated, truncated)
     learner.end_epoch(done)                        # per-epoch decays, for trials whose epoch ended
+    learner.retire(trials)                         # these trials are finished: stop learning, free
 
 `next_obs` is the last observation of an epoch that just ended (not the next epoch's first).
 Trials never share parameters or experience; batching is only for speed.
@@ -14,6 +15,7 @@ Trials never share parameters or experience; batching is only for speed.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Protocol
 
 import numpy as np
@@ -31,6 +33,8 @@ class Learner(Protocol):
 
     def end_epoch(self, done: np.ndarray) -> None: ...
 
+    def retire(self, trials: np.ndarray) -> None: ...
+
 
 def step(learner: Learner, env, obs: np.ndarray):
     """One lock-step of all trials: act, step the vector env, give the learner the transitions
@@ -44,8 +48,13 @@ def step(learner: Learner, env, obs: np.ndarray):
     return next_obs, rewards, terminated, truncated, done
 
 
+# Every numeric learner setting (rates, discounts, sizes, counts) is >= 0; none needs more.
+MAX_SETTING = 1e9
+
+
 def apply_overrides(config, overrides: dict[str, str]):
-    """`--set lr=0.01 hidden=128`: each key a field of the learner's config, values parsed by type."""
+    """`--set lr=0.01 hidden=128`: each key a field of the learner's config, values parsed by
+    type; numbers must be finite and within [0, MAX_SETTING] (the config checks finer ranges)."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     values: dict[str, Any] = {}
     for key, raw in overrides.items():
@@ -60,8 +69,12 @@ def apply_overrides(config, overrides: dict[str, str]):
                 values[key] = raw.lower() in ("true", "1", "yes")
             elif isinstance(current, int):
                 values[key] = int(raw)
+                if not 0 <= values[key] <= MAX_SETTING:
+                    raise InputError(f"--set {key}={raw}: a whole number from 0 to {MAX_SETTING:g}")
             elif isinstance(current, float):
                 values[key] = float(raw)
+                if not (math.isfinite(values[key]) and 0.0 <= values[key] <= MAX_SETTING):
+                    raise InputError(f"--set {key}={raw}: a finite number from 0 to {MAX_SETTING:g}")
             else:
                 values[key] = type(current)(raw)
         except ValueError:

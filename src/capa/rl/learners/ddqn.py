@@ -130,3 +130,6 @@ class DDQNLearner:
     def end_epoch(self, done: np.ndarray) -> None:
         c = self.config
         self.er = decay(self.er, c.er_decay, c.er_min, done)
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

@@ -26,9 +26,16 @@ while a goal is being processed; EOF or `Test failed.` means the process died.
 
 from __future__ import annotations
 
+import hashlib
+import math
 import os
+import queue
 import subprocess
+import tempfile
+import threading
+import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -54,13 +61,16 @@ class ONAConfig:
     # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
     # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
     feedback: str = "balance"
+    timeout: float = 30.0  # seconds to wait for one answer before the process counts as hung
 
     def __post_init__(self) -> None:
+        if not (math.isfinite(self.timeout) and self.timeout > 0):
+            raise InputError(f"--set timeout={self.timeout}: seconds, a finite number above 0")
         if self.feedback not in FEEDBACK:
             raise InputError(f"--set feedback={self.feedback}: choose from {', '.join(FEEDBACK)}")
         if not self.state or any(v not in "xvtw" for v in self.state) or len(set(self.state)) != len(self.state):
             raise InputError(f"--set state={self.state}: a subset of the letters x, v, t, w (e.g. tw)")
-        if self.cycles < 0 or not 0.0 <= self.babbling <= 1.0:
+        if not 0 <= self.cycles <= 1_000_000 or not 0.0 <= self.babbling <= 1.0:
             raise InputError("--set cycles must be >= 0 and babbling in [0, 1]")
 
 
@@ -112,17 +122,28 @@ def feedback(next_obs: np.ndarray, terminated: bool, kind: str) -> str:
 
 
 class NAR:
-    """One NAR shell process."""
+    """One NAR shell process. Its output is read by a thread into a queue, so that a process
+    that stops answering is noticed (`timeout`) instead of hanging capa; its stderr goes to a
+    file whose tail is quoted when it dies."""
 
     def __init__(self, binary: str, config: ONAConfig) -> None:
+        self.stderr = tempfile.TemporaryFile()
         try:
             self.proc = subprocess.Popen([binary, "shell"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=subprocess.DEVNULL, text=True, bufsize=1)
+                                         stderr=self.stderr, text=True, bufsize=1)
         except OSError as err:
             raise CapaError(f"cannot start ONA ({binary}): {err.strerror}") from None
-        self.cycles = config.cycles
+        self.cycles, self.timeout = config.cycles, config.timeout
+        self.lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
+        threading.Thread(target=self._pump, daemon=True).start()
         self.send(["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right",
                    f"*motorbabbling={config.babbling}"])
+
+    def _pump(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.put(line)
+        self.lines.put(None)  # end of output
 
     def send(self, lines: list[str]) -> list[str]:
         """Feed `lines`, run the cycles, and return the operations executed meanwhile."""
@@ -130,35 +151,68 @@ class NAR:
         return self.read()
 
     def write(self, lines: list[str]) -> None:
+        assert self.proc.stdin is not None
         try:
             self.proc.stdin.write("\n".join(lines) + f"\n{self.cycles}\n")
             self.proc.stdin.flush()
         except (BrokenPipeError, OSError):
-            raise CapaError("the ONA process died (its input is closed)") from None
+            raise CapaError(f"the ONA process died (its input is closed){self._stderr_tail()}") from None
 
     def read(self) -> list[str]:
         ops = []
         done = f"done with {self.cycles} additional inference steps."
+        deadline = time.monotonic() + self.timeout
         while True:
-            line = self.proc.stdout.readline()
-            if not line or line.startswith("Test failed."):
-                raise CapaError("the ONA process died (end of its output)")
+            try:
+                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
+            except queue.Empty:
+                raise CapaError(f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
+                                f"(--set timeout=SECONDS){self._stderr_tail()}") from None
+            if line is None or line.startswith("Test failed."):
+                raise CapaError(f"the ONA process died (end of its output){self._stderr_tail()}")
             line = line.rstrip("\n")
             if line == done:
                 return ops
             if " executed with args" in line:
                 ops.append(line.split(" ", 1)[0])
 
+    def _stderr_tail(self, chars: int = 300) -> str:
+        code = self.proc.poll()
+        self.stderr.seek(0, os.SEEK_END)
+        size = self.stderr.tell()
+        self.stderr.seek(max(0, size - chars))
+        tail = self.stderr.read().decode("utf-8", "replace").strip()
+        status = f"; exit code {code}" if code is not None else ""
+        return f"{status}; its stderr ends: {' | '.join(tail.splitlines())}" if tail else status
+
     def close(self) -> None:
         if self.proc.poll() is None:
             try:
-                self.proc.stdin.close()
+                if self.proc.stdin is not None:
+                    self.proc.stdin.close()
             except OSError:
                 pass
             try:
                 self.proc.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
+                self.proc.wait()
+        self.stderr.close()
+
+
+def provenance(binary: str) -> dict:
+    """What identifies the ONA that ran: the binary's sha256, and the commit of the git checkout
+    it was built in, if it sits in one."""
+    digest = hashlib.sha256(Path(binary).read_bytes()).hexdigest()
+    out = {"ona_binary": str(Path(binary).resolve()), "ona_sha256": digest}
+    try:
+        commit = subprocess.run(["git", "-C", str(Path(binary).resolve().parent), "rev-parse", "HEAD"],
+                                capture_output=True, text=True, timeout=10)
+        if commit.returncode == 0:
+            out["ona_commit"] = commit.stdout.strip()
+    except (OSError, subprocess.TimeoutExpired):
+        pass
+    return out
 
 
 class ONALearner:
@@ -170,26 +224,47 @@ class ONALearner:
         if not config.binary:
             raise InputError(HOW_TO_GET)
         self.nars = [NAR(config.binary, config) for _ in range(trials)]
+        self.live = np.ones(trials, dtype=bool)  # retired trials' processes are closed
+        # An operation ONA executes while it takes in the feedback is done in its view: it is
+        # the trial's next action unless one executed after the next state replaces it.
+        self.pending = np.full(trials, -1, dtype=np.int64)
+        self.feedback_ops = 0  # how many operations came in feedback cycles
+
+    def provenance(self) -> dict:
+        return provenance(self.config.binary)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         # Write to every trial's NAR first, then read: the processes reason in parallel.
-        for i, nar in enumerate(self.nars):
-            nar.write([encode(obs[i], self.config.state), "good! :|:"])
-        actions = np.full(len(self.nars), 2, dtype=np.int64)
-        for i, nar in enumerate(self.nars):
-            for op in nar.read():
+        live = np.flatnonzero(self.live)
+        for i in live:
+            self.nars[i].write([encode(obs[i], self.config.state), "good! :|:"])
+        actions = np.where(self.pending >= 0, self.pending, 2)
+        for i in live:
+            for op in self.nars[i].read():
                 if op in OPS:
                     actions[i] = OPS[op]
+        self.pending[:] = -1
         return actions
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
-        for i, nar in enumerate(self.nars):
-            nar.write([feedback(next_obs[i], bool(terminated[i]), self.config.feedback)])
-        for nar in self.nars:
-            nar.read()
+        live = np.flatnonzero(self.live)
+        for i in live:
+            self.nars[i].write([feedback(next_obs[i], bool(terminated[i]), self.config.feedback)])
+        for i in live:
+            for op in self.nars[i].read():
+                if op in OPS:
+                    self.pending[i] = OPS[op]
+                    self.feedback_ops += 1
 
     def end_epoch(self, done: np.ndarray) -> None:
-        pass
+        self.pending[done] = -1  # an epoch starts without the last one's leftover operation
+
+    def retire(self, trials: np.ndarray) -> None:
+        """These trials are finished: their reasoners stop (and stop costing time)."""
+        for i in trials:
+            if self.live[i]:
+                self.nars[i].close()
+                self.live[i] = False
 
     def close(self) -> None:
         for nar in self.nars:

@@ -28,7 +28,7 @@ class PGLearner:
         self.trials, self.n_actions = trials, n_actions
         self.w = np.zeros((trials, obs_dim + 1, n_actions))  # +1: bias
         self.episodes: list[list[tuple[np.ndarray, int, float]]] = [[] for _ in range(trials)]
-        self._last_probs = None
+        self.live = np.ones(trials, dtype=bool)
 
     def _features(self, obs: np.ndarray) -> np.ndarray:
         return np.concatenate([obs, np.ones((len(obs), 1), obs.dtype)], axis=1)
@@ -46,7 +46,7 @@ class PGLearner:
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         feats = self._features(obs)
-        for t in range(self.trials):
+        for t in np.flatnonzero(self.live):
             self.episodes[t].append((feats[t], int(actions[t]), float(rewards[t])))
 
     def end_epoch(self, done: np.ndarray) -> None:
@@ -72,3 +72,9 @@ class PGLearner:
             grad_logits = -p
             grad_logits[np.arange(len(actions)), actions] += 1.0  # d log pi(a|s) / d logits
             self.w[t] += c.lr * feats.T @ (grad_logits * returns[:, None])  # summed over the epoch
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Finished trials keep no episode buffer (it would grow until the last trial is done)."""
+        self.live[trials] = False
+        for t in trials:
+            self.episodes[t] = []

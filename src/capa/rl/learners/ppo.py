@@ -116,3 +116,6 @@ class PPOLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

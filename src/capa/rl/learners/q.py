@@ -76,3 +76,6 @@ class QLearner:
         c = self.config
         self.lr = decay(self.lr, c.lr_decay, c.lr_min, done)
         self.er = decay(self.er, c.er_decay, c.er_min, done)
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

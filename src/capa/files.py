@@ -1,0 +1,70 @@
+"""Writing files the user named: whole or not at all, and one clear error when it cannot be.
+
+Every `--out` goes through `replace_atomically`: the content is written to a temporary file
+beside the target and renamed over it only once complete, so a typo, a crash or a full disk
+never leaves an existing file empty or half-written.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import IO
+
+from capa.errors import CapaError, InputError
+
+
+def check_target(path: Path) -> Path:
+    """`path` can be written as a file: not a folder, in a folder that exists."""
+    if path.is_dir():
+        raise InputError(f"{path} is a folder; give a file name")
+    if not path.parent.is_dir():
+        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
+    return path
+
+
+def output_dir(path: Path) -> Path:
+    """`path` as a folder to write into, made if missing (with its parents)."""
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise CapaError(f"cannot make folder {path}: {err.strerror}") from None
+    return path
+
+
+@contextmanager
+def replace_atomically(path: Path, mode: str = "w") -> Iterator[IO]:
+    """A handle on a temporary file that becomes `path` when the block ends without error."""
+    check_target(path)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as err:
+        raise CapaError(f"cannot write in {path.parent}: {err.strerror}") from None
+    try:
+        with os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": ""} if "b" not in mode else {})) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path for a library that writes by file name (matplotlib, OpenCV); it becomes
+    `path` when the block ends without error. Keeps the suffix, which such writers read."""
+    check_target(path)
+    tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise

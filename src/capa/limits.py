@@ -1,0 +1,9 @@
+"""The bounds capa checks input against, in one place (options, JSONL lines, learner settings)."""
+
+# The largest count or frame number stored: float64 (the detectors' arithmetic) holds every
+# whole number up to it exactly, and two of them add up far below SQLite's int64 limit, past
+# which SQLite would silently store a REAL.
+MAX_COUNT = 2**53
+
+SEED_MAX = 2**31 - 1  # seeds are stored in an INTEGER column, 32 bits on PostgreSQL
+MANY = 10**9  # a bound for counts of things (epochs, clips, keywords shown) that no run reaches
