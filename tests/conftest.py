@@ -75,3 +75,17 @@ def file_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'shared.db'}"
     return request.getfixturevalue("pg_url")
+
+
+FAKE_NAR = Path(__file__).with_name("fake_nar.py")
+
+
+@pytest.fixture
+def fake_ona(tmp_path):
+    """An executable that runs the fake NAR (the learner starts `BIN shell`)."""
+    import sys
+
+    script = tmp_path / "NAR"
+    script.write_text(f"#!/bin/sh\nexec {sys.executable} {FAKE_NAR}\n")
+    script.chmod(0o755)
+    return str(script)

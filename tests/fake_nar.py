@@ -1,4 +1,5 @@
 """A small stand-in for ONA's `NAR shell`, speaking the same protocol, for tests without ONA.
+(`FAKE_NAR_MODE`: see below.)
 
 Config lines (`*...`) are taken silently; a Narsese line is echoed as `Input: ...`; a goal
 `good! :|:` makes it execute an operation: one it has seen rewarded in the current state
@@ -6,7 +7,12 @@ Config lines (`*...`) are taken silently; a Narsese line is echoed as `Input: ..
 batch with `done with N additional inference steps.`. `*crash` exits mid-protocol.
 """
 
+import os
 import sys
+
+# FAKE_NAR_MODE=feedback-ops: goals execute nothing; every feedback line executes ^left, as ONA
+# may while it takes in feedback.
+FEEDBACK_OPS = os.environ.get("FAKE_NAR_MODE") == "feedback-ops"
 
 ops = {}
 names = {}
@@ -28,6 +34,10 @@ for raw in sys.stdin:
         print(f"Input: {line}", flush=True)
         if line.endswith("--> state>. :|:"):
             state = line
+        elif FEEDBACK_OPS and line.startswith("good. :|:"):
+            print(f"{names[1]} executed with args ", flush=True)
+        elif FEEDBACK_OPS:
+            continue
         elif line == "good! :|:" and names:
             choice = ops.get(state)
             if choice is None:

@@ -278,20 +278,6 @@ def test_ppo_collects_a_rollout_then_updates_each_trial_reproducibly():
     assert (weights(1) == weights(1)).all() and not (weights(1) == weights(2)).all()
 
 
-FAKE_NAR = __import__("pathlib").Path(__file__).with_name("fake_nar.py")
-
-
-@pytest.fixture
-def fake_ona(tmp_path):
-    """An executable that runs the fake NAR (the learner starts `BIN shell`)."""
-    import sys
-
-    script = tmp_path / "NAR"
-    script.write_text(f"#!/bin/sh\nexec {sys.executable} {FAKE_NAR}\n")
-    script.chmod(0o755)
-    return str(script)
-
-
 def test_ona_encoding_uses_the_seeds_four_buckets():
     from capa.rl.learners.ona import bucket, encode
 

@@ -136,8 +136,12 @@ class NAR:
         self.cycles, self.timeout = config.cycles, config.timeout
         self.lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         threading.Thread(target=self._pump, daemon=True).start()
-        self.send(["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right",
-                   f"*motorbabbling={config.babbling}"])
+        try:
+            self.send(["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right",
+                       f"*motorbabbling={config.babbling}"])
+        except CapaError:
+            self.close()
+            raise
 
     def _pump(self) -> None:
         assert self.proc.stdout is not None
@@ -193,7 +197,7 @@ class NAR:
             except OSError:
                 pass
             try:
-                self.proc.wait(timeout=5)
+                self.proc.wait(timeout=2)  # ONA ends at the end of its input
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
@@ -223,7 +227,12 @@ class ONALearner:
         self.config = config
         if not config.binary:
             raise InputError(HOW_TO_GET)
-        self.nars = [NAR(config.binary, config) for _ in range(trials)]
+        try:
+            for _ in range(trials):
+                self.nars.append(NAR(config.binary, config))
+        except CapaError:
+            self.close()
+            raise
         self.live = np.ones(trials, dtype=bool)  # retired trials' processes are closed
         # An operation ONA executes while it takes in the feedback is done in its view: it is
         # the trial's next action unless one executed after the next state replaces it.
