@@ -226,7 +226,20 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
         return
     out.print(table(f"{len(runs)} runs", ["run", "learner", "condition", "trials", "seed", "seconds", "steps", "status"],
                     [[r["id"], r["learner"], r["condition"], r["trials"], r["seed"], fmt(r["seconds"], 1),
-                      f"{r['steps']:,}", r["status"]] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
+                      f"{r['steps']:,}", _status(r)] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
+
+
+def _status(run: dict) -> str:
+    """`running` says how old its heartbeat is: a stale one means its process is gone (killed)."""
+    if run["status"] != "running" or run["updated_at"] is None:
+        return run["status"]
+    from datetime import timezone
+
+    from capa.kb.models import utcnow
+
+    beat = run["updated_at"] if run["updated_at"].tzinfo else run["updated_at"].replace(tzinfo=timezone.utc)
+    age = (utcnow() - beat).total_seconds()
+    return f"running (heartbeat {age / 60:.0f} min ago)" if age >= 60 else "running"
 
 
 @app.command("report")

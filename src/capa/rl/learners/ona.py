@@ -173,6 +173,10 @@ class NAR:
                 raise CapaError(f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
                                 f"(--set timeout=SECONDS){self._stderr_tail()}") from None
             if line is None or line.startswith("Test failed."):
+                try:
+                    self.proc.wait(timeout=2)  # its output ended: let it finish dying, for its exit code
+                except subprocess.TimeoutExpired:
+                    pass
                 raise CapaError(f"the ONA process died (end of its output){self._stderr_tail()}")
             line = line.rstrip("\n")
             if line == done:
