@@ -22,7 +22,6 @@ from capa.commands.common import (
 from capa.limits import SEED_MAX
 from capa.errors import InputError
 from capa.kb.aba_store import list_runs, load_run
-from capa.rl import aba, report, sailon
 
 app = typer.Typer(
     help="The ABA cart-pole test: train in A1, forces inverted in B, restored in A2 (seed 001).",
@@ -42,6 +41,8 @@ def _overrides(pairs: list[str] | None) -> dict[str, str]:
 
 
 def _run_json(run: dict, out_dir: Path | None) -> dict:
+    from capa.rl import report, sailon
+
     return {"run": run["id"], "status": run["status"], "learner": run["learner"], "condition": run["condition"],
             "trials": run["trials"],
             "seconds": run["seconds"], "steps": run["steps"], "change": run["config"].get("change", "invert"),
@@ -50,6 +51,8 @@ def _run_json(run: dict, out_dir: Path | None) -> dict:
 
 
 def _files(run: dict, out_dir: Path | None) -> list[str]:
+    from capa.rl import report
+
     if out_dir is None:
         return []
     stem = f"run{run['id']}-{run['learner']}-{run['condition']}"
@@ -67,12 +70,16 @@ def _print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
 
 
 def _iqr(row: dict) -> str:
+    from capa.rl import report
+
     if row["q1"] is None:
         return f">{row['cap']}"
     return f"{report.epochs_text(row['q1'], row['cap'])} to {report.epochs_text(row['q3'], row['cap'])}"
 
 
 def _print_run(run: dict, out_dir: Path | None) -> None:
+    from capa.rl import report, sailon
+
     rows = report.summary(run)
     files = _files(run, out_dir)
     config = run["config"]
@@ -145,6 +152,8 @@ def abatest(
     """
     if ctx.invoked_subcommand is not None:
         return
+    from capa.rl import aba  # torch, gymnasium and numba load only when an experiment runs
+
     config = aba.ABAConfig(condition=condition, trials=trials, seed=seed, max_epochs=max_epochs,
                            a_epochs=a_epochs, b_epochs=b_epochs, change=change, noise=noise,
                            success_window=success_window)
@@ -265,5 +274,7 @@ def report_(
             runs.append(run)
     _print_runs(runs, wants_json(ctx, as_json), out_dir)
     if out_dir is not None and len(runs) > 1:
+        from capa.rl import report
+
         path = report.plot_many(runs, out_dir / f"compare-{'-'.join(map(str, run_ids))}.png")
         err.print(f"wrote {path}")

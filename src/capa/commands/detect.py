@@ -16,7 +16,6 @@ from capa.kb.queries import task_names
 from capa.kb.records import ObservationRecord
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import make_method
-from capa.perception.pipeline import perceive_paths
 from capa.services import detection
 from capa.services.jsonl import check_paths, read_lines
 
@@ -79,6 +78,8 @@ def detect(
         config = perception()
         opts.announce(config)
         warn = lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False)  # noqa: E731
+        from capa.perception.pipeline import perceive_paths
+
         for seen in perceive_paths(media, config, strict=strict, warn=warn):
             record = seen.record(config)
             if record is None:

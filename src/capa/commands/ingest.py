@@ -10,7 +10,6 @@ import typer
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, fmt, out, print_json, progress, state, table, wants_json
 from capa.errors import InputError
-from capa.services.ingest import Hooks, Labelling, ingest as run_ingest
 
 
 @opts.perception_options
@@ -41,6 +40,9 @@ def ingest(
     if missing:
         raise InputError(f"no such file or folder: {', '.join(missing)}")
     opts.announce(config)
+    from capa.services.ingest import Hooks, Labelling  # OpenCV and PySceneDetect load here, not at start-up
+    from capa.services.ingest import ingest as run_ingest
+
     kb = state(ctx).kb()
     with progress() as bar:
         clips = bar.add_task("clips", total=None)

@@ -27,7 +27,6 @@ from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, Method
 from capa.limits import MANY, SEED_MAX
 from capa.errors import InputError
 from capa.files import output_dir, replace_atomically
-from capa.kb.migrate import head_revision
 from capa.kb.queries import all_counts, table_counts, task_id, task_names, task_summaries, top_keywords
 from capa.kb.store import get_revision
 from capa.services import build as build_service
@@ -57,7 +56,7 @@ def info(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     with kb.begin() as conn:
         data = {
             "database": kb.engine.url.render_as_string(hide_password=True),
-            "schema": head_revision(),
+            "schema": _head_revision(),
             "revision": get_revision(conn),
             **table_counts(conn),
         }
@@ -213,6 +212,12 @@ def show(
                     [[r["keyword"], r["count"], fmt(r["p"])] for r in rows], justify_right={"count", "P(w|T)"}))
 
 
+def _head_revision() -> str:
+    from capa.kb.migrate import head_revision  # alembic: only for the commands that show the schema
+
+    return head_revision()
+
+
 @app.command()
 def export(
     ctx: typer.Context,
@@ -232,7 +237,7 @@ def export(
             s["task"]: {"origin": s["origin"], "parent": s["parent"], "counts": counts.get(s["task"], {})}
             for s in summaries
         }
-        data = {"schema": head_revision(), "revision": get_revision(conn), "tasks": tasks_out}
+        data = {"schema": _head_revision(), "revision": get_revision(conn), "tasks": tasks_out}
     text = json.dumps(data, indent=2, ensure_ascii=False)
     if out_file is None:
         sys.stdout.write(text + "\n")

@@ -5,16 +5,15 @@ from __future__ import annotations
 import functools
 import inspect
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from capa.limits import MANY, SEED_MAX
 from capa.commands.common import finite
-from capa.perception import backends
-from capa.perception.backends.base import Prompts
-from capa.perception.frames import KeyframeOptions
-from capa.perception.pipeline import PerceptionConfig
+
+if TYPE_CHECKING:
+    from capa.perception.pipeline import PerceptionConfig
 
 _MODELS = "Models"
 _FRAMES = "Keyframes"
@@ -63,6 +62,12 @@ def announce(config: PerceptionConfig) -> None:
 
 def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
            prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip) -> PerceptionConfig:
+    # OpenCV and the HTTP clients load here, when a command looks at frames, not at start-up.
+    from capa.perception import backends
+    from capa.perception.backends.base import Prompts
+    from capa.perception.frames import KeyframeOptions
+    from capa.perception.pipeline import PerceptionConfig
+
     return PerceptionConfig(
         vision=backends.resolve("vision", vision_backend, vision_url, vision_model),
         text=backends.resolve("text", text_backend, text_url, text_model),

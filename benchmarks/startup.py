@@ -1,0 +1,63 @@
+"""Start-up: wall time of short `capa` invocations, beside `python -c pass` in the same run.
+
+Each command runs `--repeat` times as a fresh process; the table gives the median, the time
+above the bare interpreter, and the goal (issue 12, a quiet 2-core machine): `--help` and an
+argument error within 0.3 s, `detect --keywords` on a small KB within 0.6 s. On a busy machine
+compare the ratios, not the seconds.
+
+    python benchmarks/startup.py [--repeat 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+GOALS = {"--help": 0.3, "argument error": 0.3, "detect --keywords": 0.6}
+
+
+def timed(argv: list[str], repeat: int) -> float:
+    times = []
+    for _ in range(repeat):
+        start = time.perf_counter()
+        subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=7)
+    args = ap.parse_args()
+    capa = shutil.which("capa") or sys.exit("capa is not installed in this environment (pip install -e .)")
+    with tempfile.TemporaryDirectory() as tmp:
+        db = f"sqlite:///{Path(tmp) / 'capa.db'}"
+        train = Path(tmp) / "train.jsonl"
+        train.write_text("".join(json.dumps({"task": t, "keywords": w}) + "\n" for t, w in [
+            ("drinking", ["cup", "coffee", "chair"]), ("walking", ["street", "shoes", "person"])]))
+        subprocess.run([capa, "--db", db, "kb", "build", str(train), "--no-policy"], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        cases = {
+            "python -c pass": [sys.executable, "-c", "pass"],
+            "--version": [capa, "--version"],
+            "--help": [capa, "--help"],
+            "argument error": [capa, "abatest", "--trials", "nan"],
+            "detect --keywords": [capa, "--db", db, "detect", "--keywords", "cup, chair", "--no-record"],
+        }
+        results = {name: timed(argv, args.repeat) for name, argv in cases.items()}
+    base = results["python -c pass"]
+    print(f"{'command':<20} {'median s':>9} {'above python':>13} {'goal s':>7}")
+    for name, seconds in results.items():
+        goal = GOALS.get(name)
+        print(f"{name:<20} {seconds:9.3f} {seconds - base:13.3f} {goal if goal else '':>7}")
+
+
+if __name__ == "__main__":
+    main()
