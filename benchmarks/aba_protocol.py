@@ -22,8 +22,8 @@ import time
 from pathlib import Path
 
 from capa.config import db_url
-from capa.kb.base import KnowledgeBase
 from capa.kb.aba_store import list_runs, load_run
+from capa.kb.base import KnowledgeBase
 from capa.rl import aba, report, sailon
 from capa.services.abatest import run_parallel
 

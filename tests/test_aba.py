@@ -176,7 +176,8 @@ def test_bad_configs(kwargs, fragment):
 
 
 def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
-    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--success-window", "10", "--out", str(tmp_path / "plots"))
+    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--success-window", "10",
+                 "--out", str(tmp_path / "plots"))
     assert result.exit_code == 0, result.stderr
     assert "run 1: q, simple, 2 trials" in result.stdout
     listed = json.loads(cli("abatest", "list", "--json").stdout)
@@ -347,7 +348,8 @@ def test_cli_ona_without_a_binary_says_how_to_get_it(cli, monkeypatch):
 
 
 def test_cli_ona_with_a_binary(cli, fake_ona):
-    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--success-window", "2", "--ona-bin", fake_ona, "--json")
+    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--success-window", "2",
+                 "--ona-bin", fake_ona, "--json")
     assert result.exit_code == 0, result.stderr
     assert json.loads(result.stdout)["learner"] == "ona"
 
@@ -356,7 +358,8 @@ def test_cli_ona_with_a_binary(cli, fake_ona):
 def test_against_the_real_ona_binary():
     import os
 
-    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}), aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
+    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}),
+                     aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
 
 

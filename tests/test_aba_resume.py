@@ -31,7 +31,7 @@ def reference(tmp_path_factory):
     for learner in ("q", "ddqn"):
         with KnowledgeBase(f"sqlite:///{tmp_path_factory.mktemp(learner) / 'ref.db'}") as kb:
             seen = []
-            event.listen(kb.engine, "before_cursor_execute", lambda *a: seen.append(1))
+            event.listen(kb.engine, "before_cursor_execute", lambda *a, seen=seen: seen.append(1))
             run = run_and_store(kb, learner, CONFIG, {}, every_seconds=0.05)
             out[learner] = (_outcome(run), len(seen))
     return out

@@ -84,7 +84,9 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
     assert half["status"] == "running" and half["position"] == 40
     run, steps = _run(kb, stream)
     assert run["id"] == 1 and run["status"] == "done"
-    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]
+    def strip(rows):
+        return [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]
+
     assert strip(steps) == strip(expected)
     # Done: the same file again starts a new run only when asked.
     run2, _ = _run(kb, stream, restart=True)

@@ -58,10 +58,15 @@ def test_rewards_failure_truncation_and_inversion():
         if term or trunc:
             break
     assert term and r == -1.0 and total == steps - 2
-    right = CartPoleABA(); right.reset(seed=3); right.step(1)
-    left = CartPoleABA(changed=True); left.reset(seed=3); left.step(1)
+    right, left = CartPoleABA(), CartPoleABA(changed=True)
+    for env_ in (right, left):
+        env_.reset(seed=3)
+        env_.step(1)
     assert right.state[1] > 0 > left.state[1]  # the same push moves the cart the other way in B
-    still = CartPoleABA(zero_action=True); still.reset(seed=3); before = still.state.copy(); still.step(2)
+    still = CartPoleABA(zero_action=True)
+    still.reset(seed=3)
+    before = still.state.copy()
+    still.step(2)
     assert abs(still.state[1] - before[1]) < abs(right.state[1] - before[1])
     # A pole kept up by a simple controller is truncated at 200 steps.
     obs, _ = env.reset(seed=2)

@@ -5,7 +5,6 @@ import json
 import pytest
 
 
-
 @pytest.fixture
 def walkthrough(cli, tmp_path, monkeypatch):
     for var in ("CAPA_VISION_URL", "CAPA_TEXT_URL", "CAPA_VISION_BACKEND", "CAPA_TEXT_BACKEND"):

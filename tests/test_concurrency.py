@@ -7,11 +7,11 @@ from collections import Counter
 
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import all_counts as task_counts
+from capa.kb.records import ObservationRecord
 from capa.kb.store import count_observations, get_revision, pending_observation_ids
+from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
 from capa.services.detection import detect, record, resolve_thresholds
-from capa.novelty.methods import make_method
-from capa.kb.records import ObservationRecord
 from tests.conftest import write_jsonl
 
 WORKERS = 4

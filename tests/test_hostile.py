@@ -47,7 +47,7 @@ def _base(t) -> type:
 def _params(fn):
     """(kind, flag or None for an argument, info) for each parameter the CLI parses."""
     hints = typing.get_type_hints(fn, include_extras=True)
-    for name, param in inspect.signature(fn).parameters.items():
+    for name in inspect.signature(fn).parameters:
         hint = hints.get(name)
         if typing.get_origin(hint) is not typing.Annotated:
             continue

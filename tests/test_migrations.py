@@ -18,8 +18,8 @@ from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import create_kb_engine
 from capa.kb.migrate import current_revision, head_revision, run_alembic, upgrade
-from capa.kb.schema_repair import expected_schema
 from capa.kb.schema_repair import _schema as live_schema
+from capa.kb.schema_repair import expected_schema
 
 
 def _legacy_upgrade(engine) -> None:
@@ -161,3 +161,9 @@ def test_a_foreign_database_is_refused_and_left_alone(tmp_path):
     engine.dispose()
     with pytest.raises(CapaError, match="not a capa knowledge base"):
         KnowledgeBase(url)
+
+
+def test_the_schema_head_known_without_alembic_is_the_newest_migration():
+    from capa.kb.db import SCHEMA_HEAD
+
+    assert SCHEMA_HEAD == head_revision()

@@ -4,7 +4,6 @@ starts one); each test gets a database of its own."""
 import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
-
 from sqlalchemy import text
 
 from capa.errors import CapaError
@@ -59,7 +58,6 @@ def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp
     from capa.rl.taskset import TaskSetConfig
     from capa.services import adapt, taskset
     from capa.services.abatest import store
-
     from tests.test_aba_changes import Alarmist
 
     world = World(SynthConfig(tasks=4, similar=2, unfamiliar=1, train_per_task=30, stream_size=60))

@@ -46,7 +46,8 @@ def replace_atomically(path: Path, mode: str = "w") -> Iterator[IO]:
     except OSError as err:
         raise CapaError(f"cannot write in {path.parent}: {err.strerror}") from None
     try:
-        with os.fdopen(fd, mode, **({"encoding": "utf-8", "newline": ""} if "b" not in mode else {})) as handle:
+        handle: IO = os.fdopen(fd, mode, encoding="utf-8", newline="") if "b" not in mode else os.fdopen(fd, mode)
+        with handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())

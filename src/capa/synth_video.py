@@ -54,7 +54,8 @@ def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25
     bg_a, bg_b, obj, speed = PALETTES[task]
     w, h = size
     path.parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, size)
+    fourcc = cv2.VideoWriter_fourcc(*"mp4v")  # type: ignore[attr-defined]  # in cv2, not in its stubs
+    writer = cv2.VideoWriter(str(path), fourcc, fps, size)
     if not writer.isOpened():
         raise InputError(f"cannot write video {path} (OpenCV has no mp4v encoder here?)")
     cuts, frame_no, direction = [], 0, 1

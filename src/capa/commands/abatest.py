@@ -2,16 +2,18 @@
 
 from __future__ import annotations
 
+import functools
+from datetime import UTC
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from capa.commands.common import (
+    JsonFlag,
     err,
     finite,
     fmt,
-    JsonFlag,
     out,
     print_json,
     progress,
@@ -19,9 +21,8 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.limits import SEED_MAX
 from capa.errors import InputError
-from capa.kb.aba_store import list_runs, load_run
+from capa.limits import SEED_MAX
 
 app = typer.Typer(
     help="The ABA cart-pole test: train in A1, forces inverted in B, restored in A2 (seed 001).",
@@ -112,10 +113,15 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         err.print(f"wrote {f}")
 
 
+def _advance(bar, job, done: int, total: int) -> None:
+    bar.update(job, completed=done, total=total)
+
+
 @app.callback()
 def abatest(
     ctx: typer.Context,
-    learner: Annotated[str, typer.Option(help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa (novelty-aware, experimental).")] = "ddqn",
+    learner: Annotated[str, typer.Option(
+        help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa (novelty-aware, experimental).")] = "ddqn",
     condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch.")] = "simple",
     trials: Annotated[int, typer.Option(min=1, max=10_000, help="Independent trials (the seed uses 30).")] = 30,
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Same seed, same results.")] = 0,
@@ -124,15 +130,19 @@ def abatest(
     b_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
     success_window: Annotated[int, typer.Option(min=1, max=10**6, help="The success rule's window: a trial meets it "
                                                 "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
-    change: Annotated[str, typer.Option(help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), offset=RAD (angle sensor).")] = "invert",
-    noise: Annotated[float, typer.Option(parser=finite(0, 10), help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
+    change: Annotated[str, typer.Option(
+        help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), "
+             "offset=RAD (angle sensor).")] = "invert",
+    noise: Annotated[float, typer.Option(parser=finite(0, 10),
+        help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Learners run in this many processes at once.")] = 1,
     checkpoint_seconds: Annotated[float, typer.Option(
-        "--checkpoint-seconds", parser=finite(0, 86_400), help="Store the epochs done and a checkpoint this often: a kill loses at most this "
-        "much work, and `capa abatest resume RUN` continues from the checkpoint.")] = 60.0,
+        "--checkpoint-seconds", parser=finite(0, 86_400),
+        help="Store the epochs done and a checkpoint this often: a kill loses at most this much work, "
+             "and `capa abatest resume RUN` continues from the checkpoint.")] = 60.0,
     as_json: JsonFlag = False,
 ) -> None:
     """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
@@ -186,7 +196,7 @@ def abatest(
         with progress() as bar:
             job = bar.add_task(f"{name} {condition}", total=None)
             run = run_and_store(kb, name, config, per_learner[name],
-                                progress=lambda done, total: bar.update(job, completed=done, total=total),
+                                progress=functools.partial(_advance, bar, job),
                                 every_seconds=checkpoint_seconds)
         runs.append(run)
         if not wants_json(ctx, as_json):
@@ -228,6 +238,8 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 
     Example: capa abatest list
     """
+    from capa.kb.aba_store import list_runs
+
     with state(ctx).kb().begin() as conn:
         runs = list_runs(conn)
     if wants_json(ctx, as_json):
@@ -242,11 +254,10 @@ def _status(run: dict) -> str:
     """`running` says how old its heartbeat is: a stale one means its process is gone (killed)."""
     if run["status"] != "running" or run["updated_at"] is None:
         return run["status"]
-    from datetime import timezone
 
     from capa.kb.models import utcnow
 
-    beat = run["updated_at"] if run["updated_at"].tzinfo else run["updated_at"].replace(tzinfo=timezone.utc)
+    beat = run["updated_at"] if run["updated_at"].tzinfo else run["updated_at"].replace(tzinfo=UTC)
     age = (utcnow() - beat).total_seconds()
     return f"running (heartbeat {age / 60:.0f} min ago)" if age >= 60 else "running"
 
@@ -265,6 +276,8 @@ def report_(
 
     Example: capa abatest report 3 4 5 6 --out plots/
     """
+    from capa.kb.aba_store import load_run
+
     runs = []
     with state(ctx).kb().begin() as conn:
         for run_id in run_ids:

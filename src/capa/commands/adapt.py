@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import (
+    JsonFlag,
     err,
     finite,
     fmt,
-    JsonFlag,
     out,
     print_json,
     progress,
@@ -20,8 +20,8 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.limits import MANY, SEED_MAX
 from capa.errors import InputError
+from capa.limits import MANY, SEED_MAX
 
 
 def _pct(x: float | None) -> str:
@@ -32,7 +32,7 @@ SAID = 20
 
 
 def _show(report: dict, steps: list[dict], plot: str | None) -> None:
-    rows = [
+    rows: list[list[Any]] = [
         ["observations (labelled)", f"{report['observations']} ({report['labelled']})"],
         ["novelty-detection accuracy (seed 000: 89 %)", _pct(report["novelty_detection_accuracy"])],
         ["  against the AKB as it has grown", _pct(report["novelty_detection_accuracy_growing_akb"])],
@@ -80,9 +80,11 @@ def adapt(
     from_observations: Annotated[bool, typer.Option("--from-observations",
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
-    group_jaccard: Annotated[float, typer.Option(parser=finite(0, 1), help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
+    group_jaccard: Annotated[float, typer.Option(parser=finite(0, 1),
+        help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
     group_size: Annotated[int, typer.Option(min=1, max=MANY, help="... and this many of them become a new task.")] = 3,
-    response_seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Which sentence of a set the robot says; same seed, same words.")] = 0,
+    response_seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
+        help="Which sentence of a set the robot says; same seed, same words.")] = 0,
     report_run: Annotated[int | None, typer.Option("--report", min=1, max=2**62, help="Show stored run N instead of running.")] = None,
     list_runs: Annotated[bool, typer.Option("--list", help="List the stored runs instead of running.")] = False,
     out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the learning curve (PNG) here.")] = None,

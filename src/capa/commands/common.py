@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -17,12 +17,14 @@ from rich.table import Table
 from typer.core import TyperGroup
 
 from capa.errors import CapaError
-from capa.kb.base import KnowledgeBase
+
+if TYPE_CHECKING:
+    from capa.kb.base import KnowledgeBase
 
 try:  # typer from 0.2x carries its own click; its errors derive from this
     from typer import TyperException as ClickError
 except ImportError:  # pragma: no cover - older typer on the real click
-    from click import ClickException as ClickError
+    from click import ClickException as ClickError  # type: ignore[assignment]
 
 out = Console(highlight=False, soft_wrap=True)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -35,7 +37,7 @@ def print_error(message: str) -> None:
 class CapaGroup(TyperGroup):
     """The root group: library errors become one clean line and their exit code, no traceback."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
+    def invoke(self, ctx: Any) -> Any:  # a click Context (typer's own click, or the real one)
         try:
             return super().invoke(ctx)
         except CapaError as error:
@@ -60,6 +62,8 @@ class State:
 
     def kb(self) -> KnowledgeBase:
         if self._kb is None:
+            from capa.kb.base import KnowledgeBase  # SQLAlchemy loads when a command opens the KB
+
             self._kb = KnowledgeBase(self.db)
         return self._kb
 
@@ -83,7 +87,8 @@ def print_json(data: Any) -> None:
     sys.stdout.write(json.dumps(data, indent=2, ensure_ascii=False, default=str) + "\n")
 
 
-def table(title: str | None, columns: list[str], rows: list[list[Any]], *, justify_right: set[str] = frozenset()) -> Table:
+def table(title: str | None, columns: list[str], rows: Sequence[Sequence[Any]], *,
+          justify_right: Collection[str] = frozenset()) -> Table:
     t = Table(title=title, title_justify="left", header_style="bold")
     for c in columns:
         t.add_column(c, justify="right" if c in justify_right else "left")
@@ -126,7 +131,8 @@ def finite(lo: float | None = None, hi: float | None = None, *, above: bool = Fa
     return parse
 
 
-def fmt(x: float | None, digits: int = 4) -> str:
+def fmt(x: Any, digits: int = 4) -> str:
+    """A number with `digits` decimals; `-` for none."""
     if x is None:
         return "-"
     return f"{x:.{digits}f}"

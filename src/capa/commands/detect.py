@@ -4,20 +4,17 @@ from __future__ import annotations
 
 from collections import Counter
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from capa.commands import perception as opts
-from capa.commands.common import err, finite, fmt, JsonFlag, out, print_json, state, table, wants_json
+from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, state, table, wants_json
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 from capa.errors import InputError
-from capa.kb.queries import task_names
-from capa.kb.records import ObservationRecord
-from capa.novelty.evaluate import accuracy, truth_of
-from capa.novelty.methods import make_method
-from capa.services import detection
-from capa.services.jsonl import check_paths, read_lines
+
+if TYPE_CHECKING:
+    from capa.services import detection
 
 SHOWN_ROWS = 20
 
@@ -43,7 +40,8 @@ def detect(
         float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a task is known (default: calibrated, else 0.9).")
     ] = None,
     similar_threshold: Annotated[
-        float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
+        float | None, typer.Option(parser=finite(0, 1),
+            help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
     ] = None,
     explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
@@ -66,6 +64,13 @@ def detect(
 
     Example: capa detect frame.jpg clip.mp4 --json
     """
+    from capa.kb.queries import task_names
+    from capa.kb.records import ObservationRecord
+    from capa.novelty.evaluate import accuracy, truth_of
+    from capa.novelty.methods import make_method
+    from capa.services import detection
+    from capa.services.jsonl import check_paths, read_lines
+
     given = sum(x is not None and x != [] for x in (media, keywords, observations))
     if given != 1:
         raise InputError("give exactly one of: image or video files, --keywords, or --observations")
@@ -94,6 +99,7 @@ def detect(
         records.append(ObservationRecord(keywords=Counter(words), source="--keywords"))
         raws.append(None)
     else:
+        assert observations is not None  # one of the three inputs was given (checked above)
         check_paths([observations])
         bad = lambda m: err.print(f"[yellow]warning:[/] skipped {m}", markup=True)  # noqa: E731
         for line in read_lines([observations], need_task=False, strict=strict, on_bad=bad):
@@ -121,15 +127,15 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
         "kb_revision": found.matrix.revision,
     }
     if wants_json(ctx, as_json):
-        rows = []
+        detections = []
         for i, r in enumerate(found.results):
             row = r.as_dict()
             if raws[i] is not None:
                 row["source"], row["frame"] = raws[i].get("source"), raws[i].get("frame")
             if explain:
                 row["tasks"] = found.explain(i, top=None)
-            rows.append(row)
-        print_json({"detector": header, "detections": rows, "accuracy": summary or None})
+            detections.append(row)
+        print_json({"detector": header, "detections": detections, "accuracy": summary or None})
         return
     shown = found.results if explain or len(found.results) <= SHOWN_ROWS else found.results[:SHOWN_ROWS]
     def where(i: int) -> str:

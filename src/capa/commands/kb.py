@@ -9,11 +9,13 @@ from typing import Annotated
 
 import typer
 
+from capa.commands import policy as policy_cmd
+from capa.commands import responses as responses_cmd
 from capa.commands.common import (
+    JsonFlag,
     err,
     finite,
     fmt,
-    JsonFlag,
     out,
     print_json,
     progress,
@@ -21,20 +23,10 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.commands import policy as policy_cmd
-from capa.commands import responses as responses_cmd
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
-from capa.limits import MANY, SEED_MAX
 from capa.errors import InputError
 from capa.files import output_dir, replace_atomically
-from capa.kb.queries import all_counts, table_counts, task_id, task_names, task_summaries, top_keywords
-from capa.kb.store import get_revision
-from capa.services import build as build_service
-from capa.services import detection
-from capa.services.jsonl import check_paths, read_lines
-from capa.novelty.evaluate import truth_of
-from capa.novelty.methods import make_method
-from capa.synth import SynthConfig, World
+from capa.limits import MANY, SEED_MAX
 
 app = typer.Typer(
     help="The knowledge base (the seed's AKB): tasks and how often each keyword was seen in them.",
@@ -52,6 +44,9 @@ def info(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 
     Example: capa kb info
     """
+    from capa.kb.queries import table_counts
+    from capa.kb.store import get_revision
+
     kb = state(ctx).kb()
     with kb.begin() as conn:
         data = {
@@ -110,6 +105,9 @@ def build(
 
     Example: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl
     """
+    from capa.services import build as build_service
+    from capa.services.jsonl import check_paths
+
     if not sources and not from_observations and not retrain_policy:
         raise InputError("give JSONL files to build from, --from-observations, or --retrain-policy")
     kb = state(ctx).kb()
@@ -178,6 +176,8 @@ def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 
     Example: capa kb tasks --json
     """
+    from capa.kb.queries import task_summaries
+
     with state(ctx).kb().begin() as conn:
         rows = task_summaries(conn)
     if wants_json(ctx, as_json):
@@ -199,6 +199,8 @@ def show(
 
     Example: capa kb show drinking --top 10
     """
+    from capa.kb.queries import task_id, top_keywords
+
     with state(ctx).kb().begin() as conn:
         tid = task_id(conn, task)
         if tid is None:
@@ -230,6 +232,9 @@ def export(
 
     Example: capa kb export --out akb.json
     """
+    from capa.kb.queries import all_counts, task_summaries
+    from capa.kb.store import get_revision
+
     with state(ctx).kb().begin() as conn:
         summaries = task_summaries(conn)
         counts = all_counts(conn)
@@ -268,6 +273,8 @@ def synth(
 
     Example: capa kb synth --split stream --seed 0 --sample-seed 1 --out stream.jsonl
     """
+    from capa.synth import SynthConfig, World
+
     cfg = SynthConfig(seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
                       train_per_task=per_task, stream_size=size, noise=noise)
     lines = World(cfg).lines(split, sample_seed)
@@ -302,6 +309,12 @@ def calibrate(
 
     Example: capa kb synth --split stream --sample-seed 1 --out cal.jsonl && capa kb calibrate cal.jsonl
     """
+    from capa.kb.queries import task_names
+    from capa.novelty.evaluate import truth_of
+    from capa.novelty.methods import make_method
+    from capa.services import detection
+    from capa.services.jsonl import check_paths, read_lines
+
     method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
     kb = state(ctx).kb()
     check_paths([stream])

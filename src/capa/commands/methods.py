@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from capa.commands.common import finite
-from capa.novelty.methods import DEFAULT_METHOD, METHODS
+from capa.novelty import DEFAULT_METHOD, METHOD_NAMES
 
 _PANEL = "Detector"
 
@@ -15,7 +15,7 @@ MethodOpt = Annotated[
     str,
     typer.Option(
         "--method",
-        help=f"Detector: {', '.join(METHODS)}. `paper` is seed Eq. 1-6 exactly; `evidence` "
+        help=f"Detector: {', '.join(METHOD_NAMES)}. `paper` is seed Eq. 1-6 exactly; `evidence` "
         "smooths and credits known words, and wins benchmarks/accuracy.py.",
         rich_help_panel=_PANEL,
     ),

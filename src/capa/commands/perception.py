@@ -9,8 +9,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from capa.limits import MANY, SEED_MAX
 from capa.commands.common import finite
+from capa.limits import MANY, SEED_MAX
 
 if TYPE_CHECKING:
     from capa.perception.pipeline import PerceptionConfig

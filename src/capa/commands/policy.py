@@ -5,10 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 
-from capa.files import atomic_path, output_dir
 from capa.commands.common import (
     JsonFlag,
     err,
@@ -20,7 +18,7 @@ from capa.commands.common import (
     wants_json,
 )
 from capa.errors import CapaError
-from capa.kb.queries import task_ids
+from capa.files import atomic_path, output_dir
 
 
 def policy(
@@ -33,6 +31,9 @@ def policy(
 
     Example: capa kb policy --out plots/
     """
+    import numpy as np
+
+    from capa.kb.queries import task_ids
     from capa.services import taskset
 
     kb = state(ctx).kb()
@@ -69,6 +70,7 @@ def policy(
 
 def _plot(curve: list[dict], path: Path) -> Path:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

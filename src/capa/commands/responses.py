@@ -9,8 +9,6 @@ import typer
 
 from capa.commands.common import JsonFlag, out, print_json, state, table, wants_json
 from capa.errors import InputError
-from capa.kb.responses import import_responses, list_sets
-from capa.services.jsonl import check_paths, loads
 
 app = typer.Typer(help="What the robot says: one response set per task, and 'explore' for the unknown.",
                   no_args_is_help=True, rich_markup_mode="markdown")
@@ -18,7 +16,9 @@ app = typer.Typer(help="What the robot says: one response set per task, and 'exp
 
 def read_pairs(path: Path) -> list[tuple[str, str]]:
     """JSON lines {"task": "drinking", "response": "..."} or {"task": ..., "responses": [...]}."""
-    pairs = []
+    from capa.services.jsonl import loads
+
+    pairs: list[tuple[str, str]] = []
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
     except UnicodeDecodeError:
@@ -52,6 +52,9 @@ def import_(
 
     Example: capa kb responses import my-responses.jsonl
     """
+    from capa.kb.responses import import_responses
+    from capa.services.jsonl import check_paths
+
     check_paths([path])
     pairs = read_pairs(path)
     with state(ctx).kb().begin() as conn:
@@ -73,6 +76,8 @@ def list_(
 
     Example: capa kb responses list drinking
     """
+    from capa.kb.responses import list_sets
+
     with state(ctx).kb().begin() as conn:
         sets = list_sets(conn)
     if task is not None:

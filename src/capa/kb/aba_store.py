@@ -35,7 +35,9 @@ def save_progress(conn: Connection, run_id: int, logs: list[dict], *, seconds: f
     stored = {(t, p): n for t, p, n in conn.execute(
         select(ABAEpoch.trial, ABAEpoch.phase, func.count()).where(ABAEpoch.run_id == run_id)
         .group_by(ABAEpoch.trial, ABAEpoch.phase))}
-    phases, epochs, events = [], [], []
+    phases: list[tuple] = []
+    epochs: list[tuple] = []
+    events: list[tuple] = []
     for t, log in enumerate(logs):
         starts = log.get("start_step", [None] * len(PHASES))
         for p, name in enumerate(PHASES):

@@ -20,4 +20,4 @@ def record_clip(conn: Connection, *, path: str, content_hash: str, pipeline: str
               "vision": vision, "text": text, "updated_at": now}
     stmt = dialect_insert(conn, Clip.__table__).values(content_hash=content_hash, pipeline=pipeline, created_at=now, **values)
     conn.execute(stmt.on_conflict_do_update(index_elements=["content_hash", "pipeline"], set_=values))
-    return conn.scalar(select(Clip.id).where(Clip.content_hash == content_hash, Clip.pipeline == pipeline))
+    return conn.execute(select(Clip.id).where(Clip.content_hash == content_hash, Clip.pipeline == pipeline)).scalar_one()

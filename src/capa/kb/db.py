@@ -68,13 +68,27 @@ def create_kb_engine(url: str) -> Engine:
     return engine
 
 
+# The newest migration (tests check it against migrations/versions): a database at it opens
+# without loading alembic, which only a migration needs.
+SCHEMA_HEAD = "0007"
+
+
+def _at_head(engine: Engine) -> bool:
+    with engine.connect() as conn:
+        try:
+            return conn.exec_driver_sql("SELECT version_num FROM alembic_version").all() == [(SCHEMA_HEAD,)]
+        except exc.DBAPIError:  # no version table yet, or not a database: the migration says which
+            return False
+
+
 def open_engine(url: str) -> Engine:
     """An engine for `url` with the schema at head, or one clear CapaError."""
-    from capa.kb.migrate import upgrade  # alembic loads only when a database is opened
-
     engine = create_kb_engine(url)
     try:
-        upgrade(engine)
+        if not _at_head(engine):
+            from capa.kb.migrate import upgrade
+
+            upgrade(engine)
     except CapaError:
         engine.dispose()
         raise

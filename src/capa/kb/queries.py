@@ -55,7 +55,7 @@ def counts_snapshot(conn: Connection) -> CountsSnapshot:
         revision=revision,
         task_ids=task_ids,
         task_names=[t[1] for t in tasks],
-        words=[keywords[i][1] for i in np.flatnonzero(keep)],
+        words=[keywords[int(i)][1] for i in np.flatnonzero(keep)],
         rows=np.searchsorted(task_ids, triples[:, 0]),
         cols=np.searchsorted(kw_ids[keep], triples[:, 1]),
         counts=triples[:, 2].astype(np.float64),
@@ -194,7 +194,7 @@ def labelled_observations(conn: Connection) -> list[tuple[str, list[str]]]:
     """(label, keywords) of every counted, labelled observation, in the order they were stored:
     what isolated learning trains the task-set policy on."""
     rows = _observations(conn, Observation.counted.is_(True), Observation.label.is_not(None))
-    return [(label, list(words)) for _, label, words in rows]
+    return [(str(label), list(words)) for _, label, words in rows]  # the query asked for labelled ones
 
 
 def observations_of_kind(conn: Connection, kind: str) -> list[tuple[int, str | None, dict[str, int]]]:

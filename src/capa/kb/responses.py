@@ -16,7 +16,7 @@ from functools import cache
 from importlib import resources
 
 import numpy as np
-from sqlalchemy import Connection, select
+from sqlalchemy import Connection, select, update
 
 from capa.kb.models import Response, ResponseSet, Task, utcnow
 from capa.kb.store import bulk_insert, dialect_insert
@@ -78,7 +78,7 @@ def ensure_sets(conn: Connection) -> int:
         if tid in linked:
             continue
         if name in sets:  # imported before the task existed: link it now
-            conn.execute(ResponseSet.__table__.update().where(ResponseSet.id == sets[name][0]).values(task_id=tid))
+            conn.execute(update(ResponseSet).where(ResponseSet.id == sets[name][0]).values(task_id=tid))
             continue
         origin, texts = ("package", packaged()[name]) if name in packaged() else ("template", templated(name))
         _add_texts(conn, _new_set(conn, name, tid, origin), texts)

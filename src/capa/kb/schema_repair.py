@@ -12,7 +12,7 @@ else that differs is not capa's doing and is left alone, with an error.
 from __future__ import annotations
 
 import logging
-from functools import lru_cache
+from functools import cache
 
 from sqlalchemy import Connection, create_engine, inspect
 from sqlalchemy.pool import StaticPool
@@ -38,7 +38,7 @@ def _schema(conn: Connection) -> dict[str, tuple[frozenset[str], frozenset[str]]
     return out
 
 
-@lru_cache(maxsize=None)
+@cache
 def expected_schema(revision: str | None) -> dict[str, tuple[frozenset[str], frozenset[str]]]:
     """The schema the migrations build up to `revision` (None: nothing yet); do not mutate."""
     if revision is None:

@@ -14,17 +14,18 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import BigInteger, Connection, String, cast, func, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
     Keyword,
-    TaskKeyword,
     Meta,
     Observation,
     ObservationKeyword,
     Task,
+    TaskKeyword,
     utcnow,
 )
 from capa.kb.records import ObservationRecord
@@ -33,15 +34,18 @@ from capa.limits import MAX_COUNT
 CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, PostgreSQL 65 535
 
 
-def dialect_insert(conn: Connection, table):
+def dialect_insert(conn: Connection, table) -> Any:
+    """The dialect's INSERT, which has on_conflict_do_nothing / _do_update (both dialects)."""
     name = conn.dialect.name
     if name == "sqlite":
-        from sqlalchemy.dialects.sqlite import insert
-    elif name == "postgresql":
-        from sqlalchemy.dialects.postgresql import insert
-    else:
-        raise CapaError(f"capa supports SQLite and PostgreSQL, not {name}")
-    return insert(table)
+        from sqlalchemy.dialects import sqlite
+
+        return sqlite.insert(table)
+    if name == "postgresql":
+        from sqlalchemy.dialects import postgresql
+
+        return postgresql.insert(table)
+    raise CapaError(f"capa supports SQLite and PostgreSQL, not {name}")
 
 
 _MARKERS = {"qmark": "?", "format": "%s", "pyformat": "%s"}
@@ -71,7 +75,7 @@ class BatchResult:
     new_tasks: int = 0
     new_keywords: int = 0
 
-    def __iadd__(self, other: "BatchResult") -> "BatchResult":
+    def __iadd__(self, other: BatchResult) -> BatchResult:
         self.added += other.added
         self.skipped += other.skipped
         self.increments += other.increments
@@ -247,7 +251,7 @@ def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:
         claimed.extend(conn.scalars(claim))
     if not claimed:
         return result
-    labels = set()
+    labels: set[str] = set()
     for part in _chunks(claimed):
         labels.update(conn.scalars(select(Observation.label).where(Observation.id.in_(part)).distinct()))
     task_ids, result.new_tasks = ensure_ids(
@@ -262,7 +266,7 @@ def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:
             .group_by(Observation.label, ObservationKeyword.keyword_id)
         )
         for label, kid, n in conn.execute(stmt):
-            increments[(task_ids[label], kid)] += int(n)
+            increments[(task_ids[str(label)], kid)] += int(n)  # claimed rows have labels
     add_counts(conn, increments)
     result.added = len(claimed)
     result.skipped = len(ids) - len(claimed)

@@ -43,7 +43,7 @@ class Batch:
     n_known: np.ndarray  # (B,) |W ∩ V|
 
     @classmethod
-    def encode(cls, matrix: CountsMatrix, observations: Sequence[Sequence[str]]) -> "Batch":
+    def encode(cls, matrix: CountsMatrix, observations: Sequence[Sequence[str]]) -> Batch:
         words = [list(dict.fromkeys(obs)) for obs in observations]
         ids, owner, n_known = [], [], []
         vocab = matrix.vocab

@@ -41,7 +41,7 @@ class CountsMatrix:
         return len(self.vocab)
 
     @classmethod
-    def from_snapshot(cls, snap: CountsSnapshot) -> "CountsMatrix":
+    def from_snapshot(cls, snap: CountsSnapshot) -> CountsMatrix:
         return cls.from_triples(
             snap.task_names, snap.words, snap.rows, snap.cols, snap.counts,
             revision=snap.revision, task_ids=snap.task_ids,
@@ -79,7 +79,7 @@ class CountsMatrix:
         )
 
     @classmethod
-    def from_dict(cls, table: dict[str, dict[str, int]]) -> "CountsMatrix":
+    def from_dict(cls, table: dict[str, dict[str, int]]) -> CountsMatrix:
         """{task: {word: count}}: for tests and worked examples."""
         names = list(table)
         words = sorted({w for counts in table.values() for w in counts})

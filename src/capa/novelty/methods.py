@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
 from capa.errors import InputError
-from capa.novelty import evidence, paper
+from capa.novelty import DEFAULT_METHOD, METHOD_NAMES, evidence, paper
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix
-
-DEFAULT_METHOD = "evidence"  # wins benchmarks/accuracy.py; `paper` stays exactly as the seed
 
 
 @dataclass(frozen=True)
@@ -27,7 +26,11 @@ class Method:
         return {"method": self.name, **asdict(self.params)}
 
 
-METHODS = {"paper": (paper.PaperParams, paper.scores), "evidence": (evidence.EvidenceParams, evidence.scores)}
+METHODS: dict[str, tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = {
+    "paper": (paper.PaperParams, paper.scores),
+    "evidence": (evidence.EvidenceParams, evidence.scores),
+}
+assert tuple(METHODS) == METHOD_NAMES and DEFAULT_METHOD in METHODS
 
 
 def make_method(name: str, **options: Any) -> Method:
@@ -36,7 +39,7 @@ def make_method(name: str, **options: Any) -> Method:
         params_cls, score = METHODS[name]
     except KeyError:
         raise InputError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None
-    fields = params_cls.__dataclass_fields__
+    fields = {f.name for f in dataclasses.fields(params_cls)}
     given = {k: v for k, v in options.items() if v is not None}
     foreign = [k for k in given if k not in fields]
     if foreign:

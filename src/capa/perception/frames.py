@@ -125,7 +125,7 @@ def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None
     else:
         base, kwargs = AdaptiveDetector, ({} if options.threshold is None else {"adaptive_threshold": options.threshold})
 
-    class Reporting(base):
+    class Reporting(base):  # type: ignore[valid-type,misc]  # the detector chosen above
         def process_frame(self, timecode, frame_img):
             cuts = super().process_frame(timecode, frame_img)
             for cut in cuts:

@@ -57,7 +57,7 @@ class Perceived:
     description: str
     keywords: list[str]  # as the text model gave them; the KB normalises them
 
-    def record(self, config: "PerceptionConfig", **extra) -> ObservationRecord | None:
+    def record(self, config: PerceptionConfig, **extra) -> ObservationRecord | None:
         """The observation to store, or None when no keyword survives normalisation."""
         counts = keyword_counts(self.keywords)
         if not counts:

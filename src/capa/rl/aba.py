@@ -29,7 +29,7 @@ from capa.limits import SEED_MAX
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.learners import canonical, make_learner
-from capa.rl.learners.base import seeds_for, step
+from capa.rl.learners.base import Learner, seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
 MAX_NOISE = 10.0  # sensor noise std; the readings themselves stay within a few units
@@ -106,8 +106,8 @@ class ABAState:
     learner_name: str
     config: ABAConfig
     learner_config: dict
-    env: object
-    learner: object
+    env: CartPoleABAVector
+    learner: Learner
     obs: np.ndarray
     logs: list[TrialLog]
     phase: np.ndarray  # per trial: 0 A1, 1 B, 2 A2, 3 finished
@@ -117,7 +117,7 @@ class ABAState:
     finished_epochs: int = 0
     clock: int = 0  # lock-steps since the start (every trial's step counter)
     seconds: float = 0.0  # working time, summed over the sessions of a resumed run
-    torch_rng: object = None
+    torch_rng: torch.Tensor | None = None
     events_seen: int = 0  # learner events already moved into the logs
 
     @property
@@ -136,8 +136,8 @@ def start(learner_name: str, learner_config, config: ABAConfig) -> ABAState:
     env = CartPoleABAVector(config.trials, change=config.change, phase_signal=config.condition == "invsig",
                             obs_noise=config.noise, zero_action=name == "ona")
     obs, _ = env.reset(seed=seeds[: config.trials])
-    learner = make_learner(name, learner_config, config.trials, env.single_observation_space.shape[0],
-                           env.single_action_space.n, seeds[-1])
+    obs_dim, n_actions = int(np.prod(env.single_observation_space.shape or (1,))), int(env.single_action_space.n)
+    learner = make_learner(name, learner_config, config.trials, obs_dim, n_actions, seeds[-1])
     return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(config.trials)],
                     np.zeros(config.trials, dtype=np.int64), np.zeros(config.trials, dtype=np.int64),
                     np.zeros(config.trials))

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
 from capa.files import atomic_path, output_dir, replace_atomically
 
 PHASES = ("A1", "B", "A2")
@@ -48,7 +50,7 @@ def summary(run: dict) -> list[dict]:
     median is over all trials and is None ("more than the cap") once fewer than half reached;
     the same for the quartiles. `median_reached` is the median over the trials that did.
     """
-    rows = []
+    rows: list[dict[str, Any]] = []
     medians = {}
     for phase in PHASES:
         values = run["success"][phase]
@@ -133,7 +135,7 @@ def plot(run: dict, path: Path) -> Path:
     left.set_xlabel("epoch")
     for i, phase in enumerate(PHASES):
         values = [n for n in run["success"][phase] if n is not None]
-        jitter = np.linspace(-0.15, 0.15, len(values)) if values else []
+        jitter = np.linspace(-0.15, 0.15, len(values))
         right.scatter(np.full(len(values), i) + jitter, values, color=COLOURS[phase], s=12)
         if values:
             right.hlines(np.median(values), i - 0.3, i + 0.3, color="black")

@@ -19,6 +19,7 @@ import io
 from collections.abc import Callable
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
+from typing import cast
 
 import numpy as np
 import torch
@@ -58,7 +59,7 @@ class TaskSetPolicy(nn.Module):
     @torch.no_grad()
     def copy_slot(self, parent: int, slot: int) -> None:
         """Initialise action `slot` from action `parent` (a task learned by transfer)."""
-        out = self.actor[-1]
+        out = cast(nn.Linear, self.actor[-1])
         out.weight[slot] = out.weight[parent]
         out.bias[slot] = out.bias[parent]
 
@@ -117,7 +118,7 @@ class Trainer:
         rew_t = torch.tensor(rewards, dtype=torch.float32)
         # GAE over the episode; it terminates, so nothing is bootstrapped past its end.
         advantages = torch.zeros(n)
-        last = 0.0
+        last: torch.Tensor | float = 0.0
         for t in reversed(range(n)):
             next_value = val_t[t + 1] if t + 1 < n else 0.0
             delta = rew_t[t] + c.gamma * next_value - val_t[t]
@@ -150,7 +151,7 @@ def train(env: HRITaskSelect, config: TaskSetConfig,
     """Isolated learning: `config.episodes` PPO episodes; the curve has each one's return
     and share of right response sets."""
     torch.manual_seed(config.seed)
-    policy = TaskSetPolicy(env.observation_space.shape[0], env.action_space.n, config.hidden)
+    policy = TaskSetPolicy(int(np.prod(env.observation_space.shape or (1,))), int(env.action_space.n), config.hidden)
     trainer = Trainer(policy, config)
     curve = []
     with one_thread():

@@ -131,7 +131,7 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
                           f"continue with: capa abatest resume {run_id}")
     store_block(state, "done")
     with kb.begin() as conn:
-        return aba_store.load_run(conn, run_id)
+        return _stored(conn, run_id)
 
 
 @contextmanager
@@ -181,7 +181,7 @@ def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str], aba.AB
                    for name, overrides, config in jobs]
         for future in as_completed(futures):
             with kb.begin() as conn:
-                run = aba_store.load_run(conn, future.result())
+                run = _stored(conn, future.result())
             runs.append(run)
             finished(run)
     return sorted(runs, key=lambda r: r["id"])
@@ -195,4 +195,10 @@ def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
                                     seed=config.seed, config=asdict(config), learner_config=result.learner_config,
                                     versions=versions(), seconds=result.seconds, steps=result.steps,
                                     logs=[asdict(t) for t in result.trials], reports_events=result.reports_events)
-        return aba_store.load_run(conn, run_id)
+        return _stored(conn, run_id)
+
+
+def _stored(conn, run_id: int) -> dict:
+    run = aba_store.load_run(conn, run_id)
+    assert run is not None, f"run {run_id} was stored in this transaction"
+    return run

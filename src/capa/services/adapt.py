@@ -20,9 +20,9 @@ detection is judged against the line's `kind` (known, similar or unfamiliar with
 the AKB of isolated learning, as the seed's streams are), or, without one, against the AKB as
 it is at that moment. Which set is appropriate depends on the truth at that moment: `known`
 when the label names a task the AKB has (learned ones included), else the line's kind (a
-label unknown to the AKB without a kind is novel). Appropriate sets: a known task's own (or a copy of it); for a similar one its `similar_to` task's, a
-copy of it, or its own learned set; for an unfamiliar one the explore set or its own learned
-set.
+label unknown to the AKB without a kind is novel). Appropriate sets: a known task's own (or a
+copy of it); for a similar one its `similar_to` task's, a copy of it, or its own learned set;
+for an unfamiliar one the explore set or its own learned set.
 
 Each observation's whole effect - counts, tasks, sets, policy, the step's row, the run's
 position - commits in one transaction, so a killed run resumes at the next observation.
@@ -35,15 +35,18 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 from sqlalchemy import select, update
+from torch import nn
 
 from capa.errors import CapaError, InputError
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Policy, Task, utcnow
 from capa.kb.queries import task_ids
+from capa.kb.records import ObservationRecord
 from capa.kb.responses import EXPLORE, pick, texts_of
 from capa.kb.store import add_observations
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
@@ -200,10 +203,11 @@ class Adapter:
             scores = self.method(matrix, batch)
             (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
             obs = encode(scores, [result.decision], slot_of_column, len(self.stored.slots))[0]
+            ids: list[int | None]
             if isinstance(item.record, _Stored):
                 ids = [item.record.id]
             else:
-                _, ids = add_observations(conn, [item.record], "adapt", count=False)
+                _, ids = add_observations(conn, [cast(ObservationRecord, item.record)], "adapt", count=False)
             truth = _truth(item, names)
             nearest = result.task
             row = {"seq": seq, "observation_id": ids[0], "label": item.label, "kind": item.kind, "truth": truth,
@@ -214,10 +218,12 @@ class Adapter:
             if result.decision == KNOWN:
                 action = int(self.stored.policy.greedy(obs[None], mask[None])[0])
                 chosen_tid = self.stored.slots[action]
+                assert chosen_tid is not None  # the mask offers only filled slots
                 chosen = _name_of(conn, chosen_tid)
                 store.count(conn, chosen_tid, item.keywords)
                 row.update(action="act", counted_task=chosen)
             elif result.decision == SIMILAR:
+                assert nearest is not None  # a similar verdict names its nearest task
                 name = store.unique_name(conn, f"{nearest} (new)")
                 chosen_tid, name = store.create_task(conn, name, "transfer", names[nearest])
                 self._free_slot(chosen_tid, names[nearest])
@@ -305,7 +311,7 @@ class Adapter:
         s = self.stored
         conn.execute(update(Policy).where(Policy.id == s.id).values(
             slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
-            state=taskset.to_bytes(s.policy, s.config, s.policy.actor[0].in_features, self.trainer)))
+            state=taskset.to_bytes(s.policy, s.config, cast(nn.Linear, s.policy.actor[0]).in_features, self.trainer)))
         self.policy_changed = False
 
 

@@ -14,6 +14,7 @@ from collections import Counter, defaultdict
 from pathlib import Path
 
 import numpy as np
+
 from capa.files import atomic_path, output_dir
 
 SEED_DETECTION, SEED_ADAPTATION = 0.89, 0.80

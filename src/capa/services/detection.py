@@ -23,6 +23,7 @@ from capa.novelty.evaluate import Truth, accuracy, calibrate
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import Method
 
+
 def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
     """The counts matrix at the KB's current revision, from cache when it has not moved."""
     revision = kb.revision()

@@ -101,8 +101,8 @@ def _frame_hash(clip_hash: str, pipeline: str, index: int) -> str:
 
 
 def ingest(kb: KnowledgeBase, paths: list[Path], config: PerceptionConfig, labelling: Labelling = Labelling(),
-           *, strict: bool = False, hooks: Hooks = Hooks()) -> IngestReport:
-    return asyncio.run(_ingest(kb, paths, config, labelling, strict, hooks))
+           *, strict: bool = False, hooks: Hooks | None = None) -> IngestReport:
+    return asyncio.run(_ingest(kb, paths, config, labelling, strict, hooks or Hooks()))
 
 
 async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:

@@ -153,8 +153,8 @@ def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_
     slot_of_column = slot_of_columns(slots, matrix)
     if jsonl:
         lines = list(read_lines([Path(jsonl)], need_task=False, strict=True, on_bad=lambda m: None))
-        observations = [ln.record.keywords for ln in lines]
-        names = [ln.raw.get("similar_to") or ln.raw.get("task") for ln in lines]
+        observations = [list(ln.record.keywords) for ln in lines]
+        names = [str(ln.raw.get("similar_to") or ln.raw.get("task")) for ln in lines]
     else:
         with kb.begin() as conn:
             labelled = labelled_observations(conn)

@@ -57,6 +57,7 @@ def resolve(stage: str, backend: str | None, url: str | None, model: str | None)
 def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions()):
     if config.backend == "stub":
         return StubVision() if config.stage == "vision" else StubText()
+    assert config.url is not None  # only the stub has none (resolve)
     if config.backend == "ollama":
         return ollama.Ollama(config.url, config.model, seed=seed, http=http)
     return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY"),

@@ -35,7 +35,7 @@ class Prompts:
     text: str  # contains {description}
 
     @classmethod
-    def load(cls, override: Path | None = None) -> "Prompts":
+    def load(cls, override: Path | None = None) -> Prompts:
         pkg = resources.files("capa.perception.prompts")
         vision = pkg.joinpath("vision.txt").read_text("utf-8").strip()
         text = pkg.joinpath("text.txt").read_text("utf-8").strip()

@@ -76,7 +76,7 @@ class JsonClient:
             reraise=True,
             before_sleep=lambda state: log.info(
                 "%s%s: %s; retrying (attempt %d)", self.base_url, path,
-                state.outcome.exception(), state.attempt_number + 1,
+                state.outcome.exception() if state.outcome else None, state.attempt_number + 1,
             ),
         )
         try:

@@ -71,7 +71,7 @@ class OpenAICompatible:
             if err.status == 404:
                 return  # some servers have no model list; the first request will tell
             raise
-        served = [m.get("id") for m in body.get("data", []) if isinstance(m, dict)]
+        served = [str(m["id"]) for m in body.get("data", []) if isinstance(m, dict) and m.get("id")]
         if served and self.model not in served:
             raise BackendError(f"model '{self.model}' is not served at {self.url}; it serves: {', '.join(served[:8])}")
 

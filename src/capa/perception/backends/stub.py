@@ -28,7 +28,7 @@ _GENERIC = frozenset({"keyword", "colour", "color", "frame", "motion", "face", "
 
 @lru_cache(maxsize=1)
 def _face_cascade() -> cv2.CascadeClassifier | None:
-    path = Path(cv2.data.haarcascades) / "haarcascade_frontalface_default.xml"
+    path = Path(cv2.data.haarcascades) / "haarcascade_frontalface_default.xml"  # type: ignore[attr-defined]
     cascade = cv2.CascadeClassifier(str(path))
     return None if cascade.empty() else cascade
 

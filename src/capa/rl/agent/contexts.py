@@ -67,5 +67,5 @@ def explain(contexts: list[Context], obs: np.ndarray, env_actions: np.ndarray, n
         for j, perm in enumerate(perms):
             inverse = np.argsort(perm)  # env action -> the context's label
             table[k, j] = surprise(ctx.weights, ctx.variance, obs, inverse[env_actions], next_obs)
-    k, j = np.unravel_index(int(np.argmin(table)), table.shape)
-    return int(k), int(j), table
+    best = np.unravel_index(int(np.argmin(table)), table.shape)
+    return int(best[0]), int(best[1]), table

@@ -64,7 +64,7 @@ class ErrorDetector:
             self.calib_errors[t].append(errors[t].copy())
             self.seen[t] += 1
             if self.seen[t] >= c.calibration:
-                self._fit(t)
+                self._fit(int(t))
         surprise = (errors**2 / self.variance).sum(axis=1)
         slot = self.filled % c.window
         self.history[np.arange(self.trials)[active], slot[active]] = surprise[active]

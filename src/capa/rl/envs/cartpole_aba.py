@@ -13,12 +13,12 @@ from gymnasium.envs.classic_control.utils import maybe_parse_reset_bounds
 from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
 
-
 PUSH = (-1.0, 1.0, 0.0)  # action -> direction of the force: left, right, none
 
 
 def observation_space(p: Physics, phase_signal: bool) -> spaces.Box:
-    high = [p.x_threshold * 2, np.finfo(np.float32).max, p.theta_threshold * 2, np.finfo(np.float32).max]
+    top = float(np.finfo(np.float32).max)
+    high = [p.x_threshold * 2, top, p.theta_threshold * 2, top]
     low = [-h for h in high]
     if phase_signal:
         low, high = low + [0.0], high + [1.0]
@@ -56,7 +56,7 @@ class CartPoleABA(gym.Env):
         self.obs_noise, self.act_noise = obs_noise, act_noise
         self.observation_space = observation_space(self.physics, phase_signal)
         self.action_space = spaces.Discrete(3 if zero_action else 2)
-        self._factors = self.change.force_factors(self.action_space.n)
+        self._factors = self.change.force_factors(int(self.action_space.n))
         self._changed_physics = self.change.physics(self.physics)
         self._offset = self.change.sensor_offset(4)
         self.state: np.ndarray | None = None
@@ -67,6 +67,7 @@ class CartPoleABA(gym.Env):
         self.changed = changed
 
     def _observe(self) -> np.ndarray:
+        assert self.state is not None, "reset() first"
         obs = self.state.astype(np.float32)
         if self.changed:
             obs = obs + self._offset

@@ -69,7 +69,7 @@ class HRITaskSelect(gym.Env):
         self.episode_length = min(episode_length, len(self.targets)) if not shuffle else episode_length
         self.shuffle = shuffle
         self.observation_space = spaces.Box(0.0, 1.0, shape=(features.shape[1],), dtype=np.float32)
-        self.action_space = spaces.Discrete(len(self.mask))
+        self.action_space: spaces.Discrete = spaces.Discrete(len(self.mask))
         self._order = np.arange(len(self.targets))
         self._t = 0
         self._start = 0

@@ -33,11 +33,11 @@ class CartPoleABAVector(VectorEnv):
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
         self.single_observation_space = observation_space(self.physics, phase_signal)
-        self.single_action_space = spaces.Discrete(3 if zero_action else 2)
+        self.single_action_space: spaces.Discrete = spaces.Discrete(3 if zero_action else 2)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.changed = np.zeros(num_envs, dtype=bool)
-        self._factors = self.change.force_factors(self.single_action_space.n)
+        self._factors = self.change.force_factors(int(self.single_action_space.n))
         self._changed_physics = self.change.physics(self.physics)
         self._offset = self.change.sensor_offset(4)
         self.state = np.zeros((num_envs, 4))

@@ -163,7 +163,7 @@ class NAR:
             raise CapaError(f"the ONA process died (its input is closed){self._stderr_tail()}") from None
 
     def read(self) -> list[str]:
-        ops = []
+        ops: list[str] = []
         done = f"done with {self.cycles} additional inference steps."
         deadline = time.monotonic() + self.timeout
         while True:

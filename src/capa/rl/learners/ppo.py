@@ -71,6 +71,7 @@ class PPOLearner:
         return action.numpy()
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        assert self._pending is not None, "act() comes before observe()"
         s, action, logp, value = self._pending
         k = self.k
         self.obs[:, k], self.actions[:, k], self.logp[:, k], self.values[:, k] = s, action, logp, value
