@@ -26,6 +26,7 @@ import torch
 from torch import nn
 
 from capa.errors import CapaError, InputError
+from capa.rl import ppo
 from capa.rl.envs.hri import HRITaskSelect
 from capa.rl.learners.ppo import PPOConfig
 
@@ -69,29 +70,19 @@ class TaskSetPolicy(nn.Module):
 
 
 class Trainer:
-    """PPO over `HRITaskSelect` episodes; the optimisers persist for online feedback."""
+    """PPO (`capa.rl.ppo`) over `HRITaskSelect` episodes; the optimisers persist for online feedback."""
 
     def __init__(self, policy: TaskSetPolicy, config: TaskSetConfig) -> None:
         self.policy, self.config = policy, config
-        self.actor_opt = torch.optim.Adam(policy.actor.parameters(), lr=config.policy_lr)
-        self.critic_opt = torch.optim.Adam(policy.critic.parameters(), lr=config.value_lr)
+        self.optimisers = ppo.Optimisers(policy.actor.parameters(), policy.critic.parameters(),
+                                         config.policy_lr, config.value_lr)
         self.gen = torch.Generator().manual_seed(config.seed)
 
-    def loss(self, obs, mask, actions, old_logp, advantages, returns) -> torch.Tensor:
+    def update(self, obs, mask, actions, old_logp, advantages, returns) -> None:
         c = self.config
-        dist = self.policy.distribution(obs, mask)
-        ratio = torch.exp(dist.log_prob(actions) - old_logp)
-        clipped = torch.clamp(ratio, 1 - c.clip, 1 + c.clip)
-        pg_loss = -torch.min(ratio * advantages, clipped * advantages).mean()
-        v_loss = 0.5 * (self.policy.value(obs) - returns).pow(2).mean()
-        return pg_loss - c.ent_coef * dist.entropy().mean() + c.vf_coef * v_loss
-
-    def step(self, loss: torch.Tensor) -> None:
-        self.actor_opt.zero_grad(set_to_none=True)
-        self.critic_opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_opt.step()
-        self.critic_opt.step()
+        loss = ppo.clipped_loss(self.policy.distribution(obs, mask), actions, old_logp, advantages,
+                                self.policy.value(obs), returns, clip=c.clip, ent_coef=c.ent_coef, vf_coef=c.vf_coef)
+        self.optimisers.step(loss)
 
     def episode(self, env: HRITaskSelect, seed: int | None = None) -> tuple[float, float]:
         """Collect one episode, then `update_epochs` passes of minibatch updates over it.
@@ -116,23 +107,18 @@ class Trainer:
             logp_t = self.policy.distribution(obs_t, mask.expand(n, -1)).log_prob(act_t)
             val_t = self.policy.value(obs_t)
         rew_t = torch.tensor(rewards, dtype=torch.float32)
-        # GAE over the episode; it terminates, so nothing is bootstrapped past its end.
-        advantages = torch.zeros(n)
-        last: torch.Tensor | float = 0.0
-        for t in reversed(range(n)):
-            next_value = val_t[t + 1] if t + 1 < n else 0.0
-            delta = rew_t[t] + c.gamma * next_value - val_t[t]
-            last = delta + c.gamma * c.gae_lambda * last
-            advantages[t] = last
+        # The episode terminates: nothing is bootstrapped past its end.
+        next_values = torch.cat([val_t[1:], torch.zeros(1)])
+        ends = torch.zeros(n)
+        ends[-1] = 1.0
+        advantages = ppo.gae(rew_t, val_t, next_values, torch.zeros(n), ends, c.gamma, c.gae_lambda)
         returns = advantages + val_t
         masks = mask.expand(n, -1)
         for _ in range(c.update_epochs):
             order = torch.randperm(n, generator=self.gen)
             for start in range(0, n, c.minibatch):
                 mb = order[start : start + c.minibatch]
-                adv = advantages[mb]
-                adv = (adv - adv.mean()) / (adv.std() + 1e-8) if len(mb) > 1 else adv
-                self.step(self.loss(obs_t[mb], masks[mb], act_t[mb], logp_t[mb], adv, returns[mb]))
+                self.update(obs_t[mb], masks[mb], act_t[mb], logp_t[mb], ppo.normalised(advantages[mb]), returns[mb])
         return float(rew_t.sum()), float((rew_t > 0).float().mean())
 
     def feedback(self, obs: np.ndarray, mask: np.ndarray, action: int, reward: float) -> None:
@@ -143,7 +129,7 @@ class Trainer:
         with torch.no_grad():
             old_logp = self.policy.distribution(s, m).log_prob(a)
             advantage = torch.tensor([reward]) - self.policy.value(s)
-        self.step(self.loss(s, m, a, old_logp, advantage, torch.tensor([reward], dtype=torch.float32)))
+        self.update(s, m, a, old_logp, advantage, torch.tensor([reward], dtype=torch.float32))
 
 
 def train(env: HRITaskSelect, config: TaskSetConfig,
@@ -179,7 +165,7 @@ def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int, trainer
     deployment continues exactly as an uninterrupted one would."""
     saved = {"state": policy.state_dict(), "obs_dim": obs_dim, "config": asdict(config)}
     if trainer is not None:
-        saved["optim"] = {"actor": trainer.actor_opt.state_dict(), "critic": trainer.critic_opt.state_dict()}
+        saved["optim"] = {"actor": trainer.optimisers.policy.state_dict(), "critic": trainer.optimisers.value.state_dict()}
     buffer = io.BytesIO()
     torch.save(saved, buffer)
     return buffer.getvalue()
@@ -201,5 +187,5 @@ def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig, dict | None]:
 
 def restore(trainer: Trainer, optim: dict | None) -> None:
     if optim:
-        trainer.actor_opt.load_state_dict(optim["actor"])
-        trainer.critic_opt.load_state_dict(optim["critic"])
+        trainer.optimisers.policy.load_state_dict(optim["actor"])
+        trainer.optimisers.value.load_state_dict(optim["critic"])

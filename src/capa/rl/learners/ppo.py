@@ -5,7 +5,8 @@ Seed 000 (CAPA-AI, section III-A): policy learning rate 0.000407, value learning
 value coefficients 0.0418. The rest (rollout length, update epochs, minibatch) is chosen
 here. Every trial collects `n_steps` transitions, then each trial's policy and value networks
 take `update_epochs` passes over its own rollout in shuffled minibatches. Advantages are GAE;
-an epoch that is truncated (not failed) bootstraps from the value of its last state.
+an epoch that is truncated (not failed) bootstraps from the value of its last state. The update
+itself is `capa.rl.ppo`'s, shared with the task-set policy (why `vf_coef` has no effect: there).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from capa.rl import ppo
 from capa.rl.learners.nets import StackedMLP
 
 
@@ -27,7 +29,7 @@ class PPOConfig:
     gamma: float = 0.911
     gae_lambda: float = 0.889
     ent_coef: float = 0.0418
-    vf_coef: float = 0.0418
+    vf_coef: float = 0.0418  # no effect with separate optimisers (capa.rl.ppo), kept as the seed states it
     n_steps: int = 256  # rollout length per trial
     update_epochs: int = 4
     minibatch: int = 64
@@ -48,8 +50,7 @@ class PPOLearner:
         self.gen = torch.Generator().manual_seed(seed)
         self.policy = _TanhMLP(trials, [obs_dim, c.hidden, n_actions], self.gen)
         self.value = _TanhMLP(trials, [obs_dim, c.hidden, 1], self.gen)
-        self.policy_opt = torch.optim.Adam(self.policy.parameters(), lr=c.policy_lr)
-        self.value_opt = torch.optim.Adam(self.value.parameters(), lr=c.value_lr)
+        self.optimisers = ppo.Optimisers(self.policy.parameters(), self.value.parameters(), c.policy_lr, c.value_lr)
         n = c.n_steps
         self.obs = torch.zeros(trials, n, obs_dim)
         self.actions = torch.zeros(trials, n, dtype=torch.long)
@@ -87,33 +88,19 @@ class PPOLearner:
 
     def update(self) -> None:
         c = self.config
-        # GAE: delta_k = r_k + gamma V(s'_k) [not failed] - V(s_k); the trace stops at an epoch's end.
-        deltas = self.rewards + c.gamma * self.next_values * (1 - self.failed) - self.values
-        advantages = torch.zeros_like(deltas)
-        running = torch.zeros(self.trials)
-        for k in range(c.n_steps - 1, -1, -1):
-            running = deltas[:, k] + c.gamma * c.gae_lambda * (1 - self.ended[:, k]) * running
-            advantages[:, k] = running
+        advantages = ppo.gae(self.rewards, self.values, self.next_values, self.failed, self.ended,
+                             c.gamma, c.gae_lambda)
         returns = advantages + self.values
         rows = torch.arange(self.trials)[:, None]
         for _ in range(c.update_epochs):
             order = torch.rand(self.trials, c.n_steps, generator=self.gen).argsort(dim=1)  # per-trial shuffle
             for start in range(0, c.n_steps, c.minibatch):
                 idx = order[:, start : start + c.minibatch]
-                obs, actions = self.obs[rows, idx], self.actions[rows, idx]
-                adv = advantages[rows, idx]
-                adv = (adv - adv.mean(dim=1, keepdim=True)) / (adv.std(dim=1, keepdim=True) + 1e-8)
+                obs = self.obs[rows, idx]
                 dist = torch.distributions.Categorical(logits=self.policy(obs))
-                ratio = torch.exp(dist.log_prob(actions) - self.logp[rows, idx])
-                clipped = torch.clamp(ratio, 1 - c.clip, 1 + c.clip)
-                policy_loss = -torch.min(ratio * adv, clipped * adv).mean(dim=1).sum()
-                entropy = dist.entropy().mean(dim=1).sum()
-                value_loss = (self.value(obs)[..., 0] - returns[rows, idx]).pow(2).mean(dim=1).sum()
-                self.policy_opt.zero_grad(set_to_none=True)
-                self.value_opt.zero_grad(set_to_none=True)
-                (policy_loss - c.ent_coef * entropy + c.vf_coef * value_loss).backward()
-                self.policy_opt.step()
-                self.value_opt.step()
+                self.optimisers.step(ppo.clipped_loss(
+                    dist, self.actions[rows, idx], self.logp[rows, idx], ppo.normalised(advantages[rows, idx]),
+                    self.value(obs)[..., 0], returns[rows, idx], clip=c.clip, ent_coef=c.ent_coef, vf_coef=c.vf_coef))
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass
