@@ -9,11 +9,11 @@ import pytest
 from capa.errors import InputError
 from capa.rl import aba
 from capa.rl.learners import LEARNERS, make_config, make_learner
-from capa.rl.learners.base import apply_overrides
+from capa.rl.learners.base import LearnerDefaults, apply_overrides
 from capa.rl.learners.q import QConfig
 
 
-class Balancer:
+class Balancer(LearnerDefaults):
     """A hand-made controller: pushes toward the pole's fall, and reads the phase signal if
     there is one. It never learns, so phase logic can be checked in few epochs."""
 
@@ -34,9 +34,6 @@ class Balancer:
 
     def end_epoch(self, done):
         self.ended += done
-
-    def retire(self, trials):
-        pass
 
 
 @pytest.fixture

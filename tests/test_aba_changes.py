@@ -13,6 +13,7 @@ from capa.rl import aba, sailon
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS
+from capa.rl.learners.base import LearnerDefaults
 from capa.rl.report import summary
 
 
@@ -135,10 +136,11 @@ def test_epochs_beyond_the_window():
     assert rows["A1"]["beyond_window"] == 4 and rows["B"]["beyond_window"] is None and rows["A2"]["beyond_window"] == 1
 
 
-class Alarmist:
+class Alarmist(LearnerDefaults):
     """Reports an alarm and a decision on the first step after each trial's first epoch."""
 
     name = "alarmist"
+    reports_events = True
 
     def __init__(self, config, trials, obs_dim, n_actions, seed):
         self.events, self.steps, self.epochs = [], 0, np.zeros(trials, dtype=int)
@@ -155,9 +157,6 @@ class Alarmist:
             self.epochs[t] += 1
 
     def end_epoch(self, done):
-        pass
-
-    def retire(self, trials):
         pass
 
 

@@ -28,7 +28,7 @@ from capa.errors import InputError
 from capa.limits import SEED_MAX
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import Change
-from capa.rl.learners import canonical, make_learner
+from capa.rl.learners import canonical, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
@@ -134,7 +134,7 @@ def start(learner_name: str, learner_config, config: ABAConfig) -> ABAState:
     seeds = seeds_for(config.seed, config.trials + 1)
     torch.manual_seed(seeds[-1])
     env = CartPoleABAVector(config.trials, change=config.change, phase_signal=config.condition == "invsig",
-                            obs_noise=config.noise, zero_action=name == "ona")
+                            obs_noise=config.noise, zero_action=learner_class(name).zero_action)
     obs, _ = env.reset(seed=seeds[: config.trials])
     obs_dim, n_actions = int(np.prod(env.single_observation_space.shape or (1,))), int(env.single_action_space.n)
     learner = make_learner(name, learner_config, config.trials, obs_dim, n_actions, seeds[-1])
@@ -200,21 +200,19 @@ def _sync(state: ABAState, seconds: float) -> None:
     """Bring the parts kept outside the loop (time, torch's generator, events) into the state."""
     state.seconds += seconds
     state.torch_rng = torch.get_rng_state()
-    events = getattr(state.learner, "events", ())
+    events = state.learner.events
     for event in events[state.events_seen:]:
         state.logs[event["trial"]].events.append({k: v for k, v in event.items() if k != "trial"})
     state.events_seen = len(events)
 
 
 def close(state: ABAState) -> None:
-    close_ = getattr(state.learner, "close", None)  # ONA holds processes
-    if close_:
-        close_()
+    state.learner.close()  # ONA holds processes
 
 
 def result(state: ABAState) -> ABAResult:
     return ABAResult(state.learner_name, state.config, state.learner_config, state.logs, state.seconds,
-                     state.total_steps, reports_events=hasattr(state.learner, "events"))
+                     state.total_steps, reports_events=state.learner.reports_events)
 
 
 def run(learner_name: str, learner_config, config: ABAConfig,

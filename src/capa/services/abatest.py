@@ -60,7 +60,7 @@ def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overri
         run_id = aba_store.create_run(
             conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
             config=asdict(config), learner_config=state.learner_config, versions=_versions_for(state),
-            reports_events=hasattr(state.learner, "events"))
+            reports_events=state.learner.reports_events)
     return _drive(kb, run_id, state, progress, every_seconds)
 
 
@@ -90,8 +90,7 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
 
 
 def _versions_for(state: aba.ABAState) -> dict:
-    extra = getattr(state.learner, "provenance", None)  # ONA: the binary's sha256
-    return {**versions(), **(extra() if extra else {})}
+    return {**versions(), **state.learner.provenance()}  # ONA: the binary's sha256
 
 
 def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float) -> dict:

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import cast
+
 from capa.errors import InputError
 from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.adaptive import AdaptiveConfig, AdaptiveLearner
-from capa.rl.learners.base import apply_overrides
+from capa.rl.learners.base import Learner, LearnerDefaults, apply_overrides
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.ona import ONAConfig, ONALearner
 from capa.rl.learners.pg import PGConfig, PGLearner
@@ -37,6 +40,10 @@ def make_config(name: str, overrides: dict[str, str]):
     return apply_overrides(config_cls(), overrides)
 
 
-def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int):
-    _, learner_cls = LEARNERS[canonical(name)]
-    return learner_cls(config, trials, obs_dim, n_actions, seed)
+def learner_class(name: str) -> type[LearnerDefaults]:
+    return LEARNERS[canonical(name)][1]
+
+
+def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int) -> Learner:
+    make = cast(Callable[..., Learner], learner_class(name))  # each learner takes these five
+    return make(config, trials, obs_dim, n_actions, seed)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.nets import StackedMLP
 
 
@@ -24,7 +25,7 @@ class ACConfig:
     hidden: int = 128  # units in the hidden layer of each network
 
 
-class ACLearner:
+class ACLearner(LearnerDefaults):
     name = "ac"
 
     def __init__(self, config: ACConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
@@ -59,6 +60,3 @@ class ACLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass  # nothing decays per epoch
-
-    def retire(self, trials: np.ndarray) -> None:
-        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

@@ -38,6 +38,7 @@ import torch
 from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations, explain
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.forward import ForwardModel
+from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 
 
@@ -61,8 +62,9 @@ class AdaptiveConfig(DDQNConfig):
     tolerance: float = 3.0
 
 
-class AdaptiveLearner:
+class AdaptiveLearner(LearnerDefaults):
     name = "capa"
+    reports_events = True
 
     def __init__(self, config: AdaptiveConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
         c = self.config = config
@@ -230,6 +232,3 @@ class AdaptiveLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         self.policy.end_epoch(done)
-
-    def retire(self, trials: np.ndarray) -> None:
-        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Protocol
+from collections.abc import Sequence
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from capa.errors import InputError
 
 class Learner(Protocol):
     name: str
+    zero_action: ClassVar[bool]  # needs the environment's third, zero-force action
+    reports_events: ClassVar[bool]  # records alarms and decisions in `events`
+    events: Sequence[dict]  # {"trial": t, "step": s, "event": kind, ...}, in order
 
     def act(self, obs: np.ndarray) -> np.ndarray: ...
 
@@ -34,6 +38,28 @@ class Learner(Protocol):
     def end_epoch(self, done: np.ndarray) -> None: ...
 
     def retire(self, trials: np.ndarray) -> None: ...
+
+    def close(self) -> None: ...
+
+    def provenance(self) -> dict: ...
+
+
+class LearnerDefaults:
+    """The answers most learners give to the harness's questions; a learner overrides what differs."""
+
+    zero_action: ClassVar[bool] = False
+    reports_events: ClassVar[bool] = False
+    events: Sequence[dict] = ()
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Nothing to free: trials share batched, preallocated arrays; a finished one adds little to a step."""
+
+    def close(self) -> None:
+        """Nothing held outside this process."""
+
+    def provenance(self) -> dict:
+        """Nothing to record beyond the package versions."""
+        return {}
 
 
 def step(learner: Learner, env, obs: np.ndarray):

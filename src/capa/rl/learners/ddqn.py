@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 
 from capa.errors import InputError
-from capa.rl.learners.base import decay
+from capa.rl.learners.base import LearnerDefaults, decay
 from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial
 
 
@@ -55,7 +55,7 @@ class DDQNConfig:
             raise InputError("--set train_every, target_every, batch, buffer and hidden must be positive")
 
 
-class DDQNLearner:
+class DDQNLearner(LearnerDefaults):
     name = "ddqn"
 
     def __init__(self, config: DDQNConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
@@ -130,6 +130,3 @@ class DDQNLearner:
     def end_epoch(self, done: np.ndarray) -> None:
         c = self.config
         self.er = decay(self.er, c.er_decay, c.er_min, done)
-
-    def retire(self, trials: np.ndarray) -> None:
-        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

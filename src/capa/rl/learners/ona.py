@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from capa.errors import CapaError, InputError
+from capa.rl.learners.base import LearnerDefaults
 
 OPS = {"^left": 0, "^right": 1}  # the env's actions; no operation -> 2 (zero force)
 HOW_TO_GET = ("ONA is not configured: build OpenNARS for Applications "
@@ -223,8 +224,9 @@ def provenance(binary: str) -> dict:
     return out
 
 
-class ONALearner:
+class ONALearner(LearnerDefaults):
     name = "ona"
+    zero_action = True  # no operation executed: the cart is not pushed
 
     def __init__(self, config: ONAConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
         self.nars: list[NAR] = []

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from capa.rl.learners.base import LearnerDefaults
+
 
 @dataclass(frozen=True)
 class PGConfig:
@@ -19,7 +21,7 @@ class PGConfig:
     normalise: bool = True  # returns scaled to mean 0, std 1 within each epoch
 
 
-class PGLearner:
+class PGLearner(LearnerDefaults):
     name = "pg"
 
     def __init__(self, config: PGConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from capa.rl import ppo
+from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.nets import StackedMLP
 
 
@@ -41,7 +42,7 @@ class _TanhMLP(StackedMLP):
         return torch.baddbmm(b2, torch.tanh(torch.baddbmm(b1, x, w1)), w2)
 
 
-class PPOLearner:
+class PPOLearner(LearnerDefaults):
     name = "ppo"
 
     def __init__(self, config: PPOConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
@@ -104,6 +105,3 @@ class PPOLearner:
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass
-
-    def retire(self, trials: np.ndarray) -> None:
-        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""

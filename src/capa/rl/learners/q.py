@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.rl.learners.base import decay
+from capa.rl.learners.base import LearnerDefaults, decay
 
 
 @dataclass(frozen=True)
@@ -34,7 +34,7 @@ class QConfig:
     omega_range: float = 6.0
 
 
-class QLearner:
+class QLearner(LearnerDefaults):
     name = "q"
 
     def __init__(self, config: QConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
@@ -76,6 +76,3 @@ class QLearner:
         c = self.config
         self.lr = decay(self.lr, c.lr_decay, c.lr_min, done)
         self.er = decay(self.er, c.er_decay, c.er_min, done)
-
-    def retire(self, trials: np.ndarray) -> None:
-        """Nothing to free: trials share batched, preallocated arrays, a finished one adds little to a step."""
