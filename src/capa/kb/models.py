@@ -24,7 +24,6 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
-TASK_ORIGINS = ("isolated", "transfer", "explore")
 DECISIONS = ("known", "similar", "unfamiliar")
 
 

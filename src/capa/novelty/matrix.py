@@ -26,7 +26,6 @@ class CountsMatrix:
     totals: np.ndarray  # (K,) N_i = sum of c(., T_i)
     log_totals: np.ndarray  # (K,) log N_i (0 for a task with no counts)
     sizes: np.ndarray  # (K,) |V_i|
-    doc_freq: np.ndarray  # (V,) tasks that have the word
     word_totals: np.ndarray  # (V,) sum over tasks of c(w, .)
     grand_total: float  # sum of all counts
     # Per-entry arrays that depend on a detector parameter, computed once per value.
@@ -73,7 +72,6 @@ class CountsMatrix:
             totals=totals,
             log_totals=log_totals,
             sizes=np.bincount(rows, minlength=k).astype(np.float64),
-            doc_freq=np.bincount(cols, minlength=v).astype(np.float64),
             word_totals=np.bincount(cols, weights=counts, minlength=v),
             grand_total=float(counts.sum()),
         )

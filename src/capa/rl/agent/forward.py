@@ -24,13 +24,6 @@ def predict_rows(obs: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return obs + np.einsum("nf,nfd->nd", features(obs.astype(np.float64)), weights)
 
 
-def leverage_rows(obs: np.ndarray, inverse: np.ndarray) -> np.ndarray:
-    """h = phi(s)^T (X^T X + ridge)^-1 phi(s) per row: small where the model has seen data like
-    s, large where it extrapolates (the predictive variance of the regression is sigma^2 (1 + h))."""
-    phi = features(obs.astype(np.float64))
-    return np.einsum("nf,nfg,ng->n", phi, inverse, phi)
-
-
 class ForwardModel:
     def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6) -> None:
         self.trials, self.obs_dim, self.n_actions, self.ridge = trials, obs_dim, n_actions, ridge
@@ -39,7 +32,6 @@ class ForwardModel:
         self.xty = np.zeros((trials, n_actions, f, obs_dim))
         self.count = np.zeros((trials, n_actions), dtype=np.int64)
         self.weights = np.zeros((trials, n_actions, f, obs_dim))
-        self.inverse = np.zeros((trials, n_actions, f, f))  # (X^T X + ridge)^-1, for leverage
 
     def add(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Accumulate one transition per trial (where `mask`)."""
@@ -59,12 +51,8 @@ class ForwardModel:
             return
         regularised = self.xtx[rows] + np.eye(self.xtx.shape[-1]) * self.ridge
         self.weights[rows] = np.linalg.solve(regularised, self.xty[rows])  # solve: more exact than inv @
-        self.inverse[rows] = np.linalg.inv(regularised)
 
     def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Next states for each trial's (obs, action)."""
         return predict_rows(obs, self.weights[np.arange(len(obs)), actions])
-
-    def leverage(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        return leverage_rows(obs, self.inverse[np.arange(len(obs)), actions])
 

@@ -15,7 +15,6 @@ from gymnasium import spaces
 
 from capa.novelty.core import DECISIONS_ORDER, Scores
 
-MAX_TASKS = 64  # actions: one slot per task the policy can answer with
 PER_TASK = 3  # similarity s_i, Jaccard J_i, posterior P(T_i | W)
 
 
