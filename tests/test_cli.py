@@ -196,3 +196,14 @@ def test_db_from_environment(tmp_path, monkeypatch):
     result = CliRunner().invoke(app, ["kb", "info", "--json"])
     assert result.exit_code == 0
     assert json.loads(result.stdout)["database"].endswith("env.db")
+
+
+def test_detect_on_frames_checks_the_kb_before_calling_any_model(cli, tmp_path):
+    """An empty KB is said at once: the vision server here is dead, and is never asked."""
+    import cv2
+    import numpy as np
+
+    image = tmp_path / "frame.jpg"
+    cv2.imwrite(str(image), np.full((48, 64, 3), 128, np.uint8))
+    result = cli("detect", str(image), "--vision-url", "http://127.0.0.1:9", "--text-backend", "stub")
+    one_error_line(result, 1, "no tasks yet")

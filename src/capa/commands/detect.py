@@ -7,11 +7,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
+from rich.markup import escape
 
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, state, table, wants_json
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
-from capa.errors import InputError
 
 if TYPE_CHECKING:
     from capa.services import detection
@@ -64,57 +64,19 @@ def detect(
 
     Example: capa detect frame.jpg clip.mp4 --json
     """
-    from capa.kb.queries import task_names
-    from capa.kb.records import ObservationRecord
-    from capa.novelty.evaluate import accuracy, truth_of
     from capa.novelty.methods import make_method
-    from capa.services import detection
-    from capa.services.jsonl import check_paths, read_lines
+    from capa.services import detect_run
 
-    given = sum(x is not None and x != [] for x in (media, keywords, observations))
-    if given != 1:
-        raise InputError("give exactly one of: image or video files, --keywords, or --observations")
+    inputs = detect_run.Inputs(media or None, keywords, observations).check()
     method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
-    kb = state(ctx).kb()
-    choice = detection.resolve_thresholds(kb, method, known_threshold, similar_threshold)
-    raws: list[dict | None] = []
-    records: list[ObservationRecord] = []
-    if media:
-        config = perception()
+    config = perception() if inputs.media else None
+    if config is not None:
         opts.announce(config)
-        warn = lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False)  # noqa: E731
-        from capa.perception.pipeline import perceive_paths
-
-        for seen in perceive_paths(media, config, strict=strict, warn=warn):
-            record = seen.record(config)
-            if record is None:
-                warn(f"{seen.frame.source} frame {seen.frame.index}: no keywords left after normalisation")
-                continue
-            records.append(record)
-            raws.append({"source": str(seen.frame.source), "frame": seen.frame.index})
-        if not records:
-            raise InputError("no keyframe gave keywords to detect on")
-    elif keywords is not None:
-        words = detection.parse_keyword_list(keywords)
-        records.append(ObservationRecord(keywords=Counter(words), source="--keywords"))
-        raws.append(None)
-    else:
-        assert observations is not None  # one of the three inputs was given (checked above)
-        check_paths([observations])
-        bad = lambda m: err.print(f"[yellow]warning:[/] skipped {m}", markup=True)  # noqa: E731
-        for line in read_lines([observations], need_task=False, strict=strict, on_bad=bad):
-            records.append(line.record)
-            raws.append(line.raw)
-        if not records:
-            raise InputError(f"{observations} has no valid observation lines")
-    found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
-    if not no_record:
-        detection.record(kb, records, found)
-    with kb.begin() as conn:
-        known = set(task_names(conn))
-    truths = [truth_of(r, known) if r else None for r in raws]
-    summary = accuracy(found.results, truths)
-    _print(ctx, as_json, found, raws, summary, explain)
+    outcome = detect_run.run(
+        state(ctx).kb(), inputs, method, known=known_threshold, similar=similar_threshold, record=not no_record,
+        strict=strict, perception=config,
+        warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True, highlight=False))
+    _print(ctx, as_json, outcome.found, outcome.raws, outcome.summary, explain)
 
 
 def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict, explain: bool) -> None:

@@ -1,0 +1,96 @@
+"""`capa detect` as one call: what it looks at (frames, keywords or JSONL lines) turned into
+observations, scored, logged, and judged against labels where the lines carry them."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from capa.errors import CapaError, InputError
+from capa.kb.base import KnowledgeBase
+from capa.kb.queries import task_names
+from capa.kb.records import ObservationRecord
+from capa.novelty.evaluate import accuracy, truth_of
+from capa.novelty.methods import Method
+from capa.services import detection
+from capa.services.jsonl import check_paths, read_lines
+
+if TYPE_CHECKING:  # OpenCV loads only when there are frames to look at
+    from capa.perception.pipeline import PerceptionConfig
+
+Warn = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class Inputs:
+    """Exactly one of: image or video files, a keyword list, a JSONL file of observations."""
+
+    media: list[Path] | None = None
+    keywords: str | None = None
+    observations: Path | None = None
+
+    def check(self) -> Inputs:
+        if sum(x is not None and x != [] for x in (self.media, self.keywords, self.observations)) != 1:
+            raise InputError("give exactly one of: image or video files, --keywords, or --observations")
+        return self
+
+
+@dataclass(frozen=True)
+class Outcome:
+    found: detection.Detections
+    raws: list[dict | None]  # per observation: its JSONL line, or where its frame came from
+    summary: dict  # accuracy against the labels the lines carry (empty without labels)
+
+
+def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | None = None,
+        similar: float | None = None, record: bool = True, strict: bool = False,
+        perception: PerceptionConfig | None = None, warn: Warn = lambda message: None) -> Outcome:
+    """Detect on `inputs`; `perception` is needed for media only."""
+    inputs.check()
+    with kb.begin() as conn:  # before any model call: minutes of perception, then "no tasks", helps nobody
+        known_tasks = set(task_names(conn))
+    if not known_tasks:
+        raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
+    choice = detection.resolve_thresholds(kb, method, known, similar)
+    records, raws = _observations(inputs, perception, strict, warn)
+    found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
+    if record:
+        detection.record(kb, records, found)
+    truths = [truth_of(r, known_tasks) if r else None for r in raws]
+    return Outcome(found, raws, accuracy(found.results, truths))
+
+
+def _observations(inputs: Inputs, perception: PerceptionConfig | None, strict: bool,
+                  warn: Warn) -> tuple[list[ObservationRecord], list[dict | None]]:
+    records: list[ObservationRecord] = []
+    raws: list[dict | None] = []
+    if inputs.media:
+        from capa.perception.pipeline import perceive_paths
+
+        assert perception is not None, "media need a perception config"
+        for seen in perceive_paths(inputs.media, perception, strict=strict, warn=warn):
+            record = seen.record(perception)
+            if record is None:
+                warn(f"{seen.frame.source} frame {seen.frame.index}: no keywords left after normalisation")
+                continue
+            records.append(record)
+            raws.append({"source": str(seen.frame.source), "frame": seen.frame.index})
+        if not records:
+            raise InputError("no keyframe gave keywords to detect on")
+    elif inputs.keywords is not None:
+        words = detection.parse_keyword_list(inputs.keywords)
+        records.append(ObservationRecord(keywords=Counter(words), source="--keywords"))
+        raws.append(None)
+    else:
+        assert inputs.observations is not None  # Inputs.check
+        check_paths([inputs.observations])
+        for line in read_lines([inputs.observations], need_task=False, strict=strict,
+                               on_bad=lambda message: warn(f"skipped {message}")):
+            records.append(line.record)
+            raws.append(line.raw)
+        if not records:
+            raise InputError(f"{inputs.observations} has no valid observation lines")
+    return records, raws
