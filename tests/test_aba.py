@@ -374,3 +374,10 @@ def test_report_of_several_runs_draws_them_on_one_scale(cli, tmp_path):
     assert result.exit_code == 0, result.stderr
     assert [r["run"] for r in json.loads(result.stdout)] == [1, 2]
     assert (tmp_path / "compare-1-2.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_progress_goes_to_stderr_as_lines_when_it_is_not_a_terminal(cli):
+    result = cli("abatest", "--learner", "q", "--trials", "1", "--max-epochs", "30", "--success-window", "5")
+    assert result.exit_code == 0, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("q simple:")]
+    assert lines and lines[-1].endswith("epochs") and "of at most 90 epochs" in lines[-1]

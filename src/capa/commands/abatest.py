@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 from datetime import UTC
 from pathlib import Path
 from typing import Annotated
@@ -17,6 +16,7 @@ from capa.commands.common import (
     out,
     print_json,
     progress,
+    reporter,
     state,
     table,
     wants_json,
@@ -113,10 +113,6 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         err.print(f"wrote {f}")
 
 
-def _advance(bar, job, done: int, total: int) -> None:
-    bar.update(job, completed=done, total=total)
-
-
 @app.callback()
 def abatest(
     ctx: typer.Context,
@@ -196,7 +192,7 @@ def abatest(
         with progress() as bar:
             job = bar.add_task(f"{name} {condition}", total=None)
             run = run_and_store(kb, name, config, per_learner[name],
-                                progress=functools.partial(_advance, bar, job),
+                                progress=reporter(bar, job, f"{name} {condition}"),
                                 every_seconds=checkpoint_seconds)
         runs.append(run)
         if not wants_json(ctx, as_json):
@@ -227,8 +223,7 @@ def resume_(
     kb = state(ctx).kb()
     with progress() as bar:
         job = bar.add_task(f"run {run_id}", total=None)
-        run = resume(kb, run_id, progress=lambda done, total: bar.update(job, completed=done, total=total),
-                     every_seconds=checkpoint_seconds)
+        run = resume(kb, run_id, progress=reporter(bar, job, f"run {run_id}"), every_seconds=checkpoint_seconds)
     _print_runs([run], wants_json(ctx, as_json), out_dir)
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import sys
+import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Any
@@ -129,6 +130,24 @@ def finite(lo: float | None = None, hi: float | None = None, *, above: bool = Fa
 
     parse.__name__ = "number"
     return parse
+
+
+def reporter(bar: Progress, job: Any, label: str, every: float = 60.0) -> Callable[[int, int], None]:
+    """`progress(done, total)` for long work: the bar on a terminal; elsewhere (a log, CI, a pipe)
+    a line on stderr at each tenth of the work and at least every `every` seconds."""
+    last = {"time": time.monotonic(), "tenth": 0}
+
+    def report(done: int, total: int) -> None:
+        bar.update(job, completed=done, total=total)
+        if not bar.disable:
+            return
+        tenth = 10 * done // total if total else 0
+        now = time.monotonic()
+        if tenth > last["tenth"] or now - last["time"] >= every:
+            last.update(time=now, tenth=tenth)
+            err.print(f"{label}: {done:,} of at most {total:,} epochs", highlight=False)
+
+    return report
 
 
 def fmt(x: Any, digits: int = 4) -> str:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import cast
 
@@ -29,6 +28,7 @@ from capa.errors import CapaError, InputError
 from capa.rl import ppo
 from capa.rl.envs.hri import HRITaskSelect
 from capa.rl.learners.ppo import PPOConfig
+from capa.rl.threads import torch_threads
 
 
 @dataclass(frozen=True)
@@ -140,24 +140,12 @@ def train(env: HRITaskSelect, config: TaskSetConfig,
     policy = TaskSetPolicy(int(np.prod(env.observation_space.shape or (1,))), int(env.action_space.n), config.hidden)
     trainer = Trainer(policy, config)
     curve = []
-    with one_thread():
+    with torch_threads():
         for episode in range(config.episodes):
             ret, right = trainer.episode(env, seed=config.seed * 100_003 + episode)
             curve.append({"episode": episode, "return": ret, "accuracy": right})
             progress(episode + 1)
     return policy, trainer, curve
-
-
-@contextmanager
-def one_thread():
-    """A 64-unit network gains nothing from more threads; on a busy machine torch's idle
-    threads spin and make each small op milliseconds long (3 s of sqrt in 600 steps)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(threads)
 
 
 def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int, trainer: Trainer | None = None) -> bytes:

@@ -29,6 +29,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.models import utcnow
 from capa.rl import aba
 from capa.rl.learners import canonical, make_config
+from capa.rl.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +116,7 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
 
     stop = threading.Event()
     try:
-        with _stop_on_signals(stop):
+        with _stop_on_signals(stop), torch_threads():  # capa.rl.threads: why one
             aba.advance(state, progress, store_block, every_seconds, should_stop=stop.is_set)
     except BaseException:
         with kb.begin() as conn:  # what the last block stored stays; the run can resume from it
@@ -154,11 +155,6 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 
 def _run_one(url: str, name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> int:
-    import torch
-
-    # One intra-op thread per worker: torch's spinning OpenMP threads on an oversubscribed
-    # machine slow a run down by an order of magnitude (seen with DDQN beside ONA's processes).
-    torch.set_num_threads(1)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers stop with the pool
     with KnowledgeBase(url) as kb:
         return run_and_store(kb, name, config, overrides)["id"]

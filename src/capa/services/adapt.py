@@ -53,6 +53,7 @@ from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import encode
+from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
 from capa.services.detection import load_matrix, resolve_thresholds
 from capa.services.jsonl import check_paths, read_lines
@@ -366,7 +367,7 @@ def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptCon
     if found:
         config = AdaptConfig(**found["config"])
     adapter = Adapter(kb, run_id, config)
-    with taskset.one_thread():
+    with torch_threads():
         for seq in range(start, len(items)):
             adapter.step(seq, items[seq])
             progress(seq + 1, len(items))
