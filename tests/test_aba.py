@@ -381,3 +381,16 @@ def test_progress_goes_to_stderr_as_lines_when_it_is_not_a_terminal(cli):
     assert result.exit_code == 0, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.startswith("q simple:")]
     assert lines and lines[-1].endswith("epochs") and "of at most 90 epochs" in lines[-1]
+
+
+def test_the_per_trial_panel_shows_the_tables_censored_median_and_trials_at_the_cap():
+    from capa.rl import report
+
+    run = {"condition": "simple", "trials": 4, "config": {"max_epochs": 300, "success_window": 100},
+           "success": {"A1": [120, 150, None, 200], "B": [None, None, None, 250], "A2": [100, 110, 130, 140]}}
+    a1, b, a2 = report.per_trial(run)
+    table = {r["phase"]: r["median"] for r in report.summary(run)}
+    assert a1["median"] == table["A1"] == 175.0  # not 150, the median of the three that met the rule
+    assert list(a1["epochs"]) == [120, 150, 300, 200] and list(a1["met"]) == [True, True, False, True]
+    assert b["median"] is table["B"] is None and b["median_y"] == 300  # more than half never met it
+    assert a2["median"] == table["A2"] == 120.0

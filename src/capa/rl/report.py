@@ -125,7 +125,8 @@ def _draw_curves(ax, run: dict, title: str, xmax: int | None = None) -> None:
     ax.set(ylabel=f"steps ({ROLLING}-epoch mean)", ylim=(0, 205), title=title)
     if xmax:
         ax.set_xlim(0, xmax)
-    ax.legend(loc="lower right")
+    # Above the axes: inside, some corner always hides a curve (A2's, in q runs).
+    ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=3, fontsize=8, frameon=False)
 
 
 def plot(run: dict, path: Path) -> Path:
@@ -133,19 +134,40 @@ def plot(run: dict, path: Path) -> Path:
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
     _draw_curves(left, run, f"{run['learner']} - {run['condition']}: median and IQR over {run['trials']} trials")
     left.set_xlabel("epoch")
-    for i, phase in enumerate(PHASES):
-        values = [n for n in run["success"][phase] if n is not None]
-        jitter = np.linspace(-0.15, 0.15, len(values))
-        right.scatter(np.full(len(values), i) + jitter, values, color=COLOURS[phase], s=12)
-        if values:
-            right.hlines(np.median(values), i - 0.3, i + 0.3, color="black")
-    right.set(xticks=range(3), xticklabels=PHASES, ylabel="epochs to success", title="per trial (line: median)")
+    top = max(phase_cap(run, p) for p in PHASES)
+    for i, panel in enumerate(per_trial(run)):
+        ys, met_ = panel["epochs"], panel["met"]
+        x = np.full(len(ys), i) + (np.linspace(-0.15, 0.15, len(ys)) if len(ys) > 1 else 0.0)
+        colour = COLOURS[panel["phase"]]
+        right.scatter(x[met_], ys[met_], color=colour, s=12)
+        right.scatter(x[~met_], ys[~met_], facecolors="none", edgecolors=colour, s=14, marker="^")
+        right.hlines(panel["median_y"], i - 0.3, i + 0.3, color="black",
+                     linestyles="solid" if panel["median"] is not None else "dashed")
+    right.set(xticks=range(3), xticklabels=PHASES, ylabel="epochs to success", ylim=(0, top * 1.08))
+    right.set_title("per trial (hollow: not met)", fontsize=9)
     fig.tight_layout()
     output_dir(path.parent)
     with atomic_path(path) as partial:
         fig.savefig(partial, dpi=110)
     plt.close(fig)
     return path
+
+
+def per_trial(run: dict) -> list[dict]:
+    """The per-trial panel, per phase: each trial's epochs to success, a trial that never met
+    the rule drawn at the cap (hollow: later than it, not missing), and the table's censored
+    median (`summary`), at the cap when more than half never met the rule."""
+    out = []
+    for row in summary(run):
+        values = run["success"][row["phase"]]
+        out.append({
+            "phase": row["phase"],
+            "epochs": np.array([row["cap"] if n is None else n for n in values], dtype=float),
+            "met": np.array([n is not None for n in values], dtype=bool),
+            "median": row["median"],
+            "median_y": row["cap"] if row["median"] is None else row["median"],
+        })
+    return out
 
 
 def plot_many(runs: list[dict], path: Path) -> Path:
