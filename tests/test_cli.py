@@ -2,6 +2,7 @@
 
 import json
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -207,3 +208,40 @@ def test_detect_on_frames_checks_the_kb_before_calling_any_model(cli, tmp_path):
     cv2.imwrite(str(image), np.full((48, 64, 3), 128, np.uint8))
     result = cli("detect", str(image), "--vision-url", "http://127.0.0.1:9", "--text-backend", "stub")
     one_error_line(result, 1, "no tasks yet")
+
+
+def test_a_typo_in_kb_synth_leaves_the_existing_file_as_it_was(cli, tmp_path):
+    keep = tmp_path / "keep.jsonl"
+    keep.write_text("precious\n")
+    one_error_line(cli("kb", "synth", "--split", "foo", "--out", str(keep)), 2, "--split must be train or stream")
+    assert keep.read_text() == "precious\n"
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".keep")] == []  # no temporary left
+
+
+def test_a_failed_command_leaves_no_new_database_but_keeps_one_with_data(cli, db_url, tmp_path):
+    path = Path(db_url.removeprefix("sqlite:///"))
+    one_error_line(cli("adapt", str(tmp_path / "nonexistent_dir")), 2, "no such file or folder")
+    assert not path.exists()
+    built = cli("kb", "build", str(write_jsonl(tmp_path / "a.jsonl", [{"task": "t", "keywords": ["cup"]}])), "--no-policy")
+    assert built.exit_code == 0
+    one_error_line(cli("adapt", str(tmp_path / "nonexistent_dir")), 2, "no such file or folder")
+    assert path.exists()
+
+
+def test_help_shows_what_the_commands_promise(cli):
+    group = cli("abatest", "--help").stdout
+    assert "invsig" in group and "Example: capa abatest --learner dqn" in group and "resume RUN" in group
+    assert "compare-IDS.png" in cli("abatest", "report", "--help").stdout
+
+
+@pytest.mark.parametrize("args, key", [
+    (["kb", "synth", "--tasks", "2", "--per-task", "2"], "observations"),
+    (["kb", "synth-videos", "--tasks", "1", "--clips", "1"], "clips"),
+    (["kb", "export"], "tasks"),
+])
+def test_the_writing_commands_say_what_they_wrote_as_json(cli, tmp_path, args, key):
+    target = tmp_path / ("videos" if "synth-videos" in args else "out.json")
+    args = [*args, str(target)] if "synth-videos" in args else [*args, "--out", str(target)]
+    result = cli(*args, "--json")
+    assert result.exit_code == 0, result.stderr
+    assert key in json.loads(result.stdout)

@@ -24,8 +24,7 @@ from capa.commands.common import (
 from capa.errors import InputError
 from capa.limits import SEED_MAX
 
-app = typer.Typer(
-    help="The ABA cart-pole test: train in A1, forces inverted in B, restored in A2 (seed 001).",
+app = typer.Typer(  # its help is the callback's docstring: conditions, storage, the example
     rich_markup_mode="markdown",
     invoke_without_command=True,
 )
@@ -141,7 +140,7 @@ def abatest(
              "and `capa abatest resume RUN` continues from the checkpoint.")] = 60.0,
     as_json: JsonFlag = False,
 ) -> None:
-    """Run the ABA experiment: each trial learns A1, then the forces invert (B), then A2.
+    """The ABA cart-pole test (seed 001): each trial learns A1, the forces invert (B), then A2.
 
     `simple` and `invsig` switch phase when a trial averages >= 195 steps over its last 100
     epochs (`invsig` also shows the phase as a fifth observation); `fixedepoch` after fixed
@@ -267,7 +266,7 @@ def report_(
     """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plots.
 
     With several runs `--out` also writes them one above the other on one x scale
-    (compare-<ids>.png): the seed's Fig. 6 for FixedEPOCH runs with different B lengths.
+    (compare-IDS.png): the seed's Fig. 6 for FixedEPOCH runs with different B lengths.
 
     Example: capa abatest report 3 4 5 6 --out plots/
     """

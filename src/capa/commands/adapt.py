@@ -138,6 +138,9 @@ def _stream(kb, sources: list[Path], from_observations: bool, perception):
         return adapt_service.from_observations(kb)
     if len(sources) == 1 and sources[0].suffix.lower() in (".jsonl", ".json", ".ndjson"):
         return adapt_service.from_jsonl(sources[0])
+    missing = [str(p) for p in sources if not p.exists()]
+    if missing:  # before the models are set up: a typo is said at once, alone
+        raise InputError(f"no such file or folder: {', '.join(missing)}")
     config = perception()
     opts.announce(config)
     return adapt_service.from_media(sources, config,

@@ -8,6 +8,7 @@ import sys
 import time
 from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
@@ -42,16 +43,25 @@ class CapaGroup(TyperGroup):
         try:
             return super().invoke(ctx)
         except CapaError as error:
+            _failed(ctx)
             print_error(str(error))
             raise typer.Exit(error.exit_code) from None
         except ClickError as error:  # a bad option of a subcommand: one line, and where help is
+            _failed(ctx)
             sub = getattr(error, "ctx", None)
             where = f" (see: {sub.command_path} --help)" if sub is not None else ""
             print_error(error.format_message().replace(": Value error, ", ": ") + where)
             raise typer.Exit(getattr(error, "exit_code", 2)) from None
         except KeyboardInterrupt:
+            _failed(ctx)
             print_error("interrupted")
             raise typer.Exit(130) from None
+
+
+def _failed(ctx: Any) -> None:
+    root = ctx.find_root().obj
+    if isinstance(root, State):
+        root.failed = True
 
 
 @dataclass
@@ -59,18 +69,31 @@ class State:
     db: str
     json: bool = False
     verbose: int = 0
+    failed: bool = False  # the command ended in an error
     _kb: KnowledgeBase | None = None
+    _made: Path | None = None  # the SQLite file this command created
 
     def kb(self) -> KnowledgeBase:
         if self._kb is None:
             from capa.kb.base import KnowledgeBase  # SQLAlchemy loads when a command opens the KB
+            from capa.kb.db import sqlite_file
 
+            path = sqlite_file(self.db)
+            new = path is not None and not path.exists()
             self._kb = KnowledgeBase(self.db)
+            self._made = path if new else None
         return self._kb
 
     def close(self) -> None:
-        if self._kb is not None:
-            self._kb.close()
+        if self._kb is None:
+            return
+        # A command that failed leaves no new, empty database behind (a typo in a path should
+        # not litter the folder); anything it stored is kept.
+        empty = self.failed and self._made is not None and self._kb.is_empty()
+        self._kb.close()
+        if empty and self._made is not None:
+            for suffix in ("", "-wal", "-shm"):
+                Path(f"{self._made}{suffix}").unlink(missing_ok=True)
 
 
 def state(ctx: typer.Context) -> State:

@@ -224,6 +224,7 @@ def _head_revision() -> str:
 def export(
     ctx: typer.Context,
     out_file: Annotated[Path | None, typer.Option("--out", dir_okay=False, help="Write here instead of standard output.")] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Export every task with its keyword counts as JSON: {"tasks": {task: {word: count}}}.
 
@@ -249,11 +250,15 @@ def export(
     else:
         with replace_atomically(out_file) as handle:
             handle.write(text + "\n")
-        err.print(f"wrote {len(tasks_out)} tasks to {out_file}")
+        if wants_json(ctx, as_json):  # the export is JSON already; with --out, say what was written
+            print_json({"out": str(out_file), "tasks": len(tasks_out)})
+        else:
+            err.print(f"wrote {len(tasks_out)} tasks to {out_file}")
 
 
 @app.command()
 def synth(
+    ctx: typer.Context,
     out_file: Annotated[Path, typer.Option("--out", dir_okay=False, help="JSONL file to write; - for standard output.")],
     split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
     seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.", min=0, max=SEED_MAX)] = 0,
@@ -265,6 +270,7 @@ def synth(
     per_task: Annotated[int, typer.Option(help="Train observations per known task.", min=1, max=10**7)] = 150,
     size: Annotated[int, typer.Option(help="Stream observations.", min=1, max=10**9)] = 600,
     noise: Annotated[float, typer.Option(help="Chance a keyword is a hallucination.", parser=finite(0, 1))] = 0.08,
+    as_json: JsonFlag = False,
 ) -> None:
     """Generate a seeded labelled keyword stream, for tests, benchmarks and a first run.
 
@@ -287,7 +293,10 @@ def synth(
         for line in lines:
             handle.write(json.dumps(line, ensure_ascii=False) + "\n")
             n += 1
-    err.print(f"wrote {n} {split} observations to {out_file}")
+    if wants_json(ctx, as_json):
+        print_json({"out": str(out_file), "split": split, "observations": n})
+    else:
+        err.print(f"wrote {n} {split} observations to {out_file}")
 
 
 @app.command()
@@ -344,12 +353,14 @@ def calibrate(
 
 @app.command("synth-videos")
 def synth_videos(
+    ctx: typer.Context,
     out_dir: Annotated[Path, typer.Argument(help="Folder to write TASK/CLIP.mp4 into.", file_okay=False)],
     n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1, max=6)] = 4,
     clips: Annotated[int, typer.Option(help="Clips per task.", min=1, max=10_000)] = 3,
     seed: Annotated[int, typer.Option(help="Same seed, same videos.", min=0, max=SEED_MAX)] = 0,
     stills: Annotated[Path | None, typer.Option(help="Also write one held-out still per task here.",
                                                 file_okay=False)] = None,
+    as_json: JsonFlag = False,
 ) -> None:
     """Write seeded synthetic labelled videos (mp4v) with known scene cuts, RHM-style.
 
@@ -366,9 +377,15 @@ def synth_videos(
     if stills is not None:
         output_dir(stills)
     written = write_dataset(out_dir, tasks=n_tasks, clips=clips, seed=seed)
-    err.print(f"wrote {len(written)} clips of {n_tasks} tasks under {out_dir}")
+    still_paths = []
     if stills is not None:
         rng = np.random.default_rng([seed, 1])
         for task in list(PALETTES)[:n_tasks]:
-            write_still(stills / f"{task.replace(' ', '-')}.jpg", task, rng)
+            still_paths.append(str(write_still(stills / f"{task.replace(' ', '-')}.jpg", task, rng)))
+    if wants_json(ctx, as_json):
+        print_json({"clips": [{"path": str(c.path), "task": c.task, "cuts": c.cuts} for c in written],
+                    "stills": still_paths})
+        return
+    err.print(f"wrote {len(written)} clips of {n_tasks} tasks under {out_dir}")
+    if stills is not None:
         err.print(f"wrote {n_tasks} stills to {stills}")

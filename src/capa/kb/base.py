@@ -34,6 +34,14 @@ class KnowledgeBase:
         with self.begin() as conn:
             return get_revision(conn)
 
+    def is_empty(self) -> bool:
+        """Nothing stored: every table but the schema's own bookkeeping has no rows."""
+        from capa.kb.models import Base, Meta
+
+        with self.engine.connect() as conn:
+            return all(conn.execute(table.select().limit(1)).first() is None
+                       for table in Base.metadata.sorted_tables if table.name != Meta.__tablename__)
+
     def close(self) -> None:
         self.engine.dispose()
 

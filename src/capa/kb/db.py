@@ -35,6 +35,18 @@ def _describe(url: str) -> str:
         return url
 
 
+def sqlite_file(url: str) -> Path | None:
+    """The file behind a SQLite URL; None for other databases, memory, or `file:` URIs."""
+    try:
+        parsed = make_url(url)
+    except exc.ArgumentError:
+        return None
+    database = parsed.database or ""
+    if parsed.get_backend_name() != "sqlite" or database in ("", ":memory:") or database.startswith("file:"):
+        return None
+    return Path(database)
+
+
 def create_kb_engine(url: str) -> Engine:
     try:
         parsed = make_url(url)
