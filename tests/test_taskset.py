@@ -218,3 +218,20 @@ def test_cli_responses_import_list_and_bad_files(cli, tmp_path):
         assert result.exit_code == 2 and fragment in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert cli("kb", "responses", "list", "nothing").exit_code == 2
     assert "no task-set policy yet" in cli("kb", "policy").stderr
+
+
+def test_a_small_kb_trains_fewer_episodes_and_a_large_one_the_seeds_500():
+    config = taskset.TaskSetConfig()
+    assert taskset_service.episodes_for(config, 2) == 50  # the seed's two-line Drinking example
+    assert taskset_service.episodes_for(config, 100) == 94  # about 30 draws of each observation
+    assert taskset_service.episodes_for(config, 2100) == 500  # the synth KB: the seed's 500
+    assert taskset_service.episodes_for(taskset.TaskSetConfig(episodes=20), 2) == 20  # never more than asked
+
+
+def test_kb_build_says_it_trains_the_policy_and_for_how_long(cli, tmp_path):
+    src = write_jsonl(tmp_path / "two.jsonl", [{"task": "drinking", "keywords": ["cup"]},
+                                              {"task": "walking", "keywords": ["street"]}])
+    result = cli("kb", "build", str(src))
+    assert result.exit_code == 0, result.stderr
+    assert "training the task-set policy" in result.stderr and "50 PPO episodes over 2 labelled" in result.stderr
+    assert "--no-policy skips it" in result.stderr

@@ -165,9 +165,17 @@ def _train_policy(kb, retrain: bool, episodes: int) -> dict:
     from capa.services import taskset as taskset_service
 
     config = TaskSetConfig(episodes=episodes)
+
+    def announce(n: int, observations: int) -> None:
+        bar.update(job, total=n)
+        err.print(f"training the task-set policy (what `capa adapt` acts with): {n} PPO episodes over "
+                  f"{observations} labelled observations; --no-policy skips it (detection needs none)",
+                  highlight=False)
+
     with progress() as bar:
         job = bar.add_task("training the task-set policy", total=config.episodes)
-        return taskset_service.ensure(kb, config, retrain, progress=lambda n: bar.update(job, completed=n))
+        return taskset_service.ensure(kb, config, retrain, progress=lambda n: bar.update(job, completed=n),
+                                      announce=announce)
 
 
 @app.command()

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -77,8 +77,21 @@ def features(kb: KnowledgeBase, matrix: CountsMatrix, method: Method, observatio
     return encode(scores, [r.decision for r in results], slot_of_column, max_tasks)
 
 
+MIN_EPISODES = 50
+PASSES = 30  # expected draws of each training observation, when that is fewer than config.episodes
+
+
+def episodes_for(config: taskset.TaskSetConfig, observations: int) -> int:
+    """The seed's 500 episodes of 32 draws, or fewer for a small KB: about PASSES draws of each
+    observation (at least MIN_EPISODES episodes). The seed's two-line Drinking example trains in
+    50 episodes, not 500; a KB of 500 or more observations trains the seed's full 500."""
+    wanted = -(-PASSES * observations // config.episode_length)
+    return min(config.episodes, max(MIN_EPISODES, wanted))
+
+
 def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetConfig(),
-             method_name: str = DEFAULT_METHOD, progress: Callable[[int], None] = lambda n: None) -> dict:
+             method_name: str = DEFAULT_METHOD, progress: Callable[[int], None] = lambda n: None,
+             announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
     matrix = load_matrix(kb)
     if matrix.n_tasks == 0:
         raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
@@ -93,6 +106,8 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
     index = {name: i for i, name in enumerate(matrix.task_names)}
     targets = np.array([index.get(label, -1) for label, _ in labelled], dtype=np.int64)
     mask = slot_mask(slots)
+    config = replace(config, episodes=episodes_for(config, len(labelled)))
+    announce(config.episodes, len(labelled))
     env = HRITaskSelect(obs, targets, mask, episode_length=config.episode_length)
     start = time.perf_counter()
     policy, _, curve = taskset.train(env, config, progress)
@@ -112,11 +127,12 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
 
 
 def ensure(kb: KnowledgeBase, config: taskset.TaskSetConfig, retrain: bool = False,
-           progress: Callable[[int], None] = lambda n: None) -> dict:
+           progress: Callable[[int], None] = lambda n: None,
+           announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
     """Train the policy unless the newest one was trained on the KB as it is now."""
     if not retrain and current_revision(kb) == kb.revision():
         return {"status": "up to date"}
-    return {"status": "trained", **pretrain(kb, config, progress=progress)}
+    return {"status": "trained", **pretrain(kb, config, progress=progress, announce=announce)}
 
 
 def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> float:
