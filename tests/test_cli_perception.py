@@ -55,7 +55,7 @@ def test_a_corrupt_file_is_one_warning_line_and_the_rest_is_ingested(cli, walkth
 @pytest.mark.parametrize("args, fragment", [
     (["ingest", "nowhere/"], "no such file or folder"),
     (["ingest", "x", "--label", "a", "--unlabelled"], "exclude each other"),
-    (["ingest", "x", "--vision-backend", "magic"], "--vision-backend must be one of"),
+    (["ingest", "x", "--vision-backend", "magic"], "--vision-backend: unknown backend 'magic'; choose from ollama"),
     (["ingest", "x", "--detector", "fancy"], "--detector must be one of"),
     (["detect", "x.jpg", "-k", "cup"], "exactly one of"),
 ])

@@ -11,6 +11,7 @@ from capa.errors import InputError
 from capa.novelty import DEFAULT_METHOD, METHOD_NAMES, evidence, paper
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix
+from capa.registry import Registry
 
 
 @dataclass(frozen=True)
@@ -26,19 +27,17 @@ class Method:
         return {"method": self.name, **asdict(self.params)}
 
 
-METHODS: dict[str, tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = {
+METHODS: Registry[tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = Registry("method", {
     "paper": (paper.PaperParams, paper.scores),
     "evidence": (evidence.EvidenceParams, evidence.scores),
-}
+})
 assert tuple(METHODS) == METHOD_NAMES and DEFAULT_METHOD in METHODS
 
 
 def make_method(name: str, **options: Any) -> Method:
     """The method `name`, given only the options it takes (others, left as None, are ignored)."""
-    try:
-        params_cls, score = METHODS[name]
-    except KeyError:
-        raise InputError(f"unknown method {name!r}; choose from {', '.join(METHODS)}") from None
+    name = METHODS.canonical(name)
+    params_cls, score = METHODS[name]
     fields = {f.name for f in dataclasses.fields(params_cls)}
     given = {k: v for k, v in options.items() if v is not None}
     foreign = [k for k in given if k not in fields]

@@ -8,14 +8,16 @@ configured for a stage it runs on the stub, and capa says so once.
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from capa.errors import InputError
 from capa.perception.backends import ollama, openai
 from capa.perception.backends.http import HttpOptions
 from capa.perception.backends.stub import StubText, StubVision
+from capa.registry import Registry
 
-BACKENDS = ("ollama", "openai", "stub")
 DEFAULT_MODELS = {
     ("ollama", "vision"): "llava:7b",
     ("ollama", "text"): "deepseek-r1:7b",
@@ -46,19 +48,35 @@ def resolve(stage: str, backend: str | None, url: str | None, model: str | None)
     defaulted = backend is None and url is None
     if backend is None:
         backend = "ollama" if url else "stub"  # a URL alone means Ollama, the usual self-hosted server
-    if backend not in BACKENDS:
-        raise InputError(f"--{stage}-backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    try:
+        backend = BACKENDS.canonical(backend)
+    except InputError as err:
+        raise InputError(f"--{stage}-backend: {err}") from None
     if backend == "stub":
         model = StubVision.model if stage == "vision" else StubText.model
         return StageConfig(stage, backend, None, model, defaulted)
     return StageConfig(stage, backend, url or DEFAULT_URLS[backend], model or DEFAULT_MODELS[(backend, stage)], defaulted)
 
 
-def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions()):
-    if config.backend == "stub":
-        return StubVision() if config.stage == "vision" else StubText()
+def _stub(config: StageConfig, seed: int, http: HttpOptions):
+    return StubVision() if config.stage == "vision" else StubText()
+
+
+def _ollama(config: StageConfig, seed: int, http: HttpOptions):
     assert config.url is not None  # only the stub has none (resolve)
-    if config.backend == "ollama":
-        return ollama.Ollama(config.url, config.model, seed=seed, http=http)
+    return ollama.Ollama(config.url, config.model, seed=seed, http=http)
+
+
+def _openai(config: StageConfig, seed: int, http: HttpOptions):
+    assert config.url is not None
     return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY"),
                                    seed=seed, http=http)
+
+
+# name -> what builds a stage's backend from its resolved config
+BACKENDS: Registry[Callable[[StageConfig, int, HttpOptions], Any]] = Registry(
+    "backend", {"ollama": _ollama, "openai": _openai, "stub": _stub})
+
+
+def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions()):
+    return BACKENDS.choose(config.backend)(config, seed, http)

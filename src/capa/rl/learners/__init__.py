@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import cast
 
-from capa.errors import InputError
+from capa.registry import Registry
 from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.adaptive import AdaptiveConfig, AdaptiveLearner
 from capa.rl.learners.base import Learner, LearnerDefaults, apply_overrides
@@ -15,7 +15,7 @@ from capa.rl.learners.pg import PGConfig, PGLearner
 from capa.rl.learners.ppo import PPOConfig, PPOLearner
 from capa.rl.learners.q import QConfig, QLearner
 
-LEARNERS = {
+LEARNERS: Registry[tuple[type, type[LearnerDefaults]]] = Registry("learner", {
     "q": (QConfig, QLearner),
     "pg": (PGConfig, PGLearner),
     "ddqn": (DDQNConfig, DDQNLearner),
@@ -23,16 +23,9 @@ LEARNERS = {
     "ppo": (PPOConfig, PPOLearner),
     "ona": (ONAConfig, ONALearner),
     "capa": (AdaptiveConfig, AdaptiveLearner),  # novelty-aware: detects, reloads, remaps
-}
-ALIASES = {"dqn": "ddqn"}
-
-
+}, aliases={"dqn": "ddqn"})
 def canonical(name: str) -> str:
-    name = ALIASES.get(name.lower(), name.lower())
-    if name not in LEARNERS:
-        valid = sorted([*LEARNERS, *ALIASES])
-        raise InputError(f"unknown learner {name!r}; choose from {', '.join(valid)}")
-    return name
+    return LEARNERS.canonical(name)
 
 
 def make_config(name: str, overrides: dict[str, str]):
