@@ -64,7 +64,7 @@ def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], st
     with kb.begin() as conn:
         run = adapt_store.get_run(conn, run_id)
         if run is None:
-            raise InputError(f"no adapt run {run_id}; `capa adapt list` shows them")
+            raise InputError(f"no adapt run {run_id}; `capa adapt --list` shows them")
         steps = adapt_store.steps(conn, run_id)
     report = adapt_report.evaluate(run, steps)
     plot = str(adapt_report.plot(run, steps, out_dir / f"adapt{run_id}-curve.png")) if out_dir else None
