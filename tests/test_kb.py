@@ -296,3 +296,17 @@ def test_a_sum_past_the_largest_count_stores_nothing_of_its_batch(file_url):
         assert all_counts(conn) == {"b": {"mug": 2**53 - 1}}  # exact, an INTEGER still
         assert conn.exec_driver_sql("SELECT count(*) FROM observations").scalar() == 1
     kb.close()
+
+
+def test_counts_an_older_capa_stored_past_int64_are_named_not_a_traceback(tmp_path):
+    """Before counts were bounded, two huge counts summed past int64 and SQLite kept a REAL."""
+    from capa.services.detection import load_matrix
+
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    with KnowledgeBase(url) as kb:
+        with kb.begin() as conn:
+            add_observations(conn, [rec("drinking", ["cup", "mug"])], "jsonl", count=True)
+            conn.exec_driver_sql("UPDATE task_keywords SET count = 9.3e18 WHERE keyword_id = 1")
+            assert conn.exec_driver_sql("SELECT typeof(count) FROM task_keywords WHERE keyword_id = 1").scalar() == "real"
+        with pytest.raises(CapaError, match="counts past 2\\*\\*53 \\('cup' in 'drinking'\\)"):
+            load_matrix(kb)

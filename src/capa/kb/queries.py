@@ -8,6 +8,7 @@ from itertools import chain
 import numpy as np
 from sqlalchemy import Connection, func, select
 
+from capa.errors import CapaError
 from capa.kb.models import (
     Calibration,
     Detection,
@@ -18,6 +19,7 @@ from capa.kb.models import (
     TaskKeyword,
 )
 from capa.kb.store import get_revision
+from capa.limits import MAX_COUNT
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,18 @@ class CountsSnapshot:
     counts: np.ndarray  # (nnz,) c(w,T) > 0
 
 
+def _refuse_unreadable_counts(conn: Connection) -> None:
+    """Counts an older capa let pass int64 (SQLite then stores a REAL): name them, and the way out."""
+    bad = conn.execute(
+        select(Task.name, Keyword.word).join(TaskKeyword, TaskKeyword.task_id == Task.id)
+        .join(Keyword, Keyword.id == TaskKeyword.keyword_id).where(TaskKeyword.count > MAX_COUNT).limit(3)
+    ).all()
+    if bad:
+        where = ", ".join(f"{word!r} in {task!r}" for task, word in bad)
+        raise CapaError(f"the knowledge base holds counts past 2**53 ({where}), stored by an older capa; "
+                        "export the other tasks (capa kb export) and rebuild, or remove those rows")
+
+
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
     """Everything the detectors need, in three plain queries (millions of rows load in seconds:
     driver tuples straight into numpy, no ORM objects)."""
@@ -42,7 +56,11 @@ def counts_snapshot(conn: Connection) -> CountsSnapshot:
         "SELECT task_id, keyword_id, count FROM task_keywords WHERE count > 0"
     ).fetchall()
     # np.fromiter over the flattened tuples: ~100x faster than np.array(list of tuples).
-    flat = np.fromiter(chain.from_iterable(rows), dtype=np.int64, count=3 * len(rows))
+    try:
+        flat = np.fromiter(chain.from_iterable(rows), dtype=np.int64, count=3 * len(rows))
+    except (OverflowError, ValueError):
+        _refuse_unreadable_counts(conn)
+        raise
     triples = flat.reshape(-1, 3)
     # The vocabulary V is the keywords some task has counted; words seen only at detection
     # time are not knowledge.
