@@ -155,7 +155,8 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
 
 
 def _run_one(url: str, name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> int:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides; workers stop with the pool
+    # Ctrl-C reaches every worker too: each stops at its next step, keeps its block, and its
+    # run can be resumed like a single one.
     with KnowledgeBase(url) as kb:
         return run_and_store(kb, name, config, overrides)["id"]
 
