@@ -117,6 +117,11 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     assert paper["detector"]["thresholds_from"] == "default"  # the calibration was for evidence
     assert data["accuracy"]["decision_accuracy"] > paper["accuracy"]["decision_accuracy"]
     assert "accuracy on 300 labelled" in cli("detect", "-o", str(test), "--no-record").stdout
+    # A calibration for other parameters of the same method does not hide the one that fits.
+    first = json.loads(cli("kb", "calibrate", str(cal), "--method", "paper", "--json").stdout)
+    cli("kb", "calibrate", str(cal), "--method", "paper", "--alpha", "1", "--json")
+    again = json.loads(cli("detect", "-o", str(test), "--method", "paper", "--json", "--no-record").stdout)
+    assert again["detector"]["thresholds_from"] == f"calibration #{first['calibration']}"
 
 
 def test_synth_is_deterministic(cli, tmp_path):

@@ -184,13 +184,16 @@ def table_counts(conn: Connection) -> dict[str, int]:
     return {name: int(conn.scalar(select(func.count()).select_from(m)) or 0) for name, m in models.items()}
 
 
-def latest_calibration(conn: Connection, method: str) -> Calibration | None:
+def latest_calibration(conn: Connection, method: str, params: dict) -> Calibration | None:
+    """The newest calibration fitted for `method` with exactly these parameters (one for other
+    parameters says nothing about these: a later one must not hide an earlier match)."""
     from sqlalchemy.orm import Session
 
     with Session(bind=conn) as session:
-        return session.scalars(
+        fitted = session.scalars(
             select(Calibration).where(Calibration.method == method).order_by(Calibration.id.desc())
-        ).first()
+        )
+        return next((cal for cal in fitted if cal.params == params), None)
 
 
 def _observations(conn: Connection, *where) -> list[tuple[int, str | None, dict[str, int]]]:

@@ -49,9 +49,7 @@ def resolve_thresholds(
     cal = None
     if known is None or similar is None:
         with kb.begin() as conn:
-            cal = latest_calibration(conn, method.name)
-    if cal is not None and cal.params != method.describe():
-        cal = None  # fitted for other parameters: its thresholds mean something else
+            cal = latest_calibration(conn, method.name, method.describe())
     default = Thresholds()
     k = known if known is not None else (cal.known_threshold if cal else default.known)
     s = similar if similar is not None else (cal.similar_threshold if cal else default.similar)
