@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from itertools import chain
-
-import numpy as np
 from sqlalchemy import Connection, func, select
 
-from capa.errors import CapaError
 from capa.kb.models import (
     Calibration,
     Detection,
@@ -18,66 +13,16 @@ from capa.kb.models import (
     Task,
     TaskKeyword,
 )
+from capa.kb.snapshot import CountsSnapshot
 from capa.kb.store import get_revision
-from capa.limits import MAX_COUNT
-
-
-@dataclass(frozen=True)
-class CountsSnapshot:
-    """The AKB as arrays: c(w,T) for every nonzero (task, keyword) pair, at one revision."""
-
-    revision: int
-    task_ids: np.ndarray  # (K,) database ids, row order of the matrix
-    task_names: list[str]
-    words: list[str]  # column order of the matrix
-    rows: np.ndarray  # (nnz,) task index
-    cols: np.ndarray  # (nnz,) keyword index
-    counts: np.ndarray  # (nnz,) c(w,T) > 0
-
-
-def _refuse_unreadable_counts(conn: Connection) -> None:
-    """Counts an older capa let pass int64 (SQLite then stores a REAL): name them, and the way out."""
-    bad = conn.execute(
-        select(Task.name, Keyword.word).join(TaskKeyword, TaskKeyword.task_id == Task.id)
-        .join(Keyword, Keyword.id == TaskKeyword.keyword_id).where(TaskKeyword.count > MAX_COUNT).limit(3)
-    ).all()
-    if bad:
-        where = ", ".join(f"{word!r} in {task!r}" for task, word in bad)
-        raise CapaError(f"the knowledge base holds counts past 2**53 ({where}), stored by an older capa; "
-                        "export the other tasks (capa kb export) and rebuild, or remove those rows")
 
 
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
-    """Everything the detectors need, in three plain queries (millions of rows load in seconds:
-    driver tuples straight into numpy, no ORM objects)."""
-    revision = get_revision(conn)
-    tasks = conn.execute(select(Task.id, Task.name).order_by(Task.id)).all()
-    rows = conn.exec_driver_sql(
-        "SELECT task_id, keyword_id, count FROM task_keywords WHERE count > 0"
-    ).fetchall()
-    # np.fromiter over the flattened tuples: ~100x faster than np.array(list of tuples).
-    try:
-        flat = np.fromiter(chain.from_iterable(rows), dtype=np.int64, count=3 * len(rows))
-    except (OverflowError, ValueError):
-        _refuse_unreadable_counts(conn)
-        raise
-    triples = flat.reshape(-1, 3)
-    # The vocabulary V is the keywords some task has counted; words seen only at detection
-    # time are not knowledge.
-    used = np.unique(triples[:, 1])
-    keywords = conn.exec_driver_sql("SELECT id, word FROM keywords ORDER BY id").fetchall()
-    kw_ids = np.fromiter((k[0] for k in keywords), dtype=np.int64, count=len(keywords))
-    keep = np.isin(kw_ids, used)
-    task_ids = np.array([t[0] for t in tasks], dtype=np.int64)
-    return CountsSnapshot(
-        revision=revision,
-        task_ids=task_ids,
-        task_names=[t[1] for t in tasks],
-        words=[keywords[int(i)][1] for i in np.flatnonzero(keep)],
-        rows=np.searchsorted(task_ids, triples[:, 0]),
-        cols=np.searchsorted(kw_ids[keep], triples[:, 1]),
-        counts=triples[:, 2].astype(np.float64),
-    )
+    """Everything the detectors need, read in three plain queries (`LiveCounts.read`: millions
+    of rows load in seconds, driver tuples straight into numpy, no ORM objects)."""
+    from capa.kb.live_counts import LiveCounts
+
+    return LiveCounts.read(conn).snapshot(get_revision(conn))
 
 
 def task_summaries(conn: Connection) -> list[dict]:

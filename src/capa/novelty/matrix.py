@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from capa.kb.queries import CountsSnapshot
+from capa.kb.snapshot import CountsSnapshot
 
 
 @dataclass(frozen=True)
