@@ -149,3 +149,29 @@ def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
     assert len(ingested.items) == len(stream.items)
     run2, steps2 = _run(kb, ingested)
     assert run2["id"] == 2 and [s["observation_id"] for s in steps2] == [i.record.id for i in ingested.items]
+
+
+def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path, stream):
+    """Counted, moved, merged, renamed, new tasks and words: the matrix adapt changes in memory
+    after each observation is the one a fresh read of the store gives (array for array)."""
+    import numpy as np
+
+    from capa.kb.queries import counts_snapshot
+    from capa.novelty.matrix import CountsMatrix
+
+    kb = _trained(f"sqlite:///{tmp_path / 'm.db'}", tmp_path)
+    items = adapt.from_jsonl(stream).items
+    with kb.begin() as conn:
+        run_id = adapt_store.new_run(conn, "s", "digest", len(items), {})
+    adapter = adapt.Adapter(kb, run_id, adapt.AdaptConfig())
+    actions = set()
+    for seq, item in enumerate(items):
+        actions.add(adapter.step(seq, item)["action"])
+        with kb.begin() as conn:
+            fresh = CountsMatrix.from_snapshot(counts_snapshot(conn))
+        mine = adapter.matrix
+        assert mine is not None and mine.revision == fresh.revision
+        assert mine.task_names == fresh.task_names and mine.vocab == fresh.vocab
+        for name in ("task_ids", "indptr", "task_index", "counts", "totals", "sizes", "word_totals"):
+            np.testing.assert_array_equal(getattr(mine, name), getattr(fresh, name), err_msg=f"step {seq}: {name}")
+    assert {"act", "transfer", "explore"} <= actions

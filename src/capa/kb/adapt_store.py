@@ -84,11 +84,13 @@ def delete_task(conn: Connection, tid: int) -> None:
     conn.execute(delete(Task).where(Task.id == tid))
 
 
-def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> None:
-    """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task)."""
+def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> dict[str, int]:
+    """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task);
+    the keywords' ids."""
     ids, _ = ensure_ids(conn, Keyword, "word", keywords)
     add_counts(conn, Counter({(tid, ids[w]): sign * n for w, n in keywords.items()}))
     bump_revision(conn)
+    return ids
 
 
 def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None) -> int:

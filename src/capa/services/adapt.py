@@ -44,18 +44,20 @@ from torch import nn
 from capa.errors import CapaError, InputError
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
+from capa.kb.live_counts import LiveCounts
 from capa.kb.models import Policy, Task, utcnow
 from capa.kb.queries import task_ids
 from capa.kb.records import ObservationRecord
 from capa.kb.responses import EXPLORE, pick, texts_of
-from capa.kb.store import add_observations
+from capa.kb.store import add_observations, get_revision
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
+from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import encode
 from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
-from capa.services.detection import load_matrix, resolve_thresholds
+from capa.services.detection import resolve_thresholds
 from capa.services.jsonl import check_paths, read_lines
 
 
@@ -172,6 +174,54 @@ class Adapter:
         self.method = make_method(config.method)
         self.thresholds = resolve_thresholds(kb, self.method, None, None)
         self.policy_changed = False
+        # The counts in memory, changed as this adapter changes the store (LiveCounts), so an
+        # observation does not read the whole AKB back; `_changes` wait for the commit.
+        self.live: LiveCounts | None = None
+        self.matrix: CountsMatrix | None = None
+        self._changes: list[Callable[[LiveCounts], None]] = []
+
+    # --- the AKB as this adapter changes it ------------------------------------------------
+    def _current_matrix(self) -> CountsMatrix:
+        revision = self.kb.revision()
+        if self.matrix is not None and self.matrix.revision == revision:
+            return self.matrix
+        with self.kb.begin() as conn:  # first use, or another process wrote the KB meanwhile
+            self.live = LiveCounts.read(conn)
+            self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(get_revision(conn)))
+        return self.matrix
+
+    def _committed(self) -> None:
+        """The step's transaction committed: make the same changes to the counts in memory."""
+        changes, self._changes = self._changes, []
+        if self.live is None or self.matrix is None:
+            return
+        for change in changes:
+            change(self.live)
+        self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(self.kb.revision()))
+
+    def _count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
+        ids = store.count(conn, tid, keywords, sign)
+        deltas = {ids[w]: sign * n for w, n in keywords.items()}
+        words = {ids[w]: w for w in keywords}
+
+        def change(live: LiveCounts) -> None:
+            live.words.update(words)
+            live.add(tid, deltas)
+
+        self._changes.append(change)
+
+    def _create_task(self, conn, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
+        tid, name = store.create_task(conn, name, origin, parent_id)
+        self._changes.append(lambda live: live.task(tid, name))
+        return tid, name
+
+    def _rename_task(self, conn, tid: int, name: str) -> None:
+        store.rename_task(conn, tid, name)
+        self._changes.append(lambda live: live.task(tid, name))
+
+    def _delete_task(self, conn, tid: int) -> None:
+        store.delete_task(conn, tid)
+        self._changes.append(lambda live: live.drop_task(tid))
 
     # --- the policy's actions ------------------------------------------------------------
     def _slot_of_columns(self, matrix) -> np.ndarray:
@@ -196,7 +246,17 @@ class Adapter:
 
     # --- one observation -----------------------------------------------------------------
     def step(self, seq: int, item: Item) -> dict:
-        matrix = load_matrix(self.kb)
+        matrix = self._current_matrix()
+        self._changes = []
+        try:
+            row = self._step(matrix, seq, item)
+        except BaseException:
+            self.matrix = None  # rolled back: read the AKB again next time
+            raise
+        self._committed()
+        return row
+
+    def _step(self, matrix: CountsMatrix, seq: int, item: Item) -> dict:
         with self.kb.begin() as conn:
             names = task_ids(conn)
             slot_of_column = self._slot_of_columns(matrix)
@@ -221,14 +281,14 @@ class Adapter:
                 chosen_tid = self.stored.slots[action]
                 assert chosen_tid is not None  # the mask offers only filled slots
                 chosen = _name_of(conn, chosen_tid)
-                store.count(conn, chosen_tid, item.keywords)
+                self._count(conn, chosen_tid, item.keywords)
                 row.update(action="act", counted_task=chosen)
             elif result.decision == SIMILAR:
                 assert nearest is not None  # a similar verdict names its nearest task
                 name = store.unique_name(conn, f"{nearest} (new)")
-                chosen_tid, name = store.create_task(conn, name, "transfer", names[nearest])
+                chosen_tid, name = self._create_task(conn, name, "transfer", names[nearest])
                 self._free_slot(chosen_tid, names[nearest])
-                store.count(conn, chosen_tid, item.keywords)
+                self._count(conn, chosen_tid, item.keywords)
                 chosen = name
                 row.update(action="transfer", counted_task=name, new_task=name)
             else:
@@ -258,11 +318,11 @@ class Adapter:
         if len(group) + 1 < self.config.group_size:
             return None
         name = store.unique_name(conn, "new activity")
-        tid, name = store.create_task(conn, name, "explore", None)
+        tid, name = self._create_task(conn, name, "explore", None)
         pooled = Counter(item.keywords)
         for c in group:
             pooled.update(c["keywords"])
-        store.count(conn, tid, pooled)
+        self._count(conn, tid, pooled)
         store.promote(conn, [c["id"] for c in group] + [cid], tid)
         self._free_slot(tid)
         return tid, name
@@ -283,23 +343,23 @@ class Adapter:
         made = row["new_task"]
         if made is not None and label_tid is None and made != item.label:
             # Feedback names what the agent made up (a transfer, or a pooled explore task).
-            store.rename_task(conn, chosen_tid, item.label)
+            self._rename_task(conn, chosen_tid, item.label)
             row["counted_task"] = row["new_task"] = item.label
         elif made is not None and label_tid is not None and row["action"] == "transfer":
             # It was a known task after all: merge the copy back into it.
-            store.count(conn, chosen_tid, item.keywords, -1)
-            store.count(conn, label_tid, item.keywords)
+            self._count(conn, chosen_tid, item.keywords, -1)
+            self._count(conn, label_tid, item.keywords)
             self.stored.slots[self.stored.slots.index(chosen_tid)] = None
-            store.delete_task(conn, chosen_tid)
+            self._delete_task(conn, chosen_tid)
             row["counted_task"], row["new_task"], self.policy_changed = item.label, None, True
         elif row["action"] == "explore" and made is None and label_tid is not None:
             # Not unfamiliar after all: count it where it belongs, no longer a candidate.
-            store.count(conn, label_tid, item.keywords)
+            self._count(conn, label_tid, item.keywords)
             store.close_candidate(conn, self.run_id, row["seq"], label_tid)
             row["counted_task"] = item.label
         elif row["action"] == "act" and not right and label_tid is not None and chosen_tid != label_tid:
-            store.count(conn, chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
-            store.count(conn, label_tid, item.keywords)
+            self._count(conn, chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
+            self._count(conn, label_tid, item.keywords)
             row["counted_task"] = item.label
         if action is not None and not right:
             self.trainer.feedback(obs, mask, action, -1.0)
