@@ -11,7 +11,7 @@ from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Response, ResponseSet, Task
 from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, taskset
+from capa.services import adapt, adapt_report, adapt_streams, taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
@@ -137,15 +137,15 @@ def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
     build_from_observations(kb)
     taskset.ensure(kb, TaskSetConfig(episodes=60))
     # The same clips through perception: labelled by their folders, every keyframe known.
-    stream = adapt.from_media([tmp_path / "videos"], stub_config())
+    stream = adapt_streams.from_media([tmp_path / "videos"], stub_config())
     assert stream.items and {i.label for i in stream.items} == {p.name for p in (tmp_path / "videos").iterdir()}
     run, steps = _run(kb, stream)
     assert run["status"] == "done" and len(steps) == len(stream.items)
     assert all(s["decision"] == "known" for s in steps) and all(s["adaptation_correct"] for s in steps)
     # Resuming is by content: the same files again continue nothing (the run is done), a
     # new run over them is asked for with restart.
-    assert adapt.from_media([tmp_path / "videos"], stub_config()).digest == stream.digest
-    ingested = adapt.from_observations(kb)
+    assert adapt_streams.from_media([tmp_path / "videos"], stub_config()).digest == stream.digest
+    ingested = adapt_streams.from_observations(kb)
     assert len(ingested.items) == len(stream.items)
     run2, steps2 = _run(kb, ingested)
     assert run2["id"] == 2 and [s["observation_id"] for s in steps2] == [i.record.id for i in ingested.items]
@@ -160,7 +160,7 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
     from capa.novelty.matrix import CountsMatrix
 
     kb = _trained(f"sqlite:///{tmp_path / 'm.db'}", tmp_path)
-    items = adapt.from_jsonl(stream).items
+    items = adapt_streams.from_jsonl(stream).items
     with kb.begin() as conn:
         run_id = adapt_store.new_run(conn, "s", "digest", len(items), {})
     adapter = adapt.Adapter(kb, run_id, adapt.AdaptConfig())

@@ -129,21 +129,21 @@ def adapt(
 
 
 def _stream(kb, sources: list[Path], from_observations: bool, perception):
-    from capa.services import adapt as adapt_service
+    from capa.services import adapt_streams
 
     if bool(sources) == from_observations:
         raise InputError("give a JSONL stream, videos or images, or --from-observations (one of them); "
                          "--list and --report N show stored runs")
     if from_observations:
-        return adapt_service.from_observations(kb)
+        return adapt_streams.from_observations(kb)
     if len(sources) == 1 and sources[0].suffix.lower() in (".jsonl", ".json", ".ndjson"):
-        return adapt_service.from_jsonl(sources[0])
+        return adapt_streams.from_jsonl(sources[0])
     missing = [str(p) for p in sources if not p.exists()]
     if missing:  # before the models are set up: a typo is said at once, alone
         raise InputError(f"no such file or folder: {', '.join(missing)}")
     config = perception()
     opts.announce(config)
-    return adapt_service.from_media(sources, config,
+    return adapt_streams.from_media(sources, config,
                                     warn=lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False))
 
 

@@ -1,0 +1,103 @@
+"""What `capa adapt` adapts over: a stream of observations, from keyword JSONL, from videos and
+images through perception, or from what `capa ingest` stored; each with the digest that makes a
+run over the same stream resume."""
+
+from __future__ import annotations
+
+import hashlib
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from capa.errors import InputError
+from capa.kb.base import KnowledgeBase
+from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR
+from capa.services.jsonl import check_paths, read_lines
+
+
+@dataclass(frozen=True)
+class Item:
+    """One observation of the stream, with what feedback knows about it."""
+
+    keywords: Counter
+    label: str | None
+    kind: str | None  # the stream's ground truth, if it has one
+    similar_to: str | None
+    record: object  # the ObservationRecord stored for it
+
+
+@dataclass(frozen=True)
+class Stream:
+    """What `run` adapts over: the observations in order, and what identifies them (a run
+    over the same stream resumes)."""
+
+    source: str
+    digest: str
+    items: list[Item]
+
+
+def from_jsonl(path: Path) -> Stream:
+    """Keyword JSONL; the whole file is checked before anything is done."""
+    check_paths([path])
+    items = []
+    for line in read_lines([path], need_task=False, strict=True, on_bad=lambda m: None):
+        kind = line.raw.get("kind")
+        items.append(Item(line.record.keywords, line.record.label,
+                          kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None, line.raw.get("similar_to"),
+                          line.record))
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return Stream(str(path), digest.hexdigest(), items)
+
+
+def from_media(paths: list[Path], config, warn: Callable[[str], None] = lambda m: None) -> Stream:
+    """Videos and images through perception, one observation per keyframe, files in sorted
+    order; a file under a folder given as `videos/<task>/<clip>` is labelled <task>, as
+    `capa ingest` labels it."""
+    from capa.perception.frames import file_hash, walk
+    from capa.perception.pipeline import perceive_paths
+    from capa.services.ingest import Labelling
+
+    roots = {}
+    for root in paths:
+        for f in walk([root]):
+            roots[str(f)] = root
+    items = []
+    for seen in perceive_paths(paths, config, warn=warn):
+        path = Path(seen.frame.source)
+        label = Labelling().label(path, roots.get(str(path), path))
+        record = seen.record(config, label=label)
+        if record is None:
+            warn(f"{path} frame {seen.frame.index}: no keywords left after normalisation")
+            continue
+        items.append(Item(record.keywords, label, None, None, record))
+    if not items:
+        raise InputError("no keyframe gave keywords to adapt on")
+    digest = hashlib.sha256(config.fingerprint().encode())
+    for name in sorted(roots):
+        digest.update(f"{name}\x1f{file_hash(Path(name))}".encode())
+    return Stream(" ".join(map(str, paths)), digest.hexdigest(), items)
+
+
+def from_observations(kb: KnowledgeBase) -> Stream:
+    """The observations `capa ingest` stored, in the order they were stored; labels as stored."""
+    from capa.kb.queries import observations_of_kind
+
+    rows = []
+    with kb.begin() as conn:
+        rows = observations_of_kind(conn, "ingest")
+    if not rows:
+        raise InputError("no ingested observations in the KB; `capa ingest videos/` stores some")
+    items = [Item(Counter(words), label, None, None, Stored(oid)) for oid, label, words in rows]
+    digest = hashlib.sha256(("ingest:" + ",".join(str(oid) for oid, _, _ in rows)).encode()).hexdigest()
+    return Stream("ingested observations", digest, items)
+
+
+@dataclass(frozen=True)
+class Stored:
+    """An observation already in the KB (adapting over ingested ones stores nothing new)."""
+
+    id: int
