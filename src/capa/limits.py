@@ -6,4 +6,5 @@
 MAX_COUNT = 2**53
 
 SEED_MAX = 2**31 - 1  # seeds are stored in an INTEGER column, 32 bits on PostgreSQL
+MAX_NOISE = 10.0  # sensor noise std in the ABA test; the readings themselves stay within a few units
 MANY = 10**9  # a bound for counts of things (epochs, clips, keywords shown) that no run reaches

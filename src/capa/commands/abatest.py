@@ -22,7 +22,7 @@ from capa.commands.common import (
     wants_json,
 )
 from capa.errors import InputError
-from capa.limits import SEED_MAX
+from capa.limits import MAX_NOISE, SEED_MAX
 
 app = typer.Typer(  # its help is the callback's docstring: conditions, storage, the example
     rich_markup_mode="markdown",
@@ -128,7 +128,7 @@ def abatest(
     change: Annotated[str, typer.Option(
         help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), "
              "offset=RAD (angle sensor).")] = "invert",
-    noise: Annotated[float, typer.Option(parser=finite(0, 10),
+    noise: Annotated[float, typer.Option(parser=finite(0, MAX_NOISE),
         help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,

@@ -53,8 +53,9 @@ class LiveCounts:
         order = np.argsort(keys)
         keys, deltas = keys[order], deltas[order]
         at = np.searchsorted(self.keys, keys)
-        found = (at < len(self.keys)) & (self.keys[np.minimum(at, len(self.keys) - 1)] == keys) if len(self.keys) \
-            else np.zeros(len(keys), dtype=bool)
+        found = np.zeros(len(keys), dtype=bool)
+        inside = at < len(self.keys)
+        found[inside] = self.keys[at[inside]] == keys[inside]
         self.counts[at[found]] += deltas[found]
         if (~found).any():
             self.keys = np.insert(self.keys, at[~found], keys[~found])

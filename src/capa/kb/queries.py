@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from sqlalchemy import Connection, func, select
 
+from capa.kb.live_counts import LiveCounts
 from capa.kb.models import (
     Calibration,
     Detection,
@@ -20,8 +21,6 @@ from capa.kb.store import get_revision
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
     """Everything the detectors need, read in three plain queries (`LiveCounts.read`: millions
     of rows load in seconds, driver tuples straight into numpy, no ORM objects)."""
-    from capa.kb.live_counts import LiveCounts
-
     return LiveCounts.read(conn).snapshot(get_revision(conn))
 
 

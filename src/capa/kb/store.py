@@ -14,7 +14,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 from sqlalchemy import BigInteger, Connection, String, cast, func, select, update
 
@@ -119,8 +119,9 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
 def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
     """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert; no count passes MAX_COUNT."""
     rows = [(t, k, n) for (t, k), n in increments.items()]
-    if any(abs(n) > MAX_COUNT for _, _, n in rows):
-        _refuse_overflow(conn, [(t, k) for t, k, n in rows if abs(n) > MAX_COUNT][0])
+    too_big = next(((t, k) for t, k, n in rows if abs(n) > MAX_COUNT), None)
+    if too_big is not None:
+        _refuse_overflow(conn, too_big)
     # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL. A sum past MAX_COUNT is
     # not written (the WHERE), which shows as fewer rows changed than sent.
     changed = bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
@@ -134,7 +135,7 @@ def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
         raise CapaError("the database changed fewer counts than it was sent; nothing of this batch was stored")
 
 
-def _refuse_overflow(conn: Connection, pair: tuple[int, int]) -> None:
+def _refuse_overflow(conn: Connection, pair: tuple[int, int]) -> NoReturn:
     task = conn.scalar(select(Task.name).where(Task.id == pair[0]))
     word = conn.scalar(select(Keyword.word).where(Keyword.id == pair[1]))
     raise CapaError(f"the count of {word!r} in task {task!r} would pass 2**53; nothing of this batch was stored")

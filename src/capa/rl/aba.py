@@ -25,14 +25,13 @@ import numpy as np
 import torch
 
 from capa.errors import InputError
-from capa.limits import SEED_MAX
+from capa.limits import MAX_NOISE, SEED_MAX
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.learners import canonical, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
-MAX_NOISE = 10.0  # sensor noise std; the readings themselves stay within a few units
 PHASES = ("A1", "B", "A2")
 
 
@@ -136,8 +135,8 @@ def start(learner_name: str, learner_config, config: ABAConfig) -> ABAState:
     env = CartPoleABAVector(config.trials, change=config.change, phase_signal=config.condition == "invsig",
                             obs_noise=config.noise, zero_action=learner_class(name).zero_action)
     obs, _ = env.reset(seed=seeds[: config.trials])
-    obs_dim, n_actions = int(np.prod(env.single_observation_space.shape or (1,))), int(env.single_action_space.n)
-    learner = make_learner(name, learner_config, config.trials, obs_dim, n_actions, seeds[-1])
+    learner = make_learner(name, learner_config, config.trials, env.single_observation_space.shape[0],
+                           int(env.single_action_space.n), seeds[-1])
     return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(config.trials)],
                     np.zeros(config.trials, dtype=np.int64), np.zeros(config.trials, dtype=np.int64),
                     np.zeros(config.trials))

@@ -137,7 +137,7 @@ def train(env: HRITaskSelect, config: TaskSetConfig,
     """Isolated learning: `config.episodes` PPO episodes; the curve has each one's return
     and share of right response sets."""
     torch.manual_seed(config.seed)
-    policy = TaskSetPolicy(int(np.prod(env.observation_space.shape or (1,))), int(env.action_space.n), config.hidden)
+    policy = TaskSetPolicy(env.observation_space.shape[0], int(env.action_space.n), config.hidden)
     trainer = Trainer(policy, config)
     curve = []
     with torch_threads():

@@ -46,7 +46,6 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
 from capa.kb.models import Policy, Task, utcnow
 from capa.kb.queries import task_ids
-from capa.kb.records import ObservationRecord
 from capa.kb.responses import EXPLORE, pick, texts_of
 from capa.kb.store import add_observations, get_revision
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
@@ -180,7 +179,7 @@ class Adapter:
             if isinstance(item.record, Stored):
                 ids = [item.record.id]
             else:
-                _, ids = add_observations(conn, [cast(ObservationRecord, item.record)], "adapt", count=False)
+                _, ids = add_observations(conn, [item.record], "adapt", count=False)
             truth = _truth(item, names)
             nearest = result.task
             row = {"seq": seq, "observation_id": ids[0], "label": item.label, "kind": item.kind, "truth": truth,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
+from capa.kb.records import ObservationRecord
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR
 from capa.services.jsonl import check_paths, read_lines
 
@@ -24,7 +25,7 @@ class Item:
     label: str | None
     kind: str | None  # the stream's ground truth, if it has one
     similar_to: str | None
-    record: object  # the ObservationRecord stored for it
+    record: ObservationRecord | Stored  # what is stored for it (already, for ingested ones)
 
 
 @dataclass(frozen=True)

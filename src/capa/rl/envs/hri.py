@@ -67,7 +67,7 @@ class HRITaskSelect(gym.Env):
         self.mask = np.asarray(mask, dtype=np.int8)
         self.episode_length = min(episode_length, len(self.targets)) if not shuffle else episode_length
         self.shuffle = shuffle
-        self.observation_space = spaces.Box(0.0, 1.0, shape=(features.shape[1],), dtype=np.float32)
+        self.observation_space: spaces.Box = spaces.Box(0.0, 1.0, shape=(features.shape[1],), dtype=np.float32)
         self.action_space: spaces.Discrete = spaces.Discrete(len(self.mask))
         self._order = np.arange(len(self.targets))
         self._t = 0

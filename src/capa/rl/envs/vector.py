@@ -32,7 +32,7 @@ class CartPoleABAVector(VectorEnv):
         self.change = Change.parse(change)
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
-        self.single_observation_space = observation_space(self.physics, phase_signal)
+        self.single_observation_space: spaces.Box = observation_space(self.physics, phase_signal)
         self.single_action_space: spaces.Discrete = spaces.Discrete(3 if zero_action else 2)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
