@@ -89,3 +89,13 @@ def fake_ona(tmp_path):
     script.write_text(f"#!/bin/sh\nexec {sys.executable} {FAKE_NAR}\n")
     script.chmod(0o755)
     return str(script)
+
+
+@pytest.fixture(autouse=True)
+def _default_normaliser():
+    """Opening a KB binds its stop list for the process; each test starts from capa's own."""
+    from capa.kb.normalize import packaged, use
+
+    use(packaged())
+    yield
+    use(packaged())

@@ -7,6 +7,7 @@ from anywhere below becomes one `error: ...` line and a non-zero exit.
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -53,6 +54,13 @@ def main_options(
         typer.Option("--db", envvar="CAPA_DB", help="Database URL or SQLite path. Default: sqlite:///capa.db here.",
                      show_envvar=True),
     ] = None,
+    stopwords: Annotated[
+        Path | None,
+        typer.Option("--stopwords", envvar="CAPA_STOPWORDS", show_envvar=True, dir_okay=False,
+                     help="Stop-word list for a new KB (words a line, # comments). A KB keeps the list it "
+                     "was built with, so build and detect always agree. Default: capa's list for scene "
+                     "and activity descriptions, which keeps up, down, on, off, open, can."),
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="JSON output for every command.")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="Log more (-vv: debug).")] = 0,
     version: Annotated[
@@ -69,7 +77,7 @@ def main_options(
         )
         if verbose < 2:
             logging.getLogger("alembic").setLevel(logging.WARNING)  # its INFO is per-DDL chatter
-    ctx.obj = State(db=db_url(db), json=as_json, verbose=verbose)
+    ctx.obj = State(db=db_url(db), json=as_json, verbose=verbose, stopwords=stopwords)
     ctx.call_on_close(ctx.obj.close)
 
 

@@ -69,6 +69,7 @@ class State:
     db: str
     json: bool = False
     verbose: int = 0
+    stopwords: Path | None = None
     failed: bool = False  # the command ended in an error
     _kb: KnowledgeBase | None = None
     _made: Path | None = None  # the SQLite file this command created
@@ -80,7 +81,7 @@ class State:
 
             path = sqlite_file(self.db)
             new = path is not None and not path.exists()
-            self._kb = KnowledgeBase(self.db)
+            self._kb = KnowledgeBase(self.db, self.stopwords)
             self._made = path if new else None
         return self._kb
 

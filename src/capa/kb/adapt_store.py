@@ -13,13 +13,12 @@ from capa.kb.models import (
     AdaptCandidate,
     AdaptRun,
     AdaptStep,
-    Keyword,
     ResponseSet,
     Task,
     utcnow,
 )
 from capa.kb.responses import copy_set
-from capa.kb.store import add_counts, bump_revision, dialect_insert, ensure_ids
+from capa.kb.store import add_counts, bump_revision, dialect_insert, ensure_keywords
 
 
 def find_run(conn: Connection, source_hash: str) -> dict | None:
@@ -87,7 +86,7 @@ def delete_task(conn: Connection, tid: int) -> None:
 def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> dict[str, int]:
     """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task);
     the keywords' ids."""
-    ids, _ = ensure_ids(conn, Keyword, "word", keywords)
+    ids, _ = ensure_keywords(conn, keywords)
     add_counts(conn, Counter({(tid, ids[w]): sign * n for w, n in keywords.items()}))
     bump_revision(conn)
     return ids

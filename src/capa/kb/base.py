@@ -4,18 +4,29 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 from sqlalchemy import Connection, exc
 
 from capa.errors import CapaError
+from capa.kb import vocabulary
 from capa.kb.db import open_engine
 from capa.kb.store import get_revision
 
 
 class KnowledgeBase:
-    def __init__(self, url: str) -> None:
+    """Opening a KB also binds its normaliser (`capa.kb.vocabulary`): keywords read and written
+    from here on are normalised the way the KB's were. `stopwords` is `--stopwords FILE`."""
+
+    def __init__(self, url: str, stopwords: Path | None = None) -> None:
         self.url = url
         self.engine = open_engine(url)
+        try:
+            with self.begin() as conn:
+                self.normaliser = vocabulary.bind(conn, stopwords)
+        except BaseException:
+            self.engine.dispose()
+            raise
         # Things derived from the store and keyed by its revision (the detectors' matrix).
         self.cache: dict = {}
 

@@ -116,6 +116,28 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
     return ids, len(missing)
 
 
+def record_normaliser(conn: Connection) -> None:
+    """Store the active normaliser with the KB at its first keyword write; refuse a different one."""
+    from capa.kb.normalize import active
+    from capa.kb.vocabulary import META_KEY
+
+    spec = active().spec()
+    have = conn.scalar(select(Meta.value).where(Meta.key == META_KEY))
+    if have is None:
+        conn.execute(dialect_insert(conn, Meta.__table__).values(key=META_KEY, value=spec)
+                     .on_conflict_do_nothing(index_elements=["key"]))
+        have = conn.scalar(select(Meta.value).where(Meta.key == META_KEY))
+    if have != spec:
+        raise CapaError("these keywords were normalised with another stop list than the knowledge base's; "
+                        "nothing was stored (open the KB through capa, which uses its stored list)")
+
+
+def ensure_keywords(conn: Connection, words: Iterable[str]) -> tuple[dict[str, int], int]:
+    """Keyword ids, inserting new words; the words are in the KB's normaliser's language."""
+    record_normaliser(conn)
+    return ensure_ids(conn, Keyword, "word", words)
+
+
 def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
     """c(w,T) += n for every ((task_id, keyword_id), n), as one upsert; no count passes MAX_COUNT."""
     rows = [(t, k, n) for (t, k), n in increments.items()]
@@ -158,7 +180,7 @@ def add_observations(
     result.skipped = len(records) - len(fresh)
     if fresh:
         words = {w for r in fresh.values() for w in r.keywords}
-        keyword_ids, result.new_keywords = ensure_ids(conn, Keyword, "word", words)
+        keyword_ids, result.new_keywords = ensure_keywords(conn, words)
         labels = {r.label for r in fresh.values() if r.label}
         task_ids: dict[str, int] = {}
         if count and labels:

@@ -76,7 +76,8 @@ def describe_pixels(frame: Keyframe) -> str:
     light = "dark" if value < 60 else "dim" if value < 120 else "bright"
     edges = float((cv2.Canny(gray, 100, 200) > 0).mean())
     texture = "cluttered" if edges > 0.08 else "plain" if edges < 0.02 else "textured"
-    parts = [f"A {light}, {texture} scene in {' and '.join(colour_names(hsv)) or 'mixed colours'}"]
+    colours = ' and '.join(colour_names(hsv)) or 'mixed colours'
+    parts = [f"A {light}, {texture} scene: {colours}"]
     if frame.motion is not None:
         parts.append("still" if frame.motion < 0.003 else "moving" if frame.motion < 0.018 else "fast motion")
     cascade = _face_cascade()
