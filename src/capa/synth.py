@@ -15,11 +15,15 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.errors import InputError
 from capa.kb.normalize import normalize_phrase
+
+if TYPE_CHECKING:
+    from capa.synth_activity import ActivityWorld
 
 RHM_TASKS = (
     "walking", "stretching", "carrying objects", "cleaning", "closing cans", "drinking",
@@ -33,8 +37,12 @@ _ONSETS = ("b", "d", "f", "g", "k", "l", "m", "n", "p", "r", "s", "t", "v", "z",
 _VOWELS = ("a", "e", "i", "o", "u")
 
 
+WORLDS = ("pseudo", "activity")
+
+
 @dataclass(frozen=True)
 class SynthConfig:
+    world: str = "pseudo"  # pseudo-word tasks, or activity tasks in English (capa.synth_activity)
     seed: int = 0
     tasks: int = 14  # known tasks
     similar: int = 6  # novel tasks that mix a known task with new words
@@ -56,6 +64,24 @@ class SynthConfig:
             raise InputError("synth needs 1 <= --min-words <= --max-words")
         if not 0 <= self.noise < 1:
             raise InputError("synth --noise must be in [0, 1)")
+        if self.world not in WORLDS:
+            raise InputError(f"--world must be one of {', '.join(WORLDS)} (got {self.world!r})")
+        if self.world == "activity" and (self.tasks > 14 or self.similar > 9 or self.unfamiliar > 8):
+            raise InputError("the activity world has at most 14 known, 9 similar and 8 unfamiliar tasks")
+
+
+def make_world(cfg: SynthConfig) -> World | ActivityWorld:
+    if cfg.world == "activity":
+        from capa.synth_activity import ActivityWorld
+
+        return ActivityWorld(cfg)
+    return World(cfg)
+
+
+def check_split(split: str) -> None:
+    """A wrong split name fails here, before any line is made."""
+    if split not in ("train", "stream"):
+        raise InputError(f"--split must be train or stream (got {split!r})")
 
 
 @dataclass(frozen=True)
@@ -134,9 +160,8 @@ class World:
         return words
 
     def lines(self, split: str, sample_seed: int = 0) -> Iterator[dict]:
-        """The split's lines, lazily; a wrong split name fails here, before any is made."""
-        if split not in ("train", "stream"):
-            raise InputError(f"--split must be train or stream (got {split!r})")
+        """The split's lines, lazily; a wrong split name fails before any is made."""
+        check_split(split)
         return self._lines(split, sample_seed)
 
     def _lines(self, split: str, sample_seed: int) -> Iterator[dict]:

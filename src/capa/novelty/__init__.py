@@ -4,5 +4,5 @@ The method names live here, apart from the methods, so that the command line can
 without loading numpy (`capa.novelty.methods` checks that the two agree).
 """
 
-METHOD_NAMES = ("paper", "evidence")
-DEFAULT_METHOD = "evidence"  # wins benchmarks/accuracy.py; `paper` stays exactly as the seed
+METHOD_NAMES = ("paper", "evidence", "hypotheses")
+DEFAULT_METHOD = "hypotheses"  # wins benchmarks/accuracy.py; `paper` stays exactly as the seed

@@ -71,7 +71,10 @@ class Scores:
     jaccard: np.ndarray  # (B, K) J_i
     loglik: np.ndarray  # (B, K) log prod P(w|T_i), -inf where a factor is 0
     posterior: np.ndarray  # (B, K) P(T_i|W), rows sum to 1 or are all 0
-    similarity: np.ndarray  # (B, K) s_i
+    similarity: np.ndarray  # (B, K) s_i; the best task is its argmax
+    # (B,) the scalar the thresholds cut, where a method decides on more than the best task's
+    # s_i (`hypotheses`: P(known) + similar_at P(similar)); None: the best task's s_i.
+    decision: np.ndarray | None = None
 
 
 def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
@@ -112,6 +115,8 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
     best = scores.similarity.argmax(axis=1) if k else np.zeros(n, dtype=int)
     s = scores.similarity[np.arange(n), best] if k else np.zeros(n)
     has_task = s > 0.0
+    if scores.decision is not None:
+        s = scores.decision
     decisions = np.where(has_task, thresholds.decide(s), UNFAMILIAR)
     return [
         Result(

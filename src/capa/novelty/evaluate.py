@@ -37,12 +37,19 @@ def accuracy(results: Sequence[Result], truths: Sequence[Truth | None]) -> dict:
         return {}
     confusion = Counter((t.decision, r.decision) for r, t in pairs)
     with_task = [(r, t) for r, t in pairs if t.task is not None]
+
+    def share(hits: Sequence[bool]) -> float | None:
+        return sum(hits) / len(hits) if hits else None
+
     return {
         "labelled": len(pairs),
         "decision_accuracy": sum(r.decision == t.decision for r, t in pairs) / len(pairs),
-        "task_accuracy": (
-            sum(r.task == t.task for r, t in with_task) / len(with_task) if with_task else None
-        ),
+        # Of each true class, the share decided as that class.
+        "recall": {c: share([r.decision == c for r, t in pairs if t.decision == c]) for c in DECISIONS_ORDER},
+        "task_accuracy": share([r.task == t.task for r, t in with_task]),
+        # The right task for a known observation; the right parent for a similar one.
+        "known_task_accuracy": share([r.task == t.task for r, t in with_task if t.decision == KNOWN]),
+        "parent_accuracy": share([r.task == t.task for r, t in with_task if t.decision == SIMILAR]),
         "confusion": {f"{a}->{b}": n for (a, b), n in sorted(confusion.items())},
     }
 

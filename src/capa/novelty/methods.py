@@ -8,8 +8,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from capa.errors import InputError
-from capa.novelty import DEFAULT_METHOD, METHOD_NAMES, evidence, paper
-from capa.novelty.core import Batch, Scores
+from capa.novelty import DEFAULT_METHOD, METHOD_NAMES, evidence, hypotheses, paper
+from capa.novelty.core import Batch, Scores, Thresholds
 from capa.novelty.matrix import CountsMatrix
 from capa.registry import Registry
 
@@ -23,6 +23,11 @@ class Method:
     def __call__(self, matrix: CountsMatrix, batch: Batch) -> Scores:
         return self.score(matrix, batch, self.params)
 
+    def default_thresholds(self) -> tuple[Thresholds, str]:
+        """The method's own thresholds and where they come from; the seed's 0.9 / 0.6 otherwise."""
+        known, similar = getattr(self.params, "thresholds", (0.9, 0.6))
+        return Thresholds(known, similar), getattr(self.params, "thresholds_from", "default")
+
     def describe(self) -> dict:
         return {"method": self.name, **asdict(self.params)}
 
@@ -30,6 +35,7 @@ class Method:
 METHODS: Registry[tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = Registry("method", {
     "paper": (paper.PaperParams, paper.scores),
     "evidence": (evidence.EvidenceParams, evidence.scores),
+    "hypotheses": (hypotheses.HypothesesParams, hypotheses.scores),
 })
 assert tuple(METHODS) == METHOD_NAMES and DEFAULT_METHOD in METHODS
 

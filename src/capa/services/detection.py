@@ -45,12 +45,13 @@ class ThresholdChoice:
 def resolve_thresholds(
     kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
 ) -> ThresholdChoice:
-    """Flags win; then the latest `capa kb calibrate` for this method; then the seed's 0.9 / 0.6."""
+    """Flags win; then the latest `capa kb calibrate` for this method and parameters; then the
+    method's own (the seed's 0.9 / 0.6 for `paper` and `evidence`)."""
     cal = None
     if known is None or similar is None:
         with kb.begin() as conn:
             cal = latest_calibration(conn, method.name, method.describe())
-    default = Thresholds()
+    default, default_source = method.default_thresholds()
     k = known if known is not None else (cal.known_threshold if cal else default.known)
     s = similar if similar is not None else (cal.similar_threshold if cal else default.similar)
     if known is not None and similar is not None:
@@ -58,7 +59,7 @@ def resolve_thresholds(
     elif cal is not None:
         source = f"calibration #{cal.id}"
     else:
-        source = "default"
+        source = default_source
     return ThresholdChoice(Thresholds(k, s), source)
 
 
@@ -136,7 +137,7 @@ def fit_thresholds(
     kb: KnowledgeBase, method: Method, observations: Sequence[Sequence[str]], truths: Sequence[Truth]
 ) -> dict:
     """Fit and store the thresholds that maximise decision accuracy on a labelled stream."""
-    choice = ThresholdChoice(Thresholds(), "default")
+    choice = ThresholdChoice(*method.default_thresholds())
     found = detect(kb, method, observations, choice)
     best = np.array([r.similarity for r in found.results])
     before = accuracy(found.results, truths)

@@ -1,0 +1,173 @@
+"""Method `hypotheses`: the posterior over the three outcomes a detection decides between.
+
+An observation W (its unique normalised words) was made by one of 2K + 1 hypotheses:
+- K_i, known task T_i: words from T_i, a share `eps` of them strays (hallucinations,
+  synonyms), `eta` of the strays words nobody has seen;
+- S_i, a new task derived from T_i: a share lambda of words from T_i, the rest words T_i
+  never had, `rho` of those unseen by the KB; lambda uniform on a grid over
+  [lambda_min, lambda_max] (integrated out);
+- U, an unrelated new task: words from the KB-wide background (scene words every task
+  shares weigh most there), `rho_u` of its words unseen.
+
+Every hypothesis is a mixture over the same word space, so per word w in the vocabulary V
+    P(w | h, T_i) = a_h p_i(w) + b_h p_bg(w),    P(an unseen word | h) = u_h,
+with a_h + b_h + u_h = 1:  K: (1-eps, eps(1-eta), eps eta);  S(lambda): (lambda,
+(1-lambda)(1-rho), (1-lambda) rho);  U: (0, 1-rho_u, rho_u). p_i is T_i's distribution,
+Dirichlet-smoothed toward the background as in `evidence`:
+    p_i(w) = (c(w,T_i) + mu p_bg(w)) / (N_i + mu),   p_bg(w) = (C_w + 1) / (C + |V|).
+A word's evidence for T_i is its lift p_i(w) / p_bg(w): a scene word every task has lifts
+no task, so it carries little weight; each informative word multiplies the odds, so the
+confidence grows with their number. Unseen words are the main evidence for S and U.
+
+The prior is `prior_known` / `prior_similar` / `prior_unfamiliar`, spread evenly over the
+tasks within K and S (the seed's Eq. 6). The decision scalar is
+    s = P(K | W) + similar_at * P(S | W)
+(1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one),
+so the threshold machinery of `paper` applies; the best task is argmax_i P(K_i) + P(S_i).
+Default thresholds were fitted once on held-out activity worlds (`DEFAULT_THRESHOLDS`, see
+docs/novelty.md); `capa kb calibrate` can still fit others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from capa.errors import InputError
+from capa.novelty.core import Batch, Scores
+from capa.novelty.matrix import CountsMatrix
+from capa.novelty.paper import hits_matrix
+
+# Fitted once, on `capa kb synth --world activity` worlds 100-109 pooled (held out from every
+# reported world), by benchmarks/fit_hypotheses.py; the per-world spread is in docs/novelty.md.
+DEFAULT_THRESHOLDS = (0.82, 0.51)
+
+
+@dataclass(frozen=True)
+class HypothesesParams:
+    eps: float = 0.05  # share of a known task's words that are strays
+    eta: float = 0.3  # share of those strays that the KB has never seen
+    lambda_min: float = 0.5  # parent share of a derived task's words: lowest ...
+    lambda_max: float = 0.7  # ... and highest (uniform in between)
+    rho: float = 0.7  # share of a derived task's own words that the KB has never seen
+    rho_u: float = 0.35  # share of an unrelated task's words that the KB has never seen
+    prior_known: float = 0.5
+    prior_similar: float = 0.3
+    prior_unfamiliar: float = 0.2
+    mu_share: float = 0.05  # Dirichlet prior strength, as a share of the mean task size
+    similar_at: float = 0.75  # where a sure derived task sits on the similarity scale
+    change_odds: float = 20.0  # Bayes factor from which a frame starts a new segment of its clip
+    thresholds: ClassVar[tuple[float, float]] = DEFAULT_THRESHOLDS
+    thresholds_from: ClassVar[str] = "fitted on held-out worlds"
+
+    def __post_init__(self) -> None:
+        shares = {"eps": self.eps, "eta": self.eta, "rho": self.rho, "rho_u": self.rho_u,
+                  "lambda_min": self.lambda_min, "lambda_max": self.lambda_max}
+        for name, value in shares.items():
+            if not 0.0 < value < 1.0:
+                raise InputError(f"{name} must be in (0, 1) (got {value})")
+        if self.lambda_min > self.lambda_max:
+            raise InputError("lambda_min must be <= lambda_max")
+        priors = (self.prior_known, self.prior_similar, self.prior_unfamiliar)
+        if not all(p > 0 for p in priors):
+            raise InputError("the priors must be > 0")
+        if self.mu_share <= 0:
+            raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
+        if not self.change_odds >= 1.0:
+            raise InputError(f"change_odds must be >= 1 (got {self.change_odds})")
+        if not 0.0 < self.similar_at < 1.0:
+            raise InputError(f"similar_at must be in (0, 1) (got {self.similar_at})")
+
+    def components(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(a, b, u) of K, then of each grid lambda of S."""
+        lam = np.linspace(self.lambda_min, self.lambda_max, 6)
+        a = np.concatenate([[1 - self.eps], lam])
+        b = np.concatenate([[self.eps * (1 - self.eta)], (1 - lam) * (1 - self.rho)])
+        u = np.concatenate([[self.eps * self.eta], (1 - lam) * self.rho])
+        return a, b, u
+
+
+def _ratio(matrix: CountsMatrix, mu: float) -> np.ndarray:
+    """c / ((N_i + mu) p_bg(w)) for every entry: fixed for a KB snapshot and mu, so cached."""
+    key = ("hypotheses-ratio", mu)
+    if key not in matrix.derived:
+        p_bg = (matrix.word_totals + 1.0) / (matrix.grand_total + matrix.n_words)
+        task_of = matrix.task_index
+        matrix.derived[key] = matrix.counts / ((matrix.totals[task_of] + mu) * p_bg[matrix.entry_columns()])
+    return matrix.derived[key]
+
+
+def _logsumexp(x: np.ndarray, axis: int) -> np.ndarray:
+    top = x.max(axis=axis, keepdims=True)
+    return np.squeeze(top, axis) + np.log(np.exp(x - top).sum(axis=axis))
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """Per observation: log P(W | K_i), log P(W | S_i), log P(W | U), and the posteriors."""
+
+    loglik_known: np.ndarray  # (B, K)
+    loglik_similar: np.ndarray  # (B, K)
+    loglik_unfamiliar: np.ndarray  # (B,)
+    known: np.ndarray  # (B, K) P(K_i | W)
+    similar: np.ndarray  # (B, K) P(S_i | W)
+    unfamiliar: np.ndarray  # (B,) P(U | W)
+
+
+def likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """log P(W | K_i), log P(W | S_i), log P(W | U), each up to the same constant per row
+    (sum over W ∩ V of log p_bg(w), and the unseen words' common density, cancel)."""
+    b, k = len(batch), matrix.n_tasks
+    a, bb, u = params.components()  # (G,)
+    mu = params.mu_share * max(float(matrix.totals.mean()), 1.0)
+    # a_gi: the mixture at a word task i never had, relative to p_bg(w).
+    base = a[:, None] * (mu / (matrix.totals + mu))[None, :] + bb[:, None]  # (G, K)
+    _, flat, _, position = hits_matrix(matrix, batch)
+    ratio = _ratio(matrix, mu)[position]  # (E,)
+    task_of = flat % k if k else flat
+    lifts = np.log1p(a[:, None] * ratio[None, :] / base[:, task_of])  # (G, E)
+    sums = np.zeros((len(a), b * k))
+    for g in range(len(a)):
+        sums[g] = np.bincount(flat, weights=lifts[g], minlength=b * k)
+    n_known = batch.n_known
+    n_new = batch.n_words - batch.n_known
+    loglik = (sums.reshape(len(a), b, k) + n_known[None, :, None] * np.log(base)[:, None, :]
+              + n_new[None, :, None] * np.log(u)[:, None, None])  # (G, B, K)
+    known = loglik[0]
+    similar = _logsumexp(loglik[1:], axis=0) - np.log(len(a) - 1)
+    unfamiliar = n_known * np.log(1 - params.rho_u) + n_new * np.log(params.rho_u)
+    return known, similar, unfamiliar
+
+
+def posterior(matrix: CountsMatrix, batch: Batch, params: HypothesesParams,
+              loglik: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Posterior:
+    known, similar, unfamiliar = loglik if loglik is not None else likelihoods(matrix, batch, params)
+    k = matrix.n_tasks
+    total = params.prior_known + params.prior_similar + params.prior_unfamiliar
+    logits = np.concatenate([
+        known + np.log(params.prior_known / total / k),
+        similar + np.log(params.prior_similar / total / k),
+        (unfamiliar + np.log(params.prior_unfamiliar / total))[:, None],
+    ], axis=1)
+    logits -= logits.max(axis=1, keepdims=True)
+    p = np.exp(logits)
+    p /= p.sum(axis=1, keepdims=True)
+    return Posterior(known, similar, unfamiliar, p[:, :k], p[:, k : 2 * k], p[:, 2 * k])
+
+
+def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: HypothesesParams) -> Scores:
+    hits, _, _, _ = hits_matrix(matrix, batch)
+    coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]
+    decision = post.known.sum(axis=1) + params.similar_at * post.similar.sum(axis=1)
+    return Scores(jaccard=coverage, loglik=post.loglik_known, posterior=post.known,
+                  similarity=post.known + post.similar, decision=decision)
+
+
+def scores(matrix: CountsMatrix, batch: Batch, params: HypothesesParams = HypothesesParams()) -> Scores:
+    b, k = len(batch), matrix.n_tasks
+    if k == 0:
+        empty = np.zeros((b, 0))
+        return Scores(empty, empty, empty, empty, decision=np.zeros(b))
+    return from_posterior(matrix, batch, posterior(matrix, batch, params), params)
