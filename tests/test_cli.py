@@ -58,8 +58,8 @@ def test_explain_shows_every_piece_of_eq2(cli, seeded):
 
 
 def test_detections_are_recorded_unless_no_record(cli, seeded, tmp_path):
-    cli("detect", "-k", "cup, coffee")
-    cli("detect", "-k", "cup, coffee")
+    cli("detect", "--method", "evidence", "-k", "cup, coffee")
+    cli("detect", "--method", "evidence", "-k", "cup, coffee")
     cli("detect", "-k", "cup, coffee", "--no-record")
     with sqlite3.connect(tmp_path / "capa.db") as conn:
         rows = conn.execute("SELECT decision, method, kb_revision FROM detections").fetchall()

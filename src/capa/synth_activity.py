@@ -21,7 +21,7 @@ line carrying its `clip`, so per-clip detection has ground truth.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -138,7 +138,7 @@ def _weights(rng: np.random.Generator, n: int, zipf: float) -> np.ndarray:
     return _zipf(rng, n, zipf)
 
 
-def _task(name: str, kind: str, scene: list[str], own: list[str], own_weights: np.ndarray,
+def _task(name: str, kind: str, scene: list[str], own: Sequence[str], own_weights: np.ndarray,
           rng: np.random.Generator, similar_to: str | None = None) -> SynthTask:
     """The task's scene words (SCENE_MASS of the weight) and its own words (the rest)."""
     scene_w = _weights(rng, len(scene), 1.0)
@@ -172,13 +172,13 @@ class ActivityWorld:
             own_w = 0.6 * _weights(rng, len(own), cfg.zipf)
             if base is None:
                 keep = [str(w) for w in rng.choice(own, max(4, round(0.9 * len(own))), replace=False)]
-                words, w = keep, _weights(rng, len(keep), cfg.zipf)
+                vocab, w = keep, _weights(rng, len(keep), cfg.zipf)
             else:
                 # The words that tell a pair apart come first and carry weight: a model that
                 # sees someone on the stairs says "up" or "down" most of the time.
-                words = list(own) + bases[base][0]
+                vocab = list(own) + bases[base][0]
                 w = np.concatenate([own_w, 0.4 * bases[base][1]])
-            self.known.append(_task(name, "known", _scene(rng), words, w / w.sum(), rng))
+            self.known.append(_task(name, "known", _scene(rng), vocab, w / w.sum(), rng))
         by_name = {t.name: t for t in self.known}
         self.novel: list[SynthTask] = []
         pool = [n for n, (parent, _) in SIMILAR.items() if parent in by_name]
@@ -198,8 +198,8 @@ class ActivityWorld:
             weights = np.concatenate([lam * parent_w, (1 - lam) * own_w])
             self.novel.append(SynthTask(name, "similar", words, weights, parent_name))
         for name in [str(x) for x in rng.permutation(list(UNFAMILIAR))[: cfg.unfamiliar]]:
-            own = list(UNFAMILIAR[name])
-            self.novel.append(_task(name, "unfamiliar", _scene(rng), own, _weights(rng, len(own), cfg.zipf), rng))
+            mine = UNFAMILIAR[name]
+            self.novel.append(_task(name, "unfamiliar", _scene(rng), mine, _weights(rng, len(mine), cfg.zipf), rng))
 
     def _observe(self, rng: np.random.Generator, task: SynthTask) -> list[str]:
         n = min(len(task.words), int(rng.integers(self.cfg.min_words, self.cfg.max_words + 1)))

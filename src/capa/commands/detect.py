@@ -14,7 +14,7 @@ from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, st
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
 
 if TYPE_CHECKING:
-    from capa.services import detection
+    from capa.services import detect_run
 
 SHOWN_ROWS = 20
 
@@ -43,6 +43,12 @@ def detect(
         float | None, typer.Option(parser=finite(0, 1),
             help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
     ] = None,
+    clip_field: Annotated[
+        str, typer.Option("--clips", metavar="FIELD",
+                          help="JSONL field that groups lines into clips (a video's frames come as one clip "
+                          "by themselves); each clip is also decided as a whole, its frames' evidence combined. "
+                          "none: per observation only.")
+    ] = "clip",
     explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
@@ -74,12 +80,21 @@ def detect(
         opts.announce(config)
     outcome = detect_run.run(
         state(ctx).kb(), inputs, method, known=known_threshold, similar=similar_threshold, record=not no_record,
-        strict=strict, perception=config,
+        strict=strict, perception=config, clip_field=None if clip_field == "none" else clip_field,
         warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True, highlight=False))
-    _print(ctx, as_json, outcome.found, outcome.raws, outcome.summary, explain)
+    _print(ctx, as_json, outcome, explain)
 
 
-def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict, explain: bool) -> None:
+def _clip_rows(outcome: detect_run.Outcome) -> list[dict]:
+    raws = outcome.raws
+    return [{"clip": seg.clip, "first_frame": (raws[seg.frames[0]] or {}).get("frame"),
+             "last_frame": (raws[seg.frames[-1]] or {}).get("frame"), "frames": len(seg.frames),
+             "task": seg.result.task, "similarity": round(seg.result.similarity, 6),
+             "decision": seg.result.decision} for seg in outcome.segments]
+
+
+def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> None:
+    found, raws, summary = outcome.found, outcome.raws, outcome.summary
     th = found.thresholds
     header = {
         **found.method.describe(),
@@ -92,12 +107,14 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
         detections = []
         for i, r in enumerate(found.results):
             row = r.as_dict()
-            if raws[i] is not None:
-                row["source"], row["frame"] = raws[i].get("source"), raws[i].get("frame")
+            raw = raws[i]
+            if raw is not None:
+                row["source"], row["frame"] = raw.get("source"), raw.get("frame")
             if explain:
                 row["tasks"] = found.explain(i, top=None)
             detections.append(row)
-        print_json({"detector": header, "detections": detections, "accuracy": summary or None})
+        print_json({"detector": header, "detections": detections, "accuracy": summary or None,
+                    "clips": _clip_rows(outcome) or None, "clip_accuracy": outcome.clip_summary or None})
         return
     shown = found.results if explain or len(found.results) <= SHOWN_ROWS else found.results[:SHOWN_ROWS]
     def where(i: int) -> str:
@@ -130,9 +147,19 @@ def _print(ctx, as_json: bool, found: detection.Detections, raws, summary: dict,
     counts = Counter(r.decision for r in found.results)
     if len(found.results) > 1:
         out.print("decisions: " + ", ".join(f"{d} {counts[d]}" for d in ("known", "similar", "unfamiliar")))
-    if summary:
-        task_acc = summary["task_accuracy"]
-        out.print(
-            f"accuracy on {summary['labelled']} labelled: decision {summary['decision_accuracy']:.3f}"
-            + (f", best task {task_acc:.3f}" if task_acc is not None else "")
-        )
+    clips = _clip_rows(outcome)
+    if clips:
+        out.print(table(f"per clip ({len(clips)} segments in {len({c['clip'] for c in clips})} clips)",
+                        ["clip", "frames", "best task", "s", "decision"],
+                        [[c["clip"], f"{c['first_frame']}-{c['last_frame']}" if c["first_frame"] is not None
+                          else c["frames"], c["task"] or "-", fmt(c["similarity"]), c["decision"]]
+                         for c in clips[:SHOWN_ROWS]], justify_right={"s"}))
+        if len(clips) > SHOWN_ROWS:
+            out.print(f"... {len(clips) - SHOWN_ROWS} more segments (use --json for all)")
+    for label, acc in (("", summary), ("per clip, ", outcome.clip_summary)):
+        if acc:
+            task_acc = acc["task_accuracy"]
+            out.print(
+                f"{label}accuracy on {acc['labelled']} labelled: decision {acc['decision_accuracy']:.3f}"
+                + (f", best task {task_acc:.3f}" if task_acc is not None else "")
+            )

@@ -269,6 +269,9 @@ def synth(
     ctx: typer.Context,
     out_file: Annotated[Path, typer.Option("--out", dir_okay=False, help="JSONL file to write; - for standard output.")],
     split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
+    world: Annotated[str, typer.Option(help="pseudo: made-up words, tasks apart by construction; activity: the RHM "
+                                       "activities in English, with shared scene words, near-duplicate pairs "
+                                       "(stairs up / down), vision-model noise, and clips.")] = "pseudo",
     seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.", min=0, max=SEED_MAX)] = 0,
     sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).",
                                              min=0, max=SEED_MAX)] = 0,
@@ -286,12 +289,14 @@ def synth(
     task the known task it resembles (similar_to).
 
     Example: capa kb synth --split stream --seed 0 --sample-seed 1 --out stream.jsonl
-    """
-    from capa.synth import SynthConfig, World
 
-    cfg = SynthConfig(seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
+    Example: capa kb synth --world activity --split stream --similar 6 --out activity.jsonl
+    """
+    from capa.synth import SynthConfig, make_world
+
+    cfg = SynthConfig(world=world, seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
                       train_per_task=per_task, stream_size=size, noise=noise)
-    lines = World(cfg).lines(split, sample_seed)
+    lines = make_world(cfg).lines(split, sample_seed)
     if str(out_file) == "-":
         for line in lines:
             sys.stdout.write(json.dumps(line, ensure_ascii=False) + "\n")

@@ -129,7 +129,7 @@ def _averaged(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Seque
     return out
 
 
-def segments(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Sequence[Result], method_name: str,
+def segments(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Sequence[Result],
              params: object, clips: Sequence[str | None], thresholds: Thresholds) -> list[Segment]:
     """The clips' segments and their verdicts; observations without a clip are left out."""
     groups = _groups(clips)

@@ -31,8 +31,9 @@ def truth_of(line: dict, known_tasks: set[str]) -> Truth | None:
     return None
 
 
-def accuracy(results: Sequence[Result], truths: Sequence[Truth | None]) -> dict:
-    pairs = [(r, t) for r, t in zip(results, truths) if t is not None]
+def accuracy(results: Sequence[Result | None], truths: Sequence[Truth | None]) -> dict:
+    """Decision and task accuracy over the observations that have both a result and a truth."""
+    pairs = [(r, t) for r, t in zip(results, truths) if t is not None and r is not None]
     if not pairs:
         return {}
     confusion = Counter((t.decision, r.decision) for r, t in pairs)

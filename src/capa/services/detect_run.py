@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -13,6 +13,7 @@ from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
 from capa.kb.records import ObservationRecord
+from capa.novelty.clips import Segment, per_frame, segments
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import Method
 from capa.services import detection
@@ -43,12 +44,16 @@ class Outcome:
     found: detection.Detections
     raws: list[dict | None]  # per observation: its JSONL line, or where its frame came from
     summary: dict  # accuracy against the labels the lines carry (empty without labels)
+    segments: list[Segment] = field(default_factory=list)  # per clip, one verdict per task in it
+    clip_summary: dict = field(default_factory=dict)  # accuracy with each frame judged by its segment
 
 
 def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | None = None,
         similar: float | None = None, record: bool = True, strict: bool = False,
-        perception: PerceptionConfig | None = None, warn: Warn = lambda message: None) -> Outcome:
-    """Detect on `inputs`; `perception` is needed for media only."""
+        perception: PerceptionConfig | None = None, clip_field: str | None = "clip",
+        warn: Warn = lambda message: None) -> Outcome:
+    """Detect on `inputs`; `perception` is needed for media only. Observations that share
+    `clip_field` (a JSONL field; for media, the video they came from) are also decided per clip."""
     inputs.check()
     with kb.begin() as conn:  # before any model call: minutes of perception, then "no tasks", helps nobody
         known_tasks = set(task_names(conn))
@@ -60,7 +65,18 @@ def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | Non
     if record:
         detection.record(kb, records, found)
     truths = [truth_of(r, known_tasks) if r else None for r in raws]
-    return Outcome(found, raws, accuracy(found.results, truths))
+    clip_of = [_clip(raw, clip_field, inputs) for raw in raws]
+    segs = segments(found.matrix, found.batch, found.scores, found.results, found.method.params,
+                    clip_of, choice.thresholds)
+    clip_summary = accuracy(per_frame(segs, len(raws)), truths) if segs else {}
+    return Outcome(found, raws, accuracy(found.results, truths), segs, clip_summary)
+
+
+def _clip(raw: dict | None, clip_field: str | None, inputs: Inputs) -> str | None:
+    if raw is None or clip_field is None:
+        return None
+    value = raw.get("source") if inputs.media else raw.get(clip_field)
+    return None if value is None else str(value)
 
 
 def _observations(inputs: Inputs, perception: PerceptionConfig | None, strict: bool,
