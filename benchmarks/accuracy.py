@@ -1,12 +1,17 @@
-"""Held-out accuracy of `paper` and `evidence` on `capa kb synth` worlds, side by side.
+"""Held-out novelty-detection accuracy of every method, against the goals of issue 13.
 
-For each world seed: build a KB from the train split through the real store, fit thresholds
-on one stream draw (sample seed 1) with the same grid search as `capa kb calibrate`, and
-score another draw (sample seed 2) that neither the build nor the fit saw. Prints decision
-accuracy (known / similar / unfamiliar) and best-task accuracy, mean and range over worlds,
-with the seed's fixed 0.9 / 0.6 thresholds and with fitted ones, at two noise levels.
+Each world (a `capa kb synth` seed) gets a KB built from its train split through the real
+store and is scored on a stream draw (sample seed 2) that neither the build nor any fit saw.
+Two settings per method:
+- default: the method's own thresholds (`paper`/`evidence`: the seed's 0.9 / 0.6;
+  `hypotheses`: fitted once on worlds 100-109 by benchmarks/fit_hypotheses.py);
+- calibrated: thresholds fitted (`capa kb calibrate`'s grid search) on the streams of other
+  worlds (5-9, sample seed 1, pooled), then applied to worlds 0-4.
+Per frame and per clip (frames judged by their clip segment's verdict). Prints decision
+accuracy, recall per class, best-task accuracy for known frames and parent accuracy for
+similar ones, mean [min-max] over the scored worlds.
 
-    python benchmarks/accuracy.py [--worlds 5] [--noise 0.08 0.0]
+    python benchmarks/accuracy.py [--world activity|pseudo] [--worlds 5]
 """
 
 from __future__ import annotations
@@ -19,65 +24,107 @@ from pathlib import Path
 import numpy as np
 
 from capa.kb.base import KnowledgeBase
-from capa.novelty.core import Thresholds, verdicts
+from capa.kb.records import keyword_counts
+from capa.novelty.clips import per_frame, segments
+from capa.novelty.core import verdicts
 from capa.novelty.evaluate import accuracy, calibrate, truth_of
-from capa.novelty.methods import make_method
+from capa.novelty.methods import Method, make_method
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect
-from capa.synth import SynthConfig, World
+from capa.synth import SynthConfig, make_world
 
 CONFIGS = [
     ("paper (seed: alpha 0)", "paper", {}),
     ("paper, alpha 1", "paper", {"alpha": 1.0}),
     ("evidence", "evidence", {}),
+    ("hypotheses", "hypotheses", {}),
 ]
+GOAL = {"decision": 0.95, "similar": 0.85, "unfamiliar": 0.90, "known": 0.97}
+COLUMNS = ("decision", "known", "similar", "unfamiliar", "task", "parent")
 
 
-def run_world(seed: int, noise: float, tmp: Path) -> dict:
-    world = World(SynthConfig(seed=seed, noise=noise))
-    train = tmp / f"train-{seed}-{noise}.jsonl"
+def load(world_name: str, seed: int, sample: int, tmp: Path):
+    world = make_world(SynthConfig(world=world_name, seed=seed))
+    train = tmp / f"train-{world_name}-{seed}.jsonl"
     train.write_text("".join(json.dumps(x) + "\n" for x in world.lines("train")))
     kb = KnowledgeBase("sqlite://")
     build_from_jsonl(kb, [train])
+    lines = list(world.lines("stream", sample))
     known = {t.name for t in world.known}
-    cal = list(world.lines("stream", 1))
-    test = list(world.lines("stream", 2))
-    out = {}
-    default = ThresholdChoice(Thresholds(), "default")
-    for label, name, params in CONFIGS:
-        method = make_method(name, **params)
-        cal_found = detect(kb, method, [x["keywords"] for x in cal], default)
-        fitted, _ = calibrate(np.array([r.similarity for r in cal_found.results]), [x["kind"] for x in cal])
-        found = detect(kb, method, [x["keywords"] for x in test], default)
-        truths = [truth_of(x, known) for x in test]
-        fixed = accuracy(found.results, truths)
-        tuned = accuracy(verdicts(found.matrix, found.batch, found.scores, fitted), truths)
-        out[label] = (fixed["decision_accuracy"], tuned["decision_accuracy"], fixed["task_accuracy"], fitted)
-    kb.close()
-    return out
+    return kb, lines, [truth_of(x, known) for x in lines]
+
+
+def run(kb, lines, truths, method: Method, thresholds=None) -> tuple[dict, dict, np.ndarray]:
+    choice = ThresholdChoice(*method.default_thresholds())
+    found = detect(kb, method, [list(keyword_counts(x["keywords"])) for x in lines], choice)
+    if thresholds is not None:
+        choice = ThresholdChoice(thresholds, "calibrated")
+    results = verdicts(found.matrix, found.batch, found.scores, choice.thresholds)
+    segs = segments(found.matrix, found.batch, found.scores, results, method.params,
+                    [x.get("clip") for x in lines], choice.thresholds)
+    clip = accuracy(per_frame(segs, len(lines)), truths) if segs else {}
+    return accuracy(results, truths), clip, np.array([r.similarity for r in results])
+
+
+def row(acc: dict) -> dict:
+    r = acc["recall"]
+    return {"decision": acc["decision_accuracy"], "known": r["known"], "similar": r["similar"],
+            "unfamiliar": r["unfamiliar"], "task": acc["known_task_accuracy"], "parent": acc["parent_accuracy"]}
+
+
+def table(title: str, rows: dict[str, list[dict]]) -> None:
+    print(f"\n{title}")
+    print(f"{'method':<24}" + "".join(f"{c:>20}" for c in COLUMNS) + "   goals")
+    for label, runs in rows.items():
+        if not runs:
+            continue
+        cells = []
+        for c in COLUMNS:
+            a = np.array([r[c] for r in runs if r[c] is not None])
+            cells.append(f"{a.mean():.3f} [{a.min():.3f}-{a.max():.3f}]" if a.size else "-")
+        met = all(np.mean([r[c] for r in runs]) >= g for c, g in GOAL.items())
+        print(f"{label:<24}" + "".join(f"{x:>20}" for x in cells) + f"   {'met' if met else 'not met'}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--world", default="activity", choices=["activity", "pseudo"])
     ap.add_argument("--worlds", type=int, default=5)
-    ap.add_argument("--noise", type=float, nargs="+", default=[0.08, 0.0])
     args = ap.parse_args()
+    scored = range(args.worlds)
+    fitting = range(args.worlds, 2 * args.worlds)
+    results: dict[str, dict[str, list[dict]]] = {k: {c[0]: [] for c in CONFIGS}
+                                                 for k in ("default", "default, per clip", "calibrated")}
+    fitted = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for noise in args.noise:
-            runs = [run_world(seed, noise, Path(tmp)) for seed in range(args.worlds)]
-            print(f"\nnoise {noise}: {args.worlds} worlds x 600 held-out observations "
-                  f"(50% known, 30% similar, 20% unfamiliar)")
-            print(f"{'method':<24}{'decision @0.9/0.6':>20}{'decision, fitted':>20}{'best task':>14}   fitted thresholds")
-            for label, *_ in CONFIGS:
-                fixed = np.array([r[label][0] for r in runs])
-                tuned = np.array([r[label][1] for r in runs])
-                task = np.array([r[label][2] for r in runs])
-                ths = ", ".join(f"{r[label][3].known:.2f}/{r[label][3].similar:.2f}" for r in runs)
-
-                def cell(a):
-                    return f"{a.mean():.3f} [{a.min():.3f}-{a.max():.3f}]"
-
-                print(f"{label:<24}{cell(fixed):>20}{cell(tuned):>20}{task.mean():>14.3f}   {ths}")
+        fit_worlds = [load(args.world, seed, 1, Path(tmp)) for seed in fitting]
+        for label, name, params in CONFIGS:
+            method = make_method(name, **params)
+            s, kinds = [], []
+            for kb, lines, truths in fit_worlds:
+                s.append(run(kb, lines, truths, method)[2])
+                kinds += [t.decision if t else "unfamiliar" for t in truths]
+            fitted[label] = calibrate(np.concatenate(s), kinds)[0]
+        for kb, _, _ in fit_worlds:
+            kb.close()
+        for seed in scored:
+            kb, lines, truths = load(args.world, seed, 2, Path(tmp))
+            for label, name, params in CONFIGS:
+                method = make_method(name, **params)
+                frame, clip, _ = run(kb, lines, truths, method)
+                results["default"][label].append(row(frame))
+                if clip:
+                    results["default, per clip"][label].append(row(clip))
+                results["calibrated"][label].append(row(run(kb, lines, truths, method, fitted[label])[0]))
+            kb.close()
+    where = f"{args.world} worlds {scored.start}-{scored.stop - 1}, 600 held-out observations each"
+    goals = ", ".join(f"{k} >= {v}" for k, v in GOAL.items())
+    print(f"{where}; goals: {goals}; task = best task of known frames, parent = of similar ones")
+    table("default settings, per frame", results["default"])
+    table("default settings, per clip (each frame judged by its clip segment)", results["default, per clip"])
+    fits = ", ".join(f"{label}: {t.known:.2f}/{t.similar:.2f}" for label, t in fitted.items())
+    table(f"thresholds calibrated on worlds {fitting.start}-{fitting.stop - 1} ({fits}), per frame",
+          results["calibrated"])
 
 
 if __name__ == "__main__":
