@@ -72,20 +72,18 @@ def _hypotheses(matrix: CountsMatrix, batch: Batch, params: H.HypothesesParams, 
     log_odds = np.log(params.change_odds)
     out: list[Segment] = []
 
-    # Each frame's own decision scalar: the segment's is their mean (a linear opinion pool).
+    # Each frame's posterior: the segment's decision scalar is their mean (a linear opinion pool).
     # Multiplying the frames' posteriors instead would be exact for independent frames, but a
     # model that is slightly wrong for a clip is then wrong with certainty; the pool is not.
     frame_logits = prior[None, :] + frame_ll
     frame_p = np.exp(frame_logits - frame_logits.max(axis=1, keepdims=True))
     frame_p /= frame_p.sum(axis=1, keepdims=True)
-    frame_s = frame_p[:, :k].sum(axis=1) + params.similar_at * frame_p[:, k : 2 * k].sum(axis=1)
 
     def close(clip: str, frames: list[int], ll: np.ndarray) -> None:
         logits = prior + ll
         p = np.exp(logits - logits.max())
-        p /= p.sum()
-        s = float(frame_s[frames].mean())
         best = int(np.argmax(p[:k] + p[k : 2 * k]))  # the task: from the accumulated evidence
+        s = float((frame_p[frames, best] + params.similar_at * frame_p[frames, k + best]).mean())
         out.append(Segment(clip, frames, _result(matrix, batch, frames, best, s, thresholds)))
 
     for clip, idx in groups.items():

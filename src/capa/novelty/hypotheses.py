@@ -20,10 +20,13 @@ no task, so it carries little weight; each informative word multiplies the odds,
 confidence grows with their number. Unseen words are the main evidence for S and U.
 
 The prior is `prior_known` / `prior_similar` / `prior_unfamiliar`, spread evenly over the
-tasks within K and S (the seed's Eq. 6). The decision scalar is
-    s = P(K | W) + similar_at * P(S | W)
+tasks within K and S (the seed's Eq. 6). The best task is i* = argmax_i P(K_i) + P(S_i),
+and the decision scalar is
+    s = P(K_i* | W) + similar_at * P(S_i* | W)
 (1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one),
-so the threshold machinery of `paper` applies; the best task is argmax_i P(K_i) + P(S_i).
+so the threshold machinery of `paper` applies. It is the best task's share, not all tasks':
+"known" means "act with T_i*'s policy", which needs certainty about which task, and words
+that fit every task equally (a lone "person") leave it low.
 Default thresholds were fitted once on held-out activity worlds (`DEFAULT_THRESHOLDS`, see
 docs/novelty.md); `capa kb calibrate` can still fit others.
 """
@@ -42,7 +45,7 @@ from capa.novelty.paper import hits_matrix
 
 # Fitted once, on `capa kb synth --world activity` worlds 100-109 pooled (held out from every
 # reported world), by benchmarks/fit_hypotheses.py; the per-world spread is in docs/novelty.md.
-DEFAULT_THRESHOLDS = (0.82, 0.51)
+DEFAULT_THRESHOLDS = (0.79, 0.34)
 
 
 @dataclass(frozen=True)
@@ -50,7 +53,7 @@ class HypothesesParams:
     eps: float = 0.05  # share of a known task's words that are strays
     eta: float = 0.3  # share of those strays that the KB has never seen
     lambda_min: float = 0.5  # parent share of a derived task's words: lowest ...
-    lambda_max: float = 0.7  # ... and highest (uniform in between)
+    lambda_max: float = 0.85  # ... and highest (uniform in between)
     rho: float = 0.7  # share of a derived task's own words that the KB has never seen
     rho_u: float = 0.35  # share of an unrelated task's words that the KB has never seen
     prior_known: float = 0.5
@@ -160,7 +163,9 @@ def posterior(matrix: CountsMatrix, batch: Batch, params: HypothesesParams,
 def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: HypothesesParams) -> Scores:
     hits, _, _, _ = hits_matrix(matrix, batch)
     coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]
-    decision = post.known.sum(axis=1) + params.similar_at * post.similar.sum(axis=1)
+    best = (post.known + post.similar).argmax(axis=1)
+    rows = np.arange(len(best))
+    decision = post.known[rows, best] + params.similar_at * post.similar[rows, best]
     return Scores(jaccard=coverage, loglik=post.loglik_known, posterior=post.known,
                   similarity=post.known + post.similar, decision=decision)
 
