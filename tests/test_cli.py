@@ -114,7 +114,7 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     assert data["detector"]["known_threshold"] == fitted["known"]
     assert data["accuracy"]["labelled"] == 300
     paper = json.loads(cli("detect", "-o", str(test), "--method", "paper", "--json", "--no-record").stdout)
-    assert paper["detector"]["thresholds_from"] == "default"  # the calibration was for evidence
+    assert paper["detector"]["thresholds_from"] == "default"  # the calibration was for hypotheses
     assert data["accuracy"]["decision_accuracy"] > paper["accuracy"]["decision_accuracy"]
     assert "accuracy on 300 labelled" in cli("detect", "-o", str(test), "--no-record").stdout
     # A calibration for other parameters of the same method does not hide the one that fits.
@@ -122,6 +122,15 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     cli("kb", "calibrate", str(cal), "--method", "paper", "--alpha", "1", "--json")
     again = json.loads(cli("detect", "-o", str(test), "--method", "paper", "--json", "--no-record").stdout)
     assert again["detector"]["thresholds_from"] == f"calibration #{first['calibration']}"
+    alpha = json.loads(cli("detect", "-o", str(test), "--method", "paper", "-p", "alpha=1", "--json", "--no-record").stdout)
+    assert alpha["detector"]["thresholds_from"] == f"calibration #{first['calibration'] + 1}"
+    listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
+    assert [(r["id"], r["method"], r["params"].get("alpha"), r["in_use"]) for r in listed] == [
+        (3, "paper", 1.0, True), (2, "paper", 0.0, True), (1, "hypotheses", None, True)]
+    cli("kb", "calibrate", str(cal), "--json")  # a newer hypotheses calibration replaces #1 in use
+    listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
+    assert [(r["id"], r["in_use"]) for r in listed] == [(4, True), (3, True), (2, True), (1, False)]
+    assert "in use" in cli("kb", "calibrate", "--list").stdout
 
 
 def test_synth_is_deterministic(cli, tmp_path):

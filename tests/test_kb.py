@@ -310,3 +310,21 @@ def test_counts_an_older_capa_stored_past_int64_are_named_not_a_traceback(tmp_pa
             assert conn.exec_driver_sql("SELECT typeof(count) FROM task_keywords WHERE keyword_id = 1").scalar() == "real"
         with pytest.raises(CapaError, match="counts past 2\\*\\*53 \\('cup' in 'drinking'\\)"):
             load_matrix(kb)
+
+
+def test_zero_counts_make_no_task_and_are_refused_under_strict(tmp_path):
+    """{"cup": 0} observes nothing: no task of N = 0, no count row; --strict stops at it."""
+    from capa.errors import InputError
+
+    path = tmp_path / "zero.jsonl"
+    path.write_text('{"task": "ghost", "keywords": {"cup": 0}}\n{"task": "drinking", "keywords": {"cup": 0, "sip": 2}}\n')
+    warnings, bad = [], []
+    with KnowledgeBase("sqlite://") as kb:
+        build_from_jsonl(kb, [path], on_bad=bad.append, on_warn=warnings.append)
+        with kb.begin() as conn:
+            snap = counts_snapshot(conn)
+        assert snap.task_names == ["drinking"] and list(snap.counts) == [2]
+    assert bad == [f"{path}:1: every keyword has count 0; nothing was observed"]
+    assert warnings == [f"{path}:2: ignored keywords with count 0: cup"]
+    with KnowledgeBase("sqlite://") as kb, pytest.raises(InputError, match="count 0 for cup"):
+        build_from_jsonl(kb, [path], strict=True)

@@ -11,7 +11,7 @@ from rich.markup import escape
 
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, state, table, wants_json
-from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt
+from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt, ParamOpt, method_from_options
 
 if TYPE_CHECKING:
     from capa.services import detect_run
@@ -36,6 +36,7 @@ def detect(
     jaccard: JaccardOpt = None,
     beta: BetaOpt = None,
     mu_share: MuShareOpt = None,
+    params: ParamOpt = None,
     known_threshold: Annotated[
         float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a task is known (default: calibrated, else 0.9).")
     ] = None,
@@ -70,11 +71,10 @@ def detect(
 
     Example: capa detect frame.jpg clip.mp4 --json
     """
-    from capa.novelty.methods import make_method
     from capa.services import detect_run
 
     inputs = detect_run.Inputs(media or None, keywords, observations).check()
-    method = make_method(method_name, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
+    method = method_from_options(method_name, params, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
     config = perception() if inputs.media else None
     if config is not None:
         opts.announce(config)

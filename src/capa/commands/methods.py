@@ -15,8 +15,18 @@ MethodOpt = Annotated[
     str,
     typer.Option(
         "--method",
-        help=f"Detector: {', '.join(METHOD_NAMES)}. `paper` is seed Eq. 1-6 exactly; `evidence` "
-        "smooths and credits known words, and wins benchmarks/accuracy.py.",
+        help=f"Detector: {', '.join(METHOD_NAMES)}. `hypotheses` (default) weighs known task / "
+        "derived new task / unrelated new task by their posterior, and wins benchmarks/accuracy.py; "
+        "`paper` is seed Eq. 1-6 exactly; `evidence` smooths and credits known words.",
+        rich_help_panel=_PANEL,
+    ),
+]
+ParamOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--param", "-p", metavar="NAME=VALUE",
+        help="Any parameter of the method, repeatable, e.g. -p rho_u=0.4 -p eps=0.1 (the names and "
+        "defaults are in docs/novelty.md and `capa kb calibrate --list`).",
         rich_help_panel=_PANEL,
     ),
 ]
@@ -42,3 +52,27 @@ MuShareOpt = Annotated[
                  rich_help_panel=_PANEL),
 ]
 DEFAULT = DEFAULT_METHOD
+
+
+def parse_params(pairs: list[str] | None) -> dict[str, float | str]:
+    """`-p name=value` pairs: numbers must be finite; a word (`jaccard=classic`) stays a word."""
+    out: dict[str, float | str] = {}
+    for pair in pairs or []:
+        name, sep, value = pair.partition("=")
+        name = name.strip().replace("-", "_")
+        if not sep or not name:
+            raise typer.BadParameter(f"{pair!r} is not NAME=VALUE", param_hint="--param")
+        try:
+            out[name] = finite()(value)
+        except ValueError as err:
+            if any(ch.isdigit() for ch in value) or value.strip().lower() in ("nan", "inf", "-inf", "infinity"):
+                raise typer.BadParameter(f"{name}: {err}", param_hint="--param") from None
+            out[name] = value.strip()
+    return out
+
+
+def method_from_options(name: str, params: list[str] | None, **flags: object):
+    """The detector `name` from `--param` pairs and the per-method flags (a flag given wins)."""
+    from capa.novelty.methods import make_method  # numpy loads when a detector is made
+
+    return make_method(name, **{**parse_params(params), **{k: v for k, v in flags.items() if v is not None}})

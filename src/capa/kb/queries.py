@@ -140,6 +140,25 @@ def latest_calibration(conn: Connection, method: str, params: dict) -> Calibrati
         return next((cal for cal in fitted if cal.params == params), None)
 
 
+def calibrations(conn: Connection) -> list[dict]:
+    """Every stored calibration, newest first; `in_use` marks the newest for its method and
+    parameters, the one `capa detect` with those settings reads."""
+    rows = conn.execute(
+        select(Calibration.id, Calibration.method, Calibration.params, Calibration.known_threshold,
+               Calibration.similar_threshold, Calibration.metrics, Calibration.kb_revision, Calibration.created_at)
+        .order_by(Calibration.id.desc())).all()
+    seen: list[tuple[str, dict]] = []
+    out = []
+    for cid, method, params, known, similar, metrics, revision, created in rows:
+        key = (method, params)
+        out.append({"id": cid, "method": method, "params": {k: v for k, v in params.items() if k != "method"},
+                    "known": known, "similar": similar, "observations": metrics.get("observations"),
+                    "accuracy": (metrics.get("after") or {}).get("decision_accuracy"),
+                    "kb_revision": revision, "created_at": created, "in_use": key not in seen})
+        seen.append(key)
+    return out
+
+
 def _observations(conn: Connection, *where) -> list[tuple[int, str | None, dict[str, int]]]:
     """(id, label, keyword counts) of the observations matching `where`, in stored order."""
     rows = conn.execute(

@@ -44,10 +44,17 @@ def make_method(name: str, **options: Any) -> Method:
     """The method `name`, given only the options it takes (others, left as None, are ignored)."""
     name = METHODS.canonical(name)
     params_cls, score = METHODS[name]
-    fields = {f.name for f in dataclasses.fields(params_cls)}
+    fields = {f.name: f.type for f in dataclasses.fields(params_cls)}
     given = {k: v for k, v in options.items() if v is not None}
     foreign = [k for k in given if k not in fields]
     if foreign:
-        flags = ", ".join("--" + k.replace("_", "-") for k in foreign)
-        raise InputError(f"{flags} does not apply to method {name!r}")
+        raise InputError(f"{', '.join(foreign)} does not apply to method {name!r} "
+                         f"(its parameters: {', '.join(fields)})")
+    for key, value in given.items():
+        if fields[key] in ("float", float):
+            if isinstance(value, str) or isinstance(value, bool):
+                raise InputError(f"{key} must be a number (got {value!r})")
+            given[key] = float(value)
+        elif fields[key] in ("str", str) and not isinstance(value, str):
+            raise InputError(f"{key} must be a word (got {value!r})")
     return Method(name, params_cls(**given), score)

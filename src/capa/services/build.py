@@ -55,6 +55,7 @@ def build_from_jsonl(
     strict: bool = False,
     on_bad: Callable[[str], None] = lambda msg: None,
     progress: Progress = lambda n: None,
+    on_warn: Callable[[str], None] = lambda msg: None,
 ) -> BuildReport:
     check_paths(paths)
     report = BuildReport()
@@ -70,7 +71,7 @@ def build_from_jsonl(
             pass
     start = time.perf_counter()
     batch = []
-    for line in read_lines(paths, need_task=True, strict=strict, on_bad=bad):
+    for line in read_lines(paths, need_task=True, strict=strict, on_bad=bad, on_warn=on_warn):
         batch.append(line.record)
         report.lines += 1
         if len(batch) >= BATCH:

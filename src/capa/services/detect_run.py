@@ -104,7 +104,7 @@ def _observations(inputs: Inputs, perception: PerceptionConfig | None, strict: b
         assert inputs.observations is not None  # Inputs.check
         check_paths([inputs.observations])
         for line in read_lines([inputs.observations], need_task=False, strict=strict,
-                               on_bad=lambda message: warn(f"skipped {message}")):
+                               on_bad=lambda message: warn(f"skipped {message}"), on_warn=warn):
             records.append(line.record)
             raws.append(line.raw)
         if not records:

@@ -159,4 +159,5 @@ def fit_thresholds(
             },
         ).scalar_one()
     return {"calibration": cal_id, "method": method.name, "known": thresholds.known,
-            "similar": thresholds.similar, **metrics}
+            "similar": thresholds.similar, "default_known": choice.thresholds.known,
+            "default_similar": choice.thresholds.similar, "defaults_from": choice.source, **metrics}

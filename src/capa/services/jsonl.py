@@ -21,6 +21,7 @@ class Line:
     where: str  # "file:line"
     raw: dict
     record: ObservationRecord
+    zero_counts: tuple[str, ...] = ()  # {"cup": 0}: ignored, an observation of nothing
 
 
 def loads(text: str, where: str):
@@ -33,14 +34,22 @@ def loads(text: str, where: str):
         raise InputError(f"{where}: JSON nested too deeply") from None
 
 
-def parse_line(text: str, where: str, *, need_task: bool) -> Line:
+def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) -> Line:
     raw = loads(text, where)
     if not isinstance(raw, dict):
         raise InputError(f"{where}: expected a JSON object")
     keywords = raw.get("keywords")
+    zero: tuple[str, ...] = ()
     if isinstance(keywords, dict):
         if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_COUNT for n in keywords.values()):
             raise InputError(f"{where}: keyword counts must be whole numbers from 0 to 2**53")
+        # A count of 0 says the word was not seen: it must not make a task, nor a task of N = 0.
+        zero = tuple(str(k) for k, n in keywords.items() if n == 0)
+        if zero and strict:
+            raise InputError(f"{where}: keyword count 0 for {', '.join(zero[:5])} (a word seen 0 times is not observed)")
+        keywords = {k: n for k, n in keywords.items() if n != 0}
+        if zero and not keywords:
+            raise InputError(f"{where}: every keyword has count 0; nothing was observed")
     elif not (isinstance(keywords, list) and all(isinstance(k, str) for k in keywords)):
         raise InputError(f"{where}: 'keywords' must be a list of strings or a {{word: count}} object")
     task = raw.get("task")
@@ -68,7 +77,7 @@ def parse_line(text: str, where: str, *, need_task: bool) -> Line:
         frame_time=float(time) if time is not None else None,
         description=raw.get("description") if isinstance(raw.get("description"), str) else None,
     )
-    return Line(where, raw, record)
+    return Line(where, raw, record, zero)
 
 
 def read_lines(
@@ -77,8 +86,10 @@ def read_lines(
     need_task: bool,
     strict: bool,
     on_bad: Callable[[str], None],
+    on_warn: Callable[[str], None] = lambda message: None,
 ) -> Iterator[Line]:
-    """Valid lines of `paths` in order; a bad one goes to `on_bad` (or raises, if strict)."""
+    """Valid lines of `paths` in order; a bad one goes to `on_bad` (or raises, if strict), a kept
+    one with something ignored to `on_warn`."""
     for path in paths:
         try:
             handle = path.open("r", encoding="utf-8")
@@ -90,11 +101,15 @@ def read_lines(
                     if not text.strip():
                         continue
                     try:
-                        yield parse_line(text, f"{path}:{number}", need_task=need_task)
+                        line = parse_line(text, f"{path}:{number}", need_task=need_task, strict=strict)
                     except InputError as err:
                         if strict:
                             raise
                         on_bad(str(err))
+                        continue
+                    if line.zero_counts:
+                        on_warn(f"{line.where}: ignored keywords with count 0: {', '.join(line.zero_counts[:5])}")
+                    yield line
             except UnicodeDecodeError:
                 raise InputError(f"{path}: not UTF-8 text; expected JSON lines") from None
 
