@@ -3,7 +3,8 @@
 Prints p50 / p99 of one detection (encode + Eq. 2 + decision) for both methods, beside a
 naive per-word Python loop over dicts computing the same Eq. 2 in the same run, and the
 ratio. Goal: p99 <= 2 ms and >= 50x the naive loop. With --db it also times loading the
-matrix from a SQLite KB of that size, and a detection through the service with the cache.
+matrix from a SQLite KB of that size cold (from SQL, then from the persisted snapshot, as a new
+process would) and warm (a detection through the service with the matrix in memory).
 
     python benchmarks/latency.py [--tasks 1000] [--words 100000] [--queries 2000] [--db]
 """
@@ -177,9 +178,22 @@ def time_db(names, words, rows, cols, counts, queries) -> None:
                                                for r, c, n in zip(rows, cols, counts)])
             bump_revision(conn)
         print(f"SQLite KB written in {time.perf_counter() - t0:.1f} s")
+        url = kb.url
         t0 = time.perf_counter()
-        detection.load_matrix(kb)
-        print(f"matrix loaded from SQLite (cold) in {time.perf_counter() - t0:.2f} s")
+        first = detection.load_matrix(kb)
+        sql_s = time.perf_counter() - t0
+        print(f"cold, no snapshot yet: matrix read from SQLite (and persisted) in {sql_s:.2f} s")
+        loads = []
+        for _ in range(5):  # a new process each time: a fresh handle, nothing cached in memory
+            fresh = KnowledgeBase(url)
+            t0 = time.perf_counter()
+            again = detection.load_matrix(fresh)
+            loads.append(time.perf_counter() - t0)
+            fresh.close()
+        assert np.array_equal(again.counts, first.counts) and again.vocab == first.vocab
+        cold = float(np.median(loads))
+        print(f"cold, from the persisted snapshot: {cold:.3f} s (median of 5; {sql_s / cold:.0f}x faster); "
+              f"goal <= 0.3 s: {'met' if cold <= 0.3 else 'MISSED'}")
         method = make_method("evidence")
         choice = detection.ThresholdChoice(Thresholds(), "default")
         times = []

@@ -75,12 +75,14 @@ def rename_task(conn: Connection, tid: int, name: str) -> None:
     """Feedback named a task the agent made up: the task and its response set take the name."""
     conn.execute(update(Task).where(Task.id == tid).values(name=name))
     conn.execute(update(ResponseSet).where(ResponseSet.task_id == tid).values(name=name))
+    bump_revision(conn)  # the detectors' matrix holds task names
 
 
 def delete_task(conn: Connection, tid: int) -> None:
     """A task made by mistake (feedback says it was a known one); its counts were moved first."""
     conn.execute(delete(ResponseSet).where(ResponseSet.task_id == tid))
     conn.execute(delete(Task).where(Task.id == tid))
+    bump_revision(conn)
 
 
 def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> dict[str, int]:

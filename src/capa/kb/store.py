@@ -11,6 +11,7 @@ observations are identified by content hash, a re-run picks up exactly where it 
 
 from __future__ import annotations
 
+import uuid
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -89,15 +90,30 @@ def get_revision(conn: Connection) -> int:
     return int(value) if value is not None else 0
 
 
+TOKEN_KEY = "counts_token"
+
+
 def bump_revision(conn: Connection) -> int:
     """Advance the counts revision inside the caller's transaction (detector caches key on it).
 
-    One statement, so two writers cannot both read n and both write n + 1."""
+    One statement, so two writers cannot both read n and both write n + 1. A random token
+    changes with it: a snapshot persisted between processes is keyed on the token, which no
+    other state of any KB shares (a KB restored from a backup and changed again reaches an old
+    revision number, never an old token)."""
     stmt = dialect_insert(conn, Meta.__table__).values(key="revision", value="1")
     stmt = stmt.on_conflict_do_update(
         index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)}
     ).returning(Meta.value)
-    return int(conn.execute(stmt).scalar_one())
+    revision = int(conn.execute(stmt).scalar_one())
+    token = dialect_insert(conn, Meta.__table__).values(key=TOKEN_KEY, value=uuid.uuid4().hex)
+    conn.execute(token.on_conflict_do_update(index_elements=["key"], set_={"value": token.excluded.value}))
+    return revision
+
+
+def counts_state(conn: Connection) -> tuple[int, str | None]:
+    """(revision, token) in one query: what a cached snapshot of the counts is checked against."""
+    found = dict(conn.execute(select(Meta.key, Meta.value).where(Meta.key.in_(("revision", TOKEN_KEY)))).all())
+    return int(found.get("revision", 0)), found.get(TOKEN_KEY)
 
 
 def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **defaults) -> tuple[dict[str, int], int]:

@@ -77,6 +77,32 @@ class CountsMatrix:
         )
 
     @classmethod
+    def from_columns(cls, task_names, task_ids, words, indptr, task_index, counts, *, revision=0) -> CountsMatrix:
+        """From the column-major arrays themselves (a persisted snapshot): no sort, no SQL."""
+        k, v = len(task_names), len(words)
+        task_index = np.asarray(task_index, dtype=np.int64)
+        counts = np.asarray(counts, dtype=np.float64)
+        totals = np.bincount(task_index, weights=counts, minlength=k)
+        columns = np.repeat(np.arange(v), np.diff(indptr))
+        matrix = cls(
+            revision=revision,
+            task_names=list(task_names),
+            task_ids=np.asarray(task_ids),
+            vocab={w: i for i, w in enumerate(words)},
+            indptr=np.asarray(indptr, dtype=np.int64),
+            task_index=task_index,
+            counts=counts,
+            log_counts=np.log(counts),
+            totals=totals,
+            log_totals=np.log(np.maximum(totals, 1.0)),
+            sizes=np.bincount(task_index, minlength=k).astype(np.float64),
+            word_totals=np.bincount(columns, weights=counts, minlength=v),
+            grand_total=float(counts.sum()),
+        )
+        matrix.derived["columns"] = columns
+        return matrix
+
+    @classmethod
     def from_dict(cls, table: dict[str, dict[str, int]]) -> CountsMatrix:
         """{task: {word: count}}: for tests and worked examples."""
         names = list(table)

@@ -17,7 +17,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.models import Calibration, Detection, utcnow
 from capa.kb.queries import counts_snapshot, latest_calibration
 from capa.kb.records import ObservationRecord, keyword_counts
-from capa.kb.store import add_observations
+from capa.kb.store import add_observations, counts_state
 from capa.novelty.core import Batch, Result, Scores, Thresholds, verdicts
 from capa.novelty.evaluate import Truth, accuracy, calibrate
 from capa.novelty.matrix import CountsMatrix
@@ -25,13 +25,26 @@ from capa.novelty.methods import Method
 
 
 def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
-    """The counts matrix at the KB's current revision, from cache when it has not moved."""
-    revision = kb.revision()
+    """The counts matrix at the KB's current revision, from cache when it has not moved.
+
+    A process's first load tries the snapshot persisted by an earlier one
+    (`capa.services.matrix_cache`); later loads in the same process read SQL."""
+    with kb.begin() as conn:
+        revision, token = counts_state(conn)
     cached = kb.cache.get("counts-matrix")
     if cached is not None and cached.revision == revision:
         return cached
-    with kb.begin() as conn:
-        matrix = CountsMatrix.from_snapshot(counts_snapshot(conn))
+
+    def read() -> CountsMatrix:
+        with kb.begin() as conn:
+            return CountsMatrix.from_snapshot(counts_snapshot(conn))
+
+    if cached is None:
+        from capa.services.matrix_cache import cached_matrix
+
+        matrix = cached_matrix(kb, revision, token, read)
+    else:
+        matrix = read()
     kb.cache["counts-matrix"] = matrix
     return matrix
 
