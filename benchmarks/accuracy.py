@@ -73,6 +73,8 @@ def row(acc: dict) -> dict:
 
 
 def table(title: str, rows: dict[str, list[dict]]) -> None:
+    if not any(rows.values()):
+        return
     print(f"\n{title}")
     print(f"{'method':<24}" + "".join(f"{c:>20}" for c in COLUMNS) + "   goals")
     for label, runs in rows.items():
