@@ -86,3 +86,15 @@ def test_detect_reports_per_clip_and_per_frame(cli, tmp_path):
 
 def test_keyword_counts_normalise_like_the_kb():
     assert list(keyword_counts(["Stairs", "UP"])) == ["stair", "up"]
+
+
+def test_a_video_is_one_clip(cli, tmp_path):
+    videos = tmp_path / "videos"
+    assert cli("kb", "synth-videos", str(videos), "--tasks", "2", "--clips", "1").exit_code == 0
+    assert cli("ingest", str(videos)).exit_code == 0
+    assert cli("kb", "build", "--from-observations", "--no-policy").exit_code == 0
+    clip = sorted(videos.glob("*/*.mp4"))[0]
+    data = json.loads(cli("detect", str(clip), "--json", "--no-record").stdout)
+    (seg,) = data["clips"]
+    assert seg["clip"] == str(clip) and seg["frames"] == len(data["detections"]) > 1
+    assert seg["task"] == clip.parent.name and seg["decision"] == "known"

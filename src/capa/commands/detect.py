@@ -12,11 +12,13 @@ from rich.markup import escape
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, state, table, wants_json
 from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt, ParamOpt, method_from_options
+from capa.novelty import HYPOTHESES_THRESHOLDS
 
 if TYPE_CHECKING:
     from capa.services import detect_run
 
 SHOWN_ROWS = 20
+_KNOWN, _SIMILAR = HYPOTHESES_THRESHOLDS
 
 
 @opts.perception_options
@@ -38,11 +40,13 @@ def detect(
     mu_share: MuShareOpt = None,
     params: ParamOpt = None,
     known_threshold: Annotated[
-        float | None, typer.Option(parser=finite(0, 1), help="Similarity from which a task is known (default: calibrated, else 0.9).")
+        float | None, typer.Option(parser=finite(0, 1), help="s from which a task is known (default: calibrated, "
+                                   f"else the method's: {_KNOWN} hypotheses, 0.9 paper/evidence).")
     ] = None,
     similar_threshold: Annotated[
         float | None, typer.Option(parser=finite(0, 1),
-            help="Similarity from which a novel task is similar (default: calibrated, else 0.6).")
+            help=f"s from which a novel task is similar (default: calibrated, else {_SIMILAR} hypotheses, "
+            "0.6 paper/evidence).")
     ] = None,
     clip_field: Annotated[
         str, typer.Option("--clips", metavar="FIELD",
@@ -59,8 +63,11 @@ def detect(
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.
 
-    s >= 0.9: known (act with the policy); 0.6 <= s < 0.9: novel but similar (transfer from
-    the best task); below: unfamiliar (explore). Labelled JSONL (task, or synth's kind and
+    s >= known threshold: known (act with the policy); s >= similar threshold: novel but
+    similar (transfer from the best task); below: unfamiliar (explore). The seed's thresholds
+    are 0.9 / 0.6; the default method, hypotheses, has its own (fitted once on held-out
+    worlds, shown with the results), and `capa kb calibrate` fits others. Lines sharing a `clip` are also
+    decided per clip, their evidence combined. Labelled JSONL (task, or synth's kind and
     similar_to) also prints the decision and best-task accuracy. Each detection is logged
     in the KB unless --no-record.
 

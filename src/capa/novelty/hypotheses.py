@@ -39,13 +39,12 @@ from typing import ClassVar
 import numpy as np
 
 from capa.errors import InputError
+from capa.novelty import HYPOTHESES_THRESHOLDS
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.paper import hits_matrix
 
-# Fitted once, on `capa kb synth --world activity` worlds 100-109 pooled (held out from every
-# reported world), by benchmarks/fit_hypotheses.py; the per-world spread is in docs/novelty.md.
-DEFAULT_THRESHOLDS = (0.79, 0.34)
+DEFAULT_THRESHOLDS = HYPOTHESES_THRESHOLDS
 
 
 @dataclass(frozen=True)
