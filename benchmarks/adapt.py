@@ -17,10 +17,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.novelty.evaluate import accuracy, truth_of
-from capa.novelty.methods import make_method
+from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl.taskset import TaskSetConfig
 from capa.services import adapt, adapt_report, taskset
 from capa.services.build import build_from_jsonl
@@ -44,6 +46,9 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--method", default=DEFAULT_METHOD, help="the detector adapt and 'detector alone' use")
+    ap.add_argument("--no-feedback", action="store_true",
+                    help="unlabelled deployment: score against the labels, never learn from them")
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="capa-adapt-"))
     rows = []
@@ -59,16 +64,17 @@ def main() -> None:
         stream = write(work / f"stream-{similar}-{unfamiliar}.jsonl", world.lines("stream", sample_seed=1))
         # The detector alone, on an untouched copy of the isolated-learning AKB.
         lines = list(read_lines([stream], need_task=False, strict=True, on_bad=lambda m: None))
-        method = make_method("evidence")
+        method = make_method(args.method)
         found = detect(kb, method, [ln.record.keywords for ln in lines], resolve_thresholds(kb, method, None, None))
         known = set(found.matrix.task_names)
         alone = accuracy(found.results, [truth_of(ln.raw, known) for ln in lines])["decision_accuracy"]
         start = time.perf_counter()
-        run_id = adapt.run(kb, stream)
+        run_id = adapt.run(kb, stream, adapt.AdaptConfig(method=args.method, feedback=not args.no_feedback))
         adapt_s = time.perf_counter() - start
         with kb.begin() as conn:
             run, steps = adapt_store.get_run(conn, run_id), adapt_store.steps(conn, run_id)
-        report = adapt_report.evaluate(run, steps)
+            candidates = adapt_store.candidate_tasks(conn, run_id)
+        report = adapt_report.evaluate(run, steps, candidates)
         if args.out:
             print("wrote", adapt_report.plot(run, steps, args.out / f"adapt-{similar}-{unfamiliar}.png"))
         rows.append((name, report, alone, trained, learn_s, adapt_s))
@@ -85,7 +91,13 @@ def main() -> None:
               f"{100 * alone:.1f} % | {100 * trained['greedy_accuracy']:.1f} % | {learn_s:.1f} | "
               f"{r['observations'] / adapt_s:.0f} |")
     for name, r, *_ in rows:
-        print(f"\n{name}: adaptation by truth {({k: round(v, 3) for k, v in r['adaptation_by_truth'].items()})}, "
+        made = r["tasks_made"]
+        purity = [t["purity"] for t in made.values()]
+        print(f"\n{name}: {len(made)} tasks made for {r['novel_tasks']} novel tasks in the stream "
+              f"({len(made) / max(r['novel_tasks'], 1):.2f}x), purity mean {np.mean(purity) if purity else float('nan'):.3f} "
+              f"min {min(purity, default=float('nan')):.3f}; "
+              + ", ".join(f"{k} ({v['observations']} obs, {v['purity']:.2f} {v['main']})" for k, v in made.items()))
+        print(f"{name}: adaptation by truth {({k: round(v, 3) for k, v in r['adaptation_by_truth'].items()})}, "
               f"decisions {r['decisions']}, detection confusion {r['detection_confusion']}")
     shutil.rmtree(work, ignore_errors=True)
 

@@ -42,6 +42,11 @@ def _show(report: dict, steps: list[dict], plot: str | None) -> None:
          " / ".join(str(report["decisions"].get(k, 0)) for k in ("known", "similar", "unfamiliar"))],
         ["tasks learned (transfer or explore)", len(report["tasks_learned"])],
     ]
+    made = report["tasks_made"]
+    if made and any(t["purity"] is not None for t in made.values()):
+        purity = [t["purity"] for t in made.values() if t["purity"] is not None]
+        rows.append(["  their purity (share from one true task), mean / lowest",
+                     f"{100 * sum(purity) / len(purity):.1f} % / {100 * min(purity):.1f} %"])
     out.print(table(f"adapt run {report['run']} ({report['status']}): {report['source']}", ["", "value"], rows,
                     justify_right={"value"}))
     if report["confusion"]:
@@ -66,7 +71,8 @@ def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], st
         if run is None:
             raise InputError(f"no adapt run {run_id}; `capa adapt --list` shows them")
         steps = adapt_store.steps(conn, run_id)
-    report = adapt_report.evaluate(run, steps)
+        candidates = adapt_store.candidate_tasks(conn, run_id)
+    report = adapt_report.evaluate(run, steps, candidates)
     plot = str(adapt_report.plot(run, steps, out_dir / f"adapt{run_id}-curve.png")) if out_dir else None
     return report, steps, plot
 
@@ -81,8 +87,11 @@ def adapt(
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
     group_jaccard: Annotated[float, typer.Option(parser=finite(0, 1),
-        help="Unfamiliar observations at least this alike (keyword Jaccard) belong together.")] = 0.25,
-    group_size: Annotated[int, typer.Option(min=1, max=MANY, help="... and this many of them become a new task.")] = 3,
+        help="Novel observations at least this alike (keyword Jaccard), of the same nearest task, belong together.")] = 0.25,
+    group_size: Annotated[int, typer.Option(min=1, max=MANY,
+        help="... and this many of them make a provisional task real (or merge into a known one).")] = 3,
+    no_feedback: Annotated[bool, typer.Option("--no-feedback",
+        help="Unlabelled deployment: labels in the stream are only scored against, never learned from.")] = False,
     response_seed: Annotated[int, typer.Option(min=0, max=SEED_MAX,
         help="Which sentence of a set the robot says; same seed, same words.")] = 0,
     report_run: Annotated[int | None, typer.Option("--report", min=1, max=2**62, help="Show stored run N instead of running.")] = None,
@@ -95,11 +104,13 @@ def adapt(
     """Deploy the agent over a stream of observations: detect, act / transfer / explore, and
     learn from the labels as feedback (seed 000, Sec. IV-V).
 
-    Each observation is detected against the AKB as it is now; a known one gets the policy's response set, a similar one
-    becomes a new task transferred from the most similar (its set and action copied), an
-    unfamiliar one is answered from the explore set and kept until enough like it make a
-    task. Labels are the environment's feedback: a wrong set costs -1, updates the policy and
-    moves the keywords where they belong. Each observation commits on its own; run it again
+    Each observation is detected against the AKB as it is now; a known one gets the policy's
+    response set, a similar one is answered from the most similar task's set and kept as a
+    candidate of a task derived from it, an unfamiliar one is answered from the explore set
+    and kept too; enough alike candidates become a task (or, judged together, merge into a
+    known one), so an unlabelled stream runs as long as it lasts. Labels are the environment's
+    feedback: a wrong set costs -1, updates the policy and moves the keywords where they belong.
+    Each observation commits on its own; run it again
     after a kill and it resumes. Prints the seed's two accuracies.
 
     Example: capa kb synth --split stream --out stream.jsonl && capa adapt stream.jsonl --out plots/
@@ -113,7 +124,8 @@ def adapt(
     if report_run is None:
         from capa.services import adapt as adapt_service
 
-        config = adapt_service.AdaptConfig(seed=response_seed, group_jaccard=group_jaccard, group_size=group_size)
+        config = adapt_service.AdaptConfig(seed=response_seed, group_jaccard=group_jaccard, group_size=group_size,
+                                           feedback=not no_feedback)
         stream = _stream(kb, sources or [], from_observations, perception)
         with progress() as bar:
             job = bar.add_task("adapting", total=None)

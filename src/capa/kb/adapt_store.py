@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections import Counter
 
-from sqlalchemy import Connection, delete, insert, select, update
+from sqlalchemy import Connection, delete, func, insert, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
@@ -94,16 +94,26 @@ def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> 
     return ids
 
 
-def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None) -> int:
+def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None,
+                  parent_id: int | None = None) -> int:
     return conn.execute(insert(AdaptCandidate).returning(AdaptCandidate.id), {
-        "run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label}).scalar_one()
+        "run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label, "parent_id": parent_id}).scalar_one()
 
 
-def open_candidates(conn: Connection, run_id: int) -> list[dict]:
-    rows = conn.execute(select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label)
-                        .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_(None))
-                        .order_by(AdaptCandidate.id)).mappings().all()
-    return [dict(r) for r in rows]
+def open_candidates(conn: Connection, run_id: int, parent_id: int | None = None, label: str | None = None,
+                    limit: int | None = None) -> list[dict]:
+    """Open candidates of the run derived from `parent_id` (None: the unfamiliar ones), oldest
+    first; with `label`, those with that label whatever their parent; `limit`: only the newest."""
+    where = [AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_(None)]
+    if label is not None:
+        where.append(AdaptCandidate.label == label)
+    else:
+        where.append(AdaptCandidate.parent_id.is_(None) if parent_id is None else AdaptCandidate.parent_id == parent_id)
+    query = (select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label)
+             .where(*where).order_by(AdaptCandidate.id.desc()))
+    if limit is not None:
+        query = query.limit(limit)
+    return [dict(r) for r in reversed(conn.execute(query).mappings().all())]
 
 
 def close_candidate(conn: Connection, run_id: int, seq: int, tid: int) -> None:
@@ -111,8 +121,35 @@ def close_candidate(conn: Connection, run_id: int, seq: int, tid: int) -> None:
                  .values(task_id=tid))
 
 
+def promote_task(conn: Connection, old_tid: int, tid: int) -> None:
+    """The candidates that made task `old_tid` now belong to `tid` (it was merged into it)."""
+    conn.execute(update(AdaptCandidate).where(AdaptCandidate.task_id == old_tid).values(task_id=tid))
+
+
 def promote(conn: Connection, ids: list[int], tid: int) -> None:
     conn.execute(update(AdaptCandidate).where(AdaptCandidate.id.in_(ids)).values(task_id=tid))
+
+
+def member_labels(conn: Connection, run_id: int, tid: int) -> Counter[str]:
+    """The true labels (from the run's stored steps) of the candidates that went into task
+    `tid`: what a task the agent made up really is, for scoring only."""
+    rows = conn.execute(select(AdaptStep.label).join(
+        AdaptCandidate, (AdaptCandidate.run_id == AdaptStep.run_id) & (AdaptCandidate.seq == AdaptStep.seq))
+        .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid, AdaptStep.label.is_not(None)))
+    return Counter(str(label) for (label,) in rows)
+
+
+def member_count(conn: Connection, run_id: int, tid: int) -> int:
+    """How many of the run's candidates went into task `tid`."""
+    return int(conn.scalar(select(func.count()).select_from(AdaptCandidate)
+                           .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid)) or 0)
+
+
+def candidate_tasks(conn: Connection, run_id: int) -> dict[int, str]:
+    """seq -> the task each of the run's closed candidates went into (made, merged or corrected)."""
+    rows = conn.execute(select(AdaptCandidate.seq, Task.name).join(Task, Task.id == AdaptCandidate.task_id)
+                        .where(AdaptCandidate.run_id == run_id))
+    return {int(seq): name for seq, name in rows}
 
 
 def steps(conn: Connection, run_id: int) -> list[dict]:

@@ -318,7 +318,8 @@ class AdaptStep(Base):
 
 
 class AdaptCandidate(Base):
-    """An unfamiliar observation kept open until enough like it arrive to make a task."""
+    """An observation kept open until enough like it arrive to make a task: an unfamiliar one
+    (no parent), or a similar one, derived from its nearest known task (`parent_id`)."""
 
     __tablename__ = "adapt_candidates"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -327,3 +328,4 @@ class AdaptCandidate(Base):
     keywords: Mapped[dict] = mapped_column(JSON)
     label: Mapped[str | None] = mapped_column(String(200))
     task_id: Mapped[int | None] = mapped_column(ForeignKey("tasks.id", ondelete="SET NULL"))
+    parent_id: Mapped[int | None] = mapped_column(Integer)  # a task id; not a foreign key (migration 0008)

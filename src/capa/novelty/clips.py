@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from capa.novelty import hypotheses as H
-from capa.novelty.core import UNFAMILIAR, Batch, Result, Scores, Thresholds
+from capa.novelty.core import UNFAMILIAR, Batch, Result, Scores, Thresholds, verdicts
 from capa.novelty.matrix import CountsMatrix
 
 
@@ -146,3 +146,18 @@ def per_frame(segs: Sequence[Segment], n: int) -> list[Result | None]:
             out[i] = seg.result
     return out
 
+
+
+def pooled_verdict(matrix: CountsMatrix, method, observations: Sequence[Sequence[str]], thresholds: Thresholds) -> Result:
+    """One verdict for observations known to be of one task (a group of candidates): their
+    evidence combined as over a clip, without the change rule."""
+    import dataclasses
+
+    params = method.params
+    if isinstance(params, H.HypothesesParams):
+        params = dataclasses.replace(params, change_odds=float("inf"))
+    batch = Batch.encode(matrix, observations)
+    scores = method.score(matrix, batch, params)
+    results = verdicts(matrix, batch, scores, thresholds)
+    segs = segments(matrix, batch, scores, results, params, ["pool"] * len(observations), thresholds)
+    return max(segs, key=lambda seg: len(seg.frames)).result

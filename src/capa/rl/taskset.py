@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import cast
 
 import numpy as np
@@ -130,6 +130,54 @@ class Trainer:
             old_logp = self.policy.distribution(s, m).log_prob(a)
             advantage = torch.tensor([reward]) - self.policy.value(s)
         self.update(s, m, a, old_logp, advantage, torch.tensor([reward], dtype=torch.float32))
+
+
+def grow(trainer: Trainer, slots: int) -> Trainer:
+    """The same policy with `slots` actions (more than now), what it learned kept exactly.
+
+    The observation has PER_TASK features per slot, then the decision one-hot; the new slots'
+    features enter both first layers with zero weights (so every existing output is unchanged,
+    to the bit), the one-hot's weights move with it, and the new output rows start at zero
+    (a task placed there by transfer gets its parent's row, `copy_slot`). Adam's moments grow
+    the same way, zeros for the new entries, so online learning continues where it was."""
+    from capa.rl.envs.hri import PER_TASK, feature_size
+
+    old, c = trainer.policy, trainer.config
+    before = cast(nn.Linear, old.actor[-1]).out_features
+    if slots <= before:
+        raise CapaError(f"a policy grows, it does not shrink ({before} -> {slots} actions)")
+    config = replace(c, max_tasks=slots)
+    new = TaskSetPolicy(feature_size(slots), slots, c.hidden)
+    keep = PER_TASK * before  # per-slot features of the old slots; the one-hot follows them
+
+    def widen(w: torch.Tensor) -> torch.Tensor:  # (hidden, old obs) -> (hidden, new obs)
+        out = torch.zeros(w.shape[0], feature_size(slots), dtype=w.dtype)
+        out[:, :keep], out[:, PER_TASK * slots :] = w[:, :keep], w[:, keep:]
+        return out
+
+    def taller(w: torch.Tensor) -> torch.Tensor:  # (old slots, ...) -> (new slots, ...)
+        out = torch.zeros((slots, *w.shape[1:]), dtype=w.dtype)
+        out[:before] = w
+        return out
+
+    reshape = {"actor.0.weight": widen, "critic.0.weight": widen, "actor.2.weight": taller, "actor.2.bias": taller}
+    state = {k: reshape.get(k, lambda w: w)(v) for k, v in old.state_dict().items()}
+    new.load_state_dict(state)
+    grown = Trainer(new, config)
+    grown.gen.set_state(trainer.gen.get_state())
+    for opt_old, opt_new, prefix in ((trainer.optimisers.policy, grown.optimisers.policy, "actor"),
+                                     (trainer.optimisers.value, grown.optimisers.value, "critic")):
+        names = [k for k in old.state_dict() if k.startswith(prefix)]
+        saved = opt_old.state_dict()
+        for index, name in enumerate(names):
+            moments = saved["state"].get(index)
+            if moments is None:
+                continue
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in moments:
+                    moments[key] = reshape.get(name, lambda w: w)(moments[key])
+        opt_new.load_state_dict(saved)
+    return grown
 
 
 def train(env: HRITaskSelect, config: TaskSetConfig,

@@ -1,31 +1,39 @@
 """`capa adapt`: deployment over a stream of observations (seed 000, Sec. IV and V).
 
-For each observation, in order: detect it against the AKB as it is now, then
-- known: the task-set policy picks the response set (greedy over the tasks it has);
-- similar: transfer - a new task enters the AKB (origin transfer, parent the most similar
-  task), its response set a copy of the parent's, its policy action initialised from the
-  parent's, and the observation's keywords are counted into it;
-- unfamiliar: explore - the robot answers from the explore set and keeps the observation as
-  an open candidate. Candidates that keep arriving together become a new task: when an
-  unfamiliar observation shares at least `group_jaccard` of its keywords (Jaccard) with each
-  of `group_size - 1` open candidates, they are pooled into one task (origin explore).
-A labelled observation then gets the environment's feedback: +1 when the chosen set was
-appropriate, -1 when not. A wrong choice updates the policy online (-1 for what it chose, +1
-for the right task if it has an action) and moves the observation's keywords to the right
-task; a task the agent made up takes the label's name (feedback names it), and one that
-duplicated a known task is merged back into it.
+For each observation, in order (`Adapter._step`, one named step each):
+1. detect it against the AKB as it is now;
+2. respond:
+   - known: the task-set policy picks the response set (greedy over the tasks it has), and the
+     keywords are counted into that task;
+   - similar: transfer - the robot answers with its most similar task's set, and keeps the
+     observation as a candidate of a new task derived from that task (provisional);
+   - unfamiliar: explore - the robot answers from the explore set and keeps the observation
+     as a candidate with no parent.
+   A candidate group becomes a task when an observation shares at least `group_jaccard` of
+   its keywords (Jaccard) with each of `group_size - 1` open candidates of the same parent
+   (or of none): that is the rule that makes a provisional task real. The group's evidence is
+   then judged together (as over a clip): if it is a known task after all, the group merges
+   into that task, and if its parent is a task this run made from fewer than YOUNG
+   observations, into the parent (a young task's counts miss much of its vocabulary, so more
+   of it looks derived from it); otherwise a new task enters the AKB (origin transfer, parent
+   and response set from the parent; or origin explore), its policy action initialised from
+   the parent's. The policy's action space doubles when it is full (old weights kept).
+   When the detector's best task is one this run made, it answers for it: the policy has
+   not learned that action (without feedback it never can).
+3. judge it (scoring only, never seen by the agent): detection against the line's `kind` (the
+   AKB of isolated learning, as the seed's streams are) or, without one, against the AKB as
+   it is now; the response set against the label, when the line has one;
+4. learn from feedback, when the line has a label and feedback is on (`--no-feedback` scores
+   the labels but never learns from them): a wrong choice updates the policy online (-1 for
+   what it chose, +1 for the right task if it has an action) and moves the keywords where they
+   belong; a task the agent made up takes the label's name, and one that duplicated a known
+   task is merged back into it; a similar candidate whose label the AKB lacks becomes that
+   task at once (the label is the support a provisional task waits for).
 
-What "right" means, per observation (the seed's two accuracies, `adapt_report`): novelty
-detection is judged against the line's `kind` (known, similar or unfamiliar with respect to
-the AKB of isolated learning, as the seed's streams are), or, without one, against the AKB as
-it is at that moment. Which set is appropriate depends on the truth at that moment: `known`
-when the label names a task the AKB has (learned ones included), else the line's kind (a
-label unknown to the AKB without a kind is novel). Appropriate sets: a known task's own (or a
-copy of it); for a similar one its `similar_to` task's, a copy of it, or its own learned set;
-for an unfamiliar one the explore set or its own learned set.
-
-Each observation's whole effect - counts, tasks, sets, policy, the step's row, the run's
-position - commits in one transaction, so a killed run resumes at the next observation.
+Appropriate sets: a known task's own (or a copy of it); for a similar one its `similar_to`
+task's, a copy of it, or its own learned set; for an unfamiliar one the explore set or its own
+learned set. Each observation's whole effect - counts, tasks, sets, policy, the step's row,
+the run's position - commits in one transaction, so a killed run resumes at the next one.
 """
 
 from __future__ import annotations
@@ -48,7 +56,9 @@ from capa.kb.models import Policy, Task, utcnow
 from capa.kb.queries import task_ids
 from capa.kb.responses import EXPLORE, pick, texts_of
 from capa.kb.store import add_observations, get_revision
-from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, verdicts
+from capa.limits import SEED_MAX
+from capa.novelty.clips import pooled_verdict
+from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, Scores, verdicts
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl import taskset
@@ -58,17 +68,65 @@ from capa.services import taskset as taskset_service
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve_thresholds
 
+CANDIDATE_WINDOW = 200  # a new candidate is compared with the newest open ones of its parent only
+# A task this run made from fewer observations than this is young: its counts miss much of its
+# vocabulary, so a group that looks derived from it is more of it, and merges into it.
+YOUNG = 10
+
 
 @dataclass(frozen=True)
 class AdaptConfig:
     method: str = DEFAULT_METHOD
     seed: int = 0  # which sentence of a set is said
-    group_jaccard: float = 0.25  # unfamiliar observations this alike belong together ...
+    group_jaccard: float = 0.25  # candidates this alike belong together ...
     group_size: int = 3  # ... and this many of them make a new task
+    feedback: bool = True  # learn from the labels (False: only score against them)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.group_jaccard <= 1.0 or self.group_size < 1:
             raise InputError("--group-jaccard must be in (0, 1] and --group-size at least 1")
+        if not 0 <= self.seed <= SEED_MAX:
+            raise InputError(f"--response-seed must be in [0, {SEED_MAX}] (got {self.seed})")
+
+
+@dataclass
+class Step:
+    """One observation's row of `adapt_steps`, filled in as the step goes."""
+
+    seq: int
+    observation_id: int | None
+    label: str | None
+    kind: str | None
+    truth: str | None
+    truth_similar_to: str | None
+    decision: str
+    similarity: float
+    nearest_task: str | None
+    action: str = ""
+    chosen_set: str = ""
+    response: str = ""
+    counted_task: str | None = None
+    new_task: str | None = None
+    reward: float | None = None
+    detection_correct: bool | None = None
+    adaptation_correct: bool | None = None
+
+
+@dataclass
+class Seen:
+    """What the step knows about its observation beyond the row: for the policy and feedback."""
+
+    item: Item
+    step: Step
+    scores: Scores
+    matrix: CountsMatrix
+    names: dict[str, int]  # task name -> id, as the step began
+    action: int | None = None  # the policy's action, when it acted
+    chosen_tid: int | None = None  # the task whose set was chosen (None: explore)
+    candidate: int | None = None  # the candidate this observation became, while it is open
+    parent_tid: int | None = None  # a similar observation's nearest task
+    made: int | None = None  # the task this step made
+    made_counts: Counter | None = None  # what was counted into it
 
 
 class Adapter:
@@ -145,15 +203,22 @@ class Adapter:
 
     def _free_slot(self, tid: int, parent_tid: int | None = None) -> int:
         slots = self.stored.slots
-        if None not in slots:
-            raise CapaError(f"the task-set policy has no free action for a new task ({len(slots)} used); "
-                            "train a larger one: capa kb build --retrain-policy")
+        if None not in slots:  # full: twice the actions, what the policy learned kept
+            self.trainer = taskset.grow(self.trainer, 2 * len(slots))
+            self.stored.policy, self.stored.config = self.trainer.policy, self.trainer.config
+            slots.extend([None] * len(slots))
         slot = slots.index(None)
         slots[slot] = tid
         if parent_tid is not None and parent_tid in slots:
             self.stored.policy.copy_slot(slots.index(parent_tid), slot)
         self.policy_changed = True
         return slot
+
+    def _features(self, seen: Seen) -> tuple[np.ndarray, np.ndarray]:
+        """The policy's observation and mask for this observation, at the policy's current size."""
+        slot_of_column = self.stored.slot_of_columns(seen.matrix)
+        obs = encode(seen.scores, [seen.step.decision], slot_of_column, len(self.stored.slots))[0]
+        return obs, self.stored.mask()
 
     # --- one observation -----------------------------------------------------------------
     def step(self, seq: int, item: Item) -> dict:
@@ -169,111 +234,173 @@ class Adapter:
 
     def _step(self, matrix: CountsMatrix, seq: int, item: Item) -> dict:
         with self.kb.begin() as conn:
-            names = task_ids(conn)
-            slot_of_column = self._slot_of_columns(matrix)
-            batch = Batch.encode(matrix, [list(item.keywords)])
-            scores = self.method(matrix, batch)
-            (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
-            obs = encode(scores, [result.decision], slot_of_column, len(self.stored.slots))[0]
-            ids: list[int | None]
-            if isinstance(item.record, Stored):
-                ids = [item.record.id]
-            else:
-                _, ids = add_observations(conn, [item.record], "adapt", count=False)
-            truth = _truth(item, names)
-            nearest = result.task
-            row = {"seq": seq, "observation_id": ids[0], "label": item.label, "kind": item.kind, "truth": truth,
-                   "truth_similar_to": item.similar_to, "decision": result.decision,
-                   "similarity": float(result.similarity), "nearest_task": nearest, "new_task": None}
-            mask = self.stored.mask()
-            action = None
-            if result.decision == KNOWN:
-                action = int(self.stored.policy.greedy(obs[None], mask[None])[0])
-                chosen_tid = self.stored.slots[action]
-                assert chosen_tid is not None  # the mask offers only filled slots
-                chosen = _name_of(conn, chosen_tid)
-                self._count(conn, chosen_tid, item.keywords)
-                row.update(action="act", counted_task=chosen)
-            elif result.decision == SIMILAR:
-                assert nearest is not None  # a similar verdict names its nearest task
-                name = store.unique_name(conn, f"{nearest} (new)")
-                chosen_tid, name = self._create_task(conn, name, "transfer", names[nearest])
-                self._free_slot(chosen_tid, names[nearest])
-                self._count(conn, chosen_tid, item.keywords)
-                chosen = name
-                row.update(action="transfer", counted_task=name, new_task=name)
-            else:
-                chosen_tid, chosen = None, EXPLORE
-                row.update(action="explore", counted_task=None)
-                made = self._explore(conn, seq, item)
-                if made is not None:
-                    chosen_tid, chosen = made
-                    row.update(counted_task=chosen, new_task=chosen)
-            # Exploring, it asks - even when this observation just completed a new task.
-            says = None if row["action"] == "explore" else chosen_tid
-            row["chosen_set"] = EXPLORE if says is None else chosen
-            row["response"] = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, seq]))
-            self._feedback(conn, item, truth, row, obs, mask, action, chosen_tid, names)
+            seen = self._detect(conn, matrix, seq, item)
+            self._respond(conn, seen)
+            self._say(conn, seen)
+            self._judge(conn, seen)
+            if self.config.feedback and item.label is not None:
+                self._learn(conn, seen)
+            row = asdict(seen.step)
             store.save_step(conn, self.run_id, row)
             store.advance(conn, self.run_id, seq + 1)
             if self.policy_changed:
                 self._save_policy(conn)
         return row
 
-    def _explore(self, conn, seq: int, item: Item) -> tuple[int, str] | None:
-        """Keep the observation as a candidate; enough alike make a new task."""
+    def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
+        names = task_ids(conn)
+        self._slot_of_columns(matrix)
+        batch = Batch.encode(matrix, [list(item.keywords)])
+        scores = self.method(matrix, batch)
+        (result,) = verdicts(matrix, batch, scores, self.thresholds.thresholds)
+        ids: list[int | None]
+        if isinstance(item.record, Stored):
+            ids = [item.record.id]
+        else:
+            _, ids = add_observations(conn, [item.record], "adapt", count=False)
+        step = Step(seq=seq, observation_id=ids[0], label=item.label, kind=item.kind, truth=_truth(item, names),
+                    truth_similar_to=item.similar_to, decision=result.decision,
+                    similarity=float(result.similarity), nearest_task=result.task)
+        return Seen(item, step, scores, matrix, names)
+
+    def _respond(self, conn, seen: Seen) -> None:
+        step, item = seen.step, seen.item
+        if step.decision == KNOWN:
+            obs, mask = self._features(seen)
+            seen.action = int(self.stored.policy.greedy(obs[None], mask[None])[0])
+            best = seen.names.get(step.nearest_task or "")
+            if best is not None and store.member_count(conn, self.run_id, best) > 0:
+                # Without feedback the policy can never learn the action of a task this run made:
+                # the detector's best task answers for it.
+                seen.action = self.stored.slots.index(best)
+            seen.chosen_tid = self.stored.slots[seen.action]
+            assert seen.chosen_tid is not None  # the mask offers only filled slots
+            self._count(conn, seen.chosen_tid, item.keywords)
+            step.action, step.counted_task = "act", _name_of(conn, seen.chosen_tid)
+        elif step.decision == SIMILAR:
+            assert step.nearest_task is not None  # a similar verdict names its nearest task
+            seen.parent_tid = seen.chosen_tid = seen.names[step.nearest_task]
+            step.action = "transfer"
+            self._pool(conn, seen, seen.parent_tid)
+        else:
+            step.action = "explore"
+            self._pool(conn, seen, None)
+
+    def _pool(self, conn, seen: Seen, parent_tid: int | None) -> None:
+        """Keep the observation as a candidate; enough alike ones make a task (or, judged
+        together, turn out to be a known one and merge into it)."""
+        item, step = seen.item, seen.step
         mine = set(item.keywords)
-        group = [c for c in store.open_candidates(conn, self.run_id)
+        group = [c for c in store.open_candidates(conn, self.run_id, parent_tid, limit=CANDIDATE_WINDOW)
                  if _jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
-        cid = store.add_candidate(conn, self.run_id, seq, item.keywords, item.label)
+        label = item.label if self.config.feedback else None  # a label the agent may not see is not kept
+        seen.candidate = store.add_candidate(conn, self.run_id, step.seq, item.keywords, label, parent_tid)
         if len(group) + 1 < self.config.group_size:
-            return None
-        name = store.unique_name(conn, "new activity")
-        tid, name = self._create_task(conn, name, "explore", None)
+            return
         pooled = Counter(item.keywords)
         for c in group:
             pooled.update(c["keywords"])
-        self._count(conn, tid, pooled)
-        store.promote(conn, [c["id"] for c in group] + [cid], tid)
-        self._free_slot(tid)
-        return tid, name
+        members = [c["id"] for c in group] + [seen.candidate]
+        verdict = pooled_verdict(seen.matrix, self.method, [list(c["keywords"]) for c in group] + [list(item.keywords)],
+                                 self.thresholds.thresholds)
+        young = parent_tid is not None and 0 < store.member_count(conn, self.run_id, parent_tid) < YOUNG
+        if (verdict.decision == KNOWN and verdict.task in seen.names) or (young and verdict.task == step.nearest_task):
+            # The evidence says: a known task, or more of a young one (see YOUNG).
+            tid = seen.names[verdict.task] if verdict.decision == KNOWN and verdict.task else parent_tid
+            assert tid is not None
+            self._count(conn, tid, pooled)
+            store.promote(conn, members, tid)
+            step.counted_task = _name_of(conn, tid)
+        else:
+            base = f"{_name_of(conn, parent_tid)} (new)" if parent_tid is not None else "new activity"
+            tid, name = self._create_task(conn, store.unique_name(conn, base),
+                                          "transfer" if parent_tid is not None else "explore", parent_tid)
+            self._count(conn, tid, pooled)
+            store.promote(conn, members, tid)
+            self._free_slot(tid, parent_tid)
+            step.counted_task = step.new_task = name
+            seen.made, seen.made_counts = tid, pooled
+            if parent_tid is not None:
+                seen.chosen_tid = tid  # the transfer answers with the new task's set (a copy of its parent's)
+        seen.candidate = None
 
-    def _feedback(self, conn, item: Item, truth: str | None, row: dict, obs, mask, action, chosen_tid, names) -> None:
+    def _say(self, conn, seen: Seen) -> None:
+        # Exploring, it asks - even when this observation just completed a new task.
+        step = seen.step
+        says = None if step.action == "explore" else seen.chosen_tid
+        step.chosen_set = EXPLORE if says is None else _name_of(conn, says)
+        step.response = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, step.seq]))
+
+    def _judge(self, conn, seen: Seen) -> None:
+        """Score the step against the stream's truth; nothing here changes what the agent knows."""
+        step, item = seen.step, seen.item
         # Novelty is judged as the seed does, against the AKB of isolated learning (the stream's
         # `kind`); a stream without kinds is judged against the AKB as it has grown.
-        judged = item.kind or truth
-        row["detection_correct"] = None if judged is None else _detected(judged, row["decision"])
+        judged = item.kind or step.truth
+        step.detection_correct = None if judged is None else _detected(judged, step.decision)
         if item.label is None:
-            row["reward"] = row["adaptation_correct"] = None
             return
-        parent = _parent_name(conn, chosen_tid)
-        right = _appropriate(truth, item, row["chosen_set"], parent)
-        row["adaptation_correct"] = right
-        row["reward"] = 1.0 if right else -1.0
-        label_tid = names.get(item.label)
-        made = row["new_task"]
-        if made is not None and label_tid is None and made != item.label:
+        chosen = (self._identity(conn, seen, seen.chosen_tid) if step.action != "explore" else None) or step.chosen_set
+        parent = _parent_tid(conn, seen.chosen_tid)
+        right = _appropriate(step.truth, item, chosen, self._identity(conn, seen, parent))
+        step.adaptation_correct = right
+        step.reward = 1.0 if right else -1.0
+
+    def _identity(self, conn, seen: Seen, tid: int | None) -> str | None:
+        """What a task is, for scoring: its name, or for one this run made up from candidates,
+        the true label most of them carry (the agent never sees it)."""
+        if tid is None:
+            return None
+        labels = store.member_labels(conn, self.run_id, tid)
+        if tid == seen.made and seen.item.label is not None:
+            labels[seen.item.label] += 1
+        return labels.most_common(1)[0][0] if labels else _name_of(conn, tid)
+
+    def _learn(self, conn, seen: Seen) -> None:
+        """The label's feedback: correct what was counted and made, and update the policy."""
+        step, item = seen.step, seen.item
+        label = item.label
+        assert label is not None
+        label_tid = seen.names.get(label)
+        if seen.made is not None and label_tid is None and step.new_task != label:
             # Feedback names what the agent made up (a transfer, or a pooled explore task).
-            self._rename_task(conn, chosen_tid, item.label)
-            row["counted_task"] = row["new_task"] = item.label
-        elif made is not None and label_tid is not None and row["action"] == "transfer":
-            # It was a known task after all: merge the copy back into it.
-            self._count(conn, chosen_tid, item.keywords, -1)
+            self._rename_task(conn, seen.made, label)
+            step.counted_task = step.new_task = label
+        elif seen.made is not None and label_tid is not None and step.action == "transfer":
+            # It was a known task after all: merge the made task back into it.
+            assert seen.made_counts is not None
+            self._count(conn, seen.made, seen.made_counts, -1)
+            self._count(conn, label_tid, seen.made_counts)
+            self.stored.slots[self.stored.slots.index(seen.made)] = None
+            store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
+            self._delete_task(conn, seen.made)
+            step.counted_task, step.new_task, self.policy_changed = label, None, True
+        elif seen.candidate is not None and label_tid is not None:
+            # Not novel after all: count it where it belongs, no longer a candidate.
             self._count(conn, label_tid, item.keywords)
-            self.stored.slots[self.stored.slots.index(chosen_tid)] = None
-            self._delete_task(conn, chosen_tid)
-            row["counted_task"], row["new_task"], self.policy_changed = item.label, None, True
-        elif row["action"] == "explore" and made is None and label_tid is not None:
-            # Not unfamiliar after all: count it where it belongs, no longer a candidate.
+            store.close_candidate(conn, self.run_id, step.seq, label_tid)
+            step.counted_task = label
+        elif seen.candidate is not None and step.action == "transfer":
+            # A task the AKB lacks, named by the label: the provisional task is real at once.
+            assert seen.parent_tid is not None
+            tid, name = self._create_task(conn, label, "transfer", seen.parent_tid)
+            group = store.open_candidates(conn, self.run_id, label=label)
+            pooled: Counter[str] = Counter()
+            for c in group:
+                pooled.update(c["keywords"])
+            self._count(conn, tid, pooled)
+            store.promote(conn, [c["id"] for c in group], tid)
+            self._free_slot(tid, seen.parent_tid)
+            step.counted_task = step.new_task = name
+        elif step.action == "act" and not step.adaptation_correct and label_tid is not None \
+                and seen.chosen_tid != label_tid:
+            assert seen.chosen_tid is not None
+            self._count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
             self._count(conn, label_tid, item.keywords)
-            store.close_candidate(conn, self.run_id, row["seq"], label_tid)
-            row["counted_task"] = item.label
-        elif row["action"] == "act" and not right and label_tid is not None and chosen_tid != label_tid:
-            self._count(conn, chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
-            self._count(conn, label_tid, item.keywords)
-            row["counted_task"] = item.label
-        if action is not None and not right:
-            self.trainer.feedback(obs, mask, action, -1.0)
+            step.counted_task = label
+        if seen.action is not None and not step.adaptation_correct:
+            obs, mask = self._features(seen)
+            self.trainer.feedback(obs, mask, seen.action, -1.0)
             if label_tid is not None and label_tid in self.stored.slots:
                 self.trainer.feedback(obs, mask, self.stored.slots.index(label_tid), 1.0)
             self.stored.updates += 1
@@ -291,11 +418,8 @@ def _name_of(conn, tid: int) -> str:
     return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
 
 
-def _parent_name(conn, tid: int | None) -> str | None:
-    if tid is None:
-        return None
-    parent = conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
-    return _name_of(conn, parent) if parent is not None else None
+def _parent_tid(conn, tid: int | None) -> int | None:
+    return None if tid is None else conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
 
 
 def _jaccard(a: set, b: set) -> float:

@@ -28,7 +28,28 @@ def _against_growing_akb(step: dict) -> bool | None:
     return decision != "known" if truth == "novel" else decision == truth
 
 
-def evaluate(run: dict, steps: list[dict]) -> dict:
+def tasks_made(steps: list[dict], candidates: dict[int, str]) -> dict[str, dict]:
+    """Per task the run made: the observations that went into it (its candidates, and those
+    counted into it later) and its purity, the share of them from its most common true label."""
+    made = {s["new_task"] for s in steps if s["new_task"]}
+    members: dict[str, dict[int, str | None]] = {name: {} for name in made}
+    for s in steps:
+        if s["counted_task"] in members:
+            members[s["counted_task"]][s["seq"]] = s["label"]
+    by_seq = {s["seq"]: s["label"] for s in steps}
+    for seq, name in candidates.items():
+        if name in members:
+            members[name][seq] = by_seq.get(seq)
+    out = {}
+    for name in sorted(made):
+        labels = Counter(v for v in members[name].values() if v is not None)
+        main, n = labels.most_common(1)[0] if labels else (None, 0)
+        out[name] = {"observations": len(members[name]), "main": main,
+                     "purity": n / sum(labels.values()) if labels else None}
+    return out
+
+
+def evaluate(run: dict, steps: list[dict], candidates: dict[int, str] | None = None) -> dict:
     det = [s["detection_correct"] for s in steps if s["detection_correct"] is not None]
     grown = [g for g in map(_against_growing_akb, steps) if g is not None]
     ada = [s["adaptation_correct"] for s in steps if s["adaptation_correct"] is not None]
@@ -57,6 +78,9 @@ def evaluate(run: dict, steps: list[dict]) -> dict:
         # Tasks the run made and kept (a transfer that feedback showed to be a known task was
         # merged back into it and is not among them).
         "tasks_learned": sorted({s["new_task"] for s in steps if s["new_task"]}),
+        "tasks_made": tasks_made(steps, candidates or {}),
+        # The stream's novel tasks: labels of lines whose kind says new to the isolated-learning AKB.
+        "novel_tasks": len({s["label"] for s in steps if s["label"] and s["kind"] in ("similar", "unfamiliar")}),
         "confusion": {label: dict(c.most_common()) for label, c in sorted(confusion.items())},
     }
 
