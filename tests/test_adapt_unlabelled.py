@@ -1,0 +1,122 @@
+"""`capa adapt` without labels: provisional tasks, merges, a policy that grows (issue 14, part 1)."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import torch
+from conftest import write_jsonl
+
+from capa.kb import adapt_store
+from capa.kb.base import KnowledgeBase
+from capa.rl import taskset as rl_taskset
+from capa.rl.envs.hri import PER_TASK, feature_size
+from capa.rl.taskset import TaskSetConfig
+from capa.services import adapt, adapt_report, taskset
+from capa.services.build import build_from_jsonl
+from capa.synth import SynthConfig, World
+
+WORLD = SynthConfig(tasks=4, similar=3, unfamiliar=3, train_per_task=40, stream_size=400)
+
+
+def _trained(tmp_path, max_tasks=64) -> KnowledgeBase:
+    kb = KnowledgeBase(f"sqlite:///{tmp_path / 'u.db'}")
+    build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
+    taskset.ensure(kb, TaskSetConfig(episodes=60, max_tasks=max_tasks))
+    return kb
+
+
+def _unlabelled(tmp_path, lines):
+    """The stream as a robot gets it: keywords only."""
+    return write_jsonl(tmp_path / "unlabelled.jsonl", [{"keywords": x["keywords"]} for x in lines])
+
+
+def test_an_unlabelled_stream_with_more_new_tasks_than_actions_runs_to_the_end(tmp_path):
+    kb = _trained(tmp_path, max_tasks=5)  # 4 known tasks, one free action, 6 novel tasks
+    lines = list(World(WORLD).lines("stream", sample_seed=1))
+    rid = adapt.run(kb, _unlabelled(tmp_path, lines))
+    with kb.begin() as conn:
+        run, steps = adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
+    assert run["status"] == "done" and len(steps) == 400
+    made = {s["new_task"] for s in steps if s["new_task"]}
+    assert 1 <= len(made) <= 2 * 6  # not one task per similar observation
+    stored = taskset.load(kb)
+    assert len(stored.slots) > 5 and stored.config.max_tasks == len(stored.slots)  # it grew
+    assert sum(t is not None for t in stored.slots) == 4 + len(made)
+    kb.close()
+
+
+def test_no_feedback_scores_the_labels_but_never_learns_from_them(tmp_path):
+    kb = _trained(tmp_path)
+    stream = write_jsonl(tmp_path / "s.jsonl", World(WORLD).lines("stream", sample_seed=2))
+    rid = adapt.run(kb, stream, adapt.AdaptConfig(feedback=False))
+    with kb.begin() as conn:
+        run, steps = adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
+        report = adapt_report.evaluate(run, steps, adapt_store.candidate_tasks(conn, rid))
+    labels = {x["task"] for x in World(WORLD).lines("stream", sample_seed=2)}
+    made = set(report["tasks_made"])
+    assert made and not made & labels  # feedback would have named them; nobody did
+    assert taskset.load(kb).updates == 0  # and the policy learned nothing from the labels
+    assert report["adaptation_accuracy"] is not None and report["adaptation_accuracy"] > 0.6
+    purity = [t["purity"] for t in report["tasks_made"].values()]
+    assert all(p is not None and p >= 0.5 for p in purity) and np.mean(purity) > 0.8
+    kb.close()
+
+
+def test_one_new_task_seen_for_long_makes_one_task_not_a_chain(tmp_path):
+    kb = _trained(tmp_path)
+    world = World(replace(WORLD, stream_size=2000))  # the same tasks, a longer stream
+    novel = next(t for t in world.novel if t.kind == "unfamiliar")
+    lines = [x for x in world.lines("stream", sample_seed=3) if x["task"] == novel.name][:60]
+    assert len(lines) >= 40
+    rid = adapt.run(kb, _unlabelled(tmp_path, lines))
+    with kb.begin() as conn:
+        steps = adapt_store.steps(conn, rid)
+        report = adapt_report.evaluate(adapt_store.get_run(conn, rid), steps, adapt_store.candidate_tasks(conn, rid))
+    made = [s["new_task"] for s in steps if s["new_task"]]
+    assert len(made) == 1, made  # later groups merge into the young task, then it is known
+    assert steps[-1]["decision"] == "known" and steps[-1]["counted_task"] == made[0]
+    assert report["tasks_made"][made[0]]["observations"] >= 20
+    kb.close()
+
+
+def test_growing_the_policy_keeps_what_it_learned(tmp_path):
+    config = TaskSetConfig(max_tasks=4, hidden=8, seed=3)
+    torch.manual_seed(0)
+    policy = rl_taskset.TaskSetPolicy(feature_size(4), 4, config.hidden)
+    trainer = rl_taskset.Trainer(policy, config)
+    rng = np.random.default_rng(0)
+    obs = rng.random((5, feature_size(4))).astype(np.float32)
+    mask = np.array([1, 1, 1, 0], dtype=np.int8)
+    for i in range(3):  # some online learning first, so Adam has moments
+        trainer.feedback(obs[i], mask, i % 3, 1.0 if i else -1.0)
+    grown = rl_taskset.grow(trainer, 8)
+    assert grown.config.max_tasks == 8
+    wide = np.zeros((5, feature_size(8)), dtype=np.float32)  # the same observations, 4 more empty slots
+    wide[:, : PER_TASK * 4] = obs[:, : PER_TASK * 4]
+    wide[:, PER_TASK * 8 :] = obs[:, PER_TASK * 4 :]
+    with torch.no_grad():
+        before_logits = policy.actor(torch.from_numpy(obs))
+        after_logits = grown.policy.actor(torch.from_numpy(wide))
+        assert torch.equal(after_logits[:, :4], before_logits)
+        assert torch.equal(grown.policy.value(torch.from_numpy(wide)), policy.value(torch.from_numpy(obs)))
+    wide_mask = np.array([1, 1, 1, 0, 1, 0, 0, 0], dtype=np.int8)
+    grown.policy.copy_slot(0, 4)
+    grown.feedback(wide[3], wide_mask, 4, 1.0)  # it keeps learning, with the new action too
+    blob = rl_taskset.to_bytes(grown.policy, grown.config, feature_size(8), grown)
+    again, cfg, optim = rl_taskset.from_bytes(blob)
+    assert cfg.max_tasks == 8 and optim is not None
+    for a, b in zip(again.state_dict().values(), grown.policy.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+def test_the_cli_runs_unlabelled_and_reports_purity(cli, tmp_path):
+    train = write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))
+    assert cli("kb", "build", str(train)).exit_code == 0
+    lines = list(World(WORLD).lines("stream", sample_seed=4))[:120]
+    stream = write_jsonl(tmp_path / "stream.jsonl", lines)
+    result = cli("adapt", str(stream), "--no-feedback", "--json")
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["tasks_made"] and report["labelled"] == 120
+    assert "purity" in cli("adapt", "--report", "1").stdout
