@@ -120,3 +120,24 @@ def test_the_cli_runs_unlabelled_and_reports_purity(cli, tmp_path):
     report = json.loads(result.stdout)
     assert report["tasks_made"] and report["labelled"] == 120
     assert "purity" in cli("adapt", "--report", "1").stdout
+
+
+def test_build_continue_policy_keeps_what_adapt_learned(cli, tmp_path, db_url):
+    train = write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))
+    assert cli("kb", "build", str(train), "--policy-episodes", "60").exit_code == 0
+    stream = write_jsonl(tmp_path / "stream.jsonl", list(World(WORLD).lines("stream", sample_seed=5))[:150])
+    assert cli("adapt", str(stream)).exit_code == 0
+    with KnowledgeBase(db_url) as kb:
+        adapted = taskset.load(kb)
+    assert sum(t is not None for t in adapted.slots) > 4  # adapt gave its new tasks actions
+    result = cli("kb", "build", "--continue-policy", "--policy-episodes", "60", "--json")
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)["policy"]
+    assert info["status"] == "continued" and info["continued_from"] == adapted.id
+    with KnowledgeBase(db_url) as kb:
+        continued = taskset.load(kb)
+    assert continued.id != adapted.id and continued.updates == adapted.updates
+    assert [t for t in continued.slots if t is not None] == [t for t in adapted.slots if t is not None]
+    assert len(continued.curve) == len(adapted.curve) + info["episodes"]  # one curve, continued
+    one = cli("kb", "build", "--continue-policy", "--retrain-policy")
+    assert one.exit_code == 2 and "give one" in one.output

@@ -89,6 +89,10 @@ def build(
     policy_episodes: Annotated[
         int, typer.Option(min=1, max=10**7, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500).")
     ] = 500,
+    continue_policy: Annotated[
+        bool, typer.Option("--continue-policy", help="Train the stored policy further instead of from scratch, keeping "
+                           "what `capa adapt` taught it online; new tasks get actions (a transfer's from its parent).")
+    ] = False,
     as_json: JsonFlag = False,
 ) -> None:
     """Build or extend the knowledge base from labelled observations (isolated learning).
@@ -109,8 +113,10 @@ def build(
     from capa.services import build as build_service
     from capa.services.jsonl import check_paths
 
-    if not sources and not from_observations and not retrain_policy:
-        raise InputError("give JSONL files to build from, --from-observations, or --retrain-policy")
+    if not sources and not from_observations and not retrain_policy and not continue_policy:
+        raise InputError("give JSONL files to build from, --from-observations, --retrain-policy or --continue-policy")
+    if retrain_policy and continue_policy:
+        raise InputError("--retrain-policy starts from scratch, --continue-policy from the stored policy: give one")
     kb = state(ctx).kb()
     reports = []
     if sources:
@@ -132,7 +138,7 @@ def build(
             job = bar.add_task("counting observations", total=pending)
             reports.append(build_service.build_from_observations(kb, progress=lambda n: bar.advance(job, n)))
     data = [r.as_dict() for r in reports]
-    trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes)
+    trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes, continue_policy)
     if wants_json(ctx, as_json):
         if trained is not None:
             data = [{**d, "policy": trained} for d in data] if data else [{"policy": trained}]
@@ -151,8 +157,10 @@ def build(
             ["seconds", fmt(d["seconds"], 2)],
         ]
         out.print(table("build", ["", "value"], rows, justify_right={"value"}))
-    if trained and trained["status"] == "trained":
-        out.print(table("task-set policy (PPO, isolated learning)", ["", "value"], [
+    if trained and trained["status"] in ("trained", "continued"):
+        title = ("task-set policy (PPO, isolated learning)" if trained["status"] == "trained"
+                 else f"task-set policy (PPO, continued from policy {trained['continued_from']})")
+        out.print(table(title, ["", "value"], [
             ["policy", trained["policy"]], ["episodes", trained["episodes"]],
             ["training observations", trained["observations"]],
             ["right sets, last 50 episodes (sampled)", fmt(trained["final_accuracy"], 3)],
@@ -162,7 +170,7 @@ def build(
         err.print("task-set policy: up to date with the KB (--retrain-policy trains it again)")
 
 
-def _train_policy(kb, retrain: bool, episodes: int) -> dict:
+def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False) -> dict:
     from capa.rl.taskset import TaskSetConfig
     from capa.services import taskset as taskset_service
 
@@ -176,6 +184,9 @@ def _train_policy(kb, retrain: bool, episodes: int) -> dict:
 
     with progress() as bar:
         job = bar.add_task("training the task-set policy", total=config.episodes)
+        if continue_ and taskset_service.load(kb) is not None:
+            return taskset_service.continue_training(kb, episodes, progress=lambda n: bar.update(job, completed=n),
+                                                     announce=announce)
         return taskset_service.ensure(kb, config, retrain, progress=lambda n: bar.update(job, completed=n),
                                       announce=announce)
 

@@ -201,18 +201,9 @@ class Adapter:
                 self._free_slot(int(tid))
         return self.stored.slot_of_columns(matrix)
 
-    def _free_slot(self, tid: int, parent_tid: int | None = None) -> int:
-        slots = self.stored.slots
-        if None not in slots:  # full: twice the actions, what the policy learned kept
-            self.trainer = taskset.grow(self.trainer, 2 * len(slots))
-            self.stored.policy, self.stored.config = self.trainer.policy, self.trainer.config
-            slots.extend([None] * len(slots))
-        slot = slots.index(None)
-        slots[slot] = tid
-        if parent_tid is not None and parent_tid in slots:
-            self.stored.policy.copy_slot(slots.index(parent_tid), slot)
+    def _free_slot(self, tid: int, parent_tid: int | None = None) -> None:
+        self.trainer = self.stored.place(self.trainer, tid, parent_tid)
         self.policy_changed = True
-        return slot
 
     def _features(self, seen: Seen) -> tuple[np.ndarray, np.ndarray]:
         """The policy's observation and mask for this observation, at the policy's current size."""

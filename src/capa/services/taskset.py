@@ -26,6 +26,7 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import DEFAULT_METHOD, Method, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import HRITaskSelect, encode
+from capa.rl.threads import torch_threads
 from capa.services.detection import load_matrix, resolve_thresholds
 
 KIND = "taskset"
@@ -41,9 +42,24 @@ class StoredPolicy:
     curve: list[dict]
     updates: int
     optim: dict | None = None  # the online optimisers' state, once it has learned while deployed
+    method: str = DEFAULT_METHOD  # the detector whose output it was trained on
 
     def slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
         return slot_of_columns(self.slots, matrix)
+
+    def place(self, trainer: taskset.Trainer, tid: int, parent_tid: int | None = None) -> taskset.Trainer:
+        """Give task `tid` a free action (its output row a copy of its parent's, if it has one);
+        when none is free, the policy grows to twice the actions, keeping what it learned.
+        Returns the trainer, a new one if it grew."""
+        if None not in self.slots:
+            trainer = taskset.grow(trainer, 2 * len(self.slots))
+            self.policy, self.config = trainer.policy, trainer.config
+            self.slots.extend([None] * len(self.slots))
+        slot = self.slots.index(None)
+        self.slots[slot] = tid
+        if parent_tid is not None and parent_tid in self.slots:
+            self.policy.copy_slot(self.slots.index(parent_tid), slot)
+        return trainer
 
     def mask(self) -> np.ndarray:
         return slot_mask(self.slots)
@@ -135,6 +151,63 @@ def ensure(kb: KnowledgeBase, config: taskset.TaskSetConfig, retrain: bool = Fal
     return {"status": "trained", **pretrain(kb, config, progress=progress, announce=announce)}
 
 
+def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int], None] = lambda n: None,
+                      announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
+    """`kb build --continue-policy`: train the stored policy further, from what it knows (adapt's
+    online learning included) instead of from scratch. Tasks it has no action for get one
+    (a transfer's from its parent); actions of tasks no longer in the KB are freed."""
+    from sqlalchemy import select as sql_select
+
+    from capa.kb.models import Task
+
+    stored = load(kb)
+    if stored is None:
+        raise CapaError("no task-set policy to continue; `capa kb build FILE.jsonl` trains the first one")
+    matrix = load_matrix(kb)
+    with kb.begin() as conn:
+        labelled = labelled_observations(conn)
+        parents = dict(conn.execute(sql_select(Task.id, Task.parent_id)).all())
+    if not labelled:
+        raise CapaError("no labelled observations to train the task-set policy on")
+    trainer = taskset.Trainer(stored.policy, stored.config)
+    taskset.restore(trainer, stored.optim)
+    present = {int(t) for t in matrix.task_ids}
+    stored.slots = [t if t in present else None for t in stored.slots]
+    for tid in sorted(present - set(stored.slots)):
+        trainer = stored.place(trainer, tid, parents.get(tid))
+    slot_of_column = stored.slot_of_columns(matrix)
+    method = make_method(stored.method)
+    obs = features(kb, matrix, method, [words for _, words in labelled], slot_of_column, len(stored.slots))
+    column = {name: i for i, name in enumerate(matrix.task_names)}
+    targets = np.array([slot_of_column[column[label]] if label in column else -1 for label, _ in labelled], dtype=np.int64)
+    mask = stored.mask()
+    n = episodes_for(replace(stored.config, episodes=episodes), len(labelled))
+    announce(n, len(labelled))
+    env = HRITaskSelect(obs, targets, mask, episode_length=stored.config.episode_length)
+    start = time.perf_counter()
+    curve = []
+    with torch_threads():
+        for episode in range(n):
+            ret, right = trainer.episode(env, seed=stored.config.seed * 100_003 + len(stored.curve) + episode)
+            curve.append({"episode": len(stored.curve) + episode, "return": ret, "accuracy": right})
+            progress(episode + 1)
+    seconds = time.perf_counter() - start
+    now = utcnow()
+    config = {**asdict(trainer.config), "method": method.name, "observations": len(labelled), "seconds": seconds,
+              "continued_from": stored.id}
+    with kb.begin() as conn:
+        pid = conn.execute(insert(Policy).returning(Policy.id), {
+            "kind": KIND, "kb_revision": matrix.revision, "slots": stored.slots, "config": config,
+            "curve": stored.curve + curve, "updates": stored.updates, "created_at": now, "updated_at": now,
+            "state": taskset.to_bytes(trainer.policy, trainer.config, obs.shape[1], trainer),
+        }).scalar_one()
+    last = curve[-50:]
+    return {"status": "continued", "policy": pid, "continued_from": stored.id, "episodes": n,
+            "observations": len(labelled), "tasks": matrix.n_tasks, "actions": len(stored.slots), "seconds": seconds,
+            "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
+            "greedy_accuracy": greedy_accuracy(trainer.policy, obs, targets, mask)}
+
+
 def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> float:
     keep = targets >= 0
     chosen = policy.greedy(obs[keep], np.broadcast_to(mask, (int(keep.sum()), len(mask))))
@@ -149,7 +222,7 @@ def load(kb: KnowledgeBase) -> StoredPolicy | None:
         return None
     policy, config, optim = taskset.from_bytes(row["state"])
     return StoredPolicy(row["id"], policy, config, list(row["slots"]), row["kb_revision"], list(row["curve"]),
-                        row["updates"], optim)
+                        row["updates"], optim, (row["config"] or {}).get("method", DEFAULT_METHOD))
 
 
 def current_revision(kb: KnowledgeBase) -> int | None:
