@@ -18,6 +18,7 @@ from capa.commands import adapt as adapt_cmd
 from capa.commands import detect as detect_cmd
 from capa.commands import ingest as ingest_cmd
 from capa.commands import kb as kb_cmd
+from capa.commands import serve as serve_cmd
 from capa.commands.common import CapaGroup, State, err
 from capa.config import db_url
 
@@ -38,6 +39,7 @@ app.command("ingest")(ingest_cmd.ingest)
 app.add_typer(abatest_cmd.app, name="abatest")
 app.command("adapt")(adapt_cmd.adapt)
 app.command("detect")(detect_cmd.detect)
+app.command("serve")(serve_cmd.serve)
 
 
 def _version(value: bool) -> None:

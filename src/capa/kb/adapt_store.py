@@ -13,6 +13,8 @@ from capa.kb.models import (
     AdaptCandidate,
     AdaptRun,
     AdaptStep,
+    Keyword,
+    ObservationKeyword,
     ResponseSet,
     Task,
     utcnow,
@@ -150,6 +152,44 @@ def candidate_tasks(conn: Connection, run_id: int) -> dict[int, str]:
     rows = conn.execute(select(AdaptCandidate.seq, Task.name).join(Task, Task.id == AdaptCandidate.task_id)
                         .where(AdaptCandidate.run_id == run_id))
     return {int(seq): name for seq, name in rows}
+
+
+def step(conn: Connection, run_id: int, seq: int) -> dict | None:
+    row = conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq)).mappings().first()
+    return dict(row) if row else None
+
+
+def update_step(conn: Connection, run_id: int, seq: int, values: dict) -> None:
+    conn.execute(update(AdaptStep).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq).values(**values))
+
+
+def open_candidate(conn: Connection, run_id: int, seq: int) -> int | None:
+    """The candidate step `seq` left, if it is still open."""
+    return conn.scalar(select(AdaptCandidate.id).where(AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq,
+                                                       AdaptCandidate.task_id.is_(None)))
+
+
+def candidate_counts(conn: Connection, run_id: int, tid: int) -> Counter[str]:
+    """The keywords of the candidates that went into task `tid`, summed."""
+    out: Counter[str] = Counter()
+    for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(AdaptCandidate.run_id == run_id,
+                                                                          AdaptCandidate.task_id == tid)):
+        out.update(keywords)
+    return out
+
+
+def observation_keywords(conn: Connection, observation_id: int) -> Counter[str]:
+    rows = conn.execute(select(Keyword.word, ObservationKeyword.count)
+                        .join(ObservationKeyword, ObservationKeyword.keyword_id == Keyword.id)
+                        .where(ObservationKeyword.observation_id == observation_id))
+    return Counter({w: int(n) for w, n in rows})
+
+
+def steps_since(conn: Connection, run_id: int, since: int, limit: int) -> list[dict]:
+    """The run's steps after `since` (a seq), oldest first, at most `limit`."""
+    rows = conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id, AdaptStep.seq > since)
+                        .order_by(AdaptStep.seq).limit(limit))
+    return [dict(r) for r in rows.mappings()]
 
 
 def steps(conn: Connection, run_id: int) -> list[dict]:

@@ -45,26 +45,27 @@ from pathlib import Path
 from typing import cast
 
 import numpy as np
-from sqlalchemy import select, update
+from sqlalchemy import update
 from torch import nn
 
 from capa.errors import CapaError, InputError
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
-from capa.kb.models import Policy, Task, utcnow
+from capa.kb.models import Policy, utcnow
 from capa.kb.queries import task_ids
 from capa.kb.responses import EXPLORE, pick, texts_of
 from capa.kb.store import add_observations, get_revision
 from capa.limits import SEED_MAX
 from capa.novelty.clips import pooled_verdict
-from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch, Scores, verdicts
+from capa.novelty.core import KNOWN, SIMILAR, Batch, verdicts
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import encode
 from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
+from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve_thresholds
 
@@ -87,46 +88,6 @@ class AdaptConfig:
             raise InputError("--group-jaccard must be in (0, 1] and --group-size at least 1")
         if not 0 <= self.seed <= SEED_MAX:
             raise InputError(f"--response-seed must be in [0, {SEED_MAX}] (got {self.seed})")
-
-
-@dataclass
-class Step:
-    """One observation's row of `adapt_steps`, filled in as the step goes."""
-
-    seq: int
-    observation_id: int | None
-    label: str | None
-    kind: str | None
-    truth: str | None
-    truth_similar_to: str | None
-    decision: str
-    similarity: float
-    nearest_task: str | None
-    action: str = ""
-    chosen_set: str = ""
-    response: str = ""
-    counted_task: str | None = None
-    new_task: str | None = None
-    reward: float | None = None
-    detection_correct: bool | None = None
-    adaptation_correct: bool | None = None
-
-
-@dataclass
-class Seen:
-    """What the step knows about its observation beyond the row: for the policy and feedback."""
-
-    item: Item
-    step: Step
-    scores: Scores
-    matrix: CountsMatrix
-    names: dict[str, int]  # task name -> id, as the step began
-    action: int | None = None  # the policy's action, when it acted
-    chosen_tid: int | None = None  # the task whose set was chosen (None: explore)
-    candidate: int | None = None  # the candidate this observation became, while it is open
-    parent_tid: int | None = None  # a similar observation's nearest task
-    made: int | None = None  # the task this step made
-    made_counts: Counter | None = None  # what was counted into it
 
 
 class Adapter:
@@ -249,7 +210,7 @@ class Adapter:
             ids = [item.record.id]
         else:
             _, ids = add_observations(conn, [item.record], "adapt", count=False)
-        step = Step(seq=seq, observation_id=ids[0], label=item.label, kind=item.kind, truth=_truth(item, names),
+        step = Step(seq=seq, observation_id=ids[0], label=item.label, kind=item.kind, truth=truth_of(item, names),
                     truth_similar_to=item.similar_to, decision=result.decision,
                     similarity=float(result.similarity), nearest_task=result.task)
         return Seen(item, step, scores, matrix, names)
@@ -267,7 +228,7 @@ class Adapter:
             seen.chosen_tid = self.stored.slots[seen.action]
             assert seen.chosen_tid is not None  # the mask offers only filled slots
             self._count(conn, seen.chosen_tid, item.keywords)
-            step.action, step.counted_task = "act", _name_of(conn, seen.chosen_tid)
+            step.action, step.counted_task = "act", name_of(conn, seen.chosen_tid)
         elif step.decision == SIMILAR:
             assert step.nearest_task is not None  # a similar verdict names its nearest task
             seen.parent_tid = seen.chosen_tid = seen.names[step.nearest_task]
@@ -283,7 +244,7 @@ class Adapter:
         item, step = seen.item, seen.step
         mine = set(item.keywords)
         group = [c for c in store.open_candidates(conn, self.run_id, parent_tid, limit=CANDIDATE_WINDOW)
-                 if _jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
+                 if jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
         label = item.label if self.config.feedback else None  # a label the agent may not see is not kept
         seen.candidate = store.add_candidate(conn, self.run_id, step.seq, item.keywords, label, parent_tid)
         if len(group) + 1 < self.config.group_size:
@@ -301,9 +262,9 @@ class Adapter:
             assert tid is not None
             self._count(conn, tid, pooled)
             store.promote(conn, members, tid)
-            step.counted_task = _name_of(conn, tid)
+            step.counted_task = name_of(conn, tid)
         else:
-            base = f"{_name_of(conn, parent_tid)} (new)" if parent_tid is not None else "new activity"
+            base = f"{name_of(conn, parent_tid)} (new)" if parent_tid is not None else "new activity"
             tid, name = self._create_task(conn, store.unique_name(conn, base),
                                           "transfer" if parent_tid is not None else "explore", parent_tid)
             self._count(conn, tid, pooled)
@@ -319,7 +280,7 @@ class Adapter:
         # Exploring, it asks - even when this observation just completed a new task.
         step = seen.step
         says = None if step.action == "explore" else seen.chosen_tid
-        step.chosen_set = EXPLORE if says is None else _name_of(conn, says)
+        step.chosen_set = EXPLORE if says is None else name_of(conn, says)
         step.response = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, step.seq]))
 
     def _judge(self, conn, seen: Seen) -> None:
@@ -328,12 +289,12 @@ class Adapter:
         # Novelty is judged as the seed does, against the AKB of isolated learning (the stream's
         # `kind`); a stream without kinds is judged against the AKB as it has grown.
         judged = item.kind or step.truth
-        step.detection_correct = None if judged is None else _detected(judged, step.decision)
+        step.detection_correct = None if judged is None else detected(judged, step.decision)
         if item.label is None:
             return
         chosen = (self._identity(conn, seen, seen.chosen_tid) if step.action != "explore" else None) or step.chosen_set
-        parent = _parent_tid(conn, seen.chosen_tid)
-        right = _appropriate(step.truth, item, chosen, self._identity(conn, seen, parent))
+        parent = parent_tid(conn, seen.chosen_tid)
+        right = appropriate(step.truth, item, chosen, self._identity(conn, seen, parent))
         step.adaptation_correct = right
         step.reward = 1.0 if right else -1.0
 
@@ -345,7 +306,7 @@ class Adapter:
         labels = store.member_labels(conn, self.run_id, tid)
         if tid == seen.made and seen.item.label is not None:
             labels[seen.item.label] += 1
-        return labels.most_common(1)[0][0] if labels else _name_of(conn, tid)
+        return labels.most_common(1)[0][0] if labels else name_of(conn, tid)
 
     def _learn(self, conn, seen: Seen) -> None:
         """The label's feedback: correct what was counted and made, and update the policy."""
@@ -397,44 +358,60 @@ class Adapter:
             self.stored.updates += 1
             self.policy_changed = True
 
+    # --- feedback that comes later (capa serve) --------------------------------------------
+    def learn_later(self, seq: int, label: str) -> dict:
+        """The label of step `seq`, arriving after the step committed: the same scoring and the
+        same corrections `_learn` makes at once, with the policy's features as the AKB is now.
+        Returns the step's row as corrected."""
+        matrix = self._current_matrix()
+        self._changes = []
+        try:
+            with self.kb.begin() as conn:
+                row = store.step(conn, self.run_id, seq)
+                if row is None:
+                    raise LookupError(seq)
+                if row["label"] is not None:
+                    raise CapaError(f"observation {seq} has had its feedback ({row['label']!r})")
+                seen = self._seen_again(conn, matrix, row, label)
+                self._judge(conn, seen)
+                self._learn(conn, seen)
+                fixed = asdict(seen.step)
+                store.update_step(conn, self.run_id, seq, {k: fixed[k] for k in (
+                    "label", "truth", "reward", "detection_correct", "adaptation_correct", "counted_task", "new_task")})
+                if self.policy_changed:
+                    self._save_policy(conn)
+        except BaseException:
+            self.matrix = None
+            raise
+        self._committed()
+        return fixed
+
+    def _seen_again(self, conn, matrix: CountsMatrix, row: dict, label: str) -> Seen:
+        """What `_step` knew about a stored step, rebuilt, now with its label."""
+        keywords = store.observation_keywords(conn, row["observation_id"])
+        item = Item(keywords, label, None, None, Stored(row["observation_id"]))
+        names = task_ids(conn)
+        step = Step(**{k: v for k, v in row.items() if k != "run_id"})
+        step.label, step.truth = label, truth_of(item, names)
+        batch = Batch.encode(matrix, [list(keywords)])
+        seen = Seen(item, step, self.method(matrix, batch), matrix, names)
+        seen.chosen_tid = names.get(step.chosen_set) if step.action != "explore" else None
+        if step.action == "act" and seen.chosen_tid in self.stored.slots:
+            seen.action = self.stored.slots.index(seen.chosen_tid)
+        if step.action == "transfer":
+            seen.parent_tid = names.get(step.nearest_task or "")
+        seen.candidate = store.open_candidate(conn, self.run_id, step.seq)
+        if step.new_task is not None and step.new_task in names:
+            seen.made = names[step.new_task]
+            seen.made_counts = store.candidate_counts(conn, self.run_id, seen.made)
+        return seen
+
     def _save_policy(self, conn) -> None:
         s = self.stored
         conn.execute(update(Policy).where(Policy.id == s.id).values(
             slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
             state=taskset.to_bytes(s.policy, s.config, cast(nn.Linear, s.policy.actor[0]).in_features, self.trainer)))
         self.policy_changed = False
-
-
-def _name_of(conn, tid: int) -> str:
-    return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
-
-
-def _parent_tid(conn, tid: int | None) -> int | None:
-    return None if tid is None else conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
-
-
-def _jaccard(a: set, b: set) -> float:
-    return len(a & b) / len(a | b) if a or b else 0.0
-
-
-def _truth(item: Item, names: dict[str, int]) -> str | None:
-    if item.label is None:
-        return item.kind
-    if item.label in names:
-        return KNOWN
-    return item.kind if item.kind in (SIMILAR, UNFAMILIAR) else "novel"
-
-
-def _detected(truth: str, decision: str) -> bool:
-    return decision != KNOWN if truth == "novel" else decision == truth
-
-
-def _appropriate(truth: str | None, item: Item, chosen: str, parent: str | None) -> bool:
-    if truth == KNOWN:  # its own set, or a copy of it (a transfer from it)
-        return chosen == item.label or (parent is not None and parent == item.label)
-    if truth == SIMILAR:
-        return chosen in (item.similar_to, item.label) or (parent is not None and parent == item.similar_to)
-    return chosen in (EXPLORE, item.label)  # unfamiliar, or novel without a kind
 
 
 def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptConfig(), restart: bool = False,

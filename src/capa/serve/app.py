@@ -1,0 +1,199 @@
+"""`capa serve`: the deployed agent over HTTP, for a robot or a ROS bridge (FastAPI).
+
+One `Adapter` (the same one `capa adapt` runs) answers every request, in a run named
+"serve" that a restarted server continues. Requests that write go one at a time through a
+lock, and each commits whole, so concurrent requests never lose an update. Errors are JSON
+with one `error` line and a 4xx status; nothing unexpected leaves as a traceback.
+
+    POST /observations                   keywords (JSON) or an image (multipart) -> the decision
+    POST /observations/{seq}/feedback    {"task": "drinking"}: the online update adapt makes
+    GET  /tasks, /tasks/{name}           the AKB
+    GET  /detections?since=SEQ           what the server decided, oldest first
+    GET  /health                         liveness, KB revision and task count
+    GET  /docs                           OpenAPI, interactive
+"""
+
+from __future__ import annotations
+
+import hmac
+import logging
+import tempfile
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field, ValidationError
+
+from capa import __version__
+from capa.errors import CapaError, InputError
+from capa.kb.base import KnowledgeBase
+
+log = logging.getLogger(__name__)
+MAX_IMAGE_BYTES = 32 * 1024 * 1024
+CLIP_FRAMES = 50  # the newest frames of a clip that its verdict combines
+
+
+class Keywords(BaseModel):
+    keywords: list[str] = Field(min_length=1, max_length=1000, description="Raw phrases; normalised like the KB's.")
+    clip: str | None = Field(None, max_length=200, description="Frames sharing a clip are also decided together.")
+
+
+class Feedback(BaseModel):
+    task: str = Field(min_length=1, max_length=200, description="The task the observation really was.")
+
+
+class Service:
+    """The agent behind the endpoints: one adapter, one lock, the clips seen so far."""
+
+    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None) -> None:
+        from capa.services.serving import ServeSession
+
+        self.kb = kb
+        self.session = ServeSession(kb)
+        self.perception = perception
+        self.lock = threading.Lock()
+        self.clips: OrderedDict[str, list[list[str]]] = OrderedDict()
+
+    def observe(self, words: list[str], clip: str | None, source: str) -> dict:
+        from capa.kb.records import keyword_counts
+
+        counts = keyword_counts(words)
+        if not counts:
+            raise InputError("no keywords left after normalisation (empty, or only stop words)")
+        with self.lock:
+            out = self.session.observe(counts, source=f"serve:clip:{clip}" if clip else source)
+            if clip is not None:
+                frames = self.clips.setdefault(clip, [])
+                frames.append(list(counts))
+                del frames[:-CLIP_FRAMES]
+                self.clips.move_to_end(clip)
+                while len(self.clips) > 1000:
+                    self.clips.popitem(last=False)
+                out["clip"] = {"id": clip, **self.session.clip_verdict(frames)}
+        return out
+
+    def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
+        import cv2
+        import numpy as np
+
+        if not data:
+            raise InputError("the upload is empty")
+        if cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) is None:
+            raise InputError(f"{filename or 'the upload'} is not an image OpenCV can read")
+        if self.perception is None:
+            raise InputError("this server takes keywords only (it was started without perception)")
+        from capa.perception.pipeline import perceive_paths
+
+        suffix = Path(filename).suffix if Path(filename).suffix else ".png"
+        with tempfile.TemporaryDirectory(prefix="capa-serve-") as tmp:
+            path = Path(tmp) / f"upload{suffix}"
+            path.write_bytes(data)
+            seen = perceive_paths([path], self.perception(), strict=True)
+        words = [w for s in seen for w in s.keywords]
+        return {**self.observe(words, clip, f"serve:upload:{filename}"), "keywords": words}
+
+
+def _first_error(errors: Sequence[Any]) -> str:
+    """One line from pydantic's list of errors: where, and what."""
+    if not errors:
+        return 'expected JSON {"keywords": [...]}'
+    first = errors[0]
+    where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
+    return f"{where}: {first.get('msg', 'invalid')}" if where else str(first.get("msg", "invalid"))
+
+
+def create_app(service: Service, token: str | None = None) -> FastAPI:
+    app = FastAPI(title="capa", version=__version__,
+                  description="Notice when the world has changed, and adapt: the deployed agent.")
+
+    def authorised(authorization: Annotated[str | None, Header()] = None) -> None:
+        if token is None:
+            return
+        given = (authorization or "").removeprefix("Bearer ").strip()
+        if not hmac.compare_digest(given.encode(), token.encode()):
+            raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>")
+
+    guard = [Depends(authorised)]
+
+    @app.exception_handler(CapaError)
+    async def capa_error(request: Request, exc: CapaError) -> JSONResponse:
+        return JSONResponse({"error": str(exc)}, status_code=422 if isinstance(exc, InputError) else 409)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
+        return JSONResponse({"error": exc.detail}, status_code=exc.status_code)
+
+    @app.exception_handler(RequestValidationError)
+    async def bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse({"error": _first_error(exc.errors())}, status_code=422)
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error on %s", request.url.path)
+        return JSONResponse({"error": f"internal error ({type(exc).__name__}); the KB is unchanged"}, status_code=500)
+
+    @app.get("/health")
+    def health() -> dict:
+        return service.session.health()
+
+    body_doc = {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": Keywords.model_json_schema()},
+        "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
+            "image": {"type": "string", "format": "binary", "description": "A camera frame (any image OpenCV reads)."},
+            "clip": {"type": "string", "description": "Frames sharing a clip are also decided together."}}}}}}}
+
+    @app.post("/observations", dependencies=guard, openapi_extra=body_doc,
+              summary="Decide on one observation: keywords, or an image through perception")
+    async def observations(request: Request) -> dict:
+        kind = request.headers.get("content-type", "")
+        if kind.startswith("multipart/"):
+            form = await request.form()
+            upload = form.get("image")
+            if not isinstance(upload, UploadFile) and not hasattr(upload, "read"):
+                raise InputError("a multipart upload needs an 'image' file field")
+            data = await upload.read(MAX_IMAGE_BYTES + 1)  # type: ignore[union-attr]
+            if len(data) > MAX_IMAGE_BYTES:
+                raise InputError(f"the image is larger than {MAX_IMAGE_BYTES // 2**20} MiB")
+            clip = form.get("clip")
+            from starlette.concurrency import run_in_threadpool
+
+            return await run_in_threadpool(service.observe_image, data, getattr(upload, "filename", "") or "",
+                                           str(clip) if isinstance(clip, str) else None)
+        try:
+            body = Keywords.model_validate_json(await request.body())
+        except ValidationError as err:
+            raise InputError(_first_error(err.errors())) from None
+        from starlette.concurrency import run_in_threadpool
+
+        return await run_in_threadpool(service.observe, body.keywords, body.clip, "serve")
+
+    @app.post("/observations/{seq}/feedback", dependencies=guard)
+    def feedback(seq: int, body: Feedback) -> dict:
+        with service.lock:
+            done = service.session.feedback(seq, body.task)
+        if done is None:
+            raise HTTPException(404, f"no observation {seq} from this server (GET /detections lists them)")
+        return done
+
+    @app.get("/tasks", dependencies=guard)
+    def tasks() -> list[dict]:
+        return service.session.tasks()
+
+    @app.get("/tasks/{name}", dependencies=guard)
+    def task(name: str, top: Annotated[int, Query(ge=1, le=10_000)] = 20) -> dict:
+        found = service.session.task(name, top)
+        if found is None:
+            raise HTTPException(404, f"no task named {name!r}")
+        return found
+
+    @app.get("/detections", dependencies=guard)
+    def detections(since: Annotated[int, Query(ge=-1, le=2**53)] = -1,
+                   limit: Annotated[int, Query(ge=1, le=10_000)] = 1000) -> list[dict]:
+        return service.session.detections(since, limit)
+
+    return app

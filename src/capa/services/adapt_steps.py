@@ -1,0 +1,87 @@
+"""What one `capa adapt` step works with: its row (`Step`), what it knows beyond the row
+(`Seen`), and the rules that score it (seed 000's two accuracies)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from sqlalchemy import select
+
+from capa.kb.models import Task
+from capa.kb.responses import EXPLORE
+from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Scores
+from capa.novelty.matrix import CountsMatrix
+from capa.services.adapt_streams import Item
+
+
+@dataclass
+class Step:
+    """One observation's row of `adapt_steps`, filled in as the step goes."""
+
+    seq: int
+    observation_id: int | None
+    label: str | None
+    kind: str | None
+    truth: str | None
+    truth_similar_to: str | None
+    decision: str
+    similarity: float
+    nearest_task: str | None
+    action: str = ""
+    chosen_set: str = ""
+    response: str = ""
+    counted_task: str | None = None
+    new_task: str | None = None
+    reward: float | None = None
+    detection_correct: bool | None = None
+    adaptation_correct: bool | None = None
+
+
+@dataclass
+class Seen:
+    """What the step knows about its observation beyond the row: for the policy and feedback."""
+
+    item: Item
+    step: Step
+    scores: Scores
+    matrix: CountsMatrix
+    names: dict[str, int]  # task name -> id, as the step began
+    action: int | None = None  # the policy's action, when it acted
+    chosen_tid: int | None = None  # the task whose set was chosen (None: explore)
+    candidate: int | None = None  # the candidate this observation became, while it is open
+    parent_tid: int | None = None  # a similar observation's nearest task
+    made: int | None = None  # the task this step made
+    made_counts: Counter | None = None  # what was counted into it
+
+
+def name_of(conn, tid: int) -> str:
+    return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
+
+
+def parent_tid(conn, tid: int | None) -> int | None:
+    return None if tid is None else conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
+
+
+def jaccard(a: set, b: set) -> float:
+    return len(a & b) / len(a | b) if a or b else 0.0
+
+
+def truth_of(item: Item, names: dict[str, int]) -> str | None:
+    if item.label is None:
+        return item.kind
+    if item.label in names:
+        return KNOWN
+    return item.kind if item.kind in (SIMILAR, UNFAMILIAR) else "novel"
+
+
+def detected(truth: str, decision: str) -> bool:
+    return decision != KNOWN if truth == "novel" else decision == truth
+
+
+def appropriate(truth: str | None, item: Item, chosen: str, parent: str | None) -> bool:
+    if truth == KNOWN:  # its own set, or a copy of it (a transfer from it)
+        return chosen == item.label or (parent is not None and parent == item.label)
+    if truth == SIMILAR:
+        return chosen in (item.similar_to, item.label) or (parent is not None and parent == item.similar_to)
+    return chosen in (EXPLORE, item.label)  # unfamiliar, or novel without a kind

@@ -1,0 +1,93 @@
+"""What `capa serve` does per request, without HTTP: the deployed agent as a session.
+
+A session is one adapt run named "serve" (a restarted server continues it: its steps are the
+server's detections, their `seq` the id a robot gives feedback for). Callers serialise the
+writing methods (the server holds one lock); each commits whole.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import asdict
+
+from capa.errors import CapaError
+from capa.kb import adapt_store as store
+from capa.kb.base import KnowledgeBase
+from capa.kb.queries import task_id, task_ids, task_summaries, top_keywords
+from capa.kb.records import ObservationRecord
+from capa.novelty.clips import pooled_verdict
+from capa.services.adapt import AdaptConfig, Adapter
+from capa.services.adapt_streams import Item
+from capa.services.detection import load_matrix
+
+SOURCE = "serve"
+RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "action", "chosen_set", "response",
+          "new_task", "counted_task")
+
+
+class ServeSession:
+    def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
+        self.kb = kb
+        config = config or AdaptConfig()
+        with kb.begin() as conn:
+            found = store.find_run(conn, SOURCE)
+            self.run_id = found["id"] if found else store.new_run(conn, SOURCE, SOURCE, None, asdict(config))
+            self.position = found["position"] if found else 0
+        self.adapter = Adapter(kb, self.run_id, AdaptConfig(**found["config"]) if found else config)
+
+    def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
+        """Decide on one observation and store it all; what a robot needs back."""
+        item = Item(keywords, None, None, None, ObservationRecord(keywords, source=source))
+        row = self.adapter.step(self.position, item)
+        self.position += 1
+        out = {k: row[k] for k in RESULT}
+        out["task"] = out.pop("nearest_task")
+        return out
+
+    def clip_verdict(self, frames: list[list[str]]) -> dict:
+        """The frames of one clip so far, their evidence combined."""
+        matrix = load_matrix(self.kb)
+        verdict = pooled_verdict(matrix, self.adapter.method, frames, self.adapter.thresholds.thresholds)
+        return {"frames": len(frames), "task": verdict.task, "similarity": round(verdict.similarity, 6),
+                "decision": verdict.decision}
+
+    def feedback(self, seq: int, label: str) -> dict | None:
+        """The right task for step `seq`: the online update adapt makes. None: no such step."""
+        try:
+            row = self.adapter.learn_later(seq, label)
+        except LookupError:
+            return None
+        return {k: row[k] for k in ("seq", "label", "truth", "reward", "adaptation_correct", "counted_task", "new_task")}
+
+    def tasks(self) -> list[dict]:
+        with self.kb.begin() as conn:
+            return task_summaries(conn)
+
+    def task(self, name: str, top: int) -> dict | None:
+        with self.kb.begin() as conn:
+            tid = task_id(conn, name)
+            if tid is None:
+                return None
+            total, words = top_keywords(conn, tid, top)
+        summary = next((t for t in self.tasks() if t["task"] == name), {})
+        return {**summary, "total": total, "top_keywords": [{"keyword": w, "count": c, "p": c / total if total else 0.0}
+                                                            for w, c in words]}
+
+    def detections(self, since: int, limit: int) -> list[dict]:
+        with self.kb.begin() as conn:
+            rows = store.steps_since(conn, self.run_id, since, limit)
+        out = []
+        for r in rows:
+            row = {k: r[k] for k in RESULT}
+            row["task"] = row.pop("nearest_task")
+            out.append({**row, "label": r["label"]})
+        return out
+
+    def health(self) -> dict:
+        try:
+            revision = self.kb.revision()
+            with self.kb.begin() as conn:
+                tasks = len(task_ids(conn))
+        except CapaError as err:
+            return {"status": "error", "error": str(err)}
+        return {"status": "ok", "kb_revision": revision, "tasks": tasks, "observations": self.position}
