@@ -103,10 +103,13 @@ def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str
 
 
 def open_candidates(conn: Connection, run_id: int, parent_id: int | None = None, label: str | None = None,
-                    limit: int | None = None) -> list[dict]:
+                    limit: int | None = None, since_seq: int | None = None) -> list[dict]:
     """Open candidates of the run derived from `parent_id` (None: the unfamiliar ones), oldest
-    first; with `label`, those with that label whatever their parent; `limit`: only the newest."""
+    first; with `label`, those with that label whatever their parent; `limit`: only the newest;
+    `since_seq`: only those of later steps."""
     where = [AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_(None)]
+    if since_seq is not None:
+        where.append(AdaptCandidate.seq > since_seq)
     if label is not None:
         where.append(AdaptCandidate.label == label)
     else:

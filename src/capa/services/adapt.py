@@ -11,7 +11,8 @@ For each observation, in order (`Adapter._step`, one named step each):
      as a candidate with no parent.
    A candidate group becomes a task when an observation shares at least `group_jaccard` of
    its keywords (Jaccard) with each of `group_size - 1` open candidates of the same parent
-   (or of none): that is the rule that makes a provisional task real. The group's evidence is
+   (or of none) from the last CANDIDATE_AGE observations: that is the rule that makes a
+   provisional task real. The group's evidence is
    then judged together (as over a clip): if it is a known task after all, the group merges
    into that task, and if its parent is a task this run made from fewer than YOUNG
    observations, into the parent (a young task's counts miss much of its vocabulary, so more
@@ -69,7 +70,11 @@ from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve_thresholds
 
-CANDIDATE_WINDOW = 200  # a new candidate is compared with the newest open ones of its parent only
+CANDIDATE_WINDOW = 200  # a new candidate is compared with the newest open ones of its parent only ...
+# ... from the last CANDIDATE_AGE observations: a real new task keeps coming back, a detector's
+# stray mistakes do not, so support must gather within a window (older candidates stay open,
+# unused, and still count when feedback names their task).
+CANDIDATE_AGE = 500
 # A task this run made from fewer observations than this is young: its counts miss much of its
 # vocabulary, so a group that looks derived from it is more of it, and merges into it.
 YOUNG = 10
@@ -243,8 +248,9 @@ class Adapter:
         together, turn out to be a known one and merge into it)."""
         item, step = seen.item, seen.step
         mine = set(item.keywords)
-        group = [c for c in store.open_candidates(conn, self.run_id, parent_tid, limit=CANDIDATE_WINDOW)
-                 if jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
+        recent = store.open_candidates(conn, self.run_id, parent_tid, limit=CANDIDATE_WINDOW,
+                                       since_seq=step.seq - CANDIDATE_AGE)
+        group = [c for c in recent if jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
         label = item.label if self.config.feedback else None  # a label the agent may not see is not kept
         seen.candidate = store.add_candidate(conn, self.run_id, step.seq, item.keywords, label, parent_tid)
         if len(group) + 1 < self.config.group_size:
