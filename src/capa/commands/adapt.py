@@ -80,9 +80,20 @@ def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], st
 @opts.perception_options
 def adapt(
     ctx: typer.Context,
-    sources: Annotated[list[Path] | None, typer.Argument(
-        help="A keyword JSONL stream (\"task\", \"kind\", \"similar_to\" are feedback), or videos, images and "
-             "folders of them (videos/TASK/CLIP.mp4: the folder is the label).", show_default=False)] = None,
+    sources: Annotated[list[str] | None, typer.Argument(
+        help="A keyword JSONL stream (\"task\", \"kind\", \"similar_to\" are feedback), videos, images and "
+             "folders of them (videos/TASK/CLIP.mp4: the folder is the label), or a live stream OpenCV opens "
+             "(rtsp://..., http://..., /dev/video0, a camera index).", show_default=False)] = None,
+    watch: Annotated[Path | None, typer.Option("--watch", file_okay=False,
+        help="Watch this folder: every video or image that appears is processed once (also across restarts), "
+             "until Ctrl-C.")] = None,
+    live: Annotated[bool, typer.Option("--live", help="Play the one SOURCE file as a live stream (as a camera "
+                                       "would give it: keyframes cut on the fly).")] = False,
+    poll: Annotated[float, typer.Option(parser=finite(0.05, 3600), help="--watch: seconds between looks at the folder.")] = 1.0,
+    settle: Annotated[float, typer.Option(parser=finite(0, 3600),
+        help="--watch: a file is taken once its size and time stamp have not changed for this many seconds.")] = 1.0,
+    every: Annotated[float, typer.Option(parser=finite(0.1, 3600, above=False),
+        help="Live streams: seconds between keyframes within one long scene.")] = 5.0,
     from_observations: Annotated[bool, typer.Option("--from-observations",
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
     restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
@@ -116,6 +127,8 @@ def adapt(
     Example: capa kb synth --split stream --out stream.jsonl && capa adapt stream.jsonl --out plots/
 
     Example: capa adapt videos/ (or: capa ingest videos/ && capa adapt --from-observations)
+
+    Example: capa adapt --watch incoming/   (or a camera: capa adapt rtsp://robot.local/cam)
     """
     kb = state(ctx).kb()
     if list_runs:
@@ -126,7 +139,17 @@ def adapt(
 
         config = adapt_service.AdaptConfig(seed=response_seed, group_jaccard=group_jaccard, group_size=group_size,
                                            feedback=not no_feedback)
-        stream = _stream(kb, sources or [], from_observations, perception)
+        if watch is not None or live or (len(sources or []) == 1 and _is_stream((sources or [""])[0])):
+            from capa.commands.adapt_live import run_live
+
+            report_run = run_live(ctx, kb, config, perception, sources or [], watch, live=live, poll=poll,
+                                  settle=settle, every=every, as_json=wants_json(ctx, as_json),
+                                  from_observations=from_observations)
+            report, steps, plot = _report(kb, report_run, out_dir)
+            if not wants_json(ctx, as_json):
+                _show(report, steps, plot)
+            return
+        stream = _stream(kb, [Path(s) for s in sources or []], from_observations, perception)
         with progress() as bar:
             job = bar.add_task("adapting", total=None)
             report_run = adapt_service.run(kb, stream, config, restart=restart,
@@ -138,6 +161,12 @@ def adapt(
             for st in steps]})
         return
     _show(report, steps, plot)
+
+
+def _is_stream(source: str) -> bool:
+    from capa.perception.live import is_stream
+
+    return is_stream(source)
 
 
 def _stream(kb, sources: list[Path], from_observations: bool, perception):

@@ -14,6 +14,7 @@ from capa.kb.models import (
     AdaptRun,
     AdaptStep,
     Keyword,
+    Observation,
     ObservationKeyword,
     ResponseSet,
     Task,
@@ -155,6 +156,12 @@ def candidate_tasks(conn: Connection, run_id: int) -> dict[int, str]:
     rows = conn.execute(select(AdaptCandidate.seq, Task.name).join(Task, Task.id == AdaptCandidate.task_id)
                         .where(AdaptCandidate.run_id == run_id))
     return {int(seq): name for seq, name in rows}
+
+
+def stepped(conn: Connection, run_id: int, content_hash: str) -> bool:
+    """Whether the observation with this content hash already has a step in the run."""
+    return conn.scalar(select(AdaptStep.seq).join(Observation, Observation.id == AdaptStep.observation_id)
+                       .where(AdaptStep.run_id == run_id, Observation.content_hash == content_hash).limit(1)) is not None
 
 
 def step(conn: Connection, run_id: int, seq: int) -> dict | None:
