@@ -19,8 +19,9 @@ For each observation, in order (`Adapter._step`, one named step each):
    of it looks derived from it); otherwise a new task enters the AKB (origin transfer, parent
    and response set from the parent; or origin explore), its policy action initialised from
    the parent's. The policy's action space doubles when it is full (old weights kept).
-   When the detector's best task is one this run made, it answers for it: the policy has
-   not learned that action (without feedback it never can).
+   When the detector's best task is one made while deployed, it answers for it: the policy
+   was never trained on that action (feedback then teaches it; `kb build --continue-policy`
+   trains it).
 3. judge it (scoring only, never seen by the agent): detection against the line's `kind` (the
    AKB of isolated learning, as the seed's streams are) or, without one, against the AKB as
    it is now; the response set against the label, when the line has one;
@@ -226,10 +227,12 @@ class Adapter:
             obs, mask = self._features(seen)
             seen.action = int(self.stored.policy.greedy(obs[None], mask[None])[0])
             best = seen.names.get(step.nearest_task or "")
-            if best is not None and store.member_count(conn, self.run_id, best) > 0:
-                # Without feedback the policy can never learn the action of a task this run made:
-                # the detector's best task answers for it.
+            if best is not None and best not in self.stored.trained and best in self.stored.slots:
+                # A task made while deployed: the policy was never trained to answer it (online
+                # feedback teaches it, `kb build --continue-policy` trains it), so the
+                # detector's best task answers for it.
                 seen.action = self.stored.slots.index(best)
+                seen.by_detector = True
             seen.chosen_tid = self.stored.slots[seen.action]
             assert seen.chosen_tid is not None  # the mask offers only filled slots
             self._count(conn, seen.chosen_tid, item.keywords)
@@ -356,6 +359,11 @@ class Adapter:
             self._count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
             self._count(conn, label_tid, item.keywords)
             step.counted_task = label
+        if seen.action is not None and step.adaptation_correct and seen.by_detector:
+            obs, mask = self._features(seen)  # right, but not the policy's choice: teach it
+            self.trainer.feedback(obs, mask, seen.action, 1.0)
+            self.stored.updates += 1
+            self.policy_changed = True
         if seen.action is not None and not step.adaptation_correct:
             obs, mask = self._features(seen)
             self.trainer.feedback(obs, mask, seen.action, -1.0)

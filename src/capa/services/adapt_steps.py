@@ -48,6 +48,7 @@ class Seen:
     matrix: CountsMatrix
     names: dict[str, int]  # task name -> id, as the step began
     action: int | None = None  # the policy's action, when it acted
+    by_detector: bool = False  # the action was the detector's best task, not the policy's choice
     chosen_tid: int | None = None  # the task whose set was chosen (None: explore)
     candidate: int | None = None  # the candidate this observation became, while it is open
     parent_tid: int | None = None  # a similar observation's nearest task

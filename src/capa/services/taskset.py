@@ -43,6 +43,7 @@ class StoredPolicy:
     updates: int
     optim: dict | None = None  # the online optimisers' state, once it has learned while deployed
     method: str = DEFAULT_METHOD  # the detector whose output it was trained on
+    trained: frozenset[int] = frozenset()  # the tasks it was trained to answer (by `kb build`)
 
     def slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
         return slot_of_columns(self.slots, matrix)
@@ -132,7 +133,8 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
     with kb.begin() as conn:
         pid = conn.execute(insert(Policy).returning(Policy.id), {
             "kind": KIND, "kb_revision": matrix.revision, "slots": slots,
-            "config": {**asdict(config), "method": method_name, "observations": len(labelled), "seconds": seconds},
+            "config": {**asdict(config), "method": method_name, "observations": len(labelled), "seconds": seconds,
+                       "trained_tasks": [int(t) for t in matrix.task_ids]},
             "curve": curve, "state": taskset.to_bytes(policy, config, obs.shape[1]), "updates": 0,
             "created_at": now, "updated_at": now,
         }).scalar_one()
@@ -194,7 +196,7 @@ def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int]
     seconds = time.perf_counter() - start
     now = utcnow()
     config = {**asdict(trainer.config), "method": method.name, "observations": len(labelled), "seconds": seconds,
-              "continued_from": stored.id}
+              "continued_from": stored.id, "trained_tasks": sorted(present)}
     with kb.begin() as conn:
         pid = conn.execute(insert(Policy).returning(Policy.id), {
             "kind": KIND, "kb_revision": matrix.revision, "slots": stored.slots, "config": config,
@@ -221,8 +223,11 @@ def load(kb: KnowledgeBase) -> StoredPolicy | None:
     if row is None:
         return None
     policy, config, optim = taskset.from_bytes(row["state"])
+    settings = row["config"] or {}
+    # A policy stored before trained tasks were recorded: every task it has an action for.
+    trained = settings.get("trained_tasks", [t for t in row["slots"] if t is not None])
     return StoredPolicy(row["id"], policy, config, list(row["slots"]), row["kb_revision"], list(row["curve"]),
-                        row["updates"], optim, (row["config"] or {}).get("method", DEFAULT_METHOD))
+                        row["updates"], optim, settings.get("method", DEFAULT_METHOD), frozenset(trained))
 
 
 def current_revision(kb: KnowledgeBase) -> int | None:
