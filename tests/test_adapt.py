@@ -169,7 +169,7 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
         actions.add(adapter.step(seq, item)["action"])
         with kb.begin() as conn:
             fresh = CountsMatrix.from_snapshot(counts_snapshot(conn))
-        mine = adapter.matrix
+        mine = adapter.akb.matrix
         assert mine is not None and mine.revision == fresh.revision
         assert mine.task_names == fresh.task_names and mine.vocab == fresh.vocab
         for name in ("task_ids", "indptr", "task_index", "counts", "totals", "sizes", "word_totals"):

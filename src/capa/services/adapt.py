@@ -53,11 +53,10 @@ from torch import nn
 from capa.errors import CapaError, InputError
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
-from capa.kb.live_counts import LiveCounts
 from capa.kb.models import Policy, utcnow
 from capa.kb.queries import task_ids
 from capa.kb.responses import EXPLORE, pick, texts_of
-from capa.kb.store import add_observations, get_revision
+from capa.kb.store import add_observations
 from capa.limits import SEED_MAX
 from capa.novelty.clips import pooled_verdict
 from capa.novelty.core import KNOWN, SIMILAR, Batch, verdicts
@@ -67,6 +66,7 @@ from capa.rl import taskset
 from capa.rl.envs.hri import encode
 from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
+from capa.services.adapt_akb import LiveAKB
 from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve_thresholds
@@ -110,54 +110,7 @@ class Adapter:
         self.method = make_method(config.method)
         self.thresholds = resolve_thresholds(kb, self.method, None, None)
         self.policy_changed = False
-        # The counts in memory, changed as this adapter changes the store (LiveCounts), so an
-        # observation does not read the whole AKB back; `_changes` wait for the commit.
-        self.live: LiveCounts | None = None
-        self.matrix: CountsMatrix | None = None
-        self._changes: list[Callable[[LiveCounts], None]] = []
-
-    # --- the AKB as this adapter changes it ------------------------------------------------
-    def _current_matrix(self) -> CountsMatrix:
-        revision = self.kb.revision()
-        if self.matrix is not None and self.matrix.revision == revision:
-            return self.matrix
-        with self.kb.begin() as conn:  # first use, or another process wrote the KB meanwhile
-            self.live = LiveCounts.read(conn)
-            self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(get_revision(conn)))
-        return self.matrix
-
-    def _committed(self) -> None:
-        """The step's transaction committed: make the same changes to the counts in memory."""
-        changes, self._changes = self._changes, []
-        if self.live is None or self.matrix is None:
-            return
-        for change in changes:
-            change(self.live)
-        self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(self.kb.revision()))
-
-    def _count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
-        ids = store.count(conn, tid, keywords, sign)
-        deltas = {ids[w]: sign * n for w, n in keywords.items()}
-        words = {ids[w]: w for w in keywords}
-
-        def change(live: LiveCounts) -> None:
-            live.words.update(words)
-            live.add(tid, deltas)
-
-        self._changes.append(change)
-
-    def _create_task(self, conn, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
-        tid, name = store.create_task(conn, name, origin, parent_id)
-        self._changes.append(lambda live: live.task(tid, name))
-        return tid, name
-
-    def _rename_task(self, conn, tid: int, name: str) -> None:
-        store.rename_task(conn, tid, name)
-        self._changes.append(lambda live: live.task(tid, name))
-
-    def _delete_task(self, conn, tid: int) -> None:
-        store.delete_task(conn, tid)
-        self._changes.append(lambda live: live.drop_task(tid))
+        self.akb = LiveAKB(kb)
 
     # --- the policy's actions ------------------------------------------------------------
     def _slot_of_columns(self, matrix) -> np.ndarray:
@@ -180,14 +133,14 @@ class Adapter:
 
     # --- one observation -----------------------------------------------------------------
     def step(self, seq: int, item: Item) -> dict:
-        matrix = self._current_matrix()
-        self._changes = []
+        matrix = self.akb.current()
+        self.akb.begin_step()
         try:
             row = self._step(matrix, seq, item)
         except BaseException:
-            self.matrix = None  # rolled back: read the AKB again next time
+            self.akb.rolled_back()
             raise
-        self._committed()
+        self.akb.committed()
         return row
 
     def _step(self, matrix: CountsMatrix, seq: int, item: Item) -> dict:
@@ -235,7 +188,7 @@ class Adapter:
                 seen.by_detector = True
             seen.chosen_tid = self.stored.slots[seen.action]
             assert seen.chosen_tid is not None  # the mask offers only filled slots
-            self._count(conn, seen.chosen_tid, item.keywords)
+            self.akb.count(conn, seen.chosen_tid, item.keywords)
             step.action, step.counted_task = "act", name_of(conn, seen.chosen_tid)
         elif step.decision == SIMILAR:
             assert step.nearest_task is not None  # a similar verdict names its nearest task
@@ -269,14 +222,14 @@ class Adapter:
             # The evidence says: a known task, or more of a young one (see YOUNG).
             tid = seen.names[verdict.task] if verdict.decision == KNOWN and verdict.task else parent_tid
             assert tid is not None
-            self._count(conn, tid, pooled)
+            self.akb.count(conn, tid, pooled)
             store.promote(conn, members, tid)
             step.counted_task = name_of(conn, tid)
         else:
             base = f"{name_of(conn, parent_tid)} (new)" if parent_tid is not None else "new activity"
-            tid, name = self._create_task(conn, store.unique_name(conn, base),
+            tid, name = self.akb.create_task(conn, store.unique_name(conn, base),
                                           "transfer" if parent_tid is not None else "explore", parent_tid)
-            self._count(conn, tid, pooled)
+            self.akb.count(conn, tid, pooled)
             store.promote(conn, members, tid)
             self._free_slot(tid, parent_tid)
             step.counted_task = step.new_task = name
@@ -325,39 +278,39 @@ class Adapter:
         label_tid = seen.names.get(label)
         if seen.made is not None and label_tid is None and step.new_task != label:
             # Feedback names what the agent made up (a transfer, or a pooled explore task).
-            self._rename_task(conn, seen.made, label)
+            self.akb.rename_task(conn, seen.made, label)
             step.counted_task = step.new_task = label
         elif seen.made is not None and label_tid is not None and step.action == "transfer":
             # It was a known task after all: merge the made task back into it.
             assert seen.made_counts is not None
-            self._count(conn, seen.made, seen.made_counts, -1)
-            self._count(conn, label_tid, seen.made_counts)
+            self.akb.count(conn, seen.made, seen.made_counts, -1)
+            self.akb.count(conn, label_tid, seen.made_counts)
             self.stored.slots[self.stored.slots.index(seen.made)] = None
             store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
-            self._delete_task(conn, seen.made)
+            self.akb.delete_task(conn, seen.made)
             step.counted_task, step.new_task, self.policy_changed = label, None, True
         elif seen.candidate is not None and label_tid is not None:
             # Not novel after all: count it where it belongs, no longer a candidate.
-            self._count(conn, label_tid, item.keywords)
+            self.akb.count(conn, label_tid, item.keywords)
             store.close_candidate(conn, self.run_id, step.seq, label_tid)
             step.counted_task = label
         elif seen.candidate is not None and step.action == "transfer":
             # A task the AKB lacks, named by the label: the provisional task is real at once.
             assert seen.parent_tid is not None
-            tid, name = self._create_task(conn, label, "transfer", seen.parent_tid)
+            tid, name = self.akb.create_task(conn, label, "transfer", seen.parent_tid)
             group = store.open_candidates(conn, self.run_id, label=label)
             pooled: Counter[str] = Counter()
             for c in group:
                 pooled.update(c["keywords"])
-            self._count(conn, tid, pooled)
+            self.akb.count(conn, tid, pooled)
             store.promote(conn, [c["id"] for c in group], tid)
             self._free_slot(tid, seen.parent_tid)
             step.counted_task = step.new_task = name
         elif step.action == "act" and not step.adaptation_correct and label_tid is not None \
                 and seen.chosen_tid != label_tid:
             assert seen.chosen_tid is not None
-            self._count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
-            self._count(conn, label_tid, item.keywords)
+            self.akb.count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
+            self.akb.count(conn, label_tid, item.keywords)
             step.counted_task = label
         if seen.action is not None and step.adaptation_correct and seen.by_detector:
             obs, mask = self._features(seen)  # right, but not the policy's choice: teach it
@@ -377,8 +330,8 @@ class Adapter:
         """The label of step `seq`, arriving after the step committed: the same scoring and the
         same corrections `_learn` makes at once, with the policy's features as the AKB is now.
         Returns the step's row as corrected."""
-        matrix = self._current_matrix()
-        self._changes = []
+        matrix = self.akb.current()
+        self.akb.begin_step()
         try:
             with self.kb.begin() as conn:
                 row = store.step(conn, self.run_id, seq)
@@ -395,9 +348,9 @@ class Adapter:
                 if self.policy_changed:
                     self._save_policy(conn)
         except BaseException:
-            self.matrix = None
+            self.akb.rolled_back()
             raise
-        self._committed()
+        self.akb.committed()
         return fixed
 
     def _seen_again(self, conn, matrix: CountsMatrix, row: dict, label: str) -> Seen:

@@ -1,0 +1,119 @@
+"""`capa kb calibrate`: fit the known / similar thresholds on labelled held-out data, and list
+the fitted ones."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.markup import escape
+
+from capa.commands.common import JsonFlag, err, fmt, out, print_json, state, table, wants_json
+from capa.commands.methods import (
+    DEFAULT,
+    AlphaOpt,
+    BetaOpt,
+    JaccardOpt,
+    MethodOpt,
+    MuShareOpt,
+    ParamOpt,
+    method_from_options,
+)
+from capa.errors import InputError
+
+
+def calibrate(
+    ctx: typer.Context,
+    stream: Annotated[Path | None, typer.Argument(dir_okay=False,
+                                                  help="Labelled held-out JSONL (kind/similar_to, or known tasks).")] = None,
+    listing: Annotated[bool, typer.Option("--list", help="List the stored calibrations instead, and which one "
+                                          "`capa detect` uses for each method and parameters.")] = False,
+    method_name: MethodOpt = DEFAULT,
+    alpha: AlphaOpt = None,
+    jaccard: JaccardOpt = None,
+    beta: BetaOpt = None,
+    mu_share: MuShareOpt = None,
+    params: ParamOpt = None,
+    as_json: JsonFlag = False,
+) -> None:
+    """Fit the known / similar thresholds on labelled held-out data and store them.
+
+    Grid search (step 0.01) for the pair that maximises decision accuracy. `capa detect`
+    then uses the latest calibration of its method unless thresholds are given. Calibrate on
+    data that is neither the training set nor the data you report results on.
+
+    A calibration belongs to its method and parameters: `detect --method paper --alpha 1`
+    reads only one fitted with alpha 1.
+
+    Example: capa kb synth --split stream --sample-seed 1 --out cal.jsonl && capa kb calibrate cal.jsonl
+
+    Example: capa kb calibrate --list
+    """
+    if listing:
+        if stream is not None:
+            raise InputError("give a STREAM to fit, or --list, not both")
+        _list_calibrations(ctx, as_json)
+        return
+    if stream is None:
+        raise InputError("give a labelled STREAM to fit thresholds on (or --list to see the stored ones)")
+    from capa.kb.queries import task_names
+    from capa.novelty.evaluate import truth_of
+    from capa.services import detection
+    from capa.services.jsonl import check_paths, read_lines
+
+    method = method_from_options(method_name, params, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
+    kb = state(ctx).kb()
+    check_paths([stream])
+    with kb.begin() as conn:
+        known = set(task_names(conn))
+    words, truths = [], []
+    for line in read_lines([stream], need_task=False, strict=False,
+                           on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {escape(m)}", markup=True)):
+        truth = truth_of(line.raw, known)
+        if truth is not None:
+            words.append(list(line.record.keywords))
+            truths.append(truth)
+    if not truths:
+        raise InputError(f"{stream} has no labelled lines to calibrate on (need kind, or a known task)")
+    result = detection.fit_thresholds(kb, method, words, truths)
+    if wants_json(ctx, as_json):
+        print_json(result)
+        return
+    before, after = result["before"], result["after"]
+    out.print(table(
+        f"calibration #{result['calibration']} for method {method.name} on {len(truths)} observations",
+        ["", "known >=", "similar >=", "decision accuracy", "task accuracy"],
+        [[f"method defaults ({result['defaults_from']})", result["default_known"], result["default_similar"],
+          fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
+         ["fitted", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
+    ))
+
+
+def _list_calibrations(ctx: typer.Context, as_json: bool) -> None:
+    from capa.kb.queries import calibrations
+
+    with state(ctx).kb().begin() as conn:
+        rows = calibrations(conn)
+    if wants_json(ctx, as_json):
+        print_json(rows)
+        return
+    if not rows:
+        out.print("no calibrations yet (capa kb calibrate STREAM fits one)")
+        return
+    from capa.novelty.methods import METHODS, make_method
+
+    def changed(r: dict) -> str:  # only what differs from the method's defaults, to stay readable
+        if r["method"] not in METHODS:
+            return " ".join(f"{k}={v}" for k, v in r["params"].items())
+        default = make_method(r["method"]).describe()
+        diff = [f"{k}={v}" for k, v in r["params"].items() if default.get(k) != v]
+        return " ".join(diff) or "defaults"
+
+    out.print(table(
+        "calibrations, newest first (in use: what detect reads for that method and parameters)",
+        ["#", "method", "parameters", "known", "similar", "accuracy", "lines", "revision", "in use"],
+        [[r["id"], r["method"], changed(r), r["known"], r["similar"],
+          fmt(r["accuracy"], 3), r["observations"], r["kb_revision"], "yes" if r["in_use"] else ""] for r in rows],
+        justify_right={"#", "known", "similar", "accuracy", "lines", "revision"},
+    ))
