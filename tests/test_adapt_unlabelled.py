@@ -141,3 +141,39 @@ def test_build_continue_policy_keeps_what_adapt_learned(cli, tmp_path, db_url):
     assert len(continued.curve) == len(adapted.curve) + info["episodes"]  # one curve, continued
     one = cli("kb", "build", "--continue-policy", "--retrain-policy")
     assert one.exit_code == 2 and "give one" in one.output
+
+
+def test_a_group_judged_known_merges_into_that_task(tmp_path, monkeypatch):
+    """Observations of a known task that each looked novel: judged together they are that
+    task, so their counts go to it and no task is made."""
+    from capa.novelty.core import KNOWN, Result
+    from capa.services import adapt as adapt_module
+
+    kb = _trained(tmp_path)
+    world = World(WORLD)
+    known = world.known[0]
+    novel = next(t for t in world.novel if t.kind == "unfamiliar")
+    lines = [x for x in world.lines("stream", sample_seed=6) if x["task"] == novel.name][:3]
+    verdict = Result(words=[], new_words=[], task=known.name, task_index=0, similarity=0.95, decision=KNOWN)
+    monkeypatch.setattr(adapt_module, "pooled_verdict", lambda *a, **k: verdict)
+    with kb.begin() as conn:
+        before = conn.execute(text_sum(known.name)).scalar()
+    rid = adapt.run(kb, _unlabelled(tmp_path, lines), adapt.AdaptConfig(group_jaccard=0.01))  # one group
+    with kb.begin() as conn:
+        steps = adapt_store.steps(conn, rid)
+        after = conn.execute(text_sum(known.name)).scalar()
+        promoted = adapt_store.candidate_tasks(conn, rid)
+    assert not any(s["new_task"] for s in steps)
+    assert steps[-1]["counted_task"] == known.name and set(promoted.values()) == {known.name}
+    pooled = sum(len(set(x["keywords"])) for x in lines)
+    assert after - before >= pooled * 0.5  # the three observations' keywords were counted into it
+    kb.close()
+
+
+def text_sum(task_name: str):
+    from sqlalchemy import func, select
+
+    from capa.kb.models import Task, TaskKeyword
+
+    return (select(func.sum(TaskKeyword.count)).join(Task, Task.id == TaskKeyword.task_id)
+            .where(Task.name == task_name))
