@@ -9,7 +9,18 @@ import pytest
 from werkzeug import Response
 
 from capa.perception import backends
-from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError, InvalidOutput, Prompts, parse_keywords, strip_reasoning
+from capa.perception.backends.base import (
+    CUT_OFF,
+    KEYWORD_TOKENS,
+    KEYWORDS_SCHEMA,
+    BackendError,
+    InvalidOutput,
+    Prompts,
+    TokenBudget,
+    Truncated,
+    parse_keywords,
+    strip_reasoning,
+)
 from capa.perception.backends.http import HttpOptions, Unavailable
 from capa.perception.backends.ollama import Ollama
 from capa.perception.backends.openai import OpenAICompatible, api_base
@@ -43,7 +54,7 @@ def test_ollama_describe_sends_raw_base64_images_and_options(httpserver):
         "model": "llava:7b",
         "messages": [{"role": "user", "content": "Describe.", "images": [B64]}],
         "stream": False,
-        "options": {"temperature": 0, "seed": 7, "num_predict": 512},
+        "options": {"temperature": 0, "seed": 7, "num_predict": TokenBudget().description},
         "keep_alive": "10m",
     }
     httpserver.expect_request("/api/chat", method="POST", json=expected).respond_with_json(
@@ -59,7 +70,7 @@ def test_ollama_keywords_sends_the_json_schema_as_format(httpserver):
         "model": "deepseek-r1:7b",
         "messages": [{"role": "user", "content": "Extract: a cup"}],
         "stream": False,
-        "options": {"temperature": 0, "seed": 0, "num_predict": 512},
+        "options": {"temperature": 0, "seed": 0, "num_predict": KEYWORD_TOKENS},
         "keep_alive": "10m",
         "format": KEYWORDS_SCHEMA,
     }
@@ -158,7 +169,7 @@ def test_openai_describe_sends_a_data_url_and_the_bearer_key(httpserver, monkeyp
         ]}],
         "temperature": 0,
         "seed": 0,
-        "max_tokens": 512,
+        "max_tokens": TokenBudget().description,
     }
     httpserver.expect_request("/v1/chat/completions", method="POST", json=expected,
                               headers={"Authorization": "Bearer sk-secret"}).respond_with_json(openai_reply("A cup."))
@@ -169,7 +180,7 @@ def test_openai_describe_sends_a_data_url_and_the_bearer_key(httpserver, monkeyp
 def test_openai_keywords_use_a_strict_json_schema(httpserver):
     expected = {
         "model": "r1", "messages": [{"role": "user", "content": "Extract"}], "temperature": 0, "seed": 0,
-        "max_tokens": 512,
+        "max_tokens": KEYWORD_TOKENS,
         "response_format": {"type": "json_schema",
                             "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}},
     }
@@ -230,7 +241,7 @@ def test_invalid_keyword_json_is_retried_once(httpserver):
 
 def test_invalid_keyword_json_twice_fails_that_frame(httpserver):
     httpserver.expect_request("/api/chat").respond_with_json(ollama_reply("I think it is a cup."))
-    with pytest.raises(BackendError, match="no valid keyword JSON in two tries"):
+    with pytest.raises(BackendError, match="no usable keyword JSON in two tries"):
         asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
     assert len(httpserver.log) == 2
 
@@ -242,8 +253,8 @@ def test_the_keyword_prompt_carries_the_description(httpserver):
     assert "Description:\nA bright" in sent and "{description}" not in sent
 
 
-async def _perceive(url, frame):
-    p = Perception(config_for(url))
+async def _perceive(url, frame, backend="ollama"):
+    p = Perception(config_for(url, backend))
     try:
         return await p.perceive(frame)
     finally:
@@ -256,3 +267,82 @@ def _tiny_jpeg() -> bytes:
 
     ok, buf = cv2.imencode(".jpg", np.full((8, 8, 3), 230, np.uint8))
     return buf.tobytes()
+
+
+# --- Bounded output, cut-off answers, nudged retries (issue 16) ---------------------------------
+
+def test_the_keyword_schema_bounds_the_answer():
+    words = KEYWORDS_SCHEMA["properties"]["keywords"]
+    assert words["maxItems"] == 15 and words["items"]["maxLength"] == 40 and words["minItems"] == 1
+    assert 150 < KEYWORD_TOKENS < 512  # sized to the schema, not a fixed 512
+
+
+def test_a_cut_off_keyword_answer_is_retried_nudged_with_twice_the_budget(httpserver):
+    cut = {"choices": [{"index": 0, "message": {"role": "assistant", "content": '{"keywords": ["cup", "cup", "cu'},
+                        "finish_reason": "length"}]}
+    httpserver.expect_ordered_request("/v1/chat/completions").respond_with_json(cut)
+    httpserver.expect_ordered_request("/v1/chat/completions").respond_with_json(openai_reply('{"keywords": ["cup"]}'))
+    result = asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()}),
+                                   backend="openai"))
+    assert result.keywords == ["cup"]
+    first, second = (json.loads(req.get_data()) for req, _ in httpserver.log)
+    assert first["max_tokens"] == KEYWORD_TOKENS and second["max_tokens"] == 2 * KEYWORD_TOKENS
+    assert (first["seed"], first["temperature"]) != (second["seed"], second["temperature"])  # not the same request
+
+
+def test_a_cut_off_answer_is_its_own_error(httpserver):
+    cut = {"choices": [{"message": {"content": '{"keywords": ["a'}, "finish_reason": "length"}]}
+    httpserver.expect_request("/v1/chat/completions").respond_with_json(cut)
+    with pytest.raises(Truncated, match="cut off at"):
+        run(OpenAICompatible(httpserver.url_for(""), "m", http=FAST).keywords("d", "p"))
+
+
+def test_a_cut_off_description_is_marked(httpserver):
+    cut = {"choices": [{"message": {"content": "A person holds a"}, "finish_reason": "length"}]}
+    httpserver.expect_request("/v1/chat/completions").respond_with_json(cut)
+    text = run(OpenAICompatible(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "p"))
+    assert text == "A person holds a" + CUT_OFF
+    httpserver.clear()
+    httpserver.expect_request("/api/chat").respond_with_json({**ollama_reply("A person holds a"), "done_reason": "length"})
+    assert run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "p")).endswith(CUT_OFF)
+
+
+def test_the_auth_error_says_whether_a_key_was_sent(httpserver):
+    httpserver.expect_request("/v1/chat/completions").respond_with_json({"error": {"message": "no"}}, status=401)
+    with pytest.raises(BackendError, match="none was sent: set CAPA_API_KEY"):
+        run(OpenAICompatible(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "x"))
+    with pytest.raises(BackendError, match="refused the key in CAPA_API_KEY"):
+        run(OpenAICompatible(httpserver.url_for(""), "m", api_key="sk-x", http=FAST).describe(FRAME, "x"))
+
+
+def test_llama_cpp_slots_set_the_concurrency(httpserver):
+    httpserver.expect_request("/v1/models").respond_with_json({"data": [{"id": "m"}]})
+    httpserver.expect_request("/props").respond_with_json({"total_slots": 1, "default_generation_settings": {}})
+    model = OpenAICompatible(httpserver.url_for(""), "m", http=FAST)
+    run(model.check())
+    assert model.slots == 1
+    config = config_for(httpserver.url_for(""), backend="openai")
+    assert config.slots(config.text, model.slots) == 1 and config.slots(config.text, None) == 4
+
+
+def test_urls_are_one_spelling_per_server():
+    forms = ["http://Host:8392", "http://host:8392/", "http://host:8392/v1", "http://host:8392/v1/"]
+    assert {backends.canonical_url("openai", u) for u in forms} == {"http://host:8392"}
+    assert backends.canonical_url("ollama", "http://HOST:11434/") == "http://host:11434"
+    a = backends.resolve("text", "openai", "http://host:8392/v1", "m")
+    b = backends.resolve("text", "openai", "http://host:8392", "m")
+    assert a == b
+
+
+def test_retry_log_lines_name_the_reason():
+    import httpx
+
+    from capa.perception.backends.http import reason
+
+    assert reason(httpx.ReadTimeout("")) == "ReadTimeout"
+    assert reason(httpx.ConnectError("refused")) == "ConnectError: refused"
+
+
+def test_the_keyword_prompt_has_no_example_word_to_leak():
+    text = Prompts.load().text
+    assert '"word"' not in text and "[\"" not in text

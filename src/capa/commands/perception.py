@@ -11,6 +11,7 @@ import typer
 
 from capa.commands.common import finite
 from capa.limits import MANY, SEED_MAX
+from capa.perception.budget import DESCRIPTION_TOKENS, KEYWORD_TOKENS, TokenBudget
 
 if TYPE_CHECKING:
     from capa.perception.pipeline import PerceptionConfig
@@ -32,11 +33,31 @@ TextUrl = Annotated[str | None, typer.Option(
 TextModel = Annotated[str | None, typer.Option(
     "--text-model", help="Keyword model [env CAPA_TEXT_MODEL; ollama: deepseek-r1:7b].", rich_help_panel=_MODELS)]
 Concurrency = Annotated[int | None, typer.Option(
-    "--concurrency", min=1, max=256, help="Requests in flight per model (default 1 for ollama, 4 otherwise).",
-    rich_help_panel=_MODELS)]
+    "--concurrency", min=1, max=256,
+    help="Requests in flight per model (default: the slots a llama.cpp server reports, else 1 for ollama, 4 "
+         "otherwise; one server for both stages shares them).", rich_help_panel=_MODELS)]
 PromptFile = Annotated[Path | None, typer.Option(
     "--prompt-file", help='TOML with `vision = "..."` and/or `text = "... {description} ..."`.',
     rich_help_panel=_MODELS)]
+ConnectTimeout = Annotated[float, typer.Option(
+    "--connect-timeout", envvar="CAPA_CONNECT_TIMEOUT", parser=finite(0, 3600, above=True),
+    help="Seconds to reach a model server [env CAPA_CONNECT_TIMEOUT].", rich_help_panel=_MODELS)]
+ReadTimeout = Annotated[float, typer.Option(
+    "--read-timeout", envvar="CAPA_READ_TIMEOUT", parser=finite(0, 86_400, above=True),
+    help="Seconds to wait for an answer, time in the server's queue included [env CAPA_READ_TIMEOUT].",
+    rich_help_panel=_MODELS)]
+Retries = Annotated[int, typer.Option(
+    "--retries", envvar="CAPA_RETRIES", min=0, max=100,
+    help="Retries of a request that failed in transit or with 408, 429, 5xx [env CAPA_RETRIES].",
+    rich_help_panel=_MODELS)]
+VisionTokens = Annotated[int, typer.Option(
+    "--vision-max-tokens", envvar="CAPA_VISION_MAX_TOKENS", min=16, max=1_000_000,
+    help="Token budget of a description; one cut off is marked [env CAPA_VISION_MAX_TOKENS].",
+    rich_help_panel=_MODELS)]
+TextTokens = Annotated[int, typer.Option(
+    "--text-max-tokens", envvar="CAPA_TEXT_MAX_TOKENS", min=16, max=1_000_000,
+    help="Token budget of a keyword answer (default: what 15 keywords take); a cut-off one is retried "
+         "once with twice it [env CAPA_TEXT_MAX_TOKENS].", rich_help_panel=_MODELS)]
 Seed = Annotated[int, typer.Option("--seed", min=0, max=SEED_MAX, help="Sampling seed sent to the models.", rich_help_panel=_MODELS)]
 Detector = Annotated[str, typer.Option(
     "--detector", help="Scene detector: adaptive (PySceneDetect AdaptiveDetector) or content.", rich_help_panel=_FRAMES)]
@@ -61,10 +82,13 @@ def announce(config: PerceptionConfig) -> None:
 
 
 def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
-           prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip) -> PerceptionConfig:
+           prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip, connect_timeout=5.0,
+           read_timeout=300.0, retries=3, vision_max_tokens=DESCRIPTION_TOKENS,
+           text_max_tokens=KEYWORD_TOKENS) -> PerceptionConfig:
     # OpenCV and the HTTP clients load here, when a command looks at frames, not at start-up.
     from capa.perception import backends
     from capa.perception.backends.base import Prompts
+    from capa.perception.backends.http import HttpOptions
     from capa.perception.frames import KeyframeOptions
     from capa.perception.pipeline import PerceptionConfig
 
@@ -76,6 +100,8 @@ def config(vision_backend, vision_url, vision_model, text_backend, text_url, tex
                                   max_frames=max_frames, frame_skip=frame_skip),
         concurrency=concurrency,
         seed=seed,
+        http=HttpOptions(connect_timeout=connect_timeout, read_timeout=read_timeout, attempts=retries + 1),
+        tokens=TokenBudget(description=vision_max_tokens, keywords=text_max_tokens),
     )
 
 
@@ -85,6 +111,8 @@ _OPTIONS = {
     "concurrency": (Concurrency, None), "prompt_file": (PromptFile, None), "seed": (Seed, 0),
     "detector": (Detector, "adaptive"), "threshold": (Threshold, None), "min_scene_len": (MinScene, 0.5),
     "max_frames": (MaxFrames, 16), "frame_skip": (FrameSkip, 1),
+    "connect_timeout": (ConnectTimeout, 5.0), "read_timeout": (ReadTimeout, 300.0), "retries": (Retries, 3),
+    "vision_max_tokens": (VisionTokens, DESCRIPTION_TOKENS), "text_max_tokens": (TextTokens, KEYWORD_TOKENS),
 }
 
 

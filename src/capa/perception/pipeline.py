@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.perception import backends
-from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, parse_keywords
+from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, TokenBudget, parse_keywords
 from capa.perception.backends.http import HttpOptions
 from capa.perception.frames import Keyframe, KeyframeOptions
 
@@ -28,13 +28,16 @@ class PerceptionConfig:
     text: backends.StageConfig
     prompts: Prompts
     keyframes: KeyframeOptions = KeyframeOptions()
-    concurrency: int | None = None  # None: 1 for ollama, 4 otherwise
+    concurrency: int | None = None  # None: what the server says it serves at once, else 1 (ollama) or 4
     seed: int = 0
     http: HttpOptions = HttpOptions()
+    tokens: TokenBudget = TokenBudget()
 
-    def slots(self, stage: backends.StageConfig) -> int:
+    def slots(self, stage: backends.StageConfig, served: int | None = None) -> int:
         if self.concurrency is not None:
             return self.concurrency
+        if served is not None:
+            return served
         return 1 if stage.backend == "ollama" else 4
 
     def fingerprint(self) -> str:
@@ -74,15 +77,21 @@ class Perception:
 
     def __init__(self, config: PerceptionConfig) -> None:
         self.config = config
-        self.vision = backends.build(config.vision, seed=config.seed, http=config.http)
-        self.text = backends.build(config.text, seed=config.seed, http=config.http)
+        self.vision = backends.build(config.vision, seed=config.seed, http=config.http, tokens=config.tokens)
+        self.text = backends.build(config.text, seed=config.seed, http=config.http, tokens=config.tokens)
         self._vision_slots = asyncio.Semaphore(config.slots(config.vision))
         self._text_slots = asyncio.Semaphore(config.slots(config.text))
 
     async def check(self) -> None:
-        """Fail before any work if a model is missing or cannot see images."""
+        """Fail before any work if a model is missing or cannot see images; learn how many
+        requests each server serves at once. One server for both stages shares one limit."""
         await self.vision.check(need_vision=True)
         await self.text.check()
+        vision = self.config.slots(self.config.vision, getattr(self.vision, "slots", None))
+        text = self.config.slots(self.config.text, getattr(self.text, "slots", None))
+        self._vision_slots = asyncio.Semaphore(vision)
+        same = self.config.vision.url is not None and self.config.vision.url == self.config.text.url
+        self._text_slots = self._vision_slots if same and self.config.concurrency is None else asyncio.Semaphore(text)
 
     async def perceive(self, frame: Keyframe) -> Perceived:
         prompts = self.config.prompts
@@ -92,15 +101,15 @@ class Perception:
             raise BackendError(f"{frame.source} frame {frame.index}: {self.vision.model} returned an empty description")
         prompt = prompts.text.replace("{description}", description)
         problem: InvalidOutput | None = None
-        for attempt in (1, 2):
-            async with self._text_slots:
-                raw = await self.text.keywords(description, prompt)
+        for attempt in (0, 1):  # the second try is nudged (seed, temperature, budget): see TextBackend
             try:
+                async with self._text_slots:
+                    raw = await self.text.keywords(description, prompt, attempt)
                 return Perceived(frame, description, parse_keywords(raw))
             except InvalidOutput as err:
                 problem = err
-                log.info("%s frame %d: invalid keyword output (attempt %d): %s", frame.source, frame.index, attempt, err)
-        raise BackendError(f"{frame.source} frame {frame.index}: {self.text.model} gave no valid keyword JSON "
+                log.info("%s frame %d: unusable keyword output (try %d): %s", frame.source, frame.index, attempt + 1, err)
+        raise BackendError(f"{frame.source} frame {frame.index}: {self.text.model} gave no usable keyword JSON "
                            f"in two tries ({problem})")
 
     async def perceive_all(self, frames: Sequence[Keyframe], run=None) -> list[Perceived]:

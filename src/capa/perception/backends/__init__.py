@@ -14,6 +14,7 @@ from typing import Any
 
 from capa.errors import InputError
 from capa.perception.backends import ollama, openai
+from capa.perception.backends.base import TokenBudget
 from capa.perception.backends.http import HttpOptions
 from capa.perception.backends.stub import StubText, StubVision
 from capa.registry import Registry
@@ -55,28 +56,43 @@ def resolve(stage: str, backend: str | None, url: str | None, model: str | None)
     if backend == "stub":
         model = StubVision.model if stage == "vision" else StubText.model
         return StageConfig(stage, backend, None, model, defaulted)
-    return StageConfig(stage, backend, url or DEFAULT_URLS[backend], model or DEFAULT_MODELS[(backend, stage)], defaulted)
+    return StageConfig(stage, backend, canonical_url(backend, url or DEFAULT_URLS[backend]),
+                       model or DEFAULT_MODELS[(backend, stage)], defaulted)
 
 
-def _stub(config: StageConfig, seed: int, http: HttpOptions):
+def _stub(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
     return StubVision() if config.stage == "vision" else StubText()
 
 
-def _ollama(config: StageConfig, seed: int, http: HttpOptions):
+def _ollama(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
     assert config.url is not None  # only the stub has none (resolve)
-    return ollama.Ollama(config.url, config.model, seed=seed, http=http)
+    return ollama.Ollama(config.url, config.model, seed=seed, http=http, tokens=tokens)
 
 
-def _openai(config: StageConfig, seed: int, http: HttpOptions):
+def _openai(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
     assert config.url is not None
-    return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY"),
-                                   seed=seed, http=http)
+    return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY") or None,
+                                   seed=seed, http=http, tokens=tokens)
 
 
 # name -> what builds a stage's backend from its resolved config
-BACKENDS: Registry[Callable[[StageConfig, int, HttpOptions], Any]] = Registry(
+BACKENDS: Registry[Callable[[StageConfig, int, HttpOptions, TokenBudget], Any]] = Registry(
     "backend", {"ollama": _ollama, "openai": _openai, "stub": _stub})
 
 
-def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions()):
-    return BACKENDS.choose(config.backend)(config, seed, http)
+def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions(),
+          tokens: TokenBudget = TokenBudget()):
+    return BACKENDS.choose(config.backend)(config, seed, http, tokens)
+
+
+def canonical_url(backend: str, url: str) -> str:
+    """One spelling per server, so a pipeline's fingerprint does not depend on how the URL was
+    typed: scheme and host lower case, no trailing slash, and for `openai` no `/v1` (the
+    client adds it): http://HOST:8392, .../ and .../v1 are one server."""
+    from urllib.parse import urlsplit, urlunsplit
+
+    parts = urlsplit(url.strip())
+    path = parts.path.rstrip("/")
+    if backend == "openai":
+        path = path.removesuffix("/v1")
+    return urlunsplit((parts.scheme.lower(), parts.netloc.lower(), path, parts.query, ""))

@@ -11,11 +11,16 @@ from pathlib import Path
 from typing import Protocol
 
 from capa.errors import CapaError, InputError
+from capa.perception.budget import KEYWORD_TOKENS, MAX_KEYWORD_CHARS, MAX_KEYWORDS, TokenBudget
 from capa.perception.frames import Keyframe
+
+__all__ = ["KEYWORD_TOKENS", "TokenBudget"]  # re-exported: the budgets live where the CLI can read them cheaply
 
 KEYWORDS_SCHEMA = {
     "type": "object",
-    "properties": {"keywords": {"type": "array", "items": {"type": "string"}}},
+    "properties": {"keywords": {
+        "type": "array", "minItems": 1, "maxItems": MAX_KEYWORDS,
+        "items": {"type": "string", "minLength": 1, "maxLength": MAX_KEYWORD_CHARS}}},
     "required": ["keywords"],
     "additionalProperties": False,
 }
@@ -26,7 +31,14 @@ class BackendError(CapaError):
 
 
 class InvalidOutput(BackendError):
-    """The model's answer is not the JSON asked for; the pipeline retries once."""
+    """The model's answer is not the JSON asked for; the pipeline retries once, nudged."""
+
+
+class Truncated(InvalidOutput):
+    """The answer stopped at the token budget (finish_reason / done_reason "length")."""
+
+
+CUT_OFF = " [cut off at the token budget]"  # marks a description that stopped at max_tokens
 
 
 @dataclass(frozen=True)
@@ -76,8 +88,10 @@ class TextBackend(Protocol):
     name: str
     model: str
 
-    async def keywords(self, description: str, prompt: str) -> str:
-        """The model's raw answer; `parse_keywords` makes it a list."""
+    async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
+        """The model's raw answer; `parse_keywords` makes it a list. `attempt` 1 is the retry
+        after an unusable answer: another seed, some temperature, twice the budget - never
+        the identical request, which at temperature 0 would give the identical answer."""
         ...
 
     async def check(self) -> None: ...

@@ -23,8 +23,14 @@ RETRY_STATUS = frozenset({408, 429})
 @dataclass(frozen=True)
 class HttpOptions:
     connect_timeout: float = 5.0  # s: a server that is up answers the handshake at once
-    read_timeout: float = 300.0  # s: the first request loads the model, tens of seconds
+    read_timeout: float = 300.0  # s: the first request loads the model, tens of seconds; queue time counts
     attempts: int = 4  # tries in all, for the retryable failures above
+
+    def __post_init__(self) -> None:
+        from capa.errors import InputError
+
+        if not (self.connect_timeout > 0 and self.read_timeout > 0 and self.attempts >= 1):
+            raise InputError("--connect-timeout and --read-timeout must be > 0, --retries >= 0")
     backoff: float = 0.5  # s: waits are backoff * 2^n, at most backoff_max
     backoff_max: float = 8.0
 
@@ -43,6 +49,14 @@ def _retryable(error: BaseException) -> bool:
     if isinstance(error, httpx.TransportError):  # connect errors, timeouts, broken reads
         return True
     return isinstance(error, StatusError) and (error.status in RETRY_STATUS or error.status >= 500)
+
+
+def reason(error: BaseException | None) -> str:
+    """A failure in words: httpx's timeouts have empty messages, so the type always comes first."""
+    if error is None:
+        return "?"
+    text = str(error).strip()
+    return f"{type(error).__name__}: {text}" if text else type(error).__name__
 
 
 def error_text(response: httpx.Response) -> str:
@@ -75,8 +89,9 @@ class JsonClient:
             retry=retry_if_exception(_retryable),
             reraise=True,
             before_sleep=lambda state: log.info(
-                "%s%s: %s; retrying (attempt %d)", self.base_url, path,
-                state.outcome.exception() if state.outcome else None, state.attempt_number + 1,
+                "%s%s: %s; retrying (attempt %d of %d)", self.base_url, path,
+                reason(state.outcome.exception()) if state.outcome else "?", state.attempt_number + 1,
+                self.options.attempts,
             ),
         )
         try:

@@ -3,32 +3,36 @@
 from __future__ import annotations
 
 import base64
+import logging
 
-from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError
+from capa.perception.backends.base import CUT_OFF, KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated
 from capa.perception.backends.http import HttpOptions, JsonClient, StatusError
 from capa.perception.frames import Keyframe
 
+log = logging.getLogger(__name__)
 DEFAULT_URL = "http://127.0.0.1:11434"
 
 
 class Ollama:
     name = "ollama"
 
-    def __init__(self, url: str, model: str, *, seed: int = 0, num_predict: int = 512,
+    def __init__(self, url: str, model: str, *, seed: int = 0, tokens: TokenBudget = TokenBudget(),
                  keep_alive: str = "10m", http: HttpOptions = HttpOptions()) -> None:
         self.url, self.model = url.rstrip("/"), model
-        self.seed, self.num_predict, self.keep_alive = seed, num_predict, keep_alive
+        self.seed, self.tokens, self.keep_alive = seed, tokens, keep_alive
+        self.slots: int | None = None  # Ollama does not say; the configured concurrency stands
         self.client = JsonClient(self.url, http)
 
     def _not_found(self) -> BackendError:
         return BackendError(f"model '{self.model}' not found at {self.url} - run `ollama pull {self.model}`")
 
-    async def _chat(self, message: dict, **extra) -> str:
+    async def _chat(self, message: dict, *, num_predict: int, seed: int, temperature: float = 0.0,
+                    **extra) -> tuple[str, str | None]:
         payload = {
             "model": self.model,
             "messages": [message],
             "stream": False,
-            "options": {"temperature": 0, "seed": self.seed, "num_predict": self.num_predict},
+            "options": {"temperature": temperature, "seed": seed, "num_predict": num_predict},
             "keep_alive": self.keep_alive,
             **extra,
         }
@@ -41,15 +45,26 @@ class Ollama:
         content = (body.get("message") or {}).get("content")
         if not isinstance(content, str):
             raise BackendError(f"{self.url}/api/chat answered without message.content")
-        return content
+        return content, body.get("done_reason")
 
     async def describe(self, frame: Keyframe, prompt: str) -> str:
         # Raw base64: Ollama rejects a data: URL prefix here.
         image = base64.b64encode(frame.jpeg).decode("ascii")
-        return await self._chat({"role": "user", "content": prompt, "images": [image]})
+        text, done = await self._chat({"role": "user", "content": prompt, "images": [image]},
+                                      num_predict=self.tokens.description, seed=self.seed)
+        if done == "length":
+            log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)",
+                        frame.source, frame.index, self.tokens.description)
+            return text.rstrip() + CUT_OFF
+        return text
 
-    async def keywords(self, description: str, prompt: str) -> str:
-        return await self._chat({"role": "user", "content": prompt}, format=KEYWORDS_SCHEMA)
+    async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
+        budget = self.tokens.keywords * (2 if attempt else 1)
+        text, done = await self._chat({"role": "user", "content": prompt}, format=KEYWORDS_SCHEMA,
+                                      num_predict=budget, seed=self.seed + attempt, temperature=0.3 if attempt else 0.0)
+        if done == "length":
+            raise Truncated(f"the keyword answer was cut off at {budget} tokens (--text-max-tokens)")
+        return text
 
     async def check(self, need_vision: bool = False) -> None:
         try:

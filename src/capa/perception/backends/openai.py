@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import base64
+import logging
 
-from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError
+from capa.perception.backends.base import CUT_OFF, KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated
 from capa.perception.backends.http import HttpOptions, JsonClient, StatusError
 from capa.perception.frames import Keyframe
 
+log = logging.getLogger(__name__)
 DEFAULT_URL = "http://127.0.0.1:8000/v1"
 
 
@@ -21,18 +23,26 @@ class OpenAICompatible:
     name = "openai"
 
     def __init__(self, url: str, model: str, *, api_key: str | None = None, seed: int = 0,
-                 max_tokens: int = 512, http: HttpOptions = HttpOptions()) -> None:
+                 tokens: TokenBudget = TokenBudget(), http: HttpOptions = HttpOptions()) -> None:
         self.url, self.model = api_base(url), model
-        self.seed, self.max_tokens = seed, max_tokens
+        self.seed, self.tokens, self.has_key = seed, tokens, bool(api_key)
+        self.slots: int | None = None  # what the server says it serves at once (llama.cpp /props)
         self.client = JsonClient(self.url, http, api_key=api_key)
+        self.root = JsonClient(self.url.removesuffix("/v1"), http, api_key=api_key)
 
-    async def _complete(self, content, **extra) -> str:
+    def _refused(self, status: int) -> BackendError:
+        if self.has_key:
+            return BackendError(f"{self.url} refused the key in CAPA_API_KEY ({status}); check it is this server's")
+        return BackendError(f"{self.url} wants a key ({status}) and none was sent: set CAPA_API_KEY")
+
+    async def _complete(self, content, *, max_tokens: int, seed: int, temperature: float = 0.0,
+                        **extra) -> tuple[str, str | None]:
         payload = {
             "model": self.model,
             "messages": [{"role": "user", "content": content}],
-            "temperature": 0,
-            "seed": self.seed,
-            "max_tokens": self.max_tokens,
+            "temperature": temperature,
+            "seed": seed,
+            "max_tokens": max_tokens,
             **extra,
         }
         try:
@@ -41,39 +51,63 @@ class OpenAICompatible:
             if err.status == 404:
                 raise BackendError(f"model '{self.model}' not found at {self.url} ({err})") from None
             if err.status in (401, 403):
-                raise BackendError(f"{self.url} refused the request ({err.status}): set CAPA_API_KEY") from None
+                raise self._refused(err.status) from None
             raise
         try:
-            text = body["choices"][0]["message"]["content"]
+            choice = body["choices"][0]
+            text = choice["message"]["content"]
         except (KeyError, IndexError, TypeError):
             raise BackendError(f"{self.url}/chat/completions answered without choices[0].message.content") from None
         if not isinstance(text, str):
             raise BackendError(f"{self.url}/chat/completions answered a non-text message")
-        return text
+        return text, choice.get("finish_reason") if isinstance(choice, dict) else None
 
     async def describe(self, frame: Keyframe, prompt: str) -> str:
         data_url = "data:image/jpeg;base64," + base64.b64encode(frame.jpeg).decode("ascii")
-        return await self._complete([
+        text, finish = await self._complete([
             {"type": "text", "text": prompt},
             {"type": "image_url", "image_url": {"url": data_url}},
-        ])
+        ], max_tokens=self.tokens.description, seed=self.seed)
+        if finish == "length":
+            log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)",
+                        frame.source, frame.index, self.tokens.description)
+            return text.rstrip() + CUT_OFF
+        return text
 
-    async def keywords(self, description: str, prompt: str) -> str:
+    async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
         fmt = {"type": "json_schema", "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}}
-        return await self._complete(prompt, response_format=fmt)
+        budget = self.tokens.keywords * (2 if attempt else 1)
+        text, finish = await self._complete(prompt, response_format=fmt, max_tokens=budget, seed=self.seed + attempt,
+                                            temperature=0.3 if attempt else 0.0)
+        if finish == "length":
+            raise Truncated(f"the keyword answer was cut off at {budget} tokens (--text-max-tokens)")
+        return text
 
     async def check(self, need_vision: bool = False) -> None:
         try:
             body = await self.client.request("GET", "/models")
         except StatusError as err:
             if err.status in (401, 403):
-                raise BackendError(f"{self.url} refused the request ({err.status}): set CAPA_API_KEY") from None
+                raise self._refused(err.status) from None
             if err.status == 404:
                 return  # some servers have no model list; the first request will tell
             raise
+        await self._ask_slots()
         served = [str(m["id"]) for m in body.get("data", []) if isinstance(m, dict) and m.get("id")]
         if served and self.model not in served:
             raise BackendError(f"model '{self.model}' is not served at {self.url}; it serves: {', '.join(served[:8])}")
 
+    async def _ask_slots(self) -> None:
+        """llama.cpp says how many requests it serves at once (`/props`: total_slots); more in
+        flight only wait in its queue, where waiting counts toward the read timeout."""
+        try:
+            props = await self.root.request("GET", "/props")
+        except BackendError:
+            return  # not llama.cpp, or it does not say: the configured concurrency stands
+        slots = props.get("total_slots")
+        if isinstance(slots, int) and slots > 0:
+            self.slots = slots
+
     async def aclose(self) -> None:
         await self.client.aclose()
+        await self.root.aclose()

@@ -91,6 +91,7 @@ def describe_pixels(frame: Keyframe) -> str:
 class StubVision:
     name = "stub"
     model = "stub-vision-1"
+    slots: int | None = None
 
     async def describe(self, frame: Keyframe, prompt: str) -> str:
         return _sidecar(frame.source) or describe_pixels(frame)
@@ -105,8 +106,9 @@ class StubVision:
 class StubText:
     name = "stub"
     model = "stub-text-1"
+    slots: int | None = None
 
-    async def keywords(self, description: str, prompt: str) -> str:
+    async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
         words = [w for w in normalize_phrase(description) if w not in _GENERIC]
         return json.dumps({"keywords": list(dict.fromkeys(words))})
 
