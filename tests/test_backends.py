@@ -219,7 +219,8 @@ def test_strip_reasoning():
 def test_parse_keywords_accepts_a_list_or_an_object_and_rejects_the_rest():
     assert parse_keywords('["cup", " tea "]') == ["cup", "tea"]
     assert parse_keywords('{"keywords": ["cup"]}') == ["cup"]
-    for bad in ("cup, tea", '{"words": ["cup"]}', "[1, 2]", "[]", "</think>"):
+    assert parse_keywords('{"keywords": ["keyword", "cup", "Keywords"]}') == ["cup"]  # the field name is no data
+    for bad in ("cup, tea", '{"words": ["cup"]}', "[1, 2]", "[]", "</think>", '{"keywords": ["keyword"]}'):
         with pytest.raises(InvalidOutput):
             parse_keywords(bad)
 

@@ -26,6 +26,9 @@ KEYWORDS_SCHEMA = {
 }
 
 
+SCHEMA_WORDS = frozenset({"keyword", "keywords"})
+
+
 class BackendError(CapaError):
     """A model server failed for good (after retries), or answered something unusable."""
 
@@ -125,7 +128,8 @@ def parse_keywords(raw: str) -> list[str]:
         data = data.get("keywords")
     if not isinstance(data, list) or not all(isinstance(k, str) for k in data):
         raise InvalidOutput(f"expected a list of keyword strings, got {text[:80]!r}")
-    words = [k.strip() for k in data if k.strip()]
+    # The schema's own field name is never data: a small model with nothing to say repeats it.
+    words = [k.strip() for k in data if k.strip() and k.strip().lower() not in SCHEMA_WORDS]
     if not words:
         raise InvalidOutput("the model returned no keywords")
     return words
