@@ -18,6 +18,7 @@ from capa.perception import backends
 from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, TokenBudget, parse_keywords
 from capa.perception.backends.http import HttpOptions
 from capa.perception.frames import Keyframe, KeyframeOptions
+from capa.perception.limit import AdaptiveLimit
 
 log = logging.getLogger(__name__)
 
@@ -79,8 +80,8 @@ class Perception:
         self.config = config
         self.vision = backends.build(config.vision, seed=config.seed, http=config.http, tokens=config.tokens)
         self.text = backends.build(config.text, seed=config.seed, http=config.http, tokens=config.tokens)
-        self._vision_slots = asyncio.Semaphore(config.slots(config.vision))
-        self._text_slots = asyncio.Semaphore(config.slots(config.text))
+        self._vision_slots = AdaptiveLimit(config.slots(config.vision), "vision")
+        self._text_slots = AdaptiveLimit(config.slots(config.text), "text")
 
     async def check(self) -> None:
         """Fail before any work if a model is missing or cannot see images; learn how many
@@ -89,13 +90,13 @@ class Perception:
         await self.text.check()
         vision = self.config.slots(self.config.vision, getattr(self.vision, "slots", None))
         text = self.config.slots(self.config.text, getattr(self.text, "slots", None))
-        self._vision_slots = asyncio.Semaphore(vision)
+        self._vision_slots = AdaptiveLimit(vision, "vision")
         same = self.config.vision.url is not None and self.config.vision.url == self.config.text.url
-        self._text_slots = self._vision_slots if same and self.config.concurrency is None else asyncio.Semaphore(text)
+        self._text_slots = self._vision_slots if same and self.config.concurrency is None else AdaptiveLimit(text, "text")
 
     async def perceive(self, frame: Keyframe) -> Perceived:
         prompts = self.config.prompts
-        async with self._vision_slots:
+        async with self._vision_slots.slot():
             description = (await self.vision.describe(frame, prompts.vision)).strip()
         if not description:
             raise BackendError(f"{frame.source} frame {frame.index}: {self.vision.model} returned an empty description")
@@ -103,7 +104,7 @@ class Perception:
         problem: InvalidOutput | None = None
         for attempt in (0, 1):  # the second try is nudged (seed, temperature, budget): see TextBackend
             try:
-                async with self._text_slots:
+                async with self._text_slots.slot():
                     raw = await self.text.keywords(description, prompt, attempt)
                 return Perceived(frame, description, parse_keywords(raw))
             except InvalidOutput as err:
