@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import re
 import tomllib
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ KEYWORDS_SCHEMA = {
 }
 
 
+log = logging.getLogger(__name__)
 SCHEMA_WORDS = frozenset({"keyword", "keywords"})
 
 
@@ -42,6 +44,12 @@ class Truncated(InvalidOutput):
 
 
 CUT_OFF = " [cut off at the token budget]"  # marks a description that stopped at max_tokens
+
+
+def mark_cut_off(text: str, frame: Keyframe, budget: int) -> str:
+    """A description that stopped at the token budget: kept, marked, and said once in the log."""
+    log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)", frame.source, frame.index, budget)
+    return text.rstrip() + CUT_OFF
 
 
 @dataclass(frozen=True)

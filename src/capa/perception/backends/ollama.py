@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import base64
-import logging
 
-from capa.perception.backends.base import CUT_OFF, KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated
+from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated, mark_cut_off
 from capa.perception.backends.http import HttpOptions, JsonClient, StatusError
 from capa.perception.frames import Keyframe
 
-log = logging.getLogger(__name__)
 DEFAULT_URL = "http://127.0.0.1:11434"
 
 
@@ -52,11 +50,7 @@ class Ollama:
         image = base64.b64encode(frame.jpeg).decode("ascii")
         text, done = await self._chat({"role": "user", "content": prompt, "images": [image]},
                                       num_predict=self.tokens.description, seed=self.seed)
-        if done == "length":
-            log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)",
-                        frame.source, frame.index, self.tokens.description)
-            return text.rstrip() + CUT_OFF
-        return text
+        return mark_cut_off(text, frame, self.tokens.description) if done == "length" else text
 
     async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
         budget = self.tokens.keywords * (2 if attempt else 1)

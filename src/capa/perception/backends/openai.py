@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import base64
-import logging
 
-from capa.perception.backends.base import CUT_OFF, KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated
+from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated, mark_cut_off
 from capa.perception.backends.http import HttpOptions, JsonClient, StatusError
 from capa.perception.frames import Keyframe
 
-log = logging.getLogger(__name__)
 DEFAULT_URL = "http://127.0.0.1:8000/v1"
 
 
@@ -68,11 +66,7 @@ class OpenAICompatible:
             {"type": "text", "text": prompt},
             {"type": "image_url", "image_url": {"url": data_url}},
         ], max_tokens=self.tokens.description, seed=self.seed)
-        if finish == "length":
-            log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)",
-                        frame.source, frame.index, self.tokens.description)
-            return text.rstrip() + CUT_OFF
-        return text
+        return mark_cut_off(text, frame, self.tokens.description) if finish == "length" else text
 
     async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
         fmt = {"type": "json_schema", "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}}
