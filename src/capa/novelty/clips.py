@@ -64,10 +64,7 @@ def _hypotheses(matrix: CountsMatrix, batch: Batch, params: H.HypothesesParams, 
                 thresholds: Thresholds) -> list[Segment]:
     known, similar, unfamiliar = H.likelihoods(matrix, batch, params)
     k = matrix.n_tasks
-    total = params.prior_known + params.prior_similar + params.prior_unfamiliar
-    prior = np.concatenate([np.full(k, np.log(params.prior_known / total / k)),
-                            np.full(k, np.log(params.prior_similar / total / k)),
-                            [np.log(params.prior_unfamiliar / total)]])
+    prior = H.log_prior(params, k)
     frame_ll = np.concatenate([known, similar, unfamiliar[:, None]], axis=1)  # (B, 2K + 1)
     log_odds = np.log(params.change_odds)
     out: list[Segment] = []

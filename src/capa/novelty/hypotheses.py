@@ -143,16 +143,19 @@ def likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) ->
     return known, similar, unfamiliar
 
 
+def log_prior(params: HypothesesParams, k: int) -> np.ndarray:
+    """(2K + 1,) log prior of K_1..K_k, S_1..S_k, U: each outcome's share spread over the tasks."""
+    total = params.prior_known + params.prior_similar + params.prior_unfamiliar
+    return np.concatenate([np.full(k, np.log(params.prior_known / total / k)),
+                           np.full(k, np.log(params.prior_similar / total / k)),
+                           [np.log(params.prior_unfamiliar / total)]])
+
+
 def posterior(matrix: CountsMatrix, batch: Batch, params: HypothesesParams,
               loglik: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Posterior:
     known, similar, unfamiliar = loglik if loglik is not None else likelihoods(matrix, batch, params)
     k = matrix.n_tasks
-    total = params.prior_known + params.prior_similar + params.prior_unfamiliar
-    logits = np.concatenate([
-        known + np.log(params.prior_known / total / k),
-        similar + np.log(params.prior_similar / total / k),
-        (unfamiliar + np.log(params.prior_unfamiliar / total))[:, None],
-    ], axis=1)
+    logits = np.concatenate([known, similar, unfamiliar[:, None]], axis=1) + log_prior(params, k)[None, :]
     logits -= logits.max(axis=1, keepdims=True)
     p = np.exp(logits)
     p /= p.sum(axis=1, keepdims=True)
