@@ -57,6 +57,7 @@ class Normaliser:
         self.stop_words = stop_words
         self.lemmas = lemma_exceptions() if lemmas is None else lemmas
         self.source = source  # where the list came from, for messages
+        self._spec: str | None = None
         self.phrase: Callable[[str], tuple[str, ...]] = lru_cache(maxsize=200_000)(self._phrase)
 
     def __eq__(self, other: object) -> bool:
@@ -81,9 +82,12 @@ class Normaliser:
         return tuple(out)
 
     def spec(self) -> str:
-        """What is stored with a KB: the sorted stop list and exceptions, as canonical JSON."""
-        return json.dumps({"stop_words": sorted(self.stop_words), "lemmas": dict(sorted(self.lemmas.items()))},
-                          separators=(",", ":"))
+        """What is stored with a KB: the sorted stop list and exceptions, as canonical JSON.
+        Made once: every keyword write compares it with the stored one."""
+        if self._spec is None:
+            self._spec = json.dumps({"stop_words": sorted(self.stop_words), "lemmas": dict(sorted(self.lemmas.items()))},
+                                    separators=(",", ":"))
+        return self._spec
 
     def fingerprint(self) -> str:
         return hashlib.sha256(self.spec().encode()).hexdigest()[:12]
