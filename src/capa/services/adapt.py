@@ -381,6 +381,17 @@ class Adapter:
         self.policy_changed = False
 
 
+def open_run(kb: KnowledgeBase, source: str, digest: str, config: AdaptConfig, total: int | None = None,
+             restart: bool = False) -> tuple[Adapter, int]:
+    """The adapter of the unfinished run over `digest` (with the settings it started with) and
+    the position to go on from; a new run if there is none, or with `restart`."""
+    with kb.begin() as conn:
+        found = None if restart else store.find_run(conn, digest)
+        run_id = found["id"] if found else store.new_run(conn, source, digest, total, asdict(config))
+        position = found["position"] if found else 0
+    return Adapter(kb, run_id, AdaptConfig(**found["config"]) if found else config), position
+
+
 def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptConfig(), restart: bool = False,
         progress: Callable[[int, int], None] = lambda done, total: None) -> int:
     """Adapt over a stream (a JSONL path is read with `from_jsonl`); resumes an unfinished run
@@ -390,17 +401,11 @@ def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptCon
     items = stream.items
     if not items:
         raise InputError(f"{stream.source}: no observations in it")
-    with kb.begin() as conn:
-        found = None if restart else store.find_run(conn, stream.digest)
-        run_id = found["id"] if found else store.new_run(conn, stream.source, stream.digest, len(items), asdict(config))
-        start = found["position"] if found else 0
-    if found:
-        config = AdaptConfig(**found["config"])
-    adapter = Adapter(kb, run_id, config)
+    adapter, start = open_run(kb, stream.source, stream.digest, config, len(items), restart)
     with torch_threads():
         for seq in range(start, len(items)):
             adapter.step(seq, items[seq])
             progress(seq + 1, len(items))
     with kb.begin() as conn:
-        store.advance(conn, run_id, len(items), done=True)
-    return run_id
+        store.advance(conn, adapter.run_id, len(items), done=True)
+    return adapter.run_id

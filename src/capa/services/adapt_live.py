@@ -20,7 +20,6 @@ import asyncio
 import logging
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import asdict
 from pathlib import Path
 
 from capa.errors import CapaError
@@ -29,20 +28,12 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.clips import clip_status, record_clip
 from capa.perception.frames import Keyframe, MediaError, file_hash, keyframes, walk
 from capa.perception.pipeline import Perception, PerceptionConfig
-from capa.services.adapt import AdaptConfig, Adapter
+from capa.services.adapt import AdaptConfig, Adapter, open_run
 from capa.services.adapt_streams import Item
 from capa.services.ingest import Labelling
 
 log = logging.getLogger(__name__)
 Report = Callable[[dict], None]
-
-
-def _run(kb: KnowledgeBase, source: str, digest: str, config: AdaptConfig) -> tuple[Adapter, int]:
-    with kb.begin() as conn:
-        found = store.find_run(conn, digest)
-        run_id = found["id"] if found else store.new_run(conn, source, digest, None, asdict(config))
-        position = found["position"] if found else 0
-    return Adapter(kb, run_id, AdaptConfig(**found["config"]) if found else config), position
 
 
 class _Feeder:
@@ -81,7 +72,7 @@ def watch(kb: KnowledgeBase, folder: Path, config: AdaptConfig, perception: Perc
         raise CapaError(f"--watch {folder}: no such folder")
     folder = folder.resolve()
     pipeline = f"watch:{perception.fingerprint()}"[:64]
-    adapter, position = _run(kb, f"watch:{folder}", f"watch:{folder}:{perception.fingerprint()}"[:64], config)
+    adapter, position = open_run(kb, f"watch:{folder}", f"watch:{folder}:{perception.fingerprint()}"[:64], config)
     feeder = _Feeder(kb, adapter, position, perception, report)
     seen_sizes: dict[Path, tuple[int, float, float]] = {}  # path -> (size, mtime, first seen unchanged)
 
@@ -120,7 +111,7 @@ def stream(kb: KnowledgeBase, source: str, config: AdaptConfig, perception: Perc
     """Adapt over a live stream until it ends or `stop()`; returns the run id."""
     from capa.perception.live import LiveOptions, live_keyframes
 
-    adapter, position = _run(kb, source, f"live:{source}"[:64], config)
+    adapter, position = open_run(kb, source, f"live:{source}"[:64], config)
     feeder = _Feeder(kb, adapter, position, perception, report)
     frames = live_keyframes(source, options or LiveOptions(), stop)
 

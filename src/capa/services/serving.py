@@ -8,7 +8,6 @@ writing methods (the server holds one lock); each commits whole.
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import asdict
 
 from capa.errors import CapaError
 from capa.kb import adapt_store as store
@@ -16,7 +15,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_id, task_ids, task_summaries, top_keywords
 from capa.kb.records import ObservationRecord
 from capa.novelty.clips import pooled_verdict
-from capa.services.adapt import AdaptConfig, Adapter
+from capa.services.adapt import AdaptConfig, open_run
 from capa.services.adapt_streams import Item
 from capa.services.detection import load_matrix
 
@@ -28,12 +27,8 @@ RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "ac
 class ServeSession:
     def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
         self.kb = kb
-        config = config or AdaptConfig()
-        with kb.begin() as conn:
-            found = store.find_run(conn, SOURCE)
-            self.run_id = found["id"] if found else store.new_run(conn, SOURCE, SOURCE, None, asdict(config))
-            self.position = found["position"] if found else 0
-        self.adapter = Adapter(kb, self.run_id, AdaptConfig(**found["config"]) if found else config)
+        self.adapter, self.position = open_run(kb, SOURCE, SOURCE, config or AdaptConfig())
+        self.run_id = self.adapter.run_id
 
     def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
         """Decide on one observation and store it all; what a robot needs back."""
