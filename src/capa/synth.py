@@ -78,6 +78,15 @@ def make_world(cfg: SynthConfig) -> World | ActivityWorld:
     return World(cfg)
 
 
+def stream_groups(known: list[SynthTask], novel: list[SynthTask],
+                  mix: tuple[float, float, float]) -> tuple[list[list[SynthTask]], np.ndarray]:
+    """The known, similar and unfamiliar tasks of a stream, and the chance of each group (a
+    group with no task gets none)."""
+    groups = [known, [t for t in novel if t.kind == "similar"], [t for t in novel if t.kind == "unfamiliar"]]
+    p = np.array([m if g else 0.0 for m, g in zip(mix, groups)])
+    return groups, p / p.sum()
+
+
 def check_split(split: str) -> None:
     """A wrong split name fails here, before any line is made."""
     if split not in ("train", "stream"):
@@ -171,10 +180,8 @@ class World:
             order = [t for t in self.known for _ in range(self.cfg.train_per_task)]
             order = [order[i] for i in rng.permutation(len(order))]
         else:
-            groups = [self.known, [t for t in self.novel if t.kind == "similar"],
-                      [t for t in self.novel if t.kind == "unfamiliar"]]
-            mix = np.array([m if g else 0.0 for m, g in zip(self.cfg.stream_mix, groups)])
-            kinds = rng.choice(3, size=self.cfg.stream_size, p=mix / mix.sum())
+            groups, mix = stream_groups(self.known, self.novel, self.cfg.stream_mix)
+            kinds = rng.choice(3, size=self.cfg.stream_size, p=mix)
             order = [groups[k][int(rng.integers(len(groups[k])))] for k in kinds]
         for frame, task in enumerate(order):
             yield {

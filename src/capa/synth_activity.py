@@ -28,7 +28,7 @@ from functools import lru_cache
 import numpy as np
 
 from capa.kb.normalize import normalize_phrase
-from capa.synth import RHM_TASKS, SynthConfig, SynthTask, _pseudo_words, _zipf, check_split
+from capa.synth import RHM_TASKS, SynthConfig, SynthTask, _pseudo_words, _zipf, check_split, stream_groups
 
 SCENE = ("person", "man", "woman", "room", "chair", "table", "floor", "wall", "window", "door",
          "light", "shirt", "jeans", "indoor", "home")
@@ -134,14 +134,10 @@ def _scene(rng: np.random.Generator) -> list[str]:
     return list(SCENE_CORE) + [str(w) for w in rng.choice(rest, int(rng.integers(3, 6)), replace=False)]
 
 
-def _weights(rng: np.random.Generator, n: int, zipf: float) -> np.ndarray:
-    return _zipf(rng, n, zipf)
-
-
 def _task(name: str, kind: str, scene: list[str], own: Sequence[str], own_weights: np.ndarray,
           rng: np.random.Generator, similar_to: str | None = None) -> SynthTask:
     """The task's scene words (SCENE_MASS of the weight) and its own words (the rest)."""
-    scene_w = _weights(rng, len(scene), 1.0)
+    scene_w = _zipf(rng, len(scene), 1.0)
     words, weights = list(scene), [SCENE_MASS * scene_w]
     for w, p in zip(own, own_weights):
         if w not in words:
@@ -165,14 +161,14 @@ class ActivityWorld:
         bases = {}
         for key, words in _BASES.items():
             keep = [str(w) for w in rng.choice(words, max(3, round(0.85 * len(words))), replace=False)]
-            bases[key] = (keep, _weights(rng, len(keep), cfg.zipf))
+            bases[key] = (keep, _zipf(rng, len(keep), cfg.zipf))
         self.known: list[SynthTask] = []
         for name in names:
             base, own = KNOWN[name]
-            own_w = 0.6 * _weights(rng, len(own), cfg.zipf)
+            own_w = 0.6 * _zipf(rng, len(own), cfg.zipf)
             if base is None:
                 keep = [str(w) for w in rng.choice(own, max(4, round(0.9 * len(own))), replace=False)]
-                vocab, w = keep, _weights(rng, len(keep), cfg.zipf)
+                vocab, w = keep, _zipf(rng, len(keep), cfg.zipf)
             else:
                 # The words that tell a pair apart come first and carry weight: a model that
                 # sees someone on the stairs says "up" or "down" most of the time.
@@ -193,13 +189,13 @@ class ActivityWorld:
             kept += [int(i) for i in rng.choice(activity, max(2, round(share * len(activity))), replace=False)]
             lam = float(rng.uniform(0.4, 0.7))
             parent_w = parent.weights[kept] / parent.weights[kept].sum()
-            own_w = _weights(rng, len(own), cfg.zipf)
+            own_w = _zipf(rng, len(own), cfg.zipf)
             words = tuple(parent.words[i] for i in kept) + tuple(own)
             weights = np.concatenate([lam * parent_w, (1 - lam) * own_w])
             self.novel.append(SynthTask(name, "similar", words, weights, parent_name))
         for name in [str(x) for x in rng.permutation(list(UNFAMILIAR))[: cfg.unfamiliar]]:
             mine = UNFAMILIAR[name]
-            self.novel.append(_task(name, "unfamiliar", _scene(rng), mine, _weights(rng, len(mine), cfg.zipf), rng))
+            self.novel.append(_task(name, "unfamiliar", _scene(rng), mine, _zipf(rng, len(mine), cfg.zipf), rng))
 
     def _observe(self, rng: np.random.Generator, task: SynthTask) -> list[str]:
         n = min(len(task.words), int(rng.integers(self.cfg.min_words, self.cfg.max_words + 1)))
@@ -229,24 +225,18 @@ class ActivityWorld:
         """Each clip as its frames' tasks: 4-12 frames, in a stream 15 % switch task half way."""
         cfg = self.cfg
         if split == "train":
-            frames = [t for t in self.known for _ in range(cfg.train_per_task)]
-            clips, start = [], 0
-            by_task: dict[str, list[SynthTask]] = {}
-            for t in frames:
-                by_task.setdefault(t.name, []).append(t)
-            for run in by_task.values():
-                while start < len(run):
-                    n = int(rng.integers(4, 13))
-                    clips.append(run[start : start + n])
-                    start += n
+            clips = []
+            for task in self.known:
                 start = 0
+                while start < cfg.train_per_task:
+                    n = int(rng.integers(4, 13))
+                    clips.append([task] * min(n, cfg.train_per_task - start))
+                    start += n
             return [clips[i] for i in rng.permutation(len(clips))]
-        groups = [self.known, [t for t in self.novel if t.kind == "similar"],
-                  [t for t in self.novel if t.kind == "unfamiliar"]]
-        mix = np.array([m if g else 0.0 for m, g in zip(cfg.stream_mix, groups)])
+        groups, mix = stream_groups(self.known, self.novel, cfg.stream_mix)
 
         def draw() -> SynthTask:
-            g = groups[int(rng.choice(3, p=mix / mix.sum()))]
+            g = groups[int(rng.choice(3, p=mix))]
             return g[int(rng.integers(len(g)))]
 
         clips, total = [], 0
