@@ -81,12 +81,13 @@ def save(path: Path, token: str, matrix: CountsMatrix) -> None:
 
 def cached_matrix(kb: KnowledgeBase, revision: int, token: str | None, read) -> CountsMatrix:
     """The matrix at (revision, token): from the persisted snapshot, else `read()` and persist it."""
-    path = cache_path(kb.url) if token is not None else None
-    if path is not None and token is not None:
-        matrix = load(path, token)
-        if matrix is not None and matrix.revision == revision:
-            return matrix
+    path = cache_path(kb.url)
+    if token is None or path is None:  # nothing to key a snapshot on, or nowhere to keep it
+        return read()
+    matrix = load(path, token)
+    if matrix is not None and matrix.revision == revision:
+        return matrix
     matrix = read()
-    if path is not None and token is not None and matrix.revision == revision:
+    if matrix.revision == revision:  # another writer came in between: that state has another token
         save(path, token, matrix)
     return matrix
