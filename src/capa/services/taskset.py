@@ -129,15 +129,9 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
     start = time.perf_counter()
     policy, _, curve = taskset.train(env, config, progress)
     seconds = time.perf_counter() - start
-    now = utcnow()
-    with kb.begin() as conn:
-        pid = conn.execute(insert(Policy).returning(Policy.id), {
-            "kind": KIND, "kb_revision": matrix.revision, "slots": slots,
-            "config": {**asdict(config), "method": method_name, "observations": len(labelled), "seconds": seconds,
-                       "trained_tasks": [int(t) for t in matrix.task_ids]},
-            "curve": curve, "state": taskset.to_bytes(policy, config, obs.shape[1]), "updates": 0,
-            "created_at": now, "updated_at": now,
-        }).scalar_one()
+    pid = _store(kb, matrix.revision, slots, {
+        **asdict(config), "method": method_name, "observations": len(labelled), "seconds": seconds,
+        "trained_tasks": [int(t) for t in matrix.task_ids]}, curve, taskset.to_bytes(policy, config, obs.shape[1]), 0)
     last = curve[-50:]
     return {"policy": pid, "episodes": config.episodes, "observations": len(labelled), "tasks": matrix.n_tasks,
             "seconds": seconds, "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
@@ -194,20 +188,25 @@ def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int]
             curve.append({"episode": len(stored.curve) + episode, "return": ret, "accuracy": right})
             progress(episode + 1)
     seconds = time.perf_counter() - start
-    now = utcnow()
-    config = {**asdict(trainer.config), "method": method.name, "observations": len(labelled), "seconds": seconds,
-              "continued_from": stored.id, "trained_tasks": sorted(present)}
-    with kb.begin() as conn:
-        pid = conn.execute(insert(Policy).returning(Policy.id), {
-            "kind": KIND, "kb_revision": matrix.revision, "slots": stored.slots, "config": config,
-            "curve": stored.curve + curve, "updates": stored.updates, "created_at": now, "updated_at": now,
-            "state": taskset.to_bytes(trainer.policy, trainer.config, obs.shape[1], trainer),
-        }).scalar_one()
+    pid = _store(kb, matrix.revision, stored.slots, {
+        **asdict(trainer.config), "method": method.name, "observations": len(labelled), "seconds": seconds,
+        "continued_from": stored.id, "trained_tasks": sorted(present)}, stored.curve + curve,
+        taskset.to_bytes(trainer.policy, trainer.config, obs.shape[1], trainer), stored.updates)
     last = curve[-50:]
     return {"status": "continued", "policy": pid, "continued_from": stored.id, "episodes": n,
             "observations": len(labelled), "tasks": matrix.n_tasks, "actions": len(stored.slots), "seconds": seconds,
             "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
             "greedy_accuracy": greedy_accuracy(trainer.policy, obs, targets, mask)}
+
+
+def _store(kb: KnowledgeBase, revision: int, slots: list[int | None], settings: dict, curve: list[dict],
+           state: bytes, updates: int) -> int:
+    """A new current policy row: which task each action stands for, settings, curve, weights."""
+    now = utcnow()
+    with kb.begin() as conn:
+        return conn.execute(insert(Policy).returning(Policy.id), {
+            "kind": KIND, "kb_revision": revision, "slots": slots, "config": settings, "curve": curve,
+            "state": state, "updates": updates, "created_at": now, "updated_at": now}).scalar_one()
 
 
 def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> float:
