@@ -150,11 +150,12 @@ def pooled_verdict(matrix: CountsMatrix, method, observations: Sequence[Sequence
     evidence combined as over a clip, without the change rule."""
     import dataclasses
 
-    params = method.params
-    if isinstance(params, H.HypothesesParams):
-        params = dataclasses.replace(params, change_odds=float("inf"))
     batch = Batch.encode(matrix, observations)
-    scores = method.score(matrix, batch, params)
-    results = verdicts(matrix, batch, scores, thresholds)
-    segs = segments(matrix, batch, scores, results, params, ["pool"] * len(observations), thresholds)
+    groups = {"pool": list(range(len(observations)))}
+    params = method.params
+    if isinstance(params, H.HypothesesParams):  # the likelihoods are all it needs
+        segs = _hypotheses(matrix, batch, dataclasses.replace(params, change_odds=float("inf")), groups, thresholds)
+    else:
+        scores = method.score(matrix, batch, params)
+        segs = _averaged(matrix, batch, scores, verdicts(matrix, batch, scores, thresholds), groups, thresholds)
     return max(segs, key=lambda seg: len(seg.frames)).result
