@@ -10,6 +10,15 @@ from capa.cli import app
 from capa.kb.base import KnowledgeBase
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _own_cache_dir(tmp_path_factory):
+    """Caches (lemma memo, server-KB matrix snapshots) go to a folder of this test run, also in
+    the subprocesses tests start, never to the user's ~/.cache."""
+    os.environ["CAPA_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+    os.environ.pop("CAPA_CACHE_DIR", None)
+
+
 @pytest.fixture
 def kb():
     """An in-memory knowledge base, migrated like a real one."""

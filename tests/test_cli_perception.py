@@ -75,3 +75,20 @@ def test_prompt_file_overrides_and_is_checked(cli, walkthrough, tmp_path):
     good = tmp_path / "q.toml"
     good.write_text('vision = "Say what you see."\n')
     assert cli("ingest", str(videos / "drinking"), "--prompt-file", str(good)).exit_code == 0
+
+
+@pytest.mark.parametrize("command", ["ingest", "detect", "adapt", "serve"])
+def test_every_command_that_looks_at_frames_has_the_same_perception_options(command):
+    """Typer has no option groups: each command lists the aliases itself; this keeps them alike."""
+    import importlib
+    import inspect
+
+    from capa.commands import perception as opts
+
+    reference = inspect.signature(importlib.import_module("capa.commands.ingest").ingest, eval_str=True).parameters
+    params = inspect.signature(getattr(importlib.import_module(f"capa.commands.{command}"), command),
+                               eval_str=True).parameters
+    for name in opts.PARAMS:
+        assert name in params, f"{command} lacks --{name.replace('_', '-')}"
+        assert params[name].default == reference[name].default, name
+        assert params[name].annotation == reference[name].annotation, name

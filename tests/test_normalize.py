@@ -1,3 +1,9 @@
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 from sqlalchemy import insert, select
 
@@ -132,3 +138,35 @@ def test_a_write_in_another_language_is_refused(kb):
     use(Normaliser(frozenset({"cup"})))
     with pytest.raises(CapaError, match="another stop list"), kb.begin() as conn:
         add_observations(conn, [ObservationRecord(keyword_counts(["water"]), label="drinking")], "train", count=True)
+
+
+def _normalise_in_a_new_process(cache: Path, words: list[str]) -> dict:
+    code = ("import json, sys; from capa.kb.normalize import normalize_keywords; "
+            f"out = normalize_keywords({words!r}); "
+            "print(json.dumps({'words': out, 'simplemma': 'simplemma' in sys.modules}))")
+    env = {**os.environ, "CAPA_CACHE_DIR": str(cache)}
+    done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(done.stdout)
+
+
+def test_lemmas_are_remembered_between_processes_and_the_dictionary_is_loaded_only_for_new_words(tmp_path):
+    first = _normalise_in_a_new_process(tmp_path, ["cups", "Leaves", "running"])
+    assert first == {"words": ["cup", "leaf", "run"], "simplemma": True}
+    again = _normalise_in_a_new_process(tmp_path, ["running", "cups"])
+    assert again == {"words": ["run", "cup"], "simplemma": False}  # answered from the memo file
+    new_word = _normalise_in_a_new_process(tmp_path, ["cups", "bottles"])
+    assert new_word == {"words": ["cup", "bottle"], "simplemma": True}
+
+
+def test_a_damaged_lemma_memo_is_only_a_slower_answer(tmp_path):
+    from capa.kb import lemma_memo
+
+    path = lemma_memo.memo_path()
+    damaged = tmp_path / path.name
+    damaged.write_bytes(b"this is not a database" * 100)
+    assert _normalise_in_a_new_process(tmp_path, ["cups", "chairs"])["words"] == ["cup", "chair"]
+    assert _normalise_in_a_new_process(tmp_path, ["cups", "chairs"]) == {"words": ["cup", "chair"],
+                                                                        "simplemma": False}  # rebuilt
+    unwritable = tmp_path / "file-not-folder"
+    unwritable.write_text("x")
+    assert _normalise_in_a_new_process(unwritable, ["cups"])["words"] == ["cup"]

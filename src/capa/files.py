@@ -17,6 +17,14 @@ from typing import IO
 from capa.errors import CapaError, InputError
 
 
+def user_cache_dir() -> Path:
+    """Where capa keeps what it can always rebuild: `$CAPA_CACHE_DIR`, else
+    `$XDG_CACHE_HOME/capa`, else `~/.cache/capa` (not made here)."""
+    base = os.environ.get("CAPA_CACHE_DIR") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "capa")
+    return Path(base)
+
+
 def check_target(path: Path) -> Path:
     """`path` can be written as a file: not a folder, in a folder that exists."""
     if path.is_dir():

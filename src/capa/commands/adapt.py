@@ -77,7 +77,6 @@ def _report(kb, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], st
     return report, steps, plot
 
 
-@opts.perception_options
 def adapt(
     ctx: typer.Context,
     sources: Annotated[list[str] | None, typer.Argument(
@@ -109,8 +108,25 @@ def adapt(
     list_runs: Annotated[bool, typer.Option("--list", help="List the stored runs instead of running.")] = False,
     out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the learning curve (PNG) here.")] = None,
     as_json: JsonFlag = False,
-    *,
-    perception,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
+    connect_timeout: opts.ConnectTimeout = 5.0,
+    read_timeout: opts.ReadTimeout = 300.0,
+    retries: opts.Retries = 3,
+    vision_max_tokens: opts.VisionTokens = opts.DESCRIPTION_TOKENS,
+    text_max_tokens: opts.TextTokens = opts.KEYWORD_TOKENS,
 ) -> None:
     """Deploy the agent over a stream of observations: detect, act / transfer / explore, and
     learn from the labels as feedback (seed 000, Sec. IV-V).
@@ -131,6 +147,7 @@ def adapt(
     Example: capa adapt --watch incoming/   (or a camera: capa adapt rtsp://robot.local/cam)
     """
     kb = state(ctx).kb()
+    perception = opts.settings(ctx)
     if list_runs:
         _list(kb, wants_json(ctx, as_json))
         return

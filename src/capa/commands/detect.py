@@ -21,7 +21,6 @@ SHOWN_ROWS = 20
 _KNOWN, _SIMILAR = HYPOTHESES_THRESHOLDS
 
 
-@opts.perception_options
 def detect(
     ctx: typer.Context,
     media: Annotated[
@@ -58,8 +57,25 @@ def detect(
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
     as_json: JsonFlag = False,
-    *,
-    perception,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
+    connect_timeout: opts.ConnectTimeout = 5.0,
+    read_timeout: opts.ReadTimeout = 300.0,
+    retries: opts.Retries = 3,
+    vision_max_tokens: opts.VisionTokens = opts.DESCRIPTION_TOKENS,
+    text_max_tokens: opts.TextTokens = opts.KEYWORD_TOKENS,
 ) -> None:
     """Score observations against the knowledge base: best task, similarity s, decision.
 
@@ -82,7 +98,7 @@ def detect(
 
     inputs = detect_run.Inputs(media or None, keywords, observations).check()
     method = method_from_options(method_name, params, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
-    config = perception() if inputs.media else None
+    config = opts.settings(ctx)() if inputs.media else None
     if config is not None:
         opts.announce(config)
     outcome = detect_run.run(

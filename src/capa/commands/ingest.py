@@ -12,7 +12,6 @@ from capa.commands.common import JsonFlag, fmt, out, print_json, progress, state
 from capa.errors import InputError
 
 
-@opts.perception_options
 def ingest(
     ctx: typer.Context,
     paths: Annotated[list[Path], typer.Argument(help="Video or image files, or folders of them.")],
@@ -20,8 +19,25 @@ def ingest(
     unlabelled: Annotated[bool, typer.Option("--unlabelled", help="Store clips without a task label.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first file that fails.")] = False,
     as_json: JsonFlag = False,
-    *,
-    perception,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
+    connect_timeout: opts.ConnectTimeout = 5.0,
+    read_timeout: opts.ReadTimeout = 300.0,
+    retries: opts.Retries = 3,
+    vision_max_tokens: opts.VisionTokens = opts.DESCRIPTION_TOKENS,
+    text_max_tokens: opts.TextTokens = opts.KEYWORD_TOKENS,
 ) -> None:
     """Describe every keyframe of videos and images and store the keywords as observations.
 
@@ -35,7 +51,7 @@ def ingest(
     """
     if label and unlabelled:
         raise InputError("--label and --unlabelled exclude each other")
-    config = perception()
+    config = opts.settings(ctx)()
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(f"no such file or folder: {', '.join(missing)}")

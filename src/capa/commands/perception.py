@@ -1,9 +1,13 @@
-"""Options shared by the commands that look at frames (`ingest`, `detect IMAGE_OR_VIDEO`)."""
+"""Options shared by the commands that look at frames (`ingest`, `detect IMAGE_OR_VIDEO`, `adapt`, `serve`).
+
+Typer has no option groups, so each such command lists these aliases in its own signature, in
+the order of PARAMS and with the same defaults (`tests/test_cli_perception.py` checks that
+they agree), and calls `settings(ctx)`.
+"""
 
 from __future__ import annotations
 
-import functools
-import inspect
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -11,7 +15,9 @@ import typer
 
 from capa.commands.common import finite
 from capa.limits import MANY, SEED_MAX
-from capa.perception.budget import DESCRIPTION_TOKENS, KEYWORD_TOKENS, TokenBudget
+from capa.perception.budget import DESCRIPTION_TOKENS as DESCRIPTION_TOKENS
+from capa.perception.budget import KEYWORD_TOKENS as KEYWORD_TOKENS
+from capa.perception.budget import TokenBudget
 
 if TYPE_CHECKING:
     from capa.perception.pipeline import PerceptionConfig
@@ -81,11 +87,22 @@ def announce(config: PerceptionConfig) -> None:
         err.print(f"[dim]note:[/] {note}", markup=True)
 
 
-def config(vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
-           prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip, connect_timeout=5.0,
-           read_timeout=300.0, retries=3, vision_max_tokens=DESCRIPTION_TOKENS,
-           text_max_tokens=KEYWORD_TOKENS) -> PerceptionConfig:
-    # OpenCV and the HTTP clients load here, when a command looks at frames, not at start-up.
+PARAMS = ("vision_backend", "vision_url", "vision_model", "text_backend", "text_url", "text_model", "concurrency",
+          "prompt_file", "seed", "detector", "threshold", "min_scene_len", "max_frames", "frame_skip",
+          "connect_timeout", "read_timeout", "retries", "vision_max_tokens", "text_max_tokens")
+
+
+def settings(ctx: typer.Context) -> Callable[[], PerceptionConfig]:
+    """The command's perception options (its parameters named in PARAMS), as a PerceptionConfig
+    made when the command asks for it: a bad value fails there, and a command that looks at no
+    frame never loads OpenCV or the HTTP clients."""
+    values = {name: ctx.params[name] for name in PARAMS}
+    return lambda: config(**values)
+
+
+def config(*, vision_backend, vision_url, vision_model, text_backend, text_url, text_model, concurrency,
+           prompt_file, seed, detector, threshold, min_scene_len, max_frames, frame_skip, connect_timeout,
+           read_timeout, retries, vision_max_tokens, text_max_tokens) -> PerceptionConfig:
     from capa.perception import backends
     from capa.perception.backends.base import Prompts
     from capa.perception.backends.http import HttpOptions
@@ -103,31 +120,3 @@ def config(vision_backend, vision_url, vision_model, text_backend, text_url, tex
         http=HttpOptions(connect_timeout=connect_timeout, read_timeout=read_timeout, attempts=retries + 1),
         tokens=TokenBudget(description=vision_max_tokens, keywords=text_max_tokens),
     )
-
-
-_OPTIONS = {
-    "vision_backend": (VisionBackend, None), "vision_url": (VisionUrl, None), "vision_model": (VisionModel, None),
-    "text_backend": (TextBackend, None), "text_url": (TextUrl, None), "text_model": (TextModel, None),
-    "concurrency": (Concurrency, None), "prompt_file": (PromptFile, None), "seed": (Seed, 0),
-    "detector": (Detector, "adaptive"), "threshold": (Threshold, None), "min_scene_len": (MinScene, 0.5),
-    "max_frames": (MaxFrames, 16), "frame_skip": (FrameSkip, 1),
-    "connect_timeout": (ConnectTimeout, 5.0), "read_timeout": (ReadTimeout, 300.0), "retries": (Retries, 3),
-    "vision_max_tokens": (VisionTokens, DESCRIPTION_TOKENS), "text_max_tokens": (TextTokens, KEYWORD_TOKENS),
-}
-
-
-def perception_options(command):
-    """Give a command the model and keyframe options; it receives them as `perception`, a
-    PerceptionConfig (built only when the command asks for it, so bad values fail there)."""
-    signature = inspect.signature(command, eval_str=True)  # annotations as objects, for Typer
-    own = [p for name, p in signature.parameters.items() if name != "perception"]
-    added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=kind, default=default)
-             for name, (kind, default) in _OPTIONS.items()]
-
-    @functools.wraps(command)
-    def wrapper(*args, **kwargs):
-        values = {name: kwargs.pop(name) for name in _OPTIONS}
-        return command(*args, perception=lambda: config(**values), **kwargs)
-
-    wrapper.__signature__ = signature.replace(parameters=[*own, *added])
-    return wrapper

@@ -21,15 +21,31 @@ def _loopback(host: str) -> bool:
         return False
 
 
-@opts.perception_options
 def serve(
     ctx: typer.Context,
     host: Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")] = 8765,
     token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
                                               help="Bearer token every request must carry (never logged).")] = None,
-    *,
-    perception,
+    vision_backend: opts.VisionBackend = None,
+    vision_url: opts.VisionUrl = None,
+    vision_model: opts.VisionModel = None,
+    text_backend: opts.TextBackend = None,
+    text_url: opts.TextUrl = None,
+    text_model: opts.TextModel = None,
+    concurrency: opts.Concurrency = None,
+    prompt_file: opts.PromptFile = None,
+    seed: opts.Seed = 0,
+    detector: opts.Detector = "adaptive",
+    threshold: opts.Threshold = None,
+    min_scene_len: opts.MinScene = 0.5,
+    max_frames: opts.MaxFrames = 16,
+    frame_skip: opts.FrameSkip = 1,
+    connect_timeout: opts.ConnectTimeout = 5.0,
+    read_timeout: opts.ReadTimeout = 300.0,
+    retries: opts.Retries = 3,
+    vision_max_tokens: opts.VisionTokens = opts.DESCRIPTION_TOKENS,
+    text_max_tokens: opts.TextTokens = opts.KEYWORD_TOKENS,
 ) -> None:
     """Serve the agent over HTTP: POST an observation (keywords or a camera frame), get the
     decision, the best task and the sentence to say; POST feedback later; read the AKB.
@@ -49,7 +65,7 @@ def serve(
 
     from capa.serve.app import Service, create_app
 
-    service = Service(state(ctx).kb(), perception)
+    service = Service(state(ctx).kb(), opts.settings(ctx))
     app = create_app(service, token)
     err.print(f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}",
               highlight=False)

@@ -20,11 +20,9 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-import simplemma
-
 from capa.errors import InputError
+from capa.kb import lemma_memo
 
-_LANG = "en"
 DEFAULT_LIST = "stopwords.txt"
 LEGACY_LIST = "stopwords-legacy.txt"
 
@@ -76,7 +74,7 @@ class Normaliser:
             token = token.replace("'", "")
             if not token or token in stops:
                 continue
-            lemma = self.lemmas.get(token) or simplemma.lemmatize(token, lang=_LANG).lower()
+            lemma = self.lemmas.get(token) or lemma_memo.lemma(token)
             if lemma and lemma not in stops:
                 out.append(lemma)
         return tuple(out)

@@ -2,7 +2,7 @@
 file instead of the whole AKB from SQL (1 000 tasks x 100 000 words: seconds -> a tenth).
 
 Where: next to a SQLite file (`capa.db` -> `capa.db.counts.npz`); for a server database, in
-the user's cache folder (`$CAPA_CACHE_DIR`, else `$XDG_CACHE_HOME/capa`, else `~/.cache/capa`),
+the user's cache folder (`capa.files.user_cache_dir`),
 named by a hash of the URL without its password. Each machine keeps its own copy, and
 the database holds no blobs.
 
@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capa.files import user_cache_dir
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import sqlite_file
 from capa.novelty.matrix import CountsMatrix
@@ -41,9 +42,7 @@ def cache_path(url: str) -> Path | None:
     from sqlalchemy.engine import make_url
 
     plain = make_url(url).render_as_string(hide_password=True)
-    base = os.environ.get("CAPA_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "capa")
-    return Path(base) / f"{hashlib.sha256(plain.encode()).hexdigest()[:16]}.counts.npz"
+    return user_cache_dir() / f"{hashlib.sha256(plain.encode()).hexdigest()[:16]}.counts.npz"
 
 
 def load(path: Path, token: str) -> CountsMatrix | None:
