@@ -2,7 +2,8 @@
 
 Each command runs `--repeat` times as a fresh process; the table gives the median, the time
 above the bare interpreter, and the goal (issue 12, a quiet 2-core machine): `--help` and an
-argument error within 0.3 s, `detect --keywords` on a small KB within 0.6 s. On a busy machine
+argument error within 0.3 s, `detect --keywords` on a small KB within 0.6 s. The last row is
+`detect` with words no earlier run has seen (the lemma memo cleared before each run). On a busy machine
 compare the ratios, not the seconds.
 
     python benchmarks/startup.py [--repeat 7]
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -23,9 +25,11 @@ from pathlib import Path
 GOALS = {"--help": 0.3, "argument error": 0.3, "detect --keywords": 0.6}
 
 
-def timed(argv: list[str], repeat: int) -> float:
+def timed(argv: list[str], repeat: int, before=None) -> float:
     times = []
     for _ in range(repeat):
+        if before is not None:
+            before()
         start = time.perf_counter()
         subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         times.append(time.perf_counter() - start)
@@ -38,6 +42,8 @@ def main() -> None:
     args = ap.parse_args()
     capa = shutil.which("capa") or sys.exit("capa is not installed in this environment (pip install -e .)")
     with tempfile.TemporaryDirectory() as tmp:
+        cache = Path(tmp) / "cache"
+        os.environ["CAPA_CACHE_DIR"] = str(cache)  # the lemma memo starts empty, as on a new machine
         db = f"sqlite:///{Path(tmp) / 'capa.db'}"
         train = Path(tmp) / "train.jsonl"
         train.write_text("".join(json.dumps({"task": t, "keywords": w}) + "\n" for t, w in [
@@ -52,6 +58,9 @@ def main() -> None:
             "detect --keywords": [capa, "--db", db, "detect", "--keywords", "cup, chair", "--no-record"],
         }
         results = {name: timed(argv, args.repeat) for name, argv in cases.items()}
+        # A word no process has lemmatised before: simplemma's dictionary loads (about 0.25 s).
+        results["detect, unseen words"] = timed(cases["detect --keywords"][:-2] + ["mugs, stools", "--no-record"],
+                                                args.repeat, before=lambda: shutil.rmtree(cache, ignore_errors=True))
     base = results["python -c pass"]
     print(f"{'command':<20} {'median s':>9} {'above python':>13} {'goal s':>7}")
     for name, seconds in results.items():
