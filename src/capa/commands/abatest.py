@@ -126,8 +126,10 @@ def abatest(
     success_window: Annotated[int, typer.Option(min=1, max=10**6, help="The success rule's window: a trial meets it "
                                                 "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
     change: Annotated[str, typer.Option(
-        help="What B changes: invert (the seed), force=K (right push x K), gravity=K, length=K (pole), "
-             "offset=RAD (angle sensor).")] = "invert",
+        help="What B changes: invert (the seed); force_left=K, force_right=K, push=K (both), delay=N (steps); "
+             "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle); gravity=K, length=K, masspole=K, "
+             "friction=MU, drift=K (gravity ramping to xK). Readings I: 0 x, 1 v, 2 angle, 3 angular velocity "
+             "(capa.rl.envs.changes).")] = "invert",
     noise: Annotated[float, typer.Option(parser=finite(0, MAX_NOISE),
         help="Sensor noise: std added to every observed value, all phases (the seed gives no size).")] = 0.0,
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,

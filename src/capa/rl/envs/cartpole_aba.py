@@ -34,7 +34,8 @@ class CartPoleABA(gym.Env):
 
     Actions (Discrete): 0 pushes left with `force_mag` N, 1 pushes right; with `zero_action`
     (for ONA) 2 pushes with 0 N. While `changed` (phase B) the `change` is on: by default
-    (`invert`) the pushes are reversed; see `capa.rl.envs.changes` for the others.
+    (`invert`) the pushes are reversed; see `capa.rl.envs.changes` for the others (weak or
+    dead pushes, an action delay, rewired or scaled sensors, pole mass, friction, a drift).
 
     Reward: +1 for each step the pole stays up, `failure_reward` (-1) for the step on which
     it falls. An epoch terminates when |theta| > 12 degrees or |x| > 2.4 m, and is truncated
@@ -58,19 +59,22 @@ class CartPoleABA(gym.Env):
         self.action_space = spaces.Discrete(3 if zero_action else 2)
         self._factors = self.change.force_factors(int(self.action_space.n))
         self._changed_physics = self.change.physics(self.physics)
-        self._offset = self.change.sensor_offset(4)
         self.state: np.ndarray | None = None
         self.steps = 0
+        self.b_steps = 0  # steps taken in B so far (a drift ramps over them)
+        self._pending: list[int | None] = []  # actions not yet in effect (a delay)
 
     def set_changed(self, changed: bool) -> None:
         """Switch phase between epochs: the change is on in B."""
+        if changed != self.changed:
+            self.b_steps = 0
         self.changed = changed
 
     def _observe(self) -> np.ndarray:
         assert self.state is not None, "reset() first"
         obs = self.state.astype(np.float32)
         if self.changed:
-            obs = obs + self._offset
+            obs = self.change.read(obs)
         if self.obs_noise:
             obs = obs + self.np_random.normal(0.0, self.obs_noise, 4).astype(np.float32)
         if self.phase_signal:
@@ -82,16 +86,24 @@ class CartPoleABA(gym.Env):
         low, high = maybe_parse_reset_bounds(options, -0.05, 0.05)
         self.state = self.np_random.uniform(low=low, high=high, size=(4,))
         self.steps = 0
+        self._pending = [None] * self.change.delay
         return self._observe(), {}
 
     def step(self, action):
         assert self.state is not None, "call reset before step"
         p = self.physics
-        push = PUSH[int(action)]
-        force = push * p.force_mag * (self._factors[int(action)] if self.changed else 1.0)
+        applied: int | None = int(action)
+        if self.changed and self._pending:  # delayed: the action given `delay` steps ago acts
+            self._pending.append(applied)
+            applied = self._pending.pop(0)
+        force = 0.0 if applied is None else PUSH[applied] * p.force_mag * (self._factors[applied] if self.changed else 1.0)
         if self.act_noise:
             force *= 1.0 + self.np_random.normal(0.0, self.act_noise)
-        x, x_dot, theta, theta_dot = integrate(*self.state, force, self._changed_physics if self.changed else p)
+        physics, gravity = (self._changed_physics, None) if self.changed else (p, None)
+        if self.changed and self.change.kind == "drift":
+            gravity = p.gravity * float(self.change.gravity_factor(self.b_steps))
+        x, x_dot, theta, theta_dot = integrate(*self.state, force, physics, gravity)
+        self.b_steps += int(self.changed)
         self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
         self.steps += 1
         terminated = bool(failed(x, theta, p))

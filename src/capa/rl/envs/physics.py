@@ -26,6 +26,7 @@ class Physics:
     x_threshold: float = 2.4  # m: the cart has left the track beyond this
     max_steps: int = 200  # steps before an epoch is truncated (Gymnasium v0's limit)
     failure_reward: float = -1.0  # reward of the step on which the pole falls
+    friction: float = 0.0  # cart-track Coulomb friction: this x the total weight (N), against the velocity
 
     @property
     def total_mass(self) -> float:
@@ -43,13 +44,17 @@ PRESETS = {
 }
 
 
-def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
-    """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays."""
+def integrate(x, x_dot, theta, theta_dot, force, p: Physics, gravity=None):
+    """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays.
+    `gravity` overrides `p.gravity` (a drift)."""
     dt = p.tau / p.substeps
+    g = p.gravity if gravity is None else gravity
+    drag = p.friction * p.total_mass * g  # N, the Coulomb friction's size (0 in the seed)
     for _ in range(p.substeps):
         costheta, sintheta = np.cos(theta), np.sin(theta)
-        temp = (force + p.polemass_length * theta_dot**2 * sintheta) / p.total_mass
-        thetaacc = (p.gravity * sintheta - costheta * temp) / (
+        push = force - drag * np.sign(x_dot) if drag else force
+        temp = (push + p.polemass_length * theta_dot**2 * sintheta) / p.total_mass
+        thetaacc = (g * sintheta - costheta * temp) / (
             p.length * (4.0 / 3.0 - p.masspole * costheta**2 / p.total_mass)
         )
         xacc = temp - p.polemass_length * thetaacc * costheta / p.total_mass
@@ -64,20 +69,23 @@ def failed(x, theta, p: Physics):
     return (x < -p.x_threshold) | (x > p.x_threshold) | (theta < -p.theta_threshold) | (theta > p.theta_threshold)
 
 
-def _step_all(state, force, gravity, masscart, masspole, length, tau, substeps):  # pragma: no cover - jitted
-    """`integrate` for every row of `state` (n, 4) in place: the same operations in the same
-    order, compiled, because 20 sub-steps of small numpy operations cost more in call overhead
-    than in arithmetic."""
+def _step_all(state, force, gravity, masscart, masspole, length, tau, substeps, friction):  # pragma: no cover - jitted
+    """`integrate` for every row of `state` (n, 4) in place, row i under gravity[i]: the same
+    operations in the same order, compiled, because 20 sub-steps of small numpy operations cost
+    more in call overhead than in arithmetic."""
     total_mass = masspole + masscart
     polemass_length = masspole * length
     dt = tau / substeps
     for i in range(state.shape[0]):
         x, x_dot, theta, theta_dot = state[i, 0], state[i, 1], state[i, 2], state[i, 3]
         f = force[i]
+        g = gravity[i]
+        drag = friction * total_mass * g
         for _ in range(substeps):
             costheta, sintheta = np.cos(theta), np.sin(theta)
-            temp = (f + polemass_length * theta_dot**2 * sintheta) / total_mass
-            thetaacc = (gravity * sintheta - costheta * temp) / (
+            push = f - drag * np.sign(x_dot) if drag else f
+            temp = (push + polemass_length * theta_dot**2 * sintheta) / total_mass
+            thetaacc = (g * sintheta - costheta * temp) / (
                 length * (4.0 / 3.0 - masspole * costheta**2 / total_mass)
             )
             xacc = temp - polemass_length * thetaacc * costheta / total_mass
@@ -96,6 +104,8 @@ except ImportError:  # pragma: no cover - numba is a dependency; keep a slow pat
     pass
 
 
-def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics) -> None:
-    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), p.gravity, p.masscart, p.masspole,
-              p.length, p.tau, p.substeps)
+def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics, gravity: np.ndarray | None = None) -> None:
+    """`integrate` for every row of `state` in place; `gravity` per row overrides `p.gravity`."""
+    g = np.full(len(state), p.gravity) if gravity is None else np.ascontiguousarray(gravity, dtype=np.float64)
+    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), g, p.masscart, p.masspole,
+              p.length, p.tau, p.substeps, p.friction)

@@ -39,40 +39,45 @@ class CartPoleABAVector(VectorEnv):
         self.changed = np.zeros(num_envs, dtype=bool)
         self._factors = self.change.force_factors(int(self.single_action_space.n))
         self._changed_physics = self.change.physics(self.physics)
-        self._offset = self.change.sensor_offset(4)
         self.state = np.zeros((num_envs, 4))
         self.steps = np.zeros(num_envs, dtype=np.int64)
-        self._push = np.array(PUSH)
+        self.b_steps = np.zeros(num_envs, dtype=np.int64)  # steps in B so far (a drift ramps over them)
+        self._pending = np.full((num_envs, self.change.delay), -1, dtype=np.int64)  # -1: no action yet
+        self._noise = np.zeros((num_envs, 4), dtype=np.float32)  # each env's last sensor noise
+        self._push = np.append(np.array(PUSH), 0.0)  # index -1: no push
         self.rngs = [np.random.default_rng() for _ in range(num_envs)]
 
     def set_changed(self, changed, obs: np.ndarray | None = None) -> None:
         """Switch phase (between epochs). Episodes reset on the step that ended them, so the
         observations that step returned were read in the old phase: pass them as `obs` and
         those of envs whose phase flipped are corrected in place to what the sensors read now
-        (a sensor offset on or off, the phase signal)."""
+        (a sensor change on or off, the phase signal), the noise they were read with kept."""
         new = np.broadcast_to(np.asarray(changed, dtype=bool), (self.num_envs,)).copy()
-        if obs is not None:
-            flipped = new != self.changed
-            if flipped.any():
-                sign = np.where(new[flipped], 1.0, -1.0).astype(np.float32)[:, None]
-                obs[flipped, :4] += sign * self._offset
-                if self.phase_signal:
-                    obs[flipped, 4] = new[flipped]
+        flipped = new != self.changed
+        self.b_steps[flipped] = 0
         self.changed = new
+        if obs is not None and flipped.any():
+            obs[flipped] = self._observe(flipped, fresh_noise=False)
 
     def _restart(self, which: np.ndarray) -> None:
         for i in np.flatnonzero(which):
             self.state[i] = self.rngs[i].uniform(-0.05, 0.05, size=(4,))
         self.steps[which] = 0
+        self._pending[which] = -1
 
-    def _observe(self, which: np.ndarray | None = None) -> np.ndarray:
-        """Observations of all envs, or of `which` only (noise is drawn for those alone)."""
+    def _observe(self, which: np.ndarray | None = None, fresh_noise: bool = True) -> np.ndarray:
+        """Observations of all envs, or of `which` only (noise is drawn for those alone, or
+        with `fresh_noise=False` the noise of their last reading is reused)."""
         rows = np.arange(self.num_envs) if which is None else np.flatnonzero(which)
         obs = self.state[rows].astype(np.float32)
-        if self.change.kind == "offset":
-            obs += self.changed[rows, None] * self._offset
+        if self.change.rewires:
+            changed = self.changed[rows]
+            obs[changed] = self.change.read(obs[changed])
         if self.obs_noise:
-            obs += np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4) for i in rows]).reshape(-1, 4).astype(np.float32)
+            if fresh_noise:
+                self._noise[rows] = np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4)
+                                              for i in rows]).reshape(-1, 4).astype(np.float32)
+            obs += self._noise[rows]
         if self.phase_signal:
             obs = np.concatenate([obs, self.changed[rows, None].astype(np.float32)], axis=1)
         return obs
@@ -90,16 +95,26 @@ class CartPoleABAVector(VectorEnv):
     def step(self, actions):
         p = self.physics
         actions = np.asarray(actions, dtype=np.int64)
-        force = self._push[actions] * p.force_mag * np.where(self.changed, self._factors[actions], 1.0)
+        applied = actions
+        if self._pending.shape[1] and self.changed.any():  # delayed: the action given `delay` steps ago acts
+            applied = np.where(self.changed, self._pending[:, 0], actions)
+            rows = self.changed
+            self._pending[rows] = np.concatenate([self._pending[rows, 1:], actions[rows, None]], axis=1)
+        factor = np.where(self.changed, np.append(self._factors, 1.0)[applied], 1.0)
+        force = self._push[applied] * p.force_mag * factor
         if self.act_noise:
             force = force * (1.0 + np.array([r.normal(0.0, self.act_noise) for r in self.rngs]))
         if self._changed_physics is p or not self.changed.any():
             integrate_rows(self.state, force, p)
-        else:  # gravity or pole length differ between the trials in A and those in B
-            for rows, physics in ((~self.changed, p), (self.changed, self._changed_physics)):
+        else:  # the physics differ between the trials in A and those in B
+            gravity = None
+            if self.change.kind == "drift":
+                gravity = p.gravity * self.change.gravity_factor(self.b_steps[self.changed])
+            for rows, physics, g in ((~self.changed, p, None), (self.changed, self._changed_physics, gravity)):
                 part = np.ascontiguousarray(self.state[rows])
-                integrate_rows(part, force[rows], physics)
+                integrate_rows(part, force[rows], physics, g)
                 self.state[rows] = part
+        self.b_steps += self.changed
         x, theta = self.state[:, 0], self.state[:, 2]
         self.steps += 1
         terminated = failed(x, theta, p)
