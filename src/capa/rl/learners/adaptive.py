@@ -35,9 +35,10 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations, explain
+from capa.rl.agent.contexts import Context, Explanation, absorbed_surprise, all_permutations, refine, search
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.forward import ForwardModel
+from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 
@@ -93,18 +94,36 @@ class AdaptiveLearner(LearnerDefaults):
         self.held = np.zeros((trials, obs_dim), dtype=bool)  # fixed once the first calibration ends
         self.held_value = np.zeros((trials, obs_dim), dtype=np.float32)
         self._held_fixed = np.zeros(trials, dtype=bool)
+        # Per trial, the sensor map from the env's readings to the current context's coordinates.
+        self.sensors = [Sensors.identity(obs_dim)] * trials
+        self._s_order = np.tile(np.arange(obs_dim), (trials, 1))
+        self._s_gain = np.ones((trials, obs_dim), dtype=np.float32)
+        self._s_bias = np.zeros((trials, obs_dim), dtype=np.float32)
+        self._rewired = False  # some trial's map is not the identity
+
+    def _read(self, obs: np.ndarray) -> np.ndarray:
+        """The readings in each trial's context coordinates (its sensor map applied)."""
+        if not self._rewired:
+            return obs
+        return (np.take_along_axis(obs, self._s_order, axis=1) * self._s_gain + self._s_bias).astype(obs.dtype)
+
+    def _set_sensors(self, t: int, sensors: Sensors) -> None:
+        self.sensors[t] = sensors
+        self._s_order[t], self._s_gain[t], self._s_bias[t] = sensors.order, sensors.gain, sensors.bias
+        self._rewired = not all(s.is_identity for s in self.sensors)
 
     def _view(self, obs: np.ndarray) -> np.ndarray:
         """What the policy sees: inputs it never saw vary held at the value they had."""
         return np.where(self.held, self.held_value, obs) if self._held_fixed.any() else obs
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        self._labels = self.policy.act(self._view(obs))
+        self._labels = self.policy.act(self._view(self._read(obs)))
         return self.perm[np.arange(self.trials), self._labels]
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(self, raw_obs, actions, rewards, raw_next, terminated, truncated) -> None:
         c, labels = self.config, self._labels
         self.steps += 1
+        obs, next_obs = self._read(raw_obs), self._read(raw_next)
         self._track_inputs(obs)
         seen = self._view(obs)
         self._policy_observe(seen, labels, rewards, self._view(next_obs), terminated, truncated)
@@ -124,7 +143,7 @@ class AdaptiveLearner(LearnerDefaults):
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
         for t in np.flatnonzero(self.is_probing):
-            self.probing[t].append((seen[t].copy(), int(actions[t]), seen_next[t].copy()))
+            self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
             if len(self.probing[t]) >= c.probe:
                 self._decide(int(t))
 
@@ -185,6 +204,9 @@ class AdaptiveLearner(LearnerDefaults):
                 p[t].copy_(saved)
 
     def _decide(self, t: int) -> None:
+        """Explain the probe: the raw readings (o, a, o') under every stored context, action
+        relabelling and rewiring of the suspect sensors (`contexts.search`), then with a fitted
+        gain and bias per suspect reading (`contexts.refine`) if no rewiring explains them."""
         obs, env_actions, next_obs = (np.array(x) for x in zip(*self.probing[t]))
         self.probing[t], self.is_probing[t] = [], False
         current = self._snapshot(t)
@@ -193,42 +215,69 @@ class AdaptiveLearner(LearnerDefaults):
             self.context[t] = len(self.library[t]) - 1
         else:
             self.library[t][self.context[t]] = current
-        k, j, table = explain(self.library[t], obs, env_actions, next_obs, self.perms)
-        best = self.library[t][k]
+        library, c = self.library[t], self.config
+        hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
+        free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
-        failing = table[self.context[t], mapping]
-        same = (k, j) == (self.context[t], mapping)
         labels = np.argsort(self.perm[t])[env_actions]
-        if same and absorbed_surprise(current, obs, labels, next_obs, self.model.ridge) \
-                <= self.config.tolerance * self.detector.threshold[t]:
+        failing = float(surprises(current.weights, current.variance, labels, obs, next_obs, [self.sensors[t]], hold)[0])
+        now = Explanation(int(self.context[t]), mapping, self.sensors[t], failing)
+        best, others, dims = search(library, obs, env_actions, next_obs, self.perms, now, free, hold,
+                                    keep=1 / c.explain_ratio)
+
+        def explains(e: Explanation) -> bool:
+            return e.surprise <= library[e.context].threshold or e.surprise <= c.explain_ratio * failing
+
+        def same(e: Explanation) -> bool:
+            return (e.context, e.perm, e.sensors) == (now.context, now.perm, now.sensors)
+
+        seen, seen_next = (r[0] for r in readings([self.sensors[t]], obs, next_obs, hold))
+        if same(best) and absorbed_surprise(current, seen, labels, seen_next, self.model.ridge) \
+                <= c.tolerance * self.detector.threshold[t]:
             # What the agent had still explains the probe best, and once it learns from the
             # probe, well: a false alarm (exploration reached states the calibration never
             # saw). Raise the threshold to the probe's surprise, if it was above (not a
             # recalibration, which a change arriving meanwhile would poison; not more, which
             # would ratchet a detector blind to a change that comes on slowly).
             kind = "false alarm"
-            self.detector.threshold[t] = max(self.detector.threshold[t], table[k, j])
-        elif not same and (table[k, j] <= best.threshold or table[k, j] <= self.config.explain_ratio * failing):
-            kind = "reload" if (self.perms[j] == np.arange(self.n_actions)).all() else "remap"
-            self._load(t, best)
-            self.detector.load(t, best.variance, best.threshold)
-            self.context[t], self.perm[t] = k, self.perms[j]
+            self.detector.threshold[t] = max(self.detector.threshold[t], best.surprise)
         else:
-            kind = "new"
-            self._load(t, best)  # the policy starts from the most similar context's
-            self.model.xtx[t] = 0.0
-            self.model.xty[t] = 0.0
-            self.model.weights[t] = 0.0
-            self.detector.reset_calibration(np.arange(self.trials) == t)
-            self.context[t], self.perm[t] = -1, self.perms[j]
-            self.in_context[t] = 0
-            # Explore more only where the policy does not cope: one that keeps succeeding in the
-            # new situation (a weaker push it can live with) is left alone until it fails.
-            self.novel[t] = True
-            if not self.settled[t]:
-                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
-        self.events.append({"trial": t, "step": self.steps, "event": kind, "context": int(k),
-                            "perm": self.perms[j].tolist(), "surprise": float(table[k, j])})
+            if not explains(best):
+                # A fitted correction must predict the probe within the context's own threshold
+                # (a fit can always lower a surprise by some factor).
+                enough = library[best.context].threshold
+                fitted = refine(library, obs, env_actions, next_obs, self.perms, [best, *others], dims, enough, hold)
+                if fitted is not None and fitted.surprise <= enough and not same(fitted):
+                    best = fitted
+            if not same(best) and explains(best):
+                identity = (self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
+                kind = "reload" if identity else "remap"
+                self._load(t, library[best.context])
+                self.detector.load(t, library[best.context].variance, library[best.context].threshold)
+                self.context[t], self.perm[t] = best.context, self.perms[best.perm]
+                self._set_sensors(t, best.sensors)
+            else:
+                kind = "new"
+                self._start_new(t, best)
+        self.events.append({"trial": t, "step": self.steps, "event": kind, "context": best.context,
+                            "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(),
+                            "surprise": best.surprise})
+
+    def _start_new(self, t: int, best: Explanation) -> None:
+        """Nothing stored explains the change: a new context, its policy from the most similar."""
+        self._load(t, self.library[t][best.context])
+        self.model.xtx[t] = 0.0
+        self.model.xty[t] = 0.0
+        self.model.weights[t] = 0.0
+        self.detector.reset_calibration(np.arange(self.trials) == t)
+        self.context[t], self.perm[t] = -1, self.perms[best.perm]
+        self._set_sensors(t, best.sensors)
+        self.in_context[t] = 0
+        # Explore more only where the policy does not cope: one that keeps succeeding in the
+        # new situation (a weaker push it can live with) is left alone until it fails.
+        self.novel[t] = True
+        if not self.settled[t]:
+            self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
 
     def end_epoch(self, done: np.ndarray) -> None:
         self.policy.end_epoch(done)

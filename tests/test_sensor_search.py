@@ -1,0 +1,94 @@
+"""The context search on the observation side (issue 17): rewired, negated, rescaled and
+offset sensors found on constructed probes, jointly with relabelled actions."""
+
+import numpy as np
+import pytest
+from test_agent_parts import _context_from, transitions
+
+from capa.rl.agent.contexts import Explanation, all_permutations, refine, search
+from capa.rl.agent.sensors import Sensors, signed_permutations, surprises, suspects
+from capa.rl.envs import CartPoleABAVector
+
+PERMS = all_permutations(2)
+
+
+def _probe(env_kwargs, inverted, steps=20, seed=5):
+    """Random transitions of a cart-pole in B (`inverted`: the change on) from its first step."""
+    rng = np.random.default_rng(seed)
+    env = CartPoleABAVector(1, **env_kwargs)
+    env.set_changed(inverted)
+    obs, _ = env.reset(seed=seed)
+    data, _ = transitions(env, steps, rng, obs)
+    return tuple(np.concatenate(x) for x in zip(*data))
+FREE = np.ones(4, dtype=bool)
+
+
+@pytest.fixture(scope="module")
+def a1():
+    return _context_from({}, steps=4000)
+
+
+def _search(a1, change, inverted=True, steps=40):
+    obs, actions, nxt = _probe({"change": change}, inverted=inverted, steps=steps)
+    now = Explanation(0, 0, Sensors.identity(4), float("nan"))
+    return search([a1], obs, actions, nxt, PERMS, now, FREE), (obs, actions, nxt)
+
+
+def _own():
+    obs, actions, nxt = _probe({}, inverted=False, steps=40)
+    return actions, obs, nxt
+
+
+def test_signed_permutations_of_two_readings():
+    maps = signed_permutations(4, [1, 3])
+    assert len(maps) == 2 * 4 and maps[0].is_identity
+    assert Sensors((0, 3, 2, 1), (1.0, -1.0, 1.0, 1.0), (0.0,) * 4) in maps
+    reading = Sensors((0, 3, 2, 1), (1.0, -1.0, 1.0, 1.0), (0.0,) * 4).read(np.array([[1.0, 2.0, 3.0, 4.0]]))
+    assert reading.tolist() == [[1.0, -4.0, 3.0, 2.0]]
+
+
+def test_suspects_are_the_readings_out_of_line():
+    assert suspects(np.array([0.5, 3e4, 0.9, 4e6]), FREE) == [1, 3]
+    assert suspects(np.array([0.5, 30.0, 0.9, 4e6]), FREE) == [3]  # 30 is not out of line beside 4e6
+    assert suspects(np.array([0.5, 3e4, 0.9, 4e6]), np.array([True, True, True, False])) == [1]
+    assert suspects(np.array([0.5, 0.7, 0.9, 0.2]), FREE) == []
+
+
+@pytest.mark.parametrize("change, expected", [
+    ("swap=0,2", Sensors((2, 1, 0, 3), (1.0,) * 4, (0.0,) * 4)),
+    ("flip=3", Sensors((0, 1, 2, 3), (1.0, 1.0, 1.0, -1.0), (0.0,) * 4)),
+    ("invert", Sensors.identity(4))])
+def test_a_rewired_sensor_or_a_relabelled_action_is_found(a1, change, expected):
+    (best, _, dims), (obs, actions, nxt) = _search(a1, change)
+    assert best.sensors == expected
+    assert best.perm == (1 if change == "invert" else 0)
+    plain = surprises(a1.weights, a1.variance, actions, obs, nxt, [Sensors.identity(4)])[0]
+    assert best.surprise < 5 * surprises(a1.weights, a1.variance, *_own(), [Sensors.identity(4)])[0]
+    assert best.surprise < plain / 100  # the explanation predicts the probe; the world as it was does not
+
+
+def test_a_rescaled_sensor_is_corrected_by_the_fitted_gain(a1):
+    (best, others, dims), (obs, actions, nxt) = _search(a1, "scale=1:2")
+    assert 1 in dims
+    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    assert fitted.sensors.order == (0, 1, 2, 3)
+    assert fitted.sensors.gain[1] == pytest.approx(0.5, rel=0.02)  # the reading was twice the true one
+    assert fitted.sensors.gain[0] == 1.0 and np.abs(fitted.sensors.bias).max() < 1e-3  # nothing else corrected
+    assert fitted.surprise < best.surprise / 20
+
+
+def test_an_offset_angle_sensor_is_corrected_by_the_fitted_bias(a1):
+    (best, others, dims), (obs, actions, nxt) = _search(a1, "offset=0.05")
+    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    assert 2 in dims and fitted.sensors.bias[2] == pytest.approx(-0.05, abs=0.005)
+    assert [b for i, b in enumerate(fitted.sensors.bias) if i != 2] == [0.0] * 3 and fitted.sensors.gain[2] == pytest.approx(1, abs=1e-3)
+
+
+def test_no_rewiring_explains_a_heavier_pole(a1):
+    """A dynamics change: the best map is no better than the identity by much, and no fitted
+    correction brings the surprise near what the model has on its own world."""
+    (best, others, dims), (obs, actions, nxt) = _search(a1, "masspole=5", inverted=True)
+    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    o, a, n = _probe({}, inverted=False, steps=40)
+    own = surprises(a1.weights, a1.variance, a, o, n, [Sensors.identity(4)])[0]
+    assert min(best.surprise, fitted.surprise if fitted else np.inf) > 10 * own
