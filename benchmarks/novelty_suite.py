@@ -1,0 +1,144 @@
+"""The novelty suite (issue 17): every change in B x {capa, ddqn}, the seed's simple condition,
+the same seeds for both learners, and the goal table.
+
+For each change: trials that met the success rule in B and A2, and the median epochs beyond
+the success window (epochs to success minus the window: the epochs it took before the window
+that met the rule began) in A1, B and A2; for capa, the share of trials whose change was
+detected, the median detection delay in epochs, and novelty declared where none should be (in
+A1, and in B for the harmless changes).
+
+Goals (10 trials): capa never worse than DDQN (fewer trials meeting the rule in B or A2, or a
+larger median beyond-window B); B within 0.3x A1's beyond-window epochs on every relabelling
+change and on half of the dynamics changes; no novelty declared in A1 or on a harmless change;
+median detection delay <= 1 epoch where a change is detected.
+
+    python benchmarks/novelty_suite.py [--db suite.db] [--trials 10] [--workers 2] [--changes swap=0,2,...]
+
+Runs are stored in --db; `capa --db DB abatest report RUN` reads any of them back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from capa.config import db_url
+from capa.kb.base import KnowledgeBase
+from capa.rl import aba, report, sailon
+from capa.services.abatest import run_parallel
+
+SUITE = {
+    "relabelling (actions)": ["invert"],
+    "relabelling (sensors)": ["swap=0,2", "flip=3", "scale=1:2", "offset=0.05"],
+    "dynamics": ["force_left=0.3", "force_right=0", "delay=1", "masspole=5", "friction=0.3", "drift=2"],
+    "harmless": ["push=0.95", "offset=0.005"],
+}
+LEARNERS = ("capa", "ddqn")
+RATIO_GOAL = 0.3
+
+
+def kind_of(change: str) -> str:
+    return next(kind for kind, changes in SUITE.items() if change in changes)
+
+
+def beyond(run: dict, phase: str) -> float | None:
+    """Median epochs beyond the success window; None when fewer than half the trials met the rule."""
+    window = run["config"]["success_window"]
+    row = next(r for r in report.summary(run) if r["phase"] == phase)
+    return None if row["median"] is None else max(0.0, row["median"] - window)
+
+
+def reached(run: dict, phase: str) -> int:
+    return next(r for r in report.summary(run) if r["phase"] == phase)["reached"]
+
+
+def detection(run: dict) -> dict:
+    rows = sailon.detection(run) or []
+    b = next((r for r in rows if r["switch"] == "A1->B"), None)
+    if b is None:
+        return {}
+    return {"detected": f"{b['detected']}/{b['trials']}", "delay": b["median_delay_epochs"],
+            "declared_a1": b["false_alarm_before"], "decisions": b["decisions"], "detected_n": b["detected"]}
+
+
+def fmt(value, digits=0) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def row(change: str, capa: dict, ddqn: dict) -> tuple[str, dict]:
+    c_b, d_b = beyond(capa, "B"), beyond(ddqn, "B")
+    c_a1 = beyond(capa, "A1")
+    ratio = None if c_b is None or not c_a1 else c_b / c_a1
+    det = detection(capa)
+    not_worse = reached(capa, "B") >= reached(ddqn, "B") and reached(capa, "A2") >= reached(ddqn, "A2") and (
+        d_b is None or (c_b is not None and c_b <= d_b))
+    kind = kind_of(change)
+    checks = {"not_worse": not_worse, "ratio": ratio is not None and ratio <= RATIO_GOAL,
+              "quiet_a1": det.get("declared_a1", 0) == 0,
+              "harmless_quiet": kind != "harmless" or det.get("detected_n", 0) == 0,
+              "delay": det.get("delay") is None or det["delay"] <= 1}
+    n = capa["trials"]
+    line = (f"| {change} | {kind} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
+            f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
+            f"{fmt(beyond(ddqn, 'A2'))} | {fmt(c_a1)} | {fmt(ratio, 2)} | {det.get('detected', '-')} | "
+            f"{fmt(det.get('delay'), 1)} | {det.get('declared_a1', '-')} | "
+            + " / ".join(str(det.get("decisions", {}).get(k, 0)) for k in sailon.DECISIONS)
+            + f" | {'yes' if not_worse else 'NO'} |")
+    return line, checks
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--db", default="suite.db")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--max-epochs", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--success-window", type=int, default=100, help="the seed's 100; smaller for a smoke run")
+    ap.add_argument("--changes", default="", help="changes separated by ';' (default: the whole suite)")
+    args = ap.parse_args()
+    changes = args.changes.split(";") if args.changes else [c for cs in SUITE.values() for c in cs]
+    for change in changes:
+        kind_of(change)  # a typo stops here, not after an hour
+    jobs = [(learner, {}, aba.ABAConfig(condition="simple", trials=args.trials, seed=args.seed,
+                                        max_epochs=args.max_epochs, change=change,
+                                        success_window=args.success_window))
+            for change in changes for learner in LEARNERS]
+    kb = KnowledgeBase(db_url(args.db))
+    start = time.perf_counter()
+    print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
+    runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
+        f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
+        f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+    by = {(r["learner"], r["config"]["change"]): r for r in runs}
+    print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min; {args.trials} trials, simple, "
+          f"cap {args.max_epochs} epochs per phase; cells: trials meeting the rule, median epochs beyond the window\n")
+    print("| change | kind | capa B | capa A2 | ddqn B | ddqn A2 | capa A1 | B/A1 | detected | delay ep | "
+          "declared in A1 | reload / remap / new | not worse |")
+    print("| --- | --- | --- | --- | --- | --- | ---: | ---: | --- | ---: | ---: | --- | --- |")
+    checks = {}
+    for change in changes:
+        line, checks[change] = row(change, by[("capa", change)], by[("ddqn", change)])
+        print(line)
+    relabel = [c for c in changes if kind_of(c).startswith("relabelling")]
+    dynamics = [c for c in changes if kind_of(c) == "dynamics"]
+    harmless = [c for c in changes if kind_of(c) == "harmless"]
+    fast_dyn = sum(checks[c]["ratio"] for c in dynamics)
+    goals = [
+        ("capa never worse than ddqn", sum(ch["not_worse"] for ch in checks.values()), len(checks), len(checks)),
+        ("B <= 0.3x A1, relabelling", sum(checks[c]["ratio"] for c in relabel), len(relabel), len(relabel)),
+        ("B <= 0.3x A1, dynamics", fast_dyn, len(dynamics), int(np.ceil(len(dynamics) / 2))),
+        ("no novelty declared in A1", sum(ch["quiet_a1"] for ch in checks.values()), len(checks), len(checks)),
+        ("no novelty declared, harmless", sum(checks[c]["harmless_quiet"] for c in harmless), len(harmless),
+         len(harmless)),
+        ("median delay <= 1 epoch", sum(ch["delay"] for ch in checks.values()), len(checks), len(checks)),
+    ]
+    print("\n| goal | met on | needed | verdict |\n| --- | ---: | ---: | --- |")
+    for name, met, total, needed in goals:
+        print(f"| {name} | {met}/{total} | {needed} | {'met' if met >= needed else 'missed'} |")
+
+
+if __name__ == "__main__":
+    main()
