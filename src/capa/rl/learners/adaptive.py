@@ -37,6 +37,7 @@ import torch
 
 from capa.rl.agent.contexts import Context, Explanation, absorbed_surprise, all_permutations, refine, search
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
+from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
 from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
@@ -61,6 +62,10 @@ class AdaptiveConfig(DDQNConfig):
     # from the probe it is this many times over its threshold on it: the world changed in a
     # way nothing stored explains (a new context).
     tolerance: float = 3.0
+    # Re-learning with the model in a new context (capa.rl.agent.dyna): after this many real
+    # transitions there, each policy update is followed by `dyna_updates` on imagined ones.
+    dyna_after: int = 200
+    dyna_updates: int = 1
 
 
 class AdaptiveLearner(LearnerDefaults):
@@ -73,6 +78,8 @@ class AdaptiveLearner(LearnerDefaults):
         ddqn = {f.name: getattr(c, f.name) for f in fields(DDQNConfig)}
         self.policy = DDQNLearner(DDQNConfig(**ddqn), trials, obs_dim, n_actions, seed)
         self.model = ForwardModel(trials, obs_dim, n_actions)
+        self.imagination = Imagination(trials, obs_dim)
+        self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
         self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
                                       trials, obs_dim)
         self.perms = all_permutations(n_actions)
@@ -125,8 +132,9 @@ class AdaptiveLearner(LearnerDefaults):
         self.steps += 1
         obs, next_obs = self._read(raw_obs), self._read(raw_next)
         self._track_inputs(obs)
-        seen = self._view(obs)
-        self._policy_observe(seen, labels, rewards, self._view(next_obs), terminated, truncated)
+        seen, seen_after = self._view(obs), self._view(next_obs)
+        self.imagination.observe(seen_after, rewards, terminated)
+        self._policy_observe(seen, labels, rewards, seen_after, terminated, truncated)
         self._track_outcomes(terminated, truncated)
         # The model predicts the change of every input from the inputs that vary: a held input
         # is expected to stay as it was, and the error shows it if it moves within an epoch.
@@ -184,10 +192,35 @@ class AdaptiveLearner(LearnerDefaults):
         index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
         kept = [q.detach()[index].clone() for q in params] if len(rows) else []
         p.observe(obs, labels, rewards, next_obs, terminated, truncated)
+        if s >= pc.learning_starts and s % pc.train_every == 0:
+            dreaming = self.novel & ~self.settled & ~self.is_probing & (self.in_context >= self.config.dyna_after)
+            for _ in range(self.config.dyna_updates if dreaming.any() else 0):
+                self._dream(dreaming)
         if len(rows):
             with torch.no_grad():
                 for q, k in zip(params, kept):
                     q[index] = k
+
+    def _dream(self, rows: np.ndarray) -> None:
+        """One policy update on imagined transitions for the trials in `rows`: states visited in
+        the current context, random actions, the forward model's next states. Other trials'
+        weights are put back (their gradient is zero, but Adam's momentum would move them)."""
+        p = self.policy
+        shape = (self.trials, p.config.batch)
+        recent = np.clip(np.minimum(self.in_context, p.size), 1, None)
+        back = 1 + (torch.rand(shape, generator=p.gen).numpy() * recent[:, None]).astype(np.int64)
+        obs = p.obs[p._rows, torch.from_numpy((p.cursor - back) % p.config.buffer)]
+        actions = torch.randint(self.n_actions, shape, generator=p.gen)
+        nxt, reward, terminal = self.imagination.imagine(self.model, obs.numpy(), actions.numpy())
+        params = list(p.online.parameters())
+        others = torch.from_numpy(np.flatnonzero(~rows))
+        kept = [q.detach()[others].clone() for q in params]
+        p.learn(obs, actions, torch.from_numpy(reward), torch.from_numpy(nxt), torch.from_numpy(terminal),
+                weight=torch.from_numpy(rows.astype(np.float32)))
+        with torch.no_grad():
+            for q, k in zip(params, kept):
+                q[others] = k
+        self.dreamt += rows
 
     def _snapshot(self, t: int) -> Context:
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]

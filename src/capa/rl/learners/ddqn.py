@@ -101,19 +101,25 @@ class DDQNLearner(LearnerDefaults):
                     t.lerp_(o, c.tau)
 
     def update(self) -> None:
-        c = self.config
-        idx = torch.randint(self.size, (self.trials, c.batch), generator=self.gen)
+        """One gradient step on a uniform replay batch per trial."""
+        idx = torch.randint(self.size, (self.trials, self.config.batch), generator=self.gen)
         rows = self._rows
-        obs, next_obs = self.obs[rows, idx], self.next_obs[rows, idx]
-        actions, rewards, terminal = self.actions[rows, idx], self.rewards[rows, idx], self.terminal[rows, idx]
+        self.learn(self.obs[rows, idx], self.actions[rows, idx], self.rewards[rows, idx], self.next_obs[rows, idx],
+                   self.terminal[rows, idx])
+
+    def learn(self, obs, actions, rewards, next_obs, terminal, weight: torch.Tensor | None = None) -> None:
+        """One gradient step on the given (T, B, ...) transitions; `weight` (T,) scales each
+        trial's loss (0: that trial's gradient is zero)."""
+        c = self.config
         # One online pass over s and s' together: Q(s, a) for the loss, argmax_a Q(s', a) for
         # the double-DQN target (no gradient flows through an argmax).
         both = self.online(torch.cat([obs, next_obs], dim=1))
-        q = both[:, : c.batch].gather(2, actions[..., None]).squeeze(2)
-        target = self.td_target(rewards, next_obs, terminal, both[:, c.batch :].detach())
+        q = both[:, : obs.shape[1]].gather(2, actions[..., None]).squeeze(2)
+        target = self.td_target(rewards, next_obs, terminal, both[:, obs.shape[1] :].detach())
         # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
         error = F.smooth_l1_loss if c.loss == "huber" else F.mse_loss
-        loss = error(q, target, reduction="none").mean(dim=1).sum()
+        per_trial = error(q, target, reduction="none").mean(dim=1)
+        loss = (per_trial if weight is None else per_trial * weight).sum()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         clip_grad_norm_per_trial(self.online.parameters(), c.max_grad_norm)
