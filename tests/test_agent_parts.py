@@ -222,3 +222,23 @@ def test_an_input_that_never_varied_is_held_for_the_policy_and_the_model():
     moved = seen + np.array([[0, 0, 0, 0, 1.0]], dtype=np.float32)
     error = moved - learner.model.predict(seen, np.zeros(1, dtype=np.int64))
     assert abs(error[0, 4] - 1.0) < 1e-6
+
+
+def test_a_new_context_decided_while_the_policy_copes_is_declared_only_when_it_stops():
+    from capa.rl.learners import make_config, make_learner
+
+    learner = make_learner("capa", make_config("capa", {"settle": "3"}), 2, 4, 2, seed=0)
+    learner.settled[:] = True
+    learner.outcomes[:] = True
+    learner.epochs[:] = 3
+    for t in (0, 1):
+        learner.pending[t] = {"trial": t, "step": 10, "event": "new", "context": 0}
+    yes, no = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
+    learner._track_outcomes(np.array([False, True]), np.array([True, False]))  # trial 1 fails once
+    assert learner.events == []  # one failure in three epochs: still coping
+    learner._track_outcomes(np.array([False, True]), np.array([True, False]))  # twice: it stopped coping
+    assert [(e["trial"], e["event"]) for e in learner.events] == [(1, "new")]
+    assert learner.novel[1] and learner.policy.er[1] >= learner.config.novelty_er
+    learner._track_outcomes(no, yes)  # trial 0's third epoch since the decision, all at the limit
+    assert [(e["trial"], e["event"]) for e in learner.events] == [(1, "new"), (0, "harmless")]
+    assert learner.pending == [None, None]

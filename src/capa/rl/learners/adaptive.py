@@ -80,6 +80,10 @@ class AdaptiveLearner(LearnerDefaults):
         self.model = ForwardModel(trials, obs_dim, n_actions)
         self.imagination = Imagination(trials, obs_dim)
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
+        # A new context decided while the policy was coping is declared only if it stops coping
+        # (a harmless change - a 5 % weaker push - is no novelty to report): the event waits here.
+        self.pending: list[dict | None] = [None] * trials
+        self.pending_epochs = np.zeros(trials, dtype=np.int64)
         self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
                                       trials, obs_dim)
         self.perms = all_permutations(n_actions)
@@ -181,6 +185,24 @@ class AdaptiveLearner(LearnerDefaults):
         explore = failing & self.novel  # a new context's inherited policy stopped coping
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
         self.novel &= ~self.settled
+        self._settle_pending(rows, failing)
+
+    def _settle_pending(self, done: np.ndarray, failing: np.ndarray) -> None:
+        """Declare a waiting new context once its policy stops coping; after `settle` more
+        epochs in which it kept coping, record the change as harmless (no novelty declared)."""
+        for t in done:
+            event = self.pending[t]
+            if event is None:
+                continue
+            self.pending_epochs[t] += 1
+            if failing[t] or not self.settled[t]:
+                self.events.append({**event, "step": self.steps})
+                self.pending[t] = None
+                self.novel[t] = True
+                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
+            elif self.pending_epochs[t] >= self.config.settle:
+                self.events.append({**event, "event": "harmless", "step": self.steps})
+                self.pending[t] = None
 
     def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
@@ -292,9 +314,15 @@ class AdaptiveLearner(LearnerDefaults):
             else:
                 kind = "new"
                 self._start_new(t, best)
-        self.events.append({"trial": t, "step": self.steps, "event": kind, "context": best.context,
-                            "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(),
-                            "surprise": best.surprise})
+        event = {"trial": t, "step": self.steps, "event": kind, "context": best.context,
+                 "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "surprise": best.surprise}
+        if kind == "new" and self.settled[t]:
+            self.pending[t], self.pending_epochs[t] = event, 0  # declared if the policy stops coping
+        elif kind != "false alarm":
+            self.pending[t] = None
+            self.events.append(event)
+        else:
+            self.events.append(event)
 
     def _start_new(self, t: int, best: Explanation) -> None:
         """Nothing stored explains the change: a new context, its policy from the most similar."""
