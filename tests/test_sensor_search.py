@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from test_agent_parts import _context_from, transitions
 
-from capa.rl.agent.contexts import Explanation, all_permutations, refine, search
+from capa.rl.agent.contexts import all_permutations
+from capa.rl.agent.search import Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, signed_permutations, surprises, suspects
 from capa.rl.envs import CartPoleABAVector
 
@@ -31,7 +32,7 @@ def a1():
 def _search(a1, change, inverted=True, steps=40):
     obs, actions, nxt = _probe({"change": change}, inverted=inverted, steps=steps)
     now = Explanation(0, 0, Sensors.identity(4), float("nan"))
-    return search([a1], obs, actions, nxt, PERMS, now, FREE), (obs, actions, nxt)
+    return search([a1], Probe(obs, actions, nxt), PERMS, now, FREE), (obs, actions, nxt)
 
 
 def _own():
@@ -70,7 +71,7 @@ def test_a_rewired_sensor_or_a_relabelled_action_is_found(a1, change, expected):
 def test_a_rescaled_sensor_is_corrected_by_the_fitted_gain(a1):
     (best, others, dims), (obs, actions, nxt) = _search(a1, "scale=1:2")
     assert 1 in dims
-    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    fitted = refine([a1], Probe(obs, actions, nxt), PERMS, [best, *others], dims, enough=5.0)
     assert fitted.sensors.order == (0, 1, 2, 3)
     assert fitted.sensors.gain[1] == pytest.approx(0.5, rel=0.02)  # the reading was twice the true one
     assert fitted.sensors.gain[0] == 1.0 and np.abs(fitted.sensors.bias).max() < 1e-3  # nothing else corrected
@@ -79,7 +80,7 @@ def test_a_rescaled_sensor_is_corrected_by_the_fitted_gain(a1):
 
 def test_an_offset_angle_sensor_is_corrected_by_the_fitted_bias(a1):
     (best, others, dims), (obs, actions, nxt) = _search(a1, "offset=0.05")
-    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    fitted = refine([a1], Probe(obs, actions, nxt), PERMS, [best, *others], dims, enough=5.0)
     assert 2 in dims and fitted.sensors.bias[2] == pytest.approx(-0.05, abs=0.005)
     assert [b for i, b in enumerate(fitted.sensors.bias) if i != 2] == [0.0] * 3 and fitted.sensors.gain[2] == pytest.approx(1, abs=1e-3)
 
@@ -88,7 +89,45 @@ def test_no_rewiring_explains_a_heavier_pole(a1):
     """A dynamics change: the best map is no better than the identity by much, and no fitted
     correction brings the surprise near what the model has on its own world."""
     (best, others, dims), (obs, actions, nxt) = _search(a1, "masspole=5", inverted=True)
-    fitted = refine([a1], obs, actions, nxt, PERMS, [best, *others], dims, enough=5.0)
+    fitted = refine([a1], Probe(obs, actions, nxt), PERMS, [best, *others], dims, enough=5.0)
     o, a, n = _probe({}, inverted=False, steps=40)
     own = surprises(a1.weights, a1.variance, a, o, n, [Sensors.identity(4)])[0]
     assert min(best.surprise, fitted.surprise if fitted else np.inf) > 10 * own
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_an_action_delay_is_found_as_the_actions_sent_earlier(a1, delay):
+    (best, _, _), (obs, actions, nxt) = _search(a1, f"delay={delay}")
+    assert (best.delay, best.perm, best.sensors.is_identity) == (delay, 0, True)
+    plain = surprises(a1.weights, a1.variance, actions, obs, nxt, [Sensors.identity(4)])[0]
+    assert best.surprise < plain / 100
+
+
+def test_probe_rows_need_predecessors_in_the_same_epoch():
+    obs = np.array([[0.0], [1.0], [2.0], [9.0], [10.0]])  # an epoch ended after the third
+    nxt = np.array([[1.0], [2.0], [3.0], [10.0], [11.0]])
+    probe = Probe(obs, np.array([0, 1, 0, 1, 1]), nxt)
+    assert probe.rows(0).tolist() == [0, 1, 2, 3, 4]
+    assert probe.rows(1).tolist() == [1, 2, 4] and probe.rows(2).tolist() == [2]
+    _, labels, _ = probe.part(np.array([1, 0]), 1)  # actions relabelled, one step late
+    assert labels.tolist() == [1, 0, 0]  # env actions 0, 1, 1 sent one step before rows 1, 2, 4
+
+
+def test_a_delayed_trial_acts_on_the_state_its_actions_on_the_way_will_make():
+    from capa.rl.agent.delay import NONE, ActionHistory
+    from capa.rl.agent.forward import ForwardModel
+
+    model = ForwardModel(2, 1, 2)
+    model.weights[:, 0, 0, 0], model.weights[:, 1, 0, 0] = -1.0, 1.0  # action 0: x - 1, action 1: x + 1
+    history = ActionHistory(2, 2)
+    seen = np.zeros((2, 1), dtype=np.float32)
+    delay = np.array([2, 0])
+    np.testing.assert_array_equal(history.ahead(model, seen, delay), seen)  # nothing on the way yet
+    history.push(np.array([1, 1]))
+    history.push(np.array([1, 0]))
+    assert history.applied(delay).tolist() == [NONE, 0]  # trial 0's first action acts next step
+    np.testing.assert_array_equal(history.ahead(model, seen, delay), [[2.0], [0.0]])  # +1 +1; no delay: as seen
+    history.push(np.array([0, 0]))
+    assert history.applied(delay).tolist() == [1, 0]
+    history.reset(np.array([True, False]))
+    assert history.applied(delay).tolist() == [NONE, 0]

@@ -35,10 +35,12 @@ from dataclasses import dataclass, fields
 import numpy as np
 import torch
 
-from capa.rl.agent.contexts import Context, Explanation, absorbed_surprise, all_permutations, refine, search
+from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations
+from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
+from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
@@ -111,6 +113,8 @@ class AdaptiveLearner(LearnerDefaults):
         self._s_gain = np.ones((trials, obs_dim), dtype=np.float32)
         self._s_bias = np.zeros((trials, obs_dim), dtype=np.float32)
         self._rewired = False  # some trial's map is not the identity
+        self.delay = np.zeros(trials, dtype=np.int64)  # steps each trial's actions take effect late
+        self.history = ActionHistory(trials, MAX_DELAY)
 
     def _read(self, obs: np.ndarray) -> np.ndarray:
         """The readings in each trial's context coordinates (its sensor map applied)."""
@@ -128,11 +132,19 @@ class AdaptiveLearner(LearnerDefaults):
         return np.where(self.held, self.held_value, obs) if self._held_fixed.any() else obs
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        self._labels = self.policy.act(self._view(self._read(obs)))
+        seen = self._view(self._read(obs))
+        if self.delay.any():  # the action acts on the state `delay` steps ahead
+            seen = self.history.ahead(self.model, seen, self.delay)
+        self._labels = self.policy.act(seen)
+        self.history.push(self._labels)
         return self.perm[np.arange(self.trials), self._labels]
 
     def observe(self, raw_obs, actions, rewards, raw_next, terminated, truncated) -> None:
-        c, labels = self.config, self._labels
+        c = self.config
+        # What moved the state: the label sent `delay` steps ago (none yet early in an epoch).
+        applied = self.history.applied(self.delay) if self.delay.any() else self._labels
+        acted = applied != NONE
+        labels = np.where(acted, applied, self._labels)
         self.steps += 1
         obs, next_obs = self._read(raw_obs), self._read(raw_next)
         self._track_inputs(obs)
@@ -145,12 +157,12 @@ class AdaptiveLearner(LearnerDefaults):
         seen_next = seen + (next_obs - obs)
         errors = seen_next - self.model.predict(seen, labels)
         learning = ~self.is_probing
-        self.model.add(seen, labels, seen_next, learning)
+        self.model.add(seen, labels, seen_next, learning & acted)
         self.in_context[learning] += 1
         refit = learning & (self.in_context % c.refit_every == 0)
         self.model.refit(refit)
         ready = learning & (self.in_context > c.warmup)
-        alarms = self.detector.update(errors, ready)
+        alarms = self.detector.update(errors, ready & acted)
         for t in np.flatnonzero(alarms):
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
@@ -158,6 +170,7 @@ class AdaptiveLearner(LearnerDefaults):
             self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
             if len(self.probing[t]) >= c.probe:
                 self._decide(int(t))
+        self.history.reset(terminated | truncated)
 
     def _track_inputs(self, obs: np.ndarray) -> None:
         learning = ~self._held_fixed
@@ -260,9 +273,9 @@ class AdaptiveLearner(LearnerDefaults):
 
     def _decide(self, t: int) -> None:
         """Explain the probe: the raw readings (o, a, o') under every stored context, action
-        relabelling and rewiring of the suspect sensors (`contexts.search`), then with a fitted
-        gain and bias per suspect reading (`contexts.refine`) if no rewiring explains them."""
-        obs, env_actions, next_obs = (np.array(x) for x in zip(*self.probing[t]))
+        relabelling, rewiring of the suspect sensors and action delay (`search.search`), then
+        with a fitted gain and bias per suspect reading (`search.refine`) if none explains them."""
+        probe = Probe(*(np.array(x) for x in zip(*self.probing[t])))
         self.probing[t], self.is_probing[t] = [], False
         current = self._snapshot(t)
         if self.context[t] < 0:
@@ -274,17 +287,16 @@ class AdaptiveLearner(LearnerDefaults):
         hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
         free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
-        labels = np.argsort(self.perm[t])[env_actions]
+        obs, labels, next_obs = probe.part(self.perm[t], int(self.delay[t]))
         failing = float(surprises(current.weights, current.variance, labels, obs, next_obs, [self.sensors[t]], hold)[0])
-        now = Explanation(int(self.context[t]), mapping, self.sensors[t], failing)
-        best, others, dims = search(library, obs, env_actions, next_obs, self.perms, now, free, hold,
-                                    keep=1 / c.explain_ratio)
+        now = Explanation(int(self.context[t]), mapping, self.sensors[t], failing, int(self.delay[t]))
+        best, others, dims = search(library, probe, self.perms, now, free, hold, keep=1 / c.explain_ratio)
 
         def explains(e: Explanation) -> bool:
             return e.surprise <= library[e.context].threshold or e.surprise <= c.explain_ratio * failing
 
         def same(e: Explanation) -> bool:
-            return (e.context, e.perm, e.sensors) == (now.context, now.perm, now.sensors)
+            return e.key() == now.key()
 
         seen, seen_next = (r[0] for r in readings([self.sensors[t]], obs, next_obs, hold))
         if same(best) and absorbed_surprise(current, seen, labels, seen_next, self.model.ridge) \
@@ -301,21 +313,24 @@ class AdaptiveLearner(LearnerDefaults):
                 # A fitted correction must predict the probe within the context's own threshold
                 # (a fit can always lower a surprise by some factor).
                 enough = library[best.context].threshold
-                fitted = refine(library, obs, env_actions, next_obs, self.perms, [best, *others], dims, enough, hold)
+                fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
                 if fitted is not None and fitted.surprise <= enough and not same(fitted):
                     best = fitted
             if not same(best) and explains(best):
-                identity = (self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
+                identity = ((self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
+                            and best.delay == 0)
                 kind = "reload" if identity else "remap"
                 self._load(t, library[best.context])
                 self.detector.load(t, library[best.context].variance, library[best.context].threshold)
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
+                self.delay[t] = best.delay
             else:
                 kind = "new"
                 self._start_new(t, best)
         event = {"trial": t, "step": self.steps, "event": kind, "context": best.context,
-                 "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "surprise": best.surprise}
+                 "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "delay": best.delay,
+                 "surprise": best.surprise}
         if kind == "new" and self.settled[t]:
             self.pending[t], self.pending_epochs[t] = event, 0  # declared if the policy stops coping
         elif kind != "false alarm":
@@ -333,6 +348,7 @@ class AdaptiveLearner(LearnerDefaults):
         self.detector.reset_calibration(np.arange(self.trials) == t)
         self.context[t], self.perm[t] = -1, self.perms[best.perm]
         self._set_sensors(t, best.sensors)
+        self.delay[t] = best.delay
         self.in_context[t] = 0
         # Explore more only where the policy does not cope: one that keeps succeeding in the
         # new situation (a weaker push it can live with) is left alone until it fails.

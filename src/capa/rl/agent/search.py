@@ -1,0 +1,142 @@
+"""The context search after an alarm: which stored context, under which relabelling of the
+actions, rewiring of the sensors and delay of the actions, predicts the probe.
+
+The hypotheses, all scored on the same probe by each context's forward model:
+- the actions relabelled (every permutation: an inversion is one);
+- the suspect readings rewired (`capa.rl.agent.sensors`: signed permutations of the readings
+  the current explanation mispredicts, at most MAX_ALTERED of them);
+- each action taking effect 1 to MAX_DELAY steps late (the probe's transition i then moved by
+  the action sent at i - delay; only transitions with that many predecessors in the same
+  epoch are scored);
+and, if none of those explains the probe, a gain and a bias fitted per suspect reading
+(`refine`). Of the explanations that predict about as well, the simplest is kept, and the one
+the agent has now unless another predicts `keep` times better.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from capa.rl.agent.contexts import Context
+from capa.rl.agent.sensors import Hold, Sensors, errors, fit_affine, signed_permutations, surprises, suspects
+
+# Readings a sensor map may alter: a fault rewires, negates or rescales one or two. (Every
+# reading negated is the cart-pole's mirror image: with the actions kept, it explains
+# inverted forces as well as the actions swapped do, and would be found instead now and then.)
+MAX_ALTERED = 2
+MAX_DELAY = 2  # steps an action may take effect late
+
+
+@dataclass(frozen=True)
+class Explanation:
+    context: int
+    perm: int  # row of the permutation table
+    sensors: Sensors
+    surprise: float
+    delay: int = 0  # steps between sending an action and its effect
+
+    def key(self) -> tuple:
+        return self.context, self.perm, self.sensors, self.delay
+
+
+@dataclass(frozen=True)
+class Probe:
+    """Consecutive transitions (raw readings, the env's actions as sent) gathered after an alarm."""
+
+    obs: np.ndarray
+    env_actions: np.ndarray
+    next_obs: np.ndarray
+
+    def rows(self, delay: int) -> np.ndarray:
+        """Transitions preceded by at least `delay` others of the same epoch."""
+        n = len(self.obs)
+        follows = np.zeros(n, dtype=bool)
+        follows[1:] = (self.obs[1:] == self.next_obs[:-1]).all(axis=1)
+        run = np.zeros(n, dtype=np.int64)
+        for i in range(1, n):
+            run[i] = run[i - 1] + 1 if follows[i] else 0
+        return np.flatnonzero(run >= delay)
+
+    def part(self, perm: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(obs, the context's labels of the actions that moved them, next obs) under `delay`."""
+        rows = self.rows(delay)
+        return self.obs[rows], np.argsort(perm)[self.env_actions[rows - delay]], self.next_obs[rows]
+
+
+def search(contexts: list[Context], probe: Probe, perms: np.ndarray, current: Explanation, free: np.ndarray,
+           hold: Hold = None, keep: float = 10.0) -> tuple[Explanation, list[Explanation], list[int]]:
+    """Every stored context under every hypothesis above. Returns the chosen explanation, the
+    others (best first, for `refine`), and the suspect readings.
+
+    A suspect reading takes any suspect's source, negated or not; the others keep the current
+    map, so undoing a rewiring and adding one are both in the search."""
+    ctx = contexts[current.context]
+    obs, labels, nxt = probe.part(perms[current.perm], current.delay)
+    per_reading = (errors(ctx.weights, ctx.variance, labels, obs, nxt, [current.sensors], hold)[0] ** 2).mean(axis=0)
+    dims = suspects(per_reading, free)
+    maps = [m for m in _relative_maps(current.sensors, dims) if m.altered <= MAX_ALTERED]
+    if current.sensors not in maps:  # a fitted gain or bias: keep it among the choices
+        maps.insert(0, current.sensors)
+    found = []
+    for delay in range(MAX_DELAY + 1):
+        if len(probe.rows(delay)) < len(probe.obs) // 2:
+            continue  # too few transitions to tell
+        for k, c in enumerate(contexts):
+            for j, perm in enumerate(perms):
+                obs, labels, nxt = probe.part(perm, delay)
+                values = surprises(c.weights, c.variance, labels, obs, nxt, maps, hold)
+                found += [Explanation(k, j, maps[g], float(values[g]), delay) for g in np.argsort(values)[:3]]
+    found.sort(key=lambda e: e.surprise)
+    # The simplest of those that predict about as well: the cart-pole is its own mirror image,
+    # so inverted forces are explained as well by every reading negated (same actions) as by
+    # the actions swapped; one change is more likely than four.
+    near = [e for e in found if e.surprise <= 2 * found[0].surprise]
+    chosen = min(near, key=lambda e: (complexity(e, perms), e.surprise))
+    # And what the agent has now unless another predicts `keep` times better: a change of
+    # explanation must be earned (the mirror image fits a model's blind spots differently).
+    mine = [e for e in found if e.key() == current.key()]
+    if mine and mine[0].surprise <= keep * found[0].surprise:
+        chosen = mine[0]
+    return chosen, [e for e in found if e is not chosen], dims
+
+
+def complexity(e: Explanation, perms: np.ndarray) -> int:
+    """How many things the explanation changes: readings, the actions' labels, their timing."""
+    return e.sensors.altered + int(not (perms[e.perm] == np.arange(perms.shape[1])).all()) + int(e.delay > 0)
+
+
+def _relative_maps(current: Sensors, dims: list[int]) -> list[Sensors]:
+    sources = [current.order[i] for i in dims]
+    out = []
+    for m in signed_permutations(len(current.order), list(range(len(dims)))) if dims else [None]:
+        order, gain, bias = list(current.order), list(current.gain), list(current.bias)
+        if m is not None:
+            for slot, dim in enumerate(dims):
+                order[dim], gain[dim], bias[dim] = sources[m.order[slot]], m.gain[slot], 0.0
+        out.append(Sensors(tuple(order), tuple(gain), tuple(bias)))
+    return out
+
+
+def refine(contexts: list[Context], probe: Probe, perms: np.ndarray, candidates: list[Explanation],
+           dims: list[int], enough: float, hold: Hold = None, tries: int = 3) -> Explanation | None:
+    """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
+    one suspect reading at a time, then, if none of those brings the surprise to `enough`,
+    for all suspects together: the fewest corrections that explain the probe (a rescaled
+    velocity also spoils the position's predictions, and needs no correction of its own).
+    A later candidate wins only if it predicts twice as well: the cart-pole's mirror image
+    (every reading negated, the actions swapped) fits as well, and the plainer map is kept."""
+    if not dims:
+        return None
+    best = None
+    for subset in [[d] for d in dims] + ([dims] if len(dims) > 1 else []):
+        if best is not None and best.surprise <= enough:
+            break
+        for e in candidates[:tries]:
+            ctx = contexts[e.context]
+            obs, labels, nxt = probe.part(perms[e.perm], e.delay)
+            fitted, value = fit_affine(ctx.weights, ctx.variance, labels, obs, nxt, e.sensors, subset, hold)
+            if best is None or value < best.surprise / 2:
+                best = Explanation(e.context, e.perm, fitted, value, e.delay)
+    return best
