@@ -16,6 +16,7 @@ the agent has now unless another predicts `keep` times better.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
 
 import numpy as np
 
@@ -123,14 +124,16 @@ def refine(contexts: list[Context], probe: Probe, perms: np.ndarray, candidates:
            dims: list[int], enough: float, hold: Hold = None, tries: int = 3) -> Explanation | None:
     """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
     one suspect reading at a time, then, if none of those brings the surprise to `enough`,
-    for all suspects together: the fewest corrections that explain the probe (a rescaled
-    velocity also spoils the position's predictions, and needs no correction of its own).
+    for two at a time (MAX_ALTERED): the fewest corrections that explain the probe (a
+    rescaled velocity also spoils the position's predictions, and needs no correction of its
+    own). Never more: a gain of 1.1 on every reading imitates a heavier pole's slower motion,
+    and a dynamics change is not a sensor fault.
     A later candidate wins only if it predicts twice as well: the cart-pole's mirror image
     (every reading negated, the actions swapped) fits as well, and the plainer map is kept."""
     if not dims:
         return None
-    best = None
-    for subset in [[d] for d in dims] + ([dims] if len(dims) > 1 else []):
+    best: Explanation | None = None
+    for subset in [[d] for d in dims] + [list(pair) for pair in combinations(dims, MAX_ALTERED)]:
         if best is not None and best.surprise <= enough:
             break
         for e in candidates[:tries]:
