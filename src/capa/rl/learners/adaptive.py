@@ -54,7 +54,10 @@ class AdaptiveConfig(DDQNConfig):
     margin: float = 3.0  # threshold = margin x the largest moving mean in calibration
     probe: int = 20  # transitions gathered after an alarm before deciding
     refit_every: int = 100  # steps between refits of the forward model
-    novelty_er: float = 0.5  # exploration rate when a new context starts
+    # Exploration rate when a new context starts and its policy does not cope. Low, because
+    # the Dyna updates try the other actions in imagination: on force_left=0.3 (10 trials) B
+    # met the rule in 9/10 at 0.1, 7/10 at 0.2, 6/10 at 0.5 (docs/reproduction.md).
+    novelty_er: float = 0.1
     # A stored context explains the probe if it predicts it within its own threshold, or this
     # many times better than the current context and mapping that raised the alarm (a probe
     # after a change visits states the calibration never saw, where any model errs more).
