@@ -98,7 +98,8 @@ def detect(
 
     inputs = detect_run.Inputs(media or None, keywords, observations).check()
     method = method_from_options(method_name, params, alpha=alpha, jaccard=jaccard, beta=beta, mu_share=mu_share)
-    config = opts.settings(ctx)() if inputs.media else None
+    perception = opts.settings(ctx)
+    config = perception() if inputs.media else None
     if config is not None:
         opts.announce(config)
     outcome = detect_run.run(

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from capa.commands.common import finite
+from capa.errors import InputError
 from capa.limits import MANY, SEED_MAX
 from capa.perception.budget import DESCRIPTION_TOKENS as DESCRIPTION_TOKENS
 from capa.perception.budget import KEYWORD_TOKENS as KEYWORD_TOKENS
@@ -97,6 +98,9 @@ def settings(ctx: typer.Context) -> Callable[[], PerceptionConfig]:
     made when the command asks for it: a bad value fails there, and a command that looks at no
     frame never loads OpenCV or the HTTP clients."""
     values = {name: ctx.params[name] for name in PARAMS}
+    prompt_file = values["prompt_file"]
+    if prompt_file is not None and not prompt_file.is_file():  # said even when no frame needs it
+        raise InputError(f"--prompt-file {prompt_file}: no such file")
     return lambda: config(**values)
 
 
