@@ -12,19 +12,24 @@ larger median beyond-window B); B within 0.3x A1's beyond-window epochs on every
 change and on half of the dynamics changes; no novelty declared in A1 or on a harmless change;
 median detection delay <= 1 epoch where a change is detected.
 
-    python benchmarks/novelty_suite.py [--db suite.db] [--trials 10] [--workers 2] [--changes swap=0,2,...]
+    python benchmarks/novelty_suite.py [--db suite.db] [--trials 10] [--workers 2] [--changes "swap=0,2;flip=3"]
+    python benchmarks/novelty_suite.py --db suite.db --stored --out docs/aba   # table and plots of stored runs
 
-Runs are stored in --db; `capa --db DB abatest report RUN` reads any of them back.
+Runs are stored in --db; `capa --db DB abatest report RUN` reads any of them back. `--out`
+writes a summary chart (suite.png: B per change, both learners) and each change's learning
+curves (suite-CHANGE.png).
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
 from capa.config import db_url
+from capa.kb.aba_store import list_runs, load_run
 from capa.kb.base import KnowledgeBase
 from capa.rl import aba, report, sailon
 from capa.services.abatest import run_parallel
@@ -98,6 +103,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--success-window", type=int, default=100, help="the seed's 100; smaller for a smoke run")
     ap.add_argument("--changes", default="", help="changes separated by ';' (default: the whole suite)")
+    ap.add_argument("--stored", action="store_true", help="run nothing: the latest stored run of each pair in --db")
+    ap.add_argument("--out", type=Path, default=None, help="write the summary chart and learning curves here")
     args = ap.parse_args()
     changes = args.changes.split(";") if args.changes else [c for cs in SUITE.values() for c in cs]
     for change in changes:
@@ -108,13 +115,20 @@ def main() -> None:
             for change in changes for learner in LEARNERS]
     kb = KnowledgeBase(db_url(args.db))
     start = time.perf_counter()
-    print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
-    runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
-        f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
-        f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+    if args.stored:
+        runs = stored(kb)
+        print(f"{len(runs)} stored runs from {args.db}")
+    else:
+        print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
+        runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
+            f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
+            f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+        print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min")
     by = {(r["learner"], r["config"]["change"]): r for r in runs}
-    print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min; {args.trials} trials, simple, "
-          f"cap {args.max_epochs} epochs per phase; cells: trials meeting the rule, median epochs beyond the window\n")
+    changes = [c for c in changes if all((learner, c) in by for learner in LEARNERS)]
+    trials, cap = runs[0]["trials"], runs[0]["config"]["max_epochs"]
+    print(f"{trials} trials, simple, cap {cap} epochs per phase; cells: trials meeting the rule, median epochs "
+          "beyond the window\n")
     print("| change | kind | capa B | capa A2 | ddqn B | ddqn A2 | capa A1 | B/A1 | detected | delay ep | "
           "declared in A1 | reload / remap / new | not worse |")
     print("| --- | --- | --- | --- | --- | --- | ---: | ---: | --- | ---: | ---: | --- | --- |")
@@ -138,6 +152,47 @@ def main() -> None:
     print("\n| goal | met on | needed | verdict |\n| --- | ---: | ---: | --- |")
     for name, met, total, needed in goals:
         print(f"| {name} | {met}/{total} | {needed} | {'met' if met >= needed else 'missed'} |")
+    if args.out is not None:
+        print("wrote", chart(by, changes, args.out / "suite.png"))
+        for change in changes:
+            name = change.replace("=", "-").replace(",", "-").replace(":", "-")
+            report.plot_many([by[(learner, change)] for learner in LEARNERS], args.out / f"suite-{name}.png")
+
+
+def stored(kb: KnowledgeBase) -> list[dict]:
+    """The latest stored run of each (learner, change) of the suite's learners."""
+    latest: dict[tuple[str, str], dict] = {}
+    with kb.begin() as conn:
+        for head in list_runs(conn):
+            if head["learner"] in LEARNERS and head["condition"] == "simple":
+                run = load_run(conn, head["id"])
+                if run is not None:
+                    latest[(run["learner"], run["config"]["change"])] = run
+    return list(latest.values())
+
+
+def chart(by: dict, changes: list[str], path: Path) -> Path:
+    """Per change, the trials that met the rule in B and their median epochs beyond the window."""
+    plt = report._pyplot()
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(12, 6), sharex=True)
+    x = np.arange(len(changes))
+    for offset, learner in ((-0.2, "capa"), (0.2, "ddqn")):
+        met = [reached(by[(learner, c)], "B") for c in changes]
+        late = [beyond(by[(learner, c)], "B") for c in changes]
+        top.bar(x + offset, met, width=0.4, label=learner)
+        bottom.bar(x + offset, [np.nan if v is None else v for v in late], width=0.4, label=learner)
+        for i, v in enumerate(late):
+            if v is None or v == 0:  # "-": fewer than half met the rule; "0": met at the window
+                bottom.text(x[i] + offset, 3, "-" if v is None else "0", ha="center")
+    top.set_ylabel("trials meeting the rule in B")
+    bottom.set_ylabel("median epochs beyond the window, B")
+    bottom.set_xticks(x, changes, rotation=30, ha="right")
+    top.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
 
 if __name__ == "__main__":
