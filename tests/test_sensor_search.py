@@ -131,3 +131,11 @@ def test_a_delayed_trial_acts_on_the_state_its_actions_on_the_way_will_make():
     assert history.applied(delay).tolist() == [1, 0]
     history.reset(np.array([True, False]))
     assert history.applied(delay).tolist() == [NONE, 0]
+
+
+def test_a_fitted_offset_far_beyond_the_readings_is_not_an_explanation():
+    from capa.rl.agent.search import _plausible
+
+    obs = np.array([[0.1, 0.2, 0.03, 0.4], [-0.2, 0.1, -0.02, 0.3]])
+    assert _plausible(Sensors((0, 1, 2, 3), (1.0,) * 4, (0.0, 0.0, -0.05, 0.0)), obs)
+    assert not _plausible(Sensors((0, 1, 2, 3), (1.0,) * 4, (-11.9, 0.0, 0.0, 0.0)), obs)

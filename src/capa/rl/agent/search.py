@@ -133,13 +133,23 @@ def refine(contexts: list[Context], probe: Probe, perms: np.ndarray, candidates:
     if not dims:
         return None
     best: Explanation | None = None
-    for subset in [[d] for d in dims] + [list(pair) for pair in combinations(dims, MAX_ALTERED)]:
+    for level in ([[d] for d in dims], [list(pair) for pair in combinations(dims, MAX_ALTERED)]):
+        for subset in level:
+            for e in candidates[:tries]:
+                ctx = contexts[e.context]
+                obs, labels, nxt = probe.part(perms[e.perm], e.delay)
+                fitted, value = fit_affine(ctx.weights, ctx.variance, labels, obs, nxt, e.sensors, subset, hold)
+                if not _plausible(fitted, obs):
+                    continue
+                if best is None or value < best.surprise / 2:
+                    best = Explanation(e.context, e.perm, fitted, value, e.delay)
         if best is not None and best.surprise <= enough:
-            break
-        for e in candidates[:tries]:
-            ctx = contexts[e.context]
-            obs, labels, nxt = probe.part(perms[e.perm], e.delay)
-            fitted, value = fit_affine(ctx.weights, ctx.variance, labels, obs, nxt, e.sensors, subset, hold)
-            if best is None or value < best.surprise / 2:
-                best = Explanation(e.context, e.perm, fitted, value, e.delay)
+            break  # every single reading was tried before any pair
     return best
+
+
+def _plausible(sensors: Sensors, obs: np.ndarray) -> bool:
+    """No fitted bias beyond three times the largest reading of the probe: where nothing in
+    the dynamics depends on a reading (where the cart stands), a fit can drift to any offset."""
+    reach = 3 * np.abs(obs).max(axis=0)
+    return all(abs(b) <= reach[src] for src, b in zip(sensors.order, sensors.bias))
