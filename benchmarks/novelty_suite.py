@@ -160,11 +160,11 @@ def main() -> None:
 
 
 def stored(kb: KnowledgeBase) -> list[dict]:
-    """The latest stored run of each (learner, change) of the suite's learners."""
+    """The latest finished run of each (learner, change) of the suite's learners."""
     latest: dict[tuple[str, str], dict] = {}
     with kb.begin() as conn:
         for head in list_runs(conn):
-            if head["learner"] in LEARNERS and head["condition"] == "simple":
+            if head["learner"] in LEARNERS and head["condition"] == "simple" and head["status"] == "done":
                 run = load_run(conn, head["id"])
                 if run is not None:
                     latest[(run["learner"], run["config"]["change"])] = run
