@@ -7,6 +7,9 @@ against Gymnasium's CartPoleVectorEnv. Both pairs run in this process, one after
    aggregate steps/s.
 2. `CartPoleABAVector` (20 Euler sub-steps a step) against Gymnasium's CartPoleVectorEnv (one
    sub-step), random actions. Goal >= 1x env-steps/s.
+3. capa's actor-critic (numpy, gradients written out) against the same one-step actor-critic
+   through torch's autograd and `torch.optim.Adam` (stacked networks, batched: how capa ran it
+   before), both for 30 trials with Table 1's settings. Goal >= 3x trial-steps/s.
 
     python benchmarks/aba_speed.py [--steps 3000] [--trials 30]
 """
@@ -94,6 +97,63 @@ def plain_ddqn(steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def numpy_ac(trials: int, steps: int) -> float:
+    learner = make_learner("ac", make_config("ac", {}), trials, 4, 2, seed=0)
+    return _drive(learner.act, learner.observe, trials, steps)
+
+
+def torch_ac(trials: int, steps: int) -> float:
+    """The one-step actor-critic as one writes it with autograd: stacked (batched) networks."""
+    c = make_config("ac", {})
+    torch.manual_seed(0)
+
+    def stacked(n_out: int) -> list[torch.Tensor]:
+        shapes = [(trials, 4, c.hidden), (trials, 1, c.hidden), (trials, c.hidden, n_out), (trials, 1, n_out)]
+        return [(torch.rand(s) * 0.2 - 0.1).requires_grad_() for s in shapes]
+
+    def forward(p: list[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
+        h = torch.relu(torch.baddbmm(p[1], x[:, None, :], p[0]))
+        return torch.baddbmm(p[3], h, p[2])[:, 0]
+
+    actor, critic = stacked(2), stacked(1)
+    opt = torch.optim.Adam(actor + critic, lr=c.lr, fused=True)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            probs = torch.softmax(forward(actor, torch.from_numpy(obs)), dim=1)
+        return torch.multinomial(probs, 1)[:, 0].numpy()
+
+    def observe(obs, actions, rewards, next_obs, terminated, truncated) -> None:
+        s, s2 = torch.from_numpy(obs), torch.from_numpy(next_obs)
+        value = forward(critic, s)[:, 0]
+        with torch.no_grad():
+            target = torch.from_numpy(rewards.astype(np.float32)) + c.gamma * forward(critic, s2)[:, 0] * \
+                torch.from_numpy((~terminated).astype(np.float32))
+        delta = target - value
+        chosen = torch.log_softmax(forward(actor, s), dim=1).gather(1, torch.from_numpy(actions)[:, None])[:, 0]
+        opt.zero_grad(set_to_none=True)
+        (delta.pow(2) - chosen * delta.detach()).sum().backward()
+        opt.step()
+
+    return _drive(act, observe, trials, steps)
+
+
+def _drive(act, observe, trials: int, steps: int) -> float:
+    env = CartPoleABAVector(trials)
+    obs, _ = env.reset(seed=0)
+    t0 = None
+    for i in range(steps + 200):
+        if i == 200:
+            t0 = time.perf_counter()
+        actions = act(obs)
+        nxt, rewards, terminated, truncated, info = env.step(actions)
+        done = terminated | truncated
+        final = np.where(done[:, None], info["final_obs"], nxt) if done.any() else nxt
+        observe(obs, actions, rewards, final, terminated, truncated)
+        obs = nxt
+    return trials * steps / (time.perf_counter() - t0)
+
+
 def env_rate(make, n: int, steps: int) -> float:
     env = make(n)
     env.reset(seed=0)
@@ -120,6 +180,9 @@ def main() -> None:
     print(f"DDQN, plain per-trial loop, update every step:           {plain:9,.0f} steps/s")
     print(f"  capa default vs plain {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
     print(f"  like for like (both update every step): batching alone {same / plain:.1f}x")
+    ours_ac, autograd_ac = numpy_ac(args.trials, args.steps), torch_ac(args.trials, args.steps)
+    print(f"AC, {args.trials} trials: capa (numpy) {ours_ac:9,.0f} trial-steps/s; torch autograd {autograd_ac:9,.0f}; "
+          f"ratio {ours_ac / autograd_ac:.1f}x   goal >= 3x: {'met' if ours_ac >= 3 * autograd_ac else 'MISSED'}")
     for n in (args.trials, 256):
         ours = env_rate(lambda k: CartPoleABAVector(k), n, 20_000 // max(1, n // 30))
         theirs = env_rate(lambda k: gym.make_vec("CartPole-v1", num_envs=k, vectorization_mode="vector_entry_point"),

@@ -281,15 +281,74 @@ def test_actor_critic_learns_a_value_and_trials_stay_apart():
 
     learner = make_learner("ac", ACConfig(lr=0.01), 2, 4, 2, seed=3)
     obs = np.array([[0.1, 0, 0, 0], [0.1, 0, 0, 0]], np.float32)
-    before = [w.detach().clone() for w in learner.critic.weights]
+    before = learner.critic.theta.copy()
     for _ in range(300):  # trial 0 always fails at once (V -> -1); trial 1 never acts (no update target change)
         learner.observe(obs, np.array([0, 0]), np.array([-1.0, 0.0]), obs, np.array([True, True]), np.array([False, False]))
+    values = learner.value(obs)
+    assert values[0] == pytest.approx(-1.0, abs=0.05) and values[1] == pytest.approx(0.0, abs=0.05)
+    assert not (learner.critic.theta == before).all()
+
+
+def _torch_nets(learner):
+    """The learner's actor and critic parameters as torch leaves, in its layout."""
     import torch
 
-    with torch.no_grad():
-        values = learner.critic(torch.from_numpy(obs)[:, None, :])[:, 0, 0]
-    assert values[0] == pytest.approx(-1.0, abs=0.05) and values[1] == pytest.approx(0.0, abs=0.05)
-    assert not (learner.critic.weights[0][0] == before[0][0]).all()
+    return [[torch.tensor(v.copy(), requires_grad=True) for v in net.split(net.theta)]
+            for net in (learner.actor, learner.critic)]
+
+
+def _torch_forward(params, x):
+    import torch
+
+    w1, b1, w2, b2 = params
+    h = torch.relu(torch.bmm(x[:, None, :], w1)[:, 0] + b1)
+    return torch.bmm(w2, h[:, :, None])[:, :, 0] + b2
+
+
+def test_actor_critic_gradients_and_adam_match_torch_autograd():
+    """The written-out backward pass and Adam against torch's autograd and torch.optim.Adam on
+    the same losses: delta^2 for the critic, -log pi(a|s) delta (delta held) for the actor."""
+    import torch
+
+    from capa.rl.learners.ac import ACConfig
+
+    trials, gamma = 3, 0.99
+    learner = make_learner("ac", ACConfig(lr=0.01, gamma=gamma), trials, 4, 2, seed=1)
+    actor, critic = _torch_nets(learner)
+    adam = torch.optim.Adam(actor + critic, lr=0.01)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        obs, nxt = (rng.normal(size=(trials, 4)).astype(np.float32) for _ in range(2))
+        actions, rewards = np.array([0, 1, k % 2]), np.array([1.0, 1.0, -1.0])
+        terminated = np.array([False, k == 2, True])
+        x, x2 = torch.from_numpy(obs), torch.from_numpy(nxt)
+        value = _torch_forward(critic, x)[:, 0]
+        with torch.no_grad():
+            target = torch.tensor(rewards, dtype=torch.float32) + gamma * _torch_forward(critic, x2)[:, 0] * \
+                torch.from_numpy((~terminated).astype(np.float32))
+        delta = target - value
+        chosen = torch.log_softmax(_torch_forward(actor, x), 1).gather(1, torch.from_numpy(actions)[:, None])[:, 0]
+        adam.zero_grad()
+        (delta.pow(2) - chosen * delta.detach()).sum().backward()
+        learner.observe(obs, actions, rewards, nxt, terminated, np.zeros(trials, bool))
+        expected = np.concatenate([p.grad.numpy().ravel() for p in actor + critic])
+        np.testing.assert_allclose(learner.grad, expected, rtol=1e-4, atol=1e-6)
+        adam.step()
+        theta = np.concatenate([learner.actor.theta, learner.critic.theta])
+        np.testing.assert_allclose(theta, np.concatenate([p.detach().numpy().ravel() for p in actor + critic]),
+                                   rtol=1e-4, atol=1e-6)
+
+
+def test_actor_critic_samples_its_softmax_policy():
+    from capa.rl.learners.ac import ACConfig, softmax
+
+    learner = make_learner("ac", ACConfig(), 2000, 4, 2, seed=5)
+    learner.actor.theta *= 3  # policies from nearly always left to nearly always right
+    obs = np.random.default_rng(1).normal(size=(2000, 4)).astype(np.float32)
+    p_right = softmax(learner.actor.forward(obs)[1])[:, 1]
+    assert p_right.std() > 0.2
+    picks = np.mean([learner.act(obs) for _ in range(50)], axis=0)  # per trial: share of action 1
+    assert abs(float((picks - p_right).mean())) < 0.01 and np.corrcoef(picks, p_right)[0, 1] > 0.9
 
 
 def test_ppo_collects_a_rollout_then_updates_each_trial_reproducibly():
