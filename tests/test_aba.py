@@ -129,8 +129,7 @@ def test_ddqn_target_is_valued_by_the_target_net_at_the_online_nets_choice():
     _constant_q(learner.online, [1.0, 2.0])  # online prefers action 1 ...
     _constant_q(learner.target, [5.0, 3.0])  # ... which the target values at 3 (max would be 5)
     next_obs = torch.zeros(1, 2, 4)
-    target = learner.td_target(torch.tensor([[1.0, -1.0]]), next_obs, torch.tensor([[0.0, 1.0]]),
-                               learner.online(next_obs))
+    target = learner.td_target(torch.tensor([[1.0, -1.0]]), next_obs, torch.tensor([[0.0, 1.0]]))
     assert target.tolist() == [[1.0 + 0.5 * 3.0, -1.0]]  # no bootstrap past a failure
 
 
@@ -505,3 +504,21 @@ def test_noise_in_b_only_leaves_a_readings_exact_and_draws_alike():
     assert [r.bit_generator.state for r in only_b.env.rngs] == [r.bit_generator.state for r in everywhere.env.rngs]
     with pytest.raises(InputError, match="--noise-phases"):
         aba.ABAConfig(noise_phases="C")
+
+
+@pytest.mark.parametrize("learner", ["ddqn", "capa"])
+def test_retired_trials_stop_training_without_changing_the_live_ones(learner, monkeypatch):
+    """DDQN computes only the live trials' networks once others have finished: every trial's
+    epochs are the same as when finished trials go on being trained (trials finish at
+    different times here: 9 to 40 epochs of A1)."""
+    from capa.rl.learners.ddqn import DDQNLearner
+
+    config = aba.ABAConfig(trials=4, max_epochs=40, success_window=5, success_steps=25.0, seed=3)
+    settings = {"learning_starts": "50"} if learner == "ddqn" else {}
+    compacted = aba.run(learner, make_config(learner, settings), config)
+    finished_at = sorted(sum(len(s) for s in t.steps) for t in compacted.trials)
+    assert finished_at[0] < finished_at[-1]  # some trials retire while others still learn
+    monkeypatch.setattr(DDQNLearner, "retire", lambda self, trials: None)
+    trained_on = aba.run(learner, make_config(learner, settings), config)
+    assert [t.steps for t in compacted.trials] == [t.steps for t in trained_on.trials]
+    assert [t.success for t in compacted.trials] == [t.success for t in trained_on.trials]

@@ -359,5 +359,8 @@ class AdaptiveLearner(LearnerDefaults):
         if not self.settled[t]:
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
 
+    def retire(self, trials: np.ndarray) -> None:
+        self.policy.retire(trials)  # finished trials' policies are no longer trained
+
     def end_epoch(self, done: np.ndarray) -> None:
         self.policy.end_epoch(done)

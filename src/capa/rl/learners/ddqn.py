@@ -78,6 +78,7 @@ class DDQNLearner(LearnerDefaults):
         self.size = self.cursor = self.steps = 0
         self.er = np.full(trials, c.er)
         self._rows = torch.arange(trials)[:, None]
+        self.live = np.ones(trials, dtype=bool)  # finished trials are no longer trained
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -105,21 +106,27 @@ class DDQNLearner(LearnerDefaults):
                     t.lerp_(o, c.tau)
 
     def update(self) -> None:
-        """One gradient step on a uniform replay batch per trial."""
+        """One gradient step on a uniform replay batch per live trial. The batch is drawn for
+        every trial, so a live trial's draws are the same whichever others have finished."""
         idx = torch.randint(self.size, (self.trials, self.config.batch), generator=self.gen)
-        rows = self._rows
+        if self.live.all():
+            rows, trials = self._rows, None
+        else:  # only the live trials' networks are computed: the update costs what they do
+            trials = torch.from_numpy(np.flatnonzero(self.live))
+            rows, idx = trials[:, None], idx[trials]
         self.learn(self.obs[rows, idx], self.actions[rows, idx], self.rewards[rows, idx], self.next_obs[rows, idx],
-                   self.terminal[rows, idx])
+                   self.terminal[rows, idx], trials=trials)
 
-    def learn(self, obs, actions, rewards, next_obs, terminal, weight: torch.Tensor | None = None) -> None:
+    def learn(self, obs, actions, rewards, next_obs, terminal, weight: torch.Tensor | None = None,
+              trials: torch.Tensor | None = None) -> None:
         """One gradient step on the given (T, B, ...) transitions; `weight` (T,) scales each
-        trial's loss (0: that trial's gradient is zero)."""
+        trial's loss (0: that trial's gradient is zero). With `trials` (L,), the transitions are
+        those trials' only (L, B, ...) and only their networks are computed."""
         c = self.config
-        # One online pass over s and s' together: Q(s, a) for the loss, argmax_a Q(s', a) for
-        # the double-DQN target (no gradient flows through an argmax).
-        both = self.online(torch.cat([obs, next_obs], dim=1))
-        q = both[:, : obs.shape[1]].gather(2, actions[..., None]).squeeze(2)
-        target = self.td_target(rewards, next_obs, terminal, both[:, obs.shape[1] :].detach())
+        q = self.online(obs, trials).gather(2, actions[..., None]).squeeze(2)
+        # s' through the online network without a graph: it only picks the target's action
+        # (one pass over s and s' together would take the backward pass through both).
+        target = self.td_target(rewards, next_obs, terminal, trials)
         # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
         error = F.smooth_l1_loss if c.loss == "huber" else F.mse_loss
         per_trial = error(q, target, reduction="none").mean(dim=1)
@@ -130,12 +137,16 @@ class DDQNLearner(LearnerDefaults):
         self.optimizer.step()
 
     @torch.no_grad()
-    def td_target(self, rewards, next_obs, terminal, next_online) -> torch.Tensor:
+    def td_target(self, rewards, next_obs, terminal, trials: torch.Tensor | None = None) -> torch.Tensor:
         """r + gamma Q_target(s', argmax_a Q_online(s', a)): the online network picks the action,
         the target network values it (plain DQN would take max_a Q_target and overestimate)."""
-        best = next_online.argmax(dim=2, keepdim=True)
-        future = self.target(next_obs).gather(2, best).squeeze(2)
+        best = self.online(next_obs, trials).argmax(dim=2, keepdim=True)
+        future = self.target(next_obs, trials).gather(2, best).squeeze(2)
         return rewards + self.config.gamma * future * (1.0 - terminal)
+
+    def retire(self, trials: np.ndarray) -> None:
+        """Finished trials' networks are no longer updated (they still act, unused, in the lock-step)."""
+        self.live[trials] = False
 
     def end_epoch(self, done: np.ndarray) -> None:
         c = self.config

@@ -15,8 +15,9 @@ from torch import nn
 
 
 class StackedMLP(nn.Module):
-    def __init__(self, trials: int, sizes: list[int], generator: torch.Generator) -> None:
+    def __init__(self, trials: int, sizes: list[int], generator: torch.Generator, activation=torch.relu) -> None:
         super().__init__()
+        self.activation = activation  # between layers
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
@@ -26,13 +27,16 @@ class StackedMLP(nn.Module):
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (T, N, in) -> (T, N, out)."""
+    def forward(self, x: torch.Tensor, trials: torch.Tensor | None = None) -> torch.Tensor:
+        """x: (T, N, in) -> (T, N, out); with `trials` (L,), x is (L, N, in) and only those
+        trials' networks are computed (their gradients land in the stacked tensors' rows)."""
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if trials is not None:
+                w, b = w[trials], b[trials]
             x = torch.baddbmm(b, x, w)
             if i < last:
-                x = torch.relu(x)
+                x = self.activation(x)
         return x
 
 

@@ -36,12 +36,6 @@ class PPOConfig:
     minibatch: int = 64
 
 
-class _TanhMLP(StackedMLP):
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        (w1, w2), (b1, b2) = self.weights, self.biases
-        return torch.baddbmm(b2, torch.tanh(torch.baddbmm(b1, x, w1)), w2)
-
-
 class PPOLearner(LearnerDefaults):
     name = "ppo"
 
@@ -49,8 +43,8 @@ class PPOLearner(LearnerDefaults):
         c = self.config = config
         self.trials = trials
         self.gen = torch.Generator().manual_seed(seed)
-        self.policy = _TanhMLP(trials, [obs_dim, c.hidden, n_actions], self.gen)
-        self.value = _TanhMLP(trials, [obs_dim, c.hidden, 1], self.gen)
+        self.policy = StackedMLP(trials, [obs_dim, c.hidden, n_actions], self.gen, torch.tanh)
+        self.value = StackedMLP(trials, [obs_dim, c.hidden, 1], self.gen, torch.tanh)
         self.optimisers = ppo.Optimisers(self.policy.parameters(), self.value.parameters(), c.policy_lr, c.value_lr)
         n = c.n_steps
         self.obs = torch.zeros(trials, n, obs_dim)
