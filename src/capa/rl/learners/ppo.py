@@ -61,9 +61,10 @@ class PPOLearner(LearnerDefaults):
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             s = torch.from_numpy(obs)[:, None, :]
-            dist = torch.distributions.Categorical(logits=self.policy(s)[:, 0])
-            action = torch.multinomial(dist.probs, 1, generator=self.gen)[:, 0]
-            self._pending = (s[:, 0], action, dist.log_prob(action), self.value(s)[:, 0, 0])
+            # The policy's log-probabilities directly: a `Categorical` here cost more than the network.
+            log_probs = torch.log_softmax(self.policy(s)[:, 0], dim=1)
+            action = torch.multinomial(log_probs.exp(), 1, generator=self.gen)[:, 0]
+            self._pending = (s[:, 0], action, log_probs.gather(1, action[:, None])[:, 0], self.value(s)[:, 0, 0])
         return action.numpy()
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
