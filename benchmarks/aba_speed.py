@@ -28,6 +28,7 @@ from torch import nn
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.learners import make_config, make_learner
 from capa.rl.learners.base import step
+from capa.rl.threads import torch_threads
 
 
 def batched_ddqn(trials: int, steps: int, train_every: int) -> float:
@@ -180,7 +181,8 @@ def main() -> None:
     print(f"DDQN, plain per-trial loop, update every step:           {plain:9,.0f} steps/s")
     print(f"  capa default vs plain {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
     print(f"  like for like (both update every step): batching alone {same / plain:.1f}x")
-    ours_ac, autograd_ac = numpy_ac(args.trials, args.steps), torch_ac(args.trials, args.steps)
+    with torch_threads():  # one thread, as capa trains
+        ours_ac, autograd_ac = numpy_ac(args.trials, args.steps), torch_ac(args.trials, args.steps)
     print(f"AC, {args.trials} trials: capa (numpy) {ours_ac:9,.0f} trial-steps/s; torch autograd {autograd_ac:9,.0f}; "
           f"ratio {ours_ac / autograd_ac:.1f}x   goal >= 3x: {'met' if ours_ac >= 3 * autograd_ac else 'MISSED'}")
     for n in (args.trials, 256):

@@ -329,6 +329,8 @@ def test_actor_critic_gradients_and_adam_match_torch_autograd():
         chosen = torch.log_softmax(_torch_forward(actor, x), 1).gather(1, torch.from_numpy(actions)[:, None])[:, 0]
         adam.zero_grad()
         (delta.pow(2) - chosen * delta.detach()).sum().backward()
+        if k % 2:
+            learner.act(obs)  # observe then reuses act's forward pass of the actor
         learner.observe(obs, actions, rewards, nxt, terminated, np.zeros(trials, bool))
         expected = np.concatenate([p.grad.numpy().ravel() for p in actor + critic])
         np.testing.assert_allclose(learner.grad, expected, rtol=1e-4, atol=1e-6)

@@ -88,9 +88,12 @@ class ACLearner(LearnerDefaults):
         self.exp_avg_sq = np.zeros(size, np.float32)
         self.work = np.zeros(size, np.float32)  # scratch for the update
         self.steps = 0
+        self._acted: tuple | None = None  # (obs, hidden, probs) of the last act, for its observe
 
     def act(self, obs: np.ndarray) -> np.ndarray:
-        probs = softmax(self.actor.forward(obs)[1])
+        hidden, logits = self.actor.forward(obs)
+        probs = softmax(logits)
+        self._acted = (obs, hidden, probs)
         # Inverse CDF: the first action whose cumulative probability exceeds a uniform draw.
         return (self.rng.random(self.trials)[:, None] >= probs.cumsum(axis=1)[:, :-1]).sum(axis=1)
 
@@ -102,11 +105,15 @@ class ACLearner(LearnerDefaults):
         h_critic, value = self.critic.forward(obs)
         target = rewards.astype(np.float32) + c.gamma * self.value(next_obs) * ~terminated
         delta = target - value[:, 0]
-        h_actor, logits = self.actor.forward(obs)
+        if self._acted is not None and self._acted[0] is obs:  # the actor's pass from act(obs)
+            h_actor, grad_logits = self._acted[1], self._acted[2].copy()
+        else:
+            h_actor, logits = self.actor.forward(obs)
+            grad_logits = softmax(logits)
+        self._acted = None
         # Loss per trial: delta^2 (critic) - log pi(a|s) * delta (actor, delta held constant);
         # summed over trials, so each trial's networks get their own gradient.
         # d/dV delta^2 = -2 delta;  d/dlogits -log softmax(logits)[a] = softmax(logits) - onehot(a).
-        grad_logits = softmax(logits)
         grad_logits[np.arange(self.trials), actions] -= 1.0
         split = self.actor.theta.size
         self.actor.backward(obs, h_actor, grad_logits * delta[:, None], self.grad[:split])
