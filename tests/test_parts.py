@@ -70,6 +70,27 @@ def test_a_part_is_stored_once_whatever_a_retried_worker_sends(tmp_path):
         assert [len(e) for e in run["epoch_steps"]["A1"]] == [len(result.logs[0]["steps"][0]), 0, 0]
 
 
+def test_split_runs_are_queued_until_their_first_part_is_stored(tmp_path):
+    """A sweep submits every run at once; `abatest list` shows queued, running, done as the parts arrive."""
+    seen: list[list[str]] = []
+
+    class Watching(LocalExecutor):
+        def run_parts(self, parts, progress):
+            for i, result in super().run_parts(parts, progress):
+                with kb.begin() as conn:
+                    seen.append([r["status"] for r in aba_store.list_runs(conn)])
+                yield i, result
+
+    with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
+        sweeps.run_all(kb, [sweeps.Sweep("q", {}, CONFIG, part_trials=2), sweeps.Sweep("pg", {}, CONFIG, part_trials=2)],
+                       Watching())
+        with kb.begin() as conn:
+            final = [r["status"] for r in aba_store.list_runs(conn)]
+    # Before each part is stored: both queued; q's first part in; q done; pg's first part in.
+    assert seen == [["queued", "queued"], ["running", "queued"], ["done", "queued"], ["done", "running"]]
+    assert final == ["done", "done"]
+
+
 def _child(url: str, at: int) -> int:
     return subprocess.run([sys.executable, str(CHILD), url, "q", str(at), "kill", "parts"], cwd=ROOT,
                           capture_output=True, text=True, timeout=300).returncode

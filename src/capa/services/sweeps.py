@@ -85,7 +85,9 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
             sweep, stored = _sweep_of(run), aba_store.stored_parts(conn, run_id)
             parts.extend((run_id, Part(sweep.learner, sweep.settings, sweep.config, first, count))
                          for first, count in split(sweep.config, sweep.part_trials) if first not in stored)
-            aba_store.set_status(conn, run_id, "running")
+            # Queued until its first part arrives: a sweep submits every run at once, and the
+            # executor computes only as many parts at a time as it has workers.
+            aba_store.set_status(conn, run_id, "running" if stored else "queued")
     left = {run_id: sum(1 for r, _ in parts if r == run_id) for run_id in run_ids}
     try:
         for i, result in executor.run_parts([p for _, p in parts], progress):
@@ -94,8 +96,7 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
                 aba_store.save_part(conn, run_id, result.first, result.logs, seconds=result.seconds,
                                     steps=result.steps, worker=result.worker)
                 left[run_id] -= 1
-                if left[run_id] == 0:
-                    aba_store.set_status(conn, run_id, "done")
+                aba_store.set_status(conn, run_id, "done" if left[run_id] == 0 else "running")
             if left[run_id] == 0:
                 with kb.begin() as conn:
                     finished(aba_store.load_run(conn, run_id))
