@@ -227,3 +227,38 @@ def test_a_storage_that_another_process_is_creating_is_tried_again(tmp_path, mon
     with KnowledgeBase(f"sqlite:///{tmp_path / 'r.db'}") as kb:
         assert tune_service.storage(kb) is not None
     assert len(calls) == 2
+
+
+def test_a_setting_whose_tune_was_killed_is_failed_by_the_next_run_of_its_study(cli, db_url, monkeypatch):
+    """kill -9 in the middle of a setting: Optuna's heartbeat (1 s here) goes stale, and the
+    next `capa tune` of the study marks that setting failed instead of leaving it running."""
+    import os
+    import signal
+    import sqlite3
+    import subprocess
+    import sys
+
+    monkeypatch.setenv("CAPA_TUNE_HEARTBEAT", "1")
+    args = ["--learner", "q", "--study", "killed", "--trials", "1", "--max-epochs", "300", "--success-window", "5",
+            "--every", "1000", "--settings", "1"]
+    child = subprocess.Popen([sys.executable, "-c", "from capa.cli import main; main()", "--db", db_url, "tune", *args],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ)
+    path = db_url.removeprefix("sqlite:///")
+    try:
+        deadline, beats = time.monotonic() + 120, 0
+        while time.monotonic() < deadline and not beats:  # until the running setting has said it is alive
+            time.sleep(0.1)
+            try:
+                with sqlite3.connect(path) as conn:
+                    beats = conn.execute("SELECT count(*) FROM trial_heartbeats").fetchone()[0]
+            except sqlite3.OperationalError:  # no tables yet
+                pass
+        assert beats
+    finally:
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+    assert [t.state.name for t in optuna.load_study(study_name="killed", storage=db_url).trials] == ["RUNNING"]
+    time.sleep(3.5)  # past the grace period of 3 heartbeats
+    result = cli("tune", *args, "--json")
+    assert result.exit_code == 0, result.output
+    assert [t["state"] for t in json.loads(result.stdout)["settings_tried"]] == ["fail", "complete"]

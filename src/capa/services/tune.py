@@ -65,17 +65,36 @@ def optuna_module():
     return optuna
 
 
-def storage(kb: KnowledgeBase):
+def heartbeat_seconds() -> int:
+    """How often a setting being tried says it is alive (`CAPA_TUNE_HEARTBEAT`, default 60)."""
+    import os
+
+    raw = os.environ.get("CAPA_TUNE_HEARTBEAT", "60")
+    if not raw.isdigit() or int(raw) < 1:
+        raise InputError(f"CAPA_TUNE_HEARTBEAT={raw!r}: whole seconds, at least 1")
+    return int(raw)
+
+
+def storage(kb: KnowledgeBase, heartbeat: bool = False):
+    """Optuna's RDB storage on the KB's URL. With `heartbeat`, each setting being tried records
+    a heartbeat, and a setting whose process was killed (no heartbeat for 3 intervals) is marked
+    failed when the study is next optimised, instead of staying `running` for ever."""
     optuna = optuna_module()
     if kb.url in ("sqlite://", "sqlite:///:memory:"):
         raise InputError("capa tune needs a database file or server: the study is stored there")
+    import warnings
+
     from sqlalchemy import exc
 
     sqlite = kb.url.startswith("sqlite")
     kwargs = {"connect_args": {"timeout": 60}} if sqlite else {"pool_pre_ping": True}
+    beat = {"heartbeat_interval": heartbeat_seconds(), "grace_period": 3 * heartbeat_seconds()} if heartbeat else {}
     for attempt in range(STORAGE_ATTEMPTS):
         try:
-            return optuna.storages.RDBStorage(kb.url, engine_kwargs=kwargs)
+            with warnings.catch_warnings():
+                # Optuna calls heartbeats experimental (since 2.9): its warning would open every tune
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                return optuna.storages.RDBStorage(kb.url, engine_kwargs=kwargs, **beat)
         except exc.DBAPIError as err:
             # Optuna creates its tables without a lock: two processes tuning a new database at
             # once race, and the loser finds the winner's tables ("already exists"). Again,
@@ -136,7 +155,7 @@ def open_study(kb: KnowledgeBase, name: str, seed: int, every: int, identity: di
     reports); one already made with another `identity` is refused."""
     optuna = optuna_module()
     study = optuna.create_study(
-        study_name=name, storage=storage(kb), direction="maximize", load_if_exists=True,
+        study_name=name, storage=storage(kb, heartbeat=True), direction="maximize", load_if_exists=True,
         sampler=optuna.samplers.TPESampler(seed=seed),
         pruner=optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=WARMUP_REPORTS * every))
     if study.user_attrs:
