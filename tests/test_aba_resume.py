@@ -82,3 +82,28 @@ def test_a_run_with_a_fresh_heartbeat_is_not_taken_over(tmp_path, reference):
     with KnowledgeBase(url) as kb:
         with pytest.raises(CapaError, match="being run by another process"):
             resume(kb, 1, every_seconds=600.0)
+
+
+def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept(tmp_path, reference):
+    """A run interrupted under a capa whose learners pickled another layout (no format mark)."""
+    import pickle
+
+    from sqlalchemy import update
+
+    from capa.kb.models import ABACheckpoint
+
+    _, statements = reference["q"]
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    assert _child(url, "q", statements // 2, "kill") == -9
+    with KnowledgeBase(url) as kb:
+        with kb.begin() as conn:
+            state = pickle.loads(conn.scalar(ABACheckpoint.__table__.select().with_only_columns(ABACheckpoint.state)))
+            del vars(state)["checkpoint_format"]  # as an older capa wrote it
+            conn.execute(update(ABACheckpoint).values(state=pickle.dumps(state)))
+            before = load_run(conn, 1)
+        with pytest.raises(CapaError, match=r"written by another capa \(format 1, this one reads 2\)"):
+            resume(kb, 1, every_seconds=0.0)
+        with kb.begin() as conn:
+            after = load_run(conn, 1)
+    assert after["status"] == "interrupted"
+    assert after["epoch_steps"] == before["epoch_steps"]  # what was stored stays

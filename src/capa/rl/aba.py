@@ -113,6 +113,12 @@ def met(steps: list[int], config: ABAConfig) -> bool:
     return len(steps) >= window and float(np.mean(steps[-window:])) >= config.success_steps
 
 
+# What a checkpoint's pickled layout is: raised whenever a learner's or the harness's state
+# changes shape (2: the numpy actor-critic, DDQN's live trials), so that a run interrupted under
+# an older capa is refused with one clear error instead of failing mid-run.
+CHECKPOINT_FORMAT = 2
+
+
 @dataclass
 class ABAState:
     """Everything a run needs to go on: pickled whole into its checkpoint, so a resumed run
@@ -134,6 +140,7 @@ class ABAState:
     seconds: float = 0.0  # working time, summed over the sessions of a resumed run
     torch_rng: torch.Tensor | None = None
     events_seen: int = 0  # learner events already moved into the logs
+    checkpoint_format: int = CHECKPOINT_FORMAT
 
     @property
     def done(self) -> bool:

@@ -84,9 +84,15 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
                             f"if that process is gone, try again in {STALE_AFTER * every_seconds:.0f} s")
     try:
         state = pickle.loads(blob)
+        # An older checkpoint lacks the field: the dataclass default would answer for it.
+        made_by = vars(state).get("checkpoint_format", 1)
     except Exception as err:  # a checkpoint from another capa or library version
-        raise CapaError(f"run {run_id}'s checkpoint cannot be read by this capa ({type(err).__name__}); "
-                        "start the run again") from None
+        made_by = f"unreadable, {type(err).__name__}"
+    if made_by != aba.CHECKPOINT_FORMAT:
+        with kb.begin() as conn:
+            aba_store.set_status(conn, run_id, "interrupted")  # claimed above; nobody is running it
+        raise CapaError(f"run {run_id}'s checkpoint was written by another capa (format {made_by}, this one "
+                        f"reads {aba.CHECKPOINT_FORMAT}); start the run again")
     return _drive(kb, run_id, state, progress, every_seconds)
 
 
