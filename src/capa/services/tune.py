@@ -88,7 +88,10 @@ def storage(kb: KnowledgeBase, heartbeat: bool = False):
 
     sqlite = kb.url.startswith("sqlite")
     kwargs = {"connect_args": {"timeout": 60}} if sqlite else {"pool_pre_ping": True}
-    beat = {"heartbeat_interval": heartbeat_seconds(), "grace_period": 3 * heartbeat_seconds()} if heartbeat else {}
+    beat: dict[str, int] = {}
+    if heartbeat:
+        interval = heartbeat_seconds()
+        beat = {"heartbeat_interval": interval, "grace_period": 3 * interval}
     for attempt in range(STORAGE_ATTEMPTS):
         try:
             with warnings.catch_warnings():
