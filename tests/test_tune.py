@@ -258,7 +258,10 @@ def test_a_setting_whose_tune_was_killed_is_failed_by_the_next_run_of_its_study(
         child.send_signal(signal.SIGKILL)
         child.wait()
     assert [t.state.name for t in optuna.load_study(study_name="killed", storage=db_url).trials] == ["RUNNING"]
-    time.sleep(3.5)  # past the grace period of 3 heartbeats
+    # Past the grace period of 3 heartbeats. SQLite's CURRENT_TIMESTAMP, which Optuna stamps beats
+    # and compares them with, counts whole seconds, and staleness needs more than 3 of them: 5 s
+    # of real time always reads as at least 4.
+    time.sleep(5.0)
     result = cli("tune", *args, "--json")
     assert result.exit_code == 0, result.output
     assert [t["state"] for t in json.loads(result.stdout)["settings_tried"]] == ["fail", "complete"]
