@@ -14,7 +14,10 @@ from capa.rl import aba
 from capa.services.abatest import run_and_store
 
 CONFIG = aba.ABAConfig(condition="simple", trials=3, max_epochs=40, success_window=10, seed=3)
-EVERY_SECONDS = 0.05
+# A block at every epoch end, so the statements a run makes, and with them the kill points, do not
+# depend on how fast the machine is; a small replay keeps DDQN's checkpoint at every epoch cheap.
+EVERY_SECONDS = 0.0
+OVERRIDES = {"q": {}, "ddqn": {"buffer": "1000"}}
 
 if __name__ == "__main__":
     url, learner, kill_at, how = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
@@ -34,9 +37,9 @@ if __name__ == "__main__":
             from capa.services import sweeps
             from capa.services.executors import LocalExecutor
 
-            sweeps.run_all(kb, [sweeps.Sweep(learner, {}, CONFIG, part_trials=1)], LocalExecutor())
+            sweeps.run_all(kb, [sweeps.Sweep(learner, OVERRIDES[learner], CONFIG, part_trials=1)], LocalExecutor())
         else:
-            run_and_store(kb, learner, CONFIG, {}, every_seconds=EVERY_SECONDS)
+            run_and_store(kb, learner, CONFIG, OVERRIDES[learner], every_seconds=EVERY_SECONDS)
     except CapaError as err:
         print(err, file=sys.stderr)
         sys.exit(err.exit_code)

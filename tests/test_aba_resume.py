@@ -13,7 +13,7 @@ from capa.errors import CapaError
 from capa.kb.aba_store import load_run
 from capa.kb.base import KnowledgeBase
 from capa.services.abatest import resume, run_and_store
-from tests.aba_child import CONFIG
+from tests.aba_child import CONFIG, EVERY_SECONDS, OVERRIDES
 
 CHILD = Path(__file__).with_name("aba_child.py")
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,7 +32,7 @@ def reference(tmp_path_factory):
         with KnowledgeBase(f"sqlite:///{tmp_path_factory.mktemp(learner) / 'ref.db'}") as kb:
             seen = []
             event.listen(kb.engine, "before_cursor_execute", lambda *a, seen=seen: seen.append(1))
-            run = run_and_store(kb, learner, CONFIG, {}, every_seconds=0.05)
+            run = run_and_store(kb, learner, CONFIG, OVERRIDES[learner], every_seconds=EVERY_SECONDS)
             out[learner] = (_outcome(run), len(seen))
     return out
 
