@@ -119,7 +119,7 @@ def _constant_q(net, values):
         for w, b in zip(net.weights, net.biases):
             w.zero_()
             b.zero_()
-        net.biases[-1][:] = torch.tensor(values)
+        net.biases[-1][:] = torch.tensor(values)[:, None]  # the output layer is (T, out, in)
 
 
 def test_ddqn_target_is_valued_by_the_target_net_at_the_online_nets_choice():
@@ -147,6 +147,59 @@ def test_ddqn_target_network_follows_every_target_every_steps_by_tau():
             assert learner.target.biases[-1].flatten().tolist() == [0.0, 0.0]  # not yet
     # Two updates by tau = 1/4: 0 -> 1/4 -> 1/4 + 3/4 * 1/4 = 7/16 of the way.
     torch.testing.assert_close(learner.target.biases[-1].flatten(), torch.tensor([4.0, 8.0]) * 7 / 16)
+
+
+@pytest.mark.parametrize("activation", ["relu", "tanh"])
+@pytest.mark.parametrize("subset", [False, True])
+def test_stacked_mlp_backward_is_autograds(activation, subset):
+    """The written-out backward pass (DDQN's update) against autograd on the same network."""
+    import torch
+
+    from capa.rl.learners.nets import StackedMLP
+
+    net = StackedMLP(5, [4, 16, 8, 3], torch.Generator().manual_seed(0), getattr(torch, activation))
+    trials = torch.tensor([0, 3, 4]) if subset else None
+    rows = 3 if subset else 5
+    gen = torch.Generator().manual_seed(1)
+    x, grad_out = torch.randn(rows, 7, 4, generator=gen), torch.randn(rows, 7, 3, generator=gen)
+    with torch.no_grad():
+        written = net.backward(net.forward_keeping(x, trials), grad_out, trials)
+    (net(x, trials) * grad_out).sum().backward()
+    for p, g in zip(net.parameters(), written):
+        want = p.grad if trials is None else p.grad[trials]
+        torch.testing.assert_close(g, want, rtol=1e-5, atol=1e-6)
+        if trials is not None:  # the other trials' rows get nothing
+            assert (p.grad[[1, 2]] == 0).all()
+
+
+@pytest.mark.parametrize("loss,clip", [("mse", "1000"), ("huber", "1000"), ("mse", "0.5")])
+def test_ddqn_learn_steps_as_autograd_would(loss, clip):
+    """One `learn` (written-out gradient, per-trial weights, clipping, Adam) against the same
+    step through autograd's loss on an identical learner: the gradients, then the weights."""
+    import torch
+    import torch.nn.functional as F
+
+    from capa.rl.learners.nets import clip_grad_norm_per_trial
+
+    config = make_config("ddqn", {"loss": loss, "max_grad_norm": clip})
+    ours, theirs = (make_learner("ddqn", config, 3, 4, 2, seed=0) for _ in range(2))
+    gen = torch.Generator().manual_seed(2)
+    obs, next_obs = torch.randn(3, 8, 4, generator=gen) * 2, torch.randn(3, 8, 4, generator=gen)
+    actions = torch.randint(2, (3, 8), generator=gen)
+    rewards, terminal = torch.ones(3, 8) * 5, (torch.rand(3, 8, generator=gen) < 0.3).float()
+    weight = torch.tensor([1.0, 0.0, 0.5])
+    ours.learn(obs, actions, rewards, next_obs, terminal, weight=weight)
+
+    q = theirs.online(obs).gather(2, actions[..., None]).squeeze(2)
+    target = theirs.td_target(rewards, next_obs, terminal)
+    error = F.smooth_l1_loss if loss == "huber" else F.mse_loss
+    (error(q, target, reduction="none").mean(dim=1) * weight).sum().backward()
+    clip_grad_norm_per_trial(theirs.online.parameters(), float(clip))
+    theirs.optimizer.step()
+    for a, b in zip(ours.online.parameters(), theirs.online.parameters()):
+        torch.testing.assert_close(a.grad, b.grad, rtol=1e-5, atol=1e-6)  # Adam leaves them in place
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(ours.online.weights[1], make_learner("ddqn", config, 3, 4, 2, seed=0).online.weights[1])
 
 
 def test_same_seed_same_run():
@@ -367,6 +420,29 @@ def test_ppo_collects_a_rollout_then_updates_each_trial_reproducibly():
         return learner.policy.weights[0].detach().clone()
 
     assert (weights(1) == weights(1)).all() and not (weights(1) == weights(2)).all()
+
+
+def test_ppo_values_every_next_state_though_most_come_from_the_next_act():
+    """V(s') is taken from the next step's act where the epoch went on; the rollout must hold
+    exactly V(s') of every transition's own s', ended epochs' last states included."""
+    import torch
+
+    from capa.rl.envs import CartPoleABAVector
+    from capa.rl.learners.base import step
+
+    learner = make_learner("ppo", make_config("ppo", {"n_steps": "64"}), 4, 4, 2, seed=0)
+    finals, observe = [], learner.observe
+    learner.observe = lambda obs, a, r, nxt, *rest: (finals.append(nxt.copy()), observe(obs, a, r, nxt, *rest))
+    caught = {}
+    learner.update = lambda: caught.update(values=learner.next_values.clone(), ended=learner.ended.clone())
+    env = CartPoleABAVector(4)
+    obs, _ = env.reset(seed=0)
+    for _ in range(64):
+        obs = step(learner, env, obs)[0]
+    with torch.no_grad():
+        want = learner.value(torch.from_numpy(np.stack(finals, axis=1)))[..., 0]
+    assert caught["ended"].sum() >= 2  # some epochs ended inside the rollout
+    torch.testing.assert_close(caught["values"], want, rtol=1e-6, atol=1e-6)
 
 
 def test_ona_encoding_uses_the_seeds_four_buckets():

@@ -101,7 +101,7 @@ def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept
             del vars(state)["checkpoint_format"]  # as an older capa wrote it
             conn.execute(update(ABACheckpoint).values(state=pickle.dumps(state)))
             before = load_run(conn, 1)
-        with pytest.raises(CapaError, match=r"written by another capa \(format 1, this one reads 2\)"):
+        with pytest.raises(CapaError, match=r"written by another capa \(format 1, this one reads 3\)"):
             resume(kb, 1, every_seconds=0.0)
         with kb.begin() as conn:
             after = load_run(conn, 1)

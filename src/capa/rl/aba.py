@@ -114,9 +114,10 @@ def met(steps: list[int], config: ABAConfig) -> bool:
 
 
 # What a checkpoint's pickled layout is: raised whenever a learner's or the harness's state
-# changes shape (2: the numpy actor-critic, DDQN's live trials), so that a run interrupted under
-# an older capa is refused with one clear error instead of failing mid-run.
-CHECKPOINT_FORMAT = 2
+# changes shape (2: the numpy actor-critic, DDQN's live trials; 3: output layers stored
+# (T, out, in), DDQN's replay in one tensor), so that a run interrupted under an older capa is
+# refused with one clear error instead of failing mid-run.
+CHECKPOINT_FORMAT = 3
 
 
 @dataclass

@@ -62,8 +62,9 @@ class Optimisers:
 
     def __init__(self, policy: Iterable[nn.Parameter], value: Iterable[nn.Parameter],
                  policy_lr: float, value_lr: float) -> None:
-        self.policy = torch.optim.Adam(policy, lr=policy_lr)
-        self.value = torch.optim.Adam(value, lr=value_lr)
+        # fused: one kernel per optimiser; the per-tensor loop had cost more than the small nets.
+        self.policy = torch.optim.Adam(policy, lr=policy_lr, fused=True)
+        self.value = torch.optim.Adam(value, lr=value_lr, fused=True)
 
     def step(self, loss: torch.Tensor) -> None:
         self.policy.zero_grad(set_to_none=True)

@@ -44,6 +44,7 @@ from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
+from capa.rl.learners.nets import gather_rows
 
 
 @dataclass(frozen=True)
@@ -247,7 +248,7 @@ class AdaptiveLearner(LearnerDefaults):
         shape = (self.trials, p.config.batch)
         recent = np.clip(np.minimum(self.in_context, p.size), 1, None)
         back = 1 + (torch.rand(shape, generator=p.gen).numpy() * recent[:, None]).astype(np.int64)
-        obs = p.obs[p._rows, torch.from_numpy((p.cursor - back) % p.config.buffer)]
+        obs = p.transitions(gather_rows(p.replay, torch.from_numpy((p.cursor - back) % p.config.buffer), p._rows))[0]
         actions = torch.randint(self.n_actions, shape, generator=p.gen)
         nxt, reward, terminal = self.imagination.imagine(self.model, obs.numpy(), actions.numpy())
         params = list(p.online.parameters())

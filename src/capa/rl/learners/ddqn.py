@@ -22,11 +22,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from capa.errors import InputError
 from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay
-from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial
+from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial, gather_rows
 
 
 @dataclass(frozen=True)
@@ -70,14 +69,14 @@ class DDQNLearner(LearnerDefaults):
         self.target = StackedMLP(trials, sizes, self.gen)
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=c.lr, fused=True)
-        self.obs = torch.zeros(trials, c.buffer, obs_dim)
-        self.next_obs = torch.zeros(trials, c.buffer, obs_dim)
-        self.actions = torch.zeros(trials, c.buffer, dtype=torch.long)
-        self.rewards = torch.zeros(trials, c.buffer)
-        self.terminal = torch.zeros(trials, c.buffer)
+        # One row per transition: s, s', action, reward, failed (float32; actions are small
+        # integers, exact in it). A random draw reads one 44-byte row, where five buffers
+        # took five scattered reads and five gathers.
+        self.obs_dim = obs_dim
+        self.replay = torch.zeros(trials, c.buffer, 2 * obs_dim + 3)
         self.size = self.cursor = self.steps = 0
         self.er = np.full(trials, c.er)
-        self._rows = torch.arange(trials)[:, None]
+        self._rows = torch.arange(trials)
         self.live = np.ones(trials, dtype=bool)  # finished trials are no longer trained
 
     def act(self, obs: np.ndarray) -> np.ndarray:
@@ -88,11 +87,8 @@ class DDQNLearner(LearnerDefaults):
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         c, i = self.config, self.cursor
-        self.obs[:, i] = torch.from_numpy(obs)
-        self.next_obs[:, i] = torch.from_numpy(next_obs)
-        self.actions[:, i] = torch.from_numpy(actions)
-        self.rewards[:, i] = torch.from_numpy(rewards.astype(np.float32))
-        self.terminal[:, i] = torch.from_numpy(terminated.astype(np.float32))
+        row = np.concatenate([obs, next_obs, actions[:, None], rewards[:, None], terminated[:, None]], axis=1)
+        self.replay[:, i] = torch.from_numpy(row.astype(np.float32))
         self.cursor = (i + 1) % c.buffer
         self.size = min(self.size + 1, c.buffer)
         self.steps += 1
@@ -112,35 +108,59 @@ class DDQNLearner(LearnerDefaults):
         if self.live.all():
             rows, trials = self._rows, None
         else:  # only the live trials' networks are computed: the update costs what they do
-            trials = torch.from_numpy(np.flatnonzero(self.live))
-            rows, idx = trials[:, None], idx[trials]
-        self.learn(self.obs[rows, idx], self.actions[rows, idx], self.rewards[rows, idx], self.next_obs[rows, idx],
-                   self.terminal[rows, idx], trials=trials)
+            rows = trials = torch.from_numpy(np.flatnonzero(self.live))
+            idx = idx[trials]
+        obs, actions, rewards, next_obs, terminal = self.transitions(gather_rows(self.replay, idx, rows))
+        self.learn(obs, actions, rewards, next_obs, terminal, trials=trials)
 
+    def transitions(self, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Replay rows (..., 2 obs + 3) -> obs, actions, rewards, next_obs, terminal."""
+        d = self.obs_dim
+        return (rows[..., :d], rows[..., 2 * d].long(), rows[..., 2 * d + 1], rows[..., d:2 * d],
+                rows[..., 2 * d + 2])
+
+    @torch.no_grad()
     def learn(self, obs, actions, rewards, next_obs, terminal, weight: torch.Tensor | None = None,
               trials: torch.Tensor | None = None) -> None:
         """One gradient step on the given (T, B, ...) transitions; `weight` (T,) scales each
         trial's loss (0: that trial's gradient is zero). With `trials` (L,), the transitions are
-        those trials' only (L, B, ...) and only their networks are computed."""
-        c = self.config
-        q = self.online(obs, trials).gather(2, actions[..., None]).squeeze(2)
-        # s' through the online network without a graph: it only picks the target's action
-        # (one pass over s and s' together would take the backward pass through both).
-        target = self.td_target(rewards, next_obs, terminal, trials)
-        # Mean over each trial's batch, summed over trials: every trial gets its own gradient.
-        error = F.smooth_l1_loss if c.loss == "huber" else F.mse_loss
-        per_trial = error(q, target, reduction="none").mean(dim=1)
-        loss = (per_trial if weight is None else per_trial * weight).sum()
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
+        those trials' only (L, B, ...) and only their networks are computed.
+
+        The loss per trial is the mean over its batch of the TD error's square (or Huber), summed
+        over trials, so every trial gets its own gradient. The gradient is written out
+        (`StackedMLP.backward`; a test checks it against autograd): an update is a dozen batched
+        matmuls, and autograd's bookkeeping around them had cost as much as the products."""
+        c, batch = self.config, obs.shape[1]
+        # s and s' through the online network in one pass; s' only picks the target's action,
+        # so the backward pass below takes the s half alone.
+        kept = self.online.forward_keeping(torch.cat([obs, next_obs], dim=1), trials)
+        target = self.td_target(rewards, next_obs, terminal, trials, online_next=kept[-1][:, batch:])
+        kept = [k[:, :batch] for k in kept]
+        error = kept[-1].gather(2, actions[..., None]).squeeze(2) - target
+        # d loss / d q: mse 2e / B; Huber (smooth L1, beta 1) clamp(e, -1, 1) / B.
+        grad_q = (error.clamp(-1.0, 1.0) if c.loss == "huber" else 2.0 * error) / error.shape[1]
+        if weight is not None:
+            grad_q *= (weight if trials is None else weight[trials])[:, None]
+        grad_out = torch.zeros_like(kept[-1]).scatter_(2, actions[..., None], grad_q[..., None])
+        grads = self.online.backward(kept, grad_out, trials)
+        for p, g in zip(self.online.parameters(), grads):
+            if trials is None:
+                p.grad = g
+            else:  # the other trials' gradients are zero, as autograd would leave them
+                p.grad = torch.zeros_like(p)
+                p.grad[trials] = g
         clip_grad_norm_per_trial(self.online.parameters(), c.max_grad_norm)
         self.optimizer.step()
 
     @torch.no_grad()
-    def td_target(self, rewards, next_obs, terminal, trials: torch.Tensor | None = None) -> torch.Tensor:
+    def td_target(self, rewards, next_obs, terminal, trials: torch.Tensor | None = None,
+                  online_next: torch.Tensor | None = None) -> torch.Tensor:
         """r + gamma Q_target(s', argmax_a Q_online(s', a)): the online network picks the action,
-        the target network values it (plain DQN would take max_a Q_target and overestimate)."""
-        best = self.online(next_obs, trials).argmax(dim=2, keepdim=True)
+        the target network values it (plain DQN would take max_a Q_target and overestimate).
+        `online_next`: Q_online(s'), when the caller has it already."""
+        if online_next is None:
+            online_next = self.online(next_obs, trials)
+        best = online_next.argmax(dim=2, keepdim=True)
         future = self.target(next_obs, trials).gather(2, best).squeeze(2)
         return rewards + self.config.gamma * future * (1.0 - terminal)
 

@@ -57,6 +57,9 @@ class PPOLearner(LearnerDefaults):
         self.ended = torch.zeros(trials, n)
         self.k = 0
         self._pending: tuple | None = None
+        # Trials whose V(s') of the last step is still to come: s' is the next step's s (the
+        # epoch went on), whose value `act` computes anyway with the same weights.
+        self._deferred = np.zeros(trials, dtype=bool)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -64,7 +67,12 @@ class PPOLearner(LearnerDefaults):
             # The policy's log-probabilities directly: a `Categorical` here cost more than the network.
             log_probs = torch.log_softmax(self.policy(s)[:, 0], dim=1)
             action = torch.multinomial(log_probs.exp(), 1, generator=self.gen)[:, 0]
-            self._pending = (s[:, 0], action, log_probs.gather(1, action[:, None])[:, 0], self.value(s)[:, 0, 0])
+            value = self.value(s)[:, 0, 0]
+            if self._deferred.any():
+                later = torch.from_numpy(self._deferred)
+                self.next_values[later, self.k - 1] = value[later]
+                self._deferred[:] = False
+            self._pending = (s[:, 0], action, log_probs.gather(1, action[:, None])[:, 0], value)
         return action.numpy()
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
@@ -72,11 +80,18 @@ class PPOLearner(LearnerDefaults):
         s, action, logp, value = self._pending
         k = self.k
         self.obs[:, k], self.actions[:, k], self.logp[:, k], self.values[:, k] = s, action, logp, value
-        with torch.no_grad():
-            self.next_values[:, k] = self.value(torch.from_numpy(next_obs)[:, None, :])[:, 0, 0]
+        ended = terminated | truncated
+        # V(s') now where s' is an ended epoch's last state, or for every trial before the update;
+        # else from the next act (`_deferred`).
+        now = np.ones_like(ended) if k == self.config.n_steps - 1 else ended
+        if now.any():
+            rows = torch.from_numpy(np.flatnonzero(now))
+            with torch.no_grad():
+                self.next_values[rows, k] = self.value(torch.from_numpy(next_obs[now])[:, None, :], rows)[:, 0, 0]
+        self._deferred = ~now
         self.rewards[:, k] = torch.from_numpy(rewards.astype(np.float32))
         self.failed[:, k] = torch.from_numpy(terminated.astype(np.float32))
-        self.ended[:, k] = torch.from_numpy((terminated | truncated).astype(np.float32))
+        self.ended[:, k] = torch.from_numpy(ended.astype(np.float32))
         self.k += 1
         if self.k == self.config.n_steps:
             self.update()
