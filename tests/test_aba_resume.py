@@ -13,7 +13,7 @@ from capa.errors import CapaError
 from capa.kb.aba_store import load_run
 from capa.kb.base import KnowledgeBase
 from capa.services.abatest import resume, run_and_store
-from tests.aba_child import CONFIG, EVERY_SECONDS, OVERRIDES
+from tests.aba_child import CONFIG, EVERY_SECONDS, NUMPY_LEARNERS, OVERRIDES, forked
 
 CHILD = Path(__file__).with_name("aba_child.py")
 ROOT = Path(__file__).resolve().parents[1]
@@ -38,6 +38,8 @@ def reference(tmp_path_factory):
 
 
 def _child(url: str, learner: str, at: int, how: str) -> int:
+    if learner in NUMPY_LEARNERS:
+        return forked(url, learner, at, how)
     return subprocess.run([sys.executable, str(CHILD), url, learner, str(at), how], cwd=ROOT,
                           capture_output=True, text=True, timeout=300).returncode
 

@@ -3,10 +3,6 @@ after a kill at any statement to the uninterrupted result, and split runs reprod
 
 from __future__ import annotations
 
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 from sqlalchemy import event
 
@@ -18,13 +14,8 @@ from capa.rl.parts import Part, run_part
 from capa.services import sweeps
 from capa.services.abatest import run_and_store
 from capa.services.executors import LocalExecutor
-from tests.aba_child import CONFIG
+from tests.aba_child import CONFIG, forked
 from tests.test_aba_resume import _outcome as outcome
-
-CHILD = Path(__file__).with_name("aba_child.py")
-ROOT = Path(__file__).resolve().parents[1]
-
-
 
 
 @pytest.fixture(scope="module")
@@ -92,8 +83,7 @@ def test_split_runs_are_queued_until_their_first_part_is_stored(tmp_path):
 
 
 def _child(url: str, at: int) -> int:
-    return subprocess.run([sys.executable, str(CHILD), url, "q", str(at), "kill", "parts"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300).returncode
+    return forked(url, "q", at, "kill", in_parts=True)
 
 
 def test_a_kill_at_every_statement_of_a_split_run_resumes_to_the_uninterrupted_result(tmp_path, split_reference):
