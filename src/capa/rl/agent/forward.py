@@ -9,13 +9,21 @@ the next state far better than the noise, which is what novelty detection needs.
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
+
+
+@cache
+def _pairs(d: int) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j) with i <= j: `np.triu_indices` builds a d x d mask each call, twice a step."""
+    return np.triu_indices(d)
 
 
 def features(obs: np.ndarray) -> np.ndarray:
     """(N, d) -> (N, 1 + d + d(d+1)/2)."""
     n, d = obs.shape
-    i, j = np.triu_indices(d)
+    i, j = _pairs(d)
     return np.concatenate([np.ones((n, 1)), obs, obs[:, i] * obs[:, j]], axis=1)
 
 

@@ -227,9 +227,10 @@ class AdaptiveLearner(LearnerDefaults):
         s = p.steps + 1
         changes = (s >= pc.learning_starts and s % pc.train_every == 0) or s % pc.target_every == 0
         rows = np.flatnonzero(self.settled) if changes else np.zeros(0, dtype=np.int64)
-        params = [*p.online.parameters(), *p.target.parameters()]
-        index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
-        kept = [q.detach()[index].clone() for q in params] if len(rows) else []
+        if len(rows):
+            params = [*p.online.parameters(), *p.target.parameters()]
+            index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
+            kept = [q.detach()[index].clone() for q in params]
         p.observe(obs, labels, rewards, next_obs, terminated, truncated)
         if s >= pc.learning_starts and s % pc.train_every == 0:
             dreaming = self.novel & ~self.settled & ~self.is_probing & (self.in_context >= self.config.dyna_after)

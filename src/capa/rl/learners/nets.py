@@ -34,6 +34,9 @@ class StackedMLP(nn.Module):
                 w, b = w.transpose(1, 2).contiguous(), b.transpose(1, 2).contiguous()
             self.weights.append(nn.Parameter(w))
             self.biases.append(nn.Parameter(b))
+        # The same parameters as a plain list: a ParameterList is walked through nn.Module's
+        # attribute machinery, a few microseconds a layer on every pass.
+        self._pairs = list(zip(self.weights, self.biases))
 
     def forward(self, x: torch.Tensor, trials: torch.Tensor | None = None) -> torch.Tensor:
         """x: (T, N, in) -> (T, N, out); with `trials` (L,), x is (L, N, in) and only those
@@ -42,7 +45,7 @@ class StackedMLP(nn.Module):
 
     def forward_keeping(self, x: torch.Tensor, trials: torch.Tensor | None = None) -> list[torch.Tensor]:
         """The input, every layer's activations and the output: what `backward` needs."""
-        kept, last = [x], len(self.weights) - 1
+        kept, last = [x], len(self._pairs) - 1
         for i, (w, b) in enumerate(self.layers(trials)):
             if i < last:  # in place: a hidden layer's activations are a megabyte, worth one pass less
                 x = _IN_PLACE[self.activation](torch.baddbmm(b, x, w))
@@ -52,8 +55,7 @@ class StackedMLP(nn.Module):
         return kept
 
     def layers(self, trials: torch.Tensor | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        pairs = list(zip(self.weights, self.biases))
-        return pairs if trials is None else [(w[trials], b[trials]) for w, b in pairs]
+        return self._pairs if trials is None else [(w[trials], b[trials]) for w, b in self._pairs]
 
     @torch.no_grad()
     def backward(self, kept: list[torch.Tensor], grad_out: torch.Tensor,
@@ -63,7 +65,7 @@ class StackedMLP(nn.Module):
         would compute it, for networks that update often on small batches, where autograd's
         bookkeeping costs more than the products (`learners/ddqn.py`)."""
         through_activation = _BACKWARDS[self.activation]
-        layers, last = self.layers(trials), len(self.weights) - 1
+        layers, last = self.layers(trials), len(self._pairs) - 1
         g_w, g_b = [torch.empty(0)] * len(layers), [torch.empty(0)] * len(layers)
         g = grad_out
         for i in range(last, -1, -1):
