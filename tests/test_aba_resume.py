@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
+from datetime import timedelta
 from pathlib import Path
 
 import pytest
-from sqlalchemy import event
+from sqlalchemy import event, update
 
 from capa.errors import CapaError
 from capa.kb.aba_store import load_run
 from capa.kb.base import KnowledgeBase
+from capa.kb.models import ABARun, utcnow
 from capa.services.abatest import resume, run_and_store
 from tests.aba_child import CONFIG, EVERY_SECONDS, NUMPY_LEARNERS, OVERRIDES, forked
 
@@ -82,8 +85,15 @@ def test_a_run_with_a_fresh_heartbeat_is_not_taken_over(tmp_path, reference):
     url = f"sqlite:///{tmp_path / 'capa.db'}"
     assert _child(url, "q", statements // 2, "kill") == -9
     with KnowledgeBase(url) as kb:
-        with pytest.raises(CapaError, match="being run by another process"):
+        with pytest.raises(CapaError, match="being run by another process") as refused:
             resume(kb, 1, every_seconds=600.0)
+        with kb.begin() as conn:  # the last heartbeat 100 s ago
+            conn.execute(update(ABARun).where(ABARun.id == 1).values(updated_at=utcnow() - timedelta(seconds=100)))
+        with pytest.raises(CapaError, match="being run by another process") as later:
+            resume(kb, 1, every_seconds=600.0)
+    # The wait is what is left of 3 x 600 s since the heartbeat.
+    waits = [int(re.search(r"try again in (\d+) s", str(e.value)).group(1)) for e in (refused, later)]
+    assert 1790 <= waits[0] <= 1800 and 1690 <= waits[1] <= 1700
 
 
 def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept(tmp_path, reference):

@@ -20,7 +20,7 @@ import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
-from datetime import timedelta
+from datetime import UTC, timedelta
 
 from capa import __version__
 from capa.errors import CapaError, InputError
@@ -78,10 +78,16 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         if blob is None:
             raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
                             f"or {run['learner']} cannot be checkpointed); start it again")
-        stale_before = utcnow() - timedelta(seconds=STALE_AFTER * every_seconds)
+        now = utcnow()
+        stale_before = now - timedelta(seconds=STALE_AFTER * every_seconds)
         if not aba_store.claim(conn, run_id, stale_before):
+            beat = run["updated_at"]
+            if beat is not None and beat.tzinfo is None:  # SQLite keeps no time zone; capa writes UTC
+                beat = beat.replace(tzinfo=UTC)
+            wait = STALE_AFTER * every_seconds - ((now - beat).total_seconds() if beat is not None else 0.0)
             raise CapaError(f"run {run_id} is being run by another process (its heartbeat is fresh); "
-                            f"if that process is gone, try again in {STALE_AFTER * every_seconds:.0f} s")
+                            f"if that process is gone, try again in {max(wait, 1.0):.0f} s "
+                            f"(the heartbeat counts as stale after {STALE_AFTER} x --checkpoint-seconds)")
     try:
         state = pickle.loads(blob)
         # An older checkpoint lacks the field: the dataclass default would answer for it.
