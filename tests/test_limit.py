@@ -32,7 +32,9 @@ def test_a_queueing_server_gets_fewer_requests_in_flight():
 
 def test_a_server_that_keeps_up_keeps_its_slots():
     limit = AdaptiveLimit(4, "text")
-    seen = _run(limit, 40, lambda in_flight: 0.005)
+    # 50 ms answers: a busy machine's scheduling delay (a few ms) stays far from the 2x that
+    # counts as slow, where it could reach it against 5 ms.
+    seen = _run(limit, 40, lambda in_flight: 0.05)
     assert limit.limit == 4 and max(seen) == 4
 
 
