@@ -37,7 +37,7 @@ _ONSETS = ("b", "d", "f", "g", "k", "l", "m", "n", "p", "r", "s", "t", "v", "z",
 _VOWELS = ("a", "e", "i", "o", "u")
 
 
-WORLDS = ("pseudo", "activity")
+WORLDS = ("pseudo", "activity", "family")
 
 
 @dataclass(frozen=True)
@@ -56,6 +56,9 @@ class SynthConfig:
     train_per_task: int = 150
     stream_size: int = 600
     stream_mix: tuple[float, float, float] = (0.5, 0.3, 0.2)  # known, similar, unfamiliar
+    # world family: parameters fixed inside their ranges (capa.synth_family.FAMILY_RANGES); the
+    # rest are drawn from the seed, and tasks, words and noise above are the draw's, not these.
+    family: tuple[tuple[str, float], ...] = ()
 
     def __post_init__(self) -> None:
         if self.tasks < 1 or self.similar < 0 or self.unfamiliar < 0:
@@ -71,6 +74,10 @@ class SynthConfig:
 
 
 def make_world(cfg: SynthConfig) -> World | ActivityWorld:
+    if cfg.world == "family":
+        from capa.synth_family import FamilyWorld
+
+        return FamilyWorld(cfg)
     if cfg.world == "activity":
         from capa.synth_activity import ActivityWorld
 

@@ -150,6 +150,8 @@ def _task(name: str, kind: str, scene: list[str], own: Sequence[str], own_weight
 class ActivityWorld:
     """The tasks of one seed; `lines` draws observations like `capa.synth.World`."""
 
+    source_prefix = "synth-activity"
+
     def __init__(self, cfg: SynthConfig) -> None:
         self.cfg = cfg
         self.noise = Noise()
@@ -253,7 +255,7 @@ class ActivityWorld:
 
     def _lines(self, split: str, sample_seed: int) -> Iterator[dict]:
         rng = np.random.default_rng([self.cfg.seed, 11 if split == "train" else 12, sample_seed])
-        source = f"synth-activity:{self.cfg.seed}:{split}:{sample_seed}"
+        source = f"{self.source_prefix}:{self.cfg.seed}:{split}:{sample_seed}"
         frame = 0
         for c, clip in enumerate(self._clips(rng, split)):
             for task in clip:

@@ -55,23 +55,27 @@ def accuracy(results: Sequence[Result | None], truths: Sequence[Truth | None]) -
     }
 
 
-def calibrate(best: np.ndarray, decisions_true: Sequence[str], step: float = 0.01) -> tuple[Thresholds, float]:
+def calibrate(best: np.ndarray, decisions_true: Sequence[str], step: float = 0.01,
+              weights: np.ndarray | None = None, known_above: float = 0.0) -> tuple[Thresholds, float]:
     """Thresholds (known >= similar) that maximise decision accuracy, by exhaustive grid search.
 
-    `best` is each observation's best similarity (0 where no task matched). Accuracy for every
-    pair at once: known above k, similar in [s, k), unfamiliar below s.
+    `best` is each observation's decision scalar (0 where no task matched); `weights` weigh
+    the observations (default: equal); the known threshold is kept above `known_above`.
+    Accuracy for every pair at once: known above k, similar in [s, k), unfamiliar below s.
     """
     truth = np.asarray(decisions_true)
+    w = np.ones(len(truth)) if weights is None else np.asarray(weights, dtype=np.float64)
     grid = np.round(np.arange(step, 1.0 + step / 2, step), 10)
-    ge = best[None, :] >= grid[:, None]  # (G, n)
-    known_ge = (ge & (truth == KNOWN)).sum(axis=1)
-    similar_ge = (ge & (truth == SIMILAR)).sum(axis=1)
-    unfamiliar_lt = (~ge & (truth == UNFAMILIAR)).sum(axis=1)
+    ge = (best[None, :] >= grid[:, None]).astype(np.float64)  # (G, n)
+    known_ge = ge @ (w * (truth == KNOWN))
+    similar_ge = ge @ (w * (truth == SIMILAR))
+    unfamiliar_lt = (1.0 - ge) @ (w * (truth == UNFAMILIAR))
     # correct[k, s] = known_ge[k] + similar_ge[s] - similar_ge[k] + unfamiliar_lt[s], for s <= k
     correct = known_ge[:, None] - similar_ge[:, None] + similar_ge[None, :] + unfamiliar_lt[None, :]
-    correct = np.where(grid[None, :] <= grid[:, None], correct, -1)
+    allowed = (grid[None, :] <= grid[:, None]) & (grid[:, None] > known_above)
+    correct = np.where(allowed, correct, -1.0)
     # Among equal scores prefer the pair nearest the seed's 0.9 / 0.6: stable, least surprising.
     distance = np.abs(grid[:, None] - 0.9) + np.abs(grid[None, :] - 0.6)
-    order = np.lexsort((distance.ravel(), -correct.ravel()))
+    order = np.lexsort((distance.ravel(), -np.round(correct.ravel(), 12)))
     ki, si = np.unravel_index(order[0], correct.shape)
-    return Thresholds(float(grid[ki]), float(grid[si])), float(correct[ki, si]) / max(len(truth), 1)
+    return Thresholds(float(grid[ki]), float(grid[si])), float(correct[ki, si]) / max(float(w.sum()), 1e-300)

@@ -22,13 +22,15 @@ confidence grows with their number. Unseen words are the main evidence for S and
 The prior is `prior_known` / `prior_similar` / `prior_unfamiliar`, spread evenly over the
 tasks within K and S (the seed's Eq. 6). The best task is i* = argmax_i P(K_i) + P(S_i),
 and the decision scalar is
-    s = P(K_i* | W) + similar_at * P(S_i* | W)
+    s = P(K_i* | W) + similar_at * P(S_i* | W),   at most similar_at where P(S_i*) > P(K_i*)
 (1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one),
-so the threshold machinery of `paper` applies. It is the best task's share, not all tasks':
+so the threshold machinery of `paper` applies; the cap and a known threshold above
+similar_at make "known" impossible where the derived hypothesis outweighs the known one. It is the best task's share, not all tasks':
 "known" means "act with T_i*'s policy", which needs certainty about which task, and words
 that fit every task equally (a lone "person") leave it low.
-Default thresholds were fitted once on held-out activity worlds (`DEFAULT_THRESHOLDS`, see
-docs/novelty.md); `capa kb calibrate` can still fit others.
+The KB fits its own shares and thresholds at `kb build` (`capa.novelty.selfcal`); the packaged
+ones (`DEFAULT_THRESHOLDS`, fitted once on held-out activity worlds, see docs/novelty.md) serve
+a KB too small to fit; `capa kb calibrate STREAM` fits thresholds on labelled data.
 """
 
 from __future__ import annotations
@@ -167,7 +169,12 @@ def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: 
     coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]
     best = (post.known + post.similar).argmax(axis=1)
     rows = np.arange(len(best))
-    decision = post.known[rows, best] + params.similar_at * post.similar[rows, best]
+    known = post.known[rows, best]
+    decision = known + params.similar_at * post.similar[rows, best]
+    # Never "known" against the posterior: where the best task's derived hypothesis outweighs
+    # its known one, s sits at most where a sure derived task does.
+    derived_wins = post.similar[rows, best] > known
+    decision = np.where(derived_wins, np.minimum(decision, params.similar_at), decision)
     return Scores(jaccard=coverage, loglik=post.loglik_known, posterior=post.known,
                   similarity=post.known + post.similar, decision=decision)
 
