@@ -26,7 +26,7 @@ from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl.taskset import TaskSetConfig
 from capa.services import adapt, adapt_report, taskset
 from capa.services.build import build_from_jsonl
-from capa.services.detection import detect, resolve_thresholds
+from capa.services.detection import detect, resolve
 from capa.services.jsonl import read_lines
 from capa.synth import SynthConfig, World
 
@@ -65,7 +65,7 @@ def main() -> None:
         # The detector alone, on an untouched copy of the isolated-learning AKB.
         lines = list(read_lines([stream], need_task=False, strict=True, on_bad=lambda m: None))
         method = make_method(args.method)
-        found = detect(kb, method, [ln.record.keywords for ln in lines], resolve_thresholds(kb, method, None, None))
+        found = detect(kb, method, [ln.record.keywords for ln in lines], resolve(kb, method, None, None)[1])
         known = set(found.matrix.task_names)
         alone = accuracy(found.results, [truth_of(ln.raw, known) for ln in lines])["decision_accuracy"]
         start = time.perf_counter()

@@ -11,7 +11,7 @@ from capa.kb.records import ObservationRecord
 from capa.kb.store import count_observations, get_revision, pending_observation_ids
 from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
-from capa.services.detection import detect, record, resolve_thresholds
+from capa.services.detection import detect, record, resolve
 from tests.conftest import write_jsonl
 
 WORKERS = 4
@@ -59,7 +59,7 @@ def _detect(barrier, url):
     kb = KnowledgeBase(url)
     method = make_method("paper")
     barrier.wait()
-    found = detect(kb, method, [["cup", "zznword"]], resolve_thresholds(kb, method, None, None))
+    found = detect(kb, method, [["cup", "zznword"]], resolve(kb, method, None, None)[1])
     record(kb, [ObservationRecord(keywords=Counter({"cup": 1, "zznword": 1}), source="cli")], found)
     kb.close()
 

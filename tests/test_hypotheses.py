@@ -14,7 +14,7 @@ from capa.novelty.core import Batch, Thresholds, verdicts
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
-from capa.services.detection import ThresholdChoice, detect, resolve_thresholds
+from capa.services.detection import ThresholdChoice, detect, resolve
 from capa.synth import SynthConfig, make_world
 
 TABLE = {"A": {"cup": 3, "water": 1}, "B": {"cup": 1, "cloth": 3}}
@@ -113,7 +113,7 @@ def activity(tmp_path_factory):
 
 def _one(kb, words):
     method = make_method("hypotheses")
-    found = detect(kb, method, [list(keyword_counts(words))], resolve_thresholds(kb, method, None, None))
+    found = detect(kb, method, [list(keyword_counts(words))], resolve(kb, method, None, None)[1])
     return found.results[0]
 
 
@@ -147,7 +147,7 @@ def test_on_a_held_out_stream_every_class_is_mostly_right(activity):
     lines = list(world.lines("stream", 5))
     method = make_method("hypotheses")
     found = detect(kb, method, [list(keyword_counts(x["keywords"])) for x in lines],
-                   resolve_thresholds(kb, method, None, None))
+                   resolve(kb, method, None, None)[1])
     acc = accuracy(found.results, [truth_of(x, {t.name for t in world.known}) for x in lines])
     assert acc["decision_accuracy"] > 0.9
     assert min(acc["recall"].values()) > 0.8
@@ -160,7 +160,7 @@ def test_on_a_held_out_stream_every_class_is_mostly_right(activity):
 
 def test_default_thresholds_are_the_fitted_ones_and_say_so(kb):
     method = make_method("hypotheses")
-    choice = resolve_thresholds(kb, method, None, None)
+    choice = resolve(kb, method, None, None)[1]
     assert (choice.thresholds.known, choice.thresholds.similar) == H.DEFAULT_THRESHOLDS
     assert choice.source == "fitted on held-out worlds"
-    assert resolve_thresholds(kb, make_method("paper"), None, None).thresholds == Thresholds(0.9, 0.6)
+    assert resolve(kb, make_method("paper"), None, None)[1].thresholds == Thresholds(0.9, 0.6)

@@ -29,6 +29,8 @@ def calibrate(
                                                   help="Labelled held-out JSONL (kind/similar_to, or known tasks).")] = None,
     listing: Annotated[bool, typer.Option("--list", help="List the stored calibrations instead, and which one "
                                           "`capa detect` uses for each method and parameters.")] = False,
+    self_fit: Annotated[bool, typer.Option("--self", help="Fit `hypotheses` on the KB's own observations, no labels "
+                                           "needed (what `kb build` does after each build).")] = False,
     method_name: MethodOpt = DEFAULT,
     alpha: AlphaOpt = None,
     jaccard: JaccardOpt = None,
@@ -48,12 +50,22 @@ def calibrate(
 
     Example: capa kb synth --split stream --sample-seed 1 --out cal.jsonl && capa kb calibrate cal.jsonl
 
+    `--self` needs no labels: the KB holds its tasks out in turn (their frames then play new
+    tasks), makes derived tasks by mixing a task's frames with a held-out one's, and fits the
+    detector's shares, its parent-share prior and the thresholds on those frames. A labelled
+    calibration, when present, wins over it for the thresholds.
+
     Example: capa kb calibrate --list
+
+    Example: capa kb calibrate --self
     """
+    if sum([listing, self_fit, stream is not None]) > 1:
+        raise InputError("give one of: a STREAM to fit on, --self, --list")
     if listing:
-        if stream is not None:
-            raise InputError("give a STREAM to fit, or --list, not both")
         _list_calibrations(ctx, as_json)
+        return
+    if self_fit:
+        _self_calibrate(ctx, as_json)
         return
     if stream is None:
         raise InputError("give a labelled STREAM to fit thresholds on (or --list to see the stored ones)")
@@ -90,6 +102,26 @@ def calibrate(
     ))
 
 
+def _self_calibrate(ctx: typer.Context, as_json: bool) -> None:
+    from capa.services.detection import self_calibrate
+
+    result = self_calibrate(state(ctx).kb())  # CannotFit is a CapaError: one error line
+    if wants_json(ctx, as_json):
+        print_json(result)
+        return
+    frames = result["provenance"]["frames"]
+    rows = [["known >=", fmt(result["known"], 2)], ["similar >=", fmt(result["similar"], 2)],
+            *[[name, fmt(value, 4)] for name, value in result["params"].items()],
+            ["simulated frames (known / similar / unfamiliar)",
+             f"{frames['known']} / {frames['similar']} / {frames['unfamiliar']}"],
+            ["tasks held out in turn", result["provenance"]["removed_tasks"]],
+            ["simulated decision accuracy", fmt(result["accuracy"], 3)],
+            *[[f"simulated {c} recall", fmt(v, 3)] for c, v in result["recall"].items()]]
+    note = " (the KB has not changed since)" if result["unchanged"] else ""
+    out.print(table(f"self-calibration #{result['calibration']} at KB revision {result['kb_revision']}{note}",
+                    ["", "value"], rows, justify_right={"value"}))
+
+
 def _list_calibrations(ctx: typer.Context, as_json: bool) -> None:
     from capa.kb.queries import calibrations
 
@@ -112,8 +144,8 @@ def _list_calibrations(ctx: typer.Context, as_json: bool) -> None:
 
     out.print(table(
         "calibrations, newest first (in use: what detect reads for that method and parameters)",
-        ["#", "method", "parameters", "known", "similar", "accuracy", "lines", "revision", "in use"],
-        [[r["id"], r["method"], changed(r), r["known"], r["similar"],
+        ["#", "method", "fitted on", "parameters", "known", "similar", "accuracy", "lines", "revision", "in use"],
+        [[r["id"], r["method"], "the KB itself" if r["kind"] == "self" else "labelled lines", changed(r), r["known"], r["similar"],
           fmt(r["accuracy"], 3), r["observations"], r["kb_revision"], "yes" if r["in_use"] else ""] for r in rows],
         justify_right={"#", "known", "similar", "accuracy", "lines", "revision"},
     ))

@@ -98,6 +98,10 @@ def build(
         str | None, typer.Option("--policy-preset", help="Train the task-set policy with a preset's settings "
                                  "(`capa kb policy tune` stores them); the seed's otherwise.")
     ] = None,
+    no_self_calibration: Annotated[
+        bool, typer.Option("--no-self-calibration", help="Keep the packaged detector settings: do not let the KB fit "
+                           "its own thresholds and novelty model from its observations (`capa kb calibrate --self`).")
+    ] = False,
     as_json: JsonFlag = False,
 ) -> None:
     """Build or extend the knowledge base from labelled observations (isolated learning).
@@ -112,6 +116,10 @@ def build(
     normalised (lower case, lemmatised, stop words dropped). Observations already stored are
     skipped, so building the same input twice counts nothing twice, and an interrupted build
     is completed by running it again. Bad lines are named and skipped (--strict stops).
+
+    Then the KB calibrates the detector on itself (no novelty labels needed): it holds tasks
+    out in turn and mixes tasks into made-up derived ones, and fits the thresholds and the
+    novelty model to its own vocabulary (docs/novelty.md); `capa detect` uses the result.
 
     Example: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl
     """
@@ -143,6 +151,9 @@ def build(
             job = bar.add_task("counting observations", total=pending)
             reports.append(build_service.build_from_observations(kb, progress=lambda n: bar.advance(job, n)))
     data = [r.as_dict() for r in reports]
+    if reports and not no_self_calibration:
+        fitted = self_calibration(kb)
+        data = [{**d, "self_calibration": fitted} for d in data]
     trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes, continue_policy, policy_preset)
     if wants_json(ctx, as_json):
         if trained is not None:
@@ -173,6 +184,24 @@ def build(
             ["seconds", fmt(trained["seconds"], 1)]], justify_right={"value"}))
     elif trained:
         err.print("task-set policy: up to date with the KB (--retrain-policy trains it again)")
+
+
+def self_calibration(kb) -> dict | None:
+    """Fit the detector on the KB itself; a KB too small to fit keeps the packaged settings,
+    with one warning line."""
+    from capa.novelty.selfcal import CannotFit
+    from capa.services.detection import self_calibrate
+
+    try:
+        fitted = self_calibrate(kb)
+    except CannotFit as why:
+        err.print(f"[yellow]warning:[/] {escape(str(why))}; detect keeps the packaged thresholds", markup=True)
+        return None
+    if not fitted["unchanged"]:
+        err.print(f"self-calibration #{fitted['calibration']}: known >= {fitted['known']:.2f}, similar >= "
+                  f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
+                  highlight=False)
+    return fitted
 
 
 def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False, preset: str | None = None) -> dict:

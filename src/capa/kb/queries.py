@@ -128,16 +128,21 @@ def table_counts(conn: Connection) -> dict[str, int]:
     return {name: int(conn.scalar(select(func.count()).select_from(m)) or 0) for name, m in models.items()}
 
 
-def latest_calibration(conn: Connection, method: str, params: dict) -> Calibration | None:
-    """The newest calibration fitted for `method` with exactly these parameters (one for other
-    parameters says nothing about these: a later one must not hide an earlier match)."""
+SELF = "self"  # metrics["kind"] of a calibration the KB fitted on itself (capa.novelty.selfcal)
+
+
+def latest_calibration(conn: Connection, method: str, params: dict, *, kind: str = "labelled") -> Calibration | None:
+    """The newest calibration of `kind` (labelled: fitted on a labelled stream; self: by the KB
+    on itself) for `method` with exactly these parameters (one for other parameters says
+    nothing about these: a later one must not hide an earlier match). `params` None: any."""
     from sqlalchemy.orm import Session
 
     with Session(bind=conn) as session:
         fitted = session.scalars(
             select(Calibration).where(Calibration.method == method).order_by(Calibration.id.desc())
         )
-        return next((cal for cal in fitted if cal.params == params), None)
+        return next((cal for cal in fitted if (params is None or cal.params == params)
+                     and (cal.metrics or {}).get("kind", "labelled") == kind), None)
 
 
 def calibrations(conn: Connection) -> list[dict]:
@@ -147,13 +152,18 @@ def calibrations(conn: Connection) -> list[dict]:
         select(Calibration.id, Calibration.method, Calibration.params, Calibration.known_threshold,
                Calibration.similar_threshold, Calibration.metrics, Calibration.kb_revision, Calibration.created_at)
         .order_by(Calibration.id.desc())).all()
-    seen: list[tuple[str, dict]] = []
+    seen: list[tuple[str, str, dict | None]] = []
     out = []
     for cid, method, params, known, similar, metrics, revision, created in rows:
-        key = (method, params)
-        out.append({"id": cid, "method": method, "params": {k: v for k, v in params.items() if k != "method"},
-                    "known": known, "similar": similar, "observations": metrics.get("observations"),
-                    "accuracy": (metrics.get("after") or {}).get("decision_accuracy"),
+        kind = metrics.get("kind", "labelled")
+        key = (method, kind, params if kind != SELF else None)  # the newest self-fit is the one in use
+        self_fit = kind == SELF
+        out.append({"id": cid, "method": method, "kind": kind,
+                    "params": {k: v for k, v in params.items() if k != "method"},
+                    "known": known, "similar": similar,
+                    "observations": metrics.get("simulated_frames") if self_fit else metrics.get("observations"),
+                    "accuracy": metrics.get("accuracy") if self_fit else (metrics.get("after") or {}).get("decision_accuracy"),
+                    "provenance": metrics.get("provenance"),
                     "kb_revision": revision, "created_at": created, "in_use": key not in seen})
         seen.append(key)
     return out

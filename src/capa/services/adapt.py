@@ -69,7 +69,7 @@ from capa.services import taskset as taskset_service
 from capa.services.adapt_akb import LiveAKB
 from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
-from capa.services.detection import resolve_thresholds
+from capa.services.detection import resolve
 
 CANDIDATE_WINDOW = 200  # a new candidate is compared with the newest open ones of its parent only ...
 # ... from the last CANDIDATE_AGE observations: a real new task keeps coming back, a detector's
@@ -107,8 +107,7 @@ class Adapter:
         self.stored = stored
         self.trainer = taskset.Trainer(stored.policy, stored.config)
         taskset.restore(self.trainer, stored.optim)
-        self.method = make_method(config.method)
-        self.thresholds = resolve_thresholds(kb, self.method, None, None)
+        self.method, self.thresholds = resolve(kb, make_method(config.method), None, None)
         self.policy_changed = False
         self.akb = LiveAKB(kb)
 

@@ -59,7 +59,7 @@ def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | Non
         known_tasks = set(task_names(conn))
     if not known_tasks:
         raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
-    choice = detection.resolve_thresholds(kb, method, known, similar)
+    method, choice = detection.resolve(kb, method, known, similar)
     records, raws = _observations(inputs, perception, strict, warn)
     found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
     if record:

@@ -15,13 +15,14 @@ from sqlalchemy import insert
 from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Calibration, Detection, utcnow
-from capa.kb.queries import counts_snapshot, latest_calibration
+from capa.kb.queries import SELF, counts_snapshot, latest_calibration
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.kb.store import add_observations, counts_state
 from capa.novelty.core import Batch, Result, Scores, Thresholds, verdicts
 from capa.novelty.evaluate import Truth, accuracy, calibrate
 from capa.novelty.matrix import CountsMatrix
-from capa.novelty.methods import Method
+from capa.novelty.methods import Method, make_method
+from capa.novelty.selfcal import FITTED, SelfCalConfig
 
 
 def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
@@ -55,25 +56,68 @@ class ThresholdChoice:
     source: str  # "given", "calibration #n", "default"
 
 
-def resolve_thresholds(
-    kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
-) -> ThresholdChoice:
-    """Flags win; then the latest `capa kb calibrate` for this method and parameters; then the
-    method's own (the seed's 0.9 / 0.6 for `paper` and `evidence`)."""
+def self_calibrated(kb: KnowledgeBase, method: Method) -> tuple[Method, Calibration | None]:
+    """`method` with the KB's own fit (`capa kb calibrate --self`) where it runs at its
+    packaged parameters and the KB has fitted itself; else `method` unchanged."""
+    if method.name != "hypotheses" or method.describe() != make_method(method.name).describe():
+        return method, None
+    with kb.begin() as conn:
+        cal = latest_calibration(conn, method.name, None, kind=SELF)
+    if cal is None:
+        return method, None
+    fitted = {k: v for k, v in cal.params.items() if k != "method"}
+    return make_method(method.name, **fitted), cal
+
+
+def resolve(kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
+            ) -> tuple[Method, ThresholdChoice]:
+    """The detector and thresholds to run: the KB's self-fit replaces packaged parameters;
+    then flags win; then the latest labelled `capa kb calibrate` for these parameters; then
+    the self-fit's thresholds; then the method's own (the seed's 0.9 / 0.6 for `paper`)."""
+    method, self_cal = self_calibrated(kb, method)
     cal = None
     if known is None or similar is None:
         with kb.begin() as conn:
-            cal = latest_calibration(conn, method.name, method.describe())
+            cal = latest_calibration(conn, method.name, method.describe()) or self_cal
     default, default_source = method.default_thresholds()
     k = known if known is not None else (cal.known_threshold if cal else default.known)
     s = similar if similar is not None else (cal.similar_threshold if cal else default.similar)
     if known is not None and similar is not None:
         source = "given"
     elif cal is not None:
-        source = f"calibration #{cal.id}"
+        source = f"{'self-' if cal is self_cal else ''}calibration #{cal.id}"
     else:
         source = default_source
-    return ThresholdChoice(Thresholds(k, s), source)
+    return method, ThresholdChoice(Thresholds(k, s), source)
+
+
+def self_calibrate(kb: KnowledgeBase, config: SelfCalConfig | None = None) -> dict:
+    """Fit `hypotheses` on the KB's own labelled observations and store it as a calibration
+    (kind self) that `capa detect` then uses; `CannotFit` for a KB too small to fit."""
+    from capa.kb.queries import labelled_observations
+    from capa.novelty.selfcal import fit
+
+    matrix = load_matrix(kb)
+    with kb.begin() as conn:
+        done = latest_calibration(conn, "hypotheses", None, kind=SELF)
+        if done is not None and done.kb_revision == matrix.revision:  # a re-run of the same build
+            return {"calibration": done.id, "kb_revision": done.kb_revision, "known": done.known_threshold,
+                    "similar": done.similar_threshold, "params": {k: done.params[k] for k in FITTED},
+                    "accuracy": done.metrics["accuracy"], "recall": done.metrics["recall"],
+                    "provenance": done.metrics["provenance"], "unchanged": True}
+        observations = labelled_observations(conn)
+    result = fit(observations, config or SelfCalConfig())
+    method = make_method("hypotheses", **{k: getattr(result.params, k) for k in FITTED})
+    metrics = {"kind": SELF, "accuracy": result.accuracy, "recall": result.recall,
+               "simulated_frames": sum(result.provenance["frames"].values()), "provenance": result.provenance}
+    with kb.begin() as conn:
+        cal_id = conn.execute(
+            insert(Calibration).returning(Calibration.id),
+            {"method": method.name, "known_threshold": result.known, "similar_threshold": result.similar,
+             "params": method.describe(), "metrics": metrics, "kb_revision": matrix.revision,
+             "created_at": utcnow()},
+        ).scalar_one()
+    return {"calibration": cal_id, "kb_revision": matrix.revision, **result.as_dict(), "unchanged": False}
 
 
 @dataclass(frozen=True)
@@ -149,12 +193,14 @@ def record(kb: KnowledgeBase, records: Sequence[ObservationRecord], found: Detec
 def fit_thresholds(
     kb: KnowledgeBase, method: Method, observations: Sequence[Sequence[str]], truths: Sequence[Truth]
 ) -> dict:
-    """Fit and store the thresholds that maximise decision accuracy on a labelled stream."""
+    """Fit and store the thresholds that maximise decision accuracy on a labelled stream, for
+    the detector `capa detect` runs (the KB's self-fit where `method` is at its defaults)."""
+    method, _ = self_calibrated(kb, method)
     choice = ThresholdChoice(*method.default_thresholds())
     found = detect(kb, method, observations, choice)
     best = np.array([r.similarity for r in found.results])
     before = accuracy(found.results, truths)
-    thresholds, _ = calibrate(best, [t.decision for t in truths])
+    thresholds, _ = calibrate(best, [t.decision for t in truths], known_above=getattr(method.params, "similar_at", 0.0))
     after_results = verdicts(found.matrix, found.batch, found.scores, thresholds)
     after = accuracy(after_results, truths)
     metrics = {"observations": len(truths), "before": before, "after": after}

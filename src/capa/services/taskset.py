@@ -27,7 +27,7 @@ from capa.novelty.methods import DEFAULT_METHOD, Method, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import HRITaskSelect, encode
 from capa.rl.threads import torch_threads
-from capa.services.detection import load_matrix, resolve_thresholds
+from capa.services.detection import load_matrix, resolve
 
 KIND = "taskset"
 
@@ -87,7 +87,7 @@ def initial_slots(matrix: CountsMatrix, max_tasks: int) -> list[int | None]:
 def features(kb: KnowledgeBase, matrix: CountsMatrix, method: Method, observations: Sequence[Sequence[str]],
              slot_of_column: np.ndarray, max_tasks: int):
     """What the detector makes of each observation, as the policy sees it."""
-    choice = resolve_thresholds(kb, method, None, None)
+    method, choice = resolve(kb, method, None, None)
     batch = Batch.encode(matrix, observations)
     scores = method(matrix, batch)
     results = verdicts(matrix, batch, scores, choice.thresholds)
