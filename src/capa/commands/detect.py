@@ -53,7 +53,7 @@ def detect(
                           "by themselves); each clip is also decided as a whole, its frames' evidence combined. "
                           "none: per observation only.")
     ] = "clip",
-    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J, log-likelihood, posterior and s.")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J and posterior (hypotheses: P(known), P(derived) per task and P(unrelated)).")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
     as_json: JsonFlag = False,
@@ -117,6 +117,22 @@ def _clip_rows(outcome: detect_run.Outcome) -> list[dict]:
              "decision": seg.result.decision} for seg in outcome.segments]
 
 
+def _explain(found, i: int) -> None:
+    """One observation's pieces: per task J and the posterior; the observation's one s."""
+    parts, r = found.explain(i), found.results[i]
+    title = f"observation {i + 1}: W = {' '.join(r.words)}; s = {fmt(r.similarity)}, {r.decision}"
+    if r.outcomes is not None:
+        title += (f" (best task: P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}; "
+                  f"P(unrelated) {fmt(r.outcomes['p_unrelated'])})")
+        out.print(table(title, ["task", "J", "P(known)", "P(derived)"],
+                        [[p["task"], fmt(p["jaccard"]), fmt(p["p_known"]), fmt(p["p_derived"])] for p in parts],
+                        justify_right={"J", "P(known)", "P(derived)"}))
+        return
+    out.print(table(title, ["task", "J", "log-likelihood", "posterior", "s_i"],
+                    [[p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
+                     for p in parts], justify_right={"J", "log-likelihood", "posterior", "s_i"}))
+
+
 def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> None:
     found, raws, summary = outcome.found, outcome.raws, outcome.summary
     th = found.thresholds
@@ -158,14 +174,7 @@ def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> No
         out.print(f"... {len(found.results) - len(shown)} more (use --json for all)")
     if explain:
         for i in range(len(shown)):
-            parts = found.explain(i)
-            out.print(table(
-                f"observation {i + 1}: W = {' '.join(found.results[i].words)}",
-                ["task", "J" if found.method.name == "paper" else "coverage", "log-likelihood", "posterior", "s"],
-                [[p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
-                 for p in parts],
-                justify_right={"J", "coverage", "log-likelihood", "posterior", "s"},
-            ))
+            _explain(found, i)
     if len(found.results) == 1 and found.results[0].new_words == found.results[0].words:
         out.print("none of these keywords is in the knowledge base: nothing known resembles it")
     counts = Counter(r.decision for r in found.results)

@@ -75,6 +75,9 @@ class Scores:
     # (B,) the scalar the thresholds cut, where a method decides on more than the best task's
     # s_i (`hypotheses`: P(known) + similar_at P(similar)); None: the best task's s_i.
     decision: np.ndarray | None = None
+    # `hypotheses` only: (B, K) P(S_i | W), a new task derived from T_i; (B,) P(U | W).
+    derived: np.ndarray | None = None
+    unrelated: np.ndarray | None = None
 
 
 def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
@@ -97,17 +100,22 @@ class Result:
     new_words: list[str]
     task: str | None
     task_index: int | None
-    similarity: float
+    similarity: float  # s, the scalar the thresholds cut
     decision: str
+    # `hypotheses`: the best task's P(K | W) and P(S | W), and P(U | W).
+    outcomes: dict[str, float] | None = None
 
     def as_dict(self) -> dict:
-        return {
+        out = {
             "task": self.task,
             "similarity": round(self.similarity, 6),
             "decision": self.decision,
             "keywords": self.words,
             "new_keywords": self.new_words,
         }
+        if self.outcomes is not None:
+            out.update({k: round(v, 6) for k, v in self.outcomes.items()})
+        return out
 
 
 def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thresholds) -> list[Result]:
@@ -118,6 +126,12 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
     if scores.decision is not None:
         s = scores.decision
     decisions = np.where(has_task, thresholds.decide(s), UNFAMILIAR)
+    def outcomes(b: int) -> dict[str, float] | None:
+        if scores.derived is None or scores.unrelated is None or not k:
+            return None
+        return {"p_known": float(scores.posterior[b, best[b]]), "p_derived": float(scores.derived[b, best[b]]),
+                "p_unrelated": float(scores.unrelated[b])}
+
     return [
         Result(
             words=words,
@@ -126,6 +140,7 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
             task_index=int(best[b]) if has_task[b] else None,
             similarity=float(s[b]) if has_task[b] else 0.0,
             decision=str(decisions[b]),
+            outcomes=outcomes(b),
         )
         for b, words in enumerate(batch.words)
     ]

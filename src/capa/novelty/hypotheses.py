@@ -166,7 +166,7 @@ def posterior(matrix: CountsMatrix, batch: Batch, params: HypothesesParams,
 
 def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: HypothesesParams) -> Scores:
     hits, _, _, _ = hits_matrix(matrix, batch)
-    coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]
+    coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]  # J = |W ∩ V_i| / |W|, Eq. 3
     best = (post.known + post.similar).argmax(axis=1)
     rows = np.arange(len(best))
     known = post.known[rows, best]
@@ -176,7 +176,8 @@ def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: 
     derived_wins = post.similar[rows, best] > known
     decision = np.where(derived_wins, np.minimum(decision, params.similar_at), decision)
     return Scores(jaccard=coverage, loglik=post.loglik_known, posterior=post.known,
-                  similarity=post.known + post.similar, decision=decision)
+                  similarity=post.known + post.similar, decision=decision,
+                  derived=post.similar, unrelated=post.unfamiliar)
 
 
 def scores(matrix: CountsMatrix, batch: Batch, params: HypothesesParams = HypothesesParams()) -> Scores:

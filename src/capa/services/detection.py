@@ -135,6 +135,10 @@ class Detections:
         order = np.argsort(-s.similarity[index], kind="stable")
         if top:
             order = order[:top]
+        if s.derived is not None:  # hypotheses: each task's share of the posterior, not an s
+            return [{"task": self.matrix.task_names[i], "jaccard": float(s.jaccard[index, i]),
+                     "p_known": float(s.posterior[index, i]), "p_derived": float(s.derived[index, i])}
+                    for i in order]
         return [
             {
                 "task": self.matrix.task_names[i],
