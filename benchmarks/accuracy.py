@@ -12,6 +12,12 @@ accuracy, recall per class, best-task accuracy for known frames and parent accur
 similar ones, mean [min-max] over the scored worlds.
 
     python benchmarks/accuracy.py [--world activity|pseudo] [--worlds 5]
+
+`--family N` scores instead N held-out members of the randomized family (seeds 0..N-1,
+`capa kb synth --world family`), each KB self-calibrated at build as `kb build` does; the
+thresholds of the "calibrated" rows are fitted on family seeds 1000+ (never scored). Prints
+per method the median and worst world, then the activity and pseudo worlds, against the goals
+of issue 25.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from capa.novelty.clips import per_frame, segments
 from capa.novelty.core import verdicts
 from capa.novelty.evaluate import accuracy, calibrate, truth_of
 from capa.novelty.methods import Method, make_method
+from capa.services import detection
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect
 from capa.synth import SynthConfig, make_world
@@ -43,19 +50,21 @@ GOAL = {"decision": 0.95, "similar": 0.85, "unfamiliar": 0.90, "known": 0.97}
 COLUMNS = ("decision", "known", "similar", "unfamiliar", "task", "parent")
 
 
-def load(world_name: str, seed: int, sample: int, tmp: Path):
+def load(world_name: str, seed: int, sample: int, tmp: Path, self_calibrate: bool = False):
     world = make_world(SynthConfig(world=world_name, seed=seed))
     train = tmp / f"train-{world_name}-{seed}.jsonl"
     train.write_text("".join(json.dumps(x) + "\n" for x in world.lines("train")))
     kb = KnowledgeBase("sqlite://")
     build_from_jsonl(kb, [train])
+    if self_calibrate:  # what `capa kb build` does after the counts
+        detection.self_calibrate(kb)
     lines = list(world.lines("stream", sample))
     known = {t.name for t in world.known}
     return kb, lines, [truth_of(x, known) for x in lines]
 
 
 def run(kb, lines, truths, method: Method, thresholds=None) -> tuple[dict, dict, np.ndarray]:
-    choice = ThresholdChoice(*method.default_thresholds())
+    method, choice = detection.resolve(kb, method, None, None)
     found = detect(kb, method, [list(keyword_counts(x["keywords"])) for x in lines], choice)
     if thresholds is not None:
         choice = ThresholdChoice(thresholds, "calibrated")
@@ -88,11 +97,60 @@ def table(title: str, rows: dict[str, list[dict]]) -> None:
         print(f"{label:<24}" + "".join(f"{x:>20}" for x in cells) + f"   {'met' if met else 'not met'}")
 
 
+FAMILY_GOAL = {"decision": 0.96, "decision_worst": 0.92, "similar": 0.88, "unfamiliar": 0.90, "known": 0.97}
+FAMILY_FIT_SEEDS = range(1000, 1010)
+FAMILY_CONFIGS = [("paper (seed Eq. 1-6)", "paper", {}), ("hypotheses", "hypotheses", {})]
+
+
+def family(n: int) -> None:
+    """Held-out family members, then the activity and pseudo worlds, median and worst world."""
+    scored: dict[str, dict[str, list[dict]]] = {}
+    fitted = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for label, name, params in FAMILY_CONFIGS:  # thresholds fitted on family seeds 1000+, pooled
+            method = make_method(name, **params)
+            s, kinds = [], []
+            for seed in FAMILY_FIT_SEEDS:
+                kb, lines, truths = load("family", seed, 1, Path(tmp), self_calibrate=True)
+                s.append(run(kb, lines, truths, method)[2])
+                kinds += [t.decision if t else "unfamiliar" for t in truths]
+                kb.close()
+            fitted[label] = calibrate(np.concatenate(s), kinds)[0]
+        worlds = [("family", seed) for seed in range(n)] + [("activity", seed) for seed in range(5)] + [("pseudo", 0)]
+        for world, seed in worlds:
+            kb, lines, truths = load(world, seed, 2, Path(tmp), self_calibrate=True)
+            for label, name, params in FAMILY_CONFIGS:
+                method = make_method(name, **params)
+                scored.setdefault(f"{world}|{label}|self", []).append(row(run(kb, lines, truths, method)[0]))
+                scored.setdefault(f"{world}|{label}|fitted", []).append(
+                    row(run(kb, lines, truths, method, fitted[label])[0]))
+            kb.close()
+            print(f"  scored {world} {seed}", flush=True)
+    print(f"\nfamily worlds 0-{n - 1} (held out), activity worlds 0-4, pseudo world 0; 600 stream observations each")
+    print("goals (issue 25): " + ", ".join(f"{k} >= {v}" for k, v in FAMILY_GOAL.items()))
+    head = f"{'world':<9}{'method':<24}{'thresholds':<28}" + "".join(
+        f"{c:>16}" for c in ("decision med", "decision worst", "known", "similar", "unfamiliar"))
+    print(head)
+    for key, runs in scored.items():
+        world, label, how = key.split("|")
+        d = np.array([r["decision"] for r in runs])
+        med = {c: float(np.median([r[c] for r in runs if r[c] is not None])) for c in ("known", "similar", "unfamiliar")}
+        how_text = "the KB's own (default)" if how == "self" else "fitted on family 1000+"
+        if label.startswith("paper") and how == "self":
+            how_text = "the seed's 0.9 / 0.6"
+        print(f"{world:<9}{label:<24}{how_text:<28}{np.median(d):>16.3f}{d.min():>16.3f}"
+              + "".join(f"{med[c]:>16.3f}" for c in ("known", "similar", "unfamiliar")))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--world", default="activity", choices=["activity", "pseudo"])
     ap.add_argument("--worlds", type=int, default=5)
+    ap.add_argument("--family", type=int, default=0, metavar="N", help="score N held-out family worlds instead")
     args = ap.parse_args()
+    if args.family:
+        family(args.family)
+        return
     scored = range(args.worlds)
     fitting = range(args.worlds, 2 * args.worlds)
     results: dict[str, dict[str, list[dict]]] = {k: {c[0]: [] for c in CONFIGS}

@@ -125,11 +125,13 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     alpha = json.loads(cli("detect", "-o", str(test), "--method", "paper", "-p", "alpha=1", "--json", "--no-record").stdout)
     assert alpha["detector"]["thresholds_from"] == f"calibration #{first['calibration'] + 1}"
     listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
-    assert [(r["id"], r["method"], r["params"].get("alpha"), r["in_use"]) for r in listed] == [
-        (3, "paper", 1.0, True), (2, "paper", 0.0, True), (1, "hypotheses", None, True)]
-    cli("kb", "calibrate", str(cal), "--json")  # a newer hypotheses calibration replaces #1 in use
+    # #1 is the build's self-calibration: the labelled #2 wins over it for the thresholds.
+    assert [(r["id"], r["method"], r["kind"], r["params"].get("alpha"), r["in_use"]) for r in listed] == [
+        (4, "paper", "labelled", 1.0, True), (3, "paper", "labelled", 0.0, True),
+        (2, "hypotheses", "labelled", None, True), (1, "hypotheses", "self", None, True)]
+    cli("kb", "calibrate", str(cal), "--json")  # a newer hypotheses calibration replaces #2 in use
     listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
-    assert [(r["id"], r["in_use"]) for r in listed] == [(4, True), (3, True), (2, True), (1, False)]
+    assert [(r["id"], r["in_use"]) for r in listed] == [(5, True), (4, True), (3, True), (2, False), (1, True)]
     assert "in use" in cli("kb", "calibrate", "--list").stdout
 
 

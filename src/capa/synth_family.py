@@ -89,12 +89,16 @@ def draw_spec(seed: int, fixed: tuple[tuple[str, float], ...] = ()) -> dict[str,
             value = low + u * (high - low)
         spec[name] = float(round(value)) if name in _INTEGER else value
     spec.update(dict(fixed))
-    for low, high in (("min_words", "max_words"), ("parent_share_min", "parent_share_max"),
-                      ("unseen_min", "unseen_max")):
-        if spec[low] > spec[high] and low not in dict(fixed) and high not in dict(fixed):
-            spec[low], spec[high] = spec[high], spec[low]
-        if spec[low] > spec[high]:
-            raise InputError(f"--set: {low} ({spec[low]:g}) must not exceed {high} ({spec[high]:g})")
+    given = dict(fixed)
+    for lo, hi in (("min_words", "max_words"), ("parent_share_min", "parent_share_max"), ("unseen_min", "unseen_max")):
+        if spec[lo] > spec[hi] and lo not in given and hi not in given:
+            spec[lo], spec[hi] = spec[hi], spec[lo]
+        elif spec[lo] > spec[hi] and lo in given and hi not in given:
+            spec[hi] = spec[lo]  # one end fixed: the drawn other end follows it
+        elif spec[lo] > spec[hi] and hi in given and lo not in given:
+            spec[lo] = spec[hi]
+        if spec[lo] > spec[hi]:
+            raise InputError(f"--set: {lo} ({spec[lo]:g}) must not exceed {hi} ({spec[hi]:g})")
     return spec
 
 
@@ -176,9 +180,9 @@ class FamilyWorld(ActivityWorld):
         self.novel = []
         known_vocab = sorted({w for t in self.known for w in t.words} - set(scene))
         users: dict[str, int] = {}
-        for words, _ in own_words.values():
-            for w in words:
-                users[w] = users.get(w, 0) + 1
+        for task_words, _ in own_words.values():
+            for word in task_words:
+                users[word] = users.get(word, 0) + 1
         for j in range(int(spec["similar"])):
             parent = self.known[int(rng.integers(k))]
             p_words, p_w = own_words[parent.name]

@@ -53,7 +53,8 @@ def detect(
                           "by themselves); each clip is also decided as a whole, its frames' evidence combined. "
                           "none: per observation only.")
     ] = "clip",
-    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J and posterior (hypotheses: P(known), P(derived) per task and P(unrelated)).")] = False,
+    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J and posterior (hypotheses: "
+                                          "P(known), P(derived) per task and P(unrelated)).")] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
     as_json: JsonFlag = False,

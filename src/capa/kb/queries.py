@@ -131,7 +131,7 @@ def table_counts(conn: Connection) -> dict[str, int]:
 SELF = "self"  # metrics["kind"] of a calibration the KB fitted on itself (capa.novelty.selfcal)
 
 
-def latest_calibration(conn: Connection, method: str, params: dict, *, kind: str = "labelled") -> Calibration | None:
+def latest_calibration(conn: Connection, method: str, params: dict | None, *, kind: str = "labelled") -> Calibration | None:
     """The newest calibration of `kind` (labelled: fitted on a labelled stream; self: by the KB
     on itself) for `method` with exactly these parameters (one for other parameters says
     nothing about these: a later one must not hide an earlier match). `params` None: any."""

@@ -110,8 +110,8 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
     """The simulated labelled frames, one fold per removed task, each with its counts."""
     rng = np.random.default_rng([config.seed, 25])
     by_task: dict[str, list[list[str]]] = {}
-    for task, words in observations:
-        by_task.setdefault(task, []).append(list(dict.fromkeys(words)))
+    for task, seen in observations:
+        by_task.setdefault(task, []).append(list(dict.fromkeys(seen)))
     usable = sorted(t for t, obs in by_task.items() if len(obs) >= MIN_OBSERVATIONS)
     if len(by_task) < 2 or len(usable) < 2:
         raise CannotFit(f"self-calibration needs at least 2 tasks with {MIN_OBSERVATIONS} or more observations each "
@@ -196,8 +196,10 @@ def _shares(folds: list[_Fold]) -> tuple[float, float, float]:
 
 
 def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig = SelfCalConfig(),
-        base: HypothesesParams = HypothesesParams()) -> SelfCalibration:
-    """Fit `hypotheses`' shares, parent-share prior and thresholds on the simulated frames."""
+        base: HypothesesParams | None = None) -> SelfCalibration:
+    """Fit `hypotheses`' shares, parent-share prior and thresholds on the simulated frames;
+    the other parameters (priors, smoothing) are `base`'s (default: the packaged ones)."""
+    base = base or HypothesesParams()
     folds = simulate(observations, config)
     truth = np.concatenate([np.array(f.truth) for f in folds])
     stray, unseen, unseen_unfamiliar = _shares(folds)
@@ -216,7 +218,7 @@ def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig
             params = replace(base, eps=round(eps, 4), eta=round(eta, 4), rho=rho, rho_u=round(rho_u, 3),
                              lambda_min=lam_min, lambda_max=lam_max)
             s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])
-            thresholds, _ = calibrate(s, truth, weights=weights, known_above=params.similar_at)
+            thresholds, _ = calibrate(s, list(truth), weights=weights, known_above=params.similar_at)
             decided = thresholds.decide(s)
             acc = float(weights[decided == truth].sum())
             if best is None or acc > best[0] + 1e-9:
@@ -233,4 +235,6 @@ def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig
 def _decision(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> np.ndarray:
     from capa.novelty.hypotheses import from_posterior
 
-    return from_posterior(matrix, batch, posterior(matrix, batch, params), params).decision
+    decision = from_posterior(matrix, batch, posterior(matrix, batch, params), params).decision
+    assert decision is not None  # hypotheses always gives its decision scalar
+    return decision
