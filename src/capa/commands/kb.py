@@ -323,8 +323,15 @@ def synth(
     split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
     world: Annotated[str, typer.Option(help="pseudo: made-up words, tasks apart by construction; activity: the RHM "
                                        "activities in English, with shared scene words, near-duplicate pairs "
-                                       "(stairs up / down), vision-model noise, and clips.")] = "pseudo",
-    seed: Annotated[int, typer.Option(help="The world: same seed, same tasks in both splits.", min=0, max=SEED_MAX)] = 0,
+                                       "(stairs up / down), vision-model noise, and clips; family: a member of a "
+                                       "randomized family whose statistics the seed draws from wide ranges "
+                                       "(docs/novelty.md), for judging a detector on worlds it was not fitted to.")] = "pseudo",
+    seed: Annotated[int, typer.Option("--seed", "--world-seed", help="The world: same seed, same tasks in both splits.",
+                                      min=0, max=SEED_MAX)] = 0,
+    family_set: Annotated[list[str] | None, typer.Option(
+        "--set", metavar="NAME=VALUE", help="family: fix one of its parameters inside its range (repeatable), e.g. "
+        "--set tasks=20 --set scene_share=0.3; the others are drawn. Tasks, similar, unfamiliar, per-task and "
+        "noise are the family's own: the flags below apply to the other worlds.")] = None,
     sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).",
                                              min=0, max=SEED_MAX)] = 0,
     n_tasks: Annotated[int, typer.Option("--tasks", help="Known tasks.", min=1, max=10_000)] = 14,
@@ -343,11 +350,21 @@ def synth(
     Example: capa kb synth --split stream --seed 0 --sample-seed 1 --out stream.jsonl
 
     Example: capa kb synth --world activity --split stream --similar 6 --out activity.jsonl
+
+    Example: capa kb synth --world family --world-seed 7 --set tasks=20 --out train.jsonl
     """
+    from capa.commands.common import key_values
     from capa.synth import SynthConfig, make_world
 
+    fixed: tuple[tuple[str, float], ...] = ()
+    if family_set:
+        if world != "family":
+            raise InputError("--set fixes a parameter of --world family only")
+        from capa.synth_family import parse_family
+
+        fixed = parse_family(key_values(family_set, "--set"))
     cfg = SynthConfig(world=world, seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
-                      train_per_task=per_task, stream_size=size, noise=noise)
+                      train_per_task=per_task, stream_size=size, noise=noise, family=fixed)
     lines = make_world(cfg).lines(split, sample_seed)
     if str(out_file) == "-":
         for line in lines:

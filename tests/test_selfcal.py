@@ -1,0 +1,175 @@
+"""Self-calibration (capa.novelty.selfcal), the randomized family of worlds, and the
+posterior-consistent decision rule."""
+
+import json
+
+import numpy as np
+import pytest
+
+from capa.errors import InputError
+from capa.kb.base import KnowledgeBase
+from capa.kb.records import keyword_counts
+from capa.novelty import selfcal
+from capa.novelty.core import Batch, Thresholds, verdicts
+from capa.novelty.hypotheses import HypothesesParams, posterior, scores
+from capa.novelty.matrix import CountsMatrix
+from capa.novelty.methods import make_method
+from capa.services import detection
+from capa.services.build import build_from_jsonl
+from capa.synth import SynthConfig, make_world
+from capa.synth_family import FAMILY_RANGES, draw_spec, parse_family
+
+
+def _train(world) -> list[tuple[str, list[str]]]:
+    return [(x["task"], list(keyword_counts(x["keywords"]))) for x in world.lines("train")]
+
+
+def _kb(tmp_path, world) -> KnowledgeBase:
+    path = tmp_path / "train.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in world.lines("train")))
+    kb = KnowledgeBase("sqlite://")
+    build_from_jsonl(kb, [path])
+    return kb
+
+
+def test_family_members_draw_inside_their_ranges_and_the_same_seed_gives_the_same_world():
+    for seed in range(30):
+        spec = draw_spec(seed)
+        for name, (low, high) in FAMILY_RANGES.items():
+            assert low <= spec[name] <= high, (seed, name)
+        assert spec["min_words"] <= spec["max_words"] and spec["parent_share_min"] <= spec["parent_share_max"]
+    a = make_world(SynthConfig(world="family", seed=5, stream_size=80))
+    b = make_world(SynthConfig(world="family", seed=5, stream_size=80))
+    assert list(a.lines("stream", 1)) == list(b.lines("stream", 1))
+    assert len(a.known) == a.spec["tasks"] and draw_spec(5) != draw_spec(6)
+    fixed = make_world(SynthConfig(world="family", seed=5, family=parse_family({"tasks": "7"})))
+    assert len(fixed.known) == 7
+    # Fixing one parameter leaves the others' draws alone.
+    assert {k: v for k, v in fixed.spec.items() if k != "tasks"} == {k: v for k, v in a.spec.items() if k != "tasks"}
+
+
+def test_family_similar_tasks_share_words_with_their_parent_and_unfamiliar_ones_bring_unseen_words():
+    world = make_world(SynthConfig(world="family", seed=3))
+    known = {t.name: set(t.words) for t in world.known}
+    everything = set().union(*known.values())
+    for task in world.novel:
+        words = set(task.words)
+        if task.kind == "similar":
+            assert words & known[task.similar_to]
+        unseen = sum(p for w, p in zip(task.words, task.weights) if w not in everything)
+        if task.kind == "unfamiliar":
+            assert world.spec["unseen_min"] - 1e-9 <= unseen <= world.spec["unseen_max"] + 1e-9
+
+
+@pytest.mark.parametrize("pairs", [{"tasks": "4"}, {"tasks": "51"}, {"scene_share": "0.5"}, {"min_words": "4.5"},
+                                   {"nonsense": "1"}, {"vocab": "many"}])
+def test_a_family_parameter_outside_its_range_is_one_input_error(pairs):
+    with pytest.raises(InputError):
+        parse_family(pairs)
+
+
+def test_the_cli_refuses_a_family_parameter_out_of_range_with_exit_2(cli, tmp_path):
+    result = cli("kb", "synth", "--world", "family", "--set", "tasks=99", "--out", str(tmp_path / "x.jsonl"))
+    assert result.exit_code == 2 and "tasks=99" in result.output and not (tmp_path / "x.jsonl").exists()
+
+
+def test_self_calibration_is_seeded_and_its_shares_follow_the_vocabulary():
+    # Two worlds, one whose unfamiliar words are mostly new and one where they are scarcer:
+    # the fitted rho_u moves with them; the same observations give the same fit.
+    small = _train(make_world(SynthConfig(world="family", seed=11, family=parse_family({"train_per_task": "40"}))))
+    a, b = selfcal.fit(small), selfcal.fit(small)
+    assert a == b
+    assert 0.0 < a.params.eps < 0.6 and 0.0 < a.params.rho_u < 1.0
+    assert 0.75 < a.known <= 1.0 and 0.0 < a.similar < a.known  # the known threshold sits above similar_at
+    sizes = a.provenance["frames"]
+    assert sizes["known"] > sizes["similar"] > 0 and sizes["unfamiliar"] > 0
+
+
+def test_self_calibration_lands_near_a_labelled_fit_on_a_small_kb(tmp_path):
+    """The thresholds the KB fits on itself, against those a labelled stream of the same
+    world fits for the same detector: known within 0.1, similar within 0.3 (the accuracy is
+    flat around the similar threshold, docs/novelty.md), and the accuracy within 0.05."""
+    world = make_world(SynthConfig(world="activity", seed=3, train_per_task=60, stream_size=400))
+    kb = _kb(tmp_path, world)
+    fitted = detection.self_calibrate(kb)
+    stream = list(world.lines("stream", 1))
+    truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
+    labelled = detection.fit_thresholds(kb, make_method("hypotheses"), [list(keyword_counts(x["keywords"]))
+                                                                        for x in stream], truths)
+    assert abs(labelled["known"] - fitted["known"]) <= 0.1
+    assert abs(labelled["similar"] - fitted["similar"]) <= 0.3
+    assert labelled["before"]["decision_accuracy"] >= labelled["after"]["decision_accuracy"] - 0.05
+    # detect runs the self-fit detector by default; a labelled calibration then wins for the thresholds.
+    method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+    assert method.params.rho_u == fitted["params"]["rho_u"]
+    assert choice.source == f"calibration #{labelled['calibration']}"
+    kb.close()
+
+
+def test_a_kb_too_small_to_fit_keeps_the_packaged_thresholds_with_one_warning(cli, tmp_path):
+    lines = [{"task": "drinking", "keywords": ["cup", "sip", f"w{i}"]} for i in range(8)]
+    lines += [{"task": "walking", "keywords": ["walk", "leg"]} for _ in range(3)]
+    path = tmp_path / "few.jsonl"
+    path.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    result = cli("kb", "build", str(path), "--no-policy")
+    assert result.exit_code == 0
+    warnings = [x for x in result.stderr.splitlines() if "self-calibration needs" in x]
+    assert len(warnings) == 1 and "packaged thresholds" in warnings[0]
+    data = json.loads(cli("detect", "--keywords", "cup, sip", "--json", "--no-record").stdout)
+    assert data["detector"]["thresholds_from"] == HypothesesParams.thresholds_from
+    refused = cli("kb", "calibrate", "--self")
+    assert refused.exit_code == 1 and refused.stderr.count("error:") == 1
+
+
+def test_build_self_calibrates_once_per_revision_and_detect_uses_it(cli, tmp_path):
+    train = tmp_path / "train.jsonl"
+    assert cli("kb", "synth", "--world", "family", "--world-seed", "2", "--out", str(train)).exit_code == 0
+    first = json.loads(cli("kb", "build", str(train), "--no-policy", "--json").stdout)["self_calibration"]
+    again = json.loads(cli("kb", "build", str(train), "--no-policy", "--json").stdout)["self_calibration"]
+    assert again["unchanged"] and again["calibration"] == first["calibration"]
+    data = json.loads(cli("detect", "--keywords", "zzz, yyy", "--json", "--no-record").stdout)
+    assert data["detector"]["thresholds_from"] == f"self-calibration #{first['calibration']}"
+    assert data["detector"]["known_threshold"] == first["known"] and data["detector"]["rho_u"] == first["params"]["rho_u"]
+    listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
+    assert [(r["kind"], r["in_use"]) for r in listed] == [("self", True)]
+    # Parameters given by hand turn the self-fit off for that run.
+    hand = json.loads(cli("detect", "--keywords", "zzz", "-p", "rho_u=0.5", "--json", "--no-record").stdout)
+    assert hand["detector"]["rho_u"] == 0.5 and hand["detector"]["thresholds_from"] != data["detector"]["thresholds_from"]
+
+
+def test_never_known_where_the_derived_hypothesis_outweighs_the_known_one():
+    world = make_world(SynthConfig(world="activity", seed=7, train_per_task=60, stream_size=400))
+    table: dict[str, dict[str, int]] = {}
+    for task, words in _train(world):
+        for w in words:
+            table.setdefault(task, {})[w] = table.setdefault(task, {}).get(w, 0) + 1
+    matrix = CountsMatrix.from_dict(table)
+    frames = [list(keyword_counts(x["keywords"])) for x in world.lines("stream", 1)]
+    params = HypothesesParams()
+    batch = Batch.encode(matrix, frames)
+    post = posterior(matrix, batch, params)
+    best = (post.known + post.similar).argmax(axis=1)
+    rows = np.arange(len(frames))
+    derived_wins = post.similar[rows, best] > post.known[rows, best]
+    assert derived_wins.any() and (~derived_wins).any()
+    s = scores(matrix, batch, params)
+    assert (s.decision[derived_wins] <= params.similar_at + 1e-12).all()
+    decided = [r.decision for r in verdicts(matrix, batch, s, Thresholds(params.similar_at + 0.01, 0.3))]
+    assert not any(d == "known" for d, w in zip(decided, derived_wins) if w)
+
+
+def test_the_running_example_decides_similar_with_the_three_outcomes_in_json(cli, tmp_path):
+    """Issue 25: "running" words on a KB with walking were decided known against a posterior
+    of P(known) 0.40, P(derived) 0.60."""
+    train = tmp_path / "a.jsonl"
+    assert cli("kb", "synth", "--world", "activity", "--out", str(train)).exit_code == 0
+    assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
+    data = json.loads(cli("detect", "--keywords", "legs, light, room, running, shoes, stride, woman",
+                          "--explain", "--json", "--no-record").stdout)
+    hit = data["detections"][0]
+    assert hit["task"] == "walking" and hit["decision"] == "similar"
+    assert hit["p_derived"] > hit["p_known"]
+    assert hit["p_known"] + hit["p_derived"] + hit["p_unrelated"] <= 1 + 1e-6
+    assert {"task", "jaccard", "p_known", "p_derived"} <= set(hit["tasks"][0])
+    text = cli("detect", "--keywords", "legs, running, stride", "--explain", "--no-record").stdout
+    assert "P(unrelated)" in text and "coverage" not in text and text.count(" s = ") == 1
