@@ -102,6 +102,24 @@ def calibrate(
     ))
 
 
+def self_calibration(kb) -> dict | None:
+    """Fit the detector on the KB itself; a KB too small to fit keeps the packaged settings,
+    with one warning line."""
+    from capa.novelty.selfcal import CannotFit
+    from capa.services.detection import self_calibrate
+
+    try:
+        fitted = self_calibrate(kb)
+    except CannotFit as why:
+        err.print(f"[yellow]warning:[/] {escape(str(why))}; detect keeps the packaged thresholds", markup=True)
+        return None
+    if not fitted["unchanged"]:
+        err.print(f"self-calibration #{fitted['calibration']}: known >= {fitted['known']:.2f}, similar >= "
+                  f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
+                  highlight=False)
+    return fitted
+
+
 def _self_calibrate(ctx: typer.Context, as_json: bool) -> None:
     from capa.services.detection import self_calibrate
 

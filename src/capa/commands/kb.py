@@ -152,7 +152,7 @@ def build(
             reports.append(build_service.build_from_observations(kb, progress=lambda n: bar.advance(job, n)))
     data = [r.as_dict() for r in reports]
     if reports and not no_self_calibration:
-        fitted = self_calibration(kb)
+        fitted = calibrate_cmd.self_calibration(kb)
         data = [{**d, "self_calibration": fitted} for d in data]
     trained = None if no_policy else _train_policy(kb, retrain_policy, policy_episodes, continue_policy, policy_preset)
     if wants_json(ctx, as_json):
@@ -184,24 +184,6 @@ def build(
             ["seconds", fmt(trained["seconds"], 1)]], justify_right={"value"}))
     elif trained:
         err.print("task-set policy: up to date with the KB (--retrain-policy trains it again)")
-
-
-def self_calibration(kb) -> dict | None:
-    """Fit the detector on the KB itself; a KB too small to fit keeps the packaged settings,
-    with one warning line."""
-    from capa.novelty.selfcal import CannotFit
-    from capa.services.detection import self_calibrate
-
-    try:
-        fitted = self_calibrate(kb)
-    except CannotFit as why:
-        err.print(f"[yellow]warning:[/] {escape(str(why))}; detect keeps the packaged thresholds", markup=True)
-        return None
-    if not fitted["unchanged"]:
-        err.print(f"self-calibration #{fitted['calibration']}: known >= {fitted['known']:.2f}, similar >= "
-                  f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
-                  highlight=False)
-    return fitted
 
 
 def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False, preset: str | None = None) -> dict:

@@ -32,7 +32,7 @@ import numpy as np
 from capa.errors import CapaError
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch
 from capa.novelty.evaluate import calibrate
-from capa.novelty.hypotheses import HypothesesParams, posterior
+from capa.novelty.hypotheses import HypothesesParams, from_posterior, posterior
 from capa.novelty.matrix import CountsMatrix
 
 MIN_OBSERVATIONS = 5  # a task with fewer cannot spare frames to hold out
@@ -233,8 +233,6 @@ def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig
 
 
 def _decision(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> np.ndarray:
-    from capa.novelty.hypotheses import from_posterior
-
     decision = from_posterior(matrix, batch, posterior(matrix, batch, params), params).decision
     assert decision is not None  # hypotheses always gives its decision scalar
     return decision
