@@ -101,8 +101,16 @@ def test_growing_the_policy_keeps_what_it_learned(tmp_path):
     with torch.no_grad():
         before_logits = policy.actor(torch.from_numpy(obs))
         after_logits = grown.policy.actor(torch.from_numpy(wide))
-        assert torch.equal(after_logits[:, :4], before_logits)
-        assert torch.equal(grown.policy.value(torch.from_numpy(wide)), policy.value(torch.from_numpy(obs)))
+        # the old weights sit in the grown net exactly; outputs agree up to the rounding of a longer
+        # dot product (BLAS sums the zero-padded row in another order), far below any learned difference
+        assert torch.allclose(after_logits[:, :4], before_logits, rtol=0, atol=1e-6)
+        assert torch.allclose(grown.policy.value(torch.from_numpy(wide)), policy.value(torch.from_numpy(obs)),
+                              rtol=0, atol=1e-6)
+    old_first, new_first = policy.actor[0].weight, grown.policy.actor[0].weight
+    assert torch.equal(new_first[:, : PER_TASK * 4], old_first[:, : PER_TASK * 4])
+    assert torch.equal(new_first[:, PER_TASK * 8 :], old_first[:, PER_TASK * 4 :])
+    assert not new_first[:, PER_TASK * 4 : PER_TASK * 8].any()
+    assert torch.equal(grown.policy.actor[-1].weight[:4], policy.actor[-1].weight)
     wide_mask = np.array([1, 1, 1, 0, 1, 0, 0, 0], dtype=np.int8)
     grown.policy.copy_slot(0, 4)
     grown.feedback(wide[3], wide_mask, 4, 1.0)  # it keeps learning, with the new action too

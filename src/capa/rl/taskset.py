@@ -136,8 +136,8 @@ def grow(trainer: Trainer, slots: int) -> Trainer:
     """The same policy with `slots` actions (more than now), what it learned kept exactly.
 
     The observation has PER_TASK features per slot, then the decision one-hot; the new slots'
-    features enter both first layers with zero weights (so every existing output is unchanged,
-    to the bit), the one-hot's weights move with it, and the new output rows start at zero
+    features enter both first layers with zero weights (so every existing output is unchanged up to
+    float rounding), the one-hot's weights move with it, and the new output rows start at zero
     (a task placed there by transfer gets its parent's row, `copy_slot`). Adam's moments grow
     the same way, zeros for the new entries, so online learning continues where it was."""
     from capa.rl.envs.hri import PER_TASK, feature_size
