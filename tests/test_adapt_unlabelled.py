@@ -1,6 +1,7 @@
 """`capa adapt` without labels: provisional tasks, merges, a policy that grows (issue 14, part 1)."""
 
 import json
+from collections import Counter
 from dataclasses import replace
 
 import numpy as np
@@ -9,6 +10,8 @@ from conftest import write_jsonl
 
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
+from capa.kb.queries import task_id, task_summaries, top_keywords
+from capa.kb.responses import texts_of
 from capa.rl import taskset as rl_taskset
 from capa.rl.envs.hri import PER_TASK, feature_size
 from capa.rl.taskset import TaskSetConfig
@@ -188,3 +191,62 @@ def text_sum(task_name: str):
 
     return (select(func.sum(TaskKeyword.count)).join(Task, Task.id == TaskKeyword.task_id)
             .where(Task.name == task_name))
+
+
+def test_members_judged_similar_keep_their_parent_though_others_fell_to_unfamiliar(tmp_path):
+    """A derived task sharing few words with its parent: some of its observations are judged
+    similar to it, some unfamiliar. The task made from them is derived from that parent, and
+    transfers from it (its set a copy of the parent's), where pools split by verdict made it
+    a parentless "new activity" (issue 25: 2 of 4 similar tasks lost their parent)."""
+    kb = _trained(tmp_path)
+    with kb.begin() as conn:
+        parent = "carrying objects"
+        _, top = top_keywords(conn, task_id(conn, parent), 4)
+    parent_words = [w for w, _ in top]
+    novel = [f"zq{i}" for i in range(9)]
+    shares = [4, 1, 4, 1, 1, 4]  # parent words per observation: similar, unfamiliar, similar, ...
+    lines = [{"keywords": parent_words[:n] + novel[k % 3: k % 3 + 6]} for k, n in enumerate(shares)]
+    rid = adapt.run(kb, write_jsonl(tmp_path / "derived.jsonl", lines))
+    with kb.begin() as conn:
+        steps = adapt_store.steps(conn, rid)
+        made = next(s["new_task"] for s in steps if s["new_task"])
+        rows = {r["task"]: r for r in task_summaries(conn)}
+        made_texts, parent_texts = texts_of(conn, task_id(conn, made)), texts_of(conn, task_id(conn, parent))
+    assert [s["decision"] for s in steps[:3]] == ["similar", "unfamiliar", "similar"]  # as designed
+    assert steps[1]["similarity"] < 0.2  # the unfamiliar member shares one word with the parent
+    assert rows[made]["parent"] == parent and rows[made]["origin"] == "transfer"
+    assert made_texts == parent_texts and made_texts
+    # kb tasks counts what adapt assigned: all six went to the made task, none are labelled
+    assert (rows[made]["observations"], rows[made]["adapt_labelled"], rows[made]["adapt_unlabelled"]) == (0, 0, 6)
+    assert rows[parent]["adapt_unlabelled"] == 0 and rows[parent]["observations"] == WORLD.train_per_task
+    kb.close()
+
+
+def test_a_stray_similar_verdict_does_not_make_a_parent():
+    assert adapt.voted_parent([7, None, 7]) == 7
+    assert adapt.voted_parent([None, None, 7]) == 7  # a third of the group is enough
+    assert adapt.voted_parent([None, None, None, None, 7]) is None
+    assert adapt.voted_parent([3, 7, 7, None]) == 7
+    assert adapt.voted_parent([None, None, None]) is None
+
+
+def test_kb_tasks_counts_labelled_and_unlabelled_observations_adapt_assigned(cli, tmp_path, db_url):
+    train = write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))
+    assert cli("kb", "build", str(train), "--policy-episodes", "40").exit_code == 0
+    lines = [x for x in World(WORLD).lines("stream", sample_seed=5) if x["kind"] == "known"][:40]
+    mixed = [x if i % 2 else {"keywords": x["keywords"]} for i, x in enumerate(lines)]  # every other unlabelled
+    result = cli("adapt", str(write_jsonl(tmp_path / "mixed.jsonl", mixed)), "--json")
+    assert result.exit_code == 0, result.output
+    rows = json.loads(cli("kb", "tasks", "--json").stdout)
+    kb = KnowledgeBase(db_url)
+    with kb.begin() as conn:
+        waiting = adapt_store.open_candidates(conn, json.loads(result.stdout)["run"])  # counted nowhere yet
+    kb.close()
+    assert all(c["label"] is None for c in waiting)  # feedback placed every labelled one
+    assert sum(r["adapt_labelled"] for r in rows) == 20
+    assert sum(r["adapt_unlabelled"] for r in rows) == 20 - len(waiting) >= 15
+    by_task = {r["task"]: r for r in rows}
+    for label, n in Counter(x["task"] for x in lines[1::2]).items():  # feedback puts labelled ones where they belong
+        assert by_task[label]["adapt_labelled"] == n
+    assert all(r["observations"] == WORLD.train_per_task for r in rows)  # the built count is unchanged
+    assert "unlabelled" in cli("kb", "tasks").stdout  # a column of the table

@@ -115,8 +115,9 @@ def print_json(data: Any) -> None:
 def table(title: str | None, columns: list[str], rows: Sequence[Sequence[Any]], *,
           justify_right: Collection[str] = frozenset()) -> Table:
     t = Table(title=title, title_justify="left", header_style="bold")
-    for c in columns:
-        t.add_column(c, justify="right" if c in justify_right else "left")
+    for c in columns:  # a number's header stays whole: the text columns wrap instead
+        number = c in justify_right
+        t.add_column(c, justify="right" if number else "left", min_width=len(c) if number else None)
     for r in rows:
         t.add_row(*("" if v is None else str(v) for v in r))
     return t

@@ -214,7 +214,9 @@ def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False, pre
 
 @app.command()
 def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
-    """List the tasks: origin, parent (for transfers), keywords |V_i| and total count N_i.
+    """List the tasks: origin, parent (for transfers), keywords |V_i|, total count N_i, and the
+    observations counted into each: built (labelled training data) and assigned by `capa adapt`,
+    labelled and unlabelled.
 
     Example: capa kb tasks --json
     """
@@ -225,9 +227,11 @@ def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     if wants_json(ctx, as_json):
         print_json(rows)
         return
-    cols = ["task", "origin", "parent", "keywords", "total", "observations"]
-    out.print(table(f"{len(rows)} tasks", cols, [[r[c] for c in cols] for r in rows],
-                    justify_right={"keywords", "total", "observations"}))
+    cols = ["task", "origin", "parent", "keywords", "total", "observations", "adapt_labelled", "adapt_unlabelled"]
+    heads = ["task", "origin", "parent", "keywords", "total", "built", "labelled", "unlabelled"]
+    title = f"{len(rows)} tasks; observations built in, and counted in by `capa adapt`: labelled, unlabelled"
+    out.print(table(title, heads, [[r[c] for c in cols] for r in rows],
+                    justify_right={"keywords", "total", "built", "labelled", "unlabelled"}))
 
 
 @app.command()

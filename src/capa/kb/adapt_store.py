@@ -44,8 +44,16 @@ def advance(conn: Connection, run_id: int, position: int, done: bool = False) ->
         position=position, status="done" if done else "running", updated_at=utcnow()))
 
 
+def _with_task_id(conn: Connection, values: dict) -> dict:
+    """The counted task by id as well as by name: names change (feedback renames a made task)."""
+    if "counted_task" not in values:
+        return values
+    name = values["counted_task"]
+    return {**values, "counted_task_id": None if name is None else conn.scalar(select(Task.id).where(Task.name == name))}
+
+
 def save_step(conn: Connection, run_id: int, step: dict) -> None:
-    conn.execute(insert(AdaptStep), {"run_id": run_id, **step})
+    conn.execute(insert(AdaptStep), {"run_id": run_id, **_with_task_id(conn, step)})
 
 
 def unique_name(conn: Connection, base: str) -> str:
@@ -84,6 +92,7 @@ def rename_task(conn: Connection, tid: int, name: str) -> None:
 def delete_task(conn: Connection, tid: int) -> None:
     """A task made by mistake (feedback says it was a known one); its counts were moved first."""
     conn.execute(delete(ResponseSet).where(ResponseSet.task_id == tid))
+    conn.execute(update(AdaptStep).where(AdaptStep.counted_task_id == tid).values(counted_task_id=None))
     conn.execute(delete(Task).where(Task.id == tid))
     bump_revision(conn)
 
@@ -103,20 +112,18 @@ def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str
         "run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label, "parent_id": parent_id}).scalar_one()
 
 
-def open_candidates(conn: Connection, run_id: int, parent_id: int | None = None, label: str | None = None,
+def open_candidates(conn: Connection, run_id: int, label: str | None = None,
                     limit: int | None = None, since_seq: int | None = None) -> list[dict]:
-    """Open candidates of the run derived from `parent_id` (None: the unfamiliar ones), oldest
-    first; with `label`, those with that label whatever their parent; `limit`: only the newest;
-    `since_seq`: only those of later steps."""
+    """Open candidates of the run, whatever they were judged (similar to a task: `parent_id`;
+    unfamiliar: None), oldest first; with `label`, only those with that label; `limit`: only
+    the newest; `since_seq`: only those of later steps."""
     where = [AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_(None)]
     if since_seq is not None:
         where.append(AdaptCandidate.seq > since_seq)
     if label is not None:
         where.append(AdaptCandidate.label == label)
-    else:
-        where.append(AdaptCandidate.parent_id.is_(None) if parent_id is None else AdaptCandidate.parent_id == parent_id)
-    query = (select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label)
-             .where(*where).order_by(AdaptCandidate.id.desc()))
+    query = (select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label,
+                    AdaptCandidate.parent_id).where(*where).order_by(AdaptCandidate.id.desc()))
     if limit is not None:
         query = query.limit(limit)
     return [dict(r) for r in reversed(conn.execute(query).mappings().all())]
@@ -128,8 +135,10 @@ def close_candidate(conn: Connection, run_id: int, seq: int, tid: int) -> None:
 
 
 def promote_task(conn: Connection, old_tid: int, tid: int) -> None:
-    """The candidates that made task `old_tid` now belong to `tid` (it was merged into it)."""
+    """The candidates that made task `old_tid`, and the steps counted into it, now belong to
+    `tid` (it was merged into it)."""
     conn.execute(update(AdaptCandidate).where(AdaptCandidate.task_id == old_tid).values(task_id=tid))
+    conn.execute(update(AdaptStep).where(AdaptStep.counted_task_id == old_tid).values(counted_task_id=tid))
 
 
 def promote(conn: Connection, ids: list[int], tid: int) -> None:
@@ -170,7 +179,8 @@ def step(conn: Connection, run_id: int, seq: int) -> dict | None:
 
 
 def update_step(conn: Connection, run_id: int, seq: int, values: dict) -> None:
-    conn.execute(update(AdaptStep).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq).values(**values))
+    conn.execute(update(AdaptStep).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq)
+                 .values(**_with_task_id(conn, values)))
 
 
 def open_candidate(conn: Connection, run_id: int, seq: int) -> int | None:

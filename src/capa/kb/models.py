@@ -333,6 +333,7 @@ class AdaptStep(Base):
     chosen_set: Mapped[str] = mapped_column(String(200))
     response: Mapped[str] = mapped_column(Text)
     counted_task: Mapped[str | None] = mapped_column(String(200))
+    counted_task_id: Mapped[int | None] = mapped_column(Integer)  # the same task by id (migration 0010)
     new_task: Mapped[str | None] = mapped_column(String(200))
     reward: Mapped[float | None] = mapped_column(Float)
     detection_correct: Mapped[bool | None] = mapped_column(Boolean)

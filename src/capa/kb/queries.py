@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-from sqlalchemy import Connection, func, select
+from sqlalchemy import Connection, and_, case, func, select
 
 from capa.kb.live_counts import LiveCounts
 from capa.kb.models import (
+    AdaptCandidate,
+    AdaptStep,
     Calibration,
     Detection,
     Keyword,
@@ -24,7 +26,23 @@ def counts_snapshot(conn: Connection) -> CountsSnapshot:
     return LiveCounts.read(conn).snapshot(get_revision(conn))
 
 
+def _adapt_assigned():
+    """Per task, the adapt observations counted into it, labelled and not: a pooled one's task is
+    its candidate's (set when its group made or joined a task), any other's the step's own."""
+    joined = AdaptStep.__table__.outerjoin(
+        AdaptCandidate, and_(AdaptCandidate.run_id == AdaptStep.run_id, AdaptCandidate.seq == AdaptStep.seq))
+    assigned = (select(func.coalesce(AdaptCandidate.task_id, AdaptStep.counted_task_id).label("task_id"),
+                       AdaptStep.label.label("label")).select_from(joined).subquery())
+    return (select(assigned.c.task_id,
+                   func.sum(case((assigned.c.label.is_not(None), 1), else_=0)).label("labelled"),
+                   func.sum(case((assigned.c.label.is_(None), 1), else_=0)).label("unlabelled"))
+            .where(assigned.c.task_id.is_not(None)).group_by(assigned.c.task_id).subquery())
+
+
 def task_summaries(conn: Connection) -> list[dict]:
+    """One row per task. `observations` are the labelled ones built into it (`kb build`,
+    `ingest`); `adapt_labelled` / `adapt_unlabelled` the stream observations `adapt` counted
+    into it (a made task holds only these)."""
     per_task = (
         select(
             TaskKeyword.task_id,
@@ -41,6 +59,7 @@ def task_summaries(conn: Connection) -> list[dict]:
         .group_by(Task.id)
         .subquery()
     )
+    adapted = _adapt_assigned()
     parent_alias = Task.__table__.alias("parent")
     stmt = (
         select(
@@ -50,10 +69,13 @@ def task_summaries(conn: Connection) -> list[dict]:
             func.coalesce(per_task.c.keywords, 0),
             func.coalesce(per_task.c.total, 0),
             func.coalesce(observations.c.n, 0),
+            func.coalesce(adapted.c.labelled, 0),
+            func.coalesce(adapted.c.unlabelled, 0),
             Task.created_at,
         )
         .outerjoin(per_task, per_task.c.task_id == Task.id)
         .outerjoin(observations, observations.c.task_id == Task.id)
+        .outerjoin(adapted, adapted.c.task_id == Task.id)
         .outerjoin(parent_alias, parent_alias.c.id == Task.parent_id)
         .order_by(Task.name)
     )
@@ -65,9 +87,11 @@ def task_summaries(conn: Connection) -> list[dict]:
             "keywords": int(nk),
             "total": int(total),
             "observations": int(nobs),
+            "adapt_labelled": int(labelled),
+            "adapt_unlabelled": int(unlabelled),
             "created": created.isoformat() if created else None,
         }
-        for name, origin, parent_name, nk, total, nobs, created in conn.execute(stmt)
+        for name, origin, parent_name, nk, total, nobs, labelled, unlabelled, created in conn.execute(stmt)
     ]
 
 

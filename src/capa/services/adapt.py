@@ -10,9 +10,10 @@ For each observation, in order (`Adapter._step`, one named step each):
    - unfamiliar: explore - the robot answers from the explore set and keeps the observation
      as a candidate with no parent.
    A candidate group becomes a task when an observation shares at least `group_jaccard` of
-   its keywords (Jaccard) with each of `group_size - 1` open candidates of the same parent
-   (or of none) from the last CANDIDATE_AGE observations: that is the rule that makes a
-   provisional task real. The group's evidence is
+   its keywords (Jaccard) with each of `group_size - 1` open candidates (similar or
+   unfamiliar) from the last CANDIDATE_AGE observations: that is the rule that makes a
+   provisional task real. Its parent is the task its members were judged similar to
+   (`voted_parent`), however little the group overlaps it. The group's evidence is
    then judged together (as over a clip): if it is a known task after all, the group merges
    into that task, and if its parent is a task this run made from fewer than YOUNG
    observations, into the parent (a young task's counts miss much of its vocabulary, so more
@@ -71,7 +72,7 @@ from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve
 
-CANDIDATE_WINDOW = 200  # a new candidate is compared with the newest open ones of its parent only ...
+CANDIDATE_WINDOW = 500  # a new candidate is compared with the newest open ones only ...
 # ... from the last CANDIDATE_AGE observations: a real new task keeps coming back, a detector's
 # stray mistakes do not, so support must gather within a window (older candidates stay open,
 # unused, and still count when feedback names their task).
@@ -94,6 +95,19 @@ class AdaptConfig:
             raise InputError("--group-jaccard must be in (0, 1] and --group-size at least 1")
         if not 0 <= self.seed <= SEED_MAX:
             raise InputError(f"--response-seed must be in [0, {SEED_MAX}] (got {self.seed})")
+
+
+def voted_parent(parents: list[int | None]) -> int | None:
+    """The parent of a task made from a group: the task its members were most often judged
+    similar to, when at least a third of them were (ties: the one named first). The members'
+    verdicts, not the group's overlap with the parent, carry the link: a derived task may share
+    only a word or two with its parent (eating shares "cup" with drinking), and a few of its
+    observations then fall to unfamiliar; a stray similar verdict among unfamiliar ones does not
+    make a parent."""
+    named = Counter(p for p in parents if p is not None)
+    if not named or 3 * sum(named.values()) < len(parents):
+        return None
+    return named.most_common(1)[0][0]
 
 
 class Adapter:
@@ -203,13 +217,13 @@ class Adapter:
         together, turn out to be a known one and merge into it)."""
         item, step = seen.item, seen.step
         mine = set(item.keywords)
-        recent = store.open_candidates(conn, self.run_id, parent_tid, limit=CANDIDATE_WINDOW,
-                                       since_seq=step.seq - CANDIDATE_AGE)
+        recent = store.open_candidates(conn, self.run_id, limit=CANDIDATE_WINDOW, since_seq=step.seq - CANDIDATE_AGE)
         group = [c for c in recent if jaccard(mine, set(c["keywords"])) >= self.config.group_jaccard]
         label = item.label if self.config.feedback else None  # a label the agent may not see is not kept
         seen.candidate = store.add_candidate(conn, self.run_id, step.seq, item.keywords, label, parent_tid)
         if len(group) + 1 < self.config.group_size:
             return
+        parent_tid = voted_parent([c["parent_id"] for c in group] + [parent_tid])
         pooled = Counter(item.keywords)
         for c in group:
             pooled.update(c["keywords"])
@@ -217,7 +231,8 @@ class Adapter:
         verdict = pooled_verdict(seen.matrix, self.method, [list(c["keywords"]) for c in group] + [list(item.keywords)],
                                  self.thresholds.thresholds)
         young = parent_tid is not None and 0 < store.member_count(conn, self.run_id, parent_tid) < YOUNG
-        if (verdict.decision == KNOWN and verdict.task in seen.names) or (young and verdict.task == step.nearest_task):
+        if (verdict.decision == KNOWN and verdict.task in seen.names) or \
+                (young and seen.names.get(verdict.task or "") == parent_tid):
             # The evidence says: a known task, or more of a young one (see YOUNG).
             tid = seen.names[verdict.task] if verdict.decision == KNOWN and verdict.task else parent_tid
             assert tid is not None
@@ -233,7 +248,7 @@ class Adapter:
             self._free_slot(tid, parent_tid)
             step.counted_task = step.new_task = name
             seen.made, seen.made_counts = tid, pooled
-            if parent_tid is not None:
+            if parent_tid is not None and step.action == "transfer":
                 seen.chosen_tid = tid  # the transfer answers with the new task's set (a copy of its parent's)
         seen.candidate = None
 
@@ -357,7 +372,7 @@ class Adapter:
         keywords = store.observation_keywords(conn, row["observation_id"])
         item = Item(keywords, label, None, None, Stored(row["observation_id"]))
         names = task_ids(conn)
-        step = Step(**{k: v for k, v in row.items() if k != "run_id"})
+        step = Step(**{k: v for k, v in row.items() if k not in ("run_id", "counted_task_id")})
         step.label, step.truth = label, truth_of(item, names)
         batch = Batch.encode(matrix, [list(keywords)])
         seen = Seen(item, step, self.method(matrix, batch), matrix, names)
