@@ -157,7 +157,7 @@ def test_stacked_mlp_backward_is_autograds(activation, subset):
 
     from capa.rl.learners.nets import StackedMLP
 
-    net = StackedMLP(5, [4, 16, 8, 3], torch.Generator().manual_seed(0), getattr(torch, activation))
+    net = StackedMLP(5, [4, 16, 8, 3], [torch.Generator().manual_seed(t) for t in range(5)], getattr(torch, activation))
     trials = torch.tensor([0, 3, 4]) if subset else None
     rows = 3 if subset else 5
     gen = torch.Generator().manual_seed(1)

@@ -15,6 +15,7 @@ from capa.errors import CapaError
 from capa.kb.aba_store import load_run
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import ABARun, utcnow
+from capa.rl.aba import CHECKPOINT_FORMAT
 from capa.services.abatest import resume, run_and_store
 from tests.aba_child import CONFIG, EVERY_SECONDS, NUMPY_LEARNERS, OVERRIDES, forked
 
@@ -113,7 +114,7 @@ def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept
             del vars(state)["checkpoint_format"]  # as an older capa wrote it
             conn.execute(update(ABACheckpoint).values(state=pickle.dumps(state)))
             before = load_run(conn, 1)
-        with pytest.raises(CapaError, match=r"written by another capa \(format 1, this one reads 3\)"):
+        with pytest.raises(CapaError, match=rf"written by another capa \(format 1, this one reads {CHECKPOINT_FORMAT}\)"):
             resume(kb, 1, every_seconds=0.0)
         with kb.begin() as conn:
             after = load_run(conn, 1)

@@ -115,9 +115,9 @@ def met(steps: list[int], config: ABAConfig) -> bool:
 
 # What a checkpoint's pickled layout is: raised whenever a learner's or the harness's state
 # changes shape (2: the numpy actor-critic, DDQN's live trials; 3: output layers stored
-# (T, out, in), DDQN's replay in one tensor), so that a run interrupted under an older capa is
+# (T, out, in), DDQN's replay in one tensor; 4: one random stream per trial), so that a run interrupted under an older capa is
 # refused with one clear error instead of failing mid-run.
-CHECKPOINT_FORMAT = 3
+CHECKPOINT_FORMAT = 4
 
 
 @dataclass
@@ -160,24 +160,21 @@ def most_epochs(config: ABAConfig, trials: int) -> int:
 def start(learner_name: str, learner_config, config: ABAConfig, first: int = 0, count: int | None = None) -> ABAState:
     """A run's trials [first, first + count) (all of them by default), ready to `advance`.
 
-    Each trial's environment has the seed it has in the whole run. The learner of a part gets
-    a seed of its own, from (seed, first, count): batched learners share one generator across
-    their trials, so a run split into parts of 10 differs from the whole run, but the same
-    split gives the same results wherever its parts are computed."""
+    Each trial's environment and learner streams have the seeds they have in the whole run
+    (`learners.streams`): a trial's results do not depend on which trials run beside it, on
+    how many, or on how the run is split into parts."""
     name = canonical(learner_name)
     count = config.trials - first if count is None else count
     if not (0 <= first and 1 <= count and first + count <= config.trials):
         raise InputError(f"trials {first} to {first + count - 1} are not in a run of {config.trials}")
-    seeds = seeds_for(config.seed, config.trials + 1)
-    whole = first == 0 and count == config.trials
-    learner_seed = seeds[-1] if whole else int(np.random.SeedSequence([config.seed, first, count]).generate_state(1)[0])
-    torch.manual_seed(learner_seed)
+    seeds = seeds_for(config.seed, config.trials)
+    torch.manual_seed(config.seed)  # nothing should draw from torch's global generator; if it did, the same
     env = CartPoleABAVector(count, change=config.change, phase_signal=config.condition == "invsig",
                             obs_noise=config.noise, zero_action=learner_class(name).zero_action)
     env.set_noisy(noisy_phases(config)[0])
     obs, _ = env.reset(seed=seeds[first: first + count])
     learner = make_learner(name, learner_config, count, env.single_observation_space.shape[0],
-                           int(env.single_action_space.n), learner_seed)
+                           int(env.single_action_space.n), config.seed, first)
     return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(count)],
                     np.zeros(count, dtype=np.int64), np.zeros(count, dtype=np.int64), np.zeros(count))
 

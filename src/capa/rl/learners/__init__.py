@@ -14,6 +14,7 @@ from capa.rl.learners.ona import ONAConfig, ONALearner
 from capa.rl.learners.pg import PGConfig, PGLearner
 from capa.rl.learners.ppo import PPOConfig, PPOLearner
 from capa.rl.learners.q import QConfig, QLearner
+from capa.rl.learners.streams import trial_seeds
 
 LEARNERS: Registry[tuple[type, type[LearnerDefaults]]] = Registry("learner", {
     "q": (QConfig, QLearner),
@@ -37,6 +38,8 @@ def learner_class(name: str) -> type[LearnerDefaults]:
     return LEARNERS[canonical(name)][1]
 
 
-def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int) -> Learner:
+def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int, first: int = 0) -> Learner:
+    """`trials` trials of a run with seed `seed`, the first of them the run's trial `first`:
+    each trial's random streams come from (seed, its index in the run) alone (`streams`)."""
     make = cast(Callable[..., Learner], learner_class(name))  # each learner takes these five
-    return make(config, trials, obs_dim, n_actions, seed)
+    return make(config, trials, obs_dim, n_actions, trial_seeds(seed, range(first, first + trials)))

@@ -17,11 +17,13 @@ is short enough to read: a test checks it against torch's autograd.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from capa.rl.learners.base import LearnerDefaults
+from capa.rl.learners.streams import POLICY, TrialStreams, init_rngs
 
 
 @dataclass(frozen=True)
@@ -41,11 +43,13 @@ class StackedNet:
     (T, out, hidden): both gradients are then outer products whose last axis is the hidden
     one, which numpy broadcasts several times faster than a last axis of 1 or 2 outputs."""
 
-    def __init__(self, rng: np.random.Generator, trials: int, n_in: int, hidden: int, n_out: int) -> None:
+    def __init__(self, rngs: Sequence[np.random.Generator], trials: int, n_in: int, hidden: int, n_out: int) -> None:
+        """`rngs`: one per trial, so a trial's initial weights are its own."""
         self.shapes = [(trials, n_in, hidden), (trials, hidden), (trials, n_out, hidden), (trials, n_out)]
         fans = [n_in, n_in, hidden, hidden]
-        self.theta = np.concatenate([rng.uniform(-1 / math.sqrt(f), 1 / math.sqrt(f), size=math.prod(s))
-                                     for s, f in zip(self.shapes, fans)]).astype(np.float32)
+        self.theta = np.concatenate([
+            np.stack([r.uniform(-1 / math.sqrt(f), 1 / math.sqrt(f), size=s[1:]) for r in rngs]).ravel()
+            for s, f in zip(self.shapes, fans)]).astype(np.float32)
 
     def split(self, flat: np.ndarray) -> list[np.ndarray]:
         """W1, b1, W2, b2 as views of `flat` (the parameters, or a gradient laid out like them)."""
@@ -76,12 +80,13 @@ class StackedNet:
 class ACLearner(LearnerDefaults):
     name = "ac"
 
-    def __init__(self, config: ACConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: ACConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
         self.trials = trials
-        self.rng = np.random.default_rng(seed)
-        self.actor = StackedNet(self.rng, trials, obs_dim, c.hidden, n_actions)
-        self.critic = StackedNet(self.rng, trials, obs_dim, c.hidden, 1)
+        self.sampling = TrialStreams(seeds, POLICY)  # each trial's own draws (`streams`)
+        init = init_rngs(seeds)
+        self.actor = StackedNet(init, trials, obs_dim, c.hidden, n_actions)
+        self.critic = StackedNet(init, trials, obs_dim, c.hidden, 1)
         size = self.actor.theta.size + self.critic.theta.size
         self.grad = np.zeros(size, np.float32)  # actor's, then critic's
         self.exp_avg = np.zeros(size, np.float32)
@@ -95,7 +100,7 @@ class ACLearner(LearnerDefaults):
         probs = softmax(logits)
         self._acted = (obs, hidden, probs)
         # Inverse CDF: the first action whose cumulative probability exceeds a uniform draw.
-        return (self.rng.random(self.trials)[:, None] >= probs.cumsum(axis=1)[:, :-1]).sum(axis=1)
+        return (self.sampling.uniform()[:, None] >= probs.cumsum(axis=1)[:, :-1]).sum(axis=1)
 
     def value(self, obs: np.ndarray) -> np.ndarray:
         return self.critic.forward(obs)[1][:, 0]

@@ -30,6 +30,7 @@ Nothing here knows that the change is an inversion, or when it comes.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
 import numpy as np
@@ -45,6 +46,7 @@ from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.nets import gather_rows
+from capa.rl.learners.streams import DREAM, TrialStreams
 
 
 @dataclass(frozen=True)
@@ -78,11 +80,12 @@ class AdaptiveLearner(LearnerDefaults):
     name = "capa"
     reports_events = True
 
-    def __init__(self, config: AdaptiveConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: AdaptiveConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
         self.trials, self.n_actions = trials, n_actions
         ddqn = {f.name: getattr(c, f.name) for f in fields(DDQNConfig)}
-        self.policy = DDQNLearner(DDQNConfig(**ddqn), trials, obs_dim, n_actions, seed)
+        self.policy = DDQNLearner(DDQNConfig(**ddqn), trials, obs_dim, n_actions, seeds)
+        self.dreaming = TrialStreams(seeds, DREAM)  # only a dreaming trial draws from its stream
         self.model = ForwardModel(trials, obs_dim, n_actions)
         self.imagination = Imagination(trials, obs_dim)
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
@@ -248,9 +251,13 @@ class AdaptiveLearner(LearnerDefaults):
         p = self.policy
         shape = (self.trials, p.config.batch)
         recent = np.clip(np.minimum(self.in_context, p.size), 1, None)
-        back = 1 + (torch.rand(shape, generator=p.gen).numpy() * recent[:, None]).astype(np.int64)
+        who = np.flatnonzero(rows)
+        back = np.ones(shape, dtype=np.int64)  # the others' rows are computed, weighted 0
+        back[who] = 1 + self.dreaming.integers(recent[who], p.config.batch, rows=who)
         obs = p.transitions(gather_rows(p.replay, torch.from_numpy((p.cursor - back) % p.config.buffer), p._rows))[0]
-        actions = torch.randint(self.n_actions, shape, generator=p.gen)
+        chosen = np.zeros(shape, dtype=np.int64)
+        chosen[who] = self.dreaming.integers(self.n_actions, p.config.batch, rows=who)
+        actions = torch.from_numpy(chosen)
         nxt, reward, terminal = self.imagination.imagine(self.model, obs.numpy(), actions.numpy())
         params = list(p.online.parameters())
         others = torch.from_numpy(np.flatnonzero(~rows))

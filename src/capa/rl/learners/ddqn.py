@@ -18,6 +18,7 @@ long A1's transitions outweigh B's: see the sensitivity runs in docs/reproductio
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,7 @@ import torch
 from capa.errors import InputError
 from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay
 from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial, gather_rows
+from capa.rl.learners.streams import EXPLORE, REPLAY, TrialStreams, init_generators
 
 
 @dataclass(frozen=True)
@@ -59,14 +61,15 @@ class DDQNConfig:
 class DDQNLearner(LearnerDefaults):
     name = "ddqn"
 
-    def __init__(self, config: DDQNConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: DDQNConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
         self.trials, self.n_actions = trials, n_actions
-        self.rng = np.random.default_rng(seed)
-        self.gen = torch.Generator().manual_seed(seed)
+        self.exploring = TrialStreams(seeds, EXPLORE)  # each trial's own draws (`streams`)
+        self.sampling = TrialStreams(seeds, REPLAY)
         sizes = [obs_dim, c.hidden, c.hidden, n_actions]
-        self.online = StackedMLP(trials, sizes, self.gen)
-        self.target = StackedMLP(trials, sizes, self.gen)
+        init = init_generators(seeds)
+        self.online = StackedMLP(trials, sizes, init)
+        self.target = StackedMLP(trials, sizes, init)
         self.target.load_state_dict(self.online.state_dict())
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=c.lr, fused=True)
         # One row per transition: s, s', action, reward, failed (float32; actions are small
@@ -82,8 +85,8 @@ class DDQNLearner(LearnerDefaults):
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():
             greedy = self.online(torch.from_numpy(obs)[:, None, :])[:, 0].argmax(dim=1).numpy()
-        explore = self.rng.random(self.trials) < self.er
-        return np.where(explore, self.rng.integers(self.n_actions, size=self.trials), greedy)
+        explore = self.exploring.uniform() < self.er
+        return np.where(explore, self.exploring.integers(self.n_actions), greedy)
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         c, i = self.config, self.cursor
@@ -102,14 +105,15 @@ class DDQNLearner(LearnerDefaults):
                     t.lerp_(o, c.tau)
 
     def update(self) -> None:
-        """One gradient step on a uniform replay batch per live trial. The batch is drawn for
-        every trial, so a live trial's draws are the same whichever others have finished."""
-        idx = torch.randint(self.size, (self.trials, self.config.batch), generator=self.gen)
+        """One gradient step on a uniform replay batch per live trial, each drawn from that
+        trial's own stream."""
         if self.live.all():
             rows, trials = self._rows, None
+            idx = torch.from_numpy(self.sampling.integers(self.size, self.config.batch))
         else:  # only the live trials' networks are computed: the update costs what they do
-            rows = trials = torch.from_numpy(np.flatnonzero(self.live))
-            idx = idx[trials]
+            live = np.flatnonzero(self.live)
+            rows = trials = torch.from_numpy(live)
+            idx = torch.from_numpy(self.sampling.integers(self.size, self.config.batch, rows=live))
         obs, actions, rewards, next_obs, terminal = self.transitions(gather_rows(self.replay, idx, rows))
         self.learn(obs, actions, rewards, next_obs, terminal, trials=trials)
 

@@ -14,13 +14,19 @@ for 30 trials of 64 rows: 190 against 40 us), forward and in the weight's gradie
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 from torch import nn
 
 
 class StackedMLP(nn.Module):
-    def __init__(self, trials: int, sizes: list[int], generator: torch.Generator, activation=torch.relu) -> None:
+    def __init__(self, trials: int, sizes: list[int], generators: Sequence[torch.Generator],
+                 activation=torch.relu) -> None:
+        """`generators`: one per trial (`streams.init_generators`), so a trial's initial
+        weights are its own whatever trials are stacked beside it."""
+        if len(generators) != trials:
+            raise ValueError(f"one generator per trial ({trials}), got {len(generators)}")
         super().__init__()
         self.activation = activation  # between layers
         self.weights = nn.ParameterList()
@@ -28,8 +34,8 @@ class StackedMLP(nn.Module):
         last = len(sizes) - 2
         for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:])):
             bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default initialisation
-            w = torch.empty(trials, fan_in, fan_out).uniform_(-bound, bound, generator=generator)
-            b = torch.empty(trials, 1, fan_out).uniform_(-bound, bound, generator=generator)
+            w = torch.stack([torch.empty(fan_in, fan_out).uniform_(-bound, bound, generator=g) for g in generators])
+            b = torch.stack([torch.empty(1, fan_out).uniform_(-bound, bound, generator=g) for g in generators])
             if i == last:  # the output layer: (T, out, in), the same draws transposed
                 w, b = w.transpose(1, 2).contiguous(), b.transpose(1, 2).contiguous()
             self.weights.append(nn.Parameter(w))

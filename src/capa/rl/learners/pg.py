@@ -14,12 +14,14 @@ bias). How its gradient is estimated is `estimator`:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from capa.errors import InputError
 from capa.rl.learners.base import LearnerDefaults
+from capa.rl.learners.streams import POLICY, TrialStreams
 
 ESTIMATORS = ("reinforce", "actor_critic")
 
@@ -40,9 +42,9 @@ class PGConfig:
 class PGLearner(LearnerDefaults):
     name = "pg"
 
-    def __init__(self, config: PGConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: PGConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         self.config = config
-        self.rng = np.random.default_rng(seed)
+        self.sampling = TrialStreams(seeds, POLICY)  # each trial's own draws (`streams`)
         self.trials, self.n_actions = trials, n_actions
         self.w = np.zeros((trials, obs_dim + 1, n_actions))  # +1: bias
         self.v = np.zeros((trials, obs_dim + 1))  # actor_critic: V(s) = v . features(s)
@@ -60,7 +62,7 @@ class PGLearner(LearnerDefaults):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         p = self.probs(obs)
-        u = self.rng.random((self.trials, 1))
+        u = self.sampling.uniform()[:, None]
         return (u > np.cumsum(p, axis=1)).sum(axis=1).clip(max=self.n_actions - 1)
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:

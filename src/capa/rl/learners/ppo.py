@@ -11,6 +11,7 @@ itself is `capa.rl.ppo`'s, shared with the task-set policy (why `vf_coef` has no
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,6 +20,7 @@ import torch
 from capa.rl import ppo
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.nets import StackedMLP
+from capa.rl.learners.streams import POLICY, REPLAY, TrialStreams, init_generators
 
 
 @dataclass(frozen=True)
@@ -39,12 +41,14 @@ class PPOConfig:
 class PPOLearner(LearnerDefaults):
     name = "ppo"
 
-    def __init__(self, config: PPOConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: PPOConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
         self.trials = trials
-        self.gen = torch.Generator().manual_seed(seed)
-        self.policy = StackedMLP(trials, [obs_dim, c.hidden, n_actions], self.gen, torch.tanh)
-        self.value = StackedMLP(trials, [obs_dim, c.hidden, 1], self.gen, torch.tanh)
+        self.sampling = TrialStreams(seeds, POLICY)  # each trial's own draws (`streams`)
+        self.shuffling = TrialStreams(seeds, REPLAY)
+        init = init_generators(seeds)
+        self.policy = StackedMLP(trials, [obs_dim, c.hidden, n_actions], init, torch.tanh)
+        self.value = StackedMLP(trials, [obs_dim, c.hidden, 1], init, torch.tanh)
         self.optimisers = ppo.Optimisers(self.policy.parameters(), self.value.parameters(), c.policy_lr, c.value_lr)
         n = c.n_steps
         self.obs = torch.zeros(trials, n, obs_dim)
@@ -66,7 +70,9 @@ class PPOLearner(LearnerDefaults):
             s = torch.from_numpy(obs)[:, None, :]
             # The policy's log-probabilities directly: a `Categorical` here cost more than the network.
             log_probs = torch.log_softmax(self.policy(s)[:, 0], dim=1)
-            action = torch.multinomial(log_probs.exp(), 1, generator=self.gen)[:, 0]
+            # Inverse CDF: the first action whose cumulative probability exceeds the trial's draw.
+            u = torch.from_numpy(self.sampling.uniform().astype(np.float32))[:, None]
+            action = (u >= log_probs.exp().cumsum(dim=1)[:, :-1]).sum(dim=1)
             value = self.value(s)[:, 0, 0]
             if self._deferred.any():
                 later = torch.from_numpy(self._deferred)
@@ -104,7 +110,7 @@ class PPOLearner(LearnerDefaults):
         returns = advantages + self.values
         rows = torch.arange(self.trials)[:, None]
         for _ in range(c.update_epochs):
-            order = torch.rand(self.trials, c.n_steps, generator=self.gen).argsort(dim=1)  # per-trial shuffle
+            order = torch.from_numpy(self.shuffling.uniform(c.n_steps).argsort(axis=1))  # per-trial shuffle
             for start in range(0, c.n_steps, c.minibatch):
                 idx = order[:, start : start + c.minibatch]
                 obs = self.obs[rows, idx]

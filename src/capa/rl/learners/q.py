@@ -8,11 +8,13 @@ phase signal the table doubles (A and B). Nothing is reset when the forces inver
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay
+from capa.rl.learners.streams import EXPLORE, TrialStreams
 
 
 @dataclass(frozen=True)
@@ -44,9 +46,9 @@ class QConfig:
 class QLearner(LearnerDefaults):
     name = "q"
 
-    def __init__(self, config: QConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
+    def __init__(self, config: QConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
-        self.rng = np.random.default_rng(seed)
+        self.exploring = TrialStreams(seeds, EXPLORE)  # each trial's own draws (`streams`)
         self.trials, self.n_actions = trials, n_actions
         # Observation order (x, v, theta, omega[, phase]) -> buckets and ranges.
         self.buckets = np.array([c.x_buckets, c.v_buckets, c.theta_buckets, c.omega_buckets])
@@ -69,8 +71,8 @@ class QLearner(LearnerDefaults):
     def act(self, obs: np.ndarray) -> np.ndarray:
         values = self.q[self._rows, self.state(obs)]
         greedy = values.argmax(axis=1)
-        explore = self.rng.random(self.trials) < self.er
-        return np.where(explore, self.rng.integers(self.n_actions, size=self.trials), greedy)
+        explore = self.exploring.uniform() < self.er
+        return np.where(explore, self.exploring.integers(self.n_actions), greedy)
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
         s, s2 = self.state(obs), self.state(next_obs)
