@@ -79,9 +79,12 @@ def test_rewards_failure_truncation_and_inversion():
 
 @pytest.mark.parametrize("kwargs", [{}, {"phase_signal": True, "obs_noise": 0.02, "act_noise": 0.05},
                                     *({"change": c, "obs_noise": 0.01, "phase_signal": True}
-                                      for c in ("force=0.5", "gravity=3", "length=2", "offset=0.05"))])
+                                      for c in ("force=0.5", "gravity=3", "length=2", "offset=0.05",
+                                                "invert+swap=0,2+delay=2", "drift_masspole=5+drift_push=0.5"))])
 def test_vector_equals_scalar_step_for_step(kwargs):
     n = 6
+    if "drift" in kwargs.get("change", ""):
+        kwargs = {**kwargs, "change_steps": 300}  # the ramp runs within the test's steps
     vec = CartPoleABAVector(n, **kwargs)
     scalars = [CartPoleABA(**kwargs) for _ in range(n)]
     inverted = np.array([False, True] * (n // 2))

@@ -23,8 +23,11 @@ def test_every_change_prints_back_as_it_parses(text):
 @pytest.mark.parametrize("text, fragment", [
     ("swap=0", "two readings"), ("swap=1,1", "two different"), ("swap=0,4", "readings 0-3"),
     ("flip=x", "not an observation index"), ("scale=2", "READING:FACTOR"), ("scale=2:0", "non-zero"),
-    ("scale=2:nan", "finite"), ("delay=1.5", "whole number"), ("delay=-1", "0 or more"), ("delay=51", "at most"),
-    ("friction=-0.1", "0 or more"), ("masspole=0", "positive"), ("drift=inf", "finite"), ("force_left=1e9", "at most")])
+    ("scale=2:nan", "finite"), ("delay=1.5", "whole number"), ("delay=-1", "0 or more"), ("delay=51", "delay takes from 0 to 50"),
+    ("friction=-0.1", "0 or more"), ("masspole=0", "positive"), ("drift=inf", "finite"),
+    ("force_left=1e9", "force_left takes from -100 to 100"),
+    ("offset=0.3", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen"),
+    ("drift_masspole=200", r"from 0 \(excluded\) to 100")])
 def test_bad_suite_values_are_one_clear_error(text, fragment):
     with pytest.raises(InputError, match=fragment):
         Change.parse(text)
@@ -107,8 +110,8 @@ def test_friction_by_hand_one_substep():
 
 def test_drift_ramps_gravity_over_b_and_stays_at_the_end():
     change = Change.parse("drift=3")
-    assert change.gravity_factor(0) == 1.0 and change.gravity_factor(DRIFT_STEPS // 2) == 2.0
-    assert change.gravity_factor(10 * DRIFT_STEPS) == 3.0
+    assert change.ramp_factor(0) == 1.0 and change.ramp_factor(DRIFT_STEPS // 2) == 2.0
+    assert change.ramp_factor(10 * DRIFT_STEPS) == 3.0 and change.ramp_factor(50, ramp_steps=100) == 2.0
     env = CartPoleABA(change="drift=3", changed=True)
     env.reset(seed=1)
     start = tuple(env.state)

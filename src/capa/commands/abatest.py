@@ -119,11 +119,14 @@ def abatest(
     b_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
     success_window: Annotated[int, typer.Option(min=1, max=10**6, help="The success rule's window: a trial meets it "
                                                 "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
-    change: Annotated[str, typer.Option(
+    change: Annotated[list[str] | None, typer.Option(
         help="What B changes: invert (the seed); force_left=K, force_right=K, push=K (both), delay=N (steps); "
              "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle); gravity=K, length=K, masspole=K, "
-             "friction=MU, drift=K (gravity ramping to xK). Readings I: 0 x, 1 v, 2 angle, 3 angular velocity "
-             "(capa.rl.envs.changes).")] = "invert",
+             "friction=MU; ramps drift=K (gravity to xK), drift_masspole=K, drift_length=K, drift_push=K. "
+             "Readings I: 0 x, 1 v, 2 angle, 3 angular velocity. Repeat it for several changes at once "
+             "(--change invert --change swap=0,2). Default: invert (capa.rl.envs.changes).")] = None,
+    change_steps: Annotated[int, typer.Option(
+        min=1, max=1_000_000, help="Steps of B over which a ramp (drift=K ...) goes from x1 to xK.")] = 20_000,
     noise: Annotated[float, typer.Option(parser=finite(0, MAX_NOISE),
         help="Sensor noise: std added to every observed value (the seed gives no size).")] = 0.0,
     noise_phases: Annotated[str, typer.Option(
@@ -178,8 +181,9 @@ def abatest(
     if not conditions:
         raise InputError("--condition needs at least one condition")
     configs = [aba.ABAConfig(condition=c, trials=trials, seed=seed, max_epochs=max_epochs, a_epochs=a_epochs,
-                             b_epochs=b_epochs, change=change, noise=noise, noise_phases=noise_phases,
-                             success_window=success_window) for c in conditions]
+                             b_epochs=b_epochs, change="+".join(change or ["invert"]), change_steps=change_steps,
+                             noise=noise, noise_phases=noise_phases, success_window=success_window)
+               for c in conditions]
     if part_trials > trials:
         raise InputError(f"--part-trials {part_trials} is more than the run's {trials} trials")
     from capa.rl.learners import canonical, make_config

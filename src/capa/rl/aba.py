@@ -28,7 +28,7 @@ import torch
 from capa.errors import InputError
 from capa.limits import MAX_NOISE, SEED_MAX
 from capa.rl.envs import CartPoleABAVector
-from capa.rl.envs.changes import Change
+from capa.rl.envs.changes import DRIFT_STEPS, Changes
 from capa.rl.learners import canonical, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
 
@@ -46,12 +46,13 @@ class ABAConfig:
     b_epochs: int = 250  # fixedepoch: length of B (the seed tries 250, 500, 750, 1000)
     success_steps: float = 195.0  # the success rule: mean steps per epoch ...
     success_window: int = 100  # ... over this many consecutive epochs
-    change: str = "invert"  # what phase B changes (capa.rl.envs.changes)
+    change: str = "invert"  # what phase B changes (capa.rl.envs.changes; several joined by "+")
+    change_steps: int = DRIFT_STEPS  # steps of B over which a ramp (drift=K, ...) reaches its value
     noise: float = 0.0  # sensor noise: standard deviation added to each observed value ...
     noise_phases: str = "A1,B,A2"  # ... in these phases (the seed's abstract: B only)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "change", str(Change.parse(self.change)))
+        object.__setattr__(self, "change", str(Changes.parse(self.change, self.change_steps)))
         object.__setattr__(self, "noise_phases", _phases(self.noise_phases))
         if not 0.0 <= self.noise <= MAX_NOISE:
             raise InputError(f"--noise {self.noise}: a standard deviation from 0 to {MAX_NOISE:g}")
@@ -169,7 +170,8 @@ def start(learner_name: str, learner_config, config: ABAConfig, first: int = 0, 
         raise InputError(f"trials {first} to {first + count - 1} are not in a run of {config.trials}")
     seeds = seeds_for(config.seed, config.trials)
     torch.manual_seed(config.seed)  # nothing should draw from torch's global generator; if it did, the same
-    env = CartPoleABAVector(count, change=config.change, phase_signal=config.condition == "invsig",
+    env = CartPoleABAVector(count, change=config.change, change_steps=config.change_steps,
+                            phase_signal=config.condition == "invsig",
                             obs_noise=config.noise, zero_action=learner_class(name).zero_action)
     env.set_noisy(noisy_phases(config)[0])
     obs, _ = env.reset(seed=seeds[first: first + count])

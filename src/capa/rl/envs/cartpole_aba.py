@@ -3,6 +3,7 @@ another change, `capa.rl.envs.changes`)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import gymnasium as gym
@@ -10,7 +11,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control.utils import maybe_parse_reset_bounds
 
-from capa.rl.envs.changes import Change
+from capa.rl.envs.changes import DRIFT_STEPS, Change, Changes
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate
 
 PUSH = (-1.0, 1.0, 0.0)  # action -> direction of the force: left, right, none
@@ -48,10 +49,10 @@ class CartPoleABA(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, *, preset: str = "seed", physics: Physics | None = None, changed: bool = False,
-                 change: str | Change = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
-                 act_noise: float = 0.0, zero_action: bool = False) -> None:
+                 change: str | Change | Changes = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
+                 act_noise: float = 0.0, zero_action: bool = False, change_steps: int = DRIFT_STEPS) -> None:
         self.physics = physics or PRESETS[preset]
-        self.change = Change.parse(change)
+        self.change = Changes.parse(change, change_steps)
         self.changed = changed
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
@@ -96,13 +97,16 @@ class CartPoleABA(gym.Env):
         if self.changed and self._pending:  # delayed: the action given `delay` steps ago acts
             self._pending.append(applied)
             applied = self._pending.pop(0)
-        force = 0.0 if applied is None else PUSH[applied] * p.force_mag * (self._factors[applied] if self.changed else 1.0)
+        factor = self._factors[applied] if self.changed and applied is not None else 1.0
+        physics = self._changed_physics if self.changed else p
+        if self.changed and self.change.ramps:
+            ramped, push = self.change.dynamics(p, np.array([self.b_steps]))
+            factor = factor * float(push[0])
+            physics = replace(physics, **{k: float(v[0]) for k, v in ramped.items()})
+        force = 0.0 if applied is None else PUSH[applied] * p.force_mag * factor
         if self.act_noise:
             force *= 1.0 + self.np_random.normal(0.0, self.act_noise)
-        physics, gravity = (self._changed_physics, None) if self.changed else (p, None)
-        if self.changed and self.change.kind == "drift":
-            gravity = p.gravity * float(self.change.gravity_factor(self.b_steps))
-        x, x_dot, theta, theta_dot = integrate(*self.state, force, physics, gravity)
+        x, x_dot, theta, theta_dot = integrate(*self.state, force, physics)
         self.b_steps += int(self.changed)
         self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
         self.steps += 1

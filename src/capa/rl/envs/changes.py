@@ -13,13 +13,20 @@ Dynamics:
 - `gravity=K`, `length=K` (the pole's), `masspole=K`: that quantity times K;
 - `friction=MU`: Coulomb friction between cart and track, MU x the total weight against the
   cart's velocity (Barto, Sutton & Anderson 1983; 0 in the seed);
-- `drift=K`: gravity ramps linearly from x1 to xK over B's first `DRIFT_STEPS` steps.
+Ramps (gradual changes): `drift=K` (gravity), `drift_masspole=K`, `drift_length=K`,
+`drift_push=K` (both pushes): that quantity ramps linearly from x1 to xK over B's first
+`ramp_steps` steps (`--change-steps`, default `DRIFT_STEPS`), then stays at xK.
 A sensor change alters what is read, never the physics or the failure test on the true state.
+
+Several changes at once (`Changes`, written `invert+swap=0,2`; `--change` given twice) apply
+together: force factors multiply, delays add, physics changes apply in turn, and sensor
+changes compose in the order given (the second reads what the first made of the readings).
 """
 
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,14 +36,17 @@ from capa.rl.envs.physics import Physics
 
 OBS = 4  # physical readings a sensor change may touch (a phase signal is not one)
 THETA = 2  # index of the pole angle in the observation
-DRIFT_STEPS = 20_000  # steps of B over which `drift` ramps gravity (100 epochs of 200)
-_FACTORS = ("force", "force_right", "force_left", "push", "gravity", "length", "masspole", "drift")
+DRIFT_STEPS = 20_000  # default steps of B over which a ramp runs (100 epochs of 200)
+MAX_RAMP_STEPS = 1_000_000
+# A ramp and the physics quantity (or "push") it ramps.
+RAMPS = {"drift": "gravity", "drift_masspole": "masspole", "drift_length": "length", "drift_push": "push"}
+_FACTORS = ("force", "force_right", "force_left", "push", "gravity", "length", "masspole", *RAMPS)
 KINDS = ("invert", *_FACTORS, "delay", "swap", "flip", "scale", "offset", "friction")
 # The largest factor or offset that still describes a cart-pole: beyond it the Euler steps
 # overflow, or the first step ends every epoch, and a run would store nonsense.
 LIMITS = {**dict.fromkeys(_FACTORS, 100.0), "scale": 100.0, "offset": 0.2095,  # offset: the 12 deg fail angle
           "friction": 10.0, "delay": 50}
-_POSITIVE = ("gravity", "length", "masspole", "drift")
+_POSITIVE = ("gravity", "length", "masspole", *RAMPS)
 _HELP = {"swap": "swap=I,J", "flip": "flip=I", "scale": "scale=I:K", "delay": "delay=N"}
 
 
@@ -81,7 +91,10 @@ class Change:
         limit = LIMITS.get(self.kind)
         size = self.args[1] if self.kind == "scale" else value
         if limit is not None and abs(size) > limit:
-            raise InputError(f"--change {self.kind}: at most {limit:g} in size")
+            why = " (the pole counts as fallen at 0.2095 rad, 12 degrees)" if self.kind == "offset" else ""
+            low = "0" if self.kind in ("friction", "delay") else f"-{limit:g}"
+            bounds = f"from 0 (excluded) to {limit:g}" if self.kind in _POSITIVE else f"from {low} to {limit:g}"
+            raise InputError(f"--change {self}: out of range; {self.kind} takes {bounds}{why}")
 
     @property
     def value(self) -> float:
@@ -142,6 +155,16 @@ class Change:
         return factors
 
     @property
+    def ramp(self) -> str | None:
+        """The quantity a gradual change ramps (None: the change is there at once)."""
+        return RAMPS.get(self.kind)
+
+    def ramp_factor(self, b_steps, ramp_steps: int = DRIFT_STEPS):
+        """A ramp's factor after `b_steps` steps of B (scalar or array): 1 at the start, the
+        change's value from `ramp_steps` on."""
+        return 1.0 + (self.value - 1.0) * np.minimum(1.0, np.asarray(b_steps) / ramp_steps)
+
+    @property
     def delay(self) -> int:
         """Steps by which an action takes effect late while the change is on."""
         return int(self.value) if self.kind == "delay" else 0
@@ -150,20 +173,16 @@ class Change:
 
     def physics(self, p: Physics) -> Physics:
         """The physics while the change is on (the same object when it alters none; for
-        `drift`, the physics at the ramp's end - `gravity_factor` gives it step by step)."""
+        a ramp, the physics at the ramp's end - `Changes.dynamics` gives it step by step)."""
         if self.kind in ("gravity", "drift"):
             return replace(p, gravity=p.gravity * self.value)
-        if self.kind == "length":
+        if self.kind in ("length", "drift_length"):
             return replace(p, length=p.length * self.value)
-        if self.kind == "masspole":
+        if self.kind in ("masspole", "drift_masspole"):
             return replace(p, masspole=p.masspole * self.value)
         if self.kind == "friction":
             return replace(p, friction=self.value)
         return p
-
-    def gravity_factor(self, b_steps):
-        """`drift`: gravity's factor after `b_steps` steps of B (scalar or array)."""
-        return 1.0 + (self.value - 1.0) * np.minimum(1.0, np.asarray(b_steps) / DRIFT_STEPS)
 
     # -- sensors ---------------------------------------------------------------------------
 
@@ -189,6 +208,98 @@ class Change:
 
     def read(self, true: np.ndarray) -> np.ndarray:
         """The readings (..., 4) of true float32 states while the change is on."""
+        if not self.rewires:
+            return true
+        order, gain, bias = self.sensors()
+        return true[..., order] * gain + bias
+
+
+@dataclass(frozen=True)
+class Changes:
+    """What B changes: one change or several at once, and how long a ramp takes."""
+
+    parts: tuple[Change, ...] = (Change(),)
+    ramp_steps: int = DRIFT_STEPS
+
+    def __post_init__(self) -> None:
+        if not self.parts:
+            raise InputError("--change: give at least one change")
+        kinds = [c.kind for c in self.parts]
+        if len(set(kinds)) != len(kinds):
+            raise InputError(f"--change {self}: each kind of change at most once")
+        if not 1 <= self.ramp_steps <= MAX_RAMP_STEPS:
+            raise InputError(f"--change-steps {self.ramp_steps}: out of range; from 1 to {MAX_RAMP_STEPS:,} steps")
+        if self.delay > LIMITS["delay"]:
+            raise InputError(f"--change {self}: delays add up to {self.delay}; at most {LIMITS['delay']} steps")
+
+    @classmethod
+    def parse(cls, text: str | Change | Changes, ramp_steps: int = DRIFT_STEPS) -> Changes:
+        """`invert`, `invert+swap=0,2`, or a list of them; a `Change` or `Changes` as they are."""
+        if isinstance(text, Changes):
+            return text if text.ramp_steps == ramp_steps else replace(text, ramp_steps=ramp_steps)
+        if isinstance(text, Change):
+            return cls((text,), ramp_steps)
+        # '+' joins changes; a '+' inside a value (offset=+0.1) is not followed by a letter.
+        pieces = [p for p in re.split(r"\+(?=\s*[A-Za-z])", text) if p.strip()]
+        return cls(tuple(Change.parse(p) for p in pieces) or (Change.parse(text),), ramp_steps)
+
+    def __str__(self) -> str:
+        return "+".join(str(c) for c in self.parts)
+
+    @property
+    def kind(self) -> str:
+        return self.parts[0].kind if len(self.parts) == 1 else "several"
+
+    def force_factors(self, n_actions: int) -> np.ndarray:
+        return np.prod([c.force_factors(n_actions) for c in self.parts], axis=0)
+
+    @property
+    def delay(self) -> int:
+        return sum(c.delay for c in self.parts)
+
+    def physics(self, p: Physics) -> Physics:
+        for c in self.parts:
+            p = c.physics(p)
+        return p
+
+    @property
+    def ramps(self) -> tuple[Change, ...]:
+        return tuple(c for c in self.parts if c.ramp)
+
+    def dynamics(self, p: Physics, b_steps) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """For envs `b_steps` (array) into B: the physics quantities that ramp, per env, and the
+        factor on each env's push (1 without a push ramp)."""
+        b = np.asarray(b_steps)
+        values: dict[str, np.ndarray] = {}
+        push = np.ones(b.shape)
+        for c in self.ramps:
+            factor = c.ramp_factor(b, self.ramp_steps)
+            if c.ramp == "push":
+                push = push * factor
+            else:  # the quantity as the other changes leave it, times the ramp's factor so far
+                start = p
+                for other in self.parts:
+                    start = start if other is c else other.physics(start)
+                values[str(c.ramp)] = getattr(start, str(c.ramp)) * factor
+        return values, push
+
+    @property
+    def rewires(self) -> bool:
+        return any(c.rewires for c in self.parts)
+
+    def sensors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(order, gain, bias) of all sensor changes composed: reading i is true[order[i]] *
+        gain[i] + bias[i]. Composing r1 = t[o1] g1 + b1 with r2 = r1[o2] g2 + b2 gives order
+        o1[o2], gain g1[o2] g2, bias b1[o2] g2 + b2."""
+        order = np.arange(OBS)
+        gain = np.ones(OBS, dtype=np.float32)
+        bias = np.zeros(OBS, dtype=np.float32)
+        for c in self.parts:
+            o, g, b = c.sensors()
+            order, gain, bias = order[o], gain[o] * g, bias[o] * g + b
+        return order, gain, bias
+
+    def read(self, true: np.ndarray) -> np.ndarray:
         if not self.rewires:
             return true
         order, gain, bias = self.sensors()

@@ -44,11 +44,10 @@ PRESETS = {
 }
 
 
-def integrate(x, x_dot, theta, theta_dot, force, p: Physics, gravity=None):
-    """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays.
-    `gravity` overrides `p.gravity` (a drift)."""
+def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
+    """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays."""
     dt = p.tau / p.substeps
-    g = p.gravity if gravity is None else gravity
+    g = p.gravity
     drag = p.friction * p.total_mass * g  # N, the Coulomb friction's size (0 in the seed)
     for _ in range(p.substeps):
         costheta, sintheta = np.cos(theta), np.sin(theta)
@@ -69,17 +68,19 @@ def failed(x, theta, p: Physics):
     return (x < -p.x_threshold) | (x > p.x_threshold) | (theta < -p.theta_threshold) | (theta > p.theta_threshold)
 
 
-def _step_all(state, force, gravity, masscart, masspole, length, tau, substeps, friction):  # pragma: no cover - jitted
-    """`integrate` for every row of `state` (n, 4) in place, row i under gravity[i]: the same
-    operations in the same order, compiled, because 20 sub-steps of small numpy operations cost
-    more in call overhead than in arithmetic."""
-    total_mass = masspole + masscart
-    polemass_length = masspole * length
+def _step_all(state, force, gravity, masscart, masspoles, lengths, tau, substeps, friction):  # pragma: no cover - jitted
+    """`integrate` for every row of `state` (n, 4) in place, row i under gravity[i], pole mass
+    masspoles[i] and half-length lengths[i] (a ramp): the same operations in the same order,
+    compiled, because 20 sub-steps of small numpy operations cost more in call overhead than in
+    arithmetic."""
     dt = tau / substeps
     for i in range(state.shape[0]):
         x, x_dot, theta, theta_dot = state[i, 0], state[i, 1], state[i, 2], state[i, 3]
         f = force[i]
         g = gravity[i]
+        masspole, length = masspoles[i], lengths[i]
+        total_mass = masspole + masscart
+        polemass_length = masspole * length
         drag = friction * total_mass * g
         for _ in range(substeps):
             costheta, sintheta = np.cos(theta), np.sin(theta)
@@ -104,8 +105,14 @@ except ImportError:  # pragma: no cover - numba is a dependency; keep a slow pat
     pass
 
 
-def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics, gravity: np.ndarray | None = None) -> None:
-    """`integrate` for every row of `state` in place; `gravity` per row overrides `p.gravity`."""
-    g = np.full(len(state), p.gravity) if gravity is None else np.ascontiguousarray(gravity, dtype=np.float64)
-    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), g, p.masscart, p.masspole,
-              p.length, p.tau, p.substeps, p.friction)
+def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics, per_row: dict[str, np.ndarray] | None = None) -> None:
+    """`integrate` for every row of `state` in place; `per_row` ({"gravity": ..., "masspole":
+    ..., "length": ...}, any of them, one value per row: a ramp) overrides `p`'s."""
+    per_row = per_row or {}
+
+    def column(name: str) -> np.ndarray:
+        given = per_row.get(name)
+        return np.full(len(state), getattr(p, name)) if given is None else np.ascontiguousarray(given, dtype=np.float64)
+
+    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), column("gravity"), p.masscart,
+              column("masspole"), column("length"), p.tau, p.substeps, p.friction)

@@ -17,7 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from capa.rl.envs.cartpole_aba import PUSH, observation_space
-from capa.rl.envs.changes import Change
+from capa.rl.envs.changes import DRIFT_STEPS, Change, Changes
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate_rows
 
 
@@ -25,11 +25,11 @@ class CartPoleABAVector(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int, *, preset: str = "seed", physics: Physics | None = None,
-                 change: str | Change = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
-                 act_noise: float = 0.0, zero_action: bool = False) -> None:
+                 change: str | Change | Changes = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
+                 act_noise: float = 0.0, zero_action: bool = False, change_steps: int = DRIFT_STEPS) -> None:
         self.num_envs = num_envs
         self.physics = physics or PRESETS[preset]
-        self.change = Change.parse(change)
+        self.change = Changes.parse(change, change_steps)
         self.phase_signal = phase_signal
         self.obs_noise, self.act_noise = obs_noise, act_noise
         self.single_observation_space: spaces.Box = observation_space(self.physics, phase_signal)
@@ -108,18 +108,19 @@ class CartPoleABAVector(VectorEnv):
             rows = self.changed
             self._pending[rows] = np.concatenate([self._pending[rows, 1:], actions[rows, None]], axis=1)
         factor = np.where(self.changed, np.append(self._factors, 1.0)[applied], 1.0)
+        ramped: dict[str, np.ndarray] = {}
+        if self.change.ramps and self.changed.any():
+            ramped, push = self.change.dynamics(p, self.b_steps[self.changed])
+            factor[self.changed] *= push
         force = self._push[applied] * p.force_mag * factor
         if self.act_noise:
             force = force * (1.0 + np.array([r.normal(0.0, self.act_noise) for r in self.rngs]))
-        if self._changed_physics is p or not self.changed.any():
+        if self._changed_physics is p and not ramped or not self.changed.any():
             integrate_rows(self.state, force, p)
         else:  # the physics differ between the trials in A and those in B
-            gravity = None
-            if self.change.kind == "drift":
-                gravity = p.gravity * self.change.gravity_factor(self.b_steps[self.changed])
-            for rows, physics, g in ((~self.changed, p, None), (self.changed, self._changed_physics, gravity)):
+            for rows, physics, per_row in ((~self.changed, p, None), (self.changed, self._changed_physics, ramped)):
                 part = np.ascontiguousarray(self.state[rows])
-                integrate_rows(part, force[rows], physics, g)
+                integrate_rows(part, force[rows], physics, per_row)
                 self.state[rows] = part
         self.b_steps += self.changed
         x, theta = self.state[:, 0], self.state[:, 2]
