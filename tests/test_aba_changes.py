@@ -119,7 +119,7 @@ def test_detection_metrics_by_hand():
     # Trial 1's alarm at step 150 was dismissed: no novelty declared in A1.
     assert (b["false_alarm_before"], b["dismissed_before"], b["checked_before"]) == (0, 1, 3)
     assert b["median_delay_steps"] == 10.5 and b["median_delay_epochs"] == 1.0
-    assert b["decisions"] == {"reload": 0, "remap": 2, "new": 0}
+    assert b["decisions"] == {"reload": 0, "remap": 2, "new": 0, "noise": 0}
     assert (a2["trials"], a2["detected"], a2["median_delay_steps"]) == (2, 1, 1.0)
     # Before A2: trial 0's alarm at 560, after B's detection, was dismissed; trial 1 had none.
     assert (a2["false_alarm_before"], a2["dismissed_before"], a2["checked_before"]) == (0, 1, 2)

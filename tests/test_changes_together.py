@@ -28,6 +28,8 @@ def test_several_changes_parse_print_and_combine():
 
 def test_sensor_changes_compose_in_the_order_given():
     true = np.array([1.0, 2.0, 3.0, 4.0], dtype=np.float32)
+    np.testing.assert_allclose(Changes.parse("bias=1:0.25").read(true), [1.0, 2.25, 3.0, 4.0])
+    assert str(Change.parse("bias=3:-0.5")) == "bias=3:-0.5"
     # swap 0 and 2 first, then the (new) reading 0 is scaled by 10, then the angle reading offset
     read = Changes.parse("swap=0,2+scale=0:10+offset=0.1").read(true)
     np.testing.assert_allclose(read, [30.0, 2.0, 1.1, 4.0], rtol=1e-6)
@@ -40,7 +42,7 @@ def test_sensor_changes_compose_in_the_order_given():
     ("delay=30+invert+delay=30", "at most once"),
     ("offset=0.5", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen at 0.2095 rad"),
     ("gravity=500", r"gravity takes from 0 \(excluded\) to 100"),
-    ("invert+swap=0", "two readings")])
+    ("invert+swap=0", "two readings"), ("bias=1", "READING:AMOUNT"), ("bias=0:3", "bias takes from -2.4 to 2.4")])
 def test_bad_combinations_are_one_clear_error(text, fragment):
     with pytest.raises(InputError, match=fragment):
         Changes.parse(text)

@@ -121,7 +121,7 @@ def abatest(
                                                 "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
     change: Annotated[list[str] | None, typer.Option(
         help="What B changes: invert (the seed); force_left=K, force_right=K, push=K (both), delay=N (steps); "
-             "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle); gravity=K, length=K, masspole=K, "
+             "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle), bias=I:B; gravity=K, length=K, masspole=K, "
              "friction=MU; ramps drift=K (gravity to xK), drift_masspole=K, drift_length=K, drift_push=K. "
              "Readings I: 0 x, 1 v, 2 angle, 3 angular velocity. Repeat it for several changes at once "
              "(--change invert --change swap=0,2). Default: invert (capa.rl.envs.changes).")] = None,

@@ -20,7 +20,7 @@ import numpy as np
 from capa.rl.report import PHASES
 
 SWITCHES = (("A1", "B"), ("B", "A2"))
-DECISIONS = ("reload", "remap", "new")  # what a confirmed alarm leads to
+DECISIONS = ("reload", "remap", "new", "noise")  # what a confirmed alarm leads to
 
 
 def _phase_bounds(run: dict, t: int, phase: str) -> tuple[int, int] | None:

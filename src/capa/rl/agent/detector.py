@@ -7,6 +7,10 @@ of the surprise over `window` steps. During calibration it records the largest m
 sees; afterwards the threshold is that maximum times `margin`. Noise the agent has lived with
 raises no alarm because it is inside the calibration; a change in the dynamics that moves the
 prediction error beyond anything seen does, as soon as the window fills with it.
+
+Noise that appears (`raise_noise`: a probe explained by noisier readings, `agent.noise`)
+widens the variances of the readings it reached; the quiet variances are kept, and once the
+errors fit them again for two windows running, `update` reports the noise gone (`fell`).
 """
 
 from __future__ import annotations
@@ -34,6 +38,11 @@ class ErrorDetector:
         self.seen = np.zeros(trials, dtype=np.int64)
         self.calib_errors: list[list[np.ndarray]] = [[] for _ in range(trials)]
         self.threshold = np.full(trials, np.inf)
+        self.quiet = np.zeros(trials, dtype=bool)  # the variances were widened for noise ...
+        self.quiet_variance = np.ones((trials, obs_dim))  # ... from these
+        self.quiet_history = np.zeros((trials, 2 * config.window))
+        self.quiet_filled = np.zeros(trials, dtype=np.int64)
+        self.fell = np.zeros(trials, dtype=bool)  # the last update found the noise gone
 
     @property
     def calibrated(self) -> np.ndarray:
@@ -46,6 +55,7 @@ class ErrorDetector:
         self.seen[which] = 0
         self.threshold[which] = np.inf
         self.filled[which] = 0
+        self.quiet[which] = False
 
     def load(self, t: int, variance: np.ndarray, threshold: float) -> None:
         """Take a stored context's calibration for trial `t` (a reloaded context)."""
@@ -54,6 +64,19 @@ class ErrorDetector:
         self.threshold[t] = threshold
         self.seen[t] = self.config.calibration
         self.filled[t] = 0
+        self.quiet[t] = False
+
+    def raise_noise(self, t: int, rise: np.ndarray) -> None:
+        """Trial t's readings got noisier: their error variances times `rise` (>= 1 each)."""
+        if not self.quiet[t]:
+            self.quiet_variance[t] = self.variance[t]
+        self.variance[t] = self.variance[t] * rise
+        self.quiet[t], self.quiet_filled[t], self.filled[t] = True, 0, 0
+
+    def lower_noise(self, t: int) -> None:
+        """The noise is gone: back to the quiet variances."""
+        self.variance[t] = self.quiet_variance[t]
+        self.quiet[t], self.filled[t] = False, 0
 
     def update(self, errors: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Feed one step's prediction errors (T, d); True where novelty is signalled."""
@@ -71,6 +94,15 @@ class ErrorDetector:
         self.filled[active] += 1
         full = self.filled >= c.window
         means = self.history.mean(axis=1)
+        self.fell[:] = False
+        watch = active & self.quiet
+        if watch.any():  # the same errors under the quiet variances: within the threshold again?
+            rows = np.flatnonzero(watch)
+            quiet = (errors[rows] ** 2 / self.quiet_variance[rows]).sum(axis=1)
+            self.quiet_history[rows, self.quiet_filled[rows] % self.quiet_history.shape[1]] = quiet
+            self.quiet_filled[rows] += 1
+            settled = self.quiet_filled[rows] >= self.quiet_history.shape[1]
+            self.fell[rows] = settled & (self.quiet_history[rows].mean(axis=1) <= self.threshold[rows])
         return active & self.calibrated & full & (means > self.threshold) & ~calibrating
 
     def _fit(self, t: int) -> None:

@@ -27,7 +27,7 @@ from capa.rl.agent.sensors import Hold, Sensors, errors, fit_affine, signed_perm
 # reading negated is the cart-pole's mirror image: with the actions kept, it explains
 # inverted forces as well as the actions swapped do, and would be found instead now and then.)
 MAX_ALTERED = 2
-MAX_DELAY = 2  # steps an action may take effect late
+MAX_DELAY = 6  # steps an action may take effect late (a probe of 20 still scores 14 transitions)
 
 
 @dataclass(frozen=True)
@@ -50,11 +50,16 @@ class Probe:
     env_actions: np.ndarray
     next_obs: np.ndarray
 
+    def follows(self) -> np.ndarray:
+        """Per transition: it continues the one before (the same epoch)."""
+        follows = np.zeros(len(self.obs), dtype=bool)
+        follows[1:] = (self.obs[1:] == self.next_obs[:-1]).all(axis=1)
+        return follows
+
     def rows(self, delay: int) -> np.ndarray:
         """Transitions preceded by at least `delay` others of the same epoch."""
         n = len(self.obs)
-        follows = np.zeros(n, dtype=bool)
-        follows[1:] = (self.obs[1:] == self.next_obs[:-1]).all(axis=1)
+        follows = self.follows()
         run = np.zeros(n, dtype=np.int64)
         for i in range(1, n):
             run[i] = run[i - 1] + 1 if follows[i] else 0

@@ -8,7 +8,8 @@ A change is written `KIND` or `KIND=VALUE`. Actuators:
 - `delay=N`: each action takes effect N steps late (0 N for an epoch's first N steps).
 Sensors (observation index I: 0 cart position, 1 cart velocity, 2 pole angle, 3 angular velocity):
 - `swap=I,J`: readings I and J swapped; `flip=I`: reading I negated; `scale=I:K`: reading I times K;
-- `offset=RAD`: the pole-angle reading is RAD more than the true angle.
+- `offset=RAD`: the pole-angle reading is RAD more than the true angle; `bias=I:B`: reading I
+  is B more than the true value.
 Dynamics:
 - `gravity=K`, `length=K` (the pole's), `masspole=K`: that quantity times K;
 - `friction=MU`: Coulomb friction between cart and track, MU x the total weight against the
@@ -41,13 +42,13 @@ MAX_RAMP_STEPS = 1_000_000
 # A ramp and the physics quantity (or "push") it ramps.
 RAMPS = {"drift": "gravity", "drift_masspole": "masspole", "drift_length": "length", "drift_push": "push"}
 _FACTORS = ("force", "force_right", "force_left", "push", "gravity", "length", "masspole", *RAMPS)
-KINDS = ("invert", *_FACTORS, "delay", "swap", "flip", "scale", "offset", "friction")
+KINDS = ("invert", *_FACTORS, "delay", "swap", "flip", "scale", "offset", "bias", "friction")
 # The largest factor or offset that still describes a cart-pole: beyond it the Euler steps
 # overflow, or the first step ends every epoch, and a run would store nonsense.
 LIMITS = {**dict.fromkeys(_FACTORS, 100.0), "scale": 100.0, "offset": 0.2095,  # offset: the 12 deg fail angle
-          "friction": 10.0, "delay": 50}
+          "bias": 2.4, "friction": 10.0, "delay": 50}  # bias: the track's half-length
 _POSITIVE = ("gravity", "length", "masspole", *RAMPS)
-_HELP = {"swap": "swap=I,J", "flip": "flip=I", "scale": "scale=I:K", "delay": "delay=N"}
+_HELP = {"swap": "swap=I,J", "flip": "flip=I", "scale": "scale=I:K", "bias": "bias=I:B", "delay": "delay=N"}
 
 
 def _index(kind: str, raw: str) -> int:
@@ -89,7 +90,7 @@ class Change:
         if self.kind == "swap" and self.args[0] == self.args[1]:
             raise InputError(f"--change {self}: swap two different readings")
         limit = LIMITS.get(self.kind)
-        size = self.args[1] if self.kind == "scale" else value
+        size = self.args[1] if self.kind in ("scale", "bias") else value
         if limit is not None and abs(size) > limit:
             why = " (the pole counts as fallen at 0.2095 rad, 12 degrees)" if self.kind == "offset" else ""
             low = "0" if self.kind in ("friction", "delay") else f"-{limit:g}"
@@ -121,11 +122,12 @@ class Change:
             return cls(kind, (float(_index(kind, parts[0])), float(_index(kind, parts[1]))))
         if kind == "flip":
             return cls(kind, (float(_index(kind, raw)),))
-        if kind == "scale":
-            index, sep, factor = raw.partition(":")
+        if kind in ("scale", "bias"):
+            index, sep, amount = raw.partition(":")
             if not sep:
-                raise InputError(f"--change scale={raw}: give READING:FACTOR, e.g. scale=3:2")
-            return cls(kind, (float(_index(kind, index)), _number(kind, factor)))
+                what = "FACTOR, e.g. scale=3:2" if kind == "scale" else "AMOUNT, e.g. bias=1:0.2"
+                raise InputError(f"--change {kind}={raw}: give READING:{what}")
+            return cls(kind, (float(_index(kind, index)), _number(kind, amount)))
         return cls(kind, (_number(kind, raw),))
 
     def __str__(self) -> str:
@@ -133,8 +135,8 @@ class Change:
             return "invert"
         if self.kind == "swap":
             return f"swap={int(self.args[0])},{int(self.args[1])}"
-        if self.kind == "scale":
-            return f"scale={int(self.args[0])}:{self.args[1]:g}"
+        if self.kind in ("scale", "bias"):
+            return f"{self.kind}={int(self.args[0])}:{self.args[1]:g}"
         if self.kind in ("flip", "delay"):
             return f"{self.kind}={int(self.value)}"
         return f"{self.kind}={self.value:g}"
@@ -188,7 +190,7 @@ class Change:
 
     @property
     def rewires(self) -> bool:
-        return self.kind in ("swap", "flip", "scale", "offset")
+        return self.kind in ("swap", "flip", "scale", "offset", "bias")
 
     def sensors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(order, gain, bias): while the change is on, reading i is true[order[i]] * gain[i] + bias[i]."""
@@ -204,6 +206,8 @@ class Change:
             gain[int(self.args[0])] = self.args[1]
         elif self.kind == "offset":
             bias[THETA] = self.value
+        elif self.kind == "bias":
+            bias[int(self.args[0])] = self.args[1]
         return order, gain, bias
 
     def read(self, true: np.ndarray) -> np.ndarray:

@@ -31,11 +31,12 @@ Nothing here knows that the change is an inversion, or when it comes.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import torch
 
+from capa.rl.agent import noise
 from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations
 from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
@@ -43,6 +44,7 @@ from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
 from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, readings, surprises
+from capa.rl.agent.sensors import errors as normalised_errors
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.nets import gather_rows
@@ -93,6 +95,8 @@ class AdaptiveLearner(LearnerDefaults):
         # (a harmless change - a 5 % weaker push - is no novelty to report): the event waits here.
         self.pending: list[dict | None] = [None] * trials
         self.pending_epochs = np.zeros(trials, dtype=np.int64)
+        # A change recorded harmless is reopened (declared) if the trial stops coping later.
+        self.harmless: list[dict | None] = [None] * trials
         self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
                                       trials, obs_dim)
         self.perms = all_permutations(n_actions)
@@ -173,6 +177,12 @@ class AdaptiveLearner(LearnerDefaults):
         for t in np.flatnonzero(alarms):
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
+        for t in np.flatnonzero(self.detector.fell & ~self.is_probing):
+            # The readings fit their quiet variances again: the noise that rose is gone.
+            self.detector.lower_noise(int(t))
+            self.events += [{"trial": int(t), "step": self.steps, "event": "alarm"},
+                            {"trial": int(t), "step": self.steps, "event": "noise", "noise": "fell",
+                             "context": int(self.context[t])}]
         for t in np.flatnonzero(self.is_probing):
             self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
             if len(self.probing[t]) >= c.probe:
@@ -204,6 +214,13 @@ class AdaptiveLearner(LearnerDefaults):
         self.settled &= ~failing
         explore = failing & self.novel  # a new context's inherited policy stopped coping
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
+        for t in np.flatnonzero(failing):
+            event = self.harmless[t]
+            if event is not None:  # "harmless" was wrong: the policy coped for a while, then failed
+                self.harmless[t] = None
+                self.events.append({**event, "event": "new", "reopened": True, "step": self.steps})
+                self.novel[t] = True
+                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
         self.novel &= ~self.settled
         self._settle_pending(rows, failing)
 
@@ -222,7 +239,7 @@ class AdaptiveLearner(LearnerDefaults):
                 self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
             elif self.pending_epochs[t] >= self.config.settle:
                 self.events.append({**event, "event": "harmless", "step": self.steps})
-                self.pending[t] = None
+                self.pending[t], self.harmless[t] = None, event
 
     def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
@@ -328,6 +345,8 @@ class AdaptiveLearner(LearnerDefaults):
                 fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
                 if fitted is not None and fitted.surprise <= enough and not same(fitted):
                     best = fitted
+            z, follows = self._errors(library, now, probe, hold)
+            rise = noise.rise(z, follows)  # the current explanation, its readings noisier
             if not same(best) and explains(best):
                 identity = ((self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
                             and best.delay == 0)
@@ -337,19 +356,42 @@ class AdaptiveLearner(LearnerDefaults):
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
                 self.delay[t] = best.delay
+            elif (rise > 1.0).any():  # nothing explains the probe, and its errors are noise
+                kind = "noise"
+                self.detector.raise_noise(t, rise)
+                best = now
             else:
                 kind = "new"
-                self._start_new(t, best)
+                # The most similar context's policy, but no relabelling, rewiring or delay that
+                # failed to explain the probe: those of the explanation the agent had.
+                adopted = best if best.surprise <= c.explain_ratio * failing else replace(
+                    now, context=best.context, surprise=best.surprise)
+                self._start_new(t, adopted)
+                best = adopted
         event = {"trial": t, "step": self.steps, "event": kind, "context": best.context,
                  "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "delay": best.delay,
                  "surprise": best.surprise}
+        if kind == "noise":
+            risen = np.flatnonzero(rise > 1.0)
+            event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
+        if kind != "false alarm":
+            self.harmless[t] = None  # a later change: what was harmless is no longer the question
         if kind == "new" and self.settled[t]:
             self.pending[t], self.pending_epochs[t] = event, 0  # declared if the policy stops coping
-        elif kind != "false alarm":
-            self.pending[t] = None
-            self.events.append(event)
         else:
+            if kind != "false alarm":
+                self.pending[t] = None
             self.events.append(event)
+
+    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold) -> tuple[np.ndarray, np.ndarray]:
+        """(n, d) normalised errors of explanation `e` on the probe's transitions it scores, and
+        which of those transitions continue the one scored before."""
+        ctx = library[e.context]
+        obs, labels, nxt = probe.part(self.perms[e.perm], e.delay)
+        rows = probe.rows(e.delay)
+        follows = np.zeros(len(rows), dtype=bool)
+        follows[1:] = probe.follows()[rows[1:]] & (np.diff(rows) == 1)
+        return normalised_errors(ctx.weights, ctx.variance, labels, obs, nxt, [e.sensors], hold)[0], follows
 
     def _start_new(self, t: int, best: Explanation) -> None:
         """Nothing stored explains the change: a new context, its policy from the most similar."""
