@@ -14,6 +14,14 @@ median detection delay <= 1 epoch where a change is detected.
 
     python benchmarks/novelty_suite.py [--db suite.db] [--trials 10] [--workers 2] [--changes "swap=0,2;flip=3"]
     python benchmarks/novelty_suite.py --db suite.db --stored --out docs/aba   # table and plots of stored runs
+    python benchmarks/novelty_suite.py --draw 20 --draw-seed 7 --trials 10 --max-epochs 400
+
+`--draw N --draw-seed S` runs N cases drawn from the classes of change (`capa.rl.draws`: ranges
+stated there) instead, and prints per case both learners, capa's detection and the response's
+effect (`capa.rl.harm`), then the goal lines: capa not worse than DDQN in B and A2 on all but
+one case; B <= 0.3x A1 on every relabelling case; a change declared within 5 epochs of its onset
+(a ramp's: its passing 1.5x its start) on >= 90 % of the trials; no novelty declared in A1; no
+harmful response.
 
 Runs are stored in --db; `capa --db DB abatest report RUN` reads any of them back. `--out`
 writes a summary chart (suite.png: B per change, both learners) and each change's learning
@@ -31,7 +39,7 @@ import numpy as np
 from capa.config import db_url
 from capa.kb.aba_store import list_runs, load_run
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba, report, sailon
+from capa.rl import aba, draws, harm, report, sailon
 from capa.services.abatest import run_parallel
 
 SUITE = {
@@ -105,7 +113,12 @@ def main() -> None:
     ap.add_argument("--changes", default="", help="changes separated by ';' (default: the whole suite)")
     ap.add_argument("--stored", action="store_true", help="run nothing: the latest stored run of each pair in --db")
     ap.add_argument("--out", type=Path, default=None, help="write the summary chart and learning curves here")
+    ap.add_argument("--draw", type=int, default=0, metavar="N", help="run N cases drawn from the change classes")
+    ap.add_argument("--draw-seed", type=int, default=0, help="which draw (one you did not tune on)")
     args = ap.parse_args()
+    if args.draw:
+        drawn(args)
+        return
     changes = args.changes.split(";") if args.changes else [c for cs in SUITE.values() for c in cs]
     for change in changes:
         kind_of(change)  # a typo stops here, not after an hour
@@ -193,6 +206,87 @@ def chart(by: dict, changes: list[str], path: Path) -> Path:
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+# --- the drawn suite ---------------------------------------------------------------------------
+
+def onset_delay(run: dict, t: int, case: draws.Case) -> int | None:
+    """Epochs of B from the change's onset (a ramp's: `Case.onset_steps`) to trial t's declared
+    detection (0 if declared before it); None if none was declared in B."""
+    found = sailon.trial_detection(run, t, "B")
+    if found is None or found["step"] is None:
+        return None
+    late = found["delay_steps"] - case.onset_steps()
+    ends = np.cumsum(run["epoch_steps"]["B"][t])
+    return 0 if late <= 0 else int(np.searchsorted(ends, found["delay_steps"], side="left")
+                                   - np.searchsorted(ends, case.onset_steps(), side="left"))
+
+
+def drawn(args) -> None:
+    cases = draws.draw(args.draw, args.draw_seed)
+    configs = {c: aba.ABAConfig(condition="simple", trials=args.trials, seed=args.seed, max_epochs=args.max_epochs,
+                                change=c.change, change_steps=c.change_steps, noise=c.noise,
+                                noise_phases="B" if c.noise else "A1,B,A2", success_window=args.success_window)
+               for c in cases}
+    jobs = [(learner, {}, configs[c]) for c in cases for learner in LEARNERS]
+    kb = KnowledgeBase(db_url(args.db))
+    start = time.perf_counter()
+    print(f"draw {args.draw_seed}: {len(cases)} cases, {len(jobs)} runs on {args.workers} workers into {args.db}",
+          flush=True)
+    runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
+        f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:24s} {run['seconds']:6.0f} s "
+        f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+    print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min\n")
+
+    def key(config: dict) -> tuple:
+        return config["change"], config["change_steps"], config["noise"]
+
+    by = {(r["learner"], key(r["config"])): r for r in runs}
+    print(f"{args.trials} trials, simple, cap {args.max_epochs}; cells: trials meeting the rule, median epochs "
+          "beyond the window; detected within 5 epochs of onset; harmful / detected responses\n")
+    print("| case | class | capa B | capa A2 | ddqn B | ddqn A2 | B/A1 | declared <= 5 ep | A1 declared | "
+          "harmful / detected | not worse |")
+    print("| --- | --- | --- | --- | --- | --- | ---: | --- | ---: | --- | --- |")
+    totals = {"not_worse": 0, "relabel": 0, "relabel_ok": 0, "timely": 0, "changes": 0, "a1": 0, "harmful": 0}
+    for case in cases:
+        k = key({"change": configs[case].change, "change_steps": case.change_steps, "noise": case.noise})
+        capa, ddqn = by[("capa", k)], by[("ddqn", k)]
+        c_b, d_b, c_a1 = beyond(capa, "B"), beyond(ddqn, "B"), beyond(capa, "A1")
+        ratio = None if c_b is None or not c_a1 else c_b / c_a1
+        not_worse = reached(capa, "B") >= reached(ddqn, "B") and reached(capa, "A2") >= reached(ddqn, "A2") and (
+            d_b is None or (c_b is not None and c_b <= d_b))
+        det = detection(capa)
+        effect = harm.harm(capa, ddqn)
+        delays = [onset_delay(capa, t, case) for t in range(capa["trials"]) if capa["start_step"]["B"][t] is not None]
+        timely = sum(d is not None and d <= 5 for d in delays)
+        totals["not_worse"] += not_worse
+        totals["a1"] += det.get("declared_a1", 0)
+        totals["harmful"] += effect["harmful"]
+        if case.klass != "harmless":
+            totals["timely"] += timely
+            totals["changes"] += len(delays)
+        if case.klass == "relabelling":
+            totals["relabel"] += 1
+            totals["relabel_ok"] += ratio is not None and ratio <= RATIO_GOAL
+        n = capa["trials"]
+        print(f"| {case.label} | {case.klass} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
+              f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
+              f"{fmt(beyond(ddqn, 'A2'))} | {fmt(ratio, 2)} | {timely}/{len(delays)} | {det.get('declared_a1', '-')} | "
+              f"{effect['harmful']} / {effect['detected']} | {'yes' if not_worse else 'NO'} |")
+    share = totals["timely"] / totals["changes"] if totals["changes"] else 0.0
+    goals = [
+        ("capa not worse than ddqn in B and A2", f"{totals['not_worse']}/{len(cases)}",
+         f">= {len(cases) - 1}", totals["not_worse"] >= len(cases) - 1),
+        ("B <= 0.3x A1, every relabelling case", f"{totals['relabel_ok']}/{totals['relabel']}",
+         "all", totals["relabel_ok"] == totals["relabel"]),
+        ("declared within 5 epochs of onset", f"{totals['timely']}/{totals['changes']} ({share:.0%})", ">= 90 %",
+         share >= 0.9),
+        ("novelty declared in A1", str(totals["a1"]), "0", totals["a1"] == 0),
+        ("harmful responses", str(totals["harmful"]), "0", totals["harmful"] == 0),
+    ]
+    print("\n| goal | measured | needed | verdict |\n| --- | ---: | ---: | --- |")
+    for name, measured, needed, ok in goals:
+        print(f"| {name} | {measured} | {needed} | {'met' if ok else 'missed'} |")
 
 
 if __name__ == "__main__":

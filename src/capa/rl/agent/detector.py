@@ -8,6 +8,12 @@ sees; afterwards the threshold is that maximum times `margin`. Noise the agent h
 raises no alarm because it is inside the calibration; a change in the dynamics that moves the
 prediction error beyond anything seen does, as soon as the window fills with it.
 
+An alarm the learner dismisses (`dismiss`: what it had still explains the probe once it learns
+from it) raises the threshold to the probe's surprise, but never beyond RAISE_CAP times the
+calibrated one, and feeds a one-sided CUSUM (Page 1954) of the dismissed probes' log surprise
+over the calibrated threshold: alarms that keep coming, each a little worse, are a change that
+comes on slowly (a ramp), and once their sum passes `cusum_h` the change is declared.
+
 Noise that appears (`raise_noise`: a probe explained by noisier readings, `agent.noise`)
 widens the variances of the readings it reached; the quiet variances are kept, and once the
 errors fit them again for two windows running, `update` reports the noise gone (`fell`).
@@ -26,6 +32,9 @@ class DetectorConfig:
     calibration: int = 2_000  # steps of known operation the threshold is fitted on
     margin: float = 3.0  # threshold = margin x the largest moving mean seen in calibration
     floor: float = 1e-12  # least error variance per variable (a noise-free simulator has ~0)
+    raise_cap: float = 10.0  # a dismissed alarm raises the threshold to at most this x the calibrated one
+    cusum_k: float = 0.69  # CUSUM allowance: log 2, a dismissed probe twice the calibrated threshold adds nothing
+    cusum_h: float = 4.6  # CUSUM decision level: log 100
 
 
 class ErrorDetector:
@@ -38,6 +47,8 @@ class ErrorDetector:
         self.seen = np.zeros(trials, dtype=np.int64)
         self.calib_errors: list[list[np.ndarray]] = [[] for _ in range(trials)]
         self.threshold = np.full(trials, np.inf)
+        self.calibrated_threshold = np.full(trials, np.inf)
+        self.cusum = np.zeros(trials)
         self.quiet = np.zeros(trials, dtype=bool)  # the variances were widened for noise ...
         self.quiet_variance = np.ones((trials, obs_dim))  # ... from these
         self.quiet_history = np.zeros((trials, 2 * config.window))
@@ -54,6 +65,8 @@ class ErrorDetector:
             self.calib_errors[t] = []
         self.seen[which] = 0
         self.threshold[which] = np.inf
+        self.calibrated_threshold[which] = np.inf
+        self.cusum[which] = 0.0
         self.filled[which] = 0
         self.quiet[which] = False
 
@@ -61,10 +74,20 @@ class ErrorDetector:
         """Take a stored context's calibration for trial `t` (a reloaded context)."""
         self.calib_errors[t] = []
         self.variance[t] = variance
-        self.threshold[t] = threshold
+        self.threshold[t] = self.calibrated_threshold[t] = threshold
+        self.cusum[t] = 0.0
         self.seen[t] = self.config.calibration
         self.filled[t] = 0
         self.quiet[t] = False
+
+    def dismiss(self, t: int, surprise: float) -> bool:
+        """Trial t's alarm was dismissed with the probe's `surprise`: raise the threshold (up to
+        the cap) and accumulate; True when the dismissed alarms add up to a change."""
+        c = self.config
+        base = self.calibrated_threshold[t]
+        self.threshold[t] = min(max(self.threshold[t], surprise), c.raise_cap * base)
+        self.cusum[t] = max(0.0, self.cusum[t] + float(np.log(max(surprise, 1e-300) / base)) - c.cusum_k)
+        return bool(self.cusum[t] > c.cusum_h)
 
     def raise_noise(self, t: int, rise: np.ndarray) -> None:
         """Trial t's readings got noisier: their error variances times `rise` (>= 1 each)."""
@@ -111,6 +134,7 @@ class ErrorDetector:
         self.variance[t] = np.maximum(e.var(axis=0) + e.mean(axis=0) ** 2, c.floor)
         s = (e**2 / self.variance[t]).sum(axis=1)
         moving = np.convolve(s, np.ones(c.window) / c.window, mode="valid")
-        self.threshold[t] = c.margin * float(moving.max())
+        self.threshold[t] = self.calibrated_threshold[t] = c.margin * float(moving.max())
+        self.cusum[t] = 0.0
         self.calib_errors[t] = []
         self.filled[t] = 0

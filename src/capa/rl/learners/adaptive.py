@@ -78,6 +78,9 @@ class AdaptiveConfig(DDQNConfig):
     dyna_updates: int = 1
 
 
+MIN_PROBE = 10  # transitions: the shortest probe, after a false alarm
+
+
 class AdaptiveLearner(LearnerDefaults):
     name = "capa"
     reports_events = True
@@ -106,6 +109,7 @@ class AdaptiveLearner(LearnerDefaults):
         self.in_context = np.zeros(trials, dtype=np.int64)  # steps in the current context
         self.probing: list[list[tuple]] = [[] for _ in range(trials)]
         self.is_probing = np.zeros(trials, dtype=bool)
+        self.probe_len = np.full(trials, c.probe)  # shorter after a false alarm
         self.events: list[dict] = []  # alarms and decisions, for the report
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
@@ -185,7 +189,7 @@ class AdaptiveLearner(LearnerDefaults):
                              "context": int(self.context[t])}]
         for t in np.flatnonzero(self.is_probing):
             self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
-            if len(self.probing[t]) >= c.probe:
+            if len(self.probing[t]) >= self.probe_len[t]:
                 self._decide(int(t))
         self.history.reset(terminated | truncated)
 
@@ -313,6 +317,7 @@ class AdaptiveLearner(LearnerDefaults):
         else:
             self.library[t][self.context[t]] = current
         library, c = self.library[t], self.config
+        gradual = False
         hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
         free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
@@ -332,11 +337,17 @@ class AdaptiveLearner(LearnerDefaults):
                 <= c.tolerance * self.detector.threshold[t]:
             # What the agent had still explains the probe best, and once it learns from the
             # probe, well: a false alarm (exploration reached states the calibration never
-            # saw). Raise the threshold to the probe's surprise, if it was above (not a
-            # recalibration, which a change arriving meanwhile would poison; not more, which
-            # would ratchet a detector blind to a change that comes on slowly).
+            # saw). The threshold rises to the probe's surprise, if it was above (not a
+            # recalibration, which a change arriving meanwhile would poison), within a cap; the
+            # next probe is shorter. Dismissed alarms that keep coming add up (the detector's
+            # CUSUM): once they do, in a trial whose policy had settled, it is a change that
+            # came on slowly, and a new context learns the dynamics as they are now.
             kind = "false alarm"
-            self.detector.threshold[t] = max(self.detector.threshold[t], best.surprise)
+            self.probe_len[t] = max(c.probe // 2, MIN_PROBE)
+            if self.detector.dismiss(t, best.surprise) and self.settled[t]:
+                kind = "new"
+                gradual = True
+                self._start_new(t, now)
         else:
             if not explains(best):
                 # A fitted correction must predict the probe within the context's own threshold
@@ -368,15 +379,19 @@ class AdaptiveLearner(LearnerDefaults):
                     now, context=best.context, surprise=best.surprise)
                 self._start_new(t, adopted)
                 best = adopted
+        if kind != "false alarm":
+            self.probe_len[t] = c.probe
         event = {"trial": t, "step": self.steps, "event": kind, "context": best.context,
                  "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "delay": best.delay,
                  "surprise": best.surprise}
+        if gradual:
+            event["gradual"] = True
         if kind == "noise":
             risen = np.flatnonzero(rise > 1.0)
             event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
         if kind != "false alarm":
             self.harmless[t] = None  # a later change: what was harmless is no longer the question
-        if kind == "new" and self.settled[t]:
+        if kind == "new" and self.settled[t] and not gradual:
             self.pending[t], self.pending_epochs[t] = event, 0  # declared if the policy stops coping
         else:
             if kind != "false alarm":
