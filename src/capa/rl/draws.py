@@ -107,10 +107,12 @@ def _case(rng: np.random.Generator, klass: str) -> Case:
         value = {"drift": (1.8, 4.0), "drift_masspole": (3.0, 10.0), "drift_push": (0.2, 0.5)}[kind]
         return Case(klass, f"{kind}={_u(rng, *value)}", change_steps=int(rng.integers(5_000, 40_001)))
     if klass == "out of range":
-        kind = int(rng.integers(3))
-        change = (f"delay={int(rng.integers(3, 7))}", f"scale={int(rng.integers(4))}:{_u(rng, 4.0, 8.0)}",
-                  f"offset={_u(rng, 0.15, 0.19)}")[kind]
-        return Case(klass, change)
+        which = int(rng.integers(3))
+        if which == 0:
+            return Case(klass, f"delay={int(rng.integers(3, 7))}")
+        if which == 1:
+            return Case(klass, f"scale={int(rng.integers(4))}:{_u(rng, 4.0, 8.0)}")
+        return Case(klass, f"offset={_u(rng, 0.15, 0.19)}")
     if klass == "pair":
         while True:
             first, second = _relabelling(rng), _dynamics(rng)
