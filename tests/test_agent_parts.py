@@ -228,11 +228,11 @@ def test_a_new_context_decided_while_the_policy_copes_is_declared_only_when_it_s
     from capa.rl.learners import make_config, make_learner
 
     learner = make_learner("capa", make_config("capa", {"settle": "3"}), 2, 4, 2, seed=0)
-    learner.settled[:] = True
-    learner.outcomes[:] = True
-    learner.epochs[:] = 3
+    learner.coping.settled[:] = True
+    learner.coping.outcomes[:] = True
+    learner.coping.epochs[:] = 3
     for t in (0, 1):
-        learner.pending[t] = {"trial": t, "step": 10, "event": "new", "context": 0}
+        learner.coping.wait(t, {"trial": t, "step": 10, "event": "new", "context": 0})
     yes, no = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
     learner._track_outcomes(np.array([False, True]), np.array([True, False]))  # trial 1 fails once
     assert learner.events == []  # one failure in three epochs: still coping
@@ -241,4 +241,22 @@ def test_a_new_context_decided_while_the_policy_copes_is_declared_only_when_it_s
     assert learner.novel[1] and learner.policy.er[1] >= learner.config.novelty_er
     learner._track_outcomes(no, yes)  # trial 0's third epoch since the decision, all at the limit
     assert [(e["trial"], e["event"]) for e in learner.events] == [(1, "new"), (0, "harmless")]
-    assert learner.pending == [None, None]
+    assert learner.coping.pending == [None, None]
+
+
+def test_a_change_recorded_harmless_is_reopened_when_the_trial_stops_coping():
+    from capa.rl.agent.coping import Coping
+
+    coping = Coping(1, settle=2)
+    yes, no = np.ones(1, dtype=bool), np.zeros(1, dtype=bool)
+    for _ in range(2):
+        coping.end_epochs(no, yes, step=0)  # two epochs at the limit: settled
+    assert coping.settled[0]
+    coping.wait(0, {"trial": 0, "step": 5, "event": "new", "delay": 3})
+    events = [coping.end_epochs(no, yes, step=s)[2] for s in (10, 20)]
+    assert events == [[], [{"trial": 0, "step": 20, "event": "harmless", "delay": 3}]]
+    coping.end_epochs(yes, no, step=30)  # one failure of two: still coping (half)
+    failing, declared, events = coping.end_epochs(yes, no, step=40)  # two of two: it stopped
+    assert failing[0] and declared[0]
+    assert events == [{"trial": 0, "step": 40, "event": "new", "delay": 3, "reopened": True}]
+    assert coping.harmless == [None]

@@ -9,7 +9,7 @@ raises no alarm because it is inside the calibration; a change in the dynamics t
 prediction error beyond anything seen does, as soon as the window fills with it.
 
 An alarm the learner dismisses (`dismiss`: what it had still explains the probe once it learns
-from it) raises the threshold to the probe's surprise, but never beyond RAISE_CAP times the
+from it) raises the threshold to the probe's surprise, but never beyond `raise_cap` times the
 calibrated one, and feeds a one-sided CUSUM (Page 1954) of the dismissed probes' log surprise
 over the calibrated threshold: alarms that keep coming, each a little worse, are a change that
 comes on slowly (a ramp), and once their sum passes `cusum_h` the change is declared.
@@ -32,7 +32,7 @@ class DetectorConfig:
     calibration: int = 2_000  # steps of known operation the threshold is fitted on
     margin: float = 3.0  # threshold = margin x the largest moving mean seen in calibration
     floor: float = 1e-12  # least error variance per variable (a noise-free simulator has ~0)
-    raise_cap: float = 10.0  # a dismissed alarm raises the threshold to at most this x the calibrated one
+    raise_cap: float = 100.0  # a dismissed alarm raises the threshold to at most this x the calibrated one
     cusum_k: float = 0.69  # CUSUM allowance: log 2, a dismissed probe twice the calibrated threshold adds nothing
     cusum_h: float = 4.6  # CUSUM decision level: log 100
 

@@ -28,6 +28,7 @@ from capa.rl.agent.sensors import Hold, Sensors, errors, fit_affine, signed_perm
 # inverted forces as well as the actions swapped do, and would be found instead now and then.)
 MAX_ALTERED = 2
 MAX_DELAY = 6  # steps an action may take effect late (a probe of 20 still scores 14 transitions)
+MIN_SCORED = 10  # transitions a hypothesis is scored on, at least
 
 
 @dataclass(frozen=True)
@@ -87,8 +88,8 @@ def search(contexts: list[Context], probe: Probe, perms: np.ndarray, current: Ex
         maps.insert(0, current.sensors)
     found = []
     for delay in range(MAX_DELAY + 1):
-        if len(probe.rows(delay)) < len(probe.obs) // 2:
-            continue  # too few transitions to tell
+        if len(probe.rows(delay)) < max(len(probe.obs) // 2, MIN_SCORED):
+            continue  # too few transitions to tell (a delay fits 5 transitions as well as any map)
         for k, c in enumerate(contexts):
             for j, perm in enumerate(perms):
                 obs, labels, nxt = probe.part(perm, delay)

@@ -38,6 +38,7 @@ import torch
 
 from capa.rl.agent import noise
 from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations
+from capa.rl.agent.coping import Coping
 from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
@@ -94,12 +95,8 @@ class AdaptiveLearner(LearnerDefaults):
         self.model = ForwardModel(trials, obs_dim, n_actions)
         self.imagination = Imagination(trials, obs_dim)
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
-        # A new context decided while the policy was coping is declared only if it stops coping
-        # (a harmless change - a 5 % weaker push - is no novelty to report): the event waits here.
-        self.pending: list[dict | None] = [None] * trials
-        self.pending_epochs = np.zeros(trials, dtype=np.int64)
-        # A change recorded harmless is reopened (declared) if the trial stops coping later.
-        self.harmless: list[dict | None] = [None] * trials
+        # Whether the policy copes; a new context decided while it did waits there (`Coping`).
+        self.coping = Coping(trials, c.settle)
         self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
                                       trials, obs_dim)
         self.perms = all_permutations(n_actions)
@@ -113,9 +110,6 @@ class AdaptiveLearner(LearnerDefaults):
         self.events: list[dict] = []  # alarms and decisions, for the report
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
-        self.outcomes = np.zeros((trials, c.settle), dtype=bool)  # last epochs: ran to the limit?
-        self.epochs = np.zeros(trials, dtype=np.int64)
-        self.settled = np.zeros(trials, dtype=bool)
         self.novel = np.zeros(trials, dtype=bool)  # in a new context whose policy has not settled
         self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
         self.obs_hi = np.full((trials, obs_dim), -np.inf)
@@ -130,6 +124,11 @@ class AdaptiveLearner(LearnerDefaults):
         self._rewired = False  # some trial's map is not the identity
         self.delay = np.zeros(trials, dtype=np.int64)  # steps each trial's actions take effect late
         self.history = ActionHistory(trials, MAX_DELAY)
+
+    @property
+    def settled(self) -> np.ndarray:
+        """Trials whose policy copes (its updates paused)."""
+        return self.coping.settled
 
     def _read(self, obs: np.ndarray) -> np.ndarray:
         """The readings in each trial's context coordinates (its sensor map applied)."""
@@ -172,7 +171,9 @@ class AdaptiveLearner(LearnerDefaults):
         seen_next = seen + (next_obs - obs)
         errors = seen_next - self.model.predict(seen, labels)
         learning = ~self.is_probing
-        self.model.add(seen, labels, seen_next, learning & acted)
+        # Readings known to be noisier teach the model nothing (noise in a regression's inputs
+        # bends its fit, and the noise's end could then not be seen): it waits for them to quiet.
+        self.model.add(seen, labels, seen_next, learning & acted & ~self.detector.quiet)
         self.in_context[learning] += 1
         refit = learning & (self.in_context % c.refit_every == 0)
         self.model.refit(refit)
@@ -205,45 +206,15 @@ class AdaptiveLearner(LearnerDefaults):
                 self._held_fixed |= fix
 
     def _track_outcomes(self, terminated: np.ndarray, truncated: np.ndarray) -> None:
-        done = terminated | truncated
-        if not done.any():
+        if not (terminated | truncated).any():
             return
-        rows = np.flatnonzero(done)
-        self.outcomes[rows, self.epochs[rows] % self.config.settle] = truncated[rows]
-        self.epochs[rows] += 1
-        full = self.epochs >= self.config.settle
-        good = self.outcomes.mean(axis=1)
-        self.settled |= done & full & (good == 1.0)
-        failing = self.settled & done & (good < 0.5)
-        self.settled &= ~failing
-        explore = failing & self.novel  # a new context's inherited policy stopped coping
+        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps)
+        self.events += events
+        # Explore more where a new context's inherited policy stopped coping, or a change that
+        # waited on the policy is declared now.
+        explore = (failing & self.novel) | declared
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
-        for t in np.flatnonzero(failing):
-            event = self.harmless[t]
-            if event is not None:  # "harmless" was wrong: the policy coped for a while, then failed
-                self.harmless[t] = None
-                self.events.append({**event, "event": "new", "reopened": True, "step": self.steps})
-                self.novel[t] = True
-                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
-        self.novel &= ~self.settled
-        self._settle_pending(rows, failing)
-
-    def _settle_pending(self, done: np.ndarray, failing: np.ndarray) -> None:
-        """Declare a waiting new context once its policy stops coping; after `settle` more
-        epochs in which it kept coping, record the change as harmless (no novelty declared)."""
-        for t in done:
-            event = self.pending[t]
-            if event is None:
-                continue
-            self.pending_epochs[t] += 1
-            if failing[t] or not self.settled[t]:
-                self.events.append({**event, "step": self.steps})
-                self.pending[t] = None
-                self.novel[t] = True
-                self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
-            elif self.pending_epochs[t] >= self.config.settle:
-                self.events.append({**event, "event": "harmless", "step": self.steps})
-                self.pending[t], self.harmless[t] = None, event
+        self.novel = (self.novel | declared) & ~self.settled
 
     def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
@@ -390,12 +361,10 @@ class AdaptiveLearner(LearnerDefaults):
             risen = np.flatnonzero(rise > 1.0)
             event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
         if kind != "false alarm":
-            self.harmless[t] = None  # a later change: what was harmless is no longer the question
+            self.coping.supersede(t)
         if kind == "new" and self.settled[t] and not gradual:
-            self.pending[t], self.pending_epochs[t] = event, 0  # declared if the policy stops coping
+            self.coping.wait(t, event)  # declared if the policy stops coping
         else:
-            if kind != "false alarm":
-                self.pending[t] = None
             self.events.append(event)
 
     def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,64 @@
+"""Whether each trial's policy copes, and the changes that wait on it.
+
+A trial has settled once its last `settle` epochs all ran to the time limit, and stops coping
+when fewer than half of them did. A new context decided while the policy coped waits
+(`wait`): it is declared once the policy stops coping, and after `settle` more epochs in which
+it kept coping it is recorded as harmless (a 5 % weaker push is no novelty to report). A change
+recorded harmless is reopened - declared after all - if the trial stops coping later.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Coping:
+    def __init__(self, trials: int, settle: int) -> None:
+        self.settle = settle
+        self.outcomes = np.zeros((trials, settle), dtype=bool)  # last epochs: ran to the limit?
+        self.epochs = np.zeros(trials, dtype=np.int64)
+        self.settled = np.zeros(trials, dtype=bool)
+        self.pending: list[dict | None] = [None] * trials  # a new context waiting to be declared
+        self.pending_epochs = np.zeros(trials, dtype=np.int64)
+        self.harmless: list[dict | None] = [None] * trials  # recorded harmless; reopened if it stops coping
+
+    def wait(self, t: int, event: dict) -> None:
+        self.pending[t], self.pending_epochs[t] = event, 0
+
+    def supersede(self, t: int) -> None:
+        """A later change was decided: what waited, or was harmless, is no longer the question."""
+        self.pending[t] = self.harmless[t] = None
+
+    def end_epochs(self, terminated: np.ndarray, truncated: np.ndarray, step: int
+                   ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+        """The epochs that just ended: (trials that stopped coping, trials whose waiting or
+        harmless change is declared now, the events to record)."""
+        done = terminated | truncated
+        declared = np.zeros(len(done), dtype=bool)
+        events: list[dict] = []
+        rows = np.flatnonzero(done)
+        self.outcomes[rows, self.epochs[rows] % self.settle] = truncated[rows]
+        self.epochs[rows] += 1
+        good = self.outcomes.mean(axis=1)
+        self.settled |= done & (self.epochs >= self.settle) & (good == 1.0)
+        failing = self.settled & done & (good < 0.5)
+        self.settled &= ~failing
+        for t in np.flatnonzero(failing):
+            event = self.harmless[t]
+            if event is not None:  # "harmless" was wrong: the policy coped for a while, then failed
+                self.harmless[t] = None
+                events.append({**event, "event": "new", "reopened": True, "step": step})
+                declared[t] = True
+        for t in rows:
+            event = self.pending[t]
+            if event is None:
+                continue
+            self.pending_epochs[t] += 1
+            if failing[t] or not self.settled[t]:
+                events.append({**event, "step": step})
+                self.pending[t] = None
+                declared[t] = True
+            elif self.pending_epochs[t] >= self.settle:
+                events.append({**event, "event": "harmless", "step": step})
+                self.pending[t], self.harmless[t] = None, event
+        return failing, declared, events
