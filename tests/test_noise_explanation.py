@@ -54,3 +54,31 @@ def test_the_detector_widens_for_noise_and_says_when_it_is_gone():
     assert any(gone) and not gone[0]  # two quiet windows, then it says so
     detector.lower_noise(0)
     np.testing.assert_allclose(detector.variance[0], quiet)
+
+
+def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
+    """Sensor noise appears mid-run and goes again: the learner explains it as noise on its
+    readings (no map, no delay, no new context) and sees it go (issue 26: every trial had
+    started a new context carrying a map that had not explained the probe)."""
+    from capa.rl.envs import CartPoleABAVector
+    from capa.rl.learners import make_config, make_learner
+    from capa.rl.learners.base import step
+
+    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    env = CartPoleABAVector(2, obs_noise=0.05)
+    env.set_noisy(False)
+    obs, _ = env.reset(seed=[3, 4])
+    for k in range(2900):
+        if k in (1800, 2800):
+            env.set_noisy(k == 1800)
+        obs, _, _, _, done = step(learner, env, obs)
+        learner.end_epoch(done)
+    for trial in (0, 1):
+        mine = [e for e in learner.events if e["trial"] == trial and e["event"] not in ("alarm", "false alarm")]
+        # (what a 600-step model does after 1 000 noisy steps of a changed policy is not the question)
+        assert [(e["event"], e.get("noise")) for e in mine[:2]] == [("noise", "rose"), ("noise", "fell")], mine
+        rose, fell = mine[:2]
+        assert 1800 < rose["step"] <= 1800 + 40 and 2800 < fell["step"] <= 2800 + 40
+        assert rose["sensors"] == "identity" and rose["delay"] == 0 and rose["perm"] == [0, 1]
+        assert rose["context"] == 0 and min(rose["rise"]) > 4.0  # the same context, noisier readings

@@ -15,8 +15,9 @@ over the calibrated threshold: alarms that keep coming, each a little worse, are
 comes on slowly (a ramp), and once their sum passes `cusum_h` the change is declared.
 
 Noise that appears (`raise_noise`: a probe explained by noisier readings, `agent.noise`)
-widens the variances of the readings it reached; the quiet variances are kept, and once the
-errors fit them again for two windows running, `update` reports the noise gone (`fell`).
+widens the variances of the readings it reached; once their errors have fallen RISE-fold
+below the widened variances for two windows running, `update` reports the noise gone
+(`fell`), and `lower_noise` goes back to the quiet variances.
 """
 
 from __future__ import annotations
@@ -24,6 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from capa.rl.agent.noise import RISE
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,7 @@ class ErrorDetector:
         self.cusum = np.zeros(trials)
         self.quiet = np.zeros(trials, dtype=bool)  # the variances were widened for noise ...
         self.quiet_variance = np.ones((trials, obs_dim))  # ... from these
+        self.widened = np.zeros((trials, obs_dim), dtype=bool)  # ... on these readings
         self.quiet_history = np.zeros((trials, 2 * config.window))
         self.quiet_filled = np.zeros(trials, dtype=np.int64)
         self.fell = np.zeros(trials, dtype=bool)  # the last update found the noise gone
@@ -93,6 +97,7 @@ class ErrorDetector:
         """Trial t's readings got noisier: their error variances times `rise` (>= 1 each)."""
         if not self.quiet[t]:
             self.quiet_variance[t] = self.variance[t]
+        self.widened[t] |= rise > 1.0
         self.variance[t] = self.variance[t] * rise
         self.quiet[t], self.quiet_filled[t], self.filled[t] = True, 0, 0
 
@@ -100,6 +105,7 @@ class ErrorDetector:
         """The noise is gone: back to the quiet variances."""
         self.variance[t] = self.quiet_variance[t]
         self.quiet[t], self.filled[t] = False, 0
+        self.widened[t] = False
 
     def update(self, errors: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
         """Feed one step's prediction errors (T, d); True where novelty is signalled."""
@@ -119,13 +125,14 @@ class ErrorDetector:
         means = self.history.mean(axis=1)
         self.fell[:] = False
         watch = active & self.quiet
-        if watch.any():  # the same errors under the quiet variances: within the threshold again?
+        if watch.any():  # the widened readings' errors: RISE-fold below their variances again?
             rows = np.flatnonzero(watch)
-            quiet = (errors[rows] ** 2 / self.quiet_variance[rows]).sum(axis=1)
-            self.quiet_history[rows, self.quiet_filled[rows] % self.quiet_history.shape[1]] = quiet
+            widened = self.widened[rows]
+            share = (errors[rows] ** 2 / self.variance[rows] * widened).sum(axis=1) / np.maximum(widened.sum(axis=1), 1)
+            self.quiet_history[rows, self.quiet_filled[rows] % self.quiet_history.shape[1]] = share
             self.quiet_filled[rows] += 1
             settled = self.quiet_filled[rows] >= self.quiet_history.shape[1]
-            self.fell[rows] = settled & (self.quiet_history[rows].mean(axis=1) <= self.threshold[rows])
+            self.fell[rows] = settled & (self.quiet_history[rows].mean(axis=1) < 1.0 / RISE)
         return active & self.calibrated & full & (means > self.threshold) & ~calibrating
 
     def _fit(self, t: int) -> None:

@@ -304,8 +304,8 @@ class AdaptiveLearner(LearnerDefaults):
             return e.key() == now.key()
 
         seen, seen_next = (r[0] for r in readings([self.sensors[t]], obs, next_obs, hold))
-        if same(best) and absorbed_surprise(current, seen, labels, seen_next, self.model.ridge) \
-                <= c.tolerance * self.detector.threshold[t]:
+        absorbed = absorbed_surprise(current, seen, labels, seen_next, self.model.ridge)
+        if same(best) and absorbed <= c.tolerance * self.detector.threshold[t]:
             # What the agent had still explains the probe best, and once it learns from the
             # probe, well: a false alarm (exploration reached states the calibration never
             # saw). The threshold rises to the probe's surprise, if it was above (not a
@@ -338,7 +338,10 @@ class AdaptiveLearner(LearnerDefaults):
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
                 self.delay[t] = best.delay
-            elif (rise > 1.0).any():  # nothing explains the probe, and its errors are noise
+            elif (rise > 1.0).any() and absorbed > failing / 2:
+                # Nothing explains the probe, its errors do not persist, and learning from the
+                # probe does not explain it either (a model extrapolating into new states would
+                # absorb them): the noise rose.
                 kind = "noise"
                 self.detector.raise_noise(t, rise)
                 best = now
