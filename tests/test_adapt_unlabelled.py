@@ -16,6 +16,7 @@ from capa.rl import taskset as rl_taskset
 from capa.rl.envs.hri import PER_TASK, feature_size
 from capa.rl.taskset import TaskSetConfig
 from capa.services import adapt, adapt_report, taskset
+from capa.services.adapt_steps import voted_parent
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
@@ -223,11 +224,11 @@ def test_members_judged_similar_keep_their_parent_though_others_fell_to_unfamili
 
 
 def test_a_stray_similar_verdict_does_not_make_a_parent():
-    assert adapt.voted_parent([7, None, 7]) == 7
-    assert adapt.voted_parent([None, None, 7]) == 7  # a third of the group is enough
-    assert adapt.voted_parent([None, None, None, None, 7]) is None
-    assert adapt.voted_parent([3, 7, 7, None]) == 7
-    assert adapt.voted_parent([None, None, None]) is None
+    assert voted_parent([7, None, 7]) == 7
+    assert voted_parent([None, None, 7]) == 7  # a third of the group is enough
+    assert voted_parent([None, None, None, None, 7]) is None
+    assert voted_parent([3, 7, 7, None]) == 7
+    assert voted_parent([None, None, None]) is None
 
 
 def test_kb_tasks_counts_labelled_and_unlabelled_observations_adapt_assigned(cli, tmp_path, db_url):

@@ -68,7 +68,7 @@ from capa.rl.envs.hri import encode
 from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
 from capa.services.adapt_akb import LiveAKB
-from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of
+from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of, voted_parent
 from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
 from capa.services.detection import resolve
 
@@ -95,19 +95,6 @@ class AdaptConfig:
             raise InputError("--group-jaccard must be in (0, 1] and --group-size at least 1")
         if not 0 <= self.seed <= SEED_MAX:
             raise InputError(f"--response-seed must be in [0, {SEED_MAX}] (got {self.seed})")
-
-
-def voted_parent(parents: list[int | None]) -> int | None:
-    """The parent of a task made from a group: the task its members were most often judged
-    similar to, when at least a third of them were (ties: the one named first). The members'
-    verdicts, not the group's overlap with the parent, carry the link: a derived task may share
-    only a word or two with its parent (eating shares "cup" with drinking), and a few of its
-    observations then fall to unfamiliar; a stray similar verdict among unfamiliar ones does not
-    make a parent."""
-    named = Counter(p for p in parents if p is not None)
-    if not named or 3 * sum(named.values()) < len(parents):
-        return None
-    return named.most_common(1)[0][0]
 
 
 class Adapter:

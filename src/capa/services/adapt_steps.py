@@ -86,3 +86,16 @@ def appropriate(truth: str | None, item: Item, chosen: str, parent: str | None) 
     if truth == SIMILAR:
         return chosen in (item.similar_to, item.label) or (parent is not None and parent == item.similar_to)
     return chosen in (EXPLORE, item.label)  # unfamiliar, or novel without a kind
+
+
+def voted_parent(parents: list[int | None]) -> int | None:
+    """The parent of a task made from a group: the task its members were most often judged
+    similar to, when at least a third of them were (ties: the one named first). The members'
+    verdicts, not the group's overlap with the parent, carry the link: a derived task may share
+    only a word or two with its parent (eating shares "cup" with drinking), and a few of its
+    observations then fall to unfamiliar; a stray similar verdict among unfamiliar ones does not
+    make a parent."""
+    named = Counter(p for p in parents if p is not None)
+    if not named or 3 * sum(named.values()) < len(parents):
+        return None
+    return named.most_common(1)[0][0]
