@@ -71,7 +71,7 @@ def markdown(runs: list[dict]) -> str:
 def detection_markdown(runs: list[dict]) -> str:
     """SAIL-ON style rows for the runs whose learner reports novelty."""
     lines = ["| learner | condition | switch | detected | median delay steps | median delay epochs | "
-             "false alarms before | dismissed before | reload / remap / new |",
+             "false alarms before | dismissed before | reload / remap / new / noise |",
              "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- |"]
     for run in runs:
         for d in sailon.detection(run) or []:

@@ -143,7 +143,7 @@ def main() -> None:
     print(f"{trials} trials, simple, cap {cap} epochs per phase; cells: trials meeting the rule, median epochs "
           "beyond the window\n")
     print("| change | kind | capa B | capa A2 | ddqn B | ddqn A2 | capa A1 | B/A1 | detected | delay ep | "
-          "declared in A1 | reload / remap / new | not worse |")
+          "declared in A1 | reload / remap / new / noise | not worse |")
     print("| --- | --- | --- | --- | --- | --- | ---: | ---: | --- | ---: | ---: | --- | --- |")
     checks = {}
     for change in changes:

@@ -95,7 +95,7 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
         out.print(table(
             "novelty detection: medians of the delay from the switch to the alarm the learner confirmed; "
             "novelty declared (false alarms) and alarms dismissed in the phase before",
-            ["switch", "detected", "delay steps", "delay epochs", "false alarms", "dismissed", "reload/remap/new"],
+            ["switch", "detected", "delay steps", "delay epochs", "false alarms", "dismissed", "reload/remap/new/noise"],
             [[d["switch"], f"{d['detected']}/{d['trials']}", fmt(d["median_delay_steps"], 1),
               fmt(d["median_delay_epochs"], 1), f"{d['false_alarm_before']}/{d['checked_before']}",
               f"{d['dismissed_before']}/{d['checked_before']}",
