@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, replace
+from functools import cache
 
 import numpy as np
 
@@ -212,10 +213,28 @@ class Change:
 
     def read(self, true: np.ndarray) -> np.ndarray:
         """The readings (..., 4) of true float32 states while the change is on."""
-        if not self.rewires:
-            return true
-        order, gain, bias = self.sensors()
-        return true[..., order] * gain + bias
+        return _read(self, true)
+
+
+def _read(change: Change | Changes, true: np.ndarray) -> np.ndarray:
+    """What the sensors read of true states (..., 4) under `change`'s (order, gain, bias)."""
+    if not change.rewires:
+        return true
+    order, gain, bias = change.sensors()
+    return true[..., order] * gain + bias
+
+
+@cache
+def _ramp_starts(changes: Changes, p: Physics) -> tuple[tuple[Change, float | None], ...]:
+    """Each ramp of `changes` with the value its quantity starts from, as the other changes
+    leave it (None: a push ramp, a factor on the force). Asked every step, the same each time."""
+    out = []
+    for c in changes.ramps:
+        start = p
+        for other in changes.parts:
+            start = start if other is c else other.physics(start)
+        out.append((c, None if c.ramp == "push" else float(getattr(start, str(c.ramp)))))
+    return tuple(out)
 
 
 @dataclass(frozen=True)
@@ -276,15 +295,12 @@ class Changes:
         b = np.asarray(b_steps)
         values: dict[str, np.ndarray] = {}
         push = np.ones(b.shape)
-        for c in self.ramps:
+        for c, start in _ramp_starts(self, p):
             factor = c.ramp_factor(b, self.ramp_steps)
-            if c.ramp == "push":
+            if start is None:
                 push = push * factor
-            else:  # the quantity as the other changes leave it, times the ramp's factor so far
-                start = p
-                for other in self.parts:
-                    start = start if other is c else other.physics(start)
-                values[str(c.ramp)] = getattr(start, str(c.ramp)) * factor
+            else:
+                values[str(c.ramp)] = start * factor
         return values, push
 
     @property
@@ -304,7 +320,4 @@ class Changes:
         return order, gain, bias
 
     def read(self, true: np.ndarray) -> np.ndarray:
-        if not self.rewires:
-            return true
-        order, gain, bias = self.sensors()
-        return true[..., order] * gain + bias
+        return _read(self, true)
