@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -80,13 +81,19 @@ def fmt(value, digits=0) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
 
-def row(change: str, capa: dict, ddqn: dict) -> tuple[str, dict]:
-    c_b, d_b = beyond(capa, "B"), beyond(ddqn, "B")
-    c_a1 = beyond(capa, "A1")
+def versus(capa: dict, ddqn: dict) -> tuple[float | None, float | None, float | None, float | None, bool]:
+    """capa's and DDQN's B beyond the window, capa's A1, capa's B/A1, and whether capa was not
+    worse (as many trials meeting the rule in B and A2, B no later)."""
+    c_b, d_b, c_a1 = beyond(capa, "B"), beyond(ddqn, "B"), beyond(capa, "A1")
     ratio = None if c_b is None or not c_a1 else c_b / c_a1
-    det = detection(capa)
     not_worse = reached(capa, "B") >= reached(ddqn, "B") and reached(capa, "A2") >= reached(ddqn, "A2") and (
         d_b is None or (c_b is not None and c_b <= d_b))
+    return c_b, d_b, c_a1, ratio, not_worse
+
+
+def row(change: str, capa: dict, ddqn: dict) -> tuple[str, dict]:
+    c_b, d_b, c_a1, ratio, not_worse = versus(capa, ddqn)
+    det = detection(capa)
     kind = kind_of(change)
     checks = {"not_worse": not_worse, "ratio": ratio is not None and ratio <= RATIO_GOAL,
               "quiet_a1": det.get("declared_a1", 0) == 0,
@@ -249,12 +256,9 @@ def drawn(args) -> None:
     print("| --- | --- | --- | --- | --- | --- | ---: | --- | ---: | --- | --- |")
     totals = {"not_worse": 0, "relabel": 0, "relabel_ok": 0, "timely": 0, "changes": 0, "a1": 0, "harmful": 0}
     for case in cases:
-        k = key({"change": configs[case].change, "change_steps": case.change_steps, "noise": case.noise})
+        k = key(asdict(configs[case]))
         capa, ddqn = by[("capa", k)], by[("ddqn", k)]
-        c_b, d_b, c_a1 = beyond(capa, "B"), beyond(ddqn, "B"), beyond(capa, "A1")
-        ratio = None if c_b is None or not c_a1 else c_b / c_a1
-        not_worse = reached(capa, "B") >= reached(ddqn, "B") and reached(capa, "A2") >= reached(ddqn, "A2") and (
-            d_b is None or (c_b is not None and c_b <= d_b))
+        c_b, d_b, _, ratio, not_worse = versus(capa, ddqn)
         det = detection(capa)
         effect = harm.harm(capa, ddqn)
         delays = [onset_delay(capa, t, case) for t in range(capa["trials"]) if capa["start_step"]["B"][t] is not None]
