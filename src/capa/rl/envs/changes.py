@@ -29,7 +29,7 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, replace
-from functools import cache
+from functools import cache, cached_property
 
 import numpy as np
 
@@ -285,7 +285,7 @@ class Changes:
             p = c.physics(p)
         return p
 
-    @property
+    @cached_property  # asked on every step of a vectorised env
     def ramps(self) -> tuple[Change, ...]:
         return tuple(c for c in self.parts if c.ramp)
 
