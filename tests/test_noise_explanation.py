@@ -7,33 +7,94 @@ from capa.rl.agent import noise
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 
 
-def _probe_errors(kind: str, n: int = 40, d: int = 4, seed: int = 0) -> np.ndarray:
+def _probes(change: str, obs_noise: float = 0.0, envs: int = 16, steps: int = 2000, probe: int = 20, seed: int = 0):
+    """A hand-written balancing controller (bang-bang, as a learnt cart-pole policy is) runs
+    `steps` in the unchanged world; a quadratic forward model learns there and its error
+    variances are measured; then `probe` transitions after `change` (and noise) begin. Yields
+    per env what `noise.rise` weighs."""
+    from capa.rl.agent.forward import ForwardModel, jacobians, predict_rows
+    from capa.rl.envs import CartPoleABAVector
+
     rng = np.random.default_rng(seed)
-    if kind == "noise":  # e_t = n_t+1 - n_t: measurement noise through a near-identity model
-        readings = rng.normal(0.0, 1.0, (n + 1, d))
-        return 1e3 * (readings[1:] - readings[:-1])
-    t = np.arange(n)[:, None]  # a dynamics change: errors that follow the (slowly moving) state
-    return 1e3 * np.sin(0.1 * t + np.arange(d)) + rng.normal(0.0, 1.0, (n, d))
+
+    def act(obs):
+        x, v, theta, omega = obs.T
+        push = (theta + 0.4 * omega + 0.02 * x + 0.08 * v > 0).astype(np.int64)
+        return np.where(rng.random(len(obs)) < 0.05, 1 - push, push)
+
+    def run(env, obs, n):
+        out = []
+        for _ in range(n):
+            a = act(obs)
+            nxt, _, term, trunc, _ = env.step(a)
+            out.append((obs, a, nxt, term | trunc))
+            obs = nxt
+        return out, obs
+
+    env = CartPoleABAVector(envs, change=change, obs_noise=obs_noise)
+    env.set_noisy(False)
+    obs, _ = env.reset(seed=list(range(seed, seed + envs)))
+    model = ForwardModel(envs, 4, 2)
+    clean, obs = run(env, obs, steps)
+    for o, a, nxt, done in clean:
+        model.add(o, a, nxt, ~done)
+    model.refit()
+    squares = [np.where(done[:, None], np.nan, (nxt - model.predict(o, a)) ** 2) for o, a, nxt, done in clean[-500:]]
+    variance = np.nanmean(np.stack(squares), axis=0)
+    env.set_noisy(obs_noise > 0)
+    env.set_changed(True, obs)
+    after, _ = run(env, obs, probe)
+    for t in range(envs):
+        rows = [(o[t], a[t], nxt[t]) for o, a, nxt, done in after if not done[t]]
+        o, nxt = (np.array([r[k] for r in rows], dtype=np.float64) for k in (0, 2))
+        a = np.array([r[1] for r in rows], dtype=np.int64)
+        follows = np.zeros(len(o), dtype=bool)
+        follows[1:] = (o[1:] == nxt[:-1]).all(axis=1)
+        weights = model.weights[t][a]
+        yield {"errors": nxt - predict_rows(o, weights), "variance": variance[t],
+               "jacobians": jacobians(o, weights), "labels": a, "follows": follows}
 
 
-def test_measurement_noise_alternates_and_a_dynamics_change_persists():
-    follows = np.ones(40, dtype=bool)
+def _explained(change: str, obs_noise: float = 0.0, **kw) -> int:
+    return sum(bool((noise.rise(**p) > 1.0).any()) for p in _probes(change, obs_noise, **kw))
+
+
+def test_noise_on_the_readings_explains_a_probe_and_changes_of_the_dynamics_do_not():
+    """Noise appearing (0.01 to 0.1 on every reading) explains nearly every probe; a weaker
+    push on one side, Coulomb friction, a heavier pole, a weaker push, tripled gravity, a
+    rescaled reading do not - though under a bang-bang policy their errors alternate just as
+    noise's do (issue 26: friction=0.47 and force_left=0.21 were both read as noise)."""
+    for level in (0.01, 0.05, 0.1):
+        assert _explained("push=1", level) >= 13, level  # of 16: a probe's noise is not always white enough
+    for change in ("force_left=0.2", "friction=0.47", "friction=0.1", "masspole=3", "push=0.97", "gravity=3",
+                   "scale=1:1.5", "force_left=0.2+bias=1:-0.11"):
+        assert _explained(change) == 0, change
+
+
+def test_a_probe_too_short_cannot_tell_and_noise_names_the_readings_that_rose():
+    probe = next(_probes("push=1", 0.05, envs=1, probe=12))
+    assert not noise.telling(probe["follows"])  # 11 pairs: a short probe goes on
+    assert (noise.rise(**probe) == 1.0).all()
+    probe = next(_probes("push=1", 0.05, envs=2, probe=30))
+    assert noise.telling(probe["follows"])
+    m = (probe["errors"] ** 2 / probe["variance"]).mean(axis=0)
+    np.testing.assert_allclose(noise.rise(**probe), m)  # each reading's own mean square, all risen
+    quiet = dict(probe, errors=probe["errors"] * np.sqrt(probe["variance"] / m))  # as the model's own errors
+    assert (noise.rise(**quiet) == 1.0).all()
+
+
+def test_the_explaining_noise_of_alternating_errors_is_not_white():
+    """Errors alternating with the actions, as a weaker push gives under bang-bang control,
+    are explained only by a noise that alternates too."""
+    follows = np.ones(20, dtype=bool)
     follows[0] = False
-    assert (noise.autocorrelation(_probe_errors("noise"), follows) < 0.0).all()  # about -1/2
-    assert (noise.autocorrelation(_probe_errors("dynamics"), follows) > 0.9).all()
-    assert (noise.autocorrelation(_probe_errors("noise"), np.zeros(40, dtype=bool)) == 1.0).all()  # too few pairs
-
-
-def test_noise_rises_where_the_errors_are_large_and_do_not_persist():
-    follows = np.ones(40, dtype=bool)
-    follows[0] = False
-    z = _probe_errors("noise")
-    np.testing.assert_allclose(noise.rise(z, follows), (z**2).mean(axis=0))  # the probe's own mean square
-    right = np.random.default_rng(1).normal(0.0, 1.0, (40, 4))  # errors a right model leaves
-    assert (noise.rise(right, follows) == 1.0).all()
-    assert (noise.rise(_probe_errors("dynamics"), follows) == 1.0).all()  # large, but they persist
-    mixed = np.concatenate([z[:, :2], _probe_errors("dynamics")[:, 2:]], axis=1)
-    assert (noise.rise(mixed, follows)[:2] > 1.0).all() and (noise.rise(mixed, follows)[2:] == 1.0).all()
+    errors = np.tile([[1.0], [-1.0]], (10, 1))
+    explaining = noise.explaining_noise(errors, np.ones((20, 1, 1)), follows)
+    assert noise.whiteness(explaining)[0] < -noise.WHITE
+    white = np.random.default_rng(0).normal(size=(21, 1))
+    assert abs(noise.whiteness(noise.explaining_noise(white[1:] - white[:-1], np.ones((20, 1, 1)), follows))[0]) \
+        < noise.WHITE
+    np.testing.assert_allclose(noise.by_action(errors, np.tile([0, 1], 10)), [1.0])  # the action explains all
 
 
 def test_the_detector_widens_for_noise_and_says_when_it_is_gone():

@@ -32,6 +32,20 @@ def predict_rows(obs: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return obs + np.einsum("nf,nfd->nd", features(obs.astype(np.float64)), weights)
 
 
+def jacobians(obs: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """(N, d, d) d next_state / d state of each row's prediction at `obs` (N, d), weights (N, F, d):
+    I + (d phi / d s)^T W, phi's quadratic terms giving s_j at (i, j) for s_i and s_i at it for s_j."""
+    n, d = obs.shape
+    i, j = _pairs(d)
+    x = obs.astype(np.float64)
+    dphi = np.zeros((n, weights.shape[1], d))  # d phi_f / d s_k
+    dphi[:, 1 : 1 + d] = np.eye(d)
+    quadratic = np.arange(1 + d, 1 + d + len(i))
+    dphi[:, quadratic, i] += x[:, j]
+    dphi[:, quadratic, j] += x[:, i]
+    return np.eye(d) + np.einsum("nfk,nfd->ndk", dphi, weights)
+
+
 class ForwardModel:
     def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6) -> None:
         self.trials, self.obs_dim, self.n_actions, self.ridge = trials, obs_dim, n_actions, ridge

@@ -42,10 +42,9 @@ from capa.rl.agent.coping import Coping
 from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
-from capa.rl.agent.forward import ForwardModel
+from capa.rl.agent.forward import ForwardModel, jacobians, predict_rows
 from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, readings, surprises
-from capa.rl.agent.sensors import errors as normalised_errors
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.nets import gather_rows
@@ -327,8 +326,15 @@ class AdaptiveLearner(LearnerDefaults):
                 fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
                 if fitted is not None and fitted.surprise <= enough and not same(fitted):
                     best = fitted
-            z, follows = self._errors(library, now, probe, hold)
-            rise = noise.rise(z, follows)  # the current explanation, its readings noisier
+            errors = self._errors(library, now, probe, hold)
+            rise = noise.rise(**errors)  # the current explanation, its readings noisier
+            if not (not same(best) and explains(best)) and not noise.telling(errors["follows"]) \
+                    and len(probe.obs) < c.probe:
+                # Nothing explains a short probe, and it is too short to tell noise from a
+                # change: it goes on to full length (its transitions kept) before deciding.
+                self.probing[t], self.is_probing[t] = list(zip(probe.obs, probe.env_actions, probe.next_obs)), True
+                self.probe_len[t] = c.probe
+                return
             if not same(best) and explains(best):
                 identity = ((self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
                             and best.delay == 0)
@@ -339,9 +345,9 @@ class AdaptiveLearner(LearnerDefaults):
                 self._set_sensors(t, best.sensors)
                 self.delay[t] = best.delay
             elif (rise > 1.0).any() and absorbed > failing / 2:
-                # Nothing explains the probe, its errors do not persist, and learning from the
-                # probe does not explain it either (a model extrapolating into new states would
-                # absorb them): the noise rose.
+                # Nothing explains the probe, noise on the readings would (`agent.noise`), and
+                # learning from the probe does not explain it either (a model extrapolating into
+                # new states would absorb them): the noise rose.
                 kind = "noise"
                 self.detector.raise_noise(t, rise)
                 best = now
@@ -370,15 +376,19 @@ class AdaptiveLearner(LearnerDefaults):
         else:
             self.events.append(event)
 
-    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold) -> tuple[np.ndarray, np.ndarray]:
-        """(n, d) normalised errors of explanation `e` on the probe's transitions it scores, and
-        which of those transitions continue the one scored before."""
+    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold) -> dict:
+        """Explanation `e` on the probe's transitions it scores: its errors, its context's error
+        variances, its model's Jacobians there, the actions' labels and which transitions
+        continue the one scored before (what `noise.rise` weighs)."""
         ctx = library[e.context]
         obs, labels, nxt = probe.part(self.perms[e.perm], e.delay)
         rows = probe.rows(e.delay)
         follows = np.zeros(len(rows), dtype=bool)
         follows[1:] = probe.follows()[rows[1:]] & (np.diff(rows) == 1)
-        return normalised_errors(ctx.weights, ctx.variance, labels, obs, nxt, [e.sensors], hold)[0], follows
+        seen, seen_next = (r[0] for r in readings([e.sensors], obs.astype(np.float64), nxt.astype(np.float64), hold))
+        weights = ctx.weights[labels]
+        return {"errors": seen_next - predict_rows(seen, weights), "variance": ctx.variance,
+                "jacobians": jacobians(seen, weights), "labels": labels, "follows": follows}
 
     def _start_new(self, t: int, best: Explanation) -> None:
         """Nothing stored explains the change: a new context, its policy from the most similar."""
