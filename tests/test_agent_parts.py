@@ -260,3 +260,34 @@ def test_a_change_recorded_harmless_is_reopened_when_the_trial_stops_coping():
     assert failing[0] and declared[0]
     assert events == [{"trial": 0, "step": 40, "event": "new", "delay": 3, "reopened": True}]
     assert coping.harmless == [None]
+
+
+def test_a_policy_that_stops_coping_makes_the_trial_probe_as_an_alarm_would():
+    """A change the detector cannot see (a model that learnt friction errs as much without it)
+    still shows in the policy's epochs: a settled trial that stops coping probes, and the probe
+    is decided like any other (here the world is unchanged: a false alarm)."""
+    from capa.rl.learners import make_config, make_learner
+    from capa.rl.learners.base import step
+
+    config = make_config("capa", {"warmup": "300", "calibration": "300", "learning_starts": "100", "settle": "2"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    env = CartPoleABAVector(2)
+    obs, _ = env.reset(seed=[3, 4])
+    for _ in range(700):
+        obs, _, _, _, done = step(learner, env, obs)
+        learner.end_epoch(done)
+    assert learner.detector.calibrated.all()
+    learner.is_probing[:] = False
+    learner.coping.settled[:] = True
+    learner.coping.outcomes[:] = True
+    learner.coping.epochs[:] = 2
+    learner.events.clear()
+    failed = np.array([True, False])
+    learner._track_outcomes(failed, np.zeros(2, dtype=bool))
+    learner._track_outcomes(failed, np.zeros(2, dtype=bool))  # trial 0: two failures of two
+    assert learner.is_probing.tolist() == [True, False]
+    assert learner.events == [{"trial": 0, "step": learner.steps, "event": "alarm", "cause": "not coping"}]
+    for _ in range(30):
+        obs, _, _, _, done = step(learner, env, obs)
+    decided = [e for e in learner.events if e["event"] != "alarm"]
+    assert [(e["trial"], e["event"]) for e in decided][:1] == [(0, "false alarm")]

@@ -214,6 +214,13 @@ class AdaptiveLearner(LearnerDefaults):
         explore = (failing & self.novel) | declared
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
         self.novel = (self.novel | declared) & ~self.settled
+        # A policy that stopped coping is a sign of change the detector may not see (a model
+        # that learnt friction errs as much without it): the trial probes as after an alarm,
+        # so a stored context that explains the world now is found (A2 after a small change).
+        look = failing & ~self.is_probing & self.detector.calibrated & (self.in_context > self.config.warmup)
+        for t in np.flatnonzero(look):
+            self.is_probing[t] = True
+            self.events.append({"trial": int(t), "step": self.steps, "event": "alarm", "cause": "not coping"})
 
     def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
