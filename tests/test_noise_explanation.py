@@ -65,7 +65,7 @@ def test_noise_on_the_readings_explains_a_probe_and_changes_of_the_dynamics_do_n
     rescaled reading do not - though under a bang-bang policy their errors alternate just as
     noise's do (issue 26: friction=0.47 and force_left=0.21 were both read as noise)."""
     for level in (0.01, 0.05, 0.1):
-        assert _explained("push=1", level) >= 13, level  # of 16: a probe's noise is not always white enough
+        assert _explained("push=1", level) >= 13, level  # of 16 (16 at this seed; white noise fails by chance)
     for change in ("force_left=0.2", "friction=0.47", "friction=0.1", "masspole=3", "push=0.97", "gravity=3",
                    "scale=1:1.5", "force_left=0.2+bias=1:-0.11"):
         assert _explained(change) == 0, change
