@@ -97,26 +97,67 @@ def test_a_run_with_a_fresh_heartbeat_is_not_taken_over(tmp_path, reference):
     assert 1790 <= waits[0] <= 1800 and 1690 <= waits[1] <= 1700
 
 
-def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept(tmp_path, reference):
-    """A run interrupted under a capa whose learners pickled another layout (no format mark)."""
-    import pickle
-
-    from sqlalchemy import update
-
+def _replace_checkpoint(url: str, blob: bytes) -> dict:
     from capa.kb.models import ABACheckpoint
+
+    with KnowledgeBase(url) as kb, kb.begin() as conn:
+        conn.execute(update(ABACheckpoint).values(state=blob))
+        return load_run(conn, 1)
+
+
+def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept(tmp_path, reference):
+    """A run interrupted under a capa that pickled its checkpoints (formats 1-4): refused without
+    being unpickled; what was stored stays."""
+    import pickle
 
     _, statements = reference["q"]
     url = f"sqlite:///{tmp_path / 'capa.db'}"
     assert _child(url, "q", statements // 2, "kill") == -9
+    before = _replace_checkpoint(url, pickle.dumps({"checkpoint_format": 4}))
     with KnowledgeBase(url) as kb:
-        with kb.begin() as conn:
-            state = pickle.loads(conn.scalar(ABACheckpoint.__table__.select().with_only_columns(ABACheckpoint.state)))
-            del vars(state)["checkpoint_format"]  # as an older capa wrote it
-            conn.execute(update(ABACheckpoint).values(state=pickle.dumps(state)))
-            before = load_run(conn, 1)
-        with pytest.raises(CapaError, match=rf"written by another capa \(format 1, this one reads {CHECKPOINT_FORMAT}\)"):
+        with pytest.raises(CapaError, match=rf"written by another capa \(format 1-4, pickled, this one reads "
+                                            rf"{CHECKPOINT_FORMAT}\)"):
             resume(kb, 1, every_seconds=0.0)
         with kb.begin() as conn:
             after = load_run(conn, 1)
     assert after["status"] == "interrupted"
     assert after["epoch_steps"] == before["epoch_steps"]  # what was stored stays
+
+
+class _Payload:
+    """What a hostile writer of a shared KB could store: unpickling it would create a file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (self.path,))
+
+
+def test_resuming_runs_no_code_a_stored_checkpoint_names(tmp_path, reference):
+    """A pickle whose loading would run code, and a capa-format checkpoint naming a class it may
+    not hold: each refused in one line, nothing run, the run's epochs kept."""
+    import io
+    import json
+    import pickle
+
+    import numpy as np
+
+    _, statements = reference["q"]
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    assert _child(url, "q", statements // 2, "kill") == -9
+    touched = tmp_path / "ran"
+    skeleton = {"format": CHECKPOINT_FORMAT, "root": {"id": 0, "object": "pathlib.Path", "attrs": {}}}
+    buffer = io.BytesIO()
+    np.savez(buffer, skeleton=np.frombuffer(json.dumps(skeleton).encode(), dtype=np.uint8))
+    for blob, said in ((pickle.dumps(_Payload(touched)), "format 1-4, pickled"),
+                       (buffer.getvalue(), "may not hold a pathlib.Path")):
+        before = _replace_checkpoint(url, blob)
+        with KnowledgeBase(url) as kb:
+            with pytest.raises(CapaError, match="run 1's checkpoint") as refused:
+                resume(kb, 1, every_seconds=0.0)
+            with kb.begin() as conn:
+                after = load_run(conn, 1)
+        assert said in str(refused.value) and "\n" not in str(refused.value)
+        assert not touched.exists()
+        assert after["status"] == "interrupted" and after["epoch_steps"] == before["epoch_steps"]

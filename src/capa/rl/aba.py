@@ -114,17 +114,19 @@ def met(steps: list[int], config: ABAConfig) -> bool:
     return len(steps) >= window and float(np.mean(steps[-window:])) >= config.success_steps
 
 
-# What a checkpoint's pickled layout is: raised whenever a learner's or the harness's state
-# changes shape (2: the numpy actor-critic, DDQN's live trials; 3: output layers stored
-# (T, out, in), DDQN's replay in one tensor; 4: one random stream per trial), so that a run interrupted under an older capa is
-# refused with one clear error instead of failing mid-run.
-CHECKPOINT_FORMAT = 4
+# What a checkpoint's layout is: raised whenever a learner's or the harness's state changes
+# shape (2: the numpy actor-critic, DDQN's live trials; 3: output layers stored (T, out, in),
+# DDQN's replay in one tensor; 4: one random stream per trial; 5: data, not a pickle -
+# `capa.rl.checkpoint`), so that a run interrupted under an older capa is refused with one
+# clear error instead of failing mid-run.
+CHECKPOINT_FORMAT = 5
 
 
 @dataclass
 class ABAState:
-    """Everything a run needs to go on: pickled whole into its checkpoint, so a resumed run
-    continues from exactly here (the learners' and env's random generators included)."""
+    """Everything a run needs to go on: written whole into its checkpoint (`capa.rl.checkpoint`),
+    so a resumed run continues from exactly here (the learners' and env's random generators
+    included)."""
 
     learner_name: str
     config: ABAConfig

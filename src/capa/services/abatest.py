@@ -6,14 +6,14 @@ whole harness (env, learner, random generators) go into the database in one tran
 a heartbeat. Ctrl-C or SIGTERM stops at the next lock-step, stores a last block and marks the
 run `interrupted`; `kill -9` leaves it `running` with a heartbeat that goes stale. Either way
 `resume(RUN)` continues from the checkpoint and ends exactly as an uninterrupted run would.
-A learner that cannot be pickled (ONA: its reasoners live in their processes) has its epochs
-stored as it goes, but no checkpoint.
+A checkpoint is data, never a pickle (`capa.rl.checkpoint`): resuming runs nothing a shared
+database holds. A learner whose state cannot be written so (ONA: its reasoners live in their
+processes) has its epochs stored as it goes, but no checkpoint.
 """
 
 from __future__ import annotations
 
 import logging
-import pickle
 import platform
 import signal
 import threading
@@ -27,7 +27,7 @@ from capa.errors import CapaError, InputError
 from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import utcnow
-from capa.rl import aba
+from capa.rl import aba, checkpoint
 from capa.rl.learners import canonical, make_config
 from capa.rl.threads import torch_threads
 
@@ -89,14 +89,20 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
                             f"if that process is gone, try again in {max(wait, 1.0):.0f} s "
                             f"(the heartbeat counts as stale after {STALE_AFTER} x --checkpoint-seconds)")
     try:
-        state = pickle.loads(blob)
-        # An older checkpoint lacks the field: the dataclass default would answer for it.
-        made_by = vars(state).get("checkpoint_format", 1)
-    except Exception as err:  # a checkpoint from another capa or library version
-        made_by = f"unreadable, {type(err).__name__}"
-    if made_by != aba.CHECKPOINT_FORMAT:
+        state = checkpoint.loads(blob)
+        # The harness's own mark of its layout, checked as well as the blob's.
+        made_by = vars(state).get("checkpoint_format", 1) if isinstance(state, aba.ABAState) else "not a run"
+        unreadable = None
+    except checkpoint.OtherFormat as err:
+        made_by, unreadable = err.made_by, None
+    except checkpoint.CheckpointError as err:  # damaged, or written by something that is not capa
+        made_by, unreadable = None, err
+    if unreadable is not None or made_by != aba.CHECKPOINT_FORMAT:
         with kb.begin() as conn:
             aba_store.set_status(conn, run_id, "interrupted")  # claimed above; nobody is running it
+        if unreadable is not None:
+            raise CapaError(f"run {run_id}'s checkpoint is not one capa can read ({unreadable}); its epochs are "
+                            "kept; start the run again")
         raise CapaError(f"run {run_id}'s checkpoint was written by another capa (format {made_by}, this one "
                         f"reads {aba.CHECKPOINT_FORMAT}); start the run again")
     return _drive(kb, run_id, state, progress, every_seconds)
@@ -107,17 +113,18 @@ def _versions_for(state: aba.ABAState) -> dict:
 
 
 def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float) -> dict:
-    pickles = True
+    writable = True
 
     def store_block(st: aba.ABAState, status: str = "running") -> None:
-        nonlocal pickles
+        nonlocal writable
         blob = None
-        if pickles and status != "done":
+        if writable and status != "done":
             try:
-                blob = pickle.dumps(st, protocol=pickle.HIGHEST_PROTOCOL)
-            except (TypeError, pickle.PicklingError, AttributeError):
-                pickles = False
-                log.info("%s cannot be checkpointed; its epochs are stored as they go", st.learner_name)
+                blob = checkpoint.dumps(st)
+            except checkpoint.Uncheckpointable as why:
+                writable = False
+                log.info("%s cannot be checkpointed (it holds %s); its epochs are stored as they go",
+                         st.learner_name, why)
         with kb.begin() as conn:
             aba_store.save_progress(conn, run_id, [asdict(t) for t in st.logs], seconds=st.seconds,
                                     steps=st.total_steps, status=status)
