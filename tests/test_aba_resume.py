@@ -161,3 +161,15 @@ def test_resuming_runs_no_code_a_stored_checkpoint_names(tmp_path, reference):
         assert said in str(refused.value) and "\n" not in str(refused.value)
         assert not touched.exists()
         assert after["status"] == "interrupted" and after["epoch_steps"] == before["epoch_steps"]
+
+
+def test_a_run_killed_mid_write_resumes_on_postgresql(pg_url, reference):
+    """The same as on SQLite, by URL: the claim and the checkpoint's upsert decide by what the
+    database returns (a rowcount of -1 once hid stored rows there)."""
+    want, statements = reference["q"]
+    assert _child(pg_url, "q", statements // 2, "kill") == -9
+    with KnowledgeBase(pg_url) as kb:
+        with kb.begin() as conn:
+            assert load_run(conn, 1)["status"] == "running"
+        done = resume(kb, 1, every_seconds=0.0)
+    assert _outcome(done) == want

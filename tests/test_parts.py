@@ -29,9 +29,10 @@ def split_reference(tmp_path_factory):
         return outcome(run), writes
 
 
-def test_one_part_is_the_whole_run_exactly(tmp_path):
-    """A run of one part (the Ray executor's default) is the same run as the checkpointed one."""
-    with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
+def test_one_part_is_the_whole_run_exactly(file_url):
+    """A run of one part (the Ray executor's default) is the same run as the checkpointed one,
+    on SQLite and on PostgreSQL (where a rowcount test once stored parts as nothing: issue 32)."""
+    with KnowledgeBase(file_url) as kb:
         whole = run_and_store(kb, "ddqn", CONFIG, {})
         [one_part] = sweeps.run_all(kb, [sweeps.Sweep("ddqn", {}, CONFIG, part_trials=0)], LocalExecutor())
     assert outcome(one_part) == outcome(whole)
@@ -48,8 +49,8 @@ def test_a_split_run_is_reproducible_and_each_trial_keeps_its_environment_seed()
     assert (whole.env.state[1:3] == part.env.state).all()
 
 
-def test_a_part_is_stored_once_whatever_a_retried_worker_sends(tmp_path):
-    with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
+def test_a_part_is_stored_once_whatever_a_retried_worker_sends(file_url):
+    with KnowledgeBase(file_url) as kb:
         result = run_part(Part("q", {}, CONFIG, first=0, count=1))
         with kb.begin() as conn:
             run_id = aba_store.create_run(conn, learner="q", condition="simple", trials=3, seed=3, config={},
@@ -105,3 +106,12 @@ def test_a_kill_at_every_statement_of_a_split_run_resumes_to_the_uninterrupted_r
             done = stored if stored["status"] == "done" else sweeps.resume(kb, 1, LocalExecutor())
         assert outcome(done) == want, f"killed at statement {at}"
     assert kills == len(chosen) >= 8
+
+
+def test_a_run_whose_parts_stored_nothing_is_never_done(tmp_path, monkeypatch):
+    """Done is what the database holds, not what the workers said (issue 32: on PostgreSQL a
+    rowcount of -1 once made every part look stored twice, and runs ended done and empty)."""
+    monkeypatch.setattr(aba_store, "save_part", lambda *a, **k: True)  # answers, stores nothing
+    with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
+        [run] = sweeps.run_all(kb, [sweeps.Sweep("q", {}, CONFIG, part_trials=1)], LocalExecutor())
+    assert run["status"] == "interrupted" and run["steps"] == 0

@@ -68,10 +68,12 @@ def save_part(conn: Connection, run_id: int, first: int, logs: list[dict], *, se
               worker: str) -> bool:
     """Store trials [first, first + len(logs)) of a run, computed whole elsewhere; False (and
     nothing written) when that part is stored already - a retried worker's second answer."""
+    # RETURNING, not rowcount: psycopg reports -1 rows for a Core INSERT ... ON CONFLICT.
     taken = conn.execute(dialect_insert(conn, ABAChunk.__table__).values(
         run_id=run_id, first_trial=first, trials=len(logs), seconds=seconds, steps=steps, worker=worker,
-        stored_at=utcnow()).on_conflict_do_nothing(index_elements=["run_id", "first_trial"]))
-    if taken.rowcount != 1:
+        stored_at=utcnow()).on_conflict_do_nothing(index_elements=["run_id", "first_trial"])
+        .returning(ABAChunk.run_id)).first()
+    if taken is None:
         return False
     _insert_logs(conn, run_id, logs, first=first)
     conn.execute(update(ABARun).where(ABARun.id == run_id).values(
@@ -116,8 +118,8 @@ def claim(conn: Connection, run_id: int, stale_before) -> bool:
     claimable = or_(ABARun.status == "interrupted",
                     and_(ABARun.status == "running", or_(ABARun.updated_at.is_(None), ABARun.updated_at < stale_before)))
     taken = conn.execute(update(ABARun).where(ABARun.id == run_id, claimable)
-                         .values(status="running", updated_at=utcnow()))
-    return taken.rowcount == 1
+                         .values(status="running", updated_at=utcnow()).returning(ABARun.id)).first()
+    return taken is not None
 
 
 def list_runs(conn: Connection) -> list[dict]:

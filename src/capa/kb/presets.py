@@ -29,4 +29,4 @@ def list_all(conn: Connection) -> list[dict]:
 
 
 def remove(conn: Connection, name: str) -> int:
-    return conn.execute(delete(Preset).where(Preset.name == name)).rowcount
+    return len(conn.execute(delete(Preset).where(Preset.name == name).returning(Preset.name)).all())

@@ -77,11 +77,13 @@ def _sweep_of(run: dict) -> Sweep:
 
 def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> list[dict]:
     parts: list[tuple[int, Part]] = []
+    trials: dict[int, int] = {}
     with kb.begin() as conn:
         for run_id in run_ids:
             run = aba_store.load_run(conn, run_id)
             if run is None or not is_split(run):
                 raise InputError(f"run {run_id} was not computed in parts")
+            trials[run_id] = run["trials"]
             sweep, stored = _sweep_of(run), aba_store.stored_parts(conn, run_id)
             parts.extend((run_id, Part(sweep.learner, sweep.settings, sweep.config, first, count))
                          for first, count in split(sweep.config, sweep.part_trials) if first not in stored)
@@ -96,7 +98,7 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
                 aba_store.save_part(conn, run_id, result.first, result.logs, seconds=result.seconds,
                                     steps=result.steps, worker=result.worker)
                 left[run_id] -= 1
-                aba_store.set_status(conn, run_id, "done" if left[run_id] == 0 else "running")
+                aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "running")
             if left[run_id] == 0:
                 with kb.begin() as conn:
                     finished(aba_store.load_run(conn, run_id))
@@ -108,7 +110,12 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
         raise
     with kb.begin() as conn:
         for run_id, n in left.items():
-            if n == 0:
-                aba_store.set_status(conn, run_id, "done")
+            if n == 0:  # done only if the database holds every trial, whatever the workers said
+                aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "interrupted")
         loaded = [aba_store.load_run(conn, run_id) for run_id in run_ids]
     return [run for run in loaded if run is not None]
+
+
+def _stored_whole(conn, run_id: int, trials: dict[int, int]) -> bool:
+    """Every trial of the run is in a stored part."""
+    return sum(aba_store.stored_parts(conn, run_id).values()) >= trials[run_id]
