@@ -91,3 +91,14 @@ def test_tune_on_ray_scores_each_setting_as_the_local_evaluation_does(cli, db_ur
         if t["state"] == "complete":
             here = evaluate_a1("q", {k: str(v) for k, v in t["params"].items()}, config, every=5)
             assert here.value == pytest.approx(t["value"])
+
+
+def test_ray_workers_compute_at_the_priority_asked(cluster):
+    """Ray starts its workers at nice 15-19, and on a node shared with other work they starve
+    (issue 32: 2 workers got 1.05 cores); a task goes to the nice `--ray-nice` asks (0)."""
+    from capa.services.executors import at_priority
+
+    task = ray.remote(at_priority)
+    if os.geteuid() == 0:  # raising priority needs the privilege; CI runs as root
+        assert ray.get(task.remote(0)) == 0
+    assert ray.get(task.remote(19)) == 19  # lowering it never does

@@ -11,6 +11,7 @@ import typer
 
 from capa.commands.common import (
     JsonFlag,
+    RayNice,
     err,
     finite,
     fmt,
@@ -145,6 +146,7 @@ def abatest(
              "one when none is given. This process stores what comes back (workers never open the database).")] = "local",
     ray_address: Annotated[str | None, typer.Option(
         "--ray-address", envvar="RAY_ADDRESS", help="The Ray cluster's head, HOST:PORT (`ray start --head` prints it).")] = None,
+    ray_nice: RayNice = 0,
     part_trials: Annotated[int, typer.Option(
         "--part-trials", min=0, max=10_000,
         help="Split each run into parts of this many trials, computed apart (in parallel on Ray) and stored as "
@@ -207,7 +209,7 @@ def abatest(
     jobs = [(name, config) for config in configs for name in names]
     as_json = wants_json(ctx, as_json)
     if executor != "local" or part_trials:
-        _run_sweeps(kb, jobs, per_learner, part_trials, executor, ray_address, workers, as_json, out_dir)
+        _run_sweeps(kb, jobs, per_learner, part_trials, executor, ray_address, workers, as_json, out_dir, ray_nice)
         return
     runs = []
     if workers > 1 and len(jobs) > 1:
@@ -235,11 +237,11 @@ def abatest(
 
 
 def _run_sweeps(kb, jobs, per_learner, part_trials: int, executor: str, ray_address: str | None, workers: int,
-                as_json: bool, out_dir: Path | None) -> None:
+                as_json: bool, out_dir: Path | None, ray_nice: int = 0) -> None:
     from capa.services import sweeps
     from capa.services.executors import make_executor
 
-    ex = make_executor(executor, ray_address, workers if workers > 1 else os.cpu_count() or 1)
+    ex = make_executor(executor, ray_address, workers if workers > 1 else os.cpu_count() or 1, ray_nice)
     plan = [sweeps.Sweep(name, per_learner[name], config, part_trials) for name, config in jobs]
     with progress() as bar:
         label = f"{len(plan)} run{'s' if len(plan) > 1 else ''} on {ex.name} ({ex.workers} workers)"
@@ -260,6 +262,7 @@ def resume_(
     ray_address: Annotated[str | None, typer.Option("--ray-address", envvar="RAY_ADDRESS",
                                                     help="The Ray cluster's head, HOST:PORT.")] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="A local Ray cluster's size.")] = 2,
+    ray_nice: RayNice = 0,
     as_json: JsonFlag = False,
 ) -> None:
     """Continue a run that was interrupted (Ctrl-C, SIGTERM) or killed, from its last checkpoint.
@@ -286,7 +289,7 @@ def resume_(
         from capa.services import sweeps
         from capa.services.executors import make_executor
 
-        ex = make_executor(executor, ray_address, workers)
+        ex = make_executor(executor, ray_address, workers, ray_nice)
         with progress() as bar:
             job = bar.add_task(f"run {run_id}", total=None)
             run = sweeps.resume(kb, run_id, ex, progress=reporter(bar, job, f"run {run_id}"))

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from capa.commands.common import JsonFlag, fmt, key_values, out, print_json, progress, state, table, wants_json
+from capa.commands.common import JsonFlag, RayNice, fmt, key_values, out, print_json, progress, state, table, wants_json
 from capa.limits import SEED_MAX
 
 app = typer.Typer(rich_markup_mode="markdown", invoke_without_command=True)
@@ -34,6 +34,7 @@ def tune(
     ray_address: Annotated[str | None, typer.Option("--ray-address", envvar="RAY_ADDRESS",
                                                     help="The Ray cluster's head, HOST:PORT; none: a local one.")] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="A local Ray cluster's size.")] = 2,
+    ray_nice: RayNice = 0,
     as_json: JsonFlag = False,
 ) -> None:
     """Search a learner's settings on A1 with Optuna; the best are saved as a preset.
@@ -59,7 +60,7 @@ def tune(
                     fixed=key_values(fixed, "--set"))
     spec.config()  # a bad epoch count or window fails before the study is made
     kb = state(ctx).kb()
-    ex = make_executor(executor, ray_address, workers)
+    ex = make_executor(executor, ray_address, workers, ray_nice)
     with progress() as bar:
         job = bar.add_task(f"tuning {learner} ({name})", total=settings)
         summary = run_tune(kb, spec, ex, progress=reporter(bar, job, f"tuning {learner}", unit="settings"))

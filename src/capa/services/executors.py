@@ -79,11 +79,11 @@ def _most(part: Part) -> int:
     return aba.most_epochs(part.config, part.trials)
 
 
-def make_executor(name: str, ray_address: str | None = None, workers: int = 2) -> Executor:
+def make_executor(name: str, ray_address: str | None = None, workers: int = 2, nice: int = 0) -> Executor:
     if name == "local":
         return LocalExecutor()
     if name == "ray":
-        return RayExecutor(ray_address, workers)
+        return RayExecutor(ray_address, workers, nice)
     raise InputError(f"--executor {name!r}: choose {' or '.join(EXECUTORS)}")
 
 
@@ -104,7 +104,8 @@ def check_address(address: str) -> None:
 class RayExecutor:
     name = "ray"
 
-    def __init__(self, address: str | None = None, workers: int = 2) -> None:
+    def __init__(self, address: str | None = None, workers: int = 2, nice: int = 0) -> None:
+        self.nice = nice  # the priority the tasks compute at (Ray starts its workers at 15-19)
         try:
             import ray
         except ImportError:
@@ -141,7 +142,8 @@ class RayExecutor:
         ray = self.ray
         keys = [self._key() for _ in parts]
         exit_once = os.environ.get(EXIT_ONCE_ENV)
-        pending = {self._part.remote(part, key, self.board, exit_once): i for i, (part, key) in enumerate(zip(parts, keys))}
+        pending = {self._part.remote(part, key, self.board, exit_once, self.nice): i
+                   for i, (part, key) in enumerate(zip(parts, keys))}
         total = sum(_most(p) for p in parts)
         finished_epochs = 0
         while pending:
@@ -164,7 +166,7 @@ class RayExecutor:
         ray = self.ray
         key = self._key()
         began = time.perf_counter()
-        ref = self._a1.remote(learner, settings, config, every, key, self.board)
+        ref = self._a1.remote(learner, settings, config, every, key, self.board, self.nice)
         seen: list[tuple[int, float]] = []
         while True:
             ready, _ = ray.wait([ref], timeout=POLL_SECONDS)
@@ -204,14 +206,28 @@ def _poster(board, key: str) -> Report:
     return post
 
 
-def _part_task(part: Part, key: str, board, exit_once: str | None) -> PartResult:
+def at_priority(nice: int) -> int:
+    """Run this process at `nice` where it may (lowering it needs the privilege to); the nice
+    it runs at."""
+    current = os.getpriority(os.PRIO_PROCESS, 0)
+    if current != nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except PermissionError:
+            log.warning("a Ray worker runs at nice %d: going to %d needs the privilege to raise priority", current, nice)
+    return os.getpriority(os.PRIO_PROCESS, 0)
+
+
+def _part_task(part: Part, key: str, board, exit_once: str | None, nice: int = 0) -> PartResult:
+    at_priority(nice)
     if exit_once and not os.path.exists(exit_once):
         open(exit_once, "w").close()
         os._exit(1)  # as if the worker were killed mid-part: Ray runs the part again
     return run_part(part, report=_poster(board, key))
 
 
-def _a1_task(learner, settings, config, every, key, board) -> A1Outcome:
+def _a1_task(learner, settings, config, every, key, board, nice: int = 0) -> A1Outcome:
+    at_priority(nice)
     return evaluate_a1(learner, settings, config, every, report=_poster(board, key))
 
 
