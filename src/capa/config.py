@@ -8,8 +8,19 @@ DEFAULT_DB = "sqlite:///capa.db"
 
 
 def db_url(flag: str | None) -> str:
-    """`--db`, else CAPA_DB, else ./capa.db. A bare path is taken as a SQLite file."""
+    """`--db`, else CAPA_DB, else ./capa.db. A bare path is taken as a SQLite file.
+
+    A password in `--db` shows in `ps` to every user of the machine, so a server URL without one
+    takes CAPA_DB_PASSWORD when it is set; without either, PostgreSQL's own client looks in
+    PGPASSWORD and the file PGPASSFILE names (~/.pgpass by default)."""
     url = flag or os.environ.get("CAPA_DB") or DEFAULT_DB
     if "://" not in url:
-        url = f"sqlite:///{url}"
+        return f"sqlite:///{url}"
+    password = os.environ.get("CAPA_DB_PASSWORD")
+    if password and not url.startswith("sqlite"):
+        from sqlalchemy.engine import make_url
+
+        parsed = make_url(url)
+        if parsed.password is None:
+            url = parsed.set(password=password).render_as_string(hide_password=False)
     return url
