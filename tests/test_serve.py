@@ -174,3 +174,48 @@ def test_serving_off_loopback_needs_a_token(cli):
     assert result.exit_code == 2 and "give --token" in result.output
     short = cli("serve", "--token", "abc")
     assert short.exit_code == 2 and "at least 16" in short.output
+
+
+def test_a_body_over_the_bound_is_refused_before_it_is_read(kb):
+    """A 200 MB keyword string was once read whole for ten minutes (issue 32)."""
+    running = BackgroundServer(create_app(Service(kb), json_bytes=64 * 1024))
+    try:
+        big = b'{"keywords": ["' + b"x" * 200_000 + b'"]}'
+        declared = httpx.post(f"{running.url}/observations", content=big, headers={"content-type": "application/json"})
+        assert declared.status_code == 413 and "larger than 0.0625 MiB" in declared.json()["error"]
+
+        def chunks():  # no length given: counted as it arrives
+            yield b'{"keywords": ["'
+            for _ in range(50):
+                yield b"y" * 10_000
+            yield b'"]}'
+
+        streamed = httpx.post(f"{running.url}/observations", content=chunks(), headers={"content-type": "application/json"})
+        assert streamed.status_code == 413
+        long = httpx.post(f"{running.url}/observations", json={"keywords": ["z" * 201]})
+        many = httpx.post(f"{running.url}/observations", json={"keywords": ["cup"] * 1001})
+        assert long.status_code == 422 and "200 characters" in long.json()["error"]
+        assert many.status_code == 422 and "1000 items" in many.json()["error"]
+        assert httpx.get(f"{running.url}/health").json()["observations"] == 0  # nothing of them stored
+        ok = httpx.post(f"{running.url}/observations", json={"keywords": list(known_words(kb))})
+        assert ok.status_code == 200
+    finally:
+        running.stop()
+
+
+def test_the_api_map_is_behind_the_token_and_documents_every_status(kb):
+    running = _server(kb, token=TOKEN)
+    public = BackgroundServer(create_app(Service(kb), TOKEN, public_docs=True))
+    try:
+        for path in ("/docs", "/openapi.json"):
+            assert httpx.get(f"{running.url}{path}").status_code == 401
+            assert httpx.get(f"{running.url}{path}", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+            assert httpx.get(f"{public.url}{path}").status_code == 200
+        spec = httpx.get(f"{public.url}/openapi.json").json()
+        observe = spec["paths"]["/observations"]["post"]["responses"]
+        assert {"200", "401", "409", "413", "422", "500"} <= set(observe)
+        assert {"404"} <= set(spec["paths"]["/observations/{seq}/feedback"]["post"]["responses"])
+        assert spec["components"]["schemas"]["Error"]["required"] == ["error"]
+    finally:
+        running.stop()
+        public.stop()

@@ -27,6 +27,11 @@ def serve(
     port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")] = 8765,
     token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
                                               help="Bearer token every request must carry (never logged).")] = None,
+    max_body: Annotated[float, typer.Option("--max-body", min=0.01, max=1024,
+                                            help="MiB a JSON request may send, refused (413) before it is read: "
+                                                 "an observation is a few hundred bytes.")] = 4.0,
+    public_docs: Annotated[bool, typer.Option("--public-docs", help="Serve /docs and /openapi.json without the "
+                                              "token (with a token they need it, as every route does).")] = False,
     vision_backend: opts.VisionBackend = None,
     vision_url: opts.VisionUrl = None,
     vision_model: opts.VisionModel = None,
@@ -66,7 +71,7 @@ def serve(
     from capa.serve.app import Service, create_app
 
     service = Service(state(ctx).kb(), opts.settings(ctx))
-    app = create_app(service, token)
+    app = create_app(service, token, json_bytes=int(max_body * 2**20), public_docs=public_docs)
     err.print(f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}",
               highlight=False)
     uvicorn.run(app, host=host, port=port, log_level="warning")

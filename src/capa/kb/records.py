@@ -9,6 +9,11 @@ from dataclasses import dataclass, field
 
 from capa.kb.normalize import normalize_keywords, normalize_phrase
 
+# What one observation may hold as it arrives: a vision model's frame names tens of things, a
+# phrase a few words. Beyond this it is not an observation (a pasted document, an attack).
+MAX_PHRASES = 1000
+MAX_PHRASE_CHARS = 200
+
 
 def keyword_counts(keywords: Sequence[str] | Mapping[str, int]) -> Counter[str]:
     """Normalised keyword -> count. A mapping gives counts directly ({"cup": 600})."""

@@ -10,7 +10,10 @@ with one `error` line and a 4xx status; nothing unexpected leaves as a traceback
     GET  /tasks, /tasks/{name}           the AKB
     GET  /detections?since=SEQ           what the server decided, oldest first
     GET  /health                         liveness, KB revision and task count
-    GET  /docs                           OpenAPI, interactive
+    GET  /docs, /openapi.json            OpenAPI (behind the token when there is one, unless public_docs)
+
+A request body is bounded before it is read (`serve.limits`): `json_bytes` for JSON, an
+image upload MAX_IMAGE_BYTES plus its form; every status a route can answer is documented.
 """
 
 from __future__ import annotations
@@ -26,21 +29,39 @@ from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field, ValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import BaseModel, Field, StringConstraints, ValidationError
 
 from capa import __version__
 from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
+from capa.kb.records import MAX_PHRASE_CHARS, MAX_PHRASES
+from capa.serve.limits import MIB, BodyLimit
 
 log = logging.getLogger(__name__)
-MAX_IMAGE_BYTES = 32 * 1024 * 1024
+MAX_IMAGE_BYTES = 32 * MIB
+JSON_BYTES = 4 * MIB  # a JSON body's default bound: 1 000 phrases of 200 characters are under 1 MiB
 CLIP_FRAMES = 50  # the newest frames of a clip that its verdict combines
 
 
 class Keywords(BaseModel):
-    keywords: list[str] = Field(min_length=1, max_length=1000, description="Raw phrases; normalised like the KB's.")
+    keywords: list[Annotated[str, StringConstraints(max_length=MAX_PHRASE_CHARS)]] = Field(
+        min_length=1, max_length=MAX_PHRASES, description="Raw phrases; normalised like the KB's.")
     clip: str | None = Field(None, max_length=200, description="Frames sharing a clip are also decided together.")
+
+
+class Error(BaseModel):
+    """Every error: one line."""
+
+    error: str
+
+
+def _answers(*codes: int) -> dict:
+    """OpenAPI's responses for the error statuses a route can give."""
+    said = {401: "no valid token", 404: "no such observation or task", 409: "the KB refused the write",
+            413: "the request body is over the bound", 422: "the request is not valid", 500: "an unexpected error"}
+    return {code: {"model": Error, "description": said[code]} for code in codes}
 
 
 class Feedback(BaseModel):
@@ -107,9 +128,13 @@ def _first_error(errors: Sequence[Any]) -> str:
     return f"{where}: {first.get('msg', 'invalid')}" if where else str(first.get("msg", "invalid"))
 
 
-def create_app(service: Service, token: str | None = None) -> FastAPI:
+def create_app(service: Service, token: str | None = None, *, json_bytes: int = JSON_BYTES,
+               public_docs: bool = False) -> FastAPI:
+    hidden = token is not None and not public_docs  # the API's map is behind the token too
     app = FastAPI(title="capa", version=__version__,
-                  description="Notice when the world has changed, and adapt: the deployed agent.")
+                  description="Notice when the world has changed, and adapt: the deployed agent.",
+                  docs_url=None if hidden else "/docs", redoc_url=None, openapi_url=None if hidden else "/openapi.json")
+    app.add_middleware(BodyLimit, json_bytes=json_bytes, upload_bytes=MAX_IMAGE_BYTES + MIB)
 
     def authorised(authorization: Annotated[str | None, Header()] = None) -> None:
         if token is None:
@@ -119,6 +144,16 @@ def create_app(service: Service, token: str | None = None) -> FastAPI:
             raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>")
 
     guard = [Depends(authorised)]
+    common = _answers(401, 413, 422, 500) if token is not None else _answers(413, 422, 500)
+
+    if hidden:
+        @app.get("/openapi.json", dependencies=guard, include_in_schema=False)
+        def openapi() -> dict:
+            return app.openapi()
+
+        @app.get("/docs", dependencies=guard, include_in_schema=False)
+        def docs() -> HTMLResponse:
+            return get_swagger_ui_html(openapi_url="/openapi.json", title="capa")
 
     @app.exception_handler(CapaError)
     async def capa_error(request: Request, exc: CapaError) -> JSONResponse:
@@ -137,7 +172,7 @@ def create_app(service: Service, token: str | None = None) -> FastAPI:
         log.exception("unexpected error on %s", request.url.path)
         return JSONResponse({"error": f"internal error ({type(exc).__name__}); the KB is unchanged"}, status_code=500)
 
-    @app.get("/health")
+    @app.get("/health", responses=_answers(500))
     def health() -> dict:
         return service.session.health()
 
@@ -147,7 +182,7 @@ def create_app(service: Service, token: str | None = None) -> FastAPI:
             "image": {"type": "string", "format": "binary", "description": "A camera frame (any image OpenCV reads)."},
             "clip": {"type": "string", "description": "Frames sharing a clip are also decided together."}}}}}}}
 
-    @app.post("/observations", dependencies=guard, openapi_extra=body_doc,
+    @app.post("/observations", dependencies=guard, openapi_extra=body_doc, responses={**common, **_answers(409)},
               summary="Decide on one observation: keywords, or an image through perception")
     async def observations(request: Request) -> dict:
         kind = request.headers.get("content-type", "")
@@ -172,7 +207,7 @@ def create_app(service: Service, token: str | None = None) -> FastAPI:
 
         return await run_in_threadpool(service.observe, body.keywords, body.clip, "serve")
 
-    @app.post("/observations/{seq}/feedback", dependencies=guard)
+    @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(404, 409)})
     def feedback(seq: int, body: Feedback) -> dict:
         with service.lock:
             done = service.session.feedback(seq, body.task)
@@ -180,18 +215,18 @@ def create_app(service: Service, token: str | None = None) -> FastAPI:
             raise HTTPException(404, f"no observation {seq} from this server (GET /detections lists them)")
         return done
 
-    @app.get("/tasks", dependencies=guard)
+    @app.get("/tasks", dependencies=guard, responses=common)
     def tasks() -> list[dict]:
         return service.session.tasks()
 
-    @app.get("/tasks/{name}", dependencies=guard)
+    @app.get("/tasks/{name}", dependencies=guard, responses={**common, **_answers(404)})
     def task(name: str, top: Annotated[int, Query(ge=1, le=10_000)] = 20) -> dict:
         found = service.session.task(name, top)
         if found is None:
             raise HTTPException(404, f"no task named {name!r}")
         return found
 
-    @app.get("/detections", dependencies=guard)
+    @app.get("/detections", dependencies=guard, responses=common)
     def detections(since: Annotated[int, Query(ge=-1, le=2**53)] = -1,
                    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000) -> list[dict]:
         return service.session.detections(since, limit)
