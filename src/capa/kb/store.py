@@ -85,8 +85,11 @@ class BatchResult:
         return self
 
 
-def get_revision(conn: Connection) -> int:
-    value = conn.scalar(select(Meta.value).where(Meta.key == "revision"))
+def get_revision(conn: Connection, lock: bool = False) -> int:
+    """The counts revision; with `lock`, held until the transaction ends (PostgreSQL: FOR
+    UPDATE; SQLite has one writer, and a snapshot that went stale fails the first write)."""
+    stmt = select(Meta.value).where(Meta.key == "revision")
+    value = conn.scalar(stmt.with_for_update() if lock else stmt)
     return int(value) if value is not None else 0
 
 

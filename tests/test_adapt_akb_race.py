@@ -1,0 +1,48 @@
+"""The counts an adapter keeps in memory never hide another process's write (issue 32: the
+rebuilt matrix was labelled with a revision read after the commit, so a write that committed
+in between looked read, for good)."""
+
+from collections import Counter
+
+from conftest import write_jsonl
+
+from capa.kb import adapt_store
+from capa.kb.base import KnowledgeBase
+from capa.services.adapt_akb import LiveAKB
+from capa.services.build import build_from_jsonl
+
+
+def _word_total(matrix, word: str) -> float:
+    column = matrix.vocab.get(word)
+    return 0.0 if column is None else float(matrix.word_totals[column])
+
+
+def test_a_write_between_two_steps_of_another_process_is_read(file_url, tmp_path):
+    mine, other = KnowledgeBase(file_url), KnowledgeBase(file_url)
+    try:
+        lines = [{"task": t, "keywords": words} for t, words in
+                 (("drinking", ["cup", "sip"]), ("walking", ["legs", "stride"]))]
+        build_from_jsonl(mine, [write_jsonl(tmp_path / "train.jsonl", lines)])
+        akb = LiveAKB(mine)
+        before = akb.current()
+        tid = int(before.task_ids[before.task_names.index("drinking")])
+        with other.begin() as conn:  # another service counts "kettle" after this one last read
+            adapt_store.count(conn, tid, Counter({"kettle": 3}))
+        akb.begin_step()
+        with mine.begin() as conn:  # this one's next step, from its (now stale) counts
+            akb.count(conn, tid, Counter({"cup": 1}))
+        akb.committed()
+        now = akb.current()
+        assert _word_total(now, "kettle") == 3.0  # the other's write, read
+        assert _word_total(now, "cup") == _word_total(before, "cup") + 1
+        assert now.revision == mine.revision()
+        # A step with nobody writing in between keeps the counts in memory, labelled exactly.
+        akb.begin_step()
+        with mine.begin() as conn:
+            akb.count(conn, tid, Counter({"sip": 2}))
+        akb.committed()
+        assert akb.matrix is not None and akb.matrix.revision == mine.revision()
+        assert _word_total(akb.current(), "sip") == _word_total(now, "sip") + 2
+    finally:
+        mine.close()
+        other.close()
