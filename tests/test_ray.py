@@ -102,3 +102,28 @@ def test_ray_workers_compute_at_the_priority_asked(cluster):
     if os.geteuid() == 0:  # raising priority needs the privilege; CI runs as root
         assert ray.get(task.remote(0)) == 0
     assert ray.get(task.remote(19)) == 19  # lowering it never does
+
+
+def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monkeypatch):
+    """Ray waits 60 s for a lost head and then ends the process with its own line only; the
+    watch interrupts the driver (which may wait inside Ray) after LOST_SECONDS with a reason
+    the CLI prints, and the runs are marked interrupted on the way out (issue 32)."""
+    import socket
+
+    from capa.errors import Interruption
+    from capa.services import executors
+
+    monkeypatch.setattr(executors, "LOST_SECONDS", 1.0)
+    head = socket.create_server(("127.0.0.1", 0))
+    address = f"127.0.0.1:{head.getsockname()[1]}"
+    try:
+        with executors.HeadWatch(address) as watch:
+            time.sleep(1.5)
+            assert not watch.lost and watch.answers()  # answering: nothing happens
+            head.close()
+            with pytest.raises(KeyboardInterrupt):
+                time.sleep(10)  # as a driver waiting inside Ray
+        assert watch.lost and Interruption.reason.startswith(f"the Ray head at {address} stopped answering")
+    finally:
+        Interruption.reason = None
+        head.close()

@@ -20,3 +20,12 @@ class InputError(CapaError):
     """Bad input (a malformed line, an empty keyword list, an unknown task): exit 2."""
 
     exit_code = 2
+
+
+class Interruption:
+    """Why the main thread was interrupted when it was not Ctrl-C: a watchdog thread found the
+    work cannot go on (a Ray head that stopped answering) and interrupted it, since the main
+    thread may be waiting inside a library that only a signal reaches. The CLI prints the
+    reason as the error line, instead of "interrupted"."""
+
+    reason: str | None = None

@@ -18,7 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from typer.core import TyperGroup
 
-from capa.errors import CapaError, InputError
+from capa.errors import CapaError, InputError, Interruption
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase
@@ -54,8 +54,8 @@ class CapaGroup(TyperGroup):
             raise typer.Exit(getattr(error, "exit_code", 2)) from None
         except KeyboardInterrupt:
             _failed(ctx)
-            print_error("interrupted")
-            raise typer.Exit(130) from None
+            print_error(Interruption.reason or "interrupted")
+            raise typer.Exit(1 if Interruption.reason else 130) from None
 
 
 def _failed(ctx: Any) -> None:

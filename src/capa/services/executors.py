@@ -12,16 +12,18 @@ trial the Optuna pruner stops.
 
 from __future__ import annotations
 
+import _thread
 import logging
 import os
 import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, Protocol
 from urllib.parse import urlparse
 
-from capa.errors import CapaError, InputError
+from capa.errors import CapaError, InputError, Interruption
 from capa.rl import aba
 from capa.rl.parts import A1Outcome, Part, PartResult, Report, evaluate_a1, run_part
 
@@ -33,6 +35,9 @@ CONNECT_SECONDS = 3.0  # a Ray address that does not answer within this is an er
 POLL_SECONDS = 0.5
 LOCAL_OBJECT_STORE = 200 * 10**6  # bytes, a local cluster's
 POST_SECONDS = 1.0  # a worker posts its progress at most this often
+# The head not answering this long is lost (Ray itself waits 60 s, then ends the process with
+# its own log line and nothing of capa's).
+LOST_SECONDS = 10.0
 # For the tests of retries: a part task that starts while this file is missing creates it and
 # exits hard, as a worker killed mid-run would.
 EXIT_ONCE_ENV = "CAPA_RAY_EXIT_ONCE"
@@ -114,6 +119,7 @@ class RayExecutor:
         address = address or os.environ.get("RAY_ADDRESS") or None
         if address:
             check_address(address)
+        self._local = not address
         if not ray.is_initialized():
             # A small object store: what crosses it is a part's logs, and a container's /dev/shm
             # may be small.
@@ -138,7 +144,27 @@ class RayExecutor:
             self._keys += 1
             return f"{os.getpid()}-{self._keys}"
 
+    @contextmanager
+    def _watched(self):
+        """The head watched while work is out (a local cluster is this process's own); a Ray
+        error while it does not answer is that, in one line."""
+        address = self.ray.get_runtime_context().gcs_address
+        if not address or self._local:
+            yield
+            return
+        with HeadWatch(address) as watch:
+            try:
+                yield
+            except self.ray.exceptions.RayError as err:  # an actor or task on the lost head
+                if watch.answers():
+                    raise CapaError(f"the Ray cluster failed: {str(err).splitlines()[0]}") from None
+                raise CapaError(watch.reason) from None
+
     def run_parts(self, parts, progress):
+        with self._watched():
+            yield from self._run_parts(parts, progress)
+
+    def _run_parts(self, parts, progress):
         ray = self.ray
         keys = [self._key() for _ in parts]
         exit_once = os.environ.get(EXIT_ONCE_ENV)
@@ -163,6 +189,10 @@ class RayExecutor:
             progress(finished_epochs + sum(done for done, _most_, _value in posted.values()), total)
 
     def evaluate(self, learner, settings, config, every, report):
+        with self._watched():
+            return self._evaluate(learner, settings, config, every, report)
+
+    def _evaluate(self, learner, settings, config, every, report):
         ray = self.ray
         key = self._key()
         began = time.perf_counter()
@@ -185,6 +215,49 @@ class RayExecutor:
 
     def close(self) -> None:
         pass  # the connection ends with the process; a local cluster with it
+
+
+class HeadWatch:
+    """Probes the Ray head's port every second while work is out; once it has not answered for
+    LOST_SECONDS, interrupts the main thread (which may be waiting inside Ray) with the reason
+    (`capa.errors.Interruption`): the runs are marked interrupted, and the CLI says why."""
+
+    def __init__(self, address: str) -> None:
+        host, _, port = address.rpartition(":")
+        self.address, self.where = address, (host, int(port))
+        self.lost = False
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._watch, daemon=True, name="capa-ray-head-watch")
+
+    @property
+    def reason(self) -> str:
+        return (f"the Ray head at {self.address} stopped answering; the parts stored so far are kept: "
+                "`capa abatest resume RUN` computes the rest")
+
+    def answers(self) -> bool:
+        try:
+            socket.create_connection(self.where, timeout=1.0).close()
+            return True
+        except OSError:
+            return False
+
+    def _watch(self) -> None:
+        answered = time.monotonic()
+        while not self._done.wait(1.0):
+            if self.answers():
+                answered = time.monotonic()
+            elif time.monotonic() - answered >= LOST_SECONDS and not self._done.is_set():
+                self.lost = True
+                Interruption.reason = self.reason
+                _thread.interrupt_main()
+                return
+
+    def __enter__(self) -> HeadWatch:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._done.set()
 
 
 def _poster(board, key: str) -> Report:
