@@ -291,3 +291,19 @@ def test_a_policy_that_stops_coping_makes_the_trial_probe_as_an_alarm_would():
         obs, _, _, _, done = step(learner, env, obs)
     decided = [e for e in learner.events if e["event"] != "alarm"]
     assert [(e["trial"], e["event"]) for e in decided][:1] == [(0, "false alarm")]
+
+
+def test_a_context_stored_while_its_policy_coped_is_left_alone_again_when_reloaded():
+    """A2 after a long B: the reloaded A1 policy was trained on a replay full of B's
+    transitions until it failed (draw 2026, force_right=0.127: A2 in 233-401 epochs against
+    DDQN's 100). A context remembers that its policy coped, and reloaded it is settled again."""
+    from capa.rl.learners import make_config, make_learner
+
+    learner = make_learner("capa", make_config("capa", {"settle": "3"}), 2, 4, 2, seed=0)
+    learner.coping.settled[:] = [True, False]
+    assert [learner._snapshot(t).settled for t in (0, 1)] == [True, False]
+    learner.coping.settled[0], learner.coping.outcomes[0] = False, False
+    learner.coping.resettle(0)
+    assert learner.settled.tolist() == [True, False] and learner.coping.outcomes[0].all()
+    learner._track_outcomes(np.array([True, False]), np.array([False, True]))
+    assert learner.settled[0]  # one failure of three: it still copes

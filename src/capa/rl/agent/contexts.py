@@ -28,6 +28,10 @@ class Context:
     variance: np.ndarray  # (d,) prediction-error variance in this context
     threshold: float  # the detector's calibrated threshold in this context
     policy: list = field(default_factory=list)  # the policy's parameters for this trial
+    # The policy coped there when the context was stored: reloaded, it is left alone again
+    # until it stops coping (training it on a replay full of the other context's transitions
+    # would undo it: A2 after a long B).
+    settled: bool = False
 
 
 def all_permutations(n_actions: int) -> np.ndarray:

@@ -22,6 +22,12 @@ class Coping:
         self.pending_epochs = np.zeros(trials, dtype=np.int64)
         self.harmless: list[dict | None] = [None] * trials  # recorded harmless; reopened if it stops coping
 
+    def resettle(self, t: int) -> None:
+        """Trial t's policy is one that coped (a reloaded context's): settled, as if its last
+        `settle` epochs had all run to the limit."""
+        self.settled[t], self.outcomes[t] = True, True
+        self.epochs[t] = max(int(self.epochs[t]), self.settle)
+
     def wait(self, t: int, event: dict) -> None:
         self.pending[t], self.pending_epochs[t] = event, 0
 

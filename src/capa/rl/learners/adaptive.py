@@ -272,7 +272,7 @@ class AdaptiveLearner(LearnerDefaults):
         return Context(weights=self.model.weights[t].copy(), xtx=self.model.xtx[t].copy(),
                        xty=self.model.xty[t].copy(), variance=self.detector.variance[t].copy(),
                        threshold=float(self.detector.threshold[t]),
-                       policy=[p.detach()[t].clone() for p in params])
+                       policy=[p.detach()[t].clone() for p in params], settled=bool(self.settled[t]))
 
     def _load(self, t: int, ctx: Context) -> None:
         self.model.weights[t], self.model.xtx[t], self.model.xty[t] = ctx.weights, ctx.xtx, ctx.xty
@@ -347,6 +347,8 @@ class AdaptiveLearner(LearnerDefaults):
                             and best.delay == 0)
                 kind = "reload" if identity else "remap"
                 self._load(t, library[best.context])
+                if library[best.context].settled:
+                    self.coping.resettle(t)
                 self.detector.load(t, library[best.context].variance, library[best.context].threshold)
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
