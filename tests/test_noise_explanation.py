@@ -143,3 +143,30 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
         assert 1800 < rose["step"] <= 1800 + 40 and 2800 < fell["step"] <= 2800 + 40
         assert rose["sensors"] == "identity" and rose["delay"] == 0 and rose["perm"] == [0, 1]
         assert rose["context"] == 0 and min(rose["rise"]) > 4.0  # the same context, noisier readings
+
+
+def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
+    """After a false alarm the next probe is 10 transitions, too few to tell noise from a
+    change: it goes on to the full 20 before deciding, and then says noise."""
+    from capa.rl.envs import CartPoleABAVector
+    from capa.rl.learners import make_config, make_learner
+    from capa.rl.learners.adaptive import MIN_PROBE
+    from capa.rl.learners.base import step
+
+    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    env = CartPoleABAVector(2, obs_noise=0.05)
+    env.set_noisy(False)
+    obs, _ = env.reset(seed=[3, 4])
+    for k in range(1900):
+        if k == 1800:
+            learner.probe_len[:] = MIN_PROBE  # as after a false alarm
+            env.set_noisy(True)
+        obs, _, _, _, done = step(learner, env, obs)
+        learner.end_epoch(done)
+    for trial in (0, 1):
+        mine = [e for e in learner.events if e["trial"] == trial and e["step"] > 1800]
+        alarm = next(e for e in mine if e["event"] == "alarm")
+        rose = next(e for e in mine if e["event"] != "alarm")
+        assert rose["event"] == "noise" and rose["noise"] == "rose", mine
+        assert rose["step"] - alarm["step"] >= config.probe - 1  # the full probe, not MIN_PROBE
