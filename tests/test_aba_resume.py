@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -9,7 +10,7 @@ from datetime import timedelta
 from pathlib import Path
 
 import pytest
-from sqlalchemy import event, update
+from sqlalchemy import event, select, update
 
 from capa.errors import CapaError
 from capa.kb.aba_store import load_run
@@ -81,20 +82,104 @@ def test_sigterm_stops_at_a_step_marks_the_run_interrupted_and_it_resumes(tmp_pa
     assert again.exit_code == 2 and "run 1 is complete" in again.output
 
 
-def test_a_run_with_a_fresh_heartbeat_is_not_taken_over(tmp_path, reference):
+def test_a_run_with_a_fresh_heartbeat_is_not_taken_over_by_a_resumer_of_another_interval(tmp_path, reference):
+    """Staleness is the run's own heartbeat interval, not the resumer's (issue 33: a resumer
+    asking for 0.2 s took over a run beating every 4 s, and both ran)."""
     _, statements = reference["q"]
     url = f"sqlite:///{tmp_path / 'capa.db'}"
     assert _child(url, "q", statements // 2, "kill") == -9
     with KnowledgeBase(url) as kb:
+        with kb.begin() as conn:  # as a run that beats every 10 minutes, last a moment ago
+            conn.execute(update(ABARun).where(ABARun.id == 1).values(heartbeat_seconds=600.0, updated_at=utcnow()))
         with pytest.raises(CapaError, match="being run by another process") as refused:
-            resume(kb, 1, every_seconds=600.0)
+            resume(kb, 1, every_seconds=0.0)
         with kb.begin() as conn:  # the last heartbeat 100 s ago
             conn.execute(update(ABARun).where(ABARun.id == 1).values(updated_at=utcnow() - timedelta(seconds=100)))
         with pytest.raises(CapaError, match="being run by another process") as later:
-            resume(kb, 1, every_seconds=600.0)
+            resume(kb, 1, every_seconds=0.0)
+        with kb.begin() as conn:  # 31 minutes ago: gone
+            conn.execute(update(ABARun).where(ABARun.id == 1).values(updated_at=utcnow() - timedelta(seconds=1860)))
+        assert resume(kb, 1, every_seconds=0.0)["status"] == "done"
     # The wait is what is left of 3 x 600 s since the heartbeat.
     waits = [int(re.search(r"try again in (\d+) s", str(e.value)).group(1)) for e in (refused, later)]
     assert 1790 <= waits[0] <= 1800 and 1690 <= waits[1] <= 1700
+    assert "interval, 600 s" in str(refused.value)
+
+
+def test_of_claimers_racing_for_a_run_exactly_one_wins(tmp_path, file_url):
+    """The claim is one compare-and-set on what it read: 20 rounds of two claimers at once."""
+    import threading
+
+    from capa.kb import aba_store
+
+    with KnowledgeBase(file_url) as kb:
+        with kb.begin() as conn:
+            run_id = aba_store.create_run(conn, learner="q", condition="simple", trials=1, seed=0, config={},
+                                          learner_config={}, versions={}, owner="first", heartbeat_seconds=1.0)
+        for round_ in range(20):
+            with kb.begin() as conn:
+                aba_store.release(conn, run_id, None, "interrupted")
+            start, won = threading.Barrier(2), []
+
+            def claimer(name: str, start=start, won=won) -> None:
+                start.wait()
+                try:
+                    with kb.begin() as conn:
+                        if aba_store.claim(conn, run_id, name, 1.0, 3).won:
+                            won.append(name)
+                except CapaError:  # SQLite: the loser's write waited, then found the row changed or busy
+                    pass
+
+            threads = [threading.Thread(target=claimer, args=(f"r{round_}-{i}",)) for i in (0, 1)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join()
+            assert len(won) == 1, (round_, won)
+            with kb.begin() as conn:
+                assert load_run(conn, run_id)["status"] == "running"
+                assert conn.scalar(select(ABARun.owner).where(ABARun.id == run_id)) == won[0]
+
+
+def test_a_process_whose_run_was_taken_over_stops_and_leaves_the_new_owners_run_alone(tmp_path, monkeypatch):
+    """The original's next block finds another owner: it stops, and never sets the run back
+    (issue 33: after the original marked the run done, the resumer set it to `running`)."""
+    from capa.kb import aba_store
+    from capa.services import abatest
+
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    with KnowledgeBase(url) as kb, KnowledgeBase(url) as other:
+        calls = []
+        real_hold = aba_store.hold
+
+        def hold_after_a_steal(conn, run_id, owner):
+            calls.append(owner)
+            if len(calls) == 2:  # between the first and the second block another process claims it
+                with other.begin() as theirs:
+                    theirs.execute(update(ABARun).where(ABARun.id == run_id).values(owner="someone-else"))
+            real_hold(conn, run_id, owner)
+
+        monkeypatch.setattr(aba_store, "hold", hold_after_a_steal)
+        with pytest.raises(aba_store.TakenOver, match="taken over by another process"):
+            abatest.run_and_store(kb, "q", CONFIG, OVERRIDES["q"], every_seconds=0.0)
+        with kb.begin() as conn:
+            run = load_run(conn, 1)
+            owner = conn.scalar(select(ABARun.owner).where(ABARun.id == 1))
+    assert run["status"] == "running" and owner == "someone-else"  # not set to interrupted over its head
+    assert sum(len(e) for p in run["epoch_steps"].values() for e in p) > 0  # the first block stays
+
+
+def test_a_run_killed_before_its_first_checkpoint_is_marked_interrupted(tmp_path, cli, db_url):
+    from capa.kb import aba_store
+
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:  # as a process killed at once: no block stored
+        aba_store.create_run(conn, learner="q", condition="simple", trials=1, seed=0, config={}, learner_config={},
+                             versions={}, owner="gone", heartbeat_seconds=1.0)
+        conn.execute(update(ABARun).values(updated_at=utcnow() - timedelta(seconds=10)))
+    listed = cli("abatest", "list", "--json")
+    assert listed.exit_code == 0 and json.loads(listed.output)[0]["status"] == "interrupted"
+    again = cli("abatest", "resume", "1")
+    assert again.exit_code == 1 and "no checkpoint to resume from" in again.output
 
 
 def _replace_checkpoint(url: str, blob: bytes) -> dict:

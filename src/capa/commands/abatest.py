@@ -303,13 +303,16 @@ def resume_(
 
 @app.command("list")
 def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
-    """The stored ABA runs.
+    """The stored ABA runs. A run left `running` by a process that is gone (its heartbeat stale
+    by 3 of its own intervals) is marked `interrupted` here, so `resume` or a new run takes it.
 
     Example: capa abatest list
     """
-    from capa.kb.aba_store import list_runs
+    from capa.kb.aba_store import list_runs, mark_abandoned
+    from capa.services.abatest import STALE_AFTER
 
     with state(ctx).kb().begin() as conn:
+        mark_abandoned(conn, STALE_AFTER)
         runs = list_runs(conn)
     if wants_json(ctx, as_json):
         print_json(runs)

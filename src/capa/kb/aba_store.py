@@ -4,10 +4,14 @@ ends on, one transaction), read back for reports."""
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
+from dataclasses import dataclass
+from datetime import UTC, datetime
 
-from sqlalchemy import Connection, and_, delete, func, insert, or_, select, update
+from sqlalchemy import Connection, delete, func, insert, select, update
 
+from capa.errors import CapaError
 from capa.kb.models import ABACheckpoint, ABAChunk, ABAEpoch, ABAEvent, ABAPhase, ABARun, utcnow
 from capa.kb.store import bulk_insert, dialect_insert
 
@@ -15,13 +19,16 @@ PHASES = ("A1", "B", "A2")
 
 
 def create_run(conn: Connection, *, learner: str, condition: str, trials: int, seed: int, config: dict,
-               learner_config: dict, versions: dict, reports_events: bool = False) -> int:
-    """A new run, `running`, with nothing stored yet; its id."""
+               learner_config: dict, versions: dict, reports_events: bool = False, owner: str | None = None,
+               heartbeat_seconds: float | None = None) -> int:
+    """A new run, `running` (by `owner`, its heartbeat every `heartbeat_seconds`), with nothing
+    stored yet; its id."""
     now = utcnow()
     return conn.execute(insert(ABARun).returning(ABARun.id), {
         "learner": learner, "condition": condition, "trials": trials, "seed": seed, "config": config,
         "learner_config": learner_config, "versions": versions, "seconds": 0.0, "steps": 0,
         "created_at": now, "updated_at": now, "reports_events": reports_events, "status": "running",
+        "owner": owner, "heartbeat_seconds": heartbeat_seconds,
     }).scalar_one()
 
 
@@ -112,14 +119,81 @@ def set_status(conn: Connection, run_id: int, status: str) -> None:
     conn.execute(update(ABARun).where(ABARun.id == run_id).values(status=status, updated_at=utcnow()))
 
 
-def claim(conn: Connection, run_id: int, stale_before) -> bool:
-    """Take an unfinished run over for this process: interrupted, or running with a heartbeat
-    older than `stale_before` (its process is gone). False when it is not to be had."""
-    claimable = or_(ABARun.status == "interrupted",
-                    and_(ABARun.status == "running", or_(ABARun.updated_at.is_(None), ABARun.updated_at < stale_before)))
-    taken = conn.execute(update(ABARun).where(ABARun.id == run_id, claimable)
-                         .values(status="running", updated_at=utcnow()).returning(ABARun.id)).first()
-    return taken is not None
+class TakenOver(CapaError):
+    """Another process claimed the run (this one's heartbeat had gone stale): this one stops."""
+
+
+@dataclass(frozen=True)
+class Claim:
+    won: bool
+    wait: float = 0.0  # seconds until a running run's heartbeat counts as stale (when not won)
+    interval: float = 0.0  # the heartbeat interval its staleness was judged by
+
+
+def _aware(moment: datetime | None) -> datetime | None:
+    if moment is not None and moment.tzinfo is None:  # SQLite keeps no time zone; capa writes UTC
+        return moment.replace(tzinfo=UTC)
+    return moment
+
+
+def claim(conn: Connection, run_id: int, owner: str, heartbeat_seconds: float, stale_after: float) -> Claim:
+    """Take an unfinished run over for `owner`: interrupted, or running with a heartbeat older
+    than `stale_after` beats of the run's own interval (the claimer's, for a run stored before
+    capa kept it). One compare-and-set on the (status, heartbeat, owner) just read: of claimers
+    racing, exactly one wins."""
+    row = conn.execute(select(ABARun.status, ABARun.updated_at, ABARun.owner, ABARun.heartbeat_seconds)
+                       .where(ABARun.id == run_id)).first()
+    if row is None or row.status not in ("running", "interrupted"):
+        return Claim(False)
+    interval = row.heartbeat_seconds if row.heartbeat_seconds is not None else heartbeat_seconds
+    if row.status == "running":
+        beat = _aware(row.updated_at)
+        age = (utcnow() - beat).total_seconds() if beat is not None else math.inf
+        if age < stale_after * interval:
+            return Claim(False, stale_after * interval - age, interval)
+    won = conn.execute(update(ABARun).where(
+        ABARun.id == run_id, ABARun.status == row.status, ABARun.updated_at.is_not_distinct_from(row.updated_at),
+        ABARun.owner.is_not_distinct_from(row.owner),
+    ).values(status="running", owner=owner, heartbeat_seconds=heartbeat_seconds, updated_at=utcnow())
+        .returning(ABARun.id)).first()
+    return Claim(won is not None, 0.0, interval)
+
+
+def hold(conn: Connection, run_id: int, owner: str | None) -> None:
+    """This transaction writes for `owner`: the run is locked, and if another process has
+    claimed it since, `TakenOver` (nothing of the transaction is kept)."""
+    if owner is None:
+        return
+    found = conn.execute(select(ABARun.owner).where(ABARun.id == run_id).with_for_update()).first()
+    if found is None or found.owner != owner:
+        raise TakenOver(f"run {run_id} was taken over by another process (this one's heartbeat had gone stale); "
+                        "this one stops, and what it stored stays")
+
+
+def release(conn: Connection, run_id: int, owner: str | None, status: str) -> None:
+    """Set the status of a run this process still owns (an owned run taken over is left alone)."""
+    stmt = update(ABARun).where(ABARun.id == run_id)
+    if owner is not None:
+        stmt = stmt.where(ABARun.owner == owner)
+    conn.execute(stmt.values(status=status, updated_at=utcnow()))
+
+
+def mark_abandoned(conn: Connection, stale_after: float) -> list[int]:
+    """Runs `running` whose owner's heartbeat went stale by their own interval (killed, even
+    before a first checkpoint): `interrupted`, so that `resume` or a new run takes them. Their ids."""
+    rows = conn.execute(select(ABARun.id, ABARun.updated_at, ABARun.heartbeat_seconds, ABARun.owner).where(
+        ABARun.status == "running", ABARun.owner.is_not(None), ABARun.heartbeat_seconds.is_not(None))).all()
+    now, marked = utcnow(), []
+    for row in rows:
+        beat = _aware(row.updated_at)
+        if beat is None or (now - beat).total_seconds() >= stale_after * row.heartbeat_seconds:
+            done = conn.execute(update(ABARun).where(
+                ABARun.id == row.id, ABARun.status == "running", ABARun.owner == row.owner,
+                ABARun.updated_at.is_not_distinct_from(row.updated_at)).values(status="interrupted", owner=None)
+                .returning(ABARun.id)).first()
+            if done is not None:
+                marked.append(row.id)
+    return marked
 
 
 def list_runs(conn: Connection) -> list[dict]:

@@ -82,7 +82,7 @@ def create_kb_engine(url: str) -> Engine:
 
 # The newest migration (tests check it against migrations/versions): a database at it opens
 # without loading alembic, which only a migration needs.
-SCHEMA_HEAD = "0010"
+SCHEMA_HEAD = "0011"
 
 
 def _at_head(engine: Engine) -> bool:

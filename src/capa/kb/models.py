@@ -189,6 +189,8 @@ class ABARun(Base):
     # running (updated_at is its heartbeat) | interrupted (Ctrl-C, SIGTERM) | done
     status: Mapped[str] = mapped_column(String(16), default="done", server_default="done")
     updated_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    owner: Mapped[str | None] = mapped_column(String(32))  # the process running it (migration 0011)
+    heartbeat_seconds: Mapped[float | None] = mapped_column(Float)  # how often its heartbeat beats
 
 
 class ABAChunk(Base):

@@ -17,16 +17,15 @@ import logging
 import platform
 import signal
 import threading
+import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
-from datetime import UTC, timedelta
 
 from capa import __version__
 from capa.errors import CapaError, InputError
 from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
-from capa.kb.models import utcnow
 from capa.rl import aba, checkpoint
 from capa.rl.learners import canonical, make_config
 from capa.rl.threads import torch_threads
@@ -57,12 +56,13 @@ def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overri
     name = canonical(learner)
     learner_config = make_config(name, overrides)
     state = aba.start(name, learner_config, config)
+    owner = uuid.uuid4().hex
     with kb.begin() as conn:
         run_id = aba_store.create_run(
             conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
             config=asdict(config), learner_config=state.learner_config, versions=_versions_for(state),
-            reports_events=state.learner.reports_events)
-    return _drive(kb, run_id, state, progress, every_seconds)
+            reports_events=state.learner.reports_events, owner=owner, heartbeat_seconds=every_seconds)
+    return _drive(kb, run_id, state, progress, every_seconds, owner)
 
 
 def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] = lambda done, total: None,
@@ -75,19 +75,18 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         if run["status"] == "done":
             raise InputError(f"run {run_id} is complete; nothing to resume")
         blob = aba_store.load_checkpoint(conn, run_id)
-        if blob is None:
-            raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
-                            f"or {run['learner']} cannot be checkpointed); start it again")
-        now = utcnow()
-        stale_before = now - timedelta(seconds=STALE_AFTER * every_seconds)
-        if not aba_store.claim(conn, run_id, stale_before):
-            beat = run["updated_at"]
-            if beat is not None and beat.tzinfo is None:  # SQLite keeps no time zone; capa writes UTC
-                beat = beat.replace(tzinfo=UTC)
-            wait = STALE_AFTER * every_seconds - ((now - beat).total_seconds() if beat is not None else 0.0)
+        owner = uuid.uuid4().hex
+        taken = aba_store.claim(conn, run_id, owner, every_seconds, STALE_AFTER)
+        if not taken.won:
             raise CapaError(f"run {run_id} is being run by another process (its heartbeat is fresh); "
-                            f"if that process is gone, try again in {max(wait, 1.0):.0f} s "
-                            f"(the heartbeat counts as stale after {STALE_AFTER} x --checkpoint-seconds)")
+                            f"if that process is gone, try again in {max(taken.wait, 1.0):.0f} s "
+                            f"(the heartbeat counts as stale after {STALE_AFTER} x the run's own interval, "
+                            f"{taken.interval:g} s)")
+        if blob is None:  # claimed, and nothing to continue from: it is interrupted, and starts again
+            aba_store.release(conn, run_id, owner, "interrupted")
+    if blob is None:
+        raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
+                        f"or {run['learner']} cannot be checkpointed); start it again")
     try:
         state = checkpoint.loads(blob)
         # The harness's own mark of its layout, checked as well as the blob's.
@@ -99,20 +98,23 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         made_by, unreadable = None, err
     if unreadable is not None or made_by != aba.CHECKPOINT_FORMAT:
         with kb.begin() as conn:
-            aba_store.set_status(conn, run_id, "interrupted")  # claimed above; nobody is running it
+            aba_store.release(conn, run_id, owner, "interrupted")  # claimed above; nobody is running it
         if unreadable is not None:
             raise CapaError(f"run {run_id}'s checkpoint is not one capa can read ({unreadable}); its epochs are "
                             "kept; start the run again")
         raise CapaError(f"run {run_id}'s checkpoint was written by another capa (format {made_by}, this one "
                         f"reads {aba.CHECKPOINT_FORMAT}); start the run again")
-    return _drive(kb, run_id, state, progress, every_seconds)
+    return _drive(kb, run_id, state, progress, every_seconds, owner)
 
 
 def _versions_for(state: aba.ABAState) -> dict:
     return {**versions(), **state.learner.provenance()}  # ONA: the binary's sha256
 
 
-def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float) -> dict:
+def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float,
+           owner: str | None = None) -> dict:
+    """Advance the run to its end, storing a block every `every_seconds` - each in a transaction
+    that first checks this process still owns the run (`aba_store.hold`)."""
     writable = True
 
     def store_block(st: aba.ABAState, status: str = "running") -> None:
@@ -126,6 +128,7 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
                 log.info("%s cannot be checkpointed (it holds %s); its epochs are stored as they go",
                          st.learner_name, why)
         with kb.begin() as conn:
+            aba_store.hold(conn, run_id, owner)
             aba_store.save_progress(conn, run_id, [asdict(t) for t in st.logs], seconds=st.seconds,
                                     steps=st.total_steps, status=status)
             if blob is not None:
@@ -139,13 +142,13 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
             aba.advance(state, progress, store_block, every_seconds, should_stop=stop.is_set)
     except BaseException:
         with kb.begin() as conn:  # what the last block stored stays; the run can resume from it
-            aba_store.set_status(conn, run_id, "interrupted")
+            aba_store.release(conn, run_id, owner, "interrupted")  # unless another process owns it now
         raise
     finally:
         aba.close(state)
     if not state.done:  # stopped by a signal, at a lock-step: the block just stored is whole
         with kb.begin() as conn:
-            aba_store.set_status(conn, run_id, "interrupted")
+            aba_store.release(conn, run_id, owner, "interrupted")
         raise Interrupted(f"interrupted: run {run_id} keeps {state.finished_epochs} epochs; "
                           f"continue with: capa abatest resume {run_id}")
     store_block(state, "done")
