@@ -103,9 +103,9 @@ def state(ctx: typer.Context) -> State:
 
 JsonFlag = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")]
 RayNice = Annotated[int, typer.Option(
-    "--ray-nice", min=-20, max=19,
-    help="The priority Ray workers compute at (nice; Ray's own default is 15-19, which starves them on a node "
-         "shared with other work). Below the worker's own it needs the privilege to raise priority.")]
+    "--ray-nice", min=0, max=19,
+    help="The priority Ray workers compute at (nice 0-19; Ray's own default is 15-19, which starves them on a "
+         "node shared with other work). Below the worker's own it needs the privilege to raise priority.")]
 
 
 def wants_json(ctx: typer.Context, flag: bool) -> bool:
