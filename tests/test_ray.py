@@ -108,12 +108,16 @@ def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monke
     """Ray waits 60 s for a lost head and then ends the process with its own line only; the
     watch interrupts the driver (which may wait inside Ray) after LOST_SECONDS with a reason
     the CLI prints, and the runs are marked interrupted on the way out (issue 32)."""
+    import signal
     import socket
 
     from capa.errors import Interruption
     from capa.services import executors
 
     monkeypatch.setattr(executors, "LOST_SECONDS", 1.0)
+    # As in a fresh `capa` process: Ctrl-C raises KeyboardInterrupt (a test before may have
+    # left another handler).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     head = socket.create_server(("127.0.0.1", 0))
     address = f"127.0.0.1:{head.getsockname()[1]}"
     try:
@@ -127,3 +131,4 @@ def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monke
     finally:
         Interruption.reason = None
         head.close()
+        signal.signal(signal.SIGINT, previous)
