@@ -118,7 +118,7 @@ def test_of_claimers_racing_for_a_run_exactly_one_wins(tmp_path, file_url):
                                           learner_config={}, versions={}, owner="first", heartbeat_seconds=1.0)
         for round_ in range(20):
             with kb.begin() as conn:
-                aba_store.release(conn, run_id, None, "interrupted")
+                aba_store.set_status(conn, run_id, "interrupted")
             start, won = threading.Barrier(2), []
 
             def claimer(name: str, start=start, won=won) -> None:

@@ -117,10 +117,9 @@ def test_the_detector_widens_for_noise_and_says_when_it_is_gone():
     np.testing.assert_allclose(detector.variance[0], quiet)
 
 
-def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
-    """Sensor noise appears mid-run and goes again: the learner explains it as noise on its
-    readings (no map, no delay, no new context) and sees it go (issue 26: every trial had
-    started a new context carrying a map that had not explained the probe)."""
+def _capa_beside_noise(steps: int, switch):
+    """Two capa trials on the cart-pole whose readings may carry noise 0.05 (off at first);
+    `switch(k, learner, env)` before each step k. The learner and its config."""
     from capa.rl.envs import CartPoleABAVector
     from capa.rl.learners import make_config, make_learner
     from capa.rl.learners.base import step
@@ -130,11 +129,22 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
     env = CartPoleABAVector(2, obs_noise=0.05)
     env.set_noisy(False)
     obs, _ = env.reset(seed=[3, 4])
-    for k in range(2900):
-        if k in (1800, 2800):
-            env.set_noisy(k == 1800)
+    for k in range(steps):
+        switch(k, learner, env)
         obs, _, _, _, done = step(learner, env, obs)
         learner.end_epoch(done)
+    return learner, config
+
+
+def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
+    """Sensor noise appears mid-run and goes again: the learner explains it as noise on its
+    readings (no map, no delay, no new context) and sees it go (issue 26: every trial had
+    started a new context carrying a map that had not explained the probe)."""
+    def switch(k, learner, env):
+        if k in (1800, 2800):
+            env.set_noisy(k == 1800)
+
+    learner, _ = _capa_beside_noise(2900, switch)
     for trial in (0, 1):
         mine = [e for e in learner.events if e["trial"] == trial and e["event"] not in ("alarm", "false alarm")]
         # (what a 600-step model does after 1 000 noisy steps of a changed policy is not the question)
@@ -148,22 +158,14 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
 def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
     """After a false alarm the next probe is 10 transitions, too few to tell noise from a
     change: it goes on to the full 20 before deciding, and then says noise."""
-    from capa.rl.envs import CartPoleABAVector
-    from capa.rl.learners import make_config, make_learner
     from capa.rl.learners.adaptive import MIN_PROBE
-    from capa.rl.learners.base import step
 
-    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
-    learner = make_learner("capa", config, 2, 4, 2, seed=0)
-    env = CartPoleABAVector(2, obs_noise=0.05)
-    env.set_noisy(False)
-    obs, _ = env.reset(seed=[3, 4])
-    for k in range(1900):
+    def switch(k, learner, env):
         if k == 1800:
             learner.probe_len[:] = MIN_PROBE  # as after a false alarm
             env.set_noisy(True)
-        obs, _, _, _, done = step(learner, env, obs)
-        learner.end_epoch(done)
+
+    learner, config = _capa_beside_noise(1900, switch)
     for trial in (0, 1):
         mine = [e for e in learner.events if e["trial"] == trial and e["step"] > 1800]
         alarm = next(e for e in mine if e["event"] == "alarm")

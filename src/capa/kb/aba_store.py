@@ -115,8 +115,13 @@ def finish(conn: Connection, run_id: int) -> None:
     conn.execute(delete(ABACheckpoint).where(ABACheckpoint.run_id == run_id))
 
 
-def set_status(conn: Connection, run_id: int, status: str) -> None:
-    conn.execute(update(ABARun).where(ABARun.id == run_id).values(status=status, updated_at=utcnow()))
+def set_status(conn: Connection, run_id: int, status: str, owner: str | None = None) -> None:
+    """The run's status; with `owner`, only while that process still owns it (an owned run
+    taken over is left to its new owner)."""
+    stmt = update(ABARun).where(ABARun.id == run_id)
+    if owner is not None:
+        stmt = stmt.where(ABARun.owner == owner)
+    conn.execute(stmt.values(status=status, updated_at=utcnow()))
 
 
 class TakenOver(CapaError):
@@ -130,10 +135,13 @@ class Claim:
     interval: float = 0.0  # the heartbeat interval its staleness was judged by
 
 
-def _aware(moment: datetime | None) -> datetime | None:
-    if moment is not None and moment.tzinfo is None:  # SQLite keeps no time zone; capa writes UTC
-        return moment.replace(tzinfo=UTC)
-    return moment
+def _stale_in(beat: datetime | None, interval: float, stale_after: float) -> float:
+    """Seconds until a heartbeat at `beat` counts as stale (<= 0: it does)."""
+    if beat is None:
+        return -math.inf
+    if beat.tzinfo is None:  # SQLite keeps no time zone; capa writes UTC
+        beat = beat.replace(tzinfo=UTC)
+    return stale_after * interval - (utcnow() - beat).total_seconds()
 
 
 def claim(conn: Connection, run_id: int, owner: str, heartbeat_seconds: float, stale_after: float) -> Claim:
@@ -146,11 +154,8 @@ def claim(conn: Connection, run_id: int, owner: str, heartbeat_seconds: float, s
     if row is None or row.status not in ("running", "interrupted"):
         return Claim(False)
     interval = row.heartbeat_seconds if row.heartbeat_seconds is not None else heartbeat_seconds
-    if row.status == "running":
-        beat = _aware(row.updated_at)
-        age = (utcnow() - beat).total_seconds() if beat is not None else math.inf
-        if age < stale_after * interval:
-            return Claim(False, stale_after * interval - age, interval)
+    if row.status == "running" and (left := _stale_in(row.updated_at, interval, stale_after)) > 0:
+        return Claim(False, left, interval)
     won = conn.execute(update(ABARun).where(
         ABARun.id == run_id, ABARun.status == row.status, ABARun.updated_at.is_not_distinct_from(row.updated_at),
         ABARun.owner.is_not_distinct_from(row.owner),
@@ -170,23 +175,14 @@ def hold(conn: Connection, run_id: int, owner: str | None) -> None:
                         "this one stops, and what it stored stays")
 
 
-def release(conn: Connection, run_id: int, owner: str | None, status: str) -> None:
-    """Set the status of a run this process still owns (an owned run taken over is left alone)."""
-    stmt = update(ABARun).where(ABARun.id == run_id)
-    if owner is not None:
-        stmt = stmt.where(ABARun.owner == owner)
-    conn.execute(stmt.values(status=status, updated_at=utcnow()))
-
-
 def mark_abandoned(conn: Connection, stale_after: float) -> list[int]:
     """Runs `running` whose owner's heartbeat went stale by their own interval (killed, even
     before a first checkpoint): `interrupted`, so that `resume` or a new run takes them. Their ids."""
     rows = conn.execute(select(ABARun.id, ABARun.updated_at, ABARun.heartbeat_seconds, ABARun.owner).where(
         ABARun.status == "running", ABARun.owner.is_not(None), ABARun.heartbeat_seconds.is_not(None))).all()
-    now, marked = utcnow(), []
+    marked = []
     for row in rows:
-        beat = _aware(row.updated_at)
-        if beat is None or (now - beat).total_seconds() >= stale_after * row.heartbeat_seconds:
+        if _stale_in(row.updated_at, row.heartbeat_seconds, stale_after) <= 0:
             done = conn.execute(update(ABARun).where(
                 ABARun.id == row.id, ABARun.status == "running", ABARun.owner == row.owner,
                 ABARun.updated_at.is_not_distinct_from(row.updated_at)).values(status="interrupted", owner=None)

@@ -83,7 +83,7 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
                             f"(the heartbeat counts as stale after {STALE_AFTER} x the run's own interval, "
                             f"{taken.interval:g} s)")
         if blob is None:  # claimed, and nothing to continue from: it is interrupted, and starts again
-            aba_store.release(conn, run_id, owner, "interrupted")
+            aba_store.set_status(conn, run_id, "interrupted", owner)
     if blob is None:
         raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
                         f"or {run['learner']} cannot be checkpointed); start it again")
@@ -98,7 +98,7 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         made_by, unreadable = None, err
     if unreadable is not None or made_by != aba.CHECKPOINT_FORMAT:
         with kb.begin() as conn:
-            aba_store.release(conn, run_id, owner, "interrupted")  # claimed above; nobody is running it
+            aba_store.set_status(conn, run_id, "interrupted", owner)  # claimed above; nobody is running it
         if unreadable is not None:
             raise CapaError(f"run {run_id}'s checkpoint is not one capa can read ({unreadable}); its epochs are "
                             "kept; start the run again")
@@ -142,13 +142,13 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
             aba.advance(state, progress, store_block, every_seconds, should_stop=stop.is_set)
     except BaseException:
         with kb.begin() as conn:  # what the last block stored stays; the run can resume from it
-            aba_store.release(conn, run_id, owner, "interrupted")  # unless another process owns it now
+            aba_store.set_status(conn, run_id, "interrupted", owner)  # unless another process owns it now
         raise
     finally:
         aba.close(state)
     if not state.done:  # stopped by a signal, at a lock-step: the block just stored is whole
         with kb.begin() as conn:
-            aba_store.release(conn, run_id, owner, "interrupted")
+            aba_store.set_status(conn, run_id, "interrupted", owner)
         raise Interrupted(f"interrupted: run {run_id} keeps {state.finished_epochs} epochs; "
                           f"continue with: capa abatest resume {run_id}")
     store_block(state, "done")

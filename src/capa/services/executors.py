@@ -148,8 +148,8 @@ class RayExecutor:
     def _watched(self):
         """The head watched while work is out (a local cluster is this process's own); a Ray
         error while it does not answer is that, in one line."""
-        address = self.ray.get_runtime_context().gcs_address
-        if not address or self._local:
+        address = None if self._local else self.ray.get_runtime_context().gcs_address
+        if not address:
             yield
             return
         with HeadWatch(address) as watch:

@@ -333,16 +333,15 @@ class AdaptiveLearner(LearnerDefaults):
                 fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
                 if fitted is not None and fitted.surprise <= enough and not same(fitted):
                     best = fitted
-            errors = self._errors(library, now, probe, hold)
-            rise = noise.rise(**errors)  # the current explanation, its readings noisier
-            if not (not same(best) and explains(best)) and not noise.telling(errors["follows"]) \
-                    and len(probe.obs) < c.probe:
+            explained = not same(best) and explains(best)
+            errors = None if explained else self._errors(library, now, probe, hold)
+            if errors is not None and not noise.telling(errors["follows"]) and len(probe.obs) < c.probe:
                 # Nothing explains a short probe, and it is too short to tell noise from a
                 # change: it goes on to full length (its transitions kept) before deciding.
                 self.probing[t], self.is_probing[t] = list(zip(probe.obs, probe.env_actions, probe.next_obs)), True
                 self.probe_len[t] = c.probe
                 return
-            if not same(best) and explains(best):
+            if errors is None:
                 identity = ((self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
                             and best.delay == 0)
                 kind = "reload" if identity else "remap"
@@ -353,10 +352,11 @@ class AdaptiveLearner(LearnerDefaults):
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
                 self.delay[t] = best.delay
-            elif (rise > 1.0).any() and absorbed > failing / 2:
-                # Nothing explains the probe, noise on the readings would (`agent.noise`), and
-                # learning from the probe does not explain it either (a model extrapolating into
-                # new states would absorb them): the noise rose.
+            elif ((rise := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
+                # Nothing explains the probe, noise on the readings would (`agent.noise`: the
+                # current explanation, its readings noisier), and learning from the probe does
+                # not explain it either (a model extrapolating into new states would absorb
+                # them): the noise rose.
                 kind = "noise"
                 self.detector.raise_noise(t, rise)
                 best = now
