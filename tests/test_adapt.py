@@ -89,7 +89,7 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
 
     assert strip(steps) == strip(expected)
     # Done: the same file again starts a new run only when asked.
-    run2, _ = _run(kb, stream, restart=True)
+    run2, _ = _run(kb, stream, again=True)
     assert run2["id"] == 2
 
 

@@ -95,7 +95,9 @@ def adapt(
         help="Live streams: seconds between keyframes within one long scene.")] = 5.0,
     from_observations: Annotated[bool, typer.Option("--from-observations",
                                                     help="Adapt over the observations `capa ingest` stored.")] = False,
-    restart: Annotated[bool, typer.Option("--restart", help="Start over instead of resuming an unfinished run.")] = False,
+    again: Annotated[bool, typer.Option("--again", "--restart",
+        help="Adapt over the whole stream again in a new run, counting again what an earlier run over it counted "
+             "(without it a rerun goes on from where the last run over the stream, or over its beginning, stopped).")] = False,
     group_jaccard: Annotated[float, typer.Option(parser=finite(0, 1),
         help="Novel observations at least this alike (keyword Jaccard), of the same nearest task, belong together.")] = 0.25,
     group_size: Annotated[int, typer.Option(min=1, max=MANY,
@@ -137,8 +139,9 @@ def adapt(
     and kept too; enough alike candidates become a task (or, judged together, merge into a
     known one), so an unlabelled stream runs as long as it lasts. Labels are the environment's
     feedback: a wrong set costs -1, updates the policy and moves the keywords where they belong.
-    Each observation commits on its own; run it again
-    after a kill and it resumes. Prints the seed's two accuracies.
+    Each observation commits on its own; run it again after a kill and it resumes, run it on a
+    stream that grew and it goes on with what is new (nothing is counted twice unless --again).
+    Prints the seed's two accuracies.
 
     Example: capa kb synth --split stream --out stream.jsonl && capa adapt stream.jsonl --out plots/
 
@@ -169,8 +172,9 @@ def adapt(
         stream = _stream(kb, [Path(s) for s in sources or []], from_observations, perception)
         with progress() as bar:
             job = bar.add_task("adapting", total=None)
-            report_run = adapt_service.run(kb, stream, config, restart=restart,
-                                           progress=lambda done, total: bar.update(job, completed=done, total=total))
+            report_run = adapt_service.run(kb, stream, config, again=again,
+                                           progress=lambda done, total: bar.update(job, completed=done, total=total),
+                                           said=lambda message: err.print(message, highlight=False))
     report, steps, plot = _report(kb, report_run, out_dir)
     if wants_json(ctx, as_json):
         print_json({**report, "plot": plot, "responses": [

@@ -5,6 +5,7 @@ caller's transaction: one observation's whole effect commits together or not at 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Mapping
 
 from sqlalchemy import Connection, delete, func, insert, select, update
 
@@ -21,15 +22,26 @@ from capa.kb.models import (
     utcnow,
 )
 from capa.kb.responses import copy_set
-from capa.kb.store import add_counts, bump_revision, dialect_insert, ensure_keywords
+from capa.kb.store import add_counts, bump_revision, chunks, dialect_insert, ensure_keywords
 
 
-def find_run(conn: Connection, source_hash: str) -> dict | None:
-    """The newest unfinished run over the same source."""
-    row = conn.execute(select(AdaptRun.__table__).where(AdaptRun.source_hash == source_hash,
-                                                        AdaptRun.status == "running")
-                       .order_by(AdaptRun.id.desc()).limit(1)).mappings().first()
-    return dict(row) if row else None
+def find_run(conn: Connection, names: Mapping[str, int | None]) -> dict | None:
+    """The run over the most of a stream: `names` maps each digest the stream (or a beginning of
+    it) may be stored under to how many observations it covers; the newest run among equals."""
+    best: dict | None = None
+    for part in chunks(list(names)):
+        rows = conn.execute(select(AdaptRun.__table__).where(AdaptRun.source_hash.in_(part)))
+        for row in rows.mappings():
+            key = (names[row["source_hash"]] or 0, row["id"])
+            if best is None or key > (names[best["source_hash"]] or 0, best["id"]):
+                best = dict(row)
+    return best
+
+
+def extend_run(conn: Connection, run_id: int, source_hash: str, total: int | None) -> None:
+    """The stream grew: the run goes on over all of it."""
+    conn.execute(update(AdaptRun).where(AdaptRun.id == run_id).values(
+        source_hash=source_hash, total=total, status="running", updated_at=utcnow()))
 
 
 def new_run(conn: Connection, source: str, source_hash: str, total: int | None, config: dict) -> int:

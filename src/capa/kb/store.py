@@ -63,7 +63,7 @@ def bulk_insert(conn: Connection, table: str, columns: Sequence[str], rows: list
     return conn.exec_driver_sql(f"INSERT INTO {table} ({', '.join(columns)}) VALUES ({values}){suffix}", rows).rowcount
 
 
-def _chunks(items: Sequence, size: int = CHUNK) -> Iterable[Sequence]:
+def chunks(items: Sequence, size: int = CHUNK) -> Iterable[Sequence]:
     for start in range(0, len(items), size):
         yield items[start : start + size]
 
@@ -124,13 +124,13 @@ def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **de
     wanted = sorted(set(values))
     col = getattr(model, column)
     ids: dict[str, int] = {}
-    for part in _chunks(wanted):
+    for part in chunks(wanted):
         ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
     missing = [v for v in wanted if v not in ids]
     if missing:
         stmt = dialect_insert(conn, model.__table__).on_conflict_do_nothing(index_elements=[column])
         conn.execute(stmt, [{column: v, **defaults} for v in missing])
-        for part in _chunks(missing):
+        for part in chunks(missing):
             ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
     return ids, len(missing)
 
@@ -257,7 +257,7 @@ def add_observations(
 
 def _ids_by_hash(conn: Connection, hashes: Sequence[str]) -> dict[str, int]:
     found: dict[str, int] = {}
-    for part in _chunks(hashes):
+    for part in chunks(hashes):
         stmt = select(Observation.content_hash, Observation.id).where(Observation.content_hash.in_(part))
         found.update(conn.execute(stmt).all())
     return found
@@ -287,20 +287,20 @@ def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:
     the same time claims none of them, so nothing is counted twice."""
     result = BatchResult()
     claimed: list[int] = []
-    for part in _chunks(ids):
+    for part in chunks(ids):
         claim = (update(Observation).where(Observation.id.in_(part), *_uncounted())
                  .values(counted=True).returning(Observation.id))
         claimed.extend(conn.scalars(claim))
     if not claimed:
         return result
     labels: set[str] = set()
-    for part in _chunks(claimed):
+    for part in chunks(claimed):
         labels.update(conn.scalars(select(Observation.label).where(Observation.id.in_(part)).distinct()))
     task_ids, result.new_tasks = ensure_ids(
         conn, Task, "name", labels, origin="isolated", created_at=utcnow()
     )
     increments: Counter[tuple[int, int]] = Counter()
-    for part in _chunks(claimed):
+    for part in chunks(claimed):
         stmt = (
             select(Observation.label, ObservationKeyword.keyword_id, func.sum(ObservationKeyword.count))
             .join(ObservationKeyword, ObservationKeyword.observation_id == Observation.id)

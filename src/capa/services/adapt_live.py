@@ -72,7 +72,7 @@ def watch(kb: KnowledgeBase, folder: Path, config: AdaptConfig, perception: Perc
         raise CapaError(f"--watch {folder}: no such folder")
     folder = folder.resolve()
     pipeline = f"watch:{perception.fingerprint()}"[:64]
-    adapter, position = open_run(kb, f"watch:{folder}", f"watch:{folder}:{perception.fingerprint()}"[:64], config)
+    adapter, position = open_run(kb, f"watch:{folder}", {f"watch:{folder}:{perception.fingerprint()}"[:64]: None}, config)
     feeder = _Feeder(kb, adapter, position, perception, report)
     seen_sizes: dict[Path, tuple[int, float, float]] = {}  # path -> (size, mtime, first seen unchanged)
 
@@ -111,7 +111,7 @@ def stream(kb: KnowledgeBase, source: str, config: AdaptConfig, perception: Perc
     """Adapt over a live stream until it ends or `stop()`; returns the run id."""
     from capa.perception.live import LiveOptions, live_keyframes
 
-    adapter, position = open_run(kb, source, f"live:{source}"[:64], config)
+    adapter, position = open_run(kb, source, {f"live:{source}"[:64]: None}, config)
     feeder = _Feeder(kb, adapter, position, perception, report)
     frames = live_keyframes(source, options or LiveOptions(), stop)
 

@@ -1,6 +1,6 @@
 """What `capa adapt` adapts over: a stream of observations, from keyword JSONL, from videos and
-images through perception, or from what `capa ingest` stored; each with the digest that makes a
-run over the same stream resume."""
+images through perception, or from what `capa ingest` stored; each with the digests that make a
+rerun over the same stream (or over one that grew) go on from where the last run stopped."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import hashlib
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 from capa.errors import InputError
@@ -27,15 +28,40 @@ class Item:
     similar_to: str | None
     record: ObservationRecord | Stored  # what is stored for it (already, for ingested ones)
 
+    def identity(self) -> str:
+        if isinstance(self.record, Stored):
+            return f"observation:{self.record.id}"
+        return self.record.identity("adapt")
+
 
 @dataclass(frozen=True)
 class Stream:
-    """What `run` adapts over: the observations in order, and what identifies them (a run
-    over the same stream resumes)."""
+    """What `run` adapts over: the observations in order, and what identifies them."""
 
     source: str
-    digest: str
     items: list[Item]
+    legacy: str | None = None  # how earlier capa named the whole stream: a run it stored still resumes
+
+    @cached_property
+    def digests(self) -> list[str]:
+        """digests[k] names the stream's first k observations: a chain of their identities, so a
+        stream that grew (a log appended to, more ingested) starts with the digests of what it was."""
+        chain = [hashlib.sha256(b"capa-stream-1").hexdigest()]
+        for item in self.items:
+            chain.append(hashlib.sha256(f"{chain[-1]}\x1f{item.identity()}".encode()).hexdigest())
+        return chain
+
+    @property
+    def digest(self) -> str:
+        return self.digests[-1]
+
+    def names(self) -> dict[str, int]:
+        """Every digest a run over this stream, or over a beginning of it, may be stored under ->
+        how many of its observations that run covers."""
+        known = {d: k for k, d in enumerate(self.digests) if k}
+        if self.legacy is not None:
+            known[self.legacy] = len(self.items)
+        return known
 
 
 def from_jsonl(path: Path) -> Stream:
@@ -51,7 +77,7 @@ def from_jsonl(path: Path) -> Stream:
     with path.open("rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
-    return Stream(str(path), digest.hexdigest(), items)
+    return Stream(str(path), items, digest.hexdigest())
 
 
 def from_media(paths: list[Path], config, warn: Callable[[str], None] = lambda m: None) -> Stream:
@@ -80,7 +106,7 @@ def from_media(paths: list[Path], config, warn: Callable[[str], None] = lambda m
     digest = hashlib.sha256(config.fingerprint().encode())
     for name in sorted(roots):
         digest.update(f"{name}\x1f{file_hash(Path(name))}".encode())
-    return Stream(" ".join(map(str, paths)), digest.hexdigest(), items)
+    return Stream(" ".join(map(str, paths)), items, digest.hexdigest())
 
 
 def from_observations(kb: KnowledgeBase) -> Stream:
@@ -94,7 +120,7 @@ def from_observations(kb: KnowledgeBase) -> Stream:
         raise InputError("no ingested observations in the KB; `capa ingest videos/` stores some")
     items = [Item(Counter(words), label, None, None, Stored(oid)) for oid, label, words in rows]
     digest = hashlib.sha256(("ingest:" + ",".join(str(oid) for oid, _, _ in rows)).encode()).hexdigest()
-    return Stream("ingested observations", digest, items)
+    return Stream("ingested observations", items, digest)
 
 
 @dataclass(frozen=True)

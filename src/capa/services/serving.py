@@ -27,7 +27,7 @@ RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "ac
 class ServeSession:
     def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
         self.kb = kb
-        self.adapter, self.position = open_run(kb, SOURCE, SOURCE, config or AdaptConfig())
+        self.adapter, self.position = open_run(kb, SOURCE, {SOURCE: None}, config or AdaptConfig())
         self.run_id = self.adapter.run_id
 
     def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
