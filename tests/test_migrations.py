@@ -18,8 +18,7 @@ from capa.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import create_kb_engine
 from capa.kb.migrate import current_revision, head_revision, run_alembic, upgrade
-from capa.kb.schema_repair import _schema as live_schema
-from capa.kb.schema_repair import expected_schema
+from capa.kb.schema_repair import expected_schema, live_schema
 
 
 def _legacy_upgrade(engine) -> None:
@@ -142,15 +141,26 @@ def test_leftovers_holding_rows_are_not_dropped(tmp_path):
     url = _at_0001_with_rows(tmp_path / "old.db")
     engine = create_engine(url)
     with engine.begin() as conn:  # as if 0002 had created clips and someone stored into it
-        conn.exec_driver_sql("CREATE TABLE clips (id INTEGER PRIMARY KEY, x TEXT)")
-        conn.exec_driver_sql("INSERT INTO clips VALUES (1, 'kept')")
+        conn.exec_driver_sql(_ddl_of("0002", "clips"))
+        conn.exec_driver_sql("INSERT INTO clips VALUES (1, 'kept', 'h', 'p', NULL, 'done', NULL, 1, 'v', 't', "
+                             "'2026-01-01', '2026-01-01')")
     engine.dispose()
     with pytest.raises(CapaError, match="half-migrated and table clips already holds rows"):
         KnowledgeBase(url)
     engine = create_engine(url)
     with engine.connect() as conn:
-        assert conn.exec_driver_sql("SELECT x FROM clips").scalar() == "kept"
+        assert conn.exec_driver_sql("SELECT path FROM clips").scalar() == "kept"
     engine.dispose()
+
+
+def _ddl_of(revision: str, table: str) -> str:
+    """The CREATE TABLE the migrations up to `revision` make for `table`."""
+    engine = create_engine("sqlite://")
+    with engine.begin() as conn:
+        run_alembic(conn, revision)
+        ddl = conn.exec_driver_sql("SELECT sql FROM sqlite_master WHERE name = ?", (table,)).scalar()
+    engine.dispose()
+    return ddl
 
 
 def test_a_foreign_database_is_refused_and_left_alone(tmp_path):

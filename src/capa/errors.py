@@ -22,6 +22,14 @@ class InputError(CapaError):
     exit_code = 2
 
 
+def shown(text: object, limit: int = 120) -> str:
+    """Text from outside (a name, a path) as an error line shows it: cut when long, and escaped
+    when it holds what a terminal would act on instead of showing (controls, bidi overrides)."""
+    value = str(text)
+    cut = value if len(value) <= limit else f"{value[:limit]}..."
+    return cut if cut.isprintable() else repr(cut)
+
+
 class Interruption:
     """Why the main thread was interrupted when it was not Ctrl-C: a watchdog thread found the
     work cannot go on (a Ray head that stopped answering) and interrupted it, since the main

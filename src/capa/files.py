@@ -14,7 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import IO
 
-from capa.errors import CapaError, InputError
+from capa.errors import CapaError, InputError, shown
 
 
 def user_cache_dir() -> Path:
@@ -26,11 +26,22 @@ def user_cache_dir() -> Path:
 
 
 def check_target(path: Path) -> Path:
-    """`path` can be written as a file: not a folder, in a folder that exists."""
-    if path.is_dir():
-        raise InputError(f"{path} is a folder; give a file name")
-    if not path.parent.is_dir():
-        raise InputError(f"cannot write {path}: folder {path.parent} does not exist")
+    """`path` as a file to write: a regular file (a link to one is followed) or a new name in a
+    folder that exists. A folder, a FIFO or a device is refused: replacing it would destroy
+    what is not capa's (as root, `--out /dev/null` would replace /dev/null)."""
+    try:
+        if path.is_symlink() and path.resolve().is_file():
+            path = path.resolve()
+        if path.exists() or path.is_symlink():
+            if path.is_dir():
+                raise InputError(f"{shown(path)} is a folder; give a file name")
+            if not path.is_file():
+                raise InputError(f"{shown(path)} is not a regular file (a device, FIFO, socket or dangling link); "
+                                 "give a file name")
+        elif not path.parent.is_dir():
+            raise InputError(f"cannot write {shown(path)}: folder {shown(path.parent)} does not exist")
+    except OSError as err:
+        raise InputError(f"cannot write {shown(path)}: {err.strerror}") from None
     return path
 
 
@@ -48,11 +59,11 @@ def output_dir(path: Path) -> Path:
 @contextmanager
 def replace_atomically(path: Path, mode: str = "w") -> Iterator[IO]:
     """A handle on a temporary file that becomes `path` when the block ends without error."""
-    check_target(path)
+    path = check_target(path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     except OSError as err:
-        raise CapaError(f"cannot write in {path.parent}: {err.strerror}") from None
+        raise CapaError(f"cannot write in {shown(path.parent)}: {err.strerror}") from None
     try:
         handle: IO = os.fdopen(fd, mode, encoding="utf-8", newline="") if "b" not in mode else os.fdopen(fd, mode)
         with handle:

@@ -21,6 +21,7 @@ from capa.kb.models import (
     Task,
     utcnow,
 )
+from capa.kb.names import MAX_NAME_CHARS, task_name
 from capa.kb.responses import copy_set
 from capa.kb.store import add_counts, bump_revision, chunks, dialect_insert, ensure_keywords
 
@@ -69,6 +70,8 @@ def save_step(conn: Connection, run_id: int, step: dict) -> None:
 
 
 def unique_name(conn: Connection, base: str) -> str:
+    """`base k` for the first k no task has; `base` cut to leave room for k in a name."""
+    base = base[:MAX_NAME_CHARS - 8].rstrip()
     taken = set(conn.execute(select(Task.name).where(Task.name.like(f"{base}%"))).scalars())
     k = 1
     while f"{base} {k}" in taken:
@@ -80,6 +83,7 @@ def create_task(conn: Connection, name: str, origin: str, parent_id: int | None)
     """A task learned while deployed, with its response set (`copy_set`); its id and name.
 
     A made-up name (`unique_name`) another process took meanwhile becomes the next free one."""
+    task_name(name)
     while True:
         stmt = dialect_insert(conn, Task.__table__).on_conflict_do_nothing(index_elements=["name"])
         tid = conn.execute(stmt.returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
@@ -96,6 +100,7 @@ def create_task(conn: Connection, name: str, origin: str, parent_id: int | None)
 
 def rename_task(conn: Connection, tid: int, name: str) -> None:
     """Feedback named a task the agent made up: the task and its response set take the name."""
+    task_name(name)
     conn.execute(update(Task).where(Task.id == tid).values(name=name))
     conn.execute(update(ResponseSet).where(ResponseSet.task_id == tid).values(name=name))
     bump_revision(conn)  # the detectors' matrix holds task names

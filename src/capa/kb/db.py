@@ -94,7 +94,13 @@ def _at_head(engine: Engine) -> bool:
 
 
 def open_engine(url: str) -> Engine:
-    """An engine for `url` with the schema at head, or one clear CapaError."""
+    """An engine for `url` with the schema at head, or one clear CapaError; a database that is
+    not capa's is refused before anything is written to it (`capa.kb.recognise`)."""
+    path = sqlite_file(url)
+    if path is not None:
+        from capa.kb.recognise import check_sqlite_file
+
+        check_sqlite_file(path)
     engine = create_kb_engine(url)
     try:
         if not _at_head(engine):

@@ -20,6 +20,7 @@ row for them) is repaired on open when what that step left is empty: see `schema
 from __future__ import annotations
 
 import logging
+from functools import cache
 from pathlib import Path
 
 from alembic.config import Config
@@ -28,17 +29,11 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Connection, Engine
 
 from capa.errors import CapaError
+from capa.kb.recognise import LEGACY_VERSION_TABLE, VERSION_TABLE, check_connection
 
 log = logging.getLogger(__name__)
 
 PG_LOCK_KEY = 0x63617061  # "capa": pg_advisory_xact_lock key for migrating processes
-VERSION_TABLE = "capa_version"
-LEGACY_VERSION_TABLE = "alembic_version"  # capa's until 0009; Optuna's now
-# Tables capa shares its database with and leaves alone: Optuna's study storage (`capa tune`).
-OPTUNA_TABLES = frozenset({
-    "studies", "study_directions", "study_user_attributes", "study_system_attributes", "trials",
-    "trial_user_attributes", "trial_system_attributes", "trial_params", "trial_values",
-    "trial_intermediate_values", "trial_heartbeats", "version_info", LEGACY_VERSION_TABLE})
 
 
 def migrations_dir() -> Path:
@@ -62,6 +57,11 @@ def head_revision() -> str:
     return ScriptDirectory.from_config(alembic_config()).get_current_head() or ""
 
 
+@cache
+def capa_revisions() -> frozenset[str]:
+    return frozenset(rev.revision for rev in ScriptDirectory.from_config(alembic_config()).walk_revisions())
+
+
 def current_revision(conn: Connection) -> str | None:
     return MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}).get_current_revision()
 
@@ -73,8 +73,7 @@ def _adopt_legacy_version(conn: Connection) -> None:
     tables = set(inspect(conn).get_table_names())
     if VERSION_TABLE in tables or LEGACY_VERSION_TABLE not in tables:
         return
-    script = ScriptDirectory.from_config(alembic_config())
-    ours = {rev.revision for rev in script.walk_revisions()}
+    ours = capa_revisions()
     rows = [r for (r,) in conn.exec_driver_sql(f"SELECT version_num FROM {LEGACY_VERSION_TABLE}") if r in ours]
     if not rows:
         return  # Optuna's, or another tool's
@@ -136,6 +135,8 @@ def _upgrade_sqlite(conn: Connection, head: str) -> None:
 def _upgrade_locked(conn: Connection, head: str) -> None:
     from capa.kb.schema_repair import repair_interrupted_step
 
+    if conn.dialect.name != "sqlite":
+        check_connection(conn)  # a SQLite file was looked at read-only before it was opened (capa.kb.db)
     _adopt_legacy_version(conn)
     current = current_revision(conn)  # again: another process may have migrated meanwhile
     if current == head:

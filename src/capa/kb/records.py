@@ -7,16 +7,20 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
+from capa.errors import InputError
 from capa.kb.normalize import normalize_keywords, normalize_phrase
 
 # What one observation may hold as it arrives: a vision model's frame names tens of things, a
 # phrase a few words. Beyond this it is not an observation (a pasted document, an attack).
 MAX_PHRASES = 1000
 MAX_PHRASE_CHARS = 200
+MAX_KEYWORD_CHARS = 200  # the keywords.word column: PostgreSQL refuses a longer value
 
 
-def keyword_counts(keywords: Sequence[str] | Mapping[str, int]) -> Counter[str]:
-    """Normalised keyword -> count. A mapping gives counts directly ({"cup": 600})."""
+def keyword_counts(keywords: Sequence[str] | Mapping[str, int], *, drop_long: bool = False) -> Counter[str]:
+    """Normalised keyword -> count. A mapping gives counts directly ({"cup": 600}). A word
+    longer than MAX_KEYWORD_CHARS is no word: an InputError, or with `drop_long` (a model's
+    output) left out."""
     counts: Counter[str] = Counter()
     if isinstance(keywords, Mapping):
         for phrase, n in keywords.items():
@@ -24,6 +28,11 @@ def keyword_counts(keywords: Sequence[str] | Mapping[str, int]) -> Counter[str]:
                 counts[word] += int(n)
     else:
         counts.update(normalize_keywords(keywords))
+    long = [w for w in counts if len(w) > MAX_KEYWORD_CHARS]
+    if long and not drop_long:
+        raise InputError(f"a keyword of {len(long[0])} characters ({long[0][:40]!r}...; at most {MAX_KEYWORD_CHARS})")
+    for word in long:
+        del counts[word]
     return counts
 
 

@@ -18,14 +18,15 @@ from sqlalchemy import Connection, create_engine, inspect
 from sqlalchemy.pool import StaticPool
 
 from capa.errors import CapaError
-from capa.kb.migrate import OPTUNA_TABLES, VERSION_TABLE, run_alembic
+from capa.kb.migrate import run_alembic
+from capa.kb.recognise import OPTUNA_TABLES, VERSION_TABLE
 
 log = logging.getLogger(__name__)
 
 TMP_PREFIX = "_alembic_tmp_"  # batch mode's copy of a table being rebuilt
 
 
-def _schema(conn: Connection) -> dict[str, tuple[frozenset[str], frozenset[str]]]:
+def live_schema(conn: Connection) -> dict[str, tuple[frozenset[str], frozenset[str]]]:
     """{table: (columns, named indexes)}, without the version tables and Optuna's."""
     insp = inspect(conn)
     out = {}
@@ -47,27 +48,59 @@ def expected_schema(revision: str | None) -> dict[str, tuple[frozenset[str], fro
     try:
         with engine.begin() as conn:
             run_alembic(conn, revision)
-            return _schema(conn)
+            return live_schema(conn)
     finally:
         engine.dispose()
 
 
+@cache
+def next_revision(revision: str | None) -> str | None:
+    """The migration step after `revision` (None: the first), or None after the newest."""
+    from alembic.script import ScriptDirectory
+
+    from capa.kb.migrate import alembic_config
+
+    for step in ScriptDirectory.from_config(alembic_config()).walk_revisions():
+        if step.down_revision == revision:
+            return step.revision
+    return None
+
+
+def foreign_parts(live: dict[str, tuple[frozenset[str], frozenset[str]]], revision: str | None) -> list[str]:
+    """What in a live schema at `revision` neither that revision nor an interrupted next step
+    made: a leftover must be exactly what the next step creates (a whole table with its
+    columns, or columns and indexes it adds), or it is another tool's."""
+    want = expected_schema(revision)
+    after = next_revision(revision)
+    step = expected_schema(after) if after is not None else want
+    out = []
+    for table, (columns, indexes) in live.items():
+        if table in want:
+            extra_columns, extra_indexes = columns - want[table][0], indexes - want[table][1]
+            made = step.get(table, (frozenset(), frozenset()))
+            if want[table][0] - columns or not (extra_columns <= made[0] and extra_indexes <= made[1]):
+                out.append(f"table {table} as it is")
+            continue
+        name = table.removeprefix(TMP_PREFIX)
+        if name not in step or columns != step[name][0] or not indexes <= step[name][1]:
+            out.append(f"table {table}")
+    return out
+
+
 def repair_interrupted_step(conn: Connection, revision: str | None) -> None:
     """Drop what an interrupted migration step left behind, in the caller's transaction."""
-    live = _schema(conn)
+    live = live_schema(conn)
     want = expected_schema(revision)
     if live.keys() <= want.keys() and all(live[t][0] == want[t][0] and live[t][1] <= want[t][1] for t in live):
         if want.keys() - live.keys():
             raise CapaError(f"the database lacks tables its schema version {revision} promises "
                             f"({', '.join(sorted(want.keys() - live.keys()))}); it was not made by capa")
         return
-    known = set(expected_schema("head"))
-    extra_tables = sorted(live.keys() - want.keys())
-    foreign = [t for t in extra_tables if t not in known and t.removeprefix(TMP_PREFIX) not in known]
-    if foreign or want.keys() - live.keys():
+    if foreign_parts(live, revision) or want.keys() - live.keys():
         if revision is None:
             raise CapaError("the database holds tables but is not a capa knowledge base")
         raise CapaError(f"the database's tables do not match capa's schema {revision}; it was changed outside capa")
+    extra_tables = sorted(live.keys() - want.keys())
     for table in extra_tables:
         if conn.exec_driver_sql(f'SELECT 1 FROM "{table}" LIMIT 1').first() is not None:
             raise CapaError(f"the database was left half-migrated and table {table} already holds rows; "
@@ -77,9 +110,6 @@ def repair_interrupted_step(conn: Connection, revision: str | None) -> None:
         conn.exec_driver_sql(f'DROP TABLE "{table}"')
     for table, (columns, indexes) in want.items():
         live_columns, live_indexes = live[table]
-        if columns - live_columns:
-            raise CapaError(f"table {table} lacks columns {', '.join(sorted(columns - live_columns))}; "
-                            "the database was changed outside capa")
         for index in sorted(live_indexes - indexes):
             log.warning("removing index %s, left by an interrupted migration", index)
             conn.exec_driver_sql(f'DROP INDEX "{index}"')

@@ -29,6 +29,7 @@ from capa.kb.models import (
     TaskKeyword,
     utcnow,
 )
+from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord
 from capa.limits import MAX_COUNT
 
@@ -200,7 +201,7 @@ def add_observations(
     if fresh:
         words = {w for r in fresh.values() for w in r.keywords}
         keyword_ids, result.new_keywords = ensure_keywords(conn, words)
-        labels = {r.label for r in fresh.values() if r.label}
+        labels = {task_name(r.label) for r in fresh.values() if r.label}
         task_ids: dict[str, int] = {}
         if count and labels:
             task_ids, result.new_tasks = ensure_ids(

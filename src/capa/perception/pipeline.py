@@ -63,7 +63,7 @@ class Perceived:
 
     def record(self, config: PerceptionConfig, **extra) -> ObservationRecord | None:
         """The observation to store, or None when no keyword survives normalisation."""
-        counts = keyword_counts(self.keywords)
+        counts = keyword_counts(self.keywords, drop_long=True)
         if not counts:
             return None
         return ObservationRecord(

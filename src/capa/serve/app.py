@@ -31,11 +31,12 @@ from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, Upl
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, Field, StringConstraints, ValidationError
+from pydantic import BaseModel, Field, StringConstraints, ValidationError, field_validator
 
 from capa import __version__
 from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
+from capa.kb.names import MAX_NAME_CHARS, problem
 from capa.kb.records import MAX_PHRASE_CHARS, MAX_PHRASES
 from capa.serve.limits import MIB, BodyLimit
 
@@ -65,7 +66,15 @@ def _answers(*codes: int) -> dict:
 
 
 class Feedback(BaseModel):
-    task: str = Field(min_length=1, max_length=200, description="The task the observation really was.")
+    task: str = Field(min_length=1, max_length=MAX_NAME_CHARS, description="The task the observation really was.")
+
+    @field_validator("task")
+    @classmethod
+    def _a_name(cls, task: str) -> str:
+        wrong = problem(task)
+        if wrong is not None:
+            raise ValueError(f"a task name {wrong}")
+        return task
 
 
 class Service:

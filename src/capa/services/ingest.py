@@ -17,9 +17,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from capa.errors import CapaError
+from capa.errors import CapaError, InputError, shown
 from capa.kb.base import KnowledgeBase
 from capa.kb.clips import clip_status, record_clip
+from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord
 from capa.kb.store import add_observations
 from capa.perception.backends.base import BackendError
@@ -33,14 +34,20 @@ class Labelling:
     fixed: str | None = None  # --label: every clip is this task
     unlabelled: bool = False  # --unlabelled: no clip has a task
 
+    def __post_init__(self) -> None:
+        if self.fixed:
+            task_name(self.fixed, "--label")
+
     def label(self, path: Path, root: Path) -> str | None:
+        """The clip's task; an InputError when its folder cannot name one."""
         if self.unlabelled:
             return None
         if self.fixed:
             return self.fixed
         if root.is_dir():
             parts = path.relative_to(root).parts
-            return parts[0] if len(parts) >= 2 else None  # videos/<task>/<clip>
+            # videos/<task>/<clip>
+            return task_name(parts[0], f"folder {shown(str(root / parts[0]))}") if len(parts) >= 2 else None
         return None
 
 
@@ -122,13 +129,17 @@ async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:
         decoders = asyncio.Semaphore(max(1, (os.cpu_count() or 2) // 2))
 
         async def one(path: Path, root: Path) -> None:
-            async with lanes:
-                outcome = await _clip(kb, path, labelling.label(path, root), pipeline, perception, config,
-                                      hooks, decoders)
+            try:
+                label = labelling.label(path, root)
+            except InputError as err:  # this folder's clips fail, the others go on
+                outcome = ClipOutcome(str(path), None, "failed", error=str(err))
+            else:
+                async with lanes:
+                    outcome = await _clip(kb, path, label, pipeline, perception, config, hooks, decoders)
             report.clips.append(outcome)
             hooks.clip_done(outcome)
             if outcome.status == "failed":
-                hooks.warn(f"{path}: {outcome.error}")
+                hooks.warn(f"{shown(str(path), 200)}: {outcome.error}")
                 if strict:
                     raise CapaError(f"stopped at the first failed file (--strict): {path}: {outcome.error}")
 

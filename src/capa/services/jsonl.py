@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from capa.errors import InputError
+from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.limits import MAX_COUNT
 
@@ -63,7 +64,10 @@ def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) 
     if time is not None and (not isinstance(time, (int, float)) or isinstance(time, bool)
                              or not math.isfinite(time) or time < 0):
         raise InputError(f"{where}: 'time' must be a finite number of seconds >= 0")
-    counts = keyword_counts(keywords)
+    try:
+        counts = keyword_counts(keywords)
+    except InputError as err:
+        raise InputError(f"{where}: {err}") from None
     if not counts:
         raise InputError(f"{where}: no keywords left after normalisation (empty, or only stop words)")
     if max(counts.values()) > MAX_COUNT:  # phrases that normalise to one word add up
@@ -71,7 +75,7 @@ def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) 
     source = raw.get("source")
     record = ObservationRecord(
         keywords=counts,
-        label=task.strip() if task else None,
+        label=task_name(task.strip(), where) if task else None,
         source=str(source) if source is not None else None,
         frame_index=frame,
         frame_time=float(time) if time is not None else None,

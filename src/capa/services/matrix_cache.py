@@ -29,7 +29,18 @@ from capa.kb.db import sqlite_file
 from capa.novelty.matrix import CountsMatrix
 
 log = logging.getLogger(__name__)
-FORMAT = 1
+FORMAT = 2  # 2: names as UTF-8 JSON bytes (a numpy str array strips trailing NULs)
+
+
+def _texts(names) -> np.ndarray:
+    return np.frombuffer(json.dumps(list(names), ensure_ascii=False).encode("utf-8"), dtype=np.uint8)
+
+
+def _untexts(array: np.ndarray) -> list[str]:
+    names = json.loads(array.tobytes().decode("utf-8"))
+    if not (isinstance(names, list) and all(isinstance(n, str) for n in names)):
+        raise ValueError("names are not a list of strings")
+    return names
 
 
 def cache_path(url: str) -> Path | None:
@@ -53,7 +64,7 @@ def load(path: Path, token: str) -> CountsMatrix | None:
             if meta.get("format") != FORMAT or meta.get("token") != token:
                 return None
             return CountsMatrix.from_columns(
-                data["task_names"].tolist(), data["task_ids"], data["words"].tolist(), data["indptr"],
+                _untexts(data["task_names"]), data["task_ids"], _untexts(data["words"]), data["indptr"],
                 data["task_index"], data["counts"], revision=int(meta["revision"]))
     except FileNotFoundError:
         return None
@@ -69,8 +80,8 @@ def save(path: Path, token: str, matrix: CountsMatrix) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as handle:
-            np.savez(handle, meta=np.array(meta), task_names=np.array(matrix.task_names, dtype=str),
-                     task_ids=matrix.task_ids, words=np.array(list(matrix.vocab), dtype=str),
+            np.savez(handle, meta=np.array(meta), task_names=_texts(matrix.task_names),
+                     task_ids=matrix.task_ids, words=_texts(matrix.vocab),
                      indptr=matrix.indptr, task_index=matrix.task_index.astype(np.int32), counts=matrix.counts)
         os.replace(tmp, path)
     except OSError as err:
