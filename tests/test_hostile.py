@@ -3,12 +3,14 @@
 The commands and their options are read from the Typer app itself, so a new option is walked
 without this file knowing it: ints get -1, a float's exponent and a number past int64; floats
 -1, NaN, inf and 1e300; paths a folder that does not exist, a folder where a file belongs, or a
-file where a folder belongs. A value the command took would run it, and fail the test.
+file where a folder belongs, a FIFO where a file belongs, a name longer than the system allows.
+A value the command took would run it, and fail the test.
 """
 
 from __future__ import annotations
 
 import inspect
+import os
 import typing
 from pathlib import Path
 
@@ -70,6 +72,7 @@ def world(tmp_path_factory):
     write_jsonl(root / "responses.jsonl", [{"task": "drinking", "response": "Enjoy."}])
     (root / "empty").mkdir()
     (root / "a-file.txt").write_text("not a folder\n")
+    os.mkfifo(root / "fifo.jsonl")
     db = f"sqlite:///{root / 'capa.db'}"
     built = CliRunner().invoke(app, ["--db", db, "kb", "build", str(train), "--no-policy"])
     assert built.exit_code == 0, built.output
@@ -106,10 +109,11 @@ def _cases(root: Path):
             elif kind is Path:
                 if info.file_okay is False:  # a folder to write into: a file there is the mistake
                     values = [str(root / "a-file.txt")]
-                elif info.dir_okay is False:
-                    values = [str(root / "no-such-folder" / "x.jsonl"), str(root / "empty")]
+                elif info.dir_okay is False:  # a file: also a FIFO (read: would hang; written: replaced) and a name too long
+                    values = [str(root / "no-such-folder" / "x.jsonl"), str(root / "empty"), str(root / "fifo.jsonl"),
+                              str(root / ("n" * 300 + ".jsonl"))]
                 else:
-                    values = [str(root / "no-such-folder" / "x")]
+                    values = [str(root / "no-such-folder" / "x"), str(root / ("n" * 300))]
             else:
                 continue
             for value in values:
@@ -142,7 +146,7 @@ def test_every_option_of_every_command_refuses_hostile_values(world):
 @pytest.mark.parametrize("url, fragment", [
     ("foo://bar", "not a database capa knows"),
     ("sqlite:////no/such/folder/capa.db", "folder /no/such/folder does not exist"),
-    ("garbage", "not a capa database (not SQLite)"),
+    ("garbage", "not a capa database (not a SQLite file)"),
 ])
 def test_a_hostile_database_url_is_one_line(url, fragment, tmp_path):
     if url == "garbage":

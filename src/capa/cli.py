@@ -7,6 +7,7 @@ from anywhere below becomes one `error: ...` line and a non-zero exit.
 from __future__ import annotations
 
 import logging
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -86,4 +87,18 @@ def main_options(
 
 
 def main() -> None:
-    app()
+    # A terminal or pipe that cannot show a character (PYTHONIOENCODING=ascii, a C locale)
+    # gets it escaped, not a UnicodeEncodeError halfway through a table.
+    for stream in (sys.stdout, sys.stderr):
+        reconfigure = getattr(stream, "reconfigure", None)
+        if reconfigure is not None:
+            reconfigure(errors="backslashreplace")
+    try:
+        app()
+    finally:
+        try:
+            sys.stdout.flush()
+        except OSError:  # a full disk or a closed pipe behind stdout: said already, or nobody listens
+            from capa.commands.common import quiet_stdout
+
+            quiet_stdout()

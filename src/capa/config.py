@@ -20,7 +20,10 @@ def db_url(flag: str | None) -> str:
     if password and not url.startswith("sqlite"):
         from sqlalchemy.engine import make_url
 
-        parsed = make_url(url)
+        try:
+            parsed = make_url(url)
+        except ValueError:  # not a URL: opening it says so
+            return url
         if parsed.password is None:
             url = parsed.set(password=password).render_as_string(hide_password=False)
     return url

@@ -25,6 +25,24 @@ def user_cache_dir() -> Path:
     return Path(base)
 
 
+def read_small_text(path: Path, what: str, limit: int = 16 * 2**20) -> str:
+    """A small text file the user named (a stop-word list, a prompt file, response sets), read
+    whole: a regular file of at most `limit` bytes, UTF-8 (a BOM is dropped). A device or FIFO
+    (`/dev/zero`, a pipe nobody writes) would be read without end, so it is refused."""
+    try:
+        if not path.is_file():
+            raise InputError(f"{what} {shown(path)}: " + ("not a regular file (a device, FIFO or folder)"
+                                                         if path.exists() else "no such file"))
+        size = path.stat().st_size
+        if size > limit:
+            raise InputError(f"{what} {shown(path)}: {size} bytes; at most {limit} are read")
+        return path.read_bytes().decode("utf-8-sig")
+    except OSError as err:
+        raise InputError(f"{what} {shown(path)}: cannot read it ({err.strerror or err})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} {shown(path)}: not UTF-8 text") from None
+
+
 def check_target(path: Path) -> Path:
     """`path` as a file to write: a regular file (a link to one is followed) or a new name in a
     folder that exists. A folder, a FIFO or a device is refused: replacing it would destroy
@@ -71,6 +89,9 @@ def replace_atomically(path: Path, mode: str = "w") -> Iterator[IO]:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
+    except OSError as err:  # a full disk, a quota: the old file stays as it was
+        Path(tmp).unlink(missing_ok=True)
+        raise CapaError(f"cannot write {shown(path)}: {err.strerror or err}") from None
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
@@ -85,6 +106,9 @@ def atomic_path(path: Path) -> Iterator[Path]:
     try:
         yield tmp
         os.replace(tmp, path)
+    except OSError as err:
+        tmp.unlink(missing_ok=True)
+        raise CapaError(f"cannot write {shown(path)}: {err.strerror or err}") from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise

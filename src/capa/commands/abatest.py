@@ -188,6 +188,7 @@ def abatest(
                for c in conditions]
     if part_trials > trials:
         raise InputError(f"--part-trials {part_trials} is more than the run's {trials} trials")
+    from capa.rl.aba import check_fits
     from capa.rl.learners import canonical, make_config
 
     names = [canonical(n.strip()) for n in learner.split(",") if n.strip()]
@@ -205,7 +206,9 @@ def abatest(
 
         per_learner["ona"]["binary"] = binary_from(ona_bin)
     for name in names:
-        make_config(name, per_learner[name])  # bad overrides fail before any training
+        learner_config = make_config(name, per_learner[name])  # bad overrides fail before any training
+        for config in configs:  # and settings that cannot fit in memory, before any is dispatched
+            check_fits(name, learner_config, config, min(part_trials or config.trials, config.trials))
     jobs = [(name, config) for config in configs for name in names]
     as_json = wants_json(ctx, as_json)
     if executor != "local" or part_trials:

@@ -18,7 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from typer.core import TyperGroup
 
-from capa.errors import CapaError, InputError, Interruption
+from capa.errors import CapaError, InputError, Interruption, shown
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase
@@ -32,8 +32,15 @@ out = Console(highlight=False, soft_wrap=True)
 err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
+ERROR_CHARS = 600  # an error is one line a person reads: a 100 KB name in it is cut
+
+
 def print_error(message: str) -> None:
-    err.print(f"[bold red]error:[/] {escape(message)}", markup=True, highlight=False)
+    # Anything a terminal would act on (controls, bidi overrides) is shown escaped; the line is one line.
+    line = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in message)
+    if len(line) > ERROR_CHARS:
+        line = f"{line[:ERROR_CHARS - 200]} [...] {line[-190:]}"
+    err.print(f"[bold red]error:[/] {escape(line)}", markup=True, highlight=False)
 
 
 class CapaGroup(TyperGroup):
@@ -56,6 +63,30 @@ class CapaGroup(TyperGroup):
             _failed(ctx)
             print_error(Interruption.reason or "interrupted")
             raise typer.Exit(1 if Interruption.reason else 130) from None
+        except BrokenPipeError:  # `capa kb tasks | head -1`: the reader has all it wanted
+            _failed(ctx)
+            quiet_stdout()
+            raise typer.Exit(1) from None
+        except OSError as error:  # the machine's, not capa's: a full disk, a device, a permission
+            _failed(ctx)
+            where = f"{shown(error.filename)}: " if error.filename else ""
+            print_error(f"{where}{error.strerror or error}")
+            raise typer.Exit(1) from None
+        except MemoryError:
+            _failed(ctx)
+            print_error("out of memory (lower the sizes or counts given)")
+            raise typer.Exit(1) from None
+
+
+def quiet_stdout() -> None:
+    """Point standard output at /dev/null: what is still buffered for a reader that has gone
+    (or a full disk) then leaves without a second error at exit."""
+    import os
+
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # no real file behind it (a test's capture)
+        pass
 
 
 def _failed(ctx: Any) -> None:

@@ -9,6 +9,7 @@ import typer
 
 from capa.commands.common import JsonFlag, out, print_json, state, table, wants_json
 from capa.errors import InputError
+from capa.kb.names import task_name
 
 app = typer.Typer(help="What the robot says: one response set per task, and 'explore' for the unknown.",
                   no_args_is_help=True, rich_markup_mode="markdown")
@@ -19,10 +20,9 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
     from capa.services.jsonl import loads
 
     pairs: list[tuple[str, str]] = []
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not UTF-8 text; expected JSON lines") from None
+    from capa.files import read_small_text
+
+    lines = read_small_text(path, "response sets", limit=64 * 2**20).splitlines()
     for number, text in enumerate(lines, start=1):
         if not text.strip():
             continue
@@ -34,7 +34,8 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
         texts = raw.get("responses", [raw.get("response")])
         if not isinstance(texts, list) or not texts or not all(isinstance(t, str) and t.strip() for t in texts):
             raise InputError(f'{where}: needs "response": "..." or "responses": ["...", ...]')
-        pairs.extend((task.strip(), t.strip()) for t in texts)
+        name = task_name(task.strip(), where)
+        pairs.extend((name, t.strip()) for t in texts)
     if not pairs:
         raise InputError(f"{path}: no responses in it")
     return pairs

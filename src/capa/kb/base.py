@@ -10,7 +10,7 @@ from sqlalchemy import Connection, exc
 
 from capa.errors import CapaError
 from capa.kb import vocabulary
-from capa.kb.db import open_engine
+from capa.kb.db import open_engine, read_only, sqlite_file
 from capa.kb.store import get_revision
 
 
@@ -20,6 +20,8 @@ class KnowledgeBase:
 
     def __init__(self, url: str, stopwords: Path | None = None) -> None:
         self.url = url
+        path = sqlite_file(url)
+        self.read_only = path is not None and read_only(path)  # read what it holds, write nothing
         self.engine = open_engine(url)
         try:
             with self.begin() as conn:
@@ -37,7 +39,11 @@ class KnowledgeBase:
             with self.engine.begin() as conn:
                 yield conn
         except exc.OperationalError as err:
-            raise CapaError(f"database error: {str(err.orig).splitlines()[0]}") from None
+            reason = str(err.orig).splitlines()[0]
+            if "readonly" in reason:
+                raise CapaError("the knowledge base can only be read here, and this command writes to it "
+                                "(copy it where it can be written)") from None
+            raise CapaError(f"database error: {reason}") from None
         except (exc.IntegrityError, exc.DataError) as err:  # nothing was written; a re-run is safe
             raise CapaError(f"the database refused the write and kept what it had: {str(err.orig).splitlines()[0]}") from None
 

@@ -7,19 +7,22 @@ capa processes on one file wait for each other instead of failing.
 
 from __future__ import annotations
 
+import os
+import re
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
 
-from capa.errors import CapaError
+from capa.errors import CapaError, shown
 
 BUSY_TIMEOUT_MS = 30_000
 
 
 def _sqlite_pragmas(dbapi_conn, _record) -> None:
     cur = dbapi_conn.cursor()
-    cur.execute("PRAGMA journal_mode=WAL")
+    if not cur.execute("PRAGMA query_only").fetchone()[0]:  # a read-only file keeps its journal mode
+        cur.execute("PRAGMA journal_mode=WAL")
     cur.execute("PRAGMA foreign_keys=ON")
     cur.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
     cur.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across process crashes
@@ -31,7 +34,7 @@ def _sqlite_pragmas(dbapi_conn, _record) -> None:
 def _describe(url: str) -> str:
     try:
         return make_url(url).render_as_string(hide_password=True)
-    except exc.ArgumentError:
+    except (exc.ArgumentError, ValueError):  # ValueError: a port that is not a number
         return url
 
 
@@ -39,7 +42,7 @@ def sqlite_file(url: str) -> Path | None:
     """The file behind a SQLite URL; None for other databases, memory, or `file:` URIs."""
     try:
         parsed = make_url(url)
-    except exc.ArgumentError:
+    except (exc.ArgumentError, ValueError):  # ValueError: a port that is not a number
         return None
     database = parsed.database or ""
     if parsed.get_backend_name() != "sqlite" or database in ("", ":memory:") or database.startswith("file:"):
@@ -50,8 +53,10 @@ def sqlite_file(url: str) -> Path | None:
 def create_kb_engine(url: str) -> Engine:
     try:
         parsed = make_url(url)
-    except exc.ArgumentError:
-        raise CapaError(f"'{url}' is not a database URL (try sqlite:///capa.db)") from None
+    except (exc.ArgumentError, ValueError):  # ValueError: a port that is not a number
+        masked = re.sub(r"(://[^:/@]*:)[^@]*@", r"\1***@", url)  # a password, however malformed the rest
+        raise CapaError(f"{shown(masked)} is not a database URL (try sqlite:///capa.db or "
+                        "postgresql+psycopg://user@host:5432/capa)") from None
     kwargs: dict = {}
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database or ""
@@ -66,6 +71,8 @@ def create_kb_engine(url: str) -> Engine:
 
             # One shared connection, or every session would see its own empty database.
             kwargs = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
+        elif database and not database.startswith("file:") and read_only(Path(database)):
+            kwargs = {"creator": read_only_connector(Path(database))}
     try:
         engine = create_engine(url, **kwargs)
     except exc.NoSuchModuleError:
@@ -78,6 +85,37 @@ def create_kb_engine(url: str) -> Engine:
     if parsed.get_backend_name() == "sqlite":
         event.listen(engine, "connect", _sqlite_pragmas)
     return engine
+
+
+def read_only(path: Path) -> bool:
+    """Whether an existing SQLite file can only be read here: the file, or the folder its WAL
+    and shared-memory files go in, is not writable (a read-only mount, a shared dataset)."""
+    if not path.exists():
+        return False
+    folder = path.parent if str(path.parent) else Path(".")
+    try:
+        mounted_ro = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):
+        mounted_ro = False
+    return mounted_ro or not os.access(path, os.W_OK) or not os.access(folder, os.W_OK)
+
+
+def read_only_connector(path: Path):
+    """Connections that only read: `mode=ro`, and `immutable=1` when no WAL file holds pages the
+    main file lacks (a WAL database otherwise needs a -shm file it cannot make here)."""
+    import sqlite3
+    from urllib.parse import quote
+
+    wal = Path(f"{path}-wal")
+    flags = "mode=ro" if wal.exists() and wal.stat().st_size else "mode=ro&immutable=1"
+    uri = f"file:{quote(str(path.resolve()))}?{flags}"
+
+    def connect():
+        raw = sqlite3.connect(uri, uri=True, check_same_thread=False)
+        raw.execute("PRAGMA query_only=ON")
+        return raw
+
+    return connect
 
 
 # The newest migration (tests check it against migrations/versions): a database at it opens
@@ -104,6 +142,9 @@ def open_engine(url: str) -> Engine:
     engine = create_kb_engine(url)
     try:
         if not _at_head(engine):
+            if path is not None and path.exists() and read_only(path):
+                raise CapaError(f"{shown(path)} can only be read here and its schema is not this capa's; open it "
+                                "once where it can be written (capa upgrades it), or use the capa that made it")
             from capa.kb.migrate import upgrade
 
             upgrade(engine)

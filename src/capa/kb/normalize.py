@@ -20,7 +20,6 @@ from functools import lru_cache
 from importlib import resources
 from pathlib import Path
 
-from capa.errors import InputError
 from capa.kb import lemma_memo
 
 DEFAULT_LIST = "stopwords.txt"
@@ -97,11 +96,9 @@ class Normaliser:
 
     @classmethod
     def from_file(cls, path: Path) -> Normaliser:
-        try:
-            text = path.read_text("utf-8")
-        except (OSError, UnicodeDecodeError) as err:
-            raise InputError(f"--stopwords {path}: cannot read it ({getattr(err, 'strerror', None) or err})") from None
-        return cls(parse_word_list(text), source=str(path))
+        from capa.files import read_small_text
+
+        return cls(parse_word_list(read_small_text(path, "--stopwords")), source=str(path))
 
 
 @lru_cache(maxsize=2)

@@ -16,8 +16,9 @@ from capa.kb.models import (
     Task,
     TaskKeyword,
 )
-from capa.kb.snapshot import CountsSnapshot
+from capa.kb.snapshot import CountsSnapshot, check_counts
 from capa.kb.store import get_revision
+from capa.limits import MAX_COUNT
 
 
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
@@ -135,7 +136,9 @@ def all_counts(conn: Connection) -> dict[str, dict[str, int]]:
     )
     out: dict[str, dict[str, int]] = {}
     for task, word, count in conn.execute(stmt):
-        out.setdefault(task, {})[word] = int(count)
+        if not isinstance(count, int) or count > MAX_COUNT:
+            check_counts(conn)  # names them
+        out.setdefault(task, {})[word] = count
     return out
 
 

@@ -14,11 +14,10 @@ from __future__ import annotations
 import sqlite3
 from functools import cache
 from pathlib import Path
-from urllib.parse import quote
 
 from sqlalchemy import Connection, inspect
 
-from capa.errors import CapaError
+from capa.errors import CapaError, shown
 
 SQLITE_HEADER = b"SQLite format 3\x00"
 # Named here, not in capa.kb.migrate, so that opening a database needs no alembic.
@@ -37,19 +36,23 @@ class Foreign(CapaError):
 
 def check_sqlite_file(path: Path) -> None:
     """Refuse a file that is not a capa knowledge base, reading it only."""
+    if path.is_dir():
+        raise CapaError(f"{shown(path)} is a directory, not a database file")
     try:
         with path.open("rb") as handle:
             header = handle.read(len(SQLITE_HEADER))
     except FileNotFoundError:
         return  # a new knowledge base
     except OSError as err:
-        raise CapaError(f"cannot read {path}: {err.strerror}") from None
+        raise CapaError(f"cannot read {shown(path)}: {err.strerror}") from None
     if not header and not Path(f"{path}-wal").exists():
         return  # an empty file: capa's to fill
     if header and header != SQLITE_HEADER:
-        raise Foreign(f"{path} is not a capa knowledge base (not a SQLite file); it was left as it was")
+        raise Foreign(f"{shown(path)} is not a capa database (not a SQLite file); it was left as it was")
+    from capa.kb.db import read_only_connector
+
     try:
-        raw = sqlite3.connect(f"file:{quote(str(path.resolve()))}?mode=ro", uri=True)
+        raw = read_only_connector(path)()
     except sqlite3.Error as err:
         raise CapaError(f"cannot open {path}: {err}") from None
     try:
@@ -59,7 +62,7 @@ def check_sqlite_file(path: Path) -> None:
             return
         others = _not_optunas(tables)
         if others and _foreign_leftovers(raw):
-            raise Foreign(f"{path} holds tables capa did not make ({_few(others)}); it is not a capa knowledge "
+            raise Foreign(f"{shown(path)} holds tables capa did not make ({_few(others)}); it is not a capa knowledge "
                           "base and was left as it was")
     except sqlite3.DatabaseError as err:
         raise CapaError(f"cannot open {path}: {err}") from None

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import Connection, select
+from sqlalchemy import Connection, func, select
 
 from capa.errors import CapaError
 from capa.kb.models import Keyword, Task, TaskKeyword
@@ -26,12 +26,22 @@ class CountsSnapshot:
 
 
 def check_counts(conn: Connection) -> None:
-    """Counts an older capa let pass int64 (SQLite then stores a REAL): name them, and the way out."""
-    bad = conn.execute(
-        select(Task.name, Keyword.word).join(TaskKeyword, TaskKeyword.task_id == Task.id)
-        .join(Keyword, Keyword.id == TaskKeyword.keyword_id).where(TaskKeyword.count > MAX_COUNT).limit(3)
-    ).all()
+    """Counts that cannot be read - not whole numbers (another tool wrote text or a fraction into
+    the column; SQLite keeps what it is given), or past 2**53 (an older capa let int64 pass):
+    name them, and the way out. Returns when there are none."""
+    pairs = (select(Task.name, Keyword.word).join(TaskKeyword, TaskKeyword.task_id == Task.id)
+             .join(Keyword, Keyword.id == TaskKeyword.keyword_id))
+    numeric = [func.typeof(TaskKeyword.count).in_(("integer", "real"))] if conn.dialect.name == "sqlite" else []
+    bad = conn.execute(pairs.where(*numeric, TaskKeyword.count > MAX_COUNT).limit(3)).all()
     if bad:
-        where = ", ".join(f"{word!r} in {task!r}" for task, word in bad)
-        raise CapaError(f"the knowledge base holds counts past 2**53 ({where}), stored by an older capa; "
+        raise CapaError(f"the knowledge base holds counts past 2**53 ({_where(bad)}), stored by an older capa; "
                         "export the other tasks (capa kb export) and rebuild, or remove those rows")
+    if numeric:  # SQLite keeps whatever another tool writes into the column
+        bad = conn.execute(pairs.where(func.typeof(TaskKeyword.count) != "integer").limit(3)).all()
+        if bad:
+            raise CapaError(f"the knowledge base holds counts that are not whole numbers ({_where(bad)}), written "
+                            "outside capa; set them to whole numbers or remove those rows")
+
+
+def _where(pairs) -> str:
+    return ", ".join(f"{str(word)[:40]!r} in {str(task)[:40]!r}" for task, word in pairs)

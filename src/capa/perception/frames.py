@@ -107,11 +107,34 @@ def changed_share(a: np.ndarray, b: np.ndarray, level: int = 25) -> float:
 def image_keyframe(path: Path) -> Keyframe:
     if path.stat().st_size == 0:
         raise MediaError(f"{path}: empty file")
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    try:
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    except cv2.error as err:  # a header claiming more pixels than MAX_IMAGE_PIXELS, among others
+        raise MediaError(f"{path}: not a readable image ({_reason(err)})") from None
+    except MemoryError:
+        raise MediaError(f"{path}: too large to decode in this machine's memory") from None
     if image is None:
         raise MediaError(f"{path}: not a readable image (corrupt or unsupported)")
     jpeg, w, h = prepare(image)
     return Keyframe(path, 0, None, jpeg, w, h)
+
+
+def _reason(err: Exception) -> str:
+    """OpenCV's message without its source location: "pixels <= CV_IO_MAX_IMAGE_PIXELS"."""
+    text = str(err).strip().splitlines()[-1] if str(err).strip() else "OpenCV error"
+    if "CV_IO_MAX_IMAGE_PIXELS" in text:
+        from capa.perception import MAX_IMAGE_PIXELS
+
+        return f"its header claims more than {MAX_IMAGE_PIXELS} pixels"
+    return text.split(") ", 1)[-1][:200]
+
+
+def decodable(data: bytes) -> bool:
+    """Whether `data` is an image OpenCV can decode, within MAX_IMAGE_PIXELS."""
+    try:
+        return cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) is not None
+    except (cv2.error, MemoryError):
+        return False
 
 
 def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None]):

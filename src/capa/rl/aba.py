@@ -29,7 +29,7 @@ from capa.errors import InputError
 from capa.limits import MAX_NOISE, SEED_MAX
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Changes
-from capa.rl.learners import canonical, learner_class, make_learner
+from capa.rl.learners import canonical, check_memory, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
@@ -181,6 +181,13 @@ def start(learner_name: str, learner_config, config: ABAConfig, first: int = 0, 
                            int(env.single_action_space.n), config.seed, first)
     return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(count)],
                     np.zeros(count, dtype=np.int64), np.zeros(count, dtype=np.int64), np.zeros(count))
+
+
+def check_fits(name: str, learner_config, config: ABAConfig, trials: int | None = None) -> None:
+    """`make_learner`'s memory check, asked before a run is dispatched (to workers, or a cluster)."""
+    obs_dim = 5 if config.condition == "invsig" else 4
+    n_actions = 3 if learner_class(name).zero_action else 2
+    check_memory(name, learner_config, config.trials if trials is None else trials, obs_dim, n_actions)
 
 
 def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_epochs, total: None,

@@ -108,12 +108,11 @@ class Service:
         return out
 
     def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
-        import cv2
-        import numpy as np
+        from capa.perception.frames import decodable
 
         if not data:
             raise InputError("the upload is empty")
-        if cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) is None:
+        if not decodable(data):
             raise InputError(f"{filename or 'the upload'} is not an image OpenCV can read")
         if self.perception is None:
             raise InputError("this server takes keywords only (it was started without perception)")

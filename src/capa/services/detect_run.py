@@ -62,7 +62,9 @@ def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | Non
     method, choice = detection.resolve(kb, method, known, similar)
     records, raws = _observations(inputs, perception, strict, warn)
     found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
-    if record:
+    if record and kb.read_only:
+        warn("the knowledge base can only be read here: these detections are not logged in it")
+    elif record:
         detection.record(kb, records, found)
     truths = [truth_of(r, known_tasks) if r else None for r in raws]
     clip_of = [_clip(raw, clip_field, inputs) for raw in raws]

@@ -9,12 +9,15 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from capa.errors import InputError
+from capa.errors import InputError, shown
 from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.limits import MAX_COUNT
 
 log = logging.getLogger(__name__)
+# One observation a line: a task's whole vocabulary with counts fits many times over (100 000
+# words ~ 2 MB). A longer line is not an observation, and normalising it would take minutes.
+MAX_LINE_CHARS = 8 * 2**20
 
 
 @dataclass(frozen=True)
@@ -96,15 +99,18 @@ def read_lines(
     one with something ignored to `on_warn`."""
     for path in paths:
         try:
-            handle = path.open("r", encoding="utf-8")
+            handle = path.open("r", encoding="utf-8-sig")  # a BOM some editors write is not JSON
         except OSError as err:
-            raise InputError(f"cannot read {path}: {err.strerror}") from None
+            raise InputError(f"cannot read {shown(path)}: {err.strerror}") from None
         with handle:
             try:
                 for number, text in enumerate(handle, start=1):
                     if not text.strip():
                         continue
                     try:
+                        if len(text) > MAX_LINE_CHARS:  # before JSON: parsing it would take minutes
+                            raise InputError(f"{shown(path)}:{number}: a line of {len(text)} characters "
+                                             f"(at most {MAX_LINE_CHARS}); one observation per line")
                         line = parse_line(text, f"{path}:{number}", need_task=need_task, strict=strict)
                     except InputError as err:
                         if strict:
@@ -119,7 +125,10 @@ def read_lines(
 
 
 def check_paths(paths: list[Path]) -> list[Path]:
-    missing = [str(p) for p in paths if not p.is_file()]
+    missing = [shown(p) for p in paths if not p.exists()]
     if missing:
         raise InputError(f"no such file: {', '.join(missing)}")
+    other = [shown(p) for p in paths if not p.is_file()]
+    if other:  # a FIFO nobody writes would hang the run, a device never end
+        raise InputError(f"not a regular file: {', '.join(other)}")
     return paths

@@ -63,10 +63,10 @@ class Prompts:
         vision = pkg.joinpath("vision.txt").read_text("utf-8").strip()
         text = pkg.joinpath("text.txt").read_text("utf-8").strip()
         if override is not None:
+            from capa.files import read_small_text
+
             try:
-                data = tomllib.loads(override.read_text("utf-8"))
-            except OSError as err:
-                raise InputError(f"cannot read --prompt-file {override}: {err.strerror}") from None
+                data = tomllib.loads(read_small_text(override, "--prompt-file", limit=2**20))
             except tomllib.TOMLDecodeError as err:
                 raise InputError(f"--prompt-file {override}: not TOML ({err})") from None
             unknown = set(data) - {"vision", "text"}

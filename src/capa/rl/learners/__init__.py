@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import cast
 
+from capa.errors import InputError
+from capa.limits import available_memory
 from capa.registry import Registry
 from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.adaptive import AdaptiveConfig, AdaptiveLearner
@@ -38,8 +40,28 @@ def learner_class(name: str) -> type[LearnerDefaults]:
     return LEARNERS[canonical(name)][1]
 
 
+def check_memory(name: str, config, trials: int, obs_dim: int, n_actions: int) -> None:
+    """Refuse settings whose arrays alone would not fit in this machine's free memory, before
+    any is made (a MemoryError, or the kernel's OOM killer, halfway into a run says less)."""
+    need = learner_class(name).least_memory(config, trials, obs_dim, n_actions)
+    have = available_memory()
+    if have is not None and need > have:
+        raise InputError(f"{canonical(name)} with these settings and {trials} trial(s) needs at least "
+                         f"{_size(need)} of memory; this machine has {_size(have)} free "
+                         "(lower --trials, or the sizes given with --set)")
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024:
+            return f"{n:.3g} {unit}"
+        n /= 1024
+    return f"{n:.3g} PiB"
+
+
 def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int, first: int = 0) -> Learner:
     """`trials` trials of a run with seed `seed`, the first of them the run's trial `first`:
     each trial's random streams come from (seed, its index in the run) alone (`streams`)."""
+    check_memory(name, config, trials, obs_dim, n_actions)
     make = cast(Callable[..., Learner], learner_class(name))  # each learner takes these five
     return make(config, trials, obs_dim, n_actions, trial_seeds(seed, range(first, first + trials)))

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.rl.learners.base import LearnerDefaults
+from capa.rl.learners.base import LearnerDefaults, mlp_bytes
 from capa.rl.learners.streams import POLICY, TrialStreams, init_rngs
 
 
@@ -79,6 +79,12 @@ class StackedNet:
 
 class ACLearner(LearnerDefaults):
     name = "ac"
+
+    @classmethod
+    def least_memory(cls, config: ACConfig, trials: int, obs_dim: int, n_actions: int) -> int:
+        # Actor and critic, each with its gradient and Adam's two moments.
+        return (mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4)
+                + mlp_bytes([obs_dim, config.hidden, 1], trials, copies=4))
 
     def __init__(self, config: ACConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config

@@ -61,6 +61,19 @@ class LearnerDefaults:
         """Nothing to record beyond the package versions."""
         return {}
 
+    @classmethod
+    def least_memory(cls, config: Any, trials: int, obs_dim: int, n_actions: int) -> int:
+        """Bytes the learner's arrays take at the least, known before any is made: settings
+        that would not fit are refused before allocation (`capa.rl.learners.check_memory`)."""
+        return 0
+
+
+def mlp_bytes(sizes: Sequence[int], trials: int, copies: int) -> int:
+    """float32 weights and biases of `trials` stacked MLPs with these layer sizes, `copies`
+    times over (the parameters, their gradients, Adam's two moments, a target network...)."""
+    params = sum((a + 1) * b for a, b in zip(sizes[:-1], sizes[1:]))
+    return 4 * params * trials * copies
+
 
 def step(learner: Learner, env, obs: np.ndarray):
     """One lock-step of all trials: act, step the vector env, give the learner the transitions

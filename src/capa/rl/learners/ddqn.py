@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from capa.errors import InputError
-from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay
+from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay, mlp_bytes
 from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial, gather_rows
 from capa.rl.learners.streams import EXPLORE, REPLAY, TrialStreams, init_generators
 
@@ -81,6 +81,11 @@ class DDQNLearner(LearnerDefaults):
         self.er = np.full(trials, c.er)
         self._rows = torch.arange(trials)
         self.live = np.ones(trials, dtype=bool)  # finished trials are no longer trained
+
+    @classmethod
+    def least_memory(cls, config: DDQNConfig, trials: int, obs_dim: int, n_actions: int) -> int:
+        nets = mlp_bytes([obs_dim, config.hidden, config.hidden, n_actions], trials, copies=5)
+        return nets + 4 * trials * config.buffer * (2 * obs_dim + 3)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         with torch.no_grad():

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from capa.rl import ppo
-from capa.rl.learners.base import LearnerDefaults
+from capa.rl.learners.base import LearnerDefaults, mlp_bytes
 from capa.rl.learners.nets import StackedMLP
 from capa.rl.learners.streams import POLICY, REPLAY, TrialStreams, init_generators
 
@@ -40,6 +40,12 @@ class PPOConfig:
 
 class PPOLearner(LearnerDefaults):
     name = "ppo"
+
+    @classmethod
+    def least_memory(cls, config: PPOConfig, trials: int, obs_dim: int, n_actions: int) -> int:
+        nets = (mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4)
+                + mlp_bytes([obs_dim, config.hidden, 1], trials, copies=4))
+        return nets + 4 * trials * config.n_steps * (obs_dim + 7)  # the rollout
 
     def __init__(self, config: PPOConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config

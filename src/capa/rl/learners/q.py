@@ -60,6 +60,11 @@ class QLearner(LearnerDefaults):
         self.er = np.full(trials, c.er)
         self._rows = np.arange(trials)
 
+    @classmethod
+    def least_memory(cls, config: QConfig, trials: int, obs_dim: int, n_actions: int) -> int:
+        states = config.x_buckets * config.v_buckets * config.theta_buckets * config.omega_buckets
+        return 8 * trials * states * (2 if obs_dim == 5 else 1) * n_actions
+
     def state(self, obs: np.ndarray) -> np.ndarray:
         scaled = (obs[:, :4] + self.ranges) / (2 * self.ranges) * self.buckets
         index = np.clip(scaled.astype(np.int64), 0, self.buckets - 1)
