@@ -62,8 +62,10 @@ def serve(
 
     Example: curl -s localhost:8765/observations -H 'content-type: application/json' -d '{"keywords": ["cup"]}'
     """
-    if token is not None and len(token) < 16:
-        raise InputError("--token must be at least 16 characters")
+    from capa.serve.app import check_token
+
+    if token is not None:
+        check_token(token)
     if token is None and not _loopback(host):
         raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
     import uvicorn

@@ -17,6 +17,7 @@ from __future__ import annotations
 import atexit
 import logging
 import sqlite3
+import threading
 from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
@@ -46,6 +47,7 @@ class LemmaMemo:
         self._opened = False
         self._lemmatize: Callable[..., Any] | None = None  # simplemma's function, once its dictionary is needed
         self._new: dict[str, str] = {}
+        self._lock = threading.Lock()
 
     def lemma(self, token: str) -> str:
         if self._lemmatize is None:
@@ -67,7 +69,8 @@ class LemmaMemo:
         if conn is None:
             return None
         try:
-            row = conn.execute("SELECT lemma FROM lemma WHERE word = ?", (token,)).fetchone()
+            with self._lock:
+                row = conn.execute("SELECT lemma FROM lemma WHERE word = ?", (token,)).fetchone()
         except sqlite3.Error:
             return None
         return row[0] if row else None
@@ -77,7 +80,10 @@ class LemmaMemo:
             self._opened = True
             if self.path is not None and self.path.is_file():
                 try:
-                    self._conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=0.2)
+                    # Read from whichever thread normalises (capa serve's workers), closed from the
+                    # main thread at exit: the module's same-thread check would raise there.
+                    self._conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=0.2,
+                                                 check_same_thread=False)
                 except sqlite3.Error:
                     self._conn = None
         return self._conn
@@ -88,8 +94,12 @@ class LemmaMemo:
             return
         rows, self._new = list(self._new.items()), {}
         if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+            with self._lock:
+                try:
+                    self._conn.close()
+                except sqlite3.Error:
+                    pass
+                self._conn = None
         for _attempt in range(2):
             try:
                 self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -28,10 +28,12 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, UploadFile
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel, Field, StringConstraints, ValidationError, field_validator
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from capa import __version__
 from capa.errors import CapaError, InputError
@@ -108,23 +110,37 @@ class Service:
         return out
 
     def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
-        from capa.perception.frames import decodable
+        from capa.perception.frames import IMAGE_SUFFIXES, decodable
 
         if not data:
             raise InputError("the upload is empty")
         if not decodable(data):
-            raise InputError(f"{filename or 'the upload'} is not an image OpenCV can read")
+            raise InputError("the upload is not an image OpenCV can read (or claims too many pixels)")
         if self.perception is None:
             raise InputError("this server takes keywords only (it was started without perception)")
         from capa.perception.pipeline import perceive_paths
 
-        suffix = Path(filename).suffix if Path(filename).suffix else ".png"
+        # Of the client's file name only a known image extension is used: the name itself could
+        # be anything (300 characters, a path, controls), and is never stored or shown.
+        suffix = filename[filename.rfind("."):].lower()[:8] if "." in filename else ""
+        suffix = suffix if suffix in IMAGE_SUFFIXES else ".png"
         with tempfile.TemporaryDirectory(prefix="capa-serve-") as tmp:
             path = Path(tmp) / f"upload{suffix}"
             path.write_bytes(data)
             seen = perceive_paths([path], self.perception(), strict=True)
         words = [w for s in seen for w in s.keywords]
-        return {**self.observe(words, clip, f"serve:upload:{filename}"), "keywords": words}
+        return {**self.observe(words, clip, "serve:upload"), "keywords": words}
+
+
+MIN_TOKEN_CHARS = 16
+
+
+def check_token(token: str) -> str:
+    """A bearer token a client can send: at least MIN_TOKEN_CHARS visible characters, no spaces
+    (a header's value is trimmed, so a token of spaces could never be given back)."""
+    if len(token) < MIN_TOKEN_CHARS or not token.isprintable() or any(ch.isspace() for ch in token):
+        raise InputError(f"--token must be at least {MIN_TOKEN_CHARS} characters, none of them white space or controls")
+    return token
 
 
 def _first_error(errors: Sequence[Any]) -> str:
@@ -144,11 +160,15 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
                   docs_url=None if hidden else "/docs", redoc_url=None, openapi_url=None if hidden else "/openapi.json")
     app.add_middleware(BodyLimit, json_bytes=json_bytes, upload_bytes=MAX_IMAGE_BYTES + MIB)
 
+    if token is not None:
+        check_token(token)
+
     def authorised(authorization: Annotated[str | None, Header()] = None) -> None:
         if token is None:
             return
-        given = (authorization or "").removeprefix("Bearer ").strip()
-        if not hmac.compare_digest(given.encode(), token.encode()):
+        scheme, _, given = (authorization or "").strip().partition(" ")
+        # The scheme is case-insensitive (RFC 7235, 2.1): "bearer" and "BEARER" are "Bearer".
+        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
             raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>")
 
     guard = [Depends(authorised)]
@@ -167,9 +187,14 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
     async def capa_error(request: Request, exc: CapaError) -> JSONResponse:
         return JSONResponse({"error": str(exc)}, status_code=422 if isinstance(exc, InputError) else 409)
 
-    @app.exception_handler(HTTPException)
-    async def http_error(request: Request, exc: HTTPException) -> JSONResponse:
-        return JSONResponse({"error": exc.detail}, status_code=exc.status_code)
+    @app.exception_handler(StarletteHTTPException)  # FastAPI's and the router's own (404, 405, a bad form: 400)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+        if exc.status_code == 404 and message == "Not Found":
+            message = f"no route {request.url.path[:200]!r}; GET /docs lists them"
+        elif exc.status_code == 405:
+            message = f"{request.method} is not allowed on {request.url.path[:200]!r}"
+        return JSONResponse({"error": message}, status_code=exc.status_code, headers=exc.headers)
 
     @app.exception_handler(RequestValidationError)
     async def bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -216,7 +241,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
         return await run_in_threadpool(service.observe, body.keywords, body.clip, "serve")
 
     @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(404, 409)})
-    def feedback(seq: int, body: Feedback) -> dict:
+    def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:
         with service.lock:
             done = service.session.feedback(seq, body.task)
         if done is None:
@@ -228,7 +253,8 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
         return service.session.tasks()
 
     @app.get("/tasks/{name}", dependencies=guard, responses={**common, **_answers(404)})
-    def task(name: str, top: Annotated[int, Query(ge=1, le=10_000)] = 20) -> dict:
+    def task(name: Annotated[str, PathParam(max_length=MAX_NAME_CHARS)],
+             top: Annotated[int, Query(ge=1, le=10_000)] = 20) -> dict:
         found = service.session.task(name, top)
         if found is None:
             raise HTTPException(404, f"no task named {name!r}")
