@@ -17,6 +17,23 @@ def _word_total(matrix, word: str) -> float:
     return 0.0 if column is None else float(matrix.word_totals[column])
 
 
+def _step(kb, akb, tid, words):
+    """One adapter step as `Adapter.step` makes it: the lock, the counts as they are, a write."""
+    akb.begin_step()
+    with kb.begin() as conn:
+        adapt_store.lock(conn)
+        seen = akb.current(conn)
+        akb.count(conn, tid, Counter(words))
+    akb.committed()
+    return seen
+
+
+def _now(kb, akb):
+    with kb.begin() as conn:
+        adapt_store.lock(conn)
+        return akb.current(conn)
+
+
 def test_a_write_between_two_steps_of_another_process_is_read(file_url, tmp_path):
     mine, other = KnowledgeBase(file_url), KnowledgeBase(file_url)
     try:
@@ -24,25 +41,20 @@ def test_a_write_between_two_steps_of_another_process_is_read(file_url, tmp_path
                  (("drinking", ["cup", "sip"]), ("walking", ["legs", "stride"]))]
         build_from_jsonl(mine, [write_jsonl(tmp_path / "train.jsonl", lines)])
         akb = LiveAKB(mine)
-        before = akb.current()
+        before = _now(mine, akb)
         tid = int(before.task_ids[before.task_names.index("drinking")])
         with other.begin() as conn:  # another service counts "kettle" after this one last read
             adapt_store.count(conn, tid, Counter({"kettle": 3}))
-        akb.begin_step()
-        with mine.begin() as conn:  # this one's next step, from its (now stale) counts
-            akb.count(conn, tid, Counter({"cup": 1}))
-        akb.committed()
-        now = akb.current()
-        assert _word_total(now, "kettle") == 3.0  # the other's write, read
-        assert _word_total(now, "cup") == _word_total(before, "cup") + 1
+        seen = _step(mine, akb, tid, {"cup": 1})  # this one's next step sees it, under the lock
+        assert _word_total(seen, "kettle") == 3.0
+        now = _now(mine, akb)
+        assert _word_total(now, "kettle") == 3.0 and _word_total(now, "cup") == _word_total(before, "cup") + 1
         assert now.revision == mine.revision()
         # A step with nobody writing in between keeps the counts in memory, labelled exactly.
-        akb.begin_step()
-        with mine.begin() as conn:
-            akb.count(conn, tid, Counter({"sip": 2}))
-        akb.committed()
+        _step(mine, akb, tid, {"sip": 2})
         assert akb.matrix is not None and akb.matrix.revision == mine.revision()
-        assert _word_total(akb.current(), "sip") == _word_total(now, "sip") + 2
+        kept = akb.matrix
+        assert _now(mine, akb) is kept and _word_total(kept, "sip") == _word_total(now, "sip") + 2
     finally:
         mine.close()
         other.close()

@@ -15,6 +15,7 @@ from capa.kb.models import (
     AdaptRun,
     AdaptStep,
     Keyword,
+    Meta,
     Observation,
     ObservationKeyword,
     ResponseSet,
@@ -43,6 +44,21 @@ def extend_run(conn: Connection, run_id: int, source_hash: str, total: int | Non
     """The stream grew: the run goes on over all of it."""
     conn.execute(update(AdaptRun).where(AdaptRun.id == run_id).values(
         source_hash=source_hash, total=total, status="running", updated_at=utcnow()))
+
+
+ADAPT_LOCK_KEY = 0x63617062  # "capb": pg_advisory_xact_lock key of adapt's steps (migrations use "capa")
+
+
+def lock(conn: Connection) -> None:
+    """Hold the KB's adapt lock until the caller's transaction ends: one observation's step at a
+    time over the whole KB, whichever process (a fleet of `capa serve`, `capa adapt` runs) takes
+    it. What a step reads after this - the counts revision, the run's position, its candidates,
+    the policy - no other step can change before it commits. PostgreSQL: an advisory lock;
+    SQLite: a first write, which takes the database's one write lock (waiting for the holder)."""
+    if conn.dialect.name == "postgresql":
+        conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({ADAPT_LOCK_KEY})")
+    else:
+        conn.execute(update(Meta).where(Meta.key == "revision").values(value=Meta.value))
 
 
 def new_run(conn: Connection, source: str, source_hash: str, total: int | None, config: dict) -> int:

@@ -102,14 +102,14 @@ class Adapter:
 
     def __init__(self, kb: KnowledgeBase, run_id: int, config: AdaptConfig) -> None:
         self.kb, self.run_id, self.config = kb, run_id, config
+        self.stored: taskset_service.StoredPolicy
+        self.trainer: taskset.Trainer
+        self.policy_changed = False
         stored = taskset_service.load(kb)
         if stored is None:
             raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one (or drop --no-policy)")
-        self.stored = stored
-        self.trainer = taskset.Trainer(stored.policy, stored.config)
-        taskset.restore(self.trainer, stored.optim)
+        self._take(stored)
         self.method, self.thresholds = resolve(kb, make_method(config.method), None, None)
-        self.policy_changed = False
         self.akb = LiveAKB(kb)
 
     # --- the policy's actions ------------------------------------------------------------
@@ -132,30 +132,55 @@ class Adapter:
         return obs, self.stored.mask()
 
     # --- one observation -----------------------------------------------------------------
-    def step(self, seq: int, item: Item) -> dict:
-        matrix = self.akb.current()
+    def step(self, seq: int | None, item: Item) -> dict:
+        """Observation `seq` of the run (None: the run's next, as a fleet of services sharing one
+        run numbers them), in one transaction under the KB's adapt lock."""
         self.akb.begin_step()
         try:
-            row = self._step(matrix, seq, item)
+            with self.kb.begin() as conn:
+                matrix, position = self._locked(conn)
+                row = self._step(conn, matrix, position if seq is None else seq, item)
         except BaseException:
             self.akb.rolled_back()
             raise
         self.akb.committed()
         return row
 
-    def _step(self, matrix: CountsMatrix, seq: int, item: Item) -> dict:
-        with self.kb.begin() as conn:
-            seen = self._detect(conn, matrix, seq, item)
-            self._respond(conn, seen)
-            self._say(conn, seen)
-            self._judge(conn, seen)
-            if self.config.feedback and item.label is not None:
-                self._learn(conn, seen)
-            row = asdict(seen.step)
-            store.save_step(conn, self.run_id, row)
-            store.advance(conn, self.run_id, seq + 1)
-            if self.policy_changed:
-                self._save_policy(conn)
+    def _locked(self, conn) -> tuple[CountsMatrix, int]:
+        """Take the adapt lock, then bring what this process holds in memory - the counts and
+        the policy - to what the KB holds now (another process may have written since); the
+        run's position."""
+        store.lock(conn)
+        if taskset_service.version(conn) != self._policy_version():
+            stored = taskset_service.load_in(conn)
+            if stored is None:
+                raise CapaError("the task-set policy was removed while deployed; `capa kb build` trains one")
+            self._take(stored)
+        run = store.get_run(conn, self.run_id)
+        assert run is not None  # the run this adapter was opened on
+        return self.akb.current(conn), int(run["position"])
+
+    def _policy_version(self) -> tuple:
+        return self.stored.id, self.stored.updates, list(self.stored.slots)
+
+    def _take(self, stored: taskset_service.StoredPolicy) -> None:
+        self.stored = stored
+        self.trainer = taskset.Trainer(stored.policy, stored.config)
+        taskset.restore(self.trainer, stored.optim)
+        self.policy_changed = False
+
+    def _step(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> dict:
+        seen = self._detect(conn, matrix, seq, item)
+        self._respond(conn, seen)
+        self._say(conn, seen)
+        self._judge(conn, seen)
+        if self.config.feedback and item.label is not None:
+            self._learn(conn, seen)
+        row = asdict(seen.step)
+        store.save_step(conn, self.run_id, row)
+        store.advance(conn, self.run_id, seq + 1)
+        if self.policy_changed:
+            self._save_policy(conn)
         return row
 
     def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
@@ -331,10 +356,10 @@ class Adapter:
         """The label of step `seq`, arriving after the step committed: the same scoring and the
         same corrections `_learn` makes at once, with the policy's features as the AKB is now.
         Returns the step's row as corrected."""
-        matrix = self.akb.current()
         self.akb.begin_step()
         try:
             with self.kb.begin() as conn:
+                matrix, _ = self._locked(conn)
                 row = store.step(conn, self.run_id, seq)
                 if row is None:
                     raise LookupError(seq)
@@ -393,6 +418,7 @@ def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], co
     none, or with `again`."""
     digest = max(names, key=lambda d: names[d] or 0)
     with kb.begin() as conn:
+        store.lock(conn)  # two services starting at once find one run, not make two
         found = None if again else store.find_run(conn, names)
         if found is None:
             run_id, position = store.new_run(conn, source, digest, total, asdict(config)), 0

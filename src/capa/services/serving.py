@@ -1,8 +1,10 @@
 """What `capa serve` does per request, without HTTP: the deployed agent as a session.
 
 A session is one adapt run named "serve" (a restarted server continues it: its steps are the
-server's detections, their `seq` the id a robot gives feedback for). Callers serialise the
-writing methods (the server holds one lock); each commits whole.
+server's detections, their `seq` the id a robot gives feedback for). Several servers on one KB
+(a fleet) share that run: each step takes the KB's adapt lock and reads what the others wrote
+(`Adapter.step`). Within a process, callers serialise the writing methods (the server holds one
+lock); each commits whole.
 """
 
 from __future__ import annotations
@@ -27,14 +29,14 @@ RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "ac
 class ServeSession:
     def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
         self.kb = kb
-        self.adapter, self.position = open_run(kb, SOURCE, {SOURCE: None}, config or AdaptConfig())
+        self.adapter, _ = open_run(kb, SOURCE, {SOURCE: None}, config or AdaptConfig())
         self.run_id = self.adapter.run_id
 
     def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
-        """Decide on one observation and store it all; what a robot needs back."""
+        """Decide on one observation and store it all; what a robot needs back. Every service on
+        the KB shares the run: the observation takes its next number under the adapt lock."""
         item = Item(keywords, None, None, None, ObservationRecord(keywords, source=source))
-        row = self.adapter.step(self.position, item)
-        self.position += 1
+        row = self.adapter.step(None, item)
         out = {k: row[k] for k in RESULT}
         out["task"] = out.pop("nearest_task")
         return out
@@ -83,6 +85,8 @@ class ServeSession:
             revision = self.kb.revision()
             with self.kb.begin() as conn:
                 tasks = len(task_ids(conn))
+                run = store.get_run(conn, self.run_id)
         except CapaError as err:
             return {"status": "error", "error": str(err)}
-        return {"status": "ok", "kb_revision": revision, "tasks": tasks, "observations": self.position}
+        observations = int(run["position"]) if run else 0  # the whole fleet's, in the run they share
+        return {"status": "ok", "kb_revision": revision, "tasks": tasks, "observations": observations}

@@ -222,8 +222,21 @@ def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.
 
 def load(kb: KnowledgeBase) -> StoredPolicy | None:
     with kb.begin() as conn:
-        table = Policy.__table__
-        row = conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
+        return load_in(conn)
+
+
+def version(conn) -> tuple | None:
+    """What changes whenever the newest policy does (retrained, taught online, given an action):
+    a process holding it in memory compares this to know it must read it again."""
+    row = conn.execute(select(Policy.id, Policy.updates, Policy.slots).where(Policy.kind == KIND)
+                       .order_by(Policy.id.desc()).limit(1)).first()
+    return None if row is None else (row[0], row[1], list(row[2]))
+
+
+def load_in(conn) -> StoredPolicy | None:
+    """The newest task-set policy, read in the caller's transaction."""
+    table = Policy.__table__
+    row = conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
     if row is None:
         return None
     policy, config, optim = taskset.from_bytes(row["state"])
