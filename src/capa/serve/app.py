@@ -62,7 +62,8 @@ class Error(BaseModel):
 
 def _answers(*codes: int) -> dict:
     """OpenAPI's responses for the error statuses a route can give."""
-    said = {401: "no valid token", 404: "no such observation or task", 409: "the KB refused the write",
+    said = {400: "the body is not JSON", 401: "no valid token", 404: "no such observation or task",
+            409: "the KB refused the write",
             413: "the request body is over the bound", 422: "the request is not valid", 500: "an unexpected error"}
     return {code: {"model": Error, "description": said[code]} for code in codes}
 
@@ -240,7 +241,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
 
         return await run_in_threadpool(service.observe, body.keywords, body.clip, "serve")
 
-    @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(404, 409)})
+    @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(400, 404, 409)})
     def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:
         with service.lock:
             done = service.session.feedback(seq, body.task)
