@@ -91,3 +91,38 @@ def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp
             seen[url] = (events, steps)
     pg, lite = seen.values()
     assert pg == lite and pg[0][0][0]["event"] == "alarm" and len(pg[1]) == 60
+
+
+def _drop_connections(url: str) -> int:
+    """What a server restart does to every client: their connections end."""
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    name = make_url(url).database
+    admin = create_engine(make_url(url).set(database="postgres"), isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        dropped = conn.execute(text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                                    "WHERE datname = :name AND pid <> pg_backend_pid()"), {"name": name}).scalar()
+    admin.dispose()
+    return int(dropped)
+
+
+def test_a_connection_the_server_dropped_between_transactions_is_replaced(pg_url):
+    with KnowledgeBase(pg_url) as kb:
+        before = kb.revision()
+        assert _drop_connections(pg_url) >= 1
+        assert kb.revision() == before  # the pooled connection was tested, found dead, replaced
+
+
+def test_a_connection_dropped_inside_a_transaction_is_one_error_and_keeps_what_was_committed(pg_url):
+    with KnowledgeBase(pg_url) as kb:
+        with kb.begin() as conn:
+            conn.execute(text("INSERT INTO kb_meta (key, value) VALUES ('kept', '1')"))
+        with pytest.raises(CapaError, match="connection to the database was lost"):
+            with kb.begin() as conn:
+                conn.execute(text("INSERT INTO kb_meta (key, value) VALUES ('lost', '1')"))
+                _drop_connections(pg_url)
+                conn.execute(text("SELECT 1"))
+        with kb.begin() as conn:
+            keys = set(conn.execute(text("SELECT key FROM kb_meta")).scalars())
+        assert "kept" in keys and "lost" not in keys

@@ -132,3 +132,25 @@ def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monke
         Interruption.reason = None
         head.close()
         signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.skipif(not os.environ.get("CAPA_TEST_RAY_ADDRESS") or not os.environ.get("RAY_AUTH_TOKEN_PATH"),
+                    reason="needs the head .ci/run starts, which checks an authentication token")
+def test_a_head_that_refuses_the_token_is_one_error_and_nothing_is_stored(tmp_path):
+    """Run in a fresh process: this one may already hold a connection made with the right token."""
+    import secrets
+    import subprocess
+    import sys
+
+    wrong = tmp_path / "auth_token"
+    wrong.write_text(secrets.token_hex(32) + "\n")
+    wrong.chmod(0o600)
+    url = f"sqlite:///{tmp_path / 'capa.db'}"
+    result = subprocess.run(
+        [sys.executable, "-c", "from capa.cli import main; main()", "--db", url, "abatest", "--learner", "q",
+         "--executor", "ray", "--ray-address", os.environ["CAPA_TEST_RAY_ADDRESS"], *SMALL],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "RAY_AUTH_TOKEN_PATH": str(wrong)})
+    assert result.returncode != 0 and "Traceback" not in result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "cannot join the Ray cluster" in errors[0] and "token" in errors[0].lower()
+    assert _runs(url) == []

@@ -39,7 +39,10 @@ class KnowledgeBase:
             with self.engine.begin() as conn:
                 yield conn
         except exc.OperationalError as err:
-            reason = str(err.orig).splitlines()[0]
+            reason = str(err.orig).splitlines()[0] if str(err.orig).strip() else type(err.orig).__name__
+            if err.connection_invalidated:
+                raise CapaError(f"the connection to the database was lost ({reason}); what was committed is kept, "
+                                "and a rerun goes on from there") from None
             if "readonly" in reason:
                 raise CapaError("the knowledge base can only be read here, and this command writes to it "
                                 "(copy it where it can be written)") from None

@@ -73,6 +73,10 @@ def create_kb_engine(url: str) -> Engine:
             kwargs = {"poolclass": StaticPool, "connect_args": {"check_same_thread": False}}
         elif database and not database.startswith("file:") and read_only(Path(database)):
             kwargs = {"creator": read_only_connector(Path(database))}
+    else:
+        # A server may drop a pooled connection between two transactions (a restart, an idle
+        # timeout, pg_terminate_backend): each checkout tests it first and reconnects.
+        kwargs = {"pool_pre_ping": True}
     try:
         engine = create_engine(url, **kwargs)
     except exc.NoSuchModuleError:
