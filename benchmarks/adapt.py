@@ -24,7 +24,7 @@ from capa.kb.base import KnowledgeBase
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, taskset
+from capa.services import adapt, adapt_report, adapt_run, taskset
 from capa.services.build import build_from_jsonl
 from capa.services.detection import detect, resolve
 from capa.services.jsonl import read_lines
@@ -69,7 +69,7 @@ def main() -> None:
         known = set(found.matrix.task_names)
         alone = accuracy(found.results, [truth_of(ln.raw, known) for ln in lines])["decision_accuracy"]
         start = time.perf_counter()
-        run_id = adapt.run(kb, stream, adapt.AdaptConfig(method=args.method, feedback=not args.no_feedback))
+        run_id = adapt_run.run(kb, stream, adapt.AdaptConfig(method=args.method, feedback=not args.no_feedback))
         adapt_s = time.perf_counter() - start
         with kb.begin() as conn:
             run, steps = adapt_store.get_run(conn, run_id), adapt_store.steps(conn, run_id)

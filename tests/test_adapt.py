@@ -11,7 +11,7 @@ from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Response, ResponseSet, Task
 from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, adapt_streams, taskset
+from capa.services import adapt, adapt_report, adapt_run, adapt_streams, taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
@@ -31,7 +31,7 @@ def stream(tmp_path):
 
 
 def _run(kb, path, **kw):
-    rid = adapt.run(kb, path, **kw)
+    rid = adapt_run.run(kb, path, **kw)
     with kb.begin() as conn:
         return adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
 
@@ -78,7 +78,7 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        adapt.run(kb, stream, progress=die)
+        adapt_run.run(kb, stream, progress=die)
     with kb.begin() as conn:
         (half,) = [adapt_store.get_run(conn, 1)]
     assert half["status"] == "running" and half["position"] == 40
@@ -99,12 +99,12 @@ def test_adapt_without_a_policy_or_with_a_corrupt_one_says_what_to_do(tmp_path, 
     kb = KnowledgeBase(f"sqlite:///{tmp_path / 'p.db'}")
     build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
     with pytest.raises(CapaError, match="capa kb build"):
-        adapt.run(kb, stream)
+        adapt_run.run(kb, stream)
     taskset.ensure(kb, TaskSetConfig(episodes=5))
     with kb.begin() as conn:
         conn.execute(Policy.__table__.update().values(state=b"\x00garbage"))
     with pytest.raises(CapaError, match="--retrain-policy"):
-        adapt.run(kb, stream)
+        adapt_run.run(kb, stream)
 
 
 def test_cli_adapt_prints_both_accuracies_and_stores_the_run(cli, tmp_path, stream):

@@ -17,7 +17,7 @@ from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import AdaptRun, Keyword, Observation, Task, TaskKeyword
 from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, taskset
+from capa.services import adapt_run, taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
@@ -67,35 +67,35 @@ def _runs(kb) -> list[tuple]:
 def test_a_finished_stream_again_changes_nothing_and_says_so(trained, tmp_path, lines):
     kb = _copy(trained, tmp_path, "a.db")
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
-    first = adapt.run(kb, stream)
+    first = adapt_run.run(kb, stream)
     counts, steps = _counts(kb), _steps(kb, first)
     with kb.begin() as conn:
         observations = conn.scalar(select(Observation.id).order_by(Observation.id.desc()).limit(1))
     said: list[str] = []
-    assert adapt.run(kb, stream, said=said.append) == first
+    assert adapt_run.run(kb, stream, said=said.append) == first
     assert _counts(kb) == counts and _steps(kb, first) == steps and _runs(kb) == [(first, "done", 60, 60)]
     with kb.begin() as conn:
         assert conn.scalar(select(Observation.id).order_by(Observation.id.desc()).limit(1)) == observations
     assert len(said) == 1 and "nothing left to do" in said[0] and "--again" in said[0]
     # --again: a new run that counts it all again.
-    second = adapt.run(kb, stream, again=True)
+    second = adapt_run.run(kb, stream, again=True)
     assert second != first and sum(_counts(kb).values()) > sum(counts.values())
 
 
 def test_a_stream_that_grew_goes_on_with_what_is_new_as_one_run_would(trained, tmp_path, lines):
     whole = _copy(trained, tmp_path, "whole.db")
-    expected = _steps(whole, adapt.run(whole, write_jsonl(tmp_path / "all.jsonl", lines)))
+    expected = _steps(whole, adapt_run.run(whole, write_jsonl(tmp_path / "all.jsonl", lines)))
     kb = _copy(trained, tmp_path, "grown.db")
     log = tmp_path / "log.jsonl"
-    run = adapt.run(kb, write_jsonl(log, lines[:35]))
+    run = adapt_run.run(kb, write_jsonl(log, lines[:35]))
     said: list[str] = []
-    assert adapt.run(kb, write_jsonl(log, lines), said=said.append) == run  # 25 lines appended
+    assert adapt_run.run(kb, write_jsonl(log, lines), said=said.append) == run  # 25 lines appended
     assert "first 35 of these 60" in said[0] and "going on from observation 36" in said[0]
     assert _steps(kb, run) == expected and _counts(kb) == _counts(whole)
     assert _runs(kb) == [(run, "done", 60, 60)]
     # A stream that differs early is another stream: a new run.
     changed = [lines[1], lines[0], *lines[2:]]
-    assert adapt.run(kb, write_jsonl(tmp_path / "other.jsonl", changed)) != run
+    assert adapt_run.run(kb, write_jsonl(tmp_path / "other.jsonl", changed)) != run
 
 
 def test_a_run_stored_by_earlier_capa_under_the_whole_file_hash_is_found(trained, tmp_path, lines):
@@ -104,15 +104,15 @@ def test_a_run_stored_by_earlier_capa_under_the_whole_file_hash_is_found(trained
 
     kb = _copy(trained, tmp_path, "old.db")
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
-    run = adapt.run(kb, stream)
+    run = adapt_run.run(kb, stream)
     with kb.begin() as conn:
         conn.execute(AdaptRun.__table__.update().values(source_hash=hashlib.sha256(stream.read_bytes()).hexdigest()))
     counts = _counts(kb)
-    assert adapt.run(kb, stream) == run and _counts(kb) == counts
+    assert adapt_run.run(kb, stream) == run and _counts(kb) == counts
 
 
 def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
-    """`adapt.run` in a forked child, SIGKILLed before its `kill_at`-th SQL statement; True if killed."""
+    """`adapt_run.run` in a forked child, SIGKILLed before its `kill_at`-th SQL statement; True if killed."""
     pid = os.fork()
     if pid == 0:  # the child: never returns into pytest
         code = 0
@@ -127,7 +127,7 @@ def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
                 if seen == kill_at:
                     os.kill(os.getpid(), signal.SIGKILL)
 
-            adapt.run(kb, stream)
+            adapt_run.run(kb, stream)
             kb.engine.dispose()
         except BaseException:
             code = 1
@@ -142,7 +142,7 @@ def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_re
         trained, tmp_path, lines):
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
     whole = _copy(trained, tmp_path, "whole.db")
-    run = adapt.run(whole, stream)
+    run = adapt_run.run(whole, stream)
     expected_counts, expected_steps = _counts(whole), _steps(whole, run)
     # The run stopped before its last observation: what each kill below starts from.
     base = _copy(trained, tmp_path, "base.db")
@@ -152,14 +152,14 @@ def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_re
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        adapt.run(base, stream, progress=stop)
+        adapt_run.run(base, stream, progress=stop)
     base.engine.dispose()
     probe = tmp_path / "probe.db"
     shutil.copy(tmp_path / "base.db", probe)
     statements = []
     kb = KnowledgeBase(f"sqlite:///{probe}")
     event.listen(kb.engine, "before_cursor_execute", lambda *a: statements.append(1))
-    adapt.run(kb, stream)
+    adapt_run.run(kb, stream)
     kb.engine.dispose()
     assert len(statements) > 10
     killed = 0
@@ -168,8 +168,8 @@ def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_re
         shutil.copy(tmp_path / "base.db", target)
         killed += _adapt_killed_at(f"sqlite:///{target}", stream, k)
         kb = KnowledgeBase(f"sqlite:///{target}")
-        assert adapt.run(kb, stream) == run  # the rerun: resumes, or finds it finished
-        assert adapt.run(kb, stream) == run  # and once more: nothing to do
+        assert adapt_run.run(kb, stream) == run  # the rerun: resumes, or finds it finished
+        assert adapt_run.run(kb, stream) == run  # and once more: nothing to do
         assert _counts(kb) == expected_counts, f"kill before statement {k}"
         assert _steps(kb, run) == expected_steps, f"kill before statement {k}"
         assert _runs(kb) == [(run, "done", len(lines), len(lines))]

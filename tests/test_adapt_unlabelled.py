@@ -15,7 +15,7 @@ from capa.kb.responses import texts_of
 from capa.rl import taskset as rl_taskset
 from capa.rl.envs.hri import PER_TASK, feature_size
 from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, taskset
+from capa.services import adapt, adapt_report, adapt_run, taskset
 from capa.services.adapt_steps import voted_parent
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
@@ -38,7 +38,7 @@ def _unlabelled(tmp_path, lines):
 def test_an_unlabelled_stream_with_more_new_tasks_than_actions_runs_to_the_end(tmp_path):
     kb = _trained(tmp_path, max_tasks=5)  # 4 known tasks, one free action, 6 novel tasks
     lines = list(World(WORLD).lines("stream", sample_seed=1))
-    rid = adapt.run(kb, _unlabelled(tmp_path, lines))
+    rid = adapt_run.run(kb, _unlabelled(tmp_path, lines))
     with kb.begin() as conn:
         run, steps = adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
     assert run["status"] == "done" and len(steps) == 400
@@ -53,7 +53,7 @@ def test_an_unlabelled_stream_with_more_new_tasks_than_actions_runs_to_the_end(t
 def test_no_feedback_scores_the_labels_but_never_learns_from_them(tmp_path):
     kb = _trained(tmp_path)
     stream = write_jsonl(tmp_path / "s.jsonl", World(WORLD).lines("stream", sample_seed=2))
-    rid = adapt.run(kb, stream, adapt.AdaptConfig(feedback=False))
+    rid = adapt_run.run(kb, stream, adapt.AdaptConfig(feedback=False))
     with kb.begin() as conn:
         run, steps = adapt_store.get_run(conn, rid), adapt_store.steps(conn, rid)
         report = adapt_report.evaluate(run, steps, adapt_store.candidate_tasks(conn, rid))
@@ -76,7 +76,7 @@ def test_one_new_task_seen_for_long_makes_one_task_not_a_chain(tmp_path):
     novel = next(t for t in world.novel if t.kind == "unfamiliar")
     lines = [x for x in world.lines("stream", sample_seed=3) if x["task"] == novel.name][:60]
     assert len(lines) >= 40
-    rid = adapt.run(kb, _unlabelled(tmp_path, lines))
+    rid = adapt_run.run(kb, _unlabelled(tmp_path, lines))
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, rid)
         report = adapt_report.evaluate(adapt_store.get_run(conn, rid), steps, adapt_store.candidate_tasks(conn, rid))
@@ -173,7 +173,7 @@ def test_a_group_judged_known_merges_into_that_task(tmp_path, monkeypatch):
     monkeypatch.setattr(adapt_module, "pooled_verdict", lambda *a, **k: verdict)
     with kb.begin() as conn:
         before = conn.execute(text_sum(known.name)).scalar()
-    rid = adapt.run(kb, _unlabelled(tmp_path, lines), adapt.AdaptConfig(group_jaccard=0.01))  # one group
+    rid = adapt_run.run(kb, _unlabelled(tmp_path, lines), adapt.AdaptConfig(group_jaccard=0.01))  # one group
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, rid)
         after = conn.execute(text_sum(known.name)).scalar()
@@ -207,7 +207,7 @@ def test_members_judged_similar_keep_their_parent_though_others_fell_to_unfamili
     novel = [f"zq{i}" for i in range(9)]
     shares = [4, 1, 4, 1, 1, 4]  # parent words per observation: similar, unfamiliar, similar, ...
     lines = [{"keywords": parent_words[:n] + novel[k % 3: k % 3 + 6]} for k, n in enumerate(shares)]
-    rid = adapt.run(kb, write_jsonl(tmp_path / "derived.jsonl", lines))
+    rid = adapt_run.run(kb, write_jsonl(tmp_path / "derived.jsonl", lines))
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, rid)
         made = next(s["new_task"] for s in steps if s["new_task"])

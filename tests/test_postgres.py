@@ -57,7 +57,7 @@ def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp
     from capa.kb.aba_store import load_run
     from capa.rl import aba
     from capa.rl.taskset import TaskSetConfig
-    from capa.services import adapt, taskset
+    from capa.services import adapt_run, taskset
     from capa.services.abatest import store
     from tests.test_aba_changes import Alarmist
 
@@ -85,7 +85,7 @@ def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp
                 events = load_run(conn, run["id"])["events"]
             build_from_jsonl(kb, [train])
             taskset.ensure(kb, TaskSetConfig(episodes=20))
-            rid = adapt.run(kb, stream)
+            rid = adapt_run.run(kb, stream)
             with kb.begin() as conn:
                 steps = [{k: v for k, v in s.items() if k != "observation_id"} for s in adapt_store.steps(conn, rid)]
             seen[url] = (events, steps)

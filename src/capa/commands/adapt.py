@@ -156,6 +156,7 @@ def adapt(
         return
     if report_run is None:
         from capa.services import adapt as adapt_service
+        from capa.services import adapt_run
 
         config = adapt_service.AdaptConfig(seed=response_seed, group_jaccard=group_jaccard, group_size=group_size,
                                            feedback=not no_feedback)
@@ -172,7 +173,7 @@ def adapt(
         stream = _stream(kb, [Path(s) for s in sources or []], from_observations, perception)
         with progress() as bar:
             job = bar.add_task("adapting", total=None)
-            report_run = adapt_service.run(kb, stream, config, again=again,
+            report_run = adapt_run.run(kb, stream, config, again=again,
                                            progress=lambda done, total: bar.update(job, completed=done, total=total),
                                            said=lambda message: err.print(message, highlight=False))
     report, steps, plot = _report(kb, report_run, out_dir)

@@ -42,13 +42,13 @@ the run's position - commits in one transaction, so a killed run resumes at the 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import cast
 
 import numpy as np
-from sqlalchemy import update
+from sqlalchemy import Connection, update
 from torch import nn
 
 from capa.errors import CapaError, InputError
@@ -65,11 +65,21 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import DEFAULT_METHOD, make_method
 from capa.rl import taskset
 from capa.rl.envs.hri import encode
-from capa.rl.threads import torch_threads
 from capa.services import taskset as taskset_service
 from capa.services.adapt_akb import LiveAKB
-from capa.services.adapt_steps import Seen, Step, appropriate, detected, jaccard, name_of, parent_tid, truth_of, voted_parent
-from capa.services.adapt_streams import Item, Stored, Stream, from_jsonl
+from capa.services.adapt_steps import (
+    Seen,
+    Step,
+    appropriate,
+    detected,
+    jaccard,
+    name_of,
+    parent_tid,
+    seen_again,
+    truth_of,
+    voted_parent,
+)
+from capa.services.adapt_streams import Item, Stored
 from capa.services.detection import resolve
 
 CANDIDATE_WINDOW = 500  # a new candidate is compared with the newest open ones only ...
@@ -135,16 +145,24 @@ class Adapter:
     def step(self, seq: int | None, item: Item) -> dict:
         """Observation `seq` of the run (None: the run's next, as a fleet of services sharing one
         run numbers them), in one transaction under the KB's adapt lock."""
+        with self._transaction() as (conn, matrix, position):
+            return self._step(conn, matrix, position if seq is None else seq, item)
+
+    @contextmanager
+    def _transaction(self) -> Iterator[tuple[Connection, CountsMatrix, int]]:
+        """One step's transaction, under the lock, with the policy saved if it changed; the
+        counts in memory follow the commit (or are dropped with a rollback)."""
         self.akb.begin_step()
         try:
             with self.kb.begin() as conn:
                 matrix, position = self._locked(conn)
-                row = self._step(conn, matrix, position if seq is None else seq, item)
+                yield conn, matrix, position
+                if self.policy_changed:
+                    self._save_policy(conn)
         except BaseException:
             self.akb.rolled_back()
             raise
         self.akb.committed()
-        return row
 
     def _locked(self, conn) -> tuple[CountsMatrix, int]:
         """Take the adapt lock, then bring what this process holds in memory - the counts and
@@ -179,8 +197,6 @@ class Adapter:
         row = asdict(seen.step)
         store.save_step(conn, self.run_id, row)
         store.advance(conn, self.run_id, seq + 1)
-        if self.policy_changed:
-            self._save_policy(conn)
         return row
 
     def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
@@ -356,48 +372,19 @@ class Adapter:
         """The label of step `seq`, arriving after the step committed: the same scoring and the
         same corrections `_learn` makes at once, with the policy's features as the AKB is now.
         Returns the step's row as corrected."""
-        self.akb.begin_step()
-        try:
-            with self.kb.begin() as conn:
-                matrix, _ = self._locked(conn)
-                row = store.step(conn, self.run_id, seq)
-                if row is None:
-                    raise LookupError(seq)
-                if row["label"] is not None:
-                    raise CapaError(f"observation {seq} has had its feedback ({row['label']!r})")
-                seen = self._seen_again(conn, matrix, row, label)
-                self._judge(conn, seen)
-                self._learn(conn, seen)
-                fixed = asdict(seen.step)
-                store.update_step(conn, self.run_id, seq, {k: fixed[k] for k in (
-                    "label", "truth", "reward", "detection_correct", "adaptation_correct", "counted_task", "new_task")})
-                if self.policy_changed:
-                    self._save_policy(conn)
-        except BaseException:
-            self.akb.rolled_back()
-            raise
-        self.akb.committed()
+        with self._transaction() as (conn, matrix, _):
+            row = store.step(conn, self.run_id, seq)
+            if row is None:
+                raise LookupError(seq)
+            if row["label"] is not None:
+                raise CapaError(f"observation {seq} has had its feedback ({row['label']!r})")
+            seen = seen_again(conn, self.run_id, self.method, self.stored.slots, matrix, row, label)
+            self._judge(conn, seen)
+            self._learn(conn, seen)
+            fixed = asdict(seen.step)
+            store.update_step(conn, self.run_id, seq, {k: fixed[k] for k in (
+                "label", "truth", "reward", "detection_correct", "adaptation_correct", "counted_task", "new_task")})
         return fixed
-
-    def _seen_again(self, conn, matrix: CountsMatrix, row: dict, label: str) -> Seen:
-        """What `_step` knew about a stored step, rebuilt, now with its label."""
-        keywords = store.observation_keywords(conn, row["observation_id"])
-        item = Item(keywords, label, None, None, Stored(row["observation_id"]))
-        names = task_ids(conn)
-        step = Step(**{k: v for k, v in row.items() if k not in ("run_id", "counted_task_id")})
-        step.label, step.truth = label, truth_of(item, names)
-        batch = Batch.encode(matrix, [list(keywords)])
-        seen = Seen(item, step, self.method(matrix, batch), matrix, names)
-        seen.chosen_tid = names.get(step.chosen_set) if step.action != "explore" else None
-        if step.action == "act" and seen.chosen_tid in self.stored.slots:
-            seen.action = self.stored.slots.index(seen.chosen_tid)
-        if step.action == "transfer":
-            seen.parent_tid = names.get(step.nearest_task or "")
-        seen.candidate = store.open_candidate(conn, self.run_id, step.seq)
-        if step.new_task is not None and step.new_task in names:
-            seen.made = names[step.new_task]
-            seen.made_counts = store.candidate_counts(conn, self.run_id, seen.made)
-        return seen
 
     def _save_policy(self, conn) -> None:
         s = self.stored
@@ -405,52 +392,3 @@ class Adapter:
             slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
             state=taskset.to_bytes(s.policy, s.config, cast(nn.Linear, s.policy.actor[0]).in_features, self.trainer)))
         self.policy_changed = False
-
-
-def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], config: AdaptConfig,
-             total: int | None = None, again: bool = False) -> tuple[Adapter, int]:
-    """The adapter of the run over a stream (with the settings it started with) and the position
-    to go on from: `names` maps each digest the stream, or a beginning of it, may be stored under
-    to how many observations it covers (None: a live stream, never finished), the stream's own
-    digest the one that covers most. The run over the most of it goes on - an unfinished one from
-    where it stopped, a finished one over a beginning of it from that beginning's end (the stream
-    grew); a finished one over all of it stays finished, at its end. A new run when there is
-    none, or with `again`."""
-    digest = max(names, key=lambda d: names[d] or 0)
-    with kb.begin() as conn:
-        store.lock(conn)  # two services starting at once find one run, not make two
-        found = None if again else store.find_run(conn, names)
-        if found is None:
-            run_id, position = store.new_run(conn, source, digest, total, asdict(config)), 0
-        else:
-            run_id, position = found["id"], found["position"]
-            if found["source_hash"] != digest or (found["status"] != "running" and position != total):
-                store.extend_run(conn, run_id, digest, total)
-    return Adapter(kb, run_id, AdaptConfig(**found["config"]) if found else config), position
-
-
-def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig = AdaptConfig(), again: bool = False,
-        progress: Callable[[int, int], None] = lambda done, total: None,
-        said: Callable[[str], None] = lambda message: None) -> int:
-    """Adapt over a stream (a JSONL path is read with `from_jsonl`). A rerun counts nothing twice:
-    it resumes an unfinished run over the same stream, goes on where a finished one over its
-    beginning ended, and does nothing over a stream a run finished (`said` tells why) - unless
-    `again`, which starts a new run from the first observation. Returns the run's id."""
-    if isinstance(stream, Path):
-        stream = from_jsonl(stream)
-    items = stream.items
-    if not items:
-        raise InputError(f"{stream.source}: no observations in it")
-    adapter, start = open_run(kb, stream.source, stream.names(), config, len(items), again)
-    if start:
-        stored = "" if adapter.config == config else " (and with the settings it started with)"
-        said(f"run {adapter.run_id} took the first {start} of these {len(items)} observations already; "
-             + ("nothing left to do" if start == len(items) else f"going on from observation {start + 1}{stored}")
-             + "; --again adapts over them all again")
-    with torch_threads():
-        for seq in range(start, len(items)):
-            adapter.step(seq, items[seq])
-            progress(seq + 1, len(items))
-    with kb.begin() as conn:
-        store.advance(conn, adapter.run_id, len(items), done=True)
-    return adapter.run_id

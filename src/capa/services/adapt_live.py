@@ -28,7 +28,8 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.clips import clip_status, record_clip
 from capa.perception.frames import Keyframe, MediaError, file_hash, keyframes, walk
 from capa.perception.pipeline import Perception, PerceptionConfig
-from capa.services.adapt import AdaptConfig, Adapter, open_run
+from capa.services.adapt import AdaptConfig, Adapter
+from capa.services.adapt_run import open_run
 from capa.services.adapt_streams import Item
 from capa.services.ingest import Labelling
 

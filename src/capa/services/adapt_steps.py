@@ -99,3 +99,31 @@ def voted_parent(parents: list[int | None]) -> int | None:
     if not named or 3 * sum(named.values()) < len(parents):
         return None
     return named.most_common(1)[0][0]
+
+
+def seen_again(conn, run_id: int, method, slots: list[int | None], matrix: CountsMatrix, row: dict,
+               label: str) -> Seen:
+    """What a step knew about an observation, rebuilt from its stored row, now with its label
+    (feedback that comes later)."""
+    from capa.kb import adapt_store as store
+    from capa.kb.queries import task_ids
+    from capa.novelty.core import Batch
+    from capa.services.adapt_streams import Stored
+
+    keywords = store.observation_keywords(conn, row["observation_id"])
+    item = Item(keywords, label, None, None, Stored(row["observation_id"]))
+    names = task_ids(conn)
+    step = Step(**{k: v for k, v in row.items() if k not in ("run_id", "counted_task_id")})
+    step.label, step.truth = label, truth_of(item, names)
+    batch = Batch.encode(matrix, [list(keywords)])
+    seen = Seen(item, step, method(matrix, batch), matrix, names)
+    seen.chosen_tid = names.get(step.chosen_set) if step.action != "explore" else None
+    if step.action == "act" and seen.chosen_tid in slots:
+        seen.action = slots.index(seen.chosen_tid)
+    if step.action == "transfer":
+        seen.parent_tid = names.get(step.nearest_task or "")
+    seen.candidate = store.open_candidate(conn, run_id, step.seq)
+    if step.new_task is not None and step.new_task in names:
+        seen.made = names[step.new_task]
+        seen.made_counts = store.candidate_counts(conn, run_id, seen.made)
+    return seen

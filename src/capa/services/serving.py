@@ -17,7 +17,8 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_id, task_ids, task_summaries, top_keywords
 from capa.kb.records import ObservationRecord
 from capa.novelty.clips import pooled_verdict
-from capa.services.adapt import AdaptConfig, open_run
+from capa.services.adapt import AdaptConfig
+from capa.services.adapt_run import open_run
 from capa.services.adapt_streams import Item
 from capa.services.detection import load_matrix
 
