@@ -1,7 +1,9 @@
-"""Keeping the AKB current in `capa adapt`: per-observation time to get the counts matrix as it
-is after the observation's writes, reading the store back (how adapt did it) against changing
-the counts in memory (`capa.kb.live_counts.LiveCounts`), on a KB of `--tasks` x `--words`.
-Goal (issue 14): >= 5x.
+"""Keeping the AKB current in `capa adapt`: per-observation time to have the counts matrix as it
+is after the observation's writes, on a KB of `--tasks` x `--words`, three ways: reading the
+store back (how adapt first did it), rebuilding the matrix from the counts kept in memory
+(`LiveCounts`, issue 14), and changing the matrix in place (`LiveAKB`, issue 27: goal <= 40 ms
+at 1 000 x 100 000). Each observation's whole step - its SQL writes under the adapt lock, then
+the matrix - is timed too, and the in-place matrix is checked against a fresh read.
 
     python benchmarks/adapt_counts.py [--tasks 1000] [--words 100000] [--nnz 1700000] [--steps 20]
 """
@@ -16,13 +18,16 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+from sqlalchemy import select
 
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
+from capa.kb.models import Keyword
 from capa.kb.queries import counts_snapshot
 from capa.kb.store import bulk_insert, get_revision
 from capa.novelty.matrix import CountsMatrix
+from capa.services.adapt_akb import LiveAKB
 
 
 def fill(kb: KnowledgeBase, tasks: int, words: int, nnz: int, rng) -> None:
@@ -50,31 +55,54 @@ def main() -> None:
         fill(kb, args.tasks, args.words, args.nnz, rng)
         with kb.begin() as conn:
             live = LiveCounts.read(conn)
-        reread, in_memory = [], []
+        akb = LiveAKB(kb)
+        with kb.begin() as conn:
+            adapt_store.lock(conn)
+            akb.current(conn)
+        reread, rebuilt, in_place, whole = [], [], [], []
         for step in range(args.steps):
             task = int(rng.integers(args.tasks)) + 1
+            # Half the words a task has counted already, half new to it (some new to every task).
             keywords = Counter({f"kw{int(w)}": 1 for w in rng.choice(args.words, size=20, replace=False)})
+            if step % 5 == 4:
+                keywords[f"fresh{step}"] = 2
+            t_step = time.perf_counter()
+            akb.begin_step()
             with kb.begin() as conn:  # an observation's writes, as adapt makes them
-                ids = adapt_store.count(conn, task, keywords)
+                adapt_store.lock(conn)
+                akb.current(conn)
+                akb.count(conn, task, keywords)
             t0 = time.perf_counter()
+            akb.committed()
+            in_place.append(time.perf_counter() - t0)
+            whole.append(time.perf_counter() - t_step)
             with kb.begin() as conn:
-                before = CountsMatrix.from_snapshot(counts_snapshot(conn))
-            reread.append(time.perf_counter() - t0)
+                ids = {w: i for w, i in conn.execute(select(Keyword.word, Keyword.id).where(Keyword.word.in_(keywords)))}
             t0 = time.perf_counter()
             live.words.update({ids[w]: w for w in keywords})
             live.add(task, {ids[w]: n for w, n in keywords.items()})
-            after = CountsMatrix.from_snapshot(live.snapshot(kb.revision()))
-            in_memory.append(time.perf_counter() - t0)
-            if step == 0:
-                assert np.array_equal(before.counts, after.counts) and before.vocab == after.vocab
+            from_memory = CountsMatrix.from_snapshot(live.snapshot(kb.revision()))
+            rebuilt.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            with kb.begin() as conn:
+                fresh = CountsMatrix.from_snapshot(counts_snapshot(conn))
+            reread.append(time.perf_counter() - t0)
+            if step in (0, args.steps - 1):
+                mine = akb.matrix
+                assert mine is not None and mine.vocab == fresh.vocab and list(mine.vocab) == list(fresh.vocab)
+                for name in ("indptr", "task_index", "counts", "totals", "sizes", "word_totals"):
+                    assert np.array_equal(getattr(mine, name), getattr(fresh, name)), name
+                    assert np.array_equal(getattr(from_memory, name), getattr(fresh, name)), name
         with kb.begin() as conn:
             nnz = len(counts_snapshot(conn).counts)
             revision = get_revision(conn)
         kb.close()
-    a, b = statistics.median(reread), statistics.median(in_memory)
-    print(f"KB: {args.tasks} tasks x {args.words:,} words, {nnz:,} nonzero counts (revision {revision})")
-    print(f"per observation, median of {args.steps}: read back {a * 1000:.0f} ms, in memory {b * 1000:.0f} ms, "
-          f"{a / b:.1f}x (goal >= 5x: {'met' if a / b >= 5 else 'MISSED'})")
+    a, b, c, w = (statistics.median(x) * 1000 for x in (reread, rebuilt, in_place, whole))
+    print(f"KB: {args.tasks} tasks x {args.words:,} words, {nnz:,} nonzero counts (revision {revision}); "
+          f"whole reads by the adapter: {akb.reads}")
+    print(f"matrix after an observation, median of {args.steps}: read back {a:.0f} ms, rebuilt from memory {b:.0f} ms, "
+          f"changed in place {c:.1f} ms ({a / c:.0f}x the read, {b / c:.0f}x the rebuild); equal to a fresh read: yes")
+    print(f"the whole step (writes under the lock + the matrix): {w:.1f} ms (goal <= 40 ms: {'met' if w <= 40 else 'MISSED'})")
 
 
 if __name__ == "__main__":

@@ -151,7 +151,7 @@ def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
     assert run2["id"] == 2 and [s["observation_id"] for s in steps2] == [i.record.id for i in ingested.items]
 
 
-def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path, stream):
+def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path, stream, monkeypatch):
     """Counted, moved, merged, renamed, new tasks and words: the matrix adapt changes in memory
     after each observation is the one a fresh read of the store gives (array for array)."""
     import numpy as np
@@ -164,6 +164,9 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
     with kb.begin() as conn:
         run_id = adapt_store.new_run(conn, "s", "digest", len(items), {})
     adapter = adapt.Adapter(kb, run_id, adapt.AdaptConfig())
+    deleted: list[int] = []
+    delete_task = adapt_store.delete_task
+    monkeypatch.setattr(adapt_store, "delete_task", lambda conn, tid: (deleted.append(tid), delete_task(conn, tid)))
     actions = set()
     for seq, item in enumerate(items):
         actions.add(adapter.step(seq, item)["action"])
@@ -172,6 +175,10 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
         mine = adapter.akb.matrix
         assert mine is not None and mine.revision == fresh.revision
         assert mine.task_names == fresh.task_names and mine.vocab == fresh.vocab
-        for name in ("task_ids", "indptr", "task_index", "counts", "totals", "sizes", "word_totals"):
+        for name in ("task_ids", "indptr", "task_index", "counts", "log_counts", "totals", "log_totals", "sizes",
+                     "word_totals"):
             np.testing.assert_array_equal(getattr(mine, name), getattr(fresh, name), err_msg=f"step {seq}: {name}")
+        assert mine.grand_total == fresh.grand_total and list(mine.vocab) == list(fresh.vocab)
     assert {"act", "transfer", "explore"} <= actions
+    # Changed in memory, not read again: only the first read and those after a task was deleted.
+    assert adapter.akb.reads <= 1 + len(deleted), (adapter.akb.reads, deleted)

@@ -90,4 +90,5 @@ class LiveCounts:
             rows=np.searchsorted(task_ids, task_col),
             cols=np.searchsorted(used, kw_col),
             counts=counts.astype(np.float64),
+            word_ids=used,
         )

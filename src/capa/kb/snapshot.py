@@ -23,6 +23,7 @@ class CountsSnapshot:
     rows: np.ndarray  # (nnz,) task index
     cols: np.ndarray  # (nnz,) keyword index
     counts: np.ndarray  # (nnz,) c(w,T) > 0
+    word_ids: np.ndarray | None = None  # (V,) the keyword id of each column, when known
 
 
 def check_counts(conn: Connection) -> None:

@@ -1,19 +1,24 @@
-"""The AKB as one adapter changes it: the counts in memory (`LiveCounts`), changed as the
-adapter changes the store, so an observation does not read the whole AKB back.
+"""The AKB as one adapter changes it: the counts matrix in memory, changed as the adapter
+changes the store, so an observation neither reads the whole AKB back nor rebuilds the matrix.
 
 A step reads the counts with `current(conn)` inside its own transaction, after taking the KB's
 adapt lock (`adapt_store.lock`): the revision it finds there is the latest, and no other
 process's write can come between it and the step's commit. When the revision is the one in
-memory the counts are used as they are; otherwise another process wrote, and they are read
-again. Each change is made in the step's transaction and queued for memory; `committed`
-applies the queue once the transaction has committed, labelled with the revision the step's
-writes made; `rolled_back` drops the counts (the next step reads them again).
+memory the matrix is used as it is; otherwise another process wrote, and it is read again.
+Each change is made in the step's transaction and noted; `committed` applies the notes to the
+matrix once the transaction has committed (`CountsMatrix.with_tasks`, `with_columns`,
+`with_counts`: what a fresh read would give, touching only what changed), labelled with the
+revision the step's writes made; `rolled_back` drops the matrix (the next step reads it again).
+A change the in-place path does not cover - a task deleted, a word whose last count went -
+also drops it, and the next step reads the store.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Callable
+from dataclasses import replace
+
+import numpy as np
 
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
@@ -25,66 +30,94 @@ from capa.novelty.matrix import CountsMatrix
 class LiveAKB:
     def __init__(self, kb: KnowledgeBase) -> None:
         self.kb = kb
-        self.live: LiveCounts | None = None
         self.matrix: CountsMatrix | None = None
-        self._changes: list[Callable[[LiveCounts], None]] = []
+        self.word_ids = np.zeros(0, dtype=np.int64)  # keyword id of each column, ascending (as a read orders them)
         self._started: int | None = None  # the revision the step's transaction found, under the lock
-        self._made: int | None = None  # the revision its writes made
+        self.reads = 0  # whole reads of the store: the first, and each after a change memory could not follow
+        self.begin_step()
 
     def current(self, conn) -> CountsMatrix:
         """The counts at the revision `conn` sees; call it holding the adapt lock."""
         revision = get_revision(conn)
         self._started = revision
         if self.matrix is None or self.matrix.revision != revision:  # first use, or another process wrote
-            self.live = LiveCounts.read(conn)
-            self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(revision))
+            snapshot = LiveCounts.read(conn).snapshot(revision)
+            self.reads += 1
+            assert snapshot.word_ids is not None
+            self.matrix, self.word_ids = CountsMatrix.from_snapshot(snapshot), snapshot.word_ids
         return self.matrix
 
     def begin_step(self) -> None:
-        self._changes, self._started, self._made = [], None, None
+        self._increments: Counter[tuple[int, int]] = Counter()  # (task id, keyword id) -> delta
+        self._words: dict[int, str] = {}
+        self._tasks: dict[int, str] = {}  # made or renamed
+        self._dropped = False
+        self._made: int | None = None  # the revision the step's writes made
 
     def committed(self) -> None:
-        """The step's transaction committed: make the same changes to the counts in memory."""
-        changes, started, made = self._changes, self._started, self._made
+        """The step's transaction committed: make the same changes to the matrix in memory."""
+        made = self._made
+        if self.matrix is None or made is None:  # nothing written, or nothing held
+            self.begin_step()
+            return
+        if self._dropped or self._started != self.matrix.revision:
+            self.matrix = None
+        else:
+            self.matrix = self._changed(self.matrix, made)
         self.begin_step()
-        if self.live is None or self.matrix is None or not changes:
-            return
-        if started != self.matrix.revision or made is None:  # not read under the lock: read it all again
-            self.live = self.matrix = None
-            return
-        for change in changes:
-            change(self.live)
-        self.matrix = CountsMatrix.from_snapshot(self.live.snapshot(made))
 
     def rolled_back(self) -> None:
         self.begin_step()
         self.matrix = None
 
-    def _wrote(self, conn, change: Callable[[LiveCounts], None]) -> None:
-        self._made = get_revision(conn)  # this transaction's own: the revision row is ours until commit
-        self._changes.append(change)
+    def _changed(self, m: CountsMatrix, made: int) -> CountsMatrix | None:
+        rows_of = {int(t): i for i, t in enumerate(m.task_ids)}
+        new = sorted(t for t in self._tasks if t not in rows_of)
+        if new and len(m.task_ids) and new[0] < int(m.task_ids[-1]):
+            return None  # a task id below the newest: not where a read would put it
+        m = m.with_tasks(new, [self._tasks[t] for t in new],
+                         {rows_of[t]: n for t, n in self._tasks.items() if t in rows_of}, made)
+        pairs = [(t, k, d) for (t, k), d in self._increments.items() if d != 0]
+        if not pairs:
+            return replace(m, revision=made)
+        tasks, kids, deltas = (np.array(x, dtype=np.int64) for x in zip(*pairs))
+        present = set(self.word_ids[np.isin(self.word_ids, kids)].tolist())
+        fresh = sorted({int(k) for k, d in zip(kids, deltas) if d > 0} - present)  # words no task had
+        if fresh:
+            at = np.searchsorted(self.word_ids, fresh)
+            m = m.with_columns(at, [self._words[k] for k in fresh])
+            self.word_ids = np.insert(self.word_ids, at, fresh)
+        cols = np.searchsorted(self.word_ids, kids)
+        if (cols >= len(self.word_ids)).any() or (self.word_ids[np.minimum(cols, len(self.word_ids) - 1)] != kids).any():
+            return None  # a count taken from a word no task has: the store holds what memory cannot say
+        m = m.with_counts(np.searchsorted(m.task_ids, tasks), cols, deltas, made)
+        if (np.diff(m.indptr)[cols] == 0).any():
+            return None  # a word lost its last count: a read leaves its column out
+        return m
 
-    # --- the writes, each mirrored in memory after the commit ----------------------------
+    def _wrote(self, conn) -> None:
+        self._made = get_revision(conn)  # this transaction's own: the revision row is ours until commit
+
+    # --- the writes, each noted for the matrix after the commit --------------------------
     def count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
         ids = store.count(conn, tid, keywords, sign)
-        deltas = {ids[w]: sign * n for w, n in keywords.items()}
-        words = {ids[w]: w for w in keywords}
-
-        def change(live: LiveCounts) -> None:
-            live.words.update(words)
-            live.add(tid, deltas)
-
-        self._wrote(conn, change)
+        for word, n in keywords.items():
+            self._increments[(tid, ids[word])] += sign * n
+            self._words[ids[word]] = word
+        self._wrote(conn)
 
     def create_task(self, conn, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
         tid, name = store.create_task(conn, name, origin, parent_id)
-        self._wrote(conn, lambda live: live.task(tid, name))
+        self._tasks[tid] = name
+        self._wrote(conn)
         return tid, name
 
     def rename_task(self, conn, tid: int, name: str) -> None:
         store.rename_task(conn, tid, name)
-        self._wrote(conn, lambda live: live.task(tid, name))
+        self._tasks[tid] = name
+        self._wrote(conn)
 
     def delete_task(self, conn, tid: int) -> None:
         store.delete_task(conn, tid)
-        self._wrote(conn, lambda live: live.drop_task(tid))
+        self._dropped = True
+        self._wrote(conn)
