@@ -14,35 +14,50 @@ from typing import Annotated
 import typer
 
 from capa import __version__
-from capa.commands import abatest as abatest_cmd
-from capa.commands import adapt as adapt_cmd
-from capa.commands import detect as detect_cmd
-from capa.commands import ingest as ingest_cmd
-from capa.commands import kb as kb_cmd
-from capa.commands import serve as serve_cmd
-from capa.commands import tune as tune_cmd
 from capa.commands.common import CapaGroup, State, err
 from capa.config import db_url
 
-app = typer.Typer(
-    cls=CapaGroup,
-    help="capa: notice when the world has changed, and adapt. Build a knowledge base of known "
-    "tasks from labelled keyword observations, then detect whether new observations are known, "
-    "novel but similar, or unfamiliar.",
-    epilog="Start here: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl",
-    no_args_is_help=True,
-    rich_markup_mode="markdown",
-    pretty_exceptions_enable=False,
-    add_completion=False,
-    context_settings={"help_option_names": ["-h", "--help"]},
-)
-app.add_typer(kb_cmd.app, name="kb")
-app.command("ingest")(ingest_cmd.ingest)
-app.add_typer(abatest_cmd.app, name="abatest")
-app.add_typer(tune_cmd.app, name="tune")
-app.command("adapt")(adapt_cmd.adapt)
-app.command("detect")(detect_cmd.detect)
-app.command("serve")(serve_cmd.serve)
+# The commands, in the order `capa --help` lists them: name -> (module, attribute, a group?).
+# A command's module is imported only when the app is built with it: `capa detect ...` builds
+# the app with `detect` alone (`main`), so neither the other commands' imports nor Typer's
+# reading of their dozens of annotated options are paid for on every start.
+COMMANDS = {
+    "kb": ("capa.commands.kb", "app", True),
+    "ingest": ("capa.commands.ingest", "ingest", False),
+    "abatest": ("capa.commands.abatest", "app", True),
+    "tune": ("capa.commands.tune", "app", True),
+    "adapt": ("capa.commands.adapt", "adapt", False),
+    "detect": ("capa.commands.detect", "detect", False),
+    "serve": ("capa.commands.serve", "serve", False),
+}
+
+
+def build(only: str | None = None) -> typer.Typer:
+    """The `capa` app with every command, or with the one named `only`."""
+    import importlib
+
+    built = typer.Typer(
+        cls=CapaGroup,
+        help="capa: notice when the world has changed, and adapt. Build a knowledge base of known "
+        "tasks from labelled keyword observations, then detect whether new observations are known, "
+        "novel but similar, or unfamiliar.",
+        epilog="Start here: capa kb synth --split train --out train.jsonl && capa kb build train.jsonl",
+        no_args_is_help=True,
+        rich_markup_mode="markdown",
+        pretty_exceptions_enable=False,
+        add_completion=False,
+        context_settings={"help_option_names": ["-h", "--help"]},
+    )
+    built.callback()(main_options)
+    for name, (module, attribute, group) in COMMANDS.items():
+        if only is not None and name != only:
+            continue
+        target = getattr(importlib.import_module(module), attribute)
+        if group:
+            built.add_typer(target, name=name)
+        else:
+            built.command(name)(target)
+    return built
 
 
 def _version(value: bool) -> None:
@@ -51,7 +66,6 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
-@app.callback()
 def main_options(
     ctx: typer.Context,
     db: Annotated[
@@ -94,7 +108,7 @@ def main() -> None:
         if reconfigure is not None:
             reconfigure(errors="backslashreplace")
     try:
-        app()
+        build(_invoked(sys.argv[1:]))()
     finally:
         try:
             sys.stdout.flush()
@@ -102,3 +116,31 @@ def main() -> None:
             from capa.commands.common import quiet_stdout
 
             quiet_stdout()
+
+
+# Global options that take a value: what follows them is not the command's name.
+_VALUED = {"--db", "--stopwords"}
+
+
+def _invoked(args: list[str]) -> str | None:
+    """The command the arguments name, when they name one (then only it is built); None for
+    `capa`, `capa --help`, a typo (the whole app then says what exists)."""
+    skip = False
+    for arg in args:
+        if skip:
+            skip = False
+        elif arg in _VALUED:
+            skip = True
+        elif arg.startswith("-"):
+            continue
+        else:
+            return arg if arg in COMMANDS else None
+    return None
+
+
+def __getattr__(name: str):
+    """`capa.cli.app`: the whole app, built on first use (tests, documentation tools)."""
+    if name == "app":
+        globals()["app"] = built = build()
+        return built
+    raise AttributeError(name)
