@@ -176,6 +176,7 @@ def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_re
         kb.engine.dispose()
         target.unlink()
     assert killed == len(statements)
+    print(f"{killed} kills of the last observation and the end, each resumed to the uninterrupted run")
 
 
 def test_the_cli_says_a_finished_stream_was_taken_and_again_counts_it_anew(trained, tmp_path, lines, cli):
