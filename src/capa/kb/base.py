@@ -10,7 +10,8 @@ from sqlalchemy import Connection, exc
 
 from capa.errors import CapaError
 from capa.kb import vocabulary
-from capa.kb.db import open_engine, read_only, sqlite_file
+from capa.kb.db import open_engine, sqlite_file
+from capa.kb.readonly import read_only
 from capa.kb.store import get_revision
 
 

@@ -7,7 +7,6 @@ capa processes on one file wait for each other instead of failing.
 
 from __future__ import annotations
 
-import os
 import re
 from pathlib import Path
 
@@ -15,6 +14,7 @@ from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
 
 from capa.errors import CapaError, shown
+from capa.kb.readonly import read_only, read_only_connector
 
 BUSY_TIMEOUT_MS = 30_000
 
@@ -91,37 +91,6 @@ def create_kb_engine(url: str) -> Engine:
     return engine
 
 
-def read_only(path: Path) -> bool:
-    """Whether an existing SQLite file can only be read here: the file, or the folder its WAL
-    and shared-memory files go in, is not writable (a read-only mount, a shared dataset)."""
-    if not path.exists():
-        return False
-    folder = path.parent if str(path.parent) else Path(".")
-    try:
-        mounted_ro = bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
-    except (OSError, AttributeError):
-        mounted_ro = False
-    return mounted_ro or not os.access(path, os.W_OK) or not os.access(folder, os.W_OK)
-
-
-def read_only_connector(path: Path):
-    """Connections that only read: `mode=ro`, and `immutable=1` when no WAL file holds pages the
-    main file lacks (a WAL database otherwise needs a -shm file it cannot make here)."""
-    import sqlite3
-    from urllib.parse import quote
-
-    wal = Path(f"{path}-wal")
-    flags = "mode=ro" if wal.exists() and wal.stat().st_size else "mode=ro&immutable=1"
-    uri = f"file:{quote(str(path.resolve()))}?{flags}"
-
-    def connect():
-        raw = sqlite3.connect(uri, uri=True, check_same_thread=False)
-        raw.execute("PRAGMA query_only=ON")
-        return raw
-
-    return connect
-
-
 # The newest migration (tests check it against migrations/versions): a database at it opens
 # without loading alembic, which only a migration needs.
 SCHEMA_HEAD = "0011"
@@ -150,8 +119,9 @@ def open_engine(url: str) -> Engine:
                 raise CapaError(f"{shown(path)} can only be read here and its schema is not this capa's; open it "
                                 "once where it can be written (capa upgrades it), or use the capa that made it")
             from capa.kb.migrate import upgrade
+            from capa.kb.recognise import check_before_migrating
 
-            upgrade(engine)
+            upgrade(engine, check_before_migrating)
     except CapaError:
         engine.dispose()
         raise

@@ -20,6 +20,7 @@ row for them) is repaired on open when what that step left is empty: see `schema
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from functools import cache
 from pathlib import Path
 
@@ -29,7 +30,7 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import Connection, Engine
 
 from capa.errors import CapaError
-from capa.kb.recognise import LEGACY_VERSION_TABLE, VERSION_TABLE, check_connection
+from capa.kb.bookkeeping import LEGACY_VERSION_TABLE, VERSION_TABLE
 
 log = logging.getLogger(__name__)
 
@@ -94,8 +95,17 @@ def run_alembic(conn: Connection, target: str) -> None:
     command.upgrade(cfg, target)
 
 
-def upgrade(engine: Engine) -> None:
-    """Bring the schema to this capa's head; refuse a database from a newer capa."""
+Check = Callable[[Connection, "str | None"], None]
+
+
+def _no_check(conn: Connection, revision: str | None) -> None:
+    """Nothing to ask before migrating (a database capa made, as the tests make them)."""
+
+
+def upgrade(engine: Engine, check: Check = _no_check) -> None:
+    """Bring the schema to this capa's head; refuse a database from a newer capa. `check(conn,
+    revision)` runs in the locked transaction before any DDL (`capa.kb.recognise`: is it capa's,
+    and what did an interrupted migration leave)."""
     head = head_revision()
     with engine.connect() as conn:
         current = current_revision(conn)  # the common case, read without taking the write lock
@@ -103,14 +113,14 @@ def upgrade(engine: Engine) -> None:
         if current == head:
             return
         if conn.dialect.name == "sqlite":
-            _upgrade_sqlite(conn, head)
+            _upgrade_sqlite(conn, head, check)
         else:
             with conn.begin():
                 conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({PG_LOCK_KEY})")
-                _upgrade_locked(conn, head)
+                _upgrade_locked(conn, head, check)
 
 
-def _upgrade_sqlite(conn: Connection, head: str) -> None:
+def _upgrade_sqlite(conn: Connection, head: str, check: Check) -> None:
     raw = conn.connection.dbapi_connection
     assert raw is not None
     saved = raw.isolation_level
@@ -122,7 +132,7 @@ def _upgrade_sqlite(conn: Connection, head: str) -> None:
     try:
         raw.execute("BEGIN IMMEDIATE")  # waits for another migrating process (busy timeout)
         with conn.begin():  # SQLAlchemy's view of the transaction; commit/rollback go to the driver
-            _upgrade_locked(conn, head)
+            _upgrade_locked(conn, head, check)
             if conn.exec_driver_sql("PRAGMA foreign_key_check").first() is not None:
                 raise CapaError("migrating would leave rows pointing at nothing; the database was left as it was")
     finally:
@@ -132,11 +142,7 @@ def _upgrade_sqlite(conn: Connection, head: str) -> None:
         raw.isolation_level = saved
 
 
-def _upgrade_locked(conn: Connection, head: str) -> None:
-    from capa.kb.schema_repair import repair_interrupted_step
-
-    if conn.dialect.name != "sqlite":
-        check_connection(conn)  # a SQLite file was looked at read-only before it was opened (capa.kb.db)
+def _upgrade_locked(conn: Connection, head: str, check: Check) -> None:
     _adopt_legacy_version(conn)
     current = current_revision(conn)  # again: another process may have migrated meanwhile
     if current == head:
@@ -150,7 +156,6 @@ def _upgrade_locked(conn: Connection, head: str) -> None:
                 f"database schema {current} is newer than this capa knows "
                 f"(its newest is {head}); upgrade capa to use this database"
             ) from None
-    if conn.dialect.name == "sqlite":
-        repair_interrupted_step(conn, current)
+    check(conn, current)
     log.info("migrating database from %s to %s", current or "empty", head)
     run_alembic(conn, "head")

@@ -18,16 +18,10 @@ from pathlib import Path
 from sqlalchemy import Connection, inspect
 
 from capa.errors import CapaError, shown
+from capa.kb.bookkeeping import LEGACY_VERSION_TABLE, OPTUNA_TABLES, VERSION_TABLE
+from capa.kb.readonly import read_only_connector
 
 SQLITE_HEADER = b"SQLite format 3\x00"
-# Named here, not in capa.kb.migrate, so that opening a database needs no alembic.
-VERSION_TABLE = "capa_version"
-LEGACY_VERSION_TABLE = "alembic_version"  # capa's until 0009; Optuna's now
-# Tables capa shares its database with and leaves alone: Optuna's study storage (`capa tune`).
-OPTUNA_TABLES = frozenset({
-    "studies", "study_directions", "study_user_attributes", "study_system_attributes", "trials",
-    "trial_user_attributes", "trial_system_attributes", "trial_params", "trial_values",
-    "trial_intermediate_values", "trial_heartbeats", "version_info", LEGACY_VERSION_TABLE})
 
 
 class Foreign(CapaError):
@@ -49,8 +43,6 @@ def check_sqlite_file(path: Path) -> None:
         return  # an empty file: capa's to fill
     if header and header != SQLITE_HEADER:
         raise Foreign(f"{shown(path)} is not a capa database (not a SQLite file); it was left as it was")
-    from capa.kb.db import read_only_connector
-
     try:
         raw = read_only_connector(path)()
     except sqlite3.Error as err:
@@ -68,6 +60,18 @@ def check_sqlite_file(path: Path) -> None:
         raise CapaError(f"cannot open {path}: {err}") from None
     finally:
         raw.close()
+
+
+def check_before_migrating(conn: Connection, revision: str | None) -> None:
+    """What `migrate.upgrade` asks in its locked transaction, before any DDL: SQLite's file was
+    looked at before it was opened, so what an interrupted migration left is repaired
+    (`schema_repair`); PostgreSQL is asked here whether the tables are capa's."""
+    if conn.dialect.name == "sqlite":
+        from capa.kb.schema_repair import repair_interrupted_step
+
+        repair_interrupted_step(conn, revision)
+    else:
+        check_connection(conn)
 
 
 def check_connection(conn: Connection) -> None:

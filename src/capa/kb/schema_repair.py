@@ -18,8 +18,8 @@ from sqlalchemy import Connection, create_engine, inspect
 from sqlalchemy.pool import StaticPool
 
 from capa.errors import CapaError
+from capa.kb.bookkeeping import OPTUNA_TABLES, VERSION_TABLE
 from capa.kb.migrate import run_alembic
-from capa.kb.recognise import OPTUNA_TABLES, VERSION_TABLE
 
 log = logging.getLogger(__name__)
 
