@@ -72,6 +72,7 @@ def main() -> None:
                 adapt_store.lock(conn)
                 akb.current(conn)
                 akb.count(conn, task, keywords)
+                akb.finish(conn)
             t0 = time.perf_counter()
             akb.committed()
             in_place.append(time.perf_counter() - t0)

@@ -166,7 +166,7 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
     adapter = adapt.Adapter(kb, run_id, adapt.AdaptConfig())
     deleted: list[int] = []
     delete_task = adapt_store.delete_task
-    monkeypatch.setattr(adapt_store, "delete_task", lambda conn, tid: (deleted.append(tid), delete_task(conn, tid)))
+    monkeypatch.setattr(adapt_store, "delete_task", lambda conn, tid, **kw: (deleted.append(tid), delete_task(conn, tid, **kw)))
     actions = set()
     for seq, item in enumerate(items):
         actions.add(adapter.step(seq, item)["action"])

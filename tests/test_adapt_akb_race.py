@@ -24,6 +24,7 @@ def _step(kb, akb, tid, words):
         adapt_store.lock(conn)
         seen = akb.current(conn)
         akb.count(conn, tid, Counter(words))
+        akb.finish(conn)
     akb.committed()
     return seen
 

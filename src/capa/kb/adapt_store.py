@@ -73,16 +73,21 @@ def advance(conn: Connection, run_id: int, position: int, done: bool = False) ->
         position=position, status="done" if done else "running", updated_at=utcnow()))
 
 
-def _with_task_id(conn: Connection, values: dict) -> dict:
-    """The counted task by id as well as by name: names change (feedback renames a made task)."""
+def _with_task_id(conn: Connection, values: dict, ids: Mapping[str, int] | None = None) -> dict:
+    """The counted task by id as well as by name: names change (feedback renames a made task).
+    `ids`: names the caller knows the ids of (read in this transaction), else the store says."""
     if "counted_task" not in values:
         return values
     name = values["counted_task"]
-    return {**values, "counted_task_id": None if name is None else conn.scalar(select(Task.id).where(Task.name == name))}
+    if name is None:
+        return {**values, "counted_task_id": None}
+    known = ids.get(name) if ids else None
+    return {**values, "counted_task_id": known if known is not None else
+            conn.scalar(select(Task.id).where(Task.name == name))}
 
 
-def save_step(conn: Connection, run_id: int, step: dict) -> None:
-    conn.execute(insert(AdaptStep), {"run_id": run_id, **_with_task_id(conn, step)})
+def save_step(conn: Connection, run_id: int, step: dict, ids: Mapping[str, int] | None = None) -> None:
+    conn.execute(insert(AdaptStep), {"run_id": run_id, **_with_task_id(conn, step, ids)})
 
 
 def unique_name(conn: Connection, base: str) -> str:
@@ -114,28 +119,32 @@ def create_task(conn: Connection, name: str, origin: str, parent_id: int | None)
     return tid, name
 
 
-def rename_task(conn: Connection, tid: int, name: str) -> None:
-    """Feedback named a task the agent made up: the task and its response set take the name."""
+def rename_task(conn: Connection, tid: int, name: str, bump: bool = True) -> None:
+    """Feedback named a task the agent made up: the task and its response set take the name.
+    `bump=False`: the caller advances the revision once for its whole transaction."""
     task_name(name)
     conn.execute(update(Task).where(Task.id == tid).values(name=name))
     conn.execute(update(ResponseSet).where(ResponseSet.task_id == tid).values(name=name))
-    bump_revision(conn)  # the detectors' matrix holds task names
+    if bump:
+        bump_revision(conn)  # the detectors' matrix holds task names
 
 
-def delete_task(conn: Connection, tid: int) -> None:
+def delete_task(conn: Connection, tid: int, bump: bool = True) -> None:
     """A task made by mistake (feedback says it was a known one); its counts were moved first."""
     conn.execute(delete(ResponseSet).where(ResponseSet.task_id == tid))
     conn.execute(update(AdaptStep).where(AdaptStep.counted_task_id == tid).values(counted_task_id=None))
     conn.execute(delete(Task).where(Task.id == tid))
-    bump_revision(conn)
+    if bump:
+        bump_revision(conn)
 
 
-def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> dict[str, int]:
+def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1, bump: bool = True) -> dict[str, int]:
     """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task);
     the keywords' ids."""
     ids, _ = ensure_keywords(conn, keywords)
     add_counts(conn, Counter({(tid, ids[w]): sign * n for w, n in keywords.items()}))
-    bump_revision(conn)
+    if bump:
+        bump_revision(conn)
     return ids
 
 

@@ -115,6 +115,8 @@ class Adapter:
         self.stored: taskset_service.StoredPolicy
         self.trainer: taskset.Trainer
         self.policy_changed = False
+        self._parents: dict[int, int | None] = {}
+        self._parents_read = -1
         stored = taskset_service.load(kb)
         if stored is None:
             raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one (or drop --no-policy)")
@@ -157,6 +159,7 @@ class Adapter:
             with self.kb.begin() as conn:
                 matrix, position = self._locked(conn)
                 yield conn, matrix, position
+                self.akb.finish(conn)
                 if self.policy_changed:
                     self._save_policy(conn)
         except BaseException:
@@ -195,9 +198,24 @@ class Adapter:
         if self.config.feedback and item.label is not None:
             self._learn(conn, seen)
         row = asdict(seen.step)
-        store.save_step(conn, self.run_id, row)
+        store.save_step(conn, self.run_id, row, {**seen.names, **self.akb.named_ids()})
         store.advance(conn, self.run_id, seq + 1)
         return row
+
+    def _name(self, conn, seen: Seen, tid: int) -> str:
+        """A task's name: made or renamed in this step, else as the step began, else the store's."""
+        return self.akb.named(tid) or seen.by_id.get(tid) or name_of(conn, tid)
+
+    def _parent(self, conn, tid: int | None) -> int | None:
+        """The task `tid` was derived from; a task's parent never changes, so it is read once
+        (the memo is dropped when a task is deleted or another process's write is read)."""
+        if tid is None:
+            return None
+        if self._parents_read != self.akb.reads:
+            self._parents, self._parents_read = {}, self.akb.reads
+        if tid not in self._parents:
+            self._parents[tid] = parent_tid(conn, tid)
+        return self._parents[tid]
 
     def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
         names = task_ids(conn)
@@ -230,7 +248,7 @@ class Adapter:
             seen.chosen_tid = self.stored.slots[seen.action]
             assert seen.chosen_tid is not None  # the mask offers only filled slots
             self.akb.count(conn, seen.chosen_tid, item.keywords)
-            step.action, step.counted_task = "act", name_of(conn, seen.chosen_tid)
+            step.action, step.counted_task = "act", self._name(conn, seen, seen.chosen_tid)
         elif step.decision == SIMILAR:
             assert step.nearest_task is not None  # a similar verdict names its nearest task
             seen.parent_tid = seen.chosen_tid = seen.names[step.nearest_task]
@@ -266,9 +284,9 @@ class Adapter:
             assert tid is not None
             self.akb.count(conn, tid, pooled)
             store.promote(conn, members, tid)
-            step.counted_task = name_of(conn, tid)
+            step.counted_task = self._name(conn, seen, tid)
         else:
-            base = f"{name_of(conn, parent_tid)} (new)" if parent_tid is not None else "new activity"
+            base = f"{self._name(conn, seen, parent_tid)} (new)" if parent_tid is not None else "new activity"
             tid, name = self.akb.create_task(conn, store.unique_name(conn, base),
                                           "transfer" if parent_tid is not None else "explore", parent_tid)
             self.akb.count(conn, tid, pooled)
@@ -284,7 +302,7 @@ class Adapter:
         # Exploring, it asks - even when this observation just completed a new task.
         step = seen.step
         says = None if step.action == "explore" else seen.chosen_tid
-        step.chosen_set = EXPLORE if says is None else name_of(conn, says)
+        step.chosen_set = EXPLORE if says is None else self._name(conn, seen, says)
         step.response = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, step.seq]))
 
     def _judge(self, conn, seen: Seen) -> None:
@@ -297,7 +315,7 @@ class Adapter:
         if item.label is None:
             return
         chosen = (self._identity(conn, seen, seen.chosen_tid) if step.action != "explore" else None) or step.chosen_set
-        parent = parent_tid(conn, seen.chosen_tid)
+        parent = self._parent(conn, seen.chosen_tid)
         right = appropriate(step.truth, item, chosen, self._identity(conn, seen, parent))
         step.adaptation_correct = right
         step.reward = 1.0 if right else -1.0
@@ -310,7 +328,7 @@ class Adapter:
         labels = store.member_labels(conn, self.run_id, tid)
         if tid == seen.made and seen.item.label is not None:
             labels[seen.item.label] += 1
-        return labels.most_common(1)[0][0] if labels else name_of(conn, tid)
+        return labels.most_common(1)[0][0] if labels else self._name(conn, seen, tid)
 
     def _learn(self, conn, seen: Seen) -> None:
         """The label's feedback: correct what was counted and made, and update the policy."""
@@ -330,6 +348,7 @@ class Adapter:
             self.stored.slots[self.stored.slots.index(seen.made)] = None
             store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
             self.akb.delete_task(conn, seen.made)
+            self._parents.clear()  # its id may be given to another task
             step.counted_task, step.new_task, self.policy_changed = label, None, True
         elif seen.candidate is not None and label_tid is not None:
             # Not novel after all: count it where it belongs, no longer a candidate.

@@ -23,7 +23,7 @@ import numpy as np
 from capa.kb import adapt_store as store
 from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
-from capa.kb.store import get_revision
+from capa.kb.store import bump_revision, get_revision
 from capa.novelty.matrix import CountsMatrix
 
 
@@ -52,6 +52,7 @@ class LiveAKB:
         self._words: dict[int, str] = {}
         self._tasks: dict[int, str] = {}  # made or renamed
         self._dropped = False
+        self._dirty = False  # written, not yet given a revision
         self._made: int | None = None  # the revision the step's writes made
 
     def committed(self) -> None:
@@ -96,11 +97,24 @@ class LiveAKB:
         return m
 
     def _wrote(self, conn) -> None:
-        self._made = get_revision(conn)  # this transaction's own: the revision row is ours until commit
+        self._dirty = True
+
+    def finish(self, conn) -> None:
+        """The step's writes are made: advance the revision once for all of them (detectors'
+        caches and other processes key on it), inside the step's transaction."""
+        if self._dirty:
+            self._made = bump_revision(conn)
+
+    def named(self, tid: int) -> str | None:
+        """The name of a task this step made or renamed."""
+        return self._tasks.get(tid)
+
+    def named_ids(self) -> dict[str, int]:
+        return {name: tid for tid, name in self._tasks.items()}
 
     # --- the writes, each noted for the matrix after the commit --------------------------
     def count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
-        ids = store.count(conn, tid, keywords, sign)
+        ids = store.count(conn, tid, keywords, sign, bump=False)
         for word, n in keywords.items():
             self._increments[(tid, ids[word])] += sign * n
             self._words[ids[word]] = word
@@ -113,11 +127,11 @@ class LiveAKB:
         return tid, name
 
     def rename_task(self, conn, tid: int, name: str) -> None:
-        store.rename_task(conn, tid, name)
+        store.rename_task(conn, tid, name, bump=False)
         self._tasks[tid] = name
         self._wrote(conn)
 
     def delete_task(self, conn, tid: int) -> None:
-        store.delete_task(conn, tid)
+        store.delete_task(conn, tid, bump=False)
         self._dropped = True
         self._wrote(conn)

@@ -55,6 +55,15 @@ class Seen:
     made: int | None = None  # the task this step made
     made_counts: Counter | None = None  # what was counted into it
 
+    @property
+    def by_id(self) -> dict[int, str]:
+        """Task id -> name, as the step began."""
+        if self._by_id is None:
+            self._by_id = {tid: name for name, tid in self.names.items()}
+        return self._by_id
+
+    _by_id: dict[int, str] | None = None
+
 
 def name_of(conn, tid: int) -> str:
     return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
