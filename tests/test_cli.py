@@ -261,3 +261,25 @@ def test_the_writing_commands_say_what_they_wrote_as_json(cli, tmp_path, args, k
     result = cli(*args, "--json")
     assert result.exit_code == 0, result.stderr
     assert key in json.loads(result.stdout)
+
+
+def test_a_keyword_file_given_to_detect_as_a_frame_points_to_observations(cli, tmp_path):
+    path = write_jsonl(tmp_path / "train.jsonl", [{"task": "drinking", "keywords": ["cup"]}])
+    assert cli("kb", "build", str(path), "--no-policy").exit_code == 0
+    result = cli("detect", str(path))
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        f"error: {path} holds observation lines, not frames: `capa detect --observations {path}` reads it"]
+
+
+def test_serve_on_a_port_in_use_is_one_line_before_anything_is_printed(cli):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = cli("serve", "--port", str(port))
+    assert result.exit_code == 1 and "capa serve: http" not in result.stderr
+    (line,) = result.stderr.strip().splitlines()
+    assert line.startswith(f"error: cannot listen on 127.0.0.1:{port}:")

@@ -61,7 +61,7 @@ class CapaGroup(TyperGroup):
             raise typer.Exit(getattr(error, "exit_code", 2)) from None
         except KeyboardInterrupt:
             _failed(ctx)
-            print_error(Interruption.reason or "interrupted")
+            print_error(Interruption.reason or "interrupted; what was already committed is kept")
             raise typer.Exit(1 if Interruption.reason else 130) from None
         except BrokenPipeError:  # `capa kb tasks | head -1`: the reader has all it wanted
             _failed(ctx)

@@ -10,7 +10,7 @@ import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import err, state
-from capa.errors import InputError
+from capa.errors import CapaError, InputError
 
 
 def _loopback(host: str) -> bool:
@@ -19,6 +19,23 @@ def _loopback(host: str) -> bool:
                    for info in socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP))
     except (OSError, ValueError):
         return False
+
+
+def _check_free(host: str, port: int) -> None:
+    """Bind the address once before anything is said: a port in use is one error line, not the
+    URL printed and then uvicorn's own message."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as err:
+        raise InputError(f"--host {host}: {err.strerror}") from None
+    family, kind, _, _, address = infos[0]
+    with socket.socket(family, kind) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as err:
+            raise CapaError(f"cannot listen on {host}:{port}: {err.strerror} (another server there? "
+                            "--port picks another)") from None
 
 
 def serve(
@@ -68,6 +85,7 @@ def serve(
         check_token(token)
     if token is None and not _loopback(host):
         raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
+    _check_free(host, port)
     import uvicorn
 
     from capa.serve.app import Service, create_app

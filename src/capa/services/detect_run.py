@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from capa.errors import CapaError, InputError
+from capa.errors import CapaError, InputError, shown
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
 from capa.kb.records import ObservationRecord
@@ -36,6 +36,10 @@ class Inputs:
     def check(self) -> Inputs:
         if sum(x is not None and x != [] for x in (self.media, self.keywords, self.observations)) != 1:
             raise InputError("give exactly one of: image or video files, --keywords, or --observations")
+        lines = [str(m) for m in self.media or [] if Path(m).suffix.lower() in (".jsonl", ".ndjson", ".json")]
+        if lines:  # a keyword file given where frames go: say what reads it
+            raise InputError(f"{shown(lines[0])} holds observation lines, not frames: "
+                             f"`capa detect --observations {shown(lines[0])}` reads it")
         return self
 
 
