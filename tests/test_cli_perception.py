@@ -43,11 +43,14 @@ def test_a_corrupt_file_is_one_warning_line_and_the_rest_is_ingested(cli, walkth
     videos, _ = walkthrough
     (videos / "drinking" / "broken.mp4").write_bytes(b"not a video at all" * 100)
     result = cli("ingest", str(videos), "--json")
-    assert result.exit_code == 0
+    assert result.exit_code == 1  # a run with a failed file is not a success, for a script to see
     warnings = [line for line in result.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 1 and "broken.mp4" in warnings[0]
+    assert result.stderr.strip().splitlines()[-1].startswith("error: 1 of 9 files failed")
     data = json.loads(result.stdout)
     assert (data["done"], data["failed"]) == (8, 1)
+    again = cli("ingest", str(videos), "--keep-going")  # today's behaviour, asked for: exit 0
+    assert again.exit_code == 0 and "broken.mp4" in again.stderr
     strict = cli("ingest", str(videos), "--strict")
     assert strict.exit_code == 1 and "error:" in strict.stderr and "Traceback" not in strict.stderr
 

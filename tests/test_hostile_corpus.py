@@ -77,7 +77,7 @@ def test_an_image_whose_header_claims_65535_squared_pixels(built):
 
     cv2.imwrite(str(folder / "fine.png"), np.full((48, 64, 3), 120, np.uint8))
     result = capa("ingest", str(root / "videos"), "--json")
-    assert result.exit_code == 0, result.output  # the folder goes on past the bad file
+    assert result.exit_code == 1 and "1 of 2 files failed" in result.stderr  # the folder goes on past the bad file
     files = {f["path"].rsplit("/", 1)[-1]: f for f in json.loads(result.stdout)["files"]}
     assert files["fine.png"]["status"] == "done" and files["huge.png"]["status"] == "failed"
     assert "header claims more than" in files["huge.png"]["error"]

@@ -71,7 +71,7 @@ def test_a_folder_that_cannot_name_a_task_fails_its_clips_and_the_others_go_on(t
     bad.mkdir()
     write_clip(tmp_path / "videos" / "drinking" / "a.mp4", "drinking", rng)
     write_clip(bad / "b.mp4", "walking", rng)
-    result = cli("ingest", str(tmp_path / "videos"), "--json")
+    result = cli("ingest", str(tmp_path / "videos"), "--json", "--keep-going")
     assert result.exit_code == 0, result.output
     clips = {c["path"].rsplit("/", 2)[-2][:10]: c for c in json.loads(result.stdout)["files"]}
     assert clips["drinking"]["status"] == "done" and clips["drinking"]["label"] == "drinking"
