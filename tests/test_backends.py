@@ -204,6 +204,24 @@ def test_openai_model_list_check(httpserver):
         run(OpenAICompatible(httpserver.url_for(""), "llava", http=FAST).check())
 
 
+@pytest.mark.parametrize("models, sees", [
+    ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text"]}}]}, False),
+    ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text", "image"]}}]}, True),
+    ({"models": [{"name": "gemma", "capabilities": ["completion"]}], "data": [{"id": "gemma"}]}, False),
+    ({"models": [{"name": "gemma", "capabilities": ["completion", "multimodal"]}], "data": [{"id": "gemma"}]}, True),
+    ({"data": [{"id": "gemma"}]}, True),  # the server does not say: the first request will tell
+])
+def test_a_vision_stage_on_a_model_without_image_input_is_refused_before_any_work(httpserver, models, sees):
+    httpserver.expect_request("/v1/models").respond_with_json({"object": "list", **models})
+    backend = OpenAICompatible(httpserver.url_for(""), "gemma", http=FAST)
+    if sees:
+        run(backend.check(need_vision=True))
+    else:
+        with pytest.raises(BackendError, match="takes no images .* --mmproj"):
+            run(backend.check(need_vision=True))
+    run(OpenAICompatible(httpserver.url_for(""), "gemma", http=FAST).check())  # the text stage needs none
+
+
 def test_api_base_accepts_both_forms():
     assert api_base("http://h:8000") == api_base("http://h:8000/v1/") == "http://h:8000/v1"
 
@@ -275,6 +293,7 @@ def _tiny_jpeg() -> bytes:
 def test_the_keyword_schema_bounds_the_answer():
     words = KEYWORDS_SCHEMA["properties"]["keywords"]
     assert words["maxItems"] == 15 and words["items"]["maxLength"] == 40 and words["minItems"] == 1
+    assert words["uniqueItems"] is True  # a model repeating itself fills no slots
     assert 150 < KEYWORD_TOKENS < 512  # sized to the schema, not a fixed 512
 
 

@@ -20,7 +20,7 @@ __all__ = ["KEYWORD_TOKENS", "TokenBudget"]  # re-exported: the budgets live whe
 KEYWORDS_SCHEMA = {
     "type": "object",
     "properties": {"keywords": {
-        "type": "array", "minItems": 1, "maxItems": MAX_KEYWORDS,
+        "type": "array", "minItems": 1, "maxItems": MAX_KEYWORDS, "uniqueItems": True,
         "items": {"type": "string", "minLength": 1, "maxLength": MAX_KEYWORD_CHARS}}},
     "required": ["keywords"],
     "additionalProperties": False,

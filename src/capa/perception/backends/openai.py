@@ -17,6 +17,22 @@ def api_base(url: str) -> str:
     return url if url.endswith("/v1") else url + "/v1"
 
 
+def input_modalities(models: dict, model: str) -> set[str] | None:
+    """What `model` takes as input, as `/v1/models` says: llama.cpp's `architecture.input_modalities`,
+    or its Ollama-style list's `capabilities` ("multimodal"); None when the server does not say."""
+    for entry in models.get("data", []):
+        if isinstance(entry, dict) and entry.get("id") == model:
+            arch = entry.get("architecture")
+            if isinstance(arch, dict) and isinstance(arch.get("input_modalities"), list):
+                return {str(m) for m in arch["input_modalities"]}
+    for entry in models.get("models", []):
+        if isinstance(entry, dict) and model in (entry.get("name"), entry.get("model")):
+            capabilities = entry.get("capabilities")
+            if isinstance(capabilities, list):
+                return {"text", "image"} if "multimodal" in capabilities else {"text"}
+    return None
+
+
 class OpenAICompatible:
     name = "openai"
 
@@ -90,6 +106,10 @@ class OpenAICompatible:
         served = [str(m["id"]) for m in body.get("data", []) if isinstance(m, dict) and m.get("id")]
         if served and self.model not in served:
             raise BackendError(f"model '{self.model}' is not served at {self.url}; it serves: {', '.join(served[:8])}")
+        inputs = input_modalities(body, self.model)
+        if need_vision and inputs is not None and "image" not in inputs:
+            raise BackendError(f"model '{self.model}' at {self.url} takes no images (its inputs: {', '.join(sorted(inputs))}); "
+                               "serve a vision model (llama.cpp: --mmproj PROJECTOR.gguf)")
 
     async def _ask_slots(self) -> None:
         """llama.cpp says how many requests it serves at once (`/props`: total_slots); more in
