@@ -115,3 +115,35 @@ def test_a_dead_url_is_still_unavailable_at_once():
     with pytest.raises(Unavailable, match="after 2 attempts"):
         _ask(JsonClient(f"http://127.0.0.1:{port}", QUICK))
     assert time.monotonic() - began < 2
+
+
+def _config(**given):
+    from capa.commands.perception import config
+
+    values = dict(vision_backend=None, vision_url=None, vision_model=None, text_backend=None, text_url=None,
+                  text_model=None, concurrency=None, prompt_file=None, seed=0, detector="adaptive", threshold=None,
+                  min_scene_len=0.5, max_frames=16, frame_skip=1, connect_timeout=1.0, read_timeout=5.0, retries=1,
+                  vision_max_tokens=320, text_max_tokens=200)
+    return config(**{**values, **given})
+
+
+def test_the_one_model_a_server_serves_is_used_when_none_was_named_and_said_once(httpserver):
+    httpserver.expect_request("/v1/models").respond_with_json({"object": "list", "data": [{"id": "gemma"}]})
+    url = httpserver.url_for("")
+    both = _config(vision_backend="openai", vision_url=url, text_backend="openai", text_url=url)
+    assert (both.vision.model, both.text.model) == ("gemma", "gemma")
+    assert len(both.notes) == 2 and "serves one model, gemma: using it" in both.notes[0]
+    assert len(httpserver.log) == 1  # one server for both stages is asked once
+    named = _config(text_backend="openai", text_url=url, text_model="deepseek")  # a model named is kept ...
+    assert named.text.model == "deepseek" and named.notes == ()  # ... and the stage check lists what is served
+
+
+def test_a_server_serving_several_models_or_none_leaves_the_default(httpserver):
+    httpserver.expect_request("/api/tags").respond_with_json({"models": [{"name": "a:1"}, {"name": "b:2"}]})
+    several = _config(text_backend="ollama", text_url=httpserver.url_for(""))
+    assert several.text.model == "deepseek-r1:7b" and several.notes == ()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    down = _config(text_backend="openai", text_url=f"http://127.0.0.1:{port}")
+    assert down.text.model == "deepseek-ai/DeepSeek-R1-Distill-Qwen-7B" and down.notes == ()

@@ -80,12 +80,15 @@ FrameSkip = Annotated[int, typer.Option(
 
 
 def announce(config: PerceptionConfig) -> None:
-    """Say once, on stderr, when a stage falls back to the offline stub."""
+    """Say once, on stderr, when a stage falls back to the offline stub or takes the one model
+    its server serves."""
+    from rich.markup import escape
+
     from capa.commands.common import err
 
-    note = config.stub_note()
-    if note:
-        err.print(f"[dim]note:[/] {note}", markup=True)
+    for note in [config.stub_note(), *config.notes]:
+        if note:
+            err.print(f"[dim]note:[/] {escape(note)}", markup=True)
 
 
 PARAMS = ("vision_backend", "vision_url", "vision_model", "text_backend", "text_url", "text_model", "concurrency",
@@ -113,14 +116,20 @@ def config(*, vision_backend, vision_url, vision_model, text_backend, text_url, 
     from capa.perception.frames import KeyframeOptions
     from capa.perception.pipeline import PerceptionConfig
 
+    http = HttpOptions(connect_timeout=connect_timeout, read_timeout=read_timeout, attempts=retries + 1)
+    asked: dict = {}  # one server for both stages is asked once
+    vision, vision_note = backends.settle_model(backends.resolve("vision", vision_backend, vision_url, vision_model),
+                                                http, asked)
+    text, text_note = backends.settle_model(backends.resolve("text", text_backend, text_url, text_model), http, asked)
     return PerceptionConfig(
-        vision=backends.resolve("vision", vision_backend, vision_url, vision_model),
-        text=backends.resolve("text", text_backend, text_url, text_model),
+        vision=vision,
+        text=text,
+        notes=tuple(n for n in (vision_note, text_note) if n),
         prompts=Prompts.load(prompt_file),
         keyframes=KeyframeOptions(detector=detector, threshold=threshold, min_scene_len=min_scene_len,
                                   max_frames=max_frames, frame_skip=frame_skip),
         concurrency=concurrency,
         seed=seed,
-        http=HttpOptions(connect_timeout=connect_timeout, read_timeout=read_timeout, attempts=retries + 1),
+        http=http,
         tokens=TokenBudget(description=vision_max_tokens, keywords=text_max_tokens),
     )

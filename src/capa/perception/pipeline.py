@@ -33,6 +33,7 @@ class PerceptionConfig:
     seed: int = 0
     http: HttpOptions = HttpOptions()
     tokens: TokenBudget = TokenBudget()
+    notes: tuple[str, ...] = ()  # what was decided for the user (a served model taken), said once
 
     def slots(self, stage: backends.StageConfig, served: int | None = None) -> int:
         if self.concurrency is not None:

@@ -35,6 +35,7 @@ class StageConfig:
     url: str | None
     model: str
     defaulted: bool  # nothing was configured: the stub stands in
+    model_given: bool = True  # named by a flag or CAPA_*_MODEL (else the backend's default)
 
     @property
     def label(self) -> str:
@@ -57,7 +58,45 @@ def resolve(stage: str, backend: str | None, url: str | None, model: str | None)
         model = StubVision.model if stage == "vision" else StubText.model
         return StageConfig(stage, backend, None, model, defaulted)
     return StageConfig(stage, backend, canonical_url(backend, url or DEFAULT_URLS[backend]),
-                       model or DEFAULT_MODELS[(backend, stage)], defaulted)
+                       model or DEFAULT_MODELS[(backend, stage)], defaulted, model_given=model is not None)
+
+
+def served_models(config: StageConfig, http: HttpOptions) -> list[str] | None:
+    """The models the stage's server lists (OpenAI's /v1/models, Ollama's /api/tags); None when
+    it cannot be asked (down, no list, a key it refuses): the stage's check then says why."""
+    import httpx
+
+    assert config.url is not None
+    path, key, field = ("/v1/models", "data", "id") if config.backend == "openai" else ("/api/tags", "models", "name")
+    headers = {"Authorization": f"Bearer {os.environ['CAPA_API_KEY']}"} if os.environ.get("CAPA_API_KEY") else {}
+    try:
+        response = httpx.get(config.url + path, headers=headers,
+                             timeout=httpx.Timeout(http.connect_timeout, connect=http.connect_timeout))
+        entries = response.json().get(key) if response.status_code == 200 else None
+    except (httpx.HTTPError, ValueError, AttributeError):
+        return None
+    if not isinstance(entries, list):
+        return None
+    return [str(e[field]) for e in entries if isinstance(e, dict) and e.get(field)]
+
+
+def settle_model(config: StageConfig, http: HttpOptions, asked: dict | None = None) -> tuple[StageConfig, str | None]:
+    """A stage whose model nobody named, on a server that serves exactly one other model, uses
+    that one (and a note says so); otherwise the stage as it is - a named model that is not
+    served is the stage check's clear error, with the list. `asked` caches lists by URL."""
+    if config.backend == "stub" or config.model_given:
+        return config, None
+    asked = {} if asked is None else asked
+    if (config.backend, config.url) not in asked:
+        asked[(config.backend, config.url)] = served_models(config, http)
+    served = asked[(config.backend, config.url)]
+    if not served or config.model in served or len(served) != 1:
+        return config, None
+    from dataclasses import replace
+
+    note = (f"the {config.stage} model {config.model} is not served at {config.url}, which serves one model, "
+            f"{served[0]}: using it (--{config.stage}-model names another)")
+    return replace(config, model=served[0]), note
 
 
 def _stub(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
