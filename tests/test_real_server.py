@@ -38,10 +38,9 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server():
+def _serve(*extra: str):
     port = _free_port()
-    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("llama_server.py")), str(port)],
+    proc = subprocess.Popen([sys.executable, str(Path(__file__).with_name("llama_server.py")), str(port), *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180
@@ -59,6 +58,20 @@ def server():
     yield url, model
     proc.terminate()
     proc.wait(30)
+
+
+@pytest.fixture(scope="module")
+def server():
+    yield from _serve()
+
+
+@pytest.fixture(scope="module")
+def seeing_server(tmp_path_factory):
+    """The same model with a tiny random vision projector: it takes images (and says noise)."""
+    pytest.importorskip("gguf", reason="the gguf package writes the test projector (pip install gguf)")
+    from tiny_projector import write
+
+    yield from _serve(str(write(tmp_path_factory.mktemp("projector") / "mmproj-tiny.gguf")))
 
 
 def _env(monkeypatch, url, model):
@@ -106,3 +119,36 @@ def test_ingest_a_folder_through_a_real_server(server, cli, monkeypatch, tmp_pat
     monkeypatch.setenv("CAPA_TEXT_URL", url + "/v1/")  # the same server, spelt otherwise
     spelt = json.loads(cli("ingest", str(videos), "--max-frames", "2", "--json").stdout)
     assert spelt["skipped"] == 1
+
+
+def test_the_vision_stage_on_a_real_server_detects_and_ingests(seeing_server, cli, monkeypatch, tmp_path, db_url):
+    """The wire format and the bookkeeping, not the words: the projector's weights are random.
+    The keyword stage stays on the stub here: from a random projector's noise the 270M model
+    writes keyword JSON without end (the text stage meets the real server in the tests above)."""
+    url, model = seeing_server
+    monkeypatch.setenv("CAPA_VISION_BACKEND", "openai")
+    monkeypatch.setenv("CAPA_VISION_URL", url)  # nothing else: the model is the one it serves
+    monkeypatch.delenv("CAPA_VISION_MODEL", raising=False)
+    monkeypatch.setenv("CAPA_TEXT_BACKEND", "stub")
+    train = tmp_path / "train.jsonl"
+    assert cli("kb", "synth", "--world", "activity", "--per-task", "20", "--out", str(train)).exit_code == 0
+    assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
+    assert cli("kb", "synth-videos", str(tmp_path / "videos"), "--tasks", "1", "--clips", "1",
+               "--stills", str(tmp_path / "stills")).exit_code == 0
+    still = next((tmp_path / "stills").glob("*.jpg"))
+    started = time.perf_counter()
+    seen = cli("detect", str(still), "--json", "--vision-max-tokens", "64")
+    assert seen.exit_code == 0, seen.output
+    assert f"serves one model, {model}: using it" in seen.stderr  # said once, no model named
+    (found,) = json.loads(seen.stdout)["detections"]
+    assert found["decision"] in ("known", "similar", "unfamiliar")
+    print(f"\nreal vision server: detect {still.name} in {time.perf_counter() - started:.1f} s")
+    ingested = cli("ingest", str(tmp_path / "videos"), "--max-frames", "1", "--json", "--vision-max-tokens", "64")
+    assert ingested.exit_code == 0, ingested.output
+    report = json.loads(ingested.stdout)
+    assert report["done"] == 1 and report["failed"] == 0 and report["frames"] == 1, report
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:
+        rows = conn.execute(select(Observation.model, Observation.backend, Observation.description)
+                            .where(Observation.kind.in_(("ingest", "detect")))).all()
+    assert len(rows) == 2 and all(r.backend == "openai/stub" and r.model.startswith(f"{model} / ") for r in rows), rows
+    assert all(r.description for r in rows)  # what the server said of the frame it was sent
