@@ -265,6 +265,16 @@ def test_invalid_keyword_json_twice_fails_that_frame(httpserver):
     assert len(httpserver.log) == 2
 
 
+def test_an_answer_of_the_prompts_own_words_is_retried(httpserver):
+    """A small model with nothing to say repeats the instruction ("posture", "body", "words"):
+    that is no answer, unless the description itself says those words."""
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply('{"keywords": ["posture", "body parts"]}'))
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply('{"keywords": ["cup", "posture"]}'))
+    result = asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
+    assert result.keywords == ["cup", "posture"] and len(httpserver.log) == 2  # the first answer retried
+    assert parse_keywords('["person", "walk"]', frozenset({"walk", "posture"})) == ["person", "walk"]
+
+
 def test_the_keyword_prompt_carries_the_description(httpserver):
     httpserver.expect_request("/api/chat").respond_with_json(ollama_reply('["x"]'))
     asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))

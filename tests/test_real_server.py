@@ -152,3 +152,28 @@ def test_the_vision_stage_on_a_real_server_detects_and_ingests(seeing_server, cl
                             .where(Observation.kind.in_(("ingest", "detect")))).all()
     assert len(rows) == 2 and all(r.backend == "openai/stub" and r.model.startswith(f"{model} / ") for r in rows), rows
     assert all(r.description for r in rows)  # what the server said of the frame it was sent
+
+
+def test_the_same_keyword_request_twice_gets_the_same_answer(server):
+    """Temperature 0 and a fixed seed: the real server repeats itself, with another request (and
+    so another prompt in its cache) between the two."""
+    import asyncio
+
+    from capa.perception.backends.base import Prompts
+    from capa.perception.backends.openai import OpenAICompatible
+
+    url, model = server
+    prompt = Prompts.load().text
+
+    async def ask() -> list[str]:
+        backend = OpenAICompatible(url, model)
+        try:
+            first = await backend.keywords("A man in a red jacket rides a bicycle down a wet street.", prompt)
+            await backend.keywords("Two children feed ducks at the edge of a pond.", prompt)
+            again = await backend.keywords("A man in a red jacket rides a bicycle down a wet street.", prompt)
+            return [first, again]
+        finally:
+            await backend.aclose()
+
+    first, again = asyncio.run(ask())
+    assert first == again

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.perception import backends
-from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, TokenBudget, parse_keywords
+from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, TokenBudget, parse_keywords, words_of
 from capa.perception.backends.http import HttpOptions
 from capa.perception.frames import Keyframe, KeyframeOptions
 from capa.perception.limit import AdaptiveLimit
@@ -102,12 +102,13 @@ class Perception:
         if not description:
             raise BackendError(f"{frame.source} frame {frame.index}: {self.vision.model} returned an empty description")
         prompt = prompts.text.replace("{description}", description)
+        instructions = words_of(prompts.text.replace("{description}", "")) - words_of(description)
         problem: InvalidOutput | None = None
         for attempt in (0, 1):  # the second try is nudged (seed, temperature, budget): see TextBackend
             try:
                 async with self._text_slots.slot():
                     raw = await self.text.keywords(description, prompt, attempt)
-                return Perceived(frame, description, parse_keywords(raw))
+                return Perceived(frame, description, parse_keywords(raw, instructions))
             except InvalidOutput as err:
                 problem = err
                 log.info("%s frame %d: unusable keyword output (try %d): %s", frame.source, frame.index, attempt + 1, err)

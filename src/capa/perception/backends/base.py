@@ -125,8 +125,14 @@ def strip_reasoning(text: str) -> str:
     return fenced.group(1) if fenced else text
 
 
-def parse_keywords(raw: str) -> list[str]:
-    """`{"keywords": [...]}` or a bare JSON list of strings, after stripping reasoning."""
+def words_of(text: str) -> frozenset[str]:
+    return frozenset(re.findall(r"[a-z]+", text.lower()))
+
+
+def parse_keywords(raw: str, instructions: frozenset[str] = frozenset()) -> list[str]:
+    """`{"keywords": [...]}` or a bare JSON list of strings, after stripping reasoning.
+    `instructions`: words of the prompt that the description does not hold - an answer made of
+    those alone repeats the instruction, not the frame, and is no answer."""
     text = strip_reasoning(raw)
     try:
         data = json.loads(text)
@@ -140,4 +146,6 @@ def parse_keywords(raw: str) -> list[str]:
     words = [k.strip() for k in data if k.strip() and k.strip().lower() not in SCHEMA_WORDS]
     if not words:
         raise InvalidOutput("the model returned no keywords")
+    if instructions and all(words_of(w) <= instructions for w in words):
+        raise InvalidOutput(f"the answer holds only the prompt's own words ({', '.join(words[:5])})")
     return words
