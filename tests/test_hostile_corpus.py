@@ -227,3 +227,26 @@ def test_a_knowledge_base_that_can_only_be_read_opens_for_reading(built):
     assert [r["decision"] for r in json.loads(got["detect"][1])["detections"]] == \
         [r["decision"] for r in detect["detections"]]
     assert got["build"][0] != 0 and "Traceback" not in got["build"][1]
+
+
+def test_media_that_is_not_what_its_name_says_is_one_line_each_and_stores_no_observation(built):
+    capa, db, root = built
+    folder = root / "bad" / "drinking"
+    folder.mkdir(parents=True)
+    (folder / "notes.mp4").write_text("this is text, not a video\n" * 50)
+    (folder / "empty.mp4").write_bytes(b"")
+    (folder / "bomb.png").write_bytes(_png(100_000, 100_000))
+    for name in ("notes.mp4", "empty.mp4", "bomb.png"):
+        alone = capa("detect", str(folder / name))
+        assert alone.exit_code != 0 and "Traceback" not in alone.output, name
+        assert [line for line in alone.stderr.splitlines() if line.startswith(("warning:", "error:"))][-1].startswith(
+            "error:"), alone.stderr
+    run = capa("ingest", str(root / "bad"), "--json")
+    assert run.exit_code == 1 and "3 of 3 files failed" in run.stderr  # the exit code says so
+    files = {f["path"].rsplit("/", 1)[-1]: f for f in json.loads(run.stdout)["files"]}
+    assert {n: f["status"] for n, f in files.items()} == {"notes.mp4": "failed", "empty.mp4": "failed",
+                                                           "bomb.png": "failed"}
+    raw = sqlite3.connect(db)
+    stored = raw.execute("SELECT count(*) FROM observations WHERE kind = 'ingest'").fetchone()[0]
+    raw.close()
+    assert stored == 0
