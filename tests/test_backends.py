@@ -12,6 +12,7 @@ from capa.perception import backends
 from capa.perception.backends.base import (
     CUT_OFF,
     KEYWORD_TOKENS,
+    KEYWORDS_GRAMMAR,
     KEYWORDS_SCHEMA,
     BackendError,
     InvalidOutput,
@@ -353,6 +354,22 @@ def test_llama_cpp_slots_set_the_concurrency(httpserver):
     assert model.slots == 1
     config = config_for(httpserver.url_for(""), backend="openai")
     assert config.slots(config.text, model.slots) == 1 and config.slots(config.text, None) == 4
+
+
+def test_a_llama_cpp_server_gets_a_grammar_without_free_white_space(httpserver):
+    """llama.cpp's grammar for a JSON schema lets a model loop on spaces and new lines; capa
+    sends its own, which allows none between tokens. Other servers get the schema."""
+    httpserver.expect_request("/v1/models").respond_with_json({"data": [{"id": "m"}]})
+    httpserver.expect_request("/props").respond_with_json({"total_slots": 1})
+    httpserver.expect_request("/v1/chat/completions").respond_with_json(
+        {"choices": [{"index": 0, "message": {"role": "assistant", "content": '{"keywords":["cup"]}'},
+                      "finish_reason": "stop"}]})
+    model = OpenAICompatible(httpserver.url_for(""), "m", http=FAST)
+    run(model.check())
+    assert parse_keywords(run(model.keywords("a cup", "Extract: a cup"))) == ["cup"]
+    sent = json.loads(httpserver.log[-1][0].get_data())
+    assert sent["grammar"] == KEYWORDS_GRAMMAR and "response_format" not in sent
+    assert 'root ::= "{\\"keywords\\":[" item ("," item){0,14} "]}"' in KEYWORDS_GRAMMAR
 
 
 def test_urls_are_one_spelling_per_server():

@@ -122,14 +122,13 @@ def test_ingest_a_folder_through_a_real_server(server, cli, monkeypatch, tmp_pat
 
 
 def test_the_vision_stage_on_a_real_server_detects_and_ingests(seeing_server, cli, monkeypatch, tmp_path, db_url):
-    """The wire format and the bookkeeping, not the words: the projector's weights are random.
-    The keyword stage stays on the stub here: from a random projector's noise the 270M model
-    writes keyword JSON without end (the text stage meets the real server in the tests above)."""
+    """Both stages on the real server, nothing set but the URL. The wire format and the
+    bookkeeping are checked, not the words: the projector's weights are random."""
     url, model = seeing_server
-    monkeypatch.setenv("CAPA_VISION_BACKEND", "openai")
-    monkeypatch.setenv("CAPA_VISION_URL", url)  # nothing else: the model is the one it serves
-    monkeypatch.delenv("CAPA_VISION_MODEL", raising=False)
-    monkeypatch.setenv("CAPA_TEXT_BACKEND", "stub")
+    for stage in ("VISION", "TEXT"):
+        monkeypatch.setenv(f"CAPA_{stage}_BACKEND", "openai")
+        monkeypatch.setenv(f"CAPA_{stage}_URL", url)  # nothing else: the model is the one it serves
+        monkeypatch.delenv(f"CAPA_{stage}_MODEL", raising=False)
     train = tmp_path / "train.jsonl"
     assert cli("kb", "synth", "--world", "activity", "--per-task", "20", "--out", str(train)).exit_code == 0
     assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
@@ -137,20 +136,22 @@ def test_the_vision_stage_on_a_real_server_detects_and_ingests(seeing_server, cl
                "--stills", str(tmp_path / "stills")).exit_code == 0
     still = next((tmp_path / "stills").glob("*.jpg"))
     started = time.perf_counter()
-    seen = cli("detect", str(still), "--json", "--vision-max-tokens", "64")
+    seen = cli("detect", str(still), "--json")
     assert seen.exit_code == 0, seen.output
-    assert f"serves one model, {model}: using it" in seen.stderr  # said once, no model named
+    assert f"serves one model, {model}: using it" in seen.stderr  # said once a stage, no model named
     (found,) = json.loads(seen.stdout)["detections"]
     assert found["decision"] in ("known", "similar", "unfamiliar")
-    print(f"\nreal vision server: detect {still.name} in {time.perf_counter() - started:.1f} s")
-    ingested = cli("ingest", str(tmp_path / "videos"), "--max-frames", "1", "--json", "--vision-max-tokens", "64")
+    print(f"\nreal vision server, both stages: detect {still.name} in {time.perf_counter() - started:.1f} s")
+    started = time.perf_counter()
+    ingested = cli("ingest", str(tmp_path / "videos"), "--max-frames", "1", "--json")
     assert ingested.exit_code == 0, ingested.output
     report = json.loads(ingested.stdout)
     assert report["done"] == 1 and report["failed"] == 0 and report["frames"] == 1, report
+    print(f"real vision server, both stages: ingest of one keyframe in {time.perf_counter() - started:.1f} s")
     with KnowledgeBase(db_url) as kb, kb.begin() as conn:
         rows = conn.execute(select(Observation.model, Observation.backend, Observation.description)
                             .where(Observation.kind.in_(("ingest", "detect")))).all()
-    assert len(rows) == 2 and all(r.backend == "openai/stub" and r.model.startswith(f"{model} / ") for r in rows), rows
+    assert len(rows) == 2 and all(r.backend == "openai/openai" and r.model == f"{model} / {model}" for r in rows), rows
     assert all(r.description for r in rows)  # what the server said of the frame it was sent
 
 

@@ -27,6 +27,16 @@ KEYWORDS_SCHEMA = {
 }
 
 
+# The same answer as a llama.cpp grammar (GBNF), with no white space between its tokens and no
+# tab or new line inside a keyword: llama.cpp's own grammar for a JSON schema lets a model
+# emit spaces, tabs and new lines without end, and a small model given noise fills the whole
+# budget with them (tests/test_real_server.py).
+KEYWORDS_GRAMMAR = (
+    'root ::= "{\\"keywords\\":[" item ("," item){0,' + str(MAX_KEYWORDS - 1) + '} "]}"\n'
+    'item ::= "\\"" char{1,' + str(MAX_KEYWORD_CHARS) + '} "\\""\n'
+    'char ::= [^"\\\\\\x00-\\x1f]\n'
+)
+
 log = logging.getLogger(__name__)
 SCHEMA_WORDS = frozenset({"keyword", "keywords"})
 

@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import base64
 
-from capa.perception.backends.base import KEYWORDS_SCHEMA, BackendError, TokenBudget, Truncated, mark_cut_off
+from capa.perception.backends.base import (
+    KEYWORDS_GRAMMAR,
+    KEYWORDS_SCHEMA,
+    BackendError,
+    TokenBudget,
+    Truncated,
+    mark_cut_off,
+)
 from capa.perception.backends.http import HttpOptions, JsonClient, StatusError
 from capa.perception.frames import Keyframe
 
@@ -41,6 +48,7 @@ class OpenAICompatible:
         self.url, self.model = api_base(url), model
         self.seed, self.tokens, self.has_key = seed, tokens, bool(api_key)
         self.slots: int | None = None  # what the server says it serves at once (llama.cpp /props)
+        self.llama_cpp = False  # it answered /props as llama.cpp's server does
         self.client = JsonClient(self.url, http, api_key=api_key)
         self.root = JsonClient(self.url.removesuffix("/v1"), http, api_key=api_key)
 
@@ -85,10 +93,14 @@ class OpenAICompatible:
         return mark_cut_off(text, frame, self.tokens.description) if finish == "length" else text
 
     async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
-        fmt = {"type": "json_schema", "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}}
+        if self.llama_cpp:  # its grammar for the schema lets a model loop on white space; this one does not
+            shape: dict = {"grammar": KEYWORDS_GRAMMAR}
+        else:
+            shape = {"response_format": {"type": "json_schema",
+                                         "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}}}
         budget = self.tokens.keywords * (2 if attempt else 1)
-        text, finish = await self._complete(prompt, response_format=fmt, max_tokens=budget, seed=self.seed + attempt,
-                                            temperature=0.3 if attempt else 0.0)
+        text, finish = await self._complete(prompt, max_tokens=budget, seed=self.seed + attempt,
+                                            temperature=0.3 if attempt else 0.0, **shape)
         if finish == "length":
             raise Truncated(f"the keyword answer was cut off at {budget} tokens (--text-max-tokens)")
         return text
@@ -120,7 +132,7 @@ class OpenAICompatible:
             return  # not llama.cpp, or it does not say: the configured concurrency stands
         slots = props.get("total_slots")
         if isinstance(slots, int) and slots > 0:
-            self.slots = slots
+            self.slots, self.llama_cpp = slots, True
 
     async def aclose(self) -> None:
         await self.client.aclose()
