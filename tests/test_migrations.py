@@ -1,8 +1,10 @@
 """Schema creation and upgrade survive `kill -9` at every statement, and racing processes.
 
 A forked child runs the migrations and is killed by SIGKILL just before its k-th SQL
-statement, for every k; the parent then opens the database as a user would and finds it
-whole: at head, with every row stored before, and the schema the migrations promise.
+statement - for every k where each statement commits (the legacy path), at the points that
+cover an atomic migration's one transaction otherwise (`_kill_points`); the parent then opens
+the database as a user would and finds it whole: at head, with every row stored before, and the
+schema the migrations promise.
 """
 
 from __future__ import annotations
@@ -66,6 +68,16 @@ def _statement_count(url: str, legacy: bool = False) -> int:
     return len(seen)
 
 
+def _kill_points(statements: int, atomic: bool) -> list[int]:
+    """Where to kill. A migration that commits per statement (legacy) can break at any of them:
+    all. An atomic one is one transaction, so every kill before its commit must leave the same
+    database; a statement that committed by itself would show at every kill after it - so the
+    first five, every seventh and the last five (around the commit) cover what every one would."""
+    if not atomic:
+        return list(range(1, statements + 1))
+    return sorted({*range(1, 6), *range(1, statements + 1, 7), *range(max(1, statements - 4), statements + 1)})
+
+
 def _at_0001_with_rows(path) -> str:
     url = f"sqlite:///{path}"
     engine = create_engine(url)
@@ -91,12 +103,13 @@ def _assert_whole(url: str, rows_expected: bool) -> None:
 def test_a_kill_at_every_statement_of_schema_creation_leaves_a_database_that_opens(tmp_path, legacy):
     statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}", legacy)
     assert statements > 20
+    points = _kill_points(statements, atomic=not legacy)
     killed = 0
-    for k in range(1, statements + 1):
+    for k in points:
         url = f"sqlite:///{tmp_path / f'new{k}.db'}"
         killed += _run_child(url, k, legacy)
         _assert_whole(url, rows_expected=False)
-    assert killed == statements  # every step was really interrupted
+    assert killed == len(points)  # every kill really interrupted
 
 
 @pytest.mark.parametrize("legacy", [False, True], ids=["atomic", "legacy-then-repaired"])
@@ -105,8 +118,9 @@ def test_a_kill_at_every_statement_of_an_upgrade_keeps_the_old_rows(tmp_path, le
     _at_0001_with_rows(template)
     shutil.copy(template, tmp_path / "probe.db")
     statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}", legacy)
+    points = _kill_points(statements, atomic=not legacy)
     killed = 0
-    for k in range(1, statements + 1):
+    for k in points:
         shutil.copy(template, tmp_path / f"old{k}.db")
         url = f"sqlite:///{tmp_path / f'old{k}.db'}"
         killed += _run_child(url, k, legacy)
@@ -116,7 +130,7 @@ def test_a_kill_at_every_statement_of_an_upgrade_keeps_the_old_rows(tmp_path, le
                 assert current_revision(conn) in ("0001", head_revision())
             engine.dispose()
         _assert_whole(url, rows_expected=True)
-    assert killed == statements
+    assert killed == len(points)
 
 
 def test_processes_opening_one_new_database_at_once_all_succeed(tmp_path):
@@ -194,8 +208,9 @@ def test_a_kill_at_every_statement_of_moving_the_old_version_table_keeps_the_dat
     _as_before_0009(template)
     shutil.copy(template, tmp_path / "probe.db")
     statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}")
+    points = _kill_points(statements, atomic=True)
     killed = 0
-    for k in range(1, statements + 1):
+    for k in points:
         shutil.copy(template, tmp_path / f"old{k}.db")
         url = f"sqlite:///{tmp_path / f'old{k}.db'}"
         killed += _run_child(url, k)
@@ -204,7 +219,7 @@ def test_a_kill_at_every_statement_of_moving_the_old_version_table_keeps_the_dat
         with engine.connect() as conn:  # the old table is gone: Optuna may have it
             assert conn.exec_driver_sql("SELECT name FROM sqlite_master WHERE name = 'alembic_version'").first() is None
         engine.dispose()
-    assert killed == statements
+    assert killed == len(points)
 
 
 def test_an_optuna_study_and_the_knowledge_base_share_one_database(tmp_path):
