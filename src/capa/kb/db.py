@@ -77,6 +77,9 @@ def create_kb_engine(url: str) -> Engine:
         # A server may drop a pooled connection between two transactions (a restart, an idle
         # timeout, pg_terminate_backend): each checkout tests it first and reconnects.
         kwargs = {"pool_pre_ping": True}
+        if parsed.get_backend_name() == "postgresql" and parsed.get_driver_name() == "psycopg":
+            # Text as UTF-8 even from a SQL_ASCII database, where psycopg would hand back bytes.
+            kwargs["connect_args"] = {"client_encoding": "utf8"}
     try:
         engine = create_engine(url, **kwargs)
     except exc.NoSuchModuleError:
