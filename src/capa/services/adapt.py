@@ -74,7 +74,6 @@ from capa.services.adapt_steps import (
     detected,
     jaccard,
     name_of,
-    parent_tid,
     seen_again,
     truth_of,
     voted_parent,
@@ -115,8 +114,6 @@ class Adapter:
         self.stored: taskset_service.StoredPolicy
         self.trainer: taskset.Trainer
         self.policy_changed = False
-        self._parents: dict[int, int | None] = {}
-        self._parents_read = -1
         stored = taskset_service.load(kb)
         if stored is None:
             raise CapaError("no task-set policy yet; `capa kb build FILE.jsonl` trains one (or drop --no-policy)")
@@ -205,17 +202,6 @@ class Adapter:
     def _name(self, conn, seen: Seen, tid: int) -> str:
         """A task's name: made or renamed in this step, else as the step began, else the store's."""
         return self.akb.named(tid) or seen.by_id.get(tid) or name_of(conn, tid)
-
-    def _parent(self, conn, tid: int | None) -> int | None:
-        """The task `tid` was derived from; a task's parent never changes, so it is read once
-        (the memo is dropped when a task is deleted or another process's write is read)."""
-        if tid is None:
-            return None
-        if self._parents_read != self.akb.reads:
-            self._parents, self._parents_read = {}, self.akb.reads
-        if tid not in self._parents:
-            self._parents[tid] = parent_tid(conn, tid)
-        return self._parents[tid]
 
     def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
         names = task_ids(conn)
@@ -315,7 +301,7 @@ class Adapter:
         if item.label is None:
             return
         chosen = (self._identity(conn, seen, seen.chosen_tid) if step.action != "explore" else None) or step.chosen_set
-        parent = self._parent(conn, seen.chosen_tid)
+        parent = self.akb.parent(conn, seen.chosen_tid)
         right = appropriate(step.truth, item, chosen, self._identity(conn, seen, parent))
         step.adaptation_correct = right
         step.reward = 1.0 if right else -1.0
@@ -348,7 +334,6 @@ class Adapter:
             self.stored.slots[self.stored.slots.index(seen.made)] = None
             store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
             self.akb.delete_task(conn, seen.made)
-            self._parents.clear()  # its id may be given to another task
             step.counted_task, step.new_task, self.policy_changed = label, None, True
         elif seen.candidate is not None and label_tid is not None:
             # Not novel after all: count it where it belongs, no longer a candidate.

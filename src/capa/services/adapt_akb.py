@@ -25,6 +25,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
 from capa.kb.store import bump_revision, get_revision
 from capa.novelty.matrix import CountsMatrix
+from capa.services.adapt_steps import parent_tid
 
 
 class LiveAKB:
@@ -34,6 +35,9 @@ class LiveAKB:
         self.word_ids = np.zeros(0, dtype=np.int64)  # keyword id of each column, ascending (as a read orders them)
         self._started: int | None = None  # the revision the step's transaction found, under the lock
         self.reads = 0  # whole reads of the store: the first, and each after a change memory could not follow
+        # Task -> the task it was derived from: fixed when a task is made, so read once; forgotten
+        # with the matrix (another process's write) and when a task is deleted (its id may return).
+        self._parents: dict[int, int | None] = {}
         self.begin_step()
 
     def current(self, conn) -> CountsMatrix:
@@ -43,6 +47,7 @@ class LiveAKB:
         if self.matrix is None or self.matrix.revision != revision:  # first use, or another process wrote
             snapshot = LiveCounts.read(conn).snapshot(revision)
             self.reads += 1
+            self._parents.clear()
             assert snapshot.word_ids is not None
             self.matrix, self.word_ids = CountsMatrix.from_snapshot(snapshot), snapshot.word_ids
         return self.matrix
@@ -105,6 +110,14 @@ class LiveAKB:
         if self._dirty:
             self._made = bump_revision(conn)
 
+    def parent(self, conn, tid: int | None) -> int | None:
+        """The task `tid` was derived from (None: none, or no task)."""
+        if tid is None:
+            return None
+        if tid not in self._parents:
+            self._parents[tid] = parent_tid(conn, tid)
+        return self._parents[tid]
+
     def named(self, tid: int) -> str | None:
         """The name of a task this step made or renamed."""
         return self._tasks.get(tid)
@@ -133,5 +146,6 @@ class LiveAKB:
 
     def delete_task(self, conn, tid: int) -> None:
         store.delete_task(conn, tid, bump=False)
+        self._parents.clear()
         self._dropped = True
         self._wrote(conn)
