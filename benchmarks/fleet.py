@@ -35,7 +35,7 @@ from sqlalchemy import create_engine, func, select, text
 
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
-from capa.kb.models import AdaptCandidate, Base, Task, TaskKeyword
+from capa.kb.models import Base, Task, TaskKeyword
 from capa.rl.taskset import TaskSetConfig
 from capa.services import taskset
 from capa.services.build import build_from_jsonl
@@ -159,13 +159,7 @@ def main() -> None:
     with kb.begin() as conn:
         run_id = adapt_store.find_run(conn, {"serve": None})["id"]
         steps = adapt_store.steps(conn, run_id)
-        counted: Counter[str] = Counter()
-        for s in steps:
-            if s["action"] == "act":
-                counted.update(adapt_store.observation_keywords(conn, s["observation_id"]))
-        for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(
-                AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_not(None))):
-            counted.update(keywords)
+        counted = adapt_store.counted_by(conn, run_id)
         total = _total(conn)
         made = conn.scalar(select(func.count()).select_from(Task).where(Task.origin.in_(("transfer", "explore"))))
     seqs = sorted(seq for seq, _ in accepted)

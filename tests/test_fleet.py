@@ -5,7 +5,6 @@ the steps counted, no task made twice; each service's counts in memory equal a f
 
 from __future__ import annotations
 
-from collections import Counter
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
@@ -16,7 +15,7 @@ from sqlalchemy import func, select
 
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
-from capa.kb.models import AdaptCandidate, AdaptStep, Task, TaskKeyword
+from capa.kb.models import AdaptStep, Task, TaskKeyword
 from capa.kb.queries import counts_snapshot
 from capa.novelty.matrix import CountsMatrix
 from capa.rl.taskset import TaskSetConfig
@@ -68,13 +67,7 @@ def test_two_services_on_one_kb_count_every_accepted_observation_once(fleet):
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, run_id)
         assert len(steps) == len(stream)
-        counted = Counter()
-        for s in steps:
-            if s["action"] == "act":
-                counted.update(adapt_store.observation_keywords(conn, s["observation_id"]))
-        for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(
-                AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_not(None))):
-            counted.update(keywords)
+        counted = adapt_store.counted_by(conn, run_id)
         assert _total(conn) == before + sum(counted.values())  # nothing lost, nothing doubled
         made = conn.scalar(select(func.count()).select_from(Task).where(Task.origin.in_(("transfer", "explore"))))
         assert made == sum(1 for s in steps if s["new_task"] is not None)  # each task made once

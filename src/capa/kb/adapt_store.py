@@ -240,6 +240,20 @@ def candidate_counts(conn: Connection, run_id: int, tid: int) -> Counter[str]:
     return out
 
 
+def counted_by(conn: Connection, run_id: int) -> Counter[str]:
+    """What a run without feedback counted into the AKB: the keywords of each step that acted,
+    and of each candidate that became a task or joined one (a fleet's check of its counts)."""
+    counted: Counter[str] = Counter()
+    acted = select(AdaptStep.observation_id).where(AdaptStep.run_id == run_id, AdaptStep.action == "act")
+    for (observation_id,) in conn.execute(acted):
+        if observation_id is not None:  # an observation removed since keeps its step, not its words
+            counted.update(observation_keywords(conn, observation_id))
+    for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(
+            AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_not(None))):
+        counted.update(keywords)
+    return counted
+
+
 def observation_keywords(conn: Connection, observation_id: int) -> Counter[str]:
     rows = conn.execute(select(Keyword.word, ObservationKeyword.count)
                         .join(ObservationKeyword, ObservationKeyword.keyword_id == Keyword.id)
