@@ -43,6 +43,47 @@ def cli(db_url, monkeypatch):
     return run
 
 
+def free_port() -> int:
+    """A port on 127.0.0.1 that nothing listens on (as the kernel hands them out)."""
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def killed_before_statement(kill_at: int | None, work, what: str) -> bool:
+    """Run `work(arm)` in a forked child; `arm(engine)` makes the child SIGKILL itself just before
+    that engine's `kill_at`-th SQL statement. True if it was killed; a child that failed by itself
+    fails the test (`what` names its job)."""
+    import signal
+
+    from sqlalchemy import event
+
+    pid = os.fork()
+    if pid == 0:  # the child: never returns into pytest
+        code = 0
+        try:
+            seen = 0
+
+            def arm(engine) -> None:
+                @event.listens_for(engine, "before_cursor_execute")
+                def _kill(*_args):
+                    nonlocal seen
+                    seen += 1
+                    if seen == kill_at:
+                        os.kill(os.getpid(), signal.SIGKILL)
+
+            work(arm)
+        except BaseException:
+            code = 1
+        os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    if os.WIFEXITED(status):
+        assert os.WEXITSTATUS(status) == 0, f"the child's {what} failed by itself"
+    return os.WIFSIGNALED(status)
+
+
 def write_jsonl(path: Path, lines) -> Path:
     path.write_text("".join(json.dumps(line) + "\n" for line in lines), encoding="utf-8")
     return path

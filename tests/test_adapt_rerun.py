@@ -5,12 +5,10 @@ everything again."""
 
 from __future__ import annotations
 
-import os
 import shutil
-import signal
 
 import pytest
-from conftest import write_jsonl
+from conftest import killed_before_statement, write_jsonl
 from sqlalchemy import event, select
 
 from capa.kb import adapt_store
@@ -113,29 +111,13 @@ def test_a_run_stored_by_earlier_capa_under_the_whole_file_hash_is_found(trained
 
 def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
     """`adapt_run.run` in a forked child, SIGKILLed before its `kill_at`-th SQL statement; True if killed."""
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            kb = KnowledgeBase(url)
-            seen = 0
+    def adapt(arm) -> None:
+        kb = KnowledgeBase(url)
+        arm(kb.engine)
+        adapt_run.run(kb, stream)
+        kb.engine.dispose()
 
-            @event.listens_for(kb.engine, "before_cursor_execute")
-            def _kill(*_args):
-                nonlocal seen
-                seen += 1
-                if seen == kill_at:
-                    os.kill(os.getpid(), signal.SIGKILL)
-
-            adapt_run.run(kb, stream)
-            kb.engine.dispose()
-        except BaseException:
-            code = 1
-        os._exit(code)
-    _, status = os.waitpid(pid, 0)
-    if os.WIFEXITED(status):
-        assert os.WEXITSTATUS(status) == 0, "the child's adapt failed by itself"
-    return os.WIFSIGNALED(status)
+    return killed_before_statement(kill_at, adapt, "adapt")
 
 
 def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_rerun_counts_once(

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 
 import pytest
 from sqlalchemy import create_engine, event
@@ -21,6 +20,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.db import create_kb_engine
 from capa.kb.migrate import current_revision, head_revision, run_alembic, upgrade
 from capa.kb.schema_repair import expected_schema, live_schema
+from tests.conftest import killed_before_statement
 
 
 def _legacy_upgrade(engine) -> None:
@@ -34,29 +34,13 @@ def _legacy_upgrade(engine) -> None:
 
 def _run_child(url: str, kill_at: int | None, legacy: bool = False) -> bool:
     """Migrate `url` in a forked child, SIGKILLed before statement `kill_at`; True if it was killed."""
-    pid = os.fork()
-    if pid == 0:  # the child: never returns into pytest
-        code = 0
-        try:
-            engine = create_kb_engine(url)
-            seen = 0
+    def migrate(arm) -> None:
+        engine = create_kb_engine(url)
+        arm(engine)
+        (_legacy_upgrade if legacy else upgrade)(engine)
+        engine.dispose()
 
-            @event.listens_for(engine, "before_cursor_execute")
-            def _kill(*_args):
-                nonlocal seen
-                seen += 1
-                if seen == kill_at:
-                    os.kill(os.getpid(), signal.SIGKILL)
-
-            (_legacy_upgrade if legacy else upgrade)(engine)
-            engine.dispose()
-        except BaseException:
-            code = 1
-        os._exit(code)
-    _, status = os.waitpid(pid, 0)
-    if os.WIFEXITED(status):
-        assert os.WEXITSTATUS(status) == 0, "the child's migration failed by itself"
-    return os.WIFSIGNALED(status)
+    return killed_before_statement(kill_at, migrate, "migration")
 
 
 def _statement_count(url: str, legacy: bool = False) -> int:

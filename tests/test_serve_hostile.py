@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -15,7 +14,7 @@ import zlib
 
 import httpx
 import pytest
-from conftest import write_jsonl
+from conftest import free_port, write_jsonl
 from sqlalchemy import select
 
 from capa.errors import InputError
@@ -140,12 +139,6 @@ def test_a_token_no_client_could_send_is_refused(kb, token, cli):
     assert result.exit_code == 2 and "--token must be" in result.stderr
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_served_process_stops_without_a_traceback_twice(tmp_path):
     """The lemma memo is read in a worker thread and written at exit by the main thread."""
     db = tmp_path / "s.db"
@@ -155,7 +148,7 @@ def test_a_served_process_stops_without_a_traceback_twice(tmp_path):
     build.close()
     env = {**os.environ, "CAPA_CACHE_DIR": str(tmp_path / "cache")}
     for round_ in range(2):  # the second round reads the memo the first one wrote
-        port = _free_port()
+        port = free_port()
         proc = subprocess.Popen([sys.executable, "-c", "from capa.cli import main; main()", "--db", str(db),
                                  "serve", "--port", str(port)], stderr=subprocess.PIPE, text=True, env=env)
         try:
