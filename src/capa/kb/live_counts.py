@@ -1,10 +1,8 @@
-"""The task counts held in memory, changed as the store is changed: the detectors' snapshot
-without reading millions of rows back after every observation.
-
-`capa adapt` writes an observation's counts, tasks and names in one transaction and then
-needs the AKB as it now is. Reading `task_keywords` again costs seconds on a large KB (3 s for
-1.7 M counts); applying the same changes to these arrays and building the snapshot from them
-gives the very same `CountsSnapshot` (same rows, columns and order as `counts_snapshot`).
+"""The task counts read in one pass (`LiveCounts.read`, ~100x faster than building rows one
+by one) and turned into the detectors' snapshot: what `capa adapt` reads when it first needs the
+AKB, or after another process wrote it. Adapt then changes the counts matrix itself in place
+(`capa.services.adapt_akb`); `add` is kept as the rebuild-from-memory path that
+`benchmarks/adapt_counts.py` compares that against.
 """
 
 from __future__ import annotations
@@ -43,7 +41,7 @@ class LiveCounts:
         words = {int(i): w for i, w in conn.execute(select(Keyword.id, Keyword.word))}
         return cls(keys[order], triples[order, 2], tasks, words)
 
-    # --- the changes the store made ------------------------------------------------------
+    # --- the rebuild-from-memory baseline (benchmarks/adapt_counts.py) --------------------
     def add(self, task_id: int, counts: dict[int, int]) -> None:
         """c(keyword, task) += n for each (keyword id, n), as `store.add_counts` did."""
         if not counts:
@@ -60,19 +58,6 @@ class LiveCounts:
         if (~found).any():
             self.keys = np.insert(self.keys, at[~found], keys[~found])
             self.counts = np.insert(self.counts, at[~found], deltas[~found])
-
-    def word(self, keyword_id: int, word: str) -> None:
-        self.words[keyword_id] = word
-
-    def task(self, task_id: int, name: str) -> None:
-        """A task made, or renamed."""
-        self.tasks[task_id] = name
-
-    def drop_task(self, task_id: int) -> None:
-        """The task is deleted, and its counts with it."""
-        self.tasks.pop(task_id, None)
-        keep = (self.keys // SHIFT) != task_id
-        self.keys, self.counts = self.keys[keep], self.counts[keep]
 
     # --- what the detectors read ---------------------------------------------------------
     def snapshot(self, revision: int) -> CountsSnapshot:
