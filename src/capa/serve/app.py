@@ -2,7 +2,9 @@
 
 One `Adapter` (the same one `capa adapt` runs) answers every request, in a run named
 "serve" that a restarted server continues. Requests that write go one at a time through a
-lock, and each commits whole, so concurrent requests never lose an update. Errors are JSON
+lock, and each commits whole, so concurrent requests never lose an update; observations
+that arrive while one is being written share the next transaction (`serve.group`), each
+answered with its own result once that transaction has committed. Errors are JSON
 with one `error` line and a 4xx status; nothing unexpected leaves as a traceback.
 
     POST /observations                   keywords (JSON) or an image (multipart) -> the decision
@@ -22,7 +24,7 @@ import hmac
 import logging
 import tempfile
 import threading
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any
@@ -40,6 +42,7 @@ from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.names import MAX_NAME_CHARS, problem
 from capa.kb.records import MAX_PHRASE_CHARS, MAX_PHRASES
+from capa.novelty.matrix import CountsMatrix
 from capa.serve.limits import MIB, BodyLimit
 
 log = logging.getLogger(__name__)
@@ -83,14 +86,16 @@ class Feedback(BaseModel):
 class Service:
     """The agent behind the endpoints: one adapter, one lock, the clips seen so far."""
 
-    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None) -> None:
+    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None, group_most: int = 64) -> None:
+        from capa.serve.group import GroupCommit
         from capa.services.serving import ServeSession
 
         self.kb = kb
         self.session = ServeSession(kb)
         self.perception = perception
-        self.lock = threading.Lock()
+        self.lock = threading.Lock()  # every write of this server; an observation's group holds it
         self.clips: OrderedDict[str, list[list[str]]] = OrderedDict()
+        self.writes = GroupCommit(self._observe_all, self.lock, most=group_most)
 
     def observe(self, words: list[str], clip: str | None, source: str) -> dict:
         from capa.kb.records import keyword_counts
@@ -98,8 +103,15 @@ class Service:
         counts = keyword_counts(words)
         if not counts:
             raise InputError("no keywords left after normalisation (empty, or only stop words)")
-        with self.lock:
-            out = self.session.observe(counts, source=f"serve:clip:{clip}" if clip else source)
+        return self.writes.submit((counts, clip, source))
+
+    def _observe_all(self, jobs: Sequence[tuple[Counter[str], str | None, str]]) -> list[dict]:
+        """One group's observations in one transaction; then each clip's verdict against the
+        counts as its frame left them (the clips in memory change only once the group is stored)."""
+        left: list[CountsMatrix] = []
+        outs = self.session.observe_many([(counts, f"serve:clip:{clip}" if clip else source)
+                                          for counts, clip, source in jobs], lambda i, m: left.append(m))
+        for (counts, clip, _), out, matrix in zip(jobs, outs, left):
             if clip is not None:
                 frames = self.clips.setdefault(clip, [])
                 frames.append(list(counts))
@@ -107,8 +119,8 @@ class Service:
                 self.clips.move_to_end(clip)
                 while len(self.clips) > 1000:
                     self.clips.popitem(last=False)
-                out["clip"] = {"id": clip, **self.session.clip_verdict(frames)}
-        return out
+                out["clip"] = {"id": clip, **self.session.clip_verdict(frames, matrix)}
+        return outs
 
     def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
         from capa.perception.frames import IMAGE_SUFFIXES, decodable

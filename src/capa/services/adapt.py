@@ -42,7 +42,7 @@ the run's position - commits in one transaction, so a killed run resumes at the 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import cast
@@ -78,7 +78,7 @@ from capa.services.adapt_steps import (
     truth_of,
     voted_parent,
 )
-from capa.services.adapt_streams import Item, Stored
+from capa.services.adapt_streams import Item, Stored, stored_together
 from capa.services.detection import resolve
 
 CANDIDATE_WINDOW = 500  # a new candidate is compared with the newest open ones only ...
@@ -146,6 +146,21 @@ class Adapter:
         run numbers them), in one transaction under the KB's adapt lock."""
         with self._transaction() as (conn, matrix, position):
             return self._step(conn, matrix, position if seq is None else seq, item)
+
+    def steps(self, items: Sequence[Item], after: Callable[[int, CountsMatrix], None] | None = None) -> list[dict]:
+        """The run's next observations in order, in one transaction (a server's group commit):
+        each step reads the counts and policy the one before left, so the rows and the KB are
+        those of one transaction each; none is stored unless all are. `after(i, matrix)` sees
+        the counts as item i left them."""
+        rows = []
+        with self._transaction() as (conn, matrix, position):
+            items = stored_together(conn, items)
+            for i, item in enumerate(items):
+                rows.append(self._step(conn, matrix, position + i, item))
+                matrix = self.akb.applied(conn)
+                if after is not None:
+                    after(i, matrix)
+        return rows
 
     @contextmanager
     def _transaction(self) -> Iterator[tuple[Connection, CountsMatrix, int]]:

@@ -9,6 +9,8 @@ Each change is made in the step's transaction and noted; `committed` applies the
 matrix once the transaction has committed (`CountsMatrix.with_tasks`, `with_columns`,
 `with_counts`: what a fresh read would give, touching only what changed), labelled with the
 revision the step's writes made; `rolled_back` drops the matrix (the next step reads it again).
+Several steps in one transaction (a server's group commit) apply each step's notes before the
+next (`applied`), so each reads what a commit in between would have left.
 A change the in-place path does not cover - a task deleted, a word whose last count went -
 also drops it, and the next step reads the store.
 """
@@ -109,6 +111,14 @@ class LiveAKB:
         caches and other processes key on it), inside the step's transaction."""
         if self._dirty:
             self._made = bump_revision(conn)
+
+    def applied(self, conn) -> CountsMatrix:
+        """The step's writes made and applied to the matrix in memory, inside the transaction:
+        the next step of a group (`Adapter.steps`) reads the counts this one left, as it would
+        after a commit. A rollback later still drops the matrix."""
+        self.finish(conn)
+        self.committed()
+        return self.current(conn)
 
     def parent(self, conn, tid: int | None) -> int | None:
         """The task `tid` was derived from (None: none, or no task)."""

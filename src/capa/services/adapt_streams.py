@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
+from typing import cast
 
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.records import ObservationRecord
+from capa.kb.store import add_observations
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR
 from capa.services.jsonl import check_paths, read_lines
 
@@ -128,3 +130,15 @@ class Stored:
     """An observation already in the KB (adapting over ingested ones stores nothing new)."""
 
     id: int
+
+
+def stored_together(conn, items: Sequence[Item]) -> list[Item]:
+    """A group's new observations stored in one insert (ids in the group's order, as one insert
+    each would give them), so each step of the group only reads its id."""
+    fresh = [item.record for item in items if not isinstance(item.record, Stored)]
+    if len(fresh) < 2:
+        return list(items)
+    _, ids = add_observations(conn, fresh, "adapt", count=False)
+    given = iter(ids)
+    return [item if isinstance(item.record, Stored) else replace(item, record=Stored(cast(int, next(given))))
+            for item in items]

@@ -10,6 +10,7 @@ lock); each commits whole.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable, Sequence
 
 from capa.errors import CapaError
 from capa.kb import adapt_store as store
@@ -17,6 +18,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_id, task_ids, task_summaries, top_keywords
 from capa.kb.records import ObservationRecord
 from capa.novelty.clips import pooled_verdict
+from capa.novelty.matrix import CountsMatrix
 from capa.services.adapt import AdaptConfig
 from capa.services.adapt_run import open_run
 from capa.services.adapt_streams import Item
@@ -34,17 +36,26 @@ class ServeSession:
         self.run_id = self.adapter.run_id
 
     def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
-        """Decide on one observation and store it all; what a robot needs back. Every service on
-        the KB shares the run: the observation takes its next number under the adapt lock."""
-        item = Item(keywords, None, None, None, ObservationRecord(keywords, source=source))
-        row = self.adapter.step(None, item)
-        out = {k: row[k] for k in RESULT}
-        out["task"] = out.pop("nearest_task")
+        """Decide on one observation and store it all; what a robot needs back."""
+        return self.observe_many([(keywords, source)])[0]
+
+    def observe_many(self, jobs: Sequence[tuple[Counter[str], str]],
+                     after: Callable[[int, CountsMatrix], None] | None = None) -> list[dict]:
+        """Observations in order, in one transaction (group commit); each decided as if alone.
+        Every service on the KB shares the run: each observation takes its next number under
+        the adapt lock. `after(i, matrix)`: the counts as observation i left them."""
+        items = [Item(keywords, None, None, None, ObservationRecord(keywords, source=source)) for keywords, source in jobs]
+        out = []
+        for row in self.adapter.steps(items, after):
+            result = {k: row[k] for k in RESULT}
+            result["task"] = result.pop("nearest_task")
+            out.append(result)
         return out
 
-    def clip_verdict(self, frames: list[list[str]]) -> dict:
-        """The frames of one clip so far, their evidence combined."""
-        matrix = load_matrix(self.kb)
+    def clip_verdict(self, frames: list[list[str]], matrix: CountsMatrix | None = None) -> dict:
+        """The frames of one clip so far, their evidence combined (against `matrix`: the counts
+        as the clip's newest frame left them; default: the KB's now)."""
+        matrix = matrix if matrix is not None else load_matrix(self.kb)
         verdict = pooled_verdict(matrix, self.adapter.method, frames, self.adapter.thresholds.thresholds)
         return {"frames": len(frames), "task": verdict.task, "similarity": round(verdict.similarity, 6),
                 "decision": verdict.decision}

@@ -1,0 +1,143 @@
+"""Group commit (`capa serve`): observations that share one transaction are decided and stored
+exactly as one transaction each would; a bad job in a group gets its own error."""
+
+import shutil
+import threading
+from collections import Counter
+
+import pytest
+from conftest import write_jsonl
+from sqlalchemy import text
+
+from capa.errors import InputError
+from capa.kb.base import KnowledgeBase
+from capa.kb.live_counts import LiveCounts
+from capa.kb.records import keyword_counts
+from capa.novelty.matrix import CountsMatrix
+from capa.rl.taskset import TaskSetConfig
+from capa.serve.app import Service
+from capa.serve.group import GroupCommit
+from capa.services import taskset
+from capa.services.build import build_from_jsonl
+from capa.services.serving import ServeSession
+from capa.synth import SynthConfig, World
+
+# Novel tasks in the stream: groups that make tasks, transfer and explore inside one transaction.
+WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)
+
+
+@pytest.fixture
+def two_kbs(tmp_path):
+    """The same built KB twice (a file copy)."""
+    first = tmp_path / "a.db"
+    kb = KnowledgeBase(f"sqlite:///{first}")
+    build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
+    taskset.ensure(kb, TaskSetConfig(episodes=30))
+    kb.close()
+    shutil.copy(first, tmp_path / "b.db")
+    kbs = [KnowledgeBase(f"sqlite:///{tmp_path / name}") for name in ("a.db", "b.db")]
+    yield kbs
+    for kb in kbs:
+        kb.close()
+
+
+def frames(n=60, seed=3):
+    return [keyword_counts(list(x["keywords"])) for x in World(WORLD).lines("stream", sample_seed=seed)][:n]
+
+
+def store(kb):
+    with kb.begin() as conn:
+        counts = set(conn.execute(text(
+            "SELECT t.name, t.parent_id, k.word, tk.count FROM task_keywords tk JOIN tasks t ON t.id = tk.task_id "
+            "JOIN keywords k ON k.id = tk.keyword_id")).all())
+        steps = conn.execute(text(
+            "SELECT seq, observation_id, decision, similarity, action, counted_task, new_task, response "
+            "FROM adapt_steps ORDER BY seq")).all()
+        candidates = conn.execute(text("SELECT seq, keywords, parent_id, task_id FROM adapt_candidates ORDER BY seq")).all()
+        revision = conn.scalar(text("SELECT value FROM kb_meta WHERE key = 'revision'"))
+    return counts, steps, candidates, revision
+
+
+def test_a_group_in_one_transaction_equals_one_transaction_each(two_kbs):
+    grouped_kb, single_kb = two_kbs
+    stream = frames()
+    grouped, single = ServeSession(grouped_kb), ServeSession(single_kb)
+    rows = []
+    for start in range(0, len(stream), 7):  # groups of 7, the last shorter
+        rows += grouped.observe_many([(f, "serve") for f in stream[start : start + 7]])
+    alone = [single.observe(f) for f in stream]
+    assert rows == alone
+    assert {r["action"] for r in rows} >= {"act", "transfer", "explore"}
+    assert any(r["new_task"] for r in rows)  # a task made inside a group, read by the steps after it
+    assert store(grouped_kb) == store(single_kb)
+    assert grouped.adapter.akb.matrix is not None  # the counts in memory followed the group
+    with grouped_kb.begin() as conn:  # and equal a fresh read
+        read = CountsMatrix.from_snapshot(LiveCounts.read(conn).snapshot(grouped.adapter.akb.matrix.revision))
+    held = grouped.adapter.akb.matrix
+    assert held.task_names == read.task_names and list(held.vocab) == list(read.vocab)
+    assert (held.counts == read.counts).all() and (held.indptr == read.indptr).all()
+
+
+def test_a_group_that_fails_stores_nothing_and_its_jobs_run_alone():
+    written: list[list[int]] = []
+
+    def write(jobs):
+        if 13 in jobs and len(jobs) > 1:
+            raise InputError("thirteen")  # the group fails as a whole ...
+        if jobs == [13]:
+            raise InputError("thirteen alone")  # ... and alone, only the bad job fails
+        written.append(list(jobs))
+        return [j * 10 for j in jobs]
+
+    group = GroupCommit(write, threading.Lock(), most=8)
+    barrier = threading.Barrier(8)
+    results: dict[int, object] = {}
+
+    def submit(j):
+        barrier.wait()
+        try:
+            results[j] = group.submit(j)
+        except InputError as err:
+            results[j] = str(err)
+
+    threads = [threading.Thread(target=submit, args=(j,)) for j in (11, 12, 13, 14, 15, 16, 17, 18)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert results[13] == "thirteen alone"
+    assert {j: results[j] for j in results if j != 13} == {j: j * 10 for j in (11, 12, 14, 15, 16, 17, 18)}
+    assert sorted(j for g in written for j in g) == [11, 12, 14, 15, 16, 17, 18]  # each written once
+
+
+def test_concurrent_observations_share_transactions_and_equal_a_replay(two_kbs):
+    served_kb, replay_kb = two_kbs
+    service = Service(served_kb)
+    stream = [list(f) for f in frames(48, seed=5)]
+    gate = threading.Barrier(8)
+    out: dict[int, dict] = {}
+
+    def worker(k):
+        gate.wait()
+        for f in stream[k::8]:
+            body = service.observe(f, None, "serve")
+            out[body["seq"]] = body
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(out) == list(range(48))
+    with served_kb.begin() as conn:
+        order = conn.execute(text(
+            "SELECT s.seq, k.word, ok.count FROM adapt_steps s JOIN observation_keywords ok "
+            "ON ok.observation_id = s.observation_id JOIN keywords k ON k.id = ok.keyword_id ORDER BY s.seq")).all()
+    by_seq: dict[int, Counter] = {}
+    for seq, word, n in order:
+        by_seq.setdefault(seq, Counter())[word] = n
+    replay = ServeSession(replay_kb)
+    again = [replay.observe(by_seq[s]) for s in range(48)]
+    assert [out[s]["decision"] for s in range(48)] == [r["decision"] for r in again]
+    assert store(served_kb)[0] == store(replay_kb)[0]
+    assert service.writes.jobs == 48
