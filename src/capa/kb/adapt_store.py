@@ -6,8 +6,9 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Mapping
+from functools import cache
 
-from sqlalchemy import Connection, delete, func, insert, select, update
+from sqlalchemy import Connection, bindparam, delete, func, insert, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
@@ -49,6 +50,16 @@ def extend_run(conn: Connection, run_id: int, source_hash: str, total: int | Non
 ADAPT_LOCK_KEY = 0x63617062  # "capb": pg_advisory_xact_lock key of adapt's steps (migrations use "capa")
 
 
+# What every step runs, built once (building an expression costs more than running it).
+_STEP = {
+    "lock": cache(lambda: update(Meta).where(Meta.key == "revision").values(value=Meta.value)),
+    "advance": cache(lambda: update(AdaptRun).where(AdaptRun.id == bindparam("run")).values(
+        position=bindparam("to"), status=bindparam("state"), updated_at=bindparam("now"))),
+    "save": cache(lambda: insert(AdaptStep)),
+    "run": cache(lambda: select(AdaptRun.__table__).where(AdaptRun.id == bindparam("run"))),
+}
+
+
 def lock(conn: Connection) -> None:
     """Hold the KB's adapt lock until the caller's transaction ends: one observation's step at a
     time over the whole KB, whichever process (a fleet of `capa serve`, `capa adapt` runs) takes
@@ -58,7 +69,7 @@ def lock(conn: Connection) -> None:
     if conn.dialect.name == "postgresql":
         conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({ADAPT_LOCK_KEY})")
     else:
-        conn.execute(update(Meta).where(Meta.key == "revision").values(value=Meta.value))
+        conn.execute(_STEP["lock"]())
 
 
 def new_run(conn: Connection, source: str, source_hash: str, total: int | None, config: dict) -> int:
@@ -69,8 +80,8 @@ def new_run(conn: Connection, source: str, source_hash: str, total: int | None, 
 
 
 def advance(conn: Connection, run_id: int, position: int, done: bool = False) -> None:
-    conn.execute(update(AdaptRun).where(AdaptRun.id == run_id).values(
-        position=position, status="done" if done else "running", updated_at=utcnow()))
+    conn.execute(_STEP["advance"](), {"run": run_id, "to": position, "state": "done" if done else "running",
+                                      "now": utcnow()})
 
 
 def _with_task_id(conn: Connection, values: dict, ids: Mapping[str, int] | None = None) -> dict:
@@ -87,7 +98,7 @@ def _with_task_id(conn: Connection, values: dict, ids: Mapping[str, int] | None 
 
 
 def save_step(conn: Connection, run_id: int, step: dict, ids: Mapping[str, int] | None = None) -> None:
-    conn.execute(insert(AdaptStep), {"run_id": run_id, **_with_task_id(conn, step, ids)})
+    conn.execute(_STEP["save"](), {"run_id": run_id, **_with_task_id(conn, step, ids)})
 
 
 def unique_name(conn: Connection, base: str) -> str:
@@ -138,10 +149,12 @@ def delete_task(conn: Connection, tid: int, bump: bool = True) -> None:
         bump_revision(conn)
 
 
-def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1, bump: bool = True) -> dict[str, int]:
+def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1, bump: bool = True,
+          known: Mapping[str, int] | None = None) -> dict[str, int]:
     """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task);
-    the keywords' ids."""
-    ids, _ = ensure_keywords(conn, keywords)
+    the keywords' ids (`known`: the caller has them all, as an adapter's counts in memory do,
+    so none is looked up; the words were stored, and their normaliser checked, already)."""
+    ids = dict(known) if known is not None else ensure_keywords(conn, keywords)[0]
     add_counts(conn, Counter({(tid, ids[w]): sign * n for w, n in keywords.items()}))
     if bump:
         bump_revision(conn)
@@ -274,5 +287,5 @@ def steps(conn: Connection, run_id: int) -> list[dict]:
 
 
 def get_run(conn: Connection, run_id: int) -> dict | None:
-    row = conn.execute(select(AdaptRun.__table__).where(AdaptRun.id == run_id)).mappings().first()
+    row = conn.execute(_STEP["run"](), {"run": run_id}).mappings().first()
     return dict(row) if row else None

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from functools import cache
+from typing import Any
+
 from sqlalchemy import Connection, and_, case, func, select
 
 from capa.kb.live_counts import LiveCounts
@@ -100,9 +103,14 @@ def task_id(conn: Connection, name: str) -> int | None:
     return conn.scalar(select(Task.id).where(Task.name == name))
 
 
+@cache
+def _names_and_ids() -> Any:  # read by every step of capa adapt: built once
+    return select(Task.name, Task.id)
+
+
 def task_ids(conn: Connection) -> dict[str, int]:
     """Task name -> id."""
-    return dict(conn.execute(select(Task.name, Task.id)).all())
+    return dict(conn.execute(_names_and_ids()).all())
 
 
 def task_names(conn: Connection) -> list[str]:

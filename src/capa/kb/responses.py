@@ -16,7 +16,7 @@ from functools import cache
 from importlib import resources
 
 import numpy as np
-from sqlalchemy import Connection, select, update
+from sqlalchemy import Connection, bindparam, select, update
 
 from capa.kb.models import Response, ResponseSet, Task, utcnow
 from capa.kb.store import bulk_insert, dialect_insert
@@ -132,9 +132,15 @@ def list_sets(conn: Connection) -> list[dict]:
 
 def texts_of(conn: Connection, task_id: int | None) -> list[str]:
     """A task's sentences; with None, the explore set's."""
-    where = ResponseSet.task_id == task_id if task_id is not None else ResponseSet.name == EXPLORE
-    return list(conn.execute(select(Response.text).join(ResponseSet, Response.set_id == ResponseSet.id)
-                             .where(where).order_by(Response.id)).scalars())
+    if task_id is None:
+        return list(conn.execute(_texts(False), {"set_name": EXPLORE}).scalars())
+    return list(conn.execute(_texts(True), {"set_task": task_id}).scalars())
+
+
+@cache
+def _texts(of_task: bool):  # read by every step of capa adapt: built once
+    where = ResponseSet.task_id == bindparam("set_task") if of_task else ResponseSet.name == bindparam("set_name")
+    return select(Response.text).join(ResponseSet, Response.set_id == ResponseSet.id).where(where).order_by(Response.id)
 
 
 def pick(texts: list[str], rng: np.random.Generator) -> str:

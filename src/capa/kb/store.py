@@ -15,9 +15,10 @@ import uuid
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from functools import cache
 from typing import Any, NoReturn
 
-from sqlalchemy import BigInteger, Connection, String, cast, func, select, update
+from sqlalchemy import BigInteger, Connection, String, bindparam, cast, func, select, update
 
 from capa.errors import CapaError
 from capa.kb.models import (
@@ -38,7 +39,10 @@ CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, Postgre
 
 def dialect_insert(conn: Connection, table) -> Any:
     """The dialect's INSERT, which has on_conflict_do_nothing / _do_update (both dialects)."""
-    name = conn.dialect.name
+    return _dialect_insert(conn.dialect.name, table)
+
+
+def _dialect_insert(name: str, table) -> Any:
     if name == "sqlite":
         from sqlalchemy.dialects import sqlite
 
@@ -86,11 +90,29 @@ class BatchResult:
         return self
 
 
+# The statements a step runs every time, built once: SQLAlchemy's compiled cache already
+# spares the compile, but building an expression and its cache key cost 5x the execution on
+# SQLite (about 70 of 90 us), repeated some 15 times an observation.
+@cache
+def _meta_value() -> Any:
+    return select(Meta.value).where(Meta.key == bindparam("meta_key"))
+
+
+@cache
+def _bump(dialect: str) -> tuple[Any, Any]:
+    insert_meta = _dialect_insert(dialect, Meta.__table__)
+    revision = insert_meta.values(key="revision", value="1").on_conflict_do_update(
+        index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)}
+    ).returning(Meta.value)
+    token = insert_meta.values(key=TOKEN_KEY, value=bindparam("token"))
+    return revision, token.on_conflict_do_update(index_elements=["key"], set_={"value": token.excluded.value})
+
+
 def get_revision(conn: Connection, lock: bool = False) -> int:
     """The counts revision; with `lock`, held until the transaction ends (PostgreSQL: FOR
     UPDATE; SQLite has one writer, and a snapshot that went stale fails the first write)."""
-    stmt = select(Meta.value).where(Meta.key == "revision")
-    value = conn.scalar(stmt.with_for_update() if lock else stmt)
+    stmt = _meta_value()
+    value = conn.scalar(stmt.with_for_update() if lock else stmt, {"meta_key": "revision"})
     return int(value) if value is not None else 0
 
 
@@ -104,13 +126,9 @@ def bump_revision(conn: Connection) -> int:
     changes with it: a snapshot persisted between processes is keyed on the token, which no
     other state of any KB shares (a KB restored from a backup and changed again reaches an old
     revision number, never an old token)."""
-    stmt = dialect_insert(conn, Meta.__table__).values(key="revision", value="1")
-    stmt = stmt.on_conflict_do_update(
-        index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)}
-    ).returning(Meta.value)
-    revision = int(conn.execute(stmt).scalar_one())
-    token = dialect_insert(conn, Meta.__table__).values(key=TOKEN_KEY, value=uuid.uuid4().hex)
-    conn.execute(token.on_conflict_do_update(index_elements=["key"], set_={"value": token.excluded.value}))
+    revision_stmt, token_stmt = _bump(conn.dialect.name)
+    revision = int(conn.execute(revision_stmt).scalar_one())
+    conn.execute(token_stmt, {"token": uuid.uuid4().hex})
     return revision
 
 
@@ -120,19 +138,25 @@ def counts_state(conn: Connection) -> tuple[int, str | None]:
     return int(found.get("revision", 0)), found.get(TOKEN_KEY)
 
 
+@cache
+def _ids_of(model, column: str) -> Any:
+    col = getattr(model, column)
+    return select(col, model.id).where(col.in_(bindparam("wanted", expanding=True)))
+
+
 def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **defaults) -> tuple[dict[str, int], int]:
     """Ids of `values` in `model`, inserting the missing ones; returns (ids, how many were new)."""
     wanted = sorted(set(values))
-    col = getattr(model, column)
+    lookup = _ids_of(model, column)
     ids: dict[str, int] = {}
     for part in chunks(wanted):
-        ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
+        ids.update(conn.execute(lookup, {"wanted": list(part)}).all())
     missing = [v for v in wanted if v not in ids]
     if missing:
         stmt = dialect_insert(conn, model.__table__).on_conflict_do_nothing(index_elements=[column])
         conn.execute(stmt, [{column: v, **defaults} for v in missing])
         for part in chunks(missing):
-            ids.update(conn.execute(select(col, model.id).where(col.in_(part))).all())
+            ids.update(conn.execute(lookup, {"wanted": list(part)}).all())
     return ids, len(missing)
 
 
@@ -142,11 +166,11 @@ def record_normaliser(conn: Connection) -> None:
     from capa.kb.vocabulary import META_KEY
 
     spec = active().spec()
-    have = conn.scalar(select(Meta.value).where(Meta.key == META_KEY))
+    have = conn.scalar(_meta_value(), {"meta_key": META_KEY})
     if have is None:
         conn.execute(dialect_insert(conn, Meta.__table__).values(key=META_KEY, value=spec)
                      .on_conflict_do_nothing(index_elements=["key"]))
-        have = conn.scalar(select(Meta.value).where(Meta.key == META_KEY))
+        have = conn.scalar(_meta_value(), {"meta_key": META_KEY})
     if have != spec:
         raise CapaError("these keywords were normalised with another stop list than the knowledge base's; "
                         "nothing was stored (open the KB through capa, which uses its stored list)")

@@ -66,7 +66,10 @@ class TaskSetPolicy(nn.Module):
 
     @torch.no_grad()
     def greedy(self, obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        return self.distribution(torch.from_numpy(obs), torch.from_numpy(mask.astype(bool))).probs.argmax(-1).numpy()
+        # The most probable action is the largest masked logit: no distribution needs building
+        # (a Categorical costs more than the network on one observation).
+        logits = self.actor(torch.from_numpy(obs)).masked_fill(~torch.from_numpy(mask.astype(bool)), -1e9)
+        return logits.argmax(-1).numpy()
 
 
 class Trainer:

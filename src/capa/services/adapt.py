@@ -156,7 +156,7 @@ class Adapter:
         with self._transaction() as (conn, matrix, position):
             items = stored_together(conn, items)
             for i, item in enumerate(items):
-                rows.append(self._step(conn, matrix, position + i, item))
+                rows.append(self._step(conn, matrix, position + i, item, last=i == len(items) - 1))
                 matrix = self.akb.applied(conn)
                 if after is not None:
                     after(i, matrix)
@@ -202,7 +202,7 @@ class Adapter:
         taskset.restore(self.trainer, stored.optim)
         self.policy_changed = False
 
-    def _step(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> dict:
+    def _step(self, conn, matrix: CountsMatrix, seq: int, item: Item, last: bool = True) -> dict:
         seen = self._detect(conn, matrix, seq, item)
         self._respond(conn, seen)
         self._say(conn, seen)
@@ -211,7 +211,8 @@ class Adapter:
             self._learn(conn, seen)
         row = asdict(seen.step)
         store.save_step(conn, self.run_id, row, {**seen.names, **self.akb.named_ids()})
-        store.advance(conn, self.run_id, seq + 1)
+        if last:  # of a group: the run's position is the group's end
+            store.advance(conn, self.run_id, seq + 1)
         return row
 
     def _name(self, conn, seen: Seen, tid: int) -> str:

@@ -79,17 +79,19 @@ class LiveAKB:
         self.matrix = None
 
     def _changed(self, m: CountsMatrix, made: int) -> CountsMatrix | None:
-        rows_of = {int(t): i for i, t in enumerate(m.task_ids)}
-        new = sorted(t for t in self._tasks if t not in rows_of)
-        if new and len(m.task_ids) and new[0] < int(m.task_ids[-1]):
-            return None  # a task id below the newest: not where a read would put it
-        m = m.with_tasks(new, [self._tasks[t] for t in new],
-                         {rows_of[t]: n for t, n in self._tasks.items() if t in rows_of}, made)
+        if self._tasks:  # made or renamed (most steps neither)
+            rows_of = {int(t): i for i, t in enumerate(m.task_ids)}
+            new = sorted(t for t in self._tasks if t not in rows_of)
+            if new and len(m.task_ids) and new[0] < int(m.task_ids[-1]):
+                return None  # a task id below the newest: not where a read would put it
+            m = m.with_tasks(new, [self._tasks[t] for t in new],
+                             {rows_of[t]: n for t, n in self._tasks.items() if t in rows_of}, made)
         pairs = [(t, k, d) for (t, k), d in self._increments.items() if d != 0]
         if not pairs:
             return replace(m, revision=made)
         tasks, kids, deltas = (np.array(x, dtype=np.int64) for x in zip(*pairs))
-        present = set(self.word_ids[np.isin(self.word_ids, kids)].tolist())
+        at = np.minimum(np.searchsorted(self.word_ids, kids), max(len(self.word_ids) - 1, 0))
+        present = set(kids[self.word_ids[at] == kids].tolist()) if len(self.word_ids) else set()
         fresh = sorted({int(k) for k, d in zip(kids, deltas) if d > 0} - present)  # words no task had
         if fresh:
             at = np.searchsorted(self.word_ids, fresh)
@@ -117,8 +119,13 @@ class LiveAKB:
         the next step of a group (`Adapter.steps`) reads the counts this one left, as it would
         after a commit. A rollback later still drops the matrix."""
         self.finish(conn)
+        made = self._made
         self.committed()
-        return self.current(conn)
+        if self.matrix is None:  # a change memory could not follow: read inside the transaction
+            return self.current(conn)
+        # Under the lock nothing else writes: the revision is the one this step made (or found).
+        self._started = made if made is not None else self._started
+        return self.matrix
 
     def parent(self, conn, tid: int | None) -> int | None:
         """The task `tid` was derived from (None: none, or no task)."""
@@ -135,9 +142,20 @@ class LiveAKB:
     def named_ids(self) -> dict[str, int]:
         return {name: tid for tid, name in self._tasks.items()}
 
+    def _ids_held(self, keywords: Counter[str]) -> dict[str, int] | None:
+        """The keyword ids of `keywords` when the matrix in memory has them all (it holds every
+        word some task has counted); None if one is new to it, and the store says."""
+        m = self.matrix
+        if m is None or self._started != m.revision or self._dropped:
+            return None
+        cols = [m.vocab.get(w) for w in keywords]
+        if any(c is None for c in cols):
+            return None
+        return {w: int(self.word_ids[c]) for w, c in zip(keywords, cols)}
+
     # --- the writes, each noted for the matrix after the commit --------------------------
     def count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
-        ids = store.count(conn, tid, keywords, sign, bump=False)
+        ids = store.count(conn, tid, keywords, sign, bump=False, known=self._ids_held(keywords))
         for word, n in keywords.items():
             self._increments[(tid, ids[word])] += sign * n
             self._words[ids[word]] = word

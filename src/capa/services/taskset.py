@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -225,11 +226,15 @@ def load(kb: KnowledgeBase) -> StoredPolicy | None:
         return load_in(conn)
 
 
+@cache
+def _newest():  # read by every step of capa adapt and serve: built once
+    return select(Policy.id, Policy.updates, Policy.slots).where(Policy.kind == KIND).order_by(Policy.id.desc()).limit(1)
+
+
 def version(conn) -> tuple | None:
     """What changes whenever the newest policy does (retrained, taught online, given an action):
     a process holding it in memory compares this to know it must read it again."""
-    row = conn.execute(select(Policy.id, Policy.updates, Policy.slots).where(Policy.kind == KIND)
-                       .order_by(Policy.id.desc()).limit(1)).first()
+    row = conn.execute(_newest()).first()
     return None if row is None else (row[0], row[1], list(row[2]))
 
 
