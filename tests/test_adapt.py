@@ -73,15 +73,18 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
     _, expected = _run(whole, stream)
     kb = _trained(f"sqlite:///{tmp_path / 'killed.db'}", tmp_path)
 
-    def die(done, total):
-        if done == 40:
+    stopped = []
+
+    def die(done, total):  # called after each commit (a group of observations)
+        if done >= 40:
+            stopped.append(done)
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
         adapt_run.run(kb, stream, progress=die)
     with kb.begin() as conn:
         (half,) = [adapt_store.get_run(conn, 1)]
-    assert half["status"] == "running" and half["position"] == 40
+    assert half["status"] == "running" and half["position"] == stopped[0] < half["total"]
     run, steps = _run(kb, stream)
     assert run["id"] == 1 and run["status"] == "done"
     def strip(rows):

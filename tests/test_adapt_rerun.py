@@ -120,21 +120,23 @@ def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
     return killed_before_statement(kill_at, adapt, "adapt")
 
 
-def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_rerun_counts_once(
+def test_a_kill_at_every_statement_of_the_last_group_and_the_end_then_a_rerun_counts_once(
         trained, tmp_path, lines):
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
     whole = _copy(trained, tmp_path, "whole.db")
     run = adapt_run.run(whole, stream)
     expected_counts, expected_steps = _counts(whole), _steps(whole, run)
-    # The run stopped before its last observation: what each kill below starts from.
+    # The run stopped before its last three observations: what each kill below starts from.
+    # The rerun takes those three in one transaction (a group), so a kill anywhere in it must
+    # leave all three or none.
     base = _copy(trained, tmp_path, "base.db")
 
     def stop(done, total):
-        if done == len(lines) - 1:
+        if done == len(lines) - 3:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        adapt_run.run(base, stream, progress=stop)
+        adapt_run.run(base, stream, progress=stop, group=1)
     base.engine.dispose()
     probe = tmp_path / "probe.db"
     shutil.copy(tmp_path / "base.db", probe)
@@ -158,7 +160,7 @@ def test_a_kill_at_every_statement_of_the_last_observation_and_the_end_then_a_re
         kb.engine.dispose()
         target.unlink()
     assert killed == len(statements)
-    print(f"{killed} kills of the last observation and the end, each resumed to the uninterrupted run")
+    print(f"{killed} kills of the last group and the end, each resumed to the uninterrupted run")
 
 
 def test_the_cli_says_a_finished_stream_was_taken_and_again_counts_it_anew(trained, tmp_path, lines, cli):

@@ -2,7 +2,8 @@
 
 A stream is named by the chained digests of its observations (`Stream.digests`), so a rerun
 over the same stream, or over one that grew, finds the run that took its beginning and goes on
-from where it stopped; nothing is counted twice unless `again` says so.
+from where it stopped; nothing is counted twice unless `again` says so. Observations commit in
+groups of GROUP.
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ from capa.kb.base import KnowledgeBase
 from capa.rl.threads import torch_threads
 from capa.services.adapt import AdaptConfig, Adapter
 from capa.services.adapt_streams import Stream, from_jsonl
+
+# Observations a transaction takes: each step reads what the one before left, exactly as one
+# transaction each would (`Adapter.steps`), and a killed run loses at most this many, which the
+# rerun takes again from the last commit. One commit, one policy save per group, not per step.
+GROUP = 16
 
 
 def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], config: AdaptConfig,
@@ -43,11 +49,12 @@ def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], co
 
 def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig | None = None, again: bool = False,
         progress: Callable[[int, int], None] = lambda done, total: None,
-        said: Callable[[str], None] = lambda message: None) -> int:
+        said: Callable[[str], None] = lambda message: None, group: int = GROUP) -> int:
     """Adapt over a stream (a JSONL path is read with `from_jsonl`). A rerun counts nothing twice:
     it resumes an unfinished run over the same stream, goes on where a finished one over its
     beginning ended, and does nothing over a stream a run finished (`said` tells why) - unless
-    `again`, which starts a new run from the first observation. Returns the run's id."""
+    `again`, which starts a new run from the first observation. `group`: observations a
+    transaction takes (`progress` is called after each). Returns the run's id."""
     config = config or AdaptConfig()
     if isinstance(stream, Path):
         stream = from_jsonl(stream)
@@ -61,9 +68,10 @@ def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig | None = N
              + ("nothing left to do" if start == len(items) else f"going on from observation {start + 1}{stored}")
              + "; --again adapts over them all again")
     with torch_threads():
-        for seq in range(start, len(items)):
-            adapter.step(seq, items[seq])
-            progress(seq + 1, len(items))
+        for first in range(start, len(items), group):
+            taken = items[first : first + group]
+            adapter.steps(taken)
+            progress(first + len(taken), len(items))
     with kb.begin() as conn:
         store.advance(conn, adapter.run_id, len(items), done=True)
     return adapter.run_id
