@@ -62,6 +62,7 @@ def test_a_group_in_one_transaction_equals_one_transaction_each(two_kbs):
     grouped_kb, single_kb = two_kbs
     stream = frames()
     grouped, single = ServeSession(grouped_kb), ServeSession(single_kb)
+    revision_before = grouped_kb.revision()
     rows = []
     for start in range(0, len(stream), 7):  # groups of 7, the last shorter
         rows += grouped.observe_many([(f, "serve") for f in stream[start : start + 7]])
@@ -69,7 +70,12 @@ def test_a_group_in_one_transaction_equals_one_transaction_each(two_kbs):
     assert rows == alone
     assert {r["action"] for r in rows} >= {"act", "transfer", "explore"}
     assert any(r["new_task"] for r in rows)  # a task made inside a group, read by the steps after it
-    assert store(grouped_kb) == store(single_kb)
+    *grouped_store, grouped_revision = store(grouped_kb)
+    *single_store, single_revision = store(single_kb)
+    assert grouped_store == single_store
+    # The revision advances once a transaction that wrote: once a group, not once a step.
+    groups = -(-len(stream) // 7)
+    assert int(grouped_revision) - revision_before <= groups < int(single_revision) - revision_before
     assert grouped.adapter.akb.matrix is not None  # the counts in memory followed the group
     with grouped_kb.begin() as conn:  # and equal a fresh read
         read = CountsMatrix.from_snapshot(LiveCounts.read(conn).snapshot(grouped.adapter.akb.matrix.revision))

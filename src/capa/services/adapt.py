@@ -120,6 +120,7 @@ class Adapter:
         self._take(stored)
         self.method, self.thresholds = resolve(kb, make_method(config.method), None, None)
         self.akb = LiveAKB(kb)
+        self._names: dict[str, int] | None = None  # task name -> id, read once a transaction
 
     # --- the policy's actions ------------------------------------------------------------
     def _slot_of_columns(self, matrix) -> np.ndarray:
@@ -157,6 +158,8 @@ class Adapter:
             items = stored_together(conn, items)
             for i, item in enumerate(items):
                 rows.append(self._step(conn, matrix, position + i, item, last=i == len(items) - 1))
+                if self.akb.tasks_changed():
+                    self._names = None
                 matrix = self.akb.applied(conn)
                 if after is not None:
                     after(i, matrix)
@@ -167,6 +170,7 @@ class Adapter:
         """One step's transaction, under the lock, with the policy saved if it changed; the
         counts in memory follow the commit (or are dropped with a rollback)."""
         self.akb.begin_step()
+        self._names = None  # read again in each transaction: another process may have changed them
         try:
             with self.kb.begin() as conn:
                 matrix, position = self._locked(conn)
@@ -220,7 +224,9 @@ class Adapter:
         return self.akb.named(tid) or seen.by_id.get(tid) or name_of(conn, tid)
 
     def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
-        names = task_ids(conn)
+        if self._names is None:
+            self._names = task_ids(conn)
+        names = self._names
         self._slot_of_columns(matrix)
         batch = Batch.encode(matrix, [list(item.keywords)])
         scores = self.method(matrix, batch)

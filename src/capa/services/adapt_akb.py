@@ -61,6 +61,7 @@ class LiveAKB:
         self._dropped = False
         self._dirty = False  # written, not yet given a revision
         self._made: int | None = None  # the revision the step's writes made
+        self._group_dirty = False  # an earlier step of this transaction wrote (its revision comes at the end)
 
     def committed(self) -> None:
         """The step's transaction committed: make the same changes to the matrix in memory."""
@@ -111,21 +112,26 @@ class LiveAKB:
     def finish(self, conn) -> None:
         """The step's writes are made: advance the revision once for all of them (detectors'
         caches and other processes key on it), inside the step's transaction."""
-        if self._dirty:
+        if self._dirty or self._group_dirty:
             self._made = bump_revision(conn)
 
     def applied(self, conn) -> CountsMatrix:
-        """The step's writes made and applied to the matrix in memory, inside the transaction:
-        the next step of a group (`Adapter.steps`) reads the counts this one left, as it would
-        after a commit. A rollback later still drops the matrix."""
-        self.finish(conn)
-        made = self._made
-        self.committed()
-        if self.matrix is None:  # a change memory could not follow: read inside the transaction
-            return self.current(conn)
-        # Under the lock nothing else writes: the revision is the one this step made (or found).
-        self._started = made if made is not None else self._started
-        return self.matrix
+        """The step's writes applied to the matrix in memory, inside the transaction: the next
+        step of a group (`Adapter.steps`) reads the counts this one left, as it would after a
+        commit. The revision advances once, when the group's transaction ends (`finish`); till
+        then the matrix keeps the one the group found. A rollback still drops the matrix."""
+        wrote = self._dirty or self._group_dirty
+        if self._dirty:
+            held = self.matrix is not None and not self._dropped and self._started == self.matrix.revision
+            assert self._started is not None  # a step reads the counts (`current`) before it writes
+            self.matrix = self._changed(self.matrix, self._started) if held and self.matrix is not None else None
+        self.begin_step()
+        self._group_dirty = wrote
+        return self.matrix if self.matrix is not None else self.current(conn)
+
+    def tasks_changed(self) -> bool:
+        """This step made, renamed or deleted a task."""
+        return bool(self._tasks) or self._dropped
 
     def parent(self, conn, tid: int | None) -> int | None:
         """The task `tid` was derived from (None: none, or no task)."""
