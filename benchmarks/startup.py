@@ -6,6 +6,11 @@ argument error within 0.3 s, `detect --keywords` on a small KB within 0.6 s. The
 `detect` with words no earlier run has seen (the lemma memo cleared before each run). On a busy machine
 compare the ratios, not the seconds.
 
+Python's bytecode cache is on for the commands, as it is for a user (an installed package is
+compiled at install; an editable one at its first import): with PYTHONDONTWRITEBYTECODE set, as
+some sandboxes and CI images set it, every run compiles capa's own modules from source again,
+which here added about 0.25 s to `detect`. Each command runs once untimed first.
+
     python benchmarks/startup.py [--repeat 7]
 """
 
@@ -27,6 +32,7 @@ GOALS = {"--help": 0.3, "argument error": 0.3, "detect --keywords": 0.6}
 
 def timed(argv: list[str], repeat: int, before=None) -> float:
     times = []
+    subprocess.run(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # the bytecode cache written
     for _ in range(repeat):
         if before is not None:
             before()
@@ -44,6 +50,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cache = Path(tmp) / "cache"
         os.environ["CAPA_CACHE_DIR"] = str(cache)  # the lemma memo starts empty, as on a new machine
+        os.environ.pop("PYTHONDONTWRITEBYTECODE", None)  # as a user's Python runs (see above)
         db = f"sqlite:///{Path(tmp) / 'capa.db'}"
         train = Path(tmp) / "train.jsonl"
         train.write_text("".join(json.dumps({"task": t, "keywords": w}) + "\n" for t, w in [
