@@ -147,3 +147,37 @@ def test_concurrent_observations_share_transactions_and_equal_a_replay(two_kbs):
     assert [out[s]["decision"] for s in range(48)] == [r["decision"] for r in again]
     assert store(served_kb)[0] == store(replay_kb)[0]
     assert service.writes.jobs == 48
+
+
+def test_coroutines_awaiting_a_write_each_get_their_own_result_or_error():
+    import asyncio
+
+    sizes: list[int] = []
+    entered = threading.Event()
+    release = threading.Event()
+
+    def write(jobs):
+        sizes.append(len(jobs))
+        if len(sizes) == 1:  # hold the first group, so the others queue behind it
+            entered.set()
+            release.wait(5)
+        if "bad" in jobs:
+            raise InputError("bad job")
+        return [f"{j}!" for j in jobs]
+
+    group = GroupCommit(write, threading.Lock())
+
+    async def main():
+        first = asyncio.ensure_future(group.asubmit("a"))
+        await asyncio.get_running_loop().run_in_executor(None, entered.wait, 5)
+        rest = [asyncio.ensure_future(group.asubmit(j)) for j in ("b", "bad", "c", "d")]
+        await asyncio.sleep(0.05)
+        release.set()
+        return await asyncio.gather(first, *rest, return_exceptions=True)
+
+    results = asyncio.run(main())
+    assert results[0] == "a!" and results[1] == "b!" and results[3:] == ["c!", "d!"]
+    assert isinstance(results[2], InputError) and str(results[2]) == "bad job"
+    # "a" alone, then the four queued behind it as one group (which failed on "bad"), then each alone.
+    assert sizes == [1, 4, 1, 1, 1, 1]
+    assert group.jobs == 4 and group.groups == 4

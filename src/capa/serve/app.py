@@ -98,12 +98,20 @@ class Service:
         self.writes = GroupCommit(self._observe_all, self.lock, most=group_most)
 
     def observe(self, words: list[str], clip: str | None, source: str) -> dict:
+        return self.writes.submit(self._job(words, clip, source))
+
+    async def observe_async(self, words: list[str], clip: str | None, source: str) -> dict:
+        """`observe` on the event loop: no thread of its own waits for the write."""
+        return await self.writes.asubmit(self._job(words, clip, source))
+
+    @staticmethod
+    def _job(words: list[str], clip: str | None, source: str) -> tuple[Counter[str], str | None, str]:
         from capa.kb.records import keyword_counts
 
         counts = keyword_counts(words)
         if not counts:
             raise InputError("no keywords left after normalisation (empty, or only stop words)")
-        return self.writes.submit((counts, clip, source))
+        return counts, clip, source
 
     def _observe_all(self, jobs: Sequence[tuple[Counter[str], str | None, str]]) -> list[dict]:
         """One group's observations in one transaction; then each clip's verdict against the
@@ -249,9 +257,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
             body = Keywords.model_validate_json(await request.body())
         except ValidationError as err:
             raise InputError(_first_error(err.errors())) from None
-        from starlette.concurrency import run_in_threadpool
-
-        return await run_in_threadpool(service.observe, body.keywords, body.clip, "serve")
+        return await service.observe_async(body.keywords, body.clip, "serve")
 
     @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(400, 404, 409)})
     def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:

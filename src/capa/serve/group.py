@@ -1,60 +1,114 @@
 """Group commit: writes that arrive while one is under way share the next transaction.
 
-A request that writes joins a queue and waits for the write lock; whichever waiting request
-gets it first writes every queued job (up to `most`) in one transaction and hands each its
-own result, so a commit's fixed cost (the lock, the reads that start a step, the commit
-itself) is paid once per group instead of once per request. Each request is answered only
-after the transaction holding its job has committed. If a group fails as a whole, its jobs
-are written again one at a time, so one bad job gets its own error and the others their
-results, as they would have without grouping.
+Requests that write put their job in a queue; one writer thread takes every queued job (up to
+`most`) and writes them in one transaction, then hands each its own result, so a commit's fixed
+cost (the lock, the reads that start a step, the commit itself) is paid once a group instead of
+once a request. A request is answered only after the transaction holding its job committed. If
+a group fails as a whole, its jobs are written again one at a time, so one bad job gets its own
+error and the others their results, as they would have without grouping.
+
+The writer runs while there is work and ends when the queue is empty (the next job starts a new
+one), holding `lock` while it writes: other writers of the same store (feedback) take it too.
+An HTTP route awaits `asubmit` on the event loop, which keeps parsing requests meanwhile; a
+thread calls `submit`.
 """
 
 from __future__ import annotations
 
+import asyncio
 import threading
+from collections import deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 J = TypeVar("J")
 R = TypeVar("R")
 
 
-@dataclass
-class _Ticket(Generic[J]):
-    job: J
-    done: bool = False
-    result: Any = None
-    error: BaseException | None = field(default=None, repr=False)
+class _Ticket:
+    __slots__ = ("job", "result", "error", "done", "loop", "future")
+
+    def __init__(self, job: Any, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        self.job = job
+        self.result: Any = None
+        self.error: BaseException | None = None
+        self.done = threading.Event() if loop is None else None
+        self.loop = loop
+        self.future: asyncio.Future | None = loop.create_future() if loop is not None else None
+
+    def finish(self, result: Any = None, error: BaseException | None = None) -> None:
+        self.result, self.error = result, error
+        if self.loop is None:
+            assert self.done is not None
+            self.done.set()
+        else:
+            try:
+                self.loop.call_soon_threadsafe(self._resolve)
+            except RuntimeError:  # the event loop closed (the server stopped): nobody to answer
+                pass
+
+    def _resolve(self) -> None:
+        assert self.future is not None
+        if self.future.cancelled():  # the client went away; the job was still written
+            return
+        if self.error is not None:
+            self.future.set_exception(self.error)
+        else:
+            self.future.set_result(self.result)
 
 
 class GroupCommit(Generic[J, R]):
     def __init__(self, write: Callable[[Sequence[J]], list[R]], lock: threading.Lock, most: int = 64) -> None:
         self._write = write  # jobs, in order -> their results, in one transaction
-        self.lock = lock  # held while writing; other writers (feedback) take it too
+        self.lock = lock
         self.most = most
+        self._queue: deque[_Ticket] = deque()
         self._queue_lock = threading.Lock()
-        self._queue: list[_Ticket[J]] = []
+        self._writing = False
         self.groups = 0  # transactions written, for the benchmark and tests
         self.jobs = 0
 
     def submit(self, job: J) -> R:
+        """Write `job` with whatever else is queued; its result once that has committed."""
         ticket = _Ticket(job)
-        with self._queue_lock:
-            self._queue.append(ticket)
-        while not ticket.done:
-            with self.lock:
-                if ticket.done:
-                    break
-                with self._queue_lock:
-                    group, self._queue = self._queue[: self.most], self._queue[self.most :]
-                if group:
-                    self._run(group)
+        self._enqueue(ticket)
+        assert ticket.done is not None
+        ticket.done.wait()
         if ticket.error is not None:
             raise ticket.error
         return ticket.result
 
-    def _run(self, group: list[_Ticket[J]]) -> None:
+    async def asubmit(self, job: J) -> R:
+        """`submit` for a coroutine: the event loop goes on while the writer writes."""
+        ticket = _Ticket(job, asyncio.get_running_loop())
+        self._enqueue(ticket)
+        assert ticket.future is not None
+        return await ticket.future
+
+    def _enqueue(self, ticket: _Ticket) -> None:
+        with self._queue_lock:
+            self._queue.append(ticket)
+            if self._writing:
+                return
+            self._writing = True
+        threading.Thread(target=self._writer, name="capa-writer", daemon=True).start()
+
+    def _writer(self) -> None:
+        try:
+            while True:
+                with self._queue_lock:
+                    if not self._queue:
+                        self._writing = False
+                        return
+                    group = [self._queue.popleft() for _ in range(min(self.most, len(self._queue)))]
+                with self.lock:
+                    self._run(group)
+        except BaseException:  # interrupted: the next job starts a writer again
+            with self._queue_lock:
+                self._writing = False
+            raise
+
+    def _run(self, group: list[_Ticket]) -> None:
         try:
             results = self._write([t.job for t in group])
         except Exception as err:
@@ -62,14 +116,13 @@ class GroupCommit(Generic[J, R]):
                 for ticket in group:
                     self._run([ticket])
                 return
-            group[0].error = err
-            group[0].done = True
+            group[0].finish(error=err)
             return
         except BaseException as err:  # the writer is interrupted: nobody waits for ever
             for ticket in group:
-                ticket.error, ticket.done = err, True
+                ticket.finish(error=err)
             raise
         self.groups += 1
         self.jobs += len(group)
         for ticket, result in zip(group, results):
-            ticket.result, ticket.done = result, True
+            ticket.finish(result)
