@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict
 import time
 
 import pytest
@@ -86,6 +87,10 @@ def test_tune_stores_the_study_beside_the_kb_and_its_best_becomes_a_preset(cli, 
         learner_config = load_run(conn, run["run"])["learner_config"]
     assert learner_config["lr"] == pytest.approx(float(best["params"]["lr"]))
     assert learner_config["gamma"] == pytest.approx(float(best["params"]["gamma"]))
+    # The preset's note gives the median as `tune show` does: ">30" when most trials missed the cap.
+    source = next(p["source"] for p in json.loads(cli("tune", "presets", "--json").stdout) if p["name"] == "pg-a1")
+    median = best["median_epochs"]
+    assert f"median epochs {'>30' if median > 30 else f'{median:g}'}" in source
     # Again: the study grows; a study made another way is refused.
     assert cli("tune", "--learner", "pg", "--table1", "--settings", "1", *SMALL).exit_code == 0
     assert len(json.loads(cli("tune", "show", "pg-a1", "--json").stdout)["settings_tried"]) == 4
@@ -117,6 +122,22 @@ def test_the_built_in_preset_sets_what_it_says(cli, db_url):
 
         learner_config = load_run(conn, run["run"])["learner_config"]
     assert learner_config["buffer"] == 2000 and learner_config["hidden"] == 16  # --set on top of the preset
+
+
+
+def test_a_preset_for_some_of_several_learners_sets_theirs_and_says_the_others_run_with_defaults(cli, db_url):
+    result = cli("abatest", "--learner", "ddqn,ppo", "--preset", "seed001", "--trials", "1",
+                 "--max-epochs", "3", "--success-window", "3", "--json")
+    assert result.exit_code == 0, result.output
+    assert "preset 'seed001' has no settings for ppo; it runs with the defaults" in result.stderr
+    with KnowledgeBase(db_url) as kb, kb.begin() as conn:
+        from capa.kb.aba_store import list_runs, load_run
+
+        configs = {r["learner"]: load_run(conn, r["id"])["learner_config"] for r in list_runs(conn)}
+    from capa.rl.learners import make_config
+
+    assert configs["ddqn"]["buffer"] == 2000  # the seed's reading
+    assert configs["ppo"] == json.loads(json.dumps(asdict(make_config("ppo", {}))))  # the defaults
 
 
 class Scripted(LocalExecutor):
@@ -265,3 +286,20 @@ def test_a_setting_whose_tune_was_killed_is_failed_by_the_next_run_of_its_study(
     result = cli("tune", *args, "--json")
     assert result.exit_code == 0, result.output
     assert [t["state"] for t in json.loads(result.stdout)["settings_tried"]] == ["fail", "complete"]
+
+
+def test_a_decay_floor_is_never_sampled_above_its_start():
+    """q's Table 1 space: lr_min <= lr and er_min <= er in every setting a study asks for
+    (a floor above the start would raise the rate at the first decay)."""
+    import optuna
+
+    from capa.rl import spaces
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    params = spaces.space("q", table1=True)
+    study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=3, n_startup_trials=10))
+    for _ in range(40):
+        trial = study.ask()
+        picked = {k: float(v) for k, v in spaces.suggest_all(params, trial).items() if k != "decay_every"}
+        assert picked["lr_min"] <= picked["lr"] and picked["er_min"] <= picked["er"]
+        study.tell(trial, picked["lr"] - picked["lr_min"])  # any value: TPE then models the space

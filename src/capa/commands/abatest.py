@@ -198,9 +198,13 @@ def abatest(
     kb = state(ctx).kb()
     per_learner = {name: dict(extra) for name in names}
     if preset is not None:
-        from capa.services.presets import settings_for
+        from capa.services.presets import covering
 
-        per_learner = {name: {**settings_for(kb, preset, name), **extra} for name in names}
+        given, without = covering(kb, preset, names)
+        per_learner = {name: {**given.get(name, {}), **extra} for name in names}
+        if without:
+            err.print(f"warning: preset {preset!r} has no settings for {', '.join(without)}; "
+                      f"{'it runs' if len(without) == 1 else 'they run'} with the defaults", highlight=False, markup=False)
     if "ona" in names:
         from capa.rl.learners.ona import binary_from
 

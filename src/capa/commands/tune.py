@@ -100,7 +100,9 @@ def _state(t: dict) -> str:
 
 
 def _epochs(median: float, cap: int) -> str:
-    return f">{cap}" if median > cap else f"{median:g}"
+    from capa.services.tune import median_text
+
+    return median_text(median, cap)
 
 
 def _short(value) -> str:

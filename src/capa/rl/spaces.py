@@ -22,14 +22,19 @@ class Param:
     log: bool = False
     integer: bool = False
     choices: tuple[str, ...] = ()  # categorical when given
+    at_most: str | None = None  # a parameter picked before this one whose value bounds it (a floor below its start)
 
-    def suggest(self, trial) -> str:
-        """The value an Optuna trial picks, as `--set` takes it."""
+    def suggest(self, trial, picked: dict[str, str] | None = None) -> str:
+        """The value an Optuna trial picks, as `--set` takes it; `picked`: the values picked
+        before it in this trial (an `at_most` bound reads its own there)."""
         if self.choices:
             return str(trial.suggest_categorical(self.name, list(self.choices)))
         if self.integer:
             return str(trial.suggest_int(self.name, int(self.low), int(self.high), log=self.log))
-        return repr(trial.suggest_float(self.name, self.low, self.high, log=self.log))
+        high = self.high
+        if self.at_most is not None and picked and self.at_most in picked:
+            high = max(self.low, min(high, float(picked[self.at_most])))
+        return repr(trial.suggest_float(self.name, self.low, high, log=self.log))
 
     def describe(self) -> str:
         if self.choices:
@@ -58,6 +63,14 @@ class Param:
         return replace(self, low=low, high=high)
 
 
+def suggest_all(params: tuple[Param, ...], trial) -> dict[str, str]:
+    """Every parameter's value for one trial, in order (a bound reads the values before it)."""
+    picked: dict[str, str] = {}
+    for p in params:
+        picked[p.name] = p.suggest(trial, picked)
+    return picked
+
+
 DECAY_EVERY = Param("decay_every", choices=("epoch", "step"))
 
 OPEN: dict[str, tuple[Param, ...]] = {
@@ -82,8 +95,10 @@ OPEN: dict[str, tuple[Param, ...]] = {
 OPEN["capa"] = OPEN["ddqn"]
 
 TABLE1: dict[str, tuple[Param, ...]] = {
-    "q": (Param("lr", 0.05, 1.0, log=True), Param("lr_decay", 0.99, 0.9999), Param("lr_min", 0.01, 0.5, log=True),
-          Param("er", 0.1, 1.0), Param("er_decay", 0.99, 0.9999), Param("er_min", 0.001, 0.2, log=True),
+    # A decay's floor never above its start (a floor above it would raise the rate at once).
+    "q": (Param("lr", 0.05, 1.0, log=True), Param("lr_decay", 0.99, 0.9999),
+          Param("lr_min", 0.01, 0.5, log=True, at_most="lr"),
+          Param("er", 0.1, 1.0), Param("er_decay", 0.99, 0.9999), Param("er_min", 0.001, 0.2, log=True, at_most="er"),
           Param("gamma", 0.9, 1.0)),
     "pg": (Param("lr", 0.001, 0.5, log=True), Param("gamma", 0.9, 0.999)),
     "ddqn": (Param("lr", 1e-4, 1e-2, log=True), Param("er_decay", 0.9, 0.999), Param("er_min", 0.001, 0.1, log=True),

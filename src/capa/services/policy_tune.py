@@ -54,7 +54,7 @@ def tune_policy(kb: KnowledgeBase, spec: PolicyTuneSpec,
     study = open_study(kb, spec.study, spec.seed, spec.every, identity, trials=1, max_epochs=spec.episodes)
 
     def objective(trial) -> float:
-        config = apply_overrides(base, {p.name: p.suggest(trial) for p in params})
+        config = apply_overrides(base, spaces.suggest_all(params, trial))
         env = HRITaskSelect(obs[~held], targets[~held], mask, episode_length=config.episode_length)
         shares: list[float] = []
 

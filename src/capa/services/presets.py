@@ -7,6 +7,7 @@ A stored preset may not take a built-in's name, so a name always means one thing
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 from capa.errors import InputError
 from capa.kb import presets as store
@@ -40,6 +41,17 @@ def settings_for(kb: KnowledgeBase, name: str, learner: str) -> dict[str, str]:
     if learner not in preset:
         raise InputError(f"preset {name!r} has no settings for learner {learner}; it has {', '.join(preset)}")
     return {k: str(v) for k, v in preset[learner]["settings"].items()}
+
+
+def covering(kb: KnowledgeBase, name: str, learners: Sequence[str]) -> tuple[dict[str, dict[str, str]], list[str]]:
+    """Preset `name`'s settings for each of `learners` it has, and the learners it lacks (they
+    run with their defaults: the seed's table, say, has nothing for PPO). One that has none of
+    them is an error, as for a single learner."""
+    preset = lookup(kb, name)
+    given = {learner: {k: str(v) for k, v in preset[learner]["settings"].items()} for learner in learners if learner in preset}
+    if not given:
+        settings_for(kb, name, learners[0])  # the error: what the preset has instead
+    return given, [learner for learner in learners if learner not in preset]
 
 
 def save(kb: KnowledgeBase, name: str, learner: str, settings: dict[str, str], source: str) -> None:

@@ -124,7 +124,7 @@ def tune(kb: KnowledgeBase, spec: TuneSpec, executor: Executor,
     study = open_study(kb, spec.study, spec.seed, spec.every, spec.identity(params))
 
     def objective(trial) -> float:
-        settings = {**spec.fixed, **{p.name: p.suggest(trial) for p in params}}
+        settings = {**spec.fixed, **spaces.suggest_all(params, trial)}
 
         def report(epochs: int, cap: int, value: float | None) -> bool:
             if value is None:
@@ -148,9 +148,15 @@ def tune(kb: KnowledgeBase, spec: TuneSpec, executor: Executor,
     if best is not None:
         presets.save(kb, spec.study, learner, {**spec.fixed, **best["params"]},
                      f"capa tune study {spec.study}, setting {best['number']}: {best['reached']}/{spec.trials} "
-                     f"trials met the rule in A1, median epochs {best['median_epochs']:g}")
+                     f"trials met the rule in A1, median epochs {median_text(best['median_epochs'], spec.max_epochs)}")
         summary["preset"] = spec.study
     return summary
+
+
+def median_text(median: float, cap: int) -> str:
+    """A setting's median epochs to the rule, as `tune show` and a preset's note both say it:
+    ">cap" where more than half its trials never met the rule (each counted as cap + 1)."""
+    return f">{cap}" if median > cap else f"{median:g}"
 
 
 def open_study(kb: KnowledgeBase, name: str, seed: int, every: int, identity: dict, **extra_attrs):
