@@ -326,6 +326,14 @@ def test_q_and_ddqn_decay_per_step_when_asked():
     assert q.er.tolist() == pytest.approx([0.999**3] * 2)
     with pytest.raises(InputError, match="decay_every"):
         QConfig(decay_every="week")
+    from capa.rl.learners.ddqn import DDQNConfig
+
+    ddqn = make_learner("ddqn", DDQNConfig(decay_every="step", er_decay=0.9, learning_starts=10_000), 2, 4, 2, seed=0)
+    for _ in range(3):
+        ddqn.observe(obs, np.array([0, 1]), np.ones(2), obs, np.zeros(2, bool), np.zeros(2, bool))
+    assert ddqn.er.tolist() == pytest.approx([0.9**3] * 2)
+    ddqn.end_epoch(np.array([True, True]))
+    assert ddqn.er.tolist() == pytest.approx([0.9**3] * 2)
 
 
 def test_actor_critic_learns_a_value_and_trials_stay_apart():

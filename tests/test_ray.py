@@ -87,10 +87,11 @@ def test_tune_on_ray_scores_each_setting_as_the_local_evaluation_does(cli, db_ur
     tried = json.loads(result.stdout)["settings_tried"]
     assert len(tried) == 3
     config = aba.ABAConfig(trials=2, max_epochs=20, success_window=5)
-    for t in tried:
-        if t["state"] == "complete":
-            here = evaluate_a1("q", {k: str(v) for k, v in t["params"].items()}, config, every=5)
-            assert here.value == pytest.approx(t["value"])
+    complete = [t for t in tried if t["state"] == "complete"]
+    assert complete  # a setting the pruner stopped proves nothing; at least one ran to the end
+    for t in complete:
+        here = evaluate_a1("q", {k: str(v) for k, v in t["params"].items()}, config, every=5)
+        assert here.value == pytest.approx(t["value"])
 
 
 def test_ray_workers_compute_at_the_priority_asked(cluster):

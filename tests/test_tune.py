@@ -193,7 +193,8 @@ def test_kb_policy_tune_judges_on_held_out_observations_and_its_best_trains_the_
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout)
     assert summary["preset"] == "taskset" and len(summary["settings_tried"]) == 2
-    assert all(0.0 <= t["value"] <= 1.0 for t in summary["settings_tried"] if t["state"] == "complete")
+    complete = [t for t in summary["settings_tried"] if t["state"] == "complete"]
+    assert complete and all(0.0 <= t["value"] <= 1.0 for t in complete)
     assert summary["attrs"]["observations"] > 10
     best = summary["best"]["params"]
     assert cli("kb", "build", "--retrain-policy", "--policy-preset", "taskset", "--policy-episodes", "20").exit_code == 0
