@@ -3,8 +3,9 @@ its binary is configured), 30 trials, the three conditions, plus the seed's Fixe
 B's length for the actor-critic.
 
 All runs go into one database (read them back with `capa --db DB abatest report RUN...`), the
-jobs spread over `--workers` processes, longest first. Prints the wall time, each run's
-seconds, and a Markdown table of the results; writes Fig. 2-style plots (one per
+jobs spread over `--workers` processes, longest first. Prints the wall time beside the
+protocol's FLOP floor (`aba_floor.py`: the learners' matrix products at this machine's rate),
+each run's seconds, and a Markdown table of the results; writes Fig. 2-style plots (one per
 condition, all learners on one x scale) and Fig. 6 (the sweep) to `--out`.
 
     python benchmarks/aba_protocol.py [--db protocol.db] [--workers 2] [--out docs/aba]
@@ -27,6 +28,8 @@ import json
 import os
 import time
 from pathlib import Path
+
+from aba_floor import floor, print_floor  # this folder: the script's own directory is on sys.path
 
 from capa.config import db_url
 from capa.kb.aba_store import list_runs, load_run
@@ -150,7 +153,9 @@ def main() -> None:
         runs = run_parallel(kb, jobs, args.workers, finished=finished)
     wall = time.perf_counter() - start
     print(f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
-          f"min of run time), {args.workers} workers, executor {args.executor}\n")
+          f"min of run time), {args.workers} workers, executor {args.executor}")
+    print_floor(floor(runs, args.workers), sum(r["seconds"] for r in runs), args.workers, wall)  # benchmarks/aba_floor.py
+    print()
     if args.with_stored:
         runs = runs + stored_others(kb, runs)
     print(markdown(runs))
