@@ -557,7 +557,11 @@ def test_progress_goes_to_stderr_as_lines_when_it_is_not_a_terminal(cli):
     result = cli("abatest", "--learner", "q", "--trials", "1", "--max-epochs", "30", "--success-window", "5")
     assert result.exit_code == 0, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.startswith("q simple:")]
-    assert lines and lines[-1].endswith("epochs") and "of at most 90 epochs" in lines[-1]
+    assert lines and lines[-1].endswith("epochs")
+    # "of at most" the cap (90) at first, shrinking as phases end before it; at the end done = total.
+    totals = [int(re.search(r"of at most ([\d,]+) epochs", line).group(1).replace(",", "")) for line in lines]
+    done = [int(re.search(r": ([\d,]+) of", line).group(1).replace(",", "")) for line in lines]
+    assert totals[0] <= 90 and totals == sorted(totals, reverse=True) and done[-1] == totals[-1]
 
 
 def test_the_per_trial_panel_shows_the_tables_censored_median_and_trials_at_the_cap():

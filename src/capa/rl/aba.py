@@ -153,6 +153,18 @@ class ABAState:
     def most_epochs(self) -> int:
         return most_epochs(self.config, len(self.logs))
 
+    def at_most_now(self) -> int:
+        """The epochs done plus the most the trials can still run: it shrinks each time a trial
+        meets the rule before a phase's cap, so progress moves steadily to its end instead of
+        jumping there from halfway (most trials never run a phase to its cap)."""
+        c = self.config
+        caps = (c.a_epochs, c.b_epochs, c.a_epochs) if c.condition == "fixedepoch" else (c.max_epochs,) * 3
+        left = 0
+        for log, phase in zip(self.logs, self.phase.tolist()):
+            if phase < 3:
+                left += caps[phase] - len(log.steps[phase]) + sum(caps[phase + 1:])
+        return self.finished_epochs + left
+
 
 def most_epochs(config: ABAConfig, trials: int) -> int:
     """The epochs `trials` trials run at most: every phase to its cap (or fixed length)."""
@@ -203,7 +215,6 @@ def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_
         torch.set_rng_state(state.torch_rng)
     began = last_save = time.perf_counter()
     saved_epochs = state.finished_epochs
-    most = state.most_epochs()
     try:
         while not state.done:
             next_obs, rewards, terminated, truncated, done = step(learner, env, state.obs)
@@ -228,7 +239,7 @@ def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_
                 env.set_changed(state.phase == 1, next_obs)  # a new epoch's first reading is of its phase
                 state.ep_steps[done] = 0
                 state.ep_return[done] = 0.0
-                progress(state.finished_epochs, most)
+                progress(state.finished_epochs, state.at_most_now())
             state.obs = next_obs
             now = time.perf_counter()
             stopping = should_stop()
