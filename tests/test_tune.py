@@ -304,3 +304,11 @@ def test_a_decay_floor_is_never_sampled_above_its_start():
         picked = {k: float(v) for k, v in spaces.suggest_all(params, trial).items() if k != "decay_every"}
         assert picked["lr_min"] <= picked["lr"] and picked["er_min"] <= picked["er"]
         study.tell(trial, picked["lr"] - picked["lr_min"])  # any value: TPE then models the space
+
+
+def test_abatest_help_says_what_the_built_in_preset_sets(cli):
+    from capa.rl.presets import BUILTIN
+
+    text = " ".join(cli("abatest", "--help").stdout.replace("│", " ").split())  # rich boxes the help
+    for learner, entry in BUILTIN["seed001"].items():
+        assert f"{learner} " + " ".join(f"{k}={v}" for k, v in entry.settings.items()) in text

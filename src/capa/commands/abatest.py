@@ -33,6 +33,15 @@ app = typer.Typer(  # its help is the callback's docstring: conditions, storage,
 )
 
 
+
+def _builtin_presets() -> str:
+    """What each built-in preset sets, for --help (capa.rl.presets imports nothing heavy)."""
+    from capa.rl.presets import BUILTIN
+
+    return "; ".join(f"{name}: " + ", ".join(f"{learner} " + " ".join(f"{k}={v}" for k, v in entry.settings.items())
+                                              for learner, entry in learners.items())
+                     for name, learners in BUILTIN.items())
+
 def _run_json(run: dict, out_dir: Path | None) -> dict:
     from capa.rl import report, sailon
 
@@ -135,8 +144,9 @@ def abatest(
                                "in B only (--noise-phases B).")] = "A1,B,A2",
     overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
     preset: Annotated[str | None, typer.Option(
-        help="Named settings: built in (seed001, the readings of the seed's text its findings support best) "
-             "or stored by `capa tune`; --set goes on top. `capa tune presets` lists them.")] = None,
+        help="Named settings: built in (seed001, the readings of the seed's text its findings support best: "
+             f"{_builtin_presets()}) or stored by `capa tune`; --set goes on top; a learner the preset lacks "
+             "runs with its defaults. `capa tune presets` lists them all.")] = None,
     out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="Runs in this many processes at once (local); "
