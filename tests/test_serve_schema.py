@@ -35,7 +35,9 @@ def test_every_route_answers_as_its_openapi_document_says(tmp_path):
     every = [check for check in CHECKS.get_all() if check not in LEFT_OUT]
     assert len(every) >= 8  # schemathesis' checks, not a few picked by hand
     failures, operations = [], 0
-    cases = [(result.ok(), mode) for result in schema.get_all_operations()
+    # GET /events is a stream that stays open (server-sent events): an example would never end.
+    # tests/test_dashboard.py reads it, with and without the token.
+    cases = [(result.ok(), mode) for result in schema.get_all_operations() if result.ok().path != "/events"
              for mode in (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)]
     for operation, mode in cases:
         operations += mode is schemathesis.GenerationMode.POSITIVE

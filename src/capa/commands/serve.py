@@ -94,4 +94,5 @@ def serve(
     app = create_app(service, token, json_bytes=int(max_body * 2**20), public_docs=public_docs)
     err.print(f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}",
               highlight=False)
-    uvicorn.run(app, host=host, port=port, log_level="warning")
+    # A dashboard's open event stream would otherwise hold Ctrl-C's graceful shutdown for ever.
+    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)

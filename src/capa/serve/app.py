@@ -29,11 +29,11 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import Depends, FastAPI, Header, HTTPException, Query, Request, UploadFile
+from fastapi import Cookie, Depends, FastAPI, Form, Header, HTTPException, Query, Request, UploadFile
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, StreamingResponse
 from pydantic import BaseModel, Field, StringConstraints, ValidationError, field_validator
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -43,6 +43,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.names import MAX_NAME_CHARS, problem
 from capa.kb.records import MAX_PHRASE_CHARS, MAX_PHRASES
 from capa.novelty.matrix import CountsMatrix
+from capa.serve.events import Broadcaster
 from capa.serve.limits import MIB, BodyLimit
 
 log = logging.getLogger(__name__)
@@ -65,7 +66,7 @@ class Error(BaseModel):
 
 def _answers(*codes: int) -> dict:
     """OpenAPI's responses for the error statuses a route can give."""
-    said = {400: "the body is not JSON", 401: "no valid token", 404: "no such observation or task",
+    said = {400: "the body is not JSON, or not a well-formed form", 401: "no valid token", 404: "no such observation or task",
             409: "the KB refused the write",
             413: "the request body is over the bound", 422: "the request is not valid", 500: "an unexpected error"}
     return {code: {"model": Error, "description": said[code]} for code in codes}
@@ -96,6 +97,7 @@ class Service:
         self.lock = threading.Lock()  # every write of this server; an observation's group holds it
         self.clips: OrderedDict[str, list[list[str]]] = OrderedDict()
         self.writes = GroupCommit(self._observe_all, self.lock, most=group_most)
+        self.events = Broadcaster()  # GET /events: each decision once it has committed
 
     def observe(self, words: list[str], clip: str | None, source: str) -> dict:
         return self.writes.submit(self._job(words, clip, source))
@@ -128,7 +130,16 @@ class Service:
                 while len(self.clips) > 1000:
                     self.clips.popitem(last=False)
                 out["clip"] = {"id": clip, **self.session.clip_verdict(frames, matrix)}
+        for out in outs:  # stored: now the followers may see them
+            self.events.publish("detection", {**out, "label": None, "adaptation_correct": None})
         return outs
+
+    def feedback(self, seq: int, task: str) -> dict | None:
+        with self.lock:
+            done = self.session.feedback(seq, task)
+        if done is not None:
+            self.events.publish("feedback", done)
+        return done
 
     def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
         from capa.perception.frames import IMAGE_SUFFIXES, decodable
@@ -184,12 +195,18 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
     if token is not None:
         check_token(token)
 
-    def authorised(authorization: Annotated[str | None, Header()] = None) -> None:
-        if token is None:
-            return
+    def token_given(authorization: str | None, cookie: str | None) -> bool:
+        assert token is not None
         scheme, _, given = (authorization or "").strip().partition(" ")
         # The scheme is case-insensitive (RFC 7235, 2.1): "bearer" and "BEARER" are "Bearer".
-        if scheme.lower() != "bearer" or not hmac.compare_digest(given.strip().encode(), token.encode()):
+        if scheme.lower() == "bearer" and hmac.compare_digest(given.strip().encode(), token.encode()):
+            return True
+        # The dashboard's pages and its event stream (a browser's EventSource sends no header).
+        return cookie is not None and hmac.compare_digest(cookie.encode(), token.encode())
+
+    def authorised(authorization: Annotated[str | None, Header()] = None,
+                   capa_token: Annotated[str | None, Cookie()] = None) -> None:
+        if token is not None and not token_given(authorization, capa_token):
             raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>")
 
     guard = [Depends(authorised)]
@@ -236,7 +253,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
             "image": {"type": "string", "format": "binary", "description": "A camera frame (any image OpenCV reads)."},
             "clip": {"type": "string", "description": "Frames sharing a clip are also decided together."}}}}}}}
 
-    @app.post("/observations", dependencies=guard, openapi_extra=body_doc, responses={**common, **_answers(409)},
+    @app.post("/observations", dependencies=guard, openapi_extra=body_doc, responses={**common, **_answers(400, 409)},
               summary="Decide on one observation: keywords, or an image through perception")
     async def observations(request: Request) -> dict:
         kind = request.headers.get("content-type", "")
@@ -261,8 +278,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
 
     @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(400, 404, 409)})
     def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:
-        with service.lock:
-            done = service.session.feedback(seq, body.task)
+        done = service.feedback(seq, body.task)
         if done is None:
             raise HTTPException(404, f"no observation {seq} from this server (GET /detections lists them)")
         return done
@@ -284,4 +300,48 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
                    limit: Annotated[int, Query(ge=1, le=10_000)] = 1000) -> list[dict]:
         return service.session.detections(since, limit)
 
+    @app.get("/events", dependencies=guard, responses=common, response_class=StreamingResponse,
+             summary="Server-sent events: each detection once committed, each feedback")
+    async def events(request: Request, since: Annotated[int | None, Query(ge=-1, le=2**53)] = None,
+                     last_event_id: Annotated[str | None, Header()] = None) -> StreamingResponse:
+        if since is None and last_event_id is not None and last_event_id.strip().lstrip("-").isdigit():
+            since = int(last_event_id)  # a reconnecting EventSource: what it missed
+        def missed() -> list[dict]:
+            start = since if since is not None else service.session.position() - RECENT - 1
+            return service.session.detections(start, 10_000)
+
+        return StreamingResponse(service.events.stream(missed, request.is_disconnected),
+                                 media_type="text/event-stream", headers={"Cache-Control": "no-store"})
+
+    @app.get("/", include_in_schema=False)
+    def dashboard(authorization: Annotated[str | None, Header()] = None,
+                  capa_token: Annotated[str | None, Cookie()] = None) -> HTMLResponse:
+        if token is not None and not token_given(authorization, capa_token):
+            return HTMLResponse(LOGIN_PAGE, status_code=401)
+        return HTMLResponse(dashboard_page(), headers={"Cache-Control": "no-store"})
+
+    @app.post("/login", include_in_schema=False)
+    def login(given: Annotated[str, Form(alias="token", max_length=1000)]) -> HTMLResponse:
+        if token is None or not hmac.compare_digest(given.encode(), token.encode()):
+            return HTMLResponse(LOGIN_PAGE.replace("<!--wrong-->", "<p>That token is not this server's.</p>"),
+                                status_code=401)
+        done = RedirectResponse("/", status_code=303)
+        done.set_cookie("capa_token", token, httponly=True, samesite="strict", path="/")
+        return done  # type: ignore[return-value]
+
     return app
+
+
+RECENT = 500  # detections a new follower of /events is sent first
+
+
+def dashboard_page() -> str:
+    from importlib.resources import files
+
+    return (files("capa.serve") / "dashboard.html").read_text(encoding="utf-8")
+
+
+LOGIN_PAGE = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>capa: token</title></head>
+<body style="font: 14px system-ui, sans-serif; margin: 40px"><h1>capa</h1><!--wrong-->
+<form method="post" action="/login"><label>This server's token <input name="token" type="password" autofocus></label>
+<button>Open the dashboard</button></form></body></html>"""

@@ -13,7 +13,9 @@ class BackgroundServer:
     """uvicorn on 127.0.0.1 (a free port unless given), started at once; `stop()` ends it."""
 
     def __init__(self, app, host: str = "127.0.0.1", port: int = 0, timeout: float = 30.0) -> None:
-        self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning"))
+        # An open event stream (GET /events) would hold a graceful shutdown for ever.
+        self.server = uvicorn.Server(uvicorn.Config(app, host=host, port=port, log_level="warning",
+                                                    timeout_graceful_shutdown=3))
         self.thread = threading.Thread(target=self.server.run, daemon=True, name="capa-serve")
         self.thread.start()
         deadline = time.monotonic() + timeout

@@ -89,8 +89,14 @@ class ServeSession:
         for r in rows:
             row = {k: r[k] for k in RESULT}
             row["task"] = row.pop("nearest_task")
-            out.append({**row, "label": r["label"]})
+            out.append({**row, "label": r["label"], "adaptation_correct": r["adaptation_correct"]})
         return out
+
+    def position(self) -> int:
+        """Observations the run has taken (the next one's seq)."""
+        with self.kb.begin() as conn:
+            run = store.get_run(conn, self.run_id)
+        return int(run["position"]) if run else 0
 
     def health(self) -> dict:
         try:

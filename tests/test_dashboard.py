@@ -1,0 +1,112 @@
+"""The dashboard (`GET /`) and its event stream (`GET /events`): over HTTP, and in a real
+headless Chromium driving the page against a real `capa serve` on 127.0.0.1."""
+
+import json
+import threading
+from pathlib import Path
+
+import httpx
+import pytest
+from browser import Browser
+from conftest import free_port, write_jsonl
+
+from capa.kb.base import KnowledgeBase
+from capa.rl.taskset import TaskSetConfig
+from capa.serve.app import Service, create_app
+from capa.serve.background import BackgroundServer
+from capa.services import taskset
+from capa.services.build import build_from_jsonl
+from capa.synth import SynthConfig, World
+
+WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)
+HOSTILE = "<script>window.pwned = 1</script> & <b>bold</b>"  # a task name is user data
+TOKEN = "dashboard-token-for-the-tests"
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+
+
+@pytest.fixture
+def kb(tmp_path):
+    lines = list(World(WORLD).lines("train")) + [{"task": HOSTILE, "keywords": ["quux", "zorble", "frob"]}] * 6
+    handle = KnowledgeBase(f"sqlite:///{tmp_path / 'dash.db'}")
+    build_from_jsonl(handle, [write_jsonl(tmp_path / "train.jsonl", lines)])
+    taskset.ensure(handle, TaskSetConfig(episodes=20))
+    yield handle
+    handle.close()
+
+
+def frames(n=6):
+    return [list(x["keywords"]) for x in World(WORLD).lines("stream", sample_seed=4)][:n]
+
+
+def read_events(url, want, got, headers=None):
+    with httpx.stream("GET", url, timeout=20, headers=headers or {}) as stream:
+        kind = None
+        for line in stream.iter_lines():
+            if line.startswith("event: "):
+                kind = line[7:]
+            elif line.startswith("data: "):
+                got.append((kind, json.loads(line[6:])))
+                if len(got) >= want:
+                    return
+
+
+def test_events_stream_each_committed_detection_and_catch_up_from_the_store(kb):
+    server = BackgroundServer(create_app(Service(kb)))
+    try:
+        first = httpx.post(f"{server.url}/observations", json={"keywords": frames()[0]}).json()
+        got: list = []
+        follower = threading.Thread(target=read_events, args=(f"{server.url}/events", 3, got))
+        follower.start()
+        for f in frames()[1:3]:
+            httpx.post(f"{server.url}/observations", json={"keywords": f})
+        follower.join(20)
+        assert [d["seq"] for _, d in got] == [0, 1, 2] and got[0][1]["decision"] == first["decision"]
+        # A follower that says where it was (EventSource's Last-Event-ID) is sent only what came after.
+        again: list = []
+        read_events(f"{server.url}/events", 1, again, headers={"Last-Event-ID": "1"})
+        assert [d["seq"] for _, d in again] == [2]
+    finally:
+        server.stop()
+
+
+def test_the_page_and_events_need_the_token_and_a_login_sets_it(kb):
+    server = BackgroundServer(create_app(Service(kb), token=TOKEN))
+    try:
+        page = httpx.get(f"{server.url}/")
+        assert page.status_code == 401 and "<form" in page.text and "EventSource" not in page.text
+        assert httpx.get(f"{server.url}/events").status_code == 401
+        wrong = httpx.post(f"{server.url}/login", data={"token": "nope"})
+        assert wrong.status_code == 401 and "not this server's" in wrong.text
+        with httpx.Client(base_url=server.url) as client:
+            done = client.post("/login", data={"token": TOKEN})
+            assert done.status_code == 303 and "httponly" in done.headers["set-cookie"].lower()
+            assert client.get("/").status_code == 200 and "EventSource" in client.get("/").text
+            assert client.get("/tasks").status_code == 200  # the cookie opens the API the page reads
+    finally:
+        server.stop()
+
+
+browser_binary = Browser.find()
+needs_browser = pytest.mark.skipif(browser_binary is None, reason="no Chromium here (.ci/run installs Debian's)")
+
+
+@needs_browser
+def test_in_a_real_browser_the_page_shows_the_tasks_a_new_detection_and_names_as_text(kb):
+    server = BackgroundServer(create_app(Service(kb)))
+    assert browser_binary is not None
+    browser = Browser(browser_binary, free_port())
+    try:
+        browser.open(f"{server.url}/")
+        names = browser.wait_for("document.querySelectorAll('#tasks tbody tr').length >= 5 && "
+                                 "[...document.querySelectorAll('#tasks tbody tr td:first-child')].map(td => td.textContent)")
+        assert HOSTILE in names  # shown as the text it is ...
+        assert browser.js("window.pwned === undefined && document.querySelectorAll('#tasks b').length === 0")  # ... not run
+        browser.wait_for("document.getElementById('status').textContent === 'live'")
+        posted = httpx.post(f"{server.url}/observations", json={"keywords": frames()[0]}).json()
+        shown = browser.wait_for("[...document.querySelectorAll('#timeline tbody tr')].map(tr => "
+                                 "[...tr.children].map(td => td.textContent))", timeout=2.0)
+        assert shown[0][0] == str(posted["seq"]) and shown[0][1] == posted["decision"]
+        browser.screenshot(DOCS / "dashboard.png")
+    finally:
+        browser.close()
+        server.stop()
