@@ -11,6 +11,7 @@ from browser import Browser
 from conftest import free_port, write_jsonl
 
 from capa.kb.base import KnowledgeBase
+from capa.kb.records import keyword_counts
 from capa.rl.taskset import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
@@ -109,4 +110,37 @@ def test_in_a_real_browser_the_page_shows_the_tasks_a_new_detection_and_names_as
         browser.screenshot(DOCS / "dashboard.png")
     finally:
         browser.close()
+        server.stop()
+
+
+def test_capa_dashboard_reads_a_kb_without_a_policy_and_refuses_writes(tmp_path):
+    plain = KnowledgeBase(f"sqlite:///{tmp_path / 'plain.db'}")
+    build_from_jsonl(plain, [write_jsonl(tmp_path / "t.jsonl", World(WORLD).lines("train"))])  # no policy
+    server = BackgroundServer(create_app(Service(plain, read_only=True)))
+    try:
+        assert httpx.get(f"{server.url}/").status_code == 200
+        assert {t["task"] for t in httpx.get(f"{server.url}/tasks").json()} == {t.name for t in World(WORLD).known}
+        assert httpx.get(f"{server.url}/detections").json() == []
+        refused = httpx.post(f"{server.url}/observations", json={"keywords": ["cup"]})
+        assert refused.status_code == 409 and "capa serve" in refused.json()["error"]
+    finally:
+        server.stop()
+        plain.close()
+
+
+def test_the_dashboard_follows_what_another_process_serves_on_the_same_kb(kb):
+    from capa.services.serving import ServeSession
+
+    writer = ServeSession(kb)  # `capa serve` elsewhere: its events are not this process's
+    writer.observe(keyword_counts(frames()[0]))
+    server = BackgroundServer(create_app(Service(kb, read_only=True)))
+    try:
+        got: list = []
+        follower = threading.Thread(target=read_events, args=(f"{server.url}/events", 3, got))
+        follower.start()
+        for f in frames()[1:3]:
+            writer.observe(keyword_counts(f))
+        follower.join(20)
+        assert [d["seq"] for _, d in got] == [0, 1, 2]  # the first from the store, then read as they come
+    finally:
         server.stop()

@@ -29,6 +29,7 @@ COMMANDS = {
     "adapt": ("capa.commands.adapt", "adapt", False),
     "detect": ("capa.commands.detect", "detect", False),
     "serve": ("capa.commands.serve", "serve", False),
+    "dashboard": ("capa.commands.serve", "dashboard", False),
 }
 
 

@@ -96,3 +96,32 @@ def serve(
               highlight=False)
     # A dashboard's open event stream would otherwise hold Ctrl-C's graceful shutdown for ever.
     uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
+
+
+def dashboard(
+    ctx: typer.Context,
+    host: Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")] = 8765,
+    token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
+                                              help="Token the page asks for once (never logged).")] = None,
+) -> None:
+    """Open the dashboard on a KB without a robot: its tasks and what `capa serve` decided on
+    it, at http://HOST:PORT/. It only reads: observations and feedback go to `capa serve`, and
+    the KB needs no policy.
+
+    Example: capa --db robot.db dashboard --port 8770
+    """
+    from capa.serve.app import check_token
+
+    if token is not None:
+        check_token(token)
+    if token is None and not _loopback(host):
+        raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
+    _check_free(host, port)
+    import uvicorn
+
+    from capa.serve.app import Service, create_app
+
+    app = create_app(Service(state(ctx).kb(), read_only=True), token)
+    err.print(f"capa dashboard: http://{host}:{port}/{' (token required)' if token else ''}", highlight=False)
+    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)

@@ -35,6 +35,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, StreamingResponse
 from pydantic import BaseModel, Field, StringConstraints, ValidationError, field_validator
+from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from capa import __version__
@@ -87,12 +88,16 @@ class Feedback(BaseModel):
 class Service:
     """The agent behind the endpoints: one adapter, one lock, the clips seen so far."""
 
-    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None, group_most: int = 64) -> None:
+    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None, group_most: int = 64,
+                 read_only: bool = False) -> None:
+        """`read_only`: `capa dashboard` - the AKB and what a server decided, on a KB that
+        need have no policy; observations and feedback are refused."""
         from capa.serve.group import GroupCommit
-        from capa.services.serving import ServeSession
+        from capa.services.serving import KBView, ServeSession
 
         self.kb = kb
-        self.session = ServeSession(kb)
+        self.read_only = read_only
+        self.session: Any = KBView(kb) if read_only else ServeSession(kb)
         self.perception = perception
         self.lock = threading.Lock()  # every write of this server; an observation's group holds it
         self.clips: OrderedDict[str, list[list[str]]] = OrderedDict()
@@ -106,10 +111,15 @@ class Service:
         """`observe` on the event loop: no thread of its own waits for the write."""
         return await self.writes.asubmit(self._job(words, clip, source))
 
-    @staticmethod
-    def _job(words: list[str], clip: str | None, source: str) -> tuple[Counter[str], str | None, str]:
+    def _writable(self) -> None:
+        if self.read_only:
+            raise CapaError("this is `capa dashboard`, which only reads the KB; `capa serve` takes observations "
+                            "and feedback")
+
+    def _job(self, words: list[str], clip: str | None, source: str) -> tuple[Counter[str], str | None, str]:
         from capa.kb.records import keyword_counts
 
+        self._writable()
         counts = keyword_counts(words)
         if not counts:
             raise InputError("no keywords left after normalisation (empty, or only stop words)")
@@ -135,6 +145,7 @@ class Service:
         return outs
 
     def feedback(self, seq: int, task: str) -> dict | None:
+        self._writable()
         with self.lock:
             done = self.session.feedback(seq, task)
         if done is not None:
@@ -144,6 +155,7 @@ class Service:
     def observe_image(self, data: bytes, filename: str, clip: str | None) -> dict:
         from capa.perception.frames import IMAGE_SUFFIXES, decodable
 
+        self._writable()
         if not data:
             raise InputError("the upload is empty")
         if not decodable(data):
@@ -266,8 +278,6 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
             if len(data) > MAX_IMAGE_BYTES:
                 raise InputError(f"the image is larger than {MAX_IMAGE_BYTES // 2**20} MiB")
             clip = form.get("clip")
-            from starlette.concurrency import run_in_threadpool
-
             return await run_in_threadpool(service.observe_image, data, getattr(upload, "filename", "") or "",
                                            str(clip) if isinstance(clip, str) else None)
         try:
@@ -306,11 +316,13 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
                      last_event_id: Annotated[str | None, Header()] = None) -> StreamingResponse:
         if since is None and last_event_id is not None and last_event_id.strip().lstrip("-").isdigit():
             since = int(last_event_id)  # a reconnecting EventSource: what it missed
+        start = since if since is not None else await run_in_threadpool(service.session.position) - RECENT - 1
+
         def missed() -> list[dict]:
-            start = since if since is not None else service.session.position() - RECENT - 1
             return service.session.detections(start, 10_000)
 
-        return StreamingResponse(service.events.stream(missed, request.is_disconnected),
+        poll = (lambda last: service.session.detections(last, 1000)) if service.read_only else None
+        return StreamingResponse(service.events.stream(missed, request.is_disconnected, poll, after=start),
                                  media_type="text/event-stream", headers={"Cache-Control": "no-store"})
 
     @app.get("/", include_in_schema=False)

@@ -19,6 +19,7 @@ from collections.abc import AsyncIterator, Callable
 
 KEEPALIVE = 15.0  # seconds between comments on a quiet stream
 QUEUE = 1000  # events a follower may fall behind before it is dropped
+POLL = 1.0  # seconds between reads of the store where another process writes (`capa dashboard`)
 
 
 def frame(kind: str, data: dict, event_id: int | None = None) -> str:
@@ -56,19 +57,36 @@ class Broadcaster:
         with self._lock:
             self._followers.pop(queue, None)
 
-    async def stream(self, missed: Callable[[], list[dict]], disconnected: Callable[[], object]) -> AsyncIterator[str]:
+    async def stream(self, missed: Callable[[], list[dict]], disconnected: Callable[[], object],
+                     poll: Callable[[int], list[dict]] | None = None, after: int = -1) -> AsyncIterator[str]:
         """The events from now on, after the detections `missed()` gives (read once the
-        follower is registered, so none falls between the two)."""
+        follower is registered, so none falls between the two). With `poll` (`capa dashboard`,
+        where another process writes), the store is asked every POLL seconds for the
+        detections after the last one sent (at first: `after`, where `missed` began)."""
         queue: asyncio.Queue = asyncio.Queue(QUEUE)
         with self._lock:
             self._followers[queue] = asyncio.get_running_loop()
         try:
-            last = -1
+            last = after
             yield ": capa events\n\n"
             for row in await asyncio.get_running_loop().run_in_executor(None, missed):
                 last = max(last, int(row["seq"]))
                 yield frame("detection", row, row["seq"])
+            quiet = 0.0
             while queue in self._followers:
+                if poll is not None:
+                    await asyncio.sleep(POLL)
+                    rows = await asyncio.get_running_loop().run_in_executor(None, poll, last)
+                    for row in rows:
+                        last = max(last, int(row["seq"]))
+                        yield frame("detection", row, row["seq"])
+                    quiet = 0.0 if rows else quiet + POLL
+                    if quiet >= KEEPALIVE:
+                        quiet = 0.0
+                        if await disconnected():  # type: ignore[misc]
+                            return
+                        yield ": keep-alive\n\n"
+                    continue
                 try:
                     kind, data = await asyncio.wait_for(queue.get(), KEEPALIVE)
                 except TimeoutError:

@@ -29,11 +29,66 @@ RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "ac
           "new_task", "counted_task")
 
 
-class ServeSession:
-    def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
+class KBView:
+    """What the API reads: the AKB, and the detections of the run named "serve" (none yet: an
+    empty list). `capa dashboard` is this alone, on a KB with no policy and no robot."""
+
+    def __init__(self, kb: KnowledgeBase, run_id: int | None = None) -> None:
         self.kb = kb
+        self.run_id = run_id
+
+    def _run(self, conn) -> dict | None:
+        if self.run_id is None:  # a dashboard: the serve run, once a server has made it
+            return store.find_run(conn, {SOURCE: None})
+        return store.get_run(conn, self.run_id)
+
+    def tasks(self) -> list[dict]:
+        with self.kb.begin() as conn:
+            return task_summaries(conn)
+
+    def task(self, name: str, top: int) -> dict | None:
+        with self.kb.begin() as conn:
+            tid = task_id(conn, name)
+            if tid is None:
+                return None
+            total, words = top_keywords(conn, tid, top)
+        summary = next((t for t in self.tasks() if t["task"] == name), {})
+        return {**summary, "total": total, "top_keywords": [{"keyword": w, "count": c, "p": c / total if total else 0.0}
+                                                            for w, c in words]}
+
+    def detections(self, since: int, limit: int) -> list[dict]:
+        with self.kb.begin() as conn:
+            run = self._run(conn)
+            rows = store.steps_since(conn, run["id"], since, limit) if run else []
+        out = []
+        for r in rows:
+            row = {k: r[k] for k in RESULT}
+            row["task"] = row.pop("nearest_task")
+            out.append({**row, "label": r["label"], "adaptation_correct": r["adaptation_correct"]})
+        return out
+
+    def position(self) -> int:
+        """Observations the run has taken (the next one's seq)."""
+        with self.kb.begin() as conn:
+            run = self._run(conn)
+        return int(run["position"]) if run else 0
+
+    def health(self) -> dict:
+        try:
+            revision = self.kb.revision()
+            with self.kb.begin() as conn:
+                tasks = len(task_ids(conn))
+                run = self._run(conn)
+        except CapaError as err:
+            return {"status": "error", "error": str(err)}
+        observations = int(run["position"]) if run else 0  # the whole fleet's, in the run they share
+        return {"status": "ok", "kb_revision": revision, "tasks": tasks, "observations": observations}
+
+
+class ServeSession(KBView):
+    def __init__(self, kb: KnowledgeBase, config: AdaptConfig | None = None) -> None:
         self.adapter, _ = open_run(kb, SOURCE, {SOURCE: None}, config or AdaptConfig())
-        self.run_id = self.adapter.run_id
+        super().__init__(kb, self.adapter.run_id)
 
     def observe(self, keywords: Counter[str], source: str = SOURCE) -> dict:
         """Decide on one observation and store it all; what a robot needs back."""
@@ -67,44 +122,3 @@ class ServeSession:
         except LookupError:
             return None
         return {k: row[k] for k in ("seq", "label", "truth", "reward", "adaptation_correct", "counted_task", "new_task")}
-
-    def tasks(self) -> list[dict]:
-        with self.kb.begin() as conn:
-            return task_summaries(conn)
-
-    def task(self, name: str, top: int) -> dict | None:
-        with self.kb.begin() as conn:
-            tid = task_id(conn, name)
-            if tid is None:
-                return None
-            total, words = top_keywords(conn, tid, top)
-        summary = next((t for t in self.tasks() if t["task"] == name), {})
-        return {**summary, "total": total, "top_keywords": [{"keyword": w, "count": c, "p": c / total if total else 0.0}
-                                                            for w, c in words]}
-
-    def detections(self, since: int, limit: int) -> list[dict]:
-        with self.kb.begin() as conn:
-            rows = store.steps_since(conn, self.run_id, since, limit)
-        out = []
-        for r in rows:
-            row = {k: r[k] for k in RESULT}
-            row["task"] = row.pop("nearest_task")
-            out.append({**row, "label": r["label"], "adaptation_correct": r["adaptation_correct"]})
-        return out
-
-    def position(self) -> int:
-        """Observations the run has taken (the next one's seq)."""
-        with self.kb.begin() as conn:
-            run = store.get_run(conn, self.run_id)
-        return int(run["position"]) if run else 0
-
-    def health(self) -> dict:
-        try:
-            revision = self.kb.revision()
-            with self.kb.begin() as conn:
-                tasks = len(task_ids(conn))
-                run = store.get_run(conn, self.run_id)
-        except CapaError as err:
-            return {"status": "error", "error": str(err)}
-        observations = int(run["position"]) if run else 0  # the whole fleet's, in the run they share
-        return {"status": "ok", "kb_revision": revision, "tasks": tasks, "observations": observations}
