@@ -144,3 +144,35 @@ def test_the_dashboard_follows_what_another_process_serves_on_the_same_kb(kb):
         assert [d["seq"] for _, d in got] == [0, 1, 2]  # the first from the store, then read as they come
     finally:
         server.stop()
+
+
+def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
+    from sqlalchemy import inspect
+
+    assert cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "10", "--success-window", "5").exit_code == 0
+    kb = KnowledgeBase(db_url)
+    server = BackgroundServer(create_app(Service(kb, read_only=True)))
+    try:
+        (listed,) = httpx.get(f"{server.url}/runs").json()
+        assert listed["learner"] == "q" and listed["status"] == "done"
+        one = httpx.get(f"{server.url}/runs/{listed['id']}").json()
+        assert [p["phase"] for p in one["phases"]] == ["A1", "B", "A2"] and one["phases"][0]["trials"] == 2
+        png = httpx.get(f"{server.url}/runs/{listed['id']}/plot.png")
+        assert png.headers["content-type"] == "image/png" and png.content[:4] == b"\x89PNG"
+        gone = httpx.get(f"{server.url}/runs/99")
+        assert gone.status_code == 404 and "no abatest run 99" in gone.json()["error"]
+        assert httpx.get(f"{server.url}/studies").json() == []
+        assert not inspect(kb.engine).has_table("studies")  # reading made no Optuna tables
+        if browser_binary is not None:  # the page lists the run and draws it on a click
+            browser = Browser(browser_binary, free_port())
+            try:
+                browser.open(f"{server.url}/")
+                browser.wait_for("document.querySelectorAll('#runs tbody tr').length === 1")
+                browser.js("document.querySelector('#runs tbody tr').click()")
+                browser.wait_for("(() => { const i = document.querySelector('#run img'); "
+                                 "return i && i.complete && i.naturalWidth > 0; })()")
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+        kb.close()

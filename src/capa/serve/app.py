@@ -325,6 +325,10 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
         return StreamingResponse(service.events.stream(missed, request.is_disconnected, poll, after=start),
                                  media_type="text/event-stream", headers={"Cache-Control": "no-store"})
 
+    from capa.serve.experiments import add_routes
+
+    add_routes(app, service.kb, guard, common, _answers(404))
+
     @app.get("/", include_in_schema=False)
     def dashboard(authorization: Annotated[str | None, Header()] = None,
                   capa_token: Annotated[str | None, Cookie()] = None) -> HTMLResponse:

@@ -1,0 +1,65 @@
+"""The dashboard's experiment pages: `capa abatest` runs (status, heartbeat, each phase's median
+and IQR, the seed's Fig. 2-style curves with the per-trial panel as a PNG) and `capa tune`
+studies, read from the same database as the AKB."""
+
+from __future__ import annotations
+
+import tempfile
+import threading
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import FastAPI, HTTPException
+from fastapi import Path as PathParam
+from fastapi.responses import Response
+
+from capa.kb.base import KnowledgeBase
+
+_PLOTTING = threading.Lock()  # pyplot keeps global state: one figure at a time
+
+
+def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, missing: dict) -> None:
+    from capa.kb.aba_store import list_runs, load_run
+    from capa.rl import report
+
+    def found(run_id: int) -> dict:
+        with kb.begin() as conn:
+            run = load_run(conn, run_id)
+        if run is None:
+            raise HTTPException(404, f"no abatest run {run_id} in this database (GET /runs lists them)")
+        return run
+
+    @app.get("/runs", dependencies=guard, responses=answers, summary="The abatest runs stored here")
+    def runs() -> list[dict]:
+        with kb.begin() as conn:
+            return list_runs(conn)
+
+    @app.get("/runs/{run_id}", dependencies=guard, responses={**answers, **missing},
+             summary="One abatest run: its settings and each phase's trials, median and IQR")
+    def run(run_id: Annotated[int, PathParam(ge=1, le=2**53)]) -> dict[str, Any]:
+        found_run = found(run_id)
+        keep = ("id", "learner", "condition", "trials", "seed", "seconds", "steps", "status", "created_at",
+                "updated_at", "heartbeat_seconds", "config", "learner_config")
+        return {**{k: found_run.get(k) for k in keep}, "phases": report.summary(found_run)}
+
+    @app.get("/runs/{run_id}/plot.png", dependencies=guard, responses={**answers, **missing},
+             response_class=Response, summary="The run's curves (median and IQR) and per-trial panel")
+    def plot(run_id: Annotated[int, PathParam(ge=1, le=2**53)]) -> Response:
+        found_run = found(run_id)
+        with _PLOTTING, tempfile.TemporaryDirectory(prefix="capa-plot-") as tmp:
+            data = report.plot(found_run, Path(tmp) / "run.png").read_bytes()
+        return Response(data, media_type="image/png", headers={"Cache-Control": "no-store"})
+
+    @app.get("/studies", dependencies=guard, responses=answers, summary="The capa tune studies stored here")
+    def studies() -> list[dict]:
+        from sqlalchemy import inspect
+
+        from capa.errors import CapaError
+        from capa.services.tune import list_studies
+
+        if not inspect(kb.engine).has_table("studies"):  # no study yet (and a read makes no tables)
+            return []
+        try:
+            return list_studies(kb)
+        except CapaError:  # Optuna is not installed here
+            return []
