@@ -176,3 +176,20 @@ def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
     finally:
         server.stop()
         kb.close()
+
+
+def test_a_tune_study_is_listed_and_shown_with_every_setting(cli, db_url):
+    assert cli("tune", "--learner", "pg", "--table1", "--settings", "2", "--trials", "2", "--max-epochs", "10",
+               "--success-window", "5", "--every", "5").exit_code == 0
+    kb = KnowledgeBase(db_url)
+    server = BackgroundServer(create_app(Service(kb, read_only=True)))
+    try:
+        (listed,) = httpx.get(f"{server.url}/studies").json()
+        shown = httpx.get(f"{server.url}/studies/{listed['study']}").json()
+        assert listed["learner"] == "pg" and len(shown["settings_tried"]) == 2
+        assert {t["state"] for t in shown["settings_tried"]} <= {"complete", "pruned", "fail"}
+        gone = httpx.get(f"{server.url}/studies/nope")
+        assert gone.status_code == 404 and "nope" in gone.json()["error"]
+    finally:
+        server.stop()
+        kb.close()

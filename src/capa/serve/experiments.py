@@ -63,3 +63,18 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
             return list_studies(kb)
         except CapaError:  # Optuna is not installed here
             return []
+
+    @app.get("/studies/{name}", dependencies=guard, responses={**answers, **missing},
+             summary="One tune study: every setting tried (complete or pruned), its value, and the best")
+    def study(name: Annotated[str, PathParam(max_length=200)]) -> dict[str, Any]:
+        from sqlalchemy import inspect
+
+        from capa.errors import CapaError
+        from capa.services.tune import show
+
+        if not inspect(kb.engine).has_table("studies"):
+            raise HTTPException(404, f"no study {name!r} in this database (GET /studies lists them)")
+        try:
+            return show(kb, name)
+        except CapaError as err:  # no such study, or no Optuna here
+            raise HTTPException(404, str(err)) from None
