@@ -171,6 +171,7 @@ def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
                 browser.js("document.querySelector('#runs tbody tr').click()")
                 browser.wait_for("(() => { const i = document.querySelector('#run img'); "
                                  "return i && i.complete && i.naturalWidth > 0; })()")
+                browser.screenshot(DOCS / "dashboard-experiments.png")
             finally:
                 browser.close()
     finally:
