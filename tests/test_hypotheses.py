@@ -15,7 +15,8 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect, resolve
-from capa.synth import SynthConfig, make_world
+from capa.synth import SynthConfig
+from capa.synth_worlds import make_world
 
 TABLE = {"A": {"cup": 3, "water": 1}, "B": {"cup": 1, "cloth": 3}}
 

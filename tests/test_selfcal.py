@@ -16,8 +16,9 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
 from capa.services import detection
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, make_world
+from capa.synth import SynthConfig
 from capa.synth_family import FAMILY_RANGES, draw_spec, parse_family
+from capa.synth_worlds import make_world
 
 
 def _train(world) -> list[tuple[str, list[str]]]:

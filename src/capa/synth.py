@@ -15,15 +15,11 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.errors import InputError
 from capa.kb.normalize import normalize_phrase
-
-if TYPE_CHECKING:
-    from capa.synth_activity import ActivityWorld
 
 RHM_TASKS = (
     "walking", "stretching", "carrying objects", "cleaning", "closing cans", "drinking",
@@ -71,18 +67,6 @@ class SynthConfig:
             raise InputError(f"--world must be one of {', '.join(WORLDS)} (got {self.world!r})")
         if self.world == "activity" and (self.tasks > 14 or self.similar > 9 or self.unfamiliar > 8):
             raise InputError("the activity world has at most 14 known, 9 similar and 8 unfamiliar tasks")
-
-
-def make_world(cfg: SynthConfig) -> World | ActivityWorld:
-    if cfg.world == "family":
-        from capa.synth_family import FamilyWorld
-
-        return FamilyWorld(cfg)
-    if cfg.world == "activity":
-        from capa.synth_activity import ActivityWorld
-
-        return ActivityWorld(cfg)
-    return World(cfg)
 
 
 def stream_groups(known: list[SynthTask], novel: list[SynthTask],

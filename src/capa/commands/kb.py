@@ -340,7 +340,8 @@ def synth(
     Example: capa kb synth --world family --world-seed 7 --set tasks=20 --out train.jsonl
     """
     from capa.commands.common import key_values
-    from capa.synth import SynthConfig, make_world
+    from capa.synth import SynthConfig
+    from capa.synth_worlds import make_world
 
     fixed: tuple[tuple[str, float], ...] = ()
     if family_set:
