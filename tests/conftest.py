@@ -89,6 +89,19 @@ def write_jsonl(path: Path, lines) -> Path:
     return path
 
 
+def trained_kb(path: Path, lines, episodes: int) -> KnowledgeBase:
+    """A SQLite KB at `path` built from labelled `lines`, with a task-set policy trained for
+    `episodes` episodes (what `capa serve` and `capa adapt` need); open, the caller closes it."""
+    from capa.rl.taskset import TaskSetConfig
+    from capa.services import taskset
+    from capa.services.build import build_from_jsonl
+
+    kb = KnowledgeBase(f"sqlite:///{path}")
+    build_from_jsonl(kb, [write_jsonl(path.with_suffix(".train.jsonl"), lines)])
+    taskset.ensure(kb, TaskSetConfig(episodes=episodes))
+    return kb
+
+
 # The seed's Drinking task (000, section III-B.1), and a second task chosen so that the
 # Fig. 2 case (every keyword known to Drinking) gives a posterior of exactly 0.7.
 DRINKING = {

@@ -8,14 +8,12 @@ from pathlib import Path
 import httpx
 import pytest
 from browser import Browser
-from conftest import free_port, write_jsonl
+from conftest import free_port, trained_kb, write_jsonl
 
 from capa.kb.base import KnowledgeBase
 from capa.kb.records import keyword_counts
-from capa.rl.taskset import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
@@ -28,9 +26,7 @@ DOCS = Path(__file__).resolve().parent.parent / "docs"
 @pytest.fixture
 def kb(tmp_path):
     lines = list(World(WORLD).lines("train")) + [{"task": HOSTILE, "keywords": ["quux", "zorble", "frob"]}] * 6
-    handle = KnowledgeBase(f"sqlite:///{tmp_path / 'dash.db'}")
-    build_from_jsonl(handle, [write_jsonl(tmp_path / "train.jsonl", lines)])
-    taskset.ensure(handle, TaskSetConfig(episodes=20))
+    handle = trained_kb(tmp_path / "dash.db", lines, episodes=20)
     yield handle
     handle.close()
 

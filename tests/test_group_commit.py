@@ -6,7 +6,7 @@ import threading
 from collections import Counter
 
 import pytest
-from conftest import write_jsonl
+from conftest import trained_kb
 from sqlalchemy import text
 
 from capa.errors import InputError
@@ -14,11 +14,8 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
 from capa.kb.records import keyword_counts
 from capa.novelty.matrix import CountsMatrix
-from capa.rl.taskset import TaskSetConfig
 from capa.serve.app import Service
 from capa.serve.group import GroupCommit
-from capa.services import taskset
-from capa.services.build import build_from_jsonl
 from capa.services.serving import ServeSession
 from capa.synth import SynthConfig, World
 
@@ -30,10 +27,7 @@ WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)
 def two_kbs(tmp_path):
     """The same built KB twice (a file copy)."""
     first = tmp_path / "a.db"
-    kb = KnowledgeBase(f"sqlite:///{first}")
-    build_from_jsonl(kb, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
-    taskset.ensure(kb, TaskSetConfig(episodes=30))
-    kb.close()
+    trained_kb(first, World(WORLD).lines("train"), episodes=30).close()
     shutil.copy(first, tmp_path / "b.db")
     kbs = [KnowledgeBase(f"sqlite:///{tmp_path / name}") for name in ("a.db", "b.db")]
     yield kbs

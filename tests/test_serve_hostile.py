@@ -14,7 +14,7 @@ import zlib
 
 import httpx
 import pytest
-from conftest import free_port, write_jsonl
+from conftest import free_port, trained_kb, write_jsonl
 from sqlalchemy import select
 
 from capa.errors import InputError
@@ -142,10 +142,7 @@ def test_a_token_no_client_could_send_is_refused(kb, token, cli):
 def test_a_served_process_stops_without_a_traceback_twice(tmp_path):
     """The lemma memo is read in a worker thread and written at exit by the main thread."""
     db = tmp_path / "s.db"
-    build = KnowledgeBase(f"sqlite:///{db}")
-    build_from_jsonl(build, [write_jsonl(tmp_path / "train.jsonl", World(WORLD).lines("train"))])
-    taskset.ensure(build, TaskSetConfig(episodes=10))
-    build.close()
+    trained_kb(db, World(WORLD).lines("train"), episodes=10).close()
     env = {**os.environ, "CAPA_CACHE_DIR": str(tmp_path / "cache")}
     for round_ in range(2):  # the second round reads the memo the first one wrote
         port = free_port()

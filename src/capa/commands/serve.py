@@ -38,10 +38,33 @@ def _check_free(host: str, port: int) -> None:
                             "--port picks another)") from None
 
 
+Host = Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")]
+Port = Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")]
+
+
+def _checked(host: str, port: int, token: str | None) -> None:
+    """A token a client can send, one when others can reach the address, and a free port:
+    each a one-line error before anything is served."""
+    from capa.serve.app import check_token
+
+    if token is not None:
+        check_token(token)
+    if token is None and not _loopback(host):
+        raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
+    _check_free(host, port)
+
+
+def _run(app, host: str, port: int) -> None:
+    import uvicorn
+
+    # A dashboard's open event stream would otherwise hold Ctrl-C's graceful shutdown for ever.
+    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
+
+
 def serve(
     ctx: typer.Context,
-    host: Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")] = 8765,
+    host: Host = "127.0.0.1",
+    port: Port = 8765,
     token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
                                               help="Bearer token every request must carry (never logged).")] = None,
     max_body: Annotated[float, typer.Option("--max-body", min=0.01, max=1024,
@@ -79,29 +102,20 @@ def serve(
 
     Example: curl -s localhost:8765/observations -H 'content-type: application/json' -d '{"keywords": ["cup"]}'
     """
-    from capa.serve.app import check_token
-
-    if token is not None:
-        check_token(token)
-    if token is None and not _loopback(host):
-        raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
-    _check_free(host, port)
-    import uvicorn
-
+    _checked(host, port, token)
     from capa.serve.app import Service, create_app
 
     service = Service(state(ctx).kb(), opts.settings(ctx))
     app = create_app(service, token, json_bytes=int(max_body * 2**20), public_docs=public_docs)
     err.print(f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}",
               highlight=False)
-    # A dashboard's open event stream would otherwise hold Ctrl-C's graceful shutdown for ever.
-    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
+    _run(app, host, port)
 
 
 def dashboard(
     ctx: typer.Context,
-    host: Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=1, max=65535, help="TCP port.")] = 8765,
+    host: Host = "127.0.0.1",
+    port: Port = 8765,
     token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
                                               help="Token the page asks for once (never logged).")] = None,
 ) -> None:
@@ -111,17 +125,9 @@ def dashboard(
 
     Example: capa --db robot.db dashboard --port 8770
     """
-    from capa.serve.app import check_token
-
-    if token is not None:
-        check_token(token)
-    if token is None and not _loopback(host):
-        raise InputError(f"--host {host} is reachable from other machines: give --token (or CAPA_SERVE_TOKEN)")
-    _check_free(host, port)
-    import uvicorn
-
+    _checked(host, port, token)
     from capa.serve.app import Service, create_app
 
     app = create_app(Service(state(ctx).kb(), read_only=True), token)
     err.print(f"capa dashboard: http://{host}:{port}/{' (token required)' if token else ''}", highlight=False)
-    uvicorn.run(app, host=host, port=port, log_level="warning", timeout_graceful_shutdown=3)
+    _run(app, host, port)

@@ -33,10 +33,6 @@ class Broadcaster:
         self._lock = threading.Lock()
         self._followers: dict[asyncio.Queue, asyncio.AbstractEventLoop] = {}
 
-    @property
-    def followers(self) -> int:
-        return len(self._followers)
-
     def publish(self, kind: str, data: dict) -> None:
         """From any thread: hand the event to every follower's event loop."""
         with self._lock:
