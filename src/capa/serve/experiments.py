@@ -29,6 +29,12 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
             raise HTTPException(404, f"no abatest run {run_id} in this database (GET /runs lists them)")
         return run
 
+    def has_studies() -> bool:
+        """Optuna's tables are there: asked first, since opening its storage would make them."""
+        from sqlalchemy import inspect
+
+        return inspect(kb.engine).has_table("studies")
+
     @app.get("/runs", dependencies=guard, responses=answers, summary="The abatest runs stored here")
     def runs() -> list[dict]:
         with kb.begin() as conn:
@@ -52,12 +58,10 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
 
     @app.get("/studies", dependencies=guard, responses=answers, summary="The capa tune studies stored here")
     def studies() -> list[dict]:
-        from sqlalchemy import inspect
-
         from capa.errors import CapaError
         from capa.services.tune import list_studies
 
-        if not inspect(kb.engine).has_table("studies"):  # no study yet (and a read makes no tables)
+        if not has_studies():
             return []
         try:
             return list_studies(kb)
@@ -67,12 +71,10 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
     @app.get("/studies/{name}", dependencies=guard, responses={**answers, **missing},
              summary="One tune study: every setting tried (complete or pruned), its value, and the best")
     def study(name: Annotated[str, PathParam(max_length=200)]) -> dict[str, Any]:
-        from sqlalchemy import inspect
-
         from capa.errors import CapaError
         from capa.services.tune import show
 
-        if not inspect(kb.engine).has_table("studies"):
+        if not has_studies():
             raise HTTPException(404, f"no study {name!r} in this database (GET /studies lists them)")
         try:
             return show(kb, name)
