@@ -453,41 +453,6 @@ def test_ppo_values_every_next_state_though_most_come_from_the_next_act():
     torch.testing.assert_close(caught["values"], want, rtol=1e-6, atol=1e-6)
 
 
-def test_ona_encoding_uses_the_seeds_four_buckets():
-    from capa.rl.learners.ona import bucket, encode
-
-    assert [bucket(v, (-0.02, 0.0, 0.02)) for v in (-0.1, -0.02, -0.01, 0.0, 0.02, 0.03)] == [0, 1, 1, 2, 2, 3]
-    assert encode(np.array([0.5, -0.1, 0.0, 0.02], np.float32)) == "<((x3 * v1) * (t2 * w3)) --> state>. :|:"
-    assert encode(np.array([0, 0, 0, 0, 1], np.float32)) == "<(((x2 * v2) * (t2 * w2)) * p1) --> state>. :|:"
-    assert encode(np.array([0.5, -0.1, 0.0, 0.02], np.float32), "tw") == "<(t2 * w3) --> state>. :|:"
-    assert encode(np.array([0.5, -0.1, 0.0, 0.02], np.float32), "vtw") == "<((v1 * t2) * w3) --> state>. :|:"
-    assert encode(np.array([0.5, -0.1, 0.0, 0.02], np.float32), "t") == "<t2 --> state>. :|:"
-
-
-@pytest.mark.parametrize("theta, terminated, kind, line", [
-    (0.02, False, "balance", "good. :|:"),  # the centre buckets end at 0.02 rad, inclusive
-    (-0.019, False, "balance", "good. :|:"),
-    (0.03, False, "balance", "good. :|: %0%"),  # up, but not balanced
-    (0.0, True, "balance", "good. :|: %0%"),  # the cart left the track
-    (0.03, False, "alive", "good. :|:"),
-    (0.2, True, "alive", "good. :|: %0%"),
-])
-def test_ona_feedback(theta, terminated, kind, line):
-    from capa.rl.learners.ona import feedback
-
-    assert feedback(np.array([0, 0, theta, 0], np.float32), terminated, kind) == line
-
-
-@pytest.mark.parametrize("setting, fragment", [
-    ("feedback=reward", "choose from balance, alive"), ("state=xyz", "subset of the letters"),
-    ("state=tt", "subset of the letters"), ("babbling=2", "babbling in [0, 1]"),
-])
-def test_ona_bad_settings(setting, fragment):
-    key, value = setting.split("=")
-    with pytest.raises(InputError, match=re.escape(fragment)):
-        make_config("ona", {key: value})
-
-
 def test_ona_learner_speaks_the_protocol(fake_ona):
     from capa.rl.learners.ona import ONAConfig
 

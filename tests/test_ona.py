@@ -46,9 +46,9 @@ def test_operations_executed_during_feedback_are_the_next_action(fake_ona, monke
         first = learner.act(obs)
         assert list(first) == [2, 2]  # no operation while the goal was processed: zero force
         no = np.zeros(2, bool)
-        learner.observe(obs, first, np.ones(2), obs, no, no)  # each NAR executes ^left on the feedback
+        learner.observe(obs, first, np.ones(2), obs, no, no)
+        assert list(learner.act(obs)) == [0, 0]  # each NAR executes ^left on the feedback: the next action
         assert learner.feedback_ops == 2
-        assert list(learner.act(obs)) == [0, 0]  # ... and ^left is what the trials do next
         learner.end_epoch(np.array([True, False]))
         learner.observe(obs, first, np.ones(2), obs, no, no)
         learner.end_epoch(np.array([True, False]))  # an epoch ends: trial 0 starts without it

@@ -29,26 +29,24 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-import queue
+import select
 import subprocess
 import tempfile
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 from capa.errors import CapaError, InputError
 from capa.rl.learners.base import LearnerDefaults
+from capa.rl.learners.ona_narsese import ENCODINGS, FEEDBACK, encode, feedback
 
 OPS = {"^left": 0, "^right": 1}  # the env's actions; no operation -> 2 (zero force)
 HOW_TO_GET = ("ONA is not configured: build OpenNARS for Applications "
               "(https://github.com/opennars/OpenNARS-for-Applications, `./build.sh`) and pass --ona-bin PATH/NAR "
               "or set CAPA_ONA_BIN")
-
-
-FEEDBACK = ("balance", "alive")
 
 
 @dataclass(frozen=True)
@@ -57,8 +55,16 @@ class ONAConfig:
     # *motorbabbling: chance of a random operation while a goal is processed (ONA's own default
     # is 0.2; 0.05 learned A1 further in the same epochs, docs/reproduction.md)
     babbling: float = 0.05
-    cycles: int = 5  # extra inference cycles after each step's input (ONA's Pong test runs 5)
-    state: str = "tw"  # which of the seed's bucketed variables make up the state event, in order
+    cycles: int = 5  # extra inference cycles after each step's state and goal (ONA's Pong test runs 5)
+    feedback_cycles: int = 5  # extra inference cycles after each step's feedback
+    # ONA's clock skips this many steps after each step's feedback (*currenttime=): one step's
+    # events then lie beyond the distance over which ONA combines events into sequences, as more
+    # cycles would put them, without the cycles' cost (docs/reproduction.md, ONA's speed).
+    gap: int = 0
+    # *decisionthreshold: the desire an operation needs to be executed; 0 keeps ONA's own (0.501)
+    decision_threshold: float = 0.0
+    encoding: str = "buckets"  # buckets (the seed's), fine or relational: capa.rl.learners.ona_narsese
+    state: str = "tw"  # buckets: which of the seed's bucketed variables make up the state event, in order
     # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
     # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
     feedback: str = "balance"
@@ -69,10 +75,15 @@ class ONAConfig:
             raise InputError(f"--set timeout={self.timeout}: seconds, a finite number above 0")
         if self.feedback not in FEEDBACK:
             raise InputError(f"--set feedback={self.feedback}: choose from {', '.join(FEEDBACK)}")
+        if self.encoding not in ENCODINGS:
+            raise InputError(f"--set encoding={self.encoding}: choose from {', '.join(ENCODINGS)}")
         if not self.state or any(v not in "xvtw" for v in self.state) or len(set(self.state)) != len(self.state):
             raise InputError(f"--set state={self.state}: a subset of the letters x, v, t, w (e.g. tw)")
-        if not 0 <= self.cycles <= 1_000_000 or not 0.0 <= self.babbling <= 1.0:
-            raise InputError("--set cycles must be >= 0 and babbling in [0, 1]")
+        if not (0 <= self.cycles <= 1_000_000 and 0 <= self.feedback_cycles <= 1_000_000) \
+                or not 0.0 <= self.babbling <= 1.0:
+            raise InputError("--set cycles and feedback_cycles must be >= 0 and babbling in [0, 1]")
+        if not 0.0 <= self.decision_threshold < 1.0:
+            raise InputError("--set decision_threshold: in [0, 1[ (0 keeps ONA's own)")
 
 
 def binary_from(flag: str | None) -> str:
@@ -84,106 +95,111 @@ def binary_from(flag: str | None) -> str:
     return path
 
 
-def bucket(value: float, edges: tuple[float, float, float]) -> int:
-    """The seed's ONA discretisation: [-, e0[, [e0, e1[, [e1, e2], ]e2, -] -> 0..3."""
-    lo, mid, hi = edges
-    if value < lo:
-        return 0
-    if value < mid:
-        return 1
-    if value <= hi:
-        return 2
-    return 3
-
-
-EDGES = {"x": (-0.2, 0.0, 0.2), "v": (-0.3, 0.0, 0.3), "t": (-0.02, 0.0, 0.02), "w": (-0.01, 0.0, 0.01)}
-
-
-BALANCED = EDGES["t"][2]  # rad: the seed's two centre angle buckets
-
-
-def product(atoms: list[str]) -> str:
-    """ONA's products are binary: nest them, pairs first: ((a * b) * (c * d))."""
-    while len(atoms) > 1:
-        atoms = [f"({a} * {b})" for a, b in zip(atoms[::2], atoms[1::2])] + (atoms[-1:] if len(atoms) % 2 else [])
-    return atoms[0]
-
-
-def encode(obs: np.ndarray, variables: str = "xvtw") -> str:
-    atoms = [f"{k}{bucket(float(obs['xvtw'.index(k)]), EDGES[k])}" for k in variables]
-    state = product(atoms)
-    if len(obs) > 4:  # InvSIG
-        state = f"({state} * p{int(obs[4] > 0.5)})"
-    return f"<{state} --> state>. :|:"
-
-
-def feedback(next_obs: np.ndarray, terminated: bool, kind: str) -> str:
-    good = not terminated and (kind == "alive" or abs(float(next_obs[2])) <= BALANCED)
-    return "good. :|:" if good else "good. :|: %0%"
-
-
 class NAR:
-    """One NAR shell process. Its output is read by a thread into a queue, so that a process
-    that stops answering is noticed (`timeout`) instead of hanging capa; its stderr goes to a
-    file whose tail is quoted when it dies."""
+    """One NAR shell process, spoken to in batches: `write` sends blocks of lines, each block
+    followed by its cycle count, and `read` collects each block's executed operations up to its
+    `done with N additional inference steps.` line. Its output is read straight from the pipe
+    (one `select` and one `os.read` per step while ONA answers quickly), so that a process that
+    stops answering is noticed (`timeout`) instead of hanging capa; its stderr goes to a file
+    whose tail is quoted when it dies. `seconds` adds up where a step's time goes (write, wait
+    for ONA, parse: benchmarks/ona_speed.py); `transcript`, when set, gets every byte sent."""
 
     def __init__(self, binary: str, config: ONAConfig) -> None:
         self.stderr = tempfile.TemporaryFile()
         try:
             self.proc = subprocess.Popen([binary, "shell"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=self.stderr, text=True, bufsize=1)
+                                         stderr=self.stderr, bufsize=0)
         except OSError as err:
             raise CapaError(f"cannot start ONA ({binary}): {err.strerror}") from None
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.into, self.out = self.proc.stdin.fileno(), self.proc.stdout.fileno()
         self.cycles, self.timeout = config.cycles, config.timeout
-        self.lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
-        threading.Thread(target=self._pump, daemon=True).start()
+        self.buffer = b""
+        # ONA's clock: +1 for each Narsese input and executed operation, +N for N cycles;
+        # *currenttime= sets it
+        self.time = 1
+        # the done lines still to come, in order, each with whether its operations move the clock
+        self.expected: list[tuple[bytes, bool]] = []
+        self.seconds = {"write": 0.0, "wait": 0.0, "parse": 0.0}
+        self.transcript: BinaryIO | None = None
+        setup = ["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right", f"*motorbabbling={config.babbling}"]
+        if config.decision_threshold:
+            setup.append(f"*decisionthreshold={config.decision_threshold}")
+        self.setup = setup
         try:
-            self.send(["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right",
-                       f"*motorbabbling={config.babbling}"])
+            self.send(setup)
         except CapaError:
             self.close()
             raise
 
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.put(line)
-        self.lines.put(None)  # end of output
-
     def send(self, lines: list[str]) -> list[str]:
         """Feed `lines`, run the cycles, and return the operations executed meanwhile."""
-        self.write(lines)
-        return self.read()
+        self.write([(lines, self.cycles)])
+        return self.read()[0]
 
-    def write(self, lines: list[str]) -> None:
-        assert self.proc.stdin is not None
+    def write(self, blocks: list[tuple[list[str], int]]) -> None:
+        began = time.perf_counter()
+        sets = [any(line.startswith("*currenttime=") for line in lines) for lines, _ in blocks]
+        for k, (lines, cycles) in enumerate(blocks):
+            for line in lines:
+                if line.startswith("*currenttime="):
+                    self.time = int(line.split("=", 1)[1])
+                elif not line.startswith("*"):
+                    self.time += 1
+            self.time += cycles
+            # An executed operation is an event too (+1 on ONA's clock), unless a later block of
+            # this write sets the clock anyway.
+            self.expected.append((f"done with {cycles} additional inference steps.\n".encode(), not any(sets[k + 1:])))
+        text = "".join("\n".join(lines) + f"\n{cycles}\n" for lines, cycles in blocks).encode()
         try:
-            self.proc.stdin.write("\n".join(lines) + f"\n{self.cycles}\n")
-            self.proc.stdin.flush()
-        except (BrokenPipeError, OSError):
+            view = memoryview(text)
+            while view:
+                view = view[os.write(self.into, view):]
+        except OSError:
             raise CapaError(f"the ONA process died (its input is closed){self._stderr_tail()}") from None
+        if self.transcript is not None:
+            self.transcript.write(text)
+        self.seconds["write"] += time.perf_counter() - began
 
-    def read(self) -> list[str]:
-        ops: list[str] = []
-        done = f"done with {self.cycles} additional inference steps."
-        deadline = time.monotonic() + self.timeout
-        while True:
-            try:
-                line = self.lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                raise CapaError(f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
-                                f"(--set timeout=SECONDS){self._stderr_tail()}") from None
-            if line is None or line.startswith("Test failed."):
-                try:
-                    self.proc.wait(timeout=2)  # its output ended: let it finish dying, for its exit code
-                except subprocess.TimeoutExpired:
-                    pass
-                raise CapaError(f"the ONA process died (end of its output){self._stderr_tail()}")
-            line = line.rstrip("\n")
-            if line == done:
-                return ops
-            if " executed with args" in line:
-                ops.append(line.split(" ", 1)[0])
+    def read(self) -> list[list[str]]:
+        """Each written block's executed operations (`^left`, ...), in the order they ran."""
+        blocks: list[list[str]] = []
+        began = time.perf_counter()
+        deadline = began + self.timeout
+        waited = 0.0
+        while self.expected:
+            done, counts = self.expected[0]
+            at = self.buffer.find(done)
+            if at < 0:
+                if b"Test failed." in self.buffer:
+                    self._died()
+                wait_from = time.perf_counter()
+                ready, _, _ = select.select([self.out], [], [], max(0.0, deadline - wait_from))
+                if not ready:
+                    raise CapaError(f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
+                                    f"(--set timeout=SECONDS){self._stderr_tail()}")
+                chunk = os.read(self.out, 1 << 16)
+                waited += time.perf_counter() - wait_from
+                if not chunk:
+                    self._died()
+                self.buffer += chunk
+                continue
+            head, self.buffer = self.buffer[:at], self.buffer[at + len(done):]
+            self.expected.pop(0)
+            ops = [line.split(b" ", 1)[0].decode() for line in head.split(b"\n")
+                   if b" executed with args" in line] if b" executed with args" in head else []
+            self.time += len(ops) if counts else 0
+            blocks.append(ops)
+        self.seconds["wait"] += waited
+        self.seconds["parse"] += time.perf_counter() - began - waited
+        return blocks
+
+    def _died(self) -> None:
+        try:
+            self.proc.wait(timeout=2)  # its output ended: let it finish dying, for its exit code
+        except subprocess.TimeoutExpired:
+            pass
+        raise CapaError(f"the ONA process died (end of its output){self._stderr_tail()}")
 
     def _stderr_tail(self, chars: int = 300) -> str:
         code = self.proc.poll()
@@ -206,6 +222,8 @@ class NAR:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
         self.stderr.close()
 
 
@@ -240,9 +258,14 @@ class ONALearner(LearnerDefaults):
             self.close()
             raise
         self.live = np.ones(trials, dtype=bool)  # retired trials' processes are closed
+        # Each step is one exchange with each NAR: the last step's feedback (and its cycles) and
+        # this step's state and goal (and theirs) go in one write; the answer is read once. ONA
+        # gets the same lines in the same order as two exchanges a step would give it.
+        self.unsent: list[str | None] = [None] * trials
         # An operation ONA executes while it takes in the feedback is done in its view: it is
-        # the trial's next action unless one executed after the next state replaces it.
-        self.pending = np.full(trials, -1, dtype=np.int64)
+        # the trial's next action unless one executed after the next state replaces it - but
+        # not across the end of an epoch.
+        self.epoch_ended = np.zeros(trials, dtype=bool)
         self.feedback_ops = 0  # how many operations came in feedback cycles
 
     def provenance(self) -> dict:
@@ -250,29 +273,35 @@ class ONALearner(LearnerDefaults):
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         # Write to every trial's NAR first, then read: the processes reason in parallel.
+        c = self.config
         live = np.flatnonzero(self.live)
         for i in live:
-            self.nars[i].write([encode(obs[i], self.config.state), "good! :|:"])
-        actions = np.where(self.pending >= 0, self.pending, 2)
+            nar, told = self.nars[i], self.unsent[i]
+            blocks = [([told], c.feedback_cycles)] if told is not None else []
+            skip = [f"*currenttime={nar.time + c.feedback_cycles + 1 + c.gap}"] if c.gap and told is not None else []
+            blocks.append((skip + [encode(obs[i], c.state, c.encoding), "good! :|:"], c.cycles))
+            nar.write(blocks)
+        actions = np.full(len(self.live), 2, dtype=np.int64)
         for i in live:
-            for op in self.nars[i].read():
-                if op in OPS:
-                    actions[i] = OPS[op]
-        self.pending[:] = -1
+            blocks = self.nars[i].read()
+            if self.unsent[i] is not None:
+                fed = [OPS[op] for op in blocks.pop(0) if op in OPS]
+                self.feedback_ops += len(fed)
+                if fed and not self.epoch_ended[i]:
+                    actions[i] = fed[-1]
+                self.unsent[i] = None
+            chosen = [OPS[op] for op in blocks[0] if op in OPS]
+            if chosen:
+                actions[i] = chosen[-1]
+        self.epoch_ended[:] = False
         return actions
 
     def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
-        live = np.flatnonzero(self.live)
-        for i in live:
-            self.nars[i].write([feedback(next_obs[i], bool(terminated[i]), self.config.feedback)])
-        for i in live:
-            for op in self.nars[i].read():
-                if op in OPS:
-                    self.pending[i] = OPS[op]
-                    self.feedback_ops += 1
+        for i in np.flatnonzero(self.live):
+            self.unsent[i] = feedback(next_obs[i], bool(terminated[i]), self.config.feedback)
 
     def end_epoch(self, done: np.ndarray) -> None:
-        self.pending[done] = -1  # an epoch starts without the last one's leftover operation
+        self.epoch_ended |= done  # an epoch starts without the last one's leftover operation
 
     def retire(self, trials: np.ndarray) -> None:
         """These trials are finished: their reasoners stop (and stop costing time)."""
