@@ -66,6 +66,16 @@ def test_the_relational_encoding(theta, omega, line):
     assert encode(obs(theta, omega, x=2.0, v=1.0), encoding="relational") == line  # the cart does not count
 
 
+@pytest.mark.parametrize("theta, omega, line", [
+    (0.02, 0.3, "<((right * near) * falling) --> pole>. :|:"),  # the band the feedback rewards, inclusive
+    (0.03, -0.3, "<((right * far) * rising) --> pole>. :|:"),
+    (-0.01, 0.1, "<((left * near) * rising) --> pole>. :|:"),
+    (-0.2, -0.1, "<((left * far) * falling) --> pole>. :|:"),
+])
+def test_the_banded_relational_encoding(theta, omega, line):
+    assert encode(obs(theta, omega), encoding="banded") == line
+
+
 def test_the_phase_signal_joins_every_encoding():
     assert encode(obs(-0.05, 0.1, phase=1.0), encoding="relational") == "<((left * rising) * p1) --> pole>. :|:"
     assert encode(obs(0.01, -0.2, phase=0.0), encoding="fine") == "<((t5 * w1) * p0) --> state>. :|:"
@@ -86,7 +96,7 @@ def test_the_feedback(theta, terminated, kind, line):
 @pytest.mark.parametrize("setting, fragment", [
     ("feedback=reward", "choose from balance, alive"), ("state=xyz", "subset of the letters"),
     ("state=tt", "subset of the letters"), ("babbling=2", "babbling in [0, 1]"),
-    ("encoding=grid", "choose from buckets, fine, relational"), ("decision_threshold=1", "in [0, 1["),
+    ("encoding=grid", "choose from buckets, fine, relational, banded"), ("decision_threshold=1", "in [0, 1["),
 ])
 def test_bad_settings(setting, fragment):
     key, value = setting.split("=")

@@ -8,6 +8,8 @@ Three encodings of the state (`ONAConfig.encoding`), compared by runs in docs/re
   state tells near-upright from leaning and a slow swing from a fast one.
 - `relational` - which side the pole leans to and whether it is falling further or coming
   back, from the signs of theta and omega alone: `<(left * falling) --> pole>`.
+- `banded` - the relational terms and whether the pole is inside the balanced band the
+  feedback rewards (|theta| <= 0.02 rad): `<((left * near) * falling) --> pole>`.
 
 Under InvSIG the phase signal joins the product as `p0` / `p1`. The feedback is the same for
 every encoding: `good. :|:` when the pole ends the step in the seed's centre angle buckets
@@ -21,7 +23,7 @@ from bisect import bisect_left, bisect_right
 
 import numpy as np
 
-ENCODINGS = ("buckets", "fine", "relational")
+ENCODINGS = ("buckets", "fine", "relational", "banded")
 FEEDBACK = ("balance", "alive")
 
 # The seed's edges (rad, rad/s, m, m/s): [-, e0[, [e0, e1[, [e1, e2], ]e2, -] -> 0..3.
@@ -60,11 +62,12 @@ def product(atoms: list[str]) -> str:
 def encode(obs: np.ndarray, variables: str = "xvtw", encoding: str = "buckets") -> str:
     """The state event of one observation (4 readings, a fifth under InvSIG)."""
     theta, omega = float(obs[2]), float(obs[3])
-    if encoding == "relational":
+    if encoding in ("relational", "banded"):
         side = "left" if theta < 0 else "right"
         # falling: moving further to the side it leans to, or still (gravity pulls it over)
-        falling = omega == 0 or (omega < 0) == (theta < 0)
-        state, copula = f"({side} * {'falling' if falling else 'rising'})", "pole"
+        motion = "falling" if omega == 0 or (omega < 0) == (theta < 0) else "rising"
+        atoms = [side, "near" if abs(theta) <= BALANCED else "far"] if encoding == "banded" else [side]
+        state, copula = product(atoms + [motion]), "pole"
     else:
         if encoding == "fine":
             atoms = [f"t{fine_bucket(theta, FINE_EDGES['t'])}", f"w{fine_bucket(omega, FINE_EDGES['w'])}"]
