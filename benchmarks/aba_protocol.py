@@ -1,5 +1,5 @@
-"""The full ABA protocol of seed 001 and its wall time: every learner (ONA with 5 trials when
-its binary is configured), 30 trials, the three conditions, plus the seed's FixedEPOCH sweep of
+"""The full ABA protocol of seed 001 and its wall time: every learner (ONA with 10 trials when
+its binary is configured, or with `--with-ona`), 30 trials, the three conditions, plus the seed's FixedEPOCH sweep of
 B's length for the actor-critic.
 
 All runs go into one database (read them back with `capa --db DB abatest report RUN...`), the
@@ -9,7 +9,8 @@ each run's seconds, and a Markdown table of the results; writes Fig. 2-style plo
 condition, all learners on one x scale) and Fig. 6 (the sweep) to `--out`.
 
     python benchmarks/aba_protocol.py [--db protocol.db] [--workers 2] [--out docs/aba]
-    python benchmarks/aba_protocol.py --ona-bin /path/to/NAR --ona-trials 5 --learners ona
+    python benchmarks/aba_protocol.py --ona-bin /path/to/NAR --learners ona   # ONA alone, 10 trials
+    python benchmarks/aba_protocol.py --with-ona                            # every learner, ONA too
     python benchmarks/aba_protocol.py --learners capa --with-stored   # add one learner to a stored protocol
     python benchmarks/aba_protocol.py --executor ray [--ray-address HOST:PORT] [--speedup]
 
@@ -111,7 +112,9 @@ def main() -> None:
     ap.add_argument("--conditions", default=",".join(aba.CONDITIONS))
     ap.add_argument("--sweep", default="ac", help="learners that also get B = 500, 750, 1000 under fixedepoch")
     ap.add_argument("--ona-bin", default="")
-    ap.add_argument("--ona-trials", type=int, default=5)
+    ap.add_argument("--ona-trials", type=int, default=10, help="ONA's trials (10: docs/reproduction.md's ONA rows)")
+    ap.add_argument("--with-ona", action="store_true", help="add ona to --learners (its binary: --ona-bin or "
+                                                             "CAPA_ONA_BIN); its wall time is printed with the rest")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("aba-protocol"))
     ap.add_argument("--executor", default="local", choices=["local", "ray"])
@@ -120,7 +123,11 @@ def main() -> None:
     ap.add_argument("--speedup", action="store_true", help="ray: time 1 against 2 local workers first")
     args = ap.parse_args()
     args.ona_bin = args.ona_bin or os.environ.get("CAPA_ONA_BIN", "")
+    if args.with_ona and not args.ona_bin:
+        raise SystemExit("--with-ona: ONA is not configured (--ona-bin PATH/NAR or CAPA_ONA_BIN)")
     args.learners = args.learners or "q,pg,ddqn,ac,ppo,capa" + (",ona" if args.ona_bin else "")
+    if args.with_ona and "ona" not in args.learners.split(","):
+        args.learners += ",ona"
     if args.speedup:
         speedup()
 
@@ -155,6 +162,10 @@ def main() -> None:
     print(f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
           f"min of run time), {args.workers} workers, executor {args.executor}")
     print_floor(floor(runs, args.workers), sum(r["seconds"] for r in runs), args.workers, wall)  # benchmarks/aba_floor.py
+    ona = [r for r in runs if r["learner"] == "ona"]
+    if ona:  # its reasoners are separate processes: a run's seconds are its wall time
+        print("ONA: " + ", ".join(f"{r['condition']} {r['trials']} trials {r['seconds'] / 60:.1f} min "
+                                  f"({r['steps'] / r['seconds']:.0f} steps/s)" for r in ona))
     print()
     if args.with_stored:
         runs = runs + stored_others(kb, runs)

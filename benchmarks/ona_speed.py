@@ -7,7 +7,9 @@ window the step's wall time is split into capa's write, the wait for ONA's answe
 parse of it, and the rest (the environment, the encoding). Then ONA's own shell is fed the
 same lines from a file (`NAR shell < transcript`, its output to /dev/null): the time it takes
 for a window's lines is ONA's speed limit on this machine, what a step costs with no capa at
-all. The gap between the wall time and that limit is what capa adds.
+all. The gap between the wall time and that limit is what capa adds. CPU seconds are counted
+too (capa's process, and the NAR's from /proc), as they hold on a loaded machine where wall
+times do not.
 
     CAPA_ONA_BIN=PATH/NAR python benchmarks/ona_speed.py [--steps 12000] [--window 2000] [--late 10000]
         [--set cycles=5 feedback_cycles=5 ...]
@@ -29,6 +31,12 @@ from capa.rl.learners import make_config, make_learner
 from capa.rl.learners.base import step
 
 
+def ona_cpu(pid: int) -> float:
+    """User + system CPU seconds of a running process (Linux's /proc)."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def drive(binary: str, settings: dict[str, str], steps: int, marks: list[int], transcript) -> dict:
     """Step one A1 trial; at each step in `marks` note the clock, the NAR's counters and the
     transcript's length."""
@@ -45,7 +53,8 @@ def drive(binary: str, settings: dict[str, str], steps: int, marks: list[int], t
         for t in range(steps + 1):
             if t in marks:
                 transcript.flush()
-                at[t] = {"clock": time.perf_counter(), "bytes": transcript.tell(), **nar.seconds}
+                at[t] = {"clock": time.perf_counter(), "bytes": transcript.tell(), "capa_cpu": time.process_time(),
+                         "ona_cpu": ona_cpu(nar.proc.pid), **nar.seconds}
             if t == steps:
                 break
             obs, _, _, _, done = step(learner, env, obs)
@@ -59,16 +68,18 @@ def drive(binary: str, settings: dict[str, str], steps: int, marks: list[int], t
     return {"at": at, "epochs": epochs}
 
 
-def replay(binary: str, transcript: str, upto: int) -> float:
-    """Seconds ONA's own shell takes for the first `upto` bytes of the transcript."""
+def replay(binary: str, transcript: str, upto: int) -> tuple[float, float]:
+    """Seconds (wall, CPU) ONA's own shell takes for the first `upto` bytes of the transcript."""
     with tempfile.NamedTemporaryFile() as part:
         with open(transcript, "rb") as whole:
             part.write(whole.read(upto))
         part.flush()
         with open(part.name, "rb") as feed:
             began = time.perf_counter()
-            subprocess.run([binary, "shell"], stdin=feed, stdout=subprocess.DEVNULL, check=True)
-            return time.perf_counter() - began
+            proc = subprocess.Popen([binary, "shell"], stdin=feed, stdout=subprocess.DEVNULL)
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = status
+            return time.perf_counter() - began, usage.ru_utime + usage.ru_stime
 
 
 def main() -> None:
@@ -83,7 +94,8 @@ def main() -> None:
     if not args.binary:
         raise SystemExit("ONA is not configured: pass --binary PATH/NAR or set CAPA_ONA_BIN")
     settings = dict(kv.split("=", 1) for kv in args.set)
-    windows = {"start of A1": (0, args.window), f"after {args.late} steps": (args.late, args.late + args.window)}
+    # From step 1: the first step compiles the environment's stepping.
+    windows = {"start of A1": (1, 1 + args.window), f"after {args.late} steps": (args.late, args.late + args.window)}
     marks = sorted({m for w in windows.values() for m in w})
     with tempfile.NamedTemporaryFile(suffix=".nal") as transcript:
         ran = drive(args.binary, settings, max(marks), marks, transcript)
@@ -92,13 +104,16 @@ def main() -> None:
         for name, (a, b) in windows.items():
             start, end = ran["at"][a], ran["at"][b]
             n = b - a
-            ms = {k: 1e3 * (end[k] - start[k]) / n for k in ("clock", "write", "wait", "parse")}
-            alone = 1e3 * (replay(args.binary, transcript.name, end["bytes"])
-                           - replay(args.binary, transcript.name, start["bytes"])) / n
+            ms = {k: 1e3 * (end[k] - start[k]) / n
+                  for k in ("clock", "write", "wait", "parse", "capa_cpu", "ona_cpu")}
+            (wall_b, cpu_b), (wall_a, cpu_a) = (replay(args.binary, transcript.name, end["bytes"]),
+                                                replay(args.binary, transcript.name, start["bytes"]))
+            alone, alone_cpu = 1e3 * (wall_b - wall_a) / n, 1e3 * (cpu_b - cpu_a) / n
             rows.append({"window": name, "steps": n, "wall_ms": ms["clock"], "write_ms": ms["write"],
                          "wait_ms": ms["wait"], "parse_ms": ms["parse"],
                          "rest_ms": ms["clock"] - ms["write"] - ms["wait"] - ms["parse"],
                          "ona_alone_ms": alone, "capa_share": 1 - alone / ms["clock"],
+                         "capa_cpu_ms": ms["capa_cpu"], "ona_cpu_ms": ms["ona_cpu"], "ona_alone_cpu_ms": alone_cpu,
                          "steps_per_s": 1e3 / ms["clock"], "ona_alone_steps_per_s": 1e3 / alone})
     epochs = ran["epochs"]
     summary = {"settings": settings, "epochs": len(epochs),
@@ -114,6 +129,9 @@ def main() -> None:
         print(f"{r['window']:<22}{r['wall_ms']:>9.3f}{r['write_ms']:>8.3f}{r['wait_ms']:>8.3f}{r['parse_ms']:>8.3f}"
               f"{r['rest_ms']:>8.3f}{r['ona_alone_ms']:>11.3f}{r['capa_share']:>12.1%}{r['steps_per_s']:>9.0f}"
               f"{r['ona_alone_steps_per_s']:>8.0f}")
+    print(f"\n{'CPU ms a step':<22}{'capa':>9}{'NAR':>8}{'NAR alone':>11}")
+    for r in rows:
+        print(f"{r['window']:<22}{r['capa_cpu_ms']:>9.3f}{r['ona_cpu_ms']:>8.3f}{r['ona_alone_cpu_ms']:>11.3f}")
 
 
 if __name__ == "__main__":

@@ -35,6 +35,19 @@ BUILTIN: dict[str, dict[str, Entry]] = {
              "lr": "departs from Table 1's 0.00075: with it A1 ends at 75 steps after 250 epochs, where the seed's "
                    "Fig. 6 shows A1 learned; the study's best setting reaches 165",
              "gamma": "departs from Table 1's 0.99, as lr, from the same study"}),
+        "ona": Entry(
+            {"encoding": "buckets", "state": "tw", "feedback": "balance", "cycles": "5", "feedback_cycles": "5"},
+            {"encoding": "the seed's own discretisation (its 4 buckets and their edges); a finer grid of angle and "
+                         "angular velocity (48 terms) and the signs-only relational terms (4) learned nothing in "
+                         "300 epochs (5 trials each, docs/reproduction.md's ONA encodings)",
+             "state": "departs from the seed, which buckets all four variables (the literal reading, state=xvtw: "
+                      "256 terms, nothing learned in 150 epochs); the angle and angular velocity alone (16 terms) "
+                      "are what ONA learns A1 from",
+             "feedback": "the seed does not say what ONA is told; 'balanced' (the seed's two centre angle buckets) is "
+                         "ONA's own cart-pole test's feedback, and 'alive' learns to fail in 9 steps",
+             "cycles": "not in the seed: 5 after the state and goal, as ONA's Pong test; 10 learned less",
+             "feedback_cycles": "5 after the feedback; 10, or a clock gap instead, learned less in 100 epochs, and 0 "
+                                "made each step 13 times slower (one step's events combine with the next's)"}),
         "pg": Entry(
             {"estimator": "reinforce"},
             {"estimator": "REINFORCE; the policy gradient with a TD critic (Silver et al. 2014, which the seed cites) "

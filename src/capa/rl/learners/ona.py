@@ -1,27 +1,25 @@
 """OpenNARS for Applications (ONA) as an ABA learner, driven over its `NAR shell` protocol.
 
 One NAR process per trial (they are independent reasoners). Each step the trial's NAR gets
-the discretised state as an event, then the goal `good! :|:`; an operation it executes
-(`^left` / `^right`) is the action, none is the zero-force action. After the environment's
-step it gets the feedback, as ONA's own cart-pole test gives it: `good. :|:` when the pole is
-balanced (in the seed's two centre angle buckets, |theta| <= 0.02 rad) and `good. :|: %0%`
-when not. The state is the seed's 4 buckets of the pole's angle and angular velocity, one
-product term `<(t2 * w3) --> state>`; `--set state=xvtw` adds the cart's (products nest:
-((x * v) * (t * w))).
+the state as an event, then the goal `good! :|:`; an operation it executes (`^left` /
+`^right`) is the action, none is the zero-force action. After the environment's step it gets
+the feedback (`capa.rl.learners.ona_narsese`: the encodings and the feedback, and why). The
+last step's feedback and the next step's state go in one write and are answered in one read:
+ONA gets the same lines in the same order as from two exchanges a step, with half the pipe
+round trips.
 
-Why this encoding (seeded single trials of A1; the table is in docs/reproduction.md): with all
-four variables (256 state terms; an ONA concept keeps 120 implications per operation) the mean
-stays at 15 steps in 150 epochs; the naive feedback - good while the pole is up
-(`feedback=alive`), which rewards either action alike until the last step - learns to fail in
-9 steps. With angle and angular velocity (16 terms, over which a lookup table holds the pole
-for all 200 steps) and the balance feedback ONA learns: with 5 cycles a step and babbling 0.05
-from about 20 to 90-100 steps per epoch within 50 epochs and 120-150 by epoch 150-300, on
-each of three seeds - but not to the 195-step rule.
+Why the defaults (the runs are in docs/reproduction.md, "ONA"): the seed's buckets of angle
+and angular velocity (16 terms); all four variables (256 terms), a finer grid (48) and the
+signs-only relational terms (4) learned nothing in 150-300 epochs. Five inference cycles after
+the state and five after the feedback: more cycles, or ONA's clock moved on between steps
+(`gap`), make a step cheaper but learn less; none after the feedback makes a step 13 times
+dearer (one step's events are then combined with the next's).
 
 Protocol: one Narsese line per input; an integer N runs N more cycles and ends with the exact
 line `done with N additional inference steps.`; an executed operation prints `^name executed with
 args`; `*setopname k ^name` only right after start or `*reset`; motor babbling happens only
-while a goal is being processed; EOF or `Test failed.` means the process died.
+while a goal is being processed; EOF or `Test failed.` means the process died. ONA's clock moves
+1 for each input and executed operation and N for N cycles (`NAR.time` counts it).
 """
 
 from __future__ import annotations
@@ -277,20 +275,20 @@ class ONALearner(LearnerDefaults):
         live = np.flatnonzero(self.live)
         for i in live:
             nar, told = self.nars[i], self.unsent[i]
-            blocks = [([told], c.feedback_cycles)] if told is not None else []
+            sent = [([told], c.feedback_cycles)] if told is not None else []
             skip = [f"*currenttime={nar.time + c.feedback_cycles + 1 + c.gap}"] if c.gap and told is not None else []
-            blocks.append((skip + [encode(obs[i], c.state, c.encoding), "good! :|:"], c.cycles))
-            nar.write(blocks)
+            sent.append((skip + [encode(obs[i], c.state, c.encoding), "good! :|:"], c.cycles))
+            nar.write(sent)
         actions = np.full(len(self.live), 2, dtype=np.int64)
         for i in live:
-            blocks = self.nars[i].read()
+            answers = self.nars[i].read()
             if self.unsent[i] is not None:
-                fed = [OPS[op] for op in blocks.pop(0) if op in OPS]
+                fed = [OPS[op] for op in answers.pop(0) if op in OPS]
                 self.feedback_ops += len(fed)
                 if fed and not self.epoch_ended[i]:
                     actions[i] = fed[-1]
                 self.unsent[i] = None
-            chosen = [OPS[op] for op in blocks[0] if op in OPS]
+            chosen = [OPS[op] for op in answers[0] if op in OPS]
             if chosen:
                 actions[i] = chosen[-1]
         self.epoch_ended[:] = False
