@@ -84,3 +84,22 @@ def test_retired_trials_stop_their_reasoner_and_act_with_zero_force(fake_ona):
         assert actions[0] == 2 and actions[1] in (0, 1)
     finally:
         learner.close()
+
+
+def test_trials_whose_reasoners_would_not_fit_in_memory_are_refused_before_any_starts(fake_ona, monkeypatch):
+    """ONA takes its whole memory when it starts; the footprint is measured from the binary."""
+    from capa.errors import InputError
+    from capa.rl import learners
+    from capa.rl.learners.ona import ONALearner, footprint
+
+    one = footprint(fake_ona)
+    assert one > 1 << 20  # the fake is a Python process: megabytes
+    config = ONAConfig(binary=fake_ona)
+    assert ONALearner.least_memory(config, 3, 4, 3) == 3 * ONALearner.least_memory(config, 1, 4, 3)
+    monkeypatch.setattr(learners, "available_memory", lambda: 2 * one)
+    started = []
+    monkeypatch.setattr(ONALearner, "__init__", lambda self, *a: started.append(a))
+    with pytest.raises(InputError, match=r"ona with these settings and 3 trial\(s\) needs at least .* "
+                                         r"\(lower --trials: each trial is a NAR process"):
+        make_learner("ona", config, 3, 4, 3, seed=0)
+    assert not started

@@ -43,12 +43,13 @@ def learner_class(name: str) -> type[LearnerDefaults]:
 def check_memory(name: str, config, trials: int, obs_dim: int, n_actions: int) -> None:
     """Refuse settings whose arrays alone would not fit in this machine's free memory, before
     any is made (a MemoryError, or the kernel's OOM killer, halfway into a run says less)."""
-    need = learner_class(name).least_memory(config, trials, obs_dim, n_actions)
+    cls = learner_class(name)
+    need = cls.least_memory(config, trials, obs_dim, n_actions)
     have = available_memory()
     if have is not None and need > have:
         raise InputError(f"{canonical(name)} with these settings and {trials} trial(s) needs at least "
                          f"{_size(need)} of memory; this machine has {_size(have)} free "
-                         "(lower --trials, or the sizes given with --set)")
+                         f"({cls.memory_hint})")
 
 
 def _size(n: float) -> str:

@@ -61,6 +61,8 @@ class LearnerDefaults:
         """Nothing to record beyond the package versions."""
         return {}
 
+    memory_hint = "lower --trials, or the sizes given with --set"  # what to change when it does not fit
+
     @classmethod
     def least_memory(cls, config: Any, trials: int, obs_dim: int, n_actions: int) -> int:
         """Bytes the learner's arrays take at the least, known before any is made: settings

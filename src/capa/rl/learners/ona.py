@@ -24,6 +24,7 @@ while a goal is being processed; EOF or `Test failed.` means the process died. O
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
@@ -225,6 +226,22 @@ class NAR:
         self.stderr.close()
 
 
+@functools.lru_cache(maxsize=8)
+def footprint(binary: str, stamp: tuple[int, int] = (0, 0)) -> int:
+    """Bytes one NAR process holds: ONA allocates and clears its whole memory (concepts, event
+    queues) when it starts, so the peak resident size of a shell that starts and ends at once is
+    what each trial's reasoner takes (1.2 GB for the default build, which keeps 4 096 concepts).
+    `stamp` (size, mtime) measures a rebuilt binary again."""
+    try:
+        proc = subprocess.Popen([binary, "shell"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+    except OSError:
+        return 0  # starting it for the run says why
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = status
+    return usage.ru_maxrss * 1024  # Linux counts kilobytes
+
+
 def provenance(binary: str) -> dict:
     """What identifies the ONA that ran: the binary's sha256, and the commit of the git checkout
     it was built in, if it sits in one."""
@@ -243,6 +260,8 @@ def provenance(binary: str) -> dict:
 class ONALearner(LearnerDefaults):
     name = "ona"
     zero_action = True  # no operation executed: the cart is not pushed
+    memory_hint = ("lower --trials: each trial is a NAR process of the size ONA was built with, "
+                   "CONCEPTS_MAX in its src/Config.h")
 
     def __init__(self, config: ONAConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
         self.nars: list[NAR] = []
@@ -265,6 +284,16 @@ class ONALearner(LearnerDefaults):
         # not across the end of an epoch.
         self.epoch_ended = np.zeros(trials, dtype=bool)
         self.feedback_ops = 0  # how many operations came in feedback cycles
+
+    @classmethod
+    def least_memory(cls, config: ONAConfig, trials: int, obs_dim: int, n_actions: int) -> int:
+        if not config.binary:
+            return 0
+        try:
+            st = os.stat(config.binary)
+        except OSError:
+            return 0
+        return trials * footprint(config.binary, (st.st_size, st.st_mtime_ns))
 
     def provenance(self) -> dict:
         return provenance(self.config.binary)
