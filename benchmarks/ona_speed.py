@@ -29,6 +29,7 @@ import numpy as np
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.learners import make_config, make_learner
 from capa.rl.learners.base import step
+from capa.rl.learners.ona import narsese_text
 
 
 def ona_cpu(pid: int) -> float:
@@ -44,7 +45,7 @@ def drive(binary: str, settings: dict[str, str], steps: int, marks: list[int], t
     obs, _ = env.reset(seed=[0])
     learner = make_learner("ona", make_config("ona", {"binary": binary, **settings}), 1, 4, 3, seed=0)
     nar = learner.nars[0]
-    transcript.write(("\n".join(nar.setup) + f"\n{nar.cycles}\n").encode())  # the replay names the operations too
+    transcript.write(narsese_text(nar.setup))  # the replay names the operations too
     nar.transcript = transcript
     at: dict[int, dict] = {}
     epochs: list[int] = []

@@ -10,8 +10,8 @@ import pytest
 
 from capa.errors import InputError
 from capa.rl.learners import make_config, make_learner
-from capa.rl.learners.ona import ONAConfig
-from capa.rl.learners.ona_narsese import EDGES, FINE_EDGES, bucket, encode, feedback, fine_bucket
+from capa.rl.learners.ona import ONAConfig, narsese_text
+from capa.rl.learners.ona_narsese import EDGES, FINE_EDGES, bucket, encode, feedback
 
 
 def obs(theta: float, omega: float, x: float = 0.0, v: float = 0.0, phase: float | None = None) -> np.ndarray:
@@ -43,14 +43,20 @@ def test_the_finer_grid(theta, omega, line):
 
 def test_an_edge_belongs_to_the_bucket_on_its_zero_side():
     t, w = FINE_EDGES["t"], FINE_EDGES["w"]
-    assert [fine_bucket(v, t) for v in (-0.06, -0.02, -0.005, 0.0, 0.005, 0.02, 0.06)] == [1, 2, 3, 4, 4, 5, 6]
-    assert [fine_bucket(v, w) for v in (-0.5, -0.15, 0.0, 0.15, 0.5)] == [1, 2, 3, 3, 4]
+    assert [bucket(v, t) for v in (-0.06, -0.02, -0.005, 0.0, 0.005, 0.02, 0.06)] == [1, 2, 3, 4, 4, 5, 6]
+    assert [bucket(v, w) for v in (-0.5, -0.15, 0.0, 0.15, 0.5)] == [1, 2, 3, 3, 4]
 
 
-def test_the_finer_grid_splits_as_the_seeds_buckets_do_on_the_seeds_edges():
+def _seeds_intervals(value: float, edges: tuple[float, float, float]) -> int:
+    """The seed's four ONA buckets as its text writes them: [-, e0[, [e0, e1[, [e1, e2], ]e2, -]."""
+    lo, mid, hi = edges
+    return 0 if value < lo else 1 if value < mid else 2 if value <= hi else 3
+
+
+def test_bucketing_on_the_seeds_edges_is_the_seeds_intervals():
     values = np.concatenate([np.linspace(-0.05, 0.05, 101), [-0.02, 0.0, 0.02, -0.01, 0.01]])
     for k in "xvtw":
-        assert [fine_bucket(float(v), EDGES[k]) for v in values] == [bucket(float(v), EDGES[k]) for v in values]
+        assert [bucket(float(v), EDGES[k]) for v in values] == [_seeds_intervals(float(v), EDGES[k]) for v in values]
     assert len(FINE_EDGES["t"]) + 1 == 8 and len(FINE_EDGES["w"]) + 1 == 6
 
 
@@ -129,7 +135,7 @@ def test_a_step_is_one_exchange_carrying_the_last_feedback_and_the_next_state(fa
 
 def _steps(learner, n: int, transcript) -> None:
     learner.nars[0].transcript = transcript
-    transcript.write(("\n".join(learner.nars[0].setup) + f"\n{learner.nars[0].cycles}\n").encode())
+    transcript.write(narsese_text(learner.nars[0].setup))
     rng = np.random.default_rng(0)
     no = np.zeros(1, bool)
     state = obs(0.01, -0.1)[None]

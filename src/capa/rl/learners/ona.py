@@ -62,7 +62,7 @@ class ONAConfig:
     gap: int = 0
     # *decisionthreshold: the desire an operation needs to be executed; 0 keeps ONA's own (0.501)
     decision_threshold: float = 0.0
-    encoding: str = "buckets"  # buckets (the seed's), fine or relational: capa.rl.learners.ona_narsese
+    encoding: str = "buckets"  # buckets (the seed's), fine, relational or banded: capa.rl.learners.ona_narsese
     state: str = "tw"  # buckets: which of the seed's bucketed variables make up the state event, in order
     # "balance": good when the pole ends the step in the seed's centre buckets (|theta| <= 0.02
     # rad), %0% when not (ONA's own cart-pole test); "alive": good while up, %0% on failure.
@@ -78,11 +78,16 @@ class ONAConfig:
             raise InputError(f"--set encoding={self.encoding}: choose from {', '.join(ENCODINGS)}")
         if not self.state or any(v not in "xvtw" for v in self.state) or len(set(self.state)) != len(self.state):
             raise InputError(f"--set state={self.state}: a subset of the letters x, v, t, w (e.g. tw)")
-        if not (0 <= self.cycles <= 1_000_000 and 0 <= self.feedback_cycles <= 1_000_000) \
+        if not all(0 <= n <= 1_000_000 for n in (self.cycles, self.feedback_cycles, self.gap)) \
                 or not 0.0 <= self.babbling <= 1.0:
-            raise InputError("--set cycles and feedback_cycles must be >= 0 and babbling in [0, 1]")
+            raise InputError("--set cycles, feedback_cycles and gap must be >= 0 and babbling in [0, 1]")
         if not 0.0 <= self.decision_threshold < 1.0:
             raise InputError("--set decision_threshold: in [0, 1[ (0 keeps ONA's own)")
+
+
+def narsese_text(blocks: list[tuple[list[str], int]]) -> bytes:
+    """What the shell is sent for these blocks: each block's lines, then its cycle count."""
+    return "".join("\n".join(lines) + f"\n{cycles}\n" for lines, cycles in blocks).encode()
 
 
 def binary_from(flag: str | None) -> str:
@@ -124,7 +129,7 @@ class NAR:
         setup = ["*volume=0", "*setopname 1 ^left", "*setopname 2 ^right", f"*motorbabbling={config.babbling}"]
         if config.decision_threshold:
             setup.append(f"*decisionthreshold={config.decision_threshold}")
-        self.setup = setup
+        self.setup = [(setup, self.cycles)]
         try:
             self.send(setup)
         except CapaError:
@@ -149,7 +154,7 @@ class NAR:
             # An executed operation is an event too (+1 on ONA's clock), unless a later block of
             # this write sets the clock anyway.
             self.expected.append((f"done with {cycles} additional inference steps.\n".encode(), not any(sets[k + 1:])))
-        text = "".join("\n".join(lines) + f"\n{cycles}\n" for lines, cycles in blocks).encode()
+        text = narsese_text(blocks)
         try:
             view = memoryview(text)
             while view:

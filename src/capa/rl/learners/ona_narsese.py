@@ -1,6 +1,6 @@
 """How the cart-pole is told to ONA: the state as one Narsese event, and the feedback.
 
-Three encodings of the state (`ONAConfig.encoding`), compared by runs in docs/reproduction.md:
+Four encodings of the state (`ONAConfig.encoding`), compared by runs in docs/reproduction.md:
 
 - `buckets` - the seed's: each chosen variable (`state`, letters of x, v, t, w) in 4 buckets
   split at the seed's edges, the atoms joined in one product: `<(t2 * w3) --> state>`.
@@ -34,21 +34,10 @@ FINE_EDGES = {"t": (-0.06, -0.02, -0.005, 0.0, 0.005, 0.02, 0.06), "w": (-0.5, -
 BALANCED = EDGES["t"][2]  # rad: the seed's two centre angle buckets
 
 
-def bucket(value: float, edges: tuple[float, float, float]) -> int:
-    """The seed's ONA discretisation: [-, e0[, [e0, e1[, [e1, e2], ]e2, -] -> 0..3."""
-    lo, mid, hi = edges
-    if value < lo:
-        return 0
-    if value < mid:
-        return 1
-    if value <= hi:
-        return 2
-    return 3
-
-
-def fine_bucket(value: float, edges: tuple[float, ...]) -> int:
-    """Buckets closed towards zero, as the seed's `bucket`: a value on an edge belongs to the bucket
-    on its zero side, and 0 to the first bucket above it."""
+def bucket(value: float, edges: tuple[float, ...]) -> int:
+    """The seed's ONA discretisation, for any edges: with the seed's (e0, e1, e2) it is
+    [-, e0[, [e0, e1[, [e1, e2], ]e2, -] -> 0..3. A value on an edge belongs to the bucket on its
+    zero side, and 0 to the first bucket above it."""
     return bisect_left(edges, value) if value > 0 else bisect_right(edges, value)
 
 
@@ -70,7 +59,7 @@ def encode(obs: np.ndarray, variables: str = "xvtw", encoding: str = "buckets") 
         state, copula = product(atoms + [motion]), "pole"
     else:
         if encoding == "fine":
-            atoms = [f"t{fine_bucket(theta, FINE_EDGES['t'])}", f"w{fine_bucket(omega, FINE_EDGES['w'])}"]
+            atoms = [f"t{bucket(theta, FINE_EDGES['t'])}", f"w{bucket(omega, FINE_EDGES['w'])}"]
         else:
             atoms = [f"{k}{bucket(float(obs['xvtw'.index(k)]), EDGES[k])}" for k in variables]
         state, copula = product(atoms), "state"
