@@ -78,8 +78,12 @@ def floor(runs: list[dict], workers: int, rate: float | None = None) -> dict:
         flops = run["steps"] * flops_per_step(run["learner"], run.get("learner_config") or {})
         per_learner[run["learner"]] = per_learner.get(run["learner"], 0.0) + flops
     total = sum(per_learner.values())
-    return {"rate_gflops": rate / 1e9, "flops": total, "seconds": total / rate / workers,
-            "per_learner_seconds": {k: v / rate for k, v in per_learner.items()}}
+    return {
+        "rate_gflops": rate / 1e9,
+        "flops": total,
+        "seconds": total / rate / workers,
+        "per_learner_seconds": {k: v / rate for k, v in per_learner.items()},
+    }
 
 
 def main() -> None:
@@ -93,8 +97,10 @@ def main() -> None:
 
 
 def print_floor(found: dict, run_seconds: float, workers: int, wall: float | None = None) -> None:
-    print(f"FLOP floor: {found['flops'] / 1e12:.2f} TFLOP at {found['rate_gflops']:.1f} GFLOP/s a core "
-          f"(float32 batched 64x64 products): {found['seconds'] / 60:.1f} min on {workers} workers")
+    print(
+        f"FLOP floor: {found['flops'] / 1e12:.2f} TFLOP at {found['rate_gflops']:.1f} GFLOP/s a core "
+        f"(float32 batched 64x64 products): {found['seconds'] / 60:.1f} min on {workers} workers"
+    )
     for learner, s in sorted(found["per_learner_seconds"].items(), key=lambda kv: -kv[1]):
         print(f"  {learner:5s} {s:8.0f} s of one core")
     ratio = (wall if wall is not None else run_seconds / workers) / max(found["seconds"], 1e-9)

@@ -51,11 +51,14 @@ def fmt(value, digits=0) -> str:
 def markdown(runs: list[dict]) -> str:
     """One row per run: each phase's trials that met the rule and the median [IQR] of their
     epochs-to-success (">cap" when fewer than half did), then B/A1 and A2/A1."""
-    lines = ["| learner | condition | A1 | B | A2 | B/A1 | A2/A1 | run s |",
-             "| --- | --- | --- | --- | --- | ---: | ---: | ---: |"]
+    lines = [
+        "| learner | condition | A1 | B | A2 | B/A1 | A2/A1 | run s |",
+        "| --- | --- | --- | --- | --- | ---: | ---: | ---: |",
+    ]
     order = {name: i for i, name in enumerate(ORDER)}
-    runs = sorted(runs, key=lambda r: (order.get(r["learner"], 9), aba.CONDITIONS.index(r["condition"]),
-                                       r["config"]["b_epochs"]))
+    runs = sorted(
+        runs, key=lambda r: (order.get(r["learner"], 9), aba.CONDITIONS.index(r["condition"]), r["config"]["b_epochs"])
+    )
     for run in runs:
         cond = run["condition"] + (f" B={run['config']['b_epochs']}" if run["condition"] == "fixedepoch" else "")
         rows = {row["phase"]: row for row in report.summary(run)}
@@ -67,22 +70,29 @@ def markdown(runs: list[dict]) -> str:
             q1, q3 = (report.epochs_text(row[q], row["cap"], 0) for q in ("q1", "q3"))
             return f"{head} [{q1} to {q3}]"
 
-        lines.append(f"| {run['learner']} | {cond} | {cell(rows['A1'])} | {cell(rows['B'])} | {cell(rows['A2'])} | "
-                     f"{fmt(rows['B']['vs_A1'], 2)} | {fmt(rows['A2']['vs_A1'], 2)} | {run['seconds']:.0f} |")
+        lines.append(
+            f"| {run['learner']} | {cond} | {cell(rows['A1'])} | {cell(rows['B'])} | {cell(rows['A2'])} | "
+            f"{fmt(rows['B']['vs_A1'], 2)} | {fmt(rows['A2']['vs_A1'], 2)} | {run['seconds']:.0f} |"
+        )
     return "\n".join(lines)
 
 
 def detection_markdown(runs: list[dict]) -> str:
     """SAIL-ON style rows for the runs whose learner reports novelty."""
-    lines = ["| learner | condition | switch | detected | median delay steps | median delay epochs | "
-             "false alarms before | dismissed before | reload / remap / new / noise |",
-             "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- |"]
+    lines = [
+        "| learner | condition | switch | detected | median delay steps | median delay epochs | "
+        "false alarms before | dismissed before | reload / remap / new / noise |",
+        "| --- | --- | --- | --- | ---: | ---: | --- | --- | --- |",
+    ]
     for run in runs:
         for d in sailon.detection(run) or []:
-            lines.append(f"| {run['learner']} | {run['condition']} | {d['switch']} | {d['detected']}/{d['trials']} | "
-                         f"{fmt(d['median_delay_steps'], 1)} | {fmt(d['median_delay_epochs'], 1)} | "
-                         f"{d['false_alarm_before']}/{d['checked_before']} | {d['dismissed_before']}/{d['checked_before']} | "
-                         + " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS) + " |")
+            lines.append(
+                f"| {run['learner']} | {run['condition']} | {d['switch']} | {d['detected']}/{d['trials']} | "
+                f"{fmt(d['median_delay_steps'], 1)} | {fmt(d['median_delay_epochs'], 1)} | "
+                f"{d['false_alarm_before']}/{d['checked_before']} | {d['dismissed_before']}/{d['checked_before']} | "
+                + " / ".join(str(d["decisions"][k]) for k in sailon.DECISIONS)
+                + " |"
+            )
     return "\n".join(lines) if len(lines) > 2 else ""
 
 
@@ -106,15 +116,21 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--max-epochs", type=int, default=1000)
-    ap.add_argument("--learners", default=None, help="default: q,pg,ddqn,ac,ppo,capa, and ona when its binary is "
-                                                     "configured (--ona-bin or CAPA_ONA_BIN)")
+    ap.add_argument(
+        "--learners",
+        default=None,
+        help="default: q,pg,ddqn,ac,ppo,capa, and ona when its binary is configured (--ona-bin or CAPA_ONA_BIN)",
+    )
     ap.add_argument("--with-stored", action="store_true", help="also show the other learners stored in --db")
     ap.add_argument("--conditions", default=",".join(aba.CONDITIONS))
     ap.add_argument("--sweep", default="ac", help="learners that also get B = 500, 750, 1000 under fixedepoch")
     ap.add_argument("--ona-bin", default="")
     ap.add_argument("--ona-trials", type=int, default=10, help="ONA's trials (10: docs/reproduction.md's ONA rows)")
-    ap.add_argument("--with-ona", action="store_true", help="add ona to --learners (its binary: --ona-bin or "
-                                                             "CAPA_ONA_BIN); its wall time is printed with the rest")
+    ap.add_argument(
+        "--with-ona",
+        action="store_true",
+        help="add ona to --learners (its binary: --ona-bin or CAPA_ONA_BIN); its wall time is printed with the rest",
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path("aba-protocol"))
     ap.add_argument("--executor", default="local", choices=["local", "ray"])
@@ -136,36 +152,54 @@ def main() -> None:
         overrides = {"binary": args.ona_bin} if learner == "ona" else {}
         trials = args.ona_trials if learner == "ona" else args.trials
         for condition in args.conditions.split(","):
-            b_lengths = [250, 500, 750, 1000] if condition == "fixedepoch" and learner in args.sweep.split(",") else [250]
+            b_lengths = (
+                [250, 500, 750, 1000] if condition == "fixedepoch" and learner in args.sweep.split(",") else [250]
+            )
             for b in b_lengths:
-                config = aba.ABAConfig(condition=condition, trials=trials, seed=args.seed,
-                                       max_epochs=args.max_epochs, b_epochs=b)
+                config = aba.ABAConfig(
+                    condition=condition, trials=trials, seed=args.seed, max_epochs=args.max_epochs, b_epochs=b
+                )
                 jobs.append((learner, overrides, config))
     jobs.sort(key=lambda job: -COST.get(job[0], 1) * (job[2].b_epochs if job[2].condition == "fixedepoch" else 600))
 
     kb = KnowledgeBase(db_url(args.db))
     start = time.perf_counter()
     print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
+
     def finished(run: dict) -> None:
-        print(f"  run {run['id']:3d} {run['learner']:5s} {run['condition']:10s} {run['seconds']:7.0f} s  "
-              f"{run['steps']:>12,} steps  ({time.perf_counter() - start:.0f} s so far)", flush=True)
+        print(
+            f"  run {run['id']:3d} {run['learner']:5s} {run['condition']:10s} {run['seconds']:7.0f} s  "
+            f"{run['steps']:>12,} steps  ({time.perf_counter() - start:.0f} s so far)",
+            flush=True,
+        )
 
     if args.executor == "ray":
         from capa.services.executors import RayExecutor
 
         executor = RayExecutor(args.ray_address, args.workers)
-        runs = sweeps.run_all(kb, [sweeps.Sweep(n, o, c, args.part_trials) for n, o, c in jobs], executor,
-                              finished=finished)
+        runs = sweeps.run_all(
+            kb, [sweeps.Sweep(n, o, c, args.part_trials) for n, o, c in jobs], executor, finished=finished
+        )
     else:
         runs = run_parallel(kb, jobs, args.workers, finished=finished)
     wall = time.perf_counter() - start
-    print(f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
-          f"min of run time), {args.workers} workers, executor {args.executor}")
-    print_floor(floor(runs, args.workers), sum(r["seconds"] for r in runs), args.workers, wall)  # benchmarks/aba_floor.py
+    print(
+        f"\nwall time {wall / 60:.1f} min for {len(runs)} runs ({sum(r['seconds'] for r in runs) / 60:.1f} "
+        f"min of run time), {args.workers} workers, executor {args.executor}"
+    )
+    print_floor(
+        floor(runs, args.workers), sum(r["seconds"] for r in runs), args.workers, wall
+    )  # benchmarks/aba_floor.py
     ona = [r for r in runs if r["learner"] == "ona"]
     if ona:  # its reasoners are separate processes: a run's seconds are its wall time
-        print("ONA: " + ", ".join(f"{r['condition']} {r['trials']} trials {r['seconds'] / 60:.1f} min "
-                                  f"({r['steps'] / r['seconds']:.0f} steps/s)" for r in ona))
+        print(
+            "ONA: "
+            + ", ".join(
+                f"{r['condition']} {r['trials']} trials {r['seconds'] / 60:.1f} min "
+                f"({r['steps'] / r['seconds']:.0f} steps/s)"
+                for r in ona
+            )
+        )
     print()
     if args.with_stored:
         runs = runs + stored_others(kb, runs)
@@ -175,9 +209,14 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     for condition in args.conditions.split(","):
-        same = sorted((r for r in runs if r["condition"] == condition
-                       and (condition != "fixedepoch" or r["config"]["b_epochs"] == 250)),
-                      key=lambda r: ORDER.index(r["learner"]) if r["learner"] in ORDER else len(ORDER))
+        same = sorted(
+            (
+                r
+                for r in runs
+                if r["condition"] == condition and (condition != "fixedepoch" or r["config"]["b_epochs"] == 250)
+            ),
+            key=lambda r: ORDER.index(r["learner"]) if r["learner"] in ORDER else len(ORDER),
+        )
         if same:
             print("wrote", report.plot_many(same, args.out / f"fig2-{condition}.png"))
     for learner in args.sweep.split(","):
@@ -186,11 +225,28 @@ def main() -> None:
             sweep.sort(key=lambda r: r["config"]["b_epochs"])
             print("wrote", report.plot_many(sweep, args.out / f"fig6-{learner}-fixedepoch.png"))
     (args.out / "summary.md").write_text(markdown(runs) + "\n\n" + detection_markdown(runs) + "\n")
-    (args.out / "summary.json").write_text(json.dumps(
-        {"wall_seconds": wall, "workers": args.workers,
-         "runs": [{"id": r["id"], "learner": r["learner"], "condition": r["condition"],
-                   "b_epochs": r["config"]["b_epochs"], "seconds": r["seconds"], "steps": r["steps"],
-                   "phases": report.summary(r), "detection": sailon.detection(r)} for r in runs]}, indent=1))
+    (args.out / "summary.json").write_text(
+        json.dumps(
+            {
+                "wall_seconds": wall,
+                "workers": args.workers,
+                "runs": [
+                    {
+                        "id": r["id"],
+                        "learner": r["learner"],
+                        "condition": r["condition"],
+                        "b_epochs": r["config"]["b_epochs"],
+                        "seconds": r["seconds"],
+                        "steps": r["steps"],
+                        "phases": report.summary(r),
+                        "detection": sailon.detection(r),
+                    }
+                    for r in runs
+                ],
+            },
+            indent=1,
+        )
+    )
 
 
 def speedup(parts: int = 4) -> None:

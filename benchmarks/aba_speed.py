@@ -54,8 +54,9 @@ def plain_ddqn(steps: int) -> float:
     rng = np.random.default_rng(0)
 
     def net():
-        return nn.Sequential(nn.Linear(4, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU(),
-                             nn.Linear(c.hidden, 2))
+        return nn.Sequential(
+            nn.Linear(4, c.hidden), nn.ReLU(), nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 2)
+        )
 
     online, target = net(), net()
     target.load_state_dict(online.state_dict())
@@ -83,7 +84,8 @@ def plain_ddqn(steps: int) -> float:
             with torch.no_grad():
                 best = online(n).argmax(dim=1, keepdim=True)
                 y = torch.from_numpy(buf_r[idx]) + c.gamma * target(n).gather(1, best).squeeze(1) * (
-                    1 - torch.from_numpy(buf_d[idx]))
+                    1 - torch.from_numpy(buf_d[idx])
+                )
             q = online(o).gather(1, torch.from_numpy(buf_a[idx])[:, None]).squeeze(1)
             loss = F.mse_loss(q, y) if c.loss == "mse" else F.smooth_l1_loss(q, y)
             opt.zero_grad()
@@ -129,8 +131,9 @@ def torch_ac(trials: int, steps: int) -> float:
         s, s2 = torch.from_numpy(obs), torch.from_numpy(next_obs)
         value = forward(critic, s)[:, 0]
         with torch.no_grad():
-            target = torch.from_numpy(rewards.astype(np.float32)) + c.gamma * forward(critic, s2)[:, 0] * \
-                torch.from_numpy((~terminated).astype(np.float32))
+            target = torch.from_numpy(rewards.astype(np.float32)) + c.gamma * forward(critic, s2)[
+                :, 0
+            ] * torch.from_numpy((~terminated).astype(np.float32))
         delta = target - value
         chosen = torch.log_softmax(forward(actor, s), dim=1).gather(1, torch.from_numpy(actions)[:, None])[:, 0]
         opt.zero_grad(set_to_none=True)
@@ -180,24 +183,35 @@ def main() -> None:
     print(f"DDQN, {args.trials} trials batched, capa's update every {default} steps: {batched:9,.0f} trial-steps/s")
     print(f"DDQN, {args.trials} trials batched, update every step:        {same:9,.0f} trial-steps/s")
     print(f"DDQN, plain per-trial loop, update every step:           {plain:9,.0f} steps/s")
-    print(f"  capa default vs plain {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}")
+    print(
+        f"  capa default vs plain {batched / plain:.1f}x   goal >= 10x: {'met' if batched / plain >= 10 else 'MISSED'}"
+    )
     print(f"  like for like (both update every step): batching alone {same / plain:.1f}x")
     with torch_threads():  # one thread, as capa trains
         ours_ac, autograd_ac = numpy_ac(args.trials, args.steps), torch_ac(args.trials, args.steps)
-    print(f"AC, {args.trials} trials: capa (numpy) {ours_ac:9,.0f} trial-steps/s; torch autograd {autograd_ac:9,.0f}; "
-          f"ratio {ours_ac / autograd_ac:.1f}x   goal >= 3x: {'met' if ours_ac >= 3 * autograd_ac else 'MISSED'}")
+    print(
+        f"AC, {args.trials} trials: capa (numpy) {ours_ac:9,.0f} trial-steps/s; torch autograd {autograd_ac:9,.0f}; "
+        f"ratio {ours_ac / autograd_ac:.1f}x   goal >= 3x: {'met' if ours_ac >= 3 * autograd_ac else 'MISSED'}"
+    )
     for n in (args.trials, 256):
         ours = env_rate(lambda k: CartPoleABAVector(k), n, 20_000 // max(1, n // 30))
-        theirs = env_rate(lambda k: gym.make_vec("CartPole-v1", num_envs=k, vectorization_mode="vector_entry_point"),
-                          n, 20_000 // max(1, n // 30))
+        theirs = env_rate(
+            lambda k: gym.make_vec("CartPole-v1", num_envs=k, vectorization_mode="vector_entry_point"),
+            n,
+            20_000 // max(1, n // 30),
+        )
         if n == args.trials:  # the goal is set at the experiment's own size
-            print(f"env, {n} envs: capa (20 sub-steps) {ours:11,.0f} steps/s; Gymnasium CartPoleVectorEnv"
-                  f" (1 sub-step) {theirs:11,.0f}; ratio {ours / theirs:.2f}x   goal >= 1x:"
-                  f" {'met' if ours >= theirs else 'MISSED'}")
+            print(
+                f"env, {n} envs: capa (20 sub-steps) {ours:11,.0f} steps/s; Gymnasium CartPoleVectorEnv"
+                f" (1 sub-step) {theirs:11,.0f}; ratio {ours / theirs:.2f}x   goal >= 1x:"
+                f" {'met' if ours >= theirs else 'MISSED'}"
+            )
         else:  # 20 compiled sub-steps against one is no like-for-like race: per sub-step, no goal
             sub = Physics().substeps
-            print(f"env, {n} envs, per sub-step: capa {ours * sub:11,.0f} sub-steps/s; Gymnasium {theirs:11,.0f};"
-                  f" ratio {ours * sub / theirs:.2f}x (no goal)")
+            print(
+                f"env, {n} envs, per sub-step: capa {ours * sub:11,.0f} sub-steps/s; Gymnasium {theirs:11,.0f};"
+                f" ratio {ours * sub / theirs:.2f}x (no goal)"
+            )
 
 
 if __name__ == "__main__":

@@ -70,16 +70,29 @@ def run(kb, lines, truths, method: Method, thresholds=None) -> tuple[dict, dict,
     if thresholds is not None:
         choice = ThresholdChoice(thresholds, "calibrated")
     results = verdicts(found.matrix, found.batch, found.scores, choice.thresholds)
-    segs = segments(found.matrix, found.batch, found.scores, results, method.params,
-                    [x.get("clip") for x in lines], choice.thresholds)
+    segs = segments(
+        found.matrix,
+        found.batch,
+        found.scores,
+        results,
+        method.params,
+        [x.get("clip") for x in lines],
+        choice.thresholds,
+    )
     clip = accuracy(per_frame(segs, len(lines)), truths) if segs else {}
     return accuracy(results, truths), clip, np.array([r.similarity for r in results])
 
 
 def row(acc: dict) -> dict:
     r = acc["recall"]
-    return {"decision": acc["decision_accuracy"], "known": r["known"], "similar": r["similar"],
-            "unfamiliar": r["unfamiliar"], "task": acc["known_task_accuracy"], "parent": acc["parent_accuracy"]}
+    return {
+        "decision": acc["decision_accuracy"],
+        "known": r["known"],
+        "similar": r["similar"],
+        "unfamiliar": r["unfamiliar"],
+        "task": acc["known_task_accuracy"],
+        "parent": acc["parent_accuracy"],
+    }
 
 
 def table(title: str, rows: dict[str, list[dict]]) -> None:
@@ -124,23 +137,29 @@ def family(n: int) -> None:
                 method = make_method(name, **params)
                 scored.setdefault(f"{world}|{label}|self", []).append(row(run(kb, lines, truths, method)[0]))
                 scored.setdefault(f"{world}|{label}|fitted", []).append(
-                    row(run(kb, lines, truths, method, fitted[label])[0]))
+                    row(run(kb, lines, truths, method, fitted[label])[0])
+                )
             kb.close()
             print(f"  scored {world} {seed}", flush=True)
     print(f"\nfamily worlds 0-{n - 1} (held out), activity worlds 0-4, pseudo world 0; 600 stream observations each")
     print("goals (issue 25): " + ", ".join(f"{k} >= {v}" for k, v in FAMILY_GOAL.items()))
     head = f"{'world':<9}{'method':<24}{'thresholds':<28}" + "".join(
-        f"{c:>16}" for c in ("decision med", "decision worst", "known", "similar", "unfamiliar"))
+        f"{c:>16}" for c in ("decision med", "decision worst", "known", "similar", "unfamiliar")
+    )
     print(head)
     for key, runs in scored.items():
         world, label, how = key.split("|")
         d = np.array([r["decision"] for r in runs])
-        med = {c: float(np.median([r[c] for r in runs if r[c] is not None])) for c in ("known", "similar", "unfamiliar")}
+        med = {
+            c: float(np.median([r[c] for r in runs if r[c] is not None])) for c in ("known", "similar", "unfamiliar")
+        }
         how_text = "the KB's own (default)" if how == "self" else "fitted on family 1000+"
         if label.startswith("paper") and how == "self":
             how_text = "the seed's 0.9 / 0.6"
-        print(f"{world:<9}{label:<24}{how_text:<28}{np.median(d):>16.3f}{d.min():>16.3f}"
-              + "".join(f"{med[c]:>16.3f}" for c in ("known", "similar", "unfamiliar")))
+        print(
+            f"{world:<9}{label:<24}{how_text:<28}{np.median(d):>16.3f}{d.min():>16.3f}"
+            + "".join(f"{med[c]:>16.3f}" for c in ("known", "similar", "unfamiliar"))
+        )
 
 
 def main() -> None:
@@ -154,8 +173,9 @@ def main() -> None:
         return
     scored = range(args.worlds)
     fitting = range(args.worlds, 2 * args.worlds)
-    results: dict[str, dict[str, list[dict]]] = {k: {c[0]: [] for c in CONFIGS}
-                                                 for k in ("default", "default, per clip", "calibrated")}
+    results: dict[str, dict[str, list[dict]]] = {
+        k: {c[0]: [] for c in CONFIGS} for k in ("default", "default, per clip", "calibrated")
+    }
     fitted = {}
     with tempfile.TemporaryDirectory() as tmp:
         fit_worlds = [load(args.world, seed, 1, Path(tmp)) for seed in fitting]
@@ -184,8 +204,9 @@ def main() -> None:
     table("default settings, per frame", results["default"])
     table("default settings, per clip (each frame judged by its clip segment)", results["default, per clip"])
     fits = ", ".join(f"{label}: {t.known:.2f}/{t.similar:.2f}" for label, t in fitted.items())
-    table(f"thresholds calibrated on worlds {fitting.start}-{fitting.stop - 1} ({fits}), per frame",
-          results["calibrated"])
+    table(
+        f"thresholds calibrated on worlds {fitting.start}-{fitting.stop - 1} ({fits}), per frame", results["calibrated"]
+    )
 
 
 if __name__ == "__main__":

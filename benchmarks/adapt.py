@@ -47,14 +47,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path)
     ap.add_argument("--method", default=DEFAULT_METHOD, help="the detector adapt and 'detector alone' use")
-    ap.add_argument("--no-feedback", action="store_true",
-                    help="unlabelled deployment: score against the labels, never learn from them")
+    ap.add_argument(
+        "--no-feedback",
+        action="store_true",
+        help="unlabelled deployment: score against the labels, never learn from them",
+    )
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="capa-adapt-"))
     rows = []
     for name, (similar, unfamiliar) in STREAMS.items():
-        world = World(SynthConfig(seed=args.seed, tasks=14, similar=similar, unfamiliar=unfamiliar,
-                                  stream_size=args.stream_size))
+        world = World(
+            SynthConfig(seed=args.seed, tasks=14, similar=similar, unfamiliar=unfamiliar, stream_size=args.stream_size)
+        )
         db = work / f"{similar}-{unfamiliar}.db"
         kb = KnowledgeBase(f"sqlite:///{db}")
         start = time.perf_counter()
@@ -79,26 +83,37 @@ def main() -> None:
             print("wrote", adapt_report.plot(run, steps, args.out / f"adapt-{similar}-{unfamiliar}.png"))
         rows.append((name, report, alone, trained, learn_s, adapt_s))
         kb.close()
-    print(f"\nisolated learning: 14 tasks x 150 observations, PPO {args.episodes} episodes; "
-          f"streams of {args.stream_size} observations (half known, 30 % similar, 20 % unfamiliar)\n")
-    print("| stream | novelty detection | (vs the grown AKB) | adaptation | detector alone | "
-          "policy greedy on training | learn s | adapt obs/s |")
+    print(
+        f"\nisolated learning: 14 tasks x 150 observations, PPO {args.episodes} episodes; "
+        f"streams of {args.stream_size} observations (half known, 30 % similar, 20 % unfamiliar)\n"
+    )
+    print(
+        "| stream | novelty detection | (vs the grown AKB) | adaptation | detector alone | "
+        "policy greedy on training | learn s | adapt obs/s |"
+    )
     print("| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     print("| seed 000 (EatSense, Polar, ARI) | 89 % | | 80 % | | | | |")
     for name, r, alone, trained, learn_s, adapt_s in rows:
-        print(f"| {name} | {100 * r['novelty_detection_accuracy']:.1f} % | "
-              f"{100 * r['novelty_detection_accuracy_growing_akb']:.1f} % | {100 * r['adaptation_accuracy']:.1f} % | "
-              f"{100 * alone:.1f} % | {100 * trained['greedy_accuracy']:.1f} % | {learn_s:.1f} | "
-              f"{r['observations'] / adapt_s:.0f} |")
+        print(
+            f"| {name} | {100 * r['novelty_detection_accuracy']:.1f} % | "
+            f"{100 * r['novelty_detection_accuracy_growing_akb']:.1f} % | {100 * r['adaptation_accuracy']:.1f} % | "
+            f"{100 * alone:.1f} % | {100 * trained['greedy_accuracy']:.1f} % | {learn_s:.1f} | "
+            f"{r['observations'] / adapt_s:.0f} |"
+        )
     for name, r, *_ in rows:
         made = r["tasks_made"]
         purity = [t["purity"] for t in made.values()]
-        print(f"\n{name}: {len(made)} tasks made for {r['novel_tasks']} novel tasks in the stream "
-              f"({len(made) / max(r['novel_tasks'], 1):.2f}x), purity mean {np.mean(purity) if purity else float('nan'):.3f} "
-              f"min {min(purity, default=float('nan')):.3f}; "
-              + ", ".join(f"{k} ({v['observations']} obs, {v['purity']:.2f} {v['main']})" for k, v in made.items()))
-        print(f"{name}: adaptation by truth {({k: round(v, 3) for k, v in r['adaptation_by_truth'].items()})}, "
-              f"decisions {r['decisions']}, detection confusion {r['detection_confusion']}")
+        print(
+            f"\n{name}: {len(made)} tasks made for {r['novel_tasks']} novel tasks in the stream "
+            f"({len(made) / max(r['novel_tasks'], 1):.2f}x), "
+            f"purity mean {np.mean(purity) if purity else float('nan'):.3f} "
+            f"min {min(purity, default=float('nan')):.3f}; "
+            + ", ".join(f"{k} ({v['observations']} obs, {v['purity']:.2f} {v['main']})" for k, v in made.items())
+        )
+        print(
+            f"{name}: adaptation by truth { ({k: round(v, 3) for k, v in r['adaptation_by_truth'].items()}) }, "
+            f"decisions {r['decisions']}, detection confusion {r['detection_confusion']}"
+        )
     shutil.rmtree(work, ignore_errors=True)
 
 

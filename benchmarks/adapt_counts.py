@@ -33,12 +33,18 @@ from capa.services.adapt_akb import LiveAKB
 def fill(kb: KnowledgeBase, tasks: int, words: int, nnz: int, rng) -> None:
     """Tasks, keywords and nnz random counts, written straight into the tables."""
     with kb.begin() as conn:
-        bulk_insert(conn, "tasks", ("id", "name", "origin", "created_at"),
-                    [(t + 1, f"task {t}", "isolated", "2026-12-16") for t in range(tasks)])
+        bulk_insert(
+            conn,
+            "tasks",
+            ("id", "name", "origin", "created_at"),
+            [(t + 1, f"task {t}", "isolated", "2026-12-16") for t in range(tasks)],
+        )
         bulk_insert(conn, "keywords", ("id", "word"), [(w + 1, f"kw{w}") for w in range(words)])
         keys = np.unique(rng.integers(0, tasks * words, size=nnz))
-        rows = [(int(k // words) + 1, int(k % words) + 1, int(c)) for k, c in
-                zip(keys, rng.integers(1, 100, size=len(keys)))]
+        rows = [
+            (int(k // words) + 1, int(k % words) + 1, int(c))
+            for k, c in zip(keys, rng.integers(1, 100, size=len(keys)))
+        ]
         bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows)
 
 
@@ -78,7 +84,9 @@ def main() -> None:
             in_place.append(time.perf_counter() - t0)
             whole.append(time.perf_counter() - t_step)
             with kb.begin() as conn:
-                ids = {w: i for w, i in conn.execute(select(Keyword.word, Keyword.id).where(Keyword.word.in_(keywords)))}
+                ids = {
+                    w: i for w, i in conn.execute(select(Keyword.word, Keyword.id).where(Keyword.word.in_(keywords)))
+                }
             t0 = time.perf_counter()
             live.words.update({ids[w]: w for w in keywords})
             live.add(task, {ids[w]: n for w, n in keywords.items()})
@@ -99,11 +107,18 @@ def main() -> None:
             revision = get_revision(conn)
         kb.close()
     a, b, c, w = (statistics.median(x) * 1000 for x in (reread, rebuilt, in_place, whole))
-    print(f"KB: {args.tasks} tasks x {args.words:,} words, {nnz:,} nonzero counts (revision {revision}); "
-          f"whole reads by the adapter: {akb.reads}")
-    print(f"matrix after an observation, median of {args.steps}: read back {a:.0f} ms, rebuilt from memory {b:.0f} ms, "
-          f"changed in place {c:.1f} ms ({a / c:.0f}x the read, {b / c:.0f}x the rebuild); equal to a fresh read: yes")
-    print(f"the whole step (writes under the lock + the matrix): {w:.1f} ms (goal <= 40 ms: {'met' if w <= 40 else 'MISSED'})")
+    print(
+        f"KB: {args.tasks} tasks x {args.words:,} words, {nnz:,} nonzero counts (revision {revision}); "
+        f"whole reads by the adapter: {akb.reads}"
+    )
+    print(
+        f"matrix after an observation, median of {args.steps}: read back {a:.0f} ms, rebuilt from memory {b:.0f} ms, "
+        f"changed in place {c:.1f} ms ({a / c:.0f}x the read, {b / c:.0f}x the rebuild); equal to a fresh read: yes"
+    )
+    print(
+        f"the whole step (writes under the lock + the matrix): {w:.1f} ms "
+        f"(goal <= 40 ms: {'met' if w <= 40 else 'MISSED'})"
+    )
 
 
 if __name__ == "__main__":

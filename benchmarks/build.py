@@ -36,8 +36,17 @@ def main() -> None:
         with src.open("w") as f:
             for i in range(args.observations):
                 words = rng.choice(args.vocabulary, size=args.keywords, replace=False)
-                f.write(json.dumps({"task": f"task {i % args.tasks}", "keywords": [f"kw{w}" for w in words],
-                                    "source": f"clip{i // 30}.mp4", "frame": i % 30}) + "\n")
+                f.write(
+                    json.dumps(
+                        {
+                            "task": f"task {i % args.tasks}",
+                            "keywords": [f"kw{w}" for w in words],
+                            "source": f"clip{i // 30}.mp4",
+                            "frame": i % 30,
+                        }
+                    )
+                    + "\n"
+                )
         kb = KnowledgeBase(f"sqlite:///{Path(tmp) / 'build.db'}")
         t0 = time.perf_counter()
         report = build_from_jsonl(kb, [src])

@@ -36,10 +36,16 @@ class FakeOllama:
                 else:
                     time.sleep(outer.delay)
                     message = body["messages"][0]
-                    content = ("A person lifts a box in a kitchen." if message.get("images")
-                               else json.dumps({"keywords": ["person", "lift", "box", "kitchen"]}))
-                    reply = {"model": body.get("model"), "message": {"role": "assistant", "content": content},
-                             "done": True}
+                    content = (
+                        "A person lifts a box in a kitchen."
+                        if message.get("images")
+                        else json.dumps({"keywords": ["person", "lift", "box", "kitchen"]})
+                    )
+                    reply = {
+                        "model": body.get("model"),
+                        "message": {"role": "assistant", "content": content},
+                        "done": True,
+                    }
                 data = json.dumps(reply).encode()
                 self.send_response(200)
                 self.send_header("Content-Type", "application/json")

@@ -61,7 +61,8 @@ def main() -> None:
     if args.grid:
         best = (-1.0, params)
         for eps, eta, lmin, lmax, rho, rho_u in itertools.product(
-                [0.05, 0.1], [0.3, 0.6], [0.35, 0.5], [0.7, 0.85], [0.5, 0.7, 0.9], [0.35, 0.5]):
+            [0.05, 0.1], [0.3, 0.6], [0.35, 0.5], [0.7, 0.85], [0.5, 0.7, 0.9], [0.35, 0.5]
+        ):
             p = H.HypothesesParams(eps=eps, eta=eta, lambda_min=lmin, lambda_max=lmax, rho=rho, rho_u=rho_u)
             acc = np.mean([calibrate(decision_scalar(w, p), w[2])[1] for w in worlds])
             if acc > best[0]:
@@ -69,17 +70,22 @@ def main() -> None:
         print(f"best shares (mean per-world fitted accuracy {best[0]:.3f}): {best[1]}")
         params = best[1]
     per_world = [calibrate(decision_scalar(w, params), w[2]) for w in worlds]
-    pooled, acc = calibrate(np.concatenate([decision_scalar(w, params) for w in worlds]),
-                            [k for w in worlds for k in w[2]])
+    pooled, acc = calibrate(
+        np.concatenate([decision_scalar(w, params) for w in worlds]), [k for w in worlds for k in w[2]]
+    )
     print(f"{'world':>6}{'known':>8}{'similar':>9}{'accuracy':>10}")
     for seed, (th, a) in zip(FIT_WORLDS, per_world):
         print(f"{seed:>6}{th.known:>8.2f}{th.similar:>9.2f}{a:>10.3f}")
     knowns = np.array([th.known for th, _ in per_world])
     similars = np.array([th.similar for th, _ in per_world])
-    print(f"spread: known {knowns.min():.2f}-{knowns.max():.2f} (sd {knowns.std():.3f}), "
-          f"similar {similars.min():.2f}-{similars.max():.2f} (sd {similars.std():.3f})")
-    print(f"pooled fit (the default): known {pooled.known:.2f}, similar {pooled.similar:.2f}, "
-          f"accuracy {acc:.3f} on the ten fitting streams")
+    print(
+        f"spread: known {knowns.min():.2f}-{knowns.max():.2f} (sd {knowns.std():.3f}), "
+        f"similar {similars.min():.2f}-{similars.max():.2f} (sd {similars.std():.3f})"
+    )
+    print(
+        f"pooled fit (the default): known {pooled.known:.2f}, similar {pooled.similar:.2f}, "
+        f"accuracy {acc:.3f} on the ten fitting streams"
+    )
 
 
 if __name__ == "__main__":

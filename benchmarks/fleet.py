@@ -59,8 +59,11 @@ def _scratch(url: str) -> None:
 
 
 def _start(url: str, port: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-c", "from capa.cli import main; main()", "--db", url, "serve",
-                             "--port", str(port)], stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-c", "from capa.cli import main; main()", "--db", url, "serve", "--port", str(port)],
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _wait_up(port: int, seconds: float = 60) -> None:
@@ -152,10 +155,14 @@ def main() -> None:
             proc.send_signal(signal.SIGINT)
         proc.wait(30)
     latencies = np.array([lat for _, lat in accepted]) * 1e3
-    print(f"{args.services} services x {args.clients} clients, {wall:.1f} s on {kb.engine.dialect.name}"
-          + (f", service {killed} SIGKILLed at {args.seconds / 2:.0f} s" if killed is not None else ""))
-    print(f"  accepted {len(accepted)} ({len(accepted) / wall:.0f} req/s), p50 {np.percentile(latencies, 50):.1f} ms, "
-          f"p99 {np.percentile(latencies, 99):.1f} ms; failed requests: {dict(failed) or 0}")
+    print(
+        f"{args.services} services x {args.clients} clients, {wall:.1f} s on {kb.engine.dialect.name}"
+        + (f", service {killed} SIGKILLed at {args.seconds / 2:.0f} s" if killed is not None else "")
+    )
+    print(
+        f"  accepted {len(accepted)} ({len(accepted) / wall:.0f} req/s), p50 {np.percentile(latencies, 50):.1f} ms, "
+        f"p99 {np.percentile(latencies, 99):.1f} ms; failed requests: {dict(failed) or 0}"
+    )
     with kb.begin() as conn:
         run_id = adapt_store.find_run(conn, {"serve": None})["id"]
         steps = adapt_store.steps(conn, run_id)
@@ -164,12 +171,16 @@ def main() -> None:
         made = conn.scalar(select(func.count()).select_from(Task).where(Task.origin.in_(("transfer", "explore"))))
     seqs = sorted(seq for seq, _ in accepted)
     in_flight = len(steps) - len(accepted)  # stored, but the answer never reached its client (the kill)
-    print(f"  steps stored {len(steps)}, numbered 0..{len(steps) - 1} once each: "
-          f"{[s['seq'] for s in steps] == list(range(len(steps)))}; accepted seqs unique: {len(set(seqs)) == len(seqs)}; "
-          f"stored but unanswered (in flight at the kill): {in_flight}")
-    print(f"  counts = initial + what the steps counted: {total == before + sum(counted.values())} "
-          f"({total} = {before} + {sum(counted.values())}); tasks made {made}, steps that made one "
-          f"{sum(1 for s in steps if s['new_task'] is not None)}")
+    print(
+        f"  steps stored {len(steps)}, numbered 0..{len(steps) - 1} once each: "
+        f"{[s['seq'] for s in steps] == list(range(len(steps)))}; accepted seqs unique: {len(set(seqs)) == len(seqs)}; "
+        f"stored but unanswered (in flight at the kill): {in_flight}"
+    )
+    print(
+        f"  counts = initial + what the steps counted: {total == before + sum(counted.values())} "
+        f"({total} = {before} + {sum(counted.values())}); tasks made {made}, steps that made one "
+        f"{sum(1 for s in steps if s['new_task'] is not None)}"
+    )
     kb.close()
 
 

@@ -43,8 +43,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for label, texture in (("textured (camera-like)", 40), ("flat colour", 0)):
             path = Path(tmp) / f"long-{texture}.mp4"
-            clip = write_clip(path, "walking", np.random.default_rng(0), size=(640, 480),
-                              scenes=args.seconds * 2 // 3, texture=texture)
+            clip = write_clip(
+                path,
+                "walking",
+                np.random.default_rng(0),
+                size=(640, 480),
+                scenes=args.seconds * 2 // 3,
+                texture=texture,
+            )
             decode, extract = [], []
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
@@ -54,8 +60,10 @@ def main() -> None:
                 found = keyframes(path, KeyframeOptions(max_frames=args.max_frames))
                 extract.append(time.perf_counter() - t0)
             d, e = min(decode), min(extract)
-            print(f"{label}: {frames} frames ({frames / 25:.0f} s, 640x480 mp4v), {len(clip.cuts) + 1} scenes,"
-                  f" {len(found)} keyframes")
+            print(
+                f"{label}: {frames} frames ({frames / 25:.0f} s, 640x480 mp4v), {len(clip.cuts) + 1} scenes,"
+                f" {len(found)} keyframes"
+            )
             print(f"  decode only:          {d:6.2f} s  {frames / d:7.0f} frames/s")
             print(f"  keyframes (capa):     {e:6.2f} s  {frames / e:7.0f} frames/s")
             print(f"  speed vs decode-only: {d / e:.2f}x   goal >= 0.8x: {'met' if d / e >= 0.8 else 'MISSED'}")

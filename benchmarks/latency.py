@@ -94,8 +94,10 @@ def main() -> None:
     t0 = time.perf_counter()
     m = CountsMatrix.from_triples(names, words, rows, cols, counts)
     build_s = time.perf_counter() - t0
-    print(f"KB: {m.n_tasks} tasks, {m.n_words} words in use of {args.words}, {len(m.counts):,} nonzero counts;"
-          f" matrix built in {build_s:.2f} s")
+    print(
+        f"KB: {m.n_tasks} tasks, {m.n_words} words in use of {args.words}, {len(m.counts):,} nonzero counts;"
+        f" matrix built in {build_s:.2f} s"
+    )
 
     # Observations: mostly one task's words plus a few random vocabulary words.
     queries = []
@@ -150,9 +152,11 @@ def main() -> None:
     p99 = max(p for _, p in results.values())
     ratio = naive[0] / max(p for p, _ in results.values())
     strong = baselines["naive, early exit at 0"][0] / max(p for p, _ in results.values())
-    print(f"goal p99 <= 2 ms: {'met' if p99 <= 2 else 'MISSED'} ({p99:.3f} ms);"
-          f" goal >= 50x naive: {'met' if ratio >= 50 else 'MISSED'} ({ratio:.0f}x;"
-          f" {strong:.0f}x the early-exit loop)")
+    print(
+        f"goal p99 <= 2 ms: {'met' if p99 <= 2 else 'MISSED'} ({p99:.3f} ms);"
+        f" goal >= 50x naive: {'met' if ratio >= 50 else 'MISSED'} ({ratio:.0f}x;"
+        f" {strong:.0f}x the early-exit loop)"
+    )
 
     if args.db:
         time_db(names, words, rows, cols, counts, queries)
@@ -172,10 +176,18 @@ def time_db(names, words, rows, cols, counts, queries) -> None:
         t0 = time.perf_counter()
         with kb.begin() as conn:
             now = utcnow()
-            conn.execute(insert(Task), [{"id": i + 1, "name": n, "origin": "isolated", "created_at": now} for i, n in enumerate(names)])
+            conn.execute(
+                insert(Task),
+                [{"id": i + 1, "name": n, "origin": "isolated", "created_at": now} for i, n in enumerate(names)],
+            )
             conn.execute(insert(Keyword), [{"id": i + 1, "word": w} for i, w in enumerate(words)])
-            conn.execute(insert(TaskKeyword), [{"task_id": int(r) + 1, "keyword_id": int(c) + 1, "count": int(n)}
-                                               for r, c, n in zip(rows, cols, counts)])
+            conn.execute(
+                insert(TaskKeyword),
+                [
+                    {"task_id": int(r) + 1, "keyword_id": int(c) + 1, "count": int(n)}
+                    for r, c, n in zip(rows, cols, counts)
+                ],
+            )
             bump_revision(conn)
         print(f"SQLite KB written in {time.perf_counter() - t0:.1f} s")
         url = kb.url
@@ -192,8 +204,10 @@ def time_db(names, words, rows, cols, counts, queries) -> None:
             fresh.close()
         assert np.array_equal(again.counts, first.counts) and again.vocab == first.vocab
         cold = float(np.median(loads))
-        print(f"cold, from the persisted snapshot: {cold:.3f} s (median of 5; {sql_s / cold:.0f}x faster); "
-              f"goal <= 0.3 s: {'met' if cold <= 0.3 else 'MISSED'}")
+        print(
+            f"cold, from the persisted snapshot: {cold:.3f} s (median of 5; {sql_s / cold:.0f}x faster); "
+            f"goal <= 0.3 s: {'met' if cold <= 0.3 else 'MISSED'}"
+        )
         method = make_method("evidence")
         choice = detection.ThresholdChoice(Thresholds(), "default")
         times = []

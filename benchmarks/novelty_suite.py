@@ -73,8 +73,13 @@ def detection(run: dict) -> dict:
     b = next((r for r in rows if r["switch"] == "A1->B"), None)
     if b is None:
         return {}
-    return {"detected": f"{b['detected']}/{b['trials']}", "delay": b["median_delay_epochs"],
-            "declared_a1": b["false_alarm_before"], "decisions": b["decisions"], "detected_n": b["detected"]}
+    return {
+        "detected": f"{b['detected']}/{b['trials']}",
+        "delay": b["median_delay_epochs"],
+        "declared_a1": b["false_alarm_before"],
+        "decisions": b["decisions"],
+        "detected_n": b["detected"],
+    }
 
 
 def fmt(value, digits=0) -> str:
@@ -86,8 +91,11 @@ def versus(capa: dict, ddqn: dict) -> tuple[float | None, float | None, float | 
     worse (as many trials meeting the rule in B and A2, B no later)."""
     c_b, d_b, c_a1 = beyond(capa, "B"), beyond(ddqn, "B"), beyond(capa, "A1")
     ratio = None if c_b is None or not c_a1 else c_b / c_a1
-    not_worse = reached(capa, "B") >= reached(ddqn, "B") and reached(capa, "A2") >= reached(ddqn, "A2") and (
-        d_b is None or (c_b is not None and c_b <= d_b))
+    not_worse = (
+        reached(capa, "B") >= reached(ddqn, "B")
+        and reached(capa, "A2") >= reached(ddqn, "A2")
+        and (d_b is None or (c_b is not None and c_b <= d_b))
+    )
     return c_b, d_b, c_a1, ratio, not_worse
 
 
@@ -95,17 +103,22 @@ def row(change: str, capa: dict, ddqn: dict) -> tuple[str, dict]:
     c_b, d_b, c_a1, ratio, not_worse = versus(capa, ddqn)
     det = detection(capa)
     kind = kind_of(change)
-    checks = {"not_worse": not_worse, "ratio": ratio is not None and ratio <= RATIO_GOAL,
-              "quiet_a1": det.get("declared_a1", 0) == 0,
-              "harmless_quiet": kind != "harmless" or det.get("detected_n", 0) == 0,
-              "delay": det.get("delay") is None or det["delay"] <= 1}
+    checks = {
+        "not_worse": not_worse,
+        "ratio": ratio is not None and ratio <= RATIO_GOAL,
+        "quiet_a1": det.get("declared_a1", 0) == 0,
+        "harmless_quiet": kind != "harmless" or det.get("detected_n", 0) == 0,
+        "delay": det.get("delay") is None or det["delay"] <= 1,
+    }
     n = capa["trials"]
-    line = (f"| {change} | {kind} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
-            f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
-            f"{fmt(beyond(ddqn, 'A2'))} | {fmt(c_a1)} | {fmt(ratio, 2)} | {det.get('detected', '-')} | "
-            f"{fmt(det.get('delay'), 1)} | {det.get('declared_a1', '-')} | "
-            + " / ".join(str(det.get("decisions", {}).get(k, 0)) for k in sailon.DECISIONS)
-            + f" | {'yes' if not_worse else 'NO'} |")
+    line = (
+        f"| {change} | {kind} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
+        f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
+        f"{fmt(beyond(ddqn, 'A2'))} | {fmt(c_a1)} | {fmt(ratio, 2)} | {det.get('detected', '-')} | "
+        f"{fmt(det.get('delay'), 1)} | {det.get('declared_a1', '-')} | "
+        + " / ".join(str(det.get("decisions", {}).get(k, 0)) for k in sailon.DECISIONS)
+        + f" | {'yes' if not_worse else 'NO'} |"
+    )
     return line, checks
 
 
@@ -129,10 +142,22 @@ def main() -> None:
     changes = args.changes.split(";") if args.changes else [c for cs in SUITE.values() for c in cs]
     for change in changes:
         kind_of(change)  # a typo stops here, not after an hour
-    jobs = [(learner, {}, aba.ABAConfig(condition="simple", trials=args.trials, seed=args.seed,
-                                        max_epochs=args.max_epochs, change=change,
-                                        success_window=args.success_window))
-            for change in changes for learner in LEARNERS]
+    jobs = [
+        (
+            learner,
+            {},
+            aba.ABAConfig(
+                condition="simple",
+                trials=args.trials,
+                seed=args.seed,
+                max_epochs=args.max_epochs,
+                change=change,
+                success_window=args.success_window,
+            ),
+        )
+        for change in changes
+        for learner in LEARNERS
+    ]
     kb = KnowledgeBase(db_url(args.db))
     start = time.perf_counter()
     if args.stored:
@@ -140,17 +165,28 @@ def main() -> None:
         print(f"{len(runs)} stored runs from {args.db}")
     else:
         print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
-        runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
-            f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
-            f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+        runs = run_parallel(
+            kb,
+            jobs,
+            args.workers,
+            finished=lambda run: print(
+                f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
+                f"({time.perf_counter() - start:.0f} s so far)",
+                flush=True,
+            ),
+        )
         print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min")
     by = {(r["learner"], r["config"]["change"]): r for r in runs}
     changes = [c for c in changes if all((learner, c) in by for learner in LEARNERS)]
     trials, cap = runs[0]["trials"], runs[0]["config"]["max_epochs"]
-    print(f"{trials} trials, simple, cap {cap} epochs per phase; cells: trials meeting the rule, median epochs "
-          "beyond the window\n")
-    print("| change | kind | capa B | capa A2 | ddqn B | ddqn A2 | capa A1 | B/A1 | detected | delay ep | "
-          "declared in A1 | reload / remap / new / noise | not worse |")
+    print(
+        f"{trials} trials, simple, cap {cap} epochs per phase; cells: trials meeting the rule, median epochs "
+        "beyond the window\n"
+    )
+    print(
+        "| change | kind | capa B | capa A2 | ddqn B | ddqn A2 | capa A1 | B/A1 | detected | delay ep | "
+        "declared in A1 | reload / remap / new / noise | not worse |"
+    )
     print("| --- | --- | --- | --- | --- | --- | ---: | ---: | --- | ---: | ---: | --- | --- |")
     checks = {}
     for change in changes:
@@ -165,8 +201,12 @@ def main() -> None:
         ("B <= 0.3x A1, relabelling", sum(checks[c]["ratio"] for c in relabel), len(relabel), len(relabel)),
         ("B <= 0.3x A1, dynamics", fast_dyn, len(dynamics), int(np.ceil(len(dynamics) / 2))),
         ("no novelty declared in A1", sum(ch["quiet_a1"] for ch in checks.values()), len(checks), len(checks)),
-        ("no novelty declared, harmless", sum(checks[c]["harmless_quiet"] for c in harmless), len(harmless),
-         len(harmless)),
+        (
+            "no novelty declared, harmless",
+            sum(checks[c]["harmless_quiet"] for c in harmless),
+            len(harmless),
+            len(harmless),
+        ),
         ("median delay <= 1 epoch", sum(ch["delay"] for ch in checks.values()), len(checks), len(checks)),
     ]
     print("\n| goal | met on | needed | verdict |\n| --- | ---: | ---: | --- |")
@@ -217,6 +257,7 @@ def chart(by: dict, changes: list[str], path: Path) -> Path:
 
 # --- the drawn suite ---------------------------------------------------------------------------
 
+
 def onset_delay(run: dict, t: int, case: draws.Case) -> int | None:
     """Epochs of B from the change's onset (a ramp's: `Case.onset_steps`) to trial t's declared
     detection (0 if declared before it); None if none was declared in B."""
@@ -225,34 +266,63 @@ def onset_delay(run: dict, t: int, case: draws.Case) -> int | None:
         return None
     late = found["delay_steps"] - case.onset_steps()
     ends = np.cumsum(run["epoch_steps"]["B"][t])
-    return 0 if late <= 0 else int(np.searchsorted(ends, found["delay_steps"], side="left")
-                                   - np.searchsorted(ends, case.onset_steps(), side="left"))
+    return (
+        0
+        if late <= 0
+        else int(
+            np.searchsorted(ends, found["delay_steps"], side="left")
+            - np.searchsorted(ends, case.onset_steps(), side="left")
+        )
+    )
 
 
 def drawn(args) -> None:
     cases = draws.draw(args.draw, args.draw_seed)
-    configs = {c: aba.ABAConfig(condition="simple", trials=args.trials, seed=args.seed, max_epochs=args.max_epochs,
-                                change=c.change, change_steps=c.change_steps, noise=c.noise,
-                                noise_phases="B" if c.noise else "A1,B,A2", success_window=args.success_window)
-               for c in cases}
+    configs = {
+        c: aba.ABAConfig(
+            condition="simple",
+            trials=args.trials,
+            seed=args.seed,
+            max_epochs=args.max_epochs,
+            change=c.change,
+            change_steps=c.change_steps,
+            noise=c.noise,
+            noise_phases="B" if c.noise else "A1,B,A2",
+            success_window=args.success_window,
+        )
+        for c in cases
+    }
     jobs = [(learner, {}, configs[c]) for c in cases for learner in LEARNERS]
     kb = KnowledgeBase(db_url(args.db))
     start = time.perf_counter()
-    print(f"draw {args.draw_seed}: {len(cases)} cases, {len(jobs)} runs on {args.workers} workers into {args.db}",
-          flush=True)
-    runs = run_parallel(kb, jobs, args.workers, finished=lambda run: print(
-        f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:24s} {run['seconds']:6.0f} s "
-        f"({time.perf_counter() - start:.0f} s so far)", flush=True))
+    print(
+        f"draw {args.draw_seed}: {len(cases)} cases, {len(jobs)} runs on {args.workers} workers into {args.db}",
+        flush=True,
+    )
+    runs = run_parallel(
+        kb,
+        jobs,
+        args.workers,
+        finished=lambda run: print(
+            f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:24s} {run['seconds']:6.0f} s "
+            f"({time.perf_counter() - start:.0f} s so far)",
+            flush=True,
+        ),
+    )
     print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min\n")
 
     def key(config: dict) -> tuple:
         return config["change"], config["change_steps"], config["noise"]
 
     by = {(r["learner"], key(r["config"])): r for r in runs}
-    print(f"{args.trials} trials, simple, cap {args.max_epochs}; cells: trials meeting the rule, median epochs "
-          "beyond the window; detected within 5 epochs of onset; harmful / detected responses\n")
-    print("| case | class | capa B | capa A2 | ddqn B | ddqn A2 | B/A1 | declared <= 5 ep | A1 declared | "
-          "harmful / detected | not worse |")
+    print(
+        f"{args.trials} trials, simple, cap {args.max_epochs}; cells: trials meeting the rule, median epochs "
+        "beyond the window; detected within 5 epochs of onset; harmful / detected responses\n"
+    )
+    print(
+        "| case | class | capa B | capa A2 | ddqn B | ddqn A2 | B/A1 | declared <= 5 ep | A1 declared | "
+        "harmful / detected | not worse |"
+    )
     print("| --- | --- | --- | --- | --- | --- | ---: | --- | ---: | --- | --- |")
     totals = {"not_worse": 0, "relabel": 0, "relabel_ok": 0, "timely": 0, "changes": 0, "a1": 0, "harmful": 0}
     for case in cases:
@@ -273,18 +343,32 @@ def drawn(args) -> None:
             totals["relabel"] += 1
             totals["relabel_ok"] += ratio is not None and ratio <= RATIO_GOAL
         n = capa["trials"]
-        print(f"| {case.label} | {case.klass} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
-              f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
-              f"{fmt(beyond(ddqn, 'A2'))} | {fmt(ratio, 2)} | {timely}/{len(delays)} | {det.get('declared_a1', '-')} | "
-              f"{effect['harmful']} / {effect['detected']} | {'yes' if not_worse else 'NO'} |")
+        print(
+            f"| {case.label} | {case.klass} | {reached(capa, 'B')}/{n}, {fmt(c_b)} | {reached(capa, 'A2')}/{n}, "
+            f"{fmt(beyond(capa, 'A2'))} | {reached(ddqn, 'B')}/{n}, {fmt(d_b)} | {reached(ddqn, 'A2')}/{n}, "
+            f"{fmt(beyond(ddqn, 'A2'))} | {fmt(ratio, 2)} | {timely}/{len(delays)} | {det.get('declared_a1', '-')} | "
+            f"{effect['harmful']} / {effect['detected']} | {'yes' if not_worse else 'NO'} |"
+        )
     share = totals["timely"] / totals["changes"] if totals["changes"] else 0.0
     goals = [
-        ("capa not worse than ddqn in B and A2", f"{totals['not_worse']}/{len(cases)}",
-         f">= {len(cases) - 1}", totals["not_worse"] >= len(cases) - 1),
-        ("B <= 0.3x A1, every relabelling case", f"{totals['relabel_ok']}/{totals['relabel']}",
-         "all", totals["relabel_ok"] == totals["relabel"]),
-        ("declared within 5 epochs of onset", f"{totals['timely']}/{totals['changes']} ({share:.0%})", ">= 90 %",
-         share >= 0.9),
+        (
+            "capa not worse than ddqn in B and A2",
+            f"{totals['not_worse']}/{len(cases)}",
+            f">= {len(cases) - 1}",
+            totals["not_worse"] >= len(cases) - 1,
+        ),
+        (
+            "B <= 0.3x A1, every relabelling case",
+            f"{totals['relabel_ok']}/{totals['relabel']}",
+            "all",
+            totals["relabel_ok"] == totals["relabel"],
+        ),
+        (
+            "declared within 5 epochs of onset",
+            f"{totals['timely']}/{totals['changes']} ({share:.0%})",
+            ">= 90 %",
+            share >= 0.9,
+        ),
         ("novelty declared in A1", str(totals["a1"]), "0", totals["a1"] == 0),
         ("harmful responses", str(totals["harmful"]), "0", totals["harmful"] == 0),
     ]

@@ -54,8 +54,13 @@ def drive(binary: str, settings: dict[str, str], steps: int, marks: list[int], t
         for t in range(steps + 1):
             if t in marks:
                 transcript.flush()
-                at[t] = {"clock": time.perf_counter(), "bytes": transcript.tell(), "capa_cpu": time.process_time(),
-                         "ona_cpu": ona_cpu(nar.proc.pid), **nar.seconds}
+                at[t] = {
+                    "clock": time.perf_counter(),
+                    "bytes": transcript.tell(),
+                    "capa_cpu": time.process_time(),
+                    "ona_cpu": ona_cpu(nar.proc.pid),
+                    **nar.seconds,
+                }
             if t == steps:
                 break
             obs, _, _, _, done = step(learner, env, obs)
@@ -105,31 +110,54 @@ def main() -> None:
         for name, (a, b) in windows.items():
             start, end = ran["at"][a], ran["at"][b]
             n = b - a
-            ms = {k: 1e3 * (end[k] - start[k]) / n
-                  for k in ("clock", "write", "wait", "parse", "capa_cpu", "ona_cpu")}
-            (wall_b, cpu_b), (wall_a, cpu_a) = (replay(args.binary, transcript.name, end["bytes"]),
-                                                replay(args.binary, transcript.name, start["bytes"]))
+            ms = {k: 1e3 * (end[k] - start[k]) / n for k in ("clock", "write", "wait", "parse", "capa_cpu", "ona_cpu")}
+            (wall_b, cpu_b), (wall_a, cpu_a) = (
+                replay(args.binary, transcript.name, end["bytes"]),
+                replay(args.binary, transcript.name, start["bytes"]),
+            )
             alone, alone_cpu = 1e3 * (wall_b - wall_a) / n, 1e3 * (cpu_b - cpu_a) / n
-            rows.append({"window": name, "steps": n, "wall_ms": ms["clock"], "write_ms": ms["write"],
-                         "wait_ms": ms["wait"], "parse_ms": ms["parse"],
-                         "rest_ms": ms["clock"] - ms["write"] - ms["wait"] - ms["parse"],
-                         "ona_alone_ms": alone, "capa_share": 1 - alone / ms["clock"],
-                         "capa_cpu_ms": ms["capa_cpu"], "ona_cpu_ms": ms["ona_cpu"], "ona_alone_cpu_ms": alone_cpu,
-                         "steps_per_s": 1e3 / ms["clock"], "ona_alone_steps_per_s": 1e3 / alone})
+            rows.append(
+                {
+                    "window": name,
+                    "steps": n,
+                    "wall_ms": ms["clock"],
+                    "write_ms": ms["write"],
+                    "wait_ms": ms["wait"],
+                    "parse_ms": ms["parse"],
+                    "rest_ms": ms["clock"] - ms["write"] - ms["wait"] - ms["parse"],
+                    "ona_alone_ms": alone,
+                    "capa_share": 1 - alone / ms["clock"],
+                    "capa_cpu_ms": ms["capa_cpu"],
+                    "ona_cpu_ms": ms["ona_cpu"],
+                    "ona_alone_cpu_ms": alone_cpu,
+                    "steps_per_s": 1e3 / ms["clock"],
+                    "ona_alone_steps_per_s": 1e3 / alone,
+                }
+            )
     epochs = ran["epochs"]
-    summary = {"settings": settings, "epochs": len(epochs),
-               "mean_epoch_last_20": float(np.mean(epochs[-20:])) if epochs else None, "windows": rows}
+    summary = {
+        "settings": settings,
+        "epochs": len(epochs),
+        "mean_epoch_last_20": float(np.mean(epochs[-20:])) if epochs else None,
+        "windows": rows,
+    }
     if args.json:
         print(json.dumps(summary, indent=2))
         return
-    print(f"ONA {args.binary}, settings {settings or 'default'}: {len(epochs)} epochs in {max(marks)} steps, "
-          f"mean of the last 20 {summary['mean_epoch_last_20']}")
-    print(f"{'window':<22}{'wall ms':>9}{'write':>8}{'wait':>8}{'parse':>8}{'rest':>8}{'ONA alone':>11}"
-          f"{'capa share':>12}{'steps/s':>9}{'limit':>8}")
+    print(
+        f"ONA {args.binary}, settings {settings or 'default'}: {len(epochs)} epochs in {max(marks)} steps, "
+        f"mean of the last 20 {summary['mean_epoch_last_20']}"
+    )
+    print(
+        f"{'window':<22}{'wall ms':>9}{'write':>8}{'wait':>8}{'parse':>8}{'rest':>8}{'ONA alone':>11}"
+        f"{'capa share':>12}{'steps/s':>9}{'limit':>8}"
+    )
     for r in rows:
-        print(f"{r['window']:<22}{r['wall_ms']:>9.3f}{r['write_ms']:>8.3f}{r['wait_ms']:>8.3f}{r['parse_ms']:>8.3f}"
-              f"{r['rest_ms']:>8.3f}{r['ona_alone_ms']:>11.3f}{r['capa_share']:>12.1%}{r['steps_per_s']:>9.0f}"
-              f"{r['ona_alone_steps_per_s']:>8.0f}")
+        print(
+            f"{r['window']:<22}{r['wall_ms']:>9.3f}{r['write_ms']:>8.3f}{r['wait_ms']:>8.3f}{r['parse_ms']:>8.3f}"
+            f"{r['rest_ms']:>8.3f}{r['ona_alone_ms']:>11.3f}{r['capa_share']:>12.1%}{r['steps_per_s']:>9.0f}"
+            f"{r['ona_alone_steps_per_s']:>8.0f}"
+        )
     print(f"\n{'CPU ms a step':<22}{'capa':>9}{'NAR':>8}{'NAR alone':>11}")
     for r in rows:
         print(f"{r['window']:<22}{r['capa_cpu_ms']:>9.3f}{r['ona_cpu_ms']:>8.3f}{r['ona_alone_cpu_ms']:>11.3f}")

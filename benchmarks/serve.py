@@ -41,6 +41,7 @@ from capa.synth import SynthConfig, World
 def load(url: str, frames: list[list[str]], workers: int, out) -> None:
     """In its own process: post `frames` with `workers` threads; (latencies ms, wall s)."""
     with httpx.Client(limits=httpx.Limits(max_connections=workers)) as client:
+
         def post(words: list[str]) -> float:
             t0 = time.perf_counter()
             client.post(f"{url}/observations", json={"keywords": words}).raise_for_status()
@@ -55,10 +56,13 @@ def load(url: str, frames: list[list[str]], workers: int, out) -> None:
 def steps(kb: KnowledgeBase) -> list[tuple[Counter, str]]:
     """The server's observations in the order it numbered them, and each one's decision."""
     with kb.begin() as conn:
-        rows = conn.execute(text(
-            "SELECT s.seq, s.decision, k.word, ok.count FROM adapt_steps s "
-            "JOIN observation_keywords ok ON ok.observation_id = s.observation_id "
-            "JOIN keywords k ON k.id = ok.keyword_id ORDER BY s.seq")).all()
+        rows = conn.execute(
+            text(
+                "SELECT s.seq, s.decision, k.word, ok.count FROM adapt_steps s "
+                "JOIN observation_keywords ok ON ok.observation_id = s.observation_id "
+                "JOIN keywords k ON k.id = ok.keyword_id ORDER BY s.seq"
+            )
+        ).all()
     by_seq: dict[int, tuple[Counter, str]] = {}
     for seq, decision, word, count in rows:
         by_seq.setdefault(seq, (Counter(), decision))[0][word] = count
@@ -67,9 +71,14 @@ def steps(kb: KnowledgeBase) -> list[tuple[Counter, str]]:
 
 def counts(kb: KnowledgeBase) -> set[tuple]:
     with kb.begin() as conn:
-        return set(conn.execute(text(
-            "SELECT t.name, k.word, tk.count FROM task_keywords tk JOIN tasks t ON t.id = tk.task_id "
-            "JOIN keywords k ON k.id = tk.keyword_id")).all())
+        return set(
+            conn.execute(
+                text(
+                    "SELECT t.name, k.word, tk.count FROM task_keywords tk JOIN tasks t ON t.id = tk.task_id "
+                    "JOIN keywords k ON k.id = tk.keyword_id"
+                )
+            ).all()
+        )
 
 
 def main() -> None:
@@ -109,8 +118,10 @@ def main() -> None:
                     latencies, wall = out.get()
                     proc.join()
                     lat = np.array(latencies)
-                    print(f"{label:<28}{workers:>12}{len(batch) / wall:>12.0f}{np.percentile(lat, 50):>10.1f}"
-                          f"{np.percentile(lat, 99):>10.1f}{service.writes.jobs / max(service.writes.groups, 1):>10.1f}")
+                    print(
+                        f"{label:<28}{workers:>12}{len(batch) / wall:>12.0f}{np.percentile(lat, 50):>10.1f}"
+                        f"{np.percentile(lat, 99):>10.1f}{service.writes.jobs / max(service.writes.groups, 1):>10.1f}"
+                    )
             finally:
                 server.stop()
         served = steps(kb)
@@ -121,8 +132,10 @@ def main() -> None:
         decisions = [session.observe(keywords)["decision"] for keywords, _ in served]
         exact = counts(replay) == after and decisions == [d for _, d in served]
         replay.close()
-        print(f"counts exact: {'yes' if exact else 'NO'} ({len(served)} observations replayed one at a time "
-              "in the server's order on the KB as it was before)")
+        print(
+            f"counts exact: {'yes' if exact else 'NO'} ({len(served)} observations replayed one at a time "
+            "in the server's order on the KB as it was before)"
+        )
 
 
 if __name__ == "__main__":

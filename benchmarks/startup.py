@@ -53,10 +53,18 @@ def main() -> None:
         os.environ.pop("PYTHONDONTWRITEBYTECODE", None)  # as a user's Python runs (see above)
         db = f"sqlite:///{Path(tmp) / 'capa.db'}"
         train = Path(tmp) / "train.jsonl"
-        train.write_text("".join(json.dumps({"task": t, "keywords": w}) + "\n" for t, w in [
-            ("drinking", ["cup", "coffee", "chair"]), ("walking", ["street", "shoes", "person"])]))
-        subprocess.run([capa, "--db", db, "kb", "build", str(train), "--no-policy"], check=True,
-                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        train.write_text(
+            "".join(
+                json.dumps({"task": t, "keywords": w}) + "\n"
+                for t, w in [("drinking", ["cup", "coffee", "chair"]), ("walking", ["street", "shoes", "person"])]
+            )
+        )
+        subprocess.run(
+            [capa, "--db", db, "kb", "build", str(train), "--no-policy"],
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         cases = {
             "python -c pass": [sys.executable, "-c", "pass"],
             "--version": [capa, "--version"],
@@ -66,8 +74,11 @@ def main() -> None:
         }
         results = {name: timed(argv, args.repeat) for name, argv in cases.items()}
         # A word no process has lemmatised before: simplemma's dictionary loads (about 0.25 s).
-        results["detect, unseen words"] = timed(cases["detect --keywords"][:-2] + ["mugs, stools", "--no-record"],
-                                                args.repeat, before=lambda: shutil.rmtree(cache, ignore_errors=True))
+        results["detect, unseen words"] = timed(
+            cases["detect --keywords"][:-2] + ["mugs, stools", "--no-record"],
+            args.repeat,
+            before=lambda: shutil.rmtree(cache, ignore_errors=True),
+        )
     base = results["python -c pass"]
     print(f"{'command':<20} {'median s':>9} {'above python':>13} {'goal s':>7}")
     for name, seconds in results.items():

@@ -105,8 +105,16 @@ def trained_kb(path: Path, lines, episodes: int) -> KnowledgeBase:
 # The seed's Drinking task (000, section III-B.1), and a second task chosen so that the
 # Fig. 2 case (every keyword known to Drinking) gives a posterior of exactly 0.7.
 DRINKING = {
-    "drinking": 1900, "coffee": 1400, "stairs": 1200, "chair": 800, "cup": 600,
-    "glass": 600, "alcohol": 300, "wine": 200, "bar": 100, "beer": 100,
+    "drinking": 1900,
+    "coffee": 1400,
+    "stairs": 1200,
+    "chair": 800,
+    "cup": 600,
+    "glass": 600,
+    "alcohol": 300,
+    "wine": 200,
+    "bar": 100,
+    "beer": 100,
 }
 CLEANING = {"sponge": 1500, "person": 1200, "cup": 100}  # N = 2800, P(cup) = 1/28
 

@@ -63,7 +63,9 @@ def test_simple_switches_after_a_window_of_good_epochs_and_caps_a_phase_it_canno
 
 
 def test_invsig_shows_the_phase_so_the_controller_succeeds_in_b(balancer):
-    result = aba.run("balancer", balancer, aba.ABAConfig(condition="invsig", trials=2, max_epochs=14, success_window=10))
+    result = aba.run(
+        "balancer", balancer, aba.ABAConfig(condition="invsig", trials=2, max_epochs=14, success_window=10)
+    )
     assert [log.success for log in result.trials] == [[10, 10, 10]] * 2
 
 
@@ -81,7 +83,9 @@ def test_q_update_by_hand():
     nxt = np.array([[0, 0, 0.1, 0], [0, 0, 0.1, 0]], np.float32)
     s, s2 = learner.state(obs), learner.state(nxt)
     learner.q[:, s2[0], 1] = 4.0
-    learner.observe(obs, np.array([0, 1]), np.array([1.0, -1.0]), nxt, np.array([False, True]), np.array([False, False]))
+    learner.observe(
+        obs, np.array([0, 1]), np.array([1.0, -1.0]), nxt, np.array([False, True]), np.array([False, False])
+    )
     assert learner.q[0, s[0], 0] == pytest.approx(0.5 * (1.0 + 4.0))  # alpha (r + max Q(s') - Q)
     assert learner.q[1, s[1], 1] == pytest.approx(0.5 * -1.0)  # no bootstrap past a failure
     learner.end_epoch(np.array([True, False]))
@@ -136,8 +140,9 @@ def test_ddqn_target_is_valued_by_the_target_net_at_the_online_nets_choice():
 def test_ddqn_target_network_follows_every_target_every_steps_by_tau():
     import torch
 
-    learner = make_learner("ddqn", make_config("ddqn", {"target_every": "3", "tau": "0.25", "learning_starts": "99"}),
-                           1, 4, 2, seed=0)
+    learner = make_learner(
+        "ddqn", make_config("ddqn", {"target_every": "3", "tau": "0.25", "learning_starts": "99"}), 1, 4, 2, seed=0
+    )
     _constant_q(learner.online, [4.0, 8.0])
     _constant_q(learner.target, [0.0, 0.0])
     obs = np.zeros((1, 4), np.float32)
@@ -206,6 +211,7 @@ def test_same_seed_same_run():
     def go():
         r = aba.run("q", make_config("q", {}), aba.ABAConfig(trials=3, max_epochs=20, seed=5, success_window=10))
         return [log.steps for log in r.trials]
+
     assert go() == go()
 
 
@@ -217,16 +223,29 @@ def test_overrides_are_typed_and_checked():
         apply_overrides(QConfig(), {"lr": "fast"})
 
 
-@pytest.mark.parametrize("kwargs, fragment", [({"condition": "hard"}, "unknown condition"), ({"trials": 0}, "at least 1"),
-                                              ({"max_epochs": -3}, "positive")])
+@pytest.mark.parametrize(
+    "kwargs, fragment",
+    [({"condition": "hard"}, "unknown condition"), ({"trials": 0}, "at least 1"), ({"max_epochs": -3}, "positive")],
+)
 def test_bad_configs(kwargs, fragment):
     with pytest.raises(InputError, match=fragment):
         aba.ABAConfig(**kwargs)
 
 
 def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
-    result = cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "15", "--success-window", "10",
-                 "--out", str(tmp_path / "plots"))
+    result = cli(
+        "abatest",
+        "--learner",
+        "q",
+        "--trials",
+        "2",
+        "--max-epochs",
+        "15",
+        "--success-window",
+        "10",
+        "--out",
+        str(tmp_path / "plots"),
+    )
     assert result.exit_code == 0, result.stderr
     assert "run 1: q, simple, 2 trials" in result.stdout
     listed = json.loads(cli("abatest", "list", "--json").stdout)
@@ -239,17 +258,20 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
     assert rows[0] == "trial,phase,epoch,steps" and len(rows) == 1 + 2 * 45
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, capa, ddqn, dqn, ona, pg, ppo, q"),
-    (["--condition", "hard"], "unknown condition"),
-    (["--trials", "0"], "greater than or equal to 1"),
-    (["--learner", "q", "--set", "lr=fast"], "expected a float"),
-    (["--learner", "q", "--set", "speed=1"], "not a setting"),
-    (["--learner", "q", "--set", "lr"], "key=value"),
-    (["--learner", "dqn", "--set", "loss=l1"], "choose mse or huber"),
-    (["--learner", "dqn", "--set", "tau=0"], "must be in (0, 1]"),
-    (["--learner", "dqn", "--set", "batch=0"], "must be positive"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["--learner", "sarsa"], "unknown learner 'sarsa'; choose from ac, capa, ddqn, dqn, ona, pg, ppo, q"),
+        (["--condition", "hard"], "unknown condition"),
+        (["--trials", "0"], "greater than or equal to 1"),
+        (["--learner", "q", "--set", "lr=fast"], "expected a float"),
+        (["--learner", "q", "--set", "speed=1"], "not a setting"),
+        (["--learner", "q", "--set", "lr"], "key=value"),
+        (["--learner", "dqn", "--set", "loss=l1"], "choose mse or huber"),
+        (["--learner", "dqn", "--set", "tau=0"], "must be in (0, 1]"),
+        (["--learner", "dqn", "--set", "batch=0"], "must be positive"),
+    ],
+)
 def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
     result = cli("abatest", *args)
     assert result.exit_code == 2, result.stderr
@@ -260,8 +282,11 @@ def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
 def test_summary_counts_unreached_trials_as_later_than_the_cap():
     from capa.rl.report import censored_percentile, summary
 
-    run = {"condition": "simple", "config": {"max_epochs": 500},
-           "success": {"A1": [100, 200, 300, 400], "B": [50, None, None, None], "A2": [100, 150, 300, None]}}
+    run = {
+        "condition": "simple",
+        "config": {"max_epochs": 500},
+        "success": {"A1": [100, 200, 300, 400], "B": [50, None, None, None], "A2": [100, 150, 300, None]},
+    }
     rows = {r["phase"]: r for r in summary(run)}
     # A1: numpy's linear quartiles of 100..400.
     assert (rows["A1"]["median"], rows["A1"]["q1"], rows["A1"]["q3"]) == (250.0, 175.0, 325.0)
@@ -343,7 +368,9 @@ def test_actor_critic_learns_a_value_and_trials_stay_apart():
     obs = np.array([[0.1, 0, 0, 0], [0.1, 0, 0, 0]], np.float32)
     before = learner.critic.theta.copy()
     for _ in range(300):  # trial 0 always fails at once (V -> -1); trial 1 never acts (no update target change)
-        learner.observe(obs, np.array([0, 0]), np.array([-1.0, 0.0]), obs, np.array([True, True]), np.array([False, False]))
+        learner.observe(
+            obs, np.array([0, 0]), np.array([-1.0, 0.0]), obs, np.array([True, True]), np.array([False, False])
+        )
     values = learner.value(obs)
     assert values[0] == pytest.approx(-1.0, abs=0.05) and values[1] == pytest.approx(0.0, abs=0.05)
     assert not (learner.critic.theta == before).all()
@@ -353,8 +380,10 @@ def _torch_nets(learner):
     """The learner's actor and critic parameters as torch leaves, in its layout."""
     import torch
 
-    return [[torch.tensor(v.copy(), requires_grad=True) for v in net.split(net.theta)]
-            for net in (learner.actor, learner.critic)]
+    return [
+        [torch.tensor(v.copy(), requires_grad=True) for v in net.split(net.theta)]
+        for net in (learner.actor, learner.critic)
+    ]
 
 
 def _torch_forward(params, x):
@@ -384,8 +413,9 @@ def test_actor_critic_gradients_and_adam_match_torch_autograd():
         x, x2 = torch.from_numpy(obs), torch.from_numpy(nxt)
         value = _torch_forward(critic, x)[:, 0]
         with torch.no_grad():
-            target = torch.tensor(rewards, dtype=torch.float32) + gamma * _torch_forward(critic, x2)[:, 0] * \
-                torch.from_numpy((~terminated).astype(np.float32))
+            target = torch.tensor(rewards, dtype=torch.float32) + gamma * _torch_forward(critic, x2)[
+                :, 0
+            ] * torch.from_numpy((~terminated).astype(np.float32))
         delta = target - value
         chosen = torch.log_softmax(_torch_forward(actor, x), 1).gather(1, torch.from_numpy(actions)[:, None])[:, 0]
         adam.zero_grad()
@@ -397,8 +427,9 @@ def test_actor_critic_gradients_and_adam_match_torch_autograd():
         np.testing.assert_allclose(learner.grad, expected, rtol=1e-4, atol=1e-6)
         adam.step()
         theta = np.concatenate([learner.actor.theta, learner.critic.theta])
-        np.testing.assert_allclose(theta, np.concatenate([p.detach().numpy().ravel() for p in actor + critic]),
-                                   rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(
+            theta, np.concatenate([p.detach().numpy().ravel() for p in actor + critic]), rtol=1e-4, atol=1e-6
+        )
 
 
 def test_actor_critic_samples_its_softmax_policy():
@@ -466,7 +497,9 @@ def test_ona_learner_speaks_the_protocol(fake_ona):
 
 
 def test_ona_runs_through_the_aba_phases(fake_ona):
-    result = aba.run("ona", make_config("ona", {"binary": fake_ona}), aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
+    result = aba.run(
+        "ona", make_config("ona", {"binary": fake_ona}), aba.ABAConfig(trials=1, max_epochs=3, success_window=2)
+    )
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
 
 
@@ -487,8 +520,20 @@ def test_cli_ona_without_a_binary_says_how_to_get_it(cli, monkeypatch):
 
 
 def test_cli_ona_with_a_binary(cli, fake_ona):
-    result = cli("abatest", "--learner", "ona", "--trials", "1", "--max-epochs", "2", "--success-window", "2",
-                 "--ona-bin", fake_ona, "--json")
+    result = cli(
+        "abatest",
+        "--learner",
+        "ona",
+        "--trials",
+        "1",
+        "--max-epochs",
+        "2",
+        "--success-window",
+        "2",
+        "--ona-bin",
+        fake_ona,
+        "--json",
+    )
     assert result.exit_code == 0, result.stderr
     assert json.loads(result.stdout)["learner"] == "ona"
 
@@ -497,21 +542,51 @@ def test_cli_ona_with_a_binary(cli, fake_ona):
 def test_against_the_real_ona_binary():
     import os
 
-    result = aba.run("ona", make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}),
-                     aba.ABAConfig(trials=1, max_epochs=3, success_window=2))
+    result = aba.run(
+        "ona",
+        make_config("ona", {"binary": os.environ["CAPA_ONA_BIN"]}),
+        aba.ABAConfig(trials=1, max_epochs=3, success_window=2),
+    )
     assert [len(s) for s in result.trials[0].steps] == [3, 3, 3]
 
 
 def test_cli_workers_run_learners_in_processes(cli):
-    result = cli("abatest", "--learner", "q,pg", "--trials", "2", "--max-epochs", "3", "--success-window", "2", "--workers", "2", "--json")
+    result = cli(
+        "abatest",
+        "--learner",
+        "q,pg",
+        "--trials",
+        "2",
+        "--max-epochs",
+        "3",
+        "--success-window",
+        "2",
+        "--workers",
+        "2",
+        "--json",
+    )
     assert result.exit_code == 0, result.stderr
     assert sorted(r["learner"] for r in json.loads(result.stdout)) == ["pg", "q"]
 
 
 def test_report_of_several_runs_draws_them_on_one_scale(cli, tmp_path):
     for b in ("3", "6"):
-        assert cli("abatest", "--learner", "q", "--condition", "fixedepoch", "--a-epochs", "4", "--b-epochs", b,
-                   "--trials", "2").exit_code == 0
+        assert (
+            cli(
+                "abatest",
+                "--learner",
+                "q",
+                "--condition",
+                "fixedepoch",
+                "--a-epochs",
+                "4",
+                "--b-epochs",
+                b,
+                "--trials",
+                "2",
+            ).exit_code
+            == 0
+        )
     result = cli("abatest", "report", "1", "2", "--out", str(tmp_path), "--json")
     assert result.exit_code == 0, result.stderr
     assert [r["run"] for r in json.loads(result.stdout)] == [1, 2]
@@ -532,8 +607,12 @@ def test_progress_goes_to_stderr_as_lines_when_it_is_not_a_terminal(cli):
 def test_the_per_trial_panel_shows_the_tables_censored_median_and_trials_at_the_cap():
     from capa.rl import report
 
-    run = {"condition": "simple", "trials": 4, "config": {"max_epochs": 300, "success_window": 100},
-           "success": {"A1": [120, 150, None, 200], "B": [None, None, None, 250], "A2": [100, 110, 130, 140]}}
+    run = {
+        "condition": "simple",
+        "trials": 4,
+        "config": {"max_epochs": 300, "success_window": 100},
+        "success": {"A1": [120, 150, None, 200], "B": [None, None, None, 250], "A2": [100, 110, 130, 140]},
+    }
     a1, b, a2 = report.per_trial(run)
     table = {r["phase"]: r["median"] for r in report.summary(run)}
     assert a1["median"] == table["A1"] == 175.0  # not 150, the median of the three that met the rule

@@ -17,17 +17,31 @@ from capa.rl.learners.base import LearnerDefaults
 from capa.rl.report import summary
 
 
-@pytest.mark.parametrize("text, kind, value", [
-    ("invert", "invert", 1.0), ("force=0.5", "force", 0.5), ("gravity=2", "gravity", 2.0),
-    ("length=1.5", "length", 1.5), ("offset=-0.02", "offset", -0.02)])
+@pytest.mark.parametrize(
+    "text, kind, value",
+    [
+        ("invert", "invert", 1.0),
+        ("force=0.5", "force", 0.5),
+        ("gravity=2", "gravity", 2.0),
+        ("length=1.5", "length", 1.5),
+        ("offset=-0.02", "offset", -0.02),
+    ],
+)
 def test_change_parses_and_prints_back(text, kind, value):
     change = Change.parse(text)
     assert (change.kind, change.value) == (kind, value) and Change.parse(str(change)) == change
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("wind", "unknown change 'wind'"), ("gravity", "give a value"), ("gravity=heavy", "not a number"),
-    ("length=0", "must be positive"), ("invert=2", "takes no value")])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("wind", "unknown change 'wind'"),
+        ("gravity", "give a value"),
+        ("gravity=heavy", "not a number"),
+        ("length=0", "must be positive"),
+        ("invert=2", "takes no value"),
+    ],
+)
 def test_bad_changes(text, fragment):
     with pytest.raises(InputError, match=fragment):
         Change.parse(text)
@@ -56,8 +70,9 @@ def test_a_physics_change_is_that_physics(change, field, factor):
 
 def test_force_change_scales_the_right_push_only():
     p = PRESETS["seed"]
-    got, want = _run_both(CartPoleABA(change="force=0.3", changed=True),
-                          CartPoleABA(physics=replace(p, force_mag=3.0)), [1, 1, 1])
+    got, want = _run_both(
+        CartPoleABA(change="force=0.3", changed=True), CartPoleABA(physics=replace(p, force_mag=3.0)), [1, 1, 1]
+    )
     np.testing.assert_array_equal(got, want)
     got, want = _run_both(CartPoleABA(change="force=0.3", changed=True), CartPoleABA(), [0, 0, 0])
     np.testing.assert_array_equal(got, want)
@@ -71,8 +86,9 @@ def test_offset_moves_the_angle_reading_not_the_pole():
 
 
 def test_run_records_where_each_phase_began_and_takes_change_and_noise(balancer):  # noqa: F811
-    config = aba.ABAConfig(condition="simple", trials=2, max_epochs=6, success_window=3, change="gravity=1",
-                           noise=0.001)
+    config = aba.ABAConfig(
+        condition="simple", trials=2, max_epochs=6, success_window=3, change="gravity=1", noise=0.001
+    )
     result = aba.run("balancer", balancer, config)
     for log in result.trials:
         a1, b = sum(log.steps[0]), sum(log.steps[1])
@@ -85,9 +101,13 @@ def test_run_records_where_each_phase_began_and_takes_change_and_noise(balancer)
 
 def _run(events, epoch_steps, starts, reports=True, trials=None):
     trials = trials or len(events)
-    return {"reports_events": reports, "trials": trials, "events": events,
-            "epoch_steps": {p: [e[i] for e in epoch_steps] for i, p in enumerate(("A1", "B", "A2"))},
-            "start_step": {p: [s[i] for s in starts] for i, p in enumerate(("A1", "B", "A2"))}}
+    return {
+        "reports_events": reports,
+        "trials": trials,
+        "events": events,
+        "epoch_steps": {p: [e[i] for e in epoch_steps] for i, p in enumerate(("A1", "B", "A2"))},
+        "start_step": {p: [s[i] for s in starts] for i, p in enumerate(("A1", "B", "A2"))},
+    }
 
 
 def test_detection_metrics_by_hand():
@@ -97,22 +117,38 @@ def test_detection_metrics_by_hand():
     # Trial 1: an alarm in A1 at step 150 (dismissed); B's change seen at step 420 (its
     # epoch 2: 9 + 9 < 20); in A2 nothing confirmed (an alarm dismissed at 700).
     # Trial 2: never left A1.
-    steps = [[[200, 200], [9, 9, 190], [200, 200]],
-             [[200, 200], [9, 9, 190], [200, 200]],
-             [[200] * 3, [], []]]
+    steps = [[[200, 200], [9, 9, 190], [200, 200]], [[200, 200], [9, 9, 190], [200, 200]], [[200] * 3, [], []]]
     starts = [[0, 400, 608], [0, 400, 608], [0, None, None]]
     events = [
-        [{"step": 401, "event": "alarm"}, {"step": 421, "event": "remap"},
-         {"step": 560, "event": "alarm"}, {"step": 580, "event": "false alarm"},
-         {"step": 609, "event": "alarm"}, {"step": 629, "event": "reload"}],
-        [{"step": 150, "event": "alarm"}, {"step": 170, "event": "false alarm"},
-         {"step": 420, "event": "alarm"}, {"step": 440, "event": "remap"},
-         {"step": 700, "event": "alarm"}, {"step": 720, "event": "false alarm"}],
+        [
+            {"step": 401, "event": "alarm"},
+            {"step": 421, "event": "remap"},
+            {"step": 560, "event": "alarm"},
+            {"step": 580, "event": "false alarm"},
+            {"step": 609, "event": "alarm"},
+            {"step": 629, "event": "reload"},
+        ],
+        [
+            {"step": 150, "event": "alarm"},
+            {"step": 170, "event": "false alarm"},
+            {"step": 420, "event": "alarm"},
+            {"step": 440, "event": "remap"},
+            {"step": 700, "event": "alarm"},
+            {"step": 720, "event": "false alarm"},
+        ],
         [],
     ]
     run = _run(events, steps, starts)
-    assert sailon.trial_detection(run, 0, "B") == {"delay_steps": 1, "delay_epochs": 0, "decision": "remap", "step": 401}
-    assert sailon.trial_detection(run, 1, "B")["delay_steps"] == 20 and sailon.trial_detection(run, 1, "B")["delay_epochs"] == 2
+    assert sailon.trial_detection(run, 0, "B") == {
+        "delay_steps": 1,
+        "delay_epochs": 0,
+        "decision": "remap",
+        "step": 401,
+    }
+    assert (
+        sailon.trial_detection(run, 1, "B")["delay_steps"] == 20
+        and sailon.trial_detection(run, 1, "B")["delay_epochs"] == 2
+    )
     assert sailon.trial_detection(run, 1, "A2")["step"] is None and sailon.trial_detection(run, 2, "B") is None
     b, a2 = sailon.detection(run)
     assert (b["switch"], b["trials"], b["detected"]) == ("A1->B", 2, 2)
@@ -130,8 +166,11 @@ def test_detection_metrics_by_hand():
 
 
 def test_epochs_beyond_the_window():
-    run = {"condition": "simple", "config": {"max_epochs": 500, "success_window": 100},
-           "success": {"A1": [100, 104, 300], "B": [None, None, 120], "A2": [101, 101, 101]}}
+    run = {
+        "condition": "simple",
+        "config": {"max_epochs": 500, "success_window": 100},
+        "success": {"A1": [100, 104, 300], "B": [None, None, 120], "A2": [101, 101, 101]},
+    }
     rows = {r["phase"]: r for r in summary(run)}
     assert rows["A1"]["beyond_window"] == 4 and rows["B"]["beyond_window"] is None and rows["A2"]["beyond_window"] == 1
 
@@ -179,8 +218,10 @@ def test_events_and_phase_starts_are_stored_and_reported(cli, db_url, monkeypatc
         run = store(kb, result)
         with kb.begin() as conn:
             again = load_run(conn, run["id"])
-    assert again["events"][0] == [{"step": 200, "event": "alarm", "surprise": 2.5},
-                                  {"step": 220, "event": "new", "perm": [0, 1]}]
+    assert again["events"][0] == [
+        {"step": 200, "event": "alarm", "surprise": 2.5},
+        {"step": 220, "event": "new", "perm": [0, 1]},
+    ]
     assert again["start_step"]["B"] == [sum(t.steps[0]) for t in result.trials] and again["reports_events"]
     # The first epoch's alarm, confirmed as new, is in A1: a false alarm in both trials.
     b, _ = sailon.detection(again)

@@ -45,8 +45,9 @@ def reference(tmp_path_factory):
 def _child(url: str, learner: str, at: int, how: str) -> int:
     if learner in NUMPY_LEARNERS:
         return forked(url, learner, at, how)
-    return subprocess.run([sys.executable, str(CHILD), url, learner, str(at), how], cwd=ROOT,
-                          capture_output=True, text=True, timeout=300).returncode
+    return subprocess.run(
+        [sys.executable, str(CHILD), url, learner, str(at), how], cwd=ROOT, capture_output=True, text=True, timeout=300
+    ).returncode
 
 
 @pytest.mark.parametrize("learner,share", [("q", 0.3), ("q", 0.75), ("ddqn", 0.5)])
@@ -114,8 +115,18 @@ def test_of_claimers_racing_for_a_run_exactly_one_wins(tmp_path, file_url):
 
     with KnowledgeBase(file_url) as kb:
         with kb.begin() as conn:
-            run_id = aba_store.create_run(conn, learner="q", condition="simple", trials=1, seed=0, config={},
-                                          learner_config={}, versions={}, owner="first", heartbeat_seconds=1.0)
+            run_id = aba_store.create_run(
+                conn,
+                learner="q",
+                condition="simple",
+                trials=1,
+                seed=0,
+                config={},
+                learner_config={},
+                versions={},
+                owner="first",
+                heartbeat_seconds=1.0,
+            )
         for round_ in range(20):
             with kb.begin() as conn:
                 aba_store.set_status(conn, run_id, "interrupted")
@@ -173,8 +184,18 @@ def test_a_run_killed_before_its_first_checkpoint_is_marked_interrupted(tmp_path
     from capa.kb import aba_store
 
     with KnowledgeBase(db_url) as kb, kb.begin() as conn:  # as a process killed at once: no block stored
-        aba_store.create_run(conn, learner="q", condition="simple", trials=1, seed=0, config={}, learner_config={},
-                             versions={}, owner="gone", heartbeat_seconds=1.0)
+        aba_store.create_run(
+            conn,
+            learner="q",
+            condition="simple",
+            trials=1,
+            seed=0,
+            config={},
+            learner_config={},
+            versions={},
+            owner="gone",
+            heartbeat_seconds=1.0,
+        )
         conn.execute(update(ABARun).values(updated_at=utcnow() - timedelta(seconds=10)))
     listed = cli("abatest", "list", "--json")
     assert listed.exit_code == 0 and json.loads(listed.output)[0]["status"] == "interrupted"
@@ -200,8 +221,11 @@ def test_a_checkpoint_from_an_older_capa_is_refused_in_one_line_and_the_run_kept
     assert _child(url, "q", statements // 2, "kill") == -9
     before = _replace_checkpoint(url, pickle.dumps({"checkpoint_format": 4}))
     with KnowledgeBase(url) as kb:
-        with pytest.raises(CapaError, match=rf"written by another capa \(format 1-4, pickled, this one reads "
-                                            rf"{CHECKPOINT_FORMAT}\)"):
+        with pytest.raises(
+            CapaError,
+            match=rf"written by another capa \(format 1-4, pickled, this one reads "
+            rf"{CHECKPOINT_FORMAT}\)",
+        ):
             resume(kb, 1, every_seconds=0.0)
         with kb.begin() as conn:
             after = load_run(conn, 1)
@@ -235,8 +259,10 @@ def test_resuming_runs_no_code_a_stored_checkpoint_names(tmp_path, reference):
     skeleton = {"format": CHECKPOINT_FORMAT, "root": {"id": 0, "object": "pathlib.Path", "attrs": {}}}
     buffer = io.BytesIO()
     np.savez(buffer, skeleton=np.frombuffer(json.dumps(skeleton).encode(), dtype=np.uint8))
-    for blob, said in ((pickle.dumps(_Payload(touched)), "format 1-4, pickled"),
-                       (buffer.getvalue(), "may not hold a pathlib.Path")):
+    for blob, said in (
+        (pickle.dumps(_Payload(touched)), "format 1-4, pickled"),
+        (buffer.getvalue(), "may not hold a pathlib.Path"),
+    ):
         before = _replace_checkpoint(url, blob)
         with KnowledgeBase(url) as kb:
             with pytest.raises(CapaError, match="run 1's checkpoint") as refused:

@@ -45,11 +45,17 @@ def test_adapt_over_a_stream_with_novel_tasks(tmp_path, stream):
     assert report["adaptation_accuracy"] > 0.6 and report["novelty_detection_accuracy"] > 0.5
     with kb.begin() as conn:
         tasks = {t.name: t for t in conn.execute(select(Task.id, Task.name, Task.origin, Task.parent_id))}
-        sets = {r.name: r for r in conn.execute(select(ResponseSet.id, ResponseSet.name, ResponseSet.origin,
-                                                       ResponseSet.parent_id))}
+        sets = {
+            r.name: r
+            for r in conn.execute(select(ResponseSet.id, ResponseSet.name, ResponseSet.origin, ResponseSet.parent_id))
+        }
 
         def texts(set_id):
-            return conn.execute(select(Response.text).where(Response.set_id == set_id).order_by(Response.id)).scalars().all()
+            return (
+                conn.execute(select(Response.text).where(Response.set_id == set_id).order_by(Response.id))
+                .scalars()
+                .all()
+            )
 
         # A transfer named by feedback: origin transfer, parent the task it was most similar
         # to, its response set a copy of the parent's.
@@ -87,6 +93,7 @@ def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(
     assert half["status"] == "running" and half["position"] == stopped[0] < half["total"]
     run, steps = _run(kb, stream)
     assert run["id"] == 1 and run["status"] == "done"
+
     def strip(rows):
         return [{k: v for k, v in r.items() if k not in ("observation_id",)} for r in rows]
 
@@ -169,7 +176,9 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
     adapter = adapt.Adapter(kb, run_id, adapt.AdaptConfig())
     deleted: list[int] = []
     delete_task = adapt_store.delete_task
-    monkeypatch.setattr(adapt_store, "delete_task", lambda conn, tid, **kw: (deleted.append(tid), delete_task(conn, tid, **kw)))
+    monkeypatch.setattr(
+        adapt_store, "delete_task", lambda conn, tid, **kw: (deleted.append(tid), delete_task(conn, tid, **kw))
+    )
     actions = set()
     for seq, item in enumerate(items):
         actions.add(adapter.step(seq, item)["action"])
@@ -178,8 +187,17 @@ def test_the_counts_adapt_keeps_in_memory_equal_the_store_at_every_step(tmp_path
         mine = adapter.akb.matrix
         assert mine is not None and mine.revision == fresh.revision
         assert mine.task_names == fresh.task_names and mine.vocab == fresh.vocab
-        for name in ("task_ids", "indptr", "task_index", "counts", "log_counts", "totals", "log_totals", "sizes",
-                     "word_totals"):
+        for name in (
+            "task_ids",
+            "indptr",
+            "task_index",
+            "counts",
+            "log_counts",
+            "totals",
+            "log_totals",
+            "sizes",
+            "word_totals",
+        ):
             np.testing.assert_array_equal(getattr(mine, name), getattr(fresh, name), err_msg=f"step {seq}: {name}")
         assert mine.grand_total == fresh.grand_total and list(mine.vocab) == list(fresh.vocab)
     assert {"act", "transfer", "explore"} <= actions

@@ -38,8 +38,10 @@ def _now(kb, akb):
 def test_a_write_between_two_steps_of_another_process_is_read(file_url, tmp_path):
     mine, other = KnowledgeBase(file_url), KnowledgeBase(file_url)
     try:
-        lines = [{"task": t, "keywords": words} for t, words in
-                 (("drinking", ["cup", "sip"]), ("walking", ["legs", "stride"]))]
+        lines = [
+            {"task": t, "keywords": words}
+            for t, words in (("drinking", ["cup", "sip"]), ("walking", ["legs", "stride"]))
+        ]
         build_from_jsonl(mine, [write_jsonl(tmp_path / "train.jsonl", lines)])
         akb = LiveAKB(mine)
         before = _now(mine, akb)

@@ -62,8 +62,9 @@ def test_a_stream_is_decided_per_scene_and_stops_after_the_current_observation(k
     _, clips = dataset
     source = str(clips[0].path)
     seen = []
-    run_id = adapt_live.stream(kb, source, adapt.AdaptConfig(), stub_config(), stop=lambda: len(seen) >= 2,
-                               report=seen.append)
+    run_id = adapt_live.stream(
+        kb, source, adapt.AdaptConfig(), stub_config(), stop=lambda: len(seen) >= 2, report=seen.append
+    )
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, run_id)
     assert len(steps) == len(seen) == 2 and steps[0]["decision"] == "known"
@@ -80,8 +81,11 @@ def _watch_in_thread(kb, folder):
     def stop():
         return done.is_set()
 
-    thread = threading.Thread(target=lambda: adapt_live.watch(kb, folder, adapt.AdaptConfig(), stub_config(),
-                                                              stop=stop, poll=0.1, settle=0.3, report=rows.append))
+    thread = threading.Thread(
+        target=lambda: adapt_live.watch(
+            kb, folder, adapt.AdaptConfig(), stub_config(), stop=stop, poll=0.1, settle=0.3, report=rows.append
+        )
+    )
     thread.start()
     return rows, done, thread
 

@@ -45,9 +45,11 @@ def lines():
 
 def _counts(kb) -> dict:
     with kb.begin() as conn:
-        rows = conn.execute(select(Task.name, Keyword.word, TaskKeyword.count)
-                            .join(TaskKeyword, TaskKeyword.task_id == Task.id)
-                            .join(Keyword, Keyword.id == TaskKeyword.keyword_id))
+        rows = conn.execute(
+            select(Task.name, Keyword.word, TaskKeyword.count)
+            .join(TaskKeyword, TaskKeyword.task_id == Task.id)
+            .join(Keyword, Keyword.id == TaskKeyword.keyword_id)
+        )
         return {(t, w): n for t, w, n in rows}
 
 
@@ -58,8 +60,9 @@ def _steps(kb, run_id: int) -> list[dict]:
 
 def _runs(kb) -> list[tuple]:
     with kb.begin() as conn:
-        return conn.execute(select(AdaptRun.id, AdaptRun.status, AdaptRun.position, AdaptRun.total)
-                            .order_by(AdaptRun.id)).all()
+        return conn.execute(
+            select(AdaptRun.id, AdaptRun.status, AdaptRun.position, AdaptRun.total).order_by(AdaptRun.id)
+        ).all()
 
 
 def test_a_finished_stream_again_changes_nothing_and_says_so(trained, tmp_path, lines):
@@ -111,6 +114,7 @@ def test_a_run_stored_by_earlier_capa_under_the_whole_file_hash_is_found(trained
 
 def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
     """`adapt_run.run` in a forked child, SIGKILLed before its `kill_at`-th SQL statement; True if killed."""
+
     def adapt(arm) -> None:
         kb = KnowledgeBase(url)
         arm(kb.engine)
@@ -120,8 +124,7 @@ def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
     return killed_before_statement(kill_at, adapt, "adapt")
 
 
-def test_a_kill_at_every_statement_of_the_last_group_and_the_end_then_a_rerun_counts_once(
-        trained, tmp_path, lines):
+def test_a_kill_at_every_statement_of_the_last_group_and_the_end_then_a_rerun_counts_once(trained, tmp_path, lines):
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
     whole = _copy(trained, tmp_path, "whole.db")
     run = adapt_run.run(whole, stream)

@@ -108,8 +108,9 @@ def test_growing_the_policy_keeps_what_it_learned(tmp_path):
         # the old weights sit in the grown net exactly; outputs agree up to the rounding of a longer
         # dot product (BLAS sums the zero-padded row in another order), far below any learned difference
         assert torch.allclose(after_logits[:, :4], before_logits, rtol=0, atol=1e-6)
-        assert torch.allclose(grown.policy.value(torch.from_numpy(wide)), policy.value(torch.from_numpy(obs)),
-                              rtol=0, atol=1e-6)
+        assert torch.allclose(
+            grown.policy.value(torch.from_numpy(wide)), policy.value(torch.from_numpy(obs)), rtol=0, atol=1e-6
+        )
     old_first, new_first = policy.actor[0].weight, grown.policy.actor[0].weight
     assert torch.equal(new_first[:, : PER_TASK * 4], old_first[:, : PER_TASK * 4])
     assert torch.equal(new_first[:, PER_TASK * 8 :], old_first[:, PER_TASK * 4 :])
@@ -190,8 +191,7 @@ def text_sum(task_name: str):
 
     from capa.kb.models import Task, TaskKeyword
 
-    return (select(func.sum(TaskKeyword.count)).join(Task, Task.id == TaskKeyword.task_id)
-            .where(Task.name == task_name))
+    return select(func.sum(TaskKeyword.count)).join(Task, Task.id == TaskKeyword.task_id).where(Task.name == task_name)
 
 
 def test_members_judged_similar_keep_their_parent_though_others_fell_to_unfamiliar(tmp_path):
@@ -206,7 +206,7 @@ def test_members_judged_similar_keep_their_parent_though_others_fell_to_unfamili
     parent_words = [w for w, _ in top]
     novel = [f"zq{i}" for i in range(9)]
     shares = [4, 1, 4, 1, 1, 4]  # parent words per observation: similar, unfamiliar, similar, ...
-    lines = [{"keywords": parent_words[:n] + novel[k % 3: k % 3 + 6]} for k, n in enumerate(shares)]
+    lines = [{"keywords": parent_words[:n] + novel[k % 3 : k % 3 + 6]} for k, n in enumerate(shares)]
     rid = adapt_run.run(kb, write_jsonl(tmp_path / "derived.jsonl", lines))
     with kb.begin() as conn:
         steps = adapt_store.steps(conn, rid)

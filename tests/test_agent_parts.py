@@ -64,7 +64,7 @@ def cartpole_errors(noise, inverted_after, steps=3000, seed=0):
         if k == 1500 + inverted_after:
             env.set_changed(True)
         step, obs = transitions(env, 1, rng, obs)
-        (o, a, n), = step
+        ((o, a, n),) = step
         alarms.append(detector.update(n - model.predict(o, a)))
     return np.array(alarms), detector
 
@@ -97,8 +97,9 @@ def _context_from(env_kwargs, steps=3000, seed=0):
     obs, _ = env.reset(seed=seed)
     model, data, _ = fitted_model(env, steps, rng, obs)
     errors = np.concatenate([n - model.predict(o, a) for o, a, n in data])
-    return Context(weights=model.weights[0], xtx=model.xtx[0], xty=model.xty[0], variance=errors.var(axis=0) + 1e-12,
-                   threshold=1.0)
+    return Context(
+        weights=model.weights[0], xtx=model.xtx[0], xty=model.xty[0], variance=errors.var(axis=0) + 1e-12, threshold=1.0
+    )
 
 
 def _probe(env_kwargs, inverted, steps=20, seed=5):

@@ -16,8 +16,9 @@ from werkzeug import Response
 from capa.perception.backends.base import BackendError
 from capa.perception.backends.http import HttpOptions, JsonClient, Unavailable
 
-QUICK = HttpOptions(connect_timeout=0.5, read_timeout=2.0, attempts=2, backoff=0.05, backoff_max=0.2,
-                    restart_budget=6.0)
+QUICK = HttpOptions(
+    connect_timeout=0.5, read_timeout=2.0, attempts=2, backoff=0.05, backoff_max=0.2, restart_budget=6.0
+)
 
 
 def _ask(client: JsonClient, times: int = 1) -> list[dict]:
@@ -53,8 +54,9 @@ def test_a_server_that_never_answered_fails_after_the_attempts(httpserver):
 
 
 def test_a_restart_longer_than_the_budget_is_given_up(httpserver):
-    options = HttpOptions(connect_timeout=0.5, read_timeout=2.0, attempts=2, backoff=0.05, backoff_max=0.1,
-                          restart_budget=0.5)
+    options = HttpOptions(
+        connect_timeout=0.5, read_timeout=2.0, attempts=2, backoff=0.05, backoff_max=0.1, restart_budget=0.5
+    )
     calls = []
 
     def handler(request):
@@ -95,6 +97,7 @@ def test_connections_refused_while_a_server_restarts_are_bridged():
             def come_back():
                 time.sleep(1.0)
                 server.start()  # ... and is up again a second later
+
             threading.Thread(target=come_back, daemon=True).start()
             return first, await client.request("GET", "/ping")
         finally:
@@ -120,10 +123,27 @@ def test_a_dead_url_is_still_unavailable_at_once():
 def _config(**given):
     from capa.commands.perception import config
 
-    values = dict(vision_backend=None, vision_url=None, vision_model=None, text_backend=None, text_url=None,
-                  text_model=None, concurrency=None, prompt_file=None, seed=0, detector="adaptive", threshold=None,
-                  min_scene_len=0.5, max_frames=16, frame_skip=1, connect_timeout=1.0, read_timeout=5.0, retries=1,
-                  vision_max_tokens=320, text_max_tokens=200)
+    values = dict(
+        vision_backend=None,
+        vision_url=None,
+        vision_model=None,
+        text_backend=None,
+        text_url=None,
+        text_model=None,
+        concurrency=None,
+        prompt_file=None,
+        seed=0,
+        detector="adaptive",
+        threshold=None,
+        min_scene_len=0.5,
+        max_frames=16,
+        frame_skip=1,
+        connect_timeout=1.0,
+        read_timeout=5.0,
+        retries=1,
+        vision_max_tokens=320,
+        text_max_tokens=200,
+    )
     return config(**{**values, **given})
 
 

@@ -29,8 +29,14 @@ from capa.perception.frames import Keyframe, KeyframeOptions
 from capa.perception.pipeline import Perception, PerceptionConfig
 
 FAST = HttpOptions(connect_timeout=1.0, read_timeout=2.0, attempts=3, backoff=0.01, backoff_max=0.02)
-FRAME = Keyframe(source=__import__("pathlib").Path("frame.jpg"), index=0, time=None, jpeg=b"\xff\xd8jpeg-bytes\xff\xd9",
-                 width=4, height=3)
+FRAME = Keyframe(
+    source=__import__("pathlib").Path("frame.jpg"),
+    index=0,
+    time=None,
+    jpeg=b"\xff\xd8jpeg-bytes\xff\xd9",
+    width=4,
+    height=3,
+)
 B64 = base64.b64encode(FRAME.jpeg).decode()
 
 
@@ -39,16 +45,26 @@ def run(coro):
 
 
 def ollama_reply(content):
-    return {"model": "llava:7b", "created_at": "2026-12-12T07:00:00Z",
-            "message": {"role": "assistant", "content": content}, "done": True, "done_reason": "stop"}
+    return {
+        "model": "llava:7b",
+        "created_at": "2026-12-12T07:00:00Z",
+        "message": {"role": "assistant", "content": content},
+        "done": True,
+        "done_reason": "stop",
+    }
 
 
 def openai_reply(content):
-    return {"id": "chatcmpl-1", "object": "chat.completion", "model": "m",
-            "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}]}
+    return {
+        "id": "chatcmpl-1",
+        "object": "chat.completion",
+        "model": "m",
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
+    }
 
 
 # --- Ollama -------------------------------------------------------------------------------
+
 
 def test_ollama_describe_sends_raw_base64_images_and_options(httpserver):
     expected = {
@@ -59,7 +75,8 @@ def test_ollama_describe_sends_raw_base64_images_and_options(httpserver):
         "keep_alive": "10m",
     }
     httpserver.expect_request("/api/chat", method="POST", json=expected).respond_with_json(
-        ollama_reply("A person drinks coffee."))
+        ollama_reply("A person drinks coffee.")
+    )
     model = Ollama(httpserver.url_for(""), "llava:7b", seed=7, http=FAST)
     assert run(model.describe(FRAME, "Describe.")) == "A person drinks coffee."
     sent = json.loads(httpserver.log[0][0].get_data())
@@ -76,14 +93,16 @@ def test_ollama_keywords_sends_the_json_schema_as_format(httpserver):
         "format": KEYWORDS_SCHEMA,
     }
     httpserver.expect_request("/api/chat", method="POST", json=expected).respond_with_json(
-        ollama_reply('{"keywords": ["cup"]}'))
+        ollama_reply('{"keywords": ["cup"]}')
+    )
     model = Ollama(httpserver.url_for(""), "deepseek-r1:7b", http=FAST)
     assert parse_keywords(run(model.keywords("a cup", "Extract: a cup"))) == ["cup"]
 
 
 def test_ollama_show_checks_the_vision_capability(httpserver):
     httpserver.expect_request("/api/show", method="POST", json={"model": "qwen3:4b"}).respond_with_json(
-        {"capabilities": ["completion", "tools"]})
+        {"capabilities": ["completion", "tools"]}
+    )
     with pytest.raises(BackendError, match="cannot see images"):
         run(Ollama(httpserver.url_for(""), "qwen3:4b", http=FAST).check(need_vision=True))
 
@@ -93,7 +112,10 @@ def test_ollama_404_says_how_to_pull_and_is_not_retried(httpserver):
     model = Ollama(httpserver.url_for("").rstrip("/"), "llava:7b", http=FAST)
     with pytest.raises(BackendError) as caught:
         run(model.describe(FRAME, "x"))
-    assert str(caught.value) == f"model 'llava:7b' not found at {httpserver.url_for('').rstrip('/')} - run `ollama pull llava:7b`"
+    assert (
+        str(caught.value)
+        == f"model 'llava:7b' not found at {httpserver.url_for('').rstrip('/')} - run `ollama pull llava:7b`"
+    )
     assert len(httpserver.log) == 1
 
 
@@ -161,39 +183,53 @@ def test_garbage_json_is_a_clear_error(httpserver):
 
 # --- OpenAI-compatible ----------------------------------------------------------------------
 
+
 def test_openai_describe_sends_a_data_url_and_the_bearer_key(httpserver, monkeypatch):
     expected = {
         "model": "llava",
-        "messages": [{"role": "user", "content": [
-            {"type": "text", "text": "Describe."},
-            {"type": "image_url", "image_url": {"url": "data:image/jpeg;base64," + B64}},
-        ]}],
+        "messages": [
+            {
+                "role": "user",
+                "content": [
+                    {"type": "text", "text": "Describe."},
+                    {"type": "image_url", "image_url": {"url": "data:image/jpeg;base64," + B64}},
+                ],
+            }
+        ],
         "temperature": 0,
         "seed": 0,
         "max_tokens": TokenBudget().description,
     }
-    httpserver.expect_request("/v1/chat/completions", method="POST", json=expected,
-                              headers={"Authorization": "Bearer sk-secret"}).respond_with_json(openai_reply("A cup."))
+    httpserver.expect_request(
+        "/v1/chat/completions", method="POST", json=expected, headers={"Authorization": "Bearer sk-secret"}
+    ).respond_with_json(openai_reply("A cup."))
     model = OpenAICompatible(httpserver.url_for(""), "llava", api_key="sk-secret", http=FAST)
     assert run(model.describe(FRAME, "Describe.")) == "A cup."
 
 
 def test_openai_keywords_use_a_strict_json_schema(httpserver):
     expected = {
-        "model": "r1", "messages": [{"role": "user", "content": "Extract"}], "temperature": 0, "seed": 0,
+        "model": "r1",
+        "messages": [{"role": "user", "content": "Extract"}],
+        "temperature": 0,
+        "seed": 0,
         "max_tokens": KEYWORD_TOKENS,
-        "response_format": {"type": "json_schema",
-                            "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}},
+        "response_format": {
+            "type": "json_schema",
+            "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA},
+        },
     }
     httpserver.expect_request("/v1/chat/completions", json=expected).respond_with_json(
-        openai_reply('<think>a cup is shown</think>{"keywords": ["cup", "coffee"]}'))
+        openai_reply('<think>a cup is shown</think>{"keywords": ["cup", "coffee"]}')
+    )
     raw = run(OpenAICompatible(httpserver.url_for("/v1"), "r1", http=FAST).keywords("d", "Extract"))
     assert parse_keywords(raw) == ["cup", "coffee"]
 
 
 def test_openai_auth_failure_never_shows_the_key(httpserver):
     httpserver.expect_request("/v1/chat/completions").respond_with_json(
-        {"error": {"message": "Incorrect API key provided: sk-secret", "type": "invalid_request_error"}}, status=401)
+        {"error": {"message": "Incorrect API key provided: sk-secret", "type": "invalid_request_error"}}, status=401
+    )
     with pytest.raises(BackendError) as caught:
         run(OpenAICompatible(httpserver.url_for(""), "m", api_key="sk-secret", http=FAST).describe(FRAME, "x"))
     assert "sk-secret" not in str(caught.value) and "CAPA_API_KEY" in str(caught.value)
@@ -205,13 +241,19 @@ def test_openai_model_list_check(httpserver):
         run(OpenAICompatible(httpserver.url_for(""), "llava", http=FAST).check())
 
 
-@pytest.mark.parametrize("models, sees", [
-    ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text"]}}]}, False),
-    ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text", "image"]}}]}, True),
-    ({"models": [{"name": "gemma", "capabilities": ["completion"]}], "data": [{"id": "gemma"}]}, False),
-    ({"models": [{"name": "gemma", "capabilities": ["completion", "multimodal"]}], "data": [{"id": "gemma"}]}, True),
-    ({"data": [{"id": "gemma"}]}, True),  # the server does not say: the first request will tell
-])
+@pytest.mark.parametrize(
+    "models, sees",
+    [
+        ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text"]}}]}, False),
+        ({"data": [{"id": "gemma", "architecture": {"input_modalities": ["text", "image"]}}]}, True),
+        ({"models": [{"name": "gemma", "capabilities": ["completion"]}], "data": [{"id": "gemma"}]}, False),
+        (
+            {"models": [{"name": "gemma", "capabilities": ["completion", "multimodal"]}], "data": [{"id": "gemma"}]},
+            True,
+        ),
+        ({"data": [{"id": "gemma"}]}, True),  # the server does not say: the first request will tell
+    ],
+)
 def test_a_vision_stage_on_a_model_without_image_input_is_refused_before_any_work(httpserver, models, sees):
     httpserver.expect_request("/v1/models").respond_with_json({"object": "list", **models})
     backend = OpenAICompatible(httpserver.url_for(""), "gemma", http=FAST)
@@ -229,9 +271,10 @@ def test_api_base_accepts_both_forms():
 
 # --- Output parsing and the keyword retry -------------------------------------------------------
 
+
 def test_strip_reasoning():
-    assert strip_reasoning("<think>hmm\nyes</think>\n[\"cup\"]") == '["cup"]'
-    assert strip_reasoning("only the end of it</think>{\"keywords\": []}") == '{"keywords": []}'
+    assert strip_reasoning('<think>hmm\nyes</think>\n["cup"]') == '["cup"]'
+    assert strip_reasoning('only the end of it</think>{"keywords": []}') == '{"keywords": []}'
     assert strip_reasoning('```json\n{"keywords": ["a"]}\n```') == '{"keywords": ["a"]}'
 
 
@@ -248,7 +291,10 @@ def config_for(url, backend="ollama"):
     return PerceptionConfig(
         vision=backends.StageConfig("vision", "stub", None, "stub-vision-1", False),
         text=backends.StageConfig("text", backend, url, "deepseek-r1:7b", False),
-        prompts=Prompts.load(), keyframes=KeyframeOptions(), http=FAST)
+        prompts=Prompts.load(),
+        keyframes=KeyframeOptions(),
+        http=FAST,
+    )
 
 
 def test_invalid_keyword_json_is_retried_once(httpserver):
@@ -269,7 +315,9 @@ def test_invalid_keyword_json_twice_fails_that_frame(httpserver):
 def test_an_answer_of_the_prompts_own_words_is_retried(httpserver):
     """A small model with nothing to say repeats the instruction ("posture", "body", "words"):
     that is no answer, unless the description itself says those words."""
-    httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply('{"keywords": ["posture", "body parts"]}'))
+    httpserver.expect_ordered_request("/api/chat").respond_with_json(
+        ollama_reply('{"keywords": ["posture", "body parts"]}')
+    )
     httpserver.expect_ordered_request("/api/chat").respond_with_json(ollama_reply('{"keywords": ["cup", "posture"]}'))
     result = asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()})))
     assert result.keywords == ["cup", "posture"] and len(httpserver.log) == 2  # the first answer retried
@@ -301,6 +349,7 @@ def _tiny_jpeg() -> bytes:
 
 # --- Bounded output, cut-off answers, nudged retries (issue 16) ---------------------------------
 
+
 def test_the_keyword_schema_bounds_the_answer():
     words = KEYWORDS_SCHEMA["properties"]["keywords"]
     assert words["maxItems"] == 15 and words["items"]["maxLength"] == 40 and words["minItems"] == 1
@@ -309,12 +358,20 @@ def test_the_keyword_schema_bounds_the_answer():
 
 
 def test_a_cut_off_keyword_answer_is_retried_nudged_with_twice_the_budget(httpserver):
-    cut = {"choices": [{"index": 0, "message": {"role": "assistant", "content": '{"keywords": ["cup", "cup", "cu'},
-                        "finish_reason": "length"}]}
+    cut = {
+        "choices": [
+            {
+                "index": 0,
+                "message": {"role": "assistant", "content": '{"keywords": ["cup", "cup", "cu'},
+                "finish_reason": "length",
+            }
+        ]
+    }
     httpserver.expect_ordered_request("/v1/chat/completions").respond_with_json(cut)
     httpserver.expect_ordered_request("/v1/chat/completions").respond_with_json(openai_reply('{"keywords": ["cup"]}'))
-    result = asyncio.run(_perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()}),
-                                   backend="openai"))
+    result = asyncio.run(
+        _perceive(httpserver.url_for(""), Keyframe(**{**FRAME.__dict__, "jpeg": _tiny_jpeg()}), backend="openai")
+    )
     assert result.keywords == ["cup"]
     first, second = (json.loads(req.get_data()) for req, _ in httpserver.log)
     assert first["max_tokens"] == KEYWORD_TOKENS and second["max_tokens"] == 2 * KEYWORD_TOKENS
@@ -334,7 +391,9 @@ def test_a_cut_off_description_is_marked(httpserver):
     text = run(OpenAICompatible(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "p"))
     assert text == "A person holds a" + CUT_OFF
     httpserver.clear()
-    httpserver.expect_request("/api/chat").respond_with_json({**ollama_reply("A person holds a"), "done_reason": "length"})
+    httpserver.expect_request("/api/chat").respond_with_json(
+        {**ollama_reply("A person holds a"), "done_reason": "length"}
+    )
     assert run(Ollama(httpserver.url_for(""), "m", http=FAST).describe(FRAME, "p")).endswith(CUT_OFF)
 
 
@@ -362,8 +421,16 @@ def test_a_llama_cpp_server_gets_a_grammar_without_free_white_space(httpserver):
     httpserver.expect_request("/v1/models").respond_with_json({"data": [{"id": "m"}]})
     httpserver.expect_request("/props").respond_with_json({"total_slots": 1})
     httpserver.expect_request("/v1/chat/completions").respond_with_json(
-        {"choices": [{"index": 0, "message": {"role": "assistant", "content": '{"keywords":["cup"]}'},
-                      "finish_reason": "stop"}]})
+        {
+            "choices": [
+                {
+                    "index": 0,
+                    "message": {"role": "assistant", "content": '{"keywords":["cup"]}'},
+                    "finish_reason": "stop",
+                }
+            ]
+        }
+    )
     model = OpenAICompatible(httpserver.url_for(""), "m", http=FAST)
     run(model.check())
     assert parse_keywords(run(model.keywords("a cup", "Extract: a cup"))) == ["cup"]
@@ -392,4 +459,4 @@ def test_retry_log_lines_name_the_reason():
 
 def test_the_keyword_prompt_has_no_example_word_to_leak():
     text = Prompts.load().text
-    assert '"word"' not in text and "[\"" not in text
+    assert '"word"' not in text and '["' not in text

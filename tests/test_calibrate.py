@@ -36,7 +36,9 @@ def test_accuracy_counts_decisions_and_best_tasks():
 
 def test_truth_from_synth_lines_and_plain_labels():
     known = {"drinking"}
-    assert truth_of({"kind": "similar", "task": "x variant", "similar_to": "drinking"}, known) == Truth("similar", "drinking")
+    assert truth_of({"kind": "similar", "task": "x variant", "similar_to": "drinking"}, known) == Truth(
+        "similar", "drinking"
+    )
     assert truth_of({"kind": "unfamiliar", "task": "u"}, known) == Truth("unfamiliar", None)
     assert truth_of({"task": "drinking"}, known) == Truth("known", "drinking")
     assert truth_of({"task": "other"}, known) is None

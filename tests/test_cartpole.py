@@ -10,7 +10,9 @@ from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.physics import PRESETS, integrate
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"phase_signal": True}, {"zero_action": True, "obs_noise": 0.01, "act_noise": 0.1}])
+@pytest.mark.parametrize(
+    "kwargs", [{}, {"phase_signal": True}, {"zero_action": True, "obs_noise": 0.01, "act_noise": 0.1}]
+)
 def test_passes_gymnasiums_env_checker(kwargs):
     check_env(CartPoleABA(**kwargs), skip_render_check=True)
 
@@ -40,7 +42,15 @@ def test_gym_preset_reproduces_cartpole_v1_exactly():
 
 def test_seed_physics_numbers():
     p = PRESETS["seed"]
-    assert (p.gravity, p.masscart, p.masspole, p.length, p.force_mag, p.tau, p.substeps) == (9.81, 1.0, 0.1, 0.5, 10.0, 0.02, 20)
+    assert (p.gravity, p.masscart, p.masspole, p.length, p.force_mag, p.tau, p.substeps) == (
+        9.81,
+        1.0,
+        0.1,
+        0.5,
+        10.0,
+        0.02,
+        20,
+    )
     assert p.theta_threshold == pytest.approx(np.deg2rad(12)) and p.x_threshold == 2.4 and p.max_steps == 200
     # Twenty 1 ms sub-steps are not one 20 ms step: the sub-stepped pole falls a little differently.
     one = integrate(0.0, 0.0, 0.05, 0.0, 10.0, PRESETS["gym"].__class__(substeps=1))
@@ -77,10 +87,24 @@ def test_rewards_failure_truncation_and_inversion():
     assert trunc and not term and env.steps == 200
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"phase_signal": True, "obs_noise": 0.02, "act_noise": 0.05},
-                                    *({"change": c, "obs_noise": 0.01, "phase_signal": True}
-                                      for c in ("force=0.5", "gravity=3", "length=2", "offset=0.05",
-                                                "invert+swap=0,2+delay=2", "drift_masspole=5+drift_push=0.5"))])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"phase_signal": True, "obs_noise": 0.02, "act_noise": 0.05},
+        *(
+            {"change": c, "obs_noise": 0.01, "phase_signal": True}
+            for c in (
+                "force=0.5",
+                "gravity=3",
+                "length=2",
+                "offset=0.05",
+                "invert+swap=0,2+delay=2",
+                "drift_masspole=5+drift_push=0.5",
+            )
+        ),
+    ],
+)
 def test_vector_equals_scalar_step_for_step(kwargs):
     n = 6
     if "drift" in kwargs.get("change", ""):
@@ -113,4 +137,5 @@ def test_same_seed_same_run():
         env = CartPoleABAVector(4, obs_noise=0.01)
         env.reset(seed=7)
         return [env.step(np.array([0, 1, 1, 0]))[0] for _ in range(50)]
+
     np.testing.assert_array_equal(run(), run())

@@ -37,12 +37,18 @@ def test_sensor_changes_compose_in_the_order_given():
     np.testing.assert_array_equal(flipped_then_swapped, [2.0, -1.0, 3.0, 4.0])
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("invert+invert", "each kind of change at most once"),
-    ("delay=30+invert+delay=30", "at most once"),
-    ("offset=0.5", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen at 0.2095 rad"),
-    ("gravity=500", r"gravity takes from 0 \(excluded\) to 100"),
-    ("invert+swap=0", "two readings"), ("bias=1", "READING:AMOUNT"), ("bias=0:3", "bias takes from -2.4 to 2.4")])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("invert+invert", "each kind of change at most once"),
+        ("delay=30+invert+delay=30", "at most once"),
+        ("offset=0.5", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen at 0.2095 rad"),
+        ("gravity=500", r"gravity takes from 0 \(excluded\) to 100"),
+        ("invert+swap=0", "two readings"),
+        ("bias=1", "READING:AMOUNT"),
+        ("bias=0:3", "bias takes from -2.4 to 2.4"),
+    ],
+)
 def test_bad_combinations_are_one_clear_error(text, fragment):
     with pytest.raises(InputError, match=fragment):
         Changes.parse(text)
@@ -50,7 +56,9 @@ def test_bad_combinations_are_one_clear_error(text, fragment):
         Changes.parse("drift=2", ramp_steps=0)
 
 
-@pytest.mark.parametrize("kind, field", [("drift_masspole", "masspole"), ("drift_length", "length"), ("drift", "gravity")])
+@pytest.mark.parametrize(
+    "kind, field", [("drift_masspole", "masspole"), ("drift_length", "length"), ("drift", "gravity")]
+)
 def test_a_ramp_goes_from_x1_to_xk_over_change_steps(kind, field):
     env = CartPoleABA(change=f"{kind}=3", changed=True, change_steps=100)
     env.reset(seed=2)
@@ -74,8 +82,24 @@ def test_a_push_ramp_scales_the_force():
 
 
 def test_abatest_takes_several_changes_and_a_ramp_length(cli):
-    result = cli("abatest", "--learner", "q", "--trials", "1", "--max-epochs", "3", "--success-window", "2",
-                 "--change", "invert", "--change", "swap=0,2", "--change-steps", "500", "--json")
+    result = cli(
+        "abatest",
+        "--learner",
+        "q",
+        "--trials",
+        "1",
+        "--max-epochs",
+        "3",
+        "--success-window",
+        "2",
+        "--change",
+        "invert",
+        "--change",
+        "swap=0,2",
+        "--change-steps",
+        "500",
+        "--json",
+    )
     assert result.exit_code == 0, result.output
     assert json.loads(result.stdout)["change"] == "invert+swap=0,2"
     bad = cli("abatest", "--learner", "q", "--change", "offset=1")

@@ -26,8 +26,12 @@ def _advance(state: aba.ABAState, steps: int) -> None:
 
 
 def _outcome(state: aba.ABAState) -> tuple:
-    return ([dataclasses.asdict(t) for t in state.logs], getattr(state.learner, "events", None),
-            state.obs.tolist(), state.total_steps)
+    return (
+        [dataclasses.asdict(t) for t in state.logs],
+        getattr(state.learner, "events", None),
+        state.obs.tolist(),
+        state.total_steps,
+    )
 
 
 @pytest.mark.parametrize("learner", ["q", "pg", "ddqn", "ac", "ppo", "capa"])
@@ -48,8 +52,14 @@ def test_a_run_continues_from_its_checkpoint_exactly_as_from_the_live_state(lear
 def test_objects_met_twice_and_tensors_sharing_storage_stay_shared():
     base = torch.arange(12.0)
     parameter = torch.nn.Parameter(torch.ones(3))
-    state = {"whole": base, "view": base[2:8].view(2, 3), "twice": [parameter, parameter],
-             "rng": np.random.default_rng(5), "scalar": np.float32(0.1), "keys": {(1, 2): "pair", 3: "int"}}
+    state = {
+        "whole": base,
+        "view": base[2:8].view(2, 3),
+        "twice": [parameter, parameter],
+        "rng": np.random.default_rng(5),
+        "scalar": np.float32(0.1),
+        "keys": {(1, 2): "pair", 3: "int"},
+    }
     back = checkpoint.loads(checkpoint.dumps(state))
     back["whole"][3] = -1.0
     assert back["view"][0, 1].item() == -1.0  # still a view of the same storage
@@ -79,13 +89,17 @@ def _crafted(root: dict) -> bytes:
 
 
 def test_reading_a_crafted_checkpoint_runs_nothing_and_says_why():
-    for root, said in (({"id": 0, "object": "os._wrap_close", "attrs": {}}, "may not hold a os._wrap_close"),
-                       ({"id": 0, "enum": "subprocess.Popen", "name": "x"}, "may not hold a subprocess.Popen"),
-                       ({"id": 0, "function": "os.system"}, "unreadable"),
-                       ({"id": 0, "generator": "os"}, "not a random generator"),
-                       ({"id": 0, "tensor": {"storage": 0, "offset": 0, "size": [1], "stride": [1],
-                                              "dtype": "load"}}, "not a tensor type"),
-                       ({"id": 0, "array": 7}, "unreadable")):
+    for root, said in (
+        ({"id": 0, "object": "os._wrap_close", "attrs": {}}, "may not hold a os._wrap_close"),
+        ({"id": 0, "enum": "subprocess.Popen", "name": "x"}, "may not hold a subprocess.Popen"),
+        ({"id": 0, "function": "os.system"}, "unreadable"),
+        ({"id": 0, "generator": "os"}, "not a random generator"),
+        (
+            {"id": 0, "tensor": {"storage": 0, "offset": 0, "size": [1], "stride": [1], "dtype": "load"}},
+            "not a tensor type",
+        ),
+        ({"id": 0, "array": 7}, "unreadable"),
+    ):
         with pytest.raises(checkpoint.CheckpointError, match=said):
             checkpoint.loads(_crafted(root))
     with pytest.raises(checkpoint.OtherFormat, match="format 1-4, pickled"):

@@ -10,15 +10,26 @@ from capa import __version__
 from capa.cli import app
 from tests.conftest import CLEANING, DRINKING, write_jsonl
 
-COMMANDS = [[], ["kb"], ["kb", "build"], ["kb", "info"], ["kb", "tasks"], ["kb", "show"], ["kb", "export"],
-            ["kb", "synth"], ["kb", "calibrate"], ["detect"]]
+COMMANDS = [
+    [],
+    ["kb"],
+    ["kb", "build"],
+    ["kb", "info"],
+    ["kb", "tasks"],
+    ["kb", "show"],
+    ["kb", "export"],
+    ["kb", "synth"],
+    ["kb", "calibrate"],
+    ["detect"],
+]
 
 
 @pytest.fixture
 def seeded(cli, tmp_path):
     """A KB of the seed's Drinking task and a Cleaning task, through `capa kb build`."""
-    src = write_jsonl(tmp_path / "akb.jsonl", [{"task": "drinking", "keywords": DRINKING},
-                                               {"task": "cleaning", "keywords": CLEANING}])
+    src = write_jsonl(
+        tmp_path / "akb.jsonl", [{"task": "drinking", "keywords": DRINKING}, {"task": "cleaning", "keywords": CLEANING}]
+    )
     result = cli("kb", "build", str(src), "--no-policy")
     assert result.exit_code == 0, result.stderr
     return src
@@ -104,8 +115,13 @@ def test_build_twice_counts_nothing_twice(cli, seeded):
 def test_synth_build_calibrate_detect(cli, tmp_path):
     train, cal, test = tmp_path / "train.jsonl", tmp_path / "cal.jsonl", tmp_path / "test.jsonl"
     assert cli("kb", "synth", "--out", str(train), "--per-task", "60").exit_code == 0
-    assert cli("kb", "synth", "--split", "stream", "--sample-seed", "1", "--size", "300", "--out", str(cal)).exit_code == 0
-    assert cli("kb", "synth", "--split", "stream", "--sample-seed", "2", "--size", "300", "--out", str(test)).exit_code == 0
+    assert (
+        cli("kb", "synth", "--split", "stream", "--sample-seed", "1", "--size", "300", "--out", str(cal)).exit_code == 0
+    )
+    assert (
+        cli("kb", "synth", "--split", "stream", "--sample-seed", "2", "--size", "300", "--out", str(test)).exit_code
+        == 0
+    )
     assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
     fitted = json.loads(cli("kb", "calibrate", str(cal), "--json").stdout)
     assert fitted["after"]["decision_accuracy"] >= fitted["before"]["decision_accuracy"]
@@ -122,13 +138,18 @@ def test_synth_build_calibrate_detect(cli, tmp_path):
     cli("kb", "calibrate", str(cal), "--method", "paper", "--alpha", "1", "--json")
     again = json.loads(cli("detect", "-o", str(test), "--method", "paper", "--json", "--no-record").stdout)
     assert again["detector"]["thresholds_from"] == f"calibration #{first['calibration']}"
-    alpha = json.loads(cli("detect", "-o", str(test), "--method", "paper", "-p", "alpha=1", "--json", "--no-record").stdout)
+    alpha = json.loads(
+        cli("detect", "-o", str(test), "--method", "paper", "-p", "alpha=1", "--json", "--no-record").stdout
+    )
     assert alpha["detector"]["thresholds_from"] == f"calibration #{first['calibration'] + 1}"
     listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
     # #1 is the build's self-calibration: the labelled #2 wins over it for the thresholds.
     assert [(r["id"], r["method"], r["kind"], r["params"].get("alpha"), r["in_use"]) for r in listed] == [
-        (4, "paper", "labelled", 1.0, True), (3, "paper", "labelled", 0.0, True),
-        (2, "hypotheses", "labelled", None, True), (1, "hypotheses", "self", None, True)]
+        (4, "paper", "labelled", 1.0, True),
+        (3, "paper", "labelled", 0.0, True),
+        (2, "hypotheses", "labelled", None, True),
+        (1, "hypotheses", "self", None, True),
+    ]
     cli("kb", "calibrate", str(cal), "--json")  # a newer hypotheses calibration replaces #2 in use
     listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
     assert [(r["id"], r["in_use"]) for r in listed] == [(5, True), (4, True), (3, True), (2, False), (1, True)]
@@ -238,7 +259,9 @@ def test_a_failed_command_leaves_no_new_database_but_keeps_one_with_data(cli, db
     path = Path(db_url.removeprefix("sqlite:///"))
     one_error_line(cli("adapt", str(tmp_path / "nonexistent_dir")), 2, "no such file or folder")
     assert not path.exists()
-    built = cli("kb", "build", str(write_jsonl(tmp_path / "a.jsonl", [{"task": "t", "keywords": ["cup"]}])), "--no-policy")
+    built = cli(
+        "kb", "build", str(write_jsonl(tmp_path / "a.jsonl", [{"task": "t", "keywords": ["cup"]}])), "--no-policy"
+    )
     assert built.exit_code == 0
     one_error_line(cli("adapt", str(tmp_path / "nonexistent_dir")), 2, "no such file or folder")
     assert path.exists()
@@ -250,11 +273,14 @@ def test_help_shows_what_the_commands_promise(cli):
     assert "compare-IDS.png" in cli("abatest", "report", "--help").stdout
 
 
-@pytest.mark.parametrize("args, key", [
-    (["kb", "synth", "--tasks", "2", "--per-task", "2"], "observations"),
-    (["kb", "synth-videos", "--tasks", "1", "--clips", "1"], "clips"),
-    (["kb", "export"], "tasks"),
-])
+@pytest.mark.parametrize(
+    "args, key",
+    [
+        (["kb", "synth", "--tasks", "2", "--per-task", "2"], "observations"),
+        (["kb", "synth-videos", "--tasks", "1", "--clips", "1"], "clips"),
+        (["kb", "export"], "tasks"),
+    ],
+)
 def test_the_writing_commands_say_what_they_wrote_as_json(cli, tmp_path, args, key):
     target = tmp_path / ("videos" if "synth-videos" in args else "out.json")
     args = [*args, str(target)] if "synth-videos" in args else [*args, "--out", str(target)]
@@ -269,7 +295,8 @@ def test_a_keyword_file_given_to_detect_as_a_frame_points_to_observations(cli, t
     result = cli("detect", str(path))
     assert result.exit_code == 2
     assert result.stderr.strip().splitlines() == [
-        f"error: {path} holds observation lines, not frames: `capa detect --observations {path}` reads it"]
+        f"error: {path} holds observation lines, not frames: `capa detect --observations {path}` reads it"
+    ]
 
 
 def test_serve_on_a_port_in_use_is_one_line_before_anything_is_printed(cli):

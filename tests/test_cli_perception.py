@@ -26,8 +26,12 @@ def test_the_readme_walkthrough(cli, walkthrough):
     assert cli("kb", "build", "--from-observations", "--no-policy").exit_code == 0
     found = json.loads(cli("detect", *map(str, sorted(stills.iterdir())), "--json").stdout)
     tasks = [(d["source"].rsplit("/", 1)[1], d["task"], d["decision"]) for d in found["detections"]]
-    assert tasks == [("cleaning.jpg", "cleaning", "known"), ("drinking.jpg", "drinking", "known"),
-                     ("sitting-down.jpg", "sitting down", "known"), ("walking.jpg", "walking", "known")]
+    assert tasks == [
+        ("cleaning.jpg", "cleaning", "known"),
+        ("drinking.jpg", "drinking", "known"),
+        ("sitting-down.jpg", "sitting down", "known"),
+        ("walking.jpg", "walking", "known"),
+    ]
 
 
 def test_detect_a_video_gives_a_row_per_keyframe(cli, walkthrough):
@@ -55,13 +59,16 @@ def test_a_corrupt_file_is_one_warning_line_and_the_rest_is_ingested(cli, walkth
     assert strict.exit_code == 1 and "error:" in strict.stderr and "Traceback" not in strict.stderr
 
 
-@pytest.mark.parametrize("args, fragment", [
-    (["ingest", "nowhere/"], "no such file or folder"),
-    (["ingest", "x", "--label", "a", "--unlabelled"], "exclude each other"),
-    (["ingest", "x", "--vision-backend", "magic"], "--vision-backend: unknown backend 'magic'; choose from ollama"),
-    (["ingest", "x", "--detector", "fancy"], "--detector must be one of"),
-    (["detect", "x.jpg", "-k", "cup"], "exactly one of"),
-])
+@pytest.mark.parametrize(
+    "args, fragment",
+    [
+        (["ingest", "nowhere/"], "no such file or folder"),
+        (["ingest", "x", "--label", "a", "--unlabelled"], "exclude each other"),
+        (["ingest", "x", "--vision-backend", "magic"], "--vision-backend: unknown backend 'magic'; choose from ollama"),
+        (["ingest", "x", "--detector", "fancy"], "--detector must be one of"),
+        (["detect", "x.jpg", "-k", "cup"], "exactly one of"),
+    ],
+)
 def test_bad_perception_input_is_one_line(cli, args, fragment):
     result = cli(*args)
     assert result.exit_code == 2, result.stderr
@@ -89,8 +96,9 @@ def test_every_command_that_looks_at_frames_has_the_same_perception_options(comm
     from capa.commands import perception as opts
 
     reference = inspect.signature(importlib.import_module("capa.commands.ingest").ingest, eval_str=True).parameters
-    params = inspect.signature(getattr(importlib.import_module(f"capa.commands.{command}"), command),
-                               eval_str=True).parameters
+    params = inspect.signature(
+        getattr(importlib.import_module(f"capa.commands.{command}"), command), eval_str=True
+    ).parameters
     for name in opts.PARAMS:
         assert name in params, f"{command} lacks --{name.replace('_', '-')}"
         assert params[name].default == reference[name].default, name

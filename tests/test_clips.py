@@ -35,13 +35,21 @@ def test_a_change_of_task_inside_a_clip_cuts_it_in_two():
     clean = [["cloth", "wipe", "rag"], ["rag", "table", "person"], ["wipe", "cloth", "table"]] * 2
     _, segs = run(drink + clean, ["c1"] * 12)
     assert [(s.clip, s.frames, s.result.task, s.result.decision) for s in segs] == [
-        ("c1", list(range(6)), "drinking", "known"), ("c1", list(range(6, 12)), "cleaning", "known")]
+        ("c1", list(range(6)), "drinking", "known"),
+        ("c1", list(range(6, 12)), "cleaning", "known"),
+    ]
 
 
 def test_frames_each_ambiguous_add_up_to_the_right_task():
     # Most frames lack the one word that tells the stair tasks apart; the clip has it twice.
-    frames = [["stair", "railing", "person"], ["step", "stair"], ["stair", "up", "railing"],
-              ["railing", "step"], ["up", "stair", "step"], ["stair", "railing"]]
+    frames = [
+        ["stair", "railing", "person"],
+        ["step", "stair"],
+        ["stair", "up", "railing"],
+        ["railing", "step"],
+        ["up", "stair", "step"],
+        ["stair", "railing"],
+    ]
     results, segs = run(frames, ["c"] * 6)
     alone = [r.task for r in results]
     assert alone.count("stairs up") == 2  # frame by frame, only the frames with "up" are sure
@@ -66,17 +74,24 @@ def test_methods_without_a_likelihood_average_and_cut_where_the_task_changes(met
 
 
 def test_detect_reports_per_clip_and_per_frame(cli, tmp_path):
-    train = write_jsonl(tmp_path / "train.jsonl", [
-        {"task": t, "keywords": {w: c for w, c in words.items()}} for t, words in TABLE.items()])
+    train = write_jsonl(
+        tmp_path / "train.jsonl",
+        [{"task": t, "keywords": {w: c for w, c in words.items()}} for t, words in TABLE.items()],
+    )
     assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
-    lines = ([{"keywords": ["cup", "sip", "mouth"], "clip": "v1", "frame": i, "task": "drinking"} for i in range(3)]
-             + [{"keywords": ["cloth", "wipe", "rag"], "clip": "v1", "frame": 3 + i, "task": "cleaning"} for i in range(3)]
-             + [{"keywords": ["stair", "up", "railing"], "clip": "v2", "frame": 0}])
+    lines = (
+        [{"keywords": ["cup", "sip", "mouth"], "clip": "v1", "frame": i, "task": "drinking"} for i in range(3)]
+        + [{"keywords": ["cloth", "wipe", "rag"], "clip": "v1", "frame": 3 + i, "task": "cleaning"} for i in range(3)]
+        + [{"keywords": ["stair", "up", "railing"], "clip": "v2", "frame": 0}]
+    )
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
     data = json.loads(cli("detect", "-o", str(stream), "--json", "--no-record").stdout)
     assert len(data["detections"]) == 7
     assert [(c["clip"], c["first_frame"], c["last_frame"], c["task"]) for c in data["clips"]] == [
-        ("v1", 0, 2, "drinking"), ("v1", 3, 5, "cleaning"), ("v2", 0, 0, "stairs up")]
+        ("v1", 0, 2, "drinking"),
+        ("v1", 3, 5, "cleaning"),
+        ("v2", 0, 0, "stairs up"),
+    ]
     assert data["clip_accuracy"]["decision_accuracy"] == 1.0
     text = cli("detect", "-o", str(stream), "--no-record").stdout
     assert "per clip (3 segments in 2 clips)" in text and "per clip, accuracy on 6 labelled" in text

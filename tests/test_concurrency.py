@@ -86,8 +86,10 @@ def _count_pending(barrier, url):
 
 def test_counting_stored_observations_twice_at_once_counts_them_once(file_url):
     url = file_url
-    records = [ObservationRecord(keywords=Counter({f"w{i % 5}": 2}), label="walking", source=f"v{i}.mp4", frame_index=i)
-               for i in range(200)]
+    records = [
+        ObservationRecord(keywords=Counter({f"w{i % 5}": 2}), label="walking", source=f"v{i}.mp4", frame_index=i)
+        for i in range(200)
+    ]
     from capa.kb.store import add_observations
 
     with KnowledgeBase(url) as kb, kb.begin() as conn:

@@ -94,14 +94,21 @@ def test_in_a_real_browser_the_page_shows_the_tasks_a_new_detection_and_names_as
     browser = Browser(browser_binary, free_port())
     try:
         browser.open(f"{server.url}/")
-        names = browser.wait_for("document.querySelectorAll('#tasks tbody tr').length >= 5 && "
-                                 "[...document.querySelectorAll('#tasks tbody tr td:first-child')].map(td => td.textContent)")
+        names = browser.wait_for(
+            "document.querySelectorAll('#tasks tbody tr').length >= 5 && "
+            "[...document.querySelectorAll('#tasks tbody tr td:first-child')].map(td => td.textContent)"
+        )
         assert HOSTILE in names  # shown as the text it is ...
-        assert browser.js("window.pwned === undefined && document.querySelectorAll('#tasks b').length === 0")  # ... not run
+        assert browser.js(
+            "window.pwned === undefined && document.querySelectorAll('#tasks b').length === 0"
+        )  # ... not run
         browser.wait_for("document.getElementById('status').textContent === 'live'")
         posted = httpx.post(f"{server.url}/observations", json={"keywords": frames()[0]}).json()
-        shown = browser.wait_for("[...document.querySelectorAll('#timeline tbody tr')].map(tr => "
-                                 "[...tr.children].map(td => td.textContent))", timeout=2.0)
+        shown = browser.wait_for(
+            "[...document.querySelectorAll('#timeline tbody tr')].map(tr => "
+            "[...tr.children].map(td => td.textContent))",
+            timeout=2.0,
+        )
         assert shown[0][0] == str(posted["seq"]) and shown[0][1] == posted["decision"]
         browser.screenshot(DOCS / "dashboard.png")
     finally:
@@ -145,7 +152,9 @@ def test_the_dashboard_follows_what_another_process_serves_on_the_same_kb(kb):
 def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
     from sqlalchemy import inspect
 
-    assert cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "10", "--success-window", "5").exit_code == 0
+    assert (
+        cli("abatest", "--learner", "q", "--trials", "2", "--max-epochs", "10", "--success-window", "5").exit_code == 0
+    )
     kb = KnowledgeBase(db_url)
     server = BackgroundServer(create_app(Service(kb, read_only=True)))
     try:
@@ -165,8 +174,10 @@ def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
                 browser.open(f"{server.url}/")
                 browser.wait_for("document.querySelectorAll('#runs tbody tr').length === 1")
                 browser.js("document.querySelector('#runs tbody tr').click()")
-                browser.wait_for("(() => { const i = document.querySelector('#run img'); "
-                                 "return i && i.complete && i.naturalWidth > 0; })()")
+                browser.wait_for(
+                    "(() => { const i = document.querySelector('#run img'); "
+                    "return i && i.complete && i.naturalWidth > 0; })()"
+                )
                 browser.screenshot(DOCS / "dashboard-experiments.png")
             finally:
                 browser.close()
@@ -176,8 +187,25 @@ def test_the_experiment_pages_show_abatest_runs_and_their_curves(cli, db_url):
 
 
 def test_a_tune_study_is_listed_and_shown_with_every_setting(cli, db_url):
-    assert cli("tune", "--learner", "pg", "--table1", "--settings", "2", "--trials", "2", "--max-epochs", "10",
-               "--success-window", "5", "--every", "5").exit_code == 0
+    assert (
+        cli(
+            "tune",
+            "--learner",
+            "pg",
+            "--table1",
+            "--settings",
+            "2",
+            "--trials",
+            "2",
+            "--max-epochs",
+            "10",
+            "--success-window",
+            "5",
+            "--every",
+            "5",
+        ).exit_code
+        == 0
+    )
     kb = KnowledgeBase(db_url)
     server = BackgroundServer(create_app(Service(kb, read_only=True)))
     try:

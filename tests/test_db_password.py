@@ -5,9 +5,13 @@ from capa.config import db_url
 
 def test_a_server_url_without_a_password_takes_capa_db_password(monkeypatch):
     monkeypatch.setenv("CAPA_DB_PASSWORD", "s3cr:t/")
-    assert db_url("postgresql+psycopg://capa@db.example/capa") == "postgresql+psycopg://capa:s3cr%3At%2F@db.example/capa"
+    assert (
+        db_url("postgresql+psycopg://capa@db.example/capa") == "postgresql+psycopg://capa:s3cr%3At%2F@db.example/capa"
+    )
     # A password in the URL wins; SQLite has none to take.
-    assert db_url("postgresql+psycopg://capa:given@db.example/capa") == "postgresql+psycopg://capa:given@db.example/capa"
+    assert (
+        db_url("postgresql+psycopg://capa:given@db.example/capa") == "postgresql+psycopg://capa:given@db.example/capa"
+    )
     assert db_url("kb.db") == "sqlite:///kb.db"
 
 

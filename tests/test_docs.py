@@ -28,8 +28,11 @@ def test_the_readme_first_table_is_the_run_docs_reproduction_holds():
     readme = (ROOT / "README.md").read_text()
     shown = {m[0]: (m[1], m[2]) for m in re.findall(r"│ (A1|B|A2) +│ (\d+/30) +│ +([\d.]+) │", readme)}
     assert set(shown) == {"A1", "B", "A2"}
-    row = next(line for line in (ROOT / "docs" / "reproduction.md").read_text().splitlines()
-               if line.startswith("| ddqn | invsig |"))
+    row = next(
+        line
+        for line in (ROOT / "docs" / "reproduction.md").read_text().splitlines()
+        if line.startswith("| ddqn | invsig |")
+    )
     cells = [c.strip() for c in row.strip("|").split("|")][2:5]
     for phase, cell in zip(("A1", "B", "A2"), cells):
         reached, median = re.match(r"(\d+/30), ([\d.]+)", cell).groups()

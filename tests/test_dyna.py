@@ -68,8 +68,7 @@ def test_a_dream_moves_only_the_trials_in_a_new_context():
 
 
 def test_dreams_happen_only_in_a_new_context_after_enough_real_steps():
-    config = make_config("capa", {"learning_starts": "4", "train_every": "1", "dyna_after": "10",
-                                  "dyna_updates": "2"})
+    config = make_config("capa", {"learning_starts": "4", "train_every": "1", "dyna_after": "10", "dyna_updates": "2"})
     learner = make_learner("capa", config, 2, 4, 2, seed=0)
     rng = np.random.default_rng(2)
     no = np.zeros(2, dtype=bool)

@@ -28,11 +28,15 @@ def _sqlite_file(path, *statements: str):
     return path
 
 
-@pytest.mark.parametrize("statements", [
-    ("CREATE TABLE tasks (id INTEGER, title TEXT)",),  # named as capa's, but another tool's (and empty)
-    ("CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT)", "INSERT INTO notes VALUES (1, 'mine')"),
-    ("CREATE TABLE keywords (id INTEGER PRIMARY KEY, word VARCHAR(200) NOT NULL)",),  # capa's columns, half of them
-], ids=["capa-named", "unrelated", "capa-like"])
+@pytest.mark.parametrize(
+    "statements",
+    [
+        ("CREATE TABLE tasks (id INTEGER, title TEXT)",),  # named as capa's, but another tool's (and empty)
+        ("CREATE TABLE notes (id INTEGER PRIMARY KEY, body TEXT)", "INSERT INTO notes VALUES (1, 'mine')"),
+        ("CREATE TABLE keywords (id INTEGER PRIMARY KEY, word VARCHAR(200) NOT NULL)",),  # capa's columns, half of them
+    ],
+    ids=["capa-named", "unrelated", "capa-like"],
+)
 def test_a_foreign_sqlite_file_is_refused_and_left_byte_for_byte(tmp_path, cli, statements):
     folder = tmp_path / "theirs"
     folder.mkdir()
@@ -60,8 +64,9 @@ def test_new_empty_optuna_and_capa_files_open(tmp_path):
     KnowledgeBase(f"sqlite:///{tmp_path / 'empty.db'}").close()  # an empty file is capa's to fill
     KnowledgeBase(f"sqlite:///{tmp_path / 'new.db'}").close()
     KnowledgeBase(f"sqlite:///{tmp_path / 'new.db'}").close()  # and then it is capa's
-    optuna = _sqlite_file(tmp_path / "study.db", "CREATE TABLE studies (study_id INTEGER PRIMARY KEY, "
-                                                 "study_name VARCHAR(512))")
+    optuna = _sqlite_file(
+        tmp_path / "study.db", "CREATE TABLE studies (study_id INTEGER PRIMARY KEY, study_name VARCHAR(512))"
+    )
     KnowledgeBase(f"sqlite:///{optuna}").close()  # `capa tune` shares a file with Optuna
 
 
@@ -78,8 +83,10 @@ def test_postgresql_refuses_tables_named_as_capas_and_keeps_others(pg_url):
     with pytest.raises(CapaError, match="capa did not make"):
         KnowledgeBase(pg_url)
     with engine.connect() as conn:  # and nothing was changed
-        assert conn.execute(text("SELECT count(*) FROM information_schema.tables "
-                                 "WHERE table_name = 'tasks'")).scalar() == 1
+        assert (
+            conn.execute(text("SELECT count(*) FROM information_schema.tables WHERE table_name = 'tasks'")).scalar()
+            == 1
+        )
     engine.dispose()
 
 

@@ -1,6 +1,5 @@
 """Keyframes against synthetic videos with known cuts; images; broken files."""
 
-
 import cv2
 import numpy as np
 import pytest

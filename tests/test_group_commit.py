@@ -41,13 +41,23 @@ def frames(n=60, seed=3):
 
 def store(kb):
     with kb.begin() as conn:
-        counts = set(conn.execute(text(
-            "SELECT t.name, t.parent_id, k.word, tk.count FROM task_keywords tk JOIN tasks t ON t.id = tk.task_id "
-            "JOIN keywords k ON k.id = tk.keyword_id")).all())
-        steps = conn.execute(text(
-            "SELECT seq, observation_id, decision, similarity, action, counted_task, new_task, response "
-            "FROM adapt_steps ORDER BY seq")).all()
-        candidates = conn.execute(text("SELECT seq, keywords, parent_id, task_id FROM adapt_candidates ORDER BY seq")).all()
+        counts = set(
+            conn.execute(
+                text(
+                    "SELECT t.name, t.parent_id, k.word, tk.count FROM task_keywords tk "
+                    "JOIN tasks t ON t.id = tk.task_id JOIN keywords k ON k.id = tk.keyword_id"
+                )
+            ).all()
+        )
+        steps = conn.execute(
+            text(
+                "SELECT seq, observation_id, decision, similarity, action, counted_task, new_task, response "
+                "FROM adapt_steps ORDER BY seq"
+            )
+        ).all()
+        candidates = conn.execute(
+            text("SELECT seq, keywords, parent_id, task_id FROM adapt_candidates ORDER BY seq")
+        ).all()
         revision = conn.scalar(text("SELECT value FROM kb_meta WHERE key = 'revision'"))
     return counts, steps, candidates, revision
 
@@ -130,9 +140,12 @@ def test_concurrent_observations_share_transactions_and_equal_a_replay(two_kbs):
         t.join()
     assert sorted(out) == list(range(48))
     with served_kb.begin() as conn:
-        order = conn.execute(text(
-            "SELECT s.seq, k.word, ok.count FROM adapt_steps s JOIN observation_keywords ok "
-            "ON ok.observation_id = s.observation_id JOIN keywords k ON k.id = ok.keyword_id ORDER BY s.seq")).all()
+        order = conn.execute(
+            text(
+                "SELECT s.seq, k.word, ok.count FROM adapt_steps s JOIN observation_keywords ok "
+                "ON ok.observation_id = s.observation_id JOIN keywords k ON k.id = ok.keyword_id ORDER BY s.seq"
+            )
+        ).all()
     by_seq: dict[int, Counter] = {}
     for seq, word, n in order:
         by_seq.setdefault(seq, Counter())[word] = n

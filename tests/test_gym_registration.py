@@ -12,12 +12,14 @@ def _run(code: str) -> str:
 
 
 def test_import_capa_then_make_either_environment():
-    out = _run("import capa, gymnasium\n"
-               "env = gymnasium.make('capa/CartPoleABA-v0')\n"
-               "obs, _ = env.reset(seed=0)\n"
-               "vec = gymnasium.make_vec('capa/CartPoleABA-v0', num_envs=3, vectorization_mode='vector_entry_point')\n"
-               "print(obs.shape, type(vec.unwrapped).__name__, vec.reset(seed=0)[0].shape,"
-               " gymnasium.spec('capa/HRITaskSelect-v0').entry_point)")
+    out = _run(
+        "import capa, gymnasium\n"
+        "env = gymnasium.make('capa/CartPoleABA-v0')\n"
+        "obs, _ = env.reset(seed=0)\n"
+        "vec = gymnasium.make_vec('capa/CartPoleABA-v0', num_envs=3, vectorization_mode='vector_entry_point')\n"
+        "print(obs.shape, type(vec.unwrapped).__name__, vec.reset(seed=0)[0].shape,"
+        " gymnasium.spec('capa/HRITaskSelect-v0').entry_point)"
+    )
     assert out == "(4,) CartPoleABAVector (3, 4) capa.services.taskset:make_env"
 
 

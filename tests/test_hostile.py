@@ -67,8 +67,10 @@ def _params(fn):
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("hostile")
-    train = write_jsonl(root / "train.jsonl", [{"task": "drinking", "keywords": ["cup", "coffee"]},
-                                               {"task": "walking", "keywords": ["street", "shoes"]}])
+    train = write_jsonl(
+        root / "train.jsonl",
+        [{"task": "drinking", "keywords": ["cup", "coffee"]}, {"task": "walking", "keywords": ["street", "shoes"]}],
+    )
     write_jsonl(root / "responses.jsonl", [{"task": "drinking", "response": "Enjoy."}])
     (root / "empty").mkdir()
     (root / "a-file.txt").write_text("not a folder\n")
@@ -109,9 +111,15 @@ def _cases(root: Path):
             elif kind is Path:
                 if info.file_okay is False:  # a folder to write into: a file there is the mistake
                     values = [str(root / "a-file.txt")]
-                elif info.dir_okay is False:  # a file: also a FIFO (read: would hang; written: replaced) and a name too long
-                    values = [str(root / "no-such-folder" / "x.jsonl"), str(root / "empty"), str(root / "fifo.jsonl"),
-                              str(root / ("n" * 300 + ".jsonl"))]
+                elif (
+                    info.dir_okay is False
+                ):  # a file: also a FIFO (read: would hang; written: replaced) and a name too long
+                    values = [
+                        str(root / "no-such-folder" / "x.jsonl"),
+                        str(root / "empty"),
+                        str(root / "fifo.jsonl"),
+                        str(root / ("n" * 300 + ".jsonl")),
+                    ]
                 else:
                     values = [str(root / "no-such-folder" / "x"), str(root / ("n" * 300))]
             else:
@@ -134,20 +142,28 @@ def test_every_option_of_every_command_refuses_hostile_values(world):
         tried += 1
         lines = result.stderr.strip().splitlines()
         errors = [line for line in lines if line.startswith("error:")]
-        if result.exit_code == 0 or len(errors) != 1 or (
-                result.exception is not None and not isinstance(result.exception, SystemExit)):
-            failures.append(f"capa {' '.join(command)} {flag or '<arg>'} {value}: exit {result.exit_code}, "
-                            f"{result.exception!r}, stderr {lines[-3:]}")
+        if (
+            result.exit_code == 0
+            or len(errors) != 1
+            or (result.exception is not None and not isinstance(result.exception, SystemExit))
+        ):
+            failures.append(
+                f"capa {' '.join(command)} {flag or '<arg>'} {value}: exit {result.exit_code}, "
+                f"{result.exception!r}, stderr {lines[-3:]}"
+            )
     print(f"{tried} hostile invocations")
     assert tried > 150
     assert not failures, "\n".join(failures)
 
 
-@pytest.mark.parametrize("url, fragment", [
-    ("foo://bar", "not a database capa knows"),
-    ("sqlite:////no/such/folder/capa.db", "folder /no/such/folder does not exist"),
-    ("garbage", "not a capa database (not a SQLite file)"),
-])
+@pytest.mark.parametrize(
+    "url, fragment",
+    [
+        ("foo://bar", "not a database capa knows"),
+        ("sqlite:////no/such/folder/capa.db", "folder /no/such/folder does not exist"),
+        ("garbage", "not a capa database (not a SQLite file)"),
+    ],
+)
 def test_a_hostile_database_url_is_one_line(url, fragment, tmp_path):
     if url == "garbage":
         (tmp_path / "garbage.db").write_bytes(b"\x00not sqlite at all" * 100)

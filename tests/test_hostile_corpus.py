@@ -23,19 +23,30 @@ CAPA = [sys.executable, "-c", "from capa.cli import main; main()"]
 
 def _png(width: int, height: int) -> bytes:
     """A PNG whose header claims width x height pixels (its data is a few bytes)."""
+
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(b"\x00" * 10)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 10))
+        + chunk(b"IEND", b"")
+    )
 
 
 @pytest.fixture
 def built(tmp_path):
     """A small KB (one task named with a non-ASCII letter) and the `capa` invocations on it."""
-    train = write_jsonl(tmp_path / "train.jsonl", [
-        {"task": "drinking", "keywords": ["cup", "coffee"]}, {"task": "walking", "keywords": ["street", "shoes"]},
-        {"task": "café", "keywords": ["croissant"]}])
+    train = write_jsonl(
+        tmp_path / "train.jsonl",
+        [
+            {"task": "drinking", "keywords": ["cup", "coffee"]},
+            {"task": "walking", "keywords": ["street", "shoes"]},
+            {"task": "café", "keywords": ["croissant"]},
+        ],
+    )
     db = tmp_path / "capa.db"
     runner = CliRunner()
 
@@ -83,12 +94,20 @@ def test_an_image_whose_header_claims_65535_squared_pixels(built):
     assert "header claims more than" in files["huge.png"]["error"]
 
 
-@pytest.mark.parametrize("learner, setting", [("q", "theta_buckets=1000000000"), ("dqn", "hidden=100000000"),
-                                              ("ac", "hidden=1000000000"), ("ppo", "n_steps=1000000000")])
+@pytest.mark.parametrize(
+    "learner, setting",
+    [
+        ("q", "theta_buckets=1000000000"),
+        ("dqn", "hidden=100000000"),
+        ("ac", "hidden=1000000000"),
+        ("ppo", "n_steps=1000000000"),
+    ],
+)
 def test_settings_that_size_memory_are_refused_before_allocation(built, learner, setting):
     capa, _, _ = built
-    result = capa("abatest", "--learner", learner, "--trials", "1", "--max-epochs", "2", "--success-window", "1",
-                  "--set", setting)
+    result = capa(
+        "abatest", "--learner", learner, "--trials", "1", "--max-epochs", "2", "--success-window", "1", "--set", setting
+    )
     _one_error(result, "of memory; this machine has", code=2)
 
 
@@ -140,8 +159,9 @@ def test_stdout_on_a_full_disk_is_one_line(built):
     if not os.path.exists("/dev/full"):
         pytest.skip("no /dev/full here")
     with open("/dev/full", "w") as full:
-        result = subprocess.run([*CAPA, "--db", str(db), "kb", "tasks"], stdout=full, stderr=subprocess.PIPE,
-                                text=True, timeout=120)
+        result = subprocess.run(
+            [*CAPA, "--db", str(db), "kb", "tasks"], stdout=full, stderr=subprocess.PIPE, text=True, timeout=120
+        )
     assert result.returncode == 1 and "Traceback" not in result.stderr and "Exception ignored" not in result.stderr
     assert result.stderr.strip().splitlines() == ["error: No space left on device"]
 
@@ -151,10 +171,16 @@ def test_an_out_file_the_disk_cannot_hold_is_one_line_and_the_old_file_stays(bui
     _, db, root = built
     out = root / "synth.jsonl"
     out.write_text("kept\n")
-    limit = ("import resource, signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
-             "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); from capa.cli import main; main()")
-    result = subprocess.run([sys.executable, "-c", limit, "--db", str(db), "kb", "synth", "--out", str(out)],
-                            capture_output=True, text=True, timeout=120)
+    limit = (
+        "import resource, signal; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000)); from capa.cli import main; main()"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", limit, "--db", str(db), "kb", "synth", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 1 and "Traceback" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith(f"error: cannot write {out}: File too large")
@@ -208,14 +234,18 @@ def test_a_knowledge_base_that_can_only_be_read_opens_for_reading(built):
     os.chmod(shelf / "capa.db", 0o444)
     os.chmod(shelf, 0o555)
     try:
+
         def read_it():
             runner = CliRunner()
             url = ["--db", str(shelf / "capa.db")]
             tasks = runner.invoke(app, [*url, "kb", "tasks", "--json"])
             seen = runner.invoke(app, [*url, "detect", "--keywords", "cup, coffee", "--json"])
             build = runner.invoke(app, [*url, "kb", "build", str(shelf / "x.jsonl")])
-            return {"tasks": [tasks.exit_code, tasks.stdout, tasks.stderr],
-                    "detect": [seen.exit_code, seen.stdout, seen.stderr], "build": [build.exit_code, build.stderr]}
+            return {
+                "tasks": [tasks.exit_code, tasks.stdout, tasks.stderr],
+                "detect": [seen.exit_code, seen.stdout, seen.stderr],
+                "build": [build.exit_code, build.stderr],
+            }
 
         got = _as_a_reader(read_it)
     finally:
@@ -224,8 +254,9 @@ def test_a_knowledge_base_that_can_only_be_read_opens_for_reading(built):
     assert "child failed" not in got, got
     assert got["tasks"][0] == 0 and json.loads(got["tasks"][1]) == expected, got["tasks"]
     assert got["detect"][0] == 0 and "not logged" in got["detect"][2], got["detect"]
-    assert [r["decision"] for r in json.loads(got["detect"][1])["detections"]] == \
-        [r["decision"] for r in detect["detections"]]
+    assert [r["decision"] for r in json.loads(got["detect"][1])["detections"]] == [
+        r["decision"] for r in detect["detections"]
+    ]
     assert got["build"][0] != 0 and "Traceback" not in got["build"][1]
 
 
@@ -240,12 +271,16 @@ def test_media_that_is_not_what_its_name_says_is_one_line_each_and_stores_no_obs
         alone = capa("detect", str(folder / name))
         assert alone.exit_code != 0 and "Traceback" not in alone.output, name
         assert [line for line in alone.stderr.splitlines() if line.startswith(("warning:", "error:"))][-1].startswith(
-            "error:"), alone.stderr
+            "error:"
+        ), alone.stderr
     run = capa("ingest", str(root / "bad"), "--json")
     assert run.exit_code == 1 and "3 of 3 files failed" in run.stderr  # the exit code says so
     files = {f["path"].rsplit("/", 1)[-1]: f for f in json.loads(run.stdout)["files"]}
-    assert {n: f["status"] for n, f in files.items()} == {"notes.mp4": "failed", "empty.mp4": "failed",
-                                                           "bomb.png": "failed"}
+    assert {n: f["status"] for n, f in files.items()} == {
+        "notes.mp4": "failed",
+        "empty.mp4": "failed",
+        "bomb.png": "failed",
+    }
     raw = sqlite3.connect(db)
     stored = raw.execute("SELECT count(*) FROM observations WHERE kind = 'ingest'").fetchone()[0]
     raw.close()

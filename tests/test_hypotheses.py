@@ -41,8 +41,10 @@ def by_hand(words, params):
     e, eta, rho = params.eps, params.eta, params.rho
     lams = np.linspace(params.lambda_min, params.lambda_max, 6)
     known = {t: loglik(t, 1 - e, e * (1 - eta), e * eta) for t in TABLE}
-    similar = {t: math.log(np.mean([math.exp(loglik(t, lam, (1 - lam) * (1 - rho), (1 - lam) * rho)) for lam in lams]))
-               for t in TABLE}
+    similar = {
+        t: math.log(np.mean([math.exp(loglik(t, lam, (1 - lam) * (1 - rho), (1 - lam) * rho)) for lam in lams]))
+        for t in TABLE
+    }
     n_known = sum(w in p_bg for w in words)
     unfamiliar = n_known * math.log(1 - params.rho_u) + (len(words) - n_known) * math.log(params.rho_u)
     total = params.prior_known + params.prior_similar + params.prior_unfamiliar
@@ -53,8 +55,9 @@ def by_hand(words, params):
     return known, similar, unfamiliar, {h: p / z for h, p in joint.items()}
 
 
-@pytest.mark.parametrize("words", [["cup", "water"], ["cup", "water", "zzz"], ["cloth"], ["zzz", "yyy"],
-                                   ["cup", "cloth", "water", "zzz"]])
+@pytest.mark.parametrize(
+    "words", [["cup", "water"], ["cup", "water", "zzz"], ["cloth"], ["zzz", "yyy"], ["cup", "cloth", "water", "zzz"]]
+)
 def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation(words):
     matrix = CountsMatrix.from_dict(TABLE)
     params = H.HypothesesParams()
@@ -76,10 +79,19 @@ def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation
 
 
 def test_unseen_words_move_belief_from_known_to_derived_to_unrelated():
-    matrix = CountsMatrix.from_dict({"A": {"cup": 30, "water": 10, "sip": 10}, "B": {"cloth": 30, "wipe": 10, "rag": 10},
-                                     "C": {"box": 30, "lift": 10, "arm": 10}})
-    rows = [["cup", "water", "sip"], ["cup", "water", "sip", "new1", "new2"], ["new1", "new2", "new3", "new4"],
-            ["cup", "cloth", "box", "arm", "wipe", "sip"]]  # the last: known words, drawn from every task
+    matrix = CountsMatrix.from_dict(
+        {
+            "A": {"cup": 30, "water": 10, "sip": 10},
+            "B": {"cloth": 30, "wipe": 10, "rag": 10},
+            "C": {"box": 30, "lift": 10, "arm": 10},
+        }
+    )
+    rows = [
+        ["cup", "water", "sip"],
+        ["cup", "water", "sip", "new1", "new2"],
+        ["new1", "new2", "new3", "new4"],
+        ["cup", "cloth", "box", "arm", "wipe", "sip"],
+    ]  # the last: known words, drawn from every task
     post = H.posterior(matrix, Batch.encode(matrix, rows), H.HypothesesParams())
     winners = [int(np.argmax([k.sum(), s.sum(), u])) for k, s, u in zip(post.known, post.similar, post.unfamiliar)]
     assert winners == [0, 1, 2, 2]
@@ -93,8 +105,15 @@ def test_a_word_every_task_has_equally_does_not_pick_a_task():
 
 
 def test_bad_shares_are_one_clear_error():
-    for bad in ({"eps": 0.0}, {"rho": 1.0}, {"lambda_min": 0.9, "lambda_max": 0.5}, {"prior_known": 0.0},
-                {"change_odds": 0.5}, {"mu_share": -1.0}, {"eps": float("nan")}):
+    for bad in (
+        {"eps": 0.0},
+        {"rho": 1.0},
+        {"lambda_min": 0.9, "lambda_max": 0.5},
+        {"prior_known": 0.0},
+        {"change_odds": 0.5},
+        {"mu_share": -1.0},
+        {"eps": float("nan")},
+    ):
         with pytest.raises(InputError):
             H.HypothesesParams(**bad)
 
@@ -147,15 +166,20 @@ def test_on_a_held_out_stream_every_class_is_mostly_right(activity):
     world, kb = activity
     lines = list(world.lines("stream", 5))
     method = make_method("hypotheses")
-    found = detect(kb, method, [list(keyword_counts(x["keywords"])) for x in lines],
-                   resolve(kb, method, None, None)[1])
+    found = detect(kb, method, [list(keyword_counts(x["keywords"])) for x in lines], resolve(kb, method, None, None)[1])
     acc = accuracy(found.results, [truth_of(x, {t.name for t in world.known}) for x in lines])
     assert acc["decision_accuracy"] > 0.9
     assert min(acc["recall"].values()) > 0.8
-    seed_paper = detect(kb, make_method("paper"), [list(keyword_counts(x["keywords"])) for x in lines],
-                        ThresholdChoice(Thresholds(), "default"))
-    assert accuracy(seed_paper.results, [truth_of(x, {t.name for t in world.known}) for x in lines])[
-        "decision_accuracy"] < acc["decision_accuracy"]
+    seed_paper = detect(
+        kb,
+        make_method("paper"),
+        [list(keyword_counts(x["keywords"])) for x in lines],
+        ThresholdChoice(Thresholds(), "default"),
+    )
+    assert (
+        accuracy(seed_paper.results, [truth_of(x, {t.name for t in world.known}) for x in lines])["decision_accuracy"]
+        < acc["decision_accuracy"]
+    )
     assert verdicts(found.matrix, found.batch, found.scores, Thresholds(1.0, 1.0))[0].decision != "known"
 
 

@@ -23,8 +23,12 @@ from capa.synth_video import write_dataset
 
 
 def stub_config(**kw):
-    return PerceptionConfig(vision=backends.resolve("vision", "stub", None, None),
-                            text=backends.resolve("text", "stub", None, None), prompts=Prompts.load(), **kw)
+    return PerceptionConfig(
+        vision=backends.resolve("vision", "stub", None, None),
+        text=backends.resolve("text", "stub", None, None),
+        prompts=Prompts.load(),
+        **kw,
+    )
 
 
 @pytest.fixture
@@ -53,7 +57,9 @@ def test_folders_label_clips_and_a_rerun_skips_them(videos, tmp_path):
     assert build.totals.added == report.frames
     (n,) = rows(db, "SELECT count(*) FROM observations WHERE kind = 'ingest'")[0]
     assert n == report.frames
-    assert rows(db, "SELECT DISTINCT backend, model FROM observations") == [("stub/stub", "stub-vision-1 / stub-text-1")]
+    assert rows(db, "SELECT DISTINCT backend, model FROM observations") == [
+        ("stub/stub", "stub-vision-1 / stub-text-1")
+    ]
     assert rows(db, "SELECT count(*) FROM observations WHERE description IS NULL OR frame_time IS NULL") == [(0,)]
 
 
@@ -116,15 +122,20 @@ def test_ingest_through_an_ollama_server(videos, tmp_path, httpserver):
             calls["text"] += 1
             assert body["format"]["required"] == ["keywords"]
             content = '<think>box, kitchen</think>{"keywords": ["person", "lift", "box", "kitchen"]}'
-        return Response(json.dumps({"message": {"role": "assistant", "content": content}, "done": True}),
-                        content_type="application/json")
+        return Response(
+            json.dumps({"message": {"role": "assistant", "content": content}, "done": True}),
+            content_type="application/json",
+        )
 
     httpserver.expect_request("/api/show").respond_with_json({"capabilities": ["completion", "vision"]})
     httpserver.expect_request("/api/chat").respond_with_handler(chat)
     url = httpserver.url_for("").rstrip("/")
-    config = PerceptionConfig(vision=backends.resolve("vision", "ollama", url, "llava:7b"),
-                              text=backends.resolve("text", "ollama", url, "deepseek-r1:7b"),
-                              prompts=Prompts.load(), http=HttpOptions(attempts=2, backoff=0.01))
+    config = PerceptionConfig(
+        vision=backends.resolve("vision", "ollama", url, "llava:7b"),
+        text=backends.resolve("text", "ollama", url, "deepseek-r1:7b"),
+        prompts=Prompts.load(),
+        http=HttpOptions(attempts=2, backoff=0.01),
+    )
     db = tmp_path / "k.db"
     with KnowledgeBase(f"sqlite:///{db}") as kb:
         report = ingest(kb, [videos / "walking"], config)
@@ -137,8 +148,11 @@ def test_ingest_through_an_ollama_server(videos, tmp_path, httpserver):
 def test_a_missing_model_stops_before_any_work(videos, tmp_path, httpserver):
     httpserver.expect_request("/api/show").respond_with_json({"error": "model 'llava:7b' not found"}, status=404)
     url = httpserver.url_for("").rstrip("/")
-    config = PerceptionConfig(vision=backends.resolve("vision", "ollama", url, "llava:7b"),
-                              text=backends.resolve("text", "stub", None, None), prompts=Prompts.load())
+    config = PerceptionConfig(
+        vision=backends.resolve("vision", "ollama", url, "llava:7b"),
+        text=backends.resolve("text", "stub", None, None),
+        prompts=Prompts.load(),
+    )
     with KnowledgeBase(f"sqlite:///{tmp_path / 'k.db'}") as kb, pytest.raises(CapaError, match="ollama pull llava:7b"):
         ingest(kb, [videos], config)
 

@@ -43,7 +43,11 @@ def test_sqlite_file_uses_wal_foreign_keys_and_busy_timeout(db_url):
 
 
 def test_counts_add_up_and_a_second_build_counts_nothing(kb):
-    batch = [rec("drinking", ["cup", "coffee"], 1), rec("drinking", ["Cups", "wine"], 2), rec("stairs up", ["stairs"], 1)]
+    batch = [
+        rec("drinking", ["cup", "coffee"], 1),
+        rec("drinking", ["Cups", "wine"], 2),
+        rec("stairs up", ["stairs"], 1),
+    ]
     with kb.begin() as conn:
         first, ids = add_observations(conn, batch, "jsonl", count=True)
     with kb.begin() as conn:
@@ -78,8 +82,12 @@ def test_a_failed_batch_leaves_nothing_behind(kb):
 
 def test_ingested_observations_are_counted_once_by_from_observations(kb):
     with kb.begin() as conn:
-        add_observations(conn, [rec("drinking", ["cup"], 1), rec("drinking", ["cup", "wine"], 2), rec(None, ["x"], 3)],
-                         "ingest", count=False)
+        add_observations(
+            conn,
+            [rec("drinking", ["cup"], 1), rec("drinking", ["cup", "wine"], 2), rec(None, ["x"], 3)],
+            "ingest",
+            count=False,
+        )
         assert all_counts(conn) == {}
         assert len(pending_observation_ids(conn, ["ingest"])) == 2  # the unlabelled one waits
     first = build_from_observations(kb)
@@ -107,13 +115,17 @@ def test_snapshot_arrays_match_the_tables(kb):
     for r, c in zip(snap.rows, snap.counts):
         total[snap.task_names[r]] += c
     assert total == {"drinking": 7200, "b": 2}
-    assert sorted(snap.words) == sorted({"drink", "coffee", "stair", "chair", "cup", "glass", "alcohol", "wine", "bar", "beer", "tea"})
+    assert sorted(snap.words) == sorted(
+        {"drink", "coffee", "stair", "chair", "cup", "glass", "alcohol", "wine", "bar", "beer", "tea"}
+    )
 
 
 def test_build_from_jsonl_skips_bad_lines_and_names_them(kb, tmp_path):
     path = tmp_path / "obs.jsonl"
-    path.write_text('{"task": "a", "keywords": ["cup"]}\nnot json\n{"task": "a", "keywords": ["the"]}\n'
-                    '{"keywords": ["cup"]}\n\n{"task": "b", "keywords": {"cup": 3}}\n')
+    path.write_text(
+        '{"task": "a", "keywords": ["cup"]}\nnot json\n{"task": "a", "keywords": ["the"]}\n'
+        '{"keywords": ["cup"]}\n\n{"task": "b", "keywords": {"cup": 3}}\n'
+    )
     seen = []
     report = build_from_jsonl(kb, [path], on_bad=seen.append)
     assert report.lines == 2 and report.bad_lines == 3
@@ -159,9 +171,17 @@ def test_a_database_from_a_newer_capa_is_refused_unchanged(db_url, tmp_path):
 
 def test_task_summaries(kb):
     with kb.begin() as conn:
-        add_observations(conn, [rec("drinking", ["cup", "cup", "tea"], 1), rec("drinking", ["cup"], 2)], "jsonl", count=True)
+        add_observations(
+            conn, [rec("drinking", ["cup", "cup", "tea"], 1), rec("drinking", ["cup"], 2)], "jsonl", count=True
+        )
         (row,) = task_summaries(conn)
-    assert (row["task"], row["origin"], row["keywords"], row["total"], row["observations"]) == ("drinking", "isolated", 2, 4, 2)
+    assert (row["task"], row["origin"], row["keywords"], row["total"], row["observations"]) == (
+        "drinking",
+        "isolated",
+        2,
+        4,
+        2,
+    )
 
 
 KILL_SCRIPT = """
@@ -188,8 +208,10 @@ def consistent(db_path):
 
 
 def test_kill_9_mid_build_loses_nothing_committed_and_a_rerun_completes(tmp_path):
-    lines = [{"task": f"t{i % 7}", "keywords": [f"w{(i * 7 + j) % 997}" for j in range(12)], "frame": i}
-             for i in range(60_000)]
+    lines = [
+        {"task": f"t{i % 7}", "keywords": [f"w{(i * 7 + j) % 997}" for j in range(12)], "frame": i}
+        for i in range(60_000)
+    ]
     src = write_jsonl(tmp_path / "big.jsonl", lines)
     db = tmp_path / "kill.db"
     url = f"sqlite:///{db}"
@@ -251,7 +273,8 @@ def test_upgrading_an_old_database_keeps_every_stored_abarun(tmp_path):
         command.upgrade(cfg, "0003")
         conn.exec_driver_sql(
             "INSERT INTO aba_runs (id, learner, condition, trials, seed, config, learner_config, versions, seconds,"
-            " steps, created_at) VALUES (1, 'q', 'simple', 1, 0, '{}', '{}', '{}', 1.0, 10, '2026-12-12')")
+            " steps, created_at) VALUES (1, 'q', 'simple', 1, 0, '{}', '{}', '{}', 1.0, 10, '2026-12-12')"
+        )
         conn.exec_driver_sql("INSERT INTO aba_phases VALUES (1, 0, 'A1', 2, 2)")
         conn.exec_driver_sql("INSERT INTO aba_epochs VALUES (1, 0, 'A1', 0, 5, 4.0), (1, 0, 'A1', 1, 5, 4.0)")
     engine.dispose()
@@ -267,31 +290,43 @@ def test_counts_that_cannot_be_stored_exactly_are_refused_by_file_and_line(kb, t
     from capa.errors import InputError
 
     path = tmp_path / "big.jsonl"
-    path.write_text('{"task": "a", "keywords": {"cup": 1000000000000000000000000000000}}\n'
-                    '{"task": "a", "keywords": {"cups": 4503599627370497, "cup": 4503599627370496}}\n'
-                    '{"task": "a", "keywords": ["cup"], "frame": 100000000000000000000000}\n'
-                    '{"task": "a", "keywords": ["cup"], "time": NaN}\n'
-                    '{"task": "a", "keywords": ' + "[" * 50_000 + "]" * 50_000 + "}\n", encoding="utf-8")
+    path.write_text(
+        '{"task": "a", "keywords": {"cup": 1000000000000000000000000000000}}\n'
+        '{"task": "a", "keywords": {"cups": 4503599627370497, "cup": 4503599627370496}}\n'
+        '{"task": "a", "keywords": ["cup"], "frame": 100000000000000000000000}\n'
+        '{"task": "a", "keywords": ["cup"], "time": NaN}\n'
+        '{"task": "a", "keywords": ' + "[" * 50_000 + "]" * 50_000 + "}\n",
+        encoding="utf-8",
+    )
     problems = []
     with pytest.raises(InputError, match="no valid observation lines"):
         build_from_jsonl(kb, [path], on_bad=problems.append)
-    assert problems == [f"{path}:1: keyword counts must be whole numbers from 0 to 2**53",
-                        f"{path}:2: a keyword's count passes 2**53",
-                        f"{path}:3: 'frame' must be a whole number from 0 to 2**53",
-                        f"{path}:4: 'time' must be a finite number of seconds >= 0",
-                        f"{path}:5: JSON nested too deeply"]
+    assert problems == [
+        f"{path}:1: keyword counts must be whole numbers from 0 to 2**53",
+        f"{path}:2: a keyword's count passes 2**53",
+        f"{path}:3: 'frame' must be a whole number from 0 to 2**53",
+        f"{path}:4: 'time' must be a finite number of seconds >= 0",
+        f"{path}:5: JSON nested too deeply",
+    ]
 
 
 def test_a_sum_past_the_largest_count_stores_nothing_of_its_batch(file_url):
     kb = KnowledgeBase(file_url)
     with kb.begin() as conn:
-        add_observations(conn, [ObservationRecord(keywords=Counter({"mug": 2**53 - 1}), label="b", source="1")],
-                         "jsonl", count=True)
+        add_observations(
+            conn, [ObservationRecord(keywords=Counter({"mug": 2**53 - 1}), label="b", source="1")], "jsonl", count=True
+        )
     with pytest.raises(CapaError, match="count of 'mug' in task 'b' would pass 2\\*\\*53"):
         with kb.begin() as conn:
-            add_observations(conn, [rec("b", ["spoon"], source="2"),
-                                    ObservationRecord(keywords=Counter({"mug": 2}), label="b", source="3")],
-                             "jsonl", count=True)
+            add_observations(
+                conn,
+                [
+                    rec("b", ["spoon"], source="2"),
+                    ObservationRecord(keywords=Counter({"mug": 2}), label="b", source="3"),
+                ],
+                "jsonl",
+                count=True,
+            )
     with kb.begin() as conn:
         assert all_counts(conn) == {"b": {"mug": 2**53 - 1}}  # exact, an INTEGER still
         assert conn.exec_driver_sql("SELECT count(*) FROM observations").scalar() == 1
@@ -307,7 +342,9 @@ def test_counts_an_older_capa_stored_past_int64_are_named_not_a_traceback(tmp_pa
         with kb.begin() as conn:
             add_observations(conn, [rec("drinking", ["cup", "mug"])], "jsonl", count=True)
             conn.exec_driver_sql("UPDATE task_keywords SET count = 9.3e18 WHERE keyword_id = 1")
-            assert conn.exec_driver_sql("SELECT typeof(count) FROM task_keywords WHERE keyword_id = 1").scalar() == "real"
+            assert (
+                conn.exec_driver_sql("SELECT typeof(count) FROM task_keywords WHERE keyword_id = 1").scalar() == "real"
+            )
         with pytest.raises(CapaError, match="counts past 2\\*\\*53 \\('cup' in 'drinking'\\)"):
             load_matrix(kb)
 
@@ -317,7 +354,9 @@ def test_zero_counts_make_no_task_and_are_refused_under_strict(tmp_path):
     from capa.errors import InputError
 
     path = tmp_path / "zero.jsonl"
-    path.write_text('{"task": "ghost", "keywords": {"cup": 0}}\n{"task": "drinking", "keywords": {"cup": 0, "sip": 2}}\n')
+    path.write_text(
+        '{"task": "ghost", "keywords": {"cup": 0}}\n{"task": "drinking", "keywords": {"cup": 0, "sip": 2}}\n'
+    )
     warnings, bad = [], []
     with KnowledgeBase("sqlite://") as kb:
         build_from_jsonl(kb, [path], on_bad=bad.append, on_warn=warnings.append)

@@ -15,8 +15,10 @@ from tests.conftest import write_jsonl
 @pytest.fixture
 def built(tmp_path):
     url = f"sqlite:///{tmp_path / 'capa.db'}"
-    train = write_jsonl(tmp_path / "t.jsonl", [{"task": "drinking", "keywords": ["cup", "sip"]},
-                                               {"task": "cleaning", "keywords": ["cloth", "wipe", "cup"]}])
+    train = write_jsonl(
+        tmp_path / "t.jsonl",
+        [{"task": "drinking", "keywords": ["cup", "sip"]}, {"task": "cleaning", "keywords": ["cloth", "wipe", "cup"]}],
+    )
     with KnowledgeBase(url) as kb:
         build_from_jsonl(kb, [train])
     return url, tmp_path
@@ -34,10 +36,17 @@ def fresh_load(url, monkeypatch=None, sql_allowed=True):
 
 
 def same(a, b):
-    return (a.task_names == b.task_names and a.vocab == b.vocab and a.revision == b.revision
-            and np.array_equal(a.indptr, b.indptr) and np.array_equal(a.task_index, b.task_index)
-            and np.array_equal(a.counts, b.counts) and np.array_equal(a.word_totals, b.word_totals)
-            and np.array_equal(a.totals, b.totals) and np.array_equal(a.task_ids, b.task_ids))
+    return (
+        a.task_names == b.task_names
+        and a.vocab == b.vocab
+        and a.revision == b.revision
+        and np.array_equal(a.indptr, b.indptr)
+        and np.array_equal(a.task_index, b.task_index)
+        and np.array_equal(a.counts, b.counts)
+        and np.array_equal(a.word_totals, b.word_totals)
+        and np.array_equal(a.totals, b.totals)
+        and np.array_equal(a.task_ids, b.task_ids)
+    )
 
 
 def test_a_cold_load_reads_the_snapshot_the_first_one_wrote(built, monkeypatch):

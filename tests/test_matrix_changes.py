@@ -14,8 +14,9 @@ FIELDS = ("indptr", "task_index", "counts", "log_counts", "totals", "log_totals"
 def _build(dense: np.ndarray, names: list[str], words: list[str], ids: np.ndarray) -> CountsMatrix:
     used = dense.sum(axis=0) > 0
     r, c = np.nonzero(dense[:, used])
-    return CountsMatrix.from_triples(names, [w for w, u in zip(words, used) if u], r, c, dense[:, used][r, c],
-                                     task_ids=ids)
+    return CountsMatrix.from_triples(
+        names, [w for w, u in zip(words, used) if u], r, c, dense[:, used][r, c], task_ids=ids
+    )
 
 
 def _same(got: CountsMatrix, want: CountsMatrix) -> None:

@@ -34,6 +34,7 @@ def _legacy_upgrade(engine) -> None:
 
 def _run_child(url: str, kill_at: int | None, legacy: bool = False) -> bool:
     """Migrate `url` in a forked child, SIGKILLed before statement `kill_at`; True if it was killed."""
+
     def migrate(arm) -> None:
         engine = create_kb_engine(url)
         arm(engine)
@@ -67,7 +68,9 @@ def _at_0001_with_rows(path) -> str:
     engine = create_engine(url)
     with engine.begin() as conn:
         run_alembic(conn, "0001")
-        conn.exec_driver_sql("INSERT INTO tasks (id, name, origin, created_at) VALUES (1, 'drinking', 'isolated', '2026-12-16')")
+        conn.exec_driver_sql(
+            "INSERT INTO tasks (id, name, origin, created_at) VALUES (1, 'drinking', 'isolated', '2026-12-16')"
+        )
         conn.exec_driver_sql("INSERT INTO keywords (id, word) VALUES (1, 'cup')")
         conn.exec_driver_sql("INSERT INTO task_keywords (task_id, keyword_id, count) VALUES (1, 1, 600)")
     engine.dispose()
@@ -140,8 +143,10 @@ def test_leftovers_holding_rows_are_not_dropped(tmp_path):
     engine = create_engine(url)
     with engine.begin() as conn:  # as if 0002 had created clips and someone stored into it
         conn.exec_driver_sql(_ddl_of("0002", "clips"))
-        conn.exec_driver_sql("INSERT INTO clips VALUES (1, 'kept', 'h', 'p', NULL, 'done', NULL, 1, 'v', 't', "
-                             "'2026-01-01', '2026-01-01')")
+        conn.exec_driver_sql(
+            "INSERT INTO clips VALUES (1, 'kept', 'h', 'p', NULL, 'done', NULL, 1, 'v', 't', "
+            "'2026-01-01', '2026-01-01')"
+        )
     engine.dispose()
     with pytest.raises(CapaError, match="half-migrated and table clips already holds rows"):
         KnowledgeBase(url)

@@ -18,32 +18,48 @@ from capa.novelty.matrix import CountsMatrix
 from capa.services import matrix_cache
 
 
-@pytest.mark.parametrize("name, why", [
-    ("drinking\x00", "unprintable character (U+0000)"),
-    ("walk\ning", "unprintable character (U+000A)"),
-    ("\u202egnikool", "bidirectional control (U+202E)"),
-    ("look\u2066ing", "bidirectional control (U+2066)"),
-    ("zero\u200bwidth", "unprintable character (U+200B)"),
-    ("x" * (MAX_NAME_CHARS + 1), f"{MAX_NAME_CHARS + 1} characters long (at most {MAX_NAME_CHARS})"),
-    ("", "is empty"),
-    (" padded", "begins or ends with white space"),
-])
+@pytest.mark.parametrize(
+    "name, why",
+    [
+        ("drinking\x00", "unprintable character (U+0000)"),
+        ("walk\ning", "unprintable character (U+000A)"),
+        ("\u202egnikool", "bidirectional control (U+202E)"),
+        ("look\u2066ing", "bidirectional control (U+2066)"),
+        ("zero\u200bwidth", "unprintable character (U+200B)"),
+        ("x" * (MAX_NAME_CHARS + 1), f"{MAX_NAME_CHARS + 1} characters long (at most {MAX_NAME_CHARS})"),
+        ("", "is empty"),
+        (" padded", "begins or ends with white space"),
+    ],
+)
 def test_a_name_that_cannot_name_a_task_says_why(name, why):
     with pytest.raises(InputError, match=re.escape(why)):
         task_name(name, "f.jsonl:3")
 
 
-@pytest.mark.parametrize("name", ["drinking", "café au lait", "tea ceremony 茶道", "x" * MAX_NAME_CHARS,
-                                  "family \U0001f468\u200d\U0001f469\u200d\U0001f467", "ab\u200cc", "شرب"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "drinking",
+        "café au lait",
+        "tea ceremony 茶道",
+        "x" * MAX_NAME_CHARS,
+        "family \U0001f468\u200d\U0001f469\u200d\U0001f467",
+        "ab\u200cc",
+        "شرب",
+    ],
+)
 def test_names_people_write_are_taken_as_they_are(name):
     assert task_name(name) == name
 
 
 def test_a_bad_name_in_a_jsonl_file_is_one_error_line_with_file_and_line(tmp_path, cli):
-    path = write_jsonl(tmp_path / "train.jsonl", [
-        {"task": "drinking", "keywords": ["cup"]},
-        {"task": "drinking\u202e", "keywords": ["cup"]},
-    ])
+    path = write_jsonl(
+        tmp_path / "train.jsonl",
+        [
+            {"task": "drinking", "keywords": ["cup"]},
+            {"task": "drinking\u202e", "keywords": ["cup"]},
+        ],
+    )
     said = f"{path}:2: task name 'drinking\\u202e' holds a bidirectional control (U+202E)"
     strict = cli("kb", "build", str(path), "--no-policy", "--strict")
     assert strict.exit_code == 2 and "Traceback" not in strict.output
@@ -89,8 +105,9 @@ def test_the_counts_snapshot_gives_back_every_name_and_word_exactly(tmp_path_fac
     back from the `.counts.npz` as it went in."""
     k, v = len(task_names), len(words)
     indptr = np.arange(v + 1)  # one count per word, in task (i mod k)
-    matrix = CountsMatrix.from_columns(task_names, np.arange(1, k + 1), words, indptr,
-                                       np.arange(v) % k, np.ones(v), revision=3)
+    matrix = CountsMatrix.from_columns(
+        task_names, np.arange(1, k + 1), words, indptr, np.arange(v) % k, np.ones(v), revision=3
+    )
     path = tmp_path_factory.mktemp("snap") / "kb.db.counts.npz"
     matrix_cache.save(path, "token", matrix)
     back = matrix_cache.load(path, "token")
@@ -99,8 +116,15 @@ def test_the_counts_snapshot_gives_back_every_name_and_word_exactly(tmp_path_fac
 
 def test_a_task_named_with_a_trailing_nul_by_an_older_capa_keeps_its_name_through_the_snapshot(tmp_path):
     """The case issue 33 found: such a name came back as another, real task's."""
-    matrix = CountsMatrix.from_columns(["drinking", "drinking\x00"], np.array([1, 2]), ["cup"], np.array([0, 2]),
-                                       np.array([0, 1]), np.array([3.0, 4.0]), revision=1)
+    matrix = CountsMatrix.from_columns(
+        ["drinking", "drinking\x00"],
+        np.array([1, 2]),
+        ["cup"],
+        np.array([0, 2]),
+        np.array([0, 1]),
+        np.array([3.0, 4.0]),
+        revision=1,
+    )
     matrix_cache.save(tmp_path / "s.npz", "t", matrix)
     back = matrix_cache.load(tmp_path / "s.npz", "t")
     assert back is not None and back.task_names == ["drinking", "drinking\x00"]

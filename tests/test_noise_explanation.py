@@ -51,8 +51,13 @@ def _probes(change: str, obs_noise: float = 0.0, envs: int = 16, steps: int = 20
         follows = np.zeros(len(o), dtype=bool)
         follows[1:] = (o[1:] == nxt[:-1]).all(axis=1)
         weights = model.weights[t][a]
-        yield {"errors": nxt - predict_rows(o, weights), "variance": variance[t],
-               "jacobians": jacobians(o, weights), "labels": a, "follows": follows}
+        yield {
+            "errors": nxt - predict_rows(o, weights),
+            "variance": variance[t],
+            "jacobians": jacobians(o, weights),
+            "labels": a,
+            "follows": follows,
+        }
 
 
 def _explained(change: str, obs_noise: float = 0.0, **kw) -> int:
@@ -66,8 +71,16 @@ def test_noise_on_the_readings_explains_a_probe_and_changes_of_the_dynamics_do_n
     noise's do (issue 26: friction=0.47 and force_left=0.21 were both read as noise)."""
     for level in (0.01, 0.05, 0.1):
         assert _explained("push=1", level) >= 13, level  # of 16 (16 at this seed; white noise fails by chance)
-    for change in ("force_left=0.2", "friction=0.47", "friction=0.1", "masspole=3", "push=0.97", "gravity=3",
-                   "scale=1:1.5", "force_left=0.2+bias=1:-0.11"):
+    for change in (
+        "force_left=0.2",
+        "friction=0.47",
+        "friction=0.1",
+        "masspole=3",
+        "push=0.97",
+        "gravity=3",
+        "scale=1:1.5",
+        "force_left=0.2+bias=1:-0.11",
+    ):
         assert _explained(change) == 0, change
 
 
@@ -92,8 +105,10 @@ def test_the_explaining_noise_of_alternating_errors_is_not_white():
     explaining = noise.explaining_noise(errors, np.ones((20, 1, 1)), follows)
     assert noise.whiteness(explaining)[0] < -noise.WHITE
     white = np.random.default_rng(0).normal(size=(21, 1))
-    assert abs(noise.whiteness(noise.explaining_noise(white[1:] - white[:-1], np.ones((20, 1, 1)), follows))[0]) \
+    assert (
+        abs(noise.whiteness(noise.explaining_noise(white[1:] - white[:-1], np.ones((20, 1, 1)), follows))[0])
         < noise.WHITE
+    )
     np.testing.assert_allclose(noise.by_action(errors, np.tile([0, 1], 10)), [1.0])  # the action explains all
 
 
@@ -140,6 +155,7 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
     """Sensor noise appears mid-run and goes again: the learner explains it as noise on its
     readings (no map, no delay, no new context) and sees it go (issue 26: every trial had
     started a new context carrying a map that had not explained the probe)."""
+
     def switch(k, learner, env):
         if k in (1800, 2800):
             env.set_noisy(k == 1800)

@@ -141,9 +141,11 @@ def test_a_write_in_another_language_is_refused(kb):
 
 
 def _normalise_in_a_new_process(cache: Path, words: list[str]) -> dict:
-    code = ("import json, sys; from capa.kb.normalize import normalize_keywords; "
-            f"out = normalize_keywords({words!r}); "
-            "print(json.dumps({'words': out, 'simplemma': 'simplemma' in sys.modules}))")
+    code = (
+        "import json, sys; from capa.kb.normalize import normalize_keywords; "
+        f"out = normalize_keywords({words!r}); "
+        "print(json.dumps({'words': out, 'simplemma': 'simplemma' in sys.modules}))"
+    )
     env = {**os.environ, "CAPA_CACHE_DIR": str(cache)}
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     return json.loads(done.stdout)
@@ -165,8 +167,10 @@ def test_a_damaged_lemma_memo_is_only_a_slower_answer(tmp_path):
     damaged = tmp_path / path.name
     damaged.write_bytes(b"this is not a database" * 100)
     assert _normalise_in_a_new_process(tmp_path, ["cups", "chairs"])["words"] == ["cup", "chair"]
-    assert _normalise_in_a_new_process(tmp_path, ["cups", "chairs"]) == {"words": ["cup", "chair"],
-                                                                        "simplemma": False}  # rebuilt
+    assert _normalise_in_a_new_process(tmp_path, ["cups", "chairs"]) == {
+        "words": ["cup", "chair"],
+        "simplemma": False,
+    }  # rebuilt
     unwritable = tmp_path / "file-not-folder"
     unwritable.write_text("x")
     assert _normalise_in_a_new_process(unwritable, ["cups"])["words"] == ["cup"]

@@ -11,8 +11,21 @@ from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Change
 from capa.rl.envs.physics import PRESETS, integrate
 
-SUITE = ("force_left=0", "force_right=0.3", "push=0.95", "delay=2", "swap=0,2", "flip=3", "scale=1:2",
-         "offset=0.01", "masspole=5", "friction=0.3", "drift=2", "gravity=2", "invert")
+SUITE = (
+    "force_left=0",
+    "force_right=0.3",
+    "push=0.95",
+    "delay=2",
+    "swap=0,2",
+    "flip=3",
+    "scale=1:2",
+    "offset=0.01",
+    "masspole=5",
+    "friction=0.3",
+    "drift=2",
+    "gravity=2",
+    "invert",
+)
 
 
 @pytest.mark.parametrize("text", SUITE)
@@ -20,14 +33,27 @@ def test_every_change_prints_back_as_it_parses(text):
     assert str(Change.parse(text)) == text and Change.parse(str(Change.parse(text))) == Change.parse(text)
 
 
-@pytest.mark.parametrize("text, fragment", [
-    ("swap=0", "two readings"), ("swap=1,1", "two different"), ("swap=0,4", "readings 0-3"),
-    ("flip=x", "not an observation index"), ("scale=2", "READING:FACTOR"), ("scale=2:0", "non-zero"),
-    ("scale=2:nan", "finite"), ("delay=1.5", "whole number"), ("delay=-1", "0 or more"), ("delay=51", "delay takes from 0 to 50"),
-    ("friction=-0.1", "0 or more"), ("masspole=0", "positive"), ("drift=inf", "finite"),
-    ("force_left=1e9", "force_left takes from -100 to 100"),
-    ("offset=0.3", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen"),
-    ("drift_masspole=200", r"from 0 \(excluded\) to 100")])
+@pytest.mark.parametrize(
+    "text, fragment",
+    [
+        ("swap=0", "two readings"),
+        ("swap=1,1", "two different"),
+        ("swap=0,4", "readings 0-3"),
+        ("flip=x", "not an observation index"),
+        ("scale=2", "READING:FACTOR"),
+        ("scale=2:0", "non-zero"),
+        ("scale=2:nan", "finite"),
+        ("delay=1.5", "whole number"),
+        ("delay=-1", "0 or more"),
+        ("delay=51", "delay takes from 0 to 50"),
+        ("friction=-0.1", "0 or more"),
+        ("masspole=0", "positive"),
+        ("drift=inf", "finite"),
+        ("force_left=1e9", "force_left takes from -100 to 100"),
+        ("offset=0.3", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen"),
+        ("drift_masspole=200", r"from 0 \(excluded\) to 100"),
+    ],
+)
 def test_bad_suite_values_are_one_clear_error(text, fragment):
     with pytest.raises(InputError, match=fragment):
         Change.parse(text)
@@ -74,9 +100,15 @@ def test_delay_applies_each_action_n_steps_late_and_nothing_first():
     np.testing.assert_array_equal(changed.state, np.array(state))
 
 
-@pytest.mark.parametrize("change, reading", [
-    ("swap=0,2", lambda s: s[[2, 1, 0, 3]]), ("flip=3", lambda s: s * np.float32([1, 1, 1, -1])),
-    ("scale=1:2", lambda s: s * np.float32([1, 2, 1, 1])), ("offset=0.01", lambda s: s + np.float32([0, 0, 0.01, 0]))])
+@pytest.mark.parametrize(
+    "change, reading",
+    [
+        ("swap=0,2", lambda s: s[[2, 1, 0, 3]]),
+        ("flip=3", lambda s: s * np.float32([1, 1, 1, -1])),
+        ("scale=1:2", lambda s: s * np.float32([1, 2, 1, 1])),
+        ("offset=0.01", lambda s: s + np.float32([0, 0, 0.01, 0])),
+    ],
+)
 def test_a_sensor_change_alters_the_reading_not_the_physics(change, reading):
     got, want, changed, plain = _pair(change, [0, 1, 1, 0, 1])
     np.testing.assert_array_equal(changed.state, plain.state)
@@ -103,9 +135,15 @@ def test_friction_by_hand_one_substep():
     assert x_dot == pytest.approx(1.0 + 0.001 * xacc, abs=1e-15)
     assert theta_dot == pytest.approx(0.001 * thetaacc, abs=1e-15)
     moving_left = integrate(0.0, -1.0, 0.0, 0.0, 10.0, p)[1]
-    assert moving_left == pytest.approx(-1.0 + 0.001 * ((10.0 + 0.3 * total * 9.81) / total
-                                                       - 0.05 * ((0 - (10.0 + 0.3 * total * 9.81) / total)
-                                                                 / (0.5 * (4 / 3 - 0.1 / total))) / total), abs=1e-15)
+    assert moving_left == pytest.approx(
+        -1.0
+        + 0.001
+        * (
+            (10.0 + 0.3 * total * 9.81) / total
+            - 0.05 * ((0 - (10.0 + 0.3 * total * 9.81) / total) / (0.5 * (4 / 3 - 0.1 / total))) / total
+        ),
+        abs=1e-15,
+    )
 
 
 def test_drift_ramps_gravity_over_b_and_stays_at_the_end():

@@ -34,7 +34,9 @@ def test_a_binary_that_exits_at_once_says_so_with_its_exit_code(tmp_path):
 
 def test_a_dying_binary_quotes_the_tail_of_its_stderr(tmp_path):
     binary = _script(tmp_path, 'echo "loading" >&2; echo "Segmentation fault in Memory_Conceptualize" >&2; exit 7')
-    with pytest.raises(CapaError, match="exit code 7; its stderr ends: loading | Segmentation fault in Memory_Conceptualize"):
+    with pytest.raises(
+        CapaError, match="exit code 7; its stderr ends: loading | Segmentation fault in Memory_Conceptualize"
+    ):
         NAR(binary, ONAConfig(binary=binary))
 
 
@@ -99,7 +101,10 @@ def test_trials_whose_reasoners_would_not_fit_in_memory_are_refused_before_any_s
     monkeypatch.setattr(learners, "available_memory", lambda: 2 * one)
     started = []
     monkeypatch.setattr(ONALearner, "__init__", lambda self, *a: started.append(a))
-    with pytest.raises(InputError, match=r"ona with these settings and 3 trial\(s\) needs at least .* "
-                                         r"\(lower --trials: each trial is a NAR process"):
+    with pytest.raises(
+        InputError,
+        match=r"ona with these settings and 3 trial\(s\) needs at least .* "
+        r"\(lower --trials: each trial is a NAR process",
+    ):
         make_learner("ona", config, 3, 4, 3, seed=0)
     assert not started

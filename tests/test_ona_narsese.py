@@ -28,15 +28,18 @@ def test_the_seeds_four_buckets():
     assert encode(obs(0.0, 0.02, x=0.5, v=-0.1), "t") == "<t2 --> state>. :|:"
 
 
-@pytest.mark.parametrize("theta, omega, line", [
-    # theta edges -0.06 -0.02 -0.005 0 0.005 0.02 0.06; omega edges -0.5 -0.15 0 0.15 0.5
-    (0.01, -0.2, "<(t5 * w1) --> state>. :|:"),  # 0.005 < 0.01 <= 0.02; -0.5 <= -0.2 < -0.15
-    (0.0, 0.0, "<(t4 * w3) --> state>. :|:"),  # zero opens the first bucket above it, as the seed's
-    (-0.004, 0.5, "<(t3 * w4) --> state>. :|:"),  # 0.5 is an edge: it belongs to the bucket on its zero side
-    (-0.3, 2.0, "<(t0 * w5) --> state>. :|:"),  # beyond the outer edges
-    (0.3, -2.0, "<(t7 * w0) --> state>. :|:"),
-    (0.03, 0.3, "<(t6 * w4) --> state>. :|:"),
-])
+@pytest.mark.parametrize(
+    "theta, omega, line",
+    [
+        # theta edges -0.06 -0.02 -0.005 0 0.005 0.02 0.06; omega edges -0.5 -0.15 0 0.15 0.5
+        (0.01, -0.2, "<(t5 * w1) --> state>. :|:"),  # 0.005 < 0.01 <= 0.02; -0.5 <= -0.2 < -0.15
+        (0.0, 0.0, "<(t4 * w3) --> state>. :|:"),  # zero opens the first bucket above it, as the seed's
+        (-0.004, 0.5, "<(t3 * w4) --> state>. :|:"),  # 0.5 is an edge: it belongs to the bucket on its zero side
+        (-0.3, 2.0, "<(t0 * w5) --> state>. :|:"),  # beyond the outer edges
+        (0.3, -2.0, "<(t7 * w0) --> state>. :|:"),
+        (0.03, 0.3, "<(t6 * w4) --> state>. :|:"),
+    ],
+)
 def test_the_finer_grid(theta, omega, line):
     assert encode(obs(theta, omega), encoding="fine") == line
 
@@ -60,24 +63,30 @@ def test_bucketing_on_the_seeds_edges_is_the_seeds_intervals():
     assert len(FINE_EDGES["t"]) + 1 == 8 and len(FINE_EDGES["w"]) + 1 == 6
 
 
-@pytest.mark.parametrize("theta, omega, line", [
-    (0.05, 0.3, "<(right * falling) --> pole>. :|:"),  # leaning right, moving right
-    (0.05, -0.3, "<(right * rising) --> pole>. :|:"),  # leaning right, coming back
-    (-0.05, -0.1, "<(left * falling) --> pole>. :|:"),
-    (-0.05, 0.1, "<(left * rising) --> pole>. :|:"),
-    (-0.05, 0.0, "<(left * falling) --> pole>. :|:"),  # still: gravity pulls it further over
-    (0.05, 0.0, "<(right * falling) --> pole>. :|:"),
-])
+@pytest.mark.parametrize(
+    "theta, omega, line",
+    [
+        (0.05, 0.3, "<(right * falling) --> pole>. :|:"),  # leaning right, moving right
+        (0.05, -0.3, "<(right * rising) --> pole>. :|:"),  # leaning right, coming back
+        (-0.05, -0.1, "<(left * falling) --> pole>. :|:"),
+        (-0.05, 0.1, "<(left * rising) --> pole>. :|:"),
+        (-0.05, 0.0, "<(left * falling) --> pole>. :|:"),  # still: gravity pulls it further over
+        (0.05, 0.0, "<(right * falling) --> pole>. :|:"),
+    ],
+)
 def test_the_relational_encoding(theta, omega, line):
     assert encode(obs(theta, omega, x=2.0, v=1.0), encoding="relational") == line  # the cart does not count
 
 
-@pytest.mark.parametrize("theta, omega, line", [
-    (0.02, 0.3, "<((right * near) * falling) --> pole>. :|:"),  # the band the feedback rewards, inclusive
-    (0.03, -0.3, "<((right * far) * rising) --> pole>. :|:"),
-    (-0.01, 0.1, "<((left * near) * rising) --> pole>. :|:"),
-    (-0.2, -0.1, "<((left * far) * falling) --> pole>. :|:"),
-])
+@pytest.mark.parametrize(
+    "theta, omega, line",
+    [
+        (0.02, 0.3, "<((right * near) * falling) --> pole>. :|:"),  # the band the feedback rewards, inclusive
+        (0.03, -0.3, "<((right * far) * rising) --> pole>. :|:"),
+        (-0.01, 0.1, "<((left * near) * rising) --> pole>. :|:"),
+        (-0.2, -0.1, "<((left * far) * falling) --> pole>. :|:"),
+    ],
+)
 def test_the_banded_relational_encoding(theta, omega, line):
     assert encode(obs(theta, omega), encoding="banded") == line
 
@@ -87,23 +96,32 @@ def test_the_phase_signal_joins_every_encoding():
     assert encode(obs(0.01, -0.2, phase=0.0), encoding="fine") == "<((t5 * w1) * p0) --> state>. :|:"
 
 
-@pytest.mark.parametrize("theta, terminated, kind, line", [
-    (0.02, False, "balance", "good. :|:"),  # the centre buckets end at 0.02 rad, inclusive
-    (-0.019, False, "balance", "good. :|:"),
-    (0.03, False, "balance", "good. :|: %0%"),  # up, but not balanced
-    (0.0, True, "balance", "good. :|: %0%"),  # the cart left the track
-    (0.03, False, "alive", "good. :|:"),
-    (0.2, True, "alive", "good. :|: %0%"),
-])
+@pytest.mark.parametrize(
+    "theta, terminated, kind, line",
+    [
+        (0.02, False, "balance", "good. :|:"),  # the centre buckets end at 0.02 rad, inclusive
+        (-0.019, False, "balance", "good. :|:"),
+        (0.03, False, "balance", "good. :|: %0%"),  # up, but not balanced
+        (0.0, True, "balance", "good. :|: %0%"),  # the cart left the track
+        (0.03, False, "alive", "good. :|:"),
+        (0.2, True, "alive", "good. :|: %0%"),
+    ],
+)
 def test_the_feedback(theta, terminated, kind, line):
     assert feedback(obs(theta, 0.0), terminated, kind) == line
 
 
-@pytest.mark.parametrize("setting, fragment", [
-    ("feedback=reward", "choose from balance, alive"), ("state=xyz", "subset of the letters"),
-    ("state=tt", "subset of the letters"), ("babbling=2", "babbling in [0, 1]"),
-    ("encoding=grid", "choose from buckets, fine, relational, banded"), ("decision_threshold=1", "in [0, 1["),
-])
+@pytest.mark.parametrize(
+    "setting, fragment",
+    [
+        ("feedback=reward", "choose from balance, alive"),
+        ("state=xyz", "subset of the letters"),
+        ("state=tt", "subset of the letters"),
+        ("babbling=2", "babbling in [0, 1]"),
+        ("encoding=grid", "choose from buckets, fine, relational, banded"),
+        ("decision_threshold=1", "in [0, 1["),
+    ],
+)
 def test_bad_settings(setting, fragment):
     key, value = setting.split("=")
     with pytest.raises(InputError, match=re.escape(fragment)):
@@ -113,8 +131,9 @@ def test_bad_settings(setting, fragment):
 def test_a_step_is_one_exchange_carrying_the_last_feedback_and_the_next_state(fake_ona, tmp_path):
     """ONA gets the lines it got from two exchanges a step (feedback, its cycles, state, goal,
     their cycles), in one write and one read."""
-    learner = make_learner("ona", ONAConfig(binary=fake_ona, cycles=5, feedback_cycles=3, encoding="relational"),
-                           1, 4, 3, seed=0)
+    learner = make_learner(
+        "ona", ONAConfig(binary=fake_ona, cycles=5, feedback_cycles=3, encoding="relational"), 1, 4, 3, seed=0
+    )
     nar = learner.nars[0]
     with open(tmp_path / "sent", "wb") as sent:
         nar.transcript = sent
@@ -128,8 +147,10 @@ def test_a_step_is_one_exchange_carrying_the_last_feedback_and_the_next_state(fa
         finally:
             learner.close()
     text = (tmp_path / "sent").read_text()
-    assert text == ("<(right * falling) --> pole>. :|:\ngood! :|:\n5\n"
-                    "good. :|:\n3\n<(right * rising) --> pole>. :|:\ngood! :|:\n5\n")
+    assert text == (
+        "<(right * falling) --> pole>. :|:\ngood! :|:\n5\n"
+        "good. :|:\n3\n<(right * rising) --> pole>. :|:\ngood! :|:\n5\n"
+    )
     assert written_after_observe == len("<(right * falling) --> pole>. :|:\ngood! :|:\n5\n")  # observe waits
 
 

@@ -25,7 +25,9 @@ def split_reference(tmp_path_factory):
         seen: list[str] = []
         event.listen(kb.engine, "before_cursor_execute", lambda conn, cursor, sql, *a: seen.append(sql))
         [run] = sweeps.run_all(kb, [sweeps.Sweep("q", {}, CONFIG, part_trials=1)], LocalExecutor())
-        writes = [i + 1 for i, sql in enumerate(seen) if sql.lstrip().split()[0].upper() in ("INSERT", "UPDATE", "DELETE")]
+        writes = [
+            i + 1 for i, sql in enumerate(seen) if sql.lstrip().split()[0].upper() in ("INSERT", "UPDATE", "DELETE")
+        ]
         return outcome(run), writes
 
 
@@ -53,8 +55,9 @@ def test_a_part_is_stored_once_whatever_a_retried_worker_sends(file_url):
     with KnowledgeBase(file_url) as kb:
         result = run_part(Part("q", {}, CONFIG, first=0, count=1))
         with kb.begin() as conn:
-            run_id = aba_store.create_run(conn, learner="q", condition="simple", trials=3, seed=3, config={},
-                                          learner_config={}, versions={})
+            run_id = aba_store.create_run(
+                conn, learner="q", condition="simple", trials=3, seed=3, config={}, learner_config={}, versions={}
+            )
             assert aba_store.save_part(conn, run_id, 0, result.logs, seconds=1.0, steps=result.steps, worker="w1")
             assert not aba_store.save_part(conn, run_id, 0, result.logs, seconds=1.0, steps=result.steps, worker="w2")
             run = aba_store.load_run(conn, run_id)
@@ -74,8 +77,11 @@ def test_split_runs_are_queued_until_their_first_part_is_stored(tmp_path):
                 yield i, result
 
     with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
-        sweeps.run_all(kb, [sweeps.Sweep("q", {}, CONFIG, part_trials=2), sweeps.Sweep("pg", {}, CONFIG, part_trials=2)],
-                       Watching())
+        sweeps.run_all(
+            kb,
+            [sweeps.Sweep("q", {}, CONFIG, part_trials=2), sweeps.Sweep("pg", {}, CONFIG, part_trials=2)],
+            Watching(),
+        )
         with kb.begin() as conn:
             final = [r["status"] for r in aba_store.list_runs(conn)]
     # Before each part is stored: both queued; q's first part in; q done; pg's first part in.

@@ -23,7 +23,10 @@ pytestmark = pytest.mark.skipif(not PG_URL, reason="CAPA_TEST_PG_URL is not set 
 
 def test_migrations_match_the_models_on_postgresql(pg_url):
     with KnowledgeBase(pg_url) as kb, kb.engine.connect() as conn:
-        assert compare_metadata(MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}), Base.metadata) == []
+        assert (
+            compare_metadata(MigrationContext.configure(conn, opts={"version_table": VERSION_TABLE}), Base.metadata)
+            == []
+        )
 
 
 def test_build_detect_agree_with_sqlite_and_rebuild_counts_nothing(pg_url, tmp_path):
@@ -38,8 +41,9 @@ def test_build_detect_agree_with_sqlite_and_rebuild_counts_nothing(pg_url, tmp_p
             assert again.totals.increments == 0
             with kb.begin() as conn:
                 counts = all_counts(conn)
-            found = detect(kb, make_method("evidence"), [x["keywords"] for x in stream],
-                           ThresholdChoice(Thresholds(), "default"))
+            found = detect(
+                kb, make_method("evidence"), [x["keywords"] for x in stream], ThresholdChoice(Thresholds(), "default")
+            )
             verdicts[url] = (counts, [(r.task, r.decision, round(r.similarity, 9)) for r in found.results])
     pg, lite = verdicts.values()
     assert pg == lite
@@ -101,8 +105,13 @@ def _drop_connections(url: str) -> int:
     name = make_url(url).database
     admin = create_engine(make_url(url).set(database="postgres"), isolation_level="AUTOCOMMIT")
     with admin.connect() as conn:
-        dropped = conn.execute(text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
-                                    "WHERE datname = :name AND pid <> pg_backend_pid()"), {"name": name}).scalar()
+        dropped = conn.execute(
+            text(
+                "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                "WHERE datname = :name AND pid <> pg_backend_pid()"
+            ),
+            {"name": name},
+        ).scalar()
     admin.dispose()
     return int(dropped)
 

@@ -46,8 +46,19 @@ def _runs(db_url: str) -> list[dict]:
 
 def test_the_ray_executor_gives_the_local_executors_results(cli, db_url, cluster):
     for executor in ("local", "ray"):
-        result = cli("abatest", "--learner", "ddqn", "--condition", "simple,invsig", "--part-trials", "2",
-                     "--executor", executor, *SMALL, "--json")
+        result = cli(
+            "abatest",
+            "--learner",
+            "ddqn",
+            "--condition",
+            "simple,invsig",
+            "--part-trials",
+            "2",
+            "--executor",
+            executor,
+            *SMALL,
+            "--json",
+        )
         assert result.exit_code == 0, result.output
     runs = _runs(db_url)
     assert len(runs) == 4 and all(r["status"] == "done" for r in runs)
@@ -81,8 +92,25 @@ def test_an_address_that_does_not_answer_is_one_error_within_seconds_and_nothing
 
 
 def test_tune_on_ray_scores_each_setting_as_the_local_evaluation_does(cli, db_url, cluster):
-    result = cli("tune", "--learner", "q", "--table1", "--settings", "3", "--trials", "2", "--max-epochs", "20",
-                 "--success-window", "5", "--every", "5", "--executor", "ray", "--json")
+    result = cli(
+        "tune",
+        "--learner",
+        "q",
+        "--table1",
+        "--settings",
+        "3",
+        "--trials",
+        "2",
+        "--max-epochs",
+        "20",
+        "--success-window",
+        "5",
+        "--every",
+        "5",
+        "--executor",
+        "ray",
+        "--json",
+    )
     assert result.exit_code == 0, result.output
     tried = json.loads(result.stdout)["settings_tried"]
     assert len(tried) == 3
@@ -135,8 +163,10 @@ def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monke
         signal.signal(signal.SIGINT, previous)
 
 
-@pytest.mark.skipif(not os.environ.get("CAPA_TEST_RAY_ADDRESS") or not os.environ.get("RAY_AUTH_TOKEN_PATH"),
-                    reason="needs the head .ci/run starts, which checks an authentication token")
+@pytest.mark.skipif(
+    not os.environ.get("CAPA_TEST_RAY_ADDRESS") or not os.environ.get("RAY_AUTH_TOKEN_PATH"),
+    reason="needs the head .ci/run starts, which checks an authentication token",
+)
 def test_a_head_that_refuses_the_token_is_one_error_and_nothing_is_stored(tmp_path):
     """Run in a fresh process: this one may already hold a connection made with the right token."""
     import secrets
@@ -148,9 +178,26 @@ def test_a_head_that_refuses_the_token_is_one_error_and_nothing_is_stored(tmp_pa
     wrong.chmod(0o600)
     url = f"sqlite:///{tmp_path / 'capa.db'}"
     result = subprocess.run(
-        [sys.executable, "-c", "from capa.cli import main; main()", "--db", url, "abatest", "--learner", "q",
-         "--executor", "ray", "--ray-address", os.environ["CAPA_TEST_RAY_ADDRESS"], *SMALL],
-        capture_output=True, text=True, timeout=120, env={**os.environ, "RAY_AUTH_TOKEN_PATH": str(wrong)})
+        [
+            sys.executable,
+            "-c",
+            "from capa.cli import main; main()",
+            "--db",
+            url,
+            "abatest",
+            "--learner",
+            "q",
+            "--executor",
+            "ray",
+            "--ray-address",
+            os.environ["CAPA_TEST_RAY_ADDRESS"],
+            *SMALL,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "RAY_AUTH_TOKEN_PATH": str(wrong)},
+    )
     assert result.returncode != 0 and "Traceback" not in result.stderr
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "cannot join the Ray cluster" in errors[0] and "token" in errors[0].lower()

@@ -39,9 +39,28 @@ def _photo(name: str) -> Path:
 def _pyscenedetect_starts(path: Path, downscale: int, min_frames: int, frame_skip: int) -> list[int]:
     """Scene starts (0-based frames) as `scenedetect ... detect-adaptive list-scenes` prints them."""
     result = subprocess.run(
-        [sys.executable, "-m", "scenedetect", "-i", str(path), "-b", "opencv", "-d", str(downscale),
-         "-fs", str(frame_skip), "detect-adaptive", "-m", str(min_frames), "list-scenes", "-n"],
-        capture_output=True, text=True, timeout=120)
+        [
+            sys.executable,
+            "-m",
+            "scenedetect",
+            "-i",
+            str(path),
+            "-b",
+            "opencv",
+            "-d",
+            str(downscale),
+            "-fs",
+            str(frame_skip),
+            "detect-adaptive",
+            "-m",
+            str(min_frames),
+            "list-scenes",
+            "-n",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 0, result.stderr[-500:]
     rows = re.findall(r"^\s*\|\s+\d+\s+\|\s+(\d+)\s+\|", result.stdout + result.stderr, flags=re.M)
     return [int(start) - 1 for start in rows]  # the table counts frames from 1
@@ -52,8 +71,9 @@ def test_a_real_clip_is_cut_where_pyscenedetects_command_line_cuts_it(frame_skip
     clip = _clip()
     options = KeyframeOptions(frame_skip=frame_skip)
     spans, fps = scenes(clip, options)
-    theirs = _pyscenedetect_starts(clip, downscale=640 // 160, min_frames=round(options.min_scene_len * fps),
-                                   frame_skip=frame_skip)
+    theirs = _pyscenedetect_starts(
+        clip, downscale=640 // 160, min_frames=round(options.min_scene_len * fps), frame_skip=frame_skip
+    )
     ours = [start for start, _ in spans]
     assert len(theirs) >= 3, theirs  # a clip with cuts in it, or the comparison says little
     assert len(ours) == len(theirs) and all(abs(a - b) <= 1 for a, b in zip(ours, theirs)), (ours, theirs)
@@ -79,8 +99,12 @@ def test_the_stub_sees_the_astronauts_face_and_none_on_the_coffee():
 
 def test_ingest_build_and_detect_on_real_media(cli, tmp_path):
     media = tmp_path / "media"
-    for task, source in (("cycling", _clip()), ("portrait", _photo("astronaut.png")),
-                         ("coffee", _photo("coffee.png")), ("cat", _photo("chelsea.png"))):
+    for task, source in (
+        ("cycling", _clip()),
+        ("portrait", _photo("astronaut.png")),
+        ("coffee", _photo("coffee.png")),
+        ("cat", _photo("chelsea.png")),
+    ):
         (media / task).mkdir(parents=True)
         shutil.copy(source, media / task / source.name)
     ingested = cli("ingest", str(media), "--json")

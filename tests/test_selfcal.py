@@ -62,8 +62,17 @@ def test_family_similar_tasks_share_words_with_their_parent_and_unfamiliar_ones_
             assert world.spec["unseen_min"] - 1e-9 <= unseen <= world.spec["unseen_max"] + 1e-9
 
 
-@pytest.mark.parametrize("pairs", [{"tasks": "4"}, {"tasks": "51"}, {"scene_share": "0.5"}, {"min_words": "4.5"},
-                                   {"nonsense": "1"}, {"vocab": "many"}])
+@pytest.mark.parametrize(
+    "pairs",
+    [
+        {"tasks": "4"},
+        {"tasks": "51"},
+        {"scene_share": "0.5"},
+        {"min_words": "4.5"},
+        {"nonsense": "1"},
+        {"vocab": "many"},
+    ],
+)
 def test_a_family_parameter_outside_its_range_is_one_input_error(pairs):
     with pytest.raises(InputError):
         parse_family(pairs)
@@ -95,8 +104,9 @@ def test_self_calibration_lands_near_a_labelled_fit_on_a_small_kb(tmp_path):
     fitted = detection.self_calibrate(kb)
     stream = list(world.lines("stream", 1))
     truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
-    labelled = detection.fit_thresholds(kb, make_method("hypotheses"), [list(keyword_counts(x["keywords"]))
-                                                                        for x in stream], truths)
+    labelled = detection.fit_thresholds(
+        kb, make_method("hypotheses"), [list(keyword_counts(x["keywords"])) for x in stream], truths
+    )
     assert abs(labelled["known"] - fitted["known"]) <= 0.1
     assert abs(labelled["similar"] - fitted["similar"]) <= 0.3
     assert labelled["before"]["decision_accuracy"] >= labelled["after"]["decision_accuracy"] - 0.05
@@ -130,12 +140,16 @@ def test_build_self_calibrates_once_per_revision_and_detect_uses_it(cli, tmp_pat
     assert again["unchanged"] and again["calibration"] == first["calibration"]
     data = json.loads(cli("detect", "--keywords", "zzz, yyy", "--json", "--no-record").stdout)
     assert data["detector"]["thresholds_from"] == f"self-calibration #{first['calibration']}"
-    assert data["detector"]["known_threshold"] == first["known"] and data["detector"]["rho_u"] == first["params"]["rho_u"]
+    assert (
+        data["detector"]["known_threshold"] == first["known"] and data["detector"]["rho_u"] == first["params"]["rho_u"]
+    )
     listed = json.loads(cli("kb", "calibrate", "--list", "--json").stdout)
     assert [(r["kind"], r["in_use"]) for r in listed] == [("self", True)]
     # Parameters given by hand turn the self-fit off for that run.
     hand = json.loads(cli("detect", "--keywords", "zzz", "-p", "rho_u=0.5", "--json", "--no-record").stdout)
-    assert hand["detector"]["rho_u"] == 0.5 and hand["detector"]["thresholds_from"] != data["detector"]["thresholds_from"]
+    assert (
+        hand["detector"]["rho_u"] == 0.5 and hand["detector"]["thresholds_from"] != data["detector"]["thresholds_from"]
+    )
 
 
 def test_never_known_where_the_derived_hypothesis_outweighs_the_known_one():
@@ -165,8 +179,16 @@ def test_the_running_example_decides_similar_with_the_three_outcomes_in_json(cli
     train = tmp_path / "a.jsonl"
     assert cli("kb", "synth", "--world", "activity", "--out", str(train)).exit_code == 0
     assert cli("kb", "build", str(train), "--no-policy").exit_code == 0
-    data = json.loads(cli("detect", "--keywords", "legs, light, room, running, shoes, stride, woman",
-                          "--explain", "--json", "--no-record").stdout)
+    data = json.loads(
+        cli(
+            "detect",
+            "--keywords",
+            "legs, light, room, running, shoes, stride, woman",
+            "--explain",
+            "--json",
+            "--no-record",
+        ).stdout
+    )
     hit = data["detections"][0]
     assert hit["task"] == "walking" and hit["decision"] == "similar"
     assert hit["p_derived"] > hit["p_known"]

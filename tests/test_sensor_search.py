@@ -21,6 +21,8 @@ def _probe(env_kwargs, inverted, steps=20, seed=5):
     obs, _ = env.reset(seed=seed)
     data, _ = transitions(env, steps, rng, obs)
     return tuple(np.concatenate(x) for x in zip(*data))
+
+
 FREE = np.ones(4, dtype=bool)
 
 
@@ -55,10 +57,14 @@ def test_suspects_are_the_readings_out_of_line():
     assert suspects(np.array([0.5, 0.7, 0.9, 0.2]), FREE) == []
 
 
-@pytest.mark.parametrize("change, expected", [
-    ("swap=0,2", Sensors((2, 1, 0, 3), (1.0,) * 4, (0.0,) * 4)),
-    ("flip=3", Sensors((0, 1, 2, 3), (1.0, 1.0, 1.0, -1.0), (0.0,) * 4)),
-    ("invert", Sensors.identity(4))])
+@pytest.mark.parametrize(
+    "change, expected",
+    [
+        ("swap=0,2", Sensors((2, 1, 0, 3), (1.0,) * 4, (0.0,) * 4)),
+        ("flip=3", Sensors((0, 1, 2, 3), (1.0, 1.0, 1.0, -1.0), (0.0,) * 4)),
+        ("invert", Sensors.identity(4)),
+    ],
+)
 def test_a_rewired_sensor_or_a_relabelled_action_is_found(a1, change, expected):
     (best, _, dims), (obs, actions, nxt) = _search(a1, change)
     assert best.sensors == expected
@@ -82,7 +88,9 @@ def test_an_offset_angle_sensor_is_corrected_by_the_fitted_bias(a1):
     (best, others, dims), (obs, actions, nxt) = _search(a1, "offset=0.05")
     fitted = refine([a1], Probe(obs, actions, nxt), PERMS, [best, *others], dims, enough=5.0)
     assert 2 in dims and fitted.sensors.bias[2] == pytest.approx(-0.05, abs=0.005)
-    assert [b for i, b in enumerate(fitted.sensors.bias) if i != 2] == [0.0] * 3 and fitted.sensors.gain[2] == pytest.approx(1, abs=1e-3)
+    assert [b for i, b in enumerate(fitted.sensors.bias) if i != 2] == [0.0] * 3 and fitted.sensors.gain[
+        2
+    ] == pytest.approx(1, abs=1e-3)
 
 
 def test_no_rewiring_explains_a_heavier_pole(a1):

@@ -86,12 +86,15 @@ def test_tasks_and_one_task(server):
     assert httpx.get(f"{server.url}/tasks/nope").status_code == 404
 
 
-@pytest.mark.parametrize("body, fragment", [
-    ({"keywords": []}, "at least 1"),
-    ({"keywords": ["the", "a"]}, "no keywords left"),
-    ({"words": ["cup"]}, "keywords"),
-    ({"keywords": "cup"}, "keywords"),
-])
+@pytest.mark.parametrize(
+    "body, fragment",
+    [
+        ({"keywords": []}, "at least 1"),
+        ({"keywords": ["the", "a"]}, "no keywords left"),
+        ({"words": ["cup"]}, "keywords"),
+        ({"keywords": "cup"}, "keywords"),
+    ],
+)
 def test_bad_requests_are_one_json_error_line(server, body, fragment):
     r = httpx.post(f"{server.url}/observations", json=body)
     assert r.status_code == 422 and fragment in r.json()["error"], r.text
@@ -110,11 +113,14 @@ def test_an_upload_that_is_not_an_image_is_refused_and_an_image_is_seen(kb, tmp_
         image = np.zeros((120, 160, 3), np.uint8)
         image[:] = (30, 160, 200)
         ok, png = cv2.imencode(".png", image)
-        seen = httpx.post(f"{running.url}/observations", files={"image": ("f.png", png.tobytes(), "image/png")},
-                          data={"clip": "cam0"})
+        seen = httpx.post(
+            f"{running.url}/observations", files={"image": ("f.png", png.tobytes(), "image/png")}, data={"clip": "cam0"}
+        )
         assert seen.status_code == 200, seen.text
         assert seen.json()["keywords"] and seen.json()["clip"]["id"] == "cam0"
-        garbage = httpx.post(f"{running.url}/observations", content=b"\xff\xfe", headers={"content-type": "application/json"})
+        garbage = httpx.post(
+            f"{running.url}/observations", content=b"\xff\xfe", headers={"content-type": "application/json"}
+        )
         assert garbage.status_code == 422
     finally:
         running.stop()
@@ -137,8 +143,9 @@ def test_the_token_is_checked_on_every_request(kb):
         assert httpx.post(f"{running.url}/observations", json={"keywords": words}).status_code == 401
         wrong = httpx.get(f"{running.url}/tasks", headers={"Authorization": "Bearer nope"})
         assert wrong.status_code == 401 and TOKEN not in wrong.text
-        right = httpx.post(f"{running.url}/observations", json={"keywords": words},
-                           headers={"Authorization": f"Bearer {TOKEN}"})
+        right = httpx.post(
+            f"{running.url}/observations", json={"keywords": words}, headers={"Authorization": f"Bearer {TOKEN}"}
+        )
         assert right.status_code == 200
         assert httpx.get(f"{running.url}/health").status_code == 200  # liveness needs none
     finally:
@@ -149,7 +156,9 @@ def test_concurrent_requests_lose_no_update(server, kb):
     world = World(WORLD)
     frames = [list(ln["keywords"]) for ln in world.lines("stream", sample_seed=3)][:40]
     with httpx.Client() as client, ThreadPoolExecutor(8) as pool:
-        bodies = list(pool.map(lambda f: client.post(f"{server.url}/observations", json={"keywords": f}).json(), frames))
+        bodies = list(
+            pool.map(lambda f: client.post(f"{server.url}/observations", json={"keywords": f}).json(), frames)
+        )
     assert sorted(b["seq"] for b in bodies) == list(range(40))
     listed = httpx.get(f"{server.url}/detections", params={"since": -1}).json()
     assert len(listed) == 40
@@ -190,7 +199,9 @@ def test_a_body_over_the_bound_is_refused_before_it_is_read(kb):
                 yield b"y" * 10_000
             yield b'"]}'
 
-        streamed = httpx.post(f"{running.url}/observations", content=chunks(), headers={"content-type": "application/json"})
+        streamed = httpx.post(
+            f"{running.url}/observations", content=chunks(), headers={"content-type": "application/json"}
+        )
         assert streamed.status_code == 413
         long = httpx.post(f"{running.url}/observations", json={"keywords": ["z" * 201]})
         many = httpx.post(f"{running.url}/observations", json={"keywords": ["cup"] * 1001})

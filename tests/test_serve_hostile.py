@@ -62,8 +62,12 @@ def _png(width: int, height: int) -> bytes:
     def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
-            + chunk(b"IDAT", zlib.compress(b"\x00" * 10)) + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", zlib.compress(b"\x00" * 10))
+        + chunk(b"IEND", b"")
+    )
 
 
 def _an_image() -> bytes:
@@ -74,8 +78,14 @@ def _an_image() -> bytes:
     return png.tobytes()
 
 
-@pytest.mark.parametrize("path", ["/observations/9223372036854775808/feedback", "/observations/-1/feedback",
-                                  "/observations/99999999999999999999999/feedback"])
+@pytest.mark.parametrize(
+    "path",
+    [
+        "/observations/9223372036854775808/feedback",
+        "/observations/-1/feedback",
+        "/observations/99999999999999999999999/feedback",
+    ],
+)
 def test_an_observation_number_out_of_range_is_422(server, path):
     r = _post(server, path, json={"task": "drinking"})
     assert r.status_code == 422 and set(r.json()) == {"error"} and "seq" in r.json()["error"]
@@ -92,15 +102,23 @@ def test_a_task_name_too_long_for_any_task_is_422(server):
     assert r.status_code == 422 and set(r.json()) == {"error"}
 
 
-@pytest.mark.parametrize("status, request_", [
-    (404, ("GET", "/no/such/route")), (405, ("GET", "/observations")), (405, ("DELETE", "/tasks")),
-    (400, ("POST", "/observations"))])
+@pytest.mark.parametrize(
+    "status, request_",
+    [
+        (404, ("GET", "/no/such/route")),
+        (405, ("GET", "/observations")),
+        (405, ("DELETE", "/tasks")),
+        (400, ("POST", "/observations")),
+    ],
+)
 def test_every_status_answers_the_one_error_envelope(server, status, request_):
     method, path = request_
     kw = {}
     if status == 400:  # a multipart body whose boundary never comes
-        kw = {"content": b"--nope\r\n", "headers": {"content-type": "multipart/form-data; boundary=x",
-                                                    "Authorization": f"Bearer {TOKEN}"}}
+        kw = {
+            "content": b"--nope\r\n",
+            "headers": {"content-type": "multipart/form-data; boundary=x", "Authorization": f"Bearer {TOKEN}"},
+        }
     else:
         kw = {"headers": {"Authorization": f"Bearer {TOKEN}"}}
     r = httpx.request(method, f"{server.url}{path}", **kw)
@@ -123,9 +141,19 @@ def test_an_upload_whose_header_claims_65535_squared_pixels_is_422(server):
     assert r.status_code == 422 and "not an image" in r.json()["error"]
 
 
-@pytest.mark.parametrize("header, status", [
-    (f"Bearer {TOKEN}", 200), (f"bearer {TOKEN}", 200), (f"BEARER {TOKEN}", 200), (f"Bearer   {TOKEN}", 200),
-    (f"Basic {TOKEN}", 401), (TOKEN, 401), (f"Bearer{TOKEN}", 401), ("Bearer", 401)])
+@pytest.mark.parametrize(
+    "header, status",
+    [
+        (f"Bearer {TOKEN}", 200),
+        (f"bearer {TOKEN}", 200),
+        (f"BEARER {TOKEN}", 200),
+        (f"Bearer   {TOKEN}", 200),
+        (f"Basic {TOKEN}", 401),
+        (TOKEN, 401),
+        (f"Bearer{TOKEN}", 401),
+        ("Bearer", 401),
+    ],
+)
 def test_the_bearer_scheme_is_case_insensitive_and_nothing_else_passes(server, header, status):
     r = httpx.get(f"{server.url}/tasks", headers={"Authorization": header})
     assert r.status_code == status and (status == 200 or set(r.json()) == {"error"})
@@ -146,8 +174,12 @@ def test_a_served_process_stops_without_a_traceback_twice(tmp_path):
     env = {**os.environ, "CAPA_CACHE_DIR": str(tmp_path / "cache")}
     for round_ in range(2):  # the second round reads the memo the first one wrote
         port = free_port()
-        proc = subprocess.Popen([sys.executable, "-c", "from capa.cli import main; main()", "--db", str(db),
-                                 "serve", "--port", str(port)], stderr=subprocess.PIPE, text=True, env=env)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", "from capa.cli import main; main()", "--db", str(db), "serve", "--port", str(port)],
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
         try:
             deadline = time.time() + 60
             while time.time() < deadline:

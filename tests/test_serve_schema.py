@@ -37,14 +37,19 @@ def test_every_route_answers_as_its_openapi_document_says(tmp_path):
     failures, operations = [], 0
     # GET /events is a stream that stays open (server-sent events): an example would never end.
     # tests/test_dashboard.py reads it, with and without the token.
-    cases = [(result.ok(), mode) for result in schema.get_all_operations() if result.ok().path != "/events"
-             for mode in (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)]
+    cases = [
+        (result.ok(), mode)
+        for result in schema.get_all_operations()
+        if result.ok().path != "/events"
+        for mode in (schemathesis.GenerationMode.POSITIVE, schemathesis.GenerationMode.NEGATIVE)
+    ]
     for operation, mode in cases:
         operations += mode is schemathesis.GenerationMode.POSITIVE
 
         @given(operation.as_strategy(mode))
-        @settings(max_examples=25, deadline=None, derandomize=True, database=None,
-                  suppress_health_check=list(HealthCheck))
+        @settings(
+            max_examples=25, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck)
+        )
         def check(case):
             case.call_and_validate(headers={"Authorization": f"Bearer {TOKEN}"}, checks=every)
 

@@ -35,7 +35,10 @@ def test_similar_tasks_add_words_no_known_task_uses():
     known_words = {x for t in w.known for x in t.words} | set(w.pool)
     for task in w.novel:
         new = set(task.words) - known_words
-        assert new and (task.kind == "unfamiliar" or set(task.words) >= set(next(k for k in w.known if k.name == task.similar_to).words))
+        assert new and (
+            task.kind == "unfamiliar"
+            or set(task.words) >= set(next(k for k in w.known if k.name == task.similar_to).words)
+        )
 
 
 def test_words_are_already_normalised_and_scene_words_are_shared():

@@ -51,10 +51,15 @@ def test_build_gives_every_task_a_set_packaged_or_templated(kb, tmp_path):
 
 def test_import_is_idempotent_and_links_a_set_when_its_task_arrives(kb, tmp_path):
     with kb.begin() as conn:
-        first = import_responses(conn, [("knitting", "Lovely scarf!"), ("knitting", "Mind the needles."),
-                                        ("knitting", "Lovely scarf!")])
+        first = import_responses(
+            conn, [("knitting", "Lovely scarf!"), ("knitting", "Mind the needles."), ("knitting", "Lovely scarf!")]
+        )
         again = import_responses(conn, [("knitting", "Lovely scarf!")])
-    assert first == {"sets_created": 1, "added": 2, "skipped": 1} and again == {"sets_created": 0, "added": 0, "skipped": 1}
+    assert first == {"sets_created": 1, "added": 2, "skipped": 1} and again == {
+        "sets_created": 0,
+        "added": 0,
+        "skipped": 1,
+    }
     _build(kb, tmp_path, [{"task": "knitting", "keywords": ["wool"]}])
     with kb.begin() as conn:
         (tid,) = conn.execute(select(Task.id).where(Task.name == "knitting")).scalars()
@@ -76,8 +81,10 @@ def test_a_transferred_task_starts_with_a_copy_of_its_parents_set(kb, tmp_path):
     _build(kb, tmp_path, [{"task": "drinking", "keywords": ["cup"]}])
     with kb.begin() as conn:
         parent = conn.execute(Task.__table__.select().where(Task.name == "drinking")).first().id
-        child = conn.execute(insert(Task).returning(Task.id), {"name": "drinking tea", "origin": "transfer",
-                                                              "parent_id": parent, "created_at": utcnow()}).scalar_one()
+        child = conn.execute(
+            insert(Task).returning(Task.id),
+            {"name": "drinking tea", "origin": "transfer", "parent_id": parent, "created_at": utcnow()},
+        ).scalar_one()
         copy_set(conn, parent, child, "drinking tea")
         sets = {s["name"]: s for s in list_sets(conn)}
     assert sets["drinking tea"]["origin"] == "transfer"
@@ -184,7 +191,9 @@ def test_gym_make_builds_the_env_over_a_knowledge_base(db_url, tmp_path):
     env = gym.make("capa/HRITaskSelect-v0", db=db_url, max_tasks=8)
     obs, info = env.reset(seed=0)
     assert obs.shape == (27,) and info["action_mask"].sum() == 3
-    stream = write_jsonl(tmp_path / "s.jsonl", [ln for ln in World(SynthConfig(tasks=3, stream_size=30)).lines("stream")])
+    stream = write_jsonl(
+        tmp_path / "s.jsonl", [ln for ln in World(SynthConfig(tasks=3, stream_size=30)).lines("stream")]
+    )
     env = gym.make("capa/HRITaskSelect-v0", db=db_url, jsonl=str(stream), max_tasks=8, shuffle=False, episode_length=5)
     _, info = env.reset()
     assert 0 <= info["target"] < 3  # a known line's own task, a similar line's similar_to task
@@ -210,8 +219,11 @@ def test_cli_responses_import_list_and_bad_files(cli, tmp_path):
     assert json.loads(cli("kb", "responses", "import", str(good), "--json").stdout)["added"] == 2
     listed = json.loads(cli("kb", "responses", "list", "knitting", "--json").stdout)
     assert listed["responses"] == ["Nice!", "Careful."] and listed["origin"] == "import"
-    for content, fragment in [("{not json", "not valid JSON"), ('{"response": "hi"}', 'needs a "task"'),
-                              ('{"task": "x", "responses": []}', "needs \"response\"")]:
+    for content, fragment in [
+        ("{not json", "not valid JSON"),
+        ('{"response": "hi"}', 'needs a "task"'),
+        ('{"task": "x", "responses": []}', 'needs "response"'),
+    ]:
         bad = tmp_path / "bad.jsonl"
         bad.write_text(content + "\n")
         result = cli("kb", "responses", "import", str(bad))
@@ -229,8 +241,9 @@ def test_a_small_kb_trains_fewer_episodes_and_a_large_one_the_seeds_500():
 
 
 def test_kb_build_says_it_trains_the_policy_and_for_how_long(cli, tmp_path):
-    src = write_jsonl(tmp_path / "two.jsonl", [{"task": "drinking", "keywords": ["cup"]},
-                                              {"task": "walking", "keywords": ["street"]}])
+    src = write_jsonl(
+        tmp_path / "two.jsonl", [{"task": "drinking", "keywords": ["cup"]}, {"task": "walking", "keywords": ["street"]}]
+    )
     result = cli("kb", "build", str(src))
     assert result.exit_code == 0, result.stderr
     assert "training the task-set policy" in result.stderr and "50 PPO episodes over 2 labelled" in result.stderr

@@ -11,9 +11,14 @@ from capa.rl.learners.streams import BLOCK, TrialStreams, trial_seeds
 
 # Quick learners: learning from the first steps, small networks, a low bar so that trials
 # leave A1 at different times and some are in B (dreaming, for capa) while others learn A1.
-QUICK = {"ddqn": {"learning_starts": "32", "hidden": "16", "batch": "16"},
-         "capa": {"learning_starts": "32", "hidden": "16", "batch": "16"},
-         "q": {}, "pg": {}, "ac": {"hidden": "8"}, "ppo": {"n_steps": "32", "minibatch": "16", "hidden": "8"}}
+QUICK = {
+    "ddqn": {"learning_starts": "32", "hidden": "16", "batch": "16"},
+    "capa": {"learning_starts": "32", "hidden": "16", "batch": "16"},
+    "q": {},
+    "pg": {},
+    "ac": {"hidden": "8"},
+    "ppo": {"n_steps": "32", "minibatch": "16", "hidden": "8"},
+}
 
 
 def _run(name: str, change: str, trials: int = 3, first: int = 0, count: int | None = None) -> list[list[int]]:

@@ -21,8 +21,9 @@ SMALL = ["--trials", "2", "--max-epochs", "30", "--success-window", "5", "--ever
 
 
 def outcome(reached: int, median: float, final: float, cap: int = 100) -> A1Outcome:
-    return A1Outcome(trials=4, reached=reached, median_epochs=median, cap=cap, curve=[(25, final)], stopped=False,
-                     seconds=0.0)
+    return A1Outcome(
+        trials=4, reached=reached, median_epochs=median, cap=cap, curve=[(25, final)], stopped=False, seconds=0.0
+    )
 
 
 def test_the_objective_counts_trials_meeting_the_rule_first_then_epochs_then_the_rolling_mean():
@@ -48,15 +49,18 @@ def test_a_range_narrows_the_space_and_never_leaves_it():
     assert [p.name for p in spaces.space("q")] == ["decay_every"]  # the seed gives Q everything else
 
 
-@pytest.mark.parametrize("args,message", [
-    (["--learner", "q", "--range", "lr=0:5", "--table1"], "outside the search space"),
-    (["--learner", "q", "--range", "nothing=1:2"], "not searched for q"),
-    (["--learner", "ddqn", "--range", "buffer=nan:5"], "LOW <= HIGH"),
-    (["--learner", "ddqn", "--set", "buffer=2000", "--range", "buffer=1000:3000"], "searched in this study"),
-    (["--learner", "ddqn", "--study", "bad name!"], "letters, digits"),
-    (["--learner", "ddqn", "--max-epochs", "3"], "below the 100-epoch success window"),
-    (["--learner", "ddqn", "--executor", "spark"], "choose local or ray"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--learner", "q", "--range", "lr=0:5", "--table1"], "outside the search space"),
+        (["--learner", "q", "--range", "nothing=1:2"], "not searched for q"),
+        (["--learner", "ddqn", "--range", "buffer=nan:5"], "LOW <= HIGH"),
+        (["--learner", "ddqn", "--set", "buffer=2000", "--range", "buffer=1000:3000"], "searched in this study"),
+        (["--learner", "ddqn", "--study", "bad name!"], "letters, digits"),
+        (["--learner", "ddqn", "--max-epochs", "3"], "below the 100-epoch success window"),
+        (["--learner", "ddqn", "--executor", "spark"], "choose local or ray"),
+    ],
+)
 def test_bad_tune_input_is_one_line_and_exit_2_with_nothing_stored(cli, db_url, args, message):
     result = cli("tune", *args)
     assert result.exit_code == 2, result.output
@@ -79,8 +83,22 @@ def test_tune_stores_the_study_beside_the_kb_and_its_best_becomes_a_preset(cli, 
     listed = json.loads(cli("tune", "list", "--json").stdout)
     assert [(s["study"], s["learner"], s["settings_tried"]) for s in listed] == [("pg-a1", "pg", 3)]
     # The preset is the best setting; abatest runs with it.
-    run = json.loads(cli("abatest", "--learner", "pg", "--preset", "pg-a1", "--trials", "1", "--max-epochs", "10",
-                         "--success-window", "5", "--json").stdout)
+    run = json.loads(
+        cli(
+            "abatest",
+            "--learner",
+            "pg",
+            "--preset",
+            "pg-a1",
+            "--trials",
+            "1",
+            "--max-epochs",
+            "10",
+            "--success-window",
+            "5",
+            "--json",
+        ).stdout
+    )
     with KnowledgeBase(db_url) as kb, kb.begin() as conn:
         from capa.kb.aba_store import load_run
 
@@ -115,8 +133,24 @@ def test_unknown_study_and_preset_are_one_line_exit_2(cli):
 
 
 def test_the_built_in_preset_sets_what_it_says(cli, db_url):
-    run = json.loads(cli("abatest", "--learner", "ddqn", "--preset", "seed001", "--set", "hidden=16", "--trials", "1",
-                         "--max-epochs", "5", "--success-window", "5", "--json").stdout)
+    run = json.loads(
+        cli(
+            "abatest",
+            "--learner",
+            "ddqn",
+            "--preset",
+            "seed001",
+            "--set",
+            "hidden=16",
+            "--trials",
+            "1",
+            "--max-epochs",
+            "5",
+            "--success-window",
+            "5",
+            "--json",
+        ).stdout
+    )
     with KnowledgeBase(db_url) as kb, kb.begin() as conn:
         from capa.kb.aba_store import load_run
 
@@ -124,10 +158,21 @@ def test_the_built_in_preset_sets_what_it_says(cli, db_url):
     assert learner_config["buffer"] == 2000 and learner_config["hidden"] == 16  # --set on top of the preset
 
 
-
 def test_a_preset_for_some_of_several_learners_sets_theirs_and_says_the_others_run_with_defaults(cli, db_url):
-    result = cli("abatest", "--learner", "ddqn,ppo", "--preset", "seed001", "--trials", "1",
-                 "--max-epochs", "3", "--success-window", "3", "--json")
+    result = cli(
+        "abatest",
+        "--learner",
+        "ddqn,ppo",
+        "--preset",
+        "seed001",
+        "--trials",
+        "1",
+        "--max-epochs",
+        "3",
+        "--success-window",
+        "3",
+        "--json",
+    )
     assert result.exit_code == 0, result.output
     assert "preset 'seed001' has no settings for ppo; it runs with the defaults" in result.stderr
     with KnowledgeBase(db_url) as kb, kb.begin() as conn:
@@ -159,8 +204,9 @@ class Scripted(LocalExecutor):
 
 def test_the_median_pruner_stops_a_setting_behind_the_others(tmp_path):
     with KnowledgeBase(f"sqlite:///{tmp_path / 'p.db'}") as kb:
-        spec = tune_service.TuneSpec(learner="pg", study="p", settings=6, trials=2, max_epochs=150, success_window=5,
-                                     every=5, table1=True)
+        spec = tune_service.TuneSpec(
+            learner="pg", study="p", settings=6, trials=2, max_epochs=150, success_window=5, every=5, table1=True
+        )
         summary = tune_service.tune(kb, spec, Scripted())
     states = [t["state"] for t in summary["settings_tried"]]
     assert states[:5] == ["complete"] * 5 and states[5] == "pruned"
@@ -178,8 +224,9 @@ def test_a1_evaluation_is_seeded_and_stops_when_asked():
 
 def test_tune_in_postgresql(pg_url):
     with KnowledgeBase(pg_url) as kb:
-        spec = tune_service.TuneSpec(learner="q", study="q-pg", settings=2, trials=1, max_epochs=10, success_window=5,
-                                     every=5)
+        spec = tune_service.TuneSpec(
+            learner="q", study="q-pg", settings=2, trials=1, max_epochs=10, success_window=5, every=5
+        )
         summary = tune_service.tune(kb, spec, LocalExecutor())
         assert len(summary["settings_tried"]) == 2 and summary["preset"] == "q-pg"
         assert [s["study"] for s in tune_service.list_studies(kb)] == ["q-pg"]
@@ -197,7 +244,9 @@ def test_kb_policy_tune_judges_on_held_out_observations_and_its_best_trains_the_
     assert complete and all(0.0 <= t["value"] <= 1.0 for t in complete)
     assert summary["attrs"]["observations"] > 10
     best = summary["best"]["params"]
-    assert cli("kb", "build", "--retrain-policy", "--policy-preset", "taskset", "--policy-episodes", "20").exit_code == 0
+    assert (
+        cli("kb", "build", "--retrain-policy", "--policy-preset", "taskset", "--policy-episodes", "20").exit_code == 0
+    )
     config = json.loads(cli("kb", "policy", "--json").stdout)["config"]
     assert config["policy_lr"] == pytest.approx(float(best["policy_lr"]))
     assert config["hidden"] == int(best["hidden"])
@@ -221,12 +270,16 @@ def test_processes_tuning_a_new_database_at_once_all_get_their_study(tmp_path):
 
     url, go = f"sqlite:///{tmp_path / 'race.db'}", tmp_path / "go"
     KnowledgeBase(url).close()
-    code = ("import os, sys, time, optuna; from capa.kb.base import KnowledgeBase; "
-            "from capa.services.tune import storage; kb = KnowledgeBase(sys.argv[1])\n"
-            "while not os.path.exists(sys.argv[3]): time.sleep(0.001)\n"
-            "optuna.create_study(study_name=sys.argv[2], storage=storage(kb))")
-    procs = [subprocess.Popen([sys.executable, "-c", code, url, f"s{i}", str(go)], stderr=subprocess.PIPE, text=True)
-             for i in range(4)]
+    code = (
+        "import os, sys, time, optuna; from capa.kb.base import KnowledgeBase; "
+        "from capa.services.tune import storage; kb = KnowledgeBase(sys.argv[1])\n"
+        "while not os.path.exists(sys.argv[3]): time.sleep(0.001)\n"
+        "optuna.create_study(study_name=sys.argv[2], storage=storage(kb))"
+    )
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, url, f"s{i}", str(go)], stderr=subprocess.PIPE, text=True)
+        for i in range(4)
+    ]
     time.sleep(8)  # all four have loaded optuna and capa
     go.touch()
     results = [(p.wait(timeout=120), p.stderr.read()) for p in procs]
@@ -261,10 +314,28 @@ def test_a_setting_whose_tune_was_killed_is_failed_by_the_next_run_of_its_study(
     import sys
 
     monkeypatch.setenv("CAPA_TUNE_HEARTBEAT", "1")
-    args = ["--learner", "q", "--study", "killed", "--trials", "1", "--max-epochs", "300", "--success-window", "5",
-            "--every", "1000", "--settings", "1"]
-    child = subprocess.Popen([sys.executable, "-c", "from capa.cli import main; main()", "--db", db_url, "tune", *args],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=os.environ)
+    args = [
+        "--learner",
+        "q",
+        "--study",
+        "killed",
+        "--trials",
+        "1",
+        "--max-epochs",
+        "300",
+        "--success-window",
+        "5",
+        "--every",
+        "1000",
+        "--settings",
+        "1",
+    ]
+    child = subprocess.Popen(
+        [sys.executable, "-c", "from capa.cli import main; main()", "--db", db_url, "tune", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=os.environ,
+    )
     path = db_url.removeprefix("sqlite:///")
     try:
         deadline, beats = time.monotonic() + 120, 0

@@ -37,9 +37,7 @@ def upgrade() -> None:
     )
     op.create_table(
         "task_keywords",
-        sa.Column(
-            "task_id", sa.Integer, sa.ForeignKey("tasks.id", ondelete="CASCADE"), primary_key=True
-        ),
+        sa.Column("task_id", sa.Integer, sa.ForeignKey("tasks.id", ondelete="CASCADE"), primary_key=True),
         sa.Column(
             "keyword_id",
             sa.Integer,

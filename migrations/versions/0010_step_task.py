@@ -22,8 +22,10 @@ depends_on = None
 def upgrade() -> None:
     op.add_column("adapt_steps", sa.Column("counted_task_id", sa.Integer))
     # Steps stored before this revision: their task by the name they showed, where it still exists.
-    op.execute("UPDATE adapt_steps SET counted_task_id = "
-               "(SELECT tasks.id FROM tasks WHERE tasks.name = adapt_steps.counted_task)")
+    op.execute(
+        "UPDATE adapt_steps SET counted_task_id = "
+        "(SELECT tasks.id FROM tasks WHERE tasks.name = adapt_steps.counted_task)"
+    )
 
 
 def downgrade() -> None:

@@ -9,13 +9,16 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from capa import __version__
 from capa.commands.common import CapaGroup, State, err
 from capa.config import db_url
+
+if TYPE_CHECKING:
+    from typing import Any
 
 # The commands, in the order `capa --help` lists them: name -> (module, attribute, a group?).
 # A command's module is imported only when the app is built with it: `capa detect ...` builds
@@ -71,15 +74,24 @@ def main_options(
     ctx: typer.Context,
     db: Annotated[
         str | None,
-        typer.Option("--db", envvar="CAPA_DB", help="Database URL or SQLite path. Default: sqlite:///capa.db here.",
-                     show_envvar=True),
+        typer.Option(
+            "--db",
+            envvar="CAPA_DB",
+            help="Database URL or SQLite path. Default: sqlite:///capa.db here.",
+            show_envvar=True,
+        ),
     ] = None,
     stopwords: Annotated[
         Path | None,
-        typer.Option("--stopwords", envvar="CAPA_STOPWORDS", show_envvar=True, dir_okay=False,
-                     help="Stop-word list for a new KB (words a line, # comments). A KB keeps the list it "
-                     "was built with, so build and detect always agree. Default: capa's list for scene "
-                     "and activity descriptions, which keeps up, down, on, off, open, can."),
+        typer.Option(
+            "--stopwords",
+            envvar="CAPA_STOPWORDS",
+            show_envvar=True,
+            dir_okay=False,
+            help="Stop-word list for a new KB (words a line, # comments). A KB keeps the list it "
+            "was built with, so build and detect always agree. Default: capa's list for scene "
+            "and activity descriptions, which keeps up, down, on, off, open, can.",
+        ),
     ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="JSON output for every command.")] = False,
     verbose: Annotated[int, typer.Option("--verbose", "-v", count=True, help="Log more (-vv: debug).")] = 0,
@@ -139,7 +151,7 @@ def _invoked(args: list[str]) -> str | None:
     return None
 
 
-def __getattr__(name: str):
+def __getattr__(name: str) -> Any:
     """`capa.cli.app`: the whole app, built on first use (tests, documentation tools)."""
     if name == "app":
         globals()["app"] = built = build()

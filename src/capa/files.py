@@ -21,7 +21,8 @@ def user_cache_dir() -> Path:
     """Where capa keeps what it can always rebuild: `$CAPA_CACHE_DIR`, else
     `$XDG_CACHE_HOME/capa`, else `~/.cache/capa` (not made here)."""
     base = os.environ.get("CAPA_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "capa")
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "capa"
+    )
     return Path(base)
 
 
@@ -31,8 +32,10 @@ def read_small_text(path: Path, what: str, limit: int = 16 * 2**20) -> str:
     (`/dev/zero`, a pipe nobody writes) would be read without end, so it is refused."""
     try:
         if not path.is_file():
-            raise InputError(f"{what} {shown(path)}: " + ("not a regular file (a device, FIFO or folder)"
-                                                         if path.exists() else "no such file"))
+            raise InputError(
+                f"{what} {shown(path)}: "
+                + ("not a regular file (a device, FIFO or folder)" if path.exists() else "no such file")
+            )
         size = path.stat().st_size
         if size > limit:
             raise InputError(f"{what} {shown(path)}: {size} bytes; at most {limit} are read")
@@ -54,8 +57,9 @@ def check_target(path: Path) -> Path:
             if path.is_dir():
                 raise InputError(f"{shown(path)} is a folder; give a file name")
             if not path.is_file():
-                raise InputError(f"{shown(path)} is not a regular file (a device, FIFO, socket or dangling link); "
-                                 "give a file name")
+                raise InputError(
+                    f"{shown(path)} is not a regular file (a device, FIFO, socket or dangling link); give a file name"
+                )
         elif not path.parent.is_dir():
             raise InputError(f"cannot write {shown(path)}: folder {shown(path.parent)} does not exist")
     except OSError as err:

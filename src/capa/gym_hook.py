@@ -10,6 +10,13 @@ from __future__ import annotations
 
 import sys
 from importlib.machinery import ModuleSpec, PathFinder
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+    from importlib.abc import Loader
+    from types import ModuleType
+    from typing import Any
 
 ENVS = (  # id, entry point, vector entry point
     ("capa/CartPoleABA-v0", "capa.rl.envs.cartpole_aba:CartPoleABA", "capa.rl.envs.vector:CartPoleABAVector"),
@@ -28,22 +35,24 @@ def register_envs() -> None:
 class _Registering:
     """Gymnasium's own loader, which registers capa's environments once the package has run."""
 
-    def __init__(self, inner) -> None:
+    def __init__(self, inner: Loader) -> None:
         self._inner = inner
 
-    def __getattr__(self, name: str):
+    def __getattr__(self, name: str) -> Any:
         return getattr(self._inner, name)  # resources, source, and the rest: Gymnasium's loader answers
 
-    def create_module(self, spec: ModuleSpec):
+    def create_module(self, spec: ModuleSpec) -> ModuleType | None:
         return self._inner.create_module(spec)
 
-    def exec_module(self, module) -> None:
+    def exec_module(self, module: ModuleType) -> None:
         self._inner.exec_module(module)
         register_envs()
 
 
 class _AfterGymnasium:  # a finder needs only find_spec (importlib.abc's base would cost every start 17 ms)
-    def find_spec(self, name: str, path=None, target=None) -> ModuleSpec | None:
+    def find_spec(
+        self, name: str, path: Sequence[str] | None = None, target: ModuleType | None = None
+    ) -> ModuleSpec | None:
         if name != "gymnasium":
             return None
         sys.meta_path.remove(self)  # once: the next finders find the real package

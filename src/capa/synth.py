@@ -22,12 +22,32 @@ from capa.errors import InputError
 from capa.kb.normalize import normalize_phrase
 
 RHM_TASKS = (
-    "walking", "stretching", "carrying objects", "cleaning", "closing cans", "drinking",
-    "lifting objects", "opening cans", "putting down", "reaching", "sitting down",
-    "stairs down", "stairs up", "standing up",
+    "walking",
+    "stretching",
+    "carrying objects",
+    "cleaning",
+    "closing cans",
+    "drinking",
+    "lifting objects",
+    "opening cans",
+    "putting down",
+    "reaching",
+    "sitting down",
+    "stairs down",
+    "stairs up",
+    "standing up",
 )
 SCENE_WORDS = (
-    "person", "room", "chair", "table", "floor", "wall", "window", "door", "light", "shirt",
+    "person",
+    "room",
+    "chair",
+    "table",
+    "floor",
+    "wall",
+    "window",
+    "door",
+    "light",
+    "shirt",
 )
 _ONSETS = ("b", "d", "f", "g", "k", "l", "m", "n", "p", "r", "s", "t", "v", "z", "br", "kr", "tr")
 _VOWELS = ("a", "e", "i", "o", "u")
@@ -69,8 +89,9 @@ class SynthConfig:
             raise InputError("the activity world has at most 14 known, 9 similar and 8 unfamiliar tasks")
 
 
-def stream_groups(known: list[SynthTask], novel: list[SynthTask],
-                  mix: tuple[float, float, float]) -> tuple[list[list[SynthTask]], np.ndarray]:
+def stream_groups(
+    known: list[SynthTask], novel: list[SynthTask], mix: tuple[float, float, float]
+) -> tuple[list[list[SynthTask]], np.ndarray]:
     """The known, similar and unfamiliar tasks of a stream, and the chance of each group (a
     group with no task gets none)."""
     groups = [known, [t for t in novel if t.kind == "similar"], [t for t in novel if t.kind == "unfamiliar"]]
@@ -133,21 +154,13 @@ class World:
             share = float(rng.uniform(*cfg.new_share))
             fresh = _pseudo_words(rng, cfg.task_vocab // 2, taken)
             words = base.words + tuple(fresh)
-            weights = np.concatenate(
-                [(1 - share) * base.weights, share * _zipf(rng, len(fresh), cfg.zipf)]
-            )
-            self.novel.append(
-                SynthTask(f"{base.name} variant {i + 1}", "similar", words, weights, base.name)
-            )
+            weights = np.concatenate([(1 - share) * base.weights, share * _zipf(rng, len(fresh), cfg.zipf)])
+            self.novel.append(SynthTask(f"{base.name} variant {i + 1}", "similar", words, weights, base.name))
         for i in range(cfg.unfamiliar):
             scene = [str(w) for w in rng.choice(SCENE_WORDS, n_scene, replace=False)]
             fresh = _pseudo_words(rng, cfg.task_vocab - n_scene, taken)
-            weights = np.concatenate(
-                [0.25 * _zipf(rng, n_scene, cfg.zipf), 0.75 * _zipf(rng, len(fresh), cfg.zipf)]
-            )
-            self.novel.append(
-                SynthTask(f"unfamiliar {i + 1}", "unfamiliar", tuple(scene + fresh), weights)
-            )
+            weights = np.concatenate([0.25 * _zipf(rng, n_scene, cfg.zipf), 0.75 * _zipf(rng, len(fresh), cfg.zipf)])
+            self.novel.append(SynthTask(f"unfamiliar {i + 1}", "unfamiliar", tuple(scene + fresh), weights))
 
     def _observe(self, rng: np.random.Generator, task: SynthTask) -> list[str]:
         n = min(len(task.words), int(rng.integers(self.cfg.min_words, self.cfg.max_words + 1)))

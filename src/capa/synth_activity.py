@@ -12,8 +12,9 @@ vision-language model adds its own noise. This world has all of that:
   jogging ~ walking, ...): the parent's distribution over its scene words and 30-60 % of its
   activity words, mixed (parent share 0.4-0.7) with words of their own;
 - unfamiliar tasks (playing guitar, watering plants, ...): only the scene words in common;
-- noise per keyword: a rare word, most likely never seen before; a synonym ("mug" for "cup"), a hallucinated object, plural and case
-  variants, an adjective in front ("wooden chair"), all of which the normaliser sees.
+- noise per keyword: a rare word, most likely never seen before; a synonym ("mug" for "cup"), a
+  hallucinated object, plural and case variants, an adjective in front ("wooden chair"), all of
+  which the normaliser sees.
 
 Streams come in clips (4-12 frames of one task, 15 % of clips switching task half way), each
 line carrying its `clip`, so per-clip detection has ground truth.
@@ -30,8 +31,23 @@ import numpy as np
 from capa.kb.normalize import normalize_phrase
 from capa.synth import RHM_TASKS, SynthConfig, SynthTask, _pseudo_words, _zipf, check_split, stream_groups
 
-SCENE = ("person", "man", "woman", "room", "chair", "table", "floor", "wall", "window", "door",
-         "light", "shirt", "jeans", "indoor", "home")
+SCENE = (
+    "person",
+    "man",
+    "woman",
+    "room",
+    "chair",
+    "table",
+    "floor",
+    "wall",
+    "window",
+    "door",
+    "light",
+    "shirt",
+    "jeans",
+    "indoor",
+    "home",
+)
 
 # Known tasks: (pair base, words of its own). Tasks of a pair share the base and its weights.
 _BASES = {
@@ -81,20 +97,85 @@ UNFAMILIAR = {
 }
 # How a vision model words things differently now and then (raw forms; the normaliser sees them).
 SYNONYMS = {
-    "walk": "stroll", "stairs": "steps", "cup": "mug", "sofa": "couch", "box": "carton", "cloth": "rag",
-    "can": "tin", "drink": "sip", "person": "individual", "man": "guy", "woman": "lady", "room": "space",
-    "table": "desk", "bottle": "flask", "chair": "stool", "shirt": "top", "jeans": "trousers",
-    "clean": "tidy", "lift": "hoist", "carry": "haul", "reach": "stretch", "soda": "cola", "lid": "cap",
-    "eat": "dine", "run": "sprint", "bed": "mattress", "plate": "dish", "shoe": "sneaker",
+    "walk": "stroll",
+    "stairs": "steps",
+    "cup": "mug",
+    "sofa": "couch",
+    "box": "carton",
+    "cloth": "rag",
+    "can": "tin",
+    "drink": "sip",
+    "person": "individual",
+    "man": "guy",
+    "woman": "lady",
+    "room": "space",
+    "table": "desk",
+    "bottle": "flask",
+    "chair": "stool",
+    "shirt": "top",
+    "jeans": "trousers",
+    "clean": "tidy",
+    "lift": "hoist",
+    "carry": "haul",
+    "reach": "stretch",
+    "soda": "cola",
+    "lid": "cap",
+    "eat": "dine",
+    "run": "sprint",
+    "bed": "mattress",
+    "plate": "dish",
+    "shoe": "sneaker",
 }
-HALLUCINATIONS = ("plant", "lamp", "poster", "tv", "bag", "phone", "book", "cup", "bottle", "clock",
-                  "curtain", "rug", "shelf", "sofa", "cat", "dog", "painting", "vase", "pillow", "box")
-ADJECTIVES = ("wooden", "white", "black", "small", "large", "red", "blue", "metal", "plastic", "gray",
-              "dark", "bright", "old", "young")
+HALLUCINATIONS = (
+    "plant",
+    "lamp",
+    "poster",
+    "tv",
+    "bag",
+    "phone",
+    "book",
+    "cup",
+    "bottle",
+    "clock",
+    "curtain",
+    "rug",
+    "shelf",
+    "sofa",
+    "cat",
+    "dog",
+    "painting",
+    "vase",
+    "pillow",
+    "box",
+)
+ADJECTIVES = (
+    "wooden",
+    "white",
+    "black",
+    "small",
+    "large",
+    "red",
+    "blue",
+    "metal",
+    "plastic",
+    "gray",
+    "dark",
+    "bright",
+    "old",
+    "young",
+)
 
 
-_IRREGULAR = {"man": "men", "woman": "women", "foot": "feet", "tooth": "teeth", "leaf": "leaves",
-              "shelf": "shelves", "knife": "knives", "person": "people"}
+_IRREGULAR = {
+    "man": "men",
+    "woman": "women",
+    "foot": "feet",
+    "tooth": "teeth",
+    "leaf": "leaves",
+    "shelf": "shelves",
+    "knife": "knives",
+    "person": "people",
+}
 
 
 @lru_cache(maxsize=4096)
@@ -134,8 +215,15 @@ def _scene(rng: np.random.Generator) -> list[str]:
     return list(SCENE_CORE) + [str(w) for w in rng.choice(rest, int(rng.integers(3, 6)), replace=False)]
 
 
-def _task(name: str, kind: str, scene: list[str], own: Sequence[str], own_weights: np.ndarray,
-          rng: np.random.Generator, similar_to: str | None = None) -> SynthTask:
+def _task(
+    name: str,
+    kind: str,
+    scene: list[str],
+    own: Sequence[str],
+    own_weights: np.ndarray,
+    rng: np.random.Generator,
+    similar_to: str | None = None,
+) -> SynthTask:
     """The task's scene words (SCENE_MASS of the weight) and its own words (the rest)."""
     scene_w = _zipf(rng, len(scene), 1.0)
     words, weights = list(scene), [SCENE_MASS * scene_w]

@@ -5,8 +5,8 @@ vocabulary it never met. A family member draws its statistics from wide ranges i
 (`FAMILY_RANGES`; `--set NAME=VALUE` fixes one inside its range):
 
 - known tasks (5-50), each with 8-150 words of its own drawn from a vocabulary of 100-10 000
-  words, Zipf-weighted, overlapping at random where the vocabulary is small; near-duplicate pairs that share a base and differ
-  in 1-3 words (as stairs up / stairs down);
+  words, Zipf-weighted, overlapping at random where the vocabulary is small; near-duplicate
+  pairs that share a base and differ in 1-3 words (as stairs up / stairs down);
 - scene words that every task shares, 10-40 % of a task's keywords;
 - similar tasks: a known parent's distribution over a subset of its words (from one word,
   as eating shares "cup" with drinking, to all of them) at parent share 0.1-0.7 of the
@@ -119,11 +119,20 @@ class FamilyWorld(ActivityWorld):
         spec = draw_spec(cfg.seed, cfg.family)
         self.spec = spec
         k = int(spec["tasks"])
-        self.cfg = SynthConfig(world="family", seed=cfg.seed, tasks=k, similar=int(spec["similar"]),
-                               unfamiliar=int(spec["unfamiliar"]), min_words=int(spec["min_words"]),
-                               max_words=int(spec["max_words"]), zipf=spec["zipf"],
-                               train_per_task=int(spec["train_per_task"]), stream_size=cfg.stream_size,
-                               stream_mix=cfg.stream_mix, family=cfg.family)
+        self.cfg = SynthConfig(
+            world="family",
+            seed=cfg.seed,
+            tasks=k,
+            similar=int(spec["similar"]),
+            unfamiliar=int(spec["unfamiliar"]),
+            min_words=int(spec["min_words"]),
+            max_words=int(spec["max_words"]),
+            zipf=spec["zipf"],
+            train_per_task=int(spec["train_per_task"]),
+            stream_size=cfg.stream_size,
+            stream_mix=cfg.stream_mix,
+            family=cfg.family,
+        )
         rng = np.random.default_rng([cfg.seed, 21])
         taken: set[str] = set()
         zipf = spec["zipf"]
@@ -134,8 +143,9 @@ class FamilyWorld(ActivityWorld):
         self.hallucinations = [str(w) for w in rng.choice(vocab, min(20, len(vocab)), replace=False)]
         self.rare_words = _pseudo_words(np.random.default_rng([cfg.seed, 22]), 3000, set(taken))
         taken |= set(self.rare_words)
-        self.synonyms = dict(zip(rng.permutation(vocab)[: len(vocab) // 3].tolist(),
-                                 _pseudo_words(rng, len(vocab) // 3, taken)))
+        self.synonyms = dict(
+            zip(rng.permutation(vocab)[: len(vocab) // 3].tolist(), _pseudo_words(rng, len(vocab) // 3, taken))
+        )
         sigma = spec["scene_share"]
         n_own = min(int(spec["task_words"]), len(vocab))
 
@@ -144,8 +154,9 @@ class FamilyWorld(ActivityWorld):
             words = scene[:2] + [str(w) for w in rng.choice(scene[2:], extra, replace=False)]
             return words, _zipf(rng, len(words), 1.0)
 
-        def make(name: str, kind: str, parts: list[tuple[list[str], np.ndarray, float]],
-                 parent: str | None = None) -> SynthTask:
+        def make(
+            name: str, kind: str, parts: list[tuple[list[str], np.ndarray, float]], parent: str | None = None
+        ) -> SynthTask:
             """A task from (words, weights, share) parts; a word in two parts keeps both weights."""
             weight: dict[str, float] = {}
             for words, w, share in parts:
@@ -201,19 +212,31 @@ class FamilyWorld(ActivityWorld):
             b_share = float(rng.uniform(0, 0.15)) if borrowed else 0.0
             s_words, s_w = scene_of()
             rest = 1 - lam
-            self.novel.append(make(f"similar {j + 1:02d}", "similar", [
-                ([p_words[i] for i in kept], p_w[kept] / p_w[kept].sum(), lam),
-                (s_words, s_w, rest * sigma),
-                (fresh, _zipf(rng, len(fresh), zipf), rest * (1 - sigma) * (1 - b_share)),
-                (borrowed, _zipf(rng, len(borrowed), zipf), rest * (1 - sigma) * b_share),
-            ], parent.name))
+            self.novel.append(
+                make(
+                    f"similar {j + 1:02d}",
+                    "similar",
+                    [
+                        ([p_words[i] for i in kept], p_w[kept] / p_w[kept].sum(), lam),
+                        (s_words, s_w, rest * sigma),
+                        (fresh, _zipf(rng, len(fresh), zipf), rest * (1 - sigma) * (1 - b_share)),
+                        (borrowed, _zipf(rng, len(borrowed), zipf), rest * (1 - sigma) * b_share),
+                    ],
+                    parent.name,
+                )
+            )
         for j in range(int(spec["unfamiliar"])):
             # Unseen words and the room's scene words: nothing of a known task's activity.
             unseen = float(rng.uniform(spec["unseen_min"], spec["unseen_max"]))
             fresh = _pseudo_words(rng, int(rng.integers(8, 41)), taken)
             s_words, s_w = scene_of()
-            self.novel.append(make(f"unfamiliar {j + 1:02d}", "unfamiliar", [
-                (s_words, s_w, 1 - unseen), (fresh, _zipf(rng, len(fresh), zipf), unseen)]))
+            self.novel.append(
+                make(
+                    f"unfamiliar {j + 1:02d}",
+                    "unfamiliar",
+                    [(s_words, s_w, 1 - unseen), (fresh, _zipf(rng, len(fresh), zipf), unseen)],
+                )
+            )
 
     def _observe(self, rng: np.random.Generator, task: SynthTask) -> list[str]:
         n = min(len(task.words), int(rng.integers(self.cfg.min_words, self.cfg.max_words + 1)))

@@ -18,9 +18,17 @@ from capa.errors import InputError
 
 # BGR colours that the stub's colour names map cleanly.
 COLOURS = {
-    "blue": (220, 40, 30), "cyan": (200, 200, 20), "white": (240, 240, 240), "green": (40, 180, 40),
-    "red": (30, 30, 210), "yellow": (20, 220, 230), "purple": (160, 40, 130), "orange": (20, 130, 240),
-    "gray": (128, 128, 128), "pink": (180, 100, 240), "black": (15, 15, 15),
+    "blue": (220, 40, 30),
+    "cyan": (200, 200, 20),
+    "white": (240, 240, 240),
+    "green": (40, 180, 40),
+    "red": (30, 30, 210),
+    "yellow": (20, 220, 230),
+    "purple": (160, 40, 130),
+    "orange": (20, 130, 240),
+    "gray": (128, 128, 128),
+    "pink": (180, 100, 240),
+    "black": (15, 15, 15),
 }
 SIDE = 90  # px: the moving square, about a tenth of a 320 x 240 frame
 PALETTES = {  # task: (background A, background B, object, object speed in px/frame)
@@ -47,8 +55,16 @@ def _texture(rng: np.random.Generator, w: int, h: int, amplitude: int) -> np.nda
     return cv2.resize(coarse, (2 * w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25, size=(320, 240),
-               scenes: int = 3, texture: int = 0) -> Clip:
+def write_clip(
+    path: Path,
+    task: str,
+    rng: np.random.Generator,
+    *,
+    fps: int = 25,
+    size: tuple[int, int] = (320, 240),
+    scenes: int = 3,
+    texture: int = 0,
+) -> Clip:
     """`texture` > 0 pans a smooth random pattern of that amplitude over each scene's colour:
     frames that cost a decoder what camera footage does, unlike flat colour."""
     bg_a, bg_b, obj, speed = PALETTES[task]
@@ -69,7 +85,7 @@ def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25
             pattern = _texture(rng, w, h, texture) if texture else None
             length = int(rng.integers(fps, 2 * fps))  # 1-2 s per scene
             for t in range(length):
-                base = background + pattern[:, t * 2 % w: t * 2 % w + w] if pattern is not None else background
+                base = background + pattern[:, t * 2 % w : t * 2 % w + w] if pattern is not None else background
                 image = np.clip(base + rng.integers(0, 6, size=base.shape), 0, 255).astype(np.uint8)  # + sensor noise
                 if not 0 <= x + direction * speed <= w - SIDE:
                     direction = -direction  # bounce: wrapping around would jump, a false cut
@@ -82,7 +98,7 @@ def write_clip(path: Path, task: str, rng: np.random.Generator, *, fps: int = 25
     return Clip(path, task, cuts, frame_no)
 
 
-def write_still(path: Path, task: str, rng: np.random.Generator, size=(320, 240)) -> Path:
+def write_still(path: Path, task: str, rng: np.random.Generator, size: tuple[int, int] = (320, 240)) -> Path:
     bg_a, _, obj, _ = PALETTES[task]
     w, h = size
     image = np.empty((h, w, 3), dtype=np.uint8)

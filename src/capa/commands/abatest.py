@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from datetime import UTC
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -27,29 +27,47 @@ from capa.commands.common import (
 from capa.errors import InputError
 from capa.limits import MAX_NOISE, SEED_MAX
 
+if TYPE_CHECKING:
+    from capa.kb.base import KnowledgeBase
+    from capa.rl.aba import ABAConfig
+
 app = typer.Typer(  # its help is the callback's docstring: conditions, storage, the example
     rich_markup_mode="markdown",
     invoke_without_command=True,
 )
 
 
-
 def _builtin_presets() -> str:
     """What each built-in preset sets, for --help (capa.rl.presets imports nothing heavy)."""
     from capa.rl.presets import BUILTIN
 
-    return "; ".join(f"{name}: " + ", ".join(f"{learner} " + " ".join(f"{k}={v}" for k, v in entry.settings.items())
-                                              for learner, entry in learners.items())
-                     for name, learners in BUILTIN.items())
+    return "; ".join(
+        f"{name}: "
+        + ", ".join(
+            f"{learner} " + " ".join(f"{k}={v}" for k, v in entry.settings.items())
+            for learner, entry in learners.items()
+        )
+        for name, learners in BUILTIN.items()
+    )
+
 
 def _run_json(run: dict, out_dir: Path | None) -> dict:
     from capa.rl import report, sailon
 
-    return {"run": run["id"], "status": run["status"], "learner": run["learner"], "condition": run["condition"],
-            "trials": run["trials"],
-            "seconds": run["seconds"], "steps": run["steps"], "change": run["config"].get("change", "invert"),
-            "noise": run["config"].get("noise", 0.0), "phases": report.summary(run),
-            "detection": sailon.detection(run), "files": _files(run, out_dir)}
+    return {
+        "run": run["id"],
+        "status": run["status"],
+        "learner": run["learner"],
+        "condition": run["condition"],
+        "trials": run["trials"],
+        "seconds": run["seconds"],
+        "steps": run["steps"],
+        "change": run["config"].get("change", "invert"),
+        "noise": run["config"].get("noise", 0.0),
+        "phases": report.summary(run),
+        "detection": sailon.detection(run),
+        "files": _files(run, out_dir),
+    }
 
 
 def _files(run: dict, out_dir: Path | None) -> list[str]:
@@ -85,33 +103,69 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
     rows = report.summary(run)
     files = _files(run, out_dir)
     config = run["config"]
-    setting = "".join([f", B: {config['change']}" if config.get("change", "invert") != "invert" else "",
-                       f", noise {config['noise']:g}" if config.get("noise") else "",
-                       f" in {config['noise_phases']}" if config.get("noise") and config.get("noise_phases", "A1,B,A2")
-                       != "A1,B,A2" else ""])
-    partial = "" if run["status"] == "done" else (
-        f" - PARTIAL ({run['status']}; continue with: capa abatest resume {run['id']})")
-    out.print(table(
-        f"run {run['id']}: {run['learner']}, {run['condition']}{setting}, {run['trials']} trials, "
-        f"{run['seconds']:.1f} s, {run['steps']:,} steps{partial}",
-        ["phase", "reached", "median epochs to success", "IQR", "beyond window", "vs A1"],
-        [[r["phase"], f"{r['reached']}/{r['trials']}", report.epochs_text(r["median"], r["cap"]),
-          _iqr(r), report.epochs_text(r["beyond_window"], r["cap"] - config.get("success_window", 100)),
-          fmt(r["vs_A1"], 2)] for r in rows],
-        justify_right={"median epochs to success", "beyond window", "vs A1"},
-    ))
+    setting = "".join(
+        [
+            f", B: {config['change']}" if config.get("change", "invert") != "invert" else "",
+            f", noise {config['noise']:g}" if config.get("noise") else "",
+            f" in {config['noise_phases']}"
+            if config.get("noise") and config.get("noise_phases", "A1,B,A2") != "A1,B,A2"
+            else "",
+        ]
+    )
+    partial = (
+        ""
+        if run["status"] == "done"
+        else (f" - PARTIAL ({run['status']}; continue with: capa abatest resume {run['id']})")
+    )
+    out.print(
+        table(
+            f"run {run['id']}: {run['learner']}, {run['condition']}{setting}, {run['trials']} trials, "
+            f"{run['seconds']:.1f} s, {run['steps']:,} steps{partial}",
+            ["phase", "reached", "median epochs to success", "IQR", "beyond window", "vs A1"],
+            [
+                [
+                    r["phase"],
+                    f"{r['reached']}/{r['trials']}",
+                    report.epochs_text(r["median"], r["cap"]),
+                    _iqr(r),
+                    report.epochs_text(r["beyond_window"], r["cap"] - config.get("success_window", 100)),
+                    fmt(r["vs_A1"], 2),
+                ]
+                for r in rows
+            ],
+            justify_right={"median epochs to success", "beyond window", "vs A1"},
+        )
+    )
     detection = sailon.detection(run)
     if detection:
-        out.print(table(
-            "novelty detection: medians of the delay from the switch to the alarm the learner confirmed; "
-            "novelty declared (false alarms) and alarms dismissed in the phase before",
-            ["switch", "detected", "delay steps", "delay epochs", "false alarms", "dismissed", "reload/remap/new/noise"],
-            [[d["switch"], f"{d['detected']}/{d['trials']}", fmt(d["median_delay_steps"], 1),
-              fmt(d["median_delay_epochs"], 1), f"{d['false_alarm_before']}/{d['checked_before']}",
-              f"{d['dismissed_before']}/{d['checked_before']}",
-              "/".join(str(d["decisions"][k]) for k in sailon.DECISIONS)] for d in detection],
-            justify_right={"delay steps", "delay epochs"},
-        ))
+        out.print(
+            table(
+                "novelty detection: medians of the delay from the switch to the alarm the learner confirmed; "
+                "novelty declared (false alarms) and alarms dismissed in the phase before",
+                [
+                    "switch",
+                    "detected",
+                    "delay steps",
+                    "delay epochs",
+                    "false alarms",
+                    "dismissed",
+                    "reload/remap/new/noise",
+                ],
+                [
+                    [
+                        d["switch"],
+                        f"{d['detected']}/{d['trials']}",
+                        fmt(d["median_delay_steps"], 1),
+                        fmt(d["median_delay_epochs"], 1),
+                        f"{d['false_alarm_before']}/{d['checked_before']}",
+                        f"{d['dismissed_before']}/{d['checked_before']}",
+                        "/".join(str(d["decisions"][k]) for k in sailon.DECISIONS),
+                    ]
+                    for d in detection
+                ],
+                justify_right={"delay steps", "delay epochs"},
+            )
+        )
     for f in files:
         err.print(f"wrote {f}")
 
@@ -119,52 +173,120 @@ def _print_run(run: dict, out_dir: Path | None) -> None:
 @app.callback()
 def abatest(
     ctx: typer.Context,
-    learner: Annotated[str, typer.Option(
-        help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa (novelty-aware, experimental).")] = "ddqn",
-    condition: Annotated[str, typer.Option(help="simple, invsig or fixedepoch (comma-separated: a run each).")] = "simple",
+    learner: Annotated[
+        str,
+        typer.Option(
+            help="Learners, comma-separated: q, pg, ddqn (alias dqn), ac, ppo, ona, and capa "
+            "(novelty-aware, experimental)."
+        ),
+    ] = "ddqn",
+    condition: Annotated[
+        str, typer.Option(help="simple, invsig or fixedepoch (comma-separated: a run each).")
+    ] = "simple",
     trials: Annotated[int, typer.Option(min=1, max=10_000, help="Independent trials (the seed uses 30).")] = 30,
     seed: Annotated[int, typer.Option(min=0, max=SEED_MAX, help="Same seed, same results.")] = 0,
-    max_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="Cap per phase; then it counts as not reached.")] = 1000,
+    max_epochs: Annotated[
+        int, typer.Option(min=1, max=10**7, help="Cap per phase; then it counts as not reached.")
+    ] = 1000,
     a_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of A1 and A2.")] = 250,
-    b_epochs: Annotated[int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")] = 250,
-    success_window: Annotated[int, typer.Option(min=1, max=10**6, help="The success rule's window: a trial meets it "
-                                                "when its last this-many epochs average >= 195 steps (the seed: 100).")] = 100,
-    change: Annotated[list[str] | None, typer.Option(
-        help="What B changes: invert (the seed); force_left=K, force_right=K, push=K (both), delay=N (steps); "
-             "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle), bias=I:B; gravity=K, length=K, masspole=K, "
-             "friction=MU; ramps drift=K (gravity to xK), drift_masspole=K, drift_length=K, drift_push=K. "
-             "Readings I: 0 x, 1 v, 2 angle, 3 angular velocity. Repeat it for several changes at once "
-             "(--change invert --change swap=0,2). Default: invert (capa.rl.envs.changes).")] = None,
-    change_steps: Annotated[int, typer.Option(
-        min=1, max=1_000_000, help="Steps of B over which a ramp (drift=K ...) goes from x1 to xK.")] = 20_000,
-    noise: Annotated[float, typer.Option(parser=finite(0, MAX_NOISE),
-        help="Sensor noise: std added to every observed value (the seed gives no size).")] = 0.0,
-    noise_phases: Annotated[str, typer.Option(
-        "--noise-phases", help="The phases read with that noise, comma-separated: the seed's abstract puts it "
-                               "in B only (--noise-phases B).")] = "A1,B,A2",
-    overrides: Annotated[list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")] = None,
-    preset: Annotated[str | None, typer.Option(
-        help="Named settings: built in (seed001, the readings of the seed's text its findings support best: "
-             f"{_builtin_presets()}) or stored by `capa tune`; --set goes on top; a learner the preset lacks "
-             "runs with its defaults. `capa tune presets` lists them all.")] = None,
-    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
+    b_epochs: Annotated[
+        int, typer.Option(min=1, max=10**7, help="fixedepoch: epochs of B (the seed: 250, 500, 750, 1000).")
+    ] = 250,
+    success_window: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=10**6,
+            help="The success rule's window: a trial meets it "
+            "when its last this-many epochs average >= 195 steps (the seed: 100).",
+        ),
+    ] = 100,
+    change: Annotated[
+        list[str] | None,
+        typer.Option(
+            help="What B changes: invert (the seed); force_left=K, force_right=K, push=K (both), delay=N (steps); "
+            "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle), bias=I:B; gravity=K, length=K, masspole=K, "
+            "friction=MU; ramps drift=K (gravity to xK), drift_masspole=K, drift_length=K, drift_push=K. "
+            "Readings I: 0 x, 1 v, 2 angle, 3 angular velocity. Repeat it for several changes at once "
+            "(--change invert --change swap=0,2). Default: invert (capa.rl.envs.changes)."
+        ),
+    ] = None,
+    change_steps: Annotated[
+        int, typer.Option(min=1, max=1_000_000, help="Steps of B over which a ramp (drift=K ...) goes from x1 to xK.")
+    ] = 20_000,
+    noise: Annotated[
+        float,
+        typer.Option(
+            parser=finite(0, MAX_NOISE),
+            help="Sensor noise: std added to every observed value (the seed gives no size).",
+        ),
+    ] = 0.0,
+    noise_phases: Annotated[
+        str,
+        typer.Option(
+            "--noise-phases",
+            help="The phases read with that noise, comma-separated: the seed's abstract puts it "
+            "in B only (--noise-phases B).",
+        ),
+    ] = "A1,B,A2",
+    overrides: Annotated[
+        list[str] | None, typer.Option("--set", help="Learner setting, key=value (repeatable).")
+    ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            help="Named settings: built in (seed001, the readings of the seed's text its findings support best: "
+            f"{_builtin_presets()}) or stored by `capa tune`; --set goes on top; a learner the preset lacks "
+            "runs with its defaults. `capa tune presets` lists them all."
+        ),
+    ] = None,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")
+    ] = None,
     ona_bin: Annotated[str | None, typer.Option("--ona-bin", help="ONA's NAR binary [env CAPA_ONA_BIN].")] = None,
-    workers: Annotated[int, typer.Option(min=1, max=256, help="Runs in this many processes at once (local); "
-                                         "a local Ray cluster's size (ray; 1: every core).")] = 1,
-    executor: Annotated[str, typer.Option(
-        help="Where the work is computed: local (this machine), or ray - a Ray cluster at --ray-address, a local "
-             "one when none is given. This process stores what comes back (workers never open the database).")] = "local",
-    ray_address: Annotated[str | None, typer.Option(
-        "--ray-address", envvar="RAY_ADDRESS", help="The Ray cluster's head, HOST:PORT (`ray start --head` prints it).")] = None,
+    workers: Annotated[
+        int,
+        typer.Option(
+            min=1,
+            max=256,
+            help="Runs in this many processes at once (local); a local Ray cluster's size (ray; 1: every core).",
+        ),
+    ] = 1,
+    executor: Annotated[
+        str,
+        typer.Option(
+            help="Where the work is computed: local (this machine), or ray - a Ray cluster at --ray-address, a local "
+            "one when none is given. This process stores what comes back (workers never open the database)."
+        ),
+    ] = "local",
+    ray_address: Annotated[
+        str | None,
+        typer.Option(
+            "--ray-address",
+            envvar="RAY_ADDRESS",
+            help="The Ray cluster's head, HOST:PORT (`ray start --head` prints it).",
+        ),
+    ] = None,
     ray_nice: RayNice = 0,
-    part_trials: Annotated[int, typer.Option(
-        "--part-trials", min=0, max=10_000,
-        help="Split each run into parts of this many trials, computed apart (in parallel on Ray) and stored as "
-             "each ends; 0: one part. The same split gives the same results on either executor.")] = 0,
-    checkpoint_seconds: Annotated[float, typer.Option(
-        "--checkpoint-seconds", parser=finite(0, 86_400),
-        help="Store the epochs done and a checkpoint this often: a kill loses at most this much work, "
-             "and `capa abatest resume RUN` continues from the checkpoint.")] = 60.0,
+    part_trials: Annotated[
+        int,
+        typer.Option(
+            "--part-trials",
+            min=0,
+            max=10_000,
+            help="Split each run into parts of this many trials, computed apart (in parallel on Ray) and stored as "
+            "each ends; 0: one part. The same split gives the same results on either executor.",
+        ),
+    ] = 0,
+    checkpoint_seconds: Annotated[
+        float,
+        typer.Option(
+            "--checkpoint-seconds",
+            parser=finite(0, 86_400),
+            help="Store the epochs done and a checkpoint this often: a kill loses at most this much work, "
+            "and `capa abatest resume RUN` continues from the checkpoint.",
+        ),
+    ] = 60.0,
     as_json: JsonFlag = False,
 ) -> None:
     """The ABA cart-pole test (seed 001): each trial learns A1, the forces invert (B), then A2.
@@ -192,10 +314,22 @@ def abatest(
     conditions = [c.strip().lower() for c in condition.split(",") if c.strip()]
     if not conditions:
         raise InputError("--condition needs at least one condition")
-    configs = [aba.ABAConfig(condition=c, trials=trials, seed=seed, max_epochs=max_epochs, a_epochs=a_epochs,
-                             b_epochs=b_epochs, change="+".join(change or ["invert"]), change_steps=change_steps,
-                             noise=noise, noise_phases=noise_phases, success_window=success_window)
-               for c in conditions]
+    configs = [
+        aba.ABAConfig(
+            condition=c,
+            trials=trials,
+            seed=seed,
+            max_epochs=max_epochs,
+            a_epochs=a_epochs,
+            b_epochs=b_epochs,
+            change="+".join(change or ["invert"]),
+            change_steps=change_steps,
+            noise=noise,
+            noise_phases=noise_phases,
+            success_window=success_window,
+        )
+        for c in conditions
+    ]
     if part_trials > trials:
         raise InputError(f"--part-trials {part_trials} is more than the run's {trials} trials")
     from capa.rl.aba import check_fits
@@ -213,8 +347,12 @@ def abatest(
         given, without = covering(kb, preset, names)
         per_learner = {name: {**given.get(name, {}), **extra} for name in names}
         if without:
-            err.print(f"warning: preset {preset!r} has no settings for {', '.join(without)}; "
-                      f"{'it runs' if len(without) == 1 else 'they run'} with the defaults", highlight=False, markup=False)
+            err.print(
+                f"warning: preset {preset!r} has no settings for {', '.join(without)}; "
+                f"{'it runs' if len(without) == 1 else 'they run'} with the defaults",
+                highlight=False,
+                markup=False,
+            )
     if "ona" in names:
         from capa.rl.learners.ona import binary_from
 
@@ -234,8 +372,9 @@ def abatest(
 
         with progress() as bar:
             job = bar.add_task(f"{len(jobs)} runs", total=len(jobs))
-            runs = run_parallel(kb, [(n, per_learner[n], c) for n, c in jobs], workers,
-                                finished=lambda run: bar.advance(job))
+            runs = run_parallel(
+                kb, [(n, per_learner[n], c) for n, c in jobs], workers, finished=lambda run: bar.advance(job)
+            )
         _print_runs(runs, as_json, out_dir)
         return
     from capa.services.abatest import run_and_store
@@ -244,8 +383,14 @@ def abatest(
         with progress() as bar:
             label = f"{name} {config.condition}"
             job = bar.add_task(label, total=None)
-            run = run_and_store(kb, name, config, per_learner[name], progress=reporter(bar, job, label),
-                                every_seconds=checkpoint_seconds)
+            run = run_and_store(
+                kb,
+                name,
+                config,
+                per_learner[name],
+                progress=reporter(bar, job, label),
+                every_seconds=checkpoint_seconds,
+            )
         runs.append(run)
         if not as_json:
             _print_run(run, out_dir)
@@ -253,8 +398,18 @@ def abatest(
         _print_runs(runs, True, out_dir)
 
 
-def _run_sweeps(kb, jobs, per_learner, part_trials: int, executor: str, ray_address: str | None, workers: int,
-                as_json: bool, out_dir: Path | None, ray_nice: int = 0) -> None:
+def _run_sweeps(
+    kb: KnowledgeBase,
+    jobs: list[tuple[str, ABAConfig]],
+    per_learner: dict[str, dict[str, str]],
+    part_trials: int,
+    executor: str,
+    ray_address: str | None,
+    workers: int,
+    as_json: bool,
+    out_dir: Path | None,
+    ray_nice: int = 0,
+) -> None:
     from capa.services import sweeps
     from capa.services.executors import make_executor
 
@@ -271,13 +426,18 @@ def _run_sweeps(kb, jobs, per_learner, part_trials: int, executor: str, ray_addr
 def resume_(
     ctx: typer.Context,
     run_id: Annotated[int, typer.Argument(help="The run, as `capa abatest list` shows it.", min=1, max=2**62)],
-    checkpoint_seconds: Annotated[float, typer.Option("--checkpoint-seconds", parser=finite(0, 86_400),
-                                                      help="Store a block this often.")] = 60.0,
-    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")] = None,
-    executor: Annotated[str, typer.Option(help="A run computed in parts: where its missing parts are computed "
-                                               "(local or ray).")] = "local",
-    ray_address: Annotated[str | None, typer.Option("--ray-address", envvar="RAY_ADDRESS",
-                                                    help="The Ray cluster's head, HOST:PORT.")] = None,
+    checkpoint_seconds: Annotated[
+        float, typer.Option("--checkpoint-seconds", parser=finite(0, 86_400), help="Store a block this often.")
+    ] = 60.0,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plot and CSV here.")
+    ] = None,
+    executor: Annotated[
+        str, typer.Option(help="A run computed in parts: where its missing parts are computed (local or ray).")
+    ] = "local",
+    ray_address: Annotated[
+        str | None, typer.Option("--ray-address", envvar="RAY_ADDRESS", help="The Ray cluster's head, HOST:PORT.")
+    ] = None,
     workers: Annotated[int, typer.Option(min=1, max=256, help="A local Ray cluster's size.")] = 2,
     ray_nice: RayNice = 0,
     as_json: JsonFlag = False,
@@ -334,9 +494,26 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     if wants_json(ctx, as_json):
         print_json(runs)
         return
-    out.print(table(f"{len(runs)} runs", ["run", "learner", "condition", "trials", "seed", "seconds", "steps", "status"],
-                    [[r["id"], r["learner"], r["condition"], r["trials"], r["seed"], fmt(r["seconds"], 1),
-                      f"{r['steps']:,}", _status(r)] for r in runs], justify_right={"run", "trials", "seconds", "steps"}))
+    out.print(
+        table(
+            f"{len(runs)} runs",
+            ["run", "learner", "condition", "trials", "seed", "seconds", "steps", "status"],
+            [
+                [
+                    r["id"],
+                    r["learner"],
+                    r["condition"],
+                    r["trials"],
+                    r["seed"],
+                    fmt(r["seconds"], 1),
+                    f"{r['steps']:,}",
+                    _status(r),
+                ]
+                for r in runs
+            ],
+            justify_right={"run", "trials", "seconds", "steps"},
+        )
+    )
 
 
 def _status(run: dict) -> str:
@@ -354,8 +531,12 @@ def _status(run: dict) -> str:
 @app.command("report")
 def report_(
     ctx: typer.Context,
-    run_ids: Annotated[list[int], typer.Argument(help="Run numbers, as `capa abatest list` shows them.", min=1, max=2**62)],
-    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plots and CSVs here.")] = None,
+    run_ids: Annotated[
+        list[int], typer.Argument(help="Run numbers, as `capa abatest list` shows them.", min=1, max=2**62)
+    ],
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", file_okay=False, help="Write the PNG plots and CSVs here.")
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Median and IQR of epochs to success per phase, B/A1 and A2/A1, and the plots.

@@ -7,6 +7,7 @@ import signal
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -14,13 +15,20 @@ from capa.commands import perception as opts
 from capa.commands.common import err, fmt, print_json
 from capa.errors import InputError
 
+if TYPE_CHECKING:
+    from types import FrameType
+
+    from capa.kb.base import KnowledgeBase
+    from capa.perception.pipeline import PerceptionConfig
+    from capa.services.adapt import AdaptConfig
+
 
 @contextmanager
 def stop_on_interrupt() -> Iterator[Callable[[], bool]]:
     """`stop()` turns true at the first Ctrl-C (or SIGTERM); a second Ctrl-C aborts at once."""
     asked = {"stop": False}
 
-    def handler(signum, frame) -> None:
+    def handler(signum: int, frame: FrameType | None) -> None:
         if asked["stop"]:
             raise KeyboardInterrupt
         asked["stop"] = True
@@ -37,17 +45,49 @@ def stop_on_interrupt() -> Iterator[Callable[[], bool]]:
 def _printer(as_json: bool) -> Callable[[dict], None]:
     def show(row: dict) -> None:
         if as_json:
-            print_json({k: row[k] for k in ("seq", "source", "frame", "decision", "similarity", "nearest_task",
-                                            "chosen_set", "response", "new_task")})
+            print_json(
+                {
+                    k: row[k]
+                    for k in (
+                        "seq",
+                        "source",
+                        "frame",
+                        "decision",
+                        "similarity",
+                        "nearest_task",
+                        "chosen_set",
+                        "response",
+                        "new_task",
+                    )
+                }
+            )
         else:
-            err.print(f"{row['seq']:>6}  {Path(row['source']).name}:{row['frame']}  {row['decision']:<10} "
-                      f"s {fmt(row['similarity'], 3)}  {row['nearest_task'] or '-'} -> {row['chosen_set']}: "
-                      f"{row['response']}", highlight=False, markup=False)
+            err.print(
+                f"{row['seq']:>6}  {Path(row['source']).name}:{row['frame']}  {row['decision']:<10} "
+                f"s {fmt(row['similarity'], 3)}  {row['nearest_task'] or '-'} -> {row['chosen_set']}: "
+                f"{row['response']}",
+                highlight=False,
+                markup=False,
+            )
+
     return show
 
 
-def run_live(ctx: typer.Context, kb, config, perception, sources: list[str], watch: Path | None, *, live: bool,
-             poll: float, settle: float, every: float, as_json: bool, from_observations: bool) -> int:
+def run_live(
+    ctx: typer.Context,
+    kb: KnowledgeBase,
+    config: AdaptConfig,
+    perception: Callable[[], PerceptionConfig],
+    sources: list[str],
+    watch: Path | None,
+    *,
+    live: bool,
+    poll: float,
+    settle: float,
+    every: float,
+    as_json: bool,
+    from_observations: bool,
+) -> int:
     from capa.services import adapt_live
 
     if from_observations:
@@ -66,10 +106,22 @@ def run_live(ctx: typer.Context, kb, config, perception, sources: list[str], wat
     with stop_on_interrupt() as stop:
         if watch is not None:
             err.print(f"watching {watch} (Ctrl-C to stop)", highlight=False)
-            return adapt_live.watch(kb, watch, config, pconfig, stop=stop, poll=poll, settle=settle, report=show,
-                                    warn=lambda m: err.print(f"warning: {m}", highlight=False, markup=False))
-        from capa.perception.live import LiveOptions
+            return adapt_live.watch(
+                kb,
+                watch,
+                config,
+                pconfig,
+                stop=stop,
+                poll=poll,
+                settle=settle,
+                report=show,
+                warn=lambda m: err.print(f"warning: {m}", highlight=False, markup=False),
+            )
+        from capa.perception.live import DEFAULT_THRESHOLD, LiveOptions
 
-        options = LiveOptions(min_scene_len=pconfig.keyframes.min_scene_len, every=every,
-                              **({"threshold": pconfig.keyframes.threshold} if pconfig.keyframes.threshold else {}))
+        options = LiveOptions(
+            min_scene_len=pconfig.keyframes.min_scene_len,
+            every=every,
+            threshold=pconfig.keyframes.threshold or DEFAULT_THRESHOLD,
+        )
         return adapt_live.stream(kb, sources[0], config, pconfig, stop=stop, options=options, report=show)

@@ -4,7 +4,7 @@ the fitted ones."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.markup import escape
@@ -22,15 +22,31 @@ from capa.commands.methods import (
 )
 from capa.errors import InputError
 
+if TYPE_CHECKING:
+    from capa.kb.base import KnowledgeBase
+
 
 def calibrate(
     ctx: typer.Context,
-    stream: Annotated[Path | None, typer.Argument(dir_okay=False,
-                                                  help="Labelled held-out JSONL (kind/similar_to, or known tasks).")] = None,
-    listing: Annotated[bool, typer.Option("--list", help="List the stored calibrations instead, and which one "
-                                          "`capa detect` uses for each method and parameters.")] = False,
-    self_fit: Annotated[bool, typer.Option("--self", help="Fit `hypotheses` on the KB's own observations, no labels "
-                                           "needed (what `kb build` does after each build).")] = False,
+    stream: Annotated[
+        Path | None, typer.Argument(dir_okay=False, help="Labelled held-out JSONL (kind/similar_to, or known tasks).")
+    ] = None,
+    listing: Annotated[
+        bool,
+        typer.Option(
+            "--list",
+            help="List the stored calibrations instead, and which one "
+            "`capa detect` uses for each method and parameters.",
+        ),
+    ] = False,
+    self_fit: Annotated[
+        bool,
+        typer.Option(
+            "--self",
+            help="Fit `hypotheses` on the KB's own observations, no labels "
+            "needed (what `kb build` does after each build).",
+        ),
+    ] = False,
     method_name: MethodOpt = DEFAULT,
     alpha: AlphaOpt = None,
     jaccard: JaccardOpt = None,
@@ -80,8 +96,12 @@ def calibrate(
     with kb.begin() as conn:
         known = set(task_names(conn))
     words, truths = [], []
-    for line in read_lines([stream], need_task=False, strict=False,
-                           on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {escape(m)}", markup=True)):
+    for line in read_lines(
+        [stream],
+        need_task=False,
+        strict=False,
+        on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {escape(m)}", markup=True),
+    ):
         truth = truth_of(line.raw, known)
         if truth is not None:
             words.append(list(line.record.keywords))
@@ -93,16 +113,31 @@ def calibrate(
         print_json(result)
         return
     before, after = result["before"], result["after"]
-    out.print(table(
-        f"calibration #{result['calibration']} for method {method.name} on {len(truths)} observations",
-        ["", "known >=", "similar >=", "decision accuracy", "task accuracy"],
-        [[f"method defaults ({result['defaults_from']})", result["default_known"], result["default_similar"],
-          fmt(before["decision_accuracy"], 3), fmt(before["task_accuracy"], 3)],
-         ["fitted", result["known"], result["similar"], fmt(after["decision_accuracy"], 3), fmt(after["task_accuracy"], 3)]],
-    ))
+    out.print(
+        table(
+            f"calibration #{result['calibration']} for method {method.name} on {len(truths)} observations",
+            ["", "known >=", "similar >=", "decision accuracy", "task accuracy"],
+            [
+                [
+                    f"method defaults ({result['defaults_from']})",
+                    result["default_known"],
+                    result["default_similar"],
+                    fmt(before["decision_accuracy"], 3),
+                    fmt(before["task_accuracy"], 3),
+                ],
+                [
+                    "fitted",
+                    result["known"],
+                    result["similar"],
+                    fmt(after["decision_accuracy"], 3),
+                    fmt(after["task_accuracy"], 3),
+                ],
+            ],
+        )
+    )
 
 
-def self_calibration(kb) -> dict | None:
+def self_calibration(kb: KnowledgeBase) -> dict | None:
     """Fit the detector on the KB itself; a KB too small to fit keeps the packaged settings,
     with one warning line."""
     from capa.novelty.selfcal import CannotFit
@@ -114,9 +149,11 @@ def self_calibration(kb) -> dict | None:
         err.print(f"[yellow]warning:[/] {escape(str(why))}; detect keeps the packaged thresholds", markup=True)
         return None
     if not fitted["unchanged"]:
-        err.print(f"self-calibration #{fitted['calibration']}: known >= {fitted['known']:.2f}, similar >= "
-                  f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
-                  highlight=False)
+        err.print(
+            f"self-calibration #{fitted['calibration']}: known >= {fitted['known']:.2f}, similar >= "
+            f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
+            highlight=False,
+        )
     return fitted
 
 
@@ -128,16 +165,27 @@ def _self_calibrate(ctx: typer.Context, as_json: bool) -> None:
         print_json(result)
         return
     frames = result["provenance"]["frames"]
-    rows = [["known >=", fmt(result["known"], 2)], ["similar >=", fmt(result["similar"], 2)],
-            *[[name, fmt(value, 4)] for name, value in result["params"].items()],
-            ["simulated frames (known / similar / unfamiliar)",
-             f"{frames['known']} / {frames['similar']} / {frames['unfamiliar']}"],
-            ["tasks held out in turn", result["provenance"]["removed_tasks"]],
-            ["simulated decision accuracy", fmt(result["accuracy"], 3)],
-            *[[f"simulated {c} recall", fmt(v, 3)] for c, v in result["recall"].items()]]
+    rows = [
+        ["known >=", fmt(result["known"], 2)],
+        ["similar >=", fmt(result["similar"], 2)],
+        *[[name, fmt(value, 4)] for name, value in result["params"].items()],
+        [
+            "simulated frames (known / similar / unfamiliar)",
+            f"{frames['known']} / {frames['similar']} / {frames['unfamiliar']}",
+        ],
+        ["tasks held out in turn", result["provenance"]["removed_tasks"]],
+        ["simulated decision accuracy", fmt(result["accuracy"], 3)],
+        *[[f"simulated {c} recall", fmt(v, 3)] for c, v in result["recall"].items()],
+    ]
     note = " (the KB has not changed since)" if result["unchanged"] else ""
-    out.print(table(f"self-calibration #{result['calibration']} at KB revision {result['kb_revision']}{note}",
-                    ["", "value"], rows, justify_right={"value"}))
+    out.print(
+        table(
+            f"self-calibration #{result['calibration']} at KB revision {result['kb_revision']}{note}",
+            ["", "value"],
+            rows,
+            justify_right={"value"},
+        )
+    )
 
 
 def _list_calibrations(ctx: typer.Context, as_json: bool) -> None:
@@ -160,10 +208,25 @@ def _list_calibrations(ctx: typer.Context, as_json: bool) -> None:
         diff = [f"{k}={v}" for k, v in r["params"].items() if default.get(k) != v]
         return " ".join(diff) or "defaults"
 
-    out.print(table(
-        "calibrations, newest first (in use: what detect reads for that method and parameters)",
-        ["#", "method", "fitted on", "parameters", "known", "similar", "accuracy", "lines", "revision", "in use"],
-        [[r["id"], r["method"], "the KB itself" if r["kind"] == "self" else "labelled lines", changed(r), r["known"], r["similar"],
-          fmt(r["accuracy"], 3), r["observations"], r["kb_revision"], "yes" if r["in_use"] else ""] for r in rows],
-        justify_right={"#", "known", "similar", "accuracy", "lines", "revision"},
-    ))
+    out.print(
+        table(
+            "calibrations, newest first (in use: what detect reads for that method and parameters)",
+            ["#", "method", "fitted on", "parameters", "known", "similar", "accuracy", "lines", "revision", "in use"],
+            [
+                [
+                    r["id"],
+                    r["method"],
+                    "the KB itself" if r["kind"] == "self" else "labelled lines",
+                    changed(r),
+                    r["known"],
+                    r["similar"],
+                    fmt(r["accuracy"], 3),
+                    r["observations"],
+                    r["kb_revision"],
+                    "yes" if r["in_use"] else "",
+                ]
+                for r in rows
+            ],
+            justify_right={"#", "known", "similar", "accuracy", "lines", "revision"},
+        )
+    )

@@ -39,7 +39,7 @@ def print_error(message: str) -> None:
     # Anything a terminal would act on (controls, bidi overrides) is shown escaped; the line is one line.
     line = "".join(ch if ch.isprintable() else ascii(ch)[1:-1] for ch in message)
     if len(line) > ERROR_CHARS:
-        line = f"{line[:ERROR_CHARS - 200]} [...] {line[-190:]}"
+        line = f"{line[: ERROR_CHARS - 200]} [...] {line[-190:]}"
     err.print(f"[bold red]error:[/] {escape(line)}", markup=True, highlight=False)
 
 
@@ -133,10 +133,16 @@ def state(ctx: typer.Context) -> State:
 
 
 JsonFlag = Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of tables.")]
-RayNice = Annotated[int, typer.Option(
-    "--ray-nice", min=0, max=19,
-    help="The priority Ray workers compute at (nice 0-19; Ray's own default is 15-19, which starves them on a "
-         "node shared with other work). Below the worker's own it needs the privilege to raise priority.")]
+RayNice = Annotated[
+    int,
+    typer.Option(
+        "--ray-nice",
+        min=0,
+        max=19,
+        help="The priority Ray workers compute at (nice 0-19; Ray's own default is 15-19, which starves them on a "
+        "node shared with other work). Below the worker's own it needs the privilege to raise priority.",
+    ),
+]
 
 
 def wants_json(ctx: typer.Context, flag: bool) -> bool:
@@ -147,8 +153,13 @@ def print_json(data: Any) -> None:
     sys.stdout.write(json.dumps(data, indent=2, ensure_ascii=False, default=str) + "\n")
 
 
-def table(title: str | None, columns: list[str], rows: Sequence[Sequence[Any]], *,
-          justify_right: Collection[str] = frozenset()) -> Table:
+def table(
+    title: str | None,
+    columns: list[str],
+    rows: Sequence[Sequence[Any]],
+    *,
+    justify_right: Collection[str] = frozenset(),
+) -> Table:
     t = Table(title=title, title_justify="left", header_style="bold")
     for c in columns:  # a number's header stays whole: the text columns wrap instead
         number = c in justify_right
@@ -175,6 +186,7 @@ def finite(lo: float | None = None, hi: float | None = None, *, above: bool = Fa
     """A parser for a float option: a finite number in [lo, hi] (or (lo, hi] with `above`).
 
     Click's float ranges let NaN through (every comparison with NaN is false) and take inf."""
+
     def parse(text: str | float) -> float:
         try:
             value = float(text)
@@ -192,7 +204,9 @@ def finite(lo: float | None = None, hi: float | None = None, *, above: bool = Fa
     return parse
 
 
-def reporter(bar: Progress, job: Any, label: str, every: float = 60.0, unit: str = "epochs") -> Callable[[int, int], None]:
+def reporter(
+    bar: Progress, job: Any, label: str, every: float = 60.0, unit: str = "epochs"
+) -> Callable[[int, int], None]:
     """`progress(done, total)` for long work: the bar on a terminal; elsewhere (a log, CI, a pipe)
     a line on stderr at each tenth of the work and at least every `every` seconds."""
     last = {"time": time.monotonic(), "tenth": 0}

@@ -11,11 +11,21 @@ from rich.markup import escape
 
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, err, finite, fmt, out, print_json, state, table, wants_json
-from capa.commands.methods import DEFAULT, AlphaOpt, BetaOpt, JaccardOpt, MethodOpt, MuShareOpt, ParamOpt, method_from_options
+from capa.commands.methods import (
+    DEFAULT,
+    AlphaOpt,
+    BetaOpt,
+    JaccardOpt,
+    MethodOpt,
+    MuShareOpt,
+    ParamOpt,
+    method_from_options,
+)
 from capa.novelty import HYPOTHESES_THRESHOLDS
 
 if TYPE_CHECKING:
     from capa.services import detect_run
+    from capa.services.detection import Detections
 
 SHOWN_ROWS = 20
 _KNOWN, _SIMILAR = HYPOTHESES_THRESHOLDS
@@ -39,24 +49,42 @@ def detect(
     mu_share: MuShareOpt = None,
     params: ParamOpt = None,
     known_threshold: Annotated[
-        float | None, typer.Option(parser=finite(0, 1), help="s from which a task is known (default: calibrated, "
-                                   f"else the method's: {_KNOWN} hypotheses, 0.9 paper/evidence).")
+        float | None,
+        typer.Option(
+            parser=finite(0, 1),
+            help="s from which a task is known (default: calibrated, "
+            f"else the method's: {_KNOWN} hypotheses, 0.9 paper/evidence).",
+        ),
     ] = None,
     similar_threshold: Annotated[
-        float | None, typer.Option(parser=finite(0, 1),
+        float | None,
+        typer.Option(
+            parser=finite(0, 1),
             help=f"s from which a novel task is similar (default: calibrated, else {_SIMILAR} hypotheses, "
-            "0.6 paper/evidence).")
+            "0.6 paper/evidence).",
+        ),
     ] = None,
     clip_field: Annotated[
-        str, typer.Option("--clips", metavar="FIELD",
-                          help="JSONL field that groups lines into clips (a video's frames come as one clip "
-                          "by themselves); each clip is also decided as a whole, its frames' evidence combined. "
-                          "none: per observation only.")
+        str,
+        typer.Option(
+            "--clips",
+            metavar="FIELD",
+            help="JSONL field that groups lines into clips (a video's frames come as one clip "
+            "by themselves); each clip is also decided as a whole, its frames' evidence combined. "
+            "none: per observation only.",
+        ),
     ] = "clip",
-    explain: Annotated[bool, typer.Option("--explain", help="Show the per-task J and posterior (hypotheses: "
-                                          "P(known), P(derived) per task and P(unrelated)).")] = False,
+    explain: Annotated[
+        bool,
+        typer.Option(
+            "--explain",
+            help="Show the per-task J and posterior (hypotheses: P(known), P(derived) per task and P(unrelated)).",
+        ),
+    ] = False,
     no_record: Annotated[bool, typer.Option("--no-record", help="Do not log the detections in the KB.")] = False,
-    strict: Annotated[bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")] = False,
+    strict: Annotated[
+        bool, typer.Option("--strict", help="Stop at the first bad JSONL line or unreadable file.")
+    ] = False,
     as_json: JsonFlag = False,
     vision_backend: opts.VisionBackend = None,
     vision_url: opts.VisionUrl = None,
@@ -104,37 +132,68 @@ def detect(
     if config is not None:
         opts.announce(config)
     outcome = detect_run.run(
-        state(ctx).kb(), inputs, method, known=known_threshold, similar=similar_threshold, record=not no_record,
-        strict=strict, perception=config, clip_field=None if clip_field == "none" else clip_field,
-        warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True, highlight=False))
+        state(ctx).kb(),
+        inputs,
+        method,
+        known=known_threshold,
+        similar=similar_threshold,
+        record=not no_record,
+        strict=strict,
+        perception=config,
+        clip_field=None if clip_field == "none" else clip_field,
+        warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True, highlight=False),
+    )
     _print(ctx, as_json, outcome, explain)
 
 
 def _clip_rows(outcome: detect_run.Outcome) -> list[dict]:
     raws = outcome.raws
-    return [{"clip": seg.clip, "first_frame": (raws[seg.frames[0]] or {}).get("frame"),
-             "last_frame": (raws[seg.frames[-1]] or {}).get("frame"), "frames": len(seg.frames),
-             "task": seg.result.task, "similarity": round(seg.result.similarity, 6),
-             "decision": seg.result.decision} for seg in outcome.segments]
+    return [
+        {
+            "clip": seg.clip,
+            "first_frame": (raws[seg.frames[0]] or {}).get("frame"),
+            "last_frame": (raws[seg.frames[-1]] or {}).get("frame"),
+            "frames": len(seg.frames),
+            "task": seg.result.task,
+            "similarity": round(seg.result.similarity, 6),
+            "decision": seg.result.decision,
+        }
+        for seg in outcome.segments
+    ]
 
 
-def _explain(found, i: int) -> None:
+def _explain(found: Detections, i: int) -> None:
     """One observation's pieces: per task J and the posterior; the observation's one s."""
     parts, r = found.explain(i), found.results[i]
     title = f"observation {i + 1}: W = {' '.join(r.words)}; s = {fmt(r.similarity)}, {r.decision}"
     if r.outcomes is not None:
-        title += (f" (best task: P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}; "
-                  f"P(unrelated) {fmt(r.outcomes['p_unrelated'])})")
-        out.print(table(title, ["task", "J", "P(known)", "P(derived)"],
-                        [[p["task"], fmt(p["jaccard"]), fmt(p["p_known"]), fmt(p["p_derived"])] for p in parts],
-                        justify_right={"J", "P(known)", "P(derived)"}))
+        title += (
+            f" (best task: P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}; "
+            f"P(unrelated) {fmt(r.outcomes['p_unrelated'])})"
+        )
+        out.print(
+            table(
+                title,
+                ["task", "J", "P(known)", "P(derived)"],
+                [[p["task"], fmt(p["jaccard"]), fmt(p["p_known"]), fmt(p["p_derived"])] for p in parts],
+                justify_right={"J", "P(known)", "P(derived)"},
+            )
+        )
         return
-    out.print(table(title, ["task", "J", "log-likelihood", "posterior", "s_i"],
-                    [[p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
-                     for p in parts], justify_right={"J", "log-likelihood", "posterior", "s_i"}))
+    out.print(
+        table(
+            title,
+            ["task", "J", "log-likelihood", "posterior", "s_i"],
+            [
+                [p["task"], fmt(p["jaccard"]), fmt(p["loglik"], 3), fmt(p["posterior"]), fmt(p["similarity"])]
+                for p in parts
+            ],
+            justify_right={"J", "log-likelihood", "posterior", "s_i"},
+        )
+    )
 
 
-def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> None:
+def _print(ctx: typer.Context, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> None:
     found, raws, summary = outcome.found, outcome.raws, outcome.summary
     th = found.thresholds
     header = {
@@ -154,22 +213,35 @@ def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> No
             if explain:
                 row["tasks"] = found.explain(i, top=None)
             detections.append(row)
-        print_json({"detector": header, "detections": detections, "accuracy": summary or None,
-                    "clips": _clip_rows(outcome) or None, "clip_accuracy": outcome.clip_summary or None})
+        print_json(
+            {
+                "detector": header,
+                "detections": detections,
+                "accuracy": summary or None,
+                "clips": _clip_rows(outcome) or None,
+                "clip_accuracy": outcome.clip_summary or None,
+            }
+        )
         return
     shown = found.results if explain or len(found.results) <= SHOWN_ROWS else found.results[:SHOWN_ROWS]
+
     def where(i: int) -> str:
         raw = raws[i]
         if not raw or raw.get("source") in (None, "--keywords"):
             return str(i + 1)
-        return f"{Path(raw['source']).name}:{raw.get('frame')}" if raw.get("frame") is not None else Path(raw["source"]).name
+        return (
+            f"{Path(raw['source']).name}:{raw.get('frame')}"
+            if raw.get("frame") is not None
+            else Path(raw["source"]).name
+        )
 
     rows = [
         [where(i), r.task or "-", fmt(r.similarity), r.decision, " ".join(r.new_words[:6]) or "-"]
         for i, r in enumerate(shown)
     ]
-    title = (f"method {found.method.name}, known >= {th.thresholds.known}, similar >= "
-             f"{th.thresholds.similar} ({th.source})")
+    title = (
+        f"method {found.method.name}, known >= {th.thresholds.known}, similar >= {th.thresholds.similar} ({th.source})"
+    )
     out.print(table(title, ["#", "best task", "s", "decision", "new keywords"], rows, justify_right={"#", "s"}))
     if len(shown) < len(found.results):
         out.print(f"... {len(found.results) - len(shown)} more (use --json for all)")
@@ -183,11 +255,23 @@ def _print(ctx, as_json: bool, outcome: detect_run.Outcome, explain: bool) -> No
         out.print("decisions: " + ", ".join(f"{d} {counts[d]}" for d in ("known", "similar", "unfamiliar")))
     clips = _clip_rows(outcome)
     if clips:
-        out.print(table(f"per clip ({len(clips)} segments in {len({c['clip'] for c in clips})} clips)",
-                        ["clip", "frames", "best task", "s", "decision"],
-                        [[c["clip"], f"{c['first_frame']}-{c['last_frame']}" if c["first_frame"] is not None
-                          else c["frames"], c["task"] or "-", fmt(c["similarity"]), c["decision"]]
-                         for c in clips[:SHOWN_ROWS]], justify_right={"s"}))
+        out.print(
+            table(
+                f"per clip ({len(clips)} segments in {len({c['clip'] for c in clips})} clips)",
+                ["clip", "frames", "best task", "s", "decision"],
+                [
+                    [
+                        c["clip"],
+                        f"{c['first_frame']}-{c['last_frame']}" if c["first_frame"] is not None else c["frames"],
+                        c["task"] or "-",
+                        fmt(c["similarity"]),
+                        c["decision"],
+                    ]
+                    for c in clips[:SHOWN_ROWS]
+                ],
+                justify_right={"s"},
+            )
+        )
         if len(clips) > SHOWN_ROWS:
             out.print(f"... {len(clips) - SHOWN_ROWS} more segments (use --json for all)")
     for label, acc in (("", summary), ("per clip, ", outcome.clip_summary)):

@@ -18,9 +18,14 @@ def ingest(
     label: Annotated[str | None, typer.Option(help="Label every clip with this task.")] = None,
     unlabelled: Annotated[bool, typer.Option("--unlabelled", help="Store clips without a task label.")] = False,
     strict: Annotated[bool, typer.Option("--strict", help="Stop at the first file that fails.")] = False,
-    keep_going: Annotated[bool, typer.Option("--keep-going",
-        help="Exit 0 even when some files failed (each is warned about and recorded as failed); "
-             "without it a run with failures exits 1, so a script notices.")] = False,
+    keep_going: Annotated[
+        bool,
+        typer.Option(
+            "--keep-going",
+            help="Exit 0 even when some files failed (each is warned about and recorded as failed); "
+            "without it a run with failures exits 1, so a script notices.",
+        ),
+    ] = False,
     as_json: JsonFlag = False,
     vision_backend: opts.VisionBackend = None,
     vision_url: opts.VisionUrl = None,
@@ -79,16 +84,27 @@ def ingest(
         print_json({**data, "vision": config.vision.label, "text": config.text.label})
         _failures(data, keep_going)
         return
-    rows = [["files", data["clips"]], ["done", data["done"]], ["skipped (already stored)", data["skipped"]],
-            ["failed", data["failed"]], ["keyframes stored", data["frames"]], ["seconds", fmt(data["seconds"], 2)],
-            ["keyframes / s", fmt(data["frames_per_second"], 2)]]
-    out.print(table(f"ingest with {config.vision.label} and {config.text.label}", ["", "value"], rows,
-                    justify_right={"value"}))
+    rows = [
+        ["files", data["clips"]],
+        ["done", data["done"]],
+        ["skipped (already stored)", data["skipped"]],
+        ["failed", data["failed"]],
+        ["keyframes stored", data["frames"]],
+        ["seconds", fmt(data["seconds"], 2)],
+        ["keyframes / s", fmt(data["frames_per_second"], 2)],
+    ]
+    out.print(
+        table(
+            f"ingest with {config.vision.label} and {config.text.label}", ["", "value"], rows, justify_right={"value"}
+        )
+    )
     _failures(data, keep_going)
 
 
 def _failures(data: dict, keep_going: bool) -> None:
     """Some files failed: the run is not a success unless --keep-going says it may be."""
     if data["failed"] and not keep_going:
-        raise CapaError(f"{data['failed']} of {data['clips']} files failed (warned about above, recorded as failed; "
-                        "a re-run tries them again, --keep-going exits 0)")
+        raise CapaError(
+            f"{data['failed']} of {data['clips']} files failed (warned about above, recorded as failed; "
+            "a re-run tries them again, --keep-going exits 0)"
+        )

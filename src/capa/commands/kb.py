@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.markup import escape
@@ -28,6 +28,9 @@ from capa.commands.common import (
 from capa.errors import InputError
 from capa.files import output_dir, replace_atomically
 from capa.limits import MANY, SEED_MAX
+
+if TYPE_CHECKING:
+    from capa.kb.base import KnowledgeBase
 
 app = typer.Typer(
     help="The knowledge base (the seed's AKB): tasks and how often each keyword was seen in them.",
@@ -82,25 +85,42 @@ def build(
         bool, typer.Option("--strict", help="Stop at the first bad line, before anything is written.")
     ] = False,
     no_policy: Annotated[
-        bool, typer.Option("--no-policy", help="Only count: do not train the task-set policy (detection needs none; `capa adapt` does).")
+        bool,
+        typer.Option(
+            "--no-policy",
+            help="Only count: do not train the task-set policy (detection needs none; `capa adapt` does).",
+        ),
     ] = False,
     retrain_policy: Annotated[
         bool, typer.Option("--retrain-policy", help="Train the task-set policy again even if it is up to date.")
     ] = False,
     policy_episodes: Annotated[
-        int, typer.Option(min=1, max=10**7, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500).")
+        int,
+        typer.Option(min=1, max=10**7, help="PPO episodes of the task-set policy's isolated learning (seed 000: 500)."),
     ] = 500,
     continue_policy: Annotated[
-        bool, typer.Option("--continue-policy", help="Train the stored policy further instead of from scratch, keeping "
-                           "what `capa adapt` taught it online; new tasks get actions (a transfer's from its parent).")
+        bool,
+        typer.Option(
+            "--continue-policy",
+            help="Train the stored policy further instead of from scratch, keeping "
+            "what `capa adapt` taught it online; new tasks get actions (a transfer's from its parent).",
+        ),
     ] = False,
     policy_preset: Annotated[
-        str | None, typer.Option("--policy-preset", help="Train the task-set policy with a preset's settings "
-                                 "(`capa kb policy tune` stores them); the seed's otherwise.")
+        str | None,
+        typer.Option(
+            "--policy-preset",
+            help="Train the task-set policy with a preset's settings "
+            "(`capa kb policy tune` stores them); the seed's otherwise.",
+        ),
     ] = None,
     no_self_calibration: Annotated[
-        bool, typer.Option("--no-self-calibration", help="Keep the packaged detector settings: do not let the KB fit "
-                           "its own thresholds and novelty model from its observations (`capa kb calibrate --self`).")
+        bool,
+        typer.Option(
+            "--no-self-calibration",
+            help="Keep the packaged detector settings: do not let the KB fit "
+            "its own thresholds and novelty model from its observations (`capa kb calibrate --self`).",
+        ),
     ] = False,
     as_json: JsonFlag = False,
 ) -> None:
@@ -139,7 +159,9 @@ def build(
             job = bar.add_task("building", total=total)
             reports.append(
                 build_service.build_from_jsonl(
-                    kb, sources, strict=strict,
+                    kb,
+                    sources,
+                    strict=strict,
                     on_bad=lambda m: err.print(f"[yellow]warning:[/] skipped {escape(m)}", markup=True),
                     on_warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True),
                     progress=lambda n: bar.advance(job, n),
@@ -174,19 +196,33 @@ def build(
         ]
         out.print(table("build", ["", "value"], rows, justify_right={"value"}))
     if trained and trained["status"] in ("trained", "continued"):
-        title = ("task-set policy (PPO, isolated learning)" if trained["status"] == "trained"
-                 else f"task-set policy (PPO, continued from policy {trained['continued_from']})")
-        out.print(table(title, ["", "value"], [
-            ["policy", trained["policy"]], ["episodes", trained["episodes"]],
-            ["training observations", trained["observations"]],
-            ["right sets, last 50 episodes (sampled)", fmt(trained["final_accuracy"], 3)],
-            ["right sets, greedy, training observations", fmt(trained["greedy_accuracy"], 3)],
-            ["seconds", fmt(trained["seconds"], 1)]], justify_right={"value"}))
+        title = (
+            "task-set policy (PPO, isolated learning)"
+            if trained["status"] == "trained"
+            else f"task-set policy (PPO, continued from policy {trained['continued_from']})"
+        )
+        out.print(
+            table(
+                title,
+                ["", "value"],
+                [
+                    ["policy", trained["policy"]],
+                    ["episodes", trained["episodes"]],
+                    ["training observations", trained["observations"]],
+                    ["right sets, last 50 episodes (sampled)", fmt(trained["final_accuracy"], 3)],
+                    ["right sets, greedy, training observations", fmt(trained["greedy_accuracy"], 3)],
+                    ["seconds", fmt(trained["seconds"], 1)],
+                ],
+                justify_right={"value"},
+            )
+        )
     elif trained:
         err.print("task-set policy: up to date with the KB (--retrain-policy trains it again)")
 
 
-def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False, preset: str | None = None) -> dict:
+def _train_policy(
+    kb: KnowledgeBase, retrain: bool, episodes: int, continue_: bool = False, preset: str | None = None
+) -> dict:
     from capa.rl.taskset import TaskSetConfig
     from capa.services import taskset as taskset_service
 
@@ -199,17 +235,21 @@ def _train_policy(kb, retrain: bool, episodes: int, continue_: bool = False, pre
 
     def announce(n: int, observations: int) -> None:
         bar.update(job, total=n)
-        err.print(f"training the task-set policy (what `capa adapt` acts with): {n} PPO episodes over "
-                  f"{observations} labelled observations; --no-policy skips it (detection needs none)",
-                  highlight=False)
+        err.print(
+            f"training the task-set policy (what `capa adapt` acts with): {n} PPO episodes over "
+            f"{observations} labelled observations; --no-policy skips it (detection needs none)",
+            highlight=False,
+        )
 
     with progress() as bar:
         job = bar.add_task("training the task-set policy", total=config.episodes)
         if continue_ and taskset_service.load(kb) is not None:
-            return taskset_service.continue_training(kb, episodes, progress=lambda n: bar.update(job, completed=n),
-                                                     announce=announce)
-        return taskset_service.ensure(kb, config, retrain, progress=lambda n: bar.update(job, completed=n),
-                                      announce=announce)
+            return taskset_service.continue_training(
+                kb, episodes, progress=lambda n: bar.update(job, completed=n), announce=announce
+            )
+        return taskset_service.ensure(
+            kb, config, retrain, progress=lambda n: bar.update(job, completed=n), announce=announce
+        )
 
 
 @app.command()
@@ -230,8 +270,14 @@ def tasks(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     cols = ["task", "origin", "parent", "keywords", "total", "observations", "adapt_labelled", "adapt_unlabelled"]
     heads = ["task", "origin", "parent", "keywords", "total", "built", "labelled", "unlabelled"]
     title = f"{len(rows)} tasks; observations built in, and counted in by `capa adapt`: labelled, unlabelled"
-    out.print(table(title, heads, [[r[c] for c in cols] for r in rows],
-                    justify_right={"keywords", "total", "built", "labelled", "unlabelled"}))
+    out.print(
+        table(
+            title,
+            heads,
+            [[r[c] for c in cols] for r in rows],
+            justify_right={"keywords", "total", "built", "labelled", "unlabelled"},
+        )
+    )
 
 
 @app.command()
@@ -256,8 +302,14 @@ def show(
     if wants_json(ctx, as_json):
         print_json({"task": task, "total": total, "keywords": rows})
         return
-    out.print(table(f"{task}: N = {total}", ["keyword", "count", "P(w|T)"],
-                    [[r["keyword"], r["count"], fmt(r["p"])] for r in rows], justify_right={"count", "P(w|T)"}))
+    out.print(
+        table(
+            f"{task}: N = {total}",
+            ["keyword", "count", "P(w|T)"],
+            [[r["keyword"], r["count"], fmt(r["p"])] for r in rows],
+            justify_right={"count", "P(w|T)"},
+        )
+    )
 
 
 def _head_revision() -> str:
@@ -269,7 +321,9 @@ def _head_revision() -> str:
 @app.command()
 def export(
     ctx: typer.Context,
-    out_file: Annotated[Path | None, typer.Option("--out", dir_okay=False, help="Write here instead of standard output.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", dir_okay=False, help="Write here instead of standard output.")
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Export every task with its keyword counts as JSON: {"tasks": {task: {word: count}}}.
@@ -305,21 +359,39 @@ def export(
 @app.command()
 def synth(
     ctx: typer.Context,
-    out_file: Annotated[Path, typer.Option("--out", dir_okay=False, help="JSONL file to write; - for standard output.")],
+    out_file: Annotated[
+        Path, typer.Option("--out", dir_okay=False, help="JSONL file to write; - for standard output.")
+    ],
     split: Annotated[str, typer.Option(help="train: labelled known tasks; stream: a deployment mix.")] = "train",
-    world: Annotated[str, typer.Option(help="pseudo: made-up words, tasks apart by construction; activity: the RHM "
-                                       "activities in English, with shared scene words, near-duplicate pairs "
-                                       "(stairs up / down), vision-model noise, and clips; family: a member of a "
-                                       "randomized family whose statistics the seed draws from wide ranges "
-                                       "(docs/novelty.md), for judging a detector on worlds it was not fitted to.")] = "pseudo",
-    seed: Annotated[int, typer.Option("--seed", "--world-seed", help="The world: same seed, same tasks in both splits.",
-                                      min=0, max=SEED_MAX)] = 0,
-    family_set: Annotated[list[str] | None, typer.Option(
-        "--set", metavar="NAME=VALUE", help="family: fix one of its parameters inside its range (repeatable), e.g. "
-        "--set tasks=20 --set scene_share=0.3; the others are drawn. Tasks, similar, unfamiliar, per-task and "
-        "noise are the family's own: the flags below apply to the other worlds.")] = None,
-    sample_seed: Annotated[int, typer.Option(help="Another draw from the same world (held-out streams).",
-                                             min=0, max=SEED_MAX)] = 0,
+    world: Annotated[
+        str,
+        typer.Option(
+            help="pseudo: made-up words, tasks apart by construction; activity: the RHM "
+            "activities in English, with shared scene words, near-duplicate pairs "
+            "(stairs up / down), vision-model noise, and clips; family: a member of a "
+            "randomized family whose statistics the seed draws from wide ranges "
+            "(docs/novelty.md), for judging a detector on worlds it was not fitted to."
+        ),
+    ] = "pseudo",
+    seed: Annotated[
+        int,
+        typer.Option(
+            "--seed", "--world-seed", help="The world: same seed, same tasks in both splits.", min=0, max=SEED_MAX
+        ),
+    ] = 0,
+    family_set: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--set",
+            metavar="NAME=VALUE",
+            help="family: fix one of its parameters inside its range (repeatable), e.g. "
+            "--set tasks=20 --set scene_share=0.3; the others are drawn. Tasks, similar, unfamiliar, per-task and "
+            "noise are the family's own: the flags below apply to the other worlds.",
+        ),
+    ] = None,
+    sample_seed: Annotated[
+        int, typer.Option(help="Another draw from the same world (held-out streams).", min=0, max=SEED_MAX)
+    ] = 0,
     n_tasks: Annotated[int, typer.Option("--tasks", help="Known tasks.", min=1, max=10_000)] = 14,
     similar: Annotated[int, typer.Option(help="Novel tasks similar to a known one.", min=0, max=10_000)] = 6,
     unfamiliar: Annotated[int, typer.Option(help="Novel tasks unlike any known one.", min=0, max=10_000)] = 4,
@@ -350,8 +422,17 @@ def synth(
         from capa.synth_family import parse_family
 
         fixed = parse_family(key_values(family_set, "--set"))
-    cfg = SynthConfig(world=world, seed=seed, tasks=n_tasks, similar=similar, unfamiliar=unfamiliar,
-                      train_per_task=per_task, stream_size=size, noise=noise, family=fixed)
+    cfg = SynthConfig(
+        world=world,
+        seed=seed,
+        tasks=n_tasks,
+        similar=similar,
+        unfamiliar=unfamiliar,
+        train_per_task=per_task,
+        stream_size=size,
+        noise=noise,
+        family=fixed,
+    )
     lines = make_world(cfg).lines(split, sample_seed)
     if str(out_file) == "-":
         for line in lines:
@@ -375,8 +456,9 @@ def synth_videos(
     n_tasks: Annotated[int, typer.Option("--tasks", help="Tasks (at most 6).", min=1, max=6)] = 4,
     clips: Annotated[int, typer.Option(help="Clips per task.", min=1, max=10_000)] = 3,
     seed: Annotated[int, typer.Option(help="Same seed, same videos.", min=0, max=SEED_MAX)] = 0,
-    stills: Annotated[Path | None, typer.Option(help="Also write one held-out still per task here.",
-                                                file_okay=False)] = None,
+    stills: Annotated[
+        Path | None, typer.Option(help="Also write one held-out still per task here.", file_okay=False)
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Write seeded synthetic labelled videos (mp4v) with known scene cuts, RHM-style.
@@ -400,8 +482,9 @@ def synth_videos(
         for task in list(PALETTES)[:n_tasks]:
             still_paths.append(str(write_still(stills / f"{task.replace(' ', '-')}.jpg", task, rng)))
     if wants_json(ctx, as_json):
-        print_json({"clips": [{"path": str(c.path), "task": c.task, "cuts": c.cuts} for c in written],
-                    "stills": still_paths})
+        print_json(
+            {"clips": [{"path": str(c.path), "task": c.task, "cuts": c.cuts} for c in written], "stills": still_paths}
+        )
         return
     err.print(f"wrote {len(written)} clips of {n_tasks} tasks under {out_dir}")
     if stills is not None:

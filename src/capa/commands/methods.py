@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from capa.commands.common import finite
 from capa.novelty import DEFAULT_METHOD, METHOD_NAMES
+
+if TYPE_CHECKING:
+    from capa.novelty.methods import Method
 
 _PANEL = "Detector"
 
@@ -24,7 +27,9 @@ MethodOpt = Annotated[
 ParamOpt = Annotated[
     list[str] | None,
     typer.Option(
-        "--param", "-p", metavar="NAME=VALUE",
+        "--param",
+        "-p",
+        metavar="NAME=VALUE",
         help="Any parameter of the method, repeatable, e.g. -p rho_u=0.4 -p eps=0.1 (the names and "
         "defaults are in docs/novelty.md and `capa kb calibrate --list`).",
         rich_help_panel=_PANEL,
@@ -32,7 +37,9 @@ ParamOpt = Annotated[
 ]
 AlphaOpt = Annotated[
     float | None,
-    typer.Option(parser=finite(0, 1e6), help="paper: Eq. 4 additive smoothing (the seed uses 0).", rich_help_panel=_PANEL),
+    typer.Option(
+        parser=finite(0, 1e6), help="paper: Eq. 4 additive smoothing (the seed uses 0).", rich_help_panel=_PANEL
+    ),
 ]
 JaccardOpt = Annotated[
     str | None,
@@ -43,13 +50,19 @@ JaccardOpt = Annotated[
 ]
 BetaOpt = Annotated[
     float | None,
-    typer.Option(parser=finite(0, 1), help="evidence: credit for a keyword known from another task (0-1, default 0.7).",
-                 rich_help_panel=_PANEL),
+    typer.Option(
+        parser=finite(0, 1),
+        help="evidence: credit for a keyword known from another task (0-1, default 0.7).",
+        rich_help_panel=_PANEL,
+    ),
 ]
 MuShareOpt = Annotated[
     float | None,
-    typer.Option(parser=finite(0, 1e6, above=True), help="evidence: Dirichlet prior strength as a share of the mean task size (0.05).",
-                 rich_help_panel=_PANEL),
+    typer.Option(
+        parser=finite(0, 1e6, above=True),
+        help="evidence: Dirichlet prior strength as a share of the mean task size (0.05).",
+        rich_help_panel=_PANEL,
+    ),
 ]
 DEFAULT = DEFAULT_METHOD
 
@@ -71,7 +84,7 @@ def parse_params(pairs: list[str] | None) -> dict[str, float | str]:
     return out
 
 
-def method_from_options(name: str, params: list[str] | None, **flags: object):
+def method_from_options(name: str, params: list[str] | None, **flags: object) -> Method:
     """The detector `name` from `--param` pairs and the per-method flags (a flag given wins)."""
     from capa.novelty.methods import make_method  # numpy loads when a detector is made
 

@@ -26,7 +26,9 @@ app = typer.Typer(rich_markup_mode="markdown", invoke_without_command=True)
 @app.callback()
 def policy(
     ctx: typer.Context,
-    out_dir: Annotated[Path | None, typer.Option("--out", file_okay=False, help="Write the training curve as a PNG here.")] = None,
+    out_dir: Annotated[
+        Path | None, typer.Option("--out", file_okay=False, help="Write the training curve as a PNG here.")
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """The task-set policy `capa kb build` trained: settings, the tasks its actions stand for,
@@ -49,25 +51,42 @@ def policy(
         names = {tid: name for name, tid in task_ids(conn).items()}
     used = [(i, names.get(t, f"task #{t}")) for i, t in enumerate(stored.slots) if t is not None]
     accuracy = [c["accuracy"] for c in stored.curve]
-    data = {"policy": stored.id, "kb_revision": stored.kb_revision, "up_to_date": stored.kb_revision == kb.revision(),
-            "online_updates": stored.updates, "actions": len(stored.slots), "tasks": [n for _, n in used],
-            "config": stored.config.__dict__, "curve": stored.curve,
-            "final_accuracy": float(np.mean(accuracy[-50:])) if accuracy else None}
+    data = {
+        "policy": stored.id,
+        "kb_revision": stored.kb_revision,
+        "up_to_date": stored.kb_revision == kb.revision(),
+        "online_updates": stored.updates,
+        "actions": len(stored.slots),
+        "tasks": [n for _, n in used],
+        "config": stored.config.__dict__,
+        "curve": stored.curve,
+        "final_accuracy": float(np.mean(accuracy[-50:])) if accuracy else None,
+    }
     if out_dir is not None:
         data["plot"] = str(_plot(stored.curve, out_dir / f"policy{stored.id}-curve.png"))
     if wants_json(ctx, as_json):
         print_json(data)
         return
     c = stored.config
-    out.print(table(f"task-set policy {stored.id}", ["", "value"], [
-        ["trained on KB revision", f"{stored.kb_revision}" + ("" if data["up_to_date"] else " (the KB has changed since)")],
-        ["actions used / slots", f"{len(used)} / {len(stored.slots)}"],
-        ["episodes x observations", f"{c.episodes} x {c.episode_length}"],
-        ["policy / value LR", f"{c.policy_lr:g} / {c.value_lr:g}"],
-        ["clip, gamma, lambda", f"{c.clip:g}, {c.gamma:g}, {c.gae_lambda:g}"],
-        ["entropy / value coefficient", f"{c.ent_coef:g} / {c.vf_coef:g}"],
-        ["right sets, last 50 episodes", fmt(data["final_accuracy"], 3)],
-        ["online updates since", stored.updates]]))
+    out.print(
+        table(
+            f"task-set policy {stored.id}",
+            ["", "value"],
+            [
+                [
+                    "trained on KB revision",
+                    f"{stored.kb_revision}" + ("" if data["up_to_date"] else " (the KB has changed since)"),
+                ],
+                ["actions used / slots", f"{len(used)} / {len(stored.slots)}"],
+                ["episodes x observations", f"{c.episodes} x {c.episode_length}"],
+                ["policy / value LR", f"{c.policy_lr:g} / {c.value_lr:g}"],
+                ["clip, gamma, lambda", f"{c.clip:g}, {c.gamma:g}, {c.gae_lambda:g}"],
+                ["entropy / value coefficient", f"{c.ent_coef:g} / {c.vf_coef:g}"],
+                ["right sets, last 50 episodes", fmt(data["final_accuracy"], 3)],
+                ["online updates since", stored.updates],
+            ],
+        )
+    )
     out.print(table("actions", ["action", "task"], [[i, n] for i, n in used], justify_right={"action"}))
     if "plot" in data:
         err.print(f"wrote {data['plot']}")
@@ -84,10 +103,18 @@ def _plot(curve: list[dict], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7, 3.5))
     ax.plot(acc, color="tab:gray", linewidth=0.6, alpha=0.6, label="per episode")
     if len(acc) >= 20:
-        ax.plot(np.arange(19, len(acc)), np.convolve(acc, np.ones(20) / 20, mode="valid"), color="tab:blue",
-                label="20-episode mean")
-    ax.set(xlabel="episode", ylabel="share of right response sets", ylim=(0, 1.02),
-           title="task-set policy: isolated learning (PPO)")
+        ax.plot(
+            np.arange(19, len(acc)),
+            np.convolve(acc, np.ones(20) / 20, mode="valid"),
+            color="tab:blue",
+            label="20-episode mean",
+        )
+    ax.set(
+        xlabel="episode",
+        ylabel="share of right response sets",
+        ylim=(0, 1.02),
+        title="task-set policy: isolated learning (PPO)",
+    )
     ax.legend(loc="lower right")
     fig.tight_layout()
     output_dir(path.parent)
@@ -100,13 +127,19 @@ def _plot(curve: list[dict], path: Path) -> Path:
 @app.command("tune")
 def tune(
     ctx: typer.Context,
-    study: Annotated[str, typer.Option(help="The study's name; the best settings become the preset of this name.")] = "taskset",
+    study: Annotated[
+        str, typer.Option(help="The study's name; the best settings become the preset of this name.")
+    ] = "taskset",
     settings: Annotated[int, typer.Option(min=1, max=100_000, help="How many settings to try in this call.")] = 20,
     episodes: Annotated[int, typer.Option(min=1, max=10**6, help="PPO episodes of each setting.")] = 200,
     seed: Annotated[int, typer.Option(min=0, max=2**32 - 1, help="The policy's and the sampler's seed.")] = 0,
     every: Annotated[int, typer.Option(min=1, max=10**6, help="Episodes between reports to the pruner.")] = 10,
-    ranges: Annotated[list[str] | None, typer.Option("--range", help="Narrow a searched setting: policy_lr=0.0001:0.001 "
-                                                     "(repeatable; never beyond its space).")] = None,
+    ranges: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--range", help="Narrow a searched setting: policy_lr=0.0001:0.001 (repeatable; never beyond its space)."
+        ),
+    ] = None,
     as_json: JsonFlag = False,
 ) -> None:
     """Search the task-set PPO's settings with Optuna, as seed 000 did; the best become a preset.
@@ -121,8 +154,9 @@ def tune(
     from capa.commands.common import key_values, progress, reporter
     from capa.services.policy_tune import PolicyTuneSpec, tune_policy
 
-    spec = PolicyTuneSpec(study=study, settings=settings, episodes=episodes, seed=seed, every=every,
-                          ranges=key_values(ranges, "--range"))
+    spec = PolicyTuneSpec(
+        study=study, settings=settings, episodes=episodes, seed=seed, every=every, ranges=key_values(ranges, "--range")
+    )
     kb = state(ctx).kb()
     with progress() as bar:
         job = bar.add_task(f"tuning the task-set policy ({study})", total=settings)
@@ -130,13 +164,28 @@ def tune(
     if wants_json(ctx, as_json):
         print_json(summary)
         return
-    rows = [[t["number"], t["state"], fmt(t["value"], 3), ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                                                                   for k, v in t["params"].items())]
-            for t in summary["settings_tried"]]
-    out.print(table(f"study {study}: the task-set policy, {episodes} episodes a setting",
-                    ["#", "state", "held-out right", "settings"], rows, justify_right={"#", "held-out right"}))
+    rows = [
+        [
+            t["number"],
+            t["state"],
+            fmt(t["value"], 3),
+            ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in t["params"].items()),
+        ]
+        for t in summary["settings_tried"]
+    ]
+    out.print(
+        table(
+            f"study {study}: the task-set policy, {episodes} episodes a setting",
+            ["#", "state", "held-out right", "settings"],
+            rows,
+            justify_right={"#", "held-out right"},
+        )
+    )
     best = summary["best"]
     if best is None:
         raise InputError("no setting finished; try more --settings")
-    out.print(f"best: #{best['number']}, {best['value']:.3f} of held-out observations right; "
-              f"capa kb build --retrain-policy --policy-preset {study}", highlight=False)
+    out.print(
+        f"best: #{best['number']}, {best['value']:.3f} of held-out observations right; "
+        f"capa kb build --retrain-policy --policy-preset {study}",
+        highlight=False,
+    )

@@ -11,8 +11,11 @@ from capa.commands.common import JsonFlag, out, print_json, state, table, wants_
 from capa.errors import InputError
 from capa.kb.names import task_name
 
-app = typer.Typer(help="What the robot says: one response set per task, and 'explore' for the unknown.",
-                  no_args_is_help=True, rich_markup_mode="markdown")
+app = typer.Typer(
+    help="What the robot says: one response set per task, and 'explore' for the unknown.",
+    no_args_is_help=True,
+    rich_markup_mode="markdown",
+)
 
 
 def read_pairs(path: Path) -> list[tuple[str, str]]:
@@ -44,7 +47,7 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
 @app.command("import")
 def import_(
     ctx: typer.Context,
-    path: Annotated[Path, typer.Argument(help="JSON lines: {\"task\": ..., \"response\": ...} or \"responses\": [...].")],
+    path: Annotated[Path, typer.Argument(help='JSON lines: {"task": ..., "response": ...} or "responses": [...].')],
     as_json: JsonFlag = False,
 ) -> None:
     """Add your own responses; a set is made for a task the KB does not know yet (it is linked
@@ -63,8 +66,14 @@ def import_(
     if wants_json(ctx, as_json):
         print_json(report)
         return
-    out.print(table("responses imported", ["", "value"], [[k.replace("_", " "), v] for k, v in report.items()],
-                    justify_right={"value"}))
+    out.print(
+        table(
+            "responses imported",
+            ["", "value"],
+            [[k.replace("_", " "), v] for k, v in report.items()],
+            justify_right={"value"},
+        )
+    )
 
 
 @app.command("list")
@@ -89,8 +98,19 @@ def list_(
         print_json(sets[0] if task else sets)
         return
     if task:
-        out.print(table(f"{task} ({sets[0]['origin']})", ["#", "response"],
-                        [[i + 1, t] for i, t in enumerate(sets[0]["responses"])]))
+        out.print(
+            table(
+                f"{task} ({sets[0]['origin']})",
+                ["#", "response"],
+                [[i + 1, t] for i, t in enumerate(sets[0]["responses"])],
+            )
+        )
         return
-    out.print(table(f"{len(sets)} response sets", ["set", "origin", "responses"],
-                    [[s["name"], s["origin"], len(s["responses"])] for s in sets], justify_right={"responses"}))
+    out.print(
+        table(
+            f"{len(sets)} response sets",
+            ["set", "origin", "responses"],
+            [[s["name"], s["origin"], len(s["responses"])] for s in sets],
+            justify_right={"responses"},
+        )
+    )

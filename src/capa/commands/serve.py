@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import socket
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -12,11 +12,16 @@ from capa.commands import perception as opts
 from capa.commands.common import err, state
 from capa.errors import CapaError, InputError
 
+if TYPE_CHECKING:
+    from typing import Any
+
 
 def _loopback(host: str) -> bool:
     try:
-        return all(ipaddress.ip_address(info[4][0]).is_loopback
-                   for info in socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP))
+        return all(
+            ipaddress.ip_address(info[4][0]).is_loopback
+            for info in socket.getaddrinfo(host, None, proto=socket.IPPROTO_TCP)
+        )
     except (OSError, ValueError):
         return False
 
@@ -34,8 +39,9 @@ def _check_free(host: str, port: int) -> None:
         try:
             probe.bind(address)
         except OSError as err:
-            raise CapaError(f"cannot listen on {host}:{port}: {err.strerror} (another server there? "
-                            "--port picks another)") from None
+            raise CapaError(
+                f"cannot listen on {host}:{port}: {err.strerror} (another server there? --port picks another)"
+            ) from None
 
 
 Host = Annotated[str, typer.Option(help="Address to listen on. Anything but loopback needs --token.")]
@@ -54,7 +60,7 @@ def _checked(host: str, port: int, token: str | None) -> None:
     _check_free(host, port)
 
 
-def _run(app, host: str, port: int) -> None:
+def _run(app: Any, host: str, port: int) -> None:
     import uvicorn
 
     # A dashboard's open event stream would otherwise hold Ctrl-C's graceful shutdown for ever.
@@ -65,13 +71,28 @@ def serve(
     ctx: typer.Context,
     host: Host = "127.0.0.1",
     port: Port = 8765,
-    token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
-                                              help="Bearer token every request must carry (never logged).")] = None,
-    max_body: Annotated[float, typer.Option("--max-body", min=0.01, max=1024,
-                                            help="MiB a JSON request may send, refused (413) before it is read: "
-                                                 "an observation is a few hundred bytes.")] = 4.0,
-    public_docs: Annotated[bool, typer.Option("--public-docs", help="Serve /docs and /openapi.json without the "
-                                              "token (with a token they need it, as every route does).")] = False,
+    token: Annotated[
+        str | None,
+        typer.Option(
+            envvar="CAPA_SERVE_TOKEN", show_envvar=True, help="Bearer token every request must carry (never logged)."
+        ),
+    ] = None,
+    max_body: Annotated[
+        float,
+        typer.Option(
+            "--max-body",
+            min=0.01,
+            max=1024,
+            help="MiB a JSON request may send, refused (413) before it is read: an observation is a few hundred bytes.",
+        ),
+    ] = 4.0,
+    public_docs: Annotated[
+        bool,
+        typer.Option(
+            "--public-docs",
+            help="Serve /docs and /openapi.json without the token (with a token they need it, as every route does).",
+        ),
+    ] = False,
     vision_backend: opts.VisionBackend = None,
     vision_url: opts.VisionUrl = None,
     vision_model: opts.VisionModel = None,
@@ -107,8 +128,9 @@ def serve(
 
     service = Service(state(ctx).kb(), opts.settings(ctx))
     app = create_app(service, token, json_bytes=int(max_body * 2**20), public_docs=public_docs)
-    err.print(f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}",
-              highlight=False)
+    err.print(
+        f"capa serve: http://{host}:{port} (API docs at /docs){'; token required' if token else ''}", highlight=False
+    )
     _run(app, host, port)
 
 
@@ -116,8 +138,10 @@ def dashboard(
     ctx: typer.Context,
     host: Host = "127.0.0.1",
     port: Port = 8765,
-    token: Annotated[str | None, typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True,
-                                              help="Token the page asks for once (never logged).")] = None,
+    token: Annotated[
+        str | None,
+        typer.Option(envvar="CAPA_SERVE_TOKEN", show_envvar=True, help="Token the page asks for once (never logged)."),
+    ] = None,
 ) -> None:
     """Open the dashboard on a KB without a robot: its tasks and what `capa serve` decided on
     it, at http://HOST:PORT/. It only reads: observations and feedback go to `capa serve`, and

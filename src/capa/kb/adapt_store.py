@@ -43,8 +43,11 @@ def find_run(conn: Connection, names: Mapping[str, int | None]) -> dict | None:
 
 def extend_run(conn: Connection, run_id: int, source_hash: str, total: int | None) -> None:
     """The stream grew: the run goes on over all of it."""
-    conn.execute(update(AdaptRun).where(AdaptRun.id == run_id).values(
-        source_hash=source_hash, total=total, status="running", updated_at=utcnow()))
+    conn.execute(
+        update(AdaptRun)
+        .where(AdaptRun.id == run_id)
+        .values(source_hash=source_hash, total=total, status="running", updated_at=utcnow())
+    )
 
 
 ADAPT_LOCK_KEY = 0x63617062  # "capb": pg_advisory_xact_lock key of adapt's steps (migrations use "capa")
@@ -53,8 +56,13 @@ ADAPT_LOCK_KEY = 0x63617062  # "capb": pg_advisory_xact_lock key of adapt's step
 # What every step runs, built once (building an expression costs more than running it).
 _STEP = {
     "lock": cache(lambda: update(Meta).where(Meta.key == "revision").values(value=Meta.value)),
-    "advance": cache(lambda: update(AdaptRun).where(AdaptRun.id == bindparam("run")).values(
-        position=bindparam("to"), status=bindparam("state"), updated_at=bindparam("now"))),
+    "advance": cache(
+        lambda: (
+            update(AdaptRun)
+            .where(AdaptRun.id == bindparam("run"))
+            .values(position=bindparam("to"), status=bindparam("state"), updated_at=bindparam("now"))
+        )
+    ),
     "save": cache(lambda: insert(AdaptStep)),
     "run": cache(lambda: select(AdaptRun.__table__).where(AdaptRun.id == bindparam("run"))),
 }
@@ -74,14 +82,25 @@ def lock(conn: Connection) -> None:
 
 def new_run(conn: Connection, source: str, source_hash: str, total: int | None, config: dict) -> int:
     now = utcnow()
-    return conn.execute(insert(AdaptRun).returning(AdaptRun.id), {
-        "source": source, "source_hash": source_hash, "position": 0, "total": total, "status": "running",
-        "config": config, "created_at": now, "updated_at": now}).scalar_one()
+    return conn.execute(
+        insert(AdaptRun).returning(AdaptRun.id),
+        {
+            "source": source,
+            "source_hash": source_hash,
+            "position": 0,
+            "total": total,
+            "status": "running",
+            "config": config,
+            "created_at": now,
+            "updated_at": now,
+        },
+    ).scalar_one()
 
 
 def advance(conn: Connection, run_id: int, position: int, done: bool = False) -> None:
-    conn.execute(_STEP["advance"](), {"run": run_id, "to": position, "state": "done" if done else "running",
-                                      "now": utcnow()})
+    conn.execute(
+        _STEP["advance"](), {"run": run_id, "to": position, "state": "done" if done else "running", "now": utcnow()}
+    )
 
 
 def _with_task_id(conn: Connection, values: dict, ids: Mapping[str, int] | None = None) -> dict:
@@ -93,8 +112,10 @@ def _with_task_id(conn: Connection, values: dict, ids: Mapping[str, int] | None 
     if name is None:
         return {**values, "counted_task_id": None}
     known = ids.get(name) if ids else None
-    return {**values, "counted_task_id": known if known is not None else
-            conn.scalar(select(Task.id).where(Task.name == name))}
+    return {
+        **values,
+        "counted_task_id": known if known is not None else conn.scalar(select(Task.id).where(Task.name == name)),
+    }
 
 
 def save_step(conn: Connection, run_id: int, step: dict, ids: Mapping[str, int] | None = None) -> None:
@@ -103,7 +124,7 @@ def save_step(conn: Connection, run_id: int, step: dict, ids: Mapping[str, int] 
 
 def unique_name(conn: Connection, base: str) -> str:
     """`base k` for the first k no task has; `base` cut to leave room for k in a name."""
-    base = base[:MAX_NAME_CHARS - 8].rstrip()
+    base = base[: MAX_NAME_CHARS - 8].rstrip()
     taken = set(conn.execute(select(Task.name).where(Task.name.like(f"{base}%"))).scalars())
     k = 1
     while f"{base} {k}" in taken:
@@ -118,8 +139,9 @@ def create_task(conn: Connection, name: str, origin: str, parent_id: int | None)
     task_name(name)
     while True:
         stmt = dialect_insert(conn, Task.__table__).on_conflict_do_nothing(index_elements=["name"])
-        tid = conn.execute(stmt.returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id,
-                                                     "created_at": utcnow()}).scalar()
+        tid = conn.execute(
+            stmt.returning(Task.id), {"name": name, "origin": origin, "parent_id": parent_id, "created_at": utcnow()}
+        ).scalar()
         if tid is not None:
             break
         base, _, k = name.rpartition(" ")
@@ -149,8 +171,14 @@ def delete_task(conn: Connection, tid: int, bump: bool = True) -> None:
         bump_revision(conn)
 
 
-def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1, bump: bool = True,
-          known: Mapping[str, int] | None = None) -> dict[str, int]:
+def count(
+    conn: Connection,
+    tid: int,
+    keywords: Counter[str],
+    sign: int = 1,
+    bump: bool = True,
+    known: Mapping[str, int] | None = None,
+) -> dict[str, int]:
     """c(w, T) += keywords (or -=, to move an observation's keywords away from a wrong task);
     the keywords' ids (`known`: the caller has them all, as an adapter's counts in memory do,
     so none is looked up; the words were stored, and their normaliser checked, already)."""
@@ -161,14 +189,18 @@ def count(conn: Connection, tid: int, keywords: Counter[str], sign: int = 1, bum
     return ids
 
 
-def add_candidate(conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None,
-                  parent_id: int | None = None) -> int:
-    return conn.execute(insert(AdaptCandidate).returning(AdaptCandidate.id), {
-        "run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label, "parent_id": parent_id}).scalar_one()
+def add_candidate(
+    conn: Connection, run_id: int, seq: int, keywords: Counter[str], label: str | None, parent_id: int | None = None
+) -> int:
+    return conn.execute(
+        insert(AdaptCandidate).returning(AdaptCandidate.id),
+        {"run_id": run_id, "seq": seq, "keywords": dict(keywords), "label": label, "parent_id": parent_id},
+    ).scalar_one()
 
 
-def open_candidates(conn: Connection, run_id: int, label: str | None = None,
-                    limit: int | None = None, since_seq: int | None = None) -> list[dict]:
+def open_candidates(
+    conn: Connection, run_id: int, label: str | None = None, limit: int | None = None, since_seq: int | None = None
+) -> list[dict]:
     """Open candidates of the run, whatever they were judged (similar to a task: `parent_id`;
     unfamiliar: None), oldest first; with `label`, only those with that label; `limit`: only
     the newest; `since_seq`: only those of later steps."""
@@ -177,16 +209,26 @@ def open_candidates(conn: Connection, run_id: int, label: str | None = None,
         where.append(AdaptCandidate.seq > since_seq)
     if label is not None:
         where.append(AdaptCandidate.label == label)
-    query = (select(AdaptCandidate.id, AdaptCandidate.seq, AdaptCandidate.keywords, AdaptCandidate.label,
-                    AdaptCandidate.parent_id).where(*where).order_by(AdaptCandidate.id.desc()))
+    query = (
+        select(
+            AdaptCandidate.id,
+            AdaptCandidate.seq,
+            AdaptCandidate.keywords,
+            AdaptCandidate.label,
+            AdaptCandidate.parent_id,
+        )
+        .where(*where)
+        .order_by(AdaptCandidate.id.desc())
+    )
     if limit is not None:
         query = query.limit(limit)
     return [dict(r) for r in reversed(conn.execute(query).mappings().all())]
 
 
 def close_candidate(conn: Connection, run_id: int, seq: int, tid: int) -> None:
-    conn.execute(update(AdaptCandidate).where(AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq)
-                 .values(task_id=tid))
+    conn.execute(
+        update(AdaptCandidate).where(AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq).values(task_id=tid)
+    )
 
 
 def promote_task(conn: Connection, old_tid: int, tid: int) -> None:
@@ -203,52 +245,79 @@ def promote(conn: Connection, ids: list[int], tid: int) -> None:
 def member_labels(conn: Connection, run_id: int, tid: int) -> Counter[str]:
     """The true labels (from the run's stored steps) of the candidates that went into task
     `tid`: what a task the agent made up really is, for scoring only."""
-    rows = conn.execute(select(AdaptStep.label).join(
-        AdaptCandidate, (AdaptCandidate.run_id == AdaptStep.run_id) & (AdaptCandidate.seq == AdaptStep.seq))
-        .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid, AdaptStep.label.is_not(None)))
+    rows = conn.execute(
+        select(AdaptStep.label)
+        .join(AdaptCandidate, (AdaptCandidate.run_id == AdaptStep.run_id) & (AdaptCandidate.seq == AdaptStep.seq))
+        .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid, AdaptStep.label.is_not(None))
+    )
     return Counter(str(label) for (label,) in rows)
 
 
 def member_count(conn: Connection, run_id: int, tid: int) -> int:
     """How many of the run's candidates went into task `tid`."""
-    return int(conn.scalar(select(func.count()).select_from(AdaptCandidate)
-                           .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid)) or 0)
+    return int(
+        conn.scalar(
+            select(func.count())
+            .select_from(AdaptCandidate)
+            .where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid)
+        )
+        or 0
+    )
 
 
 def candidate_tasks(conn: Connection, run_id: int) -> dict[int, str]:
     """seq -> the task each of the run's closed candidates went into (made, merged or corrected)."""
-    rows = conn.execute(select(AdaptCandidate.seq, Task.name).join(Task, Task.id == AdaptCandidate.task_id)
-                        .where(AdaptCandidate.run_id == run_id))
+    rows = conn.execute(
+        select(AdaptCandidate.seq, Task.name)
+        .join(Task, Task.id == AdaptCandidate.task_id)
+        .where(AdaptCandidate.run_id == run_id)
+    )
     return {int(seq): name for seq, name in rows}
 
 
 def stepped(conn: Connection, run_id: int, content_hash: str) -> bool:
     """Whether the observation with this content hash already has a step in the run."""
-    return conn.scalar(select(AdaptStep.seq).join(Observation, Observation.id == AdaptStep.observation_id)
-                       .where(AdaptStep.run_id == run_id, Observation.content_hash == content_hash).limit(1)) is not None
+    return (
+        conn.scalar(
+            select(AdaptStep.seq)
+            .join(Observation, Observation.id == AdaptStep.observation_id)
+            .where(AdaptStep.run_id == run_id, Observation.content_hash == content_hash)
+            .limit(1)
+        )
+        is not None
+    )
 
 
 def step(conn: Connection, run_id: int, seq: int) -> dict | None:
-    row = conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq)).mappings().first()
+    row = (
+        conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq))
+        .mappings()
+        .first()
+    )
     return dict(row) if row else None
 
 
 def update_step(conn: Connection, run_id: int, seq: int, values: dict) -> None:
-    conn.execute(update(AdaptStep).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq)
-                 .values(**_with_task_id(conn, values)))
+    conn.execute(
+        update(AdaptStep).where(AdaptStep.run_id == run_id, AdaptStep.seq == seq).values(**_with_task_id(conn, values))
+    )
 
 
 def open_candidate(conn: Connection, run_id: int, seq: int) -> int | None:
     """The candidate step `seq` left, if it is still open."""
-    return conn.scalar(select(AdaptCandidate.id).where(AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq,
-                                                       AdaptCandidate.task_id.is_(None)))
+    return conn.scalar(
+        select(AdaptCandidate.id).where(
+            AdaptCandidate.run_id == run_id, AdaptCandidate.seq == seq, AdaptCandidate.task_id.is_(None)
+        )
+    )
 
 
 def candidate_counts(conn: Connection, run_id: int, tid: int) -> Counter[str]:
     """The keywords of the candidates that went into task `tid`, summed."""
     out: Counter[str] = Counter()
-    for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(AdaptCandidate.run_id == run_id,
-                                                                          AdaptCandidate.task_id == tid)):
+    for (keywords,) in conn.execute(
+        select(AdaptCandidate.keywords).where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id == tid)
+    ):
         out.update(keywords)
     return out
 
@@ -261,23 +330,30 @@ def counted_by(conn: Connection, run_id: int) -> Counter[str]:
     for (observation_id,) in conn.execute(acted):
         if observation_id is not None:  # an observation removed since keeps its step, not its words
             counted.update(observation_keywords(conn, observation_id))
-    for (keywords,) in conn.execute(select(AdaptCandidate.keywords).where(
-            AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_not(None))):
+    for (keywords,) in conn.execute(
+        select(AdaptCandidate.keywords).where(AdaptCandidate.run_id == run_id, AdaptCandidate.task_id.is_not(None))
+    ):
         counted.update(keywords)
     return counted
 
 
 def observation_keywords(conn: Connection, observation_id: int) -> Counter[str]:
-    rows = conn.execute(select(Keyword.word, ObservationKeyword.count)
-                        .join(ObservationKeyword, ObservationKeyword.keyword_id == Keyword.id)
-                        .where(ObservationKeyword.observation_id == observation_id))
+    rows = conn.execute(
+        select(Keyword.word, ObservationKeyword.count)
+        .join(ObservationKeyword, ObservationKeyword.keyword_id == Keyword.id)
+        .where(ObservationKeyword.observation_id == observation_id)
+    )
     return Counter({w: int(n) for w, n in rows})
 
 
 def steps_since(conn: Connection, run_id: int, since: int, limit: int) -> list[dict]:
     """The run's steps after `since` (a seq), oldest first, at most `limit`."""
-    rows = conn.execute(select(AdaptStep.__table__).where(AdaptStep.run_id == run_id, AdaptStep.seq > since)
-                        .order_by(AdaptStep.seq).limit(limit))
+    rows = conn.execute(
+        select(AdaptStep.__table__)
+        .where(AdaptStep.run_id == run_id, AdaptStep.seq > since)
+        .order_by(AdaptStep.seq)
+        .limit(limit)
+    )
     return [dict(r) for r in rows.mappings()]
 
 

@@ -42,14 +42,20 @@ class KnowledgeBase:
         except exc.OperationalError as err:
             reason = str(err.orig).splitlines()[0] if str(err.orig).strip() else type(err.orig).__name__
             if err.connection_invalidated:
-                raise CapaError(f"the connection to the database was lost ({reason}); what was committed is kept, "
-                                "and a rerun goes on from there") from None
+                raise CapaError(
+                    f"the connection to the database was lost ({reason}); what was committed is kept, "
+                    "and a rerun goes on from there"
+                ) from None
             if "readonly" in reason:
-                raise CapaError("the knowledge base can only be read here, and this command writes to it "
-                                "(copy it where it can be written)") from None
+                raise CapaError(
+                    "the knowledge base can only be read here, and this command writes to it "
+                    "(copy it where it can be written)"
+                ) from None
             raise CapaError(f"database error: {reason}") from None
         except (exc.IntegrityError, exc.DataError) as err:  # nothing was written; a re-run is safe
-            raise CapaError(f"the database refused the write and kept what it had: {str(err.orig).splitlines()[0]}") from None
+            raise CapaError(
+                f"the database refused the write and kept what it had: {str(err.orig).splitlines()[0]}"
+            ) from None
 
     def revision(self) -> int:
         with self.begin() as conn:
@@ -60,8 +66,11 @@ class KnowledgeBase:
         from capa.kb.models import Base, Meta
 
         with self.engine.connect() as conn:
-            return all(conn.execute(table.select().limit(1)).first() is None
-                       for table in Base.metadata.sorted_tables if table.name != Meta.__tablename__)
+            return all(
+                conn.execute(table.select().limit(1)).first() is None
+                for table in Base.metadata.sorted_tables
+                if table.name != Meta.__tablename__
+            )
 
     def close(self) -> None:
         self.engine.dispose()
@@ -69,5 +78,5 @@ class KnowledgeBase:
     def __enter__(self) -> KnowledgeBase:
         return self
 
-    def __exit__(self, *exc_info) -> None:
+    def __exit__(self, *exc_info: object) -> None:
         self.close()

@@ -4,7 +4,20 @@ a module of their own, which imports nothing, so that opening a database needs n
 
 VERSION_TABLE = "capa_version"
 LEGACY_VERSION_TABLE = "alembic_version"
-OPTUNA_TABLES = frozenset({
-    "studies", "study_directions", "study_user_attributes", "study_system_attributes", "trials",
-    "trial_user_attributes", "trial_system_attributes", "trial_params", "trial_values",
-    "trial_intermediate_values", "trial_heartbeats", "version_info", LEGACY_VERSION_TABLE})
+OPTUNA_TABLES = frozenset(
+    {
+        "studies",
+        "study_directions",
+        "study_user_attributes",
+        "study_system_attributes",
+        "trials",
+        "trial_user_attributes",
+        "trial_system_attributes",
+        "trial_params",
+        "trial_values",
+        "trial_intermediate_values",
+        "trial_heartbeats",
+        "version_info",
+        LEGACY_VERSION_TABLE,
+    }
+)

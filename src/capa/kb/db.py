@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
@@ -16,10 +17,13 @@ from sqlalchemy.engine import make_url
 from capa.errors import CapaError, shown
 from capa.kb.readonly import read_only, read_only_connector
 
+if TYPE_CHECKING:
+    from typing import Any
+
 BUSY_TIMEOUT_MS = 30_000
 
 
-def _sqlite_pragmas(dbapi_conn, _record) -> None:
+def _sqlite_pragmas(dbapi_conn: Any, _record: object) -> None:
     cur = dbapi_conn.cursor()
     if not cur.execute("PRAGMA query_only").fetchone()[0]:  # a read-only file keeps its journal mode
         cur.execute("PRAGMA journal_mode=WAL")
@@ -55,8 +59,9 @@ def create_kb_engine(url: str) -> Engine:
         parsed = make_url(url)
     except (exc.ArgumentError, ValueError):  # ValueError: a port that is not a number
         masked = re.sub(r"(://[^:/@]*:)[^@]*@", r"\1***@", url)  # a password, however malformed the rest
-        raise CapaError(f"{shown(masked)} is not a database URL (try sqlite:///capa.db or "
-                        "postgresql+psycopg://user@host:5432/capa)") from None
+        raise CapaError(
+            f"{shown(masked)} is not a database URL (try sqlite:///capa.db or postgresql+psycopg://user@host:5432/capa)"
+        ) from None
     kwargs: dict = {}
     if parsed.get_backend_name() == "sqlite":
         database = parsed.database or ""
@@ -83,7 +88,9 @@ def create_kb_engine(url: str) -> Engine:
     try:
         engine = create_engine(url, **kwargs)
     except exc.NoSuchModuleError:
-        raise CapaError(f"'{parsed.drivername}' is not a database capa knows (use sqlite:/// or postgresql+psycopg://)") from None
+        raise CapaError(
+            f"'{parsed.drivername}' is not a database capa knows (use sqlite:/// or postgresql+psycopg://)"
+        ) from None
     except ModuleNotFoundError as err:
         raise CapaError(
             f"no driver for {parsed.drivername}: {err.name} is not installed "
@@ -119,8 +126,10 @@ def open_engine(url: str) -> Engine:
     try:
         if not _at_head(engine):
             if path is not None and path.exists() and read_only(path):
-                raise CapaError(f"{shown(path)} can only be read here and its schema is not this capa's; open it "
-                                "once where it can be written (capa upgrades it), or use the capa that made it")
+                raise CapaError(
+                    f"{shown(path)} can only be read here and its schema is not this capa's; open it "
+                    "once where it can be written (capa upgrades it), or use the capa that made it"
+                )
             from capa.kb.migrate import upgrade
             from capa.kb.recognise import check_before_migrating
 

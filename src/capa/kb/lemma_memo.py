@@ -82,8 +82,9 @@ class LemmaMemo:
                 try:
                     # Read from whichever thread normalises (capa serve's workers), closed from the
                     # main thread at exit: the module's same-thread check would raise there.
-                    self._conn = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=0.2,
-                                                 check_same_thread=False)
+                    self._conn = sqlite3.connect(
+                        f"file:{self.path}?mode=ro", uri=True, timeout=0.2, check_same_thread=False
+                    )
                 except sqlite3.Error:
                     self._conn = None
         return self._conn

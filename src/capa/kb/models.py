@@ -67,12 +67,8 @@ class TaskKeyword(Base):
     """c(w, T): how often keyword w was seen in labelled observations of task T."""
 
     __tablename__ = "task_keywords"
-    task_id: Mapped[int] = mapped_column(
-        ForeignKey("tasks.id", ondelete="CASCADE"), primary_key=True
-    )
-    keyword_id: Mapped[int] = mapped_column(
-        ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True
-    )
+    task_id: Mapped[int] = mapped_column(ForeignKey("tasks.id", ondelete="CASCADE"), primary_key=True)
+    keyword_id: Mapped[int] = mapped_column(ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True)
     count: Mapped[int] = mapped_column(Count, default=0)
 
     __table_args__ = {"sqlite_with_rowid": False}
@@ -130,12 +126,8 @@ class Clip(Base):
 
 class ObservationKeyword(Base):
     __tablename__ = "observation_keywords"
-    observation_id: Mapped[int] = mapped_column(
-        ForeignKey("observations.id", ondelete="CASCADE"), primary_key=True
-    )
-    keyword_id: Mapped[int] = mapped_column(
-        ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True
-    )
+    observation_id: Mapped[int] = mapped_column(ForeignKey("observations.id", ondelete="CASCADE"), primary_key=True)
+    keyword_id: Mapped[int] = mapped_column(ForeignKey("keywords.id", ondelete="CASCADE"), primary_key=True)
     count: Mapped[int] = mapped_column(Count, default=1)
 
     __table_args__ = {"sqlite_with_rowid": False}
@@ -144,9 +136,7 @@ class ObservationKeyword(Base):
 class Detection(Base):
     __tablename__ = "detections"
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
-    observation_id: Mapped[int] = mapped_column(
-        ForeignKey("observations.id", ondelete="CASCADE"), index=True
-    )
+    observation_id: Mapped[int] = mapped_column(ForeignKey("observations.id", ondelete="CASCADE"), index=True)
     task_id: Mapped[int | None] = mapped_column(ForeignKey("tasks.id", ondelete="SET NULL"))
     similarity: Mapped[float] = mapped_column(Float)
     decision: Mapped[str] = mapped_column(String(16))

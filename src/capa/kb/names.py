@@ -30,8 +30,11 @@ def problem(name: str) -> str | None:
     for ch in name:
         category = unicodedata.category(ch)
         if category in _UNPRINTABLE or (category == "Cf" and ch not in _JOINERS):
-            kind = "a bidirectional control" if unicodedata.bidirectional(ch) in (
-                "LRE", "RLE", "LRO", "RLO", "PDF", "LRI", "RLI", "FSI", "PDI") else "an unprintable character"
+            kind = (
+                "a bidirectional control"
+                if unicodedata.bidirectional(ch) in ("LRE", "RLE", "LRO", "RLO", "PDF", "LRI", "RLI", "FSI", "PDI")
+                else "an unprintable character"
+            )
             return f"holds {kind} (U+{ord(ch):04X})"
     return None
 

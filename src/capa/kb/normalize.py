@@ -49,8 +49,7 @@ def _is_separator(ch: str) -> bool:
 class Normaliser:
     """A stop list and lemma exceptions; `phrase` (raw phrase -> keywords) is cached per normaliser."""
 
-    def __init__(self, stop_words: frozenset[str], lemmas: dict[str, str] | None = None,
-                 source: str = "capa") -> None:
+    def __init__(self, stop_words: frozenset[str], lemmas: dict[str, str] | None = None, source: str = "capa") -> None:
         self.stop_words = stop_words
         self.lemmas = lemma_exceptions() if lemmas is None else lemmas
         self.source = source  # where the list came from, for messages
@@ -82,8 +81,10 @@ class Normaliser:
         """What is stored with a KB: the sorted stop list and exceptions, as canonical JSON.
         Made once: every keyword write compares it with the stored one."""
         if self._spec is None:
-            self._spec = json.dumps({"stop_words": sorted(self.stop_words), "lemmas": dict(sorted(self.lemmas.items()))},
-                                    separators=(",", ":"))
+            self._spec = json.dumps(
+                {"stop_words": sorted(self.stop_words), "lemmas": dict(sorted(self.lemmas.items()))},
+                separators=(",", ":"),
+            )
         return self._spec
 
     def fingerprint(self) -> str:

@@ -17,14 +17,20 @@ def save(conn: Connection, name: str, learner: str, settings: dict[str, str], so
 
 def load(conn: Connection, name: str) -> dict[str, dict]:
     """{learner: {"settings": {...}, "source": ..., "created_at": ...}} of `name`; {} if none."""
-    rows = conn.execute(select(Preset.learner, Preset.settings, Preset.source, Preset.created_at)
-                        .where(Preset.name == name).order_by(Preset.learner))
+    rows = conn.execute(
+        select(Preset.learner, Preset.settings, Preset.source, Preset.created_at)
+        .where(Preset.name == name)
+        .order_by(Preset.learner)
+    )
     return {r.learner: {"settings": r.settings, "source": r.source, "created_at": r.created_at} for r in rows}
 
 
 def list_all(conn: Connection) -> list[dict]:
-    rows = conn.execute(select(Preset.name, Preset.learner, Preset.settings, Preset.source, Preset.created_at)
-                        .order_by(Preset.name, Preset.learner))
+    rows = conn.execute(
+        select(Preset.name, Preset.learner, Preset.settings, Preset.source, Preset.created_at).order_by(
+            Preset.name, Preset.learner
+        )
+    )
     return [dict(r._mapping) for r in rows]
 
 

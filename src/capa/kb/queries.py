@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from functools import cache
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Connection, and_, case, func, select
 
@@ -23,6 +23,9 @@ from capa.kb.snapshot import CountsSnapshot, check_counts
 from capa.kb.store import get_revision
 from capa.limits import MAX_COUNT
 
+if TYPE_CHECKING:
+    from sqlalchemy import ColumnElement, Subquery
+
 
 def counts_snapshot(conn: Connection) -> CountsSnapshot:
     """Everything the detectors need, read in three plain queries (`LiveCounts.read`: millions
@@ -30,17 +33,30 @@ def counts_snapshot(conn: Connection) -> CountsSnapshot:
     return LiveCounts.read(conn).snapshot(get_revision(conn))
 
 
-def _adapt_assigned():
+def _adapt_assigned() -> Subquery:
     """Per task, the adapt observations counted into it, labelled and not: a pooled one's task is
     its candidate's (set when its group made or joined a task), any other's the step's own."""
     joined = AdaptStep.__table__.outerjoin(
-        AdaptCandidate, and_(AdaptCandidate.run_id == AdaptStep.run_id, AdaptCandidate.seq == AdaptStep.seq))
-    assigned = (select(func.coalesce(AdaptCandidate.task_id, AdaptStep.counted_task_id).label("task_id"),
-                       AdaptStep.label.label("label")).select_from(joined).subquery())
-    return (select(assigned.c.task_id,
-                   func.sum(case((assigned.c.label.is_not(None), 1), else_=0)).label("labelled"),
-                   func.sum(case((assigned.c.label.is_(None), 1), else_=0)).label("unlabelled"))
-            .where(assigned.c.task_id.is_not(None)).group_by(assigned.c.task_id).subquery())
+        AdaptCandidate, and_(AdaptCandidate.run_id == AdaptStep.run_id, AdaptCandidate.seq == AdaptStep.seq)
+    )
+    assigned = (
+        select(
+            func.coalesce(AdaptCandidate.task_id, AdaptStep.counted_task_id).label("task_id"),
+            AdaptStep.label.label("label"),
+        )
+        .select_from(joined)
+        .subquery()
+    )
+    return (
+        select(
+            assigned.c.task_id,
+            func.sum(case((assigned.c.label.is_not(None), 1), else_=0)).label("labelled"),
+            func.sum(case((assigned.c.label.is_(None), 1), else_=0)).label("unlabelled"),
+        )
+        .where(assigned.c.task_id.is_not(None))
+        .group_by(assigned.c.task_id)
+        .subquery()
+    )
 
 
 def task_summaries(conn: Connection) -> list[dict]:
@@ -119,9 +135,7 @@ def task_names(conn: Connection) -> list[str]:
 
 def top_keywords(conn: Connection, tid: int, limit: int | None) -> tuple[int, list[tuple[str, int]]]:
     """(N_i, [(word, c(w,T_i))...]) most frequent first."""
-    total = conn.scalar(
-        select(func.coalesce(func.sum(TaskKeyword.count), 0)).where(TaskKeyword.task_id == tid)
-    )
+    total = conn.scalar(select(func.coalesce(func.sum(TaskKeyword.count), 0)).where(TaskKeyword.task_id == tid))
     stmt = (
         select(Keyword.word, TaskKeyword.count)
         .join(Keyword, Keyword.id == TaskKeyword.keyword_id)
@@ -166,7 +180,9 @@ def table_counts(conn: Connection) -> dict[str, int]:
 SELF = "self"  # metrics["kind"] of a calibration the KB fitted on itself (capa.novelty.selfcal)
 
 
-def latest_calibration(conn: Connection, method: str, params: dict | None, *, kind: str = "labelled") -> Calibration | None:
+def latest_calibration(
+    conn: Connection, method: str, params: dict | None, *, kind: str = "labelled"
+) -> Calibration | None:
     """The newest calibration of `kind` (labelled: fitted on a labelled stream; self: by the KB
     on itself) for `method` with exactly these parameters (one for other parameters says
     nothing about these: a later one must not hide an earlier match). `params` None: any."""
@@ -176,35 +192,60 @@ def latest_calibration(conn: Connection, method: str, params: dict | None, *, ki
         fitted = session.scalars(
             select(Calibration).where(Calibration.method == method).order_by(Calibration.id.desc())
         )
-        return next((cal for cal in fitted if (params is None or cal.params == params)
-                     and (cal.metrics or {}).get("kind", "labelled") == kind), None)
+        return next(
+            (
+                cal
+                for cal in fitted
+                if (params is None or cal.params == params) and (cal.metrics or {}).get("kind", "labelled") == kind
+            ),
+            None,
+        )
 
 
 def calibrations(conn: Connection) -> list[dict]:
     """Every stored calibration, newest first; `in_use` marks the newest for its method and
     parameters, the one `capa detect` with those settings reads."""
     rows = conn.execute(
-        select(Calibration.id, Calibration.method, Calibration.params, Calibration.known_threshold,
-               Calibration.similar_threshold, Calibration.metrics, Calibration.kb_revision, Calibration.created_at)
-        .order_by(Calibration.id.desc())).all()
+        select(
+            Calibration.id,
+            Calibration.method,
+            Calibration.params,
+            Calibration.known_threshold,
+            Calibration.similar_threshold,
+            Calibration.metrics,
+            Calibration.kb_revision,
+            Calibration.created_at,
+        ).order_by(Calibration.id.desc())
+    ).all()
     seen: list[tuple[str, str, dict | None]] = []
     out = []
     for cid, method, params, known, similar, metrics, revision, created in rows:
         kind = metrics.get("kind", "labelled")
         key = (method, kind, params if kind != SELF else None)  # the newest self-fit is the one in use
         self_fit = kind == SELF
-        out.append({"id": cid, "method": method, "kind": kind,
-                    "params": {k: v for k, v in params.items() if k != "method"},
-                    "known": known, "similar": similar,
-                    "observations": metrics.get("simulated_frames") if self_fit else metrics.get("observations"),
-                    "accuracy": metrics.get("accuracy") if self_fit else (metrics.get("after") or {}).get("decision_accuracy"),
-                    "provenance": metrics.get("provenance"),
-                    "kb_revision": revision, "created_at": created, "in_use": key not in seen})
+        out.append(
+            {
+                "id": cid,
+                "method": method,
+                "kind": kind,
+                "params": {k: v for k, v in params.items() if k != "method"},
+                "known": known,
+                "similar": similar,
+                "observations": metrics.get("simulated_frames") if self_fit else metrics.get("observations"),
+                "accuracy": metrics.get("accuracy")
+                if self_fit
+                else (metrics.get("after") or {}).get("decision_accuracy"),
+                "provenance": metrics.get("provenance"),
+                "kb_revision": revision,
+                "created_at": created,
+                "in_use": key not in seen,
+            }
+        )
         seen.append(key)
     return out
 
 
-def _observations(conn: Connection, *where) -> list[tuple[int, str | None, dict[str, int]]]:
+def _observations(conn: Connection, *where: ColumnElement[bool]) -> list[tuple[int, str | None, dict[str, int]]]:
     """(id, label, keyword counts) of the observations matching `where`, in stored order."""
     rows = conn.execute(
         select(Observation.id, Observation.label, Keyword.word, ObservationKeyword.count)

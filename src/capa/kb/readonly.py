@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import sqlite3
+    from collections.abc import Callable
 
 
 def read_only(path: Path) -> bool:
@@ -20,7 +25,7 @@ def read_only(path: Path) -> bool:
     return mounted_ro or not os.access(path, os.W_OK) or not os.access(folder, os.W_OK)
 
 
-def read_only_connector(path: Path):
+def read_only_connector(path: Path) -> Callable[[], sqlite3.Connection]:
     """Connections that only read: `mode=ro`, and `immutable=1` when no WAL file holds pages the
     main file lacks (a WAL database otherwise needs a -shm file it cannot make here)."""
     import sqlite3
@@ -30,7 +35,7 @@ def read_only_connector(path: Path):
     flags = "mode=ro" if wal.exists() and wal.stat().st_size else "mode=ro&immutable=1"
     uri = f"file:{quote(str(path.resolve()))}?{flags}"
 
-    def connect():
+    def connect() -> sqlite3.Connection:
         raw = sqlite3.connect(uri, uri=True, check_same_thread=False)
         raw.execute("PRAGMA query_only=ON")
         return raw

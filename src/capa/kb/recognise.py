@@ -14,12 +14,16 @@ from __future__ import annotations
 import sqlite3
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Connection, inspect
 
 from capa.errors import CapaError, shown
 from capa.kb.bookkeeping import LEGACY_VERSION_TABLE, OPTUNA_TABLES, VERSION_TABLE
 from capa.kb.readonly import read_only_connector
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
 
 SQLITE_HEADER = b"SQLite format 3\x00"
 
@@ -48,14 +52,20 @@ def check_sqlite_file(path: Path) -> None:
     except sqlite3.Error as err:
         raise CapaError(f"cannot open {path}: {err}") from None
     try:
-        tables = {name for (name,) in raw.execute(
-            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'")}
+        tables = {
+            name
+            for (name,) in raw.execute(
+                "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'"
+            )
+        }
         if _ours(tables, lambda: [r for (r,) in raw.execute(f"SELECT version_num FROM {LEGACY_VERSION_TABLE}")]):
             return
         others = _not_optunas(tables)
         if others and _foreign_leftovers(raw):
-            raise Foreign(f"{shown(path)} holds tables capa did not make ({_few(others)}); it is not a capa knowledge "
-                          "base and was left as it was")
+            raise Foreign(
+                f"{shown(path)} holds tables capa did not make ({_few(others)}); it is not a capa knowledge "
+                "base and was left as it was"
+            )
     except sqlite3.DatabaseError as err:
         raise CapaError(f"cannot open {path}: {err}") from None
     finally:
@@ -88,11 +98,13 @@ def check_connection(conn: Connection) -> None:
 
     ours = set(expected_schema("head"))
     if others & ours:
-        raise Foreign(f"the database holds tables named as capa's that capa did not make ({_few(others & ours)}); "
-                      "give capa a database (or schema) of its own - nothing was changed")
+        raise Foreign(
+            f"the database holds tables named as capa's that capa did not make ({_few(others & ours)}); "
+            "give capa a database (or schema) of its own - nothing was changed"
+        )
 
 
-def _ours(tables: set[str], legacy_rows) -> bool:
+def _ours(tables: set[str], legacy_rows: Callable[[], list[str]]) -> bool:
     if VERSION_TABLE in tables:
         return True
     if LEGACY_VERSION_TABLE in tables:

@@ -14,12 +14,16 @@ import json
 from collections.abc import Iterable
 from functools import cache
 from importlib import resources
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy import Connection, bindparam, select, update
 
 from capa.kb.models import Response, ResponseSet, Task, utcnow
 from capa.kb.store import bulk_insert, dialect_insert
+
+if TYPE_CHECKING:
+    from sqlalchemy import Select
 
 EXPLORE = "explore"
 TEMPLATES = (
@@ -50,26 +54,38 @@ def templated(task: str) -> tuple[str, ...]:
 def _new_set(conn: Connection, name: str, task_id: int | None, origin: str, parent_id: int | None = None) -> int:
     """The set named `name`, made now unless another process just made it."""
     stmt = dialect_insert(conn, ResponseSet.__table__).on_conflict_do_nothing(index_elements=["name"])
-    made = conn.execute(stmt.returning(ResponseSet.id), {
-        "name": name, "task_id": task_id, "parent_id": parent_id, "origin": origin, "created_at": utcnow(),
-    }).scalar()
-    return made if made is not None else conn.execute(select(ResponseSet.id).where(ResponseSet.name == name)).scalar_one()
+    made = conn.execute(
+        stmt.returning(ResponseSet.id),
+        {
+            "name": name,
+            "task_id": task_id,
+            "parent_id": parent_id,
+            "origin": origin,
+            "created_at": utcnow(),
+        },
+    ).scalar()
+    return (
+        made if made is not None else conn.execute(select(ResponseSet.id).where(ResponseSet.name == name)).scalar_one()
+    )
 
 
 def _add_texts(conn: Connection, set_id: int, texts: Iterable[str]) -> int:
     """Add the sentences not in the set yet; how many were added."""
     have = set(conn.execute(select(Response.text).where(Response.set_id == set_id)).scalars())
     fresh = list(dict.fromkeys(t for t in texts if t not in have))
-    bulk_insert(conn, "responses", ("set_id", "text"), [(set_id, t) for t in fresh],
-                " ON CONFLICT (set_id, text) DO NOTHING")
+    bulk_insert(
+        conn, "responses", ("set_id", "text"), [(set_id, t) for t in fresh], " ON CONFLICT (set_id, text) DO NOTHING"
+    )
     return len(fresh)
 
 
 def ensure_sets(conn: Connection) -> int:
     """Give every task a set (and create the explore set); returns how many sets were made."""
     made = 0
-    sets = {name: (sid, tid) for sid, name, tid in conn.execute(
-        select(ResponseSet.id, ResponseSet.name, ResponseSet.task_id))}
+    sets = {
+        name: (sid, tid)
+        for sid, name, tid in conn.execute(select(ResponseSet.id, ResponseSet.name, ResponseSet.task_id))
+    }
     if EXPLORE not in sets:
         _add_texts(conn, _new_set(conn, EXPLORE, None, "package"), packaged()[EXPLORE])
         made += 1
@@ -138,7 +154,7 @@ def texts_of(conn: Connection, task_id: int | None) -> list[str]:
 
 
 @cache
-def _texts(of_task: bool):  # read by every step of capa adapt: built once
+def _texts(of_task: bool) -> Select[str]:  # read by every step of capa adapt: built once
     where = ResponseSet.task_id == bindparam("set_task") if of_task else ResponseSet.name == bindparam("set_name")
     return select(Response.text).join(ResponseSet, Response.set_id == ResponseSet.id).where(where).order_by(Response.id)
 

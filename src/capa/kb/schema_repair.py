@@ -93,8 +93,10 @@ def repair_interrupted_step(conn: Connection, revision: str | None) -> None:
     want = expected_schema(revision)
     if live.keys() <= want.keys() and all(live[t][0] == want[t][0] and live[t][1] <= want[t][1] for t in live):
         if want.keys() - live.keys():
-            raise CapaError(f"the database lacks tables its schema version {revision} promises "
-                            f"({', '.join(sorted(want.keys() - live.keys()))}); it was not made by capa")
+            raise CapaError(
+                f"the database lacks tables its schema version {revision} promises "
+                f"({', '.join(sorted(want.keys() - live.keys()))}); it was not made by capa"
+            )
         return
     if foreign_parts(live, revision) or want.keys() - live.keys():
         if revision is None:
@@ -103,8 +105,10 @@ def repair_interrupted_step(conn: Connection, revision: str | None) -> None:
     extra_tables = sorted(live.keys() - want.keys())
     for table in extra_tables:
         if conn.exec_driver_sql(f'SELECT 1 FROM "{table}" LIMIT 1').first() is not None:
-            raise CapaError(f"the database was left half-migrated and table {table} already holds rows; "
-                            "restore a backup or remove the table")
+            raise CapaError(
+                f"the database was left half-migrated and table {table} already holds rows; "
+                "restore a backup or remove the table"
+            )
     for table in extra_tables:
         log.warning("removing table %s, left empty by an interrupted migration", table)
         conn.exec_driver_sql(f'DROP TABLE "{table}"')

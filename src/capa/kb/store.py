@@ -16,7 +16,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cache
-from typing import Any, NoReturn
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from sqlalchemy import BigInteger, Connection, String, bindparam, cast, func, select, update
 
@@ -34,15 +34,20 @@ from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord
 from capa.limits import MAX_COUNT
 
+if TYPE_CHECKING:
+    from sqlalchemy import ColumnElement
+
+
 CHUNK = 500  # bound parameters per IN (...) list; SQLite allows 32 766, PostgreSQL 65 535
 
 
-def dialect_insert(conn: Connection, table) -> Any:
-    """The dialect's INSERT, which has on_conflict_do_nothing / _do_update (both dialects)."""
+def dialect_insert(conn: Connection, table: Any) -> Any:
+    """The dialect's INSERT, which has on_conflict_do_nothing / _do_update (both dialects).
+    `table`: a model's `__table__` (a Table; SQLAlchemy types it as any FromClause)."""
     return _dialect_insert(conn.dialect.name, table)
 
 
-def _dialect_insert(name: str, table) -> Any:
+def _dialect_insert(name: str, table: Any) -> Any:
     if name == "sqlite":
         from sqlalchemy.dialects import sqlite
 
@@ -101,9 +106,11 @@ def _meta_value() -> Any:
 @cache
 def _bump(dialect: str) -> tuple[Any, Any]:
     insert_meta = _dialect_insert(dialect, Meta.__table__)
-    revision = insert_meta.values(key="revision", value="1").on_conflict_do_update(
-        index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)}
-    ).returning(Meta.value)
+    revision = (
+        insert_meta.values(key="revision", value="1")
+        .on_conflict_do_update(index_elements=["key"], set_={"value": cast(cast(Meta.value, BigInteger) + 1, String)})
+        .returning(Meta.value)
+    )
     token = insert_meta.values(key=TOKEN_KEY, value=bindparam("token"))
     return revision, token.on_conflict_do_update(index_elements=["key"], set_={"value": token.excluded.value})
 
@@ -139,12 +146,14 @@ def counts_state(conn: Connection) -> tuple[int, str | None]:
 
 
 @cache
-def _ids_of(model, column: str) -> Any:
+def _ids_of(model: Any, column: str) -> Any:
     col = getattr(model, column)
     return select(col, model.id).where(col.in_(bindparam("wanted", expanding=True)))
 
 
-def ensure_ids(conn: Connection, model, column: str, values: Iterable[str], **defaults) -> tuple[dict[str, int], int]:
+def ensure_ids(
+    conn: Connection, model: Any, column: str, values: Iterable[str], **defaults: object
+) -> tuple[dict[str, int], int]:
     """Ids of `values` in `model`, inserting the missing ones; returns (ids, how many were new)."""
     wanted = sorted(set(values))
     lookup = _ids_of(model, column)
@@ -168,12 +177,17 @@ def record_normaliser(conn: Connection) -> None:
     spec = active().spec()
     have = conn.scalar(_meta_value(), {"meta_key": META_KEY})
     if have is None:
-        conn.execute(dialect_insert(conn, Meta.__table__).values(key=META_KEY, value=spec)
-                     .on_conflict_do_nothing(index_elements=["key"]))
+        conn.execute(
+            dialect_insert(conn, Meta.__table__)
+            .values(key=META_KEY, value=spec)
+            .on_conflict_do_nothing(index_elements=["key"])
+        )
         have = conn.scalar(_meta_value(), {"meta_key": META_KEY})
     if have != spec:
-        raise CapaError("these keywords were normalised with another stop list than the knowledge base's; "
-                        "nothing was stored (open the KB through capa, which uses its stored list)")
+        raise CapaError(
+            "these keywords were normalised with another stop list than the knowledge base's; "
+            "nothing was stored (open the KB through capa, which uses its stored list)"
+        )
 
 
 def ensure_keywords(conn: Connection, words: Iterable[str]) -> tuple[dict[str, int], int]:
@@ -190,9 +204,14 @@ def add_counts(conn: Connection, increments: Counter[tuple[int, int]]) -> None:
         _refuse_overflow(conn, too_big)
     # Standard upsert, the same text on SQLite (>= 3.24) and PostgreSQL. A sum past MAX_COUNT is
     # not written (the WHERE), which shows as fewer rows changed than sent.
-    changed = bulk_insert(conn, "task_keywords", ("task_id", "keyword_id", "count"), rows,
-                          " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count"
-                          f" WHERE task_keywords.count + excluded.count <= {MAX_COUNT}")
+    changed = bulk_insert(
+        conn,
+        "task_keywords",
+        ("task_id", "keyword_id", "count"),
+        rows,
+        " ON CONFLICT (task_id, keyword_id) DO UPDATE SET count = task_keywords.count + excluded.count"
+        f" WHERE task_keywords.count + excluded.count <= {MAX_COUNT}",
+    )
     if changed < len(rows):
         for t, k, n in rows:
             stored = conn.scalar(select(TaskKeyword.count).where(TaskKeyword.task_id == t, TaskKeyword.keyword_id == k))
@@ -228,9 +247,7 @@ def add_observations(
         labels = {task_name(r.label) for r in fresh.values() if r.label}
         task_ids: dict[str, int] = {}
         if count and labels:
-            task_ids, result.new_tasks = ensure_ids(
-                conn, Task, "name", labels, origin="isolated", created_at=utcnow()
-            )
+            task_ids, result.new_tasks = ensure_ids(conn, Task, "name", labels, origin="isolated", created_at=utcnow())
         now = utcnow()
         rows = [
             {
@@ -252,9 +269,11 @@ def add_observations(
         # Insert-or-ignore: another process may have stored some of these since they were looked
         # up. RETURNING names the rows this insert made (in no particular order, so SQLAlchemy
         # batches it); only those get keyword links and counts, the others are skipped.
-        stmt = (dialect_insert(conn, Observation.__table__)
-                .on_conflict_do_nothing(index_elements=["content_hash"])
-                .returning(Observation.content_hash, Observation.id))
+        stmt = (
+            dialect_insert(conn, Observation.__table__)
+            .on_conflict_do_nothing(index_elements=["content_hash"])
+            .returning(Observation.content_hash, Observation.id)
+        )
         made = {h: i for h, i in conn.execute(stmt, rows)}
         raced = [h for h in fresh if h not in made]
         if raced:
@@ -288,12 +307,12 @@ def _ids_by_hash(conn: Connection, hashes: Sequence[str]) -> dict[str, int]:
     return found
 
 
-def _pending(kinds: Sequence[str]):
+def _pending(kinds: Sequence[str]) -> tuple[ColumnElement[bool], ...]:
     """Labelled observations of `kinds` whose keywords are not yet in the task counts."""
     return (Observation.kind.in_(kinds), *_uncounted())
 
 
-def _uncounted():
+def _uncounted() -> tuple[ColumnElement[bool], ...]:
     return (Observation.counted.is_(False), Observation.label.is_not(None))
 
 
@@ -313,17 +332,19 @@ def count_observations(conn: Connection, ids: Sequence[int]) -> BatchResult:
     result = BatchResult()
     claimed: list[int] = []
     for part in chunks(ids):
-        claim = (update(Observation).where(Observation.id.in_(part), *_uncounted())
-                 .values(counted=True).returning(Observation.id))
+        claim = (
+            update(Observation)
+            .where(Observation.id.in_(part), *_uncounted())
+            .values(counted=True)
+            .returning(Observation.id)
+        )
         claimed.extend(conn.scalars(claim))
     if not claimed:
         return result
     labels: set[str] = set()
     for part in chunks(claimed):
         labels.update(conn.scalars(select(Observation.label).where(Observation.id.in_(part)).distinct()))
-    task_ids, result.new_tasks = ensure_ids(
-        conn, Task, "name", labels, origin="isolated", created_at=utcnow()
-    )
+    task_ids, result.new_tasks = ensure_ids(conn, Task, "name", labels, origin="isolated", created_at=utcnow())
     increments: Counter[tuple[int, int]] = Counter()
     for part in chunks(claimed):
         stmt = (

@@ -40,7 +40,8 @@ def resolve(conn: Connection, stopwords: Path | None) -> Normaliser:
         diff = ", ".join([f"+{w}" for w in extra[:3]] + [f"-{w}" for w in missing[:3]])
         raise InputError(
             f"--stopwords {stopwords}: this knowledge base was built with another stop list ({diff}, ...); "
-            "its keywords would not match. Leave out --stopwords to use the stored list, or build a new KB")
+            "its keywords would not match. Leave out --stopwords to use the stored list, or build a new KB"
+        )
     return have
 
 

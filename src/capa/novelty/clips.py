@@ -23,12 +23,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.novelty import hypotheses as H
 from capa.novelty.core import UNFAMILIAR, Batch, Result, Scores, Thresholds, verdicts
 from capa.novelty.matrix import CountsMatrix
+
+if TYPE_CHECKING:
+    from capa.novelty.methods import Method
 
 
 @dataclass(frozen=True)
@@ -51,17 +55,24 @@ def _logsumexp(x: np.ndarray) -> float:
     return top + float(np.log(np.exp(x - top).sum()))
 
 
-def _result(matrix: CountsMatrix, batch: Batch, frames: list[int], task: int | None, s: float,
-            thresholds: Thresholds) -> Result:
+def _result(
+    matrix: CountsMatrix, batch: Batch, frames: list[int], task: int | None, s: float, thresholds: Thresholds
+) -> Result:
     words = list(dict.fromkeys(w for i in frames for w in batch.words[i]))
     decision = str(thresholds.decide(np.array([s]))[0]) if task is not None else UNFAMILIAR
-    return Result(words=words, new_words=[w for w in words if w not in matrix.vocab],
-                  task=matrix.task_names[task] if task is not None else None, task_index=task,
-                  similarity=s if task is not None else 0.0, decision=decision)
+    return Result(
+        words=words,
+        new_words=[w for w in words if w not in matrix.vocab],
+        task=matrix.task_names[task] if task is not None else None,
+        task_index=task,
+        similarity=s if task is not None else 0.0,
+        decision=decision,
+    )
 
 
-def _hypotheses(matrix: CountsMatrix, batch: Batch, params: H.HypothesesParams, groups: dict[str, list[int]],
-                thresholds: Thresholds) -> list[Segment]:
+def _hypotheses(
+    matrix: CountsMatrix, batch: Batch, params: H.HypothesesParams, groups: dict[str, list[int]], thresholds: Thresholds
+) -> list[Segment]:
     known, similar, unfamiliar = H.likelihoods(matrix, batch, params)
     k = matrix.n_tasks
     prior = H.log_prior(params, k)
@@ -99,8 +110,14 @@ def _hypotheses(matrix: CountsMatrix, batch: Batch, params: H.HypothesesParams, 
     return out
 
 
-def _averaged(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Sequence[Result],
-              groups: dict[str, list[int]], thresholds: Thresholds) -> list[Segment]:
+def _averaged(
+    matrix: CountsMatrix,
+    batch: Batch,
+    scores: Scores,
+    results: Sequence[Result],
+    groups: dict[str, list[int]],
+    thresholds: Thresholds,
+) -> list[Segment]:
     out: list[Segment] = []
 
     def close(clip: str, frames: list[int]) -> None:
@@ -114,8 +131,11 @@ def _averaged(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Seque
         for i in idx[1:]:
             mean = scores.similarity[frames].mean(axis=0)
             here = results[i]
-            if here.task_index is not None and here.task_index != int(mean.argmax()) and \
-                    here.decision != thresholds.decide(np.array([mean.max()]))[0]:
+            if (
+                here.task_index is not None
+                and here.task_index != int(mean.argmax())
+                and here.decision != thresholds.decide(np.array([mean.max()]))[0]
+            ):
                 close(clip, frames)
                 frames = [i]
             else:
@@ -124,8 +144,15 @@ def _averaged(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Seque
     return out
 
 
-def segments(matrix: CountsMatrix, batch: Batch, scores: Scores, results: Sequence[Result],
-             params: object, clips: Sequence[str | None], thresholds: Thresholds) -> list[Segment]:
+def segments(
+    matrix: CountsMatrix,
+    batch: Batch,
+    scores: Scores,
+    results: Sequence[Result],
+    params: object,
+    clips: Sequence[str | None],
+    thresholds: Thresholds,
+) -> list[Segment]:
     """The clips' segments and their verdicts; observations without a clip are left out."""
     groups = _groups(clips)
     if not groups or matrix.n_tasks == 0:
@@ -144,8 +171,9 @@ def per_frame(segs: Sequence[Segment], n: int) -> list[Result | None]:
     return out
 
 
-
-def pooled_verdict(matrix: CountsMatrix, method, observations: Sequence[Sequence[str]], thresholds: Thresholds) -> Result:
+def pooled_verdict(
+    matrix: CountsMatrix, method: Method, observations: Sequence[Sequence[str]], thresholds: Thresholds
+) -> Result:
     """One verdict for observations known to be of one task (a group of candidates): their
     evidence combined as over a clip, without the change rule."""
     import dataclasses

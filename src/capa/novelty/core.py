@@ -24,8 +24,7 @@ class Thresholds:
     def __post_init__(self) -> None:
         if not 0.0 <= self.similar <= self.known <= 1.0:
             raise InputError(
-                f"thresholds must satisfy 0 <= similar <= known <= 1 "
-                f"(got similar={self.similar}, known={self.known})"
+                f"thresholds must satisfy 0 <= similar <= known <= 1 (got similar={self.similar}, known={self.known})"
             )
 
     def decide(self, s: np.ndarray) -> np.ndarray:
@@ -126,11 +125,15 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
     if scores.decision is not None:
         s = scores.decision
     decisions = np.where(has_task, thresholds.decide(s), UNFAMILIAR)
+
     def outcomes(b: int) -> dict[str, float] | None:
         if scores.derived is None or scores.unrelated is None or not k:
             return None
-        return {"p_known": float(scores.posterior[b, best[b]]), "p_derived": float(scores.derived[b, best[b]]),
-                "p_unrelated": float(scores.unrelated[b])}
+        return {
+            "p_known": float(scores.posterior[b, best[b]]),
+            "p_derived": float(scores.derived[b, best[b]]),
+            "p_unrelated": float(scores.unrelated[b]),
+        }
 
     return [
         Result(

@@ -55,8 +55,13 @@ def accuracy(results: Sequence[Result | None], truths: Sequence[Truth | None]) -
     }
 
 
-def calibrate(best: np.ndarray, decisions_true: Sequence[str], step: float = 0.01,
-              weights: np.ndarray | None = None, known_above: float = 0.0) -> tuple[Thresholds, float]:
+def calibrate(
+    best: np.ndarray,
+    decisions_true: Sequence[str],
+    step: float = 0.01,
+    weights: np.ndarray | None = None,
+    known_above: float = 0.0,
+) -> tuple[Thresholds, float]:
     """Thresholds (known >= similar) that maximise decision accuracy, by exhaustive grid search.
 
     `best` is each observation's decision scalar (0 where no task matched); `weights` weigh

@@ -25,7 +25,8 @@ and the decision scalar is
     s = P(K_i* | W) + similar_at * P(S_i* | W),   at most similar_at where P(S_i*) > P(K_i*)
 (1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one),
 so the threshold machinery of `paper` applies; the cap and a known threshold above
-similar_at make "known" impossible where the derived hypothesis outweighs the known one. It is the best task's share, not all tasks':
+similar_at make "known" impossible where the derived hypothesis outweighs the known one. It is
+the best task's share, not all tasks':
 "known" means "act with T_i*'s policy", which needs certainty about which task, and words
 that fit every task equally (a lone "person") leave it low.
 The KB fits its own shares and thresholds at `kb build` (`capa.novelty.selfcal`); the packaged
@@ -67,8 +68,14 @@ class HypothesesParams:
     thresholds_from: ClassVar[str] = "fitted on held-out worlds"
 
     def __post_init__(self) -> None:
-        shares = {"eps": self.eps, "eta": self.eta, "rho": self.rho, "rho_u": self.rho_u,
-                  "lambda_min": self.lambda_min, "lambda_max": self.lambda_max}
+        shares = {
+            "eps": self.eps,
+            "eta": self.eta,
+            "rho": self.rho,
+            "rho_u": self.rho_u,
+            "lambda_min": self.lambda_min,
+            "lambda_max": self.lambda_max,
+        }
         for name, value in shares.items():
             if not 0.0 < value < 1.0:
                 raise InputError(f"{name} must be in (0, 1) (got {value})")
@@ -120,7 +127,9 @@ class Posterior:
     unfamiliar: np.ndarray  # (B,) P(U | W)
 
 
-def likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def likelihoods(
+    matrix: CountsMatrix, batch: Batch, params: HypothesesParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """log P(W | K_i), log P(W | S_i), log P(W | U), each up to the same constant per row
     (sum over W ∩ V of log p_bg(w), and the unseen words' common density, cancel)."""
     b, k = len(batch), matrix.n_tasks
@@ -137,8 +146,11 @@ def likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) ->
         sums[g] = np.bincount(flat, weights=lifts[g], minlength=b * k)
     n_known = batch.n_known
     n_new = batch.n_words - batch.n_known
-    loglik = (sums.reshape(len(a), b, k) + n_known[None, :, None] * np.log(base)[:, None, :]
-              + n_new[None, :, None] * np.log(u)[:, None, None])  # (G, B, K)
+    loglik = (
+        sums.reshape(len(a), b, k)
+        + n_known[None, :, None] * np.log(base)[:, None, :]
+        + n_new[None, :, None] * np.log(u)[:, None, None]
+    )  # (G, B, K)
     known = loglik[0]
     similar = _logsumexp(loglik[1:], axis=0) - np.log(len(a) - 1)
     unfamiliar = n_known * np.log(1 - params.rho_u) + n_new * np.log(params.rho_u)
@@ -148,13 +160,21 @@ def likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) ->
 def log_prior(params: HypothesesParams, k: int) -> np.ndarray:
     """(2K + 1,) log prior of K_1..K_k, S_1..S_k, U: each outcome's share spread over the tasks."""
     total = params.prior_known + params.prior_similar + params.prior_unfamiliar
-    return np.concatenate([np.full(k, np.log(params.prior_known / total / k)),
-                           np.full(k, np.log(params.prior_similar / total / k)),
-                           [np.log(params.prior_unfamiliar / total)]])
+    return np.concatenate(
+        [
+            np.full(k, np.log(params.prior_known / total / k)),
+            np.full(k, np.log(params.prior_similar / total / k)),
+            [np.log(params.prior_unfamiliar / total)],
+        ]
+    )
 
 
-def posterior(matrix: CountsMatrix, batch: Batch, params: HypothesesParams,
-              loglik: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> Posterior:
+def posterior(
+    matrix: CountsMatrix,
+    batch: Batch,
+    params: HypothesesParams,
+    loglik: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> Posterior:
     known, similar, unfamiliar = loglik if loglik is not None else likelihoods(matrix, batch, params)
     k = matrix.n_tasks
     logits = np.concatenate([known, similar, unfamiliar[:, None]], axis=1) + log_prior(params, k)[None, :]
@@ -175,9 +195,15 @@ def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: 
     # its known one, s sits at most where a sure derived task does.
     derived_wins = post.similar[rows, best] > known
     decision = np.where(derived_wins, np.minimum(decision, params.similar_at), decision)
-    return Scores(jaccard=coverage, loglik=post.loglik_known, posterior=post.known,
-                  similarity=post.known + post.similar, decision=decision,
-                  derived=post.similar, unrelated=post.unfamiliar)
+    return Scores(
+        jaccard=coverage,
+        loglik=post.loglik_known,
+        posterior=post.known,
+        similarity=post.known + post.similar,
+        decision=decision,
+        derived=post.similar,
+        unrelated=post.unfamiliar,
+    )
 
 
 def scores(matrix: CountsMatrix, batch: Batch, params: HypothesesParams = HypothesesParams()) -> Scores:

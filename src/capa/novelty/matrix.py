@@ -7,10 +7,16 @@ a few slices, so detection costs O(entries in those columns), not O(tasks x voca
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.kb.snapshot import CountsSnapshot
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from numpy.typing import ArrayLike
 
 
 @dataclass(frozen=True)
@@ -42,12 +48,27 @@ class CountsMatrix:
     @classmethod
     def from_snapshot(cls, snap: CountsSnapshot) -> CountsMatrix:
         return cls.from_triples(
-            snap.task_names, snap.words, snap.rows, snap.cols, snap.counts,
-            revision=snap.revision, task_ids=snap.task_ids,
+            snap.task_names,
+            snap.words,
+            snap.rows,
+            snap.cols,
+            snap.counts,
+            revision=snap.revision,
+            task_ids=snap.task_ids,
         )
 
     @classmethod
-    def from_triples(cls, task_names, words, rows, cols, counts, *, revision=0, task_ids=None):
+    def from_triples(
+        cls,
+        task_names: Sequence[str],
+        words: Sequence[str],
+        rows: ArrayLike,
+        cols: ArrayLike,
+        counts: ArrayLike,
+        *,
+        revision: int = 0,
+        task_ids: Sequence[int] | np.ndarray | None = None,
+    ) -> CountsMatrix:
         k, v = len(task_names), len(words)
         rows = np.asarray(rows, dtype=np.int64)
         cols = np.asarray(cols, dtype=np.int64)
@@ -77,7 +98,17 @@ class CountsMatrix:
         )
 
     @classmethod
-    def from_columns(cls, task_names, task_ids, words, indptr, task_index, counts, *, revision=0) -> CountsMatrix:
+    def from_columns(
+        cls,
+        task_names: Sequence[str],
+        task_ids: Sequence[int],
+        words: Sequence[str],
+        indptr: np.ndarray,
+        task_index: np.ndarray,
+        counts: np.ndarray,
+        *,
+        revision: int = 0,
+    ) -> CountsMatrix:
         """From the column-major arrays themselves (a persisted snapshot): no sort, no SQL."""
         k, v = len(task_names), len(words)
         task_index = np.asarray(task_index, dtype=np.int64)
@@ -118,7 +149,7 @@ class CountsMatrix:
             self.derived["columns"] = np.repeat(np.arange(self.n_words), np.diff(self.indptr))
         return self.derived["columns"]
 
-    def gather(self, word_ids: np.ndarray, owner: np.ndarray):
+    def gather(self, word_ids: np.ndarray, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Nonzero entries of the columns `word_ids`: (owner of each entry, task, word, position).
 
         `owner[j]` says which observation of a batch word_ids[j] belongs to; `position`
@@ -146,12 +177,20 @@ class CountsMatrix:
             task_names[row] = name
         zeros = np.zeros(n)
         return CountsMatrix(
-            revision=revision, task_names=task_names + list(names),
+            revision=revision,
+            task_names=task_names + list(names),
             task_ids=np.concatenate([self.task_ids, np.asarray(task_ids, dtype=self.task_ids.dtype)]),
-            vocab=self.vocab, indptr=self.indptr, task_index=self.task_index, counts=self.counts,
-            log_counts=self.log_counts, totals=np.concatenate([self.totals, zeros]),
-            log_totals=np.concatenate([self.log_totals, zeros]), sizes=np.concatenate([self.sizes, zeros]),
-            word_totals=self.word_totals, grand_total=self.grand_total)
+            vocab=self.vocab,
+            indptr=self.indptr,
+            task_index=self.task_index,
+            counts=self.counts,
+            log_counts=self.log_counts,
+            totals=np.concatenate([self.totals, zeros]),
+            log_totals=np.concatenate([self.log_totals, zeros]),
+            sizes=np.concatenate([self.sizes, zeros]),
+            word_totals=self.word_totals,
+            grand_total=self.grand_total,
+        )
 
     def with_columns(self, at: np.ndarray, words: list[str]) -> CountsMatrix:
         """Empty columns for `words`, each inserted before old column at[j] (sorted; n_words
@@ -171,10 +210,20 @@ class CountsMatrix:
                 ordered.insert(place + j, word)
             vocab = {w: i for i, w in enumerate(ordered)}
         return CountsMatrix(
-            revision=self.revision, task_names=self.task_names, task_ids=self.task_ids, vocab=vocab,
-            indptr=indptr, task_index=self.task_index, counts=self.counts, log_counts=self.log_counts,
-            totals=self.totals, log_totals=self.log_totals, sizes=self.sizes,
-            word_totals=np.insert(self.word_totals, at, 0.0), grand_total=self.grand_total)
+            revision=self.revision,
+            task_names=self.task_names,
+            task_ids=self.task_ids,
+            vocab=vocab,
+            indptr=indptr,
+            task_index=self.task_index,
+            counts=self.counts,
+            log_counts=self.log_counts,
+            totals=self.totals,
+            log_totals=self.log_totals,
+            sizes=self.sizes,
+            word_totals=np.insert(self.word_totals, at, 0.0),
+            grand_total=self.grand_total,
+        )
 
     def with_counts(self, rows: np.ndarray, cols: np.ndarray, deltas: np.ndarray, revision: int) -> CountsMatrix:
         """c(cols[j], rows[j]) += deltas[j] (each pair once); an entry that reaches 0 leaves."""
@@ -223,7 +272,17 @@ class CountsMatrix:
         word_totals = self.word_totals.copy()
         np.add.at(word_totals, cols[applied], deltas[applied])
         return CountsMatrix(
-            revision=revision, task_names=self.task_names, task_ids=self.task_ids, vocab=self.vocab,
-            indptr=indptr, task_index=task_index, counts=counts, log_counts=log_counts, totals=totals,
-            log_totals=np.log(np.maximum(totals, 1.0)), sizes=sizes, word_totals=word_totals,
-            grand_total=self.grand_total + float(deltas[applied].sum()))
+            revision=revision,
+            task_names=self.task_names,
+            task_ids=self.task_ids,
+            vocab=self.vocab,
+            indptr=indptr,
+            task_index=task_index,
+            counts=counts,
+            log_counts=log_counts,
+            totals=totals,
+            log_totals=np.log(np.maximum(totals, 1.0)),
+            sizes=sizes,
+            word_totals=word_totals,
+            grand_total=self.grand_total + float(deltas[applied].sum()),
+        )

@@ -32,11 +32,14 @@ class Method:
         return {"method": self.name, **asdict(self.params)}
 
 
-METHODS: Registry[tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = Registry("method", {
-    "paper": (paper.PaperParams, paper.scores),
-    "evidence": (evidence.EvidenceParams, evidence.scores),
-    "hypotheses": (hypotheses.HypothesesParams, hypotheses.scores),
-})
+METHODS: Registry[tuple[type, Callable[[CountsMatrix, Batch, Any], Scores]]] = Registry(
+    "method",
+    {
+        "paper": (paper.PaperParams, paper.scores),
+        "evidence": (evidence.EvidenceParams, evidence.scores),
+        "hypotheses": (hypotheses.HypothesesParams, hypotheses.scores),
+    },
+)
 assert tuple(METHODS) == METHOD_NAMES and DEFAULT_METHOD in METHODS
 
 
@@ -48,8 +51,9 @@ def make_method(name: str, **options: Any) -> Method:
     given = {k: v for k, v in options.items() if v is not None}
     foreign = [k for k in given if k not in fields]
     if foreign:
-        raise InputError(f"{', '.join(foreign)} does not apply to method {name!r} "
-                         f"(its parameters: {', '.join(fields)})")
+        raise InputError(
+            f"{', '.join(foreign)} does not apply to method {name!r} (its parameters: {', '.join(fields)})"
+        )
     for key, value in given.items():
         if fields[key] in ("float", float):
             if isinstance(value, str) or isinstance(value, bool):

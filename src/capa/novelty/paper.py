@@ -39,7 +39,7 @@ class PaperParams:
             raise InputError(f"--jaccard must be one of {', '.join(JACCARD_MODES)}")
 
 
-def hits_matrix(matrix: CountsMatrix, batch: Batch):
+def hits_matrix(matrix: CountsMatrix, batch: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """|W ∩ V_i| per (observation, task), and the gathered entries for further sums.
 
     Returns (hits, flat (observation, task) cell of each entry, its word, its position).

@@ -65,8 +65,14 @@ class SelfCalibration:
 
     def as_dict(self) -> dict:
         fitted = {k: v for k, v in asdict(self.params).items() if k in FITTED}
-        return {"known": self.known, "similar": self.similar, "params": fitted, "accuracy": self.accuracy,
-                "recall": self.recall, "provenance": self.provenance}
+        return {
+            "known": self.known,
+            "similar": self.similar,
+            "params": fitted,
+            "accuracy": self.accuracy,
+            "recall": self.recall,
+            "provenance": self.provenance,
+        }
 
 
 FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max")
@@ -114,8 +120,10 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
         by_task.setdefault(task, []).append(list(dict.fromkeys(seen)))
     usable = sorted(t for t, obs in by_task.items() if len(obs) >= MIN_OBSERVATIONS)
     if len(by_task) < 2 or len(usable) < 2:
-        raise CannotFit(f"self-calibration needs at least 2 tasks with {MIN_OBSERVATIONS} or more observations each "
-                        f"(the KB has {len(by_task)} task(s), {len(usable)} with enough)")
+        raise CannotFit(
+            f"self-calibration needs at least 2 tasks with {MIN_OBSERVATIONS} or more observations each "
+            f"(the KB has {len(by_task)} task(s), {len(usable)} with enough)"
+        )
     held: dict[str, list[list[str]]] = {}
     tables: dict[str, dict[str, int]] = {}
     for task, obs in sorted(by_task.items()):
@@ -151,7 +159,9 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             words.append(held[t][int(rng.integers(len(held[t])))])
             truth.append(KNOWN)
             tasks.append(t)
-        for frame in [h_frames[i] for i in rng.permutation(len(h_frames))[: config.frames_per_task - n_known - n_similar]]:
+        for frame in [
+            h_frames[i] for i in rng.permutation(len(h_frames))[: config.frames_per_task - n_known - n_similar]
+        ]:
             words.append(frame)
             truth.append(SIMILAR if overlapping else UNFAMILIAR)
             tasks.append(None)
@@ -184,7 +194,7 @@ def _shares(folds: list[_Fold]) -> tuple[float, float, float]:
             new = sum(w not in vocab for w in words)
             if truth == KNOWN and task is not None:
                 i = row[task]
-                had = sum(w in vocab and i in m.task_index[m.indptr[vocab[w]]:m.indptr[vocab[w] + 1]] for w in words)
+                had = sum(w in vocab and i in m.task_index[m.indptr[vocab[w]] : m.indptr[vocab[w] + 1]] for w in words)
                 stray += len(words) - had
                 unseen += new
                 n_known += len(words)
@@ -195,8 +205,11 @@ def _shares(folds: list[_Fold]) -> tuple[float, float, float]:
     return stray / n_known, unseen / n_known, (u_unf / n_unf if n_unf else HypothesesParams.rho_u)
 
 
-def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig = SelfCalConfig(),
-        base: HypothesesParams | None = None) -> SelfCalibration:
+def fit(
+    observations: Sequence[tuple[str, Sequence[str]]],
+    config: SelfCalConfig = SelfCalConfig(),
+    base: HypothesesParams | None = None,
+) -> SelfCalibration:
     """Fit `hypotheses`' shares, parent-share prior and thresholds on the simulated frames;
     the other parameters (priors, smoothing) are `base`'s (default: the packaged ones)."""
     base = base or HypothesesParams()
@@ -215,8 +228,15 @@ def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig
     rhos = sorted({round(rho_u, 3), round((1 + rho_u) / 2, 3)})  # a derived task's own words: as new as U's, or newer
     for lam_min, lam_max in LAMBDA_GRID:
         for rho in rhos:
-            params = replace(base, eps=round(eps, 4), eta=round(eta, 4), rho=rho, rho_u=round(rho_u, 3),
-                             lambda_min=lam_min, lambda_max=lam_max)
+            params = replace(
+                base,
+                eps=round(eps, 4),
+                eta=round(eta, 4),
+                rho=rho,
+                rho_u=round(rho_u, 3),
+                lambda_min=lam_min,
+                lambda_max=lam_max,
+            )
             s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])
             thresholds, _ = calibrate(s, list(truth), weights=weights, known_above=params.similar_at)
             decided = thresholds.decide(s)
@@ -226,9 +246,13 @@ def fit(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalConfig
                 best = (acc, params, (thresholds.known, thresholds.similar), recall)
     assert best is not None
     acc, params, (known, similar), recall = best
-    provenance = {"tasks": len({t for t, _ in observations}), "removed_tasks": len(folds),
-                  "frames": {c: int(n) for c, n in present.items()}, "parent_share": list(config.parent_share),
-                  "seed": config.seed}
+    provenance = {
+        "tasks": len({t for t, _ in observations}),
+        "removed_tasks": len(folds),
+        "frames": {c: int(n) for c, n in present.items()},
+        "parent_share": list(config.parent_share),
+        "seed": config.seed,
+    }
     return SelfCalibration(params, known, similar, acc, recall, provenance)
 
 

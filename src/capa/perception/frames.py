@@ -13,11 +13,15 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from capa.errors import CapaError, InputError
+
+if TYPE_CHECKING:
+    from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -101,7 +105,9 @@ def changed_share(a: np.ndarray, b: np.ndarray, level: int = 25) -> float:
     """Share of pixels where some colour channel changes by more than `level` between two
     frames, at 160 px wide (averaging away sensor noise, and cheap)."""
     size = (160, max(1, round(160 * a.shape[0] / a.shape[1])))  # area-averaging is the blur
-    diff = cv2.absdiff(cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA))
+    diff = cv2.absdiff(
+        cv2.resize(a, size, interpolation=cv2.INTER_AREA), cv2.resize(b, size, interpolation=cv2.INTER_AREA)
+    )
     return float((diff.max(axis=2) > level).mean())
 
 
@@ -138,7 +144,7 @@ def decodable(data: bytes) -> bool:
         return False
 
 
-def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None]):
+def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None]) -> Any:
     """PySceneDetect's detector, reporting each cut as it finds it (so the finished scene's
     keyframe can be read while detection goes on)."""
     from scenedetect import AdaptiveDetector, ContentDetector
@@ -147,10 +153,13 @@ def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None
     if options.detector == "content":
         base, kwargs = ContentDetector, ({} if options.threshold is None else {"threshold": options.threshold})
     else:
-        base, kwargs = AdaptiveDetector, ({} if options.threshold is None else {"adaptive_threshold": options.threshold})
+        base, kwargs = (
+            AdaptiveDetector,
+            ({} if options.threshold is None else {"adaptive_threshold": options.threshold}),
+        )
 
     class Reporting(base):  # type: ignore[valid-type,misc]  # the detector chosen above
-        def process_frame(self, timecode, frame_img):
+        def process_frame(self, timecode: Any, frame_img: np.ndarray) -> list:
             cuts = super().process_frame(timecode, frame_img)
             for cut in cuts:
                 on_cut(cut.frame_num)
@@ -159,7 +168,9 @@ def _detector(options: KeyframeOptions, fps: float, on_cut: Callable[[int], None
     return Reporting(min_scene_len=min_len, **kwargs)
 
 
-def scenes(path: Path, options: KeyframeOptions, on_cut: Callable[[int], None] = lambda frame: None):
+def scenes(
+    path: Path, options: KeyframeOptions, on_cut: Callable[[int], None] = lambda frame: None
+) -> tuple[list[tuple[int, int]], float]:
     """([(first, last)] frame numbers of each scene, frame rate). One decoding pass."""
     from scenedetect import SceneManager, VideoOpenFailure, open_video
 

@@ -22,8 +22,9 @@ log = logging.getLogger(__name__)
 
 
 class AdaptiveLimit:
-    def __init__(self, slots: int, name: str = "", *, window: int = 8, slow: float = 2.0, fast: float = 1.2,
-                 recover: int = 8) -> None:
+    def __init__(
+        self, slots: int, name: str = "", *, window: int = 8, slow: float = 2.0, fast: float = 1.2, recover: int = 8
+    ) -> None:
         self.slots, self.limit, self.name = slots, slots, name
         self.window, self.slow, self.fast, self.recover = window, slow, fast, recover
         self.in_flight = 0
@@ -51,8 +52,13 @@ class AdaptiveLimit:
             if seconds > self.slow * median and self.limit > 1:
                 self.limit -= 1
                 self._good = 0
-                log.info("%s: answers slow down (%.1f s against a median of %.1f s): %d in flight now",
-                         self.name, seconds, median, self.limit)
+                log.info(
+                    "%s: answers slow down (%.1f s against a median of %.1f s): %d in flight now",
+                    self.name,
+                    seconds,
+                    median,
+                    self.limit,
+                )
             elif seconds <= self.fast * median:
                 self._good += 1
                 if self._good >= self.recover and self.limit < self.slots:

@@ -60,8 +60,9 @@ def _score(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.int16) - b.astype(np.int16)).mean())
 
 
-def live_keyframes(source: str, options: LiveOptions = LiveOptions(),
-                   stop: Callable[[], bool] = lambda: False) -> Iterator[Keyframe]:
+def live_keyframes(
+    source: str, options: LiveOptions = LiveOptions(), stop: Callable[[], bool] = lambda: False
+) -> Iterator[Keyframe]:
     """Keyframes as the stream plays, until it ends or `stop()`; each carries its scene's
     first frame in `scene` (the end is unknown while it plays: -1)."""
     capture = open_stream(source)
@@ -79,8 +80,10 @@ def live_keyframes(source: str, options: LiveOptions = LiveOptions(),
             if not ok:
                 break
             index += 1
-            small = cv2.cvtColor(cv2.resize(frame, (DETECT_WIDTH, max(1, frame.shape[0] * DETECT_WIDTH // frame.shape[1]))),
-                                 cv2.COLOR_BGR2HSV)
+            small = cv2.cvtColor(
+                cv2.resize(frame, (DETECT_WIDTH, max(1, frame.shape[0] * DETECT_WIDTH // frame.shape[1]))),
+                cv2.COLOR_BGR2HSV,
+            )
             if previous is not None:
                 score = _score(small, previous)
                 mean = sum(recent) / len(recent) if recent else 0.0

@@ -12,6 +12,7 @@ import hashlib
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.perception import backends
@@ -19,6 +20,10 @@ from capa.perception.backends.base import BackendError, InvalidOutput, Prompts, 
 from capa.perception.backends.http import HttpOptions
 from capa.perception.frames import Keyframe, KeyframeOptions
 from capa.perception.limit import AdaptiveLimit
+
+if TYPE_CHECKING:
+    from collections.abc import Callable, Coroutine
+    from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -44,16 +49,25 @@ class PerceptionConfig:
 
     def fingerprint(self) -> str:
         """Everything that changes what a clip's observations would be."""
-        parts = (self.vision.label, self.vision.url, self.text.label, self.text.url,
-                 self.prompts.fingerprint(), self.keyframes.fingerprint(), self.seed)
+        parts = (
+            self.vision.label,
+            self.vision.url,
+            self.text.label,
+            self.text.url,
+            self.prompts.fingerprint(),
+            self.keyframes.fingerprint(),
+            self.seed,
+        )
         return hashlib.sha256("\x1f".join(map(str, parts)).encode()).hexdigest()[:32]
 
     def stub_note(self) -> str | None:
         stubbed = [s.stage for s in (self.vision, self.text) if s.defaulted]
         if not stubbed:
             return None
-        return (f"no {' or '.join(stubbed)} model server configured (CAPA_VISION_URL / CAPA_TEXT_URL or "
-                f"--vision-url / --text-url): using the offline stub backend")
+        return (
+            f"no {' or '.join(stubbed)} model server configured (CAPA_VISION_URL / CAPA_TEXT_URL or "
+            f"--vision-url / --text-url): using the offline stub backend"
+        )
 
 
 @dataclass(frozen=True)
@@ -62,16 +76,21 @@ class Perceived:
     description: str
     keywords: list[str]  # as the text model gave them; the KB normalises them
 
-    def record(self, config: PerceptionConfig, **extra) -> ObservationRecord | None:
+    def record(self, config: PerceptionConfig, **extra: Any) -> ObservationRecord | None:
         """The observation to store, or None when no keyword survives normalisation."""
         counts = keyword_counts(self.keywords, drop_long=True)
         if not counts:
             return None
         return ObservationRecord(
-            keywords=counts, source=str(self.frame.source), frame_index=self.frame.index,
-            frame_time=self.frame.time, description=self.description,
+            keywords=counts,
+            source=str(self.frame.source),
+            frame_index=self.frame.index,
+            frame_time=self.frame.time,
+            description=self.description,
             backend=f"{config.vision.backend}/{config.text.backend}",
-            model=f"{config.vision.model} / {config.text.model}", **extra)
+            model=f"{config.vision.model} / {config.text.model}",
+            **extra,
+        )
 
 
 class Perception:
@@ -93,7 +112,9 @@ class Perception:
         text = self.config.slots(self.config.text, getattr(self.text, "slots", None))
         self._vision_slots = AdaptiveLimit(vision, "vision")
         same = self.config.vision.url is not None and self.config.vision.url == self.config.text.url
-        self._text_slots = self._vision_slots if same and self.config.concurrency is None else AdaptiveLimit(text, "text")
+        self._text_slots = (
+            self._vision_slots if same and self.config.concurrency is None else AdaptiveLimit(text, "text")
+        )
 
     async def perceive(self, frame: Keyframe) -> Perceived:
         prompts = self.config.prompts
@@ -111,11 +132,17 @@ class Perception:
                 return Perceived(frame, description, parse_keywords(raw, instructions))
             except InvalidOutput as err:
                 problem = err
-                log.info("%s frame %d: unusable keyword output (try %d): %s", frame.source, frame.index, attempt + 1, err)
-        raise BackendError(f"{frame.source} frame {frame.index}: {self.text.model} gave no usable keyword JSON "
-                           f"in two tries ({problem})")
+                log.info(
+                    "%s frame %d: unusable keyword output (try %d): %s", frame.source, frame.index, attempt + 1, err
+                )
+        raise BackendError(
+            f"{frame.source} frame {frame.index}: {self.text.model} gave no usable keyword JSON "
+            f"in two tries ({problem})"
+        )
 
-    async def perceive_all(self, frames: Sequence[Keyframe], run=None) -> list[Perceived]:
+    async def perceive_all(
+        self, frames: Sequence[Keyframe], run: Callable[[Keyframe], Coroutine[Any, Any, Perceived]] | None = None
+    ) -> list[Perceived]:
         """All frames of a clip, in order; the first failure cancels the rest (the clip fails whole).
 
         `run` wraps `perceive` (to report progress, say)."""
@@ -132,8 +159,13 @@ class Perception:
         await self.text.aclose()
 
 
-def perceive_paths(paths: Sequence, config: PerceptionConfig, *, strict: bool = False,
-                   warn=lambda message: None) -> list[Perceived]:
+def perceive_paths(
+    paths: Sequence,
+    config: PerceptionConfig,
+    *,
+    strict: bool = False,
+    warn: Callable[[str], None] = lambda message: None,
+) -> list[Perceived]:
     """Keyframes of every file under `paths`, perceived; unreadable files are warned about
     and left out (or stop the run, if strict). For `capa detect IMAGE_OR_VIDEO`."""
     from capa.errors import CapaError

@@ -21,6 +21,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -31,6 +32,9 @@ from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Changes
 from capa.rl.learners import canonical, check_memory, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
+
+if TYPE_CHECKING:
+    from capa.rl.learners.base import LearnerConfig
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
 PHASES = ("A1", "B", "A2")
@@ -67,8 +71,10 @@ class ABAConfig:
         if not (math.isfinite(self.success_steps) and 0 < self.success_steps <= 200):
             raise InputError(f"success steps {self.success_steps}: above 0 and at most an epoch's 200")
         if self.condition != "fixedepoch" and self.max_epochs < self.success_window:
-            raise InputError(f"--max-epochs {self.max_epochs} is below the {self.success_window}-epoch success "
-                             "window: no trial could meet the rule (lower --success-window for a quick run)")
+            raise InputError(
+                f"--max-epochs {self.max_epochs} is below the {self.success_window}-epoch success "
+                "window: no trial could meet the rule (lower --success-window for a quick run)"
+            )
 
 
 def _phases(text: str) -> str:
@@ -104,9 +110,14 @@ class ABAResult:
     reports_events: bool = False  # the learner reports alarms and decisions
 
     def as_dict(self) -> dict:
-        return {"learner": self.learner, "config": asdict(self.config), "learner_config": self.learner_config,
-                "seconds": self.seconds, "steps": self.steps,
-                "trials": [asdict(t) for t in self.trials]}
+        return {
+            "learner": self.learner,
+            "config": asdict(self.config),
+            "learner_config": self.learner_config,
+            "seconds": self.seconds,
+            "steps": self.steps,
+            "trials": [asdict(t) for t in self.trials],
+        }
 
 
 def met(steps: list[int], config: ABAConfig) -> bool:
@@ -162,7 +173,7 @@ class ABAState:
         left = 0
         for log, phase in zip(self.logs, self.phase.tolist()):
             if phase < 3:
-                left += caps[phase] - len(log.steps[phase]) + sum(caps[phase + 1:])
+                left += caps[phase] - len(log.steps[phase]) + sum(caps[phase + 1 :])
         return self.finished_epochs + left
 
 
@@ -172,7 +183,9 @@ def most_epochs(config: ABAConfig, trials: int) -> int:
     return trials * (2 * c.a_epochs + c.b_epochs if c.condition == "fixedepoch" else 3 * c.max_epochs)
 
 
-def start(learner_name: str, learner_config, config: ABAConfig, first: int = 0, count: int | None = None) -> ABAState:
+def start(
+    learner_name: str, learner_config: LearnerConfig, config: ABAConfig, first: int = 0, count: int | None = None
+) -> ABAState:
     """A run's trials [first, first + count) (all of them by default), ready to `advance`.
 
     Each trial's environment and learner streams have the seeds they have in the whole run
@@ -184,27 +197,53 @@ def start(learner_name: str, learner_config, config: ABAConfig, first: int = 0, 
         raise InputError(f"trials {first} to {first + count - 1} are not in a run of {config.trials}")
     seeds = seeds_for(config.seed, config.trials)
     torch.manual_seed(config.seed)  # nothing should draw from torch's global generator; if it did, the same
-    env = CartPoleABAVector(count, change=config.change, change_steps=config.change_steps,
-                            phase_signal=config.condition == "invsig",
-                            obs_noise=config.noise, zero_action=learner_class(name).zero_action)
+    env = CartPoleABAVector(
+        count,
+        change=config.change,
+        change_steps=config.change_steps,
+        phase_signal=config.condition == "invsig",
+        obs_noise=config.noise,
+        zero_action=learner_class(name).zero_action,
+    )
     env.set_noisy(noisy_phases(config)[0])
-    obs, _ = env.reset(seed=seeds[first: first + count])
-    learner = make_learner(name, learner_config, count, env.single_observation_space.shape[0],
-                           int(env.single_action_space.n), config.seed, first)
-    return ABAState(name, config, asdict(learner_config), env, learner, obs, [TrialLog() for _ in range(count)],
-                    np.zeros(count, dtype=np.int64), np.zeros(count, dtype=np.int64), np.zeros(count))
+    obs, _ = env.reset(seed=seeds[first : first + count])
+    learner = make_learner(
+        name,
+        learner_config,
+        count,
+        env.single_observation_space.shape[0],
+        int(env.single_action_space.n),
+        config.seed,
+        first,
+    )
+    return ABAState(
+        name,
+        config,
+        asdict(learner_config),
+        env,
+        learner,
+        obs,
+        [TrialLog() for _ in range(count)],
+        np.zeros(count, dtype=np.int64),
+        np.zeros(count, dtype=np.int64),
+        np.zeros(count),
+    )
 
 
-def check_fits(name: str, learner_config, config: ABAConfig, trials: int | None = None) -> None:
+def check_fits(name: str, learner_config: LearnerConfig, config: ABAConfig, trials: int | None = None) -> None:
     """`make_learner`'s memory check, asked before a run is dispatched (to workers, or a cluster)."""
     obs_dim = 5 if config.condition == "invsig" else 4
     n_actions = 3 if learner_class(name).zero_action else 2
     check_memory(name, learner_config, config.trials if trials is None else trials, obs_dim, n_actions)
 
 
-def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_epochs, total: None,
-            checkpoint: Callable[[ABAState], None] | None = None, every_seconds: float = 60.0,
-            should_stop: Callable[[], bool] = lambda: False) -> None:
+def advance(
+    state: ABAState,
+    progress: Callable[[int, int], None] = lambda done_epochs, total: None,
+    checkpoint: Callable[[ABAState], None] | None = None,
+    every_seconds: float = 60.0,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> None:
     """Step every unfinished trial until all have done A2, or until `should_stop()`.
 
     `checkpoint(state)` is called between two lock-steps, never inside one, so what it saves is
@@ -228,8 +267,9 @@ def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_
                 learner.end_epoch(active)
                 for t in np.flatnonzero(active):
                     state.finished_epochs += 1
-                    if _record(state.logs[t], int(state.phase[t]), int(state.ep_steps[t]), float(state.ep_return[t]),
-                               config):
+                    if _record(
+                        state.logs[t], int(state.phase[t]), int(state.ep_steps[t]), float(state.ep_return[t]), config
+                    ):
                         state.phase[t] += 1
                         if state.phase[t] < 3:
                             state.logs[t].start_step[state.phase[t]] = state.clock
@@ -243,8 +283,11 @@ def advance(state: ABAState, progress: Callable[[int, int], None] = lambda done_
             state.obs = next_obs
             now = time.perf_counter()
             stopping = should_stop()
-            if checkpoint is not None and not state.done and (stopping or (
-                    state.finished_epochs > saved_epochs and now - last_save >= every_seconds)):
+            if (
+                checkpoint is not None
+                and not state.done
+                and (stopping or (state.finished_epochs > saved_epochs and now - last_save >= every_seconds))
+            ):
                 _sync(state, now - began)
                 began = now
                 checkpoint(state)
@@ -260,7 +303,7 @@ def _sync(state: ABAState, seconds: float) -> None:
     state.seconds += seconds
     state.torch_rng = torch.get_rng_state()
     events = state.learner.events
-    for event in events[state.events_seen:]:
+    for event in events[state.events_seen :]:
         state.logs[event["trial"]].events.append({k: v for k, v in event.items() if k != "trial"})
     state.events_seen = len(events)
 
@@ -270,12 +313,23 @@ def close(state: ABAState) -> None:
 
 
 def result(state: ABAState) -> ABAResult:
-    return ABAResult(state.learner_name, state.config, state.learner_config, state.logs, state.seconds,
-                     state.total_steps, reports_events=state.learner.reports_events)
+    return ABAResult(
+        state.learner_name,
+        state.config,
+        state.learner_config,
+        state.logs,
+        state.seconds,
+        state.total_steps,
+        reports_events=state.learner.reports_events,
+    )
 
 
-def run(learner_name: str, learner_config, config: ABAConfig,
-        progress: Callable[[int, int], None] = lambda done_epochs, total: None) -> ABAResult:
+def run(
+    learner_name: str,
+    learner_config: LearnerConfig,
+    config: ABAConfig,
+    progress: Callable[[int, int], None] = lambda done_epochs, total: None,
+) -> ABAResult:
     """Run every trial through A1, B and A2 in one go; `progress(epochs finished, epochs at most)`."""
     state = start(learner_name, learner_config, config)
     try:

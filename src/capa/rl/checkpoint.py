@@ -25,22 +25,41 @@ from collections import OrderedDict, defaultdict
 from enum import Enum
 from functools import cache
 from importlib import import_module
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from capa.rl.aba import CHECKPOINT_FORMAT as FORMAT  # 1-4: pickled by earlier capa versions, refused
 
+if TYPE_CHECKING:
+    from collections.abc import Mapping
+
 SKELETON = "skeleton"
 
 _MODULES = (  # every class defined in these may be rebuilt from a checkpoint
-    "capa.rl.aba", "capa.rl.envs.changes", "capa.rl.envs.physics", "capa.rl.envs.vector",
-    "capa.rl.learners.base", "capa.rl.learners.q", "capa.rl.learners.pg", "capa.rl.learners.ddqn",
-    "capa.rl.learners.ac", "capa.rl.learners.ppo", "capa.rl.learners.adaptive", "capa.rl.learners.nets",
-    "capa.rl.learners.streams", "capa.rl.agent.coping", "capa.rl.agent.contexts", "capa.rl.agent.delay",
-    "capa.rl.agent.detector", "capa.rl.agent.dyna", "capa.rl.agent.forward", "capa.rl.agent.search",
-    "capa.rl.agent.sensors", "capa.rl.ppo",
+    "capa.rl.aba",
+    "capa.rl.envs.changes",
+    "capa.rl.envs.physics",
+    "capa.rl.envs.vector",
+    "capa.rl.learners.base",
+    "capa.rl.learners.q",
+    "capa.rl.learners.pg",
+    "capa.rl.learners.ddqn",
+    "capa.rl.learners.ac",
+    "capa.rl.learners.ppo",
+    "capa.rl.learners.adaptive",
+    "capa.rl.learners.nets",
+    "capa.rl.learners.streams",
+    "capa.rl.agent.coping",
+    "capa.rl.agent.contexts",
+    "capa.rl.agent.delay",
+    "capa.rl.agent.detector",
+    "capa.rl.agent.dyna",
+    "capa.rl.agent.forward",
+    "capa.rl.agent.search",
+    "capa.rl.agent.sensors",
+    "capa.rl.ppo",
 )
 _FACTORIES = {"dict": dict, "list": list, "int": int, "float": float, "set": set}  # of a defaultdict
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
@@ -75,9 +94,18 @@ def allowed() -> dict[str, type]:
     out: dict[str, type] = {}
     for module in map(import_module, _MODULES):
         out |= {_name(v): v for v in vars(module).values() if isinstance(v, type) and v.__module__ == module.__name__}
-    for cls in (torch.nn.ParameterList, torch.nn.ModuleList, torch.nn.Linear, torch.nn.Sequential, torch.nn.ReLU,
-                torch.nn.Tanh, torch.optim.Adam, gymnasium.spaces.Box, gymnasium.spaces.Discrete,
-                gymnasium.spaces.MultiDiscrete):
+    for cls in (
+        torch.nn.ParameterList,
+        torch.nn.ModuleList,
+        torch.nn.Linear,
+        torch.nn.Sequential,
+        torch.nn.ReLU,
+        torch.nn.Tanh,
+        torch.optim.Adam,
+        gymnasium.spaces.Box,
+        gymnasium.spaces.Discrete,
+        gymnasium.spaces.MultiDiscrete,
+    ):
         out[_name(cls)] = cls
     return out
 
@@ -102,8 +130,13 @@ class _Writer:
         if key not in self.storages:
             whole = torch.empty(0, dtype=t.dtype, device=t.device).set_(storage).cpu()
             self.storages[key] = self.array(whole.numpy())
-        return {"storage": self.storages[key], "offset": t.storage_offset(), "size": list(t.shape),
-                "stride": list(t.stride()), "dtype": str(t.dtype).removeprefix("torch.")}
+        return {
+            "storage": self.storages[key],
+            "offset": t.storage_offset(),
+            "size": list(t.shape),
+            "stride": list(t.stride()),
+            "dtype": str(t.dtype).removeprefix("torch."),
+        }
 
     def encode(self, obj: Any) -> Any:
         if obj is None or isinstance(obj, (bool, str)):
@@ -186,7 +219,7 @@ def format_of(blob: bytes) -> int | str:
 
 
 class _Reader:
-    def __init__(self, arrays) -> None:
+    def __init__(self, arrays: Mapping[str, np.ndarray]) -> None:
         self.arrays = arrays
         self.made: dict[int, Any] = {}
         self.bases: dict[int, torch.Tensor] = {}
@@ -202,8 +235,12 @@ class _Reader:
         if i not in self.bases:
             self.bases[i] = torch.from_numpy(self.array(i)).to(dtype)
         base = self.bases[i]
-        return torch.empty(0, dtype=dtype).set_(base.untyped_storage(), int(spec["offset"]),
-                                                [int(s) for s in spec["size"]], [int(s) for s in spec["stride"]])
+        return torch.empty(0, dtype=dtype).set_(
+            base.untyped_storage(),
+            int(spec["offset"]),
+            [int(s) for s in spec["size"]],
+            [int(s) for s in spec["stride"]],
+        )
 
     def decode(self, node: Any) -> Any:
         if node is None or isinstance(node, (bool, str, int, float)):
@@ -301,7 +338,11 @@ _KINDS = {
     "device": lambda r, n, ref: r.keep(ref, torch.device(str(n["device"]))),
     "generator": _generator,
     "function": lambda r, n, ref: r.keep(ref, _FUNCTIONS[str(n["function"])]),
-    "list": _container, "tuple": _container, "set": _container, "dict": _container, "ordered": _container,
+    "list": _container,
+    "tuple": _container,
+    "set": _container,
+    "dict": _container,
+    "ordered": _container,
     "defaultdict": _container,
     "enum": _enum,
     "object": _object,

@@ -42,10 +42,13 @@ def trial_harm(capa: dict, ddqn: dict, t: int, phase: str) -> dict | None:
 def harm(capa: dict, ddqn: dict) -> dict:
     """Per run pair: detections, harmful ones, helpful ones (detected and not worse), and the
     median epochs to the rule after a detection, capa's minus DDQN's (negative: faster)."""
-    rows = [r for phase in JUDGED for t in range(capa["trials"])
-            if (r := trial_harm(capa, ddqn, t, phase)) is not None]
+    rows = [r for phase in JUDGED for t in range(capa["trials"]) if (r := trial_harm(capa, ddqn, t, phase)) is not None]
     found = [r for r in rows if r["detected"]]
     gains = [r["epochs"] - r["ddqn_epochs"] for r in found if r["ddqn_epochs"] is not None]
-    return {"responses": len(rows), "detected": len(found), "harmful": sum(r["harmful"] for r in found),
-            "helpful": sum(not r["harmful"] for r in found),
-            "median_epochs_vs_ddqn": float(np.median(gains)) if gains else None}
+    return {
+        "responses": len(rows),
+        "detected": len(found),
+        "harmful": sum(r["harmful"] for r in found),
+        "helpful": sum(not r["harmful"] for r in found),
+        "median_epochs_vs_ddqn": float(np.median(gains)) if gains else None,
+    }

@@ -55,8 +55,9 @@ class PartResult:
 
 def run_part(part: Part, report: Report = _never) -> PartResult:
     """Compute the part to its end (every trial through A2)."""
-    state = aba.start(canonical(part.learner), make_config(part.learner, part.settings), part.config,
-                      part.first, part.trials)
+    state = aba.start(
+        canonical(part.learner), make_config(part.learner, part.settings), part.config, part.first, part.trials
+    )
 
     def progress(done: int, most: int) -> None:
         report(done, most, None)  # a part is computed whole: its answer is not asked
@@ -66,8 +67,14 @@ def run_part(part: Part, report: Report = _never) -> PartResult:
             aba.advance(state, progress)
     finally:
         aba.close(state)
-    return PartResult(part.first, [asdict(t) for t in state.logs], state.seconds, state.total_steps,
-                      learner_config=state.learner_config, reports_events=state.learner.reports_events)
+    return PartResult(
+        part.first,
+        [asdict(t) for t in state.logs],
+        state.seconds,
+        state.total_steps,
+        learner_config=state.learner_config,
+        reports_events=state.learner.reports_events,
+    )
 
 
 @dataclass(frozen=True)
@@ -89,8 +96,9 @@ class A1Outcome:
         return self.reached + (self.cap + 1 - self.median_epochs + final / 400) / (self.cap + 2)
 
 
-def evaluate_a1(learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int = 25,
-                report: Report = _never) -> A1Outcome:
+def evaluate_a1(
+    learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int = 25, report: Report = _never
+) -> A1Outcome:
     """Run A1 alone (`config.trials` trials, to the rule or `config.max_epochs`). Every `every`
     epochs of the slowest trial still in A1, `report(epochs, cap, rolling mean)` is called: the
     mean over trials of the mean steps of each one's last `success_window` A1 epochs."""
@@ -120,5 +128,12 @@ def evaluate_a1(learner: str, settings: dict[str, str], config: aba.ABAConfig, e
     success = [log.success[0] for log in state.logs]
     reached = sum(s is not None for s in success)
     median = float(np.median([s if s is not None else config.max_epochs + 1 for s in success]))
-    return A1Outcome(config.trials, reached, median, config.max_epochs, curve, stop and reached < config.trials,
-                     time.perf_counter() - began)
+    return A1Outcome(
+        config.trials,
+        reached,
+        median,
+        config.max_epochs,
+        curve,
+        stop and reached < config.trials,
+        time.perf_counter() - began,
+    )

@@ -22,8 +22,15 @@ import torch
 from torch import nn
 
 
-def gae(rewards: torch.Tensor, values: torch.Tensor, next_values: torch.Tensor, failed: torch.Tensor,
-        ended: torch.Tensor, gamma: float, lam: float) -> torch.Tensor:
+def gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    next_values: torch.Tensor,
+    failed: torch.Tensor,
+    ended: torch.Tensor,
+    gamma: float,
+    lam: float,
+) -> torch.Tensor:
     """Generalised advantage estimates along the last axis.
 
     delta_k = r_k + gamma V(s'_k) [not failed] - V(s_k); the trace stops where an epoch ended
@@ -45,9 +52,18 @@ def normalised(advantages: torch.Tensor) -> torch.Tensor:
     return centred / (advantages.std(dim=-1, keepdim=True) + 1e-8)
 
 
-def clipped_loss(dist: torch.distributions.Categorical, actions: torch.Tensor, old_logp: torch.Tensor,
-                 advantages: torch.Tensor, values: torch.Tensor, returns: torch.Tensor, *,
-                 clip: float, ent_coef: float, vf_coef: float) -> torch.Tensor:
+def clipped_loss(
+    dist: torch.distributions.Categorical,
+    actions: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    values: torch.Tensor,
+    returns: torch.Tensor,
+    *,
+    clip: float,
+    ent_coef: float,
+    vf_coef: float,
+) -> torch.Tensor:
     """The clipped surrogate, minus the entropy bonus, plus the squared value error (halved)."""
     ratio = torch.exp(dist.log_prob(actions) - old_logp)
     clipped = torch.clamp(ratio, 1 - clip, 1 + clip)
@@ -60,8 +76,9 @@ def clipped_loss(dist: torch.distributions.Categorical, actions: torch.Tensor, o
 class Optimisers:
     """An Adam for the policy and one for the value network, stepped together."""
 
-    def __init__(self, policy: Iterable[nn.Parameter], value: Iterable[nn.Parameter],
-                 policy_lr: float, value_lr: float) -> None:
+    def __init__(
+        self, policy: Iterable[nn.Parameter], value: Iterable[nn.Parameter], policy_lr: float, value_lr: float
+    ) -> None:
         # fused: one kernel per optimiser; the per-tensor loop had cost more than the small nets.
         self.policy = torch.optim.Adam(policy, lr=policy_lr, fused=True)
         self.value = torch.optim.Adam(value, lr=value_lr, fused=True)

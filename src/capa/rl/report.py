@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import csv
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from capa.files import atomic_path, output_dir, replace_atomically
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
 
 PHASES = ("A1", "B", "A2")
 COLOURS = {"A1": "tab:blue", "B": "tab:red", "A2": "tab:green"}
@@ -58,17 +61,19 @@ def summary(run: dict) -> list[dict]:
         censored = np.array([np.inf if n is None else n for n in values], dtype=float)
 
         medians[phase] = censored_percentile(censored, 50)
-        rows.append({
-            "phase": phase,
-            "trials": len(values),
-            "reached": int(len(reached)),
-            "success_rate": len(reached) / max(1, len(values)),
-            "cap": phase_cap(run, phase),
-            "median": medians[phase],
-            "q1": censored_percentile(censored, 25),
-            "q3": censored_percentile(censored, 75),
-            "median_reached": float(np.median(reached)) if len(reached) else None,
-        })
+        rows.append(
+            {
+                "phase": phase,
+                "trials": len(values),
+                "reached": int(len(reached)),
+                "success_rate": len(reached) / max(1, len(values)),
+                "cap": phase_cap(run, phase),
+                "median": medians[phase],
+                "q1": censored_percentile(censored, 25),
+                "q3": censored_percentile(censored, 75),
+                "median_reached": float(np.median(reached)) if len(reached) else None,
+            }
+        )
     window = run["config"].get("success_window", 100)
     for row in rows:
         a1, mine = medians["A1"], medians[row["phase"]]
@@ -107,7 +112,7 @@ def curves(run: dict) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, int
     return out
 
 
-def _pyplot():
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -116,7 +121,7 @@ def _pyplot():
     return plt
 
 
-def _draw_curves(ax, run: dict, title: str, xmax: int | None = None) -> None:
+def _draw_curves(ax: Axes, run: dict, title: str, xmax: int | None = None) -> None:
     for phase, (med, q1, q3, offset) in curves(run).items():
         x = offset + np.arange(len(med))
         ax.plot(x, med, color=COLOURS[phase], label=phase, linewidth=1.2)
@@ -141,8 +146,13 @@ def plot(run: dict, path: Path) -> Path:
         colour = COLOURS[panel["phase"]]
         right.scatter(x[met_], ys[met_], color=colour, s=12)
         right.scatter(x[~met_], ys[~met_], facecolors="none", edgecolors=colour, s=14, marker="^")
-        right.hlines(panel["median_y"], i - 0.3, i + 0.3, color="black",
-                     linestyles="solid" if panel["median"] is not None else "dashed")
+        right.hlines(
+            panel["median_y"],
+            i - 0.3,
+            i + 0.3,
+            color="black",
+            linestyles="solid" if panel["median"] is not None else "dashed",
+        )
     right.set(xticks=range(3), xticklabels=PHASES, ylabel="epochs to success", ylim=(0, top * 1.08))
     right.set_title("per trial (hollow: not met)", fontsize=9)
     fig.tight_layout()
@@ -160,13 +170,15 @@ def per_trial(run: dict) -> list[dict]:
     out = []
     for row in summary(run):
         values = run["success"][row["phase"]]
-        out.append({
-            "phase": row["phase"],
-            "epochs": np.array([row["cap"] if n is None else n for n in values], dtype=float),
-            "met": np.array([n is not None for n in values], dtype=bool),
-            "median": row["median"],
-            "median_y": row["cap"] if row["median"] is None else row["median"],
-        })
+        out.append(
+            {
+                "phase": row["phase"],
+                "epochs": np.array([row["cap"] if n is None else n for n in values], dtype=float),
+                "met": np.array([n is not None for n in values], dtype=bool),
+                "median": row["median"],
+                "median_y": row["cap"] if row["median"] is None else row["median"],
+            }
+        )
     return out
 
 

@@ -39,7 +39,7 @@ def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None
     found = []
     for i, event in enumerate(events):
         if event["event"] == "alarm" and lo < event["step"] <= hi:
-            decision = next((e["event"] for e in events[i + 1:] if e["event"] != "alarm"), None)
+            decision = next((e["event"] for e in events[i + 1 :] if e["event"] != "alarm"), None)
             found.append((event, decision))
     return found
 
@@ -54,8 +54,12 @@ def trial_detection(run: dict, t: int, phase: str) -> dict | None:
         if decision in DECISIONS:
             delay = alarm["step"] - start
             ends = np.cumsum(run["epoch_steps"][phase][t])
-            return {"delay_steps": delay, "delay_epochs": int(np.searchsorted(ends, delay, side="left")),
-                    "decision": decision, "step": alarm["step"]}
+            return {
+                "delay_steps": delay,
+                "delay_epochs": int(np.searchsorted(ends, delay, side="left")),
+                "decision": decision,
+                "step": alarm["step"],
+            }
     return {"delay_steps": None, "delay_epochs": None, "decision": None, "step": None}
 
 
@@ -87,16 +91,18 @@ def detection(run: dict) -> list[dict] | None:
         checked = [f for f in (alarms_before(run, t, before) for t in range(run["trials"])) if f is not None]
         steps = np.array([d["delay_steps"] for d in found], dtype=float)
         epochs = np.array([d["delay_epochs"] for d in found], dtype=float)
-        rows.append({
-            "switch": f"{before}->{after}",
-            "trials": len(reached),
-            "detected": len(found),
-            "false_alarm_before": sum(declared for declared, _ in checked),
-            "dismissed_before": sum(dismissed for _, dismissed in checked),
-            "checked_before": len(checked),
-            "median_delay_steps": float(np.median(steps)) if len(found) else None,
-            "median_delay_epochs": float(np.median(epochs)) if len(found) else None,
-            "q3_delay_epochs": float(np.percentile(epochs, 75)) if len(found) else None,
-            "decisions": {k: sum(d["decision"] == k for d in found) for k in DECISIONS},
-        })
+        rows.append(
+            {
+                "switch": f"{before}->{after}",
+                "trials": len(reached),
+                "detected": len(found),
+                "false_alarm_before": sum(declared for declared, _ in checked),
+                "dismissed_before": sum(dismissed for _, dismissed in checked),
+                "checked_before": len(checked),
+                "median_delay_steps": float(np.median(steps)) if len(found) else None,
+                "median_delay_epochs": float(np.median(epochs)) if len(found) else None,
+                "q3_delay_epochs": float(np.percentile(epochs, 75)) if len(found) else None,
+                "decisions": {k: sum(d["decision"] == k for d in found) for k in DECISIONS},
+            }
+        )
     return rows

@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 from capa.errors import InputError
+
+if TYPE_CHECKING:
+    from optuna.trial import Trial
 
 
 @dataclass(frozen=True)
@@ -24,7 +28,7 @@ class Param:
     choices: tuple[str, ...] = ()  # categorical when given
     at_most: str | None = None  # a parameter picked before this one whose value bounds it (a floor below its start)
 
-    def suggest(self, trial, picked: dict[str, str] | None = None) -> str:
+    def suggest(self, trial: Trial, picked: dict[str, str] | None = None) -> str:
         """The value an Optuna trial picks, as `--set` takes it; `picked`: the values picked
         before it in this trial (an `at_most` bound reads its own there)."""
         if self.choices:
@@ -53,7 +57,9 @@ class Param:
         try:
             low, high = float(low_text), float(high_text)
         except ValueError:
-            raise InputError(f"--range {self.name}={text}: expected LOW:HIGH, e.g. {self.low:g}:{self.high:g}") from None
+            raise InputError(
+                f"--range {self.name}={text}: expected LOW:HIGH, e.g. {self.low:g}:{self.high:g}"
+            ) from None
         if not sep or not (math.isfinite(low) and math.isfinite(high)) or low > high:
             raise InputError(f"--range {self.name}={text}: expected LOW:HIGH with LOW <= HIGH")
         if low < self.low or high > self.high:
@@ -63,7 +69,7 @@ class Param:
         return replace(self, low=low, high=high)
 
 
-def suggest_all(params: tuple[Param, ...], trial) -> dict[str, str]:
+def suggest_all(params: tuple[Param, ...], trial: Trial) -> dict[str, str]:
     """Every parameter's value for one trial, in order (a bound reads the values before it)."""
     picked: dict[str, str] = {}
     for p in params:
@@ -76,33 +82,65 @@ DECAY_EVERY = Param("decay_every", choices=("epoch", "step"))
 OPEN: dict[str, tuple[Param, ...]] = {
     "q": (DECAY_EVERY,),
     "pg": (Param("normalise", choices=("true", "false")), Param("critic_lr", 1e-4, 1.0, log=True)),
-    "ddqn": (Param("hidden", choices=("32", "64", "128")), Param("buffer", 1_000, 100_000, log=True, integer=True),
-             Param("batch", choices=("32", "64", "128")), Param("learning_starts", 100, 2_000, integer=True),
-             Param("train_every", 1, 8, integer=True), Param("target_every", 50, 1_000, log=True, integer=True),
-             Param("loss", choices=("mse", "huber")), Param("max_grad_norm", 1.0, 100.0, log=True), DECAY_EVERY),
+    "ddqn": (
+        Param("hidden", choices=("32", "64", "128")),
+        Param("buffer", 1_000, 100_000, log=True, integer=True),
+        Param("batch", choices=("32", "64", "128")),
+        Param("learning_starts", 100, 2_000, integer=True),
+        Param("train_every", 1, 8, integer=True),
+        Param("target_every", 50, 1_000, log=True, integer=True),
+        Param("loss", choices=("mse", "huber")),
+        Param("max_grad_norm", 1.0, 100.0, log=True),
+        DECAY_EVERY,
+    ),
     "ac": (Param("hidden", choices=("32", "64", "128", "256")),),
-    "ppo": (Param("policy_lr", 1e-5, 1e-2, log=True), Param("value_lr", 1e-5, 1e-2, log=True),
-            Param("clip", 0.1, 0.3), Param("gamma", 0.9, 0.999), Param("gae_lambda", 0.8, 1.0),
-            Param("ent_coef", 0.0, 0.1), Param("n_steps", 64, 1024, log=True, integer=True),
-            Param("update_epochs", 1, 10, integer=True)),
-    "ona": (Param("babbling", 0.0, 0.5), Param("cycles", 0, 20, integer=True),
-            Param("state", choices=("tw", "xvtw", "vtw", "t")), Param("feedback", choices=("balance", "alive"))),
+    "ppo": (
+        Param("policy_lr", 1e-5, 1e-2, log=True),
+        Param("value_lr", 1e-5, 1e-2, log=True),
+        Param("clip", 0.1, 0.3),
+        Param("gamma", 0.9, 0.999),
+        Param("gae_lambda", 0.8, 1.0),
+        Param("ent_coef", 0.0, 0.1),
+        Param("n_steps", 64, 1024, log=True, integer=True),
+        Param("update_epochs", 1, 10, integer=True),
+    ),
+    "ona": (
+        Param("babbling", 0.0, 0.5),
+        Param("cycles", 0, 20, integer=True),
+        Param("state", choices=("tw", "xvtw", "vtw", "t")),
+        Param("feedback", choices=("balance", "alive")),
+    ),
     # seed 000 tuned its task-set PPO with Optuna: these are the settings it reports
-    "taskset": (Param("policy_lr", 1e-5, 1e-2, log=True), Param("value_lr", 1e-6, 1e-2, log=True),
-                Param("clip", 0.1, 0.3), Param("gamma", 0.8, 0.999), Param("gae_lambda", 0.8, 1.0),
-                Param("ent_coef", 0.0, 0.1), Param("hidden", choices=("32", "64", "128"))),
+    "taskset": (
+        Param("policy_lr", 1e-5, 1e-2, log=True),
+        Param("value_lr", 1e-6, 1e-2, log=True),
+        Param("clip", 0.1, 0.3),
+        Param("gamma", 0.8, 0.999),
+        Param("gae_lambda", 0.8, 1.0),
+        Param("ent_coef", 0.0, 0.1),
+        Param("hidden", choices=("32", "64", "128")),
+    ),
 }
 OPEN["capa"] = OPEN["ddqn"]
 
 TABLE1: dict[str, tuple[Param, ...]] = {
     # A decay's floor never above its start (a floor above it would raise the rate at once).
-    "q": (Param("lr", 0.05, 1.0, log=True), Param("lr_decay", 0.99, 0.9999),
-          Param("lr_min", 0.01, 0.5, log=True, at_most="lr"),
-          Param("er", 0.1, 1.0), Param("er_decay", 0.99, 0.9999), Param("er_min", 0.001, 0.2, log=True, at_most="er"),
-          Param("gamma", 0.9, 1.0)),
+    "q": (
+        Param("lr", 0.05, 1.0, log=True),
+        Param("lr_decay", 0.99, 0.9999),
+        Param("lr_min", 0.01, 0.5, log=True, at_most="lr"),
+        Param("er", 0.1, 1.0),
+        Param("er_decay", 0.99, 0.9999),
+        Param("er_min", 0.001, 0.2, log=True, at_most="er"),
+        Param("gamma", 0.9, 1.0),
+    ),
     "pg": (Param("lr", 0.001, 0.5, log=True), Param("gamma", 0.9, 0.999)),
-    "ddqn": (Param("lr", 1e-4, 1e-2, log=True), Param("er_decay", 0.9, 0.999), Param("er_min", 0.001, 0.1, log=True),
-             Param("gamma", 0.9, 0.999)),
+    "ddqn": (
+        Param("lr", 1e-4, 1e-2, log=True),
+        Param("er_decay", 0.9, 0.999),
+        Param("er_min", 0.001, 0.1, log=True),
+        Param("gamma", 0.9, 0.999),
+    ),
     "ac": (Param("lr", 1e-4, 1e-2, log=True), Param("gamma", 0.9, 0.999)),
 }
 TABLE1["capa"] = TABLE1["ddqn"]

@@ -77,14 +77,32 @@ class Trainer:
 
     def __init__(self, policy: TaskSetPolicy, config: TaskSetConfig) -> None:
         self.policy, self.config = policy, config
-        self.optimisers = ppo.Optimisers(policy.actor.parameters(), policy.critic.parameters(),
-                                         config.policy_lr, config.value_lr)
+        self.optimisers = ppo.Optimisers(
+            policy.actor.parameters(), policy.critic.parameters(), config.policy_lr, config.value_lr
+        )
         self.gen = torch.Generator().manual_seed(config.seed)
 
-    def update(self, obs, mask, actions, old_logp, advantages, returns) -> None:
+    def update(
+        self,
+        obs: torch.Tensor,
+        mask: torch.Tensor,
+        actions: torch.Tensor,
+        old_logp: torch.Tensor,
+        advantages: torch.Tensor,
+        returns: torch.Tensor,
+    ) -> None:
         c = self.config
-        loss = ppo.clipped_loss(self.policy.distribution(obs, mask), actions, old_logp, advantages,
-                                self.policy.value(obs), returns, clip=c.clip, ent_coef=c.ent_coef, vf_coef=c.vf_coef)
+        loss = ppo.clipped_loss(
+            self.policy.distribution(obs, mask),
+            actions,
+            old_logp,
+            advantages,
+            self.policy.value(obs),
+            returns,
+            clip=c.clip,
+            ent_coef=c.ent_coef,
+            vf_coef=c.vf_coef,
+        )
         self.optimisers.step(loss)
 
     def episode(self, env: HRITaskSelect, seed: int | None = None) -> tuple[float, float]:
@@ -168,8 +186,10 @@ def grow(trainer: Trainer, slots: int) -> Trainer:
     new.load_state_dict(state)
     grown = Trainer(new, config)
     grown.gen.set_state(trainer.gen.get_state())
-    for opt_old, opt_new, prefix in ((trainer.optimisers.policy, grown.optimisers.policy, "actor"),
-                                     (trainer.optimisers.value, grown.optimisers.value, "critic")):
+    for opt_old, opt_new, prefix in (
+        (trainer.optimisers.policy, grown.optimisers.policy, "actor"),
+        (trainer.optimisers.value, grown.optimisers.value, "critic"),
+    ):
         names = [k for k in old.state_dict() if k.startswith(prefix)]
         saved = opt_old.state_dict()
         for index, name in enumerate(names):
@@ -183,9 +203,12 @@ def grow(trainer: Trainer, slots: int) -> Trainer:
     return grown
 
 
-def train(env: HRITaskSelect, config: TaskSetConfig,
-          progress: Callable[[int], None] = lambda episode: None,
-          on_episode: Callable[[dict], None] = lambda point: None) -> tuple[TaskSetPolicy, Trainer, list[dict]]:
+def train(
+    env: HRITaskSelect,
+    config: TaskSetConfig,
+    progress: Callable[[int], None] = lambda episode: None,
+    on_episode: Callable[[dict], None] = lambda point: None,
+) -> tuple[TaskSetPolicy, Trainer, list[dict]]:
     """Isolated learning: `config.episodes` PPO episodes; the curve has each one's return
     and share of right response sets (`on_episode` sees each point as it is made)."""
     torch.manual_seed(config.seed)
@@ -206,7 +229,10 @@ def to_bytes(policy: TaskSetPolicy, config: TaskSetConfig, obs_dim: int, trainer
     deployment continues exactly as an uninterrupted one would."""
     saved = {"state": policy.state_dict(), "obs_dim": obs_dim, "config": asdict(config)}
     if trainer is not None:
-        saved["optim"] = {"actor": trainer.optimisers.policy.state_dict(), "critic": trainer.optimisers.value.state_dict()}
+        saved["optim"] = {
+            "actor": trainer.optimisers.policy.state_dict(),
+            "critic": trainer.optimisers.value.state_dict(),
+        }
     buffer = io.BytesIO()
     torch.save(saved, buffer)
     return buffer.getvalue()
@@ -221,8 +247,10 @@ def from_bytes(blob: bytes) -> tuple[TaskSetPolicy, TaskSetConfig, dict | None]:
         policy = TaskSetPolicy(int(saved["obs_dim"]), config.max_tasks, config.hidden)
         policy.load_state_dict(saved["state"])
     except Exception as exc:  # noqa: BLE001 - any failure to read it means the same to the user
-        raise CapaError(f"the stored task-set policy cannot be read ({type(exc).__name__}); "
-                        "train it again with `capa kb build --retrain-policy`") from None
+        raise CapaError(
+            f"the stored task-set policy cannot be read ({type(exc).__name__}); "
+            "train it again with `capa kb build --retrain-policy`"
+        ) from None
     return policy, config, saved.get("optim")
 
 

@@ -55,7 +55,8 @@ CLIP_FRAMES = 50  # the newest frames of a clip that its verdict combines
 
 class Keywords(BaseModel):
     keywords: list[Annotated[str, StringConstraints(max_length=MAX_PHRASE_CHARS)]] = Field(
-        min_length=1, max_length=MAX_PHRASES, description="Raw phrases; normalised like the KB's.")
+        min_length=1, max_length=MAX_PHRASES, description="Raw phrases; normalised like the KB's."
+    )
     clip: str | None = Field(None, max_length=200, description="Frames sharing a clip are also decided together.")
 
 
@@ -67,9 +68,15 @@ class Error(BaseModel):
 
 def _answers(*codes: int) -> dict:
     """OpenAPI's responses for the error statuses a route can give."""
-    said = {400: "the body is not JSON, or not a well-formed form", 401: "no valid token", 404: "no such observation or task",
-            409: "the KB refused the write",
-            413: "the request body is over the bound", 422: "the request is not valid", 500: "an unexpected error"}
+    said = {
+        400: "the body is not JSON, or not a well-formed form",
+        401: "no valid token",
+        404: "no such observation or task",
+        409: "the KB refused the write",
+        413: "the request body is over the bound",
+        422: "the request is not valid",
+        500: "an unexpected error",
+    }
     return {code: {"model": Error, "description": said[code]} for code in codes}
 
 
@@ -88,8 +95,13 @@ class Feedback(BaseModel):
 class Service:
     """The agent behind the endpoints: one adapter, one lock, the clips seen so far."""
 
-    def __init__(self, kb: KnowledgeBase, perception: Callable[[], Any] | None = None, group_most: int = 64,
-                 read_only: bool = False) -> None:
+    def __init__(
+        self,
+        kb: KnowledgeBase,
+        perception: Callable[[], Any] | None = None,
+        group_most: int = 64,
+        read_only: bool = False,
+    ) -> None:
         """`read_only`: `capa dashboard` - the AKB and what a server decided, on a KB that
         need have no policy; observations and feedback are refused."""
         from capa.serve.group import GroupCommit
@@ -113,8 +125,9 @@ class Service:
 
     def _writable(self) -> None:
         if self.read_only:
-            raise CapaError("this is `capa dashboard`, which only reads the KB; `capa serve` takes observations "
-                            "and feedback")
+            raise CapaError(
+                "this is `capa dashboard`, which only reads the KB; `capa serve` takes observations and feedback"
+            )
 
     def _job(self, words: list[str], clip: str | None, source: str) -> tuple[Counter[str], str | None, str]:
         from capa.kb.records import keyword_counts
@@ -129,8 +142,10 @@ class Service:
         """One group's observations in one transaction; then each clip's verdict against the
         counts as its frame left them (the clips in memory change only once the group is stored)."""
         left: list[CountsMatrix] = []
-        outs = self.session.observe_many([(counts, f"serve:clip:{clip}" if clip else source)
-                                          for counts, clip, source in jobs], lambda i, m: left.append(m))
+        outs = self.session.observe_many(
+            [(counts, f"serve:clip:{clip}" if clip else source) for counts, clip, source in jobs],
+            lambda i, m: left.append(m),
+        )
         for (counts, clip, _), out, matrix in zip(jobs, outs, left):
             if clip is not None:
                 frames = self.clips.setdefault(clip, [])
@@ -166,7 +181,7 @@ class Service:
 
         # Of the client's file name only a known image extension is used: the name itself could
         # be anything (300 characters, a path, controls), and is never stored or shown.
-        suffix = filename[filename.rfind("."):].lower()[:8] if "." in filename else ""
+        suffix = filename[filename.rfind(".") :].lower()[:8] if "." in filename else ""
         suffix = suffix if suffix in IMAGE_SUFFIXES else ".png"
         with tempfile.TemporaryDirectory(prefix="capa-serve-") as tmp:
             path = Path(tmp) / f"upload{suffix}"
@@ -196,12 +211,18 @@ def _first_error(errors: Sequence[Any]) -> str:
     return f"{where}: {first.get('msg', 'invalid')}" if where else str(first.get("msg", "invalid"))
 
 
-def create_app(service: Service, token: str | None = None, *, json_bytes: int = JSON_BYTES,
-               public_docs: bool = False) -> FastAPI:
+def create_app(
+    service: Service, token: str | None = None, *, json_bytes: int = JSON_BYTES, public_docs: bool = False
+) -> FastAPI:
     hidden = token is not None and not public_docs  # the API's map is behind the token too
-    app = FastAPI(title="capa", version=__version__,
-                  description="Notice when the world has changed, and adapt: the deployed agent.",
-                  docs_url=None if hidden else "/docs", redoc_url=None, openapi_url=None if hidden else "/openapi.json")
+    app = FastAPI(
+        title="capa",
+        version=__version__,
+        description="Notice when the world has changed, and adapt: the deployed agent.",
+        docs_url=None if hidden else "/docs",
+        redoc_url=None,
+        openapi_url=None if hidden else "/openapi.json",
+    )
     app.add_middleware(BodyLimit, json_bytes=json_bytes, upload_bytes=MAX_IMAGE_BYTES + MIB)
 
     if token is not None:
@@ -216,8 +237,9 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
         # The dashboard's pages and its event stream (a browser's EventSource sends no header).
         return cookie is not None and hmac.compare_digest(cookie.encode(), token.encode())
 
-    def authorised(authorization: Annotated[str | None, Header()] = None,
-                   capa_token: Annotated[str | None, Cookie()] = None) -> None:
+    def authorised(
+        authorization: Annotated[str | None, Header()] = None, capa_token: Annotated[str | None, Cookie()] = None
+    ) -> None:
         if token is not None and not token_given(authorization, capa_token):
             raise HTTPException(401, "a valid token is needed: Authorization: Bearer <token>")
 
@@ -225,6 +247,7 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
     common = _answers(401, 413, 422, 500) if token is not None else _answers(413, 422, 500)
 
     if hidden:
+
         @app.get("/openapi.json", dependencies=guard, include_in_schema=False)
         def openapi() -> dict:
             return app.openapi()
@@ -259,14 +282,39 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
     def health() -> dict:
         return service.session.health()
 
-    body_doc = {"requestBody": {"required": True, "content": {
-        "application/json": {"schema": Keywords.model_json_schema()},
-        "multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {
-            "image": {"type": "string", "format": "binary", "description": "A camera frame (any image OpenCV reads)."},
-            "clip": {"type": "string", "description": "Frames sharing a clip are also decided together."}}}}}}}
+    body_doc = {
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {"schema": Keywords.model_json_schema()},
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["image"],
+                        "properties": {
+                            "image": {
+                                "type": "string",
+                                "format": "binary",
+                                "description": "A camera frame (any image OpenCV reads).",
+                            },
+                            "clip": {
+                                "type": "string",
+                                "description": "Frames sharing a clip are also decided together.",
+                            },
+                        },
+                    }
+                },
+            },
+        }
+    }
 
-    @app.post("/observations", dependencies=guard, openapi_extra=body_doc, responses={**common, **_answers(400, 409)},
-              summary="Decide on one observation: keywords, or an image through perception")
+    @app.post(
+        "/observations",
+        dependencies=guard,
+        openapi_extra=body_doc,
+        responses={**common, **_answers(400, 409)},
+        summary="Decide on one observation: keywords, or an image through perception",
+    )
     async def observations(request: Request) -> dict:
         kind = request.headers.get("content-type", "")
         if kind.startswith("multipart/"):
@@ -278,8 +326,12 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
             if len(data) > MAX_IMAGE_BYTES:
                 raise InputError(f"the image is larger than {MAX_IMAGE_BYTES // 2**20} MiB")
             clip = form.get("clip")
-            return await run_in_threadpool(service.observe_image, data, getattr(upload, "filename", "") or "",
-                                           str(clip) if isinstance(clip, str) else None)
+            return await run_in_threadpool(
+                service.observe_image,
+                data,
+                getattr(upload, "filename", "") or "",
+                str(clip) if isinstance(clip, str) else None,
+            )
         try:
             body = Keywords.model_validate_json(await request.body())
         except ValidationError as err:
@@ -298,22 +350,32 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
         return service.session.tasks()
 
     @app.get("/tasks/{name}", dependencies=guard, responses={**common, **_answers(404)})
-    def task(name: Annotated[str, PathParam(max_length=MAX_NAME_CHARS)],
-             top: Annotated[int, Query(ge=1, le=10_000)] = 20) -> dict:
+    def task(
+        name: Annotated[str, PathParam(max_length=MAX_NAME_CHARS)], top: Annotated[int, Query(ge=1, le=10_000)] = 20
+    ) -> dict:
         found = service.session.task(name, top)
         if found is None:
             raise HTTPException(404, f"no task named {name!r}")
         return found
 
     @app.get("/detections", dependencies=guard, responses=common)
-    def detections(since: Annotated[int, Query(ge=-1, le=2**53)] = -1,
-                   limit: Annotated[int, Query(ge=1, le=10_000)] = 1000) -> list[dict]:
+    def detections(
+        since: Annotated[int, Query(ge=-1, le=2**53)] = -1, limit: Annotated[int, Query(ge=1, le=10_000)] = 1000
+    ) -> list[dict]:
         return service.session.detections(since, limit)
 
-    @app.get("/events", dependencies=guard, responses=common, response_class=StreamingResponse,
-             summary="Server-sent events: each detection once committed, each feedback")
-    async def events(request: Request, since: Annotated[int | None, Query(ge=-1, le=2**53)] = None,
-                     last_event_id: Annotated[str | None, Header()] = None) -> StreamingResponse:
+    @app.get(
+        "/events",
+        dependencies=guard,
+        responses=common,
+        response_class=StreamingResponse,
+        summary="Server-sent events: each detection once committed, each feedback",
+    )
+    async def events(
+        request: Request,
+        since: Annotated[int | None, Query(ge=-1, le=2**53)] = None,
+        last_event_id: Annotated[str | None, Header()] = None,
+    ) -> StreamingResponse:
         if since is None and last_event_id is not None and last_event_id.strip().lstrip("-").isdigit():
             since = int(last_event_id)  # a reconnecting EventSource: what it missed
         start = since if since is not None else await run_in_threadpool(service.session.position) - RECENT - 1
@@ -322,16 +384,20 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
             return service.session.detections(start, 10_000)
 
         poll = (lambda last: service.session.detections(last, 1000)) if service.read_only else None
-        return StreamingResponse(service.events.stream(missed, request.is_disconnected, poll, after=start),
-                                 media_type="text/event-stream", headers={"Cache-Control": "no-store"})
+        return StreamingResponse(
+            service.events.stream(missed, request.is_disconnected, poll, after=start),
+            media_type="text/event-stream",
+            headers={"Cache-Control": "no-store"},
+        )
 
     from capa.serve.experiments import add_routes
 
     add_routes(app, service.kb, guard, common, _answers(404))
 
     @app.get("/", include_in_schema=False)
-    def dashboard(authorization: Annotated[str | None, Header()] = None,
-                  capa_token: Annotated[str | None, Cookie()] = None) -> HTMLResponse:
+    def dashboard(
+        authorization: Annotated[str | None, Header()] = None, capa_token: Annotated[str | None, Cookie()] = None
+    ) -> HTMLResponse:
         if token is not None and not token_given(authorization, capa_token):
             return HTMLResponse(LOGIN_PAGE, status_code=401)
         return HTMLResponse(dashboard_page(), headers={"Cache-Control": "no-store"})
@@ -339,8 +405,9 @@ def create_app(service: Service, token: str | None = None, *, json_bytes: int = 
     @app.post("/login", include_in_schema=False)
     def login(given: Annotated[str, Form(alias="token", max_length=1000)]) -> HTMLResponse:
         if token is None or not hmac.compare_digest(given.encode(), token.encode()):
-            return HTMLResponse(LOGIN_PAGE.replace("<!--wrong-->", "<p>That token is not this server's.</p>"),
-                                status_code=401)
+            return HTMLResponse(
+                LOGIN_PAGE.replace("<!--wrong-->", "<p>That token is not this server's.</p>"), status_code=401
+            )
         done = RedirectResponse("/", status_code=303)
         done.set_cookie("capa_token", token, httponly=True, samesite="strict", path="/")
         return done  # type: ignore[return-value]

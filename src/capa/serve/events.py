@@ -53,8 +53,13 @@ class Broadcaster:
         with self._lock:
             self._followers.pop(queue, None)
 
-    async def stream(self, missed: Callable[[], list[dict]], disconnected: Callable[[], object],
-                     poll: Callable[[int], list[dict]] | None = None, after: int = -1) -> AsyncIterator[str]:
+    async def stream(
+        self,
+        missed: Callable[[], list[dict]],
+        disconnected: Callable[[], object],
+        poll: Callable[[int], list[dict]] | None = None,
+        after: int = -1,
+    ) -> AsyncIterator[str]:
         """The events from now on, after the detections `missed()` gives (read once the
         follower is registered, so none falls between the two). With `poll` (`capa dashboard`,
         where another process writes), the store is asked every POLL seconds for the

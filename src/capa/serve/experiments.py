@@ -40,16 +40,38 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
         with kb.begin() as conn:
             return list_runs(conn)
 
-    @app.get("/runs/{run_id}", dependencies=guard, responses={**answers, **missing},
-             summary="One abatest run: its settings and each phase's trials, median and IQR")
+    @app.get(
+        "/runs/{run_id}",
+        dependencies=guard,
+        responses={**answers, **missing},
+        summary="One abatest run: its settings and each phase's trials, median and IQR",
+    )
     def run(run_id: Annotated[int, PathParam(ge=1, le=2**53)]) -> dict[str, Any]:
         found_run = found(run_id)
-        keep = ("id", "learner", "condition", "trials", "seed", "seconds", "steps", "status", "created_at",
-                "updated_at", "heartbeat_seconds", "config", "learner_config")
+        keep = (
+            "id",
+            "learner",
+            "condition",
+            "trials",
+            "seed",
+            "seconds",
+            "steps",
+            "status",
+            "created_at",
+            "updated_at",
+            "heartbeat_seconds",
+            "config",
+            "learner_config",
+        )
         return {**{k: found_run.get(k) for k in keep}, "phases": report.summary(found_run)}
 
-    @app.get("/runs/{run_id}/plot.png", dependencies=guard, responses={**answers, **missing},
-             response_class=Response, summary="The run's curves (median and IQR) and per-trial panel")
+    @app.get(
+        "/runs/{run_id}/plot.png",
+        dependencies=guard,
+        responses={**answers, **missing},
+        response_class=Response,
+        summary="The run's curves (median and IQR) and per-trial panel",
+    )
     def plot(run_id: Annotated[int, PathParam(ge=1, le=2**53)]) -> Response:
         found_run = found(run_id)
         with _PLOTTING, tempfile.TemporaryDirectory(prefix="capa-plot-") as tmp:
@@ -68,8 +90,12 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
         except CapaError:  # Optuna is not installed here
             return []
 
-    @app.get("/studies/{name}", dependencies=guard, responses={**answers, **missing},
-             summary="One tune study: every setting tried (complete or pruned), its value, and the best")
+    @app.get(
+        "/studies/{name}",
+        dependencies=guard,
+        responses={**answers, **missing},
+        summary="One tune study: every setting tried (complete or pruned), its value, and the best",
+    )
     def study(name: Annotated[str, PathParam(max_length=200)]) -> dict[str, Any]:
         from capa.errors import CapaError
         from capa.services.tune import show

@@ -10,25 +10,37 @@ never sees it.
 from __future__ import annotations
 
 import json
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 MIB = 2**20
 
 
-async def _too_large(send, limit: int) -> None:
+async def _too_large(send: Send, limit: int) -> None:
     body = json.dumps({"error": f"the request body is larger than {limit / MIB:g} MiB"}).encode()
-    await send({"type": "http.response.start", "status": 413,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close")]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 413,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+            ],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 
 class BodyLimit:
     """At most `json_bytes` in a request body, or `upload_bytes` in a multipart upload."""
 
-    def __init__(self, app, json_bytes: int, upload_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, json_bytes: int, upload_bytes: int) -> None:
         self.app, self.json_bytes, self.upload_bytes = app, json_bytes, upload_bytes
 
-    async def __call__(self, scope, receive, send) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
@@ -41,7 +53,7 @@ class BodyLimit:
             return
         seen, refused = 0, False
 
-        async def counted():
+        async def counted() -> Message:
             nonlocal seen, refused
             message = await receive()
             if message["type"] == "http.request" and not refused:
@@ -52,7 +64,7 @@ class BodyLimit:
                     return {"type": "http.disconnect"}  # the route stops reading; its answer is dropped
             return message
 
-        async def unless_refused(message) -> None:
+        async def unless_refused(message: Message) -> None:
             if not refused:
                 await send(message)
 

@@ -21,6 +21,7 @@ import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict
+from typing import TYPE_CHECKING
 
 from capa import __version__
 from capa.errors import CapaError, InputError
@@ -29,6 +30,11 @@ from capa.kb.base import KnowledgeBase
 from capa.rl import aba, checkpoint
 from capa.rl.learners import canonical, make_config
 from capa.rl.threads import torch_threads
+
+if TYPE_CHECKING:
+    from types import FrameType
+
+    from sqlalchemy import Connection
 
 log = logging.getLogger(__name__)
 
@@ -41,17 +47,27 @@ def versions() -> dict:
     import numpy
     import torch
 
-    return {"capa": __version__, "python": platform.python_version(), "numpy": numpy.__version__,
-            "torch": torch.__version__, "gymnasium": gymnasium.__version__}
+    return {
+        "capa": __version__,
+        "python": platform.python_version(),
+        "numpy": numpy.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__,
+    }
 
 
 class Interrupted(CapaError):
     exit_code = 130
 
 
-def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overrides: dict[str, str],
-                  progress: Callable[[int, int], None] = lambda done, total: None,
-                  every_seconds: float = EVERY_SECONDS) -> dict:
+def run_and_store(
+    kb: KnowledgeBase,
+    learner: str,
+    config: aba.ABAConfig,
+    overrides: dict[str, str],
+    progress: Callable[[int, int], None] = lambda done, total: None,
+    every_seconds: float = EVERY_SECONDS,
+) -> dict:
     """Start a run of `learner` and drive it to the end; the stored run."""
     name = canonical(learner)
     learner_config = make_config(name, overrides)
@@ -59,14 +75,27 @@ def run_and_store(kb: KnowledgeBase, learner: str, config: aba.ABAConfig, overri
     owner = uuid.uuid4().hex
     with kb.begin() as conn:
         run_id = aba_store.create_run(
-            conn, learner=name, condition=config.condition, trials=config.trials, seed=config.seed,
-            config=asdict(config), learner_config=state.learner_config, versions=_versions_for(state),
-            reports_events=state.learner.reports_events, owner=owner, heartbeat_seconds=every_seconds)
+            conn,
+            learner=name,
+            condition=config.condition,
+            trials=config.trials,
+            seed=config.seed,
+            config=asdict(config),
+            learner_config=state.learner_config,
+            versions=_versions_for(state),
+            reports_events=state.learner.reports_events,
+            owner=owner,
+            heartbeat_seconds=every_seconds,
+        )
     return _drive(kb, run_id, state, progress, every_seconds, owner)
 
 
-def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] = lambda done, total: None,
-           every_seconds: float = EVERY_SECONDS) -> dict:
+def resume(
+    kb: KnowledgeBase,
+    run_id: int,
+    progress: Callable[[int, int], None] = lambda done, total: None,
+    every_seconds: float = EVERY_SECONDS,
+) -> dict:
     """Continue an interrupted or abandoned run from its checkpoint; the stored run."""
     with kb.begin() as conn:
         run = aba_store.load_run(conn, run_id)
@@ -78,15 +107,19 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         owner = uuid.uuid4().hex
         taken = aba_store.claim(conn, run_id, owner, every_seconds, STALE_AFTER)
         if not taken.won:
-            raise CapaError(f"run {run_id} is being run by another process (its heartbeat is fresh); "
-                            f"if that process is gone, try again in {max(taken.wait, 1.0):.0f} s "
-                            f"(the heartbeat counts as stale after {STALE_AFTER} x the run's own interval, "
-                            f"{taken.interval:g} s)")
+            raise CapaError(
+                f"run {run_id} is being run by another process (its heartbeat is fresh); "
+                f"if that process is gone, try again in {max(taken.wait, 1.0):.0f} s "
+                f"(the heartbeat counts as stale after {STALE_AFTER} x the run's own interval, "
+                f"{taken.interval:g} s)"
+            )
         if blob is None:  # claimed, and nothing to continue from: it is interrupted, and starts again
             aba_store.set_status(conn, run_id, "interrupted", owner)
     if blob is None:
-        raise CapaError(f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
-                        f"or {run['learner']} cannot be checkpointed); start it again")
+        raise CapaError(
+            f"run {run_id} has no checkpoint to resume from (it stopped before its first block, "
+            f"or {run['learner']} cannot be checkpointed); start it again"
+        )
     try:
         state = checkpoint.loads(blob)
         # The harness's own mark of its layout, checked as well as the blob's.
@@ -100,10 +133,14 @@ def resume(kb: KnowledgeBase, run_id: int, progress: Callable[[int, int], None] 
         with kb.begin() as conn:
             aba_store.set_status(conn, run_id, "interrupted", owner)  # claimed above; nobody is running it
         if unreadable is not None:
-            raise CapaError(f"run {run_id}'s checkpoint is not one capa can read ({unreadable}); its epochs are "
-                            "kept; start the run again")
-        raise CapaError(f"run {run_id}'s checkpoint was written by another capa (format {made_by}, this one "
-                        f"reads {aba.CHECKPOINT_FORMAT}); start the run again")
+            raise CapaError(
+                f"run {run_id}'s checkpoint is not one capa can read ({unreadable}); its epochs are "
+                "kept; start the run again"
+            )
+        raise CapaError(
+            f"run {run_id}'s checkpoint was written by another capa (format {made_by}, this one "
+            f"reads {aba.CHECKPOINT_FORMAT}); start the run again"
+        )
     return _drive(kb, run_id, state, progress, every_seconds, owner)
 
 
@@ -111,8 +148,14 @@ def _versions_for(state: aba.ABAState) -> dict:
     return {**versions(), **state.learner.provenance()}  # ONA: the binary's sha256
 
 
-def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_seconds: float,
-           owner: str | None = None) -> dict:
+def _drive(
+    kb: KnowledgeBase,
+    run_id: int,
+    state: aba.ABAState,
+    progress: Callable[[int, int], None],
+    every_seconds: float,
+    owner: str | None = None,
+) -> dict:
     """Advance the run to its end, storing a block every `every_seconds` - each in a transaction
     that first checks this process still owns the run (`aba_store.hold`)."""
     writable = True
@@ -125,12 +168,14 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
                 blob = checkpoint.dumps(st)
             except checkpoint.Uncheckpointable as why:
                 writable = False
-                log.info("%s cannot be checkpointed (it holds %s); its epochs are stored as they go",
-                         st.learner_name, why)
+                log.info(
+                    "%s cannot be checkpointed (it holds %s); its epochs are stored as they go", st.learner_name, why
+                )
         with kb.begin() as conn:
             aba_store.hold(conn, run_id, owner)
-            aba_store.save_progress(conn, run_id, [asdict(t) for t in st.logs], seconds=st.seconds,
-                                    steps=st.total_steps, status=status)
+            aba_store.save_progress(
+                conn, run_id, [asdict(t) for t in st.logs], seconds=st.seconds, steps=st.total_steps, status=status
+            )
             if blob is not None:
                 aba_store.save_checkpoint(conn, run_id, st.finished_epochs, blob)
             if status == "done":
@@ -149,8 +194,10 @@ def _drive(kb: KnowledgeBase, run_id: int, state: aba.ABAState, progress, every_
     if not state.done:  # stopped by a signal, at a lock-step: the block just stored is whole
         with kb.begin() as conn:
             aba_store.set_status(conn, run_id, "interrupted", owner)
-        raise Interrupted(f"interrupted: run {run_id} keeps {state.finished_epochs} epochs; "
-                          f"continue with: capa abatest resume {run_id}")
+        raise Interrupted(
+            f"interrupted: run {run_id} keeps {state.finished_epochs} epochs; "
+            f"continue with: capa abatest resume {run_id}"
+        )
     store_block(state, "done")
     with kb.begin() as conn:
         return _stored(conn, run_id)
@@ -163,7 +210,7 @@ def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
         yield
         return
 
-    def ask(signum, frame):
+    def ask(signum: int, frame: FrameType | None) -> None:
         if stop.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
         stop.set()
@@ -183,8 +230,12 @@ def _run_one(url: str, name: str, config: aba.ABAConfig, overrides: dict[str, st
         return run_and_store(kb, name, config, overrides)["id"]
 
 
-def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str], aba.ABAConfig]], workers: int,
-                 finished: Callable[[dict], None] = lambda run: None) -> list[dict]:
+def run_parallel(
+    kb: KnowledgeBase,
+    jobs: list[tuple[str, dict[str, str], aba.ABAConfig]],
+    workers: int,
+    finished: Callable[[dict], None] = lambda run: None,
+) -> list[dict]:
     """Each (learner, overrides, config) in its own process, `workers` at a time; each worker
     stores its run as it goes, so a long batch keeps what it did if it is stopped."""
     import multiprocessing
@@ -195,8 +246,9 @@ def run_parallel(kb: KnowledgeBase, jobs: list[tuple[str, dict[str, str], aba.AB
     runs = []
     # spawn, not fork: torch and numba threads do not survive a fork.
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(_run_one, kb.url, canonical(name), config, overrides)
-                   for name, overrides, config in jobs]
+        futures = [
+            pool.submit(_run_one, kb.url, canonical(name), config, overrides) for name, overrides, config in jobs
+        ]
         for future in as_completed(futures):
             with kb.begin() as conn:
                 run = _stored(conn, future.result())
@@ -209,14 +261,24 @@ def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
     """A finished result (from `aba.run`) stored whole."""
     config, name = result.config, result.learner
     with kb.begin() as conn:
-        run_id = aba_store.save_run(conn, learner=name, condition=config.condition, trials=config.trials,
-                                    seed=config.seed, config=asdict(config), learner_config=result.learner_config,
-                                    versions=versions(), seconds=result.seconds, steps=result.steps,
-                                    logs=[asdict(t) for t in result.trials], reports_events=result.reports_events)
+        run_id = aba_store.save_run(
+            conn,
+            learner=name,
+            condition=config.condition,
+            trials=config.trials,
+            seed=config.seed,
+            config=asdict(config),
+            learner_config=result.learner_config,
+            versions=versions(),
+            seconds=result.seconds,
+            steps=result.steps,
+            logs=[asdict(t) for t in result.trials],
+            reports_events=result.reports_events,
+        )
         return _stored(conn, run_id)
 
 
-def _stored(conn, run_id: int) -> dict:
+def _stored(conn: Connection, run_id: int) -> dict:
     run = aba_store.load_run(conn, run_id)
     assert run is not None, f"run {run_id} was stored in this transaction"
     return run

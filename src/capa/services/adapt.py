@@ -123,7 +123,7 @@ class Adapter:
         self._names: dict[str, int] | None = None  # task name -> id, read once a transaction
 
     # --- the policy's actions ------------------------------------------------------------
-    def _slot_of_columns(self, matrix) -> np.ndarray:
+    def _slot_of_columns(self, matrix: CountsMatrix) -> np.ndarray:
         """Every task gets an action; one added by a build after training takes a free slot."""
         slots = self.stored.slots
         for tid in matrix.task_ids:
@@ -183,7 +183,7 @@ class Adapter:
             raise
         self.akb.committed()
 
-    def _locked(self, conn) -> tuple[CountsMatrix, int]:
+    def _locked(self, conn: Connection) -> tuple[CountsMatrix, int]:
         """Take the adapt lock, then bring what this process holds in memory - the counts and
         the policy - to what the KB holds now (another process may have written since); the
         run's position."""
@@ -206,7 +206,7 @@ class Adapter:
         taskset.restore(self.trainer, stored.optim)
         self.policy_changed = False
 
-    def _step(self, conn, matrix: CountsMatrix, seq: int, item: Item, last: bool = True) -> dict:
+    def _step(self, conn: Connection, matrix: CountsMatrix, seq: int, item: Item, last: bool = True) -> dict:
         seen = self._detect(conn, matrix, seq, item)
         self._respond(conn, seen)
         self._say(conn, seen)
@@ -219,11 +219,11 @@ class Adapter:
             store.advance(conn, self.run_id, seq + 1)
         return row
 
-    def _name(self, conn, seen: Seen, tid: int) -> str:
+    def _name(self, conn: Connection, seen: Seen, tid: int) -> str:
         """A task's name: made or renamed in this step, else as the step began, else the store's."""
         return self.akb.named(tid) or seen.by_id.get(tid) or name_of(conn, tid)
 
-    def _detect(self, conn, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
+    def _detect(self, conn: Connection, matrix: CountsMatrix, seq: int, item: Item) -> Seen:
         if self._names is None:
             self._names = task_ids(conn)
         names = self._names
@@ -236,12 +236,20 @@ class Adapter:
             ids = [item.record.id]
         else:
             _, ids = add_observations(conn, [item.record], "adapt", count=False)
-        step = Step(seq=seq, observation_id=ids[0], label=item.label, kind=item.kind, truth=truth_of(item, names),
-                    truth_similar_to=item.similar_to, decision=result.decision,
-                    similarity=float(result.similarity), nearest_task=result.task)
+        step = Step(
+            seq=seq,
+            observation_id=ids[0],
+            label=item.label,
+            kind=item.kind,
+            truth=truth_of(item, names),
+            truth_similar_to=item.similar_to,
+            decision=result.decision,
+            similarity=float(result.similarity),
+            nearest_task=result.task,
+        )
         return Seen(item, step, scores, matrix, names)
 
-    def _respond(self, conn, seen: Seen) -> None:
+    def _respond(self, conn: Connection, seen: Seen) -> None:
         step, item = seen.step, seen.item
         if step.decision == KNOWN:
             obs, mask = self._features(seen)
@@ -266,7 +274,7 @@ class Adapter:
             step.action = "explore"
             self._pool(conn, seen, None)
 
-    def _pool(self, conn, seen: Seen, parent_tid: int | None) -> None:
+    def _pool(self, conn: Connection, seen: Seen, parent_tid: int | None) -> None:
         """Keep the observation as a candidate; enough alike ones make a task (or, judged
         together, turn out to be a known one and merge into it)."""
         item, step = seen.item, seen.step
@@ -282,11 +290,16 @@ class Adapter:
         for c in group:
             pooled.update(c["keywords"])
         members = [c["id"] for c in group] + [seen.candidate]
-        verdict = pooled_verdict(seen.matrix, self.method, [list(c["keywords"]) for c in group] + [list(item.keywords)],
-                                 self.thresholds.thresholds)
+        verdict = pooled_verdict(
+            seen.matrix,
+            self.method,
+            [list(c["keywords"]) for c in group] + [list(item.keywords)],
+            self.thresholds.thresholds,
+        )
         young = parent_tid is not None and 0 < store.member_count(conn, self.run_id, parent_tid) < YOUNG
-        if (verdict.decision == KNOWN and verdict.task in seen.names) or \
-                (young and seen.names.get(verdict.task or "") == parent_tid):
+        if (verdict.decision == KNOWN and verdict.task in seen.names) or (
+            young and seen.names.get(verdict.task or "") == parent_tid
+        ):
             # The evidence says: a known task, or more of a young one (see YOUNG).
             tid = seen.names[verdict.task] if verdict.decision == KNOWN and verdict.task else parent_tid
             assert tid is not None
@@ -295,8 +308,9 @@ class Adapter:
             step.counted_task = self._name(conn, seen, tid)
         else:
             base = f"{self._name(conn, seen, parent_tid)} (new)" if parent_tid is not None else "new activity"
-            tid, name = self.akb.create_task(conn, store.unique_name(conn, base),
-                                          "transfer" if parent_tid is not None else "explore", parent_tid)
+            tid, name = self.akb.create_task(
+                conn, store.unique_name(conn, base), "transfer" if parent_tid is not None else "explore", parent_tid
+            )
             self.akb.count(conn, tid, pooled)
             store.promote(conn, members, tid)
             self._free_slot(tid, parent_tid)
@@ -306,14 +320,14 @@ class Adapter:
                 seen.chosen_tid = tid  # the transfer answers with the new task's set (a copy of its parent's)
         seen.candidate = None
 
-    def _say(self, conn, seen: Seen) -> None:
+    def _say(self, conn: Connection, seen: Seen) -> None:
         # Exploring, it asks - even when this observation just completed a new task.
         step = seen.step
         says = None if step.action == "explore" else seen.chosen_tid
         step.chosen_set = EXPLORE if says is None else self._name(conn, seen, says)
         step.response = pick(texts_of(conn, says), np.random.default_rng([self.config.seed, step.seq]))
 
-    def _judge(self, conn, seen: Seen) -> None:
+    def _judge(self, conn: Connection, seen: Seen) -> None:
         """Score the step against the stream's truth; nothing here changes what the agent knows."""
         step, item = seen.step, seen.item
         # Novelty is judged as the seed does, against the AKB of isolated learning (the stream's
@@ -328,7 +342,7 @@ class Adapter:
         step.adaptation_correct = right
         step.reward = 1.0 if right else -1.0
 
-    def _identity(self, conn, seen: Seen, tid: int | None) -> str | None:
+    def _identity(self, conn: Connection, seen: Seen, tid: int | None) -> str | None:
         """What a task is, for scoring: its name, or for one this run made up from candidates,
         the true label most of them carry (the agent never sees it)."""
         if tid is None:
@@ -338,7 +352,7 @@ class Adapter:
             labels[seen.item.label] += 1
         return labels.most_common(1)[0][0] if labels else self._name(conn, seen, tid)
 
-    def _learn(self, conn, seen: Seen) -> None:
+    def _learn(self, conn: Connection, seen: Seen) -> None:
         """The label's feedback: correct what was counted and made, and update the policy."""
         step, item = seen.step, seen.item
         label = item.label
@@ -374,8 +388,12 @@ class Adapter:
             store.promote(conn, [c["id"] for c in group], tid)
             self._free_slot(tid, seen.parent_tid)
             step.counted_task = step.new_task = name
-        elif step.action == "act" and not step.adaptation_correct and label_tid is not None \
-                and seen.chosen_tid != label_tid:
+        elif (
+            step.action == "act"
+            and not step.adaptation_correct
+            and label_tid is not None
+            and seen.chosen_tid != label_tid
+        ):
             assert seen.chosen_tid is not None
             self.akb.count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
             self.akb.count(conn, label_tid, item.keywords)
@@ -408,13 +426,37 @@ class Adapter:
             self._judge(conn, seen)
             self._learn(conn, seen)
             fixed = asdict(seen.step)
-            store.update_step(conn, self.run_id, seq, {k: fixed[k] for k in (
-                "label", "truth", "reward", "detection_correct", "adaptation_correct", "counted_task", "new_task")})
+            store.update_step(
+                conn,
+                self.run_id,
+                seq,
+                {
+                    k: fixed[k]
+                    for k in (
+                        "label",
+                        "truth",
+                        "reward",
+                        "detection_correct",
+                        "adaptation_correct",
+                        "counted_task",
+                        "new_task",
+                    )
+                },
+            )
         return fixed
 
-    def _save_policy(self, conn) -> None:
+    def _save_policy(self, conn: Connection) -> None:
         s = self.stored
-        conn.execute(update(Policy).where(Policy.id == s.id).values(
-            slots=list(s.slots), updates=s.updates, updated_at=utcnow(),
-            state=taskset.to_bytes(s.policy, s.config, cast(nn.Linear, s.policy.actor[0]).in_features, self.trainer)))
+        conn.execute(
+            update(Policy)
+            .where(Policy.id == s.id)
+            .values(
+                slots=list(s.slots),
+                updates=s.updates,
+                updated_at=utcnow(),
+                state=taskset.to_bytes(
+                    s.policy, s.config, cast(nn.Linear, s.policy.actor[0]).in_features, self.trainer
+                ),
+            )
+        )
         self.policy_changed = False

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from capa.kb.live_counts import LiveCounts
 from capa.kb.store import bump_revision, get_revision
 from capa.novelty.matrix import CountsMatrix
 from capa.services.adapt_steps import parent_tid
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection
 
 
 class LiveAKB:
@@ -42,7 +46,7 @@ class LiveAKB:
         self._parents: dict[int, int | None] = {}
         self.begin_step()
 
-    def current(self, conn) -> CountsMatrix:
+    def current(self, conn: Connection) -> CountsMatrix:
         """The counts at the revision `conn` sees; call it holding the adapt lock."""
         revision = get_revision(conn)
         self._started = revision
@@ -85,8 +89,12 @@ class LiveAKB:
             new = sorted(t for t in self._tasks if t not in rows_of)
             if new and len(m.task_ids) and new[0] < int(m.task_ids[-1]):
                 return None  # a task id below the newest: not where a read would put it
-            m = m.with_tasks(new, [self._tasks[t] for t in new],
-                             {rows_of[t]: n for t, n in self._tasks.items() if t in rows_of}, made)
+            m = m.with_tasks(
+                new,
+                [self._tasks[t] for t in new],
+                {rows_of[t]: n for t, n in self._tasks.items() if t in rows_of},
+                made,
+            )
         pairs = [(t, k, d) for (t, k), d in self._increments.items() if d != 0]
         if not pairs:
             return replace(m, revision=made)
@@ -99,23 +107,25 @@ class LiveAKB:
             m = m.with_columns(at, [self._words[k] for k in fresh])
             self.word_ids = np.insert(self.word_ids, at, fresh)
         cols = np.searchsorted(self.word_ids, kids)
-        if (cols >= len(self.word_ids)).any() or (self.word_ids[np.minimum(cols, len(self.word_ids) - 1)] != kids).any():
+        if (cols >= len(self.word_ids)).any() or (
+            self.word_ids[np.minimum(cols, len(self.word_ids) - 1)] != kids
+        ).any():
             return None  # a count taken from a word no task has: the store holds what memory cannot say
         m = m.with_counts(np.searchsorted(m.task_ids, tasks), cols, deltas, made)
         if (np.diff(m.indptr)[cols] == 0).any():
             return None  # a word lost its last count: a read leaves its column out
         return m
 
-    def _wrote(self, conn) -> None:
+    def _wrote(self, conn: Connection) -> None:
         self._dirty = True
 
-    def finish(self, conn) -> None:
+    def finish(self, conn: Connection) -> None:
         """The step's writes are made: advance the revision once for all of them (detectors'
         caches and other processes key on it), inside the step's transaction."""
         if self._dirty or self._group_dirty:
             self._made = bump_revision(conn)
 
-    def applied(self, conn) -> CountsMatrix:
+    def applied(self, conn: Connection) -> CountsMatrix:
         """The step's writes applied to the matrix in memory, inside the transaction: the next
         step of a group (`Adapter.steps`) reads the counts this one left, as it would after a
         commit. The revision advances once, when the group's transaction ends (`finish`); till
@@ -133,7 +143,7 @@ class LiveAKB:
         """This step made, renamed or deleted a task."""
         return bool(self._tasks) or self._dropped
 
-    def parent(self, conn, tid: int | None) -> int | None:
+    def parent(self, conn: Connection, tid: int | None) -> int | None:
         """The task `tid` was derived from (None: none, or no task)."""
         if tid is None:
             return None
@@ -160,25 +170,25 @@ class LiveAKB:
         return {w: int(self.word_ids[c]) for w, c in zip(keywords, cols)}
 
     # --- the writes, each noted for the matrix after the commit --------------------------
-    def count(self, conn, tid: int, keywords: Counter[str], sign: int = 1) -> None:
+    def count(self, conn: Connection, tid: int, keywords: Counter[str], sign: int = 1) -> None:
         ids = store.count(conn, tid, keywords, sign, bump=False, known=self._ids_held(keywords))
         for word, n in keywords.items():
             self._increments[(tid, ids[word])] += sign * n
             self._words[ids[word]] = word
         self._wrote(conn)
 
-    def create_task(self, conn, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
+    def create_task(self, conn: Connection, name: str, origin: str, parent_id: int | None) -> tuple[int, str]:
         tid, name = store.create_task(conn, name, origin, parent_id)
         self._tasks[tid] = name
         self._wrote(conn)
         return tid, name
 
-    def rename_task(self, conn, tid: int, name: str) -> None:
+    def rename_task(self, conn: Connection, tid: int, name: str) -> None:
         store.rename_task(conn, tid, name, bump=False)
         self._tasks[tid] = name
         self._wrote(conn)
 
-    def delete_task(self, conn, tid: int) -> None:
+    def delete_task(self, conn: Connection, tid: int) -> None:
         store.delete_task(conn, tid, bump=False)
         self._parents.clear()
         self._dropped = True

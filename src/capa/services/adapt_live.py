@@ -21,6 +21,7 @@ import logging
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from capa.errors import CapaError
 from capa.kb import adapt_store as store
@@ -33,6 +34,9 @@ from capa.services.adapt_run import open_run
 from capa.services.adapt_streams import Item
 from capa.services.ingest import Labelling
 
+if TYPE_CHECKING:
+    from capa.perception.live import LiveOptions
+
 log = logging.getLogger(__name__)
 Report = Callable[[dict], None]
 
@@ -40,12 +44,18 @@ Report = Callable[[dict], None]
 class _Feeder:
     """Perceives keyframes and steps the adapter, one observation at a time."""
 
-    def __init__(self, kb: KnowledgeBase, adapter: Adapter, position: int, perception: PerceptionConfig,
-                 report: Report) -> None:
+    def __init__(
+        self, kb: KnowledgeBase, adapter: Adapter, position: int, perception: PerceptionConfig, report: Report
+    ) -> None:
         self.kb, self.adapter, self.position, self.config, self.report = kb, adapter, position, perception, report
 
-    async def feed(self, perception: Perception, frames: Iterator[Keyframe] | list[Keyframe], label: str | None,
-                   stop: Callable[[], bool]) -> int:
+    async def feed(
+        self,
+        perception: Perception,
+        frames: Iterator[Keyframe] | list[Keyframe],
+        label: str | None,
+        stop: Callable[[], bool],
+    ) -> int:
         done = 0
         for frame in frames:
             if stop():
@@ -65,15 +75,26 @@ class _Feeder:
         return done
 
 
-def watch(kb: KnowledgeBase, folder: Path, config: AdaptConfig, perception: PerceptionConfig, *,
-          stop: Callable[[], bool], poll: float = 1.0, settle: float = 1.0, report: Report = lambda row: None,
-          warn: Callable[[str], None] = lambda message: None) -> int:
+def watch(
+    kb: KnowledgeBase,
+    folder: Path,
+    config: AdaptConfig,
+    perception: PerceptionConfig,
+    *,
+    stop: Callable[[], bool],
+    poll: float = 1.0,
+    settle: float = 1.0,
+    report: Report = lambda row: None,
+    warn: Callable[[str], None] = lambda message: None,
+) -> int:
     """Process files as they appear under `folder` until `stop()`; returns the run id."""
     if not folder.is_dir():
         raise CapaError(f"--watch {folder}: no such folder")
     folder = folder.resolve()
     pipeline = f"watch:{perception.fingerprint()}"[:64]
-    adapter, position = open_run(kb, f"watch:{folder}", {f"watch:{folder}:{perception.fingerprint()}"[:64]: None}, config)
+    adapter, position = open_run(
+        kb, f"watch:{folder}", {f"watch:{folder}:{perception.fingerprint()}"[:64]: None}, config
+    )
     feeder = _Feeder(kb, adapter, position, perception, report)
     seen_sizes: dict[Path, tuple[int, float, float]] = {}  # path -> (size, mtime, first seen unchanged)
 
@@ -107,8 +128,16 @@ def watch(kb: KnowledgeBase, folder: Path, config: AdaptConfig, perception: Perc
     return adapter.run_id
 
 
-def stream(kb: KnowledgeBase, source: str, config: AdaptConfig, perception: PerceptionConfig, *,
-           stop: Callable[[], bool], options=None, report: Report = lambda row: None) -> int:
+def stream(
+    kb: KnowledgeBase,
+    source: str,
+    config: AdaptConfig,
+    perception: PerceptionConfig,
+    *,
+    stop: Callable[[], bool],
+    options: LiveOptions | None = None,
+    report: Report = lambda row: None,
+) -> int:
     """Adapt over a live stream until it ends or `stop()`; returns the run id."""
     from capa.perception.live import LiveOptions, live_keyframes
 
@@ -144,11 +173,29 @@ def _ready(folder: Path, sizes: dict[Path, tuple[int, float, float]], settle: fl
     return out
 
 
-def _record(kb: KnowledgeBase, path: Path, digest: str, pipeline: str, perception: PerceptionConfig,
-            status: str, error: str | None, frames: int) -> None:
+def _record(
+    kb: KnowledgeBase,
+    path: Path,
+    digest: str,
+    pipeline: str,
+    perception: PerceptionConfig,
+    status: str,
+    error: str | None,
+    frames: int,
+) -> None:
     with kb.begin() as conn:
-        record_clip(conn, path=str(path), content_hash=digest, pipeline=pipeline, label=None, status=status,
-                    error=error, frames=frames, vision=perception.vision.label, text=perception.text.label)
+        record_clip(
+            conn,
+            path=str(path),
+            content_hash=digest,
+            pipeline=pipeline,
+            label=None,
+            status=status,
+            error=error,
+            frames=frames,
+            vision=perception.vision.label,
+            text=perception.text.label,
+        )
 
 
 async def _sleep(seconds: float, stop: Callable[[], bool]) -> None:

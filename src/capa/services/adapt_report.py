@@ -44,8 +44,11 @@ def tasks_made(steps: list[dict], candidates: dict[int, str]) -> dict[str, dict]
     for name in sorted(made):
         labels = Counter(v for v in members[name].values() if v is not None)
         main, n = labels.most_common(1)[0] if labels else (None, 0)
-        out[name] = {"observations": len(members[name]), "main": main,
-                     "purity": n / sum(labels.values()) if labels else None}
+        out[name] = {
+            "observations": len(members[name]),
+            "main": main,
+            "purity": n / sum(labels.values()) if labels else None,
+        }
     return out
 
 
@@ -62,7 +65,10 @@ def evaluate(run: dict, steps: list[dict], candidates: dict[int, str] | None = N
         if s["adaptation_correct"] is not None:
             by_truth[s["truth"]].append(bool(s["adaptation_correct"]))
     return {
-        "run": run["id"], "source": run["source"], "status": run["status"], "observations": len(steps),
+        "run": run["id"],
+        "source": run["source"],
+        "status": run["status"],
+        "observations": len(steps),
         "labelled": len(ada),
         "novelty_detection_accuracy": float(np.mean(det)) if det else None,
         # The same decisions judged against the AKB as it has grown: a novel task learned on
@@ -72,8 +78,12 @@ def evaluate(run: dict, steps: list[dict], candidates: dict[int, str] | None = N
         "seed": {"novelty_detection_accuracy": SEED_DETECTION, "adaptation_accuracy": SEED_ADAPTATION},
         "adaptation_by_truth": {k: float(np.mean(v)) for k, v in sorted(by_truth.items())},
         "decisions": dict(Counter(s["decision"] for s in steps)),
-        "detection_confusion": {f"{t}->{d}": n for (t, d), n in sorted(Counter(
-            (s["kind"] or s["truth"], s["decision"]) for s in steps if (s["kind"] or s["truth"])).items())},
+        "detection_confusion": {
+            f"{t}->{d}": n
+            for (t, d), n in sorted(
+                Counter((s["kind"] or s["truth"], s["decision"]) for s in steps if (s["kind"] or s["truth"])).items()
+            )
+        },
         "actions": dict(Counter(s["action"] for s in steps)),
         # Tasks the run made and kept (a transfer that feedback showed to be a known task was
         # merged back into it and is not among them).
@@ -111,8 +121,12 @@ def plot(run: dict, steps: list[dict], path: Path) -> Path:
         ax.plot(running(values), color=colour, label=f"{label}, {CURVE_WINDOW}-observation mean")
         if seed is not None:
             ax.axhline(seed, color=colour, linestyle=":", linewidth=1)
-    ax.set(xlabel="observation", ylabel="accuracy", ylim=(0, 1.02),
-           title=f"adapt run {run['id']}: accuracy over the stream (dotted: seed 000's 89 % and 80 %)")
+    ax.set(
+        xlabel="observation",
+        ylabel="accuracy",
+        ylim=(0, 1.02),
+        title=f"adapt run {run['id']}: accuracy over the stream (dotted: seed 000's 89 % and 80 %)",
+    )
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     output_dir(path.parent)

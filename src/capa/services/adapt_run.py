@@ -25,8 +25,14 @@ from capa.services.adapt_streams import Stream, from_jsonl
 GROUP = 16
 
 
-def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], config: AdaptConfig,
-             total: int | None = None, again: bool = False) -> tuple[Adapter, int]:
+def open_run(
+    kb: KnowledgeBase,
+    source: str,
+    names: Mapping[str, int | None],
+    config: AdaptConfig,
+    total: int | None = None,
+    again: bool = False,
+) -> tuple[Adapter, int]:
     """The adapter of the run over a stream (with the settings it started with) and the position
     to go on from: `names` maps each digest the stream, or a beginning of it, may be stored under
     to how many observations it covers (None: a live stream, never finished), the stream's own
@@ -47,9 +53,15 @@ def open_run(kb: KnowledgeBase, source: str, names: Mapping[str, int | None], co
     return Adapter(kb, run_id, AdaptConfig(**found["config"]) if found else config), position
 
 
-def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig | None = None, again: bool = False,
-        progress: Callable[[int, int], None] = lambda done, total: None,
-        said: Callable[[str], None] = lambda message: None, group: int = GROUP) -> int:
+def run(
+    kb: KnowledgeBase,
+    stream: Stream | Path,
+    config: AdaptConfig | None = None,
+    again: bool = False,
+    progress: Callable[[int, int], None] = lambda done, total: None,
+    said: Callable[[str], None] = lambda message: None,
+    group: int = GROUP,
+) -> int:
     """Adapt over a stream (a JSONL path is read with `from_jsonl`). A rerun counts nothing twice:
     it resumes an unfinished run over the same stream, goes on where a finished one over its
     beginning ended, and does nothing over a stream a run finished (`said` tells why) - unless
@@ -64,9 +76,11 @@ def run(kb: KnowledgeBase, stream: Stream | Path, config: AdaptConfig | None = N
     adapter, start = open_run(kb, stream.source, stream.names(), config, len(items), again)
     if start:
         stored = "" if adapter.config == config else " (and with the settings it started with)"
-        said(f"run {adapter.run_id} took the first {start} of these {len(items)} observations already; "
-             + ("nothing left to do" if start == len(items) else f"going on from observation {start + 1}{stored}")
-             + "; --again adapts over them all again")
+        said(
+            f"run {adapter.run_id} took the first {start} of these {len(items)} observations already; "
+            + ("nothing left to do" if start == len(items) else f"going on from observation {start + 1}{stored}")
+            + "; --again adapts over them all again"
+        )
     with torch_threads():
         for first in range(start, len(items), group):
             taken = items[first : first + group]

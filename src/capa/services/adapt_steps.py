@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from sqlalchemy import select
 
@@ -13,6 +14,11 @@ from capa.kb.responses import EXPLORE
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Scores
 from capa.novelty.matrix import CountsMatrix
 from capa.services.adapt_streams import Item
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection
+
+    from capa.novelty.methods import Method
 
 
 @dataclass
@@ -65,11 +71,11 @@ class Seen:
     _by_id: dict[int, str] | None = None
 
 
-def name_of(conn, tid: int) -> str:
+def name_of(conn: Connection, tid: int) -> str:
     return conn.execute(select(Task.name).where(Task.id == tid)).scalar_one()
 
 
-def parent_tid(conn, tid: int | None) -> int | None:
+def parent_tid(conn: Connection, tid: int | None) -> int | None:
     return None if tid is None else conn.execute(select(Task.parent_id).where(Task.id == tid)).scalar()
 
 
@@ -110,8 +116,9 @@ def voted_parent(parents: list[int | None]) -> int | None:
     return named.most_common(1)[0][0]
 
 
-def seen_again(conn, run_id: int, method, slots: list[int | None], matrix: CountsMatrix, row: dict,
-               label: str) -> Seen:
+def seen_again(
+    conn: Connection, run_id: int, method: Method, slots: list[int | None], matrix: CountsMatrix, row: dict, label: str
+) -> Seen:
     """What a step knew about an observation, rebuilt from its stored row, now with its label
     (feedback that comes later)."""
     from capa.kb import adapt_store as store

@@ -10,7 +10,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
@@ -18,6 +18,11 @@ from capa.kb.records import ObservationRecord
 from capa.kb.store import add_observations
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR
 from capa.services.jsonl import check_paths, read_lines
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection
+
+    from capa.perception.pipeline import PerceptionConfig
 
 
 @dataclass(frozen=True)
@@ -72,9 +77,15 @@ def from_jsonl(path: Path) -> Stream:
     items = []
     for line in read_lines([path], need_task=False, strict=True, on_bad=lambda m: None):
         kind = line.raw.get("kind")
-        items.append(Item(line.record.keywords, line.record.label,
-                          kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None, line.raw.get("similar_to"),
-                          line.record))
+        items.append(
+            Item(
+                line.record.keywords,
+                line.record.label,
+                kind if kind in (KNOWN, SIMILAR, UNFAMILIAR) else None,
+                line.raw.get("similar_to"),
+                line.record,
+            )
+        )
     digest = hashlib.sha256()
     with path.open("rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
@@ -82,7 +93,7 @@ def from_jsonl(path: Path) -> Stream:
     return Stream(str(path), items, digest.hexdigest())
 
 
-def from_media(paths: list[Path], config, warn: Callable[[str], None] = lambda m: None) -> Stream:
+def from_media(paths: list[Path], config: PerceptionConfig, warn: Callable[[str], None] = lambda m: None) -> Stream:
     """Videos and images through perception, one observation per keyframe, files in sorted
     order; a file under a folder given as `videos/<task>/<clip>` is labelled <task>, as
     `capa ingest` labels it."""
@@ -132,7 +143,7 @@ class Stored:
     id: int
 
 
-def stored_together(conn, items: Sequence[Item]) -> list[Item]:
+def stored_together(conn: Connection, items: Sequence[Item]) -> list[Item]:
     """A group's new observations stored in one insert (ids in the group's order, as one insert
     each would give them), so each step of the group only reads its id."""
     fresh = [item.record for item in items if not isinstance(item.record, Stored)]
@@ -140,5 +151,7 @@ def stored_together(conn, items: Sequence[Item]) -> list[Item]:
         return list(items)
     _, ids = add_observations(conn, fresh, "adapt", count=False)
     given = iter(ids)
-    return [item if isinstance(item.record, Stored) else replace(item, record=Stored(cast(int, next(given))))
-            for item in items]
+    return [
+        item if isinstance(item.record, Stored) else replace(item, record=Stored(cast(int, next(given))))
+        for item in items
+    ]

@@ -11,6 +11,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from capa.errors import InputError
 from capa.kb.base import KnowledgeBase
@@ -24,6 +25,9 @@ from capa.kb.store import (
     pending_observation_ids,
 )
 from capa.services.jsonl import check_paths, read_lines
+
+if TYPE_CHECKING:
+    from capa.kb.records import ObservationRecord
 
 BATCH = 5_000
 INGESTED_KINDS = ("ingest",)
@@ -86,7 +90,7 @@ def build_from_jsonl(
     return report
 
 
-def _write(kb: KnowledgeBase, batch, report: BuildReport, progress: Progress) -> None:
+def _write(kb: KnowledgeBase, batch: list[ObservationRecord], report: BuildReport, progress: Progress) -> None:
     with kb.begin() as conn:
         result, _ = add_observations(conn, batch, "jsonl", count=True)
         ensure_sets(conn)  # a new task gets its response set in the same transaction

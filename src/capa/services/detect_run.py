@@ -38,8 +38,10 @@ class Inputs:
             raise InputError("give exactly one of: image or video files, --keywords, or --observations")
         lines = [str(m) for m in self.media or [] if Path(m).suffix.lower() in (".jsonl", ".ndjson", ".json")]
         if lines:  # a keyword file given where frames go: say what reads it
-            raise InputError(f"{shown(lines[0])} holds observation lines, not frames: "
-                             f"`capa detect --observations {shown(lines[0])}` reads it")
+            raise InputError(
+                f"{shown(lines[0])} holds observation lines, not frames: "
+                f"`capa detect --observations {shown(lines[0])}` reads it"
+            )
         return self
 
 
@@ -52,10 +54,19 @@ class Outcome:
     clip_summary: dict = field(default_factory=dict)  # accuracy with each frame judged by its segment
 
 
-def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | None = None,
-        similar: float | None = None, record: bool = True, strict: bool = False,
-        perception: PerceptionConfig | None = None, clip_field: str | None = "clip",
-        warn: Warn = lambda message: None) -> Outcome:
+def run(
+    kb: KnowledgeBase,
+    inputs: Inputs,
+    method: Method,
+    *,
+    known: float | None = None,
+    similar: float | None = None,
+    record: bool = True,
+    strict: bool = False,
+    perception: PerceptionConfig | None = None,
+    clip_field: str | None = "clip",
+    warn: Warn = lambda message: None,
+) -> Outcome:
     """Detect on `inputs`; `perception` is needed for media only. Observations that share
     `clip_field` (a JSONL field; for media, the video they came from) are also decided per clip."""
     inputs.check()
@@ -72,8 +83,9 @@ def run(kb: KnowledgeBase, inputs: Inputs, method: Method, *, known: float | Non
         detection.record(kb, records, found)
     truths = [truth_of(r, known_tasks) if r else None for r in raws]
     clip_of = [_clip(raw, clip_field, inputs) for raw in raws]
-    segs = segments(found.matrix, found.batch, found.scores, found.results, found.method.params,
-                    clip_of, choice.thresholds)
+    segs = segments(
+        found.matrix, found.batch, found.scores, found.results, found.method.params, clip_of, choice.thresholds
+    )
     clip_summary = accuracy(per_frame(segs, len(raws)), truths) if segs else {}
     return Outcome(found, raws, accuracy(found.results, truths), segs, clip_summary)
 
@@ -85,8 +97,9 @@ def _clip(raw: dict | None, clip_field: str | None, inputs: Inputs) -> str | Non
     return None if value is None else str(value)
 
 
-def _observations(inputs: Inputs, perception: PerceptionConfig | None, strict: bool,
-                  warn: Warn) -> tuple[list[ObservationRecord], list[dict | None]]:
+def _observations(
+    inputs: Inputs, perception: PerceptionConfig | None, strict: bool, warn: Warn
+) -> tuple[list[ObservationRecord], list[dict | None]]:
     records: list[ObservationRecord] = []
     raws: list[dict | None] = []
     if inputs.media:
@@ -109,8 +122,13 @@ def _observations(inputs: Inputs, perception: PerceptionConfig | None, strict: b
     else:
         assert inputs.observations is not None  # Inputs.check
         check_paths([inputs.observations])
-        for line in read_lines([inputs.observations], need_task=False, strict=strict,
-                               on_bad=lambda message: warn(f"skipped {message}"), on_warn=warn):
+        for line in read_lines(
+            [inputs.observations],
+            need_task=False,
+            strict=strict,
+            on_bad=lambda message: warn(f"skipped {message}"),
+            on_warn=warn,
+        ):
             records.append(line.record)
             raws.append(line.raw)
         if not records:

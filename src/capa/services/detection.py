@@ -69,8 +69,9 @@ def self_calibrated(kb: KnowledgeBase, method: Method) -> tuple[Method, Calibrat
     return make_method(method.name, **fitted), cal
 
 
-def resolve(kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
-            ) -> tuple[Method, ThresholdChoice]:
+def resolve(
+    kb: KnowledgeBase, method: Method, known: float | None, similar: float | None
+) -> tuple[Method, ThresholdChoice]:
     """The detector and thresholds to run: the KB's self-fit replaces packaged parameters;
     then flags win; then the latest labelled `capa kb calibrate` for these parameters; then
     the self-fit's thresholds; then the method's own (the seed's 0.9 / 0.6 for `paper`)."""
@@ -101,21 +102,39 @@ def self_calibrate(kb: KnowledgeBase, config: SelfCalConfig | None = None) -> di
     with kb.begin() as conn:
         done = latest_calibration(conn, "hypotheses", None, kind=SELF)
         if done is not None and done.kb_revision == matrix.revision:  # a re-run of the same build
-            return {"calibration": done.id, "kb_revision": done.kb_revision, "known": done.known_threshold,
-                    "similar": done.similar_threshold, "params": {k: done.params[k] for k in FITTED},
-                    "accuracy": done.metrics["accuracy"], "recall": done.metrics["recall"],
-                    "provenance": done.metrics["provenance"], "unchanged": True}
+            return {
+                "calibration": done.id,
+                "kb_revision": done.kb_revision,
+                "known": done.known_threshold,
+                "similar": done.similar_threshold,
+                "params": {k: done.params[k] for k in FITTED},
+                "accuracy": done.metrics["accuracy"],
+                "recall": done.metrics["recall"],
+                "provenance": done.metrics["provenance"],
+                "unchanged": True,
+            }
         observations = labelled_observations(conn)
     result = fit(observations, config or SelfCalConfig())
     method = make_method("hypotheses", **{k: getattr(result.params, k) for k in FITTED})
-    metrics = {"kind": SELF, "accuracy": result.accuracy, "recall": result.recall,
-               "simulated_frames": sum(result.provenance["frames"].values()), "provenance": result.provenance}
+    metrics = {
+        "kind": SELF,
+        "accuracy": result.accuracy,
+        "recall": result.recall,
+        "simulated_frames": sum(result.provenance["frames"].values()),
+        "provenance": result.provenance,
+    }
     with kb.begin() as conn:
         cal_id = conn.execute(
             insert(Calibration).returning(Calibration.id),
-            {"method": method.name, "known_threshold": result.known, "similar_threshold": result.similar,
-             "params": method.describe(), "metrics": metrics, "kb_revision": matrix.revision,
-             "created_at": utcnow()},
+            {
+                "method": method.name,
+                "known_threshold": result.known,
+                "similar_threshold": result.similar,
+                "params": method.describe(),
+                "metrics": metrics,
+                "kb_revision": matrix.revision,
+                "created_at": utcnow(),
+            },
         ).scalar_one()
     return {"calibration": cal_id, "kb_revision": matrix.revision, **result.as_dict(), "unchanged": False}
 
@@ -136,9 +155,15 @@ class Detections:
         if top:
             order = order[:top]
         if s.derived is not None:  # hypotheses: each task's share of the posterior, not an s
-            return [{"task": self.matrix.task_names[i], "jaccard": float(s.jaccard[index, i]),
-                     "p_known": float(s.posterior[index, i]), "p_derived": float(s.derived[index, i])}
-                    for i in order]
+            return [
+                {
+                    "task": self.matrix.task_names[i],
+                    "jaccard": float(s.jaccard[index, i]),
+                    "p_known": float(s.posterior[index, i]),
+                    "p_derived": float(s.derived[index, i]),
+                }
+                for i in order
+            ]
         return [
             {
                 "task": self.matrix.task_names[i],
@@ -173,8 +198,12 @@ def parse_keyword_list(text: str) -> list[str]:
 
 def record(kb: KnowledgeBase, records: Sequence[ObservationRecord], found: Detections) -> None:
     """Log each detection with its observation, in one transaction."""
-    params = {**found.method.describe(), "known": found.thresholds.thresholds.known,
-              "similar": found.thresholds.thresholds.similar, "thresholds": found.thresholds.source}
+    params = {
+        **found.method.describe(),
+        "known": found.thresholds.thresholds.known,
+        "similar": found.thresholds.thresholds.similar,
+        "thresholds": found.thresholds.source,
+    }
     with kb.begin() as conn:
         _, ids = add_observations(conn, records, "detect", count=False)
         now = utcnow()
@@ -221,6 +250,13 @@ def fit_thresholds(
                 "created_at": utcnow(),
             },
         ).scalar_one()
-    return {"calibration": cal_id, "method": method.name, "known": thresholds.known,
-            "similar": thresholds.similar, "default_known": choice.thresholds.known,
-            "default_similar": choice.thresholds.similar, "defaults_from": choice.source, **metrics}
+    return {
+        "calibration": cal_id,
+        "method": method.name,
+        "known": thresholds.known,
+        "similar": thresholds.similar,
+        "default_known": choice.thresholds.known,
+        "default_similar": choice.thresholds.similar,
+        "defaults_from": choice.source,
+        **metrics,
+    }

@@ -47,12 +47,15 @@ class Executor(Protocol):
     name: str
     workers: int
 
-    def run_parts(self, parts: Sequence[Part], progress: Callable[[int, int], None]) -> Iterator[tuple[int, PartResult]]:
+    def run_parts(
+        self, parts: Sequence[Part], progress: Callable[[int, int], None]
+    ) -> Iterator[tuple[int, PartResult]]:
         """(index into `parts`, its result) as each part is done."""
         ...
 
-    def evaluate(self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int,
-                 report: Report) -> A1Outcome: ...
+    def evaluate(
+        self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, report: Report
+    ) -> A1Outcome: ...
 
     def close(self) -> None: ...
 
@@ -61,10 +64,13 @@ class LocalExecutor:
     name = "local"
     workers = 1
 
-    def run_parts(self, parts, progress):
+    def run_parts(
+        self, parts: Sequence[Part], progress: Callable[[int, int], None]
+    ) -> Iterator[tuple[int, PartResult]]:
         done_before = 0
         total = sum(_most(p) for p in parts)
         for i, part in enumerate(parts):
+
             def report(done: int, most: int, value: float | None, before: int = done_before) -> bool:
                 progress(before + done, total)
                 return False
@@ -73,7 +79,9 @@ class LocalExecutor:
             done_before += _most(part)
             yield i, result
 
-    def evaluate(self, learner, settings, config, every, report):
+    def evaluate(
+        self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, report: Report
+    ) -> A1Outcome:
         return evaluate_a1(learner, settings, config, every, report)
 
     def close(self) -> None:
@@ -102,8 +110,10 @@ def check_address(address: str) -> None:
     try:
         socket.create_connection((parsed.hostname, parsed.port), timeout=CONNECT_SECONDS).close()
     except OSError as err:
-        raise InputError(f"no Ray cluster answers at {address} ({err.strerror or type(err).__name__}); "
-                         "start one with `ray start --head`, or leave --ray-address out for a local one") from None
+        raise InputError(
+            f"no Ray cluster answers at {address} ({err.strerror or type(err).__name__}); "
+            "start one with `ray start --head`, or leave --ray-address out for a local one"
+        ) from None
 
 
 class RayExecutor:
@@ -123,15 +133,21 @@ class RayExecutor:
         if not ray.is_initialized():
             # A small object store: what crosses it is a part's logs, and a container's /dev/shm
             # may be small.
-            kwargs: dict[str, Any] = {"logging_level": logging.WARNING, "log_to_driver": False,
-                                      "include_dashboard": False, "object_store_memory": LOCAL_OBJECT_STORE}
+            kwargs: dict[str, Any] = {
+                "logging_level": logging.WARNING,
+                "log_to_driver": False,
+                "include_dashboard": False,
+                "object_store_memory": LOCAL_OBJECT_STORE,
+            }
             try:
                 if address:
                     ray.init(address=address, logging_level=logging.WARNING, log_to_driver=False)
                 else:
                     ray.init(num_cpus=workers, **kwargs)
             except (ConnectionError, RuntimeError, ValueError) as err:
-                raise InputError(f"cannot join the Ray cluster at {address or 'local'}: {str(err).splitlines()[0]}") from None
+                raise InputError(
+                    f"cannot join the Ray cluster at {address or 'local'}: {str(err).splitlines()[0]}"
+                ) from None
         self.workers = int(ray.cluster_resources().get("CPU", workers))
         self.board = _board_class(ray).remote()
         self._part = ray.remote(max_retries=RETRIES)(_part_task)
@@ -145,7 +161,7 @@ class RayExecutor:
             return f"{os.getpid()}-{self._keys}"
 
     @contextmanager
-    def _watched(self):
+    def _watched(self) -> Iterator[None]:
         """The head watched while work is out (a local cluster is this process's own); a Ray
         error while it does not answer is that, in one line."""
         address = None if self._local else self.ray.get_runtime_context().gcs_address
@@ -160,16 +176,22 @@ class RayExecutor:
                     raise CapaError(f"the Ray cluster failed: {str(err).splitlines()[0]}") from None
                 raise CapaError(watch.reason) from None
 
-    def run_parts(self, parts, progress):
+    def run_parts(
+        self, parts: Sequence[Part], progress: Callable[[int, int], None]
+    ) -> Iterator[tuple[int, PartResult]]:
         with self._watched():
             yield from self._run_parts(parts, progress)
 
-    def _run_parts(self, parts, progress):
+    def _run_parts(
+        self, parts: Sequence[Part], progress: Callable[[int, int], None]
+    ) -> Iterator[tuple[int, PartResult]]:
         ray = self.ray
         keys = [self._key() for _ in parts]
         exit_once = os.environ.get(EXIT_ONCE_ENV)
-        pending = {self._part.remote(part, key, self.board, exit_once, self.nice): i
-                   for i, (part, key) in enumerate(zip(parts, keys))}
+        pending = {
+            self._part.remote(part, key, self.board, exit_once, self.nice): i
+            for i, (part, key) in enumerate(zip(parts, keys))
+        }
         total = sum(_most(p) for p in parts)
         finished_epochs = 0
         while pending:
@@ -181,18 +203,24 @@ class RayExecutor:
                 except ray.exceptions.RayError as err:
                     for other in pending:
                         ray.cancel(other, force=True)
-                    raise CapaError(f"part {parts[i].first}+{parts[i].trials} of {parts[i].learner} failed on Ray "
-                                    f"after {RETRIES} retries: {str(err).splitlines()[0]}") from None
+                    raise CapaError(
+                        f"part {parts[i].first}+{parts[i].trials} of {parts[i].learner} failed on Ray "
+                        f"after {RETRIES} retries: {str(err).splitlines()[0]}"
+                    ) from None
                 finished_epochs += _most(parts[i])
                 yield i, result
             posted = ray.get(self.board.snapshot.remote([keys[i] for i in pending.values()]))
             progress(finished_epochs + sum(done for done, _most_, _value in posted.values()), total)
 
-    def evaluate(self, learner, settings, config, every, report):
+    def evaluate(
+        self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, report: Report
+    ) -> A1Outcome:
         with self._watched():
             return self._evaluate(learner, settings, config, every, report)
 
-    def _evaluate(self, learner, settings, config, every, report):
+    def _evaluate(
+        self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, report: Report
+    ) -> A1Outcome:
         ray = self.ray
         key = self._key()
         began = time.perf_counter()
@@ -201,12 +229,19 @@ class RayExecutor:
         while True:
             ready, _ = ray.wait([ref], timeout=POLL_SECONDS)
             points = ray.get(self.board.points.remote(key))
-            for epochs, cap, value in points[len(seen):]:
+            for epochs, cap, value in points[len(seen) :]:
                 seen.append((epochs, value))
                 if report(epochs, cap, value):  # pruned: the task is cancelled, its answer not needed
                     ray.cancel(ref)
-                    return A1Outcome(config.trials, 0, config.max_epochs + 1, config.max_epochs, seen, True,
-                                     time.perf_counter() - began)
+                    return A1Outcome(
+                        config.trials,
+                        0,
+                        config.max_epochs + 1,
+                        config.max_epochs,
+                        seen,
+                        True,
+                        time.perf_counter() - began,
+                    )
             if ready:
                 try:
                     return ray.get(ref)
@@ -231,8 +266,10 @@ class HeadWatch:
 
     @property
     def reason(self) -> str:
-        return (f"the Ray head at {self.address} stopped answering; the parts stored so far are kept: "
-                "`capa abatest resume RUN` computes the rest")
+        return (
+            f"the Ray head at {self.address} stopped answering; the parts stored so far are kept: "
+            "`capa abatest resume RUN` computes the rest"
+        )
 
     def answers(self) -> bool:
         try:
@@ -256,11 +293,11 @@ class HeadWatch:
         self._thread.start()
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self._done.set()
 
 
-def _poster(board, key: str) -> Report:
+def _poster(board: Any, key: str) -> Report:
     """A worker's report callback: progress posted at most every POST_SECONDS, values always;
     it never asks to stop (the driver cancels a pruned task).
 
@@ -287,11 +324,13 @@ def at_priority(nice: int) -> int:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
         except PermissionError:
-            log.warning("a Ray worker runs at nice %d: going to %d needs the privilege to raise priority", current, nice)
+            log.warning(
+                "a Ray worker runs at nice %d: going to %d needs the privilege to raise priority", current, nice
+            )
     return os.getpriority(os.PRIO_PROCESS, 0)
 
 
-def _part_task(part: Part, key: str, board, exit_once: str | None, nice: int = 0) -> PartResult:
+def _part_task(part: Part, key: str, board: Any, exit_once: str | None, nice: int = 0) -> PartResult:
     at_priority(nice)
     if exit_once and not os.path.exists(exit_once):
         open(exit_once, "w").close()
@@ -299,12 +338,14 @@ def _part_task(part: Part, key: str, board, exit_once: str | None, nice: int = 0
     return run_part(part, report=_poster(board, key))
 
 
-def _a1_task(learner, settings, config, every, key, board, nice: int = 0) -> A1Outcome:
+def _a1_task(
+    learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, key: str, board: Any, nice: int = 0
+) -> A1Outcome:
     at_priority(nice)
     return evaluate_a1(learner, settings, config, every, report=_poster(board, key))
 
 
-def _board_class(ray):
+def _board_class(ray: Any) -> Any:
     class Board:
         """Progress and rolling means by key (no database here)."""
 

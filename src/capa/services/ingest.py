@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from capa.errors import CapaError, InputError, shown
 from capa.kb.base import KnowledgeBase
@@ -27,6 +28,11 @@ from capa.perception.backends.base import BackendError
 from capa.perception.backends.http import Unavailable
 from capa.perception.frames import MediaError, file_hash, keyframes, walk
 from capa.perception.pipeline import Perceived, Perception, PerceptionConfig
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from capa.perception.frames import Keyframe
 
 
 @dataclass(frozen=True)
@@ -96,10 +102,18 @@ class Hooks:
     warn: Callable[[str], None] = lambda m: None
 
 
-def observations(clip_hash: str, pipeline: str, label: str | None, perceived: list[Perceived],
-                 config: PerceptionConfig, clip_id: int | None = None) -> list[ObservationRecord]:
-    records = (p.record(config, label=label, content_hash=_frame_hash(clip_hash, pipeline, p.frame.index),
-                        clip_id=clip_id) for p in perceived)
+def observations(
+    clip_hash: str,
+    pipeline: str,
+    label: str | None,
+    perceived: list[Perceived],
+    config: PerceptionConfig,
+    clip_id: int | None = None,
+) -> list[ObservationRecord]:
+    records = (
+        p.record(config, label=label, content_hash=_frame_hash(clip_hash, pipeline, p.frame.index), clip_id=clip_id)
+        for p in perceived
+    )
     return [r for r in records if r is not None]
 
 
@@ -107,12 +121,21 @@ def _frame_hash(clip_hash: str, pipeline: str, index: int) -> str:
     return hashlib.sha256(f"ingest\x1f{clip_hash}\x1f{pipeline}\x1f{index}".encode()).hexdigest()
 
 
-def ingest(kb: KnowledgeBase, paths: list[Path], config: PerceptionConfig, labelling: Labelling = Labelling(),
-           *, strict: bool = False, hooks: Hooks | None = None) -> IngestReport:
+def ingest(
+    kb: KnowledgeBase,
+    paths: list[Path],
+    config: PerceptionConfig,
+    labelling: Labelling = Labelling(),
+    *,
+    strict: bool = False,
+    hooks: Hooks | None = None,
+) -> IngestReport:
     return asyncio.run(_ingest(kb, paths, config, labelling, strict, hooks or Hooks()))
 
 
-async def _ingest(kb, paths, config, labelling, strict, hooks) -> IngestReport:
+async def _ingest(
+    kb: KnowledgeBase, paths: Sequence[Path], config: PerceptionConfig, labelling: Labelling, strict: bool, hooks: Hooks
+) -> IngestReport:
     files = [(p, root) for root in paths for p in walk([root])]
     hooks.clips_found(len(files))
     pipeline = config.fingerprint()
@@ -162,7 +185,7 @@ def _is_done(kb: KnowledgeBase, content: str, pipeline: str) -> bool:
         return clip_status(conn, content, pipeline) == "done"
 
 
-def _store(kb: KnowledgeBase, clip: dict, records_for) -> int:
+def _store(kb: KnowledgeBase, clip: dict, records_for: Callable[[int], list[ObservationRecord]]) -> int:
     """The clip's record and, when done, its observations: one transaction."""
     with kb.begin() as conn:
         clip_id = record_clip(conn, **clip)
@@ -172,8 +195,16 @@ def _store(kb: KnowledgeBase, clip: dict, records_for) -> int:
     return len(records)
 
 
-async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, config, hooks,
-                decoders: asyncio.Semaphore) -> ClipOutcome:
+async def _clip(
+    kb: KnowledgeBase,
+    path: Path,
+    label: str | None,
+    pipeline: str,
+    perception: Perception,
+    config: PerceptionConfig,
+    hooks: Hooks,
+    decoders: asyncio.Semaphore,
+) -> ClipOutcome:
     # Database work runs in a worker thread: the event loop keeps the model requests moving.
     try:
         content = await asyncio.to_thread(file_hash, path)
@@ -181,8 +212,14 @@ async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, co
         return ClipOutcome(str(path), label, "failed", error=f"cannot read: {err.strerror}")
     if await asyncio.to_thread(_is_done, kb, content, pipeline):
         return ClipOutcome(str(path), label, "skipped")
-    clip = {"path": str(path), "content_hash": content, "pipeline": pipeline, "label": label,
-            "vision": config.vision.label, "text": config.text.label}
+    clip = {
+        "path": str(path),
+        "content_hash": content,
+        "pipeline": pipeline,
+        "label": label,
+        "vision": config.vision.label,
+        "text": config.text.label,
+    }
 
     async def fail(message: str) -> ClipOutcome:
         failed = {**clip, "status": "failed", "error": message, "frames": 0}
@@ -196,7 +233,7 @@ async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, co
         return await fail(str(err).removeprefix(f"{path}: "))
     hooks.frames_found(len(frames))
 
-    async def tracked(frame):
+    async def tracked(frame: Keyframe) -> Perceived:
         result = await perception.perceive(frame)
         hooks.frame_done()
         return result
@@ -209,5 +246,6 @@ async def _clip(kb, path: Path, label, pipeline: str, perception: Perception, co
         return await fail(str(err))
     done = {**clip, "status": "done", "error": None, "frames": len(perceived)}
     stored = await asyncio.to_thread(
-        _store, kb, done, lambda clip_id: observations(content, pipeline, label, perceived, config, clip_id))
+        _store, kb, done, lambda clip_id: observations(content, pipeline, label, perceived, config, clip_id)
+    )
     return ClipOutcome(str(path), label, "done", frames=stored)

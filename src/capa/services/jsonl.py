@@ -8,11 +8,15 @@ import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from capa.errors import InputError, shown
 from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.limits import MAX_COUNT
+
+if TYPE_CHECKING:
+    from typing import Any
 
 log = logging.getLogger(__name__)
 # One observation a line: a task's whole vocabulary with counts fits many times over (100 000
@@ -28,7 +32,7 @@ class Line:
     zero_counts: tuple[str, ...] = ()  # {"cup": 0}: ignored, an observation of nothing
 
 
-def loads(text: str, where: str):
+def loads(text: str, where: str) -> Any:
     """One JSON value, or an InputError naming `where` ("file:line")."""
     try:
         return json.loads(text)
@@ -50,7 +54,9 @@ def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) 
         # A count of 0 says the word was not seen: it must not make a task, nor a task of N = 0.
         zero = tuple(str(k) for k, n in keywords.items() if n == 0)
         if zero and strict:
-            raise InputError(f"{where}: keyword count 0 for {', '.join(zero[:5])} (a word seen 0 times is not observed)")
+            raise InputError(
+                f"{where}: keyword count 0 for {', '.join(zero[:5])} (a word seen 0 times is not observed)"
+            )
         keywords = {k: n for k, n in keywords.items() if n != 0}
         if zero and not keywords:
             raise InputError(f"{where}: every keyword has count 0; nothing was observed")
@@ -64,8 +70,9 @@ def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) 
     frame, time = raw.get("frame"), raw.get("time")
     if frame is not None and (not isinstance(frame, int) or isinstance(frame, bool) or not 0 <= frame <= MAX_COUNT):
         raise InputError(f"{where}: 'frame' must be a whole number from 0 to 2**53")
-    if time is not None and (not isinstance(time, (int, float)) or isinstance(time, bool)
-                             or not math.isfinite(time) or time < 0):
+    if time is not None and (
+        not isinstance(time, (int, float)) or isinstance(time, bool) or not math.isfinite(time) or time < 0
+    ):
         raise InputError(f"{where}: 'time' must be a finite number of seconds >= 0")
     try:
         counts = keyword_counts(keywords)
@@ -109,8 +116,10 @@ def read_lines(
                         continue
                     try:
                         if len(text) > MAX_LINE_CHARS:  # before JSON: parsing it would take minutes
-                            raise InputError(f"{shown(path)}:{number}: a line of {len(text)} characters "
-                                             f"(at most {MAX_LINE_CHARS}); one observation per line")
+                            raise InputError(
+                                f"{shown(path)}:{number}: a line of {len(text)} characters "
+                                f"(at most {MAX_LINE_CHARS}); one observation per line"
+                            )
                         line = parse_line(text, f"{path}:{number}", need_task=need_task, strict=strict)
                     except InputError as err:
                         if strict:

@@ -20,6 +20,7 @@ import json
 import logging
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -28,11 +29,14 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.db import sqlite_file
 from capa.novelty.matrix import CountsMatrix
 
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable
+
 log = logging.getLogger(__name__)
 FORMAT = 2  # 2: names as UTF-8 JSON bytes (a numpy str array strips trailing NULs)
 
 
-def _texts(names) -> np.ndarray:
+def _texts(names: Iterable[str]) -> np.ndarray:
     return np.frombuffer(json.dumps(list(names), ensure_ascii=False).encode("utf-8"), dtype=np.uint8)
 
 
@@ -64,8 +68,14 @@ def load(path: Path, token: str) -> CountsMatrix | None:
             if meta.get("format") != FORMAT or meta.get("token") != token:
                 return None
             return CountsMatrix.from_columns(
-                _untexts(data["task_names"]), data["task_ids"], _untexts(data["words"]), data["indptr"],
-                data["task_index"], data["counts"], revision=int(meta["revision"]))
+                _untexts(data["task_names"]),
+                data["task_ids"],
+                _untexts(data["words"]),
+                data["indptr"],
+                data["task_index"],
+                data["counts"],
+                revision=int(meta["revision"]),
+            )
     except FileNotFoundError:
         return None
     except Exception as err:  # any damage (cut, not a zip, wrong arrays): the cache is only a cache
@@ -80,16 +90,25 @@ def save(path: Path, token: str, matrix: CountsMatrix) -> None:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with open(tmp, "wb") as handle:
-            np.savez(handle, meta=np.array(meta), task_names=_texts(matrix.task_names),
-                     task_ids=matrix.task_ids, words=_texts(matrix.vocab),
-                     indptr=matrix.indptr, task_index=matrix.task_index.astype(np.int32), counts=matrix.counts)
+            np.savez(
+                handle,
+                meta=np.array(meta),
+                task_names=_texts(matrix.task_names),
+                task_ids=matrix.task_ids,
+                words=_texts(matrix.vocab),
+                indptr=matrix.indptr,
+                task_index=matrix.task_index.astype(np.int32),
+                counts=matrix.counts,
+            )
         os.replace(tmp, path)
     except OSError as err:
         log.info("counts snapshot %s not written (%s)", path, err)
         tmp.unlink(missing_ok=True)
 
 
-def cached_matrix(kb: KnowledgeBase, revision: int, token: str | None, read) -> CountsMatrix:
+def cached_matrix(
+    kb: KnowledgeBase, revision: int, token: str | None, read: Callable[[], CountsMatrix]
+) -> CountsMatrix:
     """The matrix at (revision, token): from the persisted snapshot, else `read()` and persist it."""
     path = cache_path(kb.url)
     if token is None or path is None:  # nothing to key a snapshot on, or nowhere to keep it

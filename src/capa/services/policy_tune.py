@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from capa.rl.learners.base import apply_overrides
 from capa.services import presets
 from capa.services.taskset import greedy_accuracy, training_set
 from capa.services.tune import counter, open_study, optuna_module, show
+
+if TYPE_CHECKING:
+    from optuna.trial import Trial
 
 HELD_OUT_EVERY = 5  # every fifth labelled observation is kept for judging a setting
 MIN_OBSERVATIONS = 10
@@ -37,23 +41,32 @@ class PolicyTuneSpec:
     ranges: dict[str, str] = field(default_factory=dict)
 
 
-def tune_policy(kb: KnowledgeBase, spec: PolicyTuneSpec,
-                progress: Callable[[int, int], None] = lambda done, total: None) -> dict:
+def tune_policy(
+    kb: KnowledgeBase, spec: PolicyTuneSpec, progress: Callable[[int, int], None] = lambda done, total: None
+) -> dict:
     optuna = optuna_module()
     presets.check_name(spec.study)
     params = spaces.space("taskset", ranges=spec.ranges)
     base = taskset.TaskSetConfig(episodes=spec.episodes, seed=spec.seed)
     _, _, obs, targets, mask = training_set(kb, base)
     if len(obs) < MIN_OBSERVATIONS:
-        raise InputError(f"tuning the task-set policy needs at least {MIN_OBSERVATIONS} labelled observations "
-                         f"(one in {HELD_OUT_EVERY} is held out to judge each setting); the KB has {len(obs)}")
+        raise InputError(
+            f"tuning the task-set policy needs at least {MIN_OBSERVATIONS} labelled observations "
+            f"(one in {HELD_OUT_EVERY} is held out to judge each setting); the KB has {len(obs)}"
+        )
     held = np.arange(len(obs)) % HELD_OUT_EVERY == HELD_OUT_EVERY - 1
-    identity = {"learner": "taskset", "episodes": spec.episodes, "seed": spec.seed, "every": spec.every,
-                "space": {p.name: p.describe() for p in params}, "kb_revision": kb.revision(),
-                "observations": int(len(obs))}
+    identity = {
+        "learner": "taskset",
+        "episodes": spec.episodes,
+        "seed": spec.seed,
+        "every": spec.every,
+        "space": {p.name: p.describe() for p in params},
+        "kb_revision": kb.revision(),
+        "observations": int(len(obs)),
+    }
     study = open_study(kb, spec.study, spec.seed, spec.every, identity, trials=1, max_epochs=spec.episodes)
 
-    def objective(trial) -> float:
+    def objective(trial: Trial) -> float:
         config = apply_overrides(base, spaces.suggest_all(params, trial))
         env = HRITaskSelect(obs[~held], targets[~held], mask, episode_length=config.episode_length)
         shares: list[float] = []
@@ -61,7 +74,7 @@ def tune_policy(kb: KnowledgeBase, spec: PolicyTuneSpec,
         def on_episode(point: dict) -> None:
             shares.append(point["accuracy"])
             if len(shares) % spec.every == 0:
-                trial.report(float(np.mean(shares[-spec.every:])), len(shares))
+                trial.report(float(np.mean(shares[-spec.every :])), len(shares))
                 if trial.should_prune():
                     raise optuna.TrialPruned()
 
@@ -74,8 +87,13 @@ def tune_policy(kb: KnowledgeBase, spec: PolicyTuneSpec,
     summary = show(kb, spec.study)
     best = summary["best"]
     if best is not None:
-        presets.save(kb, spec.study, "taskset", best["params"],
-                     f"capa kb policy tune study {spec.study}, setting {best['number']}: "
-                     f"{best['value']:.3f} of held-out observations answered right")
+        presets.save(
+            kb,
+            spec.study,
+            "taskset",
+            best["params"],
+            f"capa kb policy tune study {spec.study}, setting {best['number']}: "
+            f"{best['value']:.3f} of held-out observations answered right",
+        )
         summary["preset"] = spec.study
     return summary

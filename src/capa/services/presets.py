@@ -26,8 +26,10 @@ def check_name(name: str) -> str:
 def lookup(kb: KnowledgeBase, name: str) -> dict[str, dict]:
     """{learner: {"settings", "source"}} of preset `name`, or one clear InputError."""
     if name in BUILTIN:
-        return {learner: {"settings": dict(entry.settings), "source": "built into capa (capa.rl.presets)"}
-                for learner, entry in BUILTIN[name].items()}
+        return {
+            learner: {"settings": dict(entry.settings), "source": "built into capa (capa.rl.presets)"}
+            for learner, entry in BUILTIN[name].items()
+        }
     with kb.begin() as conn:
         found = store.load(conn, name)
     if not found:
@@ -48,7 +50,11 @@ def covering(kb: KnowledgeBase, name: str, learners: Sequence[str]) -> tuple[dic
     run with their defaults: the seed's table, say, has nothing for PPO). One that has none of
     them is an error, as for a single learner."""
     preset = lookup(kb, name)
-    given = {learner: {k: str(v) for k, v in preset[learner]["settings"].items()} for learner in learners if learner in preset}
+    given = {
+        learner: {k: str(v) for k, v in preset[learner]["settings"].items()}
+        for learner in learners
+        if learner in preset
+    }
     if not given:
         settings_for(kb, name, learners[0])  # the error: what the preset has instead
     return given, [learner for learner in learners if learner not in preset]
@@ -63,7 +69,16 @@ def save(kb: KnowledgeBase, name: str, learner: str, settings: dict[str, str], s
 
 
 def list_all(kb: KnowledgeBase) -> list[dict]:
-    builtin = [{"name": name, "learner": learner, "settings": dict(entry.settings), "source": "built into capa",
-                "created_at": None} for name, learners in BUILTIN.items() for learner, entry in learners.items()]
+    builtin = [
+        {
+            "name": name,
+            "learner": learner,
+            "settings": dict(entry.settings),
+            "source": "built into capa",
+            "created_at": None,
+        }
+        for name, learners in BUILTIN.items()
+        for learner, entry in learners.items()
+    ]
     with kb.begin() as conn:
         return builtin + store.list_all(conn)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 from capa.errors import CapaError
 from capa.kb import adapt_store as store
@@ -24,9 +25,22 @@ from capa.services.adapt_run import open_run
 from capa.services.adapt_streams import Item
 from capa.services.detection import load_matrix
 
+if TYPE_CHECKING:
+    from sqlalchemy import Connection
+
 SOURCE = "serve"
-RESULT = ("seq", "observation_id", "decision", "nearest_task", "similarity", "action", "chosen_set", "response",
-          "new_task", "counted_task")
+RESULT = (
+    "seq",
+    "observation_id",
+    "decision",
+    "nearest_task",
+    "similarity",
+    "action",
+    "chosen_set",
+    "response",
+    "new_task",
+    "counted_task",
+)
 
 
 class KBView:
@@ -37,7 +51,7 @@ class KBView:
         self.kb = kb
         self.run_id = run_id
 
-    def _run(self, conn) -> dict | None:
+    def _run(self, conn: Connection) -> dict | None:
         if self.run_id is None:  # a dashboard: the serve run, once a server has made it
             return store.find_run(conn, {SOURCE: None})
         return store.get_run(conn, self.run_id)
@@ -53,8 +67,11 @@ class KBView:
                 return None
             total, words = top_keywords(conn, tid, top)
         summary = next((t for t in self.tasks() if t["task"] == name), {})
-        return {**summary, "total": total, "top_keywords": [{"keyword": w, "count": c, "p": c / total if total else 0.0}
-                                                            for w, c in words]}
+        return {
+            **summary,
+            "total": total,
+            "top_keywords": [{"keyword": w, "count": c, "p": c / total if total else 0.0} for w, c in words],
+        }
 
     def detections(self, since: int, limit: int) -> list[dict]:
         with self.kb.begin() as conn:
@@ -94,12 +111,15 @@ class ServeSession(KBView):
         """Decide on one observation and store it all; what a robot needs back."""
         return self.observe_many([(keywords, source)])[0]
 
-    def observe_many(self, jobs: Sequence[tuple[Counter[str], str]],
-                     after: Callable[[int, CountsMatrix], None] | None = None) -> list[dict]:
+    def observe_many(
+        self, jobs: Sequence[tuple[Counter[str], str]], after: Callable[[int, CountsMatrix], None] | None = None
+    ) -> list[dict]:
         """Observations in order, in one transaction (group commit); each decided as if alone.
         Every service on the KB shares the run: each observation takes its next number under
         the adapt lock. `after(i, matrix)`: the counts as observation i left them."""
-        items = [Item(keywords, None, None, None, ObservationRecord(keywords, source=source)) for keywords, source in jobs]
+        items = [
+            Item(keywords, None, None, None, ObservationRecord(keywords, source=source)) for keywords, source in jobs
+        ]
         out = []
         for row in self.adapter.steps(items, after):
             result = {k: row[k] for k in RESULT}
@@ -112,8 +132,12 @@ class ServeSession(KBView):
         as the clip's newest frame left them; default: the KB's now)."""
         matrix = matrix if matrix is not None else load_matrix(self.kb)
         verdict = pooled_verdict(matrix, self.adapter.method, frames, self.adapter.thresholds.thresholds)
-        return {"frames": len(frames), "task": verdict.task, "similarity": round(verdict.similarity, 6),
-                "decision": verdict.decision}
+        return {
+            "frames": len(frames),
+            "task": verdict.task,
+            "similarity": round(verdict.similarity, 6),
+            "decision": verdict.decision,
+        }
 
     def feedback(self, seq: int, label: str) -> dict | None:
         """The right task for step `seq`: the online update adapt makes. None: no such step."""
@@ -121,4 +145,6 @@ class ServeSession(KBView):
             row = self.adapter.learn_later(seq, label)
         except LookupError:
             return None
-        return {k: row[k] for k in ("seq", "label", "truth", "reward", "adaptation_correct", "counted_task", "new_task")}
+        return {
+            k: row[k] for k in ("seq", "label", "truth", "reward", "adaptation_correct", "counted_task", "new_task")
+        }

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 from capa.errors import InputError
 from capa.kb import aba_store
@@ -24,6 +25,9 @@ from capa.rl.learners import canonical, make_config
 from capa.rl.parts import Part
 from capa.services.abatest import versions
 from capa.services.executors import Executor
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection
 
 
 @dataclass(frozen=True)
@@ -39,9 +43,13 @@ def split(config: aba.ABAConfig, part_trials: int) -> list[tuple[int, int]]:
     return [(first, min(size, config.trials - first)) for first in range(0, config.trials, size)]
 
 
-def run_all(kb: KnowledgeBase, sweeps: list[Sweep], executor: Executor,
-            progress: Callable[[int, int], None] = lambda done, total: None,
-            finished: Callable[[dict], None] = lambda run: None) -> list[dict]:
+def run_all(
+    kb: KnowledgeBase,
+    sweeps: list[Sweep],
+    executor: Executor,
+    progress: Callable[[int, int], None] = lambda done, total: None,
+    finished: Callable[[dict], None] = lambda run: None,
+) -> list[dict]:
     """Create a run for each sweep, compute all their parts on `executor`, store them as they come."""
     runs = []
     for sweep in sweeps:
@@ -49,16 +57,27 @@ def run_all(kb: KnowledgeBase, sweeps: list[Sweep], executor: Executor,
         learner_config = make_config(name, sweep.settings)
         with kb.begin() as conn:
             run_id = aba_store.create_run(
-                conn, learner=name, condition=sweep.config.condition, trials=sweep.config.trials,
-                seed=sweep.config.seed, learner_config=asdict(learner_config), versions=versions(),
-                config={**asdict(sweep.config), "part_trials": sweep.part_trials, "settings": sweep.settings,
-                        "executor": executor.name})
+                conn,
+                learner=name,
+                condition=sweep.config.condition,
+                trials=sweep.config.trials,
+                seed=sweep.config.seed,
+                learner_config=asdict(learner_config),
+                versions=versions(),
+                config={
+                    **asdict(sweep.config),
+                    "part_trials": sweep.part_trials,
+                    "settings": sweep.settings,
+                    "executor": executor.name,
+                },
+            )
         runs.append(run_id)
     return _compute(kb, runs, executor, progress, finished)
 
 
-def resume(kb: KnowledgeBase, run_id: int, executor: Executor,
-           progress: Callable[[int, int], None] = lambda done, total: None) -> dict:
+def resume(
+    kb: KnowledgeBase, run_id: int, executor: Executor, progress: Callable[[int, int], None] = lambda done, total: None
+) -> dict:
     """Compute the parts of a split run that are not stored yet."""
     return _compute(kb, [run_id], executor, progress, lambda run: None)[0]
 
@@ -72,10 +91,18 @@ def _sweep_of(run: dict) -> Sweep:
     part_trials, settings = stored.pop("part_trials"), stored.pop("settings")
     stored.pop("executor", None)
     known = {f.name for f in dataclasses.fields(aba.ABAConfig)}
-    return Sweep(run["learner"], settings, aba.ABAConfig(**{k: v for k, v in stored.items() if k in known}), part_trials)
+    return Sweep(
+        run["learner"], settings, aba.ABAConfig(**{k: v for k, v in stored.items() if k in known}), part_trials
+    )
 
 
-def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> list[dict]:
+def _compute(
+    kb: KnowledgeBase,
+    run_ids: list[int],
+    executor: Executor,
+    progress: Callable[[int, int], None],
+    finished: Callable[[dict], None],
+) -> list[dict]:
     parts: list[tuple[int, Part]] = []
     trials: dict[int, int] = {}
     with kb.begin() as conn:
@@ -85,8 +112,11 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
                 raise InputError(f"run {run_id} was not computed in parts")
             trials[run_id] = run["trials"]
             sweep, stored = _sweep_of(run), aba_store.stored_parts(conn, run_id)
-            parts.extend((run_id, Part(sweep.learner, sweep.settings, sweep.config, first, count))
-                         for first, count in split(sweep.config, sweep.part_trials) if first not in stored)
+            parts.extend(
+                (run_id, Part(sweep.learner, sweep.settings, sweep.config, first, count))
+                for first, count in split(sweep.config, sweep.part_trials)
+                if first not in stored
+            )
             # Queued until its first part arrives: a sweep submits every run at once, and the
             # executor computes only as many parts at a time as it has workers.
             aba_store.set_status(conn, run_id, "running" if stored else "queued")
@@ -95,13 +125,22 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
         for i, result in executor.run_parts([p for _, p in parts], progress):
             run_id = parts[i][0]
             with kb.begin() as conn:
-                aba_store.save_part(conn, run_id, result.first, result.logs, seconds=result.seconds,
-                                    steps=result.steps, worker=result.worker)
+                aba_store.save_part(
+                    conn,
+                    run_id,
+                    result.first,
+                    result.logs,
+                    seconds=result.seconds,
+                    steps=result.steps,
+                    worker=result.worker,
+                )
                 left[run_id] -= 1
                 aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "running")
             if left[run_id] == 0:
                 with kb.begin() as conn:
-                    finished(aba_store.load_run(conn, run_id))
+                    done = aba_store.load_run(conn, run_id)
+                if done is not None:
+                    finished(done)
     except BaseException:
         with kb.begin() as conn:  # the parts stored stay; `capa abatest resume RUN` computes the rest
             for run_id, n in left.items():
@@ -116,6 +155,6 @@ def _compute(kb, run_ids: list[int], executor: Executor, progress, finished) -> 
     return [run for run in loaded if run is not None]
 
 
-def _stored_whole(conn, run_id: int, trials: dict[int, int]) -> bool:
+def _stored_whole(conn: Connection, run_id: int, trials: dict[int, int]) -> bool:
     """Every trial of the run is in a stored part."""
     return sum(aba_store.stored_parts(conn, run_id).values()) >= trials[run_id]

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from functools import cache
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sqlalchemy import insert, select
@@ -29,6 +30,9 @@ from capa.rl import taskset
 from capa.rl.envs.hri import HRITaskSelect, encode
 from capa.rl.threads import torch_threads
 from capa.services.detection import load_matrix, resolve
+
+if TYPE_CHECKING:
+    from sqlalchemy import Connection, Select
 
 KIND = "taskset"
 
@@ -80,13 +84,21 @@ def slot_mask(slots: list[int | None]) -> np.ndarray:
 
 def initial_slots(matrix: CountsMatrix, max_tasks: int) -> list[int | None]:
     if matrix.n_tasks > max_tasks:
-        raise InputError(f"the KB has {matrix.n_tasks} tasks but the policy has {max_tasks} actions; "
-                         f"use --policy-max-tasks {matrix.n_tasks * 2}")
+        raise InputError(
+            f"the KB has {matrix.n_tasks} tasks but the policy has {max_tasks} actions; "
+            f"use --policy-max-tasks {matrix.n_tasks * 2}"
+        )
     return [int(t) for t in matrix.task_ids] + [None] * (max_tasks - matrix.n_tasks)
 
 
-def features(kb: KnowledgeBase, matrix: CountsMatrix, method: Method, observations: Sequence[Sequence[str]],
-             slot_of_column: np.ndarray, max_tasks: int):
+def features(
+    kb: KnowledgeBase,
+    matrix: CountsMatrix,
+    method: Method,
+    observations: Sequence[Sequence[str]],
+    slot_of_column: np.ndarray,
+    max_tasks: int,
+) -> np.ndarray:
     """What the detector makes of each observation, as the policy sees it."""
     method, choice = resolve(kb, method, None, None)
     batch = Batch.encode(matrix, observations)
@@ -107,7 +119,9 @@ def episodes_for(config: taskset.TaskSetConfig, observations: int) -> int:
     return min(config.episodes, max(MIN_EPISODES, wanted))
 
 
-def training_set(kb: KnowledgeBase, config: taskset.TaskSetConfig, method_name: str = DEFAULT_METHOD):
+def training_set(
+    kb: KnowledgeBase, config: taskset.TaskSetConfig, method_name: str = DEFAULT_METHOD
+) -> tuple[CountsMatrix, list[int | None], np.ndarray, np.ndarray, np.ndarray]:
     """What the policy learns from: (matrix, slots, encoded observations, right actions, mask)."""
     matrix = load_matrix(kb)
     if matrix.n_tasks == 0:
@@ -125,9 +139,13 @@ def training_set(kb: KnowledgeBase, config: taskset.TaskSetConfig, method_name: 
     return matrix, slots, obs, targets, slot_mask(slots)
 
 
-def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetConfig(),
-             method_name: str = DEFAULT_METHOD, progress: Callable[[int], None] = lambda n: None,
-             announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
+def pretrain(
+    kb: KnowledgeBase,
+    config: taskset.TaskSetConfig = taskset.TaskSetConfig(),
+    method_name: str = DEFAULT_METHOD,
+    progress: Callable[[int], None] = lambda n: None,
+    announce: Callable[[int, int], None] = lambda episodes, observations: None,
+) -> dict:
     matrix, slots, obs, targets, mask = training_set(kb, config, method_name)
     config = replace(config, episodes=episodes_for(config, len(obs)))
     announce(config.episodes, len(obs))
@@ -135,26 +153,52 @@ def pretrain(kb: KnowledgeBase, config: taskset.TaskSetConfig = taskset.TaskSetC
     start = time.perf_counter()
     policy, _, curve = taskset.train(env, config, progress)
     seconds = time.perf_counter() - start
-    pid = _store(kb, matrix.revision, slots, {
-        **asdict(config), "method": method_name, "observations": len(obs), "seconds": seconds,
-        "trained_tasks": [int(t) for t in matrix.task_ids]}, curve, taskset.to_bytes(policy, config, obs.shape[1]), 0)
+    pid = _store(
+        kb,
+        matrix.revision,
+        slots,
+        {
+            **asdict(config),
+            "method": method_name,
+            "observations": len(obs),
+            "seconds": seconds,
+            "trained_tasks": [int(t) for t in matrix.task_ids],
+        },
+        curve,
+        taskset.to_bytes(policy, config, obs.shape[1]),
+        0,
+    )
     last = curve[-50:]
-    return {"policy": pid, "episodes": config.episodes, "observations": len(obs), "tasks": matrix.n_tasks,
-            "seconds": seconds, "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
-            "greedy_accuracy": greedy_accuracy(policy, obs, targets, mask)}
+    return {
+        "policy": pid,
+        "episodes": config.episodes,
+        "observations": len(obs),
+        "tasks": matrix.n_tasks,
+        "seconds": seconds,
+        "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
+        "greedy_accuracy": greedy_accuracy(policy, obs, targets, mask),
+    }
 
 
-def ensure(kb: KnowledgeBase, config: taskset.TaskSetConfig, retrain: bool = False,
-           progress: Callable[[int], None] = lambda n: None,
-           announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
+def ensure(
+    kb: KnowledgeBase,
+    config: taskset.TaskSetConfig,
+    retrain: bool = False,
+    progress: Callable[[int], None] = lambda n: None,
+    announce: Callable[[int, int], None] = lambda episodes, observations: None,
+) -> dict:
     """Train the policy unless the newest one was trained on the KB as it is now."""
     if not retrain and current_revision(kb) == kb.revision():
         return {"status": "up to date"}
     return {"status": "trained", **pretrain(kb, config, progress=progress, announce=announce)}
 
 
-def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int], None] = lambda n: None,
-                      announce: Callable[[int, int], None] = lambda episodes, observations: None) -> dict:
+def continue_training(
+    kb: KnowledgeBase,
+    episodes: int,
+    progress: Callable[[int], None] = lambda n: None,
+    announce: Callable[[int, int], None] = lambda episodes, observations: None,
+) -> dict:
     """`kb build --continue-policy`: train the stored policy further, from what it knows (adapt's
     online learning included) instead of from scratch. Tasks it has no action for get one
     (a transfer's from its parent); actions of tasks no longer in the KB are freed."""
@@ -181,7 +225,9 @@ def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int]
     method = make_method(stored.method)
     obs = features(kb, matrix, method, [words for _, words in labelled], slot_of_column, len(stored.slots))
     column = {name: i for i, name in enumerate(matrix.task_names)}
-    targets = np.array([slot_of_column[column[label]] if label in column else -1 for label, _ in labelled], dtype=np.int64)
+    targets = np.array(
+        [slot_of_column[column[label]] if label in column else -1 for label, _ in labelled], dtype=np.int64
+    )
     mask = stored.mask()
     n = episodes_for(replace(stored.config, episodes=episodes), len(labelled))
     announce(n, len(labelled))
@@ -194,25 +240,63 @@ def continue_training(kb: KnowledgeBase, episodes: int, progress: Callable[[int]
             curve.append({"episode": len(stored.curve) + episode, "return": ret, "accuracy": right})
             progress(episode + 1)
     seconds = time.perf_counter() - start
-    pid = _store(kb, matrix.revision, stored.slots, {
-        **asdict(trainer.config), "method": method.name, "observations": len(labelled), "seconds": seconds,
-        "continued_from": stored.id, "trained_tasks": sorted(present)}, stored.curve + curve,
-        taskset.to_bytes(trainer.policy, trainer.config, obs.shape[1], trainer), stored.updates)
+    pid = _store(
+        kb,
+        matrix.revision,
+        stored.slots,
+        {
+            **asdict(trainer.config),
+            "method": method.name,
+            "observations": len(labelled),
+            "seconds": seconds,
+            "continued_from": stored.id,
+            "trained_tasks": sorted(present),
+        },
+        stored.curve + curve,
+        taskset.to_bytes(trainer.policy, trainer.config, obs.shape[1], trainer),
+        stored.updates,
+    )
     last = curve[-50:]
-    return {"status": "continued", "policy": pid, "continued_from": stored.id, "episodes": n,
-            "observations": len(labelled), "tasks": matrix.n_tasks, "actions": len(stored.slots), "seconds": seconds,
-            "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
-            "greedy_accuracy": greedy_accuracy(trainer.policy, obs, targets, mask)}
+    return {
+        "status": "continued",
+        "policy": pid,
+        "continued_from": stored.id,
+        "episodes": n,
+        "observations": len(labelled),
+        "tasks": matrix.n_tasks,
+        "actions": len(stored.slots),
+        "seconds": seconds,
+        "final_accuracy": float(np.mean([c["accuracy"] for c in last])),
+        "greedy_accuracy": greedy_accuracy(trainer.policy, obs, targets, mask),
+    }
 
 
-def _store(kb: KnowledgeBase, revision: int, slots: list[int | None], settings: dict, curve: list[dict],
-           state: bytes, updates: int) -> int:
+def _store(
+    kb: KnowledgeBase,
+    revision: int,
+    slots: list[int | None],
+    settings: dict,
+    curve: list[dict],
+    state: bytes,
+    updates: int,
+) -> int:
     """A new current policy row: which task each action stands for, settings, curve, weights."""
     now = utcnow()
     with kb.begin() as conn:
-        return conn.execute(insert(Policy).returning(Policy.id), {
-            "kind": KIND, "kb_revision": revision, "slots": slots, "config": settings, "curve": curve,
-            "state": state, "updates": updates, "created_at": now, "updated_at": now}).scalar_one()
+        return conn.execute(
+            insert(Policy).returning(Policy.id),
+            {
+                "kind": KIND,
+                "kb_revision": revision,
+                "slots": slots,
+                "config": settings,
+                "curve": curve,
+                "state": state,
+                "updates": updates,
+                "created_at": now,
+                "updated_at": now,
+            },
+        ).scalar_one()
 
 
 def greedy_accuracy(policy: taskset.TaskSetPolicy, obs: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> float:
@@ -227,38 +311,55 @@ def load(kb: KnowledgeBase) -> StoredPolicy | None:
 
 
 @cache
-def _newest():  # read by every step of capa adapt and serve: built once
-    return select(Policy.id, Policy.updates, Policy.slots).where(Policy.kind == KIND).order_by(Policy.id.desc()).limit(1)
+def _newest() -> Select:  # read by every step of capa adapt and serve: built once
+    return (
+        select(Policy.id, Policy.updates, Policy.slots).where(Policy.kind == KIND).order_by(Policy.id.desc()).limit(1)
+    )
 
 
-def version(conn) -> tuple | None:
+def version(conn: Connection) -> tuple | None:
     """What changes whenever the newest policy does (retrained, taught online, given an action):
     a process holding it in memory compares this to know it must read it again."""
     row = conn.execute(_newest()).first()
     return None if row is None else (row[0], row[1], list(row[2]))
 
 
-def load_in(conn) -> StoredPolicy | None:
+def load_in(conn: Connection) -> StoredPolicy | None:
     """The newest task-set policy, read in the caller's transaction."""
     table = Policy.__table__
-    row = conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
+    row = (
+        conn.execute(select(table).where(table.c.kind == KIND).order_by(table.c.id.desc()).limit(1)).mappings().first()
+    )
     if row is None:
         return None
     policy, config, optim = taskset.from_bytes(row["state"])
     settings = row["config"] or {}
     # A policy stored before trained tasks were recorded: every task it has an action for.
     trained = settings.get("trained_tasks", [t for t in row["slots"] if t is not None])
-    return StoredPolicy(row["id"], policy, config, list(row["slots"]), row["kb_revision"], list(row["curve"]),
-                        row["updates"], optim, settings.get("method", DEFAULT_METHOD), frozenset(trained))
+    return StoredPolicy(
+        row["id"],
+        policy,
+        config,
+        list(row["slots"]),
+        row["kb_revision"],
+        list(row["curve"]),
+        row["updates"],
+        optim,
+        settings.get("method", DEFAULT_METHOD),
+        frozenset(trained),
+    )
 
 
 def current_revision(kb: KnowledgeBase) -> int | None:
     with kb.begin() as conn:
-        return conn.execute(select(Policy.kb_revision).where(Policy.kind == KIND)
-                            .order_by(Policy.id.desc()).limit(1)).scalar()
+        return conn.execute(
+            select(Policy.kb_revision).where(Policy.kind == KIND).order_by(Policy.id.desc()).limit(1)
+        ).scalar()
 
 
-def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_tasks: int):
+def stream_features(
+    kb: KnowledgeBase, jsonl: str | None, method_name: str, max_tasks: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Features, right slots and action mask for the KB's labelled observations or a labelled
     JSONL stream (a novel observation's right set is its `similar_to` task's)."""
     from capa.services.jsonl import read_lines
@@ -281,8 +382,14 @@ def stream_features(kb: KnowledgeBase, jsonl: str | None, method_name: str, max_
     return obs, targets, slot_mask(slots)
 
 
-def make_env(db: str = "sqlite:///capa.db", jsonl: str | None = None, method: str = DEFAULT_METHOD,
-             max_tasks: int = 64, episode_length: int = 32, shuffle: bool = True) -> HRITaskSelect:
+def make_env(
+    db: str = "sqlite:///capa.db",
+    jsonl: str | None = None,
+    method: str = DEFAULT_METHOD,
+    max_tasks: int = 64,
+    episode_length: int = 32,
+    shuffle: bool = True,
+) -> HRITaskSelect:
     """`gym.make("capa/HRITaskSelect-v0", db=..., jsonl=...)`: the env over a knowledge base's
     labelled observations, or over a labelled JSONL stream."""
     with KnowledgeBase(db) as kb:

@@ -15,6 +15,7 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING
 
 from capa import __version__
 from capa.errors import CapaError, InputError
@@ -23,6 +24,11 @@ from capa.rl import aba, spaces
 from capa.rl.learners import canonical, make_config
 from capa.services import presets
 from capa.services.executors import Executor
+
+if TYPE_CHECKING:
+    from typing import Any
+
+    from optuna.trial import Trial
 
 log = logging.getLogger(__name__)
 
@@ -46,17 +52,29 @@ class TuneSpec:
     fixed: dict[str, str] = field(default_factory=dict)  # --set: the same for every setting
 
     def config(self) -> aba.ABAConfig:
-        return aba.ABAConfig(condition="simple", trials=self.trials, seed=self.seed, max_epochs=self.max_epochs,
-                             success_window=self.success_window)
+        return aba.ABAConfig(
+            condition="simple",
+            trials=self.trials,
+            seed=self.seed,
+            max_epochs=self.max_epochs,
+            success_window=self.success_window,
+        )
 
     def identity(self, params: tuple[spaces.Param, ...]) -> dict:
         """What a study is fixed to: resuming it with anything else would mix two searches."""
-        return {"learner": self.learner, "trials": self.trials, "seed": self.seed, "max_epochs": self.max_epochs,
-                "success_window": self.success_window, "every": self.every, "fixed": self.fixed,
-                "space": {p.name: p.describe() for p in params}}
+        return {
+            "learner": self.learner,
+            "trials": self.trials,
+            "seed": self.seed,
+            "max_epochs": self.max_epochs,
+            "success_window": self.success_window,
+            "every": self.every,
+            "fixed": self.fixed,
+            "space": {p.name: p.describe() for p in params},
+        }
 
 
-def optuna_module():
+def optuna_module() -> Any:
     try:
         import optuna
     except ImportError:
@@ -75,7 +93,7 @@ def heartbeat_seconds() -> int:
     return int(raw)
 
 
-def storage(kb: KnowledgeBase, heartbeat: bool = False):
+def storage(kb: KnowledgeBase, heartbeat: bool = False) -> Any:
     """Optuna's RDB storage on the KB's URL. With `heartbeat`, each setting being tried records
     a heartbeat, and a setting whose process was killed (no heartbeat for 3 intervals) is marked
     failed when the study is next optimised, instead of staying `running` for ever."""
@@ -108,8 +126,12 @@ def storage(kb: KnowledgeBase, heartbeat: bool = False):
     raise AssertionError("unreachable")
 
 
-def tune(kb: KnowledgeBase, spec: TuneSpec, executor: Executor,
-         progress: Callable[[int, int], None] = lambda done, total: None) -> dict:
+def tune(
+    kb: KnowledgeBase,
+    spec: TuneSpec,
+    executor: Executor,
+    progress: Callable[[int, int], None] = lambda done, total: None,
+) -> dict:
     """Try `spec.settings` more settings in study `spec.study`; the study's summary."""
     optuna = optuna_module()
     learner = canonical(spec.learner)
@@ -123,7 +145,7 @@ def tune(kb: KnowledgeBase, spec: TuneSpec, executor: Executor,
     config = spec.config()
     study = open_study(kb, spec.study, spec.seed, spec.every, spec.identity(params))
 
-    def objective(trial) -> float:
+    def objective(trial: Trial) -> float:
         settings = {**spec.fixed, **spaces.suggest_all(params, trial)}
 
         def report(epochs: int, cap: int, value: float | None) -> bool:
@@ -141,14 +163,24 @@ def tune(kb: KnowledgeBase, spec: TuneSpec, executor: Executor,
         return outcome.value
 
     n_jobs = max(1, executor.workers) if executor.name == "ray" else 1
-    study.optimize(objective, n_trials=spec.settings, n_jobs=n_jobs, callbacks=[counter(progress, spec.settings)],
-                   catch=(InputError,))
+    study.optimize(
+        objective,
+        n_trials=spec.settings,
+        n_jobs=n_jobs,
+        callbacks=[counter(progress, spec.settings)],
+        catch=(InputError,),
+    )
     summary = show(kb, spec.study)
     best = summary["best"]
     if best is not None:
-        presets.save(kb, spec.study, learner, {**spec.fixed, **best["params"]},
-                     f"capa tune study {spec.study}, setting {best['number']}: {best['reached']}/{spec.trials} "
-                     f"trials met the rule in A1, median epochs {median_text(best['median_epochs'], spec.max_epochs)}")
+        presets.save(
+            kb,
+            spec.study,
+            learner,
+            {**spec.fixed, **best["params"]},
+            f"capa tune study {spec.study}, setting {best['number']}: {best['reached']}/{spec.trials} "
+            f"trials met the rule in A1, median epochs {median_text(best['median_epochs'], spec.max_epochs)}",
+        )
         summary["preset"] = spec.study
     return summary
 
@@ -159,30 +191,36 @@ def median_text(median: float, cap: int) -> str:
     return f">{cap}" if median > cap else f"{median:g}"
 
 
-def open_study(kb: KnowledgeBase, name: str, seed: int, every: int, identity: dict, **extra_attrs):
+def open_study(kb: KnowledgeBase, name: str, seed: int, every: int, identity: dict, **extra_attrs: object) -> Any:
     """Study `name` (made if new, maximised, TPE seeded, median pruner after `every`-epoch
     reports); one already made with another `identity` is refused."""
     optuna = optuna_module()
     study = optuna.create_study(
-        study_name=name, storage=storage(kb, heartbeat=True), direction="maximize", load_if_exists=True,
+        study_name=name,
+        storage=storage(kb, heartbeat=True),
+        direction="maximize",
+        load_if_exists=True,
         sampler=optuna.samplers.TPESampler(seed=seed),
-        pruner=optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=WARMUP_REPORTS * every))
+        pruner=optuna.pruners.MedianPruner(n_startup_trials=STARTUP_TRIALS, n_warmup_steps=WARMUP_REPORTS * every),
+    )
     if study.user_attrs:
         differ = [k for k, v in identity.items() if study.user_attrs.get(k) != _jsonable(v)]
         if differ:
-            raise InputError(f"study {name!r} was made with other {', '.join(differ)}; "
-                             "give another --study (`capa tune show STUDY` shows its settings)")
+            raise InputError(
+                f"study {name!r} was made with other {', '.join(differ)}; "
+                "give another --study (`capa tune show STUDY` shows its settings)"
+            )
     else:
         for key, value in {**identity, "capa": __version__, **extra_attrs}.items():
             study.set_user_attr(key, value)
     return study
 
 
-def counter(progress: Callable[[int, int], None], total: int):
+def counter(progress: Callable[[int, int], None], total: int) -> Callable[[Any, Any], None]:
     """An Optuna callback: `progress(settings finished, total)`."""
     done = 0
 
-    def counted(study, trial) -> None:
+    def counted(study: Any, trial: Any) -> None:
         nonlocal done
         done += 1
         progress(done, total)
@@ -190,7 +228,7 @@ def counter(progress: Callable[[int, int], None], total: int):
     return counted
 
 
-def _jsonable(value):
+def _jsonable(value: object) -> Any:
     import json
 
     return json.loads(json.dumps(value))
@@ -201,10 +239,17 @@ def list_studies(kb: KnowledgeBase) -> list[dict]:
     rows = []
     for s in optuna.get_all_study_summaries(storage(kb), include_best_trial=True):
         best = s.best_trial
-        rows.append({"study": s.study_name, "learner": s.user_attrs.get("learner"), "settings_tried": s.n_trials,
-                     "best_value": best.value if best else None,
-                     "best_reached": best.user_attrs.get("reached") if best else None,
-                     "trials": s.user_attrs.get("trials"), "started": s.datetime_start})
+        rows.append(
+            {
+                "study": s.study_name,
+                "learner": s.user_attrs.get("learner"),
+                "settings_tried": s.n_trials,
+                "best_value": best.value if best else None,
+                "best_reached": best.user_attrs.get("reached") if best else None,
+                "trials": s.user_attrs.get("trials"),
+                "started": s.datetime_start,
+            }
+        )
     return rows
 
 
@@ -216,11 +261,20 @@ def show(kb: KnowledgeBase, name: str) -> dict:
         raise InputError(f"no study {name!r}; `capa tune list` shows them") from None
     tried = []
     for t in study.trials:
-        tried.append({"number": t.number, "state": t.state.name.lower(), "value": t.value, "params": dict(t.params),
-                      "reached": t.user_attrs.get("reached"), "median_epochs": t.user_attrs.get("median_epochs"),
-                      "seconds": t.user_attrs.get("seconds"),
-                      "last_report": (max(t.intermediate_values), t.intermediate_values[max(t.intermediate_values)])
-                      if t.intermediate_values else None})
+        tried.append(
+            {
+                "number": t.number,
+                "state": t.state.name.lower(),
+                "value": t.value,
+                "params": dict(t.params),
+                "reached": t.user_attrs.get("reached"),
+                "median_epochs": t.user_attrs.get("median_epochs"),
+                "seconds": t.user_attrs.get("seconds"),
+                "last_report": (max(t.intermediate_values), t.intermediate_values[max(t.intermediate_values)])
+                if t.intermediate_values
+                else None,
+            }
+        )
     complete = [t for t in tried if t["state"] == "complete"]
     best = max(complete, key=lambda t: t["value"]) if complete else None
     if best is not None:

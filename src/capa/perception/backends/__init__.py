@@ -57,8 +57,14 @@ def resolve(stage: str, backend: str | None, url: str | None, model: str | None)
     if backend == "stub":
         model = StubVision.model if stage == "vision" else StubText.model
         return StageConfig(stage, backend, None, model, defaulted)
-    return StageConfig(stage, backend, canonical_url(backend, url or DEFAULT_URLS[backend]),
-                       model or DEFAULT_MODELS[(backend, stage)], defaulted, model_given=model is not None)
+    return StageConfig(
+        stage,
+        backend,
+        canonical_url(backend, url or DEFAULT_URLS[backend]),
+        model or DEFAULT_MODELS[(backend, stage)],
+        defaulted,
+        model_given=model is not None,
+    )
 
 
 def served_models(config: StageConfig, http: HttpOptions) -> list[str] | None:
@@ -70,8 +76,11 @@ def served_models(config: StageConfig, http: HttpOptions) -> list[str] | None:
     path, key, field = ("/v1/models", "data", "id") if config.backend == "openai" else ("/api/tags", "models", "name")
     headers = {"Authorization": f"Bearer {os.environ['CAPA_API_KEY']}"} if os.environ.get("CAPA_API_KEY") else {}
     try:
-        response = httpx.get(config.url + path, headers=headers,
-                             timeout=httpx.Timeout(http.connect_timeout, connect=http.connect_timeout))
+        response = httpx.get(
+            config.url + path,
+            headers=headers,
+            timeout=httpx.Timeout(http.connect_timeout, connect=http.connect_timeout),
+        )
         entries = response.json().get(key) if response.status_code == 200 else None
     except (httpx.HTTPError, ValueError, AttributeError):
         return None
@@ -94,33 +103,38 @@ def settle_model(config: StageConfig, http: HttpOptions, asked: dict | None = No
         return config, None
     from dataclasses import replace
 
-    note = (f"the {config.stage} model {config.model} is not served at {config.url}, which serves one model, "
-            f"{served[0]}: using it (--{config.stage}-model names another)")
+    note = (
+        f"the {config.stage} model {config.model} is not served at {config.url}, which serves one model, "
+        f"{served[0]}: using it (--{config.stage}-model names another)"
+    )
     return replace(config, model=served[0]), note
 
 
-def _stub(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
+def _stub(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget) -> Any:
     return StubVision() if config.stage == "vision" else StubText()
 
 
-def _ollama(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
+def _ollama(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget) -> Any:
     assert config.url is not None  # only the stub has none (resolve)
     return ollama.Ollama(config.url, config.model, seed=seed, http=http, tokens=tokens)
 
 
-def _openai(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget):
+def _openai(config: StageConfig, seed: int, http: HttpOptions, tokens: TokenBudget) -> Any:
     assert config.url is not None
-    return openai.OpenAICompatible(config.url, config.model, api_key=os.environ.get("CAPA_API_KEY") or None,
-                                   seed=seed, http=http, tokens=tokens)
+    return openai.OpenAICompatible(
+        config.url, config.model, api_key=os.environ.get("CAPA_API_KEY") or None, seed=seed, http=http, tokens=tokens
+    )
 
 
 # name -> what builds a stage's backend from its resolved config
 BACKENDS: Registry[Callable[[StageConfig, int, HttpOptions, TokenBudget], Any]] = Registry(
-    "backend", {"ollama": _ollama, "openai": _openai, "stub": _stub})
+    "backend", {"ollama": _ollama, "openai": _openai, "stub": _stub}
+)
 
 
-def build(config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions(),
-          tokens: TokenBudget = TokenBudget()):
+def build(
+    config: StageConfig, *, seed: int = 0, http: HttpOptions = HttpOptions(), tokens: TokenBudget = TokenBudget()
+) -> Any:
     return BACKENDS.choose(config.backend)(config, seed, http, tokens)
 
 

@@ -19,9 +19,15 @@ __all__ = ["KEYWORD_TOKENS", "TokenBudget"]  # re-exported: the budgets live whe
 
 KEYWORDS_SCHEMA = {
     "type": "object",
-    "properties": {"keywords": {
-        "type": "array", "minItems": 1, "maxItems": MAX_KEYWORDS, "uniqueItems": True,
-        "items": {"type": "string", "minLength": 1, "maxLength": MAX_KEYWORD_CHARS}}},
+    "properties": {
+        "keywords": {
+            "type": "array",
+            "minItems": 1,
+            "maxItems": MAX_KEYWORDS,
+            "uniqueItems": True,
+            "items": {"type": "string", "minLength": 1, "maxLength": MAX_KEYWORD_CHARS},
+        }
+    },
     "required": ["keywords"],
     "additionalProperties": False,
 }
@@ -58,7 +64,9 @@ CUT_OFF = " [cut off at the token budget]"  # marks a description that stopped a
 
 def mark_cut_off(text: str, frame: Keyframe, budget: int) -> str:
     """A description that stopped at the token budget: kept, marked, and said once in the log."""
-    log.warning("%s frame %d: the description stopped at %d tokens (--vision-max-tokens)", frame.source, frame.index, budget)
+    log.warning(
+        "%s frame %d: the description stopped at %d tokens (--vision-max-tokens)", frame.source, frame.index, budget
+    )
     return text.rstrip() + CUT_OFF
 
 

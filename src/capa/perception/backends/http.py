@@ -37,6 +37,7 @@ class HttpOptions:
 
         if not (self.connect_timeout > 0 and self.read_timeout > 0 and self.attempts >= 1 and self.restart_budget >= 0):
             raise InputError("--connect-timeout and --read-timeout must be > 0, --retries >= 0")
+
     backoff: float = 0.5  # s: waits are backoff * 2^n, at most backoff_max
     backoff_max: float = 8.0
 
@@ -137,7 +138,9 @@ class JsonClient:
                     wait = max(wait, asked)
                 if bridging:
                     wait = min(wait, left)
-                log.info("%s%s: %s; retrying in %.1f s (attempt %d)", self.base_url, path, reason(err), wait, attempt + 1)
+                log.info(
+                    "%s%s: %s; retrying in %.1f s (attempt %d)", self.base_url, path, reason(err), wait, attempt + 1
+                )
                 await asyncio.sleep(wait)
                 continue
             self._answered = True
@@ -147,8 +150,10 @@ class JsonClient:
         if isinstance(err, httpx.ConnectError):
             return Unavailable(f"cannot connect to {self.base_url} after {attempts} attempts - is the server running?")
         if isinstance(err, httpx.TimeoutException):
-            return Unavailable(f"{self.base_url}{path} timed out after {attempts} attempts"
-                               f" (read timeout {self.options.read_timeout:g} s)")
+            return Unavailable(
+                f"{self.base_url}{path} timed out after {attempts} attempts"
+                f" (read timeout {self.options.read_timeout:g} s)"
+            )
         if isinstance(err, httpx.TransportError):
             return Unavailable(f"{self.base_url}{path}: {type(err).__name__} after {attempts} attempts")
         return err
@@ -156,13 +161,17 @@ class JsonClient:
     async def _once(self, method: str, path: str, payload: dict | None) -> dict:
         response = await self._client.request(method, path, json=payload)
         if response.status_code >= 400:
-            raise StatusError(response.status_code, f"{self.base_url}{path} answered {response.status_code}: "
-                                                    f"{error_text(response)}", _retry_after(response))
+            raise StatusError(
+                response.status_code,
+                f"{self.base_url}{path} answered {response.status_code}: {error_text(response)}",
+                _retry_after(response),
+            )
         try:
             body = response.json()
         except ValueError:
-            raise BackendError(f"{self.base_url}{path} answered something that is not JSON: "
-                               f"{response.text[:80]!r}") from None
+            raise BackendError(
+                f"{self.base_url}{path} answered something that is not JSON: {response.text[:80]!r}"
+            ) from None
         if not isinstance(body, dict):
             raise BackendError(f"{self.base_url}{path} answered JSON that is not an object")
         return body

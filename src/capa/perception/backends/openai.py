@@ -43,8 +43,16 @@ def input_modalities(models: dict, model: str) -> set[str] | None:
 class OpenAICompatible:
     name = "openai"
 
-    def __init__(self, url: str, model: str, *, api_key: str | None = None, seed: int = 0,
-                 tokens: TokenBudget = TokenBudget(), http: HttpOptions = HttpOptions()) -> None:
+    def __init__(
+        self,
+        url: str,
+        model: str,
+        *,
+        api_key: str | None = None,
+        seed: int = 0,
+        tokens: TokenBudget = TokenBudget(),
+        http: HttpOptions = HttpOptions(),
+    ) -> None:
         self.url, self.model = api_base(url), model
         self.seed, self.tokens, self.has_key = seed, tokens, bool(api_key)
         self.slots: int | None = None  # what the server says it serves at once (llama.cpp /props)
@@ -57,8 +65,9 @@ class OpenAICompatible:
             return BackendError(f"{self.url} refused the key in CAPA_API_KEY ({status}); check it is this server's")
         return BackendError(f"{self.url} wants a key ({status}) and none was sent: set CAPA_API_KEY")
 
-    async def _complete(self, content, *, max_tokens: int, seed: int, temperature: float = 0.0,
-                        **extra) -> tuple[str, str | None]:
+    async def _complete(
+        self, content: str | list[dict], *, max_tokens: int, seed: int, temperature: float = 0.0, **extra: object
+    ) -> tuple[str, str | None]:
         payload = {
             "model": self.model,
             "messages": [{"role": "user", "content": content}],
@@ -86,21 +95,30 @@ class OpenAICompatible:
 
     async def describe(self, frame: Keyframe, prompt: str) -> str:
         data_url = "data:image/jpeg;base64," + base64.b64encode(frame.jpeg).decode("ascii")
-        text, finish = await self._complete([
-            {"type": "text", "text": prompt},
-            {"type": "image_url", "image_url": {"url": data_url}},
-        ], max_tokens=self.tokens.description, seed=self.seed)
+        text, finish = await self._complete(
+            [
+                {"type": "text", "text": prompt},
+                {"type": "image_url", "image_url": {"url": data_url}},
+            ],
+            max_tokens=self.tokens.description,
+            seed=self.seed,
+        )
         return mark_cut_off(text, frame, self.tokens.description) if finish == "length" else text
 
     async def keywords(self, description: str, prompt: str, attempt: int = 0) -> str:
         if self.llama_cpp:  # its grammar for the schema lets a model loop on white space; this one does not
             shape: dict = {"grammar": KEYWORDS_GRAMMAR}
         else:
-            shape = {"response_format": {"type": "json_schema",
-                                         "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA}}}
+            shape = {
+                "response_format": {
+                    "type": "json_schema",
+                    "json_schema": {"name": "keywords", "strict": True, "schema": KEYWORDS_SCHEMA},
+                }
+            }
         budget = self.tokens.keywords * (2 if attempt else 1)
-        text, finish = await self._complete(prompt, max_tokens=budget, seed=self.seed + attempt,
-                                            temperature=0.3 if attempt else 0.0, **shape)
+        text, finish = await self._complete(
+            prompt, max_tokens=budget, seed=self.seed + attempt, temperature=0.3 if attempt else 0.0, **shape
+        )
         if finish == "length":
             raise Truncated(f"the keyword answer was cut off at {budget} tokens (--text-max-tokens)")
         return text
@@ -120,8 +138,10 @@ class OpenAICompatible:
             raise BackendError(f"model '{self.model}' is not served at {self.url}; it serves: {', '.join(served[:8])}")
         inputs = input_modalities(body, self.model)
         if need_vision and inputs is not None and "image" not in inputs:
-            raise BackendError(f"model '{self.model}' at {self.url} takes no images (its inputs: {', '.join(sorted(inputs))}); "
-                               "serve a vision model (llama.cpp: --mmproj PROJECTOR.gguf)")
+            raise BackendError(
+                f"model '{self.model}' at {self.url} takes no images (its inputs: {', '.join(sorted(inputs))}); "
+                "serve a vision model (llama.cpp: --mmproj PROJECTOR.gguf)"
+            )
 
     async def _ask_slots(self) -> None:
         """llama.cpp says how many requests it serves at once (`/props`: total_slots); more in

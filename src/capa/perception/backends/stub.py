@@ -21,8 +21,17 @@ from capa.perception.backends.base import BackendError
 from capa.perception.frames import Keyframe
 
 # Hue bins on OpenCV's 0-179 scale, upper bounds.
-_HUES = ((10, "red"), (22, "orange"), (35, "yellow"), (85, "green"), (100, "cyan"),
-         (130, "blue"), (150, "purple"), (170, "pink"), (180, "red"))
+_HUES = (
+    (10, "red"),
+    (22, "orange"),
+    (35, "yellow"),
+    (85, "green"),
+    (100, "cyan"),
+    (130, "blue"),
+    (150, "purple"),
+    (170, "pink"),
+    (180, "red"),
+)
 _GENERIC = frozenset({"keyword", "colour", "color", "frame", "motion", "face", "plain", "scene"})
 
 
@@ -76,7 +85,7 @@ def describe_pixels(frame: Keyframe) -> str:
     light = "dark" if value < 60 else "dim" if value < 120 else "bright"
     edges = float((cv2.Canny(gray, 100, 200) > 0).mean())
     texture = "cluttered" if edges > 0.08 else "plain" if edges < 0.02 else "textured"
-    colours = ' and '.join(colour_names(hsv)) or 'mixed colours'
+    colours = " and ".join(colour_names(hsv)) or "mixed colours"
     parts = [f"A {light}, {texture} scene: {colours}"]
     if frame.motion is not None:
         parts.append("still" if frame.motion < 0.003 else "moving" if frame.motion < 0.018 else "fast motion")

@@ -39,15 +39,15 @@ def all_permutations(n_actions: int) -> np.ndarray:
     return np.array(list(permutations(range(n_actions))), dtype=np.int64)
 
 
-def surprise(weights: np.ndarray, variance: np.ndarray, obs: np.ndarray, labels: np.ndarray,
-             next_obs: np.ndarray) -> float:
+def surprise(
+    weights: np.ndarray, variance: np.ndarray, obs: np.ndarray, labels: np.ndarray, next_obs: np.ndarray
+) -> float:
     """Mean over the transitions of sum_i (prediction error_i)^2 / variance_i."""
     predicted = predict_rows(obs, weights[labels])
     return float(((next_obs - predicted) ** 2 / variance).sum(axis=1).mean())
 
 
-def absorbed_surprise(ctx: Context, obs: np.ndarray, labels: np.ndarray, next_obs: np.ndarray,
-                      ridge: float) -> float:
+def absorbed_surprise(ctx: Context, obs: np.ndarray, labels: np.ndarray, next_obs: np.ndarray, ridge: float) -> float:
     """The probe's surprise once the context's model has learned from the probe too.
 
     A model that was only extrapolating absorbs new states: they pull its fit where it had
@@ -63,8 +63,15 @@ def absorbed_surprise(ctx: Context, obs: np.ndarray, labels: np.ndarray, next_ob
     return surprise(weights, ctx.variance, obs, labels, next_obs)
 
 
-def explain(contexts: list[Context], obs: np.ndarray, env_actions: np.ndarray, next_obs: np.ndarray,
-            perms: np.ndarray, sensors: Sensors | None = None, hold: Hold = None) -> tuple[int, int, np.ndarray]:
+def explain(
+    contexts: list[Context],
+    obs: np.ndarray,
+    env_actions: np.ndarray,
+    next_obs: np.ndarray,
+    perms: np.ndarray,
+    sensors: Sensors | None = None,
+    hold: Hold = None,
+) -> tuple[int, int, np.ndarray]:
     """The (context, permutation) whose model predicts the probe best under one sensor map
     (the identity by default), and the whole (contexts x permutations) table of surprises."""
     sensors = sensors or Sensors.identity(obs.shape[1])

@@ -35,8 +35,9 @@ class Coping:
         """A later change was decided: what waited, or was harmless, is no longer the question."""
         self.pending[t] = self.harmless[t] = None
 
-    def end_epochs(self, terminated: np.ndarray, truncated: np.ndarray, step: int
-                   ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    def end_epochs(
+        self, terminated: np.ndarray, truncated: np.ndarray, step: int
+    ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
         """The epochs that just ended: (trials that stopped coping, trials whose waiting or
         harmless change is declared now, the events to record)."""
         done = terminated | truncated

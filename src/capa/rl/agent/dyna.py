@@ -42,8 +42,9 @@ class Imagination:
         default = np.array([1.0, -1.0])
         return np.where(self.reward_count > 0, self.reward_sum / np.maximum(self.reward_count, 1), default)
 
-    def imagine(self, model: ForwardModel, obs: np.ndarray, actions: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def imagine(
+        self, model: ForwardModel, obs: np.ndarray, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Next states, rewards and terminal flags of (T, B) states and actions under each
         trial's model."""
         t, b, d = obs.shape

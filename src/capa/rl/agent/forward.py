@@ -77,4 +77,3 @@ class ForwardModel:
     def predict(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
         """Next states for each trial's (obs, action)."""
         return predict_rows(obs, self.weights[np.arange(len(obs)), actions])
-

@@ -96,8 +96,9 @@ def by_action(errors: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return np.where(total > 0, 1.0 - (left**2).sum(axis=0) / np.where(total > 0, total, 1.0), 0.0)
 
 
-def rise(errors: np.ndarray, variance: np.ndarray, jacobians: np.ndarray, labels: np.ndarray,
-         follows: np.ndarray) -> np.ndarray:
+def rise(
+    errors: np.ndarray, variance: np.ndarray, jacobians: np.ndarray, labels: np.ndarray, follows: np.ndarray
+) -> np.ndarray:
     """(d,) per reading, how many times its error variance rose on the probe - if noise explains
     the probe: all ones where it does not (no reading rose, or one that rose has errors noise
     cannot give). `errors` (n, d) the current explanation's, `variance` (d,) its context's,

@@ -72,8 +72,15 @@ class Probe:
         return self.obs[rows], np.argsort(perm)[self.env_actions[rows - delay]], self.next_obs[rows]
 
 
-def search(contexts: list[Context], probe: Probe, perms: np.ndarray, current: Explanation, free: np.ndarray,
-           hold: Hold = None, keep: float = 10.0) -> tuple[Explanation, list[Explanation], list[int]]:
+def search(
+    contexts: list[Context],
+    probe: Probe,
+    perms: np.ndarray,
+    current: Explanation,
+    free: np.ndarray,
+    hold: Hold = None,
+    keep: float = 10.0,
+) -> tuple[Explanation, list[Explanation], list[int]]:
     """Every stored context under every hypothesis above. Returns the chosen explanation, the
     others (best first, for `refine`), and the suspect readings.
 
@@ -126,8 +133,16 @@ def _relative_maps(current: Sensors, dims: list[int]) -> list[Sensors]:
     return out
 
 
-def refine(contexts: list[Context], probe: Probe, perms: np.ndarray, candidates: list[Explanation],
-           dims: list[int], enough: float, hold: Hold = None, tries: int = 3) -> Explanation | None:
+def refine(
+    contexts: list[Context],
+    probe: Probe,
+    perms: np.ndarray,
+    candidates: list[Explanation],
+    dims: list[int],
+    enough: float,
+    hold: Hold = None,
+    tries: int = 3,
+) -> Explanation | None:
     """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
     one suspect reading at a time, then, if none of those brings the surprise to `enough`,
     for two at a time (MAX_ALTERED): the fewest corrections that explain the probe (a

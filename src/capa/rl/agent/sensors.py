@@ -60,8 +60,11 @@ class Sensors:
         parts = []
         for i, (src, g, b) in enumerate(zip(self.order, self.gain, self.bias)):
             if (src, g, b) != (i, 1.0, 0.0):
-                parts.append(f"{i}={'-' if g < 0 else ''}{src}" + (f"x{abs(g):.3g}" if abs(g) != 1.0 else "")
-                             + (f"{b:+.3g}" if b else ""))
+                parts.append(
+                    f"{i}={'-' if g < 0 else ''}{src}"
+                    + (f"x{abs(g):.3g}" if abs(g) != 1.0 else "")
+                    + (f"{b:+.3g}" if b else "")
+                )
         return ",".join(parts) or "identity"
 
 
@@ -80,7 +83,9 @@ def signed_permutations(d: int, dims: list[int]) -> list[Sensors]:
     return out
 
 
-def readings(sensors: list[Sensors], obs: np.ndarray, next_obs: np.ndarray, hold: Hold):
+def readings(
+    sensors: list[Sensors], obs: np.ndarray, next_obs: np.ndarray, hold: Hold
+) -> tuple[np.ndarray, np.ndarray]:
     """(G, N, d) inputs and targets under each map, held inputs held (as the agent sees them)."""
     order = np.array([s.order for s in sensors])
     gain = np.array([s.gain for s in sensors])[:, None, :]
@@ -95,8 +100,15 @@ def readings(sensors: list[Sensors], obs: np.ndarray, next_obs: np.ndarray, hold
     return x, y
 
 
-def errors(weights: np.ndarray, variance: np.ndarray, labels: np.ndarray, obs: np.ndarray, next_obs: np.ndarray,
-           sensors: list[Sensors], hold: Hold = None) -> np.ndarray:
+def errors(
+    weights: np.ndarray,
+    variance: np.ndarray,
+    labels: np.ndarray,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    sensors: list[Sensors],
+    hold: Hold = None,
+) -> np.ndarray:
     """(G, N, d) normalised prediction errors of the context's model under each map."""
     x, y = readings(sensors, obs.astype(np.float64), next_obs.astype(np.float64), hold)
     g, n, d = x.shape
@@ -105,7 +117,15 @@ def errors(weights: np.ndarray, variance: np.ndarray, labels: np.ndarray, obs: n
     return (y - predicted) / np.sqrt(variance)
 
 
-def surprises(weights, variance, labels, obs, next_obs, sensors: list[Sensors], hold: Hold = None) -> np.ndarray:
+def surprises(
+    weights: np.ndarray,
+    variance: np.ndarray,
+    labels: np.ndarray,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    sensors: list[Sensors],
+    hold: Hold = None,
+) -> np.ndarray:
     """(G,) mean over the transitions of sum_i error_i^2 / variance_i, per map."""
     return (errors(weights, variance, labels, obs, next_obs, sensors, hold) ** 2).sum(axis=2).mean(axis=1)
 
@@ -120,8 +140,17 @@ def suspects(per_reading: np.ndarray, free: np.ndarray) -> list[int]:
     return sorted(out[:MAX_SUSPECTS])
 
 
-def fit_affine(weights, variance, labels, obs, next_obs, base: Sensors, dims: list[int], hold: Hold = None,
-               iterations: int = 12) -> tuple[Sensors, float]:
+def fit_affine(
+    weights: np.ndarray,
+    variance: np.ndarray,
+    labels: np.ndarray,
+    obs: np.ndarray,
+    next_obs: np.ndarray,
+    base: Sensors,
+    dims: list[int],
+    hold: Hold = None,
+    iterations: int = 12,
+) -> tuple[Sensors, float]:
     """`base` with a gain and a bias per reading in `dims` fitted to the probe (damped
     Gauss-Newton), and its surprise."""
     d = len(base.order)
@@ -139,8 +168,9 @@ def fit_affine(weights, variance, labels, obs, next_obs, base: Sensors, dims: li
     start = theta.copy()
 
     def residuals(params_list: list[np.ndarray]) -> np.ndarray:
-        data = errors(weights, variance, labels, obs, next_obs, [make(p) for p in params_list],
-                      hold).reshape(len(params_list), -1)
+        data = errors(weights, variance, labels, obs, next_obs, [make(p) for p in params_list], hold).reshape(
+            len(params_list), -1
+        )
         # A weak pull to no correction: what the probe cannot tell (where the cart stands:
         # nothing in the dynamics depends on it) stays uncorrected.
         prior = PRIOR * (np.array(params_list) - start) / units

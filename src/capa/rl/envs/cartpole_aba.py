@@ -48,9 +48,19 @@ class CartPoleABA(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, *, preset: str = "seed", physics: Physics | None = None, changed: bool = False,
-                 change: str | Change | Changes = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
-                 act_noise: float = 0.0, zero_action: bool = False, change_steps: int = DRIFT_STEPS) -> None:
+    def __init__(
+        self,
+        *,
+        preset: str = "seed",
+        physics: Physics | None = None,
+        changed: bool = False,
+        change: str | Change | Changes = "invert",
+        phase_signal: bool = False,
+        obs_noise: float = 0.0,
+        act_noise: float = 0.0,
+        zero_action: bool = False,
+        change_steps: int = DRIFT_STEPS,
+    ) -> None:
         self.physics = physics or PRESETS[preset]
         self.change = Changes.parse(change, change_steps)
         self.changed = changed
@@ -82,7 +92,7 @@ class CartPoleABA(gym.Env):
             obs = np.append(obs, np.float32(self.changed))
         return obs
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         low, high = maybe_parse_reset_bounds(options, -0.05, 0.05)
         self.state = self.np_random.uniform(low=low, high=high, size=(4,))
@@ -90,7 +100,7 @@ class CartPoleABA(gym.Env):
         self._pending = [None] * self.change.delay
         return self._observe(), {}
 
-    def step(self, action):
+    def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         assert self.state is not None, "call reset before step"
         p = self.physics
         applied: int | None = int(action)
@@ -102,11 +112,13 @@ class CartPoleABA(gym.Env):
         if self.changed and self.change.ramps:
             ramped, push = self.change.dynamics(p, np.array([self.b_steps]))
             factor = factor * float(push[0])
-            physics = replace(physics, **{k: float(v[0]) for k, v in ramped.items()})
+            ramped_now: dict[str, Any] = {k: float(v[0]) for k, v in ramped.items()}
+            physics = replace(physics, **ramped_now)
         force = 0.0 if applied is None else PUSH[applied] * p.force_mag * factor
         if self.act_noise:
             force *= 1.0 + self.np_random.normal(0.0, self.act_noise)
-        x, x_dot, theta, theta_dot = integrate(*self.state, force, physics)
+        x, x_dot, theta, theta_dot = self.state
+        x, x_dot, theta, theta_dot = integrate(x, x_dot, theta, theta_dot, force, physics)
         self.b_steps += int(self.changed)
         self.state = np.array((x, x_dot, theta, theta_dot), dtype=np.float64)
         self.steps += 1

@@ -30,11 +30,15 @@ import math
 import re
 from dataclasses import dataclass, replace
 from functools import cache, cached_property
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.errors import InputError
 from capa.rl.envs.physics import Physics
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 OBS = 4  # physical readings a sensor change may touch (a phase signal is not one)
 THETA = 2  # index of the pole angle in the observation
@@ -46,8 +50,14 @@ _FACTORS = ("force", "force_right", "force_left", "push", "gravity", "length", "
 KINDS = ("invert", *_FACTORS, "delay", "swap", "flip", "scale", "offset", "bias", "friction")
 # The largest factor or offset that still describes a cart-pole: beyond it the Euler steps
 # overflow, or the first step ends every epoch, and a run would store nonsense.
-LIMITS = {**dict.fromkeys(_FACTORS, 100.0), "scale": 100.0, "offset": 0.2095,  # offset: the 12 deg fail angle
-          "bias": 2.4, "friction": 10.0, "delay": 50}  # bias: the track's half-length
+LIMITS = {
+    **dict.fromkeys(_FACTORS, 100.0),
+    "scale": 100.0,
+    "offset": 0.2095,  # offset: the 12 deg fail angle
+    "bias": 2.4,
+    "friction": 10.0,
+    "delay": 50,
+}  # bias: the track's half-length
 _POSITIVE = ("gravity", "length", "masspole", *RAMPS)
 _HELP = {"swap": "swap=I,J", "flip": "flip=I", "scale": "scale=I:K", "bias": "bias=I:B", "delay": "delay=N"}
 
@@ -162,7 +172,7 @@ class Change:
         """The quantity a gradual change ramps (None: the change is there at once)."""
         return RAMPS.get(self.kind)
 
-    def ramp_factor(self, b_steps, ramp_steps: int = DRIFT_STEPS):
+    def ramp_factor(self, b_steps: ArrayLike, ramp_steps: int = DRIFT_STEPS) -> np.ndarray:
         """A ramp's factor after `b_steps` steps of B (scalar or array): 1 at the start, the
         change's value from `ramp_steps` on."""
         return 1.0 + (self.value - 1.0) * np.minimum(1.0, np.asarray(b_steps) / ramp_steps)
@@ -289,7 +299,7 @@ class Changes:
     def ramps(self) -> tuple[Change, ...]:
         return tuple(c for c in self.parts if c.ramp)
 
-    def dynamics(self, p: Physics, b_steps) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    def dynamics(self, p: Physics, b_steps: ArrayLike) -> tuple[dict[str, np.ndarray], np.ndarray]:
         """For envs `b_steps` (array) into B: the physics quantities that ramp, per env, and the
         factor on each env's push (1 without a push ramp)."""
         b = np.asarray(b_steps)

@@ -56,8 +56,15 @@ class HRITaskSelect(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, features: np.ndarray, targets: np.ndarray, mask: np.ndarray, *,
-                 episode_length: int = 32, shuffle: bool = True) -> None:
+    def __init__(
+        self,
+        features: np.ndarray,
+        targets: np.ndarray,
+        mask: np.ndarray,
+        *,
+        episode_length: int = 32,
+        shuffle: bool = True,
+    ) -> None:
         features = np.asarray(features, dtype=np.float32)
         targets = np.asarray(targets, dtype=np.int64)
         keep = targets >= 0  # observations whose right set is known
@@ -76,7 +83,7 @@ class HRITaskSelect(gym.Env):
     def _info(self) -> dict[str, Any]:
         return {"action_mask": self.mask.copy(), "target": int(self.targets[self._order[self._t]])}
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         n = len(self.targets)
         if self.shuffle:
@@ -87,7 +94,7 @@ class HRITaskSelect(gym.Env):
         self._t = 0
         return self.features[self._order[0]].copy(), self._info()
 
-    def step(self, action):
+    def step(self, action: int | np.integer) -> tuple[np.ndarray, float, bool, bool, dict]:
         target = self.targets[self._order[self._t]]
         reward = 1.0 if int(action) == target else -1.0
         self._t += 1
@@ -95,4 +102,3 @@ class HRITaskSelect(gym.Env):
         if terminated:
             self._t -= 1  # the last observation again: what comes after the end is never used
         return self.features[self._order[self._t]].copy(), reward, terminated, False, self._info()
-

@@ -9,8 +9,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from typing import Any
+
+Num = float | np.ndarray  # the equations work on one env's scalars or on arrays of envs
 
 
 @dataclass(frozen=True)
@@ -44,7 +50,7 @@ PRESETS = {
 }
 
 
-def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
+def integrate(x: Num, x_dot: Num, theta: Num, theta_dot: Num, force: Num, p: Physics) -> tuple[Num, Num, Num, Num]:
     """One step of `p.tau` seconds in `p.substeps` Euler sub-steps; works on scalars or arrays."""
     dt = p.tau / p.substeps
     g = p.gravity
@@ -53,9 +59,7 @@ def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
         costheta, sintheta = np.cos(theta), np.sin(theta)
         push = force - drag * np.sign(x_dot) if drag else force
         temp = (push + p.polemass_length * theta_dot**2 * sintheta) / p.total_mass
-        thetaacc = (g * sintheta - costheta * temp) / (
-            p.length * (4.0 / 3.0 - p.masspole * costheta**2 / p.total_mass)
-        )
+        thetaacc = (g * sintheta - costheta * temp) / (p.length * (4.0 / 3.0 - p.masspole * costheta**2 / p.total_mass))
         xacc = temp - p.polemass_length * thetaacc * costheta / p.total_mass
         x = x + dt * x_dot
         x_dot = x_dot + dt * xacc
@@ -64,11 +68,21 @@ def integrate(x, x_dot, theta, theta_dot, force, p: Physics):
     return x, x_dot, theta, theta_dot
 
 
-def failed(x, theta, p: Physics):
+def failed(x: Num, theta: Num, p: Physics) -> Any:
     return (x < -p.x_threshold) | (x > p.x_threshold) | (theta < -p.theta_threshold) | (theta > p.theta_threshold)
 
 
-def _step_all(state, force, gravity, masscart, masspoles, lengths, tau, substeps, friction):  # pragma: no cover - jitted
+def _step_all(
+    state: np.ndarray,
+    force: np.ndarray,
+    gravity: np.ndarray,
+    masscart: float,
+    masspoles: np.ndarray,
+    lengths: np.ndarray,
+    tau: float,
+    substeps: int,
+    friction: float,
+) -> None:  # pragma: no cover - jitted
     """`integrate` for every row of `state` (n, 4) in place, row i under gravity[i], pole mass
     masspoles[i] and half-length lengths[i] (a ramp): the same operations in the same order,
     compiled, because 20 sub-steps of small numpy operations cost more in call overhead than in
@@ -86,9 +100,7 @@ def _step_all(state, force, gravity, masscart, masspoles, lengths, tau, substeps
             costheta, sintheta = np.cos(theta), np.sin(theta)
             push = f - drag * np.sign(x_dot) if drag else f
             temp = (push + polemass_length * theta_dot**2 * sintheta) / total_mass
-            thetaacc = (g * sintheta - costheta * temp) / (
-                length * (4.0 / 3.0 - masspole * costheta**2 / total_mass)
-            )
+            thetaacc = (g * sintheta - costheta * temp) / (length * (4.0 / 3.0 - masspole * costheta**2 / total_mass))
             xacc = temp - polemass_length * thetaacc * costheta / total_mass
             x = x + dt * x_dot
             x_dot = x_dot + dt * xacc
@@ -105,7 +117,9 @@ except ImportError:  # pragma: no cover - numba is a dependency; keep a slow pat
     pass
 
 
-def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics, per_row: dict[str, np.ndarray] | None = None) -> None:
+def integrate_rows(
+    state: np.ndarray, force: np.ndarray, p: Physics, per_row: dict[str, np.ndarray] | None = None
+) -> None:
     """`integrate` for every row of `state` in place; `per_row` ({"gravity": ..., "masspole":
     ..., "length": ...}, any of them, one value per row: a ramp) overrides `p`'s."""
     per_row = per_row or {}
@@ -114,5 +128,14 @@ def integrate_rows(state: np.ndarray, force: np.ndarray, p: Physics, per_row: di
         given = per_row.get(name)
         return np.full(len(state), getattr(p, name)) if given is None else np.ascontiguousarray(given, dtype=np.float64)
 
-    _step_all(state, np.ascontiguousarray(force, dtype=np.float64), column("gravity"), p.masscart,
-              column("masspole"), column("length"), p.tau, p.substeps, p.friction)
+    _step_all(
+        state,
+        np.ascontiguousarray(force, dtype=np.float64),
+        column("gravity"),
+        p.masscart,
+        column("masspole"),
+        column("length"),
+        p.tau,
+        p.substeps,
+        p.friction,
+    )

@@ -9,7 +9,7 @@ Episodes auto-reset on the same step: the returned observation is the new epoch'
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from gymnasium import spaces
@@ -20,13 +20,26 @@ from capa.rl.envs.cartpole_aba import PUSH, observation_space
 from capa.rl.envs.changes import DRIFT_STEPS, Change, Changes
 from capa.rl.envs.physics import PRESETS, Physics, failed, integrate_rows
 
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 
 class CartPoleABAVector(VectorEnv):
     metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int, *, preset: str = "seed", physics: Physics | None = None,
-                 change: str | Change | Changes = "invert", phase_signal: bool = False, obs_noise: float = 0.0,
-                 act_noise: float = 0.0, zero_action: bool = False, change_steps: int = DRIFT_STEPS) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        *,
+        preset: str = "seed",
+        physics: Physics | None = None,
+        change: str | Change | Changes = "invert",
+        phase_signal: bool = False,
+        obs_noise: float = 0.0,
+        act_noise: float = 0.0,
+        zero_action: bool = False,
+        change_steps: int = DRIFT_STEPS,
+    ) -> None:
         self.num_envs = num_envs
         self.physics = physics or PRESETS[preset]
         self.change = Changes.parse(change, change_steps)
@@ -50,7 +63,7 @@ class CartPoleABAVector(VectorEnv):
         self._push = np.append(np.array(PUSH), 0.0)  # index -1: no push
         self.rngs = [np.random.default_rng() for _ in range(num_envs)]
 
-    def set_changed(self, changed, obs: np.ndarray | None = None) -> None:
+    def set_changed(self, changed: ArrayLike, obs: np.ndarray | None = None) -> None:
         """Switch phase (between epochs). Episodes reset on the step that ended them, so the
         observations that step returned were read in the old phase: pass them as `obs` and
         those of envs whose phase flipped are corrected in place to what the sensors read now
@@ -62,7 +75,7 @@ class CartPoleABAVector(VectorEnv):
         if obs is not None and flipped.any():
             obs[flipped] = self._observe(flipped, fresh_noise=False)
 
-    def set_noisy(self, noisy) -> None:
+    def set_noisy(self, noisy: ArrayLike) -> None:
         """Which envs read with sensor noise from now on (between epochs, before `set_changed`)."""
         self.noisy = np.broadcast_to(np.asarray(noisy, dtype=bool), (self.num_envs,)).copy()
 
@@ -82,14 +95,19 @@ class CartPoleABAVector(VectorEnv):
             obs[changed] = self.change.read(obs[changed])
         if self.obs_noise:
             if fresh_noise:
-                self._noise[rows] = np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4)
-                                              for i in rows]).reshape(-1, 4).astype(np.float32)
+                self._noise[rows] = (
+                    np.stack([self.rngs[i].normal(0.0, self.obs_noise, 4) for i in rows])
+                    .reshape(-1, 4)
+                    .astype(np.float32)
+                )
             obs += self._noise[rows] * self.noisy[rows, None]
         if self.phase_signal:
             obs = np.concatenate([obs, self.changed[rows, None].astype(np.float32)], axis=1)
         return obs
 
-    def reset(self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict]:
         if seed is not None:
             seeds = seed if isinstance(seed, (list, tuple, np.ndarray)) else [seed + i for i in range(self.num_envs)]
             # The same generator a seeded scalar env gets from gymnasium.utils.seeding.
@@ -99,7 +117,7 @@ class CartPoleABAVector(VectorEnv):
         self._restart(np.ones(self.num_envs, dtype=bool))
         return self._observe(), {}
 
-    def step(self, actions):
+    def step(self, actions: ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         p = self.physics
         actions = np.asarray(actions, dtype=np.int64)
         applied = actions

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import cast
+from typing import TYPE_CHECKING, cast
 
 from capa.errors import InputError
 from capa.limits import available_memory
@@ -18,20 +18,29 @@ from capa.rl.learners.ppo import PPOConfig, PPOLearner
 from capa.rl.learners.q import QConfig, QLearner
 from capa.rl.learners.streams import trial_seeds
 
-LEARNERS: Registry[tuple[type, type[LearnerDefaults]]] = Registry("learner", {
-    "q": (QConfig, QLearner),
-    "pg": (PGConfig, PGLearner),
-    "ddqn": (DDQNConfig, DDQNLearner),
-    "ac": (ACConfig, ACLearner),
-    "ppo": (PPOConfig, PPOLearner),
-    "ona": (ONAConfig, ONALearner),
-    "capa": (AdaptiveConfig, AdaptiveLearner),  # novelty-aware: detects, reloads, remaps
-}, aliases={"dqn": "ddqn"})
+if TYPE_CHECKING:
+    from capa.rl.learners.base import LearnerConfig
+
+LEARNERS: Registry[tuple[type, type[LearnerDefaults]]] = Registry(
+    "learner",
+    {
+        "q": (QConfig, QLearner),
+        "pg": (PGConfig, PGLearner),
+        "ddqn": (DDQNConfig, DDQNLearner),
+        "ac": (ACConfig, ACLearner),
+        "ppo": (PPOConfig, PPOLearner),
+        "ona": (ONAConfig, ONALearner),
+        "capa": (AdaptiveConfig, AdaptiveLearner),  # novelty-aware: detects, reloads, remaps
+    },
+    aliases={"dqn": "ddqn"},
+)
+
+
 def canonical(name: str) -> str:
     return LEARNERS.canonical(name)
 
 
-def make_config(name: str, overrides: dict[str, str]):
+def make_config(name: str, overrides: dict[str, str]) -> LearnerConfig:
     config_cls, _ = LEARNERS[canonical(name)]
     return apply_overrides(config_cls(), overrides)
 
@@ -40,16 +49,18 @@ def learner_class(name: str) -> type[LearnerDefaults]:
     return LEARNERS[canonical(name)][1]
 
 
-def check_memory(name: str, config, trials: int, obs_dim: int, n_actions: int) -> None:
+def check_memory(name: str, config: LearnerConfig, trials: int, obs_dim: int, n_actions: int) -> None:
     """Refuse settings whose arrays alone would not fit in this machine's free memory, before
     any is made (a MemoryError, or the kernel's OOM killer, halfway into a run says less)."""
     cls = learner_class(name)
     need = cls.least_memory(config, trials, obs_dim, n_actions)
     have = available_memory()
     if have is not None and need > have:
-        raise InputError(f"{canonical(name)} with these settings and {trials} trial(s) needs at least "
-                         f"{_size(need)} of memory; this machine has {_size(have)} free "
-                         f"({cls.memory_hint})")
+        raise InputError(
+            f"{canonical(name)} with these settings and {trials} trial(s) needs at least "
+            f"{_size(need)} of memory; this machine has {_size(have)} free "
+            f"({cls.memory_hint})"
+        )
 
 
 def _size(n: float) -> str:
@@ -60,7 +71,9 @@ def _size(n: float) -> str:
     return f"{n:.3g} PiB"
 
 
-def make_learner(name: str, config, trials: int, obs_dim: int, n_actions: int, seed: int, first: int = 0) -> Learner:
+def make_learner(
+    name: str, config: LearnerConfig, trials: int, obs_dim: int, n_actions: int, seed: int, first: int = 0
+) -> Learner:
     """`trials` trials of a run with seed `seed`, the first of them the run's trial `first`:
     each trial's random streams come from (seed, its index in the run) alone (`streams`)."""
     check_memory(name, config, trials, obs_dim, n_actions)

@@ -47,16 +47,19 @@ class StackedNet:
         """`rngs`: one per trial, so a trial's initial weights are its own."""
         self.shapes = [(trials, n_in, hidden), (trials, hidden), (trials, n_out, hidden), (trials, n_out)]
         fans = [n_in, n_in, hidden, hidden]
-        self.theta = np.concatenate([
-            np.stack([r.uniform(-1 / math.sqrt(f), 1 / math.sqrt(f), size=s[1:]) for r in rngs]).ravel()
-            for s, f in zip(self.shapes, fans)]).astype(np.float32)
+        self.theta = np.concatenate(
+            [
+                np.stack([r.uniform(-1 / math.sqrt(f), 1 / math.sqrt(f), size=s[1:]) for r in rngs]).ravel()
+                for s, f in zip(self.shapes, fans)
+            ]
+        ).astype(np.float32)
 
     def split(self, flat: np.ndarray) -> list[np.ndarray]:
         """W1, b1, W2, b2 as views of `flat` (the parameters, or a gradient laid out like them)."""
         views, start = [], 0
         for shape in self.shapes:
             size = math.prod(shape)
-            views.append(flat[start:start + size].reshape(shape))
+            views.append(flat[start : start + size].reshape(shape))
             start += size
         return views
 
@@ -83,8 +86,9 @@ class ACLearner(LearnerDefaults):
     @classmethod
     def least_memory(cls, config: ACConfig, trials: int, obs_dim: int, n_actions: int) -> int:
         # Actor and critic, each with its gradient and Adam's two moments.
-        return (mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4)
-                + mlp_bytes([obs_dim, config.hidden, 1], trials, copies=4))
+        return mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4) + mlp_bytes(
+            [obs_dim, config.hidden, 1], trials, copies=4
+        )
 
     def __init__(self, config: ACConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
@@ -111,7 +115,15 @@ class ACLearner(LearnerDefaults):
     def value(self, obs: np.ndarray) -> np.ndarray:
         return self.critic.forward(obs)[1][:, 0]
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         c = self.config
         h_critic, value = self.critic.forward(obs)
         target = rewards.astype(np.float32) + c.gamma * self.value(next_obs) * ~terminated
@@ -141,7 +153,7 @@ class ACLearner(LearnerDefaults):
         v *= BETA2
         np.multiply(g, g, out=work)
         v += np.multiply(work, 1 - BETA2, out=work)
-        bias1, bias2 = 1 - BETA1 ** self.steps, 1 - BETA2 ** self.steps
+        bias1, bias2 = 1 - BETA1**self.steps, 1 - BETA2**self.steps
         np.sqrt(v, out=work)
         work *= 1 / math.sqrt(bias2)
         work += EPS

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, fields, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -49,6 +50,9 @@ from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.nets import gather_rows
 from capa.rl.learners.streams import DREAM, TrialStreams
+
+if TYPE_CHECKING:
+    from capa.rl.agent.sensors import Hold
 
 
 @dataclass(frozen=True)
@@ -96,8 +100,9 @@ class AdaptiveLearner(LearnerDefaults):
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
         # Whether the policy copes; a new context decided while it did waits there (`Coping`).
         self.coping = Coping(trials, c.settle)
-        self.detector = ErrorDetector(DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin),
-                                      trials, obs_dim)
+        self.detector = ErrorDetector(
+            DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin), trials, obs_dim
+        )
         self.perms = all_permutations(n_actions)
         self.perm = np.tile(np.arange(n_actions), (trials, 1))  # label u -> env action
         self.library: list[list[Context]] = [[] for _ in range(trials)]
@@ -152,7 +157,15 @@ class AdaptiveLearner(LearnerDefaults):
         self.history.push(self._labels)
         return self.perm[np.arange(self.trials), self._labels]
 
-    def observe(self, raw_obs, actions, rewards, raw_next, terminated, truncated) -> None:
+    def observe(
+        self,
+        raw_obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        raw_next: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         c = self.config
         # What moved the state: the label sent `delay` steps ago (none yet early in an epoch).
         applied = self.history.applied(self.delay) if self.delay.any() else self._labels
@@ -184,9 +197,16 @@ class AdaptiveLearner(LearnerDefaults):
         for t in np.flatnonzero(self.detector.fell & ~self.is_probing):
             # The readings fit their quiet variances again: the noise that rose is gone.
             self.detector.lower_noise(int(t))
-            self.events += [{"trial": int(t), "step": self.steps, "event": "alarm"},
-                            {"trial": int(t), "step": self.steps, "event": "noise", "noise": "fell",
-                             "context": int(self.context[t])}]
+            self.events += [
+                {"trial": int(t), "step": self.steps, "event": "alarm"},
+                {
+                    "trial": int(t),
+                    "step": self.steps,
+                    "event": "noise",
+                    "noise": "fell",
+                    "context": int(self.context[t]),
+                },
+            ]
         for t in np.flatnonzero(self.is_probing):
             self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
             if len(self.probing[t]) >= self.probe_len[t]:
@@ -222,7 +242,15 @@ class AdaptiveLearner(LearnerDefaults):
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm", "cause": "not coping"})
 
-    def _policy_observe(self, obs, labels, rewards, next_obs, terminated, truncated) -> None:
+    def _policy_observe(
+        self,
+        obs: np.ndarray,
+        labels: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         """The inner policy learns from the transition; settled trials' weights stay as they were."""
         p, pc = self.policy, self.policy.config
         s = p.steps + 1
@@ -260,8 +288,14 @@ class AdaptiveLearner(LearnerDefaults):
         params = list(p.online.parameters())
         others = torch.from_numpy(np.flatnonzero(~rows))
         kept = [q.detach()[others].clone() for q in params]
-        p.learn(obs, actions, torch.from_numpy(reward), torch.from_numpy(nxt), torch.from_numpy(terminal),
-                weight=torch.from_numpy(rows.astype(np.float32)))
+        p.learn(
+            obs,
+            actions,
+            torch.from_numpy(reward),
+            torch.from_numpy(nxt),
+            torch.from_numpy(terminal),
+            weight=torch.from_numpy(rows.astype(np.float32)),
+        )
         with torch.no_grad():
             for q, k in zip(params, kept):
                 q[others] = k
@@ -269,10 +303,15 @@ class AdaptiveLearner(LearnerDefaults):
 
     def _snapshot(self, t: int) -> Context:
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
-        return Context(weights=self.model.weights[t].copy(), xtx=self.model.xtx[t].copy(),
-                       xty=self.model.xty[t].copy(), variance=self.detector.variance[t].copy(),
-                       threshold=float(self.detector.threshold[t]),
-                       policy=[p.detach()[t].clone() for p in params], settled=bool(self.settled[t]))
+        return Context(
+            weights=self.model.weights[t].copy(),
+            xtx=self.model.xtx[t].copy(),
+            xty=self.model.xty[t].copy(),
+            variance=self.detector.variance[t].copy(),
+            threshold=float(self.detector.threshold[t]),
+            policy=[p.detach()[t].clone() for p in params],
+            settled=bool(self.settled[t]),
+        )
 
     def _load(self, t: int, ctx: Context) -> None:
         self.model.weights[t], self.model.xtx[t], self.model.xty[t] = ctx.weights, ctx.xtx, ctx.xty
@@ -342,8 +381,11 @@ class AdaptiveLearner(LearnerDefaults):
                 self.probe_len[t] = c.probe
                 return
             if errors is None:
-                identity = ((self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity
-                            and best.delay == 0)
+                identity = (
+                    (self.perms[best.perm] == np.arange(self.n_actions)).all()
+                    and best.sensors.is_identity
+                    and best.delay == 0
+                )
                 kind = "reload" if identity else "remap"
                 self._load(t, library[best.context])
                 if library[best.context].settled:
@@ -364,15 +406,25 @@ class AdaptiveLearner(LearnerDefaults):
                 kind = "new"
                 # The most similar context's policy, but no relabelling, rewiring or delay that
                 # failed to explain the probe: those of the explanation the agent had.
-                adopted = best if best.surprise <= c.explain_ratio * failing else replace(
-                    now, context=best.context, surprise=best.surprise)
+                adopted = (
+                    best
+                    if best.surprise <= c.explain_ratio * failing
+                    else replace(now, context=best.context, surprise=best.surprise)
+                )
                 self._start_new(t, adopted)
                 best = adopted
         if kind != "false alarm":
             self.probe_len[t] = c.probe
-        event = {"trial": t, "step": self.steps, "event": kind, "context": best.context,
-                 "perm": self.perms[best.perm].tolist(), "sensors": best.sensors.describe(), "delay": best.delay,
-                 "surprise": best.surprise}
+        event = {
+            "trial": t,
+            "step": self.steps,
+            "event": kind,
+            "context": best.context,
+            "perm": self.perms[best.perm].tolist(),
+            "sensors": best.sensors.describe(),
+            "delay": best.delay,
+            "surprise": best.surprise,
+        }
         if gradual:
             event["gradual"] = True
         if kind == "noise":
@@ -385,7 +437,7 @@ class AdaptiveLearner(LearnerDefaults):
         else:
             self.events.append(event)
 
-    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold) -> dict:
+    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold: Hold) -> dict:
         """Explanation `e` on the probe's transitions it scores: its errors, its context's error
         variances, its model's Jacobians there, the actions' labels and which transitions
         continue the one scored before (what `noise.rise` weighs)."""
@@ -396,8 +448,13 @@ class AdaptiveLearner(LearnerDefaults):
         follows[1:] = probe.follows()[rows[1:]] & (np.diff(rows) == 1)
         seen, seen_next = (r[0] for r in readings([e.sensors], obs.astype(np.float64), nxt.astype(np.float64), hold))
         weights = ctx.weights[labels]
-        return {"errors": seen_next - predict_rows(seen, weights), "variance": ctx.variance,
-                "jacobians": jacobians(seen, weights), "labels": labels, "follows": follows}
+        return {
+            "errors": seen_next - predict_rows(seen, weights),
+            "variance": ctx.variance,
+            "jacobians": jacobians(seen, weights),
+            "labels": labels,
+            "follows": follows,
+        }
 
     def _start_new(self, t: int, best: Explanation) -> None:
         """Nothing stored explains the change: a new context, its policy from the most similar."""

@@ -17,11 +17,19 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from typing import Any, ClassVar, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeAlias, TypeVar
 
 import numpy as np
 
 from capa.errors import InputError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+    from gymnasium.vector import VectorEnv
+
+# A learner's settings: its own frozen dataclass (QConfig, DDQNConfig, ...), which --set overrides.
+LearnerConfig: TypeAlias = "DataclassInstance"
+C = TypeVar("C", bound="DataclassInstance")
 
 
 class Learner(Protocol):
@@ -32,8 +40,15 @@ class Learner(Protocol):
 
     def act(self, obs: np.ndarray) -> np.ndarray: ...
 
-    def observe(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
-                terminated: np.ndarray, truncated: np.ndarray) -> None: ...
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None: ...
 
     def end_epoch(self, done: np.ndarray) -> None: ...
 
@@ -77,7 +92,9 @@ def mlp_bytes(sizes: Sequence[int], trials: int, copies: int) -> int:
     return 4 * params * trials * copies
 
 
-def step(learner: Learner, env, obs: np.ndarray):
+def step(
+    learner: Learner, env: VectorEnv, obs: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One lock-step of all trials: act, step the vector env, give the learner the transitions
     (with an ended epoch's last observation, not the next epoch's first). Returns the next
     observations, rewards, terminated, truncated and done; `end_epoch` is the caller's."""
@@ -93,15 +110,16 @@ def step(learner: Learner, env, obs: np.ndarray):
 MAX_SETTING = 1e9
 
 
-def apply_overrides(config, overrides: dict[str, str]):
+def apply_overrides(config: C, overrides: dict[str, str]) -> C:
     """`--set lr=0.01 hidden=128`: each key a field of the learner's config, values parsed by
     type; numbers must be finite and within [0, MAX_SETTING] (the config checks finer ranges)."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     values: dict[str, Any] = {}
     for key, raw in overrides.items():
         if key not in fields:
-            raise InputError(f"--set {key}: not a setting of {type(config).__name__}; "
-                             f"choose from {', '.join(sorted(fields))}")
+            raise InputError(
+                f"--set {key}: not a setting of {type(config).__name__}; choose from {', '.join(sorted(fields))}"
+            )
         current = getattr(config, key)
         try:
             if isinstance(current, bool):

@@ -93,7 +93,15 @@ class DDQNLearner(LearnerDefaults):
         explore = self.exploring.uniform() < self.er
         return np.where(explore, self.exploring.integers(self.n_actions), greedy)
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         c, i = self.config, self.cursor
         row = np.concatenate([obs, next_obs, actions[:, None], rewards[:, None], terminated[:, None]], axis=1)
         self.replay[:, i] = torch.from_numpy(row.astype(np.float32))
@@ -125,12 +133,25 @@ class DDQNLearner(LearnerDefaults):
     def transitions(self, rows: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Replay rows (..., 2 obs + 3) -> obs, actions, rewards, next_obs, terminal."""
         d = self.obs_dim
-        return (rows[..., :d], rows[..., 2 * d].long(), rows[..., 2 * d + 1], rows[..., d:2 * d],
-                rows[..., 2 * d + 2])
+        return (
+            rows[..., :d],
+            rows[..., 2 * d].long(),
+            rows[..., 2 * d + 1],
+            rows[..., d : 2 * d],
+            rows[..., 2 * d + 2],
+        )
 
     @torch.no_grad()
-    def learn(self, obs, actions, rewards, next_obs, terminal, weight: torch.Tensor | None = None,
-              trials: torch.Tensor | None = None) -> None:
+    def learn(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminal: torch.Tensor,
+        weight: torch.Tensor | None = None,
+        trials: torch.Tensor | None = None,
+    ) -> None:
         """One gradient step on the given (T, B, ...) transitions; `weight` (T,) scales each
         trial's loss (0: that trial's gradient is zero). With `trials` (L,), the transitions are
         those trials' only (L, B, ...) and only their networks are computed.
@@ -162,8 +183,14 @@ class DDQNLearner(LearnerDefaults):
         self.optimizer.step()
 
     @torch.no_grad()
-    def td_target(self, rewards, next_obs, terminal, trials: torch.Tensor | None = None,
-                  online_next: torch.Tensor | None = None) -> torch.Tensor:
+    def td_target(
+        self,
+        rewards: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminal: torch.Tensor,
+        trials: torch.Tensor | None = None,
+        online_next: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """r + gamma Q_target(s', argmax_a Q_online(s', a)): the online network picks the action,
         the target network values it (plain DQN would take max_a Q_target and overestimate).
         `online_next`: Q_online(s'), when the caller has it already."""

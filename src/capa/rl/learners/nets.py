@@ -15,14 +15,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable
+
 
 class StackedMLP(nn.Module):
-    def __init__(self, trials: int, sizes: list[int], generators: Sequence[torch.Generator],
-                 activation=torch.relu) -> None:
+    def __init__(
+        self,
+        trials: int,
+        sizes: list[int],
+        generators: Sequence[torch.Generator],
+        activation: Callable[[torch.Tensor], torch.Tensor] = torch.relu,
+    ) -> None:
         """`generators`: one per trial (`streams.init_generators`), so a trial's initial
         weights are its own whatever trials are stacked beside it."""
         if len(generators) != trials:
@@ -64,8 +73,9 @@ class StackedMLP(nn.Module):
         return self._pairs if trials is None else [(w[trials], b[trials]) for w, b in self._pairs]
 
     @torch.no_grad()
-    def backward(self, kept: list[torch.Tensor], grad_out: torch.Tensor,
-                 trials: torch.Tensor | None = None) -> list[torch.Tensor]:
+    def backward(
+        self, kept: list[torch.Tensor], grad_out: torch.Tensor, trials: torch.Tensor | None = None
+    ) -> list[torch.Tensor]:
         """d loss / d (every weight and bias), in `parameters()`'s order (weights, then biases),
         given d loss / d output (T or L, N, out) of `forward_keeping`; written out, as autograd
         would compute it, for networks that update often on small batches, where autograd's
@@ -87,8 +97,13 @@ class StackedMLP(nn.Module):
         return [*g_w, *g_b]
 
 
-_IN_PLACE = {torch.relu: torch.relu_, torch.tanh: torch.tanh_}
-_BACKWARDS = {  # g -> g * activation'(pre), from the activation's output y: autograd's own kernels
+_IN_PLACE: dict[Callable[[torch.Tensor], torch.Tensor], Callable[[torch.Tensor], torch.Tensor]] = {
+    torch.relu: torch.relu_,
+    torch.tanh: torch.tanh_,
+}
+_BACKWARDS: dict[
+    Callable[[torch.Tensor], torch.Tensor], Callable[..., torch.Tensor]
+] = {  # g -> g * activation'(pre), from the activation's output y: autograd's own kernels
     torch.relu: lambda g, y: torch.ops.aten.threshold_backward(g, y, 0),
     torch.tanh: lambda g, y: torch.ops.aten.tanh_backward(g, y),
 }
@@ -104,7 +119,7 @@ def gather_rows(buffer: torch.Tensor, index: torch.Tensor, rows: torch.Tensor) -
     return picked.reshape(*index.shape, *buffer.shape[2:])
 
 
-def clip_grad_norm_per_trial(parameters, max_norm: float) -> None:
+def clip_grad_norm_per_trial(parameters: Iterable[torch.nn.Parameter], max_norm: float) -> None:
     """Clip each trial's gradient to `max_norm` on its own (a global norm would couple trials)."""
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:

@@ -43,9 +43,11 @@ from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ona_narsese import ENCODINGS, FEEDBACK, encode, feedback
 
 OPS = {"^left": 0, "^right": 1}  # the env's actions; no operation -> 2 (zero force)
-HOW_TO_GET = ("ONA is not configured: build OpenNARS for Applications "
-              "(https://github.com/opennars/OpenNARS-for-Applications, `./build.sh`) and pass --ona-bin PATH/NAR "
-              "or set CAPA_ONA_BIN")
+HOW_TO_GET = (
+    "ONA is not configured: build OpenNARS for Applications "
+    "(https://github.com/opennars/OpenNARS-for-Applications, `./build.sh`) and pass --ona-bin PATH/NAR "
+    "or set CAPA_ONA_BIN"
+)
 
 
 @dataclass(frozen=True)
@@ -78,8 +80,10 @@ class ONAConfig:
             raise InputError(f"--set encoding={self.encoding}: choose from {', '.join(ENCODINGS)}")
         if not self.state or any(v not in "xvtw" for v in self.state) or len(set(self.state)) != len(self.state):
             raise InputError(f"--set state={self.state}: a subset of the letters x, v, t, w (e.g. tw)")
-        if not all(0 <= n <= 1_000_000 for n in (self.cycles, self.feedback_cycles, self.gap)) \
-                or not 0.0 <= self.babbling <= 1.0:
+        if (
+            not all(0 <= n <= 1_000_000 for n in (self.cycles, self.feedback_cycles, self.gap))
+            or not 0.0 <= self.babbling <= 1.0
+        ):
             raise InputError("--set cycles, feedback_cycles and gap must be >= 0 and babbling in [0, 1]")
         if not 0.0 <= self.decision_threshold < 1.0:
             raise InputError("--set decision_threshold: in [0, 1[ (0 keeps ONA's own)")
@@ -111,8 +115,9 @@ class NAR:
     def __init__(self, binary: str, config: ONAConfig) -> None:
         self.stderr = tempfile.TemporaryFile()
         try:
-            self.proc = subprocess.Popen([binary, "shell"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                                         stderr=self.stderr, bufsize=0)
+            self.proc = subprocess.Popen(
+                [binary, "shell"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self.stderr, bufsize=0
+            )
         except OSError as err:
             raise CapaError(f"cannot start ONA ({binary}): {err.strerror}") from None
         assert self.proc.stdin is not None and self.proc.stdout is not None
@@ -153,12 +158,12 @@ class NAR:
             self.time += cycles
             # An executed operation is an event too (+1 on ONA's clock), unless a later block of
             # this write sets the clock anyway.
-            self.expected.append((f"done with {cycles} additional inference steps.\n".encode(), not any(sets[k + 1:])))
+            self.expected.append((f"done with {cycles} additional inference steps.\n".encode(), not any(sets[k + 1 :])))
         text = narsese_text(blocks)
         try:
             view = memoryview(text)
             while view:
-                view = view[os.write(self.into, view):]
+                view = view[os.write(self.into, view) :]
         except OSError:
             raise CapaError(f"the ONA process died (its input is closed){self._stderr_tail()}") from None
         if self.transcript is not None:
@@ -180,18 +185,23 @@ class NAR:
                 wait_from = time.perf_counter()
                 ready, _, _ = select.select([self.out], [], [], max(0.0, deadline - wait_from))
                 if not ready:
-                    raise CapaError(f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
-                                    f"(--set timeout=SECONDS){self._stderr_tail()}")
+                    raise CapaError(
+                        f"ONA did not finish its {self.cycles} cycles within {self.timeout:g} s "
+                        f"(--set timeout=SECONDS){self._stderr_tail()}"
+                    )
                 chunk = os.read(self.out, 1 << 16)
                 waited += time.perf_counter() - wait_from
                 if not chunk:
                     self._died()
                 self.buffer += chunk
                 continue
-            head, self.buffer = self.buffer[:at], self.buffer[at + len(done):]
+            head, self.buffer = self.buffer[:at], self.buffer[at + len(done) :]
             self.expected.pop(0)
-            ops = [line.split(b" ", 1)[0].decode() for line in head.split(b"\n")
-                   if b" executed with args" in line] if b" executed with args" in head else []
+            ops = (
+                [line.split(b" ", 1)[0].decode() for line in head.split(b"\n") if b" executed with args" in line]
+                if b" executed with args" in head
+                else []
+            )
             self.time += len(ops) if counts else 0
             blocks.append(ops)
         self.seconds["wait"] += waited
@@ -238,8 +248,9 @@ def footprint(binary: str, stamp: tuple[int, int] = (0, 0)) -> int:
     what each trial's reasoner takes (1.2 GB for the default build, which keeps 4 096 concepts).
     `stamp` (size, mtime) measures a rebuilt binary again."""
     try:
-        proc = subprocess.Popen([binary, "shell"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                                stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [binary, "shell"], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+        )
     except OSError:
         return 0  # starting it for the run says why
     _, status, usage = os.wait4(proc.pid, 0)
@@ -253,8 +264,12 @@ def provenance(binary: str) -> dict:
     digest = hashlib.sha256(Path(binary).read_bytes()).hexdigest()
     out = {"ona_binary": str(Path(binary).resolve()), "ona_sha256": digest}
     try:
-        commit = subprocess.run(["git", "-C", str(Path(binary).resolve().parent), "rev-parse", "HEAD"],
-                                capture_output=True, text=True, timeout=10)
+        commit = subprocess.run(
+            ["git", "-C", str(Path(binary).resolve().parent), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if commit.returncode == 0:
             out["ona_commit"] = commit.stdout.strip()
     except (OSError, subprocess.TimeoutExpired):
@@ -265,8 +280,9 @@ def provenance(binary: str) -> dict:
 class ONALearner(LearnerDefaults):
     name = "ona"
     zero_action = True  # no operation executed: the cart is not pushed
-    memory_hint = ("lower --trials: each trial is a NAR process of the size ONA was built with, "
-                   "CONCEPTS_MAX in its src/Config.h")
+    memory_hint = (
+        "lower --trials: each trial is a NAR process of the size ONA was built with, CONCEPTS_MAX in its src/Config.h"
+    )
 
     def __init__(self, config: ONAConfig, trials: int, obs_dim: int, n_actions: int, seed: int) -> None:
         self.nars: list[NAR] = []
@@ -328,7 +344,15 @@ class ONALearner(LearnerDefaults):
         self.epoch_ended[:] = False
         return actions
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         for i in np.flatnonzero(self.live):
             self.unsent[i] = feedback(next_obs[i], bool(terminated[i]), self.config.feedback)
 

@@ -16,12 +16,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from capa.errors import InputError
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.streams import POLICY, TrialStreams
+
+if TYPE_CHECKING:
+    pass
 
 ESTIMATORS = ("reinforce", "actor_critic")
 
@@ -65,7 +69,15 @@ class PGLearner(LearnerDefaults):
         u = self.sampling.uniform()[:, None]
         return (u > np.cumsum(p, axis=1)).sum(axis=1).clip(max=self.n_actions - 1)
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         feats = self._features(obs)
         if self.config.estimator == "actor_critic":
             self._actor_critic(feats, actions, rewards, self._features(next_obs), terminated)
@@ -73,7 +85,14 @@ class PGLearner(LearnerDefaults):
         for t in np.flatnonzero(self.live):
             self.episodes[t].append((feats[t], int(actions[t]), float(rewards[t])))
 
-    def _actor_critic(self, feats, actions, rewards, next_feats, terminated) -> None:
+    def _actor_critic(
+        self,
+        feats: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_feats: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
         """One TD step of every live trial: critic, then actor along grad log pi times delta."""
         c = self.config
         value = np.einsum("ti,ti->t", feats, self.v)

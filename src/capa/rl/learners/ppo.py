@@ -43,8 +43,9 @@ class PPOLearner(LearnerDefaults):
 
     @classmethod
     def least_memory(cls, config: PPOConfig, trials: int, obs_dim: int, n_actions: int) -> int:
-        nets = (mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4)
-                + mlp_bytes([obs_dim, config.hidden, 1], trials, copies=4))
+        nets = mlp_bytes([obs_dim, config.hidden, n_actions], trials, copies=4) + mlp_bytes(
+            [obs_dim, config.hidden, 1], trials, copies=4
+        )
         return nets + 4 * trials * config.n_steps * (obs_dim + 7)  # the rollout
 
     def __init__(self, config: PPOConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
@@ -87,7 +88,15 @@ class PPOLearner(LearnerDefaults):
             self._pending = (s[:, 0], action, log_probs.gather(1, action[:, None])[:, 0], value)
         return action.numpy()
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         assert self._pending is not None, "act() comes before observe()"
         s, action, logp, value = self._pending
         k = self.k
@@ -111,8 +120,9 @@ class PPOLearner(LearnerDefaults):
 
     def update(self) -> None:
         c = self.config
-        advantages = ppo.gae(self.rewards, self.values, self.next_values, self.failed, self.ended,
-                             c.gamma, c.gae_lambda)
+        advantages = ppo.gae(
+            self.rewards, self.values, self.next_values, self.failed, self.ended, c.gamma, c.gae_lambda
+        )
         returns = advantages + self.values
         rows = torch.arange(self.trials)[:, None]
         for _ in range(c.update_epochs):
@@ -121,9 +131,19 @@ class PPOLearner(LearnerDefaults):
                 idx = order[:, start : start + c.minibatch]
                 obs = self.obs[rows, idx]
                 dist = torch.distributions.Categorical(logits=self.policy(obs))
-                self.optimisers.step(ppo.clipped_loss(
-                    dist, self.actions[rows, idx], self.logp[rows, idx], ppo.normalised(advantages[rows, idx]),
-                    self.value(obs)[..., 0], returns[rows, idx], clip=c.clip, ent_coef=c.ent_coef, vf_coef=c.vf_coef))
+                self.optimisers.step(
+                    ppo.clipped_loss(
+                        dist,
+                        self.actions[rows, idx],
+                        self.logp[rows, idx],
+                        ppo.normalised(advantages[rows, idx]),
+                        self.value(obs)[..., 0],
+                        returns[rows, idx],
+                        clip=c.clip,
+                        ent_coef=c.ent_coef,
+                        vf_coef=c.vf_coef,
+                    )
+                )
 
     def end_epoch(self, done: np.ndarray) -> None:
         pass

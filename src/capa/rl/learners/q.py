@@ -1,8 +1,8 @@
 """Tabular Q-learning (Watkins), seed 001's settings: bucketed state, epsilon-greedy.
 
 Table 1: learning rate 1.0, x0.999 down to 0.1; exploration rate 1.0, x0.999 down to 0.1
-(per epoch by default, per step with `decay_every=step`); discount 1.0. Buckets: theta 12 over +-0.21 rad, x 6 over +-2.4 m,
-v 6 over +-20 m/s, omega 6 over +-6 rad/s (values outside go to the edge buckets). With a
+(per epoch by default, per step with `decay_every=step`); discount 1.0. Buckets: theta 12 over
++-0.21 rad, x 6 over +-2.4 m, v 6 over +-20 m/s, omega 6 over +-6 rad/s (values outside go to the edge buckets). With a
 phase signal the table doubles (A and B). Nothing is reset when the forces invert.
 """
 
@@ -79,7 +79,15 @@ class QLearner(LearnerDefaults):
         explore = self.exploring.uniform() < self.er
         return np.where(explore, self.exploring.integers(self.n_actions), greedy)
 
-    def observe(self, obs, actions, rewards, next_obs, terminated, truncated) -> None:
+    def observe(
+        self,
+        obs: np.ndarray,
+        actions: np.ndarray,
+        rewards: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+    ) -> None:
         s, s2 = self.state(obs), self.state(next_obs)
         future = self.q[self._rows, s2].max(axis=1) * ~terminated
         target = rewards + self.config.gamma * future

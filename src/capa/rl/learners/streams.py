@@ -16,9 +16,13 @@ on the block size either.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 BLOCK = 512  # uniforms drawn per trial at a time
 
@@ -70,7 +74,7 @@ class TrialStreams:
             self.pos[rows] += k
         return out[:, 0] if n is None else out
 
-    def integers(self, high, n: int | None = None, rows: np.ndarray | None = None) -> np.ndarray:
+    def integers(self, high: ArrayLike, n: int | None = None, rows: np.ndarray | None = None) -> np.ndarray:
         """Integers in [0, high) (`high` a number or one per drawing trial), as `uniform` draws."""
         u = self.uniform(n, rows)
         h = np.asarray(high, dtype=np.float64)
@@ -79,14 +83,14 @@ class TrialStreams:
         return np.minimum((u * h).astype(np.int64), np.asarray(high, dtype=np.int64).reshape(h.shape) - 1)
 
     def _refill(self, r: int) -> None:
-        left = self.buf[r, self.pos[r]:].copy()
+        left = self.buf[r, self.pos[r] :].copy()
         self.buf[r, : len(left)] = left
-        self.buf[r, len(left):] = self.gens[r].random(BLOCK - len(left))
+        self.buf[r, len(left) :] = self.gens[r].random(BLOCK - len(left))
         self.pos[r] = 0
 
     def _take(self, r: int, k: int) -> np.ndarray:
         """k values in order from trial r's stream, more than a block."""
-        head = self.buf[r, self.pos[r]:].copy()
+        head = self.buf[r, self.pos[r] :].copy()
         self.pos[r] = BLOCK
         return np.concatenate([head, self.gens[r].random(k - len(head))])
 
