@@ -10,10 +10,7 @@ from dataclasses import dataclass, field
 from capa.errors import InputError
 from capa.kb.normalize import normalize_keywords, normalize_phrase
 
-# What one observation may hold as it arrives: a vision model's frame names tens of things, a
-# phrase a few words. Beyond this it is not an observation (a pasted document, an attack).
-MAX_PHRASES = 1000
-MAX_PHRASE_CHARS = 200
+# (What an observation may hold as it arrives: capa.kb.incoming.)
 MAX_KEYWORD_CHARS = 200  # the keywords.word column: PostgreSQL refuses a longer value
 
 

@@ -25,7 +25,7 @@ import logging
 import tempfile
 import threading
 from collections import Counter, OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -34,15 +34,15 @@ from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, StreamingResponse
-from pydantic import BaseModel, Field, StringConstraints, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from capa import __version__
 from capa.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
+from capa.kb.incoming import Observation, one_line
 from capa.kb.names import MAX_NAME_CHARS, problem
-from capa.kb.records import MAX_PHRASE_CHARS, MAX_PHRASES
 from capa.novelty.matrix import CountsMatrix
 from capa.serve.events import Broadcaster
 from capa.serve.limits import MIB, BodyLimit
@@ -51,13 +51,6 @@ log = logging.getLogger(__name__)
 MAX_IMAGE_BYTES = 32 * MIB
 JSON_BYTES = 4 * MIB  # a JSON body's default bound: 1 000 phrases of 200 characters are under 1 MiB
 CLIP_FRAMES = 50  # the newest frames of a clip that its verdict combines
-
-
-class Keywords(BaseModel):
-    keywords: list[Annotated[str, StringConstraints(max_length=MAX_PHRASE_CHARS)]] = Field(
-        min_length=1, max_length=MAX_PHRASES, description="Raw phrases; normalised like the KB's."
-    )
-    clip: str | None = Field(None, max_length=200, description="Frames sharing a clip are also decided together.")
 
 
 class Error(BaseModel):
@@ -116,10 +109,10 @@ class Service:
         self.writes = GroupCommit(self._observe_all, self.lock, most=group_most)
         self.events = Broadcaster()  # GET /events: each decision once it has committed
 
-    def observe(self, words: list[str], clip: str | None, source: str) -> dict:
+    def observe(self, words: Sequence[str] | Mapping[str, int], clip: str | None, source: str) -> dict:
         return self.writes.submit(self._job(words, clip, source))
 
-    async def observe_async(self, words: list[str], clip: str | None, source: str) -> dict:
+    async def observe_async(self, words: Sequence[str] | Mapping[str, int], clip: str | None, source: str) -> dict:
         """`observe` on the event loop: no thread of its own waits for the write."""
         return await self.writes.asubmit(self._job(words, clip, source))
 
@@ -129,7 +122,9 @@ class Service:
                 "this is `capa dashboard`, which only reads the KB; `capa serve` takes observations and feedback"
             )
 
-    def _job(self, words: list[str], clip: str | None, source: str) -> tuple[Counter[str], str | None, str]:
+    def _job(
+        self, words: Sequence[str] | Mapping[str, int], clip: str | None, source: str
+    ) -> tuple[Counter[str], str | None, str]:
         from capa.kb.records import keyword_counts
 
         self._writable()
@@ -202,15 +197,6 @@ def check_token(token: str) -> str:
     return token
 
 
-def _first_error(errors: Sequence[Any]) -> str:
-    """One line from pydantic's list of errors: where, and what."""
-    if not errors:
-        return 'expected JSON {"keywords": [...]}'
-    first = errors[0]
-    where = ".".join(str(p) for p in first.get("loc", ()) if p != "body")
-    return f"{where}: {first.get('msg', 'invalid')}" if where else str(first.get("msg", "invalid"))
-
-
 def create_app(
     service: Service, token: str | None = None, *, json_bytes: int = JSON_BYTES, public_docs: bool = False
 ) -> FastAPI:
@@ -271,7 +257,7 @@ def create_app(
 
     @app.exception_handler(RequestValidationError)
     async def bad_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-        return JSONResponse({"error": _first_error(exc.errors())}, status_code=422)
+        return JSONResponse({"error": one_line(list(exc.errors()))}, status_code=422)
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -286,7 +272,7 @@ def create_app(
         "requestBody": {
             "required": True,
             "content": {
-                "application/json": {"schema": Keywords.model_json_schema()},
+                "application/json": {"schema": Observation.model_json_schema()},
                 "multipart/form-data": {
                     "schema": {
                         "type": "object",
@@ -333,10 +319,13 @@ def create_app(
                 str(clip) if isinstance(clip, str) else None,
             )
         try:
-            body = Keywords.model_validate_json(await request.body())
+            body = Observation.model_validate_json(await request.body())
+            words = body.observed()
         except ValidationError as err:
-            raise InputError(_first_error(err.errors())) from None
-        return await service.observe_async(body.keywords, body.clip, "serve")
+            raise InputError(one_line(err)) from None
+        except ValueError as err:
+            raise InputError(str(err)) from None
+        return await service.observe_async(words, body.clip, "serve")
 
     @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(400, 404, 409)})
     def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pydantic import ValidationError
+
 from capa.errors import InputError, shown
+from capa.kb.incoming import ObservationLine, one_line
 from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.limits import MAX_COUNT
@@ -46,50 +48,31 @@ def parse_line(text: str, where: str, *, need_task: bool, strict: bool = False) 
     raw = loads(text, where)
     if not isinstance(raw, dict):
         raise InputError(f"{where}: expected a JSON object")
-    keywords = raw.get("keywords")
-    zero: tuple[str, ...] = ()
-    if isinstance(keywords, dict):
-        if not all(isinstance(n, int) and not isinstance(n, bool) and 0 <= n <= MAX_COUNT for n in keywords.values()):
-            raise InputError(f"{where}: keyword counts must be whole numbers from 0 to 2**53")
-        # A count of 0 says the word was not seen: it must not make a task, nor a task of N = 0.
-        zero = tuple(str(k) for k, n in keywords.items() if n == 0)
-        if zero and strict:
-            raise InputError(
-                f"{where}: keyword count 0 for {', '.join(zero[:5])} (a word seen 0 times is not observed)"
-            )
-        keywords = {k: n for k, n in keywords.items() if n != 0}
-        if zero and not keywords:
-            raise InputError(f"{where}: every keyword has count 0; nothing was observed")
-    elif not (isinstance(keywords, list) and all(isinstance(k, str) for k in keywords)):
-        raise InputError(f"{where}: 'keywords' must be a list of strings or a {{word: count}} object")
-    task = raw.get("task")
-    if task is not None and (not isinstance(task, str) or not task.strip()):
-        raise InputError(f"{where}: 'task' must be a non-empty string")
-    if need_task and task is None:
-        raise InputError(f"{where}: no 'task' label; the knowledge base learns from labelled lines")
-    frame, time = raw.get("frame"), raw.get("time")
-    if frame is not None and (not isinstance(frame, int) or isinstance(frame, bool) or not 0 <= frame <= MAX_COUNT):
-        raise InputError(f"{where}: 'frame' must be a whole number from 0 to 2**53")
-    if time is not None and (
-        not isinstance(time, (int, float)) or isinstance(time, bool) or not math.isfinite(time) or time < 0
-    ):
-        raise InputError(f"{where}: 'time' must be a finite number of seconds >= 0")
     try:
-        counts = keyword_counts(keywords)
-    except InputError as err:
+        line = ObservationLine.model_validate(raw)
+    except ValidationError as err:
+        raise InputError(f"{where}: {one_line(err)}") from None
+    # A count of 0 says the word was not seen: it must not make a task, nor a task of N = 0.
+    zero = line.zero_counts
+    if zero and strict:
+        raise InputError(f"{where}: keyword count 0 for {', '.join(zero[:5])} (a word seen 0 times is not observed)")
+    if need_task and line.task is None:
+        raise InputError(f"{where}: no 'task' label; the knowledge base learns from labelled lines")
+    try:
+        counts = keyword_counts(line.observed())
+    except (InputError, ValueError) as err:
         raise InputError(f"{where}: {err}") from None
     if not counts:
         raise InputError(f"{where}: no keywords left after normalisation (empty, or only stop words)")
     if max(counts.values()) > MAX_COUNT:  # phrases that normalise to one word add up
         raise InputError(f"{where}: a keyword's count passes 2**53")
-    source = raw.get("source")
     record = ObservationRecord(
         keywords=counts,
-        label=task_name(task.strip(), where) if task else None,
-        source=str(source) if source is not None else None,
-        frame_index=frame,
-        frame_time=float(time) if time is not None else None,
-        description=raw.get("description") if isinstance(raw.get("description"), str) else None,
+        label=task_name(line.task.strip(), where) if line.task else None,
+        source=line.source,
+        frame_index=line.frame,
+        frame_time=line.time,
+        description=line.description,
     )
     return Line(where, raw, record, zero)
 
