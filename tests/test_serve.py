@@ -1,6 +1,7 @@
 """`capa serve` against a real uvicorn server on 127.0.0.1, spoken to with httpx."""
 
 from concurrent.futures import ThreadPoolExecutor
+from unittest.mock import ANY
 
 import cv2
 import httpx
@@ -227,6 +228,23 @@ def test_the_api_map_is_behind_the_token_and_documents_every_status(kb):
         assert {"200", "401", "409", "413", "422", "500"} <= set(observe)
         assert {"404"} <= set(spec["paths"]["/observations/{seq}/feedback"]["post"]["responses"])
         assert spec["components"]["schemas"]["Error"]["required"] == ["error"]
+
+        def answer(path: str, method: str = "get") -> dict:
+            return spec["paths"][path][method]["responses"]["200"]["content"]["application/json"]["schema"]
+
+        # The answers' schemas come from the response models, not from hand-written entries.
+        assert answer("/observations", "post") == {"$ref": "#/components/schemas/Decision"}
+        assert answer("/tasks") == {
+            "type": "array",
+            "items": {"$ref": "#/components/schemas/TaskSummary"},
+            "title": ANY,
+        }
+        assert answer("/detections")["items"] == {"$ref": "#/components/schemas/Detection"}
+        assert answer("/tasks/{name}") == {"$ref": "#/components/schemas/TaskDetail"}
+        decision = spec["components"]["schemas"]["Decision"]
+        assert {"seq", "decision", "task", "similarity", "response"} <= set(decision["required"])
+        # ... and every answer is checked against them: what /health says is exactly its model's fields.
+        assert set(httpx.get(f"{public.url}/health").json()) == {"status", "kb_revision", "tasks", "observations"}
     finally:
         running.stop()
         public.stop()

@@ -46,17 +46,12 @@ from capa.kb.names import MAX_NAME_CHARS, problem
 from capa.novelty.matrix import CountsMatrix
 from capa.serve.events import Broadcaster
 from capa.serve.limits import MIB, BodyLimit
+from capa.serve.models import Decision, Detection, Error, FeedbackResult, Health, TaskDetail, TaskSummary
 
 log = logging.getLogger(__name__)
 MAX_IMAGE_BYTES = 32 * MIB
 JSON_BYTES = 4 * MIB  # a JSON body's default bound: 1 000 phrases of 200 characters are under 1 MiB
 CLIP_FRAMES = 50  # the newest frames of a clip that its verdict combines
-
-
-class Error(BaseModel):
-    """Every error: one line."""
-
-    error: str
 
 
 def _answers(*codes: int) -> dict:
@@ -264,7 +259,7 @@ def create_app(
         log.exception("unexpected error on %s", request.url.path)
         return JSONResponse({"error": f"internal error ({type(exc).__name__}); the KB is unchanged"}, status_code=500)
 
-    @app.get("/health", responses=_answers(500))
+    @app.get("/health", response_model=Health, response_model_exclude_unset=True, responses=_answers(500))
     def health() -> dict:
         return service.session.health()
 
@@ -298,6 +293,8 @@ def create_app(
         "/observations",
         dependencies=guard,
         openapi_extra=body_doc,
+        response_model=Decision,
+        response_model_exclude_unset=True,
         responses={**common, **_answers(400, 409)},
         summary="Decide on one observation: keywords, or an image through perception",
     )
@@ -327,18 +324,23 @@ def create_app(
             raise InputError(str(err)) from None
         return await service.observe_async(words, body.clip, "serve")
 
-    @app.post("/observations/{seq}/feedback", dependencies=guard, responses={**common, **_answers(400, 404, 409)})
+    @app.post(
+        "/observations/{seq}/feedback",
+        dependencies=guard,
+        response_model=FeedbackResult,
+        responses={**common, **_answers(400, 404, 409)},
+    )
     def feedback(seq: Annotated[int, PathParam(ge=0, le=2**53)], body: Feedback) -> dict:
         done = service.feedback(seq, body.task)
         if done is None:
             raise HTTPException(404, f"no observation {seq} from this server (GET /detections lists them)")
         return done
 
-    @app.get("/tasks", dependencies=guard, responses=common)
+    @app.get("/tasks", dependencies=guard, response_model=list[TaskSummary], responses=common)
     def tasks() -> list[dict]:
         return service.session.tasks()
 
-    @app.get("/tasks/{name}", dependencies=guard, responses={**common, **_answers(404)})
+    @app.get("/tasks/{name}", dependencies=guard, response_model=TaskDetail, responses={**common, **_answers(404)})
     def task(
         name: Annotated[str, PathParam(max_length=MAX_NAME_CHARS)], top: Annotated[int, Query(ge=1, le=10_000)] = 20
     ) -> dict:
@@ -347,7 +349,7 @@ def create_app(
             raise HTTPException(404, f"no task named {name!r}")
         return found
 
-    @app.get("/detections", dependencies=guard, responses=common)
+    @app.get("/detections", dependencies=guard, response_model=list[Detection], responses=common)
     def detections(
         since: Annotated[int, Query(ge=-1, le=2**53)] = -1, limit: Annotated[int, Query(ge=1, le=10_000)] = 1000
     ) -> list[dict]:
