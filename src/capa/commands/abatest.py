@@ -29,7 +29,7 @@ from capa.limits import MAX_NOISE, SEED_MAX
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase
-    from capa.rl.aba import ABAConfig
+    from capa.services.abatest_plan import Plan
 
 app = typer.Typer(  # its help is the callback's docstring: conditions, storage, the example
     rich_markup_mode="markdown",
@@ -309,87 +309,62 @@ def abatest(
     """
     if ctx.invoked_subcommand is not None:
         return
-    from capa.rl import aba  # torch, gymnasium and numba load only when an experiment runs
+    from capa.services.abatest_plan import plan
 
-    conditions = [c.strip().lower() for c in condition.split(",") if c.strip()]
-    if not conditions:
-        raise InputError("--condition needs at least one condition")
-    configs = [
-        aba.ABAConfig(
-            condition=c,
-            trials=trials,
-            seed=seed,
-            max_epochs=max_epochs,
-            a_epochs=a_epochs,
-            b_epochs=b_epochs,
-            change="+".join(change or ["invert"]),
-            change_steps=change_steps,
-            noise=noise,
-            noise_phases=noise_phases,
-            success_window=success_window,
-        )
-        for c in conditions
-    ]
-    if part_trials > trials:
-        raise InputError(f"--part-trials {part_trials} is more than the run's {trials} trials")
-    from capa.rl.aba import check_fits
-    from capa.rl.learners import canonical, make_config
-
-    names = [canonical(n.strip()) for n in learner.split(",") if n.strip()]
-    if not names:
-        raise InputError("--learner needs at least one learner")
-    extra = key_values(overrides, "--set")
     kb = state(ctx).kb()
-    per_learner = {name: dict(extra) for name in names}
-    if preset is not None:
-        from capa.services.presets import covering
-
-        given, without = covering(kb, preset, names)
-        per_learner = {name: {**given.get(name, {}), **extra} for name in names}
-        if without:
-            err.print(
-                f"warning: preset {preset!r} has no settings for {', '.join(without)}; "
-                f"{'it runs' if len(without) == 1 else 'they run'} with the defaults",
-                highlight=False,
-                markup=False,
-            )
-    if "ona" in names:
-        from capa.rl.learners.ona import binary_from
-
-        per_learner["ona"]["binary"] = binary_from(ona_bin)
-    for name in names:
-        learner_config = make_config(name, per_learner[name])  # bad overrides fail before any training
-        for config in configs:  # and settings that cannot fit in memory, before any is dispatched
-            check_fits(name, learner_config, config, min(part_trials or config.trials, config.trials))
-    jobs = [(name, config) for config in configs for name in names]
+    config = dict(
+        trials=trials,
+        seed=seed,
+        max_epochs=max_epochs,
+        a_epochs=a_epochs,
+        b_epochs=b_epochs,
+        change="+".join(change or ["invert"]),
+        change_steps=change_steps,
+        noise=noise,
+        noise_phases=noise_phases,
+        success_window=success_window,
+    )
+    chosen = plan(
+        kb,
+        learners=learner,
+        conditions=condition,
+        config=config,
+        overrides=key_values(overrides, "--set"),
+        preset=preset,
+        ona_bin=ona_bin,
+        part_trials=part_trials,
+    )
+    for note in chosen.notes:
+        err.print(f"warning: {note}", highlight=False, markup=False)
     as_json = wants_json(ctx, as_json)
     if executor != "local" or part_trials:
-        _run_sweeps(kb, jobs, per_learner, part_trials, executor, ray_address, workers, as_json, out_dir, ray_nice)
-        return
-    runs = []
-    if workers > 1 and len(jobs) > 1:
-        from capa.services.abatest import run_parallel
+        _run_sweeps(kb, chosen, part_trials, executor, ray_address, workers, as_json, out_dir, ray_nice)
+    elif workers > 1 and len(chosen.jobs) > 1:
+        _run_parallel(kb, chosen, workers, as_json, out_dir)
+    else:
+        _run_each(kb, chosen, checkpoint_seconds, as_json, out_dir)
 
-        with progress() as bar:
-            job = bar.add_task(f"{len(jobs)} runs", total=len(jobs))
-            runs = run_parallel(
-                kb, [(n, per_learner[n], c) for n, c in jobs], workers, finished=lambda run: bar.advance(job)
-            )
-        _print_runs(runs, as_json, out_dir)
-        return
+
+def _run_parallel(kb: KnowledgeBase, chosen: Plan, workers: int, as_json: bool, out_dir: Path | None) -> None:
+    from capa.services.abatest import run_parallel
+
+    with progress() as bar:
+        job = bar.add_task(f"{len(chosen.jobs)} runs", total=len(chosen.jobs))
+        runs = run_parallel(kb, chosen.with_settings(), workers, finished=lambda run: bar.advance(job))
+    _print_runs(runs, as_json, out_dir)
+
+
+def _run_each(kb: KnowledgeBase, chosen: Plan, every_seconds: float, as_json: bool, out_dir: Path | None) -> None:
+    """One run after the other, each with its own progress bar and its table as it ends."""
     from capa.services.abatest import run_and_store
 
-    for name, config in jobs:
+    runs = []
+    for name, settings, config in chosen.with_settings():
         with progress() as bar:
             label = f"{name} {config.condition}"
             job = bar.add_task(label, total=None)
             run = run_and_store(
-                kb,
-                name,
-                config,
-                per_learner[name],
-                progress=reporter(bar, job, label),
-                every_seconds=checkpoint_seconds,
+                kb, name, config, settings, progress=reporter(bar, job, label), every_seconds=every_seconds
             )
         runs.append(run)
         if not as_json:
@@ -400,8 +375,7 @@ def abatest(
 
 def _run_sweeps(
     kb: KnowledgeBase,
-    jobs: list[tuple[str, ABAConfig]],
-    per_learner: dict[str, dict[str, str]],
+    chosen: Plan,
     part_trials: int,
     executor: str,
     ray_address: str | None,
@@ -414,7 +388,7 @@ def _run_sweeps(
     from capa.services.executors import make_executor
 
     ex = make_executor(executor, ray_address, workers if workers > 1 else os.cpu_count() or 1, ray_nice)
-    plan = [sweeps.Sweep(name, per_learner[name], config, part_trials) for name, config in jobs]
+    plan = [sweeps.Sweep(name, settings, config, part_trials) for name, settings, config in chosen.with_settings()]
     with progress() as bar:
         label = f"{len(plan)} run{'s' if len(plan) > 1 else ''} on {ex.name} ({ex.workers} workers)"
         job = bar.add_task(label, total=None)
