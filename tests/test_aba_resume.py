@@ -50,6 +50,7 @@ def _child(url: str, learner: str, at: int, how: str) -> int:
     ).returncode
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner,share", [("q", 0.3), ("q", 0.75), ("ddqn", 0.5)])
 def test_a_run_killed_mid_write_resumes_to_the_uninterrupted_result(tmp_path, reference, learner, share):
     want, statements = reference[learner]
@@ -180,6 +181,7 @@ def test_a_process_whose_run_was_taken_over_stops_and_leaves_the_new_owners_run_
     assert sum(len(e) for p in run["epoch_steps"].values() for e in p) > 0  # the first block stays
 
 
+@pytest.mark.slow
 def test_a_run_killed_before_its_first_checkpoint_is_marked_interrupted(tmp_path, cli, db_url):
     from capa.kb import aba_store
 
@@ -274,6 +276,7 @@ def test_resuming_runs_no_code_a_stored_checkpoint_names(tmp_path, reference):
         assert after["status"] == "interrupted" and after["epoch_steps"] == before["epoch_steps"]
 
 
+@pytest.mark.slow
 def test_a_run_killed_mid_write_resumes_on_postgresql(pg_url, reference):
     """The same as on SQLite, by URL: the claim and the checkpoint's upsert decide by what the
     database returns (a rowcount of -1 once hid stored rows there)."""

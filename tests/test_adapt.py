@@ -74,6 +74,7 @@ def test_adapt_over_a_stream_with_novel_tasks(tmp_path, stream):
     assert all((s["reward"] == 1.0) == bool(s["adaptation_correct"]) for s in steps)
 
 
+@pytest.mark.slow
 def test_a_killed_run_resumes_where_it_stopped_and_ends_as_an_uninterrupted_one(tmp_path, stream):
     whole = _trained(f"sqlite:///{tmp_path / 'whole.db'}", tmp_path)
     _, expected = _run(whole, stream)

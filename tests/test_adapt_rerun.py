@@ -124,6 +124,7 @@ def _adapt_killed_at(url: str, stream, kill_at: int | None) -> bool:
     return killed_before_statement(kill_at, adapt, "adapt")
 
 
+@pytest.mark.slow
 def test_a_kill_at_every_statement_of_the_last_group_and_the_end_then_a_rerun_counts_once(trained, tmp_path, lines):
     stream = write_jsonl(tmp_path / "s.jsonl", lines)
     whole = _copy(trained, tmp_path, "whole.db")

@@ -17,6 +17,8 @@ from capa.serve.background import BackgroundServer
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
 
+pytestmark = pytest.mark.slow  # a real browser against a real server: `-m "not slow"` leaves them out
+
 WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)
 HOSTILE = "<script>window.pwned = 1</script> & <b>bold</b>"  # a task name is user data
 TOKEN = "dashboard-token-for-the-tests"

@@ -2,11 +2,32 @@
 
 import httpx
 import pytest
-from test_serve import kb, known_words, server  # noqa: F401  (fixtures)
+from conftest import write_jsonl
+from test_serve import WORLD, known_words
 
 from capa.errors import InputError
+from capa.kb.base import KnowledgeBase
 from capa.kb.incoming import MAX_COUNTED_WORDS, MAX_PHRASES, Observation, ObservationLine, one_line
+from capa.rl.taskset import TaskSetConfig
+from capa.serve.app import Service, create_app
+from capa.serve.background import BackgroundServer
+from capa.services import taskset
+from capa.services.build import build_from_jsonl
 from capa.services.jsonl import parse_line
+from capa.synth import World
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    """One KB and one server for the module: the refusals store nothing."""
+    folder = tmp_path_factory.mktemp("incoming")
+    kb = KnowledgeBase(f"sqlite:///{folder / 'serve.db'}")
+    build_from_jsonl(kb, [write_jsonl(folder / "train.jsonl", World(WORLD).lines("train"))])
+    taskset.ensure(kb, TaskSetConfig(episodes=50))
+    running = BackgroundServer(create_app(Service(kb), None))
+    yield kb, running
+    running.stop()
+    kb.close()
 
 
 def jsonl_error(line: str) -> str:
@@ -32,9 +53,9 @@ def jsonl_error(line: str) -> str:
         '{"clip": "cam0"}',
     ],
 )
-def test_a_line_and_a_post_are_refused_with_the_same_words(server, body):  # noqa: F811
+def test_a_line_and_a_post_are_refused_with_the_same_words(served, body):
     said = jsonl_error(body)
-    r = httpx.post(f"{server.url}/observations", content=body, headers={"content-type": "application/json"})
+    r = httpx.post(f"{served[1].url}/observations", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 422 and r.json() == {"error": said}
     assert "\n" not in said and "Traceback" not in said
 
@@ -79,7 +100,8 @@ def test_the_models_share_one_schema_for_the_keywords():
     assert one_line(err.value) == "'clip' must be a string of at most 200 characters"
 
 
-def test_serve_takes_counts_as_a_line_does_and_refuses_only_zeros(server, kb):  # noqa: F811
+def test_serve_takes_counts_as_a_line_does_and_refuses_only_zeros(served):
+    kb, server = served
     words = list(known_words(kb))
     counted = httpx.post(f"{server.url}/observations", json={"keywords": {w: 2 for w in words}})
     assert counted.status_code == 200, counted.text

@@ -171,6 +171,7 @@ ingest(KnowledgeBase(sys.argv[1]), [Path(sys.argv[2])], config)
 """
 
 
+@pytest.mark.slow
 def test_kill_9_mid_ingest_loses_nothing_committed_and_a_rerun_completes(tmp_path):
     videos = tmp_path / "many"
     clips = write_dataset(videos, tasks=6, clips=6, seed=2)

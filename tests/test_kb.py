@@ -207,6 +207,7 @@ def consistent(db_path):
     return counts == dict(links), n_obs
 
 
+@pytest.mark.slow
 def test_kill_9_mid_build_loses_nothing_committed_and_a_rerun_completes(tmp_path):
     lines = [
         {"task": f"t{i % 7}", "keywords": [f"w{(i * 7 + j) % 997}" for j in range(12)], "frame": i}

@@ -86,6 +86,7 @@ def _assert_whole(url: str, rows_expected: bool) -> None:
             assert conn.exec_driver_sql("SELECT count FROM task_keywords").all() == [(600,)]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("legacy", [False, True], ids=["atomic", "legacy-then-repaired"])
 def test_a_kill_at_every_statement_of_schema_creation_leaves_a_database_that_opens(tmp_path, legacy):
     statements = _statement_count(f"sqlite:///{tmp_path / 'probe.db'}", legacy)
@@ -99,6 +100,7 @@ def test_a_kill_at_every_statement_of_schema_creation_leaves_a_database_that_ope
     assert killed == len(points)  # every kill really interrupted
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("legacy", [False, True], ids=["atomic", "legacy-then-repaired"])
 def test_a_kill_at_every_statement_of_an_upgrade_keeps_the_old_rows(tmp_path, legacy):
     template = tmp_path / "0001.db"
@@ -192,6 +194,7 @@ def _as_before_0009(path) -> str:
     return url
 
 
+@pytest.mark.slow
 def test_a_kill_at_every_statement_of_moving_the_old_version_table_keeps_the_database(tmp_path):
     template = tmp_path / "before.db"
     _as_before_0009(template)

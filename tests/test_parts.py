@@ -93,6 +93,7 @@ def _child(url: str, at: int) -> int:
     return forked(url, "q", at, "kill", in_parts=True)
 
 
+@pytest.mark.slow
 def test_a_kill_at_every_statement_of_a_split_run_resumes_to_the_uninterrupted_result(tmp_path, split_reference):
     want, writes = split_reference  # counted, as in the child, from the open database on
     # The run's first writes, through its first part's, and its last ones: the later parts

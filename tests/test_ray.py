@@ -18,6 +18,8 @@ from capa.rl import aba
 from capa.rl.parts import evaluate_a1
 from capa.services.executors import EXIT_ONCE_ENV
 
+pytestmark = pytest.mark.slow  # Ray clusters started and stopped: `-m "not slow"` leaves them out
+
 ray = pytest.importorskip("ray")
 
 SMALL = ["--trials", "4", "--max-epochs", "30", "--success-window", "5", "--seed", "2"]

@@ -24,6 +24,8 @@ pytest.importorskip(
 from capa.kb.base import KnowledgeBase  # noqa: E402
 from capa.kb.models import Keyword, Observation, ObservationKeyword  # noqa: E402
 
+pytestmark = pytest.mark.slow  # a real llama.cpp server: `-m "not slow"` leaves it out
+
 
 def _prompt_only() -> set[str]:
     """Words of the keyword prompt that a neutral frame's description does not contain."""

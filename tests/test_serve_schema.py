@@ -4,6 +4,7 @@ as documented, authentication not ignored, bad data refused, a missing resource 
 
 from __future__ import annotations
 
+import pytest
 import schemathesis
 from conftest import write_jsonl
 from hypothesis import HealthCheck, given, settings
@@ -17,6 +18,8 @@ from capa.serve.app import Service, create_app
 from capa.services import taskset
 from capa.services.build import build_from_jsonl
 from capa.synth import SynthConfig, World
+
+pytestmark = pytest.mark.slow  # every route fuzzed against its schema: `-m "not slow"` leaves it out
 
 TOKEN = "schemathesis-token-0123456789"
 # One check is left out, for a reason JSON Schema cannot state: a request can be schema-valid and

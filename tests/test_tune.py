@@ -304,6 +304,7 @@ def test_a_storage_that_another_process_is_creating_is_tried_again(tmp_path, mon
     assert len(calls) == 2
 
 
+@pytest.mark.slow
 def test_a_setting_whose_tune_was_killed_is_failed_by_the_next_run_of_its_study(cli, db_url, monkeypatch):
     """kill -9 in the middle of a setting: Optuna's heartbeat (1 s here) goes stale, and the
     next `capa tune` of the study marks that setting failed instead of leaving it running."""
