@@ -353,63 +353,83 @@ class Adapter:
         return labels.most_common(1)[0][0] if labels else self._name(conn, seen, tid)
 
     def _learn(self, conn: Connection, seen: Seen) -> None:
-        """The label's feedback: correct what was counted and made, and update the policy."""
-        step, item = seen.step, seen.item
-        label = item.label
+        """The label's feedback: correct what was counted and made (the first case that
+        applies), then teach the policy."""
+        label = seen.item.label
         assert label is not None
         label_tid = seen.names.get(label)
+        step = seen.step
         if seen.made is not None and label_tid is None and step.new_task != label:
-            # Feedback names what the agent made up (a transfer, or a pooled explore task).
-            self.akb.rename_task(conn, seen.made, label)
-            step.counted_task = step.new_task = label
+            self._rename_made(conn, seen, label)
         elif seen.made is not None and label_tid is not None and step.action == "transfer":
-            # It was a known task after all: merge the made task back into it.
-            assert seen.made_counts is not None
-            self.akb.count(conn, seen.made, seen.made_counts, -1)
-            self.akb.count(conn, label_tid, seen.made_counts)
-            self.stored.slots[self.stored.slots.index(seen.made)] = None
-            store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
-            self.akb.delete_task(conn, seen.made)
-            step.counted_task, step.new_task, self.policy_changed = label, None, True
+            self._merge_made_back(conn, seen, label, label_tid)
         elif seen.candidate is not None and label_tid is not None:
-            # Not novel after all: count it where it belongs, no longer a candidate.
-            self.akb.count(conn, label_tid, item.keywords)
-            store.close_candidate(conn, self.run_id, step.seq, label_tid)
-            step.counted_task = label
+            self._count_where_it_belongs(conn, seen, label, label_tid)
         elif seen.candidate is not None and step.action == "transfer":
-            # A task the AKB lacks, named by the label: the provisional task is real at once.
-            assert seen.parent_tid is not None
-            tid, name = self.akb.create_task(conn, label, "transfer", seen.parent_tid)
-            group = store.open_candidates(conn, self.run_id, label=label)
-            pooled: Counter[str] = Counter()
-            for c in group:
-                pooled.update(c["keywords"])
-            self.akb.count(conn, tid, pooled)
-            store.promote(conn, [c["id"] for c in group], tid)
-            self._free_slot(tid, seen.parent_tid)
-            step.counted_task = step.new_task = name
-        elif (
-            step.action == "act"
-            and not step.adaptation_correct
-            and label_tid is not None
-            and seen.chosen_tid != label_tid
-        ):
-            assert seen.chosen_tid is not None
-            self.akb.count(conn, seen.chosen_tid, item.keywords, -1)  # rectify: the keywords go where they belong
-            self.akb.count(conn, label_tid, item.keywords)
-            step.counted_task = label
-        if seen.action is not None and step.adaptation_correct and seen.by_detector:
-            obs, mask = self._features(seen)  # right, but not the policy's choice: teach it
+            self._make_candidates_real(conn, seen, label)
+        elif step.action == "act" and not step.adaptation_correct and label_tid not in (None, seen.chosen_tid):
+            assert label_tid is not None
+            self._rectify(conn, seen, label, label_tid)
+        self._teach(seen, label_tid)
+
+    def _rename_made(self, conn: Connection, seen: Seen, label: str) -> None:
+        """Feedback names what the agent made up (a transfer, or a pooled explore task)."""
+        assert seen.made is not None
+        self.akb.rename_task(conn, seen.made, label)
+        seen.step.counted_task = seen.step.new_task = label
+
+    def _merge_made_back(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
+        """It was a known task after all: the made task goes back into it."""
+        assert seen.made is not None and seen.made_counts is not None
+        self.akb.count(conn, seen.made, seen.made_counts, -1)
+        self.akb.count(conn, label_tid, seen.made_counts)
+        self.stored.slots[self.stored.slots.index(seen.made)] = None
+        store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
+        self.akb.delete_task(conn, seen.made)
+        seen.step.counted_task, seen.step.new_task, self.policy_changed = label, None, True
+
+    def _count_where_it_belongs(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
+        """Not novel after all: counted in its task, no longer a candidate."""
+        self.akb.count(conn, label_tid, seen.item.keywords)
+        store.close_candidate(conn, self.run_id, seen.step.seq, label_tid)
+        seen.step.counted_task = label
+
+    def _make_candidates_real(self, conn: Connection, seen: Seen, label: str) -> None:
+        """A task the AKB lacks, named by the label: the provisional task is real at once, with
+        every open candidate the label names pooled into it."""
+        assert seen.parent_tid is not None
+        tid, name = self.akb.create_task(conn, label, "transfer", seen.parent_tid)
+        group = store.open_candidates(conn, self.run_id, label=label)
+        pooled: Counter[str] = Counter()
+        for c in group:
+            pooled.update(c["keywords"])
+        self.akb.count(conn, tid, pooled)
+        store.promote(conn, [c["id"] for c in group], tid)
+        self._free_slot(tid, seen.parent_tid)
+        seen.step.counted_task = seen.step.new_task = name
+
+    def _rectify(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
+        """Acted as the wrong known task: its keywords go where they belong."""
+        assert seen.chosen_tid is not None
+        self.akb.count(conn, seen.chosen_tid, seen.item.keywords, -1)
+        self.akb.count(conn, label_tid, seen.item.keywords)
+        seen.step.counted_task = label
+
+    def _teach(self, seen: Seen, label_tid: int | None) -> None:
+        """The policy learns from the verdict: right but not its own choice, or wrong."""
+        if seen.action is None:
+            return
+        if seen.step.adaptation_correct and not seen.by_detector:
+            return
+        obs, mask = self._features(seen)
+        if seen.step.adaptation_correct:  # right, but not the policy's choice: teach it
             self.trainer.feedback(obs, mask, seen.action, 1.0)
-            self.stored.updates += 1
-            self.policy_changed = True
-        if seen.action is not None and not step.adaptation_correct:
-            obs, mask = self._features(seen)
+        else:
             self.trainer.feedback(obs, mask, seen.action, -1.0)
             if label_tid is not None and label_tid in self.stored.slots:
                 self.trainer.feedback(obs, mask, self.stored.slots.index(label_tid), 1.0)
-            self.stored.updates += 1
-            self.policy_changed = True
+        self.stored.updates += 1
+        self.policy_changed = True
 
     # --- feedback that comes later (capa serve) --------------------------------------------
     def learn_later(self, seq: int, label: str) -> dict:
