@@ -7,9 +7,12 @@ websocket (the `websockets` package). `Browser.find()` is None where no Chromium
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
+import os
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -37,6 +40,7 @@ class Browser:
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            start_new_session=True,  # its zygote, GPU and network processes: one group, ended together
         )
         self.base = f"http://127.0.0.1:{port}"
         deadline = time.monotonic() + 30
@@ -102,6 +106,9 @@ class Browser:
             if hasattr(self, "_session"):
                 self._session.__exit__(None, None, None)
         finally:
-            self.proc.kill()
+            # Killing the browser alone leaves its helper processes running, and writing into
+            # the profile folder as it is removed: end the whole group, then remove it.
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
             self.proc.wait(10)
             shutil.rmtree(self.profile, ignore_errors=True)
