@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import os
-from datetime import UTC
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from capa.commands import aba_tables as tables
 from capa.commands.common import (
     JsonFlag,
     RayNice,
@@ -49,125 +49,6 @@ def _builtin_presets() -> str:
         )
         for name, learners in BUILTIN.items()
     )
-
-
-def _run_json(run: dict, out_dir: Path | None) -> dict:
-    from capa.rl import report, sailon
-
-    return {
-        "run": run["id"],
-        "status": run["status"],
-        "learner": run["learner"],
-        "condition": run["condition"],
-        "trials": run["trials"],
-        "seconds": run["seconds"],
-        "steps": run["steps"],
-        "change": run["config"].get("change", "invert"),
-        "noise": run["config"].get("noise", 0.0),
-        "phases": report.summary(run),
-        "detection": sailon.detection(run),
-        "files": _files(run, out_dir),
-    }
-
-
-def _files(run: dict, out_dir: Path | None) -> list[str]:
-    from capa.rl import report
-
-    if out_dir is None:
-        return []
-    stem = f"run{run['id']}-{run['learner']}-{run['condition']}"
-    return [str(report.plot(run, out_dir / f"{stem}.png")), str(report.write_csv(run, out_dir / f"{stem}.csv"))]
-
-
-def _print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
-    """One JSON object for one run, a list for several; else a table each."""
-    if as_json:
-        data = [_run_json(r, out_dir) for r in runs]
-        print_json(data[0] if len(data) == 1 else data)
-        return
-    for run in runs:
-        _print_run(run, out_dir)
-
-
-def _iqr(row: dict) -> str:
-    from capa.rl import report
-
-    if row["q1"] is None:
-        return f">{row['cap']}"
-    return f"{report.epochs_text(row['q1'], row['cap'])} to {report.epochs_text(row['q3'], row['cap'])}"
-
-
-def _print_run(run: dict, out_dir: Path | None) -> None:
-    from capa.rl import report, sailon
-
-    rows = report.summary(run)
-    files = _files(run, out_dir)
-    config = run["config"]
-    setting = "".join(
-        [
-            f", B: {config['change']}" if config.get("change", "invert") != "invert" else "",
-            f", noise {config['noise']:g}" if config.get("noise") else "",
-            f" in {config['noise_phases']}"
-            if config.get("noise") and config.get("noise_phases", "A1,B,A2") != "A1,B,A2"
-            else "",
-        ]
-    )
-    partial = (
-        ""
-        if run["status"] == "done"
-        else (f" - PARTIAL ({run['status']}; continue with: capa abatest resume {run['id']})")
-    )
-    out.print(
-        table(
-            f"run {run['id']}: {run['learner']}, {run['condition']}{setting}, {run['trials']} trials, "
-            f"{run['seconds']:.1f} s, {run['steps']:,} steps{partial}",
-            ["phase", "reached", "median epochs to success", "IQR", "beyond window", "vs A1"],
-            [
-                [
-                    r["phase"],
-                    f"{r['reached']}/{r['trials']}",
-                    report.epochs_text(r["median"], r["cap"]),
-                    _iqr(r),
-                    report.epochs_text(r["beyond_window"], r["cap"] - config.get("success_window", 100)),
-                    fmt(r["vs_A1"], 2),
-                ]
-                for r in rows
-            ],
-            justify_right={"median epochs to success", "beyond window", "vs A1"},
-        )
-    )
-    detection = sailon.detection(run)
-    if detection:
-        out.print(
-            table(
-                "novelty detection: medians of the delay from the switch to the alarm the learner confirmed; "
-                "novelty declared (false alarms) and alarms dismissed in the phase before",
-                [
-                    "switch",
-                    "detected",
-                    "delay steps",
-                    "delay epochs",
-                    "false alarms",
-                    "dismissed",
-                    "reload/remap/new/noise",
-                ],
-                [
-                    [
-                        d["switch"],
-                        f"{d['detected']}/{d['trials']}",
-                        fmt(d["median_delay_steps"], 1),
-                        fmt(d["median_delay_epochs"], 1),
-                        f"{d['false_alarm_before']}/{d['checked_before']}",
-                        f"{d['dismissed_before']}/{d['checked_before']}",
-                        "/".join(str(d["decisions"][k]) for k in sailon.DECISIONS),
-                    ]
-                    for d in detection
-                ],
-                justify_right={"delay steps", "delay epochs"},
-            )
-        )
-    for f in files:
-        err.print(f"wrote {f}")
 
 
 @app.callback()
@@ -351,7 +232,7 @@ def _run_parallel(kb: KnowledgeBase, chosen: Plan, workers: int, as_json: bool, 
     with progress() as bar:
         job = bar.add_task(f"{len(chosen.jobs)} runs", total=len(chosen.jobs))
         runs = run_parallel(kb, chosen.with_settings(), workers, finished=lambda run: bar.advance(job))
-    _print_runs(runs, as_json, out_dir)
+    tables.print_runs(runs, as_json, out_dir)
 
 
 def _run_each(kb: KnowledgeBase, chosen: Plan, every_seconds: float, as_json: bool, out_dir: Path | None) -> None:
@@ -368,9 +249,9 @@ def _run_each(kb: KnowledgeBase, chosen: Plan, every_seconds: float, as_json: bo
             )
         runs.append(run)
         if not as_json:
-            _print_run(run, out_dir)
+            tables.print_run(run, out_dir)
     if as_json:
-        _print_runs(runs, True, out_dir)
+        tables.print_runs(runs, True, out_dir)
 
 
 def _run_sweeps(
@@ -393,7 +274,7 @@ def _run_sweeps(
         label = f"{len(plan)} run{'s' if len(plan) > 1 else ''} on {ex.name} ({ex.workers} workers)"
         job = bar.add_task(label, total=None)
         runs = sweeps.run_all(kb, plan, ex, progress=reporter(bar, job, label))
-    _print_runs(runs, as_json, out_dir)
+    tables.print_runs(runs, as_json, out_dir)
 
 
 @app.command("resume")
@@ -444,12 +325,12 @@ def resume_(
         with progress() as bar:
             job = bar.add_task(f"run {run_id}", total=None)
             run = sweeps.resume(kb, run_id, ex, progress=reporter(bar, job, f"run {run_id}"))
-        _print_runs([run], wants_json(ctx, as_json), out_dir)
+        tables.print_runs([run], wants_json(ctx, as_json), out_dir)
         return
     with progress() as bar:
         job = bar.add_task(f"run {run_id}", total=None)
         run = resume(kb, run_id, progress=reporter(bar, job, f"run {run_id}"), every_seconds=checkpoint_seconds)
-    _print_runs([run], wants_json(ctx, as_json), out_dir)
+    tables.print_runs([run], wants_json(ctx, as_json), out_dir)
 
 
 @app.command("list")
@@ -481,25 +362,13 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
                     r["seed"],
                     fmt(r["seconds"], 1),
                     f"{r['steps']:,}",
-                    _status(r),
+                    tables.status(r),
                 ]
                 for r in runs
             ],
             justify_right={"run", "trials", "seconds", "steps"},
         )
     )
-
-
-def _status(run: dict) -> str:
-    """`running` says how old its heartbeat is: a stale one means its process is gone (killed)."""
-    if run["status"] != "running" or run["updated_at"] is None:
-        return run["status"]
-
-    from capa.kb.models import utcnow
-
-    beat = run["updated_at"] if run["updated_at"].tzinfo else run["updated_at"].replace(tzinfo=UTC)
-    age = (utcnow() - beat).total_seconds()
-    return f"running (heartbeat {age / 60:.0f} min ago)" if age >= 60 else "running"
 
 
 @app.command("report")
@@ -529,7 +398,7 @@ def report_(
             if run is None:
                 raise InputError(f"no ABA run {run_id}; `capa abatest list` shows them")
             runs.append(run)
-    _print_runs(runs, wants_json(ctx, as_json), out_dir)
+    tables.print_runs(runs, wants_json(ctx, as_json), out_dir)
     if out_dir is not None and len(runs) > 1:
         from capa.rl import report
 
