@@ -122,3 +122,18 @@ def test_a_run_whose_parts_stored_nothing_is_never_done(tmp_path, monkeypatch):
     with KnowledgeBase(f"sqlite:///{tmp_path / 'a.db'}") as kb:
         [run] = sweeps.run_all(kb, [sweeps.Sweep("q", {}, CONFIG, part_trials=1)], LocalExecutor())
     assert run["status"] == "interrupted" and run["steps"] == 0
+
+
+def test_a_partial_split_runs_report_counts_only_the_trials_stored():
+    """Two of four parts stored: 1 of 2 reached A1, not 1 of 4 (the other two have not run)."""
+    from capa.rl import report
+
+    run = {
+        "condition": "simple",
+        "config": {"success_window": 100, "max_epochs": 1000},
+        "success": {"A1": [150, None, None, None], "B": [None] * 4, "A2": [None] * 4},
+        "epoch_steps": {"A1": [[20] * 250, [30] * 1000, [], []], "B": [[9] * 1000, [], [], []], "A2": [[], [], [], []]},
+    }
+    a1, b, _ = report.summary(run)
+    assert (a1["trials"], a1["reached"], a1["median"]) == (2, 1, None)  # half reached: the median is > cap
+    assert (b["trials"], b["reached"]) == (2, 0)

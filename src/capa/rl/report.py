@@ -52,11 +52,19 @@ def summary(run: dict) -> list[dict]:
     learner whose slow trials never arrive (5 of 30 reaching quickly would look fast). So the
     median is over all trials and is None ("more than the cap") once fewer than half reached;
     the same for the quartiles. `median_reached` is the median over the trials that did.
+    A trial with no epoch stored yet (a split run's part still to compute) is not counted at all:
+    it has not failed, it has not run.
     """
     rows: list[dict[str, Any]] = []
     medians = {}
+    stored = run.get("epoch_steps")
+    ran = [
+        t
+        for t in range(len(run["success"]["A1"]))
+        if stored is None or any(stored[p][t] for p in PHASES if p in stored)
+    ]
     for phase in PHASES:
-        values = run["success"][phase]
+        values = [run["success"][phase][t] for t in ran]
         reached = np.array([n for n in values if n is not None], dtype=float)
         censored = np.array([np.inf if n is None else n for n in values], dtype=float)
 
