@@ -67,6 +67,7 @@ from capa.rl import taskset
 from capa.rl.envs.hri import encode
 from capa.services import taskset as taskset_service
 from capa.services.adapt_akb import LiveAKB
+from capa.services.adapt_feedback import Feedback
 from capa.services.adapt_steps import (
     Seen,
     Step,
@@ -74,7 +75,6 @@ from capa.services.adapt_steps import (
     detected,
     jaccard,
     name_of,
-    seen_again,
     truth_of,
     voted_parent,
 )
@@ -106,8 +106,9 @@ class AdaptConfig:
             raise InputError(f"--response-seed must be in [0, {SEED_MAX}] (got {self.seed})")
 
 
-class Adapter:
-    """The agent while deployed: the AKB, the policy and its optimiser, the response sets."""
+class Adapter(Feedback):
+    """The agent while deployed: the AKB, the policy and its optimiser, the response sets.
+    What a label corrects is `Feedback`'s (services.adapt_feedback)."""
 
     def __init__(self, kb: KnowledgeBase, run_id: int, config: AdaptConfig) -> None:
         self.kb, self.run_id, self.config = kb, run_id, config
@@ -351,119 +352,6 @@ class Adapter:
         if tid == seen.made and seen.item.label is not None:
             labels[seen.item.label] += 1
         return labels.most_common(1)[0][0] if labels else self._name(conn, seen, tid)
-
-    def _learn(self, conn: Connection, seen: Seen) -> None:
-        """The label's feedback: correct what was counted and made (the first case that
-        applies), then teach the policy."""
-        label = seen.item.label
-        assert label is not None
-        label_tid = seen.names.get(label)
-        step = seen.step
-        if seen.made is not None and label_tid is None and step.new_task != label:
-            self._rename_made(conn, seen, label)
-        elif seen.made is not None and label_tid is not None and step.action == "transfer":
-            self._merge_made_back(conn, seen, label, label_tid)
-        elif seen.candidate is not None and label_tid is not None:
-            self._count_where_it_belongs(conn, seen, label, label_tid)
-        elif seen.candidate is not None and step.action == "transfer":
-            self._make_candidates_real(conn, seen, label)
-        elif step.action == "act" and not step.adaptation_correct and label_tid not in (None, seen.chosen_tid):
-            assert label_tid is not None
-            self._rectify(conn, seen, label, label_tid)
-        self._teach(seen, label_tid)
-
-    def _rename_made(self, conn: Connection, seen: Seen, label: str) -> None:
-        """Feedback names what the agent made up (a transfer, or a pooled explore task)."""
-        assert seen.made is not None
-        self.akb.rename_task(conn, seen.made, label)
-        seen.step.counted_task = seen.step.new_task = label
-
-    def _merge_made_back(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
-        """It was a known task after all: the made task goes back into it."""
-        assert seen.made is not None and seen.made_counts is not None
-        self.akb.count(conn, seen.made, seen.made_counts, -1)
-        self.akb.count(conn, label_tid, seen.made_counts)
-        self.stored.slots[self.stored.slots.index(seen.made)] = None
-        store.promote_task(conn, seen.made, label_tid)  # its candidates follow, before the delete frees them
-        self.akb.delete_task(conn, seen.made)
-        seen.step.counted_task, seen.step.new_task, self.policy_changed = label, None, True
-
-    def _count_where_it_belongs(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
-        """Not novel after all: counted in its task, no longer a candidate."""
-        self.akb.count(conn, label_tid, seen.item.keywords)
-        store.close_candidate(conn, self.run_id, seen.step.seq, label_tid)
-        seen.step.counted_task = label
-
-    def _make_candidates_real(self, conn: Connection, seen: Seen, label: str) -> None:
-        """A task the AKB lacks, named by the label: the provisional task is real at once, with
-        every open candidate the label names pooled into it."""
-        assert seen.parent_tid is not None
-        tid, name = self.akb.create_task(conn, label, "transfer", seen.parent_tid)
-        group = store.open_candidates(conn, self.run_id, label=label)
-        pooled: Counter[str] = Counter()
-        for c in group:
-            pooled.update(c["keywords"])
-        self.akb.count(conn, tid, pooled)
-        store.promote(conn, [c["id"] for c in group], tid)
-        self._free_slot(tid, seen.parent_tid)
-        seen.step.counted_task = seen.step.new_task = name
-
-    def _rectify(self, conn: Connection, seen: Seen, label: str, label_tid: int) -> None:
-        """Acted as the wrong known task: its keywords go where they belong."""
-        assert seen.chosen_tid is not None
-        self.akb.count(conn, seen.chosen_tid, seen.item.keywords, -1)
-        self.akb.count(conn, label_tid, seen.item.keywords)
-        seen.step.counted_task = label
-
-    def _teach(self, seen: Seen, label_tid: int | None) -> None:
-        """The policy learns from the verdict: right but not its own choice, or wrong."""
-        if seen.action is None:
-            return
-        if seen.step.adaptation_correct and not seen.by_detector:
-            return
-        obs, mask = self._features(seen)
-        if seen.step.adaptation_correct:  # right, but not the policy's choice: teach it
-            self.trainer.feedback(obs, mask, seen.action, 1.0)
-        else:
-            self.trainer.feedback(obs, mask, seen.action, -1.0)
-            if label_tid is not None and label_tid in self.stored.slots:
-                self.trainer.feedback(obs, mask, self.stored.slots.index(label_tid), 1.0)
-        self.stored.updates += 1
-        self.policy_changed = True
-
-    # --- feedback that comes later (capa serve) --------------------------------------------
-    def learn_later(self, seq: int, label: str) -> dict:
-        """The label of step `seq`, arriving after the step committed: the same scoring and the
-        same corrections `_learn` makes at once, with the policy's features as the AKB is now.
-        Returns the step's row as corrected."""
-        with self._transaction() as (conn, matrix, _):
-            row = store.step(conn, self.run_id, seq)
-            if row is None:
-                raise LookupError(seq)
-            if row["label"] is not None:
-                raise CapaError(f"observation {seq} has had its feedback ({row['label']!r})")
-            seen = seen_again(conn, self.run_id, self.method, self.stored.slots, matrix, row, label)
-            self._judge(conn, seen)
-            self._learn(conn, seen)
-            fixed = asdict(seen.step)
-            store.update_step(
-                conn,
-                self.run_id,
-                seq,
-                {
-                    k: fixed[k]
-                    for k in (
-                        "label",
-                        "truth",
-                        "reward",
-                        "detection_correct",
-                        "adaptation_correct",
-                        "counted_task",
-                        "new_task",
-                    )
-                },
-            )
-        return fixed
 
     def _save_policy(self, conn: Connection) -> None:
         s = self.stored
