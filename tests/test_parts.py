@@ -137,3 +137,49 @@ def test_a_partial_split_runs_report_counts_only_the_trials_stored():
     a1, b, _ = report.summary(run)
     assert (a1["trials"], a1["reached"], a1["median"]) == (2, 1, None)  # half reached: the median is > cap
     assert (b["trials"], b["reached"]) == (2, 0)
+
+
+@pytest.mark.slow
+def test_sigterm_stops_a_split_run_as_ctrl_c_does_and_resume_completes_it(tmp_path):
+    """A scheduler's SIGTERM: the parts stored stay, the run is marked interrupted (not left
+    `running` as the signal's default would), and resume computes only the rest."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    db = tmp_path / "capa.db"
+    capa = [sys.executable, "-c", "from capa.cli import main; main()"]
+    argv = [*capa, "--db", str(db), "abatest", "--learner", "q", "--trials", "6"]
+    argv += ["--max-epochs", "100", "--success-window", "10", "--part-trials", "1"]
+    child = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "CI": "1"})
+    url = f"sqlite:///{db}"
+    deadline = time.monotonic() + 120
+    stored = 0
+    while stored == 0 and time.monotonic() < deadline and child.poll() is None:
+        time.sleep(0.05)
+        if db.exists():
+            try:
+                with KnowledgeBase(url) as kb, kb.begin() as conn:
+                    stored = len(aba_store.stored_parts(conn, 1))
+            except Exception:  # the schema is being made
+                stored = 0
+    assert stored >= 1 and child.poll() is None, "the run ended before it could be stopped"
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=60)
+    assert child.returncode == 130, err
+    assert "Traceback" not in err.decode()
+    with KnowledgeBase(url) as kb, kb.begin() as conn:
+        run = aba_store.load_run(conn, 1)
+        kept = len(aba_store.stored_parts(conn, 1))
+    assert run["status"] == "interrupted" and 1 <= kept < 6
+    resumed = subprocess.run(
+        [*capa, "--db", str(db), "abatest", "resume", "1"],
+        capture_output=True,
+        env={**os.environ, "CI": "1"},
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    with KnowledgeBase(url) as kb, kb.begin() as conn:
+        assert aba_store.load_run(conn, 1)["status"] == "done" and len(aba_store.stored_parts(conn, 1)) == 6

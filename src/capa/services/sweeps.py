@@ -13,7 +13,10 @@ split run differs from a whole one.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+import signal
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -27,6 +30,8 @@ from capa.services.abatest import versions
 from capa.services.executors import Executor
 
 if TYPE_CHECKING:
+    from types import FrameType
+
     from sqlalchemy import Connection
 
 
@@ -122,25 +127,26 @@ def _compute(
             aba_store.set_status(conn, run_id, "running" if stored else "queued")
     left = {run_id: sum(1 for r, _ in parts if r == run_id) for run_id in run_ids}
     try:
-        for i, result in executor.run_parts([p for _, p in parts], progress):
-            run_id = parts[i][0]
-            with kb.begin() as conn:
-                aba_store.save_part(
-                    conn,
-                    run_id,
-                    result.first,
-                    result.logs,
-                    seconds=result.seconds,
-                    steps=result.steps,
-                    worker=result.worker,
-                )
-                left[run_id] -= 1
-                aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "running")
-            if left[run_id] == 0:
+        with _terminate_as_interrupt():
+            for i, result in executor.run_parts([p for _, p in parts], progress):
+                run_id = parts[i][0]
                 with kb.begin() as conn:
-                    done = aba_store.load_run(conn, run_id)
-                if done is not None:
-                    finished(done)
+                    aba_store.save_part(
+                        conn,
+                        run_id,
+                        result.first,
+                        result.logs,
+                        seconds=result.seconds,
+                        steps=result.steps,
+                        worker=result.worker,
+                    )
+                    left[run_id] -= 1
+                    aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "running")
+                if left[run_id] == 0:
+                    with kb.begin() as conn:
+                        done = aba_store.load_run(conn, run_id)
+                    if done is not None:
+                        finished(done)
     except BaseException:
         with kb.begin() as conn:  # the parts stored stay; `capa abatest resume RUN` computes the rest
             for run_id, n in left.items():
@@ -153,6 +159,25 @@ def _compute(
                 aba_store.set_status(conn, run_id, "done" if _stored_whole(conn, run_id, trials) else "interrupted")
         loaded = [aba_store.load_run(conn, run_id) for run_id in run_ids]
     return [run for run in loaded if run is not None]
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (a scheduler ending the job, `kill`) stops a sweep as Ctrl-C does: the parts
+    stored stay, the runs are marked interrupted, and `resume` computes the rest. Its default
+    would end the process before that mark is written."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: FrameType | None) -> None:
+        raise KeyboardInterrupt
+
+    saved = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, saved)
 
 
 def _stored_whole(conn: Connection, run_id: int, trials: dict[int, int]) -> bool:
