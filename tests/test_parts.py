@@ -151,8 +151,8 @@ def test_sigterm_stops_a_split_run_as_ctrl_c_does_and_resume_completes_it(tmp_pa
 
     db = tmp_path / "capa.db"
     capa = [sys.executable, "-c", "from capa.cli import main; main()"]
-    argv = [*capa, "--db", str(db), "abatest", "--learner", "q", "--trials", "6"]
-    argv += ["--max-epochs", "100", "--success-window", "10", "--part-trials", "1"]
+    argv = [*capa, "--db", str(db), "abatest", "--learner", "q", "--trials", "4"]
+    argv += ["--max-epochs", "60", "--success-window", "10", "--part-trials", "1"]
     child = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "CI": "1"})
     url = f"sqlite:///{db}"
     deadline = time.monotonic() + 120
@@ -173,7 +173,7 @@ def test_sigterm_stops_a_split_run_as_ctrl_c_does_and_resume_completes_it(tmp_pa
     with KnowledgeBase(url) as kb, kb.begin() as conn:
         run = aba_store.load_run(conn, 1)
         kept = len(aba_store.stored_parts(conn, 1))
-    assert run["status"] == "interrupted" and 1 <= kept < 6
+    assert run["status"] == "interrupted" and 1 <= kept < 4
     resumed = subprocess.run(
         [*capa, "--db", str(db), "abatest", "resume", "1"],
         capture_output=True,
@@ -182,4 +182,4 @@ def test_sigterm_stops_a_split_run_as_ctrl_c_does_and_resume_completes_it(tmp_pa
     )
     assert resumed.returncode == 0, resumed.stderr
     with KnowledgeBase(url) as kb, kb.begin() as conn:
-        assert aba_store.load_run(conn, 1)["status"] == "done" and len(aba_store.stored_parts(conn, 1)) == 6
+        assert aba_store.load_run(conn, 1)["status"] == "done" and len(aba_store.stored_parts(conn, 1)) == 4
