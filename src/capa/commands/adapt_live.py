@@ -14,6 +14,7 @@ import typer
 from capa.commands import perception as opts
 from capa.commands.common import err, fmt, print_json
 from capa.errors import InputError
+from capa.signals import handled
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -34,12 +35,8 @@ def stop_on_interrupt() -> Iterator[Callable[[], bool]]:
         asked["stop"] = True
         err.print("stopping after the current observation (Ctrl-C again to abort)", highlight=False)
 
-    before = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with handled((signal.SIGINT, signal.SIGTERM), handler):
         yield lambda: asked["stop"]
-    finally:
-        for s, h in before.items():
-            signal.signal(s, h)
 
 
 def _printer(as_json: bool) -> Callable[[dict], None]:

@@ -58,11 +58,7 @@ def summary(run: dict) -> list[dict]:
     rows: list[dict[str, Any]] = []
     medians = {}
     stored = run.get("epoch_steps")
-    ran = [
-        t
-        for t in range(len(run["success"]["A1"]))
-        if stored is None or any(stored[p][t] for p in PHASES if p in stored)
-    ]
+    ran = [t for t in range(len(run["success"]["A1"])) if stored is None or any(stored[p][t] for p in PHASES)]
     for phase in PHASES:
         values = [run["success"][phase][t] for t in ran]
         reached = np.array([n for n in values if n is not None], dtype=float)

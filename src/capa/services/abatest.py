@@ -30,6 +30,7 @@ from capa.kb.base import KnowledgeBase
 from capa.rl import aba, checkpoint
 from capa.rl.learners import canonical, make_config
 from capa.rl.threads import torch_threads
+from capa.signals import handled
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -206,21 +207,14 @@ def _drive(
 @contextmanager
 def _stop_on_signals(stop: threading.Event) -> Iterator[None]:
     """SIGINT and SIGTERM ask the run to stop at the next lock-step; a second SIGINT stops it at once."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
 
     def ask(signum: int, frame: FrameType | None) -> None:
         if stop.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
         stop.set()
 
-    saved = {sig: signal.signal(sig, ask) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
+    with handled((signal.SIGINT, signal.SIGTERM), ask):
         yield
-    finally:
-        for sig, handler in saved.items():
-            signal.signal(sig, handler)
 
 
 def _run_one(url: str, name: str, config: aba.ABAConfig, overrides: dict[str, str]) -> int:

@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import signal
-import threading
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -28,6 +27,7 @@ from capa.rl.learners import canonical, make_config
 from capa.rl.parts import Part
 from capa.services.abatest import versions
 from capa.services.executors import Executor
+from capa.signals import handled
 
 if TYPE_CHECKING:
     from types import FrameType
@@ -161,23 +161,15 @@ def _compute(
     return [run for run in loaded if run is not None]
 
 
-@contextmanager
-def _terminate_as_interrupt() -> Iterator[None]:
+def _terminate_as_interrupt() -> AbstractContextManager[None]:
     """SIGTERM (a scheduler ending the job, `kill`) stops a sweep as Ctrl-C does: the parts
     stored stay, the runs are marked interrupted, and `resume` computes the rest. Its default
     would end the process before that mark is written."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
 
     def interrupt(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt
 
-    saved = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, saved)
+    return handled((signal.SIGTERM,), interrupt)
 
 
 def _stored_whole(conn: Connection, run_id: int, trials: dict[int, int]) -> bool:
