@@ -3,6 +3,7 @@
 import httpx
 import pytest
 from conftest import write_jsonl
+from pydantic import ValidationError
 from test_serve import WORLD, known_words
 
 from capa.errors import InputError
@@ -95,7 +96,7 @@ def test_the_models_share_one_schema_for_the_keywords():
     assert (counts["type"], counts["maxProperties"]) == ("object", MAX_COUNTED_WORDS)
     assert phrases["items"]["maxLength"] == counts["propertyNames"]["maxLength"] == 200
     assert "task" not in post["properties"] and "task" in line["properties"]
-    with pytest.raises(Exception) as err:
+    with pytest.raises(ValidationError) as err:
         Observation.model_validate({"keywords": ["cup"], "clip": "x" * 201})
     assert one_line(err.value) == "'clip' must be a string of at most 200 characters"
 
