@@ -3,6 +3,12 @@ import os
 import uuid
 from pathlib import Path
 
+# Tests that step learners directly (not through `aba.advance`, which sets one thread itself)
+# run two to a 2-core machine under xdist: torch's spinning OpenMP workers then wait for a
+# core, and a capa learner test took 12 s with two threads where it takes 2.3 s with one
+# (capa.rl.threads). Set before anything imports torch.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import pytest
 from typer.testing import CliRunner
 

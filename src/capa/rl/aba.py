@@ -32,6 +32,7 @@ from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Changes
 from capa.rl.learners import canonical, check_memory, learner_class, make_learner
 from capa.rl.learners.base import Learner, seeds_for, step
+from capa.rl.threads import torch_threads
 
 if TYPE_CHECKING:
     from capa.rl.learners.base import LearnerConfig
@@ -249,6 +250,17 @@ def advance(
     `checkpoint(state)` is called between two lock-steps, never inside one, so what it saves is
     whole: when at least `every_seconds` have passed since the last call and some epoch has
     ended since, and once more when `should_stop()` ends the loop early."""
+    with torch_threads():  # capa.rl.threads: why one, whoever calls (the CLI, a worker, a script)
+        _advance(state, progress, checkpoint, every_seconds, should_stop)
+
+
+def _advance(
+    state: ABAState,
+    progress: Callable[[int, int], None],
+    checkpoint: Callable[[ABAState], None] | None,
+    every_seconds: float,
+    should_stop: Callable[[], bool],
+) -> None:
     config, learner, env = state.config, state.learner, state.env
     if state.torch_rng is not None:
         torch.set_rng_state(state.torch_rng)

@@ -17,7 +17,6 @@ import numpy as np
 
 from capa.rl import aba
 from capa.rl.learners import canonical, make_config
-from capa.rl.threads import torch_threads
 
 # report(epochs done, epochs at most, value or None) -> True to stop
 Report = Callable[[int, int, "float | None"], bool]
@@ -63,8 +62,7 @@ def run_part(part: Part, report: Report = _never) -> PartResult:
         report(done, most, None)  # a part is computed whole: its answer is not asked
 
     try:
-        with torch_threads():
-            aba.advance(state, progress)
+        aba.advance(state, progress)
     finally:
         aba.close(state)
     return PartResult(
@@ -121,8 +119,7 @@ def evaluate_a1(
             stop = report(point[0], config.max_epochs, point[1])
 
     try:
-        with torch_threads():
-            aba.advance(state, progress, should_stop=lambda: stop or bool((state.phase >= 1).all()))
+        aba.advance(state, progress, should_stop=lambda: stop or bool((state.phase >= 1).all()))
     finally:
         aba.close(state)
     success = [log.success[0] for log in state.logs]

@@ -29,7 +29,6 @@ from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
 from capa.rl import aba, checkpoint
 from capa.rl.learners import canonical, make_config
-from capa.rl.threads import torch_threads
 from capa.signals import handled
 
 if TYPE_CHECKING:
@@ -184,7 +183,7 @@ def _drive(
 
     stop = threading.Event()
     try:
-        with _stop_on_signals(stop), torch_threads():  # capa.rl.threads: why one
+        with _stop_on_signals(stop):
             aba.advance(state, progress, store_block, every_seconds, should_stop=stop.is_set)
     except BaseException:
         with kb.begin() as conn:  # what the last block stored stays; the run can resume from it
