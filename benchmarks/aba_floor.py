@@ -25,7 +25,7 @@ import time
 
 import torch
 
-from capa.config import db_url
+from capa.core.config import db_url
 from capa.kb.aba_store import list_runs, load_run
 from capa.kb.base import KnowledgeBase
 

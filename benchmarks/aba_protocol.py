@@ -32,12 +32,12 @@ from pathlib import Path
 
 from aba_floor import floor, print_floor  # this folder: the script's own directory is on sys.path
 
-from capa.config import db_url
+from capa.core.config import db_url
 from capa.kb.aba_store import list_runs, load_run
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba, report, sailon
-from capa.services import sweeps
-from capa.services.abatest import run_parallel
+from capa.rl.aba import experiment as aba
+from capa.rl.aba import report, sailon, sweeps
+from capa.rl.aba.runs import run_parallel
 
 # Rough cost per trial-step, to start the slow runs first (network learners update per step).
 COST = {"capa": 5, "ddqn": 4, "ac": 4, "ppo": 2, "pg": 1, "q": 1, "ona": 8}
@@ -174,7 +174,7 @@ def main() -> None:
         )
 
     if args.executor == "ray":
-        from capa.services.executors import RayExecutor
+        from capa.rl.aba.executors import RayExecutor
 
         executor = RayExecutor(args.ray_address, args.workers)
         runs = sweeps.run_all(
@@ -254,8 +254,8 @@ def speedup(parts: int = 4) -> None:
     cluster of 1 worker, then of 2: the wall times and their ratio."""
     import ray
 
-    from capa.rl.parts import Part
-    from capa.services.executors import RayExecutor
+    from capa.rl.aba.executors import RayExecutor
+    from capa.rl.aba.parts import Part
 
     config = aba.ABAConfig(condition="simple", trials=5 * parts, max_epochs=300, success_window=100)
     work = [Part("ddqn", {}, config, first, 5) for first in range(0, config.trials, 5)]

@@ -29,7 +29,7 @@ from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.physics import Physics
 from capa.rl.learners import make_config, make_learner
 from capa.rl.learners.base import step
-from capa.rl.threads import torch_threads
+from capa.rl.nn.threads import torch_threads
 
 
 def batched_ddqn(trials: int, steps: int, train_every: int) -> float:

@@ -1,7 +1,7 @@
 """Torch threads for one ABA run: README command 1's learner (DDQN, 30 trials, invsig) for a
 fixed number of lock-steps with 1 and with 2 intra-op threads, on a quiet machine and with the
 other core kept busy by a spinning process, all in this run. capa runs a single learner on the
-thread count this benchmark favours (`capa.services.abatest.THREADS`).
+thread count this benchmark favours (`capa.rl.aba.runs.THREADS`).
 
     python benchmarks/aba_threads.py [--steps 1500] [--trials 30]
 """
@@ -14,7 +14,7 @@ import time
 
 import torch
 
-from capa.rl import aba
+from capa.rl.aba import experiment as aba
 from capa.rl.learners import make_config
 
 

@@ -38,8 +38,8 @@ from capa.novelty.methods import Method, make_method
 from capa.services import detection
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect
-from capa.synth import SynthConfig
-from capa.synth_worlds import make_world
+from capa.synth.world import SynthConfig
+from capa.synth.worlds import make_world
 
 CONFIGS = [
     ("paper (seed: alpha 0)", "paper", {}),

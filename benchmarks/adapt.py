@@ -19,16 +19,19 @@ from pathlib import Path
 
 import numpy as np
 
+from capa.adapt import adapter as adapt
+from capa.adapt import report as adapt_report
+from capa.adapt import run as adapt_run
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.novelty.evaluate import accuracy, truth_of
 from capa.novelty.methods import DEFAULT_METHOD, make_method
-from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, adapt_run, taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_jsonl
 from capa.services.detection import detect, resolve
 from capa.services.jsonl import read_lines
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 STREAMS = {"EatSense-like (16 novel tasks)": (10, 6), "Polar-like (9 novel tasks)": (5, 4)}
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from sqlalchemy import select
 
+from capa.adapt.akb import LiveAKB
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
@@ -27,7 +28,6 @@ from capa.kb.models import Keyword
 from capa.kb.queries import counts_snapshot
 from capa.kb.store import bulk_insert, get_revision
 from capa.novelty.matrix import CountsMatrix
-from capa.services.adapt_akb import LiveAKB
 
 
 def fill(kb: KnowledgeBase, tasks: int, words: int, nnz: int, rng) -> None:

@@ -27,8 +27,8 @@ from capa.novelty.core import Batch
 from capa.novelty.evaluate import calibrate
 from capa.services.build import build_from_jsonl
 from capa.services.detection import load_matrix
-from capa.synth import SynthConfig
-from capa.synth_worlds import make_world
+from capa.synth.world import SynthConfig
+from capa.synth.worlds import make_world
 
 FIT_WORLDS = range(100, 110)
 

@@ -36,10 +36,10 @@ from sqlalchemy import create_engine, func, select, text
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Base, Task, TaskKeyword
-from capa.rl.taskset import TaskSetConfig
-from capa.services import taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 
 def _free_port() -> int:

@@ -30,7 +30,7 @@ from capa.perception import backends  # noqa: E402
 from capa.perception.backends.base import Prompts  # noqa: E402
 from capa.perception.pipeline import PerceptionConfig  # noqa: E402
 from capa.services.ingest import ingest  # noqa: E402
-from capa.synth_video import write_dataset  # noqa: E402
+from capa.synth.video import write_dataset  # noqa: E402
 
 
 def main() -> None:

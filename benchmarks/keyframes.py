@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from capa.perception.frames import KeyframeOptions, keyframes
-from capa.synth_video import write_clip
+from capa.synth.video import write_clip
 
 
 def decode_only(path: Path) -> int:

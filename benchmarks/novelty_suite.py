@@ -16,9 +16,9 @@ median detection delay <= 1 epoch where a change is detected.
     python benchmarks/novelty_suite.py --db suite.db --stored --out docs/aba   # table and plots of stored runs
     python benchmarks/novelty_suite.py --draw 20 --draw-seed 7 --trials 10 --max-epochs 400
 
-`--draw N --draw-seed S` runs N cases drawn from the classes of change (`capa.rl.draws`: ranges
+`--draw N --draw-seed S` runs N cases drawn from the classes of change (`capa.rl.aba.draws`: ranges
 stated there) instead, and prints per case both learners, capa's detection and the response's
-effect (`capa.rl.harm`), then the goal lines: capa not worse than DDQN in B and A2 on all but
+effect (`capa.rl.aba.harm`), then the goal lines: capa not worse than DDQN in B and A2 on all but
 one case; B <= 0.3x A1 on every relabelling case; a change declared within 5 epochs of its onset
 (a ramp's: its passing 1.5x its start) on >= 90 % of the trials; no novelty declared in A1; no
 harmful response.
@@ -37,11 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from capa.config import db_url
+from capa.core.config import db_url
 from capa.kb.aba_store import list_runs, load_run
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba, draws, harm, report, sailon
-from capa.services.abatest import run_parallel
+from capa.rl.aba import draws, harm, report, sailon
+from capa.rl.aba import experiment as aba
+from capa.rl.aba.runs import run_parallel
 
 SUITE = {
     "relabelling (actions)": ["invert"],

@@ -28,14 +28,14 @@ import httpx
 import numpy as np
 from sqlalchemy import text
 
+from capa.adapt.session import ServeSession
 from capa.kb.base import KnowledgeBase
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
-from capa.services.serving import ServeSession
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 
 def load(url: str, frames: list[list[str]], workers: int, out) -> None:

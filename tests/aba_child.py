@@ -1,6 +1,6 @@
 """A child process for the resume tests: runs an ABA experiment and signals itself (SIGKILL or
 SIGTERM) just before its N-th SQL statement. Usage: aba_child.py URL LEARNER N kill|term [parts].
-With `parts` the run is computed in parts of one trial (`capa.services.sweeps`), stored as each ends.
+With `parts` the run is computed in parts of one trial (`capa.rl.aba.sweeps`), stored as each ends.
 
 `forked(...)` runs the same child by forking the test process, which has torch and capa imported
 already: a kill then costs the run, not two seconds of imports. Only for learners that run in
@@ -15,10 +15,10 @@ import traceback
 
 from sqlalchemy import event
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba
-from capa.services.abatest import run_and_store
+from capa.rl.aba import experiment as aba
+from capa.rl.aba.runs import run_and_store
 
 CONFIG = aba.ABAConfig(condition="simple", trials=3, max_epochs=40, success_window=10, seed=3)
 # A block at every epoch end, so the statements a run makes, and with them the kill points, do not
@@ -41,8 +41,8 @@ def run(url: str, learner: str, kill_at: int, how: str, in_parts: bool = False) 
 
     try:
         if in_parts:
-            from capa.services import sweeps
-            from capa.services.executors import LocalExecutor
+            from capa.rl.aba import sweeps
+            from capa.rl.aba.executors import LocalExecutor
 
             sweeps.run_all(kb, [sweeps.Sweep(learner, OVERRIDES[learner], CONFIG, part_trials=1)], LocalExecutor())
         else:

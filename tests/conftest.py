@@ -6,7 +6,7 @@ from pathlib import Path
 # Tests that step learners directly (not through `aba.advance`, which sets one thread itself)
 # run two to a 2-core machine under xdist: torch's spinning OpenMP workers then wait for a
 # core, and a capa learner test took 12 s with two threads where it takes 2.3 s with one
-# (capa.rl.threads). Set before anything imports torch.
+# (capa.rl.nn.threads). Set before anything imports torch.
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
@@ -98,8 +98,8 @@ def write_jsonl(path: Path, lines) -> Path:
 def trained_kb(path: Path, lines, episodes: int) -> KnowledgeBase:
     """A SQLite KB at `path` built from labelled `lines`, with a task-set policy trained for
     `episodes` episodes (what `capa serve` and `capa adapt` need); open, the caller closes it."""
-    from capa.rl.taskset import TaskSetConfig
-    from capa.services import taskset
+    from capa.rl.taskset import training as taskset
+    from capa.rl.taskset.policy import TaskSetConfig
     from capa.services.build import build_from_jsonl
 
     kb = KnowledgeBase(f"sqlite:///{path}")

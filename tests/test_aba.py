@@ -6,8 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from capa.errors import InputError
-from capa.rl import aba
+from capa.core.errors import InputError
+from capa.rl.aba import experiment as aba
 from capa.rl.learners import LEARNERS, make_config, make_learner
 from capa.rl.learners.base import LearnerDefaults, apply_overrides
 from capa.rl.learners.q import QConfig
@@ -160,7 +160,7 @@ def test_stacked_mlp_backward_is_autograds(activation, subset):
     """The written-out backward pass (DDQN's update) against autograd on the same network."""
     import torch
 
-    from capa.rl.learners.nets import StackedMLP
+    from capa.rl.nn.stacked import StackedMLP
 
     net = StackedMLP(5, [4, 16, 8, 3], [torch.Generator().manual_seed(t) for t in range(5)], getattr(torch, activation))
     trials = torch.tensor([0, 3, 4]) if subset else None
@@ -184,7 +184,7 @@ def test_ddqn_learn_steps_as_autograd_would(loss, clip):
     import torch
     import torch.nn.functional as F
 
-    from capa.rl.learners.nets import clip_grad_norm_per_trial
+    from capa.rl.nn.stacked import clip_grad_norm_per_trial
 
     config = make_config("ddqn", {"loss": loss, "max_grad_norm": clip})
     ours, theirs = (make_learner("ddqn", config, 3, 4, 2, seed=0) for _ in range(2))
@@ -280,7 +280,7 @@ def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):
 
 
 def test_summary_counts_unreached_trials_as_later_than_the_cap():
-    from capa.rl.report import censored_percentile, summary
+    from capa.rl.aba.report import censored_percentile, summary
 
     run = {
         "condition": "simple",
@@ -504,7 +504,7 @@ def test_ona_runs_through_the_aba_phases(fake_ona):
 
 
 def test_a_dead_ona_process_is_a_clear_error(fake_ona):
-    from capa.errors import CapaError
+    from capa.core.errors import CapaError
     from capa.rl.learners.ona import NAR, ONAConfig
 
     nar = NAR(fake_ona, ONAConfig())
@@ -605,7 +605,7 @@ def test_progress_goes_to_stderr_as_lines_when_it_is_not_a_terminal(cli):
 
 
 def test_the_per_trial_panel_shows_the_tables_censored_median_and_trials_at_the_cap():
-    from capa.rl import report
+    from capa.rl.aba import report
 
     run = {
         "condition": "simple",

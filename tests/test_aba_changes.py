@@ -8,13 +8,14 @@ import numpy as np
 import pytest
 from test_aba import balancer  # noqa: F401  (fixture)
 
-from capa.errors import InputError
-from capa.rl import aba, sailon
+from capa.core.errors import InputError
+from capa.rl.aba import experiment as aba
+from capa.rl.aba import sailon
+from capa.rl.aba.report import summary
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import Change
 from capa.rl.envs.physics import PRESETS
 from capa.rl.learners.base import LearnerDefaults
-from capa.rl.report import summary
 
 
 @pytest.mark.parametrize(
@@ -204,8 +205,8 @@ def test_events_and_phase_starts_are_stored_and_reported(cli, db_url, monkeypatc
 
     from capa.kb.aba_store import load_run
     from capa.kb.base import KnowledgeBase
+    from capa.rl.aba.runs import store
     from capa.rl.learners import LEARNERS
-    from capa.services.abatest import store
 
     @dataclass(frozen=True)
     class NoConfig:

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 from sqlalchemy import event, select, update
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.aba_store import load_run
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import ABARun, utcnow
-from capa.rl.aba import CHECKPOINT_FORMAT
-from capa.services.abatest import resume, run_and_store
+from capa.rl.aba.experiment import CHECKPOINT_FORMAT
+from capa.rl.aba.runs import resume, run_and_store
 from tests.aba_child import CONFIG, EVERY_SECONDS, NUMPY_LEARNERS, OVERRIDES, forked
 
 CHILD = Path(__file__).with_name("aba_child.py")
@@ -157,7 +157,7 @@ def test_a_process_whose_run_was_taken_over_stops_and_leaves_the_new_owners_run_
     """The original's next block finds another owner: it stops, and never sets the run back
     (issue 33: after the original marked the run done, the resumer set it to `running`)."""
     from capa.kb import aba_store
-    from capa.services import abatest
+    from capa.rl.aba import runs as abatest
 
     url = f"sqlite:///{tmp_path / 'capa.db'}"
     with KnowledgeBase(url) as kb, KnowledgeBase(url) as other:

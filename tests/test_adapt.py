@@ -6,14 +6,18 @@ import pytest
 from conftest import write_jsonl
 from sqlalchemy import select
 
-from capa.errors import CapaError
+from capa.adapt import adapter as adapt
+from capa.adapt import report as adapt_report
+from capa.adapt import run as adapt_run
+from capa.adapt import streams as adapt_streams
+from capa.core.errors import CapaError
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Response, ResponseSet, Task
-from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, adapt_run, adapt_streams, taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=5, similar=2, unfamiliar=2, train_per_task=40, stream_size=150)
 
@@ -140,7 +144,7 @@ def test_adapt_over_videos_and_over_ingested_observations(tmp_path):
 
     from capa.services.build import build_from_observations
     from capa.services.ingest import ingest
-    from capa.synth_video import write_dataset
+    from capa.synth.video import write_dataset
 
     write_dataset(tmp_path / "videos", tasks=3, clips=2, seed=1)
     kb = KnowledgeBase(f"sqlite:///{tmp_path / 'v.db'}")

@@ -6,9 +6,9 @@ from collections import Counter
 
 from conftest import write_jsonl
 
+from capa.adapt.akb import LiveAKB
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
-from capa.services.adapt_akb import LiveAKB
 from capa.services.build import build_from_jsonl
 
 

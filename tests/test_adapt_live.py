@@ -8,16 +8,18 @@ import pytest
 from sqlalchemy import select
 from test_ingest import stub_config
 
+from capa.adapt import adapter as adapt
+from capa.adapt import live as adapt_live
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Clip
 from capa.perception.frames import MediaError
 from capa.perception.live import LiveOptions, is_stream, live_keyframes
-from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_live, taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_observations
 from capa.services.ingest import ingest
-from capa.synth_video import write_dataset
+from capa.synth.video import write_dataset
 
 
 @pytest.fixture(scope="module")

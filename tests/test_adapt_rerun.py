@@ -11,13 +11,14 @@ import pytest
 from conftest import killed_before_statement, write_jsonl
 from sqlalchemy import event, select
 
+from capa.adapt import run as adapt_run
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import AdaptRun, Keyword, Observation, Task, TaskKeyword
-from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt_run, taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=4, similar=1, unfamiliar=1, train_per_task=30, stream_size=60)
 

@@ -8,17 +8,20 @@ import numpy as np
 import torch
 from conftest import write_jsonl
 
+from capa.adapt import adapter as adapt
+from capa.adapt import report as adapt_report
+from capa.adapt import run as adapt_run
+from capa.adapt.steps import voted_parent
 from capa.kb import adapt_store
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_id, task_summaries, top_keywords
 from capa.kb.responses import texts_of
-from capa.rl import taskset as rl_taskset
-from capa.rl.envs.hri import PER_TASK, feature_size
-from capa.rl.taskset import TaskSetConfig
-from capa.services import adapt, adapt_report, adapt_run, taskset
-from capa.services.adapt_steps import voted_parent
+from capa.rl.taskset import policy as rl_taskset
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.env import PER_TASK, feature_size
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=4, similar=3, unfamiliar=3, train_per_task=40, stream_size=400)
 
@@ -162,8 +165,8 @@ def test_build_continue_policy_keeps_what_adapt_learned(cli, tmp_path, db_url):
 def test_a_group_judged_known_merges_into_that_task(tmp_path, monkeypatch):
     """Observations of a known task that each looked novel: judged together they are that
     task, so their counts go to it and no task is made."""
+    from capa.adapt import adapter as adapt_module
     from capa.novelty.core import KNOWN, Result
-    from capa.services import adapt as adapt_module
 
     kb = _trained(tmp_path)
     world = World(WORLD)

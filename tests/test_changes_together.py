@@ -7,8 +7,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from capa.errors import InputError
-from capa.rl import aba
+from capa.core.errors import InputError
+from capa.rl.aba import experiment as aba
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import Change, Changes
 from capa.rl.envs.physics import PRESETS, integrate

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from capa.rl import aba, checkpoint
+from capa.rl.aba import checkpoint
+from capa.rl.aba import experiment as aba
 from capa.rl.learners import make_config
 
 
@@ -106,3 +107,29 @@ def test_reading_a_crafted_checkpoint_runs_nothing_and_says_why():
         checkpoint.loads(b"\x80\x05N.")
     with pytest.raises(checkpoint.CheckpointError, match="not a capa checkpoint"):
         checkpoint.loads(b"PK\x03\x04 damaged")
+
+
+def _renamed(blob: bytes, moves: dict[str, str]) -> bytes:
+    """The blob with its classes named as `moves` says (new module -> old), arrays unchanged."""
+    with np.load(io.BytesIO(blob), allow_pickle=False) as archive:
+        members = {k: archive[k] for k in archive.files}
+    text = members[checkpoint.SKELETON].tobytes().decode("utf-8")
+    for new, old in moves.items():
+        text = text.replace(f'"{new}.', f'"{old}.')
+    members[checkpoint.SKELETON] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, **members)
+    return buffer.getvalue()
+
+
+def test_a_checkpoint_written_before_the_modules_moved_still_loads():
+    config = aba.ABAConfig(trials=2, max_epochs=10, success_window=5)
+    state = aba.start("ddqn", make_config("ddqn", {}), config)
+    _advance(state, 300)
+    blob = checkpoint.dumps(state)
+    old = _renamed(blob, {"capa.rl.aba.experiment": "capa.rl.aba", "capa.rl.nn.stacked": "capa.rl.learners.nets"})
+    assert b"capa.rl.learners.nets." in old and b"capa.rl.nn.stacked." not in old
+    back = checkpoint.loads(old)
+    _advance(state, 300)
+    _advance(back, 300)
+    assert _outcome(back) == _outcome(state)

@@ -15,7 +15,7 @@ from capa.kb.records import keyword_counts
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 pytestmark = pytest.mark.slow  # a real browser against a real server: `-m "not slow"` leaves them out
 
@@ -134,7 +134,7 @@ def test_capa_dashboard_reads_a_kb_without_a_policy_and_refuses_writes(tmp_path)
 
 
 def test_the_dashboard_follows_what_another_process_serves_on_the_same_kb(kb):
-    from capa.services.serving import ServeSession
+    from capa.adapt.session import ServeSession
 
     writer = ServeSession(kb)  # `capa serve` elsewhere: its events are not this process's
     writer.observe(keyword_counts(frames()[0]))

@@ -1,6 +1,6 @@
 """A server's password need not be on the command line, where `ps` shows it (issue 32)."""
 
-from capa.config import db_url
+from capa.core.config import db_url
 
 
 def test_a_server_url_without_a_password_takes_capa_db_password(monkeypatch):

@@ -1,6 +1,6 @@
 """The randomly drawn novelty suite (issue 26, part 7): seeded, every class, within range."""
 
-from capa.rl import draws
+from capa.rl.aba import draws
 from capa.rl.envs.changes import Changes
 
 

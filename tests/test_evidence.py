@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.novelty import evidence, paper
 from capa.novelty.core import Batch, Thresholds, verdicts
 from capa.novelty.matrix import CountsMatrix

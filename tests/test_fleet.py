@@ -18,12 +18,12 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.models import AdaptStep, Task, TaskKeyword
 from capa.kb.queries import counts_snapshot
 from capa.novelty.matrix import CountsMatrix
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=30, stream_size=120)
 

@@ -10,7 +10,7 @@ import sqlite3
 import pytest
 from sqlalchemy import create_engine, text
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 
 

@@ -4,9 +4,9 @@ import cv2
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.perception.frames import MAX_SIDE, KeyframeOptions, MediaError, image_keyframe, keyframes, walk
-from capa.synth_video import write_clip, write_dataset
+from capa.synth.video import write_clip, write_dataset
 
 
 @pytest.fixture(scope="module")

@@ -9,15 +9,15 @@ import pytest
 from conftest import trained_kb
 from sqlalchemy import text
 
-from capa.errors import InputError
+from capa.adapt.session import ServeSession
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
 from capa.kb.records import keyword_counts
 from capa.novelty.matrix import CountsMatrix
 from capa.serve.app import Service
 from capa.serve.group import GroupCommit
-from capa.services.serving import ServeSession
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 # Novel tasks in the stream: groups that make tasks, transfer and explore inside one transaction.
 WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)

@@ -20,7 +20,7 @@ def test_import_capa_then_make_either_environment():
         "print(obs.shape, type(vec.unwrapped).__name__, vec.reset(seed=0)[0].shape,"
         " gymnasium.spec('capa/HRITaskSelect-v0').entry_point)"
     )
-    assert out == "(4,) CartPoleABAVector (3, 4) capa.services.taskset:make_env"
+    assert out == "(4,) CartPoleABAVector (3, 4) capa.rl.taskset.training:make_env"
 
 
 def test_gymnasium_imported_first_and_the_command_line_without_it():

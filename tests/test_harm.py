@@ -1,6 +1,6 @@
 """Harm-aware metrics (issue 26, part 6), worked by hand on two small runs."""
 
-from capa.rl import harm
+from capa.rl.aba import harm
 
 
 def _run(success, starts, events, cap=10):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.records import keyword_counts
 from capa.novelty import hypotheses as H
 from capa.novelty.core import Batch, Thresholds, verdicts
@@ -15,8 +15,8 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect, resolve
-from capa.synth import SynthConfig
-from capa.synth_worlds import make_world
+from capa.synth.world import SynthConfig
+from capa.synth.worlds import make_world
 
 TABLE = {"A": {"cup": 3, "water": 1}, "B": {"cup": 1, "cloth": 3}}
 

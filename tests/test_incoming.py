@@ -6,16 +6,16 @@ from conftest import write_jsonl
 from pydantic import ValidationError
 from test_serve import WORLD, known_words
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.incoming import MAX_COUNTED_WORDS, MAX_PHRASES, Observation, ObservationLine, one_line
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
 from capa.services.jsonl import parse_line
-from capa.synth import World
+from capa.synth.world import World
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import all_counts
 from capa.perception import backends
@@ -19,7 +19,7 @@ from capa.perception.backends.http import HttpOptions
 from capa.perception.pipeline import PerceptionConfig
 from capa.services.build import build_from_observations
 from capa.services.ingest import Labelling, ingest
-from capa.synth_video import write_dataset
+from capa.synth.video import write_dataset
 
 
 def stub_config(**kw):

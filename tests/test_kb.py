@@ -13,7 +13,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import func, select, text
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.migrate import VERSION_TABLE, current_revision, head_revision
 from capa.kb.models import Base, Observation
@@ -288,7 +288,7 @@ def test_upgrading_an_old_database_keeps_every_stored_abarun(tmp_path):
 
 
 def test_counts_that_cannot_be_stored_exactly_are_refused_by_file_and_line(kb, tmp_path):
-    from capa.errors import InputError
+    from capa.core.errors import InputError
 
     path = tmp_path / "big.jsonl"
     path.write_text(
@@ -352,7 +352,7 @@ def test_counts_an_older_capa_stored_past_int64_are_named_not_a_traceback(tmp_pa
 
 def test_zero_counts_make_no_task_and_are_refused_under_strict(tmp_path):
     """{"cup": 0} observes nothing: no task of N = 0, no count row; --strict stops at it."""
-    from capa.errors import InputError
+    from capa.core.errors import InputError
 
     path = tmp_path / "zero.jsonl"
     path.write_text(

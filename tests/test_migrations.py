@@ -15,7 +15,7 @@ import shutil
 import pytest
 from sqlalchemy import create_engine, event
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import create_kb_engine
 from capa.kb.migrate import current_revision, head_revision, run_alembic, upgrade

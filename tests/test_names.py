@@ -12,7 +12,7 @@ from conftest import write_jsonl
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.names import MAX_NAME_CHARS, problem, task_name
 from capa.novelty.matrix import CountsMatrix
 from capa.services import matrix_cache
@@ -79,7 +79,7 @@ def test_an_over_long_keyword_is_one_error_line(tmp_path, cli):
 
 
 def test_a_folder_that_cannot_name_a_task_fails_its_clips_and_the_others_go_on(tmp_path, cli):
-    from capa.synth_video import write_clip
+    from capa.synth.video import write_clip
 
     rng = np.random.default_rng(0)
     (tmp_path / "videos" / "drinking").mkdir(parents=True)

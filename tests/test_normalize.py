@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import insert, select
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Keyword, Meta
 from capa.kb.normalize import (
@@ -22,7 +22,7 @@ from capa.kb.normalize import (
 )
 from capa.kb.records import ObservationRecord, keyword_counts
 from capa.kb.store import add_observations
-from capa.synth import RHM_TASKS
+from capa.synth.world import RHM_TASKS
 
 
 def test_plural_case_and_punctuation_are_one_keyword():

@@ -6,7 +6,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.rl.envs import CartPoleABA, CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Change
 from capa.rl.envs.physics import PRESETS, integrate

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.rl.learners import make_learner
 from capa.rl.learners.ona import NAR, ONAConfig
 
@@ -69,8 +69,8 @@ def test_provenance_names_the_binary_by_its_sha256(fake_ona):
 
 
 def test_a_stored_ona_run_records_the_binary(fake_ona, kb):
-    from capa.rl import aba
-    from capa.services.abatest import run_and_store
+    from capa.rl.aba import experiment as aba
+    from capa.rl.aba.runs import run_and_store
 
     run = run_and_store(kb, "ona", aba.ABAConfig(trials=1, max_epochs=2, success_window=2), {"binary": fake_ona})
     assert run["versions"]["ona_sha256"] == hashlib.sha256(Path(fake_ona).read_bytes()).hexdigest()
@@ -90,7 +90,7 @@ def test_retired_trials_stop_their_reasoner_and_act_with_zero_force(fake_ona):
 
 def test_trials_whose_reasoners_would_not_fit_in_memory_are_refused_before_any_starts(fake_ona, monkeypatch):
     """ONA takes its whole memory when it starts; the footprint is measured from the binary."""
-    from capa.errors import InputError
+    from capa.core.errors import InputError
     from capa.rl import learners
     from capa.rl.learners.ona import ONALearner, footprint
 

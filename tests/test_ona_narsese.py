@@ -8,7 +8,7 @@ import re
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.rl.learners import make_config, make_learner
 from capa.rl.learners.ona import ONAConfig, narsese_text
 from capa.rl.learners.ona_narsese import EDGES, FINE_EDGES, bucket, encode, feedback

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.records import keyword_counts
 from capa.novelty import paper
 from capa.novelty.core import Batch, Thresholds, verdicts

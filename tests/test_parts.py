@@ -8,12 +8,12 @@ from sqlalchemy import event
 
 from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba
+from capa.rl.aba import experiment as aba
+from capa.rl.aba import sweeps
+from capa.rl.aba.executors import LocalExecutor
+from capa.rl.aba.parts import Part, run_part
+from capa.rl.aba.runs import run_and_store
 from capa.rl.learners import make_config
-from capa.rl.parts import Part, run_part
-from capa.services import sweeps
-from capa.services.abatest import run_and_store
-from capa.services.executors import LocalExecutor
 from tests.aba_child import CONFIG, forked
 from tests.test_aba_resume import _outcome as outcome
 
@@ -126,7 +126,7 @@ def test_a_run_whose_parts_stored_nothing_is_never_done(tmp_path, monkeypatch):
 
 def test_a_partial_split_runs_report_counts_only_the_trials_stored():
     """Two of four parts stored: 1 of 2 reached A1, not 1 of 4 (the other two have not run)."""
-    from capa.rl import report
+    from capa.rl.aba import report
 
     run = {
         "condition": "simple",

@@ -6,7 +6,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import text
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.base import KnowledgeBase
 from capa.kb.migrate import VERSION_TABLE
 from capa.kb.models import Base
@@ -15,7 +15,7 @@ from capa.novelty.core import Thresholds
 from capa.novelty.methods import make_method
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 from tests.conftest import PG_URL, write_jsonl
 
 pytestmark = pytest.mark.skipif(not PG_URL, reason="CAPA_TEST_PG_URL is not set (no PostgreSQL server)")
@@ -57,12 +57,13 @@ def test_newer_schema_is_refused_on_postgresql(pg_url):
 
 
 def test_aba_events_and_an_adapt_run_on_postgresql_agree_with_sqlite(pg_url, tmp_path):
+    from capa.adapt import run as adapt_run
     from capa.kb import adapt_store
     from capa.kb.aba_store import load_run
-    from capa.rl import aba
-    from capa.rl.taskset import TaskSetConfig
-    from capa.services import adapt_run, taskset
-    from capa.services.abatest import store
+    from capa.rl.aba import experiment as aba
+    from capa.rl.aba.runs import store
+    from capa.rl.taskset import training as taskset
+    from capa.rl.taskset.policy import TaskSetConfig
     from tests.test_aba_changes import Alarmist
 
     world = World(SynthConfig(tasks=4, similar=2, unfamiliar=1, train_per_task=30, stream_size=60))

@@ -14,9 +14,9 @@ import pytest
 
 from capa.kb import aba_store
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba
-from capa.rl.parts import evaluate_a1
-from capa.services.executors import EXIT_ONCE_ENV
+from capa.rl.aba import experiment as aba
+from capa.rl.aba.executors import EXIT_ONCE_ENV
+from capa.rl.aba.parts import evaluate_a1
 
 pytestmark = pytest.mark.slow  # Ray clusters started and stopped: `-m "not slow"` leaves them out
 
@@ -127,7 +127,7 @@ def test_tune_on_ray_scores_each_setting_as_the_local_evaluation_does(cli, db_ur
 def test_ray_workers_compute_at_the_priority_asked(cluster):
     """Ray starts its workers at nice 15-19, and on a node shared with other work they starve
     (issue 32: 2 workers got 1.05 cores); a task goes to the nice `--ray-nice` asks (0)."""
-    from capa.services.executors import at_priority
+    from capa.rl.aba.executors import at_priority
 
     task = ray.remote(at_priority)
     if os.geteuid() == 0:  # raising priority needs the privilege; CI runs as root
@@ -142,8 +142,8 @@ def test_a_head_that_stops_answering_interrupts_the_driver_with_the_reason(monke
     import signal
     import socket
 
-    from capa.errors import Interruption
-    from capa.services import executors
+    from capa.core.errors import Interruption
+    from capa.rl.aba import executors
 
     monkeypatch.setattr(executors, "LOST_SECONDS", 1.0)
     # As in a fresh `capa` process: Ctrl-C raises KeyboardInterrupt (a test before may have

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.records import keyword_counts
 from capa.novelty import selfcal
@@ -16,9 +16,9 @@ from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
 from capa.services import detection
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig
-from capa.synth_family import FAMILY_RANGES, draw_spec, parse_family
-from capa.synth_worlds import make_world
+from capa.synth.family import FAMILY_RANGES, draw_spec, parse_family
+from capa.synth.world import SynthConfig
+from capa.synth.worlds import make_world
 
 
 def _train(world) -> list[tuple[str, list[str]]]:

@@ -10,12 +10,12 @@ import pytest
 from conftest import write_jsonl
 
 from capa.kb.base import KnowledgeBase
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=4, similar=2, unfamiliar=2, train_per_task=40)
 TOKEN = "s3cret-token-for-the-tests"

@@ -17,15 +17,15 @@ import pytest
 from conftest import free_port, trained_kb, write_jsonl
 from sqlalchemy import select
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Observation
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
 from capa.serve.background import BackgroundServer
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 WORLD = SynthConfig(tasks=3, similar=1, unfamiliar=1, train_per_task=20)
 TOKEN = "a-token-of-enough-characters"

@@ -13,11 +13,11 @@ from schemathesis.checks import CHECKS
 from schemathesis.specs.openapi import checks as openapi_checks
 
 from capa.kb.base import KnowledgeBase
-from capa.rl.taskset import TaskSetConfig
+from capa.rl.taskset import training as taskset
+from capa.rl.taskset.policy import TaskSetConfig
 from capa.serve.app import Service, create_app
-from capa.services import taskset
 from capa.services.build import build_from_jsonl
-from capa.synth import SynthConfig, World
+from capa.synth.world import SynthConfig, World
 
 pytestmark = pytest.mark.slow  # every route fuzzed against its schema: `-m "not slow"` leaves it out
 

@@ -10,7 +10,7 @@ import numpy as np
 from capa.perception.backends.base import parse_keywords
 from capa.perception.backends.stub import StubText, StubVision, colour_names
 from capa.perception.frames import image_keyframe, keyframes
-from capa.synth_video import COLOURS, write_clip
+from capa.synth.video import COLOURS, write_clip
 
 
 def describe(path: Path) -> str:

@@ -1,7 +1,7 @@
 import itertools
 
 from capa.kb.normalize import normalize_phrase
-from capa.synth import SCENE_WORDS, SynthConfig, World
+from capa.synth.world import SCENE_WORDS, SynthConfig, World
 
 
 def test_same_seed_same_world_and_lines():

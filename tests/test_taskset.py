@@ -9,7 +9,7 @@ from conftest import write_jsonl
 from gymnasium.utils.env_checker import check_env
 from sqlalchemy import select
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.models import Task
 from capa.kb.responses import (
     EXPLORE,
@@ -21,11 +21,11 @@ from capa.kb.responses import (
     pick,
     texts_of,
 )
-from capa.rl import taskset
-from capa.rl.envs.hri import HRITaskSelect, encode, feature_size
-from capa.services import taskset as taskset_service
+from capa.rl.taskset import policy as taskset
+from capa.rl.taskset import training as taskset_service
+from capa.rl.taskset.env import HRITaskSelect, encode, feature_size
 from capa.services.build import build_from_jsonl
-from capa.synth import RHM_TASKS, SynthConfig, World
+from capa.synth.world import RHM_TASKS, SynthConfig, World
 
 
 def test_every_rhm_task_has_about_ten_packaged_sentences_and_there_is_an_explore_set():

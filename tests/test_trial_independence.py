@@ -5,7 +5,7 @@ beside it and however the run is split into parts."""
 import numpy as np
 import pytest
 
-from capa.rl import aba
+from capa.rl.aba import experiment as aba
 from capa.rl.learners import make_config
 from capa.rl.learners.streams import BLOCK, TrialStreams, trial_seeds
 

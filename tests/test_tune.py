@@ -8,12 +8,13 @@ from dataclasses import asdict
 
 import pytest
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
-from capa.rl import aba, spaces
-from capa.rl.parts import A1Outcome, evaluate_a1
-from capa.services import tune as tune_service
-from capa.services.executors import LocalExecutor
+from capa.rl import spaces
+from capa.rl.aba import experiment as aba
+from capa.rl.aba import tune as tune_service
+from capa.rl.aba.executors import LocalExecutor
+from capa.rl.aba.parts import A1Outcome, evaluate_a1
 
 optuna = pytest.importorskip("optuna")
 
@@ -272,7 +273,7 @@ def test_processes_tuning_a_new_database_at_once_all_get_their_study(tmp_path):
     KnowledgeBase(url).close()
     code = (
         "import os, sys, time, optuna; from capa.kb.base import KnowledgeBase; "
-        "from capa.services.tune import storage; kb = KnowledgeBase(sys.argv[1])\n"
+        "from capa.rl.aba.tune import storage; kb = KnowledgeBase(sys.argv[1])\n"
         "while not os.path.exists(sys.argv[3]): time.sleep(0.001)\n"
         "optuna.create_study(study_name=sys.argv[2], storage=storage(kb))"
     )

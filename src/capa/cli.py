@@ -15,7 +15,7 @@ import typer
 
 from capa import __version__
 from capa.commands.common import CapaGroup, State, err
-from capa.config import db_url
+from capa.core.config import db_url
 
 if TYPE_CHECKING:
     from typing import Any

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 ENVS = (  # id, entry point, vector entry point
     ("capa/CartPoleABA-v0", "capa.rl.envs.cartpole_aba:CartPoleABA", "capa.rl.envs.vector:CartPoleABAVector"),
-    ("capa/HRITaskSelect-v0", "capa.services.taskset:make_env", None),
+    ("capa/HRITaskSelect-v0", "capa.rl.taskset.training:make_env", None),
 )
 
 

@@ -9,7 +9,7 @@ from capa.commands.common import err, fmt, out, print_json, table
 
 
 def run_json(run: dict, out_dir: Path | None) -> dict:
-    from capa.rl import report, sailon
+    from capa.rl.aba import report, sailon
 
     return {
         "run": run["id"],
@@ -28,7 +28,7 @@ def run_json(run: dict, out_dir: Path | None) -> dict:
 
 
 def written_files(run: dict, out_dir: Path | None) -> list[str]:
-    from capa.rl import report
+    from capa.rl.aba import report
 
     if out_dir is None:
         return []
@@ -47,7 +47,7 @@ def print_runs(runs: list[dict], as_json: bool, out_dir: Path | None) -> None:
 
 
 def iqr(row: dict) -> str:
-    from capa.rl import report
+    from capa.rl.aba import report
 
     if row["q1"] is None:
         return f">{row['cap']}"
@@ -55,7 +55,7 @@ def iqr(row: dict) -> str:
 
 
 def print_run(run: dict, out_dir: Path | None) -> None:
-    from capa.rl import report, sailon
+    from capa.rl.aba import report, sailon
 
     rows = report.summary(run)
     files = written_files(run, out_dir)

@@ -24,12 +24,12 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.errors import InputError
-from capa.limits import MAX_NOISE, SEED_MAX
+from capa.core.errors import InputError
+from capa.core.limits import MAX_NOISE, SEED_MAX
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase
-    from capa.services.abatest_plan import Plan
+    from capa.rl.aba.plan import Plan
 
 app = typer.Typer(  # its help is the callback's docstring: conditions, storage, the example
     rich_markup_mode="markdown",
@@ -190,7 +190,7 @@ def abatest(
     """
     if ctx.invoked_subcommand is not None:
         return
-    from capa.services.abatest_plan import plan
+    from capa.rl.aba.plan import plan
 
     kb = state(ctx).kb()
     config = dict(
@@ -227,7 +227,7 @@ def abatest(
 
 
 def _run_parallel(kb: KnowledgeBase, chosen: Plan, workers: int, as_json: bool, out_dir: Path | None) -> None:
-    from capa.services.abatest import run_parallel
+    from capa.rl.aba.runs import run_parallel
 
     with progress() as bar:
         job = bar.add_task(f"{len(chosen.jobs)} runs", total=len(chosen.jobs))
@@ -237,7 +237,7 @@ def _run_parallel(kb: KnowledgeBase, chosen: Plan, workers: int, as_json: bool, 
 
 def _run_each(kb: KnowledgeBase, chosen: Plan, every_seconds: float, as_json: bool, out_dir: Path | None) -> None:
     """One run after the other, each with its own progress bar and its table as it ends."""
-    from capa.services.abatest import run_and_store
+    from capa.rl.aba.runs import run_and_store
 
     runs = []
     for name, settings, config in chosen.with_settings():
@@ -265,8 +265,8 @@ def _run_sweeps(
     out_dir: Path | None,
     ray_nice: int = 0,
 ) -> None:
-    from capa.services import sweeps
-    from capa.services.executors import make_executor
+    from capa.rl.aba import sweeps
+    from capa.rl.aba.executors import make_executor
 
     ex = make_executor(executor, ray_address, workers if workers > 1 else os.cpu_count() or 1, ray_nice)
     plan = [sweeps.Sweep(name, settings, config, part_trials) for name, settings, config in chosen.with_settings()]
@@ -308,7 +308,7 @@ def resume_(
     Example: capa abatest resume 7
     """
     from capa.kb.aba_store import load_run
-    from capa.services.abatest import resume
+    from capa.rl.aba.runs import resume
 
     kb = state(ctx).kb()
     with kb.begin() as conn:
@@ -318,8 +318,8 @@ def resume_(
     if "part_trials" in stored["config"]:
         if stored["status"] == "done":
             raise InputError(f"run {run_id} is complete; nothing to resume")
-        from capa.services import sweeps
-        from capa.services.executors import make_executor
+        from capa.rl.aba import sweeps
+        from capa.rl.aba.executors import make_executor
 
         ex = make_executor(executor, ray_address, workers, ray_nice)
         with progress() as bar:
@@ -341,7 +341,7 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
     Example: capa abatest list
     """
     from capa.kb.aba_store import list_runs, mark_abandoned
-    from capa.services.abatest import STALE_AFTER
+    from capa.rl.aba.runs import STALE_AFTER
 
     with state(ctx).kb().begin() as conn:
         mark_abandoned(conn, STALE_AFTER)
@@ -400,7 +400,7 @@ def report_(
             runs.append(run)
     tables.print_runs(runs, wants_json(ctx, as_json), out_dir)
     if out_dir is not None and len(runs) > 1:
-        from capa.rl import report
+        from capa.rl.aba import report
 
         path = report.plot_many(runs, out_dir / f"compare-{'-'.join(map(str, run_ids))}.png")
         err.print(f"wrote {path}")

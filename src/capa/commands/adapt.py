@@ -20,15 +20,15 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.errors import InputError
-from capa.limits import MANY, SEED_MAX
+from capa.core.errors import InputError
+from capa.core.limits import MANY, SEED_MAX
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
+    from capa.adapt.streams import Stream
     from capa.kb.base import KnowledgeBase
     from capa.perception.pipeline import PerceptionConfig
-    from capa.services.adapt_streams import Stream
 
 
 def _pct(x: float | None) -> str:
@@ -100,8 +100,8 @@ def _show(report: dict, steps: list[dict], plot: str | None) -> None:
 
 
 def _report(kb: KnowledgeBase, run_id: int, out_dir: Path | None) -> tuple[dict, list[dict], str | None]:
+    from capa.adapt import report as adapt_report
     from capa.kb import adapt_store
-    from capa.services import adapt_report
 
     with kb.begin() as conn:
         run = adapt_store.get_run(conn, run_id)
@@ -245,8 +245,8 @@ def adapt(
         _list(kb, wants_json(ctx, as_json))
         return
     if report_run is None:
-        from capa.services import adapt as adapt_service
-        from capa.services import adapt_run
+        from capa.adapt import adapter as adapt_service
+        from capa.adapt import run as adapt_run
 
         config = adapt_service.AdaptConfig(
             seed=response_seed, group_jaccard=group_jaccard, group_size=group_size, feedback=not no_feedback
@@ -308,7 +308,7 @@ def _is_stream(source: str) -> bool:
 def _stream(
     kb: KnowledgeBase, sources: list[Path], from_observations: bool, perception: Callable[[], PerceptionConfig]
 ) -> Stream:
-    from capa.services import adapt_streams
+    from capa.adapt import streams as adapt_streams
 
     if bool(sources) == from_observations:
         raise InputError(

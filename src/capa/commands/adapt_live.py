@@ -13,15 +13,15 @@ import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import err, fmt, print_json
-from capa.errors import InputError
-from capa.signals import handled
+from capa.core.errors import InputError
+from capa.core.signals import handled
 
 if TYPE_CHECKING:
     from types import FrameType
 
+    from capa.adapt.adapter import AdaptConfig
     from capa.kb.base import KnowledgeBase
     from capa.perception.pipeline import PerceptionConfig
-    from capa.services.adapt import AdaptConfig
 
 
 @contextmanager
@@ -85,7 +85,7 @@ def run_live(
     as_json: bool,
     from_observations: bool,
 ) -> int:
-    from capa.services import adapt_live
+    from capa.adapt import live as adapt_live
 
     if from_observations:
         raise InputError("--from-observations replays stored observations; it does not go with live input")

@@ -20,7 +20,7 @@ from capa.commands.methods import (
     ParamOpt,
     method_from_options,
 )
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase

@@ -18,7 +18,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 from typer.core import TyperGroup
 
-from capa.errors import CapaError, InputError, Interruption, shown
+from capa.core.errors import CapaError, InputError, Interruption, shown
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase

@@ -9,7 +9,7 @@ import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import JsonFlag, fmt, out, print_json, progress, state, table, wants_json
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 
 
 def ingest(

@@ -24,9 +24,9 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.errors import InputError
-from capa.files import output_dir, replace_atomically
-from capa.limits import MANY, SEED_MAX
+from capa.core.errors import InputError
+from capa.core.files import output_dir, replace_atomically
+from capa.core.limits import MANY, SEED_MAX
 
 if TYPE_CHECKING:
     pass
@@ -228,14 +228,14 @@ def synth(
     Example: capa kb synth --world family --world-seed 7 --set tasks=20 --out train.jsonl
     """
     from capa.commands.common import key_values
-    from capa.synth import SynthConfig
-    from capa.synth_worlds import make_world
+    from capa.synth.world import SynthConfig
+    from capa.synth.worlds import make_world
 
     fixed: tuple[tuple[str, float], ...] = ()
     if family_set:
         if world != "family":
             raise InputError("--set fixes a parameter of --world family only")
-        from capa.synth_family import parse_family
+        from capa.synth.family import parse_family
 
         fixed = parse_family(key_values(family_set, "--set"))
     cfg = SynthConfig(
@@ -286,7 +286,7 @@ def synth_videos(
     """
     import numpy as np
 
-    from capa.synth_video import PALETTES, write_dataset, write_still
+    from capa.synth.video import PALETTES, write_dataset, write_still
 
     output_dir(out_dir)
     if stills is not None:

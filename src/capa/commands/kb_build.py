@@ -11,7 +11,7 @@ from rich.markup import escape
 
 from capa.commands import calibrate as calibrate_cmd
 from capa.commands.common import JsonFlag, err, fmt, out, print_json, progress, state, table, wants_json
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 if TYPE_CHECKING:
     from capa.kb.base import KnowledgeBase
@@ -173,13 +173,13 @@ def build(
 def _train_policy(
     kb: KnowledgeBase, retrain: bool, episodes: int, continue_: bool = False, preset: str | None = None
 ) -> dict:
-    from capa.rl.taskset import TaskSetConfig
-    from capa.services import taskset as taskset_service
+    from capa.rl.taskset import training as taskset_service
+    from capa.rl.taskset.policy import TaskSetConfig
 
     config = TaskSetConfig(episodes=episodes)
     if preset is not None:
         from capa.rl.learners.base import apply_overrides
-        from capa.services.presets import settings_for
+        from capa.rl.named_presets import settings_for
 
         config = apply_overrides(config, settings_for(kb, preset, "taskset"))
 

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from capa.commands.common import finite
-from capa.errors import InputError
-from capa.limits import MANY, SEED_MAX
+from capa.core.errors import InputError
+from capa.core.limits import MANY, SEED_MAX
 from capa.perception.budget import DESCRIPTION_TOKENS as DESCRIPTION_TOKENS
 from capa.perception.budget import KEYWORD_TOKENS as KEYWORD_TOKENS
 from capa.perception.budget import TokenBudget

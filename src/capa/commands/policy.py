@@ -17,8 +17,8 @@ from capa.commands.common import (
     table,
     wants_json,
 )
-from capa.errors import CapaError, InputError
-from capa.files import atomic_path, output_dir
+from capa.core.errors import CapaError, InputError
+from capa.core.files import atomic_path, output_dir
 
 app = typer.Typer(rich_markup_mode="markdown", invoke_without_command=True)
 
@@ -41,7 +41,7 @@ def policy(
     import numpy as np
 
     from capa.kb.queries import task_ids
-    from capa.services import taskset
+    from capa.rl.taskset import training as taskset
 
     kb = state(ctx).kb()
     stored = taskset.load(kb)
@@ -152,7 +152,7 @@ def tune(
     Example: capa kb policy tune --settings 30 && capa kb build --retrain-policy --policy-preset taskset
     """
     from capa.commands.common import key_values, progress, reporter
-    from capa.services.policy_tune import PolicyTuneSpec, tune_policy
+    from capa.rl.taskset.tuning import PolicyTuneSpec, tune_policy
 
     spec = PolicyTuneSpec(
         study=study, settings=settings, episodes=episodes, seed=seed, every=every, ranges=key_values(ranges, "--range")

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from capa.commands.common import JsonFlag, out, print_json, state, table, wants_json
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.names import task_name
 
 app = typer.Typer(
@@ -23,7 +23,7 @@ def read_pairs(path: Path) -> list[tuple[str, str]]:
     from capa.services.jsonl import loads
 
     pairs: list[tuple[str, str]] = []
-    from capa.files import read_small_text
+    from capa.core.files import read_small_text
 
     lines = read_small_text(path, "response sets", limit=64 * 2**20).splitlines()
     for number, text in enumerate(lines, start=1):

@@ -10,7 +10,7 @@ import typer
 
 from capa.commands import perception as opts
 from capa.commands.common import err, state
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 
 if TYPE_CHECKING:
     from typing import Any

@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from capa.commands.common import JsonFlag, RayNice, fmt, key_values, out, print_json, progress, state, table, wants_json
-from capa.limits import SEED_MAX
+from capa.core.limits import SEED_MAX
 
 app = typer.Typer(rich_markup_mode="markdown", invoke_without_command=True)
 
@@ -74,9 +74,9 @@ def tune(
     if ctx.invoked_subcommand is not None:
         return
     from capa.commands.common import reporter
-    from capa.services.executors import make_executor
-    from capa.services.tune import TuneSpec
-    from capa.services.tune import tune as run_tune
+    from capa.rl.aba.executors import make_executor
+    from capa.rl.aba.tune import TuneSpec
+    from capa.rl.aba.tune import tune as run_tune
 
     name = study or f"{learner.lower()}-a1"
     spec = TuneSpec(
@@ -149,7 +149,7 @@ def _state(t: dict) -> str:
 
 
 def _epochs(median: float, cap: int) -> str:
-    from capa.services.tune import median_text
+    from capa.rl.aba.tune import median_text
 
     return median_text(median, cap)
 
@@ -164,7 +164,7 @@ def list_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 
     Example: capa tune list
     """
-    from capa.services.tune import list_studies
+    from capa.rl.aba.tune import list_studies
 
     rows = list_studies(state(ctx).kb())
     if wants_json(ctx, as_json):
@@ -199,7 +199,7 @@ def show(
 
     Example: capa tune show ddqn-a1
     """
-    from capa.services.tune import show as show_study
+    from capa.rl.aba.tune import show as show_study
 
     _print_study(show_study(state(ctx).kb(), name), wants_json(ctx, as_json))
 
@@ -210,7 +210,7 @@ def presets_(ctx: typer.Context, as_json: JsonFlag = False) -> None:
 
     Example: capa tune presets
     """
-    from capa.services.presets import list_all
+    from capa.rl.named_presets import list_all
 
     rows = list_all(state(ctx).kb())
     if wants_json(ctx, as_json):

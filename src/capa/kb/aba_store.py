@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import Connection, delete, func, insert, select, update
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.models import ABACheckpoint, ABAChunk, ABAEpoch, ABAEvent, ABAPhase, ABARun, utcnow
 from capa.kb.store import bulk_insert, dialect_insert
 

@@ -10,7 +10,7 @@ from functools import cache
 
 from sqlalchemy import Connection, bindparam, delete, func, insert, select, update
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.models import (
     AdaptCandidate,
     AdaptRun,

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from sqlalchemy import Connection, exc
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb import vocabulary
 from capa.kb.db import open_engine, sqlite_file
 from capa.kb.readonly import read_only

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 from sqlalchemy import Engine, create_engine, event, exc
 from sqlalchemy.engine import make_url
 
-from capa.errors import CapaError, shown
+from capa.core.errors import CapaError, shown
 from capa.kb.readonly import read_only, read_only_connector
 
 if TYPE_CHECKING:

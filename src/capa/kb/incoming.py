@@ -16,7 +16,7 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from capa.limits import MAX_COUNT
+from capa.core.limits import MAX_COUNT
 
 # What one observation may hold: a vision model's frame names tens of things, a phrase a few
 # words; counts ({"cup": 600}) may give a task's whole vocabulary at once. Beyond these it is not

@@ -3,7 +3,7 @@
 simplemma reads its whole English dictionary (about 0.25 s) before its first answer, which is
 most of what a short `capa detect --keywords "cup, chair"` would spend. The words a user
 types are few, so each lemma simplemma gives is kept in a small SQLite file in the user's
-cache folder (`capa.files.user_cache_dir`), named by simplemma's version: a later process
+cache folder (`capa.core.files.user_cache_dir`), named by simplemma's version: a later process
 asks the file first and loads the dictionary only for a word it has never seen.
 
 It is a cache and nothing else: answers are simplemma's own, a missing, locked or damaged
@@ -23,7 +23,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from capa.files import user_cache_dir
+from capa.core.files import user_cache_dir
 
 log = logging.getLogger(__name__)
 LANG = "en"

@@ -1,7 +1,7 @@
 """The task counts read in one pass (`LiveCounts.read`, ~100x faster than building rows one
 by one) and turned into the detectors' snapshot: what `capa adapt` reads when it first needs the
 AKB, or after another process wrote it. Adapt then changes the counts matrix itself in place
-(`capa.services.adapt_akb`); `add` is kept as the rebuild-from-memory path that
+(`capa.adapt.akb`); `add` is kept as the rebuild-from-memory path that
 `benchmarks/adapt_counts.py` compares that against.
 """
 

@@ -29,7 +29,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Connection, Engine
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.bookkeeping import LEGACY_VERSION_TABLE, VERSION_TABLE
 
 log = logging.getLogger(__name__)

@@ -213,7 +213,7 @@ class ABACheckpoint(Base):
     __tablename__ = "aba_checkpoints"
     run_id: Mapped[int] = mapped_column(ForeignKey("aba_runs.id", ondelete="CASCADE"), primary_key=True)
     epochs: Mapped[int] = mapped_column(BigInteger)  # epochs finished, all trials together
-    state: Mapped[bytes] = mapped_column(LargeBinary)  # harness, env and learner as data (capa.rl.checkpoint)
+    state: Mapped[bytes] = mapped_column(LargeBinary)  # harness, env and learner as data (capa.rl.aba.checkpoint)
     saved_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import unicodedata
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 MAX_NAME_CHARS = 200  # the tasks.name column: PostgreSQL refuses a longer value
 _JOINERS = frozenset("\u200c\u200d")  # zero-width non-joiner and joiner

@@ -97,7 +97,7 @@ class Normaliser:
 
     @classmethod
     def from_file(cls, path: Path) -> Normaliser:
-        from capa.files import read_small_text
+        from capa.core.files import read_small_text
 
         return cls(parse_word_list(read_small_text(path, "--stopwords")), source=str(path))
 

@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import Connection, and_, case, func, select
 
+from capa.core.limits import MAX_COUNT
 from capa.kb.live_counts import LiveCounts
 from capa.kb.models import (
     AdaptCandidate,
@@ -21,7 +22,6 @@ from capa.kb.models import (
 )
 from capa.kb.snapshot import CountsSnapshot, check_counts
 from capa.kb.store import get_revision
-from capa.limits import MAX_COUNT
 
 if TYPE_CHECKING:
     from sqlalchemy import ColumnElement, Subquery

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import Connection, inspect
 
-from capa.errors import CapaError, shown
+from capa.core.errors import CapaError, shown
 from capa.kb.bookkeeping import LEGACY_VERSION_TABLE, OPTUNA_TABLES, VERSION_TABLE
 from capa.kb.readonly import read_only_connector
 

@@ -7,7 +7,7 @@ from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.normalize import normalize_keywords, normalize_phrase
 
 # (What an observation may hold as it arrives: capa.kb.incoming.)

@@ -17,7 +17,7 @@ from functools import cache
 from sqlalchemy import Connection, create_engine, inspect
 from sqlalchemy.pool import StaticPool
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.kb.bookkeeping import OPTUNA_TABLES, VERSION_TABLE
 from capa.kb.migrate import run_alembic
 

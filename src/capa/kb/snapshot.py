@@ -8,9 +8,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from sqlalchemy import Connection, func, select
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
+from capa.core.limits import MAX_COUNT
 from capa.kb.models import Keyword, Task, TaskKeyword
-from capa.limits import MAX_COUNT
 
 if TYPE_CHECKING:
     from collections.abc import Iterable

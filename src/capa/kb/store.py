@@ -20,7 +20,8 @@ from typing import TYPE_CHECKING, Any, NoReturn
 
 from sqlalchemy import BigInteger, Connection, String, bindparam, cast, func, select, update
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
+from capa.core.limits import MAX_COUNT
 from capa.kb.models import (
     Keyword,
     Meta,
@@ -32,7 +33,6 @@ from capa.kb.models import (
 )
 from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord
-from capa.limits import MAX_COUNT
 
 if TYPE_CHECKING:
     from sqlalchemy import ColumnElement

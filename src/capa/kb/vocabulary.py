@@ -12,7 +12,7 @@ from pathlib import Path
 
 from sqlalchemy import Connection, select
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.models import Keyword, Meta
 from capa.kb.normalize import LEGACY_LIST, Normaliser, packaged, use
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.novelty.matrix import CountsMatrix
 
 KNOWN, SIMILAR, UNFAMILIAR = "known", "similar", "unfamiliar"

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.novelty.core import Batch, Scores, posterior_from_loglik
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.paper import hits_matrix

@@ -41,7 +41,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.novelty import HYPOTHESES_THRESHOLDS
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix

@@ -7,11 +7,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from capa.errors import InputError
+from capa.core.errors import InputError
+from capa.core.registry import Registry
 from capa.novelty import DEFAULT_METHOD, METHOD_NAMES, evidence, hypotheses, paper
 from capa.novelty.core import Batch, Scores, Thresholds
 from capa.novelty.matrix import CountsMatrix
-from capa.registry import Registry
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
-from capa.errors import CapaError
+from capa.core.errors import CapaError
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch
 from capa.novelty.evaluate import calibrate
 from capa.novelty.hypotheses import HypothesesParams, from_posterior, posterior

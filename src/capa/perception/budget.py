@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 MAX_KEYWORDS = 15  # a frame needs no more; a small model at temperature 0 otherwise repeats to the cut-off
 MAX_KEYWORD_CHARS = 40

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 
 if TYPE_CHECKING:
     from typing import Any

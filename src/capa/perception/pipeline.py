@@ -168,7 +168,7 @@ def perceive_paths(
 ) -> list[Perceived]:
     """Keyframes of every file under `paths`, perceived; unreadable files are warned about
     and left out (or stop the run, if strict). For `capa detect IMAGE_OR_VIDEO`."""
-    from capa.errors import CapaError
+    from capa.core.errors import CapaError
     from capa.perception.frames import MediaError, keyframes, walk
 
     async def run() -> list[Perceived]:

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 if TYPE_CHECKING:
     from optuna.trial import Trial

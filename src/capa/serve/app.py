@@ -39,7 +39,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from capa import __version__
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.incoming import Observation, one_line
 from capa.kb.names import MAX_NAME_CHARS, problem
@@ -92,8 +92,8 @@ class Service:
     ) -> None:
         """`read_only`: `capa dashboard` - the AKB and what a server decided, on a KB that
         need have no policy; observations and feedback are refused."""
+        from capa.adapt.session import KBView, ServeSession
         from capa.serve.group import GroupCommit
-        from capa.services.serving import KBView, ServeSession
 
         self.kb = kb
         self.read_only = read_only

@@ -20,7 +20,7 @@ _PLOTTING = threading.Lock()  # pyplot keeps global state: one figure at a time
 
 def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, missing: dict) -> None:
     from capa.kb.aba_store import list_runs, load_run
-    from capa.rl import report
+    from capa.rl.aba import report
 
     def found(run_id: int) -> dict:
         with kb.begin() as conn:
@@ -80,8 +80,8 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
 
     @app.get("/studies", dependencies=guard, responses=answers, summary="The capa tune studies stored here")
     def studies() -> list[dict]:
-        from capa.errors import CapaError
-        from capa.services.tune import list_studies
+        from capa.core.errors import CapaError
+        from capa.rl.aba.tune import list_studies
 
         if not has_studies():
             return []
@@ -97,8 +97,8 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
         summary="One tune study: every setting tried (complete or pruned), its value, and the best",
     )
     def study(name: Annotated[str, PathParam(max_length=200)]) -> dict[str, Any]:
-        from capa.errors import CapaError
-        from capa.services.tune import show
+        from capa.core.errors import CapaError
+        from capa.rl.aba.tune import show
 
         if not has_studies():
             raise HTTPException(404, f"no study {name!r} in this database (GET /studies lists them)")

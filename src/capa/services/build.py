@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
 from capa.kb.responses import ensure_sets

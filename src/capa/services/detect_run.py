@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from capa.errors import CapaError, InputError, shown
+from capa.core.errors import CapaError, InputError, shown
 from capa.kb.base import KnowledgeBase
 from capa.kb.queries import task_names
 from capa.kb.records import ObservationRecord

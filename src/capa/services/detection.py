@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy import insert
 
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.models import Calibration, Detection, utcnow
 from capa.kb.queries import SELF, counts_snapshot, latest_calibration

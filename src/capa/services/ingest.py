@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from capa.errors import CapaError, InputError, shown
+from capa.core.errors import CapaError, InputError, shown
 from capa.kb.base import KnowledgeBase
 from capa.kb.clips import clip_status, record_clip
 from capa.kb.names import task_name

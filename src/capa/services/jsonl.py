@@ -11,11 +11,11 @@ from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
-from capa.errors import InputError, shown
+from capa.core.errors import InputError, shown
+from capa.core.limits import MAX_COUNT
 from capa.kb.incoming import ObservationLine, one_line
 from capa.kb.names import task_name
 from capa.kb.records import ObservationRecord, keyword_counts
-from capa.limits import MAX_COUNT
 
 if TYPE_CHECKING:
     from typing import Any

@@ -2,7 +2,7 @@
 file instead of the whole AKB from SQL (1 000 tasks x 100 000 words: seconds -> a tenth).
 
 Where: next to a SQLite file (`capa.db` -> `capa.db.counts.npz`); for a server database, in
-the user's cache folder (`capa.files.user_cache_dir`),
+the user's cache folder (`capa.core.files.user_cache_dir`),
 named by a hash of the URL without its password. Each machine keeps its own copy, and
 the database holds no blobs.
 
@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from capa.files import user_cache_dir
+from capa.core.files import user_cache_dir
 from capa.kb.base import KnowledgeBase
 from capa.kb.db import sqlite_file
 from capa.novelty.matrix import CountsMatrix

@@ -12,12 +12,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from capa.errors import InputError
+from capa.core.errors import InputError
+from capa.core.registry import Registry
 from capa.perception.backends import ollama, openai
 from capa.perception.backends.base import TokenBudget
 from capa.perception.backends.http import HttpOptions
 from capa.perception.backends.stub import StubText, StubVision
-from capa.registry import Registry
 
 DEFAULT_MODELS = {
     ("ollama", "vision"): "llava:7b",

@@ -11,7 +11,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Protocol
 
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 from capa.perception.budget import KEYWORD_TOKENS, MAX_KEYWORD_CHARS, MAX_KEYWORDS, TokenBudget
 from capa.perception.frames import Keyframe
 
@@ -81,7 +81,7 @@ class Prompts:
         vision = pkg.joinpath("vision.txt").read_text("utf-8").strip()
         text = pkg.joinpath("text.txt").read_text("utf-8").strip()
         if override is not None:
-            from capa.files import read_small_text
+            from capa.core.files import read_small_text
 
             try:
                 data = tomllib.loads(read_small_text(override, "--prompt-file", limit=2**20))

@@ -33,7 +33,7 @@ class HttpOptions:
     restart_budget: float = 30.0  # s: how long a server that answered before may take to come back
 
     def __post_init__(self) -> None:
-        from capa.errors import InputError
+        from capa.core.errors import InputError
 
         if not (self.connect_timeout > 0 and self.read_timeout > 0 and self.attempts >= 1 and self.restart_budget >= 0):
             raise InputError("--connect-timeout and --read-timeout must be > 0, --retries >= 0")

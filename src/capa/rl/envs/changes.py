@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.rl.envs.physics import Physics
 
 if TYPE_CHECKING:

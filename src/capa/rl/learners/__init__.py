@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING, cast
 
-from capa.errors import InputError
-from capa.limits import available_memory
-from capa.registry import Registry
+from capa.core.errors import InputError
+from capa.core.limits import available_memory
+from capa.core.registry import Registry
 from capa.rl.learners.ac import ACConfig, ACLearner
 from capa.rl.learners.adaptive import AdaptiveConfig, AdaptiveLearner
 from capa.rl.learners.base import Learner, LearnerDefaults, apply_overrides

@@ -48,8 +48,8 @@ from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import Sensors, readings, surprises
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
-from capa.rl.learners.nets import gather_rows
 from capa.rl.learners.streams import DREAM, TrialStreams
+from capa.rl.nn.stacked import gather_rows
 
 if TYPE_CHECKING:
     from capa.rl.agent.sensors import Hold

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol, TypeAlias, TypeVar
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 
 if TYPE_CHECKING:
     from _typeshed import DataclassInstance

@@ -24,10 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.rl.learners.base import LearnerDefaults, check_decay_every, decay, mlp_bytes
-from capa.rl.learners.nets import StackedMLP, clip_grad_norm_per_trial, gather_rows
 from capa.rl.learners.streams import EXPLORE, REPLAY, TrialStreams, init_generators
+from capa.rl.nn.stacked import StackedMLP, clip_grad_norm_per_trial, gather_rows
 
 
 @dataclass(frozen=True)

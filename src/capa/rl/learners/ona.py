@@ -38,7 +38,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from capa.errors import CapaError, InputError
+from capa.core.errors import CapaError, InputError
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ona_narsese import ENCODINGS, FEEDBACK, encode, feedback
 

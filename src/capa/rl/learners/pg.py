@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from capa.errors import InputError
+from capa.core.errors import InputError
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.streams import POLICY, TrialStreams
 

@@ -6,7 +6,7 @@ value coefficients 0.0418. The rest (rollout length, update epochs, minibatch) i
 here. Every trial collects `n_steps` transitions, then each trial's policy and value networks
 take `update_epochs` passes over its own rollout in shuffled minibatches. Advantages are GAE;
 an epoch that is truncated (not failed) bootstraps from the value of its last state. The update
-itself is `capa.rl.ppo`'s, shared with the task-set policy (why `vf_coef` has no effect: there).
+itself is `capa.rl.nn.ppo`'s, shared with the task-set policy (why `vf_coef` has no effect: there).
 """
 
 from __future__ import annotations
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from capa.rl import ppo
 from capa.rl.learners.base import LearnerDefaults, mlp_bytes
-from capa.rl.learners.nets import StackedMLP
 from capa.rl.learners.streams import POLICY, REPLAY, TrialStreams, init_generators
+from capa.rl.nn import ppo
+from capa.rl.nn.stacked import StackedMLP
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class PPOConfig:
     gamma: float = 0.911
     gae_lambda: float = 0.889
     ent_coef: float = 0.0418
-    vf_coef: float = 0.0418  # no effect with separate optimisers (capa.rl.ppo), kept as the seed states it
+    vf_coef: float = 0.0418  # no effect with separate optimisers (capa.rl.nn.ppo), kept as the seed states it
     n_steps: int = 256  # rollout length per trial
     update_epochs: int = 4
     minibatch: int = 64

@@ -1,0 +1,1 @@
+"""Shared ground: errors, settings, limits, files, signals."""

@@ -1,0 +1,1 @@
+"""Seeded synthetic worlds: keyword streams and videos for tests, benchmarks and first runs."""
