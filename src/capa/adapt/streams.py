@@ -136,6 +136,33 @@ def from_observations(kb: KnowledgeBase) -> Stream:
     return Stream("ingested observations", items, digest)
 
 
+def open_stream(
+    kb: KnowledgeBase,
+    sources: Sequence[Path],
+    ingested: bool,
+    perception: Callable[[], PerceptionConfig],
+    announce: Callable[[PerceptionConfig], None] = lambda config: None,
+    warn: Callable[[str], None] = lambda m: None,
+) -> Stream:
+    """What `capa adapt SOURCES` reads: one JSONL file, videos and images (described through
+    `perception()`, set up only then), or the observations `capa ingest` stored."""
+    if bool(sources) == ingested:
+        raise InputError(
+            "give a JSONL stream, videos or images, or --from-observations (one of them); "
+            "--list and --report N show stored runs"
+        )
+    if ingested:
+        return from_observations(kb)
+    if len(sources) == 1 and sources[0].suffix.lower() in (".jsonl", ".json", ".ndjson"):
+        return from_jsonl(sources[0])
+    missing = [str(p) for p in sources if not p.exists()]
+    if missing:  # before the models are set up: a typo is said at once, alone
+        raise InputError(f"no such file or folder: {', '.join(missing)}")
+    config = perception()
+    announce(config)
+    return from_media(list(sources), config, warn=warn)
+
+
 @dataclass(frozen=True)
 class Stored:
     """An observation already in the KB (adapting over ingested ones stores nothing new)."""

@@ -24,11 +24,7 @@ from capa.core.errors import InputError
 from capa.core.limits import MANY, SEED_MAX
 
 if TYPE_CHECKING:
-    from collections.abc import Callable
-
-    from capa.adapt.streams import Stream
     from capa.kb.base import KnowledgeBase
-    from capa.perception.pipeline import PerceptionConfig
 
 
 def _pct(x: float | None) -> str:
@@ -272,7 +268,16 @@ def adapt(
             if not wants_json(ctx, as_json):
                 _show(report, steps, plot)
             return
-        stream = _stream(kb, [Path(s) for s in sources or []], from_observations, perception)
+        from capa.adapt.streams import open_stream
+
+        stream = open_stream(
+            kb,
+            [Path(s) for s in sources or []],
+            from_observations,
+            perception,
+            announce=opts.announce,
+            warn=lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False),
+        )
         with progress() as bar:
             job = bar.add_task("adapting", total=None)
             report_run = adapt_run.run(
@@ -305,44 +310,11 @@ def _is_stream(source: str) -> bool:
     return is_stream(source)
 
 
-def _stream(
-    kb: KnowledgeBase, sources: list[Path], from_observations: bool, perception: Callable[[], PerceptionConfig]
-) -> Stream:
-    from capa.adapt import streams as adapt_streams
-
-    if bool(sources) == from_observations:
-        raise InputError(
-            "give a JSONL stream, videos or images, or --from-observations (one of them); "
-            "--list and --report N show stored runs"
-        )
-    if from_observations:
-        return adapt_streams.from_observations(kb)
-    if len(sources) == 1 and sources[0].suffix.lower() in (".jsonl", ".json", ".ndjson"):
-        return adapt_streams.from_jsonl(sources[0])
-    missing = [str(p) for p in sources if not p.exists()]
-    if missing:  # before the models are set up: a typo is said at once, alone
-        raise InputError(f"no such file or folder: {', '.join(missing)}")
-    config = perception()
-    opts.announce(config)
-    return adapt_streams.from_media(
-        sources, config, warn=lambda m: err.print(f"[yellow]warning:[/] {m}", markup=True, highlight=False)
-    )
-
-
 def _list(kb: KnowledgeBase, as_json: bool) -> None:
-    from sqlalchemy import select
-
-    from capa.kb.models import AdaptRun
+    from capa.kb.adapt_store import list_runs
 
     with kb.begin() as conn:
-        runs = [
-            dict(r)
-            for r in conn.execute(
-                select(AdaptRun.id, AdaptRun.source, AdaptRun.status, AdaptRun.position, AdaptRun.total).order_by(
-                    AdaptRun.id
-                )
-            ).mappings()
-        ]
+        runs = list_runs(conn)
     if as_json:
         print_json(runs)
         return

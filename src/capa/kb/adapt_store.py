@@ -362,6 +362,12 @@ def steps(conn: Connection, run_id: int) -> list[dict]:
     return [dict(r) for r in rows.mappings()]
 
 
+def list_runs(conn: Connection) -> list[dict]:
+    """Every adapt run: id, source, status, and how far it got."""
+    columns = (AdaptRun.id, AdaptRun.source, AdaptRun.status, AdaptRun.position, AdaptRun.total)
+    return [dict(r) for r in conn.execute(select(*columns).order_by(AdaptRun.id)).mappings()]
+
+
 def get_run(conn: Connection, run_id: int) -> dict | None:
     row = conn.execute(_STEP["run"](), {"run": run_id}).mappings().first()
     return dict(row) if row else None
