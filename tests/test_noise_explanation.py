@@ -174,7 +174,7 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
 def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
     """After a false alarm the next probe is 10 transitions, too few to tell noise from a
     change: it goes on to the full 20 before deciding, and then says noise."""
-    from capa.rl.learners.adaptive import MIN_PROBE
+    from capa.rl.agent.decisions import MIN_PROBE
 
     def switch(k, learner, env):
         if k == 1800:

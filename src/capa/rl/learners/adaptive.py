@@ -31,28 +31,28 @@ Nothing here knows that the change is an inversion, or when it comes.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
-from capa.rl.agent import noise
-from capa.rl.agent.contexts import Context, absorbed_surprise, all_permutations
+from capa.rl.agent.contexts import Context, all_permutations
 from capa.rl.agent.coping import Coping
+from capa.rl.agent.decisions import Decisions
 from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
-from capa.rl.agent.forward import ForwardModel, jacobians, predict_rows
-from capa.rl.agent.search import MAX_DELAY, Explanation, Probe, refine, search
-from capa.rl.agent.sensors import Sensors, readings, surprises
+from capa.rl.agent.forward import ForwardModel
+from capa.rl.agent.search import MAX_DELAY
+from capa.rl.agent.sensors import Sensors
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
 from capa.rl.learners.streams import DREAM, TrialStreams
 from capa.rl.nn.stacked import gather_rows
 
 if TYPE_CHECKING:
-    from capa.rl.agent.sensors import Hold
+    pass
 
 
 @dataclass(frozen=True)
@@ -82,10 +82,7 @@ class AdaptiveConfig(DDQNConfig):
     dyna_updates: int = 1
 
 
-MIN_PROBE = 10  # transitions: the shortest probe, after a false alarm
-
-
-class AdaptiveLearner(LearnerDefaults):
+class AdaptiveLearner(Decisions, LearnerDefaults):
     name = "capa"
     reports_events = True
 
@@ -300,178 +297,6 @@ class AdaptiveLearner(LearnerDefaults):
             for q, k in zip(params, kept):
                 q[others] = k
         self.dreamt += rows
-
-    def _snapshot(self, t: int) -> Context:
-        params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
-        return Context(
-            weights=self.model.weights[t].copy(),
-            xtx=self.model.xtx[t].copy(),
-            xty=self.model.xty[t].copy(),
-            variance=self.detector.variance[t].copy(),
-            threshold=float(self.detector.threshold[t]),
-            policy=[p.detach()[t].clone() for p in params],
-            settled=bool(self.settled[t]),
-        )
-
-    def _load(self, t: int, ctx: Context) -> None:
-        self.model.weights[t], self.model.xtx[t], self.model.xty[t] = ctx.weights, ctx.xtx, ctx.xty
-        params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
-        with torch.no_grad():
-            for p, saved in zip(params, ctx.policy):
-                p[t].copy_(saved)
-
-    def _decide(self, t: int) -> None:
-        """Explain the probe: the raw readings (o, a, o') under every stored context, action
-        relabelling, rewiring of the suspect sensors and action delay (`search.search`), then
-        with a fitted gain and bias per suspect reading (`search.refine`) if none explains them."""
-        probe = Probe(*(np.array(x) for x in zip(*self.probing[t])))
-        self.probing[t], self.is_probing[t] = [], False
-        current = self._snapshot(t)
-        if self.context[t] < 0:
-            self.library[t].append(current)
-            self.context[t] = len(self.library[t]) - 1
-        else:
-            self.library[t][self.context[t]] = current
-        library, c = self.library[t], self.config
-        gradual = False
-        hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
-        free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
-        mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
-        obs, labels, next_obs = probe.part(self.perm[t], int(self.delay[t]))
-        failing = float(surprises(current.weights, current.variance, labels, obs, next_obs, [self.sensors[t]], hold)[0])
-        now = Explanation(int(self.context[t]), mapping, self.sensors[t], failing, int(self.delay[t]))
-        best, others, dims = search(library, probe, self.perms, now, free, hold, keep=1 / c.explain_ratio)
-
-        def explains(e: Explanation) -> bool:
-            return e.surprise <= library[e.context].threshold or e.surprise <= c.explain_ratio * failing
-
-        def same(e: Explanation) -> bool:
-            return e.key() == now.key()
-
-        seen, seen_next = (r[0] for r in readings([self.sensors[t]], obs, next_obs, hold))
-        absorbed = absorbed_surprise(current, seen, labels, seen_next, self.model.ridge)
-        if same(best) and absorbed <= c.tolerance * self.detector.threshold[t]:
-            # What the agent had still explains the probe best, and once it learns from the
-            # probe, well: a false alarm (exploration reached states the calibration never
-            # saw). The threshold rises to the probe's surprise, if it was above (not a
-            # recalibration, which a change arriving meanwhile would poison), within a cap; the
-            # next probe is shorter. Dismissed alarms that keep coming add up (the detector's
-            # CUSUM): once they do, in a trial whose policy had settled, it is a change that
-            # came on slowly, and a new context learns the dynamics as they are now.
-            kind = "false alarm"
-            self.probe_len[t] = max(c.probe // 2, MIN_PROBE)
-            if self.detector.dismiss(t, best.surprise) and self.settled[t]:
-                kind = "new"
-                gradual = True
-                self._start_new(t, now)
-        else:
-            if not explains(best):
-                # A fitted correction must predict the probe within the context's own threshold
-                # (a fit can always lower a surprise by some factor).
-                enough = library[best.context].threshold
-                fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
-                if fitted is not None and fitted.surprise <= enough and not same(fitted):
-                    best = fitted
-            explained = not same(best) and explains(best)
-            errors = None if explained else self._errors(library, now, probe, hold)
-            if errors is not None and not noise.telling(errors["follows"]) and len(probe.obs) < c.probe:
-                # Nothing explains a short probe, and it is too short to tell noise from a
-                # change: it goes on to full length (its transitions kept) before deciding.
-                self.probing[t], self.is_probing[t] = list(zip(probe.obs, probe.env_actions, probe.next_obs)), True
-                self.probe_len[t] = c.probe
-                return
-            if errors is None:
-                identity = (
-                    (self.perms[best.perm] == np.arange(self.n_actions)).all()
-                    and best.sensors.is_identity
-                    and best.delay == 0
-                )
-                kind = "reload" if identity else "remap"
-                self._load(t, library[best.context])
-                if library[best.context].settled:
-                    self.coping.resettle(t)
-                self.detector.load(t, library[best.context].variance, library[best.context].threshold)
-                self.context[t], self.perm[t] = best.context, self.perms[best.perm]
-                self._set_sensors(t, best.sensors)
-                self.delay[t] = best.delay
-            elif ((rise := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
-                # Nothing explains the probe, noise on the readings would (`agent.noise`: the
-                # current explanation, its readings noisier), and learning from the probe does
-                # not explain it either (a model extrapolating into new states would absorb
-                # them): the noise rose.
-                kind = "noise"
-                self.detector.raise_noise(t, rise)
-                best = now
-            else:
-                kind = "new"
-                # The most similar context's policy, but no relabelling, rewiring or delay that
-                # failed to explain the probe: those of the explanation the agent had.
-                adopted = (
-                    best
-                    if best.surprise <= c.explain_ratio * failing
-                    else replace(now, context=best.context, surprise=best.surprise)
-                )
-                self._start_new(t, adopted)
-                best = adopted
-        if kind != "false alarm":
-            self.probe_len[t] = c.probe
-        event = {
-            "trial": t,
-            "step": self.steps,
-            "event": kind,
-            "context": best.context,
-            "perm": self.perms[best.perm].tolist(),
-            "sensors": best.sensors.describe(),
-            "delay": best.delay,
-            "surprise": best.surprise,
-        }
-        if gradual:
-            event["gradual"] = True
-        if kind == "noise":
-            risen = np.flatnonzero(rise > 1.0)
-            event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
-        if kind != "false alarm":
-            self.coping.supersede(t)
-        if kind == "new" and self.settled[t] and not gradual:
-            self.coping.wait(t, event)  # declared if the policy stops coping
-        else:
-            self.events.append(event)
-
-    def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold: Hold) -> dict:
-        """Explanation `e` on the probe's transitions it scores: its errors, its context's error
-        variances, its model's Jacobians there, the actions' labels and which transitions
-        continue the one scored before (what `noise.rise` weighs)."""
-        ctx = library[e.context]
-        obs, labels, nxt = probe.part(self.perms[e.perm], e.delay)
-        rows = probe.rows(e.delay)
-        follows = np.zeros(len(rows), dtype=bool)
-        follows[1:] = probe.follows()[rows[1:]] & (np.diff(rows) == 1)
-        seen, seen_next = (r[0] for r in readings([e.sensors], obs.astype(np.float64), nxt.astype(np.float64), hold))
-        weights = ctx.weights[labels]
-        return {
-            "errors": seen_next - predict_rows(seen, weights),
-            "variance": ctx.variance,
-            "jacobians": jacobians(seen, weights),
-            "labels": labels,
-            "follows": follows,
-        }
-
-    def _start_new(self, t: int, best: Explanation) -> None:
-        """Nothing stored explains the change: a new context, its policy from the most similar."""
-        self._load(t, self.library[t][best.context])
-        self.model.xtx[t] = 0.0
-        self.model.xty[t] = 0.0
-        self.model.weights[t] = 0.0
-        self.detector.reset_calibration(np.arange(self.trials) == t)
-        self.context[t], self.perm[t] = -1, self.perms[best.perm]
-        self._set_sensors(t, best.sensors)
-        self.delay[t] = best.delay
-        self.in_context[t] = 0
-        # Explore more only where the policy does not cope: one that keeps succeeding in the
-        # new situation (a weaker push it can live with) is left alone until it fails.
-        self.novel[t] = True
-        if not self.settled[t]:
-            self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
 
     def retire(self, trials: np.ndarray) -> None:
         self.policy.retire(trials)  # finished trials' policies are no longer trained
