@@ -32,8 +32,9 @@ from capa.adapt.session import ServeSession
 from capa.kb.base import KnowledgeBase
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

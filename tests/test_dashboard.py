@@ -12,8 +12,9 @@ from conftest import free_port, trained_kb, write_jsonl
 
 from capa.kb.base import KnowledgeBase
 from capa.kb.records import keyword_counts
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

@@ -20,8 +20,9 @@ from capa.kb.queries import counts_snapshot
 from capa.novelty.matrix import CountsMatrix
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

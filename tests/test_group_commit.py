@@ -15,8 +15,8 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.live_counts import LiveCounts
 from capa.kb.records import keyword_counts
 from capa.novelty.matrix import CountsMatrix
-from capa.serve.app import Service
 from capa.serve.group import GroupCommit
+from capa.serve.service import Service
 from capa.synth.world import SynthConfig, World
 
 # Novel tasks in the stream: groups that make tasks, transfer and explore inside one transaction.

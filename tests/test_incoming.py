@@ -11,8 +11,9 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.incoming import MAX_COUNTED_WORDS, MAX_PHRASES, Observation, ObservationLine, one_line
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.services.jsonl import parse_line
 from capa.synth.world import World

@@ -12,8 +12,9 @@ from conftest import write_jsonl
 from capa.kb.base import KnowledgeBase
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

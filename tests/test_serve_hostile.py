@@ -22,8 +22,9 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.models import Observation
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
 from capa.serve.background import BackgroundServer
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

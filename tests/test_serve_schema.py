@@ -15,7 +15,8 @@ from schemathesis.specs.openapi import checks as openapi_checks
 from capa.kb.base import KnowledgeBase
 from capa.rl.taskset import training as taskset
 from capa.rl.taskset.policy import TaskSetConfig
-from capa.serve.app import Service, create_app
+from capa.serve.app import create_app
+from capa.serve.service import Service
 from capa.services.build import build_from_jsonl
 from capa.synth.world import SynthConfig, World
 

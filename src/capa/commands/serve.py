@@ -124,7 +124,8 @@ def serve(
     Example: curl -s localhost:8765/observations -H 'content-type: application/json' -d '{"keywords": ["cup"]}'
     """
     _checked(host, port, token)
-    from capa.serve.app import Service, create_app
+    from capa.serve.app import create_app
+    from capa.serve.service import Service
 
     service = Service(state(ctx).kb(), opts.settings(ctx))
     app = create_app(service, token, json_bytes=int(max_body * 2**20), public_docs=public_docs)
@@ -150,7 +151,8 @@ def dashboard(
     Example: capa --db robot.db dashboard --port 8770
     """
     _checked(host, port, token)
-    from capa.serve.app import Service, create_app
+    from capa.serve.app import create_app
+    from capa.serve.service import Service
 
     app = create_app(Service(state(ctx).kb(), read_only=True), token)
     err.print(f"capa dashboard: http://{host}:{port}/{' (token required)' if token else ''}", highlight=False)
