@@ -221,3 +221,87 @@ def test_a_tune_study_is_listed_and_shown_with_every_setting(cli, db_url):
     finally:
         server.stop()
         kb.close()
+
+
+def _stream(n=40):
+    return list(World(WORLD).lines("stream", sample_seed=4))[:n]
+
+
+@needs_browser
+def test_the_page_shows_novelty_events_and_both_accuracies_as_labels_come_in(kb):
+    """A detection that makes a task is a novelty event; feedback that merges or renames it is
+    another; the header counts adaptation and detection accuracy over the labelled ones."""
+    server = BackgroundServer(create_app(Service(kb)))
+    assert browser_binary is not None
+    browser = Browser(browser_binary, free_port())
+    try:
+        browser.open(f"{server.url}/")
+        browser.wait_for("document.getElementById('status').textContent === 'live'")
+        made = None
+        for line in _stream():
+            answer = httpx.post(f"{server.url}/observations", json={"keywords": list(line["keywords"])}).json()
+            if answer["new_task"]:
+                made = (answer, line)
+                break
+        assert made is not None, "no observation of the stream made a task"
+        answer, line = made
+        events = browser.wait_for(
+            "[...document.querySelectorAll('#novelty li')].map(li => li.textContent)", timeout=2.0
+        )
+        assert any(f"#{answer['seq']}: made {answer['new_task']}" in e for e in events), events
+        told = httpx.post(f"{server.url}/observations/{answer['seq']}/feedback", json={"task": line["task"]}).json()
+        header = browser.wait_for(
+            "(() => { const t = document.getElementById('accuracy').textContent; "
+            "return t.includes('detection') && t; })()",
+            timeout=2.0,
+        )
+        assert "of 1 labelled" in header
+        shown_detection = 100.0 if told["detection_correct"] else 0.0
+        assert f"detection {shown_detection:.1f} %" in header
+        (stored,) = [d for d in httpx.get(f"{server.url}/detections").json() if d["seq"] == answer["seq"]]
+        assert stored["truth"] == told["truth"] and stored["detection_correct"] == told["detection_correct"]
+        if told["new_task"] != answer["new_task"]:  # merged back, or renamed to the label
+            events = browser.wait_for(
+                "(() => { const e = [...document.querySelectorAll('#novelty li')].map(li => li.textContent); "
+                "return e.length >= 2 && e; })()",
+                timeout=2.0,
+            )
+            said = "merged into" if told["new_task"] is None else "renamed"
+            assert said in events[0] and answer["new_task"] in events[0], events
+    finally:
+        browser.close()
+        server.stop()
+
+
+def test_a_capa_runs_page_lists_its_decisions_with_explanations_and_draws_them(cli, db_url):
+    args = ["abatest", "--learner", "capa", "--trials", "2", "--max-epochs", "30", "--success-window", "5"]
+    assert cli(*args, "--set", "warmup=300", "--set", "calibration=300").exit_code == 0
+    kb = KnowledgeBase(db_url)
+    server = BackgroundServer(create_app(Service(kb, read_only=True)))
+    try:
+        (listed,) = httpx.get(f"{server.url}/runs").json()
+        one = httpx.get(f"{server.url}/runs/{listed['id']}").json()
+        assert [n["switch"] for n in one["novelty"]] == ["A1->B", "B->A2"]
+        decided = one["decisions"]
+        assert one["decisions_total"] == len(decided) > 0
+        assert {d["phase"] for d in decided} <= {"A1", "B", "A2"} and all(d["epoch"] >= 0 for d in decided)
+        remaps = [d for d in decided if d["decision"] == "remap" and d["phase"] == "B"]
+        assert remaps and all("actions relabelled [1, 0]" in d["explanation"] for d in remaps)
+        png = httpx.get(f"{server.url}/runs/{listed['id']}/plot.png")
+        assert png.content[:4] == b"\x89PNG"
+        if browser_binary is not None:
+            browser = Browser(browser_binary, free_port())
+            try:
+                browser.open(f"{server.url}/")
+                browser.wait_for("document.querySelectorAll('#runs tbody tr').length === 1")
+                browser.js("document.querySelector('#runs tbody tr').click()")
+                rows = browser.wait_for(
+                    "(() => { const r = document.querySelectorAll('#decisions tr'); "
+                    "return r.length > 1 && [...r].map(tr => tr.textContent); })()"
+                )
+                assert len(rows) == len(decided) + 1 and any("actions relabelled" in r for r in rows)
+            finally:
+                browser.close()
+    finally:
+        server.stop()
+        kb.close()

@@ -204,3 +204,22 @@ def test_a_head_that_refuses_the_token_is_one_error_and_nothing_is_stored(tmp_pa
     errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
     assert len(errors) == 1 and "cannot join the Ray cluster" in errors[0] and "token" in errors[0].lower()
     assert _runs(url) == []
+
+
+def test_a_lost_progress_board_costs_the_progress_not_the_run(cluster):
+    """The board only carries progress: its actor dying (a worker killed, a node paused) must
+    not fail a run that has been computing for hours; the parts come back as the local
+    executor computes them."""
+    from capa.rl.aba.executors import LocalExecutor, RayExecutor
+    from capa.rl.aba.parts import Part
+
+    config = aba.ABAConfig(trials=2, max_epochs=20, success_window=5, seed=4)
+    parts = [Part("q", {}, config, 0, 1), Part("q", {}, config, 1, 1)]
+    executor = RayExecutor()
+    ray.kill(executor.board)
+    seen: list[tuple[int, int]] = []
+    on_ray = dict(executor.run_parts(parts, lambda done, total: seen.append((done, total))))
+    local = dict(LocalExecutor().run_parts(parts, lambda done, total: None))
+    assert sorted(on_ray) == [0, 1] and executor._board_lost
+    assert [r.logs for _, r in sorted(on_ray.items())] == [r.logs for _, r in sorted(local.items())]
+    assert seen and seen[-1][0] > 0  # progress still moves as parts finish

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from capa.adapt.steps import detected
 from capa.core.files import atomic_path, output_dir
 
 SEED_DETECTION, SEED_ADAPTATION = 0.89, 0.80
@@ -22,10 +23,7 @@ CURVE_WINDOW = 50
 
 
 def _against_growing_akb(step: dict) -> bool | None:
-    truth, decision = step["truth"], step["decision"]
-    if truth is None:
-        return None
-    return decision != "known" if truth == "novel" else decision == truth
+    return None if step["truth"] is None else detected(step["truth"], step["decision"])
 
 
 def tasks_made(steps: list[dict], candidates: dict[int, str]) -> dict[str, dict]:

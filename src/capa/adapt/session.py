@@ -81,7 +81,7 @@ class KBView:
         for r in rows:
             row = {k: r[k] for k in RESULT}
             row["task"] = row.pop("nearest_task")
-            out.append({**row, "label": r["label"], "adaptation_correct": r["adaptation_correct"]})
+            out.append({**row, **{k: r[k] for k in ("label", "truth", "detection_correct", "adaptation_correct")}})
         return out
 
     def position(self) -> int:
@@ -145,6 +145,14 @@ class ServeSession(KBView):
             row = self.adapter.learn_later(seq, label)
         except LookupError:
             return None
-        return {
-            k: row[k] for k in ("seq", "label", "truth", "reward", "adaptation_correct", "counted_task", "new_task")
-        }
+        keep = (
+            "seq",
+            "label",
+            "truth",
+            "reward",
+            "detection_correct",
+            "adaptation_correct",
+            "counted_task",
+            "new_task",
+        )
+        return {k: row[k] for k in keep}

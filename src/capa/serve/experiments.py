@@ -1,6 +1,7 @@
 """The dashboard's experiment pages: `capa abatest` runs (status, heartbeat, each phase's median
-and IQR, the seed's Fig. 2-style curves with the per-trial panel as a PNG) and `capa tune`
-studies, read from the same database as the AKB."""
+and IQR, the seed's Fig. 2-style curves with the per-trial panel as a PNG, and for the capa
+learner its detections and each decision with its explanation, also drawn on the curves) and
+`capa tune` studies, read from the same database as the AKB."""
 
 from __future__ import annotations
 
@@ -16,11 +17,12 @@ from fastapi.responses import Response
 from capa.kb.base import KnowledgeBase
 
 _PLOTTING = threading.Lock()  # pyplot keeps global state: one figure at a time
+MAX_DECISIONS = 1000  # a run page lists at most this many (a 30-trial capa run has ~200)
 
 
 def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, missing: dict) -> None:
     from capa.kb.aba_store import list_runs, load_run
-    from capa.rl.aba import report
+    from capa.rl.aba import report, sailon
 
     def found(run_id: int) -> dict:
         with kb.begin() as conn:
@@ -44,7 +46,8 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
         "/runs/{run_id}",
         dependencies=guard,
         responses={**answers, **missing},
-        summary="One abatest run: its settings and each phase's trials, median and IQR",
+        summary="One abatest run: its settings, each phase's trials, median and IQR, and the capa "
+        "learner's detections (SAIL-ON figures) and decisions with their explanations",
     )
     def run(run_id: Annotated[int, PathParam(ge=1, le=2**53)]) -> dict[str, Any]:
         found_run = found(run_id)
@@ -63,7 +66,14 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
             "config",
             "learner_config",
         )
-        return {**{k: found_run.get(k) for k in keep}, "phases": report.summary(found_run)}
+        decided = sailon.decisions(found_run)
+        return {
+            **{k: found_run.get(k) for k in keep},
+            "phases": report.summary(found_run),
+            "novelty": sailon.detection(found_run),  # None: a learner that reports no events
+            "decisions": decided[:MAX_DECISIONS],
+            "decisions_total": len(decided),
+        }
 
     @app.get(
         "/runs/{run_id}/plot.png",

@@ -56,6 +56,8 @@ class Detection(Step):
     """A decision as stored, with what feedback said since."""
 
     label: str | None = Field(description="The task feedback said it was")
+    truth: str | None = Field(description="known, similar or unfamiliar (novel, if unknown which): what it was")
+    detection_correct: bool | None = Field(description="Whether the decision matched the truth")
     adaptation_correct: bool | None
 
 
@@ -64,9 +66,10 @@ class FeedbackResult(BaseModel):
     label: str
     truth: str | None = Field(description="known, similar or unfamiliar: what the observation really was")
     reward: float | None
+    detection_correct: bool | None = Field(description="Whether the decision matched the truth")
     adaptation_correct: bool | None
-    counted_task: str | None
-    new_task: str | None
+    counted_task: str | None = Field(description="The task its keywords are counted in now")
+    new_task: str | None = Field(description="The task it made, as feedback left it (renamed, or merged away: null)")
 
 
 class TaskSummary(BaseModel):

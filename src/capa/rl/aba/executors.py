@@ -150,6 +150,7 @@ class RayExecutor:
                 ) from None
         self.workers = int(ray.cluster_resources().get("CPU", workers))
         self.board = _board_class(ray).remote()
+        self._board_lost = False
         self._part = ray.remote(max_retries=RETRIES)(_part_task)
         self._a1 = ray.remote(max_retries=RETRIES)(_a1_task)
         self._keys = 0
@@ -166,7 +167,10 @@ class RayExecutor:
         error while it does not answer is that, in one line."""
         address = None if self._local else self.ray.get_runtime_context().gcs_address
         if not address:
-            yield
+            try:
+                yield
+            except self.ray.exceptions.RayError as err:
+                raise CapaError(f"the local Ray cluster failed: {str(err).splitlines()[0]}") from None
             return
         with HeadWatch(address) as watch:
             try:
@@ -209,8 +213,20 @@ class RayExecutor:
                     ) from None
                 finished_epochs += _most(parts[i])
                 yield i, result
-            posted = ray.get(self.board.snapshot.remote([keys[i] for i in pending.values()]))
+            posted = self._posted(lambda: self.board.snapshot.remote([keys[i] for i in pending.values()]), {})
             progress(finished_epochs + sum(done for done, _most_, _value in posted.values()), total)
+
+    def _posted(self, ask: Callable[[], Any], none: Any) -> Any:
+        """What the workers posted to the board, or `none` once the board is gone: it only shows
+        progress (and lets the pruner see a tune trial's curve), so the work goes on without it."""
+        if self._board_lost:
+            return none
+        try:
+            return self.ray.get(ask())
+        except self.ray.exceptions.RayError as err:
+            log.warning("the progress board on Ray failed (%s); the work goes on", str(err).splitlines()[0])
+            self._board_lost = True
+            return none
 
     def evaluate(
         self, learner: str, settings: dict[str, str], config: aba.ABAConfig, every: int, report: Report
@@ -228,7 +244,7 @@ class RayExecutor:
         seen: list[tuple[int, float]] = []
         while True:
             ready, _ = ray.wait([ref], timeout=POLL_SECONDS)
-            points = ray.get(self.board.points.remote(key))
+            points = self._posted(lambda: self.board.points.remote(key), [])
             for epochs, cap, value in points[len(seen) :]:
                 seen.append((epochs, value))
                 if report(epochs, cap, value):  # pruned: the task is cancelled, its answer not needed

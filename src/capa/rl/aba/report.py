@@ -138,10 +138,38 @@ def _draw_curves(ax: Axes, run: dict, title: str, xmax: int | None = None) -> No
     ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=3, fontsize=8, frameon=False)
 
 
+DECISION_MARKS = {  # what a learner that reports events decided, as drawn on the curves
+    "remap": ("tab:green", "v"),
+    "reload": ("tab:blue", "v"),
+    "new": ("tab:red", "v"),
+    "noise": ("tab:purple", "v"),
+    "harmless": ("tab:gray", "v"),
+    "false alarm": ("lightgray", "x"),
+}
+
+
+def _draw_decisions(ax: Axes, run: dict) -> None:
+    """Each trial's decisions after a probe, at the epoch of its phase they came in, along the
+    top of the curves (one row per kind; the dashboard lists them with their explanations)."""
+    from capa.rl.aba.sailon import decisions
+
+    found = decisions(run)
+    if not found:
+        return
+    offsets = {phase: c[3] for phase, c in curves(run).items()}
+    for row, (kind, (colour, marker)) in enumerate(DECISION_MARKS.items()):
+        xs = [offsets[d["phase"]] + d["epoch"] for d in found if d["decision"] == kind and d["phase"] in offsets]
+        if xs:
+            ax.scatter(xs, np.full(len(xs), 200 - 4 * row), color=colour, marker=marker, s=16, label=kind, zorder=3)
+    ax.legend(loc="lower left", bbox_to_anchor=(0, 1.0), ncol=9, fontsize=8, frameon=False)
+    ax.set_title(ax.get_title(), pad=18)  # above the legend, which now holds the decisions too
+
+
 def plot(run: dict, path: Path) -> Path:
     plt = _pyplot()
     fig, (left, right) = plt.subplots(1, 2, figsize=(12, 4), gridspec_kw={"width_ratios": [3, 1]})
     _draw_curves(left, run, f"{run['learner']} - {run['condition']}: median and IQR over {run['trials']} trials")
+    _draw_decisions(left, run)
     left.set_xlabel("epoch")
     top = max(phase_cap(run, p) for p in PHASES)
     for i, panel in enumerate(per_trial(run)):

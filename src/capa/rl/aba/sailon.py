@@ -106,3 +106,58 @@ def detection(run: dict) -> list[dict] | None:
             }
         )
     return rows
+
+
+def _explained(event: dict) -> str:
+    """What a decision said, in words: the relabelling, sensor map and delay it adopted, or why."""
+    kind = event["event"]
+    if kind == "false alarm":
+        return "dismissed: what the agent had still explains the probe"
+    if kind == "noise":
+        return f"noise rose on readings {', '.join(map(str, event.get('readings', [])))}"
+    if kind == "harmless":
+        return "the policy kept coping: recorded harmless"
+    said = []
+    perm = event.get("perm") or []
+    if perm and perm != sorted(perm):
+        said.append(f"actions relabelled {perm}")
+    if event.get("sensors") not in (None, "identity"):
+        said.append(f"sensors {event['sensors']}")
+    if event.get("delay"):
+        said.append(f"actions {event['delay']} steps late")
+    if kind == "reload":
+        said.append(f"context {event.get('context')} again")
+    if kind == "new":
+        said.insert(0, f"a new context, its policy from context {event.get('context')}")
+        said += [
+            note for key, note in (("gradual", "a slow change"), ("reopened", "harmless after all")) if event.get(key)
+        ]
+    return "; ".join(said)
+
+
+def decisions(run: dict) -> list[dict]:
+    """Every decision the learner made after a probe (alarms dismissed included), per trial,
+    placed in its phase and epoch: what the dashboard lists and draws on the curves."""
+    out = []
+    for t in range(run["trials"]):
+        for event in run["events"][t] if run.get("events") else []:
+            if event["event"] == "alarm":
+                continue
+            for phase in PHASES:
+                bounds = _phase_bounds(run, t, phase)
+                if bounds is None or not bounds[0] < event["step"] <= bounds[1]:
+                    continue
+                ends = np.cumsum(run["epoch_steps"][phase][t])
+                epoch = int(np.searchsorted(ends, event["step"] - bounds[0], side="left"))
+                out.append(
+                    {
+                        "trial": t,
+                        "phase": phase,
+                        "epoch": epoch,
+                        "step": event["step"],
+                        "decision": event["event"],
+                        "explanation": _explained(event),
+                    }
+                )
+                break
+    return out
