@@ -176,3 +176,10 @@ def _default_normaliser():
     use(packaged())
     yield
     use(packaged())
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker more than the machine has cores (up to --maxprocesses). Many tests
+    wait on a subprocess, a server or a kill, and a third worker fills those waits: on 2 cores
+    the suite took 6:22 with 3 workers against 7:20 with 2 and 7:05 with 4 (2026-12-23)."""
+    return (os.cpu_count() or 1) + 1
