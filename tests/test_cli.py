@@ -310,3 +310,35 @@ def test_serve_on_a_port_in_use_is_one_line_before_anything_is_printed(cli):
     assert result.exit_code == 1 and "capa serve: http" not in result.stderr
     (line,) = result.stderr.strip().splitlines()
     assert line.startswith(f"error: cannot listen on 127.0.0.1:{port}:")
+
+
+def test_a_failed_strict_build_of_a_new_database_leaves_no_file(cli, tmp_path):
+    """Issue 30's first-run edge: the build stops before anything is written, so the database
+    it would have made is not left behind empty."""
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"bogus": 1}\n')
+    one_error_line(cli("kb", "build", "--strict", "--no-policy", str(bad)), 2, "bad.jsonl:1")
+    assert not (tmp_path / "capa.db").exists()
+
+
+def test_ctrl_c_in_kb_build_says_what_was_kept_and_a_rerun_completes(cli, tmp_path, monkeypatch):
+    from capa.services import build
+
+    src = tmp_path / "obs.jsonl"
+    src.write_text("".join(f'{{"task": "t{i % 3}", "keywords": ["cup", "w{i}"]}}\n' for i in range(3 * build.BATCH)))
+    real, calls = build._write, []
+
+    def interrupted_after_one(*args, **kwargs):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(1)
+        real(*args, **kwargs)
+
+    monkeypatch.setattr(build, "_write", interrupted_after_one)
+    result = cli("kb", "build", "--no-policy", str(src))
+    assert result.exit_code == 130 and "interrupted; what was already committed is kept" in result.stderr
+    kept = json.loads(cli("kb", "info", "--json").stdout)
+    assert kept["observations"] == build.BATCH  # the first batch's transaction, whole
+    monkeypatch.setattr(build, "_write", real)
+    assert cli("kb", "build", "--no-policy", str(src)).exit_code == 0
+    assert json.loads(cli("kb", "info", "--json").stdout)["observations"] == 3 * build.BATCH
