@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hmac
 import logging
+from collections.abc import Callable
 from typing import Annotated
 
 from fastapi import Cookie, Depends, FastAPI, Form, Header, HTTPException, Query, Request, UploadFile
@@ -127,6 +128,21 @@ def create_app(
         def docs() -> HTMLResponse:
             return get_swagger_ui_html(openapi_url="/openapi.json", title="capa")
 
+    _add_error_handlers(app)
+
+    _add_agent_routes(app, service, guard, common)
+    from capa.serve.experiments import add_routes
+
+    add_routes(app, service.kb, guard, common, _answers(404))
+
+    _add_pages(app, token, token_given)
+
+    return app
+
+
+def _add_error_handlers(app: FastAPI) -> None:
+    """One error envelope: every error is {"error": one line}, nothing leaves as a traceback."""
+
     @app.exception_handler(CapaError)
     async def capa_error(request: Request, exc: CapaError) -> JSONResponse:
         return JSONResponse({"error": str(exc)}, status_code=422 if isinstance(exc, InputError) else 409)
@@ -149,40 +165,45 @@ def create_app(
         log.exception("unexpected error on %s", request.url.path)
         return JSONResponse({"error": f"internal error ({type(exc).__name__}); the KB is unchanged"}, status_code=500)
 
+
+OBSERVATION_BODY = {  # POST /observations' two bodies, for the OpenAPI document
+    "requestBody": {
+        "required": True,
+        "content": {
+            "application/json": {"schema": Observation.model_json_schema()},
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image"],
+                    "properties": {
+                        "image": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "A camera frame (any image OpenCV reads).",
+                        },
+                        "clip": {
+                            "type": "string",
+                            "description": "Frames sharing a clip are also decided together.",
+                        },
+                    },
+                }
+            },
+        },
+    }
+}
+
+
+def _add_agent_routes(app: FastAPI, service: Service, guard: list, common: dict) -> None:
+    """The agent's API: observations and feedback in, the AKB, the detections and their events out."""
+
     @app.get("/health", response_model=Health, response_model_exclude_unset=True, responses=_answers(500))
     def health() -> dict:
         return service.session.health()
 
-    body_doc = {
-        "requestBody": {
-            "required": True,
-            "content": {
-                "application/json": {"schema": Observation.model_json_schema()},
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["image"],
-                        "properties": {
-                            "image": {
-                                "type": "string",
-                                "format": "binary",
-                                "description": "A camera frame (any image OpenCV reads).",
-                            },
-                            "clip": {
-                                "type": "string",
-                                "description": "Frames sharing a clip are also decided together.",
-                            },
-                        },
-                    }
-                },
-            },
-        }
-    }
-
     @app.post(
         "/observations",
         dependencies=guard,
-        openapi_extra=body_doc,
+        openapi_extra=OBSERVATION_BODY,
         response_model=Decision,
         response_model_exclude_unset=True,
         responses={**common, **_answers(400, 409)},
@@ -271,9 +292,9 @@ def create_app(
             headers={"Cache-Control": "no-store"},
         )
 
-    from capa.serve.experiments import add_routes
 
-    add_routes(app, service.kb, guard, common, _answers(404))
+def _add_pages(app: FastAPI, token: str | None, token_given: Callable[[str | None, str | None], bool]) -> None:
+    """The dashboard page, and the login form that sets its cookie when there is a token."""
 
     @app.get("/", include_in_schema=False)
     def dashboard(
@@ -292,8 +313,6 @@ def create_app(
         done = RedirectResponse("/", status_code=303)
         done.set_cookie("capa_token", token, httponly=True, samesite="strict", path="/")
         return done  # type: ignore[return-value]
-
-    return app
 
 
 RECENT = 500  # detections a new follower of /events is sent first
