@@ -249,6 +249,12 @@ def test_the_page_shows_novelty_events_and_both_accuracies_as_labels_come_in(kb)
             "[...document.querySelectorAll('#novelty li')].map(li => li.textContent)", timeout=2.0
         )
         assert any(f"#{answer['seq']}: made {answer['new_task']}" in e for e in events), events
+        made_row = browser.wait_for(
+            "[...document.querySelectorAll('#tasks tbody tr')].map(tr => [...tr.children].map(td => td.textContent))"
+            f".find(r => r[0] === {json.dumps(answer['new_task'])})",
+            timeout=20.0,  # the task list is read again once an observation made a task
+        )
+        assert made_row[-1][:2] == "20" and made_row[1] != "isolated"  # when it was made, and from what
         told = httpx.post(f"{server.url}/observations/{answer['seq']}/feedback", json={"task": line["task"]}).json()
         header = browser.wait_for(
             "(() => { const t = document.getElementById('accuracy').textContent; "
