@@ -66,7 +66,7 @@ def add_routes(app: FastAPI, kb: KnowledgeBase, guard: list, answers: dict, miss
             "config",
             "learner_config",
         )
-        decided = sailon.decisions(found_run)
+        decided = report.decisions(found_run)
         return {
             **{k: found_run.get(k) for k in keep},
             "phases": report.summary(found_run),

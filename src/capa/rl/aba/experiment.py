@@ -28,6 +28,7 @@ import torch
 
 from capa.core.errors import InputError
 from capa.core.limits import MAX_NOISE, SEED_MAX
+from capa.rl.aba.report import PHASES
 from capa.rl.envs import CartPoleABAVector
 from capa.rl.envs.changes import DRIFT_STEPS, Changes
 from capa.rl.learners import canonical, check_memory, learner_class, make_learner
@@ -38,7 +39,6 @@ if TYPE_CHECKING:
     from capa.rl.learners.base import LearnerConfig
 
 CONDITIONS = ("simple", "invsig", "fixedepoch")
-PHASES = ("A1", "B", "A2")
 
 
 @dataclass(frozen=True)

@@ -151,8 +151,6 @@ DECISION_MARKS = {  # what a learner that reports events decided, as drawn on th
 def _draw_decisions(ax: Axes, run: dict) -> None:
     """Each trial's decisions after a probe, at the epoch of its phase they came in, along the
     top of the curves (one row per kind; the dashboard lists them with their explanations)."""
-    from capa.rl.aba.sailon import decisions
-
     found = decisions(run)
     if not found:
         return
@@ -242,3 +240,69 @@ def write_csv(run: dict, path: Path) -> Path:
             for trial, steps in enumerate(run["epoch_steps"][phase]):
                 w.writerows((trial, phase, e, s) for e, s in enumerate(steps))
     return path
+
+
+def phase_bounds(run: dict, t: int, phase: str) -> tuple[int, int] | None:
+    """(steps before the phase began, steps before the next began or the trial's last step)."""
+    i = PHASES.index(phase)
+    start = run["start_step"][phase][t]
+    if start is None:
+        return None
+    nxt = run["start_step"][PHASES[i + 1]][t] if i + 1 < len(PHASES) else None
+    end = nxt if nxt is not None else start + sum(run["epoch_steps"][phase][t])
+    return int(start), int(end)
+
+
+def _explained(event: dict) -> str:
+    """What a decision said, in words: the relabelling, sensor map and delay it adopted, or why."""
+    kind = event["event"]
+    if kind == "false alarm":
+        return "dismissed: what the agent had still explains the probe"
+    if kind == "noise":
+        return f"noise rose on readings {', '.join(map(str, event.get('readings', [])))}"
+    if kind == "harmless":
+        return "the policy kept coping: recorded harmless"
+    said = []
+    perm = event.get("perm") or []
+    if perm and perm != sorted(perm):
+        said.append(f"actions relabelled {perm}")
+    if event.get("sensors") not in (None, "identity"):
+        said.append(f"sensors {event['sensors']}")
+    if event.get("delay"):
+        said.append(f"actions {event['delay']} steps late")
+    if kind == "reload":
+        said.append(f"context {event.get('context')} again")
+    if kind == "new":
+        said.insert(0, f"a new context, its policy from context {event.get('context')}")
+        said += [
+            note for key, note in (("gradual", "a slow change"), ("reopened", "harmless after all")) if event.get(key)
+        ]
+    return "; ".join(said)
+
+
+def decisions(run: dict) -> list[dict]:
+    """Every decision the learner made after a probe (alarms dismissed included), per trial,
+    placed in its phase and epoch: what the dashboard lists and draws on the curves."""
+    out = []
+    for t in range(run["trials"]):
+        for event in run["events"][t] if run.get("events") else []:
+            if event["event"] == "alarm":
+                continue
+            for phase in PHASES:
+                bounds = phase_bounds(run, t, phase)
+                if bounds is None or not bounds[0] < event["step"] <= bounds[1]:
+                    continue
+                ends = np.cumsum(run["epoch_steps"][phase][t])
+                epoch = int(np.searchsorted(ends, event["step"] - bounds[0], side="left"))
+                out.append(
+                    {
+                        "trial": t,
+                        "phase": phase,
+                        "epoch": epoch,
+                        "step": event["step"],
+                        "decision": event["event"],
+                        "explanation": _explained(event),
+                    }
+                )
+                break
+    return out

@@ -17,21 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from capa.rl.aba.report import PHASES
+from capa.rl.aba.report import phase_bounds
 
 SWITCHES = (("A1", "B"), ("B", "A2"))
 DECISIONS = ("reload", "remap", "new", "noise")  # what a confirmed alarm leads to
-
-
-def _phase_bounds(run: dict, t: int, phase: str) -> tuple[int, int] | None:
-    """(steps before the phase began, steps before the next began or the trial's last step)."""
-    i = PHASES.index(phase)
-    start = run["start_step"][phase][t]
-    if start is None:
-        return None
-    nxt = run["start_step"][PHASES[i + 1]][t] if i + 1 < len(PHASES) else None
-    end = nxt if nxt is not None else start + sum(run["epoch_steps"][phase][t])
-    return int(start), int(end)
 
 
 def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None]]:
@@ -46,7 +35,7 @@ def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None
 
 def trial_detection(run: dict, t: int, phase: str) -> dict | None:
     """The detection of the change that starts `phase` in trial t; None if the phase never began."""
-    bounds = _phase_bounds(run, t, phase)
+    bounds = phase_bounds(run, t, phase)
     if bounds is None:
         return None
     start, end = bounds
@@ -65,7 +54,7 @@ def trial_detection(run: dict, t: int, phase: str) -> dict | None:
 
 def alarms_before(run: dict, t: int, before: str) -> tuple[bool, bool] | None:
     """(novelty declared, an alarm dismissed) in `before` after its own change was detected."""
-    bounds = _phase_bounds(run, t, before)
+    bounds = phase_bounds(run, t, before)
     if bounds is None:
         return None
     start, end = bounds
@@ -106,58 +95,3 @@ def detection(run: dict) -> list[dict] | None:
             }
         )
     return rows
-
-
-def _explained(event: dict) -> str:
-    """What a decision said, in words: the relabelling, sensor map and delay it adopted, or why."""
-    kind = event["event"]
-    if kind == "false alarm":
-        return "dismissed: what the agent had still explains the probe"
-    if kind == "noise":
-        return f"noise rose on readings {', '.join(map(str, event.get('readings', [])))}"
-    if kind == "harmless":
-        return "the policy kept coping: recorded harmless"
-    said = []
-    perm = event.get("perm") or []
-    if perm and perm != sorted(perm):
-        said.append(f"actions relabelled {perm}")
-    if event.get("sensors") not in (None, "identity"):
-        said.append(f"sensors {event['sensors']}")
-    if event.get("delay"):
-        said.append(f"actions {event['delay']} steps late")
-    if kind == "reload":
-        said.append(f"context {event.get('context')} again")
-    if kind == "new":
-        said.insert(0, f"a new context, its policy from context {event.get('context')}")
-        said += [
-            note for key, note in (("gradual", "a slow change"), ("reopened", "harmless after all")) if event.get(key)
-        ]
-    return "; ".join(said)
-
-
-def decisions(run: dict) -> list[dict]:
-    """Every decision the learner made after a probe (alarms dismissed included), per trial,
-    placed in its phase and epoch: what the dashboard lists and draws on the curves."""
-    out = []
-    for t in range(run["trials"]):
-        for event in run["events"][t] if run.get("events") else []:
-            if event["event"] == "alarm":
-                continue
-            for phase in PHASES:
-                bounds = _phase_bounds(run, t, phase)
-                if bounds is None or not bounds[0] < event["step"] <= bounds[1]:
-                    continue
-                ends = np.cumsum(run["epoch_steps"][phase][t])
-                epoch = int(np.searchsorted(ends, event["step"] - bounds[0], side="left"))
-                out.append(
-                    {
-                        "trial": t,
-                        "phase": phase,
-                        "epoch": epoch,
-                        "step": event["step"],
-                        "decision": event["event"],
-                        "explanation": _explained(event),
-                    }
-                )
-                break
-    return out

@@ -5,7 +5,7 @@ below (its docstring says what each decision means)."""
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import torch
@@ -21,14 +21,26 @@ if TYPE_CHECKING:
     from capa.rl.agent.detector import ErrorDetector
     from capa.rl.agent.forward import ForwardModel
     from capa.rl.agent.sensors import Hold, Sensors
-    from capa.rl.learners.adaptive import AdaptiveConfig
     from capa.rl.learners.ddqn import DDQNLearner
 
 MIN_PROBE = 10  # transitions: the shortest probe, after a false alarm
 
 
+class DecisionSettings(Protocol):
+    """The settings a decision reads (`capa.rl.learners.adaptive.AdaptiveConfig` documents them)."""
+
+    @property
+    def probe(self) -> int: ...
+    @property
+    def explain_ratio(self) -> float: ...
+    @property
+    def tolerance(self) -> float: ...
+    @property
+    def novelty_er(self) -> float: ...
+
+
 class Decisions:
-    config: AdaptiveConfig
+    config: DecisionSettings
     trials: int
     n_actions: int
     steps: int

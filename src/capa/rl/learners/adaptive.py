@@ -85,6 +85,7 @@ class AdaptiveConfig(DDQNConfig):
 class AdaptiveLearner(Decisions, LearnerDefaults):
     name = "capa"
     reports_events = True
+    config: AdaptiveConfig
 
     def __init__(self, config: AdaptiveConfig, trials: int, obs_dim: int, n_actions: int, seeds: Sequence[int]) -> None:
         c = self.config = config
