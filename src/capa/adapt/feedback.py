@@ -26,6 +26,18 @@ if TYPE_CHECKING:
     from capa.rl.taskset import training as taskset_service
 
 
+# What a label settles about a step: stored by `learn_later`, answered by serve's feedback route.
+FEEDBACK_FIELDS = (
+    "label",
+    "truth",
+    "reward",
+    "detection_correct",
+    "adaptation_correct",
+    "counted_task",
+    "new_task",
+)
+
+
 class Feedback:
     # The adapter's state these methods read and change (set by Adapter.__init__).
     akb: LiveAKB
@@ -136,21 +148,5 @@ class Feedback:
             self._judge(conn, seen)
             self._learn(conn, seen)
             fixed = asdict(seen.step)
-            store.update_step(
-                conn,
-                self.run_id,
-                seq,
-                {
-                    k: fixed[k]
-                    for k in (
-                        "label",
-                        "truth",
-                        "reward",
-                        "detection_correct",
-                        "adaptation_correct",
-                        "counted_task",
-                        "new_task",
-                    )
-                },
-            )
+            store.update_step(conn, self.run_id, seq, {k: fixed[k] for k in FEEDBACK_FIELDS})
         return fixed

@@ -14,6 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 from capa.adapt.adapter import AdaptConfig
+from capa.adapt.feedback import FEEDBACK_FIELDS
 from capa.adapt.run import open_run
 from capa.adapt.streams import Item
 from capa.core.errors import CapaError
@@ -145,14 +146,4 @@ class ServeSession(KBView):
             row = self.adapter.learn_later(seq, label)
         except LookupError:
             return None
-        keep = (
-            "seq",
-            "label",
-            "truth",
-            "reward",
-            "detection_correct",
-            "adaptation_correct",
-            "counted_task",
-            "new_task",
-        )
-        return {k: row[k] for k in keep}
+        return {k: row[k] for k in ("seq", *FEEDBACK_FIELDS)}

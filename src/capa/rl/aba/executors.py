@@ -19,7 +19,7 @@ import socket
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from typing import Any, Protocol
 from urllib.parse import urlparse
 
@@ -164,21 +164,16 @@ class RayExecutor:
     @contextmanager
     def _watched(self) -> Iterator[None]:
         """The head watched while work is out (a local cluster is this process's own); a Ray
-        error while it does not answer is that, in one line."""
+        error is one line: the head's loss when it stopped answering, else what Ray said."""
         address = None if self._local else self.ray.get_runtime_context().gcs_address
-        if not address:
+        with HeadWatch(address) if address else nullcontext() as watch:
             try:
                 yield
-            except self.ray.exceptions.RayError as err:
-                raise CapaError(f"the local Ray cluster failed: {str(err).splitlines()[0]}") from None
-            return
-        with HeadWatch(address) as watch:
-            try:
-                yield
-            except self.ray.exceptions.RayError as err:  # an actor or task on the lost head
-                if watch.answers():
-                    raise CapaError(f"the Ray cluster failed: {str(err).splitlines()[0]}") from None
-                raise CapaError(watch.reason) from None
+            except self.ray.exceptions.RayError as err:  # an actor or task failed, or the head was lost
+                if watch is not None and not watch.answers():
+                    raise CapaError(watch.reason) from None
+                where = "Ray cluster" if address else "local Ray cluster"
+                raise CapaError(f"the {where} failed: {str(err).splitlines()[0]}") from None
 
     def run_parts(
         self, parts: Sequence[Part], progress: Callable[[int, int], None]

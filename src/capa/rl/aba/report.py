@@ -253,6 +253,11 @@ def phase_bounds(run: dict, t: int, phase: str) -> tuple[int, int] | None:
     return int(start), int(end)
 
 
+def epoch_in(run: dict, t: int, phase: str, steps_into: int) -> int:
+    """The epoch of trial t's `phase` (0: its first) in which its `steps_into`-th step fell."""
+    return int(np.searchsorted(np.cumsum(run["epoch_steps"][phase][t]), steps_into, side="left"))
+
+
 def _explained(event: dict) -> str:
     """What a decision said, in words: the relabelling, sensor map and delay it adopted, or why."""
     kind = event["event"]
@@ -284,25 +289,25 @@ def decisions(run: dict) -> list[dict]:
     """Every decision the learner made after a probe (alarms dismissed included), per trial,
     placed in its phase and epoch: what the dashboard lists and draws on the curves."""
     out = []
-    for t in range(run["trials"]):
-        for event in run["events"][t] if run.get("events") else []:
+    for t, events in enumerate(run.get("events") or []):
+        bounds = {phase: phase_bounds(run, t, phase) for phase in PHASES}
+        for event in events:
             if event["event"] == "alarm":
                 continue
-            for phase in PHASES:
-                bounds = phase_bounds(run, t, phase)
-                if bounds is None or not bounds[0] < event["step"] <= bounds[1]:
-                    continue
-                ends = np.cumsum(run["epoch_steps"][phase][t])
-                epoch = int(np.searchsorted(ends, event["step"] - bounds[0], side="left"))
-                out.append(
-                    {
-                        "trial": t,
-                        "phase": phase,
-                        "epoch": epoch,
-                        "step": event["step"],
-                        "decision": event["event"],
-                        "explanation": _explained(event),
-                    }
-                )
-                break
+            placed = next(
+                ((p, b[0]) for p, b in bounds.items() if b is not None and b[0] < event["step"] <= b[1]), None
+            )
+            if placed is None:
+                continue
+            phase, start = placed
+            out.append(
+                {
+                    "trial": t,
+                    "phase": phase,
+                    "epoch": epoch_in(run, t, phase, event["step"] - start),
+                    "step": event["step"],
+                    "decision": event["event"],
+                    "explanation": _explained(event),
+                }
+            )
     return out

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from capa.rl.aba.report import phase_bounds
+from capa.rl.aba.report import epoch_in, phase_bounds
 
 SWITCHES = (("A1", "B"), ("B", "A2"))
 DECISIONS = ("reload", "remap", "new", "noise")  # what a confirmed alarm leads to
@@ -42,10 +42,9 @@ def trial_detection(run: dict, t: int, phase: str) -> dict | None:
     for alarm, decision in _alarms(run["events"][t], start, end):
         if decision in DECISIONS:
             delay = alarm["step"] - start
-            ends = np.cumsum(run["epoch_steps"][phase][t])
             return {
                 "delay_steps": delay,
-                "delay_epochs": int(np.searchsorted(ends, delay, side="left")),
+                "delay_epochs": epoch_in(run, t, phase, delay),
                 "decision": decision,
                 "step": alarm["step"],
             }
