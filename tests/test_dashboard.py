@@ -108,9 +108,10 @@ def test_in_a_real_browser_the_page_shows_the_tasks_a_new_detection_and_names_as
         browser.wait_for("document.getElementById('status').textContent === 'live'")
         posted = httpx.post(f"{server.url}/observations", json={"keywords": frames()[0]}).json()
         shown = browser.wait_for(
-            "[...document.querySelectorAll('#timeline tbody tr')].map(tr => "
-            "[...tr.children].map(td => td.textContent))",
-            timeout=2.0,
+            "(() => { const r = [...document.querySelectorAll('#timeline tbody tr')].map(tr => "
+            "[...tr.children].map(td => td.textContent)); "
+            f"return r.length > 0 && r[0][0] === {json.dumps(str(posted['seq']))} && r; }})()",
+            timeout=10.0,
         )
         assert shown[0][0] == str(posted["seq"]) and shown[0][1] == posted["decision"]
         browser.screenshot(DOCS / "dashboard.png")
@@ -245,10 +246,14 @@ def test_the_page_shows_novelty_events_and_both_accuracies_as_labels_come_in(kb)
                 break
         assert made is not None, "no observation of the stream made a task"
         answer, line = made
+        said = f"#{answer['seq']}: made {answer['new_task']}"
+        # The list shows a placeholder until the event arrives: wait for the event itself.
         events = browser.wait_for(
-            "[...document.querySelectorAll('#novelty li')].map(li => li.textContent)", timeout=2.0
+            "(() => { const e = [...document.querySelectorAll('#novelty li')].map(li => li.textContent); "
+            f"return e.some(t => t.includes({json.dumps(said)})) && e; }})()",
+            timeout=10.0,
         )
-        assert any(f"#{answer['seq']}: made {answer['new_task']}" in e for e in events), events
+        assert any(said in e for e in events), events
         made_row = browser.wait_for(
             "[...document.querySelectorAll('#tasks tbody tr')].map(tr => [...tr.children].map(td => td.textContent))"
             f".find(r => r[0] === {json.dumps(answer['new_task'])})",
@@ -259,7 +264,7 @@ def test_the_page_shows_novelty_events_and_both_accuracies_as_labels_come_in(kb)
         header = browser.wait_for(
             "(() => { const t = document.getElementById('accuracy').textContent; "
             "return t.includes('detection') && t; })()",
-            timeout=2.0,
+            timeout=10.0,
         )
         assert "of 1 labelled" in header
         shown_detection = 100.0 if told["detection_correct"] else 0.0
@@ -270,7 +275,7 @@ def test_the_page_shows_novelty_events_and_both_accuracies_as_labels_come_in(kb)
             events = browser.wait_for(
                 "(() => { const e = [...document.querySelectorAll('#novelty li')].map(li => li.textContent); "
                 "return e.length >= 2 && e; })()",
-                timeout=2.0,
+                timeout=10.0,
             )
             said = "merged into" if told["new_task"] is None else "renamed"
             assert said in events[0] and answer["new_task"] in events[0], events
