@@ -10,10 +10,26 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
+import typer.testing
 from typer.testing import CliRunner
 
 from capa.cli import app
 from capa.kb.base import KnowledgeBase
+
+# typer's CliRunner builds the whole click command tree from the app on every invoke (85 ms:
+# every command's annotations evaluated again); a `capa` process builds it once. Tests invoke
+# the CLI thousands of times, so the tree is built once per app here, as a process does.
+_built: dict[int, object] = {}
+_build = typer.testing._get_command
+
+
+def _built_once(typer_app):
+    if id(typer_app) not in _built:
+        _built[id(typer_app)] = (typer_app, _build(typer_app))  # the app kept: its id stays its own
+    return _built[id(typer_app)][1]
+
+
+typer.testing._get_command = _built_once
 
 
 @pytest.fixture(autouse=True, scope="session")

@@ -188,3 +188,24 @@ def test_coroutines_awaiting_a_write_each_get_their_own_result_or_error():
     # "a" alone, then the four queued behind it as one group (which failed on "bad"), then each alone.
     assert sizes == [1, 4, 1, 1, 1, 1]
     assert group.jobs == 4 and group.groups == 4
+
+
+def test_one_writer_thread_serves_jobs_that_arrive_while_it_lingers_and_a_new_one_after():
+    """Starting a thread blocks its caller (the event loop) until the thread runs, so an idle
+    writer waits `linger` seconds for the next job rather than ending after every group."""
+    writers: list[threading.Thread] = []
+
+    def write(jobs):
+        writers.append(threading.current_thread())  # kept alive here: no object is reused
+        return list(jobs)
+
+    group = GroupCommit(write, threading.Lock(), linger=5.0)
+    assert [group.submit(i) for i in range(5)] == list(range(5))
+    assert len(set(writers)) == 1  # one after another, each while the writer lingered
+    brief = GroupCommit(write, threading.Lock(), linger=0.0)
+    writers.clear()
+    for i in range(3):
+        brief.submit(i)
+        while brief._writing:  # let it end before the next job
+            threading.Event().wait(0.01)
+    assert len(set(writers)) == 3  # no linger: a writer for each

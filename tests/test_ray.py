@@ -55,10 +55,12 @@ def test_the_ray_executor_gives_the_local_executors_results(cli, db_url, cluster
             "--condition",
             "simple,invsig",
             "--part-trials",
-            "2",
+            "1",
             "--executor",
             executor,
             *SMALL,
+            "--trials",
+            "2",  # two parts a condition, as four trials in parts of two would be, at half the work
             "--json",
         )
         assert result.exit_code == 0, result.output

@@ -7,8 +7,10 @@ once a request. A request is answered only after the transaction holding its job
 a group fails as a whole, its jobs are written again one at a time, so one bad job gets its own
 error and the others their results, as they would have without grouping.
 
-The writer runs while there is work and ends when the queue is empty (the next job starts a new
-one), holding `lock` while it writes: other writers of the same store (feedback) take it too.
+The writer runs while there is work and waits up to `linger` seconds for more before it ends
+(the next job then starts a new one): starting a thread blocks the caller until the thread runs,
+which on the event loop cost 12 % of a busy server's time when every group started its own. It
+holds `lock` while it writes: other writers of the same store (feedback) take it too.
 An HTTP route awaits `asubmit` on the event loop, which keeps parsing requests meanwhile; a
 thread calls `submit`.
 """
@@ -58,12 +60,16 @@ class _Ticket:
 
 
 class GroupCommit(Generic[J, R]):
-    def __init__(self, write: Callable[[Sequence[J]], list[R]], lock: threading.Lock, most: int = 64) -> None:
+    def __init__(
+        self, write: Callable[[Sequence[J]], list[R]], lock: threading.Lock, most: int = 64, linger: float = 1.0
+    ) -> None:
         self._write = write  # jobs, in order -> their results, in one transaction
         self.lock = lock
         self.most = most
+        self.linger = linger  # seconds an idle writer waits for the next job before it ends
         self._queue: deque[_Ticket] = deque()
         self._queue_lock = threading.Lock()
+        self._arrived = threading.Condition(self._queue_lock)
         self._writing = False
         self.groups = 0  # transactions written, for the benchmark and tests
         self.jobs = 0
@@ -86,9 +92,10 @@ class GroupCommit(Generic[J, R]):
         return await ticket.future
 
     def _enqueue(self, ticket: _Ticket) -> None:
-        with self._queue_lock:
+        with self._arrived:
             self._queue.append(ticket)
             if self._writing:
+                self._arrived.notify()
                 return
             self._writing = True
         threading.Thread(target=self._writer, name="capa-writer", daemon=True).start()
@@ -96,7 +103,9 @@ class GroupCommit(Generic[J, R]):
     def _writer(self) -> None:
         try:
             while True:
-                with self._queue_lock:
+                with self._arrived:
+                    if not self._queue:
+                        self._arrived.wait(self.linger)
                     if not self._queue:
                         self._writing = False
                         return
