@@ -183,3 +183,40 @@ def test_sigterm_stops_a_split_run_as_ctrl_c_does_and_resume_completes_it(tmp_pa
     assert resumed.returncode == 0, resumed.stderr
     with KnowledgeBase(url) as kb, kb.begin() as conn:
         assert aba_store.load_run(conn, 1)["status"] == "done" and len(aba_store.stored_parts(conn, 1)) == 4
+
+
+@pytest.mark.slow
+def test_sigterm_to_a_parallel_batch_stops_its_workers_too(tmp_path):
+    """`abatest --workers 2` killed with SIGTERM: each worker is asked to stop as after Ctrl-C
+    and marks its run interrupted (before, the workers ran on after the parent was gone)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    db = tmp_path / "capa.db"
+    capa = [sys.executable, "-c", "from capa.cli import main; main()"]
+    argv = [*capa, "--db", str(db), "abatest", "--learner", "q,pg", "--workers", "2", "--trials", "2"]
+    argv += ["--max-epochs", "5000", "--success-window", "4000"]
+    child = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "CI": "1"})
+    url = f"sqlite:///{db}"
+
+    def statuses() -> list[str]:
+        try:
+            with KnowledgeBase(url) as kb, kb.begin() as conn:
+                return [r["status"] for r in aba_store.list_runs(conn)]
+        except Exception:  # the schema is being made
+            return []
+
+    deadline = time.monotonic() + 120
+    while statuses() != ["running", "running"] and time.monotonic() < deadline and child.poll() is None:
+        time.sleep(0.1)
+    assert statuses() == ["running", "running"] and child.poll() is None, "the runs ended before they could be stopped"
+    child.send_signal(signal.SIGTERM)
+    _, err = child.communicate(timeout=60)
+    assert child.returncode != 0 and "Traceback" not in err.decode(), err
+    deadline = time.monotonic() + 30
+    while statuses() != ["interrupted", "interrupted"] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert statuses() == ["interrupted", "interrupted"]

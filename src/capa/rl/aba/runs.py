@@ -13,7 +13,9 @@ processes) has its epochs stored as it goes, but no checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import platform
 import signal
 import threading
@@ -243,11 +245,26 @@ def run_parallel(
         futures = [
             pool.submit(_run_one, kb.url, canonical(name), config, overrides) for name, overrides, config in jobs
         ]
-        for future in as_completed(futures):
-            with kb.begin() as conn:
-                run = _stored(conn, future.result())
-            runs.append(run)
-            finished(run)
+
+        def forward(signum: int, frame: FrameType | None) -> None:
+            # Ctrl-C reaches the workers through the terminal; a SIGTERM (a scheduler, `kill`)
+            # reaches this process only, and its workers (and their reasoners) would run on:
+            # each is asked to stop as after Ctrl-C, and jobs not yet started are dropped.
+            for future in futures:
+                future.cancel()
+            processes = getattr(pool, "_processes", None) or {}  # pid -> worker process
+            for pid in list(processes):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGTERM)
+
+        with handled((signal.SIGTERM,), forward):
+            for future in as_completed(futures):
+                if future.cancelled():
+                    continue
+                with kb.begin() as conn:
+                    run = _stored(conn, future.result())
+                runs.append(run)
+                finished(run)
     return sorted(runs, key=lambda r: r["id"])
 
 
