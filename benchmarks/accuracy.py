@@ -38,6 +38,7 @@ from capa.novelty.methods import Method, make_method
 from capa.services import detection
 from capa.services.build import build_from_jsonl
 from capa.services.detection import ThresholdChoice, detect
+from capa.synth.family import parse_family
 from capa.synth.world import SynthConfig
 from capa.synth.worlds import make_world
 
@@ -51,8 +52,8 @@ GOAL = {"decision": 0.95, "similar": 0.85, "unfamiliar": 0.90, "known": 0.97}
 COLUMNS = ("decision", "known", "similar", "unfamiliar", "task", "parent")
 
 
-def load(world_name: str, seed: int, sample: int, tmp: Path, self_calibrate: bool = False):
-    world = make_world(SynthConfig(world=world_name, seed=seed))
+def load(world_name: str, seed: int, sample: int, tmp: Path, self_calibrate: bool = False, fixed=()):
+    world = make_world(SynthConfig(world=world_name, seed=seed, family=fixed if world_name == "family" else ()))
     train = tmp / f"train-{world_name}-{seed}.jsonl"
     train.write_text("".join(json.dumps(x) + "\n" for x in world.lines("train")))
     kb = KnowledgeBase("sqlite://")
@@ -116,8 +117,9 @@ FAMILY_FIT_SEEDS = range(1000, 1010)
 FAMILY_CONFIGS = [("paper (seed Eq. 1-6)", "paper", {}), ("hypotheses", "hypotheses", {})]
 
 
-def family(n: int) -> None:
-    """Held-out family members, then the activity and pseudo worlds, median and worst world."""
+def family(n: int, first: int = 0, fixed: tuple = ()) -> None:
+    """Held-out family members (seeds first..first+n-1, `fixed` parameters set), then the
+    activity and pseudo worlds, median and worst world."""
     scored: dict[str, dict[str, list[dict]]] = {}
     fitted = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -125,14 +127,15 @@ def family(n: int) -> None:
             method = make_method(name, **params)
             s, kinds = [], []
             for seed in FAMILY_FIT_SEEDS:
-                kb, lines, truths = load("family", seed, 1, Path(tmp), self_calibrate=True)
+                kb, lines, truths = load("family", seed, 1, Path(tmp), self_calibrate=True, fixed=fixed)
                 s.append(run(kb, lines, truths, method)[2])
                 kinds += [t.decision if t else "unfamiliar" for t in truths]
                 kb.close()
             fitted[label] = calibrate(np.concatenate(s), kinds)[0]
-        worlds = [("family", seed) for seed in range(n)] + [("activity", seed) for seed in range(5)] + [("pseudo", 0)]
+        worlds = [("family", seed) for seed in range(first, first + n)]
+        worlds += [("activity", seed) for seed in range(5)] + [("pseudo", 0)]
         for world, seed in worlds:
-            kb, lines, truths = load(world, seed, 2, Path(tmp), self_calibrate=True)
+            kb, lines, truths = load(world, seed, 2, Path(tmp), self_calibrate=True, fixed=fixed)
             for label, name, params in FAMILY_CONFIGS:
                 method = make_method(name, **params)
                 scored.setdefault(f"{world}|{label}|self", []).append(row(run(kb, lines, truths, method)[0]))
@@ -141,7 +144,11 @@ def family(n: int) -> None:
                 )
             kb.close()
             print(f"  scored {world} {seed}", flush=True)
-    print(f"\nfamily worlds 0-{n - 1} (held out), activity worlds 0-4, pseudo world 0; 600 stream observations each")
+    fixed_text = f" with {', '.join(f'{k}={v}' for k, v in fixed)}" if fixed else ""
+    print(
+        f"\nfamily worlds {first}-{first + n - 1}{fixed_text} (held out), activity worlds 0-4, pseudo world 0; "
+        "600 stream observations each"
+    )
     print("goals (issue 25): " + ", ".join(f"{k} >= {v}" for k, v in FAMILY_GOAL.items()))
     head = f"{'world':<9}{'method':<24}{'thresholds':<28}" + "".join(
         f"{c:>16}" for c in ("decision med", "decision worst", "known", "similar", "unfamiliar")
@@ -167,9 +174,13 @@ def main() -> None:
     ap.add_argument("--world", default="activity", choices=["activity", "pseudo"])
     ap.add_argument("--worlds", type=int, default=5)
     ap.add_argument("--family", type=int, default=0, metavar="N", help="score N held-out family worlds instead")
+    ap.add_argument("--first-seed", type=int, default=0, help="the first family seed scored (default 0)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="NAME=VALUE", help="fix a family parameter (repeatable)"
+    )
     args = ap.parse_args()
     if args.family:
-        family(args.family)
+        family(args.family, args.first_seed, parse_family(dict(x.split("=", 1) for x in args.set)))
         return
     scored = range(args.worlds)
     fitting = range(args.worlds, 2 * args.worlds)

@@ -15,6 +15,7 @@ median detection delay <= 1 epoch where a change is detected.
     python benchmarks/novelty_suite.py [--db suite.db] [--trials 10] [--workers 2] [--changes "swap=0,2;flip=3"]
     python benchmarks/novelty_suite.py --db suite.db --stored --out docs/aba   # table and plots of stored runs
     python benchmarks/novelty_suite.py --draw 20 --draw-seed 7 --trials 10 --max-epochs 400
+    python benchmarks/novelty_suite.py --draw 20 --draw-seed 7 --trials 10 --max-epochs 400 --stored  # its table again
 
 `--draw N --draw-seed S` runs N cases drawn from the classes of change (`capa.rl.aba.draws`: ranges
 stated there) instead, and prints per case both learners, capa's detection and the response's
@@ -160,23 +161,12 @@ def main() -> None:
         for learner in LEARNERS
     ]
     kb = KnowledgeBase(db_url(args.db))
-    start = time.perf_counter()
     if args.stored:
         runs = stored(kb)
         print(f"{len(runs)} stored runs from {args.db}")
     else:
         print(f"{len(jobs)} runs on {args.workers} workers into {args.db}", flush=True)
-        runs = run_parallel(
-            kb,
-            jobs,
-            args.workers,
-            finished=lambda run: print(
-                f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:15s} {run['seconds']:6.0f} s "
-                f"({time.perf_counter() - start:.0f} s so far)",
-                flush=True,
-            ),
-        )
-        print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min")
+        runs = run_all(kb, jobs, args.workers, width=15)
     by = {(r["learner"], r["config"]["change"]): r for r in runs}
     changes = [c for c in changes if all((learner, c) in by for learner in LEARNERS)]
     trials, cap = runs[0]["trials"], runs[0]["config"]["max_epochs"]
@@ -230,6 +220,43 @@ def stored(kb: KnowledgeBase) -> list[dict]:
                 if run is not None:
                     latest[(run["learner"], run["config"]["change"])] = run
     return list(latest.values())
+
+
+def run_all(kb: KnowledgeBase, jobs: list, workers: int, width: int) -> list[dict]:
+    """`run_parallel` with a line per finished run (its change padded to `width`), then the wall time."""
+    start = time.perf_counter()
+    runs = run_parallel(
+        kb,
+        jobs,
+        workers,
+        finished=lambda run: print(
+            f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:{width}s} {run['seconds']:6.0f} s "
+            f"({time.perf_counter() - start:.0f} s so far)",
+            flush=True,
+        ),
+    )
+    print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min")
+    return runs
+
+
+_SAME_RUN = ("condition", "trials", "seed", "max_epochs", "change", "change_steps", "noise", "success_window")
+
+
+def stored_like(kb: KnowledgeBase, jobs: list) -> list[dict]:
+    """The latest finished run of each job's learner and configuration; exits naming the first
+    job with none stored (run it without --stored)."""
+    latest: dict[tuple, dict] = {}
+    with kb.begin() as conn:
+        for head in list_runs(conn):  # oldest first: a later run of the same settings replaces it
+            if head["status"] == "done" and (run := load_run(conn, head["id"])) is not None:
+                latest[(run["learner"], *(run["config"].get(f) for f in _SAME_RUN))] = run
+    found = []
+    for learner, _, config in jobs:
+        run = latest.get((learner, *(getattr(config, f) for f in _SAME_RUN)))
+        if run is None:
+            raise SystemExit(f"no finished {learner} run of {config.change!r} like this draw's in the database")
+        found.append(run)
+    return found
 
 
 def chart(by: dict, changes: list[str], path: Path) -> Path:
@@ -295,22 +322,16 @@ def drawn(args) -> None:
     }
     jobs = [(learner, {}, configs[c]) for c in cases for learner in LEARNERS]
     kb = KnowledgeBase(db_url(args.db))
-    start = time.perf_counter()
-    print(
-        f"draw {args.draw_seed}: {len(cases)} cases, {len(jobs)} runs on {args.workers} workers into {args.db}",
-        flush=True,
-    )
-    runs = run_parallel(
-        kb,
-        jobs,
-        args.workers,
-        finished=lambda run: print(
-            f"  run {run['id']:3d} {run['learner']:5s} {run['config']['change']:24s} {run['seconds']:6.0f} s "
-            f"({time.perf_counter() - start:.0f} s so far)",
+    if args.stored:  # the draw's table from the runs already in --db: nothing runs again
+        runs = stored_like(kb, jobs)
+        print(f"draw {args.draw_seed}: {len(cases)} cases, {len(runs)} stored runs from {args.db}\n")
+    else:
+        print(
+            f"draw {args.draw_seed}: {len(cases)} cases, {len(jobs)} runs on {args.workers} workers into {args.db}",
             flush=True,
-        ),
-    )
-    print(f"\nwall time {(time.perf_counter() - start) / 60:.1f} min\n")
+        )
+        runs = run_all(kb, jobs, args.workers, width=24)
+        print()
 
     def key(config: dict) -> tuple:
         return config["change"], config["change_steps"], config["noise"]

@@ -47,6 +47,11 @@ def by_hand(words, params):
     }
     n_known = sum(w in p_bg for w in words)
     unfamiliar = n_known * math.log(1 - params.rho_u) + (len(words) - n_known) * math.log(params.rho_u)
+    # breadth: an unrelated task's known word w is drawn from p_bg(w) r(w) / Z, r(w) = (share of
+    # tasks using w)^breadth, Z = sum of p_bg r: relative to p_bg, each known word adds log(r / Z).
+    share = {w: sum(w in t for t in TABLE.values()) / len(TABLE) for w in p_bg}
+    z = sum(p_bg[w] * share[w] ** params.breadth for w in p_bg)
+    unfamiliar += sum(math.log(share[w] ** params.breadth / z) for w in words if w in p_bg)
     total = params.prior_known + params.prior_similar + params.prior_unfamiliar
     joint = {("K", t): params.prior_known / total / 2 * math.exp(known[t]) for t in TABLE}
     joint |= {("S", t): params.prior_similar / total / 2 * math.exp(similar[t]) for t in TABLE}
@@ -55,12 +60,13 @@ def by_hand(words, params):
     return known, similar, unfamiliar, {h: p / z for h, p in joint.items()}
 
 
+@pytest.mark.parametrize("breadth", [0.0, 1.0])
 @pytest.mark.parametrize(
     "words", [["cup", "water"], ["cup", "water", "zzz"], ["cloth"], ["zzz", "yyy"], ["cup", "cloth", "water", "zzz"]]
 )
-def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation(words):
+def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation(words, breadth):
     matrix = CountsMatrix.from_dict(TABLE)
-    params = H.HypothesesParams()
+    params = H.HypothesesParams(breadth=breadth)
     batch = Batch.encode(matrix, [words])
     known, similar, unfamiliar = H.likelihoods(matrix, batch, params)
     want_k, want_s, want_u, post = by_hand(words, params)

@@ -11,6 +11,7 @@ from capa.kb.base import KnowledgeBase
 from capa.kb.records import keyword_counts
 from capa.novelty import selfcal
 from capa.novelty.core import Batch, Thresholds, verdicts
+from capa.novelty.evaluate import accuracy
 from capa.novelty.hypotheses import HypothesesParams, posterior, scores
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import make_method
@@ -97,19 +98,23 @@ def test_self_calibration_is_seeded_and_its_shares_follow_the_vocabulary():
 
 def test_self_calibration_lands_near_a_labelled_fit_on_a_small_kb(tmp_path):
     """The thresholds the KB fits on itself, against those a labelled stream of the same
-    world fits for the same detector: known within 0.1, similar within 0.3 (the accuracy is
-    flat around the similar threshold, docs/novelty.md), and the accuracy within 0.05."""
+    world fits for the same detector: known within 0.1, and on that stream the self-fit's
+    pair within 0.03 of the labelled pair's accuracy (where the similar threshold sits is
+    not compared: around it the accuracy is flat, more so for pooled frames, and a tie
+    lands it anywhere in the flat, docs/novelty.md)."""
     world = make_world(SynthConfig(world="activity", seed=3, train_per_task=60, stream_size=400))
     kb = _kb(tmp_path, world)
     fitted = detection.self_calibrate(kb)
     stream = list(world.lines("stream", 1))
+    observations = [list(keyword_counts(x["keywords"])) for x in stream]
     truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
-    labelled = detection.fit_thresholds(
-        kb, make_method("hypotheses"), [list(keyword_counts(x["keywords"])) for x in stream], truths
-    )
+    method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+    assert choice.source.startswith("self-calibration")
+    assert method.params.pool == selfcal.POOL_SHARED and fitted["params"]["pool"] == selfcal.POOL_SHARED
+    self_fit = accuracy(detection.detect(kb, method, observations, choice).results, truths)
+    labelled = detection.fit_thresholds(kb, make_method("hypotheses"), observations, truths)
     assert abs(labelled["known"] - fitted["known"]) <= 0.1
-    assert abs(labelled["similar"] - fitted["similar"]) <= 0.3
-    assert labelled["before"]["decision_accuracy"] >= labelled["after"]["decision_accuracy"] - 0.05
+    assert self_fit["decision_accuracy"] >= labelled["after"]["decision_accuracy"] - 0.03
     # detect runs the self-fit detector by default; a labelled calibration then wins for the thresholds.
     method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
     assert method.params.rho_u == fitted["params"]["rho_u"]
@@ -196,3 +201,64 @@ def test_the_running_example_decides_similar_with_the_three_outcomes_in_json(cli
     assert {"task", "jaccard", "p_known", "p_derived"} <= set(hit["tasks"][0])
     text = cli("detect", "--keywords", "legs, running, stride", "--explain", "--no-record").stdout
     assert "P(unrelated)" in text and "coverage" not in text and text.count(" s = ") == 1
+
+
+def test_a_removed_tasks_twin_frames_are_similar_and_flagged_so_known_counts_as_right():
+    """Stairs down held out while stairs up stays: its frames differ from stairs up's in a word
+    or two. They are similar frames, flagged as a twin's, and nothing else is flagged."""
+    rng = np.random.default_rng(0)
+    base = ["stairs", "railing", "step", "climb", "hand"]
+    words = {
+        "stairs up": base + ["up"],
+        "stairs down": base + ["down"],
+        "drinking": ["cup", "sip", "mouth", "drink", "lip", "hand"],
+        "cooking": ["pan", "stove", "stir", "pot", "food", "heat"],
+        "reading": ["book", "page", "read", "sofa", "lamp", "hand"],
+        "sweeping": ["broom", "floor", "dust", "sweep", "bin", "hand"],
+    }
+    observations = [(t, list(rng.choice(w, 4, replace=False))) for t, w in words.items() for _ in range(30)]
+    folds = selfcal.simulate(observations, selfcal.SelfCalConfig(max_tasks=6))
+    flagged = [(fold.words[i], fold.truth[i]) for fold in folds for i, twin in enumerate(fold.twins) if twin]
+    assert flagged and all(truth == "similar" for _, truth in flagged)
+    removed_with_twin = [f for f in folds if any(f.twins)]
+    for fold in removed_with_twin:  # a stairs task was removed: the other stays in the counts
+        assert {"stairs up", "stairs down"} & set(fold.matrix.task_names)
+    assert len(removed_with_twin) <= 2  # only the two stairs tasks have a twin
+    for fold in folds:
+        assert len(fold.twins) == len(fold.words)
+        assert not any(t and truth != "similar" for t, truth in zip(fold.twins, fold.truth))
+
+
+def _drop_param(kb: KnowledgeBase, cal_id: int, name: str) -> None:
+    """Make calibration `cal_id` look as one stored before parameter `name` existed."""
+    from sqlalchemy import select, update
+
+    from capa.kb.models import Calibration
+
+    with kb.begin() as conn:
+        params = dict(conn.execute(select(Calibration.params).where(Calibration.id == cal_id)).scalar_one())
+        params.pop(name)
+        conn.execute(update(Calibration).where(Calibration.id == cal_id).values(params=params))
+
+
+def test_calibrations_stored_before_a_parameter_existed_still_count_as_they_were(tmp_path):
+    """A labelled calibration that lacks `pool` was fitted for the detector as it was then
+    (pool 0): it still applies to that detector. A self-fit that lacks it is fitted again, so
+    a KB built before pooling gets it on the next `kb calibrate --self`."""
+    world = make_world(SynthConfig(world="activity", seed=3, train_per_task=60, stream_size=200))
+    kb = _kb(tmp_path, world)
+    stream = list(world.lines("stream", 1))
+    observations = [list(keyword_counts(x["keywords"])) for x in stream]
+    truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
+    labelled = detection.fit_thresholds(kb, make_method("hypotheses"), observations, truths)  # packaged: pool 0
+    _drop_param(kb, labelled["calibration"], "pool")
+    _, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+    assert choice.source == f"calibration #{labelled['calibration']}"
+    assert (choice.thresholds.known, choice.thresholds.similar) == (labelled["known"], labelled["similar"])
+    _, other = detection.resolve(kb, make_method("hypotheses", pool=2.0), None, None)
+    assert other.source != choice.source  # fitted for frames alone: not for a pooling detector
+    first = detection.self_calibrate(kb)
+    assert detection.self_calibrate(kb)["unchanged"]
+    _drop_param(kb, first["calibration"], "pool")
+    again = detection.self_calibrate(kb)
+    assert not again["unchanged"] and again["params"]["pool"] == selfcal.POOL_SHARED

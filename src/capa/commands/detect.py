@@ -74,6 +74,15 @@ def detect(
             "none: per observation only.",
         ),
     ] = "clip",
+    alone: Annotated[
+        bool,
+        typer.Option(
+            "--alone",
+            help="Judge each observation by itself. By default (with the KB's own fit) frames of a batch "
+            "that share two or more words the KB has never seen, frames of one new task, are judged on "
+            "their evidence together.",
+        ),
+    ] = False,
     explain: Annotated[
         bool,
         typer.Option(
@@ -141,6 +150,7 @@ def detect(
         strict=strict,
         perception=config,
         clip_field=None if clip_field == "none" else clip_field,
+        alone=alone,
         warn=lambda m: err.print(f"[yellow]warning:[/] {escape(m)}", markup=True, highlight=False),
     )
     _print(ctx, as_json, outcome, explain)
@@ -171,6 +181,8 @@ def _explain(found: Detections, i: int) -> None:
             f" (best task: P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}; "
             f"P(unrelated) {fmt(r.outcomes['p_unrelated'])})"
         )
+        if r.pooled_with:
+            title += f"; with the evidence of {r.pooled_with} other frame(s) sharing its new words"
         out.print(
             table(
                 title,
@@ -253,6 +265,13 @@ def _print(ctx: typer.Context, as_json: bool, outcome: detect_run.Outcome, expla
     counts = Counter(r.decision for r in found.results)
     if len(found.results) > 1:
         out.print("decisions: " + ", ".join(f"{d} {counts[d]}" for d in ("known", "similar", "unfamiliar")))
+        pooled = sum(1 for r in found.results if r.pooled_with)
+        if pooled:
+            shared = int(getattr(found.method.params, "pool", 0))
+            out.print(
+                f"{pooled} of {len(found.results)} judged with the frames that share {shared} or more of their new "
+                "words (frames of one new task; --alone: each by itself)"
+            )
     clips = _clip_rows(outcome)
     if clips:
         out.print(

@@ -181,11 +181,13 @@ SELF = "self"  # metrics["kind"] of a calibration the KB fitted on itself (capa.
 
 
 def latest_calibration(
-    conn: Connection, method: str, params: dict | None, *, kind: str = "labelled"
+    conn: Connection, method: str, params: dict | None, *, kind: str = "labelled", defaults: dict | None = None
 ) -> Calibration | None:
     """The newest calibration of `kind` (labelled: fitted on a labelled stream; self: by the KB
     on itself) for `method` with exactly these parameters (one for other parameters says
-    nothing about these: a later one must not hide an earlier match). `params` None: any."""
+    nothing about these: a later one must not hide an earlier match). `params` None: any.
+    `defaults`: a parameter a stored calibration lacks (it predates the parameter) had this
+    value then, as a new parameter's default keeps the detector as it was."""
     from sqlalchemy.orm import Session
 
     with Session(bind=conn) as session:
@@ -196,7 +198,8 @@ def latest_calibration(
             (
                 cal
                 for cal in fitted
-                if (params is None or cal.params == params) and (cal.metrics or {}).get("kind", "labelled") == kind
+                if (params is None or {**(defaults or {}), **cal.params} == params)
+                and (cal.metrics or {}).get("kind", "labelled") == kind
             ),
             None,
         )

@@ -77,6 +77,8 @@ class Scores:
     # `hypotheses` only: (B, K) P(S_i | W), a new task derived from T_i; (B,) P(U | W).
     derived: np.ndarray | None = None
     unrelated: np.ndarray | None = None
+    # (B,) how many other frames of the batch each frame's evidence was pooled with (`pooling`).
+    pooled: np.ndarray | None = None
 
 
 def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
@@ -103,6 +105,7 @@ class Result:
     decision: str
     # `hypotheses`: the best task's P(K | W) and P(S | W), and P(U | W).
     outcomes: dict[str, float] | None = None
+    pooled_with: int = 0  # other frames of the batch whose evidence this verdict includes
 
     def as_dict(self) -> dict:
         out = {
@@ -114,6 +117,7 @@ class Result:
         }
         if self.outcomes is not None:
             out.update({k: round(v, 6) for k, v in self.outcomes.items()})
+            out["pooled_with"] = self.pooled_with
         return out
 
 
@@ -144,6 +148,7 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
             similarity=float(s[b]) if has_task[b] else 0.0,
             decision=str(decisions[b]),
             outcomes=outcomes(b),
+            pooled_with=int(scores.pooled[b]) if scores.pooled is not None else 0,
         )
         for b, words in enumerate(batch.words)
     ]

@@ -7,7 +7,9 @@ An observation W (its unique normalised words) was made by one of 2K + 1 hypothe
   never had, `rho` of those unseen by the KB; lambda uniform on a grid over
   [lambda_min, lambda_max] (integrated out);
 - U, an unrelated new task: words from the KB-wide background (scene words every task
-  shares weigh most there), `rho_u` of its words unseen.
+  shares weigh most there), `rho_u` of its words unseen; with `breadth` = g > 0 a known word w
+  is drawn from p_bg(w) r(w) / Z, r(w) = (share of tasks using w)^g, Z = sum of p_bg r: a new
+  task shares the room and the person with the known ones, not one task's activity words.
 
 Every hypothesis is a mixture over the same word space, so per word w in the vocabulary V
     P(w | h, T_i) = a_h p_i(w) + b_h p_bg(w),    P(an unseen word | h) = u_h,
@@ -29,6 +31,10 @@ similar_at make "known" impossible where the derived hypothesis outweighs the kn
 the best task's share, not all tasks':
 "known" means "act with T_i*'s policy", which needs certainty about which task, and words
 that fit every task equally (a lone "person") leave it low.
+In a batch, frames that share `pool` or more words the KB has never seen (frames of one new
+task) are judged on their evidence summed (`capa.novelty.pooling`); `pool` = 0 judges each alone.
+Summed evidence is only as good as the model: the KB's self-fit turns pooling on (its shares
+are the KB's own), the packaged shares judge each frame alone.
 The KB fits its own shares and thresholds at `kb build` (`capa.novelty.selfcal`); the packaged
 ones (`DEFAULT_THRESHOLDS`, fitted once on held-out activity worlds, see docs/novelty.md) serve
 a KB too small to fit; `capa kb calibrate STREAM` fits thresholds on labelled data.
@@ -42,7 +48,7 @@ from typing import ClassVar
 import numpy as np
 
 from capa.core.errors import InputError
-from capa.novelty import HYPOTHESES_THRESHOLDS
+from capa.novelty import HYPOTHESES_THRESHOLDS, pooling
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.paper import hits_matrix
@@ -64,6 +70,8 @@ class HypothesesParams:
     mu_share: float = 0.05  # Dirichlet prior strength, as a share of the mean task size
     similar_at: float = 0.75  # where a sure derived task sits on the similarity scale
     change_odds: float = 20.0  # Bayes factor from which a frame starts a new segment of its clip
+    breadth: float = 0.0  # an unrelated task's known words: weighted by (share of tasks using them)^breadth
+    pool: float = 0.0  # frames sharing this many unseen words pool their evidence (`pooling`); 0: each alone
     thresholds: ClassVar[tuple[float, float]] = DEFAULT_THRESHOLDS
     thresholds_from: ClassVar[str] = "fitted on held-out worlds"
 
@@ -86,6 +94,10 @@ class HypothesesParams:
             raise InputError("the priors must be > 0")
         if self.mu_share <= 0:
             raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
+        if not 0.0 <= self.breadth <= 4.0:
+            raise InputError(f"breadth must be in [0, 4] (got {self.breadth})")
+        if not (self.pool == 0 or (self.pool >= 1 and float(self.pool).is_integer())):
+            raise InputError(f"pool must be 0 (off) or a whole number of shared words >= 1 (got {self.pool})")
         if not self.change_odds >= 1.0:
             raise InputError(f"change_odds must be >= 1 (got {self.change_odds})")
         if not 0.0 < self.similar_at < 1.0:
@@ -100,13 +112,30 @@ class HypothesesParams:
         return a, b, u
 
 
+def _background(matrix: CountsMatrix) -> np.ndarray:
+    """p_bg(w) = (C_w + 1) / (C + |V|), every word's KB-wide share, add-one smoothed."""
+    return (matrix.word_totals + 1.0) / (matrix.grand_total + matrix.n_words)
+
+
 def _ratio(matrix: CountsMatrix, mu: float) -> np.ndarray:
     """c / ((N_i + mu) p_bg(w)) for every entry: fixed for a KB snapshot and mu, so cached."""
     key = ("hypotheses-ratio", mu)
     if key not in matrix.derived:
-        p_bg = (matrix.word_totals + 1.0) / (matrix.grand_total + matrix.n_words)
+        p_bg = _background(matrix)
         task_of = matrix.task_index
         matrix.derived[key] = matrix.counts / ((matrix.totals[task_of] + mu) * p_bg[matrix.entry_columns()])
+    return matrix.derived[key]
+
+
+def _breadth(matrix: CountsMatrix, gamma: float) -> np.ndarray:
+    """log (r(w) / Z) per word, r(w) = (share of tasks that use w)^gamma, Z = sum of p_bg r: an
+    unrelated task's known word relative to the background, cached per KB snapshot."""
+    key = ("hypotheses-breadth", gamma)
+    if key not in matrix.derived:
+        users = np.diff(matrix.indptr).astype(np.float64)
+        r = (np.maximum(users, 1.0) / max(matrix.n_tasks, 1)) ** gamma
+        p_bg = _background(matrix)
+        matrix.derived[key] = np.log(r) - np.log(float((p_bg * r).sum()))
     return matrix.derived[key]
 
 
@@ -132,6 +161,12 @@ def likelihoods(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """log P(W | K_i), log P(W | S_i), log P(W | U), each up to the same constant per row
     (sum over W ∩ V of log p_bg(w), and the unseen words' common density, cancel)."""
+    return marginal(*grid_likelihoods(matrix, batch, params))
+
+
+def grid_likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> tuple[np.ndarray, np.ndarray]:
+    """(G, B, K) log P(W | K_i) (row 0), then log P(W | S_i, lambda_g) for each grid lambda;
+    and (B,) log P(W | U): before lambda is integrated out (`marginal`)."""
     b, k = len(batch), matrix.n_tasks
     a, bb, u = params.components()  # (G,)
     mu = params.mu_share * max(float(matrix.totals.mean()), 1.0)
@@ -151,10 +186,18 @@ def likelihoods(
         + n_known[None, :, None] * np.log(base)[:, None, :]
         + n_new[None, :, None] * np.log(u)[:, None, None]
     )  # (G, B, K)
-    known = loglik[0]
-    similar = _logsumexp(loglik[1:], axis=0) - np.log(len(a) - 1)
     unfamiliar = n_known * np.log(1 - params.rho_u) + n_new * np.log(params.rho_u)
-    return known, similar, unfamiliar
+    if params.breadth:
+        unfamiliar = unfamiliar + np.bincount(
+            batch.owner, weights=_breadth(matrix, params.breadth)[batch.ids], minlength=b
+        )
+    return loglik, unfamiliar
+
+
+def marginal(loglik: np.ndarray, unfamiliar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`grid_likelihoods` with lambda integrated out (uniform over the grid)."""
+    similar = _logsumexp(loglik[1:], axis=0) - np.log(len(loglik) - 1)
+    return loglik[0], similar, unfamiliar
 
 
 def log_prior(params: HypothesesParams, k: int) -> np.ndarray:
@@ -184,7 +227,13 @@ def posterior(
     return Posterior(known, similar, unfamiliar, p[:, :k], p[:, k : 2 * k], p[:, 2 * k])
 
 
-def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: HypothesesParams) -> Scores:
+def from_posterior(
+    matrix: CountsMatrix,
+    batch: Batch,
+    post: Posterior,
+    params: HypothesesParams,
+    pooled: np.ndarray | None = None,
+) -> Scores:
     hits, _, _, _ = hits_matrix(matrix, batch)
     coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]  # J = |W ∩ V_i| / |W|, Eq. 3
     best = (post.known + post.similar).argmax(axis=1)
@@ -203,6 +252,7 @@ def from_posterior(matrix: CountsMatrix, batch: Batch, post: Posterior, params: 
         decision=decision,
         derived=post.similar,
         unrelated=post.unfamiliar,
+        pooled=pooled,
     )
 
 
@@ -211,4 +261,23 @@ def scores(matrix: CountsMatrix, batch: Batch, params: HypothesesParams = Hypoth
     if k == 0:
         empty = np.zeros((b, 0))
         return Scores(empty, empty, empty, empty, decision=np.zeros(b))
-    return from_posterior(matrix, batch, posterior(matrix, batch, params), params)
+    per_share, unfamiliar = grid_likelihoods(matrix, batch, params)
+    pooled = None
+    if params.pool and b > 1:
+        per_share, unfamiliar, pooled = _pooled(
+            per_share, unfamiliar, pooling.neighbours(matrix, batch, int(params.pool))
+        )
+    loglik = marginal(per_share, unfamiliar)
+    return from_posterior(matrix, batch, posterior(matrix, batch, params, loglik), params, pooled)
+
+
+def _pooled(
+    per_share: np.ndarray, unfamiliar: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`grid_likelihoods` summed over each frame's neighbours at each grid lambda (the frames
+    of one new task share its parent share; lambda is integrated afterwards), and how many
+    neighbours each frame has."""
+    g, b, k = per_share.shape
+    stacked = np.concatenate([per_share.transpose(1, 0, 2).reshape(b, g * k), unfamiliar[:, None]], axis=1)
+    stacked, count = pooling.summed(stacked, pairs)
+    return stacked[:, : g * k].reshape(b, g, k).transpose(1, 0, 2), stacked[:, g * k], count

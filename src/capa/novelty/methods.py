@@ -28,6 +28,12 @@ class Method:
         known, similar = getattr(self.params, "thresholds", (0.9, 0.6))
         return Thresholds(known, similar), getattr(self.params, "thresholds_from", "default")
 
+    def alone(self) -> Method:
+        """This detector judging each observation by itself, never pooled with the batch's others."""
+        if getattr(self.params, "pool", 0):
+            return dataclasses.replace(self, params=dataclasses.replace(self.params, pool=0.0))
+        return self
+
     def describe(self) -> dict:
         return {"method": self.name, **asdict(self.params)}
 

@@ -10,7 +10,8 @@ world, so this module asks it, by simulation from its labelled observations:
    **known** frames.
 2. Each of up to `max_tasks` tasks H is in turn removed from the counts: its frames are
    **unfamiliar** (unless H overlaps a remaining task, when they are **similar** to it:
-   H's twin, as stairs down is to stairs up).
+   H's twin, as stairs down is to stairs up; such a frame differs from the twin's in a word
+   or two, so calling it known - acting as the twin - counts as right too).
 3. **Similar** frames are made by mixing: a share lambda (uniform on `parent_share`, the
    whole range a derived task may have) of a known frame's words that mark its task out,
    the rest from a frame of H, which the counts have never seen as such.
@@ -19,13 +20,15 @@ From these frames the model's shares are estimated directly (eps, eta from the k
 frames' strays and unseen words; rho_u from the unfamiliar frames' unseen words), the
 parent-share prior (lambda_min, lambda_max) and rho are chosen from a small grid, and the
 thresholds are fitted, all by the decision accuracy on the simulated frames weighted by
-the method's prior over the three outcomes. Everything is seeded: same KB, same fit.
+the method's prior over the three outcomes; the fitted model pools a batch's frames of one new
+task (`POOL_SHARED`). Everything is seeded: same KB, same fit.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
+from itertools import product
 
 import numpy as np
 
@@ -35,7 +38,10 @@ from capa.novelty.evaluate import calibrate
 from capa.novelty.hypotheses import HypothesesParams, from_posterior, posterior
 from capa.novelty.matrix import CountsMatrix
 
-MIN_OBSERVATIONS = 5  # a task with fewer cannot spare frames to hold out
+# A task holds out a fifth of its frames: below 10 that is one frame, and a fit resting on one
+# frame a task is noise (a 4-task KB of 6 frames a task fitted its known threshold at 0.97 from
+# four distinct frames, above a still of one of those tasks).
+MIN_OBSERVATIONS = 10
 
 
 class CannotFit(CapaError):
@@ -75,8 +81,15 @@ class SelfCalibration:
         }
 
 
-FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max")
+FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max", "breadth", "pool")
+# A self-fitted model pools a batch's frames that share this many unseen words (`pooling`).
+# The simulation cannot judge pooling (its derived and unrelated frames are made from the
+# same removed task's frames, so they share its words): the frames are scored alone here,
+# and the thresholds then cut pooled scores, which are sharper (a sure derived group sits
+# at similar_at, a sure unrelated one at 0), so the cut matters less, not more.
+POOL_SHARED = 2.0
 LAMBDA_GRID = ((0.05, 0.5), (0.1, 0.7), (0.15, 0.85), (0.3, 0.85), (0.5, 0.85))
+BREADTH_GRID = (0.0, 0.5, 1.0)
 
 
 @dataclass
@@ -85,6 +98,7 @@ class _Fold:
     words: list[list[str]]
     truth: list[str]
     tasks: list[str | None]  # a known frame's task, else None
+    twins: list[bool]  # a frame of a removed task's twin: similar, and known is right too
 
 
 def _matrix(tables: dict[str, dict[str, int]], drop: str | None) -> CountsMatrix:
@@ -154,17 +168,20 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
         words: list[list[str]] = []
         truth: list[str] = []
         tasks: list[str | None] = []
+        twins: list[bool] = []
         for _ in range(n_known):
             t = others[int(rng.integers(len(others)))]
             words.append(held[t][int(rng.integers(len(held[t])))])
             truth.append(KNOWN)
             tasks.append(t)
+            twins.append(False)
         for frame in [
             h_frames[i] for i in rng.permutation(len(h_frames))[: config.frames_per_task - n_known - n_similar]
         ]:
             words.append(frame)
             truth.append(SIMILAR if overlapping else UNFAMILIAR)
             tasks.append(None)
+            twins.append(overlapping)
         parents = [t for t in others if not (overlapping and t == twin)] or others
         for _ in range(n_similar):
             t = parents[int(rng.integers(len(parents)))]
@@ -179,7 +196,8 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             words.append(list(dict.fromkeys(picked + rest)))
             truth.append(SIMILAR)
             tasks.append(None)
-        folds.append(_Fold(_matrix(tables, h), words, truth, tasks))
+            twins.append(False)
+        folds.append(_Fold(_matrix(tables, h), words, truth, tasks, twins))
     return folds
 
 
@@ -223,29 +241,38 @@ def fit(
     present = {c: float((truth == c).sum()) for c in prior}
     weights = np.array([prior[c] / present[c] if present[c] else 0.0 for c in truth])
     weights /= weights.sum()
+    # A twin's frame is right as similar or as known: in the threshold search it appears a
+    # second time labelled known with the same weight, so either answer earns its weight once.
+    twin = np.concatenate([np.array(f.twins, dtype=bool) for f in folds])
+    search_truth = np.concatenate([truth, np.full(int(twin.sum()), KNOWN)])
+    search_weights = np.concatenate([weights, weights[twin]])
     batches = [Batch.encode(f.matrix, f.words) for f in folds]
     best: tuple[float, HypothesesParams, tuple[float, float], dict] | None = None
     rhos = sorted({round(rho_u, 3), round((1 + rho_u) / 2, 3)})  # a derived task's own words: as new as U's, or newer
-    for lam_min, lam_max in LAMBDA_GRID:
-        for rho in rhos:
-            params = replace(
-                base,
-                eps=round(eps, 4),
-                eta=round(eta, 4),
-                rho=rho,
-                rho_u=round(rho_u, 3),
-                lambda_min=lam_min,
-                lambda_max=lam_max,
-            )
-            s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])
-            thresholds, _ = calibrate(s, list(truth), weights=weights, known_above=params.similar_at)
-            decided = thresholds.decide(s)
-            acc = float(weights[decided == truth].sum())
-            if best is None or acc > best[0] + 1e-9:
-                recall = {c: float((decided[truth == c] == c).mean()) for c in prior if present[c]}
-                best = (acc, params, (thresholds.known, thresholds.similar), recall)
+    for (lam_min, lam_max), rho, breadth in product(LAMBDA_GRID, rhos, BREADTH_GRID):
+        params = replace(
+            base,
+            eps=round(eps, 4),
+            eta=round(eta, 4),
+            rho=rho,
+            rho_u=round(rho_u, 3),
+            lambda_min=lam_min,
+            lambda_max=lam_max,
+            breadth=breadth,
+        )
+        s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])
+        thresholds, _ = calibrate(
+            np.concatenate([s, s[twin]]), list(search_truth), weights=search_weights, known_above=params.similar_at
+        )
+        decided = thresholds.decide(s)
+        right = (decided == truth) | (twin & (decided == KNOWN))
+        acc = float(weights[right].sum())
+        if best is None or acc > best[0] + 1e-9:
+            recall = {c: float(right[truth == c].mean()) for c in prior if present[c]}
+            best = (acc, params, (thresholds.known, thresholds.similar), recall)
     assert best is not None
     acc, params, (known, similar), recall = best
+    params = replace(params, pool=POOL_SHARED)
     provenance = {
         "tasks": len({t for t, _ in observations}),
         "removed_tasks": len(folds),

@@ -65,16 +65,20 @@ def run(
     strict: bool = False,
     perception: PerceptionConfig | None = None,
     clip_field: str | None = "clip",
+    alone: bool = False,
     warn: Warn = lambda message: None,
 ) -> Outcome:
     """Detect on `inputs`; `perception` is needed for media only. Observations that share
-    `clip_field` (a JSONL field; for media, the video they came from) are also decided per clip."""
+    `clip_field` (a JSONL field; for media, the video they came from) are also decided per clip.
+    `alone`: each observation judged by itself, never pooled with others of the batch."""
     inputs.check()
     with kb.begin() as conn:  # before any model call: minutes of perception, then "no tasks", helps nobody
         known_tasks = set(task_names(conn))
     if not known_tasks:
         raise CapaError("the knowledge base has no tasks yet; build it first (capa kb build FILE.jsonl)")
     method, choice = detection.resolve(kb, method, known, similar)
+    if alone:  # after resolving: the KB's own fit, with its pooling turned off
+        method = method.alone()
     records, raws = _observations(inputs, perception, strict, warn)
     found = detection.detect(kb, method, [list(r.keywords) for r in records], choice)
     if record and kb.read_only:

@@ -20,6 +20,7 @@ from capa.kb.records import ObservationRecord, keyword_counts
 from capa.kb.store import add_observations, counts_state
 from capa.novelty.core import Batch, Result, Scores, Thresholds, verdicts
 from capa.novelty.evaluate import Truth, accuracy, calibrate
+from capa.novelty.hypotheses import HypothesesParams
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import Method, make_method
 from capa.novelty.selfcal import FITTED, SelfCalConfig
@@ -79,7 +80,8 @@ def resolve(
     cal = None
     if known is None or similar is None:
         with kb.begin() as conn:
-            cal = latest_calibration(conn, method.name, method.describe()) or self_cal
+            defaults = make_method(method.name).describe()
+            cal = latest_calibration(conn, method.name, method.describe(), defaults=defaults) or self_cal
     default, default_source = method.default_thresholds()
     k = known if known is not None else (cal.known_threshold if cal else default.known)
     s = similar if similar is not None else (cal.similar_threshold if cal else default.similar)
@@ -101,13 +103,15 @@ def self_calibrate(kb: KnowledgeBase, config: SelfCalConfig | None = None) -> di
     matrix = load_matrix(kb)
     with kb.begin() as conn:
         done = latest_calibration(conn, "hypotheses", None, kind=SELF)
-        if done is not None and done.kb_revision == matrix.revision:  # a re-run of the same build
+        # A re-run of the same build fits nothing new; a fit that predates a fitted parameter
+        # (it lacks `pool`, say) is done again.
+        if done is not None and done.kb_revision == matrix.revision and all(k in done.params for k in FITTED):
             return {
                 "calibration": done.id,
                 "kb_revision": done.kb_revision,
                 "known": done.known_threshold,
                 "similar": done.similar_threshold,
-                "params": {k: done.params[k] for k in FITTED},
+                "params": {k: done.params.get(k, getattr(HypothesesParams, k)) for k in FITTED},
                 "accuracy": done.metrics["accuracy"],
                 "recall": done.metrics["recall"],
                 "provenance": done.metrics["provenance"],

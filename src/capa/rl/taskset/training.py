@@ -102,7 +102,7 @@ def features(
     """What the detector makes of each observation, as the policy sees it."""
     method, choice = resolve(kb, method, None, None)
     batch = Batch.encode(matrix, observations)
-    scores = method(matrix, batch)
+    scores = method.alone()(matrix, batch)  # as the policy will see them: one frame at a time
     results = verdicts(matrix, batch, scores, choice.thresholds)
     return encode(scores, [r.decision for r in results], slot_of_column, max_tasks)
 

@@ -1,0 +1,82 @@
+"""Evidence pooled across a batch: frames that share words the KB has never seen.
+
+A new task shows up as many frames, and what marks its frames out is its own words, words
+the KB has never seen. One frame of it says little about which hypothesis made it: a task
+derived from T_i shows as few as one or two of T_i's words a frame (eating shares "cup" with
+drinking), and the prior of "derived from T_i" is spread over the K tasks, so a frame alone
+pays log K against "unrelated" for every frame. Frames that share at least `min_shared`
+unseen words are taken to be frames of one new task (two frames of different tasks sharing
+two words nobody has seen is rare: on the synthetic worlds every such pair was of one task),
+and each frame is judged on its own evidence plus its neighbours':
+
+    log P(W_b, neighbours | h) = log P(W_b | h) + sum over neighbours j of log P(W_j | h)
+
+for every hypothesis h at once, so the prior is paid once for the group and weak evidence
+that points the same way in every frame adds up. A derived task's parent share lambda is one
+for the group too: the sum is taken for each lambda of the grid, then lambda integrated out
+(on family worlds 10-39 that lifted the median 0.908 -> 0.945 over summing each frame's
+integral). Neighbours are not chained: a frame is
+judged with the frames it shares words with, not with their neighbours.
+
+The cost of the sum: a model slightly wrong for one new task is then wrong with certainty
+(an unrelated task that shows a known task's room a little more than the model expects is
+called derived from it); docs/novelty.md gives the measured trade. A frame with no
+neighbour (a single frame, `capa detect frame.jpg`) is scored exactly as before.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from capa.novelty.core import Batch
+from capa.novelty.matrix import CountsMatrix
+
+# A frame is paired with at most this many others per unseen word (the nearest in the
+# batch's order): the pairs grow linearly with the batch, not with its square, and a few
+# dozen frames of one task already decide it.
+WINDOW = 32
+_CHUNK = 1 << 16  # pairs added at a time: bounds the memory of the sum
+
+
+def neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.ndarray, np.ndarray]:
+    """(i, j): every ordered pair of frames sharing at least `min_shared` unseen words."""
+    frames: list[int] = []
+    words: list[int] = []
+    index: dict[str, int] = {}
+    vocab = matrix.vocab
+    for b, ws in enumerate(batch.words):
+        for w in ws:
+            if w not in vocab:
+                frames.append(b)
+                words.append(index.setdefault(w, len(index)))
+    empty = np.zeros(0, dtype=np.int64)
+    if not frames:
+        return empty, empty
+    frame_of = np.asarray(frames, dtype=np.int64)
+    word_of = np.asarray(words, dtype=np.int64)
+    order = np.lexsort((frame_of, word_of))  # by word, then frame
+    frame_of, word_of = frame_of[order], word_of[order]
+    firsts, seconds = [], []
+    for d in range(1, WINDOW + 1):
+        same = word_of[d:] == word_of[:-d]
+        if not same.any():
+            break
+        firsts.append(frame_of[:-d][same])
+        seconds.append(frame_of[d:][same])
+    if not firsts:
+        return empty, empty
+    pair = np.concatenate(firsts) * len(batch) + np.concatenate(seconds)
+    codes, shared = np.unique(pair, return_counts=True)
+    codes = codes[shared >= min_shared]
+    i, j = codes // len(batch), codes % len(batch)
+    return np.concatenate([i, j]), np.concatenate([j, i])
+
+
+def summed(values: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(B, C) per-frame log-likelihoods plus each frame's neighbours', and (B,) how many
+    neighbours each frame has."""
+    total = values.copy()
+    i, j = pairs
+    for start in range(0, len(i), _CHUNK):
+        np.add.at(total, i[start : start + _CHUNK], values[j[start : start + _CHUNK]])
+    return total, np.bincount(i, minlength=len(values))
