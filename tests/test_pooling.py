@@ -38,9 +38,41 @@ def test_frames_are_neighbours_when_they_share_two_unseen_words(matrix):
     # 1-2 bread; 1-3 fork. Known words (cup, room, person) do not count.
     i, j = pooling.neighbours(matrix, Batch.encode(matrix, EATING), 2)
     assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (0, 3), (1, 0), (2, 3), (3, 0), (3, 2)]
+    # At one shared word every pair would do, but one word of three a frame is neither much of
+    # the pair (Jaccard 1/5 < 1/3) nor specific (plate in 3 of the 4 frames: log(4/3) < log 4).
     i, j = pooling.neighbours(matrix, Batch.encode(matrix, EATING), 1)
-    assert len(i) == 12  # every pair shares one
+    assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (0, 3), (1, 0), (2, 3), (3, 0), (3, 2)]
     assert len(pooling.neighbours(matrix, Batch.encode(matrix, [["cup", "room"], ["cup", "room"]]), 1)[0]) == 0
+
+
+# Two new tasks done in one new place: oven and tile, words the KB has never seen, in every frame.
+NEW_PLACE = [
+    ["fork", "plate", "chew", "oven", "tile"],
+    ["fork", "plate", "bread", "oven", "tile"],
+    ["pan", "stir", "stove", "oven", "tile"],
+    ["pan", "stir", "pot", "oven", "tile"],
+]
+
+
+def test_frames_sharing_only_the_batchs_common_new_words_are_not_neighbours(matrix):
+    """Eating and cooking frames share oven and tile: every frame holds them (log(4/4) = 0, not
+    specific) and they are 2 of the pair's 8 unseen words (Jaccard 1/4 < 1/3): not one task.
+    Two eating frames share 4 of their 6 (Jaccard 2/3): one task."""
+    i, j = pooling.neighbours(matrix, Batch.encode(matrix, NEW_PLACE), 2)
+    assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (1, 0), (2, 3), (3, 2)]
+
+
+def test_two_frames_sharing_words_rare_in_the_batch_are_neighbours_though_they_share_little(matrix):
+    """Frames 0 and 1 share two of their twelve unseen words (Jaccard 1/6), but only they hold
+    them among the batch's 8 frames with unseen words: 2 log(8/2) = 2.77 >= log 8 = 2.08."""
+    batch = [["q1", "q2", *(f"u{k}" for k in range(5))], ["q1", "q2", *(f"v{k}" for k in range(5))]]
+    batch += [[f"w{k}", "cup"] for k in range(6)]
+    i, j = pooling.neighbours(matrix, Batch.encode(matrix, batch), 2)
+    assert sorted(zip(i.tolist(), j.tolist())) == [(0, 1), (1, 0)]
+    # The same two frames in a batch where q1 and q2 are everywhere: not specific any more.
+    common = batch[:2] + [["q1", "q2", f"w{k}", f"x{k}", f"y{k}", f"z{k}"] for k in range(6)]
+    i, j = pooling.neighbours(matrix, Batch.encode(matrix, common), 2)
+    assert (0, 1) not in set(zip(i.tolist(), j.tolist()))
 
 
 def test_a_frame_is_judged_on_its_evidence_plus_its_neighbours(matrix):

@@ -63,10 +63,28 @@ def test_family_similar_tasks_share_words_with_their_parent_and_unfamiliar_ones_
             assert world.spec["unseen_min"] - 1e-9 <= unseen <= world.spec["unseen_max"] + 1e-9
 
 
+def test_family_new_tasks_done_in_a_new_place_share_its_unseen_words_at_the_worlds_share():
+    def place_share(share: str) -> list[float]:
+        world = make_world(SynthConfig(world="family", seed=3, family=parse_family({"new_place": share})))
+        everything = set().union(*(t.words for t in world.known))
+        novel = [dict(zip(t.words, t.weights)) for t in world.novel]
+        # Unseen words that every new task uses: the place's.
+        common = set.intersection(*(set(n) for n in novel)) - everything
+        place = [sum(p for w, p in n.items() if w in common) for n in novel]
+        unseen = [sum(p for w, p in n.items() if w not in everything) for n in novel]
+        return [a / b for a, b in zip(place, unseen)]
+
+    assert all(s == 0.0 for s in place_share("0"))
+    # Of every new task's unseen words (a similar task's words borrowed from known tasks are
+    # not unseen), the world's share.
+    np.testing.assert_allclose(place_share("0.3"), 0.3)
+
+
 @pytest.mark.parametrize(
     "pairs",
     [
         {"tasks": "4"},
+        {"new_place": "0.31"},
         {"tasks": "51"},
         {"scene_share": "0.5"},
         {"min_words": "4.5"},

@@ -79,8 +79,8 @@ def detect(
         typer.Option(
             "--alone",
             help="Judge each observation by itself. By default (with the KB's own fit) frames of a batch "
-            "that share two or more words the KB has never seen, frames of one new task, are judged on "
-            "their evidence together.",
+            "that share two or more words the KB has never seen (rare in the batch, or much of what the "
+            "two frames hold: frames of one new task) are judged on their evidence together.",
         ),
     ] = False,
     explain: Annotated[

@@ -31,8 +31,9 @@ similar_at make "known" impossible where the derived hypothesis outweighs the kn
 the best task's share, not all tasks':
 "known" means "act with T_i*'s policy", which needs certainty about which task, and words
 that fit every task equally (a lone "person") leave it low.
-In a batch, frames that share `pool` or more words the KB has never seen (frames of one new
-task) are judged on their evidence summed (`capa.novelty.pooling`); `pool` = 0 judges each alone.
+In a batch, frames that share `pool` or more words the KB has never seen, words rare in the
+batch or much of what the two hold (frames of one new task, not of two new tasks in one new
+place), are judged on their evidence summed (`capa.novelty.pooling`); `pool` = 0 judges each alone.
 Summed evidence is only as good as the model: the KB's self-fit turns pooling on (its shares
 are the KB's own), the packaged shares judge each frame alone.
 The KB fits its own shares and thresholds at `kb build` (`capa.novelty.selfcal`); the packaged

@@ -5,9 +5,19 @@ the KB has never seen. One frame of it says little about which hypothesis made i
 derived from T_i shows as few as one or two of T_i's words a frame (eating shares "cup" with
 drinking), and the prior of "derived from T_i" is spread over the K tasks, so a frame alone
 pays log K against "unrelated" for every frame. Frames that share at least `min_shared`
-unseen words are taken to be frames of one new task (two frames of different tasks sharing
-two words nobody has seen is rare: on the synthetic worlds every such pair was of one task),
-and each frame is judged on its own evidence plus its neighbours':
+unseen words are taken to be frames of one new task, unless what they share is merely
+common in the batch: new tasks done in one new place (a kitchen the KB never saw) share its
+words, and a frame of one linked to frames of the other is judged on the wrong task's
+evidence. A pair is kept when its shared words are specific, or make up much of the pair:
+
+- specific: sum over the shared words w of log(n / n_w) >= log n, with n the batch's frames
+  holding any unseen word and n_w those holding w: were the words independent, fewer than one
+  frame of the batch would hold all of them by chance;
+- or much of the pair: a Jaccard index of the two frames' unseen words of 1/3 or more (they
+  share half as many as they do not), so a batch of one new task's frames, where every word is
+  common, still pools.
+
+Each frame is then judged on its own evidence plus its neighbours':
 
     log P(W_b, neighbours | h) = log P(W_b | h) + sum over neighbours j of log P(W_j | h)
 
@@ -39,7 +49,8 @@ _CHUNK = 1 << 16  # pairs added at a time: bounds the memory of the sum
 
 
 def neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.ndarray, np.ndarray]:
-    """(i, j): every ordered pair of frames sharing at least `min_shared` unseen words."""
+    """(i, j): every ordered pair of frames sharing at least `min_shared` unseen words that
+    are specific or much of the pair (the module's docstring)."""
     frames: list[int] = []
     words: list[int] = []
     index: dict[str, int] = {}
@@ -56,19 +67,26 @@ def neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.
     word_of = np.asarray(words, dtype=np.int64)
     order = np.lexsort((frame_of, word_of))  # by word, then frame
     frame_of, word_of = frame_of[order], word_of[order]
-    firsts, seconds = [], []
+    holding = len(np.unique(frame_of))  # frames with any unseen word
+    specificity = np.log(holding / np.bincount(word_of))  # per word: log(n / n_w)
+    unseen = np.bincount(frame_of, minlength=len(batch))  # per frame
+    firsts, seconds, weights = [], [], []
     for d in range(1, WINDOW + 1):
         same = word_of[d:] == word_of[:-d]
         if not same.any():
             break
         firsts.append(frame_of[:-d][same])
         seconds.append(frame_of[d:][same])
+        weights.append(specificity[word_of[d:][same]])
     if not firsts:
         return empty, empty
     pair = np.concatenate(firsts) * len(batch) + np.concatenate(seconds)
-    codes, shared = np.unique(pair, return_counts=True)
-    codes = codes[shared >= min_shared]
+    codes, inverse, shared = np.unique(pair, return_inverse=True, return_counts=True)
     i, j = codes // len(batch), codes % len(batch)
+    specific = np.bincount(inverse, weights=np.concatenate(weights)) >= np.log(holding)
+    much = 3 * shared >= unseen[i] + unseen[j] - shared  # Jaccard >= 1/3
+    keep = (shared >= min_shared) & (specific | much)
+    i, j = i[keep], j[keep]
     return np.concatenate([i, j]), np.concatenate([j, i])
 
 

@@ -14,6 +14,8 @@ vocabulary it never met. A family member draws its statistics from wide ranges i
   frames), the rest scene words and words of their own (mostly new, some known elsewhere);
 - unfamiliar tasks: 40-85 % words nobody has seen, the rest scene words (a known task's
   activity word reaches them only as the model's noise);
+- a new place: up to 30 % of every new task's own words come from one set of words nobody
+  has seen (tasks done in a room the KB never saw), so new tasks share unseen words;
 - vision-model noise at rates of the world's own: synonyms, hallucinated objects, plural
   forms, rare words never seen again.
 
@@ -53,6 +55,9 @@ FAMILY_RANGES: dict[str, tuple[float, float]] = {
     "rare": (0.0, 0.04),  # ... by a rare word, most likely never seen again
     "zipf": (0.6, 1.4),  # word weight ~ rank^-zipf
     "train_per_task": (20, 200),  # labelled observations per known task
+    # share of a new task's own words that are a new place's, the same for every new task
+    # (tasks done in a kitchen the KB never saw); drawn last, so the others' draws stay as they were
+    "new_place": (0.0, 0.3),
 }
 _LOG_SCALE = ("tasks", "vocab", "task_words")  # drawn uniformly in log: as many small worlds as large ones
 _INTEGER = ("tasks", "vocab", "task_words", "min_words", "max_words", "similar", "unfamiliar", "train_per_task")
@@ -160,6 +165,8 @@ class FamilyWorld(ActivityWorld):
             """A task from (words, weights, share) parts; a word in two parts keeps both weights."""
             weight: dict[str, float] = {}
             for words, w, share in parts:
+                if share <= 0:  # a part a world does without (no new place): no word of it is drawn
+                    continue
                 for word, p in zip(words, w):
                     weight[word] = weight.get(word, 0.0) + share * float(p)
             total = sum(weight.values())
@@ -189,6 +196,11 @@ class FamilyWorld(ActivityWorld):
             self.known.append(make(name, "known", [(s_words, s_w, sigma), (words, w, 1 - sigma)]))
 
         self.novel = []
+        # Its own generator: the words and weights drawn above and below stay as they were.
+        place_rng = np.random.default_rng([cfg.seed, 23])
+        place = _pseudo_words(place_rng, int(place_rng.integers(4, 11)), taken)
+        place_w = _zipf(place_rng, len(place), 1.0)
+        at_place = spec["new_place"]
         known_vocab = sorted({w for t in self.known for w in t.words} - set(scene))
         users: dict[str, int] = {}
         for task_words, _ in own_words.values():
@@ -219,8 +231,9 @@ class FamilyWorld(ActivityWorld):
                     [
                         ([p_words[i] for i in kept], p_w[kept] / p_w[kept].sum(), lam),
                         (s_words, s_w, rest * sigma),
-                        (fresh, _zipf(rng, len(fresh), zipf), rest * (1 - sigma) * (1 - b_share)),
+                        (fresh, _zipf(rng, len(fresh), zipf), rest * (1 - sigma) * (1 - b_share) * (1 - at_place)),
                         (borrowed, _zipf(rng, len(borrowed), zipf), rest * (1 - sigma) * b_share),
+                        (place, place_w, rest * (1 - sigma) * (1 - b_share) * at_place),
                     ],
                     parent.name,
                 )
@@ -234,7 +247,11 @@ class FamilyWorld(ActivityWorld):
                 make(
                     f"unfamiliar {j + 1:02d}",
                     "unfamiliar",
-                    [(s_words, s_w, 1 - unseen), (fresh, _zipf(rng, len(fresh), zipf), unseen)],
+                    [
+                        (s_words, s_w, 1 - unseen),
+                        (fresh, _zipf(rng, len(fresh), zipf), unseen * (1 - at_place)),
+                        (place, place_w, unseen * at_place),
+                    ],
                 )
             )
 
