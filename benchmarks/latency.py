@@ -162,33 +162,38 @@ def main() -> None:
         time_db(names, words, rows, cols, counts, queries)
 
 
-def time_db(names, words, rows, cols, counts, queries) -> None:
+def write_kb(url, names, words, rows, cols, counts):
+    """A KB at `url` holding exactly these counts (set-based inserts, one transaction)."""
     from sqlalchemy import insert
 
     from capa.kb.base import KnowledgeBase
     from capa.kb.models import Keyword, Task, TaskKeyword, utcnow
     from capa.kb.store import bump_revision
+
+    kb = KnowledgeBase(url)
+    with kb.begin() as conn:
+        now = utcnow()
+        conn.execute(
+            insert(Task),
+            [{"id": i + 1, "name": n, "origin": "isolated", "created_at": now} for i, n in enumerate(names)],
+        )
+        conn.execute(insert(Keyword), [{"id": i + 1, "word": w} for i, w in enumerate(words)])
+        conn.execute(
+            insert(TaskKeyword),
+            [{"task_id": int(r) + 1, "keyword_id": int(c) + 1, "count": int(n)} for r, c, n in zip(rows, cols, counts)],
+        )
+        bump_revision(conn)
+    return kb
+
+
+def time_db(names, words, rows, cols, counts, queries) -> None:
+    from capa.kb.base import KnowledgeBase
     from capa.novelty.methods import make_method
     from capa.services import detection
 
     with tempfile.TemporaryDirectory() as tmp:
-        kb = KnowledgeBase(f"sqlite:///{Path(tmp) / 'big.db'}")
         t0 = time.perf_counter()
-        with kb.begin() as conn:
-            now = utcnow()
-            conn.execute(
-                insert(Task),
-                [{"id": i + 1, "name": n, "origin": "isolated", "created_at": now} for i, n in enumerate(names)],
-            )
-            conn.execute(insert(Keyword), [{"id": i + 1, "word": w} for i, w in enumerate(words)])
-            conn.execute(
-                insert(TaskKeyword),
-                [
-                    {"task_id": int(r) + 1, "keyword_id": int(c) + 1, "count": int(n)}
-                    for r, c, n in zip(rows, cols, counts)
-                ],
-            )
-            bump_revision(conn)
+        kb = write_kb(f"sqlite:///{Path(tmp) / 'big.db'}", names, words, rows, cols, counts)
         print(f"SQLite KB written in {time.perf_counter() - t0:.1f} s")
         url = kb.url
         t0 = time.perf_counter()

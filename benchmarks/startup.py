@@ -11,7 +11,10 @@ compiled at install; an editable one at its first import): with PYTHONDONTWRITEB
 some sandboxes and CI images set it, every run compiles capa's own modules from source again,
 which here added about 0.25 s to `detect`. Each command runs once untimed first.
 
-    python benchmarks/startup.py [--repeat 7]
+With `--large` it also times `detect --keywords` on latency.py's KB of 1 000 tasks x 100 000
+words once its counts snapshot exists (goal 0.7 s).
+
+    python benchmarks/startup.py [--repeat 7] [--large]
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-GOALS = {"--help": 0.3, "argument error": 0.3, "detect --keywords": 0.6}
+GOALS = {"--help": 0.3, "argument error": 0.3, "detect --keywords": 0.6, "detect, 1 000 x 100 000": 0.7}
 
 
 def timed(argv: list[str], repeat: int, before=None) -> float:
@@ -42,9 +45,29 @@ def timed(argv: list[str], repeat: int, before=None) -> float:
     return statistics.median(times)
 
 
+def timed_large(capa: str, tmp: Path, repeat: int) -> float:
+    """`detect --keywords` on latency.py's 1 000 x 100 000 KB, after a first detect has
+    persisted its counts snapshot (as any later process finds it)."""
+    import numpy as np
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from latency import make_kb, write_kb
+
+    # As latency.py's: 1.7 M nonzero counts.
+    names, words, rows, cols, counts = make_kb(np.random.default_rng(0), 1000, 100_000, 2000)
+    url = f"sqlite:///{tmp / 'large.db'}"
+    write_kb(url, names, words, rows, cols, counts).close()
+    argv = [capa, "--db", url, "detect", "--keywords", "w1, w20, w300, w4000", "--no-record"]
+    subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # the snapshot
+    return timed(argv, repeat)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=7)
+    ap.add_argument(
+        "--large", action="store_true", help="also time detect on a KB of 1 000 x 100 000 words (its snapshot made)"
+    )
     args = ap.parse_args()
     capa = shutil.which("capa") or sys.exit("capa is not installed in this environment (pip install -e .)")
     with tempfile.TemporaryDirectory() as tmp:
@@ -79,6 +102,8 @@ def main() -> None:
             args.repeat,
             before=lambda: shutil.rmtree(cache, ignore_errors=True),
         )
+        if args.large:
+            results["detect, 1 000 x 100 000"] = timed_large(capa, Path(tmp), args.repeat)
     base = results["python -c pass"]
     print(f"{'command':<20} {'median s':>9} {'above python':>13} {'goal s':>7}")
     for name, seconds in results.items():
