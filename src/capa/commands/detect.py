@@ -270,7 +270,8 @@ def _print(ctx: typer.Context, as_json: bool, outcome: detect_run.Outcome, expla
             shared = int(getattr(found.method.params, "pool", 0))
             out.print(
                 f"{pooled} of {len(found.results)} judged with the frames that share {shared} or more of their new "
-                "words (frames of one new task; --alone: each by itself)"
+                "words, rare in the batch or much of what the two hold (frames of one new task; --alone: each by "
+                "itself)"
             )
     clips = _clip_rows(outcome)
     if clips:
