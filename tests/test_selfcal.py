@@ -280,3 +280,30 @@ def test_calibrations_stored_before_a_parameter_existed_still_count_as_they_were
     _drop_param(kb, first["calibration"], "pool")
     again = detection.self_calibrate(kb)
     assert not again["unchanged"] and again["params"]["pool"] == selfcal.POOL_SHARED
+
+
+def test_a_self_fit_made_by_a_newer_capa_is_not_used_and_says_why_once(tmp_path, caplog):
+    """A fleet on one KB may run mixed versions: a self-fit holding a parameter this version
+    does not know (a newer capa's) is left alone - its thresholds go with that parameter - and
+    detect runs the packaged settings, with one warning line however often it resolves."""
+    from sqlalchemy import select, update
+
+    from capa.kb.models import Calibration
+
+    world = make_world(SynthConfig(world="activity", seed=3, train_per_task=60, stream_size=50))
+    kb = _kb(tmp_path, world)
+    fit = detection.self_calibrate(kb)
+    with kb.begin() as conn:
+        params = dict(conn.execute(select(Calibration.params).where(Calibration.id == fit["calibration"])).scalar_one())
+        conn.execute(
+            update(Calibration)
+            .where(Calibration.id == fit["calibration"])
+            .values(params={**params, "a_newer_knob": 1.0})
+        )
+    with caplog.at_level("WARNING", logger="capa.services.detection"):
+        for _ in range(3):
+            method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+            assert method.describe() == make_method("hypotheses").describe()  # the packaged settings
+            assert not choice.source.startswith("self-calibration")
+    said = [r.getMessage() for r in caplog.records if "does not know" in r.getMessage()]
+    assert len(said) == 1 and "a_newer_knob" in said[0] and f"#{fit['calibration']}" in said[0]

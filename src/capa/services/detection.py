@@ -6,6 +6,8 @@ so a stream of detections costs one SQL read, not one per observation.
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -24,6 +26,9 @@ from capa.novelty.hypotheses import HypothesesParams
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.methods import Method, make_method
 from capa.novelty.selfcal import FITTED, SelfCalConfig
+
+log = logging.getLogger(__name__)
+_warned: set[int] = set()  # calibrations already warned about in this process
 
 
 def load_matrix(kb: KnowledgeBase) -> CountsMatrix:
@@ -67,6 +72,19 @@ def self_calibrated(kb: KnowledgeBase, method: Method) -> tuple[Method, Calibrat
     if cal is None:
         return method, None
     fitted = {k: v for k, v in cal.params.items() if k != "method"}
+    unknown = sorted(set(fitted) - {f.name for f in dataclasses.fields(HypothesesParams)})
+    if unknown:
+        # A newer capa fitted it (a fleet on one KB runs mixed versions): its thresholds go
+        # with parameters this version cannot apply, so none of it is used.
+        if cal.id not in _warned:
+            _warned.add(cal.id)
+            log.warning(
+                "the KB's own fit (calibration #%s) has parameters this capa does not know (%s): a newer capa "
+                "made it; the packaged settings are used",
+                cal.id,
+                ", ".join(unknown),
+            )
+        return method, None
     return make_method(method.name, **fitted), cal
 
 
