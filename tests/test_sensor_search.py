@@ -147,3 +147,16 @@ def test_a_fitted_offset_far_beyond_the_readings_is_not_an_explanation():
     obs = np.array([[0.1, 0.2, 0.03, 0.4], [-0.2, 0.1, -0.02, 0.3]])
     assert _plausible(Sensors((0, 1, 2, 3), (1.0,) * 4, (0.0, 0.0, -0.05, 0.0)), obs)
     assert not _plausible(Sensors((0, 1, 2, 3), (1.0,) * 4, (-11.9, 0.0, 0.0, 0.0)), obs)
+
+
+def test_a_probe_of_epochs_shorter_than_the_current_delay_is_still_scored(a1):
+    """A trial acting 5 steps late whose epochs end within 4 steps: no transition of the probe
+    is preceded by 5 of its epoch. The current explanation is scored at the longest delay the
+    probe allows (before, an empty probe part crashed the search: `--change delay=5`)."""
+    parts = [_probe({"change": "delay=5"}, inverted=True, steps=4, seed=s) for s in range(8)]
+    obs, actions, nxt = (np.concatenate(x) for x in zip(*parts))
+    probe = Probe(obs, actions, nxt)
+    assert len(probe.rows(5)) == 0 and probe.scorable(5) == 3 and probe.scorable(0) == 0
+    now = Explanation(0, 0, Sensors.identity(4), float("nan"), delay=5)
+    best, _, _ = search([a1], probe, PERMS, now, FREE)
+    assert np.isfinite(best.surprise)

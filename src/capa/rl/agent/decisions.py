@@ -107,7 +107,7 @@ class Decisions:
         hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
         free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
-        obs, labels, next_obs = probe.part(self.perm[t], int(self.delay[t]))
+        obs, labels, next_obs = probe.part(self.perm[t], probe.scorable(int(self.delay[t])))
         failing = float(surprises(current.weights, current.variance, labels, obs, next_obs, [self.sensors[t]], hold)[0])
         now = Explanation(int(self.context[t]), mapping, self.sensors[t], failing, int(self.delay[t]))
         best, others, dims = search(library, probe, self.perms, now, free, hold, keep=1 / c.explain_ratio)

@@ -66,6 +66,14 @@ class Probe:
             run[i] = run[i - 1] + 1 if follows[i] else 0
         return np.flatnonzero(run >= delay)
 
+    def scorable(self, delay: int) -> int:
+        """`delay`, or the longest shorter one that leaves the probe a transition to score: with
+        epochs shorter than the delay (a delayed policy failing fast) none is preceded by
+        `delay` others of its epoch, and the current explanation is scored as near as it can be."""
+        while delay > 0 and not len(self.rows(delay)):
+            delay -= 1
+        return delay
+
     def part(self, perm: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, the context's labels of the actions that moved them, next obs) under `delay`."""
         rows = self.rows(delay)
@@ -87,7 +95,7 @@ def search(
     A suspect reading takes any suspect's source, negated or not; the others keep the current
     map, so undoing a rewiring and adding one are both in the search."""
     ctx = contexts[current.context]
-    obs, labels, nxt = probe.part(perms[current.perm], current.delay)
+    obs, labels, nxt = probe.part(perms[current.perm], probe.scorable(current.delay))
     per_reading = (errors(ctx.weights, ctx.variance, labels, obs, nxt, [current.sensors], hold)[0] ** 2).mean(axis=0)
     dims = suspects(per_reading, free)
     maps = [m for m in _relative_maps(current.sensors, dims) if m.altered <= MAX_ALTERED]
