@@ -57,22 +57,23 @@ class Probe:
         follows[1:] = (self.obs[1:] == self.next_obs[:-1]).all(axis=1)
         return follows
 
+    def _preceding(self) -> np.ndarray:
+        """Per transition: how many others of its epoch come before it in the probe."""
+        follows = self.follows()
+        run = np.zeros(len(self.obs), dtype=np.int64)
+        for i in range(1, len(run)):
+            run[i] = run[i - 1] + 1 if follows[i] else 0
+        return run
+
     def rows(self, delay: int) -> np.ndarray:
         """Transitions preceded by at least `delay` others of the same epoch."""
-        n = len(self.obs)
-        follows = self.follows()
-        run = np.zeros(n, dtype=np.int64)
-        for i in range(1, n):
-            run[i] = run[i - 1] + 1 if follows[i] else 0
-        return np.flatnonzero(run >= delay)
+        return np.flatnonzero(self._preceding() >= delay)
 
     def scorable(self, delay: int) -> int:
         """`delay`, or the longest shorter one that leaves the probe a transition to score: with
         epochs shorter than the delay (a delayed policy failing fast) none is preceded by
         `delay` others of its epoch, and the current explanation is scored as near as it can be."""
-        while delay > 0 and not len(self.rows(delay)):
-            delay -= 1
-        return delay
+        return min(delay, int(self._preceding().max(initial=0)))
 
     def part(self, perm: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, the context's labels of the actions that moved them, next obs) under `delay`."""
