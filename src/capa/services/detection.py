@@ -6,7 +6,6 @@ so a stream of detections costs one SQL read, not one per observation.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -72,7 +71,7 @@ def self_calibrated(kb: KnowledgeBase, method: Method) -> tuple[Method, Calibrat
     if cal is None:
         return method, None
     fitted = {k: v for k, v in cal.params.items() if k != "method"}
-    unknown = sorted(set(fitted) - {f.name for f in dataclasses.fields(HypothesesParams)})
+    unknown = sorted(set(fitted) - set(method.describe()))  # the packaged method names every parameter
     if unknown:
         # A newer capa fitted it (a fleet on one KB runs mixed versions): its thresholds go
         # with parameters this version cannot apply, so none of it is used.
