@@ -165,7 +165,7 @@ def _flat(learner, trial):
     return torch.cat([p.detach()[trial].flatten() for p in learner.policy.online.parameters()])
 
 
-def test_a_settled_policy_stops_updating_and_resumes_when_it_fails():
+def test_a_settled_policy_pauses_only_while_every_epoch_runs_to_the_limit():
     import torch
 
     from capa.rl.learners import make_config, make_learner
@@ -190,8 +190,18 @@ def test_a_settled_policy_stops_updating_and_resumes_when_it_fails():
     assert torch.equal(_flat(learner, 0), before[0])  # settled: untouched by 20 updates
     assert not torch.equal(_flat(learner, 1), before[1])
     feed(5, terminated=np.array([True, True]))  # one failure of three: still more than half good
-    assert learner.settled[0]
-    feed(5, terminated=np.array([True, True]))  # two of three failed: learn again
+    assert learner.settled[0] and not learner.coping.paused[0]  # it copes, and learns from the fall
+    before = _flat(learner, 0)
+    feed(20)
+    assert not torch.equal(_flat(learner, 0), before)
+    for _ in range(3):  # three epochs to the limit again: nothing to learn, paused
+        feed(5, truncated=np.array([True, False]), terminated=np.array([False, True]))
+    assert learner.coping.paused[0]
+    before = _flat(learner, 0)
+    feed(20)
+    assert torch.equal(_flat(learner, 0), before)
+    feed(5, terminated=np.array([True, True]))
+    feed(5, terminated=np.array([True, True]))  # two of three failed: no longer coping
     assert not learner.settled[0]
     held = _flat(learner, 0)
     feed(20)

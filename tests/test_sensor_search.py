@@ -160,3 +160,56 @@ def test_a_probe_of_epochs_shorter_than_the_current_delay_is_still_scored(a1):
     now = Explanation(0, 0, Sensors.identity(4), float("nan"), delay=5)
     best, _, _ = search([a1], probe, PERMS, now, FREE)
     assert np.isfinite(best.surprise)
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    """A capa learner (2 trials) that has learnt A1 for 1 800 steps and calibrated on it."""
+    from capa.rl.learners import make_config, make_learner
+    from capa.rl.learners.base import step
+
+    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    env = CartPoleABAVector(2)
+    obs, _ = env.reset(seed=[3, 4])
+    for _ in range(1800):
+        obs, _, _, _, done = step(learner, env, obs)
+        learner.end_epoch(done)
+    assert learner.detector.calibrated.all()
+    return learner
+
+
+def _decide_on(learner, *parts):
+    """Trial 0 decides on a probe made of `parts` (one after another, as it would gather them):
+    the events of each decision."""
+    import copy
+
+    learner = copy.deepcopy(learner)
+    decided = []
+    for obs, actions, nxt in parts:
+        learner.probing[0] += list(zip(obs, actions, nxt))
+        learner.is_probing[0] = True
+        before = len(learner.events)
+        learner._decide(0)
+        decided.append([e for e in learner.events[before:] if e["trial"] == 0])
+    return learner, decided
+
+
+def test_a_fitted_correction_is_adopted_once_it_predicts_the_transitions_after_its_probe(calibrated):
+    first = _probe({"change": "offset=0.1"}, inverted=True, steps=20, seed=5)
+    then = _probe({"change": "offset=0.1"}, inverted=True, steps=20, seed=6)
+    learner, (waiting, decided) = _decide_on(calibrated, first, then)
+    assert waiting == []  # fitted on the first 20: nothing decided before the next 20
+    (event,) = decided
+    assert event["event"] == "remap" and not learner.is_probing[0]
+    assert learner.sensors[0].bias[2] == pytest.approx(-0.1, abs=0.005)
+
+
+def test_a_fitted_correction_the_next_transitions_contradict_is_not_adopted(calibrated):
+    """A bias fitted on one probe and of the other sign on the next is what a changed gravity
+    looks like on short probes: no correction is adopted, the policy's view stays as it was."""
+    first = _probe({"change": "offset=0.1"}, inverted=True, steps=20, seed=5)
+    then = _probe({"change": "offset=-0.1"}, inverted=True, steps=20, seed=6)
+    learner, (waiting, decided) = _decide_on(calibrated, first, then)
+    assert waiting == []
+    assert [e["event"] for e in decided] != ["remap"] and learner.sensors[0].is_identity

@@ -56,6 +56,7 @@ class Decisions:
     probing: list[list[tuple]]
     is_probing: np.ndarray
     probe_len: np.ndarray
+    fitted: list[tuple[Explanation, int] | None]
     events: list[dict]
     novel: np.ndarray
     held: np.ndarray
@@ -96,6 +97,7 @@ class Decisions:
         with a fitted gain and bias per suspect reading (`search.refine`) if none explains them."""
         probe = Probe(*(np.array(x) for x in zip(*self.probing[t])))
         self.probing[t], self.is_probing[t] = [], False
+        pending, self.fitted[t] = self.fitted[t], None
         current = self._snapshot(t)
         if self.context[t] < 0:
             self.library[t].append(current)
@@ -137,18 +139,28 @@ class Decisions:
         else:
             if not explains(best):
                 # A fitted correction must predict the probe within the context's own threshold
-                # (a fit can always lower a surprise by some factor).
+                # (a fit can always lower a surprise by some factor), and then the transitions
+                # that follow, which it was not fitted on: a short probe of a changed gravity
+                # is fitted by a bias on the pole's angle, of one sign on one probe and of the
+                # other on the next, and a policy shown angles shifted so is harmed.
                 enough = library[best.context].threshold
-                fitted = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
-                if fitted is not None and fitted.surprise <= enough and not same(fitted):
-                    best = fitted
+                if pending is not None:
+                    fit, fitted_on = pending
+                    fresh = self._surprise(library, fit, probe.after(fitted_on), hold)
+                    if fresh <= enough:
+                        best = replace(fit, surprise=fresh)
+                else:
+                    found = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
+                    if found is not None and found.surprise <= enough and not same(found):
+                        self.fitted[t] = (found, len(probe.obs))
+                        self._probe_on(t, probe, len(probe.obs) + c.probe)
+                        return
             explained = not same(best) and explains(best)
             errors = None if explained else self._errors(library, now, probe, hold)
             if errors is not None and not noise.telling(errors["follows"]) and len(probe.obs) < c.probe:
                 # Nothing explains a short probe, and it is too short to tell noise from a
                 # change: it goes on to full length (its transitions kept) before deciding.
-                self.probing[t], self.is_probing[t] = list(zip(probe.obs, probe.env_actions, probe.next_obs)), True
-                self.probe_len[t] = c.probe
+                self._probe_on(t, probe, c.probe)
                 return
             if errors is None:
                 identity = (
@@ -206,6 +218,19 @@ class Decisions:
             self.coping.wait(t, event)  # declared if the policy stops coping
         else:
             self.events.append(event)
+
+    def _probe_on(self, t: int, probe: Probe, length: int) -> None:
+        """Trial t goes on probing, its probe's transitions kept, to `length` transitions."""
+        self.probing[t], self.is_probing[t] = list(zip(probe.obs, probe.env_actions, probe.next_obs)), True
+        self.probe_len[t] = length
+
+    def _surprise(self, library: list[Context], e: Explanation, probe: Probe, hold: Hold) -> float:
+        """Explanation `e`'s surprise on `probe` (infinite if it scores nothing there)."""
+        obs, labels, nxt = probe.part(self.perms[e.perm], probe.scorable(e.delay))
+        if not len(obs):
+            return float("inf")
+        ctx = library[e.context]
+        return float(surprises(ctx.weights, ctx.variance, labels, obs, nxt, [e.sensors], hold)[0])
 
     def _errors(self, library: list[Context], e: Explanation, probe: Probe, hold: Hold) -> dict:
         """Explanation `e` on the probe's transitions it scores: its errors, its context's error

@@ -75,6 +75,10 @@ class Probe:
         `delay` others of its epoch, and the current explanation is scored as near as it can be."""
         return min(delay, int(self._preceding().max(initial=0)))
 
+    def after(self, n: int) -> Probe:
+        """The transitions gathered after the first `n`."""
+        return Probe(self.obs[n:], self.env_actions[n:], self.next_obs[n:])
+
     def part(self, perm: np.ndarray, delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(obs, the context's labels of the actions that moved them, next obs) under `delay`."""
         rows = self.rows(delay)

@@ -10,16 +10,19 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   stored context - and the current one - is scored on them under every permutation of the
   actions. If the best predicts within its own calibrated threshold, or `explain_ratio` times
   better than the mapping that failed, the trial switches to it (A2 is A1 again: reload; B is
-  A1 with its actions relabelled: remap) and keeps learning there. If the best is what the
+  A1 with its actions relabelled: remap) and keeps learning there. A gain or bias fitted to
+  the probe is adopted only once it predicts the `probe` transitions after it as well. If the best is what the
   agent already had and within `tolerance` times its threshold, the alarm was false and the
   threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
   is raised to `novelty_er` - at once if the policy is failing, else when it starts to.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
-  the time limit its policy stops updating, and starts again when fewer than half of its last
-  `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
-  works is kept, as a context is, rather than overwritten).
+  the time limit its policy stops updating (a DDQN that goes on fitting a solved task drifts
+  away from it; what works is kept, as a context is, rather than overwritten), and starts
+  again as soon as one of its last `settle` epochs falls - a frozen policy that fails three
+  epochs in ten never mends, where DDQN learns from the falls. It counts as coping until fewer
+  than half of them ran to the limit.
 - Inputs that never varied while the agent first learned are held at the value they had, for
   the policy and the forward model's features: nothing can have been learned from them, and a
   value never seen would make a network's output, or a regression's extrapolation, arbitrary
@@ -44,7 +47,7 @@ from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
-from capa.rl.agent.search import MAX_DELAY
+from capa.rl.agent.search import MAX_DELAY, Explanation
 from capa.rl.agent.sensors import Sensors
 from capa.rl.learners.base import LearnerDefaults
 from capa.rl.learners.ddqn import DDQNConfig, DDQNLearner
@@ -109,6 +112,8 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.probing: list[list[tuple]] = [[] for _ in range(trials)]
         self.is_probing = np.zeros(trials, dtype=bool)
         self.probe_len = np.full(trials, c.probe)  # shorter after a false alarm
+        # A sensor correction fitted on a probe, waiting to be scored on the transitions after it.
+        self.fitted: list[tuple[Explanation, int] | None] = [None] * trials
         self.events: list[dict] = []  # alarms and decisions, for the report
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
@@ -253,7 +258,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         p, pc = self.policy, self.policy.config
         s = p.steps + 1
         changes = (s >= pc.learning_starts and s % pc.train_every == 0) or s % pc.target_every == 0
-        rows = np.flatnonzero(self.settled) if changes else np.zeros(0, dtype=np.int64)
+        rows = np.flatnonzero(self.coping.paused) if changes else np.zeros(0, dtype=np.int64)
         if len(rows):
             params = [*p.online.parameters(), *p.target.parameters()]
             index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
