@@ -165,7 +165,7 @@ def _flat(learner, trial):
     return torch.cat([p.detach()[trial].flatten() for p in learner.policy.online.parameters()])
 
 
-def test_a_settled_policy_pauses_only_while_every_epoch_runs_to_the_limit():
+def test_a_settled_policy_stops_updating_and_resumes_when_it_fails():
     import torch
 
     from capa.rl.learners import make_config, make_learner
@@ -190,50 +190,12 @@ def test_a_settled_policy_pauses_only_while_every_epoch_runs_to_the_limit():
     assert torch.equal(_flat(learner, 0), before[0])  # settled: untouched by 20 updates
     assert not torch.equal(_flat(learner, 1), before[1])
     feed(5, terminated=np.array([True, True]))  # one failure of three: still more than half good
-    assert learner.settled[0] and not learner.coping.paused[0]  # it copes, and learns from the fall
-    before = _flat(learner, 0)
-    feed(20)
-    assert not torch.equal(_flat(learner, 0), before)
-    for _ in range(3):  # three epochs to the limit again: nothing to learn, paused
-        feed(5, truncated=np.array([True, False]), terminated=np.array([False, True]))
-    assert learner.coping.paused[0]
-    before = _flat(learner, 0)
-    feed(20)
-    assert torch.equal(_flat(learner, 0), before)
-    feed(5, terminated=np.array([True, True]))
-    feed(5, terminated=np.array([True, True]))  # two of three failed: no longer coping
+    assert learner.settled[0]
+    feed(5, terminated=np.array([True, True]))  # two of three failed: learn again
     assert not learner.settled[0]
     held = _flat(learner, 0)
     feed(20)
     assert not torch.equal(_flat(learner, 0), held)
-
-
-def test_a_settled_policy_with_readings_known_to_be_noisier_keeps_what_it_has_when_an_epoch_falls():
-    import torch
-
-    from capa.rl.learners import make_config, make_learner
-
-    config = make_config("capa", {"settle": "3", "learning_starts": "4", "train_every": "1"})
-    learner = make_learner("capa", config, 2, 4, 2, seed=0)
-    rng = np.random.default_rng(0)
-    no, both = np.zeros(2, dtype=bool), np.ones(2, dtype=bool)
-
-    def feed(steps, terminated=no, truncated=no):
-        for _ in range(steps):
-            obs = rng.normal(0, 0.05, (2, 4)).astype(np.float32)
-            learner.act(obs)
-            learner.observe(obs, np.zeros(2, dtype=np.int64), np.ones(2), obs, no, no)
-        learner.observe(obs, np.zeros(2, dtype=np.int64), np.ones(2), obs, terminated, truncated)
-
-    for _ in range(3):
-        feed(5, truncated=both)
-    learner.detector.quiet[0] = True  # trial 0's readings were found noisier (`raise_noise`)
-    feed(5, terminated=both)  # one fall in three: both still cope, neither is paused
-    assert learner.settled.all() and not learner.coping.paused.any()
-    before = [_flat(learner, t) for t in (0, 1)]
-    feed(20)
-    assert torch.equal(_flat(learner, 0), before[0])  # noisy readings: nothing learnt from them
-    assert not torch.equal(_flat(learner, 1), before[1])  # quiet readings: it learns from the fall
 
 
 def test_an_input_that_never_varied_is_held_for_the_policy_and_the_model():

@@ -22,14 +22,6 @@ class Coping:
         self.pending_epochs = np.zeros(trials, dtype=np.int64)
         self.harmless: list[dict | None] = [None] * trials  # recorded harmless; reopened if it stops coping
 
-    @property
-    def paused(self) -> np.ndarray:
-        """Trials with nothing to learn from: settled, and every one of their last `settle`
-        epochs ran to the limit. A settled policy that lets an epoch fall learns again at once,
-        as an unpaused learner would, though it still copes (a frozen policy failing three
-        epochs in ten would never mend)."""
-        return self.settled & self.outcomes.all(axis=1)
-
     def resettle(self, t: int) -> None:
         """Trial t's policy is one that coped (a reloaded context's): settled, as if its last
         `settle` epochs had all run to the limit."""

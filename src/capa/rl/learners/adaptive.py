@@ -11,19 +11,16 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   actions. If the best predicts within its own calibrated threshold, or `explain_ratio` times
   better than the mapping that failed, the trial switches to it (A2 is A1 again: reload; B is
   A1 with its actions relabelled: remap) and keeps learning there. A gain or bias fitted to
-  the probe is adopted only once it predicts the `probe` transitions after it as well. If the best is what the
-  agent already had and within `tolerance` times its threshold, the alarm was false and the
-  threshold widens to the probe's surprise.
+  the probe is adopted only once it predicts the `probe` transitions after it as well. If the
+  best is what the agent already had and within `tolerance` times its threshold, the alarm
+  was false and the threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
   is raised to `novelty_er` - at once if the policy is failing, else when it starts to.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
-  the time limit its policy stops updating (a DDQN that goes on fitting a solved task drifts
-  away from it; what works is kept, as a context is, rather than overwritten), and starts
-  again as soon as one of its last `settle` epochs falls - a frozen policy that fails three
-  epochs in ten never mends, where DDQN learns from the falls (unless its readings are known to
-  be noisier: then it keeps what it has). It counts as coping until fewer than half of them
-  ran to the limit.
+  the time limit its policy stops updating, and starts again when fewer than half of its last
+  `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
+  works is kept, as a context is, rather than overwritten).
 - Inputs that never varied while the agent first learned are held at the value they had, for
   the policy and the forward model's features: nothing can have been learned from them, and a
   value never seen would make a network's output, or a regression's extrapolation, arbitrary
@@ -259,11 +256,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         p, pc = self.policy, self.policy.config
         s = p.steps + 1
         changes = (s >= pc.learning_starts and s % pc.train_every == 0) or s % pc.target_every == 0
-        # A settled policy whose readings are known to be noisier keeps what it has even when an
-        # epoch falls, as the forward model does: learning from noisy readings is what ruins
-        # DDQN under noise (push=1 noise 0.069: B 9/10 frozen, 5/10 learning from its falls).
-        frozen = self.coping.paused | (self.settled & self.detector.quiet)
-        rows = np.flatnonzero(frozen) if changes else np.zeros(0, dtype=np.int64)
+        rows = np.flatnonzero(self.settled) if changes else np.zeros(0, dtype=np.int64)
         if len(rows):
             params = [*p.online.parameters(), *p.target.parameters()]
             index = torch.from_numpy(np.asarray(rows, dtype=np.int64))
