@@ -138,14 +138,22 @@ def test_explain_picks_the_context_that_matches_among_several_and_no_permutation
     assert table.min() > 100 * explain(contexts[1:], *_probe(heavy, inverted=False), all_permutations(2))[2].min()
 
 
-def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone():
+def capa_on_cartpole():
+    """A capa learner of 2 trials that calibrates after 1 200 steps, its cart-poles and their
+    first readings."""
     from capa.rl.learners import make_config, make_learner
-    from capa.rl.learners.base import step
 
     config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
     learner = make_learner("capa", config, 2, 4, 2, seed=0)
     env = CartPoleABAVector(2)
     obs, _ = env.reset(seed=[3, 4])
+    return learner, env, obs
+
+
+def test_the_capa_learner_remaps_on_an_inversion_and_reloads_when_it_is_undone():
+    from capa.rl.learners.base import step
+
+    learner, env, obs = capa_on_cartpole()
     for k in range(4200):
         if k in (1800, 3000):
             env.set_changed(k == 1800)

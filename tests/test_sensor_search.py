@@ -3,7 +3,7 @@ offset sensors found on constructed probes, jointly with relabelled actions."""
 
 import numpy as np
 import pytest
-from test_agent_parts import _context_from, transitions
+from test_agent_parts import _context_from, capa_on_cartpole, transitions
 
 from capa.rl.agent.contexts import all_permutations
 from capa.rl.agent.search import Explanation, Probe, refine, search
@@ -165,13 +165,9 @@ def test_a_probe_of_epochs_shorter_than_the_current_delay_is_still_scored(a1):
 @pytest.fixture(scope="module")
 def calibrated():
     """A capa learner (2 trials) that has learnt A1 for 1 800 steps and calibrated on it."""
-    from capa.rl.learners import make_config, make_learner
     from capa.rl.learners.base import step
 
-    config = make_config("capa", {"warmup": "600", "calibration": "600", "learning_starts": "100"})
-    learner = make_learner("capa", config, 2, 4, 2, seed=0)
-    env = CartPoleABAVector(2)
-    obs, _ = env.reset(seed=[3, 4])
+    learner, env, obs = capa_on_cartpole()
     for _ in range(1800):
         obs, _, _, _, done = step(learner, env, obs)
         learner.end_epoch(done)
