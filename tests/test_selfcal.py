@@ -9,7 +9,7 @@ import pytest
 from capa.core.errors import InputError
 from capa.kb.base import KnowledgeBase
 from capa.kb.records import keyword_counts
-from capa.novelty import selfcal
+from capa.novelty import pooling, selfcal
 from capa.novelty.core import Batch, Thresholds, verdicts
 from capa.novelty.evaluate import accuracy
 from capa.novelty.hypotheses import HypothesesParams, posterior, scores
@@ -219,6 +219,40 @@ def test_the_running_example_decides_similar_with_the_three_outcomes_in_json(cli
     assert {"task", "jaccard", "p_known", "p_derived"} <= set(hit["tasks"][0])
     text = cli("detect", "--keywords", "legs, running, stride", "--explain", "--no-record").stdout
     assert "P(unrelated)" in text and "coverage" not in text and text.count(" s = ") == 1
+
+
+def test_simulated_new_tasks_pool_within_themselves_and_the_fit_is_judged_pooled():
+    """Each fold's derived frames come as separate new tasks (one parent, one parent share,
+    new words of their own): pooling links frames of one simulated task and never two, as in
+    a stream, and the fit's recalls are those of the pooled scores."""
+    observations = _train(
+        make_world(SynthConfig(world="family", seed=11, family=parse_family({"train_per_task": "40"})))
+    )
+    config = selfcal.SelfCalConfig()
+    folds = selfcal.simulate(observations, config)
+    linked_derived = derived = 0
+    for fold in folds:
+        groups = {g for g in fold.new_task if g > 0}
+        assert len(groups) == config.derived_groups
+        i, j = pooling.neighbours(fold.matrix, Batch.encode(fold.matrix, fold.words), int(selfcal.POOL_SHARED))
+        new = np.array(fold.new_task)
+        both = (new[i] >= 0) & (new[j] >= 0)
+        assert both.any() and (new[i][both] == new[j][both]).all()
+        derived += int((new > 0).sum())
+        linked_derived += len(set(i[new[i] > 0].tolist()))
+    assert linked_derived >= 0.3 * derived  # a derived frame holds fewer new words: not all link
+    fit = selfcal.fit(observations, config)
+    s = np.concatenate(
+        [
+            scores(f.matrix, Batch.encode(f.matrix, f.words), fit.params).decision
+            for f in selfcal.simulate(observations, config)
+        ]
+    )
+    truth = np.concatenate([np.array(f.truth) for f in folds])
+    twin = np.concatenate([np.array(f.twins) for f in folds])
+    decided = Thresholds(fit.known, fit.similar).decide(s)
+    right = (decided == truth) | (twin & (decided == "known"))
+    assert right[truth == "similar"].mean() == pytest.approx(fit.recall["similar"])
 
 
 def test_a_removed_tasks_twin_frames_are_similar_and_flagged_so_known_counts_as_right():

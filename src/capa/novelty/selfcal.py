@@ -14,14 +14,18 @@ world, so this module asks it, by simulation from its labelled observations:
    or two, so calling it known - acting as the twin - counts as right too).
 3. **Similar** frames are made by mixing: a share lambda (uniform on `parent_share`, the
    whole range a derived task may have) of a known frame's words that mark its task out,
-   the rest from a frame of H, which the counts have never seen as such.
+   the rest from a frame of H, which the counts have never seen as such. They come as
+   `derived_groups` derived tasks, each with one parent, one lambda and new words of its own.
 
 From these frames the model's shares are estimated directly (eps, eta from the known
 frames' strays and unseen words; rho_u from the unfamiliar frames' unseen words), the
 parent-share prior (lambda_min, lambda_max) and rho are chosen from a small grid, and the
 thresholds are fitted, all by the decision accuracy on the simulated frames weighted by
-the method's prior over the three outcomes; the fitted model pools a batch's frames of one new
-task (`POOL_SHARED`). Everything is seeded: same KB, same fit.
+the method's prior over the three outcomes. The fitted model pools a batch's frames of one new
+task (`POOL_SHARED`), and is judged so: each fold's frames are scored as one batch, where the
+frames of each simulated new task pool with each other's. Scored alone, the grid's points
+were near ties (weighted accuracy within 0.003 of each other) whose pooled accuracy on a
+stream differed by up to 0.25. Everything is seeded: same KB, same fit.
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import numpy as np
 from capa.core.errors import CapaError
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch
 from capa.novelty.evaluate import calibrate
-from capa.novelty.hypotheses import HypothesesParams, from_posterior, posterior
+from capa.novelty.hypotheses import HypothesesParams, scores
 from capa.novelty.matrix import CountsMatrix
 
 # A task holds out a fifth of its frames: below 10 that is one frame, and a fit resting on one
@@ -53,10 +57,11 @@ class SelfCalConfig:
     held_out: float = 0.2  # share of each task's observations scored, not counted
     max_per_task: int = 20  # held-out frames per task, at most
     max_tasks: int = 12  # tasks removed in turn to play unfamiliar tasks
-    frames_per_task: int = 60  # simulated frames per removed task, in the prior's proportions
+    frames_per_task: int = 120  # simulated frames per removed task, in the prior's proportions
     parent_share: tuple[float, float] = (0.1, 0.7)  # lambda of the simulated derived frames
     overlap: float = 0.5  # a removed task overlapping a remaining one (cosine of marked words) above this is its twin
     renamed: tuple[float, float] = (0.7, 1.0)  # share of a removed task's activity words made new, per frame
+    derived_groups: int = 6  # simulated derived tasks per removed task, each with one parent and one lambda
     seed: int = 0
 
 
@@ -82,11 +87,9 @@ class SelfCalibration:
 
 
 FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max", "breadth", "pool")
-# A self-fitted model pools a batch's frames that share this many unseen words (`pooling`).
-# The simulation cannot judge pooling (its derived and unrelated frames are made from the
-# same removed task's frames, so they share its words): the frames are scored alone here,
-# and the thresholds then cut pooled scores, which are sharper (a sure derived group sits
-# at similar_at, a sure unrelated one at 0), so the cut matters less, not more.
+# A self-fitted model pools a batch's frames that share this many unseen words (`pooling`),
+# and is fitted pooled: each removed task's simulated frames are scored as one batch, as a
+# stream is, its unrelated frames one new task and each group of derived frames another.
 POOL_SHARED = 2.0
 LAMBDA_GRID = ((0.05, 0.5), (0.1, 0.7), (0.15, 0.85), (0.3, 0.85), (0.5, 0.85))
 BREADTH_GRID = (0.0, 0.5, 1.0)
@@ -99,6 +102,7 @@ class _Fold:
     truth: list[str]
     tasks: list[str | None]  # a known frame's task, else None
     twins: list[bool]  # a frame of a removed task's twin: similar, and known is right too
+    new_task: list[int]  # which simulated new task made the frame: -1 known, 0 the removed task, g > 0 derived
 
 
 def _matrix(tables: dict[str, dict[str, int]], drop: str | None) -> CountsMatrix:
@@ -169,12 +173,14 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
         truth: list[str] = []
         tasks: list[str | None] = []
         twins: list[bool] = []
+        new_task: list[int] = []
         for _ in range(n_known):
             t = others[int(rng.integers(len(others)))]
             words.append(held[t][int(rng.integers(len(held[t])))])
             truth.append(KNOWN)
             tasks.append(t)
             twins.append(False)
+            new_task.append(-1)
         for frame in [
             h_frames[i] for i in rng.permutation(len(h_frames))[: config.frames_per_task - n_known - n_similar]
         ]:
@@ -182,22 +188,30 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             truth.append(SIMILAR if overlapping else UNFAMILIAR)
             tasks.append(None)
             twins.append(overlapping)
+            new_task.append(0)
         parents = [t for t in others if not (overlapping and t == twin)] or others
-        for _ in range(n_similar):
+        known_words = {w for t in others for w in tables[t]}
+        groups = max(1, min(config.derived_groups, n_similar))
+        for g in range(groups):
+            # One derived task: one parent, one parent share, and words of its own that no other
+            # simulated task has (H's unseen words, renamed for the group), so that pooling links
+            # its frames with each other's and with no other task's, as in a stream.
             t = parents[int(rng.integers(len(parents)))]
-            parent = held[t][int(rng.integers(len(held[t])))]
-            new = h_frames[int(rng.integers(len(h_frames)))]
             lam = rng.uniform(*config.parent_share)
-            own = [w for w in parent if w in marked] or parent
-            n = max(len(parent), 2)
-            k = min(len(own), max(1, round(lam * n)))
-            picked = [own[i] for i in rng.choice(len(own), k, replace=False)]
-            rest = [new[i] for i in rng.permutation(len(new))[: max(1, n - k)]]
-            words.append(list(dict.fromkeys(picked + rest)))
-            truth.append(SIMILAR)
-            tasks.append(None)
-            twins.append(False)
-        folds.append(_Fold(_matrix(tables, h), words, truth, tasks, twins))
+            for _ in range(n_similar // groups + (g < n_similar % groups)):
+                parent = held[t][int(rng.integers(len(held[t])))]
+                new = [w if w in known_words else f"{w}\x00{g}" for w in h_frames[int(rng.integers(len(h_frames)))]]
+                own = [w for w in parent if w in marked] or parent
+                n = max(len(parent), 2)
+                k = min(len(own), max(1, round(lam * n)))
+                picked = [own[i] for i in rng.choice(len(own), k, replace=False)]
+                rest = [new[i] for i in rng.permutation(len(new))[: max(1, n - k)]]
+                words.append(list(dict.fromkeys(picked + rest)))
+                truth.append(SIMILAR)
+                tasks.append(None)
+                twins.append(False)
+                new_task.append(g + 1)
+        folds.append(_Fold(_matrix(tables, h), words, truth, tasks, twins, new_task))
     return folds
 
 
@@ -259,6 +273,7 @@ def fit(
             lambda_min=lam_min,
             lambda_max=lam_max,
             breadth=breadth,
+            pool=POOL_SHARED,
         )
         s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])
         thresholds, _ = calibrate(
@@ -272,7 +287,6 @@ def fit(
             best = (acc, params, (thresholds.known, thresholds.similar), recall)
     assert best is not None
     acc, params, (known, similar), recall = best
-    params = replace(params, pool=POOL_SHARED)
     provenance = {
         "tasks": len({t for t, _ in observations}),
         "removed_tasks": len(folds),
@@ -284,6 +298,6 @@ def fit(
 
 
 def _decision(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> np.ndarray:
-    decision = from_posterior(matrix, batch, posterior(matrix, batch, params), params).decision
+    decision = scores(matrix, batch, params).decision
     assert decision is not None  # hypotheses always gives its decision scalar
     return decision
