@@ -174,6 +174,8 @@ def _self_calibrate(ctx: typer.Context, as_json: bool) -> None:
             f"{frames['known']} / {frames['similar']} / {frames['unfamiliar']}",
         ],
         ["tasks held out in turn", result["provenance"]["removed_tasks"]],
+        # A fit stored before session 22 scored its frames one at a time.
+        ["simulated frames scored", result["provenance"].get("scored", "one at a time")],
         ["simulated decision accuracy", fmt(result["accuracy"], 3)],
         *[[f"simulated {c} recall", fmt(v, 3)] for c, v in result["recall"].items()],
     ]

@@ -292,6 +292,8 @@ def fit(
         "removed_tasks": len(folds),
         "frames": {c: int(n) for c, n in present.items()},
         "parent_share": list(config.parent_share),
+        "derived_tasks_per_fold": config.derived_groups,
+        "scored": "pooled",
         "seed": config.seed,
     }
     return SelfCalibration(params, known, similar, acc, recall, provenance)
