@@ -155,6 +155,32 @@ def test_a_kb_too_small_to_fit_keeps_the_packaged_thresholds_with_one_warning(cl
     assert refused.exit_code == 1 and refused.stderr.count("error:") == 1
 
 
+def test_a_kb_whose_tasks_share_their_words_is_warned_about_once(cli, tmp_path):
+    """Family world 24: a 135-word vocabulary, every task drawing on all of it. Its own
+    simulation decides 59 % right, and the build says so in one warning line; a KB whose tasks
+    differ (the activity world) gets none."""
+    for world, seed, warned in (("family", 24, True), ("activity", 0, False)):
+        path = tmp_path / f"{world}.jsonl"
+        cli(
+            "--db",
+            str(tmp_path / f"{world}.db"),
+            "kb",
+            "synth",
+            "--world",
+            world,
+            "--world-seed",
+            str(seed),
+            "--split",
+            "train",
+            "--out",
+            str(path),
+        )
+        result = cli("--db", str(tmp_path / f"{world}.db"), "kb", "build", str(path), "--no-policy")
+        assert result.exit_code == 0
+        lines = [x for x in result.stderr.splitlines() if "share most of their words" in x]
+        assert len(lines) == (1 if warned else 0), result.stderr
+
+
 def test_build_self_calibrates_once_per_revision_and_detect_uses_it(cli, tmp_path):
     train = tmp_path / "train.jsonl"
     assert cli("kb", "synth", "--world", "family", "--world-seed", "2", "--out", str(train)).exit_code == 0

@@ -154,13 +154,35 @@ def self_calibration(kb: KnowledgeBase) -> dict | None:
             f"{fitted['similar']:.2f} (simulated accuracy {fitted['accuracy']:.3f}); `capa detect` uses it",
             highlight=False,
         )
+        warn_if_inseparable(fitted)
     return fitted
+
+
+# Below this the KB's own simulation is mostly wrong: on 41 family worlds the two under it
+# (0.43, 0.59) are the ones whose tasks draw on one small vocabulary, and their streams were
+# decided 0.49 right; every other world simulated 0.87 or more.
+INSEPARABLE_BELOW = 0.75
+
+
+def warn_if_inseparable(fitted: dict) -> None:
+    """One warning line where the KB's tasks share so much that its own simulation fails."""
+    if fitted["accuracy"] >= INSEPARABLE_BELOW:
+        return
+    recall = ", ".join(f"{c} {v:.2f}" for c, v in fitted["recall"].items())
+    err.print(
+        f"[yellow]warning:[/] on frames simulated from its own observations this KB decides only "
+        f"{fitted['accuracy']:.0%} right (recall {recall}): its tasks share most of their words, so "
+        "detect's verdicts will often be wrong; observations with words that tell the tasks apart help",
+        markup=True,
+        highlight=False,
+    )
 
 
 def _self_calibrate(ctx: typer.Context, as_json: bool) -> None:
     from capa.services.detection import self_calibrate
 
     result = self_calibrate(state(ctx).kb())  # CannotFit is a CapaError: one error line
+    warn_if_inseparable(result)
     if wants_json(ctx, as_json):
         print_json(result)
         return
