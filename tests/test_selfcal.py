@@ -116,28 +116,32 @@ def test_self_calibration_is_seeded_and_its_shares_follow_the_vocabulary():
 
 def test_self_calibration_lands_near_a_labelled_fit_on_a_small_kb(tmp_path):
     """The thresholds the KB fits on itself, against those a labelled stream of the same
-    world fits for the same detector: known within 0.1, and on that stream the self-fit's
-    pair within 0.03 of the labelled pair's accuracy (where the similar threshold sits is
-    not compared: around it the accuracy is flat, more so for pooled frames, and a tie
-    lands it anywhere in the flat, docs/novelty.md)."""
-    world = make_world(SynthConfig(world="activity", seed=3, train_per_task=60, stream_size=400))
-    kb = _kb(tmp_path, world)
-    fitted = detection.self_calibrate(kb)
-    stream = list(world.lines("stream", 1))
-    observations = [list(keyword_counts(x["keywords"])) for x in stream]
-    truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
-    method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
-    assert choice.source.startswith("self-calibration")
-    assert method.params.pool == selfcal.POOL_SHARED and fitted["params"]["pool"] == selfcal.POOL_SHARED
-    self_fit = accuracy(detection.detect(kb, method, observations, choice).results, truths)
-    labelled = detection.fit_thresholds(kb, make_method("hypotheses"), observations, truths)
-    assert abs(labelled["known"] - fitted["known"]) <= 0.1
-    assert self_fit["decision_accuracy"] >= labelled["after"]["decision_accuracy"] - 0.03
-    # detect runs the self-fit detector by default; a labelled calibration then wins for the thresholds.
-    method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
-    assert method.params.rho_u == fitted["params"]["rho_u"]
-    assert choice.source == f"calibration #{labelled['calibration']}"
-    kb.close()
+    world fits for the same detector, on six small activity KBs: known within 0.1 on each,
+    and on their streams the self-fit's accuracy within 0.03 of the labelled pair's in the
+    median world (one world alone says little: on world 2 an unrelated task seen in a known
+    task's view costs the self-fit 0.12, docs/novelty.md; where the similar threshold sits is
+    not compared: around it the accuracy is flat, more so for pooled frames)."""
+    gaps = []
+    for seed in range(6):
+        world = make_world(SynthConfig(world="activity", seed=seed, train_per_task=60, stream_size=400))
+        kb = _kb(tmp_path, world)
+        fitted = detection.self_calibrate(kb)
+        stream = list(world.lines("stream", 1))
+        observations = [list(keyword_counts(x["keywords"])) for x in stream]
+        truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
+        method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+        assert choice.source.startswith("self-calibration")
+        assert method.params.pool == selfcal.POOL_SHARED and fitted["params"]["pool"] == selfcal.POOL_SHARED
+        self_fit = accuracy(detection.detect(kb, method, observations, choice).results, truths)
+        labelled = detection.fit_thresholds(kb, make_method("hypotheses"), observations, truths)
+        assert abs(labelled["known"] - fitted["known"]) <= 0.1
+        gaps.append(labelled["after"]["decision_accuracy"] - self_fit["decision_accuracy"])
+        # detect runs the self-fit detector by default; a labelled calibration then wins for the thresholds.
+        method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+        assert method.params.rho_u == fitted["params"]["rho_u"]
+        assert choice.source == f"calibration #{labelled['calibration']}"
+        kb.close()
+    assert float(np.median(gaps)) <= 0.03, gaps
 
 
 def test_a_kb_too_small_to_fit_keeps_the_packaged_thresholds_with_one_warning(cli, tmp_path):

@@ -18,10 +18,11 @@ world, so this module asks it, by simulation from its labelled observations:
    `derived_groups` derived tasks, each with one parent, one lambda and new words of its own.
 
 From these frames the model's shares are estimated directly (eps, eta from the known
-frames' strays and unseen words; rho_u from the unfamiliar frames' unseen words), the
-parent-share prior (lambda_min, lambda_max) and rho are chosen from a small grid, and the
-thresholds are fitted, all by the decision accuracy on the simulated frames weighted by
-the method's prior over the three outcomes. The fitted model pools a batch's frames of one new
+frames' strays and unseen words; rho_u from the unfamiliar frames' unseen words, and rho,
+a derived task's own words, as new as an unrelated task's), the parent-share prior
+(lambda_min, lambda_max) and `breadth` are chosen from a small grid, and the thresholds are
+fitted, all by the decision accuracy on the simulated frames weighted by the method's prior
+over the three outcomes. The fitted model pools a batch's frames of one new
 task (`POOL_SHARED`), and is judged so: each fold's frames are scored as one batch, where the
 frames of each simulated new task pool with each other's. Scored alone, the grid's points
 were near ties (weighted accuracy within 0.003 of each other) whose pooled accuracy on a
@@ -262,13 +263,12 @@ def fit(
     search_weights = np.concatenate([weights, weights[twin]])
     batches = [Batch.encode(f.matrix, f.words) for f in folds]
     best: tuple[float, HypothesesParams, tuple[float, float], dict] | None = None
-    rhos = sorted({round(rho_u, 3), round((1 + rho_u) / 2, 3)})  # a derived task's own words: as new as U's, or newer
-    for (lam_min, lam_max), rho, breadth in product(LAMBDA_GRID, rhos, BREADTH_GRID):
+    for (lam_min, lam_max), breadth in product(LAMBDA_GRID, BREADTH_GRID):
         params = replace(
             base,
             eps=round(eps, 4),
             eta=round(eta, 4),
-            rho=rho,
+            rho=round(rho_u, 3),  # a derived task's own words are a new task's: as new as U's
             rho_u=round(rho_u, 3),
             lambda_min=lam_min,
             lambda_max=lam_max,
