@@ -272,12 +272,7 @@ def test_simulated_new_tasks_pool_within_themselves_and_the_fit_is_judged_pooled
         linked_derived += len(set(i[new[i] > 0].tolist()))
     assert linked_derived >= 0.3 * derived  # a derived frame holds fewer new words: not all link
     fit = selfcal.fit(observations, config)
-    s = np.concatenate(
-        [
-            scores(f.matrix, Batch.encode(f.matrix, f.words), fit.params).decision
-            for f in selfcal.simulate(observations, config)
-        ]
-    )
+    s = np.concatenate([scores(f.matrix, Batch.encode(f.matrix, f.words), fit.params).decision for f in folds])
     truth = np.concatenate([np.array(f.truth) for f in folds])
     twin = np.concatenate([np.array(f.twins) for f in folds])
     decided = Thresholds(fit.known, fit.similar).decide(s)

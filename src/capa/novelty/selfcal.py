@@ -191,7 +191,7 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             twins.append(overlapping)
             new_task.append(0)
         parents = [t for t in others if not (overlapping and t == twin)] or others
-        known_words = {w for t in others for w in tables[t]}
+        matrix = _matrix(tables, h)
         groups = max(1, min(config.derived_groups, n_similar))
         for g in range(groups):
             # One derived task: one parent, one parent share, and words of its own that no other
@@ -201,7 +201,7 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             lam = rng.uniform(*config.parent_share)
             for _ in range(n_similar // groups + (g < n_similar % groups)):
                 parent = held[t][int(rng.integers(len(held[t])))]
-                new = [w if w in known_words else f"{w}\x00{g}" for w in h_frames[int(rng.integers(len(h_frames)))]]
+                new = [w if w in matrix.vocab else f"{w}\x00{g}" for w in h_frames[int(rng.integers(len(h_frames)))]]
                 own = [w for w in parent if w in marked] or parent
                 n = max(len(parent), 2)
                 k = min(len(own), max(1, round(lam * n)))
@@ -212,7 +212,7 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
                 tasks.append(None)
                 twins.append(False)
                 new_task.append(g + 1)
-        folds.append(_Fold(_matrix(tables, h), words, truth, tasks, twins, new_task))
+        folds.append(_Fold(matrix, words, truth, tasks, twins, new_task))
     return folds
 
 
