@@ -61,6 +61,11 @@ def test_suspects_are_the_readings_out_of_line():
     "change, expected",
     [
         ("swap=0,2", Sensors((2, 1, 0, 3), (1.0,) * 4, (0.0,) * 4)),
+        # Swaps whose partner barely errs: only the cart position's prediction is off (draw
+        # 5281's swap=0,1 was out of the search's reach), or only one of the pair is suspect.
+        ("swap=0,1", Sensors((1, 0, 2, 3), (1.0,) * 4, (0.0,) * 4)),
+        ("swap=1,2", Sensors((0, 2, 1, 3), (1.0,) * 4, (0.0,) * 4)),
+        ("swap=2,3", Sensors((0, 1, 3, 2), (1.0,) * 4, (0.0,) * 4)),
         ("flip=3", Sensors((0, 1, 2, 3), (1.0, 1.0, 1.0, -1.0), (0.0,) * 4)),
         ("invert", Sensors.identity(4)),
     ],

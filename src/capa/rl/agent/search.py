@@ -4,7 +4,8 @@ actions, rewiring of the sensors and delay of the actions, predicts the probe.
 The hypotheses, all scored on the same probe by each context's forward model:
 - the actions relabelled (every permutation: an inversion is one);
 - the suspect readings rewired (`capa.rl.agent.sensors`: signed permutations of the readings
-  the current explanation mispredicts, at most MAX_ALTERED of them);
+  the current explanation mispredicts, at most MAX_ALTERED of them, and each suspect swapped
+  with any other reading);
 - each action taking effect 1 to MAX_DELAY steps late (the probe's transition i then moved by
   the action sent at i - delay; only transitions with that many predecessors in the same
   epoch are scored);
@@ -103,7 +104,7 @@ def search(
     obs, labels, nxt = probe.part(perms[current.perm], probe.scorable(current.delay))
     per_reading = (errors(ctx.weights, ctx.variance, labels, obs, nxt, [current.sensors], hold)[0] ** 2).mean(axis=0)
     dims = suspects(per_reading, free)
-    maps = [m for m in _relative_maps(current.sensors, dims) if m.altered <= MAX_ALTERED]
+    maps = _candidate_maps(current.sensors, dims, free)
     if current.sensors not in maps:  # a fitted gain or bias: keep it among the choices
         maps.insert(0, current.sensors)
     found = []
@@ -132,6 +133,19 @@ def search(
 def complexity(e: Explanation, perms: np.ndarray) -> int:
     """How many things the explanation changes: readings, the actions' labels, their timing."""
     return e.sensors.altered + int(not (perms[e.perm] == np.arange(perms.shape[1])).all()) + int(e.delay > 0)
+
+
+def _candidate_maps(current: Sensors, dims: list[int], free: np.ndarray) -> list[Sensors]:
+    """The maps the search scores: the suspects rewired among themselves, and each suspect
+    swapped (signs as well) with any other reading. A swap's partner need not look wrong:
+    with the cart's position and velocity swapped only the position's prediction errs much
+    (x' = x + 0.02 x-dot), and such a swap was otherwise out of the search's reach."""
+    pairs = {tuple(sorted((int(i), int(j)))) for i in dims for j in np.flatnonzero(free) if j != i}
+    sets = [dims] + [list(p) for p in sorted(pairs) if not set(p) <= set(dims)]
+    maps: list[Sensors] = []
+    for group in sets:
+        maps += [m for m in _relative_maps(current, group) if m.altered <= MAX_ALTERED and m not in maps]
+    return maps
 
 
 def _relative_maps(current: Sensors, dims: list[int]) -> list[Sensors]:
