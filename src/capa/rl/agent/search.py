@@ -142,10 +142,8 @@ def _candidate_maps(current: Sensors, dims: list[int], free: np.ndarray) -> list
     (x' = x + 0.02 x-dot), and such a swap was otherwise out of the search's reach."""
     pairs = {tuple(sorted((int(i), int(j)))) for i in dims for j in np.flatnonzero(free) if j != i}
     sets = [dims] + [list(p) for p in sorted(pairs) if not set(p) <= set(dims)]
-    maps: list[Sensors] = []
-    for group in sets:
-        maps += [m for m in _relative_maps(current, group) if m.altered <= MAX_ALTERED and m not in maps]
-    return maps
+    found = (m for group in sets for m in _relative_maps(current, group) if m.altered <= MAX_ALTERED)
+    return list(dict.fromkeys(found))  # each map once, in the order found
 
 
 def _relative_maps(current: Sensors, dims: list[int]) -> list[Sensors]:
