@@ -6,6 +6,8 @@ When a trial starts a new context its forward model learns from nothing, and aft
 has been. From then on each policy update is followed by `dyna_updates` more on imagined
 transitions: a state the trial visited in this context, an action drawn at random - most
 often the one it did not take, which the real stream never shows - and the model's next state.
+Off by default (`AdaptiveConfig.dyna_updates` = 0): measured, the dreams hurt more than they
+helped (docs/reproduction.md, "Dyna off").
 
 The reward and the end of an epoch are learned from experience as well, without knowing the
 task: a predicted state is terminal if any reading lies outside the envelope of the readings

@@ -79,8 +79,12 @@ class AdaptiveConfig(DDQNConfig):
     tolerance: float = 3.0
     # Re-learning with the model in a new context (capa.rl.agent.dyna): after this many real
     # transitions there, each policy update is followed by `dyna_updates` on imagined ones.
+    # Off by default: one-step dreams, nearly all of them survived, inflate the value of the
+    # action the real stream punishes; on draw 5281's force_right=0.164 three of ten trials'
+    # policies collapsed to 8-step epochs 150-250 epochs into B; B met the rule in 2/10 with
+    # one dream per update and 9/10 without (docs/reproduction.md, "Dyna off").
     dyna_after: int = 200
-    dyna_updates: int = 1
+    dyna_updates: int = 0
 
 
 class AdaptiveLearner(Decisions, LearnerDefaults):
