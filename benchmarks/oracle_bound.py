@@ -6,7 +6,7 @@
   stream (`accuracy.py`'s: sample seed 2). "Known" means "act with that task's policy"; where
   this classifier cannot tell which task, no model of the same counts is likely to be sure.
 - **Oracle decision**: the same classifier told what no detector is - every task of the world,
-  the new ones too, with `--oracle-frames` more streams of 600 labelled frames - decides each
+  the new ones too, with `--oracle-streams` more streams of 600 labelled frames - decides each
   frame as the class of its most probable task, scored as `accuracy.py` scores a detector. High
   everywhere: the classes are separable once the new tasks are known, so what a detector lacks
   is that knowledge, not the words.
@@ -29,11 +29,24 @@ CLASSES = ("known", "similar", "unfamiliar")
 
 
 def seeds_of(text: str) -> list[int]:
+    """ "0-2,5" -> [0, 1, 2, 5]; anything else is one argparse error line."""
     out: list[int] = []
-    for part in text.split(","):
-        lo, _, hi = part.partition("-")
-        out.extend(range(int(lo), int(hi or lo) + 1))
+    try:
+        for part in text.split(","):
+            lo, dash, hi = part.partition("-")
+            first, last = int(lo), int(hi if dash else lo)
+            if first < 0 or last < first:
+                raise ValueError
+            out.extend(range(first, last + 1))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seeds are N or N-M, comma-separated, N <= M (got {text!r})") from None
     return out
+
+
+def positive(text: str) -> int:
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1 (got {text!r})")
+    return int(text)
 
 
 class NaiveBayes:
@@ -85,19 +98,21 @@ def oracle(world_name: str, seed: int, oracle_streams: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--world", default="family", choices=("family", "activity", "pseudo"))
-    parser.add_argument("--family", dest="seeds_family", help="family seeds, e.g. 24,47 or 0-39")
-    parser.add_argument("--seeds", help="seeds of --world, e.g. 0-4")
-    parser.add_argument("--oracle-frames", type=int, default=10, help="streams of 600 frames the oracle learns from")
+    parser.add_argument("--family", dest="seeds_family", type=seeds_of, help="family seeds, e.g. 24,47 or 0-39")
+    parser.add_argument("--seeds", type=seeds_of, default=[0], help="seeds of --world, e.g. 0-4")
+    parser.add_argument(
+        "--oracle-streams", type=positive, default=10, help="streams of 600 frames the oracle learns from"
+    )
     args = parser.parse_args()
     world = "family" if args.seeds_family else args.world
-    seeds = seeds_of(args.seeds_family or args.seeds or "0")
+    seeds = args.seeds_family or args.seeds
     print(
         "| world | oracle decision | known | similar | unfamiliar | known task, from the KB's frames |\n"
         "| --- | ---: | ---: | ---: | ---: | ---: |"
     )
     rows = []
     for seed in seeds:
-        r = oracle(world, seed, args.oracle_frames)
+        r = oracle(world, seed, args.oracle_streams)
         rows.append(r)
         cells = [f"{r[c]:.3f}" if r[c] is not None else "-" for c in ("decision", *CLASSES, "known_task")]
         print(f"| {r['world']} | " + " | ".join(cells) + " |", flush=True)

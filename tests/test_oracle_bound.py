@@ -1,5 +1,6 @@
 """benchmarks/oracle_bound.py's classifier, worked by hand."""
 
+import argparse
 import math
 import sys
 from pathlib import Path
@@ -47,3 +48,6 @@ def test_decides_by_presence_and_absence():
 def test_seed_lists():
     assert seeds_of("0-2,5") == [0, 1, 2, 5]
     assert seeds_of("24") == [24]
+    for bad in ("", "a", "5-2", "-1", "1-"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            seeds_of(bad)
