@@ -160,7 +160,15 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
         if k in (1800, 2800):
             env.set_noisy(k == 1800)
 
-    learner, _ = _capa_beside_noise(2900, switch)
+    held = []
+
+    def switch_and_look(k, learner, env):
+        switch(k, learner, env)
+        if k == 2300:  # noisy: the context from before the noise is kept
+            held.extend(learner.before_noise)
+
+    learner, _ = _capa_beside_noise(2900, switch_and_look)
+    assert all(ctx is not None for ctx in held) and learner.before_noise == [None, None]
     for trial in (0, 1):
         mine = [e for e in learner.events if e["trial"] == trial and e["event"] not in ("alarm", "false alarm")]
         # (what a 600-step model does after 1 000 noisy steps of a changed policy is not the question)
@@ -188,3 +196,32 @@ def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
         rose = next(e for e in mine if e["event"] != "alarm")
         assert rose["event"] == "noise" and rose["noise"] == "rose", mine
         assert rose["step"] - alarm["step"] >= config.probe - 1  # the full probe, not MIN_PROBE
+
+
+def test_when_noise_falls_a_policy_that_coped_before_it_is_put_back():
+    """A policy that coped before the noise and went on learning from noisy readings (it stopped
+    coping) is replaced by the one from before the noise once it falls; one that copes now is
+    kept (draw 5281: noise-trained policies took 124-156 epochs to meet the rule in A2)."""
+    import torch
+
+    learner, _ = _capa_beside_noise(700, lambda k, learner, env: None)
+    params = [*learner.policy.online.parameters(), *learner.policy.target.parameters()]
+    before = learner._snapshot(0)
+    before.settled = True  # it coped when the noise rose
+    for copes_now in (False, True):
+        learner.before_noise[0] = before
+        learner.detector.raise_noise(0, np.array([10.0, 1.0, 1.0, 1.0]))
+        with torch.no_grad():  # learning from the noise moved it
+            for p in params:
+                p[0] += 0.5
+        noisy = [p.detach()[0].clone() for p in params]
+        learner.coping.settled[0] = copes_now
+        learner._noise_fell(0)
+        event = learner.events[-1]
+        assert event["event"] == "noise" and event["noise"] == "fell"
+        assert not learner.detector.quiet[0] and learner.before_noise[0] is None
+        kept = before.policy if not copes_now else noisy
+        for p, want in zip(params, kept):
+            torch.testing.assert_close(p.detach()[0], want)
+        assert ("policy" in event) is (not copes_now)
+        assert learner.settled[0]  # put back as settled, or settled all along

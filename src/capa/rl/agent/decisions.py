@@ -57,6 +57,7 @@ class Decisions:
     is_probing: np.ndarray
     probe_len: np.ndarray
     fitted: list[tuple[Explanation, int] | None]
+    before_noise: list[Context | None]
     events: list[dict]
     novel: np.ndarray
     held: np.ndarray
@@ -182,6 +183,8 @@ class Decisions:
                 # not explain it either (a model extrapolating into new states would absorb
                 # them): the noise rose.
                 kind = "noise"
+                if not self.detector.quiet[t]:
+                    self.before_noise[t] = current
                 self.detector.raise_noise(t, rise)
                 best = now
             else:
@@ -197,6 +200,8 @@ class Decisions:
                 best = adopted
         if kind != "false alarm":
             self.probe_len[t] = c.probe
+        if kind not in ("false alarm", "noise"):
+            self.before_noise[t] = None  # another context now: what the noise interrupted is not it
         event = {
             "trial": t,
             "step": self.steps,

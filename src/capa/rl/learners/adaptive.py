@@ -116,6 +116,8 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.probe_len = np.full(trials, c.probe)  # shorter after a false alarm
         # A sensor correction fitted on a probe, waiting to be scored on the transitions after it.
         self.fitted: list[tuple[Explanation, int] | None] = [None] * trials
+        # The context as it was when noise rose on its readings, until the noise falls.
+        self.before_noise: list[Context | None] = [None] * trials
         self.events: list[dict] = []  # alarms and decisions, for the report
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
@@ -200,23 +202,27 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
             self.is_probing[t] = True
             self.events.append({"trial": int(t), "step": self.steps, "event": "alarm"})
         for t in np.flatnonzero(self.detector.fell & ~self.is_probing):
-            # The readings fit their quiet variances again: the noise that rose is gone.
-            self.detector.lower_noise(int(t))
-            self.events += [
-                {"trial": int(t), "step": self.steps, "event": "alarm"},
-                {
-                    "trial": int(t),
-                    "step": self.steps,
-                    "event": "noise",
-                    "noise": "fell",
-                    "context": int(self.context[t]),
-                },
-            ]
+            self._noise_fell(int(t))
         for t in np.flatnonzero(self.is_probing):
             self.probing[t].append((raw_obs[t].copy(), int(actions[t]), raw_next[t].copy()))
             if len(self.probing[t]) >= self.probe_len[t]:
                 self._decide(int(t))
         self.history.reset(terminated | truncated)
+
+    def _noise_fell(self, t: int) -> None:
+        """The readings fit their quiet variances again: the noise that rose is gone, and the
+        world is the one the trial knew before it. A policy that coped then and has stopped
+        coping since (it went on learning from noisy readings) is put back as it was when the
+        noise rose: on draw 5281 two trials' noise-trained policies took 124-156 epochs to
+        meet the rule in A2, where the policy from before the noise had run to the limit."""
+        self.detector.lower_noise(t)
+        before, self.before_noise[t] = self.before_noise[t], None
+        event = {"trial": t, "step": self.steps, "event": "noise", "noise": "fell", "context": int(self.context[t])}
+        if before is not None and before.settled and not self.settled[t]:
+            self._load(t, before)
+            self.coping.resettle(t)
+            event["policy"] = "from before the noise"
+        self.events += [{"trial": t, "step": self.steps, "event": "alarm"}, event]
 
     def _track_inputs(self, obs: np.ndarray) -> None:
         learning = ~self._held_fixed
