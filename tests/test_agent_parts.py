@@ -236,7 +236,8 @@ def test_an_input_that_never_varied_is_held_for_the_policy_and_the_model():
 def test_a_new_context_decided_while_the_policy_copes_is_declared_only_when_it_stops():
     from capa.rl.learners import make_config, make_learner
 
-    learner = make_learner("capa", make_config("capa", {"settle": "3"}), 2, 4, 2, seed=0)
+    learner = make_learner("capa", make_config("capa", {"settle": "3", "novelty_er": "0.3"}), 2, 4, 2, seed=0)
+    learner.policy.er[:] = 0.05  # decayed, as after A1
     learner.coping.settled[:] = True
     learner.coping.outcomes[:] = True
     learner.coping.epochs[:] = 3
@@ -247,7 +248,8 @@ def test_a_new_context_decided_while_the_policy_copes_is_declared_only_when_it_s
     assert learner.events == []  # one failure in three epochs: still coping
     learner._track_outcomes(np.array([False, True]), np.array([True, False]))  # twice: it stopped coping
     assert [(e["trial"], e["event"]) for e in learner.events] == [(1, "new")]
-    assert learner.novel[1] and learner.policy.er[1] >= learner.config.novelty_er
+    assert learner.novel[1] and learner.policy.er[1] >= 0.3  # its exploration raised
+    assert learner.policy.er[0] == 0.05  # the one still coping: left alone
     learner._track_outcomes(no, yes)  # trial 0's third epoch since the decision, all at the limit
     assert [(e["trial"], e["event"]) for e in learner.events] == [(1, "new"), (0, "harmless")]
     assert learner.coping.pending == [None, None]

@@ -16,7 +16,8 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   was false and the threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
   detector recalibrates, the policy starts from the best-explaining context's, and exploration
-  is raised to `novelty_er` - at once if the policy is failing, else when it starts to.
+  is raised to `novelty_er` (off by default) - at once if the policy is failing, else when it
+  starts to.
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
   the model stops learning from noisy readings; when the noise falls, a policy that coped
   before it and has stopped coping since is put back as it was when the noise rose.
@@ -67,10 +68,13 @@ class AdaptiveConfig(DDQNConfig):
     margin: float = 3.0  # threshold = margin x the largest moving mean in calibration
     probe: int = 20  # transitions gathered after an alarm before deciding
     refit_every: int = 100  # steps between refits of the forward model
-    # Exploration rate when a new context starts and its policy does not cope. Low, because
-    # the Dyna updates try the other actions in imagination: on force_left=0.3 (10 trials) B
-    # met the rule in 9/10 at 0.1, 7/10 at 0.2, 6/10 at 0.5 (docs/reproduction.md).
-    novelty_er: float = 0.1
+    # Least exploration rate when a new context starts and its policy does not cope; 0: the
+    # policy's own schedule goes on, as DDQN's does. Lower did better at every rate tried: on
+    # force_left=0.3 (10 trials, with dreams) B met the rule in 9/10 at 0.1, 7/10 at 0.2, 6/10
+    # at 0.5; without dreams, on eight cases whose trials start new contexts, 0 against 0.1
+    # never met B in fewer trials and had 2 harmful responses against 4 (docs/reproduction.md,
+    # "No raised exploration").
+    novelty_er: float = 0.0
     # A stored context explains the probe if it predicts it within its own threshold, or this
     # many times better than the current context and mapping that raised the alarm (a probe
     # after a change visits states the calibration never saw, where any model errs more).
