@@ -220,8 +220,8 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         """The readings fit their quiet variances again: the noise that rose is gone, and the
         world is the one the trial knew before it. A policy that coped then and has stopped
         coping since (it went on learning from noisy readings) is put back as it was when the
-        noise rose: on draw 5281 two trials' noise-trained policies took 124-156 epochs to
-        meet the rule in A2, where the policy from before the noise had run to the limit."""
+        noise rose: on draw 5281 two trials' noise-trained policies took 256 and 234 epochs to
+        meet the rule in A2 (DDQN 228 and 224); put back, every trial met it at the window."""
         self.detector.lower_noise(t)
         before, self.before_noise[t] = self.before_noise[t], None
         event = {"trial": t, "step": self.steps, "event": "noise", "noise": "fell", "context": int(self.context[t])}
