@@ -5,7 +5,8 @@ changed one; the size is |delta_changed - delta_unchanged| / |delta_unchanged| o
 state variables (the median over the steps of `--envs` starts). The actions are a hand-written
 balancing controller's (bang-bang on the pole's angle and speed, as a learnt policy is), with
 `--flip` of them flipped at random so states off its path are visited too. Sensor changes
-(offset, scale, swap, flip) move nothing physical and read 0.
+(offset, scale, swap, flip) move nothing physical and read 0; a ramp (`drift=K`) reads its
+start, where it has not moved yet.
 
 Used in docs/reproduction.md to ask whether a size separates the drawn suite's harmless class
 (pushes 0.95-1) from the dynamics changes a policy copes with: it does not (gravity x2.4 is
@@ -46,15 +47,32 @@ def change_size(change: str, envs: int = 64, steps: int = 300, flip: float = 0.1
     return float(np.median(np.concatenate(sizes)))
 
 
+def _count(text: str) -> int:
+    if not text.isdigit() or not 1 <= int(text) <= 100_000:
+        raise argparse.ArgumentTypeError(f"must be a whole number from 1 to 100000 (got {text!r})")
+    return int(text)
+
+
+def _share(text: str) -> float:
+    try:
+        share = float(text)
+    except ValueError:
+        share = float("nan")
+    if not 0.0 <= share <= 1.0:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"must be a share from 0 to 1 (got {text!r})")
+    return share
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("changes", nargs="+", help="as --change takes them: push=0.95, gravity=2.435, ...")
-    ap.add_argument("--envs", type=int, default=64)
-    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--envs", type=_count, default=64, help="starts stepped side by side")
+    ap.add_argument("--steps", type=_count, default=300, help="steps from each start")
+    ap.add_argument("--flip", type=_share, default=0.1, help="share of the controller's actions flipped at random")
     args = ap.parse_args()
     for change in args.changes:
         try:
-            size = change_size(change, args.envs, args.steps)
+            size = change_size(change, args.envs, args.steps, args.flip)
         except InputError as err:  # a typo in a change: one line, as the command line says it
             ap.error(str(err))
         print(f"{change:24s} {size:.4f}")

@@ -24,3 +24,13 @@ def test_an_unknown_change_is_one_error_line(monkeypatch, capsys):
     assert exit.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert "unknown change 'bogus'" in err[-1] and "Traceback" not in "".join(err)
+
+
+@pytest.mark.parametrize("option", [["--envs", "0"], ["--steps", "-3"], ["--flip", "nan"], ["--flip", "2"]])
+def test_a_hostile_option_is_one_error_line(monkeypatch, capsys, option):
+    monkeypatch.setattr(sys, "argv", ["change_size.py", "push=0.95", *option])
+    with pytest.raises(SystemExit) as exit:
+        main()
+    assert exit.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "error: argument " + option[0] in err[-1]

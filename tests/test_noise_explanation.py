@@ -201,7 +201,8 @@ def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
 def test_when_noise_falls_a_policy_that_coped_before_it_is_put_back():
     """A policy that coped before the noise and went on learning from noisy readings (it stopped
     coping) is replaced by the one from before the noise once it falls; one that copes now is
-    kept (draw 5281: noise-trained policies took 124-156 epochs to meet the rule in A2)."""
+    kept (draw 5281: noise-trained policies took 256 and 234 epochs to meet the rule in A2,
+    DDQN 228 and 224)."""
     import torch
 
     learner, _ = _capa_beside_noise(700, lambda k, learner, env: None)
