@@ -80,8 +80,42 @@ def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation
         assert got.similar[0, i] == pytest.approx(post[("S", t)])
     assert got.unfamiliar[0] == pytest.approx(post[("U", None)])
     scores = H.scores(matrix, batch, params)
-    best = int(np.argmax(got.known[0] + got.similar[0]))
-    assert scores.decision[0] == pytest.approx(got.known[0, best] + params.similar_at * got.similar[0, best])
+    best = max(TABLE, key=lambda t: post[("K", t)] + post[("S", t)])
+    # s: each outcome over the best task and the tasks the frame is strong evidence for (a
+    # Bayes factor of 20 or more against U), capped where the derived outcome outweighs.
+    strong = math.log(params.evidence_odds)
+    p_known = sum(post[("K", t)] for t in TABLE if t == best or want_k[t] - want_u >= strong)
+    p_derived = sum(post[("S", t)] for t in TABLE if t == best or want_s[t] - want_u >= strong)
+    s = p_known + params.similar_at * p_derived
+    if p_derived > p_known or post[("S", best)] > post[("K", best)]:
+        s = min(s, params.similar_at)
+    assert scores.decision[0] == pytest.approx(s)
+    assert scores.outcome_known[0] == pytest.approx(p_known)
+
+
+def test_a_frame_surely_of_one_of_two_near_identical_tasks_is_known():
+    """Two tasks that share every word but one: a frame without that word is evidence for
+    both against U (Bayes factors far above 20), so P(known) is their sum, and it is known;
+    the best task's own share (about half) would have called it new."""
+    matrix = CountsMatrix.from_dict(
+        {
+            "stairs up": {"stairs": 40, "railing": 30, "step": 30, "landing": 20, "climb": 20, "up": 30},
+            "stairs down": {"stairs": 40, "railing": 30, "step": 30, "landing": 20, "climb": 20, "down": 30},
+            "cleaning": {"cloth": 40, "wipe": 30, "rag": 30, "table": 30},
+        }
+    )
+    params = H.HypothesesParams()
+    batch = Batch.encode(
+        matrix, [["stairs", "railing", "step", "landing", "climb"], ["stairs", "up", "railing", "step", "landing"]]
+    )
+    got = H.scores(matrix, batch, params)
+    known, similar, unrelated = H.likelihoods(matrix, batch, params)
+    stairs = [matrix.task_names.index("stairs up"), matrix.task_names.index("stairs down")]
+    assert (known[0, stairs] - unrelated[0] > np.log(20)).all()
+    assert got.posterior[0, stairs].max() < 0.6  # split between the two
+    assert got.outcome_known[0] == pytest.approx(got.posterior[0, stairs].sum(), rel=1e-9)
+    assert got.decision[0] > H.DEFAULT_THRESHOLDS[0] > got.posterior[0].max() + params.similar_at * got.derived[0].max()
+    assert got.decision[1] > H.DEFAULT_THRESHOLDS[0]  # and with the word that tells them apart
 
 
 def test_unseen_words_move_belief_from_known_to_derived_to_unrelated():

@@ -178,7 +178,7 @@ def _explain(found: Detections, i: int) -> None:
     title = f"observation {i + 1}: W = {' '.join(r.words)}; s = {fmt(r.similarity)}, {r.decision}"
     if r.outcomes is not None:
         title += (
-            f" (best task: P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}; "
+            f" (P(known) {fmt(r.outcomes['p_known'])}, P(derived) {fmt(r.outcomes['p_derived'])}, "
             f"P(unrelated) {fmt(r.outcomes['p_unrelated'])})"
         )
         if r.pooled_with:

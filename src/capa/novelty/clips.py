@@ -80,18 +80,18 @@ def _hypotheses(
     log_odds = np.log(params.change_odds)
     out: list[Segment] = []
 
-    # Each frame's posterior: the segment's decision scalar is their mean (a linear opinion pool).
-    # Multiplying the frames' posteriors instead would be exact for independent frames, but a
-    # model that is slightly wrong for a clip is then wrong with certainty; the pool is not.
-    frame_logits = prior[None, :] + frame_ll
-    frame_p = np.exp(frame_logits - frame_logits.max(axis=1, keepdims=True))
-    frame_p /= frame_p.sum(axis=1, keepdims=True)
+    # Each frame's s (`decision_scalar`, as if each task were its best: the segment picks one):
+    # the segment's decision scalar is their mean (a linear opinion pool). Multiplying the
+    # frames' posteriors instead would be exact for independent frames, but a model that is
+    # slightly wrong for a clip is then wrong with certainty; the pool is not.
+    post = H.posterior(matrix, batch, params, (known, similar, unfamiliar))
+    frame_s = np.stack([H.decision_scalar(post, np.full(len(batch), i), params)[2] for i in range(k)], axis=1)
 
     def close(clip: str, frames: list[int], ll: np.ndarray) -> None:
         logits = prior + ll
         p = np.exp(logits - logits.max())
         best = int(np.argmax(p[:k] + p[k : 2 * k]))  # the task: from the accumulated evidence
-        s = float((frame_p[frames, best] + params.similar_at * frame_p[frames, k + best]).mean())
+        s = float(frame_s[frames, best].mean())
         out.append(Segment(clip, frames, _result(matrix, batch, frames, best, s, thresholds)))
 
     for clip, idx in groups.items():

@@ -72,13 +72,17 @@ class Scores:
     posterior: np.ndarray  # (B, K) P(T_i|W), rows sum to 1 or are all 0
     similarity: np.ndarray  # (B, K) s_i; the best task is its argmax
     # (B,) the scalar the thresholds cut, where a method decides on more than the best task's
-    # s_i (`hypotheses`: P(known) + similar_at P(similar)); None: the best task's s_i.
+    # s_i (`hypotheses`: P(known) + similar_at P(derived)); None: the best task's s_i.
     decision: np.ndarray | None = None
     # `hypotheses` only: (B, K) P(S_i | W), a new task derived from T_i; (B,) P(U | W).
     derived: np.ndarray | None = None
     unrelated: np.ndarray | None = None
     # (B,) how many other frames of the batch each frame's evidence was pooled with (`pooling`).
     pooled: np.ndarray | None = None
+    # `hypotheses` only: (B,) P(known) and P(derived), the outcomes s is made of
+    # (`hypotheses.decision_scalar`: the best task and the tasks the frame is strong evidence for).
+    outcome_known: np.ndarray | None = None
+    outcome_derived: np.ndarray | None = None
 
 
 def posterior_from_loglik(loglik: np.ndarray) -> np.ndarray:
@@ -103,7 +107,7 @@ class Result:
     task_index: int | None
     similarity: float  # s, the scalar the thresholds cut
     decision: str
-    # `hypotheses`: the best task's P(K | W) and P(S | W), and P(U | W).
+    # `hypotheses`: P(known), P(derived) (the outcomes s is made of), and P(U | W).
     outcomes: dict[str, float] | None = None
     pooled_with: int = 0  # other frames of the batch whose evidence this verdict includes
 
@@ -133,9 +137,11 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
     def outcomes(b: int) -> dict[str, float] | None:
         if scores.derived is None or scores.unrelated is None or not k:
             return None
+        known = scores.outcome_known if scores.outcome_known is not None else scores.posterior[:, best[b]]
+        derived = scores.outcome_derived if scores.outcome_derived is not None else scores.derived[:, best[b]]
         return {
-            "p_known": float(scores.posterior[b, best[b]]),
-            "p_derived": float(scores.derived[b, best[b]]),
+            "p_known": float(known[b]),
+            "p_derived": float(derived[b]),
             "p_unrelated": float(scores.unrelated[b]),
         }
 

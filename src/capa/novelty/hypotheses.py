@@ -24,13 +24,14 @@ confidence grows with their number. Unseen words are the main evidence for S and
 The prior is `prior_known` / `prior_similar` / `prior_unfamiliar`, spread evenly over the
 tasks within K and S (the seed's Eq. 6). The best task is i* = argmax_i P(K_i) + P(S_i),
 and the decision scalar is
-    s = P(K_i* | W) + similar_at * P(S_i* | W),   at most similar_at where P(S_i*) > P(K_i*)
-(1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one),
+    s = P(K | W) + similar_at * P(S | W),   at most similar_at where P(S) > P(K) or P(S_i*) > P(K_i*),
+P(K | W) the sum of P(K_i | W) over i* and every task the frame is strong evidence for
+(P(W | K_i) / P(W | U) >= `evidence_odds`), P(S | W) likewise (`decision_scalar`):
+1 for a sure known task, `similar_at` for a sure derived one, 0 for a sure unrelated one,
 so the threshold machinery of `paper` applies; the cap and a known threshold above
-similar_at make "known" impossible where the derived hypothesis outweighs the known one. It is
-the best task's share, not all tasks':
-"known" means "act with T_i*'s policy", which needs certainty about which task, and words
-that fit every task equally (a lone "person") leave it low.
+similar_at make "known" impossible where the derived hypothesis outweighs the known one.
+A frame surely of one of two near-identical tasks is known; words that fit every task
+equally (a lone "person") are evidence for none, and leave s at the best task's small share.
 In a batch, frames that share `pool` or more words the KB has never seen, words rare in the
 batch or much of what the two hold (frames of one new task, not of two new tasks in one new
 place), are judged on their evidence summed (`capa.novelty.pooling`); `pool` = 0 judges each alone.
@@ -72,6 +73,9 @@ class HypothesesParams:
     similar_at: float = 0.75  # where a sure derived task sits on the similarity scale
     change_odds: float = 20.0  # Bayes factor from which a frame starts a new segment of its clip
     breadth: float = 0.0  # an unrelated task's known words: weighted by (share of tasks using them)^breadth
+    # Bayes factor against U from which a task's P(K_i), P(S_i) count towards s beside the best
+    # task's (20: "strong" evidence on Kass and Raftery's scale; 1e300 turns it into the best task alone)
+    evidence_odds: float = 20.0
     pool: float = 0.0  # frames sharing this many unseen words pool their evidence (`pooling`); 0: each alone
     thresholds: ClassVar[tuple[float, float]] = DEFAULT_THRESHOLDS
     thresholds_from: ClassVar[str] = "fitted on held-out worlds"
@@ -99,6 +103,8 @@ class HypothesesParams:
             raise InputError(f"breadth must be in [0, 4] (got {self.breadth})")
         if not (self.pool == 0 or (self.pool >= 1 and float(self.pool).is_integer())):
             raise InputError(f"pool must be 0 (off) or a whole number of shared words >= 1 (got {self.pool})")
+        if not self.evidence_odds >= 1.0:
+            raise InputError(f"evidence_odds must be >= 1 (got {self.evidence_odds})")
         if not self.change_odds >= 1.0:
             raise InputError(f"change_odds must be >= 1 (got {self.change_odds})")
         if not 0.0 < self.similar_at < 1.0:
@@ -228,6 +234,28 @@ def posterior(
     return Posterior(known, similar, unfamiliar, p[:, :k], p[:, k : 2 * k], p[:, 2 * k])
 
 
+def decision_scalar(post: Posterior, best: np.ndarray, params: HypothesesParams) -> tuple[np.ndarray, ...]:
+    """(P(known), P(derived), s) per row: each outcome's posterior over the best task and the
+    tasks the frame is strong evidence for (log P(W | h_i) - log P(W | U) >= log
+    evidence_odds), s = P(known) + similar_at P(derived). A frame surely of one of a few
+    near-identical tasks is then known, which the best task's share alone is not (it splits);
+    a frame that says nothing (a lone scene word) leaves every task near U and is judged on
+    the best task alone, not on the prior summed over the tasks. Never "known" against the
+    posterior: where the derived outcome outweighs the known one, so summed or for the best
+    task, s sits at most where a sure derived task does."""
+    rows = np.arange(len(best))
+    strong = np.log(params.evidence_odds)
+    unrelated = post.loglik_unfamiliar[:, None]
+    counts_k = post.loglik_known - unrelated >= strong
+    counts_s = post.loglik_similar - unrelated >= strong
+    counts_k[rows, best] = counts_s[rows, best] = True
+    known = (post.known * counts_k).sum(axis=1)
+    derived = (post.similar * counts_s).sum(axis=1)
+    s = known + params.similar_at * derived
+    derived_wins = (derived > known) | (post.similar[rows, best] > post.known[rows, best])
+    return known, derived, np.where(derived_wins, np.minimum(s, params.similar_at), s)
+
+
 def from_posterior(
     matrix: CountsMatrix,
     batch: Batch,
@@ -238,13 +266,7 @@ def from_posterior(
     hits, _, _, _ = hits_matrix(matrix, batch)
     coverage = hits / np.maximum(batch.n_words, 1.0)[:, None]  # J = |W ∩ V_i| / |W|, Eq. 3
     best = (post.known + post.similar).argmax(axis=1)
-    rows = np.arange(len(best))
-    known = post.known[rows, best]
-    decision = known + params.similar_at * post.similar[rows, best]
-    # Never "known" against the posterior: where the best task's derived hypothesis outweighs
-    # its known one, s sits at most where a sure derived task does.
-    derived_wins = post.similar[rows, best] > known
-    decision = np.where(derived_wins, np.minimum(decision, params.similar_at), decision)
+    known, derived, decision = decision_scalar(post, best, params)
     return Scores(
         jaccard=coverage,
         loglik=post.loglik_known,
@@ -254,6 +276,8 @@ def from_posterior(
         derived=post.similar,
         unrelated=post.unfamiliar,
         pooled=pooled,
+        outcome_known=known,
+        outcome_derived=derived,
     )
 
 
