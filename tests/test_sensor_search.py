@@ -98,6 +98,21 @@ def test_an_offset_angle_sensor_is_corrected_by_the_fitted_bias(a1):
     ] == pytest.approx(1, abs=1e-3)
 
 
+@pytest.mark.parametrize("change, reading, bias", [("bias=1:-0.403", 1, -0.403), ("bias=3:0.497", 3, 0.497)])
+def test_an_offset_velocity_is_corrected_though_only_its_position_errs(a1, change, reading, bias):
+    """Draw 6607's biased velocities: the offset is read back in the next velocity and cancels
+    there, so only the position's prediction errs (x' = x + 0.02 x-dot) and the position alone
+    is suspect; the fitted bias is on the velocity, which was out of reach before."""
+    (best, others, dims), (obs, actions, nxt) = _search(a1, change)
+    assert reading not in dims
+    fitted = refine([a1], Probe(obs, actions, nxt), PERMS, [best, *others], dims, enough=5.0, free=FREE)
+    assert fitted is not None and fitted.sensors.order == (0, 1, 2, 3)
+    assert fitted.sensors.bias[reading] == pytest.approx(-bias, abs=0.005)  # the correction undoes the offset
+    assert [b for i, b in enumerate(fitted.sensors.bias) if i != reading] == [0.0] * 3
+    assert fitted.surprise < 5 * surprises(a1.weights, a1.variance, *_own(), [Sensors.identity(4)])[0]
+    assert fitted.surprise < best.surprise / 1e5
+
+
 def test_no_rewiring_explains_a_heavier_pole(a1):
     """A dynamics change: the best map is no better than the identity by much, and no fitted
     correction brings the surprise near what the model has on its own world."""

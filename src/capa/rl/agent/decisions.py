@@ -151,7 +151,7 @@ class Decisions:
                     if fresh <= enough:
                         best = replace(fit, surprise=fresh)
                 else:
-                    found = refine(library, probe, self.perms, [best, *others], dims, enough, hold)
+                    found = refine(library, probe, self.perms, [best, *others], dims, enough, hold, free=free)
                     if found is not None and found.surprise <= enough and not same(found):
                         self.fitted[t] = (found, len(probe.obs))
                         self._probe_on(t, probe, len(probe.obs) + c.probe)

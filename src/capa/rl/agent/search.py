@@ -167,19 +167,26 @@ def refine(
     enough: float,
     hold: Hold = None,
     tries: int = 3,
+    free: np.ndarray | None = None,
 ) -> Explanation | None:
     """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
-    one suspect reading at a time, then, if none of those brings the surprise to `enough`,
-    for two at a time (MAX_ALTERED): the fewest corrections that explain the probe (a
-    rescaled velocity also spoils the position's predictions, and needs no correction of its
-    own). Never more: a gain of 1.1 on every reading imitates a heavier pole's slower motion,
-    and a dynamics change is not a sensor fault.
+    one reading at a time, the suspects first, then, if none of those brings the surprise to
+    `enough`, for two at a time (MAX_ALTERED), each with a suspect: the fewest corrections
+    that explain the probe (a rescaled velocity also spoils the position's predictions, and
+    needs no correction of its own). The fault need not be on a suspect: an offset cart
+    velocity (or pole angular velocity) is read back in the next velocity and cancels there,
+    and shows only in the position's prediction (x' = x + 0.02 x-dot), so the position alone
+    is out of line. Never more than two: a gain of 1.1 on every reading imitates a heavier
+    pole's slower motion, and a dynamics change is not a sensor fault.
     A later candidate wins only if it predicts twice as well: the cart-pole's mirror image
     (every reading negated, the actions swapped) fits as well, and the plainer map is kept."""
     if not dims:
         return None
+    free = np.ones(len(candidates[0].sensors.order), dtype=bool) if free is None else free
+    others = [int(i) for i in np.flatnonzero(free) if i not in dims]
+    pairs = list(combinations(dims, MAX_ALTERED)) + [(d, o) for d in dims for o in others]
     best: Explanation | None = None
-    for level in ([[d] for d in dims], [list(pair) for pair in combinations(dims, MAX_ALTERED)]):
+    for level in ([[d] for d in dims + others], [list(pair) for pair in pairs]):
         for subset in level:
             for e in candidates[:tries]:
                 ctx = contexts[e.context]
