@@ -551,10 +551,11 @@ def test_against_the_real_ona_binary():
 
 
 def test_cli_workers_run_learners_in_processes(cli):
+    # pg's run takes longer than q's: the runs still come back in the order asked for.
     result = cli(
         "abatest",
         "--learner",
-        "q,pg",
+        "pg,q",
         "--trials",
         "2",
         "--max-epochs",
@@ -566,7 +567,7 @@ def test_cli_workers_run_learners_in_processes(cli):
         "--json",
     )
     assert result.exit_code == 0, result.stderr
-    assert sorted(r["learner"] for r in json.loads(result.stdout)) == ["pg", "q"]
+    assert [r["learner"] for r in json.loads(result.stdout)] == ["pg", "q"]
 
 
 def test_report_of_several_runs_draws_them_on_one_scale(cli, tmp_path):

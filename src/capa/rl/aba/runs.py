@@ -233,13 +233,15 @@ def run_parallel(
     finished: Callable[[dict], None] = lambda run: None,
 ) -> list[dict]:
     """Each (learner, overrides, config) in its own process, `workers` at a time; each worker
-    stores its run as it goes, so a long batch keeps what it did if it is stopped."""
+    stores its run as it goes, so a long batch keeps what it did if it is stopped. The runs
+    come back in the jobs' order (`finished` sees them as they end), whichever ended first
+    and whichever worker stored its run first."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     if kb.url in ("sqlite://", "sqlite:///:memory:"):
         raise InputError("--workers needs a database file: each worker stores its run there as it goes")
-    runs = []
+    runs: dict[int, dict] = {}
     # spawn, not fork: torch and numba threads do not survive a fork.
     with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [
@@ -257,15 +259,16 @@ def run_parallel(
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGTERM)
 
+        index = {future: i for i, future in enumerate(futures)}
         with handled((signal.SIGTERM,), forward):
             for future in as_completed(futures):
                 if future.cancelled():
                     continue
                 with kb.begin() as conn:
                     run = _stored(conn, future.result())
-                runs.append(run)
+                runs[index[future]] = run
                 finished(run)
-    return sorted(runs, key=lambda r: r["id"])
+    return [runs[i] for i in sorted(runs)]
 
 
 def store(kb: KnowledgeBase, result: aba.ABAResult) -> dict:
