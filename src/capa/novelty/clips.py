@@ -80,18 +80,17 @@ def _hypotheses(
     log_odds = np.log(params.change_odds)
     out: list[Segment] = []
 
-    # Each frame's s (`decision_scalar`, as if each task were its best: the segment picks one):
-    # the segment's decision scalar is their mean (a linear opinion pool). Multiplying the
-    # frames' posteriors instead would be exact for independent frames, but a model that is
-    # slightly wrong for a clip is then wrong with certainty; the pool is not.
+    # Each frame's posterior: the segment's decision scalar is the mean of its frames' s for the
+    # segment's task (a linear opinion pool). Multiplying the frames' posteriors instead would be
+    # exact for independent frames, but a model that is slightly wrong for a clip is then wrong
+    # with certainty; the pool is not.
     post = H.posterior(matrix, batch, params, (known, similar, unfamiliar))
-    frame_s = np.stack([H.decision_scalar(post, np.full(len(batch), i), params)[2] for i in range(k)], axis=1)
 
     def close(clip: str, frames: list[int], ll: np.ndarray) -> None:
         logits = prior + ll
         p = np.exp(logits - logits.max())
         best = int(np.argmax(p[:k] + p[k : 2 * k]))  # the task: from the accumulated evidence
-        s = float(frame_s[frames, best].mean())
+        s = float(H.decision_scalar(post.rows(frames), np.full(len(frames), best), params)[2].mean())
         out.append(Segment(clip, frames, _result(matrix, batch, frames, best, s, thresholds)))
 
     for clip, idx in groups.items():

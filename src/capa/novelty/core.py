@@ -135,13 +135,11 @@ def verdicts(matrix: CountsMatrix, batch: Batch, scores: Scores, thresholds: Thr
     decisions = np.where(has_task, thresholds.decide(s), UNFAMILIAR)
 
     def outcomes(b: int) -> dict[str, float] | None:
-        if scores.derived is None or scores.unrelated is None or not k:
+        if scores.outcome_known is None or scores.outcome_derived is None or scores.unrelated is None or not k:
             return None
-        known = scores.outcome_known if scores.outcome_known is not None else scores.posterior[:, best[b]]
-        derived = scores.outcome_derived if scores.outcome_derived is not None else scores.derived[:, best[b]]
         return {
-            "p_known": float(known[b]),
-            "p_derived": float(derived[b]),
+            "p_known": float(scores.outcome_known[b]),
+            "p_derived": float(scores.outcome_derived[b]),
             "p_unrelated": float(scores.unrelated[b]),
         }
 

@@ -44,7 +44,7 @@ a KB too small to fit; `capa kb calibrate STREAM` fits thresholds on labelled da
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import ClassVar
 
 import numpy as np
@@ -162,6 +162,10 @@ class Posterior:
     similar: np.ndarray  # (B, K) P(S_i | W)
     unfamiliar: np.ndarray  # (B,) P(U | W)
 
+    def rows(self, index: np.ndarray | list[int]) -> Posterior:
+        """The same for the observations `index` only (a clip segment's frames)."""
+        return Posterior(*(getattr(self, f.name)[index] for f in fields(self)))
+
 
 def likelihoods(
     matrix: CountsMatrix, batch: Batch, params: HypothesesParams
@@ -234,7 +238,9 @@ def posterior(
     return Posterior(known, similar, unfamiliar, p[:, :k], p[:, k : 2 * k], p[:, 2 * k])
 
 
-def decision_scalar(post: Posterior, best: np.ndarray, params: HypothesesParams) -> tuple[np.ndarray, ...]:
+def decision_scalar(
+    post: Posterior, best: np.ndarray, params: HypothesesParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(P(known), P(derived), s) per row: each outcome's posterior over the best task and the
     tasks the frame is strong evidence for (log P(W | h_i) - log P(W | U) >= log
     evidence_odds), s = P(known) + similar_at P(derived). A frame surely of one of a few
