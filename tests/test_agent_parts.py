@@ -29,6 +29,28 @@ def test_forward_model_recovers_a_known_system_per_action_and_trial():
         np.testing.assert_allclose(model.predict(obs, actions), obs + 0.5 * obs**2 + shift[:, a], atol=1e-6)
 
 
+def test_forward_model_unlearns_its_recent_transitions_exactly():
+    """`forget_recent` takes back the last `recent` transitions a trial learned (and no more):
+    its statistics and fit are then those of a model that never saw them; after `set_stats`
+    there is nothing of the new statistics to take back."""
+    rng = np.random.default_rng(1)
+    data = [(rng.normal(size=(2, 3)), rng.integers(2, size=2), rng.normal(size=(2, 3))) for _ in range(40)]
+    full, short = ForwardModel(2, 3, 2, recent=5), ForwardModel(2, 3, 2, recent=5)
+    for k, (obs, actions, nxt) in enumerate(data):
+        full.add(obs, actions, nxt)
+        short.add(obs, actions, nxt, mask=np.array([True, k < 35]))
+    full.forget_recent(1)
+    short.refit()
+    np.testing.assert_allclose(full.xtx[1], short.xtx[1], atol=1e-9)
+    np.testing.assert_allclose(full.xty[1], short.xty[1], atol=1e-9)
+    np.testing.assert_allclose(full.weights[1], short.weights[1], atol=1e-9)
+    assert full.count[1].tolist() == short.count[1].tolist() and full.count[0].sum() == 40
+    stats = (full.weights[0].copy(), full.xtx[0].copy(), full.xty[0].copy())
+    full.set_stats(0, *stats)
+    full.forget_recent(0)  # nothing learned since the statistics were set
+    np.testing.assert_array_equal(full.xtx[0], stats[1])
+
+
 def transitions(env, steps, rng, obs):
     out = []
     for _ in range(steps):

@@ -179,6 +179,32 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
         assert rose["context"] == 0 and min(rose["rise"]) > 4.0  # the same context, noisier readings
 
 
+def test_the_noisy_transitions_the_alarm_came_on_are_unlearned():
+    """Noise rises: the forward model forgets the transitions it learned in the detector's last
+    window before the alarm, so its statistics are again ones it had before the noise (draw
+    6607: one noisy transition learned moved the cart position's prediction 25-fold its quiet
+    error, the quiet world after the noise then looked changed, and a bias fitted on the cart
+    position was adopted; A2 took 259 epochs, DDQN 224)."""
+    stats: dict[int, np.ndarray] = {}  # the model's statistics before step k
+
+    def switch(k, learner, env):
+        if k == 1800:  # step 1800 is the first noisy one
+            env.set_noisy(True)
+        stats[k] = learner.model.xtx.copy()
+
+    learner, _ = _capa_beside_noise(1900, switch)
+    for trial in (0, 1):
+        rose = next(e for e in learner.events if e["trial"] == trial and e["event"] == "noise")
+        assert rose["noise"] == "rose" and rose["step"] > 1800
+        now = learner.model.xtx[trial]
+        # (unlearned by subtraction: equal to rounding, not bit for bit)
+        gap = {k: np.abs(xtx[trial] - now).max() / np.abs(now).max() for k, xtx in stats.items() if k <= 1801}
+        closest = min(gap, key=gap.__getitem__)
+        assert gap[closest] < 1e-12 and closest <= 1800  # as before the first noisy step
+        assert gap[1801] > 1e-9  # which moved them
+        assert np.array_equal(learner.library[trial][rose["context"]].xtx, now)
+
+
 def test_a_short_probe_that_cannot_tell_noise_goes_on_to_full_length():
     """After a false alarm the next probe is 10 transitions, too few to tell noise from a
     change: it goes on to the full 20 before deciding, and then says noise."""

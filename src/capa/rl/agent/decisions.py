@@ -86,7 +86,7 @@ class Decisions:
         )
 
     def _load(self, t: int, ctx: Context) -> None:
-        self.model.weights[t], self.model.xtx[t], self.model.xty[t] = ctx.weights, ctx.xtx, ctx.xty
+        self.model.set_stats(t, ctx.weights, ctx.xtx, ctx.xty)
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
         with torch.no_grad():
             for p, saved in zip(params, ctx.policy):
@@ -183,6 +183,11 @@ class Decisions:
                 # not explain it either (a model extrapolating into new states would absorb
                 # them): the noise rose.
                 kind = "noise"
+                # The model learned the transitions the alarm came on, noisy ones: unlearned, or
+                # the world after the noise would look changed (one such transition moved the
+                # cart position's prediction 25-fold its quiet error's standard deviation).
+                self.model.forget_recent(t)
+                current = self.library[t][self.context[t]] = self._snapshot(t)
                 if not self.detector.quiet[t]:
                     self.before_noise[t] = current
                 self.detector.raise_noise(t, rise)
@@ -259,9 +264,7 @@ class Decisions:
     def _start_new(self, t: int, best: Explanation) -> None:
         """Nothing stored explains the change: a new context, its policy from the most similar."""
         self._load(t, self.library[t][best.context])
-        self.model.xtx[t] = 0.0
-        self.model.xty[t] = 0.0
-        self.model.weights[t] = 0.0
+        self.model.clear(t)
         self.detector.reset_calibration(np.arange(self.trials) == t)
         self.context[t], self.perm[t] = -1, self.perms[best.perm]
         self._set_sensors(t, best.sensors)

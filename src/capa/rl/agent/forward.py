@@ -47,13 +47,22 @@ def jacobians(obs: np.ndarray, weights: np.ndarray) -> np.ndarray:
 
 
 class ForwardModel:
-    def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6) -> None:
+    """Per trial and action, ridge regression from running sufficient statistics. The last
+    `recent` transitions each trial learned are kept too, so that they can be unlearned
+    (`forget_recent`): those a detector alarmed on came from a world that may have changed."""
+
+    def __init__(self, trials: int, obs_dim: int, n_actions: int, ridge: float = 1e-6, recent: int = 0) -> None:
         self.trials, self.obs_dim, self.n_actions, self.ridge = trials, obs_dim, n_actions, ridge
         f = 1 + obs_dim + obs_dim * (obs_dim + 1) // 2
         self.xtx = np.zeros((trials, n_actions, f, f))
         self.xty = np.zeros((trials, n_actions, f, obs_dim))
         self.count = np.zeros((trials, n_actions), dtype=np.int64)
         self.weights = np.zeros((trials, n_actions, f, obs_dim))
+        self.recent = recent
+        self._phi = np.zeros((trials, recent, f))
+        self._delta = np.zeros((trials, recent, obs_dim))
+        self._action = np.zeros((trials, recent), dtype=np.int64)
+        self._learned = np.zeros(trials, dtype=np.int64)  # transitions learned since the statistics were set
 
     def add(self, obs: np.ndarray, actions: np.ndarray, next_obs: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Accumulate one transition per trial (where `mask`)."""
@@ -66,6 +75,32 @@ class ForwardModel:
         self.xtx[rows, a] += phi[:, :, None] * phi[:, None, :]
         self.xty[rows, a] += phi[:, :, None] * delta[:, None, :]
         self.count[rows, a] += 1
+        if self.recent:
+            slot = self._learned[rows] % self.recent
+            self._phi[rows, slot], self._delta[rows, slot], self._action[rows, slot] = phi, delta, a
+        self._learned[rows] += 1
+
+    def set_stats(self, t: int, weights: np.ndarray, xtx: np.ndarray, xty: np.ndarray) -> None:
+        """Trial t's model is another's (a stored context's; zeros: a new one): nothing recent to unlearn."""
+        self.weights[t], self.xtx[t], self.xty[t] = weights, xtx, xty
+        self._learned[t] = 0
+
+    def clear(self, t: int) -> None:
+        """Trial t's model starts from nothing (a new context's)."""
+        self.set_stats(t, np.zeros_like(self.weights[t]), np.zeros_like(self.xtx[t]), np.zeros_like(self.xty[t]))
+
+    def forget_recent(self, t: int) -> None:
+        """Unlearn the last `recent` transitions trial t learned (fewer if its statistics were
+        set since), and refit it."""
+        n = int(min(self._learned[t], self.recent))
+        for k in range(n):
+            slot = int((self._learned[t] - 1 - k) % self.recent)
+            phi, a = self._phi[t, slot], int(self._action[t, slot])
+            self.xtx[t, a] -= np.outer(phi, phi)
+            self.xty[t, a] -= np.outer(phi, self._delta[t, slot])
+            self.count[t, a] -= 1
+        self._learned[t] = 0
+        self.refit(np.arange(self.trials) == t)
 
     def refit(self, mask: np.ndarray | None = None) -> None:
         rows = np.arange(self.trials) if mask is None else np.flatnonzero(mask)

@@ -105,7 +105,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         ddqn = {f.name: getattr(c, f.name) for f in fields(DDQNConfig)}
         self.policy = DDQNLearner(DDQNConfig(**ddqn), trials, obs_dim, n_actions, seeds)
         self.dreaming = TrialStreams(seeds, DREAM)  # only a dreaming trial draws from its stream
-        self.model = ForwardModel(trials, obs_dim, n_actions)
+        self.model = ForwardModel(trials, obs_dim, n_actions, recent=c.window)
         self.imagination = Imagination(trials, obs_dim)
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
         # Whether the policy copes; a new context decided while it did waits there (`Coping`).
