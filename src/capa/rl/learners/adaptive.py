@@ -19,7 +19,8 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   is raised to `novelty_er` (off by default) - at once if the policy is failing, else when it
   starts to.
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
-  the model stops learning from noisy readings; when the noise falls, a policy that coped
+  the model stops learning from noisy readings, and unlearns those the alarm came on (its last
+  `window` transitions); when the noise falls, a policy that coped
   before it and has stopped coping since is put back as it was when the noise rose.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
   the time limit its policy stops updating, and starts again when fewer than half of its last
