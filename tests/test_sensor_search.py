@@ -229,3 +229,32 @@ def test_a_fitted_correction_the_next_transitions_contradict_is_not_adopted(cali
     learner, (waiting, decided) = _decide_on(calibrated, first, then)
     assert waiting == []
     assert [e["event"] for e in decided] != ["remap"] and learner.sensors[0].is_identity
+
+
+def _decided(learner, change, seeds):
+    """Trial 0's first decision on probes of `change` (a second probe if the first was fitted):
+    the events and the learner after them."""
+    parts = [_probe({"change": change}, inverted=True, steps=20, seed=seed) for seed in seeds]
+    learner, decided = _decide_on(learner, *parts)
+    return next(part for part in decided if part), learner
+
+
+def test_a_sensor_fault_beside_a_dynamics_change_is_read_through_by_the_new_context(calibrated):
+    """Draw 7136's `scale=0:1.903+length=2.336` (5 of its 13 harmful responses): no correction
+    explains the probe, the pole being longer too, but one on the cart position cuts its
+    surprise over tenfold, on the transitions after its probe as well: the new context reads
+    through it instead of relearning the rescaled reading with the new dynamics. The position's
+    offset is left alone (its fit drifted to 13-36 m: nothing depends on where the cart is)."""
+    events, learner = _decided(calibrated, "scale=0:1.903+length=2.336", (7, 8))
+    assert [e["event"] for e in events] == ["new"], events
+    sensors = learner.sensors[0]
+    assert sensors.altered == 1 and sensors.gain[0] == pytest.approx(1 / 1.903, abs=0.02)
+    assert sensors.bias == (0.0,) * 4
+
+
+@pytest.mark.parametrize("change", ["length=2.336", "gravity=3.334", "friction=0.3", "force_left=0.269"])
+def test_a_pure_dynamics_change_gets_a_new_context_reading_as_before(calibrated, change):
+    """A longer pole is imitated by gains on two readings (the angle and its rate), which a
+    partial correction may not be; heavier gravity, friction, a weak push: no correction."""
+    events, learner = _decided(calibrated, change, (7, 8))
+    assert events[0]["event"] == "new" and learner.sensors[0].is_identity, events

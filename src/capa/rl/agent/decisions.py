@@ -138,21 +138,39 @@ class Decisions:
                 gradual = True
                 self._start_new(t, now)
         else:
+            # A one-reading correction that explains most of the change but not all of it: a
+            # sensor fault beside a change of the dynamics, which a new context reads through.
+            partial: Explanation | None = None
             if not explains(best):
                 # A fitted correction must predict the probe within the context's own threshold
                 # (a fit can always lower a surprise by some factor), and then the transitions
                 # that follow, which it was not fitted on: a short probe of a changed gravity
                 # is fitted by a bias on the pole's angle, of one sign on one probe and of the
-                # other on the next, and a policy shown angles shifted so is harmed.
+                # other on the next, and a policy shown angles shifted so is harmed. A partial
+                # one must cut the surprise `explain_ratio`-fold on both, and alter one reading:
+                # two gains, on the angle and its rate, imitate a longer pole (x2.3 cut the
+                # surprise 30- to 400-fold on constructed probes, where one reading's correction
+                # cut a pure dynamics change's 3.5-fold at most: a bias on the angle, gravity x3.3).
                 enough = library[best.context].threshold
+
+                def partly(fit: Explanation, surprise: float, failed: float) -> bool:
+                    return _readings_changed(fit.sensors, now.sensors) == 1 and surprise <= c.explain_ratio * failed
+
                 if pending is not None:
                     fit, fitted_on = pending
-                    fresh = self._surprise(library, fit, probe.after(fitted_on), hold)
+                    after = probe.after(fitted_on)
+                    fresh = self._surprise(library, fit, after, hold)
                     if fresh <= enough:
                         best = replace(fit, surprise=fresh)
+                    elif partly(fit, fresh, self._surprise(library, now, after, hold)):
+                        partial = replace(fit, surprise=fresh)
                 else:
-                    found = refine(library, probe, self.perms, [best, *others], dims, enough, hold, free=free)
-                    if found is not None and found.surprise <= enough and not same(found):
+                    candidates = [best, *others]
+                    found = refine(library, probe, self.perms, candidates, dims, enough, hold, free=free)
+                    if found is not None and found.surprise > enough:
+                        found = refine(library, probe, self.perms, candidates, dims, enough, hold, free=free, most=1)
+                        found = found if found is not None and partly(found, found.surprise, failing) else None
+                    if found is not None and not same(found):
                         self.fitted[t] = (found, len(probe.obs))
                         self._probe_on(t, probe, len(probe.obs) + c.probe)
                         return
@@ -177,7 +195,7 @@ class Decisions:
                 self.context[t], self.perm[t] = best.context, self.perms[best.perm]
                 self._set_sensors(t, best.sensors)
                 self.delay[t] = best.delay
-            elif ((rise := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
+            elif partial is None and ((rise := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
                 # Nothing explains the probe, noise on the readings would (`agent.noise`: the
                 # current explanation, its readings noisier), and learning from the probe does
                 # not explain it either (a model extrapolating into new states would absorb
@@ -197,9 +215,9 @@ class Decisions:
                 # The most similar context's policy, but no relabelling, rewiring or delay that
                 # failed to explain the probe: those of the explanation the agent had.
                 adopted = (
-                    best
-                    if best.surprise <= c.explain_ratio * failing
-                    else replace(now, context=best.context, surprise=best.surprise)
+                    partial
+                    or (best if best.surprise <= c.explain_ratio * failing else None)
+                    or replace(now, context=best.context, surprise=best.surprise)
                 )
                 self._start_new(t, adopted)
                 best = adopted
@@ -275,3 +293,8 @@ class Decisions:
         self.novel[t] = True
         if not self.settled[t]:
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
+
+
+def _readings_changed(a: Sensors, b: Sensors) -> int:
+    """How many readings two sensor maps read differently."""
+    return sum(x != y for x, y in zip(zip(a.order, a.gain, a.bias), zip(b.order, b.gain, b.bias)))

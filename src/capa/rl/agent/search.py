@@ -168,6 +168,7 @@ def refine(
     hold: Hold = None,
     tries: int = 3,
     free: np.ndarray | None = None,
+    most: int = MAX_ALTERED,
 ) -> Explanation | None:
     """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
     one reading at a time, the suspects first, then, if none of those brings the surprise to
@@ -179,21 +180,27 @@ def refine(
     is out of line. Never more than two: a gain of 1.1 on every reading imitates a heavier
     pole's slower motion, and a dynamics change is not a sensor fault.
     A later candidate wins only if it predicts twice as well: the cart-pole's mirror image
-    (every reading negated, the actions swapped) fits as well, and the plainer map is kept."""
+    (every reading negated, the actions swapped) fits as well, and the plainer map is kept.
+    A fit whose bias is beyond belief (`_plausible`) is fitted again with its gains alone: the
+    offset of a reading nothing depends on cannot be told, its scale can (a rescaled cart
+    position's fit drifted to offsets of 13-36 m, its gain right at 0.53). `most` = 1 fits one
+    reading at a time only."""
     if not dims:
         return None
     free = np.ones(len(candidates[0].sensors.order), dtype=bool) if free is None else free
     others = [int(i) for i in np.flatnonzero(free) if i not in dims]
     pairs = list(combinations(dims, MAX_ALTERED)) + [(d, o) for d in dims for o in others]
     best: Explanation | None = None
-    for level in ([[d] for d in dims + others], [list(pair) for pair in pairs]):
+    for level in ([[d] for d in dims + others], [list(pair) for pair in pairs])[:most]:
         for subset in level:
             for e in candidates[:tries]:
                 ctx = contexts[e.context]
                 obs, labels, nxt = probe.part(perms[e.perm], e.delay)
                 fitted, value = fit_affine(ctx.weights, ctx.variance, labels, obs, nxt, e.sensors, subset, hold)
                 if not _plausible(fitted, obs):
-                    continue
+                    fitted, value = fit_affine(
+                        ctx.weights, ctx.variance, labels, obs, nxt, e.sensors, subset, hold, biases=False
+                    )
                 if best is None or value < best.surprise / 2:
                     best = Explanation(e.context, e.perm, fitted, value, e.delay)
         if best is not None and best.surprise <= enough:

@@ -150,21 +150,23 @@ def fit_affine(
     dims: list[int],
     hold: Hold = None,
     iterations: int = 12,
+    biases: bool = True,
 ) -> tuple[Sensors, float]:
     """`base` with a gain and a bias per reading in `dims` fitted to the probe (damped
-    Gauss-Newton), and its surprise."""
+    Gauss-Newton), and its surprise; `biases` False fits the gains alone."""
     d = len(base.order)
-    theta = np.array([1.0] * len(dims) + [0.0] * len(dims))  # gain factors, then biases
+    theta = np.array([1.0] * len(dims) + [0.0] * len(dims) * biases)  # gain factors, then biases
 
     def make(params: np.ndarray) -> Sensors:
         gain, bias = list(base.gain), list(base.bias)
         for i, dim in enumerate(dims):
             gain[dim] = base.gain[dim] * float(np.clip(params[i], *GAIN_RANGE))
-            bias[dim] = base.bias[dim] + float(params[len(dims) + i])
+            if biases:
+                bias[dim] = base.bias[dim] + float(params[len(dims) + i])
         return Sensors(base.order, tuple(gain), tuple(bias))
 
     scale = np.maximum(np.abs(obs[:, [base.order[i] for i in dims]]).mean(axis=0), 1e-3)
-    units = np.concatenate([np.ones(len(dims)), scale])  # a gain in 1s, a bias in the reading's size
+    units = np.concatenate([np.ones(len(dims)), scale if biases else []])  # a gain in 1s, a bias in the reading's size
     start = theta.copy()
 
     def residuals(params_list: list[np.ndarray]) -> np.ndarray:
