@@ -15,7 +15,9 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   best is what the agent already had and within `tolerance` times its threshold, the alarm
   was false and the threshold widens to the probe's surprise.
 - Otherwise a new context starts: the old one is stored, the model learns from nothing, the
-  detector recalibrates, the policy starts from the best-explaining context's, and exploration
+  detector recalibrates, the policy starts from the best-explaining context's (read through a
+  one-reading correction that cut the surprise `explain_ratio`-fold on the probe and the
+  transitions after it: a sensor fault beside a dynamics change), and exploration
   is raised to `novelty_er` (off by default) - at once if the policy is failing, else when it
   starts to.
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
