@@ -13,7 +13,7 @@ import torch
 from capa.rl.agent import noise
 from capa.rl.agent.contexts import Context, absorbed_surprise
 from capa.rl.agent.forward import jacobians, predict_rows
-from capa.rl.agent.search import Explanation, Probe, refine, search
+from capa.rl.agent.search import MAX_ALTERED, Explanation, Probe, refine, search
 from capa.rl.agent.sensors import readings, surprises
 
 if TYPE_CHECKING:
@@ -165,11 +165,13 @@ class Decisions:
                     elif partly(fit, fresh, self._surprise(library, now, after, hold)):
                         partial = replace(fit, surprise=fresh)
                 else:
-                    candidates = [best, *others]
-                    found = refine(library, probe, self.perms, candidates, dims, enough, hold, free=free)
-                    if found is not None and found.surprise > enough:
-                        found = refine(library, probe, self.perms, candidates, dims, enough, hold, free=free, most=1)
-                        found = found if found is not None and partly(found, found.surprise, failing) else None
+                    args = (library, probe, self.perms, [best, *others], dims, enough, hold)
+                    single = refine(*args, free=free, altered=(1,))
+                    found = single
+                    if single is not None and single.surprise > enough:
+                        found = refine(*args, free=free, altered=(MAX_ALTERED,), start=single)
+                        if found is None or found.surprise > enough:  # none explains it: one reading's may in part
+                            found = single if partly(single, single.surprise, failing) else None
                     if found is not None and not same(found):
                         self.fitted[t] = (found, len(probe.obs))
                         self._probe_on(t, probe, len(probe.obs) + c.probe)

@@ -168,7 +168,8 @@ def refine(
     hold: Hold = None,
     tries: int = 3,
     free: np.ndarray | None = None,
-    most: int = MAX_ALTERED,
+    altered: tuple[int, ...] = (1, MAX_ALTERED),
+    start: Explanation | None = None,
 ) -> Explanation | None:
     """The first `tries` candidates with a gain and a bias fitted (`sensors.fit_affine`) for
     one reading at a time, the suspects first, then, if none of those brings the surprise to
@@ -183,15 +184,17 @@ def refine(
     (every reading negated, the actions swapped) fits as well, and the plainer map is kept.
     A fit whose bias is beyond belief (`_plausible`) is fitted again with its gains alone: the
     offset of a reading nothing depends on cannot be told, its scale can (a rescaled cart
-    position's fit drifted to offsets of 13-36 m, its gain right at 0.53). `most` = 1 fits one
-    reading at a time only."""
+    position's fit drifted to offsets of 13-36 m, its gain right at 0.53). `altered` names the
+    levels fitted (readings at a time); `start` is the best fit of the levels before, to go on
+    from (`refine(altered=(1,))` then `refine(altered=(2,), start=...)` is `refine()`)."""
     if not dims:
         return None
     free = np.ones(len(candidates[0].sensors.order), dtype=bool) if free is None else free
     others = [int(i) for i in np.flatnonzero(free) if i not in dims]
     pairs = list(combinations(dims, MAX_ALTERED)) + [(d, o) for d in dims for o in others]
-    best: Explanation | None = None
-    for level in ([[d] for d in dims + others], [list(pair) for pair in pairs])[:most]:
+    levels = {1: [[d] for d in dims + others], MAX_ALTERED: [list(pair) for pair in pairs]}
+    best = start
+    for level in (levels[n] for n in altered):
         for subset in level:
             for e in candidates[:tries]:
                 ctx = contexts[e.context]
