@@ -26,6 +26,14 @@ def test_several_changes_parse_print_and_combine():
     assert (p.gravity, p.length) == (PRESETS["seed"].gravity * 2, PRESETS["seed"].length * 3)
 
 
+def test_one_sensor_kind_on_several_readings():
+    true = np.array([1.0, 2.0, 3.0, 4.0], dtype=np.float32)
+    np.testing.assert_allclose(Changes.parse("scale=1:0.5+scale=3:2").read(true), [1.0, 1.0, 3.0, 8.0])
+    np.testing.assert_allclose(Changes.parse("bias=0:0.5+bias=3:-1").read(true), [1.5, 2.0, 3.0, 3.0])
+    np.testing.assert_array_equal(Changes.parse("swap=0,1+swap=2,3").read(true), [2.0, 1.0, 4.0, 3.0])
+    np.testing.assert_array_equal(Changes.parse("flip=0+flip=2").read(true), [-1.0, 2.0, -3.0, 4.0])
+
+
 def test_sensor_changes_compose_in_the_order_given():
     true = np.array([1.0, 2.0, 3.0, 4.0], dtype=np.float32)
     np.testing.assert_allclose(Changes.parse("bias=1:0.25").read(true), [1.0, 2.25, 3.0, 4.0])
@@ -42,6 +50,9 @@ def test_sensor_changes_compose_in_the_order_given():
     [
         ("invert+invert", "each kind of change at most once"),
         ("delay=30+invert+delay=30", "at most once"),
+        ("scale=2:0.5+scale=2:3", "reading 2 altered twice by scale"),
+        ("swap=0,1+swap=1,2", "reading 1 altered twice by swap"),
+        ("offset=0.1+offset=0.05", "reading 2 altered twice by offset"),
         ("offset=0.5", r"offset takes from -0.2095 to 0.2095 \(the pole counts as fallen at 0.2095 rad"),
         ("gravity=500", r"gravity takes from 0 \(excluded\) to 100"),
         ("invert+swap=0", "two readings"),

@@ -22,6 +22,7 @@ A sensor change alters what is read, never the physics or the failure test on th
 Several changes at once (`Changes`, written `invert+swap=0,2`; `--change` given twice) apply
 together: force factors multiply, delays add, physics changes apply in turn, and sensor
 changes compose in the order given (the second reads what the first made of the readings).
+Each kind comes once, but a sensor kind once per reading (`scale=0:2+scale=3:0.5`).
 """
 
 from __future__ import annotations
@@ -203,6 +204,15 @@ class Change:
     def rewires(self) -> bool:
         return self.kind in ("swap", "flip", "scale", "offset", "bias")
 
+    @property
+    def readings(self) -> frozenset[int]:
+        """The readings a sensor change alters (none for any other change)."""
+        if self.kind == "swap":
+            return frozenset(int(a) for a in self.args)
+        if self.kind in ("flip", "scale", "bias"):
+            return frozenset((int(self.args[0]),))
+        return frozenset((THETA,)) if self.kind == "offset" else frozenset()
+
     def sensors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(order, gain, bias): while the change is on, reading i is true[order[i]] * gain[i] + bias[i]."""
         order = np.arange(OBS)
@@ -257,9 +267,20 @@ class Changes:
     def __post_init__(self) -> None:
         if not self.parts:
             raise InputError("--change: give at least one change")
-        kinds = [c.kind for c in self.parts]
-        if len(set(kinds)) != len(kinds):
-            raise InputError(f"--change {self}: each kind of change at most once")
+        for i, c in enumerate(self.parts):
+            for d in self.parts[:i]:
+                if c.kind != d.kind:
+                    continue
+                # One sensor kind may alter several readings (gains on two readings); a reading
+                # altered twice by one kind (two gains on the angle) is one change written twice.
+                both = sorted(c.readings & d.readings)
+                if not c.readings:
+                    raise InputError(f"--change {self}: each kind of change at most once")
+                if both:
+                    raise InputError(
+                        f"--change {self}: reading {both[0]} altered twice by {c.kind}; "
+                        f"give each reading's {c.kind} once"
+                    )
         if not 1 <= self.ramp_steps <= MAX_RAMP_STEPS:
             raise InputError(f"--change-steps {self.ramp_steps}: out of range; from 1 to {MAX_RAMP_STEPS:,} steps")
         if self.delay > LIMITS["delay"]:
