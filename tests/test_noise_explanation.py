@@ -252,3 +252,25 @@ def test_when_noise_falls_a_policy_that_coped_before_it_is_put_back():
             torch.testing.assert_close(p.detach()[0], want)
         assert ("policy" in event) is (not copes_now)
         assert learner.settled[0]  # put back as settled, or settled all along
+
+
+def test_inverted_pushes_under_new_noise_are_relabelled_with_the_noise_risen():
+    """The pushes invert as noise of 0.05 appears: the relabelling explains what the noise
+    leaves, so the trial remaps with its readings' variances widened, rather than starting a
+    new context that keeps the old labels (5 of 5 trials did, and none met B)."""
+    rose = {}
+
+    def switch(k, learner, env):
+        if k == 1800:
+            env.set_noisy(True)
+            env.set_changed(True)
+        if k == 1899:
+            rose.update({t: bool(learner.detector.quiet[t]) for t in (0, 1)})
+
+    learner, _ = _capa_beside_noise(1900, switch)
+    for trial in (0, 1):
+        mine = [e for e in learner.events if e["trial"] == trial and e["step"] > 1800 and e["event"] != "alarm"]
+        first = mine[0]
+        assert (first["event"], first["perm"], first.get("noise")) == ("remap", [1, 0], "rose"), mine
+        assert min(first["rise"]) > 4.0 and rose[trial]  # the detector widened for the noise
+        assert learner.before_noise[trial] is learner.library[trial][first["context"]]

@@ -13,7 +13,7 @@ import torch
 from capa.rl.agent import noise
 from capa.rl.agent.contexts import Context, absorbed_surprise
 from capa.rl.agent.forward import jacobians, predict_rows
-from capa.rl.agent.search import MAX_ALTERED, Explanation, Probe, refine, search
+from capa.rl.agent.search import MAX_ALTERED, Explanation, Probe, complexity, refine, search
 from capa.rl.agent.sensors import readings, surprises
 
 if TYPE_CHECKING:
@@ -24,6 +24,9 @@ if TYPE_CHECKING:
     from capa.rl.learners.ddqn import DDQNLearner
 
 MIN_PROBE = 10  # transitions: the shortest probe, after a false alarm
+NOISY_CANDIDATES = 24  # best-scoring explanations of a probe tried with noise on the readings
+NOISY_GAIN = 0.5  # ... one of which must halve the mean squared error of some reading
+NOISY_SLACK = 1.5  # ... and raise none's more than this (noise erring alike either way)
 
 
 class DecisionSettings(Protocol):
@@ -107,6 +110,7 @@ class Decisions:
             self.library[t][self.context[t]] = current
         library, c = self.library[t], self.config
         gradual = False
+        rise: np.ndarray | None = None  # how much noisier the readings got, if noise is (part of) the explanation
         hold = (self.held[t], self.held_value[t].astype(np.float64)) if self._held_fixed[t] else None
         free = ~self.held[t] if self._held_fixed[t] else np.ones(self.held.shape[1], dtype=bool)
         mapping = int(np.flatnonzero((self.perms == self.perm[t]).all(axis=1))[0])
@@ -184,34 +188,29 @@ class Decisions:
                 self._probe_on(t, probe, c.probe)
                 return
             if errors is None:
-                identity = (
-                    (self.perms[best.perm] == np.arange(self.n_actions)).all()
-                    and best.sensors.is_identity
-                    and best.delay == 0
-                )
-                kind = "reload" if identity else "remap"
-                self._load(t, library[best.context])
-                if library[best.context].settled:
-                    self.coping.resettle(t)
-                self.detector.load(t, library[best.context].variance, library[best.context].threshold)
-                self.context[t], self.perm[t] = best.context, self.perms[best.perm]
-                self._set_sensors(t, best.sensors)
-                self.delay[t] = best.delay
-            elif partial is None and ((rise := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
+                kind = self._adopt(t, best)
+            elif partial is None and ((rise_now := noise.rise(**errors)) > 1.0).any() and absorbed > failing / 2:
                 # Nothing explains the probe, noise on the readings would (`agent.noise`: the
                 # current explanation, its readings noisier), and learning from the probe does
                 # not explain it either (a model extrapolating into new states would absorb
                 # them): the noise rose.
-                kind = "noise"
-                # The model learned the transitions the alarm came on, noisy ones: unlearned, or
-                # the world after the noise would look changed (one such transition moved the
-                # cart position's prediction 25-fold its quiet error's standard deviation).
-                self.model.forget_recent(t)
-                current = self.library[t][self.context[t]] = self._snapshot(t)
+                kind, rise = "noise", rise_now
+                current = self._unlearn_noisy(t)
                 if not self.detector.quiet[t]:
                     self.before_noise[t] = current
                 self.detector.raise_noise(t, rise)
                 best = now
+            elif partial is None and (noisy := self._noisy(library, [best, *others], now, errors, probe, hold)):
+                # Another explanation leaves errors that noise on the readings explains: a
+                # relabelling (or reload) with the readings noisier at once. Inverted pushes under
+                # noise of 0.05: the noise dwarfs what the relabelling explains, every trial
+                # started a new context keeping the old labels, and none met B.
+                self._unlearn_noisy(t)
+                best, rise = noisy
+                kind = self._adopt(t, best)
+                if not self.detector.quiet[t]:
+                    self.before_noise[t] = library[best.context]
+                self.detector.raise_noise(t, rise)
             else:
                 kind = "new"
                 # The most similar context's policy, but no relabelling, rewiring or delay that
@@ -225,7 +224,7 @@ class Decisions:
                 best = adopted
         if kind != "false alarm":
             self.probe_len[t] = c.probe
-        if kind not in ("false alarm", "noise"):
+        if kind not in ("false alarm", "noise") and rise is None:
             self.before_noise[t] = None  # another context now: what the noise interrupted is not it
         event = {
             "trial": t,
@@ -239,7 +238,7 @@ class Decisions:
         }
         if gradual:
             event["gradual"] = True
-        if kind == "noise":
+        if rise is not None and kind != "false alarm":
             risen = np.flatnonzero(rise > 1.0)
             event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
         if kind != "false alarm":
@@ -248,6 +247,59 @@ class Decisions:
             self.coping.wait(t, event)  # declared if the policy stops coping
         else:
             self.events.append(event)
+
+    def _noisy(
+        self,
+        library: list[Context],
+        candidates: list[Explanation],
+        now: Explanation,
+        failed: dict,
+        probe: Probe,
+        hold: Hold,
+    ) -> tuple[Explanation, np.ndarray] | None:
+        """The simplest of the probe's best-scoring explanations (other than `now`, whose errors
+        are `failed`: `_errors`) whose errors noise on the readings explains (`noise.rise`), with the rise;
+        None if none's do. Noise on a reading whose quiet error is ~0 swamps every surprise, so
+        the candidates are taken by how much they change, not by their surprise; one must err
+        less than `now` on some reading (by NOISY_GAIN) and more on none (by NOISY_SLACK): a
+        delay of 1 under tripled gravity erred 10 000-fold more, and its errors passed for noise."""
+        before = (failed["errors"].astype(np.float64) ** 2).mean(axis=0)
+        ranked = sorted(candidates[:NOISY_CANDIDATES], key=lambda e: (complexity(e, self.perms), e.surprise))
+        for e in ranked:
+            if e.key() == now.key():
+                continue
+            errors = self._errors(library, e, probe, hold)
+            ratio = (errors["errors"].astype(np.float64) ** 2).mean(axis=0) / np.maximum(before, 1e-300)
+            if ratio.max() > NOISY_SLACK or ratio.min() > NOISY_GAIN:
+                continue
+            rise = noise.rise(**errors)
+            if (rise > 1.0).any():
+                return e, rise
+        return None
+
+    def _adopt(self, t: int, best: Explanation) -> str:
+        """Trial t switches to a stored context that explains the probe: "reload" as it was, or
+        "remap" through a relabelling, sensor map or delay."""
+        ctx = self.library[t][best.context]
+        identity = (
+            (self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity and best.delay == 0
+        )
+        self._load(t, ctx)
+        if ctx.settled:
+            self.coping.resettle(t)
+        self.detector.load(t, ctx.variance, ctx.threshold)
+        self.context[t], self.perm[t] = best.context, self.perms[best.perm]
+        self._set_sensors(t, best.sensors)
+        self.delay[t] = best.delay
+        return "reload" if identity else "remap"
+
+    def _unlearn_noisy(self, t: int) -> Context:
+        """The model learned the transitions the alarm came on, noisy ones: unlearned, or the
+        world after the noise would look changed (one such transition moved the cart position's
+        prediction 25-fold its quiet error's standard deviation). The context is stored again."""
+        self.model.forget_recent(t)
+        current = self.library[t][self.context[t]] = self._snapshot(t)
+        return current
 
     def _probe_on(self, t: int, probe: Probe, length: int) -> None:
         """Trial t goes on probing, its probe's transitions kept, to `length` transitions."""
