@@ -295,6 +295,31 @@ def test_a_change_recorded_harmless_is_reopened_when_the_trial_stops_coping():
     assert coping.harmless == [None]
 
 
+def test_a_waiting_change_is_declared_when_its_policy_falls_one_epoch_in_ten():
+    """The seed's rule (a mean of 195 steps over 100 epochs) cannot be met by a policy that
+    falls one epoch in ten: a change that waits on it, recorded harmless after ten epochs with
+    one fall, is reopened at its second fall, where a settled policy with nothing waiting is
+    left alone until half its epochs fall."""
+    from capa.rl.agent.coping import Coping
+
+    coping = Coping(2, settle=10)
+    yes, no = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
+    for _ in range(9):
+        coping.end_epochs(yes, no, step=0)  # they fall while they learn ...
+    for _ in range(10):
+        coping.end_epochs(no, yes, step=0)  # ... then run ten epochs to the limit: settled
+    assert coping.settled.all()
+    coping.wait(0, {"trial": 0, "step": 5, "event": "new"})
+    declared, stopped = [], []
+    for epoch in range(40):
+        fell = np.full(2, epoch % 10 == 9)
+        failing, now, events = coping.end_epochs(fell, ~fell, step=epoch)
+        declared += [(epoch, e["event"], e.get("reopened", False)) for e in events]
+        stopped.append(failing.tolist())
+    assert declared == [(9, "harmless", False), (19, "new", True)]  # falls before it waited: not counted
+    assert [s[1] for s in stopped] == [False] * 40 and coping.settled[1]
+
+
 def test_a_policy_that_stops_coping_makes_the_trial_probe_as_an_alarm_would():
     """A change the detector cannot see (a model that learnt friction errs as much without it)
     still shows in the policy's epochs: a settled trial that stops coping probes, and the probe

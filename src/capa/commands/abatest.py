@@ -85,7 +85,8 @@ def abatest(
             "sensors swap=I,J, flip=I, scale=I:K, offset=RAD (angle), bias=I:B; gravity=K, length=K, masspole=K, "
             "friction=MU; ramps drift=K (gravity to xK), drift_masspole=K, drift_length=K, drift_push=K. "
             "Readings I: 0 x, 1 v, 2 angle, 3 angular velocity. Repeat it for several changes at once "
-            "(--change invert --change swap=0,2). Default: invert (capa.rl.envs.changes)."
+            "(--change invert --change swap=0,2); each kind once, a sensor kind once per reading "
+            "(--change scale=1:0.5 --change scale=3:2). Default: invert (capa.rl.envs.changes)."
         ),
     ] = None,
     change_steps: Annotated[

@@ -5,6 +5,15 @@ when fewer than half of them did. A new context decided while the policy coped w
 (`wait`): it is declared once the policy stops coping, and after `settle` more epochs in which
 it kept coping it is recorded as harmless (a 5 % weaker push is no novelty to report). A change
 recorded harmless is reopened - declared after all - if the trial stops coping later.
+
+While a change waits or is recorded harmless, the question is whether the policy can live with
+it, and the seed's rule (a mean of 195 of 200 steps over 100 epochs) allows about one fall in
+twenty epochs: so there it stops coping once it falls in `falls` of its last 2 x `settle`
+epochs. Left alone while it fell one epoch in ten, a policy never meets the rule (gravity x2.5
+with a pole 5 times heavier: 181-194 steps a mean for 240 epochs, where DDQN met it in 116).
+Elsewhere - a settled first context, a reloaded one - half stays the bar: a policy learning
+from every fall learns from noisy falls, and from B's first falls before the change is decided
+(docs/reproduction.md, "not kept").
 """
 
 from __future__ import annotations
@@ -13,9 +22,9 @@ import numpy as np
 
 
 class Coping:
-    def __init__(self, trials: int, settle: int) -> None:
-        self.settle = settle
-        self.outcomes = np.zeros((trials, settle), dtype=bool)  # last epochs: ran to the limit?
+    def __init__(self, trials: int, settle: int, falls: int = 2) -> None:
+        self.settle, self.falls = settle, falls
+        self.outcomes = np.zeros((trials, 2 * settle), dtype=bool)  # last epochs: ran to the limit?
         self.epochs = np.zeros(trials, dtype=np.int64)
         self.settled = np.zeros(trials, dtype=bool)
         self.pending: list[dict | None] = [None] * trials  # a new context waiting to be declared
@@ -29,7 +38,9 @@ class Coping:
         self.epochs[t] = max(int(self.epochs[t]), self.settle)
 
     def wait(self, t: int, event: dict) -> None:
+        """A change decided while trial t's policy coped waits on it; falls count from now."""
         self.pending[t], self.pending_epochs[t] = event, 0
+        self.outcomes[t] = True
 
     def supersede(self, t: int) -> None:
         """A later change was decided: what waited, or was harmless, is no longer the question."""
@@ -44,11 +55,15 @@ class Coping:
         declared = np.zeros(len(done), dtype=bool)
         events: list[dict] = []
         rows = np.flatnonzero(done)
-        self.outcomes[rows, self.epochs[rows] % self.settle] = truncated[rows]
+        memory = self.outcomes.shape[1]
+        self.outcomes[rows, self.epochs[rows] % memory] = truncated[rows]
         self.epochs[rows] += 1
-        good = self.outcomes.mean(axis=1)
+        last = (self.epochs[:, None] - 1 - np.arange(self.settle)[None, :]) % memory
+        good = np.take_along_axis(self.outcomes, last, axis=1).mean(axis=1)
         self.settled |= done & (self.epochs >= self.settle) & (good == 1.0)
-        failing = self.settled & done & (good < 0.5)
+        judged = np.array([p is not None or h is not None for p, h in zip(self.pending, self.harmless)])
+        falls = (~self.outcomes).sum(axis=1)
+        failing = self.settled & done & ((good < 0.5) | (judged & (falls >= self.falls)))
         self.settled &= ~failing
         for t in np.flatnonzero(failing):
             event = self.harmless[t]

@@ -23,7 +23,8 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
   the model stops learning from noisy readings, and unlearns those the alarm came on (its last
   `window` transitions); when the noise falls, a policy that coped
-  before it and has stopped coping since is put back as it was when the noise rose.
+  before it and has stopped coping since is put back as it was when the noise rose. Noise that
+  comes with a relabelling (or rewiring, or delay) is that explanation with its readings noisier.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
   the time limit its policy stops updating, and starts again when fewer than half of its last
   `settle` epochs did (a DDQN that goes on fitting a solved task drifts away from it; what
@@ -83,6 +84,9 @@ class AdaptiveConfig(DDQNConfig):
     # after a change visits states the calibration never saw, where any model errs more).
     explain_ratio: float = 0.1
     settle: int = 10  # epochs: all at the time limit -> updates pause; under half -> resume
+    # ... and while a change decided then waits, or was recorded harmless, this many falls in
+    # the last 2 x settle epochs: the policy cannot live with it (coping.py says why)
+    falls: int = 2
     # The context that raised the alarm is still the best explanation, but even after learning
     # from the probe it is this many times over its threshold on it: the world changed in a
     # way nothing stored explains (a new context).
@@ -112,7 +116,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.imagination = Imagination(trials, obs_dim)
         self.dreamt = np.zeros(trials, dtype=np.int64)  # policy updates on imagined transitions
         # Whether the policy copes; a new context decided while it did waits there (`Coping`).
-        self.coping = Coping(trials, c.settle)
+        self.coping = Coping(trials, c.settle, c.falls)
         self.detector = ErrorDetector(
             DetectorConfig(window=c.window, calibration=c.calibration, margin=c.margin), trials, obs_dim
         )
