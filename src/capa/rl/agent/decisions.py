@@ -24,7 +24,7 @@ if TYPE_CHECKING:
     from capa.rl.learners.ddqn import DDQNLearner
 
 MIN_PROBE = 10  # transitions: the shortest probe, after a false alarm
-NOISY_CANDIDATES = 24  # best-scoring explanations of a probe tried with noise on the readings
+NOISY_CANDIDATES = 24  # simplest explanations of a probe tried with noise on the readings
 NOISY_GAIN = 0.5  # ... one of which must halve the mean squared error of some reading
 NOISY_SLACK = 1.5  # ... and raise none's more than this (noise erring alike either way)
 
@@ -257,15 +257,28 @@ class Decisions:
         probe: Probe,
         hold: Hold,
     ) -> tuple[Explanation, np.ndarray] | None:
-        """The simplest of the probe's best-scoring explanations (other than `now`, whose errors
-        are `failed`: `_errors`) whose errors noise on the readings explains (`noise.rise`), with the rise;
+        """The simplest of the probe's explanations (other than `now`, whose errors are `failed`:
+        `_errors`) whose errors noise on the readings explains (`noise.rise`), with the rise;
         None if none's do. Noise on a reading whose quiet error is ~0 swamps every surprise, so
-        the candidates are taken by how much they change, not by their surprise; one must err
+        the candidates are taken by how much they change, then by surprise (taken by surprise,
+        inverted pushes were read as inverted pushes with the cart position and the angle
+        swapped, those two readings' equal noise hiding the swap); one must err
         less than `now` on some reading (by NOISY_GAIN) and more on none (by NOISY_SLACK): a
         delay of 1 under tripled gravity erred 10 000-fold more, and its errors passed for noise."""
         before = (failed["errors"].astype(np.float64) ** 2).mean(axis=0)
-        ranked = sorted(candidates[:NOISY_CANDIDATES], key=lambda e: (complexity(e, self.perms), e.surprise))
-        for e in ranked:
+        # Every stored context under every relabelling, with the sensor map and delay the agent
+        # has: the search keeps a few maps per relabelling by surprise, which noise decides.
+        plain = [
+            replace(e, surprise=self._surprise(library, e, probe, hold))
+            for e in (
+                Explanation(k, j, now.sensors, 0.0, now.delay)
+                for k in range(len(library))
+                for j in range(len(self.perms))
+            )
+        ]
+        unique = {e.key(): e for e in [*plain, *candidates]}
+        ranked = sorted(unique.values(), key=lambda e: (complexity(e, self.perms), e.surprise))
+        for e in ranked[:NOISY_CANDIDATES]:
             if e.key() == now.key():
                 continue
             errors = self._errors(library, e, probe, hold)
