@@ -45,7 +45,6 @@ class DecisionSettings(Protocol):
 class Decisions:
     config: DecisionSettings
     trials: int
-    n_actions: int
     steps: int
     policy: DDQNLearner
     model: ForwardModel
@@ -224,7 +223,7 @@ class Decisions:
                 best = adopted
         if kind != "false alarm":
             self.probe_len[t] = c.probe
-        if kind not in ("false alarm", "noise") and rise is None:
+        if kind != "false alarm" and rise is None:
             self.before_noise[t] = None  # another context now: what the noise interrupted is not it
         event = {
             "trial": t,
@@ -238,7 +237,7 @@ class Decisions:
         }
         if gradual:
             event["gradual"] = True
-        if rise is not None and kind != "false alarm":
+        if rise is not None:
             risen = np.flatnonzero(rise > 1.0)
             event |= {"noise": "rose", "readings": risen.tolist(), "rise": rise[risen].tolist()}
         if kind != "false alarm":
@@ -294,9 +293,6 @@ class Decisions:
         """Trial t switches to a stored context that explains the probe: "reload" as it was, or
         "remap" through a relabelling, sensor map or delay."""
         ctx = self.library[t][best.context]
-        identity = (
-            (self.perms[best.perm] == np.arange(self.n_actions)).all() and best.sensors.is_identity and best.delay == 0
-        )
         self._load(t, ctx)
         if ctx.settled:
             self.coping.resettle(t)
@@ -304,7 +300,7 @@ class Decisions:
         self.context[t], self.perm[t] = best.context, self.perms[best.perm]
         self._set_sensors(t, best.sensors)
         self.delay[t] = best.delay
-        return "reload" if identity else "remap"
+        return "remap" if complexity(best, self.perms) else "reload"
 
     def _unlearn_noisy(self, t: int) -> Context:
         """The model learned the transitions the alarm came on, noisy ones: unlearned, or the

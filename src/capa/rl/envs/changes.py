@@ -271,12 +271,11 @@ class Changes:
             for d in self.parts[:i]:
                 if c.kind != d.kind:
                     continue
-                # One sensor kind may alter several readings (gains on two readings); a reading
-                # altered twice by one kind (two gains on the angle) is one change written twice.
-                both = sorted(c.readings & d.readings)
                 if not c.readings:
                     raise InputError(f"--change {self}: each kind of change at most once")
-                if both:
+                # One sensor kind may alter several readings (gains on two readings); a reading
+                # altered twice by one kind (two gains on the angle) is one change written twice.
+                if both := sorted(c.readings & d.readings):
                     raise InputError(
                         f"--change {self}: reading {both[0]} altered twice by {c.kind}; "
                         f"give each reading's {c.kind} once"
