@@ -267,6 +267,9 @@ def _explained(event: dict) -> str:
         return f"noise rose on readings {', '.join(map(str, event.get('readings', [])))}"
     if kind == "harmless":
         return "the policy kept coping: recorded harmless"
+    if kind == "plan":
+        acts = event.get("planner") == "acts"
+        return "acting by the planner" if acts else "the planner did not cope: the policy acts"
     said = []
     perm = event.get("perm") or []
     if perm and perm != sorted(perm):

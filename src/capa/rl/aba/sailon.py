@@ -28,7 +28,7 @@ def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None
     found = []
     for i, event in enumerate(events):
         if event["event"] == "alarm" and lo < event["step"] <= hi:
-            decision = next((e["event"] for e in events[i + 1 :] if e["event"] != "alarm"), None)
+            decision = next((e["event"] for e in events[i + 1 :] if e["event"] not in ("alarm", "plan")), None)
             found.append((event, decision))
     return found
 

@@ -32,6 +32,8 @@ class Context:
     # until it stops coping (training it on a replay full of the other context's transitions
     # would undo it: A2 after a long B).
     settled: bool = False
+    # Its inherited policy did not cope there, so the trial acts by the planner (agent.planner).
+    planned: bool = False
 
 
 def all_permutations(n_actions: int) -> np.ndarray:

@@ -20,6 +20,7 @@ if TYPE_CHECKING:
     from capa.rl.agent.coping import Coping
     from capa.rl.agent.detector import ErrorDetector
     from capa.rl.agent.forward import ForwardModel
+    from capa.rl.agent.planner import PlannerRecord
     from capa.rl.agent.sensors import Hold, Sensors
     from capa.rl.learners.ddqn import DDQNLearner
 
@@ -62,6 +63,8 @@ class Decisions:
     before_noise: list[Context | None]
     events: list[dict]
     novel: np.ndarray
+    planning: np.ndarray
+    plans: PlannerRecord
     held: np.ndarray
     held_value: np.ndarray
     _held_fixed: np.ndarray
@@ -85,10 +88,13 @@ class Decisions:
             threshold=float(self.detector.threshold[t]),
             policy=[p.detach()[t].clone() for p in params],
             settled=bool(self.settled[t]),
+            planned=bool(self.planning[t]),
         )
 
     def _load(self, t: int, ctx: Context) -> None:
         self.model.set_stats(t, ctx.weights, ctx.xtx, ctx.xty)
+        self.planning[t] = ctx.planned
+        self.plans.reset(t)
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
         with torch.no_grad():
             for p, saved in zip(params, ctx.policy):
@@ -354,6 +360,7 @@ class Decisions:
         # Explore more only where the policy does not cope: one that keeps succeeding in the
         # new situation (a weaker push it can live with) is left alone until it fails.
         self.novel[t] = True
+        self.planning[t] = not self.settled[t]
         if not self.settled[t]:
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
 

@@ -19,7 +19,8 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   one-reading correction that cut the surprise `explain_ratio`-fold on the probe and the
   transitions after it: a sensor fault beside a dynamics change), and exploration
   is raised to `novelty_er` (off by default) - at once if the policy is failing, else when it
-  starts to.
+  starts to. Where the inherited policy does not cope there, the trial acts by looking ahead
+  with the new context's model (`agent.planner`) while the policy learns from what it does.
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
   the model stops learning from noisy readings, and unlearns those the alarm came on (its last
   `window` transitions); when the noise falls, a policy that coped
@@ -53,6 +54,7 @@ from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
+from capa.rl.agent.planner import PlannerRecord, plan
 from capa.rl.agent.search import MAX_DELAY, Explanation
 from capa.rl.agent.sensors import Sensors
 from capa.rl.learners.base import LearnerDefaults
@@ -99,6 +101,12 @@ class AdaptiveConfig(DDQNConfig):
     # one dream per update and 9/10 without (docs/reproduction.md, "Dyna off").
     dyna_after: int = 200
     dyna_updates: int = 0
+    # Where a new context's inherited policy does not cope, the trial acts by looking ahead
+    # `plan_horizon` steps with the context's forward model (capa.rl.agent.planner), once the
+    # model has learned from `plan_after` transitions there; 0: the policy acts, as before.
+    plan_horizon: int = 12
+    plan_after: int = 200
+    plan_beam: int = 64  # prefixes the planner's search keeps at each step ahead
 
 
 class AdaptiveLearner(Decisions, LearnerDefaults):
@@ -136,6 +144,9 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
         self.novel = np.zeros(trials, dtype=bool)  # in a new context whose policy has not settled
+        self.planning = np.zeros(trials, dtype=bool)  # a new context whose inherited policy did not cope
+        self.plan_acted = np.zeros(trials, dtype=bool)  # the planner chose the last action
+        self.plans = PlannerRecord(trials, c.settle)
         self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
         self.obs_hi = np.full((trials, obs_dim), -np.inf)
         self.held = np.zeros((trials, obs_dim), dtype=bool)  # fixed once the first calibration ends
@@ -175,8 +186,24 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         if self.delay.any():  # the action acts on the state `delay` steps ahead
             seen = self.history.ahead(self.model, seen, self.delay)
         self._labels = self.policy.act(seen)
+        ready = self._planned()
+        for t in np.flatnonzero(ready & ~self.plan_acted):
+            self.events.append({"trial": int(t), "step": self.steps, "event": "plan", "planner": "acts"})
+        self.plan_acted = ready
+        if ready.any():
+            c, rows = self.config, np.flatnonzero(ready)
+            lo, hi = self.imagination.lo[rows], self.imagination.hi[rows]
+            self._labels[rows] = plan(self.model.weights[rows], seen[rows], lo, hi, c.plan_horizon, c.plan_beam)
         self.history.push(self._labels)
         return self.perm[np.arange(self.trials), self._labels]
+
+    def _planned(self) -> np.ndarray:
+        """Trials that act by the planner: in a context that plans, whose model has learned from
+        `plan_after` transitions there and from twice as many per action as it has features."""
+        if not self.config.plan_horizon or not self.planning.any():
+            return np.zeros(self.trials, dtype=bool)
+        learned = self.model.xtx[:, :, 0, 0].min(axis=1)  # the constant feature's sum: transitions
+        return self.planning & (self.in_context >= self.config.plan_after) & (learned >= 2 * self.model.xtx.shape[-1])
 
     def observe(
         self,
@@ -254,10 +281,14 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
             return
         failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps)
         self.events += events
+        for t in np.flatnonzero(self.plans.end_epochs(self.plan_acted, terminated | truncated, truncated)):
+            self.planning[t] = self.plan_acted[t] = False
+            self.events.append({"trial": int(t), "step": self.steps, "event": "plan", "planner": "dropped"})
         # Explore more where a new context's inherited policy stopped coping, or a change that
         # waited on the policy is declared now.
         explore = (failing & self.novel) | declared
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
+        self.planning |= explore & ~self.plans.dropped
         self.novel = (self.novel | declared) & ~self.settled
         # A policy that stopped coping is a sign of change the detector may not see (a model
         # that learnt friction errs as much without it): the trial probes as after an alarm,

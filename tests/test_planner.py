@@ -1,0 +1,168 @@
+"""Acting by the forward model where a new context's inherited policy does not cope
+(`capa.rl.agent.planner`): the search, its judge, and where the learner uses it."""
+
+import itertools
+
+import numpy as np
+
+from capa.rl.aba import report, sailon
+from capa.rl.agent.forward import ForwardModel, predict_rows
+from capa.rl.agent.planner import PlannerRecord, plan
+from capa.rl.agent.search import Explanation
+from capa.rl.agent.sensors import Sensors
+from capa.rl.envs.cartpole_aba import CartPoleABA
+from capa.rl.learners import make_config, make_learner
+
+
+def test_the_planner_steers_towards_the_middle_of_the_survived_envelope():
+    # One reading, features [1, s, s^2]: action 0 moves it by -0.1, action 1 by +0.1.
+    weights = np.zeros((1, 2, 3, 1))
+    weights[0, 0, 0, 0], weights[0, 1, 0, 0] = -0.1, 0.1
+    weights = np.repeat(weights, 3, axis=0)
+    obs = np.array([[1.0], [-1.0], [1.0]])
+    lo = np.array([[-2.0], [-2.0], [0.0]])
+    hi = np.array([[2.0], [2.0], [4.0]])  # the third's middle is 2: from 1 it goes up
+    assert plan(weights, obs, lo, hi, horizon=3, beam=64).tolist() == [0, 1, 1]
+
+
+def test_a_held_reading_costs_nothing_and_an_unseen_envelope_is_no_goal():
+    weights = np.zeros((1, 2, 6, 2))  # two readings; action 1 moves reading 0 by +0.1
+    weights[0, 1, 0, 0] = 0.1
+    obs = np.array([[-1.0, 5.0]])
+    # reading 1 never varied (lo == hi) and sits far from it: only reading 0 decides
+    assert plan(weights, obs, np.array([[-2.0, 0.0]]), np.array([[2.0, 0.0]]), 2, 64).tolist() == [1]
+    assert plan(weights, obs, np.full((1, 2), np.inf), np.full((1, 2), -np.inf), 2, 64).tolist() == [0]  # all equal
+
+
+def _brute_force(weights, obs, lo, hi, horizon):
+    """Every action sequence rolled out one by one: the first action of the cheapest."""
+    middle, half = (lo + hi) / 2, (hi - lo) / 2
+    best = []
+    for n in range(len(obs)):
+        costs = {}
+        for seq in itertools.product(range(weights.shape[1]), repeat=horizon):
+            s, cost = obs[n : n + 1].astype(np.float64), 0.0
+            for a in seq:
+                s = predict_rows(s, weights[n, a][None])
+                cost += float((((s - middle[n]) / half[n]) ** 2).sum())
+            costs[seq] = cost
+        best.append(min(costs, key=costs.get)[0])
+    return best
+
+
+def test_the_tree_search_is_every_sequence_rolled_out_when_the_beam_holds_them_all():
+    rng = np.random.default_rng(3)
+    weights = rng.normal(0, 0.05, (6, 2, 15, 4))
+    obs = rng.normal(0, 0.3, (6, 4))
+    lo, hi = np.full((6, 4), -1.0), np.full((6, 4), 1.0)
+    assert plan(weights, obs, lo, hi, horizon=5, beam=64).tolist() == _brute_force(weights, obs, lo, hi, 5)
+    three = rng.normal(0, 0.01, (4, 3, 15, 4))  # three actions (ONA's zero push)
+    assert plan(three, obs[:4], lo[:4], hi[:4], 3, 64).tolist() == _brute_force(three, obs[:4], lo[:4], hi[:4], 3)
+
+
+def _random_transitions(env, n, rng):
+    out, (obs, _) = [], env.reset(seed=int(rng.integers(1 << 30)))
+    for _ in range(n):
+        action = int(rng.integers(2))
+        nxt, _, terminated, truncated, _ = env.step(action)
+        out.append((obs, action, nxt, terminated))
+        obs = nxt
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+    return out
+
+
+def test_a_model_of_400_random_pushes_balances_a_pole_under_changes_the_policy_never_saw():
+    # The envelope as a learner's A1 leaves it: readings survived over 20 000 steps (the cart's
+    # within about a metre). From 5 000 random steps the cart's was half as wide, and its cost
+    # outweighed the pole's: the long pole fell in 72-167 steps.
+    rng = np.random.default_rng(0)
+    survived = np.array([n for _, _, n, end in _random_transitions(CartPoleABA(), 20_000, rng) if not end])
+    lo, hi = survived.min(axis=0)[None], survived.max(axis=0)[None]
+    for change in ("gravity=3.3", "length=2.3", "force_right=0.13"):
+        env = CartPoleABA(change=change, changed=True)
+        model = ForwardModel(1, 4, 2)
+        for obs, action, nxt, _ in _random_transitions(env, 400, rng):
+            model.add(obs[None], np.array([action]), nxt[None])
+        model.refit()
+        lengths = []
+        for epoch in range(5):
+            obs, _ = env.reset(seed=100 + epoch)
+            steps = 0
+            for steps in range(1, 201):  # noqa: B007 - the epoch's length is what the loop leaves
+                obs, _, terminated, _, _ = env.step(int(plan(model.weights, obs[None], lo, hi, 12, 64)[0]))
+                if terminated:
+                    break
+            lengths.append(steps)
+        assert np.mean(lengths) >= 170, (change, lengths)  # random pushes: about 20 steps
+
+
+def test_a_planner_that_does_not_cope_is_dropped_after_its_judged_epochs():
+    record = PlannerRecord(trials=3, judge=4)
+    planned = np.array([True, True, False])
+    done = np.ones(3, dtype=bool)
+    outcomes = [[True, False, True], [True, False, False], [False, False, False], [True, False, True]]
+    dropped = [record.end_epochs(planned, done, np.array(full)).tolist() for full in outcomes]
+    # trial 0 ran 3 of 4 to the limit: kept; trial 1 none: dropped at its 4th; trial 2 never planned
+    assert dropped == [[False] * 3] * 3 + [[False, True, False]]
+    assert record.dropped.tolist() == [False, True, False]
+    record.end_epochs(planned, done, np.zeros(3, dtype=bool))  # judged once: a 5th epoch decides nothing
+    assert record.dropped.tolist() == [False, True, False]
+    record.reset(1)
+    assert record.dropped.tolist() == [False, False, False] and record.epochs[1] == 0
+
+
+def test_a_new_context_whose_policy_fails_plans_and_a_reload_stops_it():
+    config = make_config("capa", {"plan_after": "30"})
+    learner = make_learner("capa", config, 2, 4, 2, seed=0)
+    rng = np.random.default_rng(4)
+    no = np.zeros(2, dtype=bool)
+
+    def feed(steps):
+        obs = rng.normal(0, 0.05, (2, 4)).astype(np.float32)
+        for _ in range(steps):
+            actions = learner.act(obs)
+            nxt = (obs + rng.normal(0, 0.01, (2, 4)) + 0.01 * (actions[:, None] - 0.5)).astype(np.float32)
+            learner.observe(obs, actions, np.ones(2), nxt, no, no)
+            obs = nxt
+        return obs
+
+    feed(50)
+    learner.library[0].append(learner._snapshot(0))  # context 0: what trial 0 knew
+    learner.context[0] = 0
+    learner._start_new(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # its policy does not cope
+    assert learner.planning.tolist() == [True, False]
+    obs = feed(200)
+    learner.model.refit()
+    seen = learner._read(obs)
+    planned = plan(learner.model.weights[:1], seen[:1], learner.imagination.lo[:1], learner.imagination.hi[:1], 12, 64)
+    assert learner._planned().tolist() == [True, False]
+    assert any(e["event"] == "plan" and e["trial"] == 0 for e in learner.events)
+    assert not any(e["event"] == "plan" and e["trial"] == 1 for e in learner.events)
+    actions = learner.act(obs)
+    assert actions[0] == planned[0]
+    learner._adopt(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # back to the context that did not plan
+    assert learner.planning.tolist() == [False, False]
+
+
+def test_the_planners_events_are_no_decision_and_the_report_says_what_they_mean():
+    events = [
+        {"step": 401, "event": "alarm"},
+        {"step": 405, "event": "plan", "planner": "acts"},  # a reloaded context that plans
+        {"step": 421, "event": "new"},
+        {"step": 700, "event": "plan", "planner": "dropped"},
+    ]
+    run = {
+        "reports_events": True,
+        "trials": 1,
+        "events": [events],
+        "epoch_steps": {"A1": [[200, 200]], "B": [[100, 100, 200, 200]], "A2": [[]]},
+        "start_step": {"A1": [0], "B": [400], "A2": [None]},
+    }
+    assert sailon.trial_detection(run, 0, "B")["decision"] == "new"
+    said = [(d["decision"], d["explanation"]) for d in report.decisions(run)]
+    assert said == [
+        ("plan", "acting by the planner"),
+        ("new", "a new context, its policy from context None"),
+        ("plan", "the planner did not cope: the policy acts"),
+    ]
