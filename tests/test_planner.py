@@ -166,3 +166,18 @@ def test_the_planners_events_are_no_decision_and_the_report_says_what_they_mean(
         ("new", "a new context, its policy from context None"),
         ("plan", "the planner did not cope: the policy acts"),
     ]
+
+
+def test_a_made_context_plans_once_its_policy_stops_coping_and_the_first_context_never_does():
+    learner = make_learner("capa", make_config("capa", {}), 2, 4, 2, seed=0)
+    learner.library[0].append(learner._snapshot(0))
+    learner.context[0] = 0
+    learner.coping.resettle(0)
+    learner.coping.resettle(1)
+    learner._start_new(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # a slow change, the policy coping
+    assert learner.planning.tolist() == [False, False] and learner.made.tolist() == [True, False]
+    falls = np.ones(2, dtype=bool)
+    for _ in range(10):  # both policies fall every epoch from now
+        learner._track_outcomes(falls, ~falls)
+    assert learner.planning.tolist() == [True, False]
+    assert learner._snapshot(0).made and learner._snapshot(0).planned and not learner._snapshot(1).made

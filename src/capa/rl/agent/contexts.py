@@ -32,7 +32,9 @@ class Context:
     # until it stops coping (training it on a replay full of the other context's transitions
     # would undo it: A2 after a long B).
     settled: bool = False
-    # Its inherited policy did not cope there, so the trial acts by the planner (agent.planner).
+    # Made when nothing stored explained a change (not the trial's first context) ...
+    made: bool = False
+    # ... and its inherited policy did not cope there: the trial acts by the planner (agent.planner).
     planned: bool = False
 
 

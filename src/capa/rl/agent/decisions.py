@@ -63,6 +63,7 @@ class Decisions:
     before_noise: list[Context | None]
     events: list[dict]
     novel: np.ndarray
+    made: np.ndarray
     planning: np.ndarray
     plans: PlannerRecord
     held: np.ndarray
@@ -88,12 +89,13 @@ class Decisions:
             threshold=float(self.detector.threshold[t]),
             policy=[p.detach()[t].clone() for p in params],
             settled=bool(self.settled[t]),
+            made=bool(self.made[t]),
             planned=bool(self.planning[t]),
         )
 
     def _load(self, t: int, ctx: Context) -> None:
         self.model.set_stats(t, ctx.weights, ctx.xtx, ctx.xty)
-        self.planning[t] = ctx.planned
+        self.made[t], self.planning[t] = ctx.made, ctx.planned
         self.plans.reset(t)
         params = [*self.policy.online.parameters(), *self.policy.target.parameters()]
         with torch.no_grad():
@@ -359,7 +361,7 @@ class Decisions:
         self.in_context[t] = 0
         # Explore more only where the policy does not cope: one that keeps succeeding in the
         # new situation (a weaker push it can live with) is left alone until it fails.
-        self.novel[t] = True
+        self.novel[t] = self.made[t] = True
         self.planning[t] = not self.settled[t]
         if not self.settled[t]:
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)

@@ -144,7 +144,8 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.steps = 0
         self._labels = np.zeros(trials, dtype=np.int64)
         self.novel = np.zeros(trials, dtype=bool)  # in a new context whose policy has not settled
-        self.planning = np.zeros(trials, dtype=bool)  # a new context whose inherited policy did not cope
+        self.made = np.zeros(trials, dtype=bool)  # in a context made when nothing stored explained a change
+        self.planning = np.zeros(trials, dtype=bool)  # ... whose inherited policy did not cope there
         self.plan_acted = np.zeros(trials, dtype=bool)  # the planner chose the last action
         self.plans = PlannerRecord(trials, c.settle)
         self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
@@ -288,7 +289,9 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         # waited on the policy is declared now.
         explore = (failing & self.novel) | declared
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
-        self.planning |= explore & ~self.plans.dropped
+        # The planner acts where a made context's policy stops coping: whether the change was
+        # declared so (it waited on the policy), or came on slowly and its policy copes no more.
+        self.planning |= (failing | declared) & self.made & ~self.plans.dropped
         self.novel = (self.novel | declared) & ~self.settled
         # A policy that stopped coping is a sign of change the detector may not see (a model
         # that learnt friction errs as much without it): the trial probes as after an alarm,
