@@ -181,3 +181,20 @@ def test_a_made_context_plans_once_its_policy_stops_coping_and_the_first_context
         learner._track_outcomes(falls, ~falls)
     assert learner.planning.tolist() == [True, False]
     assert learner._snapshot(0).made and learner._snapshot(0).planned and not learner._snapshot(1).made
+
+
+def test_a_made_context_is_held_to_two_falls_in_twenty_epochs_the_first_to_half():
+    learner = make_learner("capa", make_config("capa", {}), 2, 4, 2, seed=0)
+    learner.library[0].append(learner._snapshot(0))
+    learner.context[0] = 0
+    learner.coping.resettle(0)
+    learner.coping.resettle(1)
+    learner._start_new(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # a slow change, the policy coping
+    fell, full = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
+    for epoch in range(20):  # both fall one epoch in ten: 181-194 steps a mean, never the rule
+        one = fell if epoch % 10 == 9 else full
+        learner._track_outcomes(one, ~one)
+        if epoch == 9:
+            assert learner.settled.tolist() == [True, True]  # one fall: both still cope
+    assert learner.settled.tolist() == [False, True]  # the made context's second fall: it does not
+    assert learner.planning.tolist() == [True, False]

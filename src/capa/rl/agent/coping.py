@@ -6,12 +6,13 @@ when fewer than half of them did. A new context decided while the policy coped w
 it kept coping it is recorded as harmless (a 5 % weaker push is no novelty to report). A change
 recorded harmless is reopened - declared after all - if the trial stops coping later.
 
-While a change waits or is recorded harmless, the question is whether the policy can live with
-it, and the seed's rule (a mean of 195 of 200 steps over 100 epochs) allows about one fall in
+While a change waits or is recorded harmless - or, for the learner, anywhere in a context made
+for a change it decided (a slow change's, a declared one's) - the question is whether the
+policy can live with it, and the seed's rule (a mean of 195 of 200 steps over 100 epochs) allows about one fall in
 twenty epochs: so there it stops coping once it falls in `falls` of its last 2 x `settle`
 epochs. Left alone while it fell one epoch in ten, a policy never meets the rule (gravity x2.5
 with a pole 5 times heavier: 181-194 steps a mean for 240 epochs, where DDQN met it in 116).
-Elsewhere - a settled first context, a reloaded one - half stays the bar: a policy learning
+Elsewhere - the first context, reloaded or not - half stays the bar: a policy learning
 from every fall learns from noisy falls, and from B's first falls before the change is decided
 (docs/reproduction.md, "not kept").
 """
@@ -40,6 +41,12 @@ class Coping:
     def wait(self, t: int, event: dict) -> None:
         """A change decided while trial t's policy coped waits on it; falls count from now."""
         self.pending[t], self.pending_epochs[t] = event, 0
+        self.recount(t)
+
+    def recount(self, t: int) -> None:
+        """Trial t's falls count from now (a change was decided: those before were of another
+        world). Only for a settled policy: a ring of outcomes all at the limit would settle one
+        that is still learning at its next good epoch."""
         self.outcomes[t] = True
 
     def supersede(self, t: int) -> None:
@@ -47,10 +54,12 @@ class Coping:
         self.pending[t] = self.harmless[t] = None
 
     def end_epochs(
-        self, terminated: np.ndarray, truncated: np.ndarray, step: int
+        self, terminated: np.ndarray, truncated: np.ndarray, step: int, strict: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
         """The epochs that just ended: (trials that stopped coping, trials whose waiting or
-        harmless change is declared now, the events to record)."""
+        harmless change is declared now, the events to record). `strict`: trials held to the
+        `falls` bar besides those whose change waits or is harmless (in a context made for a
+        change that was decided, whatever came of the wait)."""
         done = terminated | truncated
         declared = np.zeros(len(done), dtype=bool)
         events: list[dict] = []
@@ -62,6 +71,8 @@ class Coping:
         good = np.take_along_axis(self.outcomes, last, axis=1).mean(axis=1)
         self.settled |= done & (self.epochs >= self.settle) & (good == 1.0)
         judged = np.array([p is not None or h is not None for p, h in zip(self.pending, self.harmless)])
+        if strict is not None:
+            judged |= strict
         falls = (~self.outcomes).sum(axis=1)
         failing = self.settled & done & ((good < 0.5) | (judged & (falls >= self.falls)))
         self.settled &= ~failing

@@ -280,7 +280,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
     def _track_outcomes(self, terminated: np.ndarray, truncated: np.ndarray) -> None:
         if not (terminated | truncated).any():
             return
-        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps)
+        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=self.made)
         self.events += events
         for t in np.flatnonzero(self.plans.end_epochs(self.plan_acted, terminated | truncated, truncated)):
             self.planning[t] = self.plan_acted[t] = False
