@@ -270,6 +270,7 @@ def test_cli_runs_stores_lists_and_reports(cli, tmp_path):
         (["--learner", "dqn", "--set", "loss=l1"], "choose mse or huber"),
         (["--learner", "dqn", "--set", "tau=0"], "must be in (0, 1]"),
         (["--learner", "dqn", "--set", "batch=0"], "must be positive"),
+        (["--learner", "capa", "--set", "plan_beam=0"], "keeps at least one sequence"),
     ],
 )
 def test_cli_bad_input_is_one_line_exit_2(cli, args, fragment):

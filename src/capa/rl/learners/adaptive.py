@@ -47,6 +47,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from capa.core.errors import InputError
 from capa.rl.agent.contexts import Context, all_permutations
 from capa.rl.agent.coping import Coping
 from capa.rl.agent.decisions import Decisions
@@ -101,12 +102,18 @@ class AdaptiveConfig(DDQNConfig):
     # one dream per update and 9/10 without (docs/reproduction.md, "Dyna off").
     dyna_after: int = 200
     dyna_updates: int = 0
-    # Where a new context's inherited policy does not cope, the trial acts by looking ahead
+    # Where a new context's inherited policy does not cope, or stops coping later (held to
+    # `falls` in 2 x settle epochs there), the trial acts by looking ahead
     # `plan_horizon` steps with the context's forward model (capa.rl.agent.planner), once the
     # model has learned from `plan_after` transitions there; 0: the policy acts, as before.
     plan_horizon: int = 12
     plan_after: int = 200
     plan_beam: int = 64  # prefixes the planner's search keeps at each step ahead
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.plan_beam < 1:
+            raise InputError(f"--set plan_beam={self.plan_beam}: the planner keeps at least one sequence")
 
 
 class AdaptiveLearner(Decisions, LearnerDefaults):
