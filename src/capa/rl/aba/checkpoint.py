@@ -57,6 +57,7 @@ _MODULES = (  # every class defined in these may be rebuilt from a checkpoint
     "capa.rl.agent.detector",
     "capa.rl.agent.dyna",
     "capa.rl.agent.forward",
+    "capa.rl.agent.planner",
     "capa.rl.agent.search",
     "capa.rl.agent.sensors",
     "capa.rl.nn.ppo",
