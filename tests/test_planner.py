@@ -168,13 +168,19 @@ def test_the_planners_events_are_no_decision_and_the_report_says_what_they_mean(
     ]
 
 
-def test_a_made_context_plans_once_its_policy_stops_coping_and_the_first_context_never_does():
+def _slow_change_in_trial_0():
+    """Two settled trials; trial 0 starts a context for a change while its policy copes (a slow change's)."""
     learner = make_learner("capa", make_config("capa", {}), 2, 4, 2, seed=0)
     learner.library[0].append(learner._snapshot(0))
     learner.context[0] = 0
     learner.coping.resettle(0)
     learner.coping.resettle(1)
     learner._start_new(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # a slow change, the policy coping
+    return learner
+
+
+def test_a_made_context_plans_once_its_policy_stops_coping_and_the_first_context_never_does():
+    learner = _slow_change_in_trial_0()
     assert learner.planning.tolist() == [False, False] and learner.made.tolist() == [True, False]
     falls = np.ones(2, dtype=bool)
     for _ in range(10):  # both policies fall every epoch from now
@@ -184,12 +190,7 @@ def test_a_made_context_plans_once_its_policy_stops_coping_and_the_first_context
 
 
 def test_a_made_context_is_held_to_two_falls_in_twenty_epochs_the_first_to_half():
-    learner = make_learner("capa", make_config("capa", {}), 2, 4, 2, seed=0)
-    learner.library[0].append(learner._snapshot(0))
-    learner.context[0] = 0
-    learner.coping.resettle(0)
-    learner.coping.resettle(1)
-    learner._start_new(0, Explanation(0, 0, Sensors.identity(4), 1.0))  # a slow change, the policy coping
+    learner = _slow_change_in_trial_0()
     fell, full = np.ones(2, dtype=bool), np.zeros(2, dtype=bool)
     for epoch in range(20):  # both fall one epoch in ten: 181-194 steps a mean, never the rule
         one = fell if epoch % 10 == 9 else full

@@ -21,6 +21,7 @@ from capa.rl.aba.report import epoch_in, phase_bounds
 
 SWITCHES = (("A1", "B"), ("B", "A2"))
 DECISIONS = ("reload", "remap", "new", "noise")  # what a confirmed alarm leads to
+UNDECIDED = ("alarm", "plan")  # events that decide nothing: an alarm, the planner's start or drop
 
 
 def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None]]:
@@ -28,7 +29,7 @@ def _alarms(events: list[dict], lo: int, hi: int) -> list[tuple[dict, str | None
     found = []
     for i, event in enumerate(events):
         if event["event"] == "alarm" and lo < event["step"] <= hi:
-            decision = next((e["event"] for e in events[i + 1 :] if e["event"] not in ("alarm", "plan")), None)
+            decision = next((e["event"] for e in events[i + 1 :] if e["event"] not in UNDECIDED), None)
             found.append((event, decision))
     return found
 

@@ -10,11 +10,11 @@ While a change waits or is recorded harmless - or, for the learner, anywhere in 
 for a change it decided (a slow change's, a declared one's) - the question is whether the
 policy can live with it, and the seed's rule (a mean of 195 of 200 steps over 100 epochs)
 allows about one fall in twenty epochs: so there it stops coping once it falls in `falls` of
-its last 2 x `settle` epochs. Left alone while it fell one epoch in ten, a policy never meets the rule (gravity x2.5
-with a pole 5 times heavier: 181-194 steps a mean for 240 epochs, where DDQN met it in 116).
-Elsewhere - the first context, reloaded or not - half stays the bar: a policy learning
-from every fall learns from noisy falls, and from B's first falls before the change is decided
-(docs/reproduction.md, "not kept").
+its last 2 x `settle` epochs. Left alone while it fell one epoch in ten, a policy never meets
+the rule (gravity x2.5 with a pole 5 times heavier: 181-194 steps a mean for 240 epochs, where
+DDQN met it in 116). Elsewhere - the first context, reloaded or not - half stays the bar: a
+policy learning from every fall learns from noisy falls, and from B's first falls before the
+change is decided (docs/reproduction.md, "not kept").
 """
 
 from __future__ import annotations

@@ -362,10 +362,10 @@ class Decisions:
         # Explore more only where the policy does not cope: one that keeps succeeding in the
         # new situation (a weaker push it can live with) is left alone until it fails.
         self.novel[t] = self.made[t] = True
+        self.planning[t] = not self.settled[t]
         if self.settled[t]:
             self.coping.recount(t)  # its falls from here on say whether it lives with the change
-        self.planning[t] = not self.settled[t]
-        if not self.settled[t]:
+        else:
             self.policy.er[t] = max(self.policy.er[t], self.config.novelty_er)
 
 

@@ -41,7 +41,7 @@ def plan(weights: np.ndarray, obs: np.ndarray, lo: np.ndarray, hi: np.ndarray, h
     n, n_actions, n_features, d = weights.shape
     varied = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)  # a held input, or one never seen, costs nothing
     lo, hi = np.where(varied, lo, 0.0), np.where(varied, hi, 1.0)
-    middle = np.where(varied, (lo + hi) / 2, 0.0)[:, None, :]
+    middle = ((lo + hi) / 2)[:, None, :]  # where nothing varied the scale is 0: it counts for nothing
     scale = np.where(varied, 2.0 / (hi - lo), 0.0)[:, None, :]
     by_action = weights.transpose(0, 2, 1, 3).reshape(n, n_features, n_actions * d)
     states = obs.astype(np.float64)[:, None, :]  # (N, prefixes, d)

@@ -290,7 +290,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=self.made)
         self.events += events
         for t in np.flatnonzero(self.plans.end_epochs(self.plan_acted, terminated | truncated, truncated)):
-            self.planning[t] = self.plan_acted[t] = False
+            self.planning[t] = False
             self.events.append({"trial": int(t), "step": self.steps, "event": "plan", "planner": "dropped"})
         # Explore more where a new context's inherited policy stopped coping, or a change that
         # waited on the policy is declared now.
