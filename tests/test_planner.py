@@ -7,7 +7,7 @@ import numpy as np
 
 from capa.rl.aba import report, sailon
 from capa.rl.agent.forward import ForwardModel, predict_rows
-from capa.rl.agent.planner import PlannerRecord, plan
+from capa.rl.agent.planner import Centres, PlannerRecord, balance, plan
 from capa.rl.agent.search import Explanation
 from capa.rl.agent.sensors import Sensors
 from capa.rl.envs.cartpole_aba import CartPoleABA
@@ -97,6 +97,81 @@ def test_a_model_of_400_random_pushes_balances_a_pole_under_changes_the_policy_n
         assert np.mean(lengths) >= 170, (change, lengths)  # random pushes: about 20 steps
 
 
+def _linear_cart_pole(offset: float, push: tuple[float, float]) -> np.ndarray:
+    """Weights (1, 2, 15, 4) of a linearised cart-pole read with the angle `offset` rad high:
+    x' = x + 0.02 v, v' = v + 0.02 (F - 0.7 theta), theta' = theta + 0.02 w,
+    w' = w + 0.02 (15.8 theta - 1.5 F), theta the true angle (reading - offset), F = push[a]."""
+    weights = np.zeros((1, 2, 15, 4))
+    for a, force in enumerate(push):
+        w = weights[0, a]
+        w[2, 0] = w[4, 2] = 0.02  # features: 0 the constant, 1-4 the readings x, v, theta, w
+        w[0, 1], w[3, 1] = 0.02 * (force + 0.7 * offset), -0.02 * 0.7
+        w[0, 3], w[3, 3] = 0.02 * (-15.8 * offset - 1.5 * force), 0.02 * 15.8
+    return weights
+
+
+def test_the_balance_point_is_the_true_upright_at_rest_in_the_readings_as_read():
+    # By hand: at rest (v = w = 0) the pushes must cancel, p F0 + (1 - p) F1 = 0, so with F =
+    # -10 and +5 the mixture is 1/3 left; then theta - offset = 0, whatever the readings' middle.
+    weights = _linear_cart_pole(offset=0.123, push=(-10.0, 5.0))
+    lo, hi = np.array([[-1.0, -1.5, -0.2, -2.0]]), np.array([[1.4, 1.5, 0.2, 2.0]])
+    centre = balance(weights, np.zeros((1, 4)), lo, hi)[0]
+    # the cart's position is nothing's cause: it stays at the envelope's middle
+    assert np.allclose(centre, [0.2, 0.0, 0.123, 0.0], atol=1e-9)
+    # a held reading keeps its value, and only the varied ones move
+    held_lo, held_hi = lo.copy(), hi.copy()
+    held_lo[0, 0] = held_hi[0, 0] = 0.7
+    assert np.allclose(balance(weights, np.array([[0.7, 0, 0, 0]]), held_lo, held_hi)[0], [0.7, 0, 0.123, 0])
+
+
+def test_where_no_mixture_holds_the_state_still_the_middle_is_the_centre():
+    weights = _linear_cart_pole(offset=0.0, push=(4.0, 5.0))  # both push right: no rest anywhere
+    lo, hi = np.array([[-1.0, -1.5, -0.2, -2.0]]), np.array([[1.4, 1.5, 0.2, 2.0]])
+    assert np.allclose(balance(weights, np.zeros((1, 4)), lo, hi), (lo + hi) / 2)
+    far = _linear_cart_pole(offset=0.9, push=(-10.0, 10.0))  # upright 0.9 rad up: beyond 2 half-widths
+    assert np.allclose(balance(far, np.zeros((1, 4)), lo, hi), (lo + hi) / 2)
+
+
+def test_the_centres_are_found_again_only_when_a_model_changes():
+    weights = np.repeat(_linear_cart_pole(offset=0.05, push=(-10.0, 10.0)), 2, axis=0)
+    lo, hi = np.full((2, 4), -1.0), np.full((2, 4), 1.0)
+    centres, rows = Centres(weights.shape), np.arange(2)
+    assert np.allclose(centres.get(rows, weights, np.zeros((2, 4)), lo, hi)[:, 2], 0.05)
+    centres.value[1, 2] = 9.0  # marked: a second call with the same weights must not search again
+    assert centres.get(rows, weights, np.zeros((2, 4)), lo, hi)[1, 2] == 9.0
+    weights[1] = _linear_cart_pole(offset=-0.1, push=(-10.0, 10.0))[0]
+    assert np.allclose(centres.get(rows, weights, np.zeros((2, 4)), lo, hi)[:, 2], [0.05, -0.1])
+
+
+def test_a_planner_centred_on_the_balance_point_copes_with_an_offset_no_probe_corrected():
+    # The angle read 0.123 rad high beside friction: the case of draw 7136 whose offset the
+    # search could not find. Centred on the envelope's middle the planner leans the pole and the
+    # cart runs off the track (56 steps an epoch); on the model's balance point it balances.
+    rng = np.random.default_rng(0)
+    survived = np.array([n for _, _, n, end in _random_transitions(CartPoleABA(), 20_000, rng) if not end])
+    lo, hi = survived.min(axis=0)[None], survived.max(axis=0)[None]
+    env = CartPoleABA(change="offset=0.123+friction=0.123", changed=True)
+    model = ForwardModel(1, 4, 2)
+    for obs, action, nxt, _ in _random_transitions(env, 400, rng):
+        model.add(obs[None], np.array([action]), nxt[None])
+    model.refit()
+    centre = balance(model.weights, np.zeros((1, 4)), lo, hi)
+    assert abs(centre[0, 2] - 0.123) < 0.01
+    means = []
+    for target in (None, centre):
+        lengths = []
+        for epoch in range(3):
+            obs, _ = env.reset(seed=100 + epoch)
+            steps = 0
+            for steps in range(1, 201):  # noqa: B007 - the epoch's length is what the loop leaves
+                obs, _, terminated, _, _ = env.step(int(plan(model.weights, obs[None], lo, hi, 12, 64, target)[0]))
+                if terminated:
+                    break
+            lengths.append(steps)
+        means.append(np.mean(lengths))
+    assert means[0] < 100 and means[1] >= 190, means
+
+
 def test_a_planner_that_does_not_cope_is_dropped_after_its_judged_epochs():
     record = PlannerRecord(trials=3, judge=4)
     planned = np.array([True, True, False])
@@ -135,7 +210,9 @@ def test_a_new_context_whose_policy_fails_plans_and_a_reload_stops_it():
     obs = feed(200)
     learner.model.refit()
     seen = learner._read(obs)
-    planned = plan(learner.model.weights[:1], seen[:1], learner.imagination.lo[:1], learner.imagination.hi[:1], 12, 64)
+    lo, hi = learner.imagination.lo[:1], learner.imagination.hi[:1]
+    centre = balance(learner.model.weights[:1], seen[:1], lo, hi)
+    planned = plan(learner.model.weights[:1], seen[:1], lo, hi, 12, 64, centre)
     assert learner._planned().tolist() == [True, False]
     assert any(e["event"] == "plan" and e["trial"] == 0 for e in learner.events)
     assert not any(e["event"] == "plan" and e["trial"] == 1 for e in learner.events)

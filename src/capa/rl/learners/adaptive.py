@@ -55,7 +55,7 @@ from capa.rl.agent.delay import NONE, ActionHistory
 from capa.rl.agent.detector import DetectorConfig, ErrorDetector
 from capa.rl.agent.dyna import Imagination
 from capa.rl.agent.forward import ForwardModel
-from capa.rl.agent.planner import PlannerRecord, plan
+from capa.rl.agent.planner import Centres, PlannerRecord, plan
 from capa.rl.agent.search import MAX_DELAY, Explanation
 from capa.rl.agent.sensors import Sensors
 from capa.rl.learners.base import LearnerDefaults
@@ -155,6 +155,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.planning = np.zeros(trials, dtype=bool)  # ... whose inherited policy did not cope there
         self.plan_acted = np.zeros(trials, dtype=bool)  # the planner chose the last action
         self.plans = PlannerRecord(trials, c.settle)
+        self.centres = Centres(self.model.weights.shape)  # where the planner steers each trial
         self.obs_lo = np.full((trials, obs_dim), np.inf)  # ranges the policy's inputs had
         self.obs_hi = np.full((trials, obs_dim), -np.inf)
         self.held = np.zeros((trials, obs_dim), dtype=bool)  # fixed once the first calibration ends
@@ -200,8 +201,9 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.plan_acted = ready
         if ready.any():
             c, rows = self.config, np.flatnonzero(ready)
-            lo, hi = self.imagination.lo[rows], self.imagination.hi[rows]
-            self._labels[rows] = plan(self.model.weights[rows], seen[rows], lo, hi, c.plan_horizon, c.plan_beam)
+            weights, lo, hi = self.model.weights[rows], self.imagination.lo[rows], self.imagination.hi[rows]
+            centre = self.centres.get(rows, weights, seen[rows], lo, hi)
+            self._labels[rows] = plan(weights, seen[rows], lo, hi, c.plan_horizon, c.plan_beam, centre)
         self.history.push(self._labels)
         return self.perm[np.arange(self.trials), self._labels]
 
