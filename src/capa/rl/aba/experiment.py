@@ -130,8 +130,8 @@ def met(steps: list[int], config: ABAConfig) -> bool:
 # shape (2: the numpy actor-critic, DDQN's live trials; 3: output layers stored (T, out, in),
 # DDQN's replay in one tensor; 4: one random stream per trial; 5: data, not a pickle -
 # `capa.rl.aba.checkpoint`; 6: the capa learner keeps its context from before noise rose;
-# 7: its planner and made contexts; 8: the planner's balance points), so that a run interrupted under an older capa is refused
-# with one clear error instead of failing mid-run.
+# 7: its planner and made contexts; 8: the planner's balance points), so that a run
+# interrupted under an older capa is refused with one clear error instead of failing mid-run.
 CHECKPOINT_FORMAT = 8
 
 

@@ -116,7 +116,8 @@ def balance(weights: np.ndarray, obs: np.ndarray, lo: np.ndarray, hi: np.ndarray
         p = np.clip(p + step[:, d:, 0], 0.0, 1.0)
     change, _ = _changes(weights, s)
     left = np.abs(np.where(varied, (p[:, :, None] * change).sum(axis=1) / half, 0.0)).max(axis=1)
-    found = np.isfinite(s).all(axis=1) & (left <= BALANCE_TOLERANCE) & (np.abs(s - middle) / half <= BALANCE_REACH).all(1)
+    near = (np.abs(s - middle) / half <= BALANCE_REACH).all(axis=1)
+    found = np.isfinite(s).all(axis=1) & (left <= BALANCE_TOLERANCE) & near
     return np.where(found[:, None], s, middle)
 
 
