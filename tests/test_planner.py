@@ -276,3 +276,25 @@ def test_a_made_context_is_held_to_two_falls_in_twenty_epochs_the_first_to_half(
             assert learner.settled.tolist() == [True, True]  # one fall: both still cope
     assert learner.settled.tolist() == [False, True]  # the made context's second fall: it does not
     assert learner.planning.tolist() == [True, False]
+
+
+def test_a_policy_that_does_not_cope_under_noise_hands_over_to_the_planner_until_the_noise_falls():
+    learner = make_learner("capa", make_config("capa", {}), 3, 4, 2, seed=0)
+    learner.coping.resettle(2)  # trial 2 copes under the noise: its policy acts
+    for t in (0, 2):
+        learner.detector.raise_noise(t, np.full(4, 9.0))
+    fell = np.array([True, True, False])
+    learner._track_outcomes(fell, ~fell)  # trial 1 does not cope either, but in a quiet world
+    assert learner.planning.tolist() == [True, False, False]
+    assert not learner._snapshot(0).planned  # a context stored now does not plan when it is reloaded
+    learner._noise_fell(0)
+    assert learner.planning.tolist() == [False, False, False]
+    learner._track_outcomes(fell, ~fell)
+    assert learner.planning.tolist() == [False, False, False]  # quiet again: the policy's to cope
+    # Under the noise a settled policy is held to two falls in twenty epochs, not to half:
+    # trial 2's second fall hands it over (one of draw 7136's fell 3 epochs in 10 for 290).
+    full = np.zeros(3, dtype=bool)
+    learner._track_outcomes(np.array([False, False, True]), full)
+    assert learner.settled[2] and not learner.planning[2]
+    learner._track_outcomes(np.array([False, False, True]), full)
+    assert not learner.settled[2] and learner.planning[2]

@@ -90,7 +90,7 @@ class Decisions:
             policy=[p.detach()[t].clone() for p in params],
             settled=bool(self.settled[t]),
             made=bool(self.made[t]),
-            planned=bool(self.planning[t]),
+            planned=bool(self.planning[t] and self.made[t]),  # planning for noise ends with it
         )
 
     def _load(self, t: int, ctx: Context) -> None:

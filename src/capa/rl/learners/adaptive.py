@@ -23,7 +23,8 @@ labels u; the environment gets pi[u], pi a permutation (the identity at first).
   with the new context's model (`agent.planner`) while the policy learns from what it does.
 - Noise on the readings is its own explanation (`agent.noise`): the detector widens for it and
   the model stops learning from noisy readings, and unlearns those the alarm came on (its last
-  `window` transitions); when the noise falls, a policy that coped
+  `window` transitions); a policy that does not cope under the noise hands over to the planner,
+  which steers by that quiet model until the noise falls; when it falls, a policy that coped
   before it and has stopped coping since is put back as it was when the noise rose. Noise that
   comes with a relabelling (or rewiring, or delay) is that explanation with its readings noisier.
 - A policy that keeps succeeding is left alone: once a trial's last `settle` epochs all ran to
@@ -268,6 +269,9 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         meet the rule in A2 (DDQN 228 and 224); put back, every trial met it at the window."""
         self.detector.lower_noise(t)
         before, self.before_noise[t] = self.before_noise[t], None
+        if not self.made[t]:  # it planned for the noise, if at all: the policy acts again
+            self.planning[t] = False
+            self.plans.reset(t)
         event = {"trial": t, "step": self.steps, "event": "noise", "noise": "fell", "context": int(self.context[t])}
         if before is not None and before.settled and not self.settled[t]:
             self._load(t, before)
@@ -289,7 +293,10 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
     def _track_outcomes(self, terminated: np.ndarray, truncated: np.ndarray) -> None:
         if not (terminated | truncated).any():
             return
-        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=self.made)
+        # Held to `falls` where the question is whether the policy can live with a change it
+        # decided: in a context made for it, or under noise that rose (coping.py says why).
+        strict = self.made | self.detector.quiet
+        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=strict)
         self.events += events
         for t in np.flatnonzero(self.plans.end_epochs(self.plan_acted, terminated | truncated, truncated)):
             self.planning[t] = False
@@ -300,7 +307,11 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
         # The planner acts where a made context's policy stops coping: whether the change was
         # declared so (it waited on the policy), or came on slowly and its policy copes no more.
-        self.planning |= (failing | declared) & self.made & ~self.plans.dropped
+        # And where noise rose and the policy does not cope with it (not settled when an epoch
+        # ends): the model, which learns nothing from noisy readings, still knows the world
+        # under the noise.
+        noisy = self.detector.quiet & (terminated | truncated) & ~self.settled
+        self.planning |= (((failing | declared) & self.made) | noisy) & ~self.plans.dropped
         self.novel = (self.novel | declared) & ~self.settled
         # A policy that stopped coping is a sign of change the detector may not see (a model
         # that learnt friction errs as much without it): the trial probes as after an alarm,
