@@ -291,10 +291,11 @@ def test_a_policy_that_does_not_cope_under_noise_hands_over_to_the_planner_until
     assert learner.planning.tolist() == [False, False, False]
     learner._track_outcomes(fell, ~fell)
     assert learner.planning.tolist() == [False, False, False]  # quiet again: the policy's to cope
-    # Under the noise a settled policy is held to two falls in twenty epochs, not to half:
-    # trial 2's second fall hands it over (one of draw 7136's fell 3 epochs in 10 for 290).
+    # Under the noise a settled policy that falls twice in twenty epochs hands over, and still
+    # copes by the half bar (its weights stay as they were; one of draw 7136's fell 3 epochs in
+    # 10 for 290 epochs, settled)
     full = np.zeros(3, dtype=bool)
     learner._track_outcomes(np.array([False, False, True]), full)
     assert learner.settled[2] and not learner.planning[2]
     learner._track_outcomes(np.array([False, False, True]), full)
-    assert not learner.settled[2] and learner.planning[2]
+    assert learner.settled[2] and learner.planning[2]

@@ -7,15 +7,14 @@ it kept coping it is recorded as harmless (a 5 % weaker push is no novelty to re
 recorded harmless is reopened - declared after all - if the trial stops coping later.
 
 While a change waits or is recorded harmless - or, for the learner, anywhere in a context made
-for a change it decided (a slow change's, a declared one's), or under noise that rose - the
-question is whether the policy can live with it, and the seed's rule (a mean of 195 of 200
-steps over 100 epochs) allows about one fall in twenty epochs: so there it stops coping once
-it falls in `falls` of its last 2 x `settle` epochs. Left alone while it fell one epoch in ten,
-a policy never meets the rule (gravity x2.5 with a pole 5 times heavier: 181-194 steps a mean
-for 240 epochs, where DDQN met it in 116; under noise of 0.06, one of draw 7136's settled
-policies fell in 3-4 epochs of ten for 290 epochs). Elsewhere - the first context, reloaded or
-not, while quiet - half stays the bar: a policy learning from every fall learns from B's first
-falls before the change is decided (docs/reproduction.md, "not kept").
+for a change it decided (a slow change's, a declared one's) - the question is whether the
+policy can live with it, and the seed's rule (a mean of 195 of 200 steps over 100 epochs)
+allows about one fall in twenty epochs: so there it stops coping once it falls in `falls` of
+its last 2 x `settle` epochs. Left alone while it fell one epoch in ten, a policy never meets
+the rule (gravity x2.5 with a pole 5 times heavier: 181-194 steps a mean for 240 epochs, where
+DDQN met it in 116). Elsewhere - the first context, reloaded or not - half stays the bar: a
+policy learning from every fall learns from noisy falls, and from B's first falls before the
+change is decided (docs/reproduction.md, "not kept").
 """
 
 from __future__ import annotations
@@ -50,6 +49,11 @@ class Coping:
         that is still learning at its next good epoch."""
         self.outcomes[t] = True
 
+    def falls_remembered(self) -> np.ndarray:
+        """(T,) epochs among each trial's last 2 x `settle` that did not run to the limit
+        (since its falls last counted from anew)."""
+        return (~self.outcomes).sum(axis=1)
+
     def supersede(self, t: int) -> None:
         """A later change was decided: what waited, or was harmless, is no longer the question."""
         self.pending[t] = self.harmless[t] = None
@@ -74,7 +78,7 @@ class Coping:
         judged = np.array([p is not None or h is not None for p, h in zip(self.pending, self.harmless)])
         if strict is not None:
             judged |= strict
-        falls = (~self.outcomes).sum(axis=1)
+        falls = self.falls_remembered()
         failing = self.settled & done & ((good < 0.5) | (judged & (falls >= self.falls)))
         self.settled &= ~failing
         for t in np.flatnonzero(failing):

@@ -293,10 +293,7 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
     def _track_outcomes(self, terminated: np.ndarray, truncated: np.ndarray) -> None:
         if not (terminated | truncated).any():
             return
-        # Held to `falls` where the question is whether the policy can live with a change it
-        # decided: in a context made for it, or under noise that rose (coping.py says why).
-        strict = self.made | self.detector.quiet
-        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=strict)
+        failing, declared, events = self.coping.end_epochs(terminated, truncated, self.steps, strict=self.made)
         self.events += events
         for t in np.flatnonzero(self.plans.end_epochs(self.plan_acted, terminated | truncated, truncated)):
             self.planning[t] = False
@@ -307,10 +304,14 @@ class AdaptiveLearner(Decisions, LearnerDefaults):
         self.policy.er[explore] = np.maximum(self.policy.er[explore], self.config.novelty_er)
         # The planner acts where a made context's policy stops coping: whether the change was
         # declared so (it waited on the policy), or came on slowly and its policy copes no more.
-        # And where noise rose and the policy does not cope with it (not settled when an epoch
-        # ends): the model, which learns nothing from noisy readings, still knows the world
-        # under the noise.
-        noisy = self.detector.quiet & (terminated | truncated) & ~self.settled
+        # And where noise rose and the policy does not cope with it - not settled when an epoch
+        # ends, or settled but fallen in `falls` of its last 2 x settle epochs (under noise of
+        # 0.06 one of draw 7136's settled policies fell 3-4 epochs in ten for 290 epochs) -
+        # the model, which learns nothing from noisy readings, still knows the world under it.
+        # (Holding such a policy to `falls` as coping does in a made context - it stops coping,
+        # learns, and probes - took draw 7136's noise of 0.091 from B 9/10 to 2/10.)
+        shaky = ~self.settled | (self.coping.falls_remembered() >= self.config.falls)
+        noisy = self.detector.quiet & (terminated | truncated) & shaky
         self.planning |= (((failing | declared) & self.made) | noisy) & ~self.plans.dropped
         self.novel = (self.novel | declared) & ~self.settled
         # A policy that stopped coping is a sign of change the detector may not see (a model
