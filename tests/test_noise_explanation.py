@@ -170,7 +170,9 @@ def test_the_capa_learner_says_noise_rose_and_fell_and_changes_nothing_else():
     learner, _ = _capa_beside_noise(2900, switch_and_look)
     assert all(ctx is not None for ctx in held) and learner.before_noise == [None, None]
     for trial in (0, 1):
-        mine = [e for e in learner.events if e["trial"] == trial and e["event"] not in ("alarm", "false alarm")]
+        # (the planner acting under the noise decides nothing: `plan` events are left out)
+        undecided = ("alarm", "false alarm", "plan")
+        mine = [e for e in learner.events if e["trial"] == trial and e["event"] not in undecided]
         # (what a 600-step model does after 1 000 noisy steps of a changed policy is not the question)
         assert [(e["event"], e.get("noise")) for e in mine[:2]] == [("noise", "rose"), ("noise", "fell")], mine
         rose, fell = mine[:2]
