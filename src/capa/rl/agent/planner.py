@@ -112,8 +112,10 @@ def balance(weights: np.ndarray, obs: np.ndarray, lo: np.ndarray, hi: np.ndarray
         normal = jacobian.transpose(0, 2, 1) @ jacobian
         ridge = 1e-9 * np.trace(normal, axis1=1, axis2=2)[:, None, None] / unknowns + 1e-12
         step = np.linalg.solve(normal + ridge * np.eye(unknowns), -(jacobian.transpose(0, 2, 1) @ residual[:, :, None]))
-        s = np.clip(s + np.where(varied, step[:, :d, 0] * half, 0.0), -BOUND, BOUND)
-        p = np.clip(p + step[:, d:, 0], 0.0, 1.0)
+        # A search running away (a young model's quadratic terms) is held in range, not NaN:
+        # it is judged by what it leaves, below.
+        s = np.clip(np.nan_to_num(s + np.where(varied, step[:, :d, 0] * half, 0.0), nan=BOUND), -BOUND, BOUND)
+        p = np.clip(np.nan_to_num(p + step[:, d:, 0]), 0.0, 1.0)
     change, _ = _changes(weights, s)
     left = np.abs(np.where(varied, (p[:, :, None] * change).sum(axis=1) / half, 0.0)).max(axis=1)
     near = (np.abs(s - middle) / half <= BALANCE_REACH).all(axis=1)
