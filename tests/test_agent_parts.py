@@ -44,7 +44,7 @@ def test_forward_model_unlearns_its_recent_transitions_exactly():
     np.testing.assert_allclose(full.xtx[1], short.xtx[1], atol=1e-9)
     np.testing.assert_allclose(full.xty[1], short.xty[1], atol=1e-9)
     np.testing.assert_allclose(full.weights[1], short.weights[1], atol=1e-9)
-    assert full.count[1].tolist() == short.count[1].tolist() and full.count[0].sum() == 40
+    assert full.xtx[0][:, 0, 0].sum() == 40  # the constant feature's sums count the transitions
     stats = (full.weights[0].copy(), full.xtx[0].copy(), full.xty[0].copy())
     full.set_stats(0, *stats)
     full.forget_recent(0)  # nothing learned since the statistics were set

@@ -56,7 +56,6 @@ class ForwardModel:
         f = 1 + obs_dim + obs_dim * (obs_dim + 1) // 2
         self.xtx = np.zeros((trials, n_actions, f, f))
         self.xty = np.zeros((trials, n_actions, f, obs_dim))
-        self.count = np.zeros((trials, n_actions), dtype=np.int64)
         self.weights = np.zeros((trials, n_actions, f, obs_dim))
         self.recent = recent
         self._phi = np.zeros((trials, recent, f))
@@ -74,7 +73,6 @@ class ForwardModel:
         a = actions[rows]
         self.xtx[rows, a] += phi[:, :, None] * phi[:, None, :]
         self.xty[rows, a] += phi[:, :, None] * delta[:, None, :]
-        self.count[rows, a] += 1
         if self.recent:
             slot = self._learned[rows] % self.recent
             self._phi[rows, slot], self._delta[rows, slot], self._action[rows, slot] = phi, delta, a
@@ -98,7 +96,6 @@ class ForwardModel:
             phi, a = self._phi[t, slot], int(self._action[t, slot])
             self.xtx[t, a] -= np.outer(phi, phi)
             self.xty[t, a] -= np.outer(phi, self._delta[t, slot])
-            self.count[t, a] -= 1
         self._learned[t] = 0
         self.refit(np.arange(self.trials) == t)
 
