@@ -55,10 +55,9 @@ def plan(
     units; centre (N, d): where the cost is 0 (`balance`; None: the envelope's middle).
     Returns (N,) action labels."""
     n, n_actions, n_features, d = weights.shape
-    varied = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)  # a held input, or one never seen, costs nothing
-    lo, hi = np.where(varied, lo, 0.0), np.where(varied, hi, 1.0)
-    middle = ((lo + hi) / 2 if centre is None else np.where(varied, centre, 0.0))[:, None, :]
-    scale = np.where(varied, 2.0 / (hi - lo), 0.0)[:, None, :]  # where nothing varied: counts for nothing
+    varied, middle, half = _envelope(lo, hi)  # a held input, or one never seen, costs nothing
+    middle = (middle if centre is None else np.where(varied, centre, 0.0))[:, None, :]
+    scale = np.where(varied, 1.0 / half, 0.0)[:, None, :]
     by_action = weights.transpose(0, 2, 1, 3).reshape(n, n_features, n_actions * d)
     states = obs.astype(np.float64)[:, None, :]  # (N, prefixes, d)
     cost = np.zeros((n, 1))
@@ -96,10 +95,8 @@ def balance(weights: np.ndarray, obs: np.ndarray, lo: np.ndarray, hi: np.ndarray
     depends on (where the cart stands) stays at the middle by a vanishing ridge. obs gives the
     readings that never varied (held), which stay as they are."""
     n, n_actions, _, d = weights.shape
-    varied = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
-    lo, hi = np.where(varied, lo, 0.0), np.where(varied, hi, 0.0)
-    middle = np.where(varied, (lo + hi) / 2, obs).astype(np.float64)
-    half = np.where(varied, (hi - lo) / 2, 1.0)
+    varied, middle, half = _envelope(lo, hi)
+    middle = np.where(varied, middle, obs).astype(np.float64)
     s, p = middle.copy(), np.full((n, n_actions), 1.0 / n_actions)
     unknowns = d + n_actions
     for _ in range(BALANCE_STEPS):
@@ -121,6 +118,14 @@ def balance(weights: np.ndarray, obs: np.ndarray, lo: np.ndarray, hi: np.ndarray
     near = (np.abs(s - middle) / half <= BALANCE_REACH).all(axis=1)
     found = np.isfinite(s).all(axis=1) & (left <= BALANCE_TOLERANCE) & near
     return np.where(found[:, None], s, middle)
+
+
+def _envelope(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(varied, middle, half-width) of the survived readings' envelope; where a reading never
+    varied (held, or never seen) its middle is 0 and its half-width 1, so nothing divides by 0."""
+    varied = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    lo, hi = np.where(varied, lo, 0.0), np.where(varied, hi, 0.0)
+    return varied, (lo + hi) / 2, np.where(varied, (hi - lo) / 2, 1.0)
 
 
 def _changes(weights: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
