@@ -38,15 +38,21 @@ def by_hand(words, params):
             out += math.log((a * p_task(t, w) + b * p_bg[w]) / p_bg[w]) if w in p_bg else math.log(u)
         return out
 
-    e, eta, rho = params.eps, params.eta, params.rho
+    e, eta = params.eps, params.eta
     lams = np.linspace(params.lambda_min, params.lambda_max, 6)
+    # spread: a new task's unseen share is averaged over centre +- spread (S: 3 points, U: 6)
+    s = params.spread
+    rhos = np.linspace(params.rho - s, params.rho + s, 3) if s else [params.rho]
+    rhos_u = np.linspace(params.rho_u - s, params.rho_u + s, 6) if s else [params.rho_u]
     known = {t: loglik(t, 1 - e, e * (1 - eta), e * eta) for t in TABLE}
     similar = {
-        t: math.log(np.mean([math.exp(loglik(t, lam, (1 - lam) * (1 - rho), (1 - lam) * rho)) for lam in lams]))
+        t: math.log(
+            np.mean([math.exp(loglik(t, lam, (1 - lam) * (1 - rho), (1 - lam) * rho)) for lam in lams for rho in rhos])
+        )
         for t in TABLE
     }
     n_known = sum(w in p_bg for w in words)
-    unfamiliar = n_known * math.log(1 - params.rho_u) + (len(words) - n_known) * math.log(params.rho_u)
+    unfamiliar = math.log(np.mean([(1 - r) ** n_known * r ** (len(words) - n_known) for r in rhos_u]))
     # breadth: an unrelated task's known word w is drawn from p_bg(w) r(w) / Z, r(w) = (share of
     # tasks using w)^breadth, Z = sum of p_bg r: relative to p_bg, each known word adds log(r / Z).
     share = {w: sum(w in t for t in TABLE.values()) / len(TABLE) for w in p_bg}
@@ -60,13 +66,13 @@ def by_hand(words, params):
     return known, similar, unfamiliar, {h: p / z for h, p in joint.items()}
 
 
-@pytest.mark.parametrize("breadth", [0.0, 1.0])
+@pytest.mark.parametrize(("breadth", "spread"), [(0.0, 0.0), (1.0, 0.0), (0.0, 0.15), (1.0, 0.25)])
 @pytest.mark.parametrize(
     "words", [["cup", "water"], ["cup", "water", "zzz"], ["cloth"], ["zzz", "yyy"], ["cup", "cloth", "water", "zzz"]]
 )
-def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation(words, breadth):
+def test_each_hypothesis_likelihood_and_the_posterior_match_the_hand_computation(words, breadth, spread):
     matrix = CountsMatrix.from_dict(TABLE)
-    params = H.HypothesesParams(breadth=breadth)
+    params = H.HypothesesParams(breadth=breadth, spread=spread)
     batch = Batch.encode(matrix, [words])
     known, similar, unfamiliar = H.likelihoods(matrix, batch, params)
     want_k, want_s, want_u, post = by_hand(words, params)
@@ -153,6 +159,8 @@ def test_bad_shares_are_one_clear_error():
         {"change_odds": 0.5},
         {"mu_share": -1.0},
         {"eps": float("nan")},
+        {"spread": 0.5},
+        {"spread": -0.1},
     ):
         with pytest.raises(InputError):
             H.HypothesesParams(**bad)

@@ -132,6 +132,7 @@ def test_self_calibration_lands_near_a_labelled_fit_on_a_small_kb(tmp_path):
         method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
         assert choice.source.startswith("self-calibration")
         assert method.params.pool == selfcal.POOL_SHARED and fitted["params"]["pool"] == selfcal.POOL_SHARED
+        assert method.params.spread == fitted["params"]["spread"] == selfcal.SPREAD
         self_fit = accuracy(detection.detect(kb, method, observations, choice).results, truths)
         labelled = detection.fit_thresholds(kb, make_method("hypotheses"), observations, truths)
         assert abs(labelled["known"] - fitted["known"]) <= 0.1
@@ -366,3 +367,32 @@ def test_a_self_fit_made_by_a_newer_capa_is_not_used_and_says_why_once(tmp_path,
             assert not choice.source.startswith("self-calibration")
     said = [r.getMessage() for r in caplog.records if "does not know" in r.getMessage()]
     assert len(said) == 1 and "a_newer_knob" in said[0] and f"#{fit['calibration']}" in said[0]
+
+
+def test_a_new_tasks_unseen_share_is_integrated_so_an_unrelated_task_in_a_known_view_stays_unfamiliar(tmp_path):
+    """Activity world 1: painting shows "door", a word of cleaning's view only, in most of its
+    frames. Pooled, its frames lean towards cleaning; with U's unseen share at the point the
+    simulation estimated, the whole task went "similar to cleaning". Averaged over rho_u +-
+    the spread (and S's rho alike), U fits the group's own unseen share and painting stays
+    unfamiliar; the rest of the stream stays as right as it was."""
+    world = make_world(SynthConfig(world="activity", seed=1))
+    kb = _kb(tmp_path, world)
+    fitted = detection.self_calibrate(kb)
+    assert fitted["params"]["spread"] == selfcal.SPREAD > 0
+    stream = list(world.lines("stream", 2))
+    observations = [list(keyword_counts(x["keywords"])) for x in stream]
+    truths = [detection.Truth(x["kind"], x["task"] if x["kind"] == "known" else x["similar_to"]) for x in stream]
+    method, choice = detection.resolve(kb, make_method("hypotheses"), None, None)
+    assert method.params.spread == selfcal.SPREAD
+    point = make_method("hypotheses", **{**fitted["params"], "spread": 0.0})
+    integrated_results = detection.detect(kb, method, observations, choice).results
+    at_point_results = detection.detect(kb, point, observations, choice).results
+    kb.close()
+    painting = [i for i, x in enumerate(stream) if x["task"] == "painting"]
+    assert len(painting) > 20
+    assert sum(integrated_results[i].decision == "unfamiliar" for i in painting) >= 0.8 * len(painting)
+    assert sum(at_point_results[i].decision == "similar" for i in painting) >= 0.8 * len(painting)
+    integrated, at_point = accuracy(integrated_results, truths), accuracy(at_point_results, truths)
+    assert integrated["recall"]["unfamiliar"] >= 0.9 > 0.8 >= at_point["recall"]["unfamiliar"]
+    for kind in ("known", "similar"):
+        assert integrated["recall"][kind] >= at_point["recall"][kind] - 0.01

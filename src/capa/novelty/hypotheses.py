@@ -10,6 +10,10 @@ An observation W (its unique normalised words) was made by one of 2K + 1 hypothe
   shares weigh most there), `rho_u` of its words unseen; with `breadth` = g > 0 a known word w
   is drawn from p_bg(w) r(w) / Z, r(w) = (share of tasks using w)^g, Z = sum of p_bg r: a new
   task shares the room and the person with the known ones, not one task's activity words.
+With `spread` > 0 the unseen shares are not points: U's likelihood is averaged over
+rho_u +- spread (6 points) and S's over rho +- spread (3 points, beside lambda's 6), since a
+new task brings as many unseen words as it does, not the KB's estimate of them; a pooled
+group of frames shares one point (its lambda and rho), as one new task does.
 
 Every hypothesis is a mixture over the same word space, so per word w in the vocabulary V
     P(w | h, T_i) = a_h p_i(w) + b_h p_bg(w),    P(an unseen word | h) = u_h,
@@ -77,6 +81,10 @@ class HypothesesParams:
     # task's (20: "strong" evidence on Kass and Raftery's scale; 1e300 turns it into the best task alone)
     evidence_odds: float = 20.0
     pool: float = 0.0  # frames sharing this many unseen words pool their evidence (`pooling`); 0: each alone
+    # Half-width of the range a new task's unseen share is integrated over, around rho_u (for U)
+    # and rho (for S); 0: the point value. A new task brings as many unseen words as it does,
+    # not the KB's estimate: with a range, U and S each fit a pooled group's own share.
+    spread: float = 0.0
     thresholds: ClassVar[tuple[float, float]] = DEFAULT_THRESHOLDS
     thresholds_from: ClassVar[str] = "fitted on held-out worlds"
 
@@ -99,6 +107,8 @@ class HypothesesParams:
             raise InputError("the priors must be > 0")
         if self.mu_share <= 0:
             raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
+        if not 0.0 <= self.spread < 0.5:
+            raise InputError(f"spread must be in [0, 0.5) (got {self.spread})")
         if not 0.0 <= self.breadth <= 4.0:
             raise InputError(f"breadth must be in [0, 4] (got {self.breadth})")
         if not (self.pool == 0 or (self.pool >= 1 and float(self.pool).is_integer())):
@@ -111,12 +121,19 @@ class HypothesesParams:
             raise InputError(f"similar_at must be in (0, 1) (got {self.similar_at})")
 
     def components(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(a, b, u) of K, then of each grid lambda of S."""
-        lam = np.linspace(self.lambda_min, self.lambda_max, 6)
+        """(a, b, u) of K, then of each grid point (lambda, rho) of S."""
+        shares = np.linspace(self.lambda_min, self.lambda_max, 6)
+        lam, rho = (x.ravel() for x in np.meshgrid(shares, self.unseen_grid(self.rho, 3)))
         a = np.concatenate([[1 - self.eps], lam])
-        b = np.concatenate([[self.eps * (1 - self.eta)], (1 - lam) * (1 - self.rho)])
-        u = np.concatenate([[self.eps * self.eta], (1 - lam) * self.rho])
+        b = np.concatenate([[self.eps * (1 - self.eta)], (1 - lam) * (1 - rho)])
+        u = np.concatenate([[self.eps * self.eta], (1 - lam) * rho])
         return a, b, u
+
+    def unseen_grid(self, centre: float, points: int) -> np.ndarray:
+        """The unseen shares a new task's likelihood is averaged over: `centre` +- `spread`."""
+        if not self.spread:
+            return np.array([centre])
+        return np.linspace(max(0.02, centre - self.spread), min(0.98, centre + self.spread), points)
 
 
 def _background(matrix: CountsMatrix) -> np.ndarray:
@@ -176,8 +193,9 @@ def likelihoods(
 
 
 def grid_likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParams) -> tuple[np.ndarray, np.ndarray]:
-    """(G, B, K) log P(W | K_i) (row 0), then log P(W | S_i, lambda_g) for each grid lambda;
-    and (B,) log P(W | U): before lambda is integrated out (`marginal`)."""
+    """(G, B, K) log P(W | K_i) (row 0), then log P(W | S_i, lambda_g, rho_g) for each grid
+    point; and (Gu, B) log P(W | U, rho_u_g) for each unseen share of U's grid (one point
+    without `spread`): before the grids are integrated out (`marginal`)."""
     b, k = len(batch), matrix.n_tasks
     a, bb, u = params.components()  # (G,)
     mu = params.mu_share * max(float(matrix.totals.mean()), 1.0)
@@ -197,7 +215,8 @@ def grid_likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParam
         + n_known[None, :, None] * np.log(base)[:, None, :]
         + n_new[None, :, None] * np.log(u)[:, None, None]
     )  # (G, B, K)
-    unfamiliar = n_known * np.log(1 - params.rho_u) + n_new * np.log(params.rho_u)
+    rho_u = params.unseen_grid(params.rho_u, 6)[:, None]
+    unfamiliar = n_known[None, :] * np.log(1 - rho_u) + n_new[None, :] * np.log(rho_u)  # (Gu, B)
     if params.breadth:
         unfamiliar = unfamiliar + np.bincount(
             batch.owner, weights=_breadth(matrix, params.breadth)[batch.ids], minlength=b
@@ -206,9 +225,10 @@ def grid_likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParam
 
 
 def marginal(loglik: np.ndarray, unfamiliar: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`grid_likelihoods` with lambda integrated out (uniform over the grid)."""
+    """`grid_likelihoods` with S's (lambda, rho) and U's rho_u integrated out (uniform over
+    their grids)."""
     similar = _logsumexp(loglik[1:], axis=0) - np.log(len(loglik) - 1)
-    return loglik[0], similar, unfamiliar
+    return loglik[0], similar, _logsumexp(unfamiliar, axis=0) - np.log(len(unfamiliar))
 
 
 def log_prior(params: HypothesesParams, k: int) -> np.ndarray:
@@ -305,10 +325,10 @@ def scores(matrix: CountsMatrix, batch: Batch, params: HypothesesParams = Hypoth
 def _pooled(
     per_share: np.ndarray, unfamiliar: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`grid_likelihoods` summed over each frame's neighbours at each grid lambda (the frames
-    of one new task share its parent share; lambda is integrated afterwards), and how many
-    neighbours each frame has."""
+    """`grid_likelihoods` summed over each frame's neighbours at each grid point (the frames
+    of one new task share its parent share and unseen share; the grids are integrated
+    afterwards), and how many neighbours each frame has."""
     g, b, k = per_share.shape
-    stacked = np.concatenate([per_share.transpose(1, 0, 2).reshape(b, g * k), unfamiliar[:, None]], axis=1)
+    stacked = np.concatenate([per_share.transpose(1, 0, 2).reshape(b, g * k), unfamiliar.T], axis=1)
     stacked, count = pooling.summed(stacked, pairs)
-    return stacked[:, : g * k].reshape(b, g, k).transpose(1, 0, 2), stacked[:, g * k], count
+    return stacked[:, : g * k].reshape(b, g, k).transpose(1, 0, 2), stacked[:, g * k :].T, count
