@@ -95,7 +95,7 @@ def test_a_new_task_too_weak_frame_by_frame_is_found_derived_as_a_group(matrix):
     known, similar, unrelated = likelihoods(matrix, batch, alone)
     np.testing.assert_allclose(similar[:, 0] - unrelated, 0.69, atol=0.005)
     per_share, unrelated = grid_likelihoods(matrix, batch, alone)
-    d = per_share[1:, 0, 0] - unrelated[0]
+    d = per_share[1:, 0, 0] - unrelated[0, 0]  # U at its one unseen share (no spread)
     np.testing.assert_allclose(d, [1.438, 1.170, 0.806, 0.313, -0.372, -1.387], atol=0.001)
     group = np.log(np.exp(3 * d).mean())
     assert group == pytest.approx(3.01, abs=0.005)

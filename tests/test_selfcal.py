@@ -160,30 +160,32 @@ def test_a_kb_too_small_to_fit_keeps_the_packaged_thresholds_with_one_warning(cl
     assert refused.exit_code == 1 and refused.stderr.count("error:") == 1
 
 
-def test_a_kb_whose_tasks_share_their_words_is_warned_about_once(cli, tmp_path):
-    """Family world 24: a 135-word vocabulary, every task drawing on all of it. Its own
-    simulation decides 59 % right, and the build says so in one warning line; a KB whose tasks
-    differ (the activity world) gets none."""
-    for world, seed, warned in (("family", 24, True), ("activity", 0, False)):
-        path = tmp_path / f"{world}.jsonl"
-        cli(
-            "--db",
-            str(tmp_path / f"{world}.db"),
-            "kb",
-            "synth",
-            "--world",
-            world,
-            "--world-seed",
-            str(seed),
-            "--split",
-            "train",
-            "--out",
-            str(path),
+def test_a_kb_whose_tasks_cannot_be_told_apart_is_warned_about_once(cli, tmp_path):
+    """Four tasks whose frames all draw on the same 40 words alike: the KB's own simulation
+    decides about half right, and the build says so in one warning line. Family world 24
+    (every task draws on one 135-word vocabulary, at rates of its own) and the activity world
+    get none: there the self-fit reads which tasks use a word by rate (`usage`)."""
+    rng = np.random.default_rng(0)
+    pool = [f"word{i}" for i in range(40)]
+    alike = tmp_path / "alike.jsonl"
+    alike.write_text(
+        "".join(
+            json.dumps({"task": f"task {t}", "keywords": [str(w) for w in rng.choice(pool, 8, replace=False)]}) + "\n"
+            for t in range(4)
+            for _ in range(30)
         )
-        result = cli("--db", str(tmp_path / f"{world}.db"), "kb", "build", str(path), "--no-policy")
+    )
+    worlds = {"alike": (alike, True)}
+    for world, seed in (("family", 24), ("activity", 0)):
+        path = tmp_path / f"{world}.jsonl"
+        synth = ["kb", "synth", "--world", world, "--world-seed", str(seed), "--split", "train", "--out", str(path)]
+        cli("--db", str(tmp_path / f"{world}.db"), *synth)
+        worlds[world] = (path, False)
+    for name, (path, warned) in worlds.items():
+        result = cli("--db", str(tmp_path / f"{name}.db"), "kb", "build", str(path), "--no-policy")
         assert result.exit_code == 0
         lines = [x for x in result.stderr.splitlines() if "share most of their words" in x]
-        assert len(lines) == (1 if warned else 0), result.stderr
+        assert len(lines) == (1 if warned else 0), (name, result.stderr)
 
 
 def test_build_self_calibrates_once_per_revision_and_detect_uses_it(cli, tmp_path):

@@ -54,7 +54,7 @@ from typing import ClassVar
 import numpy as np
 
 from capa.core.errors import InputError
-from capa.novelty import HYPOTHESES_THRESHOLDS, pooling
+from capa.novelty import HYPOTHESES_THRESHOLDS, pooling, usage
 from capa.novelty.core import Batch, Scores
 from capa.novelty.matrix import CountsMatrix
 from capa.novelty.paper import hits_matrix
@@ -153,11 +153,12 @@ def _ratio(matrix: CountsMatrix, mu: float) -> np.ndarray:
 
 def _breadth(matrix: CountsMatrix, gamma: float) -> np.ndarray:
     """log (r(w) / Z) per word, r(w) = (share of tasks that use w)^gamma, Z = sum of p_bg r: an
-    unrelated task's known word relative to the background, cached per KB snapshot."""
+    unrelated task's known word relative to the background, cached per KB snapshot. What
+    "use" means is `usage`'s: the tasks that have the word, or in a vocabulary every task
+    shares, the tasks that show it at their mean rate or more."""
     key = ("hypotheses-breadth", gamma)
     if key not in matrix.derived:
-        users = np.diff(matrix.indptr).astype(np.float64)
-        r = (np.maximum(users, 1.0) / max(matrix.n_tasks, 1)) ** gamma
+        r = (usage.users(matrix) / max(matrix.n_tasks, 1)) ** gamma
         p_bg = _background(matrix)
         matrix.derived[key] = np.log(r) - np.log(float((p_bg * r).sum()))
     return matrix.derived[key]

@@ -38,6 +38,7 @@ from itertools import product
 import numpy as np
 
 from capa.core.errors import CapaError
+from capa.novelty import usage
 from capa.novelty.core import KNOWN, SIMILAR, UNFAMILIAR, Batch
 from capa.novelty.evaluate import calibrate
 from capa.novelty.hypotheses import HypothesesParams, scores
@@ -116,12 +117,11 @@ def _matrix(tables: dict[str, dict[str, int]], drop: str | None) -> CountsMatrix
 
 
 def _marking(tables: dict[str, dict[str, int]]) -> dict[str, float]:
-    """Per word, the share of tasks that use it: near 1 for scene words every task shows."""
-    users: dict[str, int] = {}
-    for counts in tables.values():
-        for w in counts:
-            users[w] = users.get(w, 0) + 1
-    return {w: n / len(tables) for w, n in users.items()}
+    """Per word, the share of tasks that use it (`usage`): near 1 for scene words every task
+    shows."""
+    matrix = _matrix(tables, None)
+    share = usage.users(matrix) / matrix.n_tasks
+    return {w: float(share[i]) for w, i in matrix.vocab.items()}
 
 
 def _cosine(a: dict[str, int], b: dict[str, int], keep: set[str]) -> float:
