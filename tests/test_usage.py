@@ -21,7 +21,7 @@ SHARED = {
 
 def _users(table):
     m = CountsMatrix.from_dict(table)
-    return m, {w: float(usage.users(m)[i]) for w, i in m.vocab.items()}
+    return m, {w: float(usage.users(m, usage.shares_vocabulary(m))[i]) for w, i in m.vocab.items()}
 
 
 def test_tasks_with_words_of_their_own_use_the_words_they_have():
@@ -39,4 +39,5 @@ def test_in_a_vocabulary_every_task_shares_a_task_uses_what_it_shows_at_its_mean
     # count 14 / 4 = 3.5): cup, cloth and stairs are each used by one task (8 occurrences each).
     assert usage.shares_vocabulary(m)
     assert users == {"room": 3.0, "cup": 1.0, "cloth": 1.0, "stairs": 1.0}
-    assert usage.users(m) is usage.users(m)  # computed once per KB snapshot
+    assert usage.users(m, True) is usage.users(m, True)  # computed once per KB snapshot
+    assert list(usage.users(m, False)) == [3.0] * 4  # every task has every word

@@ -85,6 +85,9 @@ class HypothesesParams:
     # and rho (for S); 0: the point value. A new task brings as many unseen words as it does,
     # not the KB's estimate: with a range, U and S each fit a pooled group's own share.
     spread: float = 0.0
+    # 1: which tasks use a word is read by rate, not by the tasks that have it (`usage`), for a
+    # KB whose tasks share their vocabulary; the self-fit decides it.
+    by_rate: float = 0.0
     thresholds: ClassVar[tuple[float, float]] = DEFAULT_THRESHOLDS
     thresholds_from: ClassVar[str] = "fitted on held-out worlds"
 
@@ -109,6 +112,8 @@ class HypothesesParams:
             raise InputError(f"--mu-share must be > 0 (got {self.mu_share})")
         if not 0.0 <= self.spread < 0.5:
             raise InputError(f"spread must be in [0, 0.5) (got {self.spread})")
+        if self.by_rate not in (0.0, 1.0):
+            raise InputError(f"by_rate must be 0 or 1 (got {self.by_rate})")
         if not 0.0 <= self.breadth <= 4.0:
             raise InputError(f"breadth must be in [0, 4] (got {self.breadth})")
         if not (self.pool == 0 or (self.pool >= 1 and float(self.pool).is_integer())):
@@ -151,14 +156,14 @@ def _ratio(matrix: CountsMatrix, mu: float) -> np.ndarray:
     return matrix.derived[key]
 
 
-def _breadth(matrix: CountsMatrix, gamma: float) -> np.ndarray:
+def _breadth(matrix: CountsMatrix, gamma: float, by_rate: bool) -> np.ndarray:
     """log (r(w) / Z) per word, r(w) = (share of tasks that use w)^gamma, Z = sum of p_bg r: an
     unrelated task's known word relative to the background, cached per KB snapshot. What
-    "use" means is `usage`'s: the tasks that have the word, or in a vocabulary every task
-    shares, the tasks that show it at their mean rate or more."""
-    key = ("hypotheses-breadth", gamma)
+    "use" means is `usage`'s: the tasks that have the word, or with `by_rate` (a vocabulary
+    every task shares) the tasks that show it at their mean rate or more."""
+    key = ("hypotheses-breadth", gamma, by_rate)
     if key not in matrix.derived:
-        r = (usage.users(matrix) / max(matrix.n_tasks, 1)) ** gamma
+        r = (usage.users(matrix, by_rate) / max(matrix.n_tasks, 1)) ** gamma
         p_bg = _background(matrix)
         matrix.derived[key] = np.log(r) - np.log(float((p_bg * r).sum()))
     return matrix.derived[key]
@@ -220,7 +225,7 @@ def grid_likelihoods(matrix: CountsMatrix, batch: Batch, params: HypothesesParam
     unfamiliar = n_known[None, :] * np.log(1 - rho_u) + n_new[None, :] * np.log(rho_u)  # (Gu, B)
     if params.breadth:
         unfamiliar = unfamiliar + np.bincount(
-            batch.owner, weights=_breadth(matrix, params.breadth)[batch.ids], minlength=b
+            batch.owner, weights=_breadth(matrix, params.breadth, bool(params.by_rate))[batch.ids], minlength=b
         )
     return loglik, unfamiliar
 

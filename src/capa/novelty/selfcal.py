@@ -88,7 +88,7 @@ class SelfCalibration:
         }
 
 
-FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max", "breadth", "pool", "spread")
+FITTED = ("eps", "eta", "rho", "rho_u", "lambda_min", "lambda_max", "breadth", "pool", "spread", "by_rate")
 # A self-fitted model pools a batch's frames that share this many unseen words (`pooling`),
 # and is fitted pooled: each removed task's simulated frames are scored as one batch, as a
 # stream is, its unrelated frames one new task and each group of derived frames another.
@@ -110,17 +110,17 @@ class _Fold:
     tasks: list[str | None]  # a known frame's task, else None
     twins: list[bool]  # a frame of a removed task's twin: similar, and known is right too
     new_task: list[int]  # which simulated new task made the frame: -1 known, 0 the removed task, g > 0 derived
+    by_rate: bool  # the KB's tasks share their vocabulary: use is read by rate (`usage`)
 
 
 def _matrix(tables: dict[str, dict[str, int]], drop: str | None) -> CountsMatrix:
     return CountsMatrix.from_dict({t: c for t, c in tables.items() if t != drop})
 
 
-def _marking(tables: dict[str, dict[str, int]]) -> dict[str, float]:
+def _marking(matrix: CountsMatrix, by_rate: bool) -> dict[str, float]:
     """Per word, the share of tasks that use it (`usage`): near 1 for scene words every task
     shows."""
-    matrix = _matrix(tables, None)
-    share = usage.users(matrix) / matrix.n_tasks
+    share = usage.users(matrix, by_rate) / matrix.n_tasks
     return {w: float(share[i]) for w, i in matrix.vocab.items()}
 
 
@@ -159,7 +159,9 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
             for w in obs[i]:
                 counts[w] = counts.get(w, 0) + 1
         tables[task] = counts
-    share = _marking(tables)
+    whole = _matrix(tables, None)
+    by_rate = usage.shares_vocabulary(whole)
+    share = _marking(whole, by_rate)
     marked = {w for w, s in share.items() if s < 0.5}
     removed = [str(t) for t in rng.permutation(usable)[: config.max_tasks]]
     n_known, n_similar = round(0.5 * config.frames_per_task), round(0.3 * config.frames_per_task)
@@ -217,7 +219,7 @@ def simulate(observations: Sequence[tuple[str, Sequence[str]]], config: SelfCalC
                 tasks.append(None)
                 twins.append(False)
                 new_task.append(g + 1)
-        folds.append(_Fold(matrix, words, truth, tasks, twins, new_task))
+        folds.append(_Fold(matrix, words, truth, tasks, twins, new_task, by_rate))
     return folds
 
 
@@ -279,6 +281,7 @@ def fit(
             lambda_max=lam_max,
             breadth=breadth,
             spread=SPREAD,
+            by_rate=float(folds[0].by_rate),
             pool=POOL_SHARED,
         )
         s = np.concatenate([_decision(f.matrix, b, params) for f, b in zip(folds, batches)])

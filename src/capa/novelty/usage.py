@@ -8,10 +8,12 @@ that have it" no longer tells one task's words from the room's: the tasks differ
 often they show each word. There a task uses the words it shows at least as often as its own
 mean count, and the room's words, frequent in every task, stay the ones most tasks use.
 
-Which of the two is read is decided by the KB itself: the rate-based use wherever the words
-fewer than half the tasks have carry less than half of the occurrences that the words fewer
-than half the tasks use by rate carry (family worlds 24 and 47: 0.19-0.23; the activity
-worlds 0.74-0.77, the pseudo world 0.36; docs/novelty.md, "A vocabulary every task shares").
+Which of the two is read, the KB's self-fit decides once (`shares_vocabulary`) and stores
+(`HypothesesParams.by_rate`), so that detection reads one measure while `adapt` adds tasks:
+the rate-based use wherever the words fewer than half the tasks have carry less than half of
+the occurrences that the words fewer than half the tasks use by rate carry (family worlds 24
+and 47: 0.19-0.23; the activity worlds 0.74-0.77, the pseudo world 0.36; docs/novelty.md,
+"A vocabulary every task shares").
 """
 
 from __future__ import annotations
@@ -37,20 +39,17 @@ def _by_rate(matrix: CountsMatrix) -> np.ndarray:
 
 
 def shares_vocabulary(matrix: CountsMatrix) -> bool:
-    """Whether the KB's tasks share their vocabulary (rate-based use is read), cached."""
-    key = "usage-shared"
-    if key not in matrix.derived:
-        half = matrix.n_tasks / 2
-        own_had = float(matrix.word_totals[_had(matrix) < half].sum())
-        own_by_rate = float(matrix.word_totals[_by_rate(matrix) < half].sum())
-        matrix.derived[key] = own_had < SHARED_VOCABULARY * own_by_rate
-    return bool(matrix.derived[key])
+    """Whether the KB's tasks share their vocabulary, so that use is read by rate."""
+    half = matrix.n_tasks / 2
+    own_had = float(matrix.word_totals[_had(matrix) < half].sum())
+    own_by_rate = float(matrix.word_totals[_by_rate(matrix) < half].sum())
+    return own_had < SHARED_VOCABULARY * own_by_rate
 
 
-def users(matrix: CountsMatrix) -> np.ndarray:
-    """(V,) how many tasks use each word (at least 1), by the measure the KB calls for."""
-    key = "usage-users"
+def users(matrix: CountsMatrix, by_rate: bool) -> np.ndarray:
+    """(V,) how many tasks use each word (at least 1): the tasks that have it, or with
+    `by_rate` those that show it at their mean count or more; cached per KB snapshot."""
+    key = ("usage-users", by_rate)
     if key not in matrix.derived:
-        n = _by_rate(matrix) if shares_vocabulary(matrix) else _had(matrix)
-        matrix.derived[key] = np.maximum(n, 1.0)
+        matrix.derived[key] = np.maximum(_by_rate(matrix) if by_rate else _had(matrix), 1.0)
     return matrix.derived[key]
