@@ -97,8 +97,9 @@ LAMBDA_GRID = ((0.05, 0.5), (0.1, 0.7), (0.15, 0.85), (0.3, 0.85), (0.5, 0.85))
 BREADTH_GRID = (0.0, 0.5, 1.0)
 # A new task's unseen share is integrated over rho_u +- SPREAD rather than taken at the
 # simulation's estimate, which is one world's guess: held-out activity worlds 5-14 0.936 ->
-# 0.980, family 0-39 0.972 -> 0.979 (docs/novelty.md, "The unseen share of a new task").
-# Chosen by the simulation from {0, 0.15} it was not taken where it helps (activity 0-4).
+# 0.980, family 0-39 0.972 -> 0.979 (docs/novelty.md, "A new task's unseen share,
+# integrated"). Chosen by the simulation from {0, 0.15} it was not taken where it helps
+# (activity 0-4): the simulated unfamiliar tasks' unseen share is rho_u by construction.
 SPREAD = 0.15
 
 
