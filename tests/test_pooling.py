@@ -84,6 +84,32 @@ def test_a_frame_is_judged_on_its_evidence_plus_its_neighbours(matrix):
     np.testing.assert_array_equal(total[2], values[2] + values[3])
 
 
+def test_neighbours_summed_in_runs_equal_the_sum_pair_by_pair(monkeypatch):
+    """Many frames, pairs in any order, frames with none, and columns in several blocks."""
+    rng = np.random.default_rng(7)
+    values = rng.normal(size=(50, 37))
+    i = rng.integers(0, 40, size=300)  # frames 40-49 have no neighbour
+    j = rng.integers(0, 50, size=300)
+    monkeypatch.setattr(pooling, "_CHUNK", 64)  # 300 pairs: blocks of 13 columns
+    total, count = pooling.summed(values, (i, j))
+    expected = values.copy()
+    for a, b in zip(i, j):
+        expected[a] += values[b]
+    np.testing.assert_allclose(total, expected, rtol=0, atol=1e-12)
+    assert count.tolist() == np.bincount(i, minlength=50).tolist()
+    empty = np.zeros(0, dtype=np.int64)
+    np.testing.assert_array_equal(pooling.summed(values, (empty, empty))[0], values)
+
+
+def test_a_batchs_neighbours_are_found_once_for_the_matrix_it_was_encoded_against(matrix):
+    batch = Batch.encode(matrix, EATING)
+    first = pooling.neighbours(matrix, batch, 2)
+    assert pooling.neighbours(matrix, batch, 2) is first  # the self-fit's 15 settings a fold
+    other = CountsMatrix.from_dict({**TABLES, "eating": {"fork": 3, "plate": 3}})
+    again = pooling.neighbours(other, batch, 2)  # fork and plate known there: found anew
+    assert again is not first and pooling.neighbours(matrix, batch, 2) is not first
+
+
 def test_a_new_task_too_weak_frame_by_frame_is_found_derived_as_a_group(matrix):
     """Each eating frame alone: log P(W|S_drinking) - log P(W|U) = 0.69 (lambda integrated
     over its grid), less than the prior's log(0.2 / (0.3 / 4)) = 0.98 against it: unfamiliar.

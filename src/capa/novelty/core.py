@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -40,6 +40,9 @@ class Batch:
     owner: np.ndarray  # observation of each entry of `ids`
     n_words: np.ndarray  # (B,) |W|
     n_known: np.ndarray  # (B,) |W ∩ V|
+    # What is found from the words alone, for the matrix they were encoded against (pooling's
+    # pairs), kept while the batch lives: a batch is scored under many settings by the self-fit.
+    cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def encode(cls, matrix: CountsMatrix, observations: Sequence[Sequence[str]]) -> Batch:

@@ -50,7 +50,17 @@ _CHUNK = 1 << 16  # pairs added at a time: bounds the memory of the sum
 
 def neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.ndarray, np.ndarray]:
     """(i, j): every ordered pair of frames sharing at least `min_shared` unseen words that
-    are specific or much of the pair (the module's docstring)."""
+    are specific or much of the pair (the module's docstring). They depend on the words
+    alone, not on the model's parameters: kept with the batch, so that the self-fit's grid
+    (15 settings a fold) finds them once."""
+    key = ("pooling-neighbours", min_shared)
+    found = batch.cache.get(key)
+    if found is None or found[0] is not matrix:
+        found = batch.cache[key] = (matrix, _neighbours(matrix, batch, min_shared))
+    return found[1]
+
+
+def _neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.ndarray, np.ndarray]:
     frames: list[int] = []
     words: list[int] = []
     index: dict[str, int] = {}
@@ -95,6 +105,17 @@ def summed(values: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]) -> tuple[np
     neighbours each frame has."""
     total = values.copy()
     i, j = pairs
-    for start in range(0, len(i), _CHUNK):
-        np.add.at(total, i[start : start + _CHUNK], values[j[start : start + _CHUNK]])
-    return total, np.bincount(i, minlength=len(values))
+    count = np.bincount(i, minlength=len(values))
+    if not len(i):
+        return total, count
+    # Pairs sorted by frame, each frame's neighbours summed in one run (np.add.reduceat):
+    # several times faster than scattering pair by pair (np.add.at), the self-fit's largest
+    # cost. Columns go in blocks so that the gathered rows stay within _CHUNK x 64 values.
+    order = np.argsort(i, kind="stable")
+    rows, neighbour = i[order], j[order]
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    width = max(1, (_CHUNK * 64) // len(rows))
+    for c in range(0, values.shape[1], width):
+        block = values[neighbour, c : c + width]
+        total[rows[starts], c : c + width] += np.add.reduceat(block, starts, axis=0)
+    return total, count
