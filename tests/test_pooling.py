@@ -90,7 +90,7 @@ def test_neighbours_summed_in_runs_equal_the_sum_pair_by_pair(monkeypatch):
     values = rng.normal(size=(50, 37))
     i = rng.integers(0, 40, size=300)  # frames 40-49 have no neighbour
     j = rng.integers(0, 50, size=300)
-    monkeypatch.setattr(pooling, "_CHUNK", 64)  # 300 pairs: blocks of 13 columns
+    monkeypatch.setattr(pooling, "_BLOCK", 4096)  # 300 pairs: blocks of 13 columns
     total, count = pooling.summed(values, (i, j))
     expected = values.copy()
     for a, b in zip(i, j):

@@ -45,7 +45,7 @@ from capa.novelty.matrix import CountsMatrix
 # batch's order): the pairs grow linearly with the batch, not with its square, and a few
 # dozen frames of one task already decide it.
 WINDOW = 32
-_CHUNK = 1 << 16  # pairs added at a time: bounds the memory of the sum
+_BLOCK = 1 << 22  # neighbours' values gathered at a time: bounds the memory of the sum
 
 
 def neighbours(matrix: CountsMatrix, batch: Batch, min_shared: int) -> tuple[np.ndarray, np.ndarray]:
@@ -110,11 +110,11 @@ def summed(values: np.ndarray, pairs: tuple[np.ndarray, np.ndarray]) -> tuple[np
         return total, count
     # Pairs sorted by frame, each frame's neighbours summed in one run (np.add.reduceat):
     # several times faster than scattering pair by pair (np.add.at), the self-fit's largest
-    # cost. Columns go in blocks so that the gathered rows stay within _CHUNK x 64 values.
+    # cost. Columns go in blocks so that the gathered rows stay within _BLOCK values.
     order = np.argsort(i, kind="stable")
     rows, neighbour = i[order], j[order]
     starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-    width = max(1, (_CHUNK * 64) // len(rows))
+    width = max(1, _BLOCK // len(rows))
     for c in range(0, values.shape[1], width):
         block = values[neighbour, c : c + width]
         total[rows[starts], c : c + width] += np.add.reduceat(block, starts, axis=0)
